@@ -1,0 +1,79 @@
+"""The common backend interface and the proximal-point LP used by QP-only solvers.
+
+Standard form, in the scaled variables of the allocation problem:
+
+    minimise    1/2 x^T H x + q^T x
+    subject to  A x <= h,   lb <= x <= ub
+
+H is None for a linear programme (stage 1: the largest alpha). A backend object
+is made once per problem structure (n variables, m rows) and may keep warm
+state between calls: that is the control-loop hot path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+BIG = 1e20  # stands for infinity where a solver wants finite numbers
+
+
+@dataclass
+class RawResult:
+    x: np.ndarray | None
+    status: str  # "optimal" | "infeasible" | "failed" | "timeout"
+    iterations: int = 0
+
+
+class Backend:
+    """One QP/LP solver. Subclasses implement ``_solve_qp`` (and ``_solve_lp``
+    when the solver takes a zero Hessian)."""
+
+    name = "base"
+    package = ""
+    native_lp = True
+    #: Accuracy the backend is set to reach; all direct solvers reach ~1e-9.
+    tolerance = 1e-9
+
+    def __init__(self, n: int, m: int, warm_start: bool = True, time_limit_s: float | None = None):
+        self.n, self.m = n, m
+        self.warm_start = warm_start
+        self.time_limit_s = time_limit_s
+
+    def solve(self, H, q, A, h, lb, ub) -> RawResult:
+        if H is None:
+            if self.native_lp:
+                return self._solve_lp(q, A, h, lb, ub)
+            return self._proximal_lp(q, A, h, lb, ub)
+        return self._solve_qp(H, q, A, h, lb, ub)
+
+    def _solve_qp(self, H, q, A, h, lb, ub) -> RawResult:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def _solve_lp(self, q, A, h, lb, ub) -> RawResult:
+        return self._solve_qp(np.zeros((self.n, self.n)), q, A, h, lb, ub)
+
+    def _proximal_lp(self, q, A, h, lb, ub, rho: float = 1e-3, max_outer: int = 50) -> RawResult:
+        """Proximal-point method for an LP: x+ = argmin q^T x + rho/2 |x - x_k|^2.
+
+        On an LP it stops at an exact optimal vertex after finitely many steps
+        (Polyak & Tretyakov 1973); with a small rho the first step usually lands.
+        """
+        x = np.clip(np.zeros(self.n), lb, ub)
+        H = rho * np.eye(self.n)
+        iterations = 0
+        for _ in range(max_outer):
+            res = self._solve_qp(H, q - rho * x, A, h, lb, ub)
+            iterations += res.iterations
+            if res.status != "optimal":
+                return RawResult(None, res.status, iterations)
+            step = np.max(np.abs(res.x - x)) if self.n else 0.0
+            x = res.x
+            if step <= 1e-11 * max(1.0, np.max(np.abs(x))):
+                break
+        return RawResult(x, "optimal", iterations)
+
+
+def finite(v: np.ndarray) -> np.ndarray:
+    return np.clip(v, -BIG, BIG)

@@ -1,0 +1,52 @@
+"""CasADi's conic interface with its bundled HiGHS plugin (LP and convex QP).
+The conic function is built once per structure (dense patterns) and reused."""
+
+import casadi
+import numpy as np
+
+from .base import Backend, RawResult
+
+
+class CasadiBackend(Backend):
+    name = "casadi"
+    package = "casadi"
+    plugin = "highs"
+
+    def __init__(self, n, m, warm_start=True, time_limit_s=None):
+        super().__init__(n, m, warm_start, time_limit_s)
+        self._funcs = {}
+
+    def _function(self, lp: bool):
+        if lp not in self._funcs:
+            h_sp = casadi.Sparsity(self.n, self.n) if lp else casadi.Sparsity.dense(self.n, self.n)
+            opts = {"highs": {"output_flag": False, "primal_feasibility_tolerance": 1e-10,
+                               "dual_feasibility_tolerance": 1e-10}, "error_on_fail": False}
+            if self.time_limit_s is not None:
+                opts["highs"]["time_limit"] = float(self.time_limit_s)
+            self._funcs[lp] = casadi.conic("coopload", self.plugin,
+                                           {"h": h_sp, "a": casadi.Sparsity.dense(self.m, self.n)}, opts)
+        return self._funcs[lp]
+
+    def _run(self, lp, H, q, A, h, lb, ub):
+        f = self._function(lp)
+        args = dict(g=q, a=A, lba=-np.inf, uba=h, lbx=lb, ubx=ub)
+        if not lp:
+            args["h"] = H
+        out = f(**args)
+        stats = f.stats()
+        ok = stats.get("success", False)
+        status = str(stats.get("return_status", ""))
+        iters = int(stats.get("iter_count", 0) or 0)
+        if ok:
+            return RawResult(np.array(out["x"]).ravel(), "optimal", iters)
+        if "nfeasible" in status:
+            return RawResult(None, "infeasible", iters)
+        if "ime limit" in status:
+            return RawResult(None, "timeout", iters)
+        return RawResult(None, "failed", iters)
+
+    def _solve_qp(self, H, q, A, h, lb, ub):
+        return self._run(False, H, q, A, h, lb, ub)
+
+    def _solve_lp(self, q, A, h, lb, ub):
+        return self._run(True, None, q, A, h, lb, ub)

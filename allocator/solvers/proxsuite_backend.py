@@ -1,0 +1,45 @@
+"""proxsuite (ProxQP dense), warm-started from the previous tick's solution."""
+
+import numpy as np
+import proxsuite
+
+from .base import Backend, RawResult, finite
+
+
+class ProxsuiteBackend(Backend):
+    name = "proxsuite"
+    package = "proxsuite"
+    tolerance = 1e-9
+
+    def __init__(self, n, m, warm_start=True, time_limit_s=None):
+        super().__init__(n, m, warm_start, time_limit_s)
+        self._qp = None
+        self._h_is_zero = None
+
+    def _make(self, H, q, A, h, lb, ub):
+        qp = proxsuite.proxqp.dense.QP(self.n, 0, self.m, True)
+        qp.settings.eps_abs = 1e-10
+        qp.settings.eps_rel = 0.0
+        qp.settings.verbose = False
+        if self.time_limit_s is not None:
+            qp.settings.max_iter = 100000
+        qp.init(H, q, None, None, A, -np.full(self.m, 1e20), finite(h), finite(lb), finite(ub))
+        self._qp = qp
+
+    def _solve_qp(self, H, q, A, h, lb, ub):
+        if self._qp is None or not self.warm_start:
+            self._make(H, q, A, h, lb, ub)
+        else:
+            self._qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            self._qp.update(H, q, None, None, A, None, finite(h), finite(lb), finite(ub))
+        self._qp.solve()
+        info = self._qp.results.info
+        status = info.status
+        S = proxsuite.proxqp.QPSolverOutput
+        if status == S.PROXQP_SOLVED:
+            return RawResult(self._qp.results.x.copy(), "optimal", info.iter)
+        if status == S.PROXQP_PRIMAL_INFEASIBLE:
+            self._qp = None
+            return RawResult(None, "infeasible", info.iter)
+        self._qp = None
+        return RawResult(None, "failed", info.iter)

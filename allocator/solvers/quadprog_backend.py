@@ -1,0 +1,29 @@
+"""quadprog (Goldfarb-Idnani dual active set). It needs a positive-definite
+Hessian, so stage 1 (an LP) runs as a short proximal-point sequence of QPs."""
+
+import numpy as np
+import quadprog
+
+from .base import Backend, RawResult
+
+
+class QuadprogBackend(Backend):
+    name = "quadprog"
+    package = "quadprog"
+    native_lp = False
+
+    def _solve_qp(self, H, q, A, h, lb, ub):
+        # quadprog: min 1/2 x^T G x - a^T x  s.t.  C^T x >= b
+        finite_lb = np.isfinite(lb)
+        finite_ub = np.isfinite(ub)
+        eye = np.eye(self.n)
+        c = np.vstack([-A, eye[finite_lb], -eye[finite_ub]]).T
+        b = np.concatenate([-h, lb[finite_lb], -ub[finite_ub]])
+        try:
+            x, *_rest, iters, _lagr, _act = quadprog.solve_qp(
+                np.ascontiguousarray(H), -q, np.ascontiguousarray(c), b, 0)
+        except ValueError as exc:
+            if "inconsistent" in str(exc):
+                return RawResult(None, "infeasible")
+            return RawResult(None, "failed")
+        return RawResult(np.asarray(x), "optimal", int(iters[0]))

@@ -1,0 +1,87 @@
+"""The ``coopload`` command. Subcommands of sim/, api/ and benchmarks/ are
+registered when those packages are installed; allocator/ never imports them."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import typer
+from pydantic import ValidationError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Load distribution for cooperative manipulation (SI units, world axes).")
+
+
+def _read_json(source: str):
+    text = sys.stdin.read() if source == "-" else Path(source).read_text()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        typer.echo(f"error: {source}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}",
+                   err=True)
+        raise typer.Exit(2)
+
+
+@app.command()
+def allocate(source: str = typer.Argument(..., help="Request JSON file, or - for stdin. One request "
+                                          "object or a JSON list of them.")):
+    """Allocate one request (or a list) and print the response(s) as JSON."""
+    from allocator.errors import format_validation_error
+    from allocator.schema import AllocationRequest
+    from allocator.service import RequestError, allocate as run
+
+    data = _read_json(source)
+    batch = isinstance(data, list)
+    items = data if batch else [data]
+    if not items:
+        typer.echo("error: (request): an empty list holds no request", err=True)
+        raise typer.Exit(2)
+    errors, requests = [], []
+    for i, item in enumerate(items):
+        try:
+            requests.append(AllocationRequest.model_validate(item))
+        except ValidationError as exc:
+            errors += format_validation_error(exc, prefix=str(i) if batch else "")
+    if errors:
+        for e in errors:
+            typer.echo(f"error: {e['field']}: {e['message']}", err=True)
+        raise typer.Exit(2)
+    responses = []
+    for i, req in enumerate(requests):
+        try:
+            responses.append(run(req).model_dump(mode="json"))
+        except RequestError as exc:
+            typer.echo(f"error: {f'{i}.' if batch else ''}{exc.field}: {exc.message}", err=True)
+            raise typer.Exit(2)
+    json.dump(responses if batch else responses[0], sys.stdout, indent=2)
+    sys.stdout.write("\n")
+
+
+@app.command()
+def solvers():
+    """List the QP backends, their versions and stated accuracy."""
+    from allocator.solvers import solver_info
+
+    for s in solver_info():
+        state = f"{s['package']} {s['version']}, tol {s['tolerance']:.0e}" if s["available"] \
+            else f"unavailable: {s['error']}"
+        typer.echo(f"{s['name']:<10} {state}")
+
+
+for _module in ("sim.cli", "api.cli", "benchmarks.cli"):
+    try:
+        importlib.import_module(_module).register(app)
+    except ModuleNotFoundError as _exc:
+        if _exc.name not in (_module, _module.split(".")[0]):
+            raise
+
+
+def main():
+    app()
+
+
+if __name__ == "__main__":
+    main()
