@@ -283,6 +283,8 @@ class Allocator:
                     return self._failure(res.status, A, h, lb, ub, a_fixed, comp, f_o, g, tick, f0, t0,
                                          y_scale, z)
                 x = res.x
+                if self.n_alpha and not self.per_axis:
+                    x[self.ny] = min(float(a_star[0]), _ratio_test(A, h, x))
             if self.m and np.max(A @ x - h) > RESIDUAL_TOL:
                 return self._failure("failed", A, h, lb, ub, a_fixed, comp, f_o, g, tick, f0, t0,
                                      y_scale, z)

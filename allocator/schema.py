@@ -16,9 +16,18 @@ from .solvers import DEFAULT_SOLVER, SOLVER_NAMES
 
 MAX_ARMS = 16
 MAX_JOINTS = 64
+#: Largest magnitude accepted for any number (SI units). Far past any physical
+#: cooperative-manipulation value, and small enough that every product the
+#: allocator forms stays finite, so a request can never overflow to inf/NaN.
+MAX_ABS = 1e6
+#: Limits (torque and internal bounds) lie in [MIN_LIMIT, MAX_LIMIT].
+MIN_LIMIT, MAX_LIMIT = 1e-6, 1e9
+#: Longest time limit a request may ask for [ms].
+MAX_TIME_LIMIT_MS = 60_000.0
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(ge=-MAX_ABS, le=MAX_ABS, allow_inf_nan=False)]
+Positive = Annotated[float, Field(ge=1e-6, le=MAX_ABS, allow_inf_nan=False)]
+Limit = Annotated[float, Field(ge=MIN_LIMIT, le=MAX_LIMIT, allow_inf_nan=False)]
 Unit = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 Quat = Annotated[list[Finite], Field(min_length=4, max_length=4)]
@@ -55,16 +64,16 @@ class Pose(Strict):
 class Share(Strict):
     """Load-share weights of one arm: W = blockdiag(mass I3, inertia I3)."""
 
-    mass: Positive = Field(1.0, description="Force share weight m_i (> 0, dimensionless).")
-    inertia: Positive = Field(1.0, description="Torque share weight j_i (> 0, dimensionless).")
+    mass: Positive = Field(1.0, description="Force share weight m_i (1e-6 to 1e6, dimensionless).")
+    inertia: Positive = Field(1.0, description="Torque share weight j_i (1e-6 to 1e6, dimensionless).")
 
 
 class LimitVector(Strict):
     """Per-component bounds on the internal wrench, object axes; null = no bound."""
 
-    force: Annotated[list[Positive | None], Field(min_length=3, max_length=3)] | Positive | None = Field(
+    force: Annotated[list[Limit | None], Field(min_length=3, max_length=3)] | Limit | None = Field(
         None, description="|internal force| bound per object axis [N]: 3 numbers (null = none) or one for all.")
-    torque: Annotated[list[Positive | None], Field(min_length=3, max_length=3)] | Positive | None = Field(
+    torque: Annotated[list[Limit | None], Field(min_length=3, max_length=3)] | Limit | None = Field(
         None, description="|internal torque| bound per object axis [N*m]: 3 numbers (null = none) or one for all.")
 
 
@@ -89,7 +98,7 @@ class ArmRequest(Strict):
         None, description="J_i, 6 x n: grasp-point Jacobian, world-aligned axes (rows vx vy vz wx wy wz).")
     bias: Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)] | None = Field(
         None, description="b_i, n: gravity + Coriolis joint torques [N*m], so tau = J^T F + b.")
-    torque_limit: Annotated[list[Positive | None], Field(min_length=1, max_length=MAX_JOINTS)] | None = Field(
+    torque_limit: Annotated[list[Limit | None], Field(min_length=1, max_length=MAX_JOINTS)] | None = Field(
         None, description="|tau_j| bound per joint [N*m] (null = none). Robot arms default to the ratings.")
     robot: Literal[tuple(ROBOTS)] | None = Field(None, description="Bundled robot model name (GET /v1/robots).")
     q: Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)] | None = Field(
@@ -147,7 +156,11 @@ class AllocationRequest(Strict):
                                                       "axis (force x y z, torque x y z).")
     internal_limit: LimitVector | None = Field(None, description="Bound on each arm's internal wrench, "
                                                "object axes (QP constraint; reported for analytic).")
-    time_limit_ms: Positive | None = Field(None, description="Solver time limit [ms]; status 'timeout' if hit.")
+    time_limit_ms: Annotated[float, Field(gt=0, le=MAX_TIME_LIMIT_MS, allow_inf_nan=False)] | None = Field(
+        None, description="Time limit for this allocation [ms], solver stages included (QP only). Backends "
+        "with a native limit (osqp, clarabel, casadi) stop at it; for every backend the allocator's time is "
+        "checked after the solve. If it was exceeded the status is 'timeout' and the wrenches are the "
+        "fallback (nominal share, alpha = 0 or the fixed alpha).")
     arms: Annotated[list[ArmRequest], Field(min_length=1, max_length=MAX_ARMS)] = Field(
         description=f"The arms holding the object (1 to {MAX_ARMS}).")
 
@@ -174,6 +187,8 @@ class AllocationRequest(Strict):
 
 
 class LimitExcess(Strict):
+    """One limit that is exceeded (or must give way), with its bound and the excess."""
+
     name: str = Field(description="Limit name, e.g. 'arm2.torque[3]' or 'arm1.internal.force[0]' "
                       "(0-based joint or object-axis index).")
     limit: float = Field(description="The bound [N*m for torques, N or N*m for internal wrenches].")
@@ -182,6 +197,8 @@ class LimitExcess(Strict):
 
 
 class ArmResult(Strict):
+    """One arm's share of the allocation: its wrench, torques and internal wrench."""
+
     name: str = Field(description="Arm name.")
     grasp: Vec3 = Field(description="r_i used: COM to grasp point [m], world axes.")
     wrench: Wrench = Field(description="F_i: wrench the end effector applies to the object at the grasp "
@@ -192,6 +209,8 @@ class ArmResult(Strict):
 
 
 class AllocationResponse(Strict):
+    """The allocation: status, alpha, per-arm wrenches and torques, the object wrench and the limits."""
+
     status: Literal["optimal", "infeasible", "solver_failed", "timeout"] = Field(
         description="'optimal'; 'infeasible': no alpha >= 0 meets the limits (see conflicts); "
         "'solver_failed' or 'timeout': the backend gave no acceptable answer.")
@@ -211,3 +230,71 @@ class AllocationResponse(Strict):
     iterations: int = Field(description="Solver iterations (both stages).")
     frame: str = Field("world", description="Axes of wrenches and grasps ('world'); internal wrenches are "
                        "in object axes.")
+
+
+# -- comparison of the analytic allocation with the QP (POST /v1/compare) ------------------
+
+
+class Norms(Strict):
+    """Euclidean norms of a wrench's two parts."""
+
+    force: float = Field(description="|force| [N].")
+    torque: float = Field(description="|torque| [N*m].")
+
+
+class AlphaPair(Strict):
+    """alpha of each method (6 per object axis in per_axis mode, dimensionless, in [0, 1])."""
+
+    analytic: float | list[float] = Field(description="alpha of the analytic allocation (the request's, "
+                                          "default 1).")
+    qp: float | list[float] = Field(description="alpha of the QP (the largest the limits allow, or the "
+                                    "request's when it fixes alpha).")
+
+
+class WrenchPair(Strict):
+    """One wrench per method, world axes, at the object COM."""
+
+    analytic: Wrench = Field(description="Analytic allocation's value [N, N*m], world axes, at the COM.")
+    qp: Wrench = Field(description="QP's value [N, N*m], world axes, at the COM.")
+
+
+class NormsPair(Strict):
+    """Norms of one wrench per method."""
+
+    analytic: Norms = Field(description="Analytic allocation [N, N*m].")
+    qp: Norms = Field(description="QP [N, N*m].")
+
+
+class ArmDifference(Strict):
+    """How the QP's wrench for one arm differs from the analytic one."""
+
+    name: str = Field(description="Arm name.")
+    wrench: Wrench = Field(description="F_i(QP) - F_i(analytic): at the grasp point, world axes [N, N*m].")
+    norms: Norms = Field(description="Norms of that difference [N, N*m].")
+
+
+class Comparison(Strict):
+    """The differences between the analytic allocation and the QP on one request."""
+
+    analytic_violations: list[LimitExcess] = Field(
+        description="Limits the analytic allocation violates, with its value and the excess over the limit "
+        "(N*m for torques; N or N*m, object axes, for internal wrenches). Empty when it is within all.")
+    analytic_max_limit_ratio: float = Field(description="max |value| / limit of the analytic allocation "
+                                            "(> 1: it violates a limit; dimensionless).")
+    qp_max_limit_ratio: float = Field(description="max |value| / limit of the QP (<= 1 when optimal).")
+    alpha: AlphaPair = Field(description="alpha used by each method.")
+    wrench_difference: list[ArmDifference] = Field(description="Per arm, QP minus analytic, in request order.")
+    residual: WrenchPair = Field(description="Residual disturbance on the object for each method: "
+                                 "G (F + F^ext) - F_o^d at the COM, world axes [N, N*m]; zero when the "
+                                 "disturbance is fully compensated.")
+    residual_norm: NormsPair = Field(description="Norms of those residuals [N, N*m].")
+
+
+class CompareResponse(Strict):
+    """The analytic allocation (alpha from the request, default 1) and the QP on the same request."""
+
+    analytic: AllocationResponse = Field(description="The request solved with method 'analytic'.")
+    qp: AllocationResponse = Field(description="The request solved with method 'qp' (alpha optimised "
+                                   "unless the request fixes it).")
+    differences: Comparison = Field(description="What the QP changes, and which limits the analytic "
+                                    "allocation breaks.")

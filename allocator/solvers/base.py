@@ -35,6 +35,8 @@ class Backend:
     native_lp = True
     #: Accuracy the backend is set to reach; all direct solvers reach ~1e-9.
     tolerance = 1e-9
+    #: Proximal weight for the LP-as-QP sequence (backends with native_lp False).
+    prox_rho = 1e-3
 
     def __init__(self, n: int, m: int, warm_start: bool = True, time_limit_s: float | None = None):
         self.n, self.m = n, m
@@ -54,12 +56,13 @@ class Backend:
     def _solve_lp(self, q, A, h, lb, ub) -> RawResult:
         return self._solve_qp(np.zeros((self.n, self.n)), q, A, h, lb, ub)
 
-    def _proximal_lp(self, q, A, h, lb, ub, rho: float = 1e-3, max_outer: int = 50) -> RawResult:
+    def _proximal_lp(self, q, A, h, lb, ub, max_outer: int = 50) -> RawResult:
         """Proximal-point method for an LP: x+ = argmin q^T x + rho/2 |x - x_k|^2.
 
         On an LP it stops at an exact optimal vertex after finitely many steps
         (Polyak & Tretyakov 1973); with a small rho the first step usually lands.
         """
+        rho = self.prox_rho
         x = np.clip(np.zeros(self.n), lb, ub)
         H = rho * np.eye(self.n)
         iterations = 0

@@ -50,7 +50,7 @@ class OsqpBackend(Backend):
             self._solver.update(q=q, l=finite(lower), u=finite(upper),
                                 Px=H[self._triu[0], self._triu[1]][_triu_order(self.n)],
                                 Ax=a_full.T.ravel())
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)
         status = res.info.status
         iters = res.info.iter
         if status in ("solved",):

@@ -1,4 +1,7 @@
-"""proxsuite (ProxQP dense), warm-started from the previous tick's solution."""
+"""proxsuite (ProxQP dense), warm-started from the previous tick's solution.
+
+ProxQP's infeasibility test misfires on LPs (a zero Hessian lets the iterate
+run off), so stage 1 goes through the shared proximal-point LP instead."""
 
 import numpy as np
 import proxsuite
@@ -10,6 +13,8 @@ class ProxsuiteBackend(Backend):
     name = "proxsuite"
     package = "proxsuite"
     tolerance = 1e-9
+    native_lp = False
+    prox_rho = 0.1
 
     def __init__(self, n, m, warm_start=True, time_limit_s=None):
         super().__init__(n, m, warm_start, time_limit_s)
@@ -21,6 +26,9 @@ class ProxsuiteBackend(Backend):
         qp.settings.eps_abs = 1e-10
         qp.settings.eps_rel = 0.0
         qp.settings.verbose = False
+        # the default 1e-4 declares some well-posed problems infeasible
+        qp.settings.eps_primal_inf = 1e-9
+        qp.settings.eps_dual_inf = 1e-9
         if self.time_limit_s is not None:
             qp.settings.max_iter = 100000
         qp.init(H, q, None, None, A, -np.full(self.m, 1e20), finite(h), finite(lb), finite(ub))

@@ -1,0 +1,307 @@
+"""The benchmark problem family: the bundled iiwa14 pair holding a rod.
+
+Two iiwa14 arms face each other (bases at y = -/+0.95 m, yawed +/-90 deg) and
+hold a rod between their flanges. Each problem samples joint angles around a
+reaching pose (seeded), puts the rod's COM midway between the flanges with its
+x axis along the rod, and computes the Jacobians and gravity biases with
+Pinocchio (allocator.robot). K = 3 problems add a third iiwa14 (base at
+x = 0.75 m, facing -x) whose flange is brought onto the rod by a small
+position IK. Disturbances: 0-100 N in a random direction plus 0-10 N*m, on
+one arm (which then does not compensate) or on both (both compensate).
+
+Regimes (keys): ``unbound`` no limit binds (rated torques, alpha* = 1 with
+margin); ``torque`` torque-bound (rated or derated limits, alpha* < 1);
+``internal`` internal-stress-bound (rated torques allow alpha = 1, the internal
+limit does not); ``infeasible`` (derated so that even alpha = 0 breaks a
+limit); ``share_k3`` K = 3 with random load shares; ``per_axis`` per-axis
+alpha, torque-bound. Every problem carries its reference (benchmarks.reference,
+SciPy HiGHS on the full problem). ``save``/``load`` use plain JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from allocator import Allocator, ArmConfig
+from allocator.robot import ArmKinematics, pose_matrix
+
+from . import reference
+
+REGIMES = ("unbound", "torque", "internal", "infeasible", "share_k3", "per_axis")
+FEASIBLE_REGIMES = tuple(r for r in REGIMES if r != "infeasible")
+Q_NOMINAL = np.array([0.0, 0.7, 0.0, -1.2, 0.0, 0.8, 0.0])
+Q_SPREAD = 0.35
+GRAVITY = 9.81
+
+
+def _yaw(deg):
+    a = math.radians(deg) / 2
+    return [math.cos(a), 0.0, 0.0, math.sin(a)]
+
+
+_KIN: dict = {}
+
+
+def arms():
+    """The three iiwa14 models (the pair and the K = 3 helper), built once."""
+    if not _KIN:
+        _KIN["a"] = ArmKinematics("iiwa14", base=pose_matrix([0, -0.95, 0], _yaw(90)))
+        _KIN["b"] = ArmKinematics("iiwa14", base=pose_matrix([0, 0.95, 0], _yaw(-90)))
+        _KIN["c"] = ArmKinematics("iiwa14", base=pose_matrix([0.75, 0, 0], _yaw(180)))
+    return _KIN["a"], _KIN["b"], _KIN["c"]
+
+
+def _sample_q(rng, kin):
+    lo, hi = kin.model.lowerPositionLimit, kin.model.upperPositionLimit
+    return np.clip(Q_NOMINAL + rng.uniform(-Q_SPREAD, Q_SPREAD, 7), lo + 0.05, hi - 0.05)
+
+
+def _ik_position(kin, target, q0, iters=60):
+    """Damped least-squares IK on the flange position; None when it fails."""
+    q = q0.copy()
+    lo, hi = kin.model.lowerPositionLimit, kin.model.upperPositionLimit
+    for _ in range(iters):
+        st = kin.state(q)
+        err = target - st.position
+        if np.linalg.norm(err) < 1e-9:
+            return q
+        j = st.jacobian[:3]
+        q = np.clip(q + j.T @ np.linalg.solve(j @ j.T + 1e-6 * np.eye(3), err), lo, hi)
+    return q if np.linalg.norm(target - kin.state(q).position) < 1e-7 else None
+
+
+def _rod_frame(p1, p2):
+    x = (p2 - p1) / np.linalg.norm(p2 - p1)
+    up = np.array([0.0, 0.0, 1.0])
+    y = np.cross(up, x)
+    y = y / np.linalg.norm(y) if np.linalg.norm(y) > 1e-6 else np.array([0.0, 1.0, 0.0])
+    return np.column_stack([x, y, np.cross(x, y)])
+
+
+def _random_wrench(rng, fmax, tmax):
+    def vec(mag):
+        u = rng.normal(size=3)
+        return u / np.linalg.norm(u) * mag
+    return np.concatenate([vec(rng.uniform(0, fmax)), vec(rng.uniform(0, tmax))])
+
+
+def _base_problem(rng, k=2):
+    """Kinematics and wrenches of one random configuration (no limits yet)."""
+    ka, kb, kc = arms()
+    while True:
+        qa, qb = _sample_q(rng, ka), _sample_q(rng, kb)
+        sa, sb = ka.state(qa), kb.state(qb)
+        length = np.linalg.norm(sb.position - sa.position)
+        if 0.3 < length < 1.2:
+            break
+    states, qs = [sa, sb], [qa, qb]
+    if k == 3:
+        target = sa.position + rng.uniform(0.3, 0.7) * (sb.position - sa.position)
+        for _ in range(20):
+            qc = _ik_position(kc, target, _sample_q(rng, kc))
+            if qc is not None:
+                break
+        if qc is None:
+            return None
+        states.append(kc.state(qc))
+        qs.append(qc)
+    com = 0.5 * (sa.position + sb.position)
+    mass = rng.uniform(1.0, 5.0)
+    desired = np.concatenate([[0.0, 0.0, mass * GRAVITY], np.zeros(3)]) + \
+        np.concatenate([rng.normal(0, 3.0, 3), rng.normal(0, 0.5, 3)])
+    return {
+        "k": k, "q": [q.tolist() for q in qs],
+        "grasps": [(s.position - com).tolist() for s in states],
+        "jacobians": [s.jacobian.tolist() for s in states],
+        "biases": [s.bias.tolist() for s in states],
+        "rotation": _rod_frame(sa.position, sb.position).tolist(),
+        "desired": desired.tolist(), "rod_mass": mass,
+        "rated": [ka.torque_limit.tolist()] * k,
+    }
+
+
+def _disturb(rng, prob, both: bool):
+    k = prob["k"]
+    dist = np.zeros((k, 6))
+    hit = [0, 1] if both else [int(rng.integers(0, 2))]
+    for d in hit:
+        dist[d] = _random_wrench(rng, 100.0, 10.0)
+    prob["disturbances"] = dist.tolist()
+    prob["disturbed"] = hit
+    prob["compensates"] = [True] * k if both else [i not in hit for i in range(k)]
+
+
+def make_allocator(p: dict, method="qp", solver="proxsuite", warm_start=True) -> Allocator:
+    arms_cfg = [ArmConfig(name=f"arm{i + 1}", compensates=bool(p["compensates"][i]), n_joints=7,
+                          torque_limit=tuple(p["torque_limit"][i]),
+                          mass_share=p["mass_share"][i], inertia_share=p["inertia_share"][i])
+                for i in range(p["k"])]
+    il = p.get("internal_limit")
+    return Allocator(arms_cfg, method=method, solver=solver, alpha_mode=p["alpha_mode"],
+                     internal_limit=None if il is None else (tuple(il[0]), tuple(il[1])),
+                     warm_start=warm_start)
+
+
+def call(alloc: Allocator, p: dict, arrays=None, alpha=None):
+    """One allocate call with the problem's per-tick numbers (arrays from ``tick_arrays``)."""
+    a = arrays if arrays is not None else tick_arrays(p)
+    return alloc.allocate(a[0], a[1], a[2], a[3], a[4], a[5], alpha=alpha)
+
+
+def tick_arrays(p: dict):
+    return (np.array(p["desired"]), np.array(p["grasps"]), np.array(p["disturbances"]),
+            [np.array(j) for j in p["jacobians"]], [np.array(b) for b in p["biases"]],
+            np.array(p["rotation"]))
+
+
+def _analytic(p, alpha):
+    return call(make_allocator(p, method="analytic"), p, alpha=alpha)
+
+
+def _torque_ratio(res, rated):
+    return max(float(np.max(np.abs(t) / np.asarray(r))) for t, r in zip(res.torques, rated))
+
+
+def _derate(rng, p, lo_frac=0.2, hi_frac=0.9):
+    """Torque limits d * rated with d between the alpha = 0 and alpha = 1 demands."""
+    l0 = _torque_ratio(_analytic(p, 0.0), p["rated"])
+    l1 = _torque_ratio(_analytic(p, 1.0), p["rated"])
+    if l1 <= l0 * 1.02:
+        return None
+    if l1 > 1.0 and rng.uniform() < 0.4:
+        d = 1.0  # rated limits already bind
+    else:
+        d = min(1.0, l0 + rng.uniform(lo_frac, hi_frac) * (l1 - l0))
+    return d, l0, l1
+
+
+def _with_reference(p):
+    status, alpha, _ = reference.solve_reference(p)
+    p["ref_status"] = status
+    p["ref_alpha"] = None if alpha is None else [float(a) for a in alpha]
+    return p
+
+
+def _make(rng, regime):
+    k = 3 if regime == "share_k3" else 2
+    p = _base_problem(rng, k)
+    if p is None:
+        return None
+    p["regime"] = regime
+    p["alpha_mode"] = "per_axis" if regime == "per_axis" else "scalar"
+    p["mass_share"] = [1.0] * k
+    p["inertia_share"] = [1.0] * k
+    p["internal_limit"] = None
+    p["torque_limit"] = [list(r) for r in p["rated"]]
+    both = rng.uniform() < 0.3
+    _disturb(rng, p, both)
+    if regime == "unbound":
+        _with_reference(p)
+        ok = p["ref_status"] == "optimal" and p["ref_alpha"][0] >= 1 - 1e-9 and \
+            _torque_ratio(_analytic(p, 1.0), p["rated"]) < 0.98
+        return p if ok else None
+    if regime in ("torque", "per_axis", "infeasible", "share_k3"):
+        if regime == "share_k3":
+            p["mass_share"] = rng.uniform(0.5, 2.0, k).round(3).tolist()
+            p["inertia_share"] = rng.uniform(0.5, 2.0, k).round(3).tolist()
+        der = _derate(rng, p)
+        if der is None:
+            return None
+        d, l0, _ = der
+        if regime == "infeasible":
+            d = l0 * rng.uniform(0.6, 0.97)
+        elif regime == "share_k3":  # tight limits (the third arm can redistribute), or rated
+            d = 1.0 if rng.uniform() < 0.3 else l0 * rng.uniform(0.6, 1.05)
+        p["derate"] = float(d)
+        p["torque_limit"] = [(np.asarray(r) * d).tolist() for r in p["rated"]]
+        _with_reference(p)
+        if regime == "infeasible":
+            return p if p["ref_status"] == "infeasible" else None
+        if p["ref_status"] != "optimal":
+            return None
+        total = sum(p["ref_alpha"])
+        if regime == "share_k3":
+            return p
+        return p if total < len(p["ref_alpha"]) - 1e-6 else None
+    if regime == "internal":
+        _with_reference(p)  # torque limits only: must allow alpha = 1
+        if p["ref_status"] != "optimal" or p["ref_alpha"][0] < 1 - 1e-9:
+            return None
+        i0, i1 = _analytic(p, 0.0).internal, _analytic(p, 1.0).internal
+        f0, f1 = np.max(np.abs(i0[:, :3])), np.max(np.abs(i1[:, :3]))
+        if f1 <= 1.02 * f0:
+            return None
+        flim = f0 + rng.uniform(0.2, 0.9) * (f1 - f0)
+        t1 = np.max(np.abs(i1[:, 3:]))
+        tlim = math.inf if rng.uniform() < 0.5 else max(np.max(np.abs(i0[:, 3:])), 0.5 * t1) * 1.5
+        p["internal_limit"] = [[float(flim)] * 3, [float(tlim)] * 3]
+        _with_reference(p)
+        ok = p["ref_status"] == "optimal" and p["ref_alpha"][0] < 1 - 1e-6
+        return p if ok else None
+    raise ValueError(f"unknown regime {regime!r}")
+
+
+def generate(per_regime: int = 50, seed: int = 0, regimes=REGIMES, progress=None) -> dict:
+    """The family: {"seed", "per_regime", "problems": [...]}, reproducible from the seed."""
+    problems = []
+    for r_index, regime in enumerate(regimes):
+        rng = np.random.default_rng([seed, r_index])
+        got, tries = 0, 0
+        while got < per_regime:
+            tries += 1
+            if tries > 200 * per_regime:
+                raise RuntimeError(f"could not generate the {regime} regime")
+            p = _make(rng, regime)
+            if p is None:
+                continue
+            p["id"] = f"{regime}-{got}"
+            problems.append(p)
+            got += 1
+            if progress is not None:
+                progress.update(1)
+    return {"seed": seed, "per_regime": per_regime, "regimes": list(regimes), "problems": problems}
+
+
+def _jsonable(v):
+    if isinstance(v, float) and math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    if isinstance(v, list):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    return v
+
+
+def _unjson(v):
+    if v == "inf":
+        return math.inf
+    if v == "-inf":
+        return -math.inf
+    if isinstance(v, list):
+        return [_unjson(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _unjson(x) for k, x in v.items()}
+    return v
+
+
+def save(family: dict, path) -> Path:
+    """Write the family as JSON (infinite limits as the string "inf")."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_jsonable(family)))
+    return path
+
+
+def load(path) -> dict:
+    return _unjson(json.loads(Path(path).read_text()))
+
+
+def by_regime(family: dict) -> dict[str, list[dict]]:
+    out = {r: [] for r in family.get("regimes", REGIMES)}
+    for p in family["problems"]:
+        out.setdefault(p["regime"], []).append(p)
+    return out

@@ -1,0 +1,102 @@
+"""Independent references for the tests: the allocation problem written out in
+full variables (F, alpha) from first principles, solved by SciPy HiGHS and by
+qpsolvers, sharing no code with allocator/core.py's reduced formulation."""
+
+from __future__ import annotations
+
+import numpy as np
+import qpsolvers
+from scipy.optimize import linprog
+
+
+def S(v):
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=float)
+
+
+def G_of(grasps):
+    return np.hstack([np.block([[np.eye(3), np.zeros((3, 3))], [S(r), np.eye(3)]]) for r in grasps])
+
+
+def weighted_pinv(G, w):
+    W = np.diag(w)
+    return W @ G.T @ np.linalg.inv(G @ W @ G.T)
+
+
+def analytic(fo, grasps, dist, comp, w=None, alpha=1.0):
+    """F_a(alpha) and w_comp, written per the issue's definition."""
+    k = len(grasps)
+    w = np.ones(6 * k) if w is None else w
+    G = G_of(grasps)
+    F0 = weighted_pinv(G, w) @ fo
+    C = [i for i in range(k) if comp[i]]
+    N = np.zeros(6 * k)
+    w_comp = np.zeros(6)
+    for d in range(k):
+        Cd = [i for i in C if i != d] or C
+        if not Cd:
+            continue
+        cols = np.concatenate([np.arange(6 * i, 6 * i + 6) for i in Cd])
+        Gd = G[:, 6 * d : 6 * d + 6]
+        inv = weighted_pinv(G[:, cols], w[cols])
+        N[cols] -= inv @ Gd @ dist[d]
+        w_comp += Gd @ dist[d]
+    return F0 + alpha * N, F0, N, w_comp
+
+
+def full_constraints(p):
+    """Rows of the full problem in z = (F, alpha): A_eq z = b_eq, A_ub z <= b_ub."""
+    k = len(p["grasps"])
+    w = p.get("w", np.ones(6 * k))
+    G = G_of(p["grasps"])
+    _, F0, _, w_comp = analytic(p["fo"], p["grasps"], p["dist"], p["comp"], w)
+    n = 6 * k + 1
+    a_eq = [np.hstack([G, w_comp[:, None]])]
+    b_eq = [p["fo"]]
+    for i in range(k):
+        if not p["comp"][i]:
+            e = np.zeros((6, n)); e[:, 6 * i : 6 * i + 6] = np.eye(6)
+            a_eq.append(e); b_eq.append(F0[6 * i : 6 * i + 6])
+    a_ub, b_ub = [], []
+    for i in range(k):
+        lim = p["tau_max"][i]
+        if lim is None:
+            continue
+        row = np.zeros((len(lim), n)); row[:, 6 * i : 6 * i + 6] = p["J"][i].T
+        for sign in (1, -1):
+            a_ub.append(sign * row); b_ub.append(lim - sign * p["b"][i])
+    if p.get("internal") is not None:
+        P = np.eye(6 * k) - weighted_pinv(G, w) @ G
+        fext = np.concatenate(p["dist"])
+        for i in range(k):
+            rows = np.zeros((6, n)); rows[:, : 6 * k] = P[6 * i : 6 * i + 6]
+            off = P[6 * i : 6 * i + 6] @ fext
+            for sign in (1, -1):
+                a_ub.append(sign * rows); b_ub.append(p["internal"] - sign * off)
+    return (np.vstack(a_eq), np.concatenate(b_eq),
+            np.vstack(a_ub) if a_ub else np.zeros((0, n)), np.concatenate(b_ub) if b_ub else np.zeros(0))
+
+
+def reference_alpha(p):
+    """Largest alpha by HiGHS on the full LP; None if infeasible."""
+    a_eq, b_eq, a_ub, b_ub = full_constraints(p)
+    n = a_eq.shape[1]
+    c = np.zeros(n); c[-1] = -1
+    res = linprog(c, A_ub=a_ub if len(b_ub) else None, b_ub=b_ub if len(b_ub) else None,
+                  A_eq=a_eq, b_eq=b_eq, bounds=[(None, None)] * (n - 1) + [(0, 1)], method="highs",
+                  options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10})
+    return None if res.status == 2 else float(res.x[-1])
+
+
+def reference_wrenches(p, alpha):
+    """Stage 2 on the full problem: min 1/2 (F - F_a)^T W^-1 (F - F_a) at fixed alpha."""
+    k = len(p["grasps"])
+    w = p.get("w", np.ones(6 * k))
+    fa, *_ = analytic(p["fo"], p["grasps"], p["dist"], p["comp"], w, alpha)
+    a_eq, b_eq, a_ub, b_ub = full_constraints(p)
+    b_eq = b_eq - a_eq[:, -1] * alpha
+    b_ub = b_ub - a_ub[:, -1] * alpha
+    P = np.diag(1 / w)
+    x = qpsolvers.solve_qp(P, -P @ fa, a_ub[:, :-1] if len(b_ub) else None, b_ub if len(b_ub) else None,
+                           a_eq[:, :-1], b_eq, solver="clarabel", tol_gap_abs=1e-11, tol_gap_rel=1e-11,
+                           tol_feas=1e-11)
+    return x
