@@ -15,7 +15,8 @@ import numpy as np
 from .core import Allocation, Allocator, ArmConfig
 from .grasp import rotation_from_quaternion
 from .robot import ArmKinematics, pose_matrix
-from .schema import AllocationRequest, AllocationResponse, ArmResult, LimitExcess, Wrench
+from .schema import (AllocationRequest, AllocationResponse, AlphaPair, ArmDifference, ArmResult, CompareResponse,
+                     Comparison, LimitExcess, Norms, NormsPair, Wrench, WrenchPair)
 
 _CACHE_SIZE = 64
 _local = threading.local()
@@ -126,26 +127,104 @@ def allocator_for(request: AllocationRequest, configs, method: str | None = None
         internal_limit=internal, fixed_alpha=request.alpha is not None, time_limit_s=time_limit))
 
 
+#: Backends that stop on their own at ``time_limit_ms``; the others are checked after the solve.
+NATIVE_TIME_LIMIT = frozenset({"osqp", "clarabel", "casadi"})
+
+
 def allocate(request: AllocationRequest, method: str | None = None) -> AllocationResponse:
-    """Solve one request (``method`` overrides the request's, for comparisons)."""
+    """Solve one request (``method`` overrides the request's, for comparisons).
+
+    ``time_limit_ms`` (QP only) bounds the allocator's time for the request. A
+    backend with a native limit stops at it (status ``timeout`` from the core);
+    for every backend the elapsed time is also checked here, and a late answer
+    becomes ``timeout`` with the core's fallback wrenches (nominal share at
+    alpha = 0, or the fixed alpha). Raises ``RequestError`` for requests that
+    are inconsistent after the schema or numerically degenerate.
+    """
     configs, grasps, jacobians, biases, disturbances = resolve(request)
     alloc = allocator_for(request, configs, method)
-    result = alloc.allocate(
-        _wrench_vec(request.desired_wrench), grasps, disturbances, jacobians, biases,
-        rotation_from_quaternion(request.object_orientation), alpha=request.alpha)
+    args = (_wrench_vec(request.desired_wrench), grasps, disturbances, jacobians, biases,
+            rotation_from_quaternion(request.object_orientation))
+    try:
+        with np.errstate(all="ignore"):
+            result = alloc.allocate(*args, alpha=request.alpha)
+            limit_us = None if request.time_limit_ms is None else request.time_limit_ms * 1e3
+            if (alloc.method == "qp" and limit_us is not None and result.status in ("optimal", "infeasible")
+                    and result.solve_time_us > limit_us):
+                result = _timed_out(request, configs, args, result)
+    except np.linalg.LinAlgError as exc:
+        raise RequestError("(request)", f"numerically degenerate request ({exc}); check the scales of "
+                           "grasps, Jacobians and share weights") from None
+    if not _finite(result):
+        raise RequestError("(request)", "the allocation is not finite for these numbers (an ill-conditioned "
+                           "grasp or Jacobian); check the scales of grasps, Jacobians and share weights")
     return to_response(result, configs, grasps)
 
 
+def _timed_out(request: AllocationRequest, configs, args, late: Allocation) -> Allocation:
+    """The core's timeout fallback (nominal share, alpha = 0 or the fixed alpha) for a late answer."""
+    fallback = allocator_for(request, configs, "analytic").allocate(
+        *args, alpha=0.0 if request.alpha is None else request.alpha)
+    fallback.status, fallback.method, fallback.solver = "timeout", "qp", request.solver
+    fallback.active_limits, fallback.conflicts = [], []
+    fallback.iterations = late.iterations
+    fallback.solve_time_us += late.solve_time_us
+    return fallback
+
+
+def _finite(r: Allocation) -> bool:
+    parts = [r.wrenches, r.internal, r.object_wrench, r.residual, np.atleast_1d(r.alpha),
+             r.analytic_wrenches, [r.max_limit_ratio]] + [t for t in r.torques if t is not None]
+    parts += [[c["excess"], c["limit"], c.get("value") or 0.0] for c in r.conflicts + r.violations]
+    return all(np.all(np.isfinite(p)) for p in parts)
+
+
+def _wrench_fast(v) -> Wrench:
+    return Wrench.model_construct(force=[float(x) for x in v[:3]], torque=[float(x) for x in v[3:6]])
+
+
+def _excess(d: dict) -> LimitExcess:
+    return LimitExcess.model_construct(name=d["name"], limit=float(d["limit"]),
+                                       value=None if d.get("value") is None else float(d["value"]),
+                                       excess=float(d["excess"]))
+
+
 def to_response(r: Allocation, configs, grasps) -> AllocationResponse:
-    arms = [ArmResult(name=c.name, grasp=[float(x) for x in grasps[i]], wrench=_wrench(r.wrenches[i]),
-                      analytic_wrench=_wrench(r.analytic_wrenches[i]),
-                      torque=None if r.torques[i] is None else [float(x) for x in r.torques[i]],
-                      internal_wrench=_wrench(r.internal[i]))
+    """Response model from a core Allocation (numbers already checked finite: no re-validation)."""
+    arms = [ArmResult.model_construct(
+                name=c.name, grasp=[float(x) for x in grasps[i]], wrench=_wrench_fast(r.wrenches[i]),
+                analytic_wrench=_wrench_fast(r.analytic_wrenches[i]),
+                torque=None if r.torques[i] is None else [float(x) for x in r.torques[i]],
+                internal_wrench=_wrench_fast(r.internal[i]))
             for i, c in enumerate(configs)]
     alpha = [float(a) for a in r.alpha] if isinstance(r.alpha, np.ndarray) else float(r.alpha)
-    return AllocationResponse(
+    return AllocationResponse.model_construct(
         status=r.status, method=r.method, solver=r.solver, alpha=alpha, arms=arms,
-        object_wrench=_wrench(r.object_wrench), residual=_wrench(r.residual),
-        active_limits=r.active_limits, conflicts=[LimitExcess(**c) for c in r.conflicts],
-        violations=[LimitExcess(**v) for v in r.violations], max_limit_ratio=float(r.max_limit_ratio),
-        solve_time_us=float(r.solve_time_us), iterations=int(r.iterations))
+        object_wrench=_wrench_fast(r.object_wrench), residual=_wrench_fast(r.residual),
+        active_limits=list(r.active_limits), conflicts=[_excess(c) for c in r.conflicts],
+        violations=[_excess(v) for v in r.violations], max_limit_ratio=float(r.max_limit_ratio),
+        solve_time_us=float(r.solve_time_us), iterations=int(r.iterations), frame="world")
+
+
+def _norms(w: Wrench) -> Norms:
+    return Norms(force=float(np.linalg.norm(w.force)), torque=float(np.linalg.norm(w.torque)))
+
+
+def compare(request: AllocationRequest) -> CompareResponse:
+    """The analytic allocation (alpha from the request, default 1) and the QP on the same request,
+    with what differs: the limits the analytic one violates, alpha, per-arm wrenches, residuals."""
+    analytic = allocate(request, method="analytic")
+    qp = allocate(request, method="qp")
+    diffs = []
+    for a, q in zip(analytic.arms, qp.arms):
+        d = np.array(q.wrench.force + q.wrench.torque) - np.array(a.wrench.force + a.wrench.torque)
+        w = _wrench(d)
+        diffs.append(ArmDifference(name=a.name, wrench=w, norms=_norms(w)))
+    return CompareResponse(
+        analytic=analytic, qp=qp,
+        differences=Comparison(
+            analytic_violations=list(analytic.violations),
+            analytic_max_limit_ratio=analytic.max_limit_ratio, qp_max_limit_ratio=qp.max_limit_ratio,
+            alpha=AlphaPair(analytic=analytic.alpha, qp=qp.alpha), wrench_difference=diffs,
+            residual=WrenchPair(analytic=analytic.residual, qp=qp.residual),
+            residual_norm=NormsPair(analytic=_norms(analytic.residual), qp=_norms(qp.residual))))

@@ -16,7 +16,11 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 
 
 def _read_json(source: str):
-    text = sys.stdin.read() if source == "-" else Path(source).read_text()
+    try:
+        text = sys.stdin.read() if source == "-" else Path(source).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        typer.echo(f"error: {source}: cannot read: {exc.strerror if isinstance(exc, OSError) else exc}", err=True)
+        raise typer.Exit(2)
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
@@ -76,7 +80,9 @@ for _module in ("sim.cli", "api.cli", "benchmarks.cli"):
         importlib.import_module(_module).register(app)
     except ModuleNotFoundError as _exc:
         if _exc.name not in (_module, _module.split(".")[0]):
-            raise
+            print(f"warning: {_module} commands unavailable: {_exc}", file=sys.stderr)
+    except Exception as _exc:  # noqa: BLE001 - a broken plugin must not take 'allocate' down
+        print(f"warning: {_module} commands unavailable: {_exc}", file=sys.stderr)
 
 
 def main():

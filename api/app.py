@@ -1,0 +1,195 @@
+"""The FastAPI application: thin routes over ``allocator.service``.
+
+``create_app()`` builds it (uvicorn runs it as a factory: ``api.app:create_app``).
+The hot endpoints (/v1/allocate, /v1/compare) parse and validate the body in
+one step with pydantic's JSON parser (``model_validate_json``: JSON ``NaN`` /
+``Infinity`` literals reach the schema and fail on their field) and write the
+response with pydantic's JSON serialiser; both measured faster than the
+generic FastAPI body path or orjson over ``model_dump()``.
+"""
+
+from __future__ import annotations
+
+from importlib import metadata
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse, Response
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from allocator import service
+from allocator.errors import format_validation_error
+from allocator.schema import MAX_ARMS, MAX_JOINTS, AllocationRequest, AllocationResponse, CompareResponse
+from allocator.robot import robot_catalog
+from allocator.solvers import DEFAULT_SOLVER, solver_info
+
+from .schemas import ErrorResponse, Health, RobotsResponse, SolversResponse
+from .security import MAX_BODY, TOKEN_ENV, Guard, token_from_env
+
+_FROM_ENV = object()
+JSON = "application/json"
+
+
+def _version() -> str:
+    try:
+        return metadata.version("coopload")
+    except metadata.PackageNotFoundError:  # pragma: no cover - source tree without install
+        return "0"
+
+
+class ApiError(Exception):
+    """An error answered with ``status`` and {"detail": [{"field", "message"}]}."""
+
+    def __init__(self, status: int, errors: list[dict], headers: dict | None = None):
+        super().__init__(errors)
+        self.status, self.errors, self.headers = status, errors, headers
+
+
+def _error(status: int, errors: list[dict], headers=None) -> JSONResponse:
+    return JSONResponse({"detail": errors}, status_code=status, headers=headers)
+
+
+def parse_request(body: bytes) -> AllocationRequest:
+    """Body bytes -> AllocationRequest, or ApiError(422) naming each bad field."""
+    if not body.strip():
+        raise ApiError(422, [{"field": "(request)", "message": "the body is empty: send one allocation "
+                              "request as a JSON object (see /docs and examples/paper.json)"}])
+    try:
+        return AllocationRequest.model_validate_json(body)
+    except ValidationError as exc:
+        errors = format_validation_error(exc)
+        for e in errors:
+            if e["message"].startswith("Invalid JSON"):
+                e["message"] = (f"the body is not valid JSON ({e['message'][len('Invalid JSON: '):]}); "
+                                "send one allocation request as a JSON object")
+        raise ApiError(422, errors) from None
+
+
+def _json(model) -> Response:
+    return Response(model.model_dump_json(), media_type=JSON)
+
+
+_ERRORS = {
+    401: {"model": ErrorResponse, "description": f"Missing or wrong bearer token (only when {TOKEN_ENV} "
+          "is set)."},
+}
+_BODY_ERRORS = {
+    **_ERRORS,
+    413: {"model": ErrorResponse, "description": f"Body over {MAX_BODY} bytes."},
+    422: {"model": ErrorResponse, "description": "Invalid request: each problem with its field path, e.g. "
+          f"'arms.0.jacobian'. Also: more than {MAX_ARMS} arms, more than {MAX_JOINTS} joints per arm, "
+          "non-finite numbers (JSON NaN/Infinity), a body that is not JSON."},
+}
+_REQUEST_BODY = {"requestBody": {"required": True, "content": {JSON: {
+    "schema": {"$ref": "#/components/schemas/AllocationRequest"},
+    "example": {"method": "qp", "solver": DEFAULT_SOLVER,
+                "desired_wrench": {"force": [0.0, 0.0, 33.9], "torque": [0.0, 0.0, 0.0]},
+                "arms": [{"name": "arm1", "grasp": [-0.25, 0.0, 0.0],
+                          "disturbance": {"force": [0.0, 0.0, 25.0], "torque": [0.0, 0.0, 0.0]}},
+                         {"name": "arm2", "grasp": [0.25, 0.0, 0.0]}]}}}}}
+
+
+def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offload: bool = True) -> FastAPI:
+    """The service. ``token``: bearer token for /v1 (default: ``COOPLOAD_TOKEN``; None or "" for none).
+    ``offload``: run allocations in the threadpool (True) or on the event loop."""
+    if token is _FROM_ENV:
+        token = token_from_env()
+    token = token or None
+    app = FastAPI(
+        title="coopload", version=_version(), separate_input_output_schemas=False,
+        description="Load distribution for K arms rigidly holding one object, with collision compensation "
+        "through internal stress (Aladele & Hutchinson, recast as a QP). SI units (m, N, N*m, rad, s); "
+        "vectors in world axes unless a field says otherwise; internal wrenches and internal limits in "
+        "object axes. Errors: {\"detail\": [{\"field\", \"message\"}]}.")
+    call = run_in_threadpool if offload else _inline
+
+    @app.get("/healthz", response_model=Health, tags=["service"], summary="Liveness")
+    async def healthz():
+        return Health(status="ok", version=app.version, auth=token is not None)
+
+    @app.post("/v1/allocate", response_model=AllocationResponse, responses=_BODY_ERRORS,
+              openapi_extra=_REQUEST_BODY, tags=["allocation"], summary="Allocate a desired object wrench")
+    async def allocate(request: Request):
+        """The allocator's request in, its response out (as `coopload allocate`). Infeasible limits give
+        200 with status 'infeasible' and the conflicting limits; a time limit that is hit gives 'timeout'."""
+        req = parse_request(await request.body())
+        return _json(await call(service.allocate, req))
+
+    @app.post("/v1/compare", response_model=CompareResponse, responses=_BODY_ERRORS,
+              openapi_extra=_REQUEST_BODY, tags=["allocation"], summary="Analytic allocation against the QP")
+    async def compare(request: Request):
+        """The analytic allocation (alpha from the request, default 1) and the QP on the same request
+        (the request's 'method' is ignored), with the limits the analytic one violates and by how much,
+        alpha for each, the wrench difference per arm and the residual disturbance on the object."""
+        req = parse_request(await request.body())
+        return _json(await call(service.compare, req))
+
+    @app.get("/v1/solvers", response_model=SolversResponse, responses=_ERRORS, tags=["catalog"],
+             summary="QP backends")
+    async def solvers():
+        """Every backend with its package version, availability and accuracy."""
+        return SolversResponse(default=DEFAULT_SOLVER, solvers=[
+            {**s, "native_time_limit": s["name"] in service.NATIVE_TIME_LIMIT} for s in solver_info()])
+
+    @app.get("/v1/robots", response_model=RobotsResponse, responses=_ERRORS, tags=["catalog"],
+             summary="Bundled robot models")
+    async def robots():
+        """Joints (position limits in rad, torque ratings in N*m), frames and end-effector frame of each
+        bundled robot model."""
+        return RobotsResponse(robots=robot_catalog())
+
+    @app.exception_handler(ApiError)
+    async def _api_error(_request, exc: ApiError):
+        return _error(exc.status, exc.errors, exc.headers)
+
+    @app.exception_handler(service.RequestError)
+    async def _request_error(_request, exc: service.RequestError):
+        return _error(422, [{"field": exc.field, "message": exc.message}])
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_request, exc: RequestValidationError):
+        errors = []
+        for e in exc.errors():
+            loc = [p for p in e.get("loc", ()) if p not in ("body", "query", "path", "header")]
+            errors.append({"field": ".".join(map(str, loc)) or "(request)", "message": e.get("msg", "invalid")})
+        return _error(422, errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request, exc: StarletteHTTPException):
+        message = {404: f"no such endpoint: {request.url.path} (see /docs)",
+                   405: f"{request.method} is not allowed on {request.url.path}"}.get(exc.status_code, exc.detail)
+        return _error(exc.status_code, [{"field": "(request)", "message": str(message)}],
+                      getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _server_error(_request, _exc: Exception):  # never a traceback to the client
+        return _error(500, [{"field": "(server)", "message": "internal error; the server log has the details"}])
+
+    def openapi():
+        if app.openapi_schema is None:
+            spec = get_openapi(title=app.title, version=app.version, description=app.description,
+                               routes=app.routes)
+            components = spec.setdefault("components", {}).setdefault("schemas", {})
+            schema = AllocationRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, definition in schema.pop("$defs", {}).items():
+                components.setdefault(name, definition)
+            components["AllocationRequest"] = schema
+            if token is not None:
+                spec["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
+                for path, item in spec["paths"].items():
+                    if path.startswith("/v1/"):
+                        for op in item.values():
+                            op["security"] = [{"bearer": []}]
+            app.openapi_schema = spec
+        return app.openapi_schema
+
+    app.openapi = openapi
+    app.add_middleware(Guard, token=token, max_body=max_body)
+    return app
+
+
+async def _inline(fn, *args):
+    return fn(*args)

@@ -1,0 +1,81 @@
+"""Response models of the service's own endpoints (the allocation schema lives in allocator.schema)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ErrorItem(_Model):
+    """One problem with a request."""
+
+    field: str = Field(description="Path of the offending field, e.g. 'arms.0.jacobian' (0-based list "
+                       "indices); '(request)' for the body as a whole, or a header name.")
+    message: str = Field(description="What is wrong and what is expected, in words.")
+
+
+class ErrorResponse(_Model):
+    """Every error (401, 404, 405, 413, 422, 500) has this shape."""
+
+    detail: list[ErrorItem] = Field(description="The problems found, at least one.")
+
+
+class SolverInfo(_Model):
+    """One QP backend."""
+
+    name: str = Field(description="Backend name, the value of the request's 'solver'.")
+    package: str = Field(description="Python distribution that provides it.")
+    version: str | None = Field(description="Installed version of that distribution (null if missing).")
+    available: bool = Field(description="Whether it imports and can be used.")
+    tolerance: float | None = Field(description="Accuracy it is set to reach, as a fraction of each "
+                                    "limit (dimensionless; null if unavailable).")
+    native_time_limit: bool = Field(description="Whether the backend itself stops at the request's "
+                                    "time_limit_ms (otherwise the service checks the time after the solve).")
+    error: str | None = Field(description="Why it is unavailable (null if available).")
+
+
+class SolversResponse(_Model):
+    """The QP backends."""
+
+    default: str = Field(description="Backend used when a request names none.")
+    solvers: list[SolverInfo] = Field(description="All backends, available or not.")
+
+
+class RobotJoint(_Model):
+    """One actuated joint of a bundled robot."""
+
+    name: str = Field(description="Joint name in the model.")
+    position_limit: list[float] = Field(description="[lower, upper] joint position [rad].")
+    torque_limit: float = Field(description="Rated |torque| [N*m]; the default 'torque_limit' of a robot arm.")
+
+
+class RobotInfo(_Model):
+    """One bundled robot model (usable as an arm's 'robot')."""
+
+    name: str = Field(description="Model name, the value of an arm's 'robot'.")
+    n_joints: int = Field(description="Number of joints n: the length of 'q', 'dq' and 'torque_limit'.")
+    joints: list[RobotJoint] = Field(description="Joints from base to flange, in 'q' order.")
+    frames: list[str] = Field(description="Named frames of the model (bodies and sites).")
+    end_effector_frame: str = Field(description="Frame at which the Jacobian is taken (before the arm's "
+                                    "'tool' offset); its Jacobian is world-aligned (LOCAL_WORLD_ALIGNED).")
+    model_file: str = Field(description="MJCF file of the model, shared with the MuJoCo simulation.")
+    mass_kg: float = Field(description="Total mass of the robot's links [kg].")
+
+
+class RobotsResponse(_Model):
+    """The bundled robot models."""
+
+    robots: list[RobotInfo] = Field(description="All bundled robots.")
+
+
+class Health(_Model):
+    """Liveness."""
+
+    status: Literal["ok"] = Field(description="'ok' while the process serves requests.")
+    version: str = Field(description="coopload version.")
+    auth: bool = Field(description="Whether /v1 requests need a bearer token (COOPLOAD_TOKEN is set).")

@@ -1,0 +1,115 @@
+"""Security defaults of the HTTP service, as one pure ASGI middleware.
+
+- ``COOPLOAD_TOKEN``: when set (non-empty), every request under ``/v1`` needs
+  ``Authorization: Bearer <token>``; a missing or wrong token gets 401. The
+  comparison is constant-time (SHA-256 digests compared with
+  ``hmac.compare_digest``, so not even the token's length leaks).
+- Bodies over ``max_body`` bytes get 413, whether announced by
+  ``Content-Length`` or streamed in chunks (counted while reading).
+- No CORS headers are ever added (no CORS middleware): browsers on other
+  origins cannot call the service.
+
+Error bodies have the service's one shape: {"detail": [{"field", "message"}]}.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+
+import orjson
+
+TOKEN_ENV = "COOPLOAD_TOKEN"
+MAX_BODY = 1 << 20  # 1 MiB
+PROTECTED_PREFIX = "/v1"
+
+
+def token_from_env() -> str | None:
+    """The bearer token from ``COOPLOAD_TOKEN`` (None when unset or empty)."""
+    return os.environ.get(TOKEN_ENV) or None
+
+
+def _digest(value: bytes) -> bytes:
+    return hashlib.sha256(value).digest()
+
+
+def token_matches(header: bytes | None, expected_digest: bytes) -> bool:
+    """Constant-time check of an ``Authorization`` header value against the token's digest."""
+    if not header:
+        hmac.compare_digest(_digest(b""), expected_digest)  # same work either way
+        return False
+    scheme, _, presented = header.partition(b" ")
+    ok_scheme = scheme.lower() == b"bearer"
+    ok_token = hmac.compare_digest(_digest(presented.strip()), expected_digest)
+    return ok_scheme and ok_token
+
+
+def error_body(field: str, message: str) -> bytes:
+    return orjson.dumps({"detail": [{"field": field, "message": message}]})
+
+
+async def _send_error(send, status: int, field: str, message: str, extra_headers=()):
+    body = error_body(field, message)
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+               *extra_headers]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+class Guard:
+    """Bearer-token check for /v1 and the body-size cap, before any routing or parsing."""
+
+    def __init__(self, app, token: str | None = None, max_body: int = MAX_BODY):
+        self.app = app
+        self.max_body = int(max_body)
+        self._digest = None if not token else _digest(token.encode())
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        path = scope["path"]
+        headers = dict(scope["headers"])  # names are lower-case bytes in ASGI
+        if self._digest is not None and (path == PROTECTED_PREFIX or path.startswith(PROTECTED_PREFIX + "/")):
+            if not token_matches(headers.get(b"authorization"), self._digest):
+                return await _send_error(
+                    send, 401, "authorization",
+                    "missing or wrong bearer token: send 'Authorization: Bearer <token>' with the token "
+                    f"the server was started with ({TOKEN_ENV})",
+                    [(b"www-authenticate", b'Bearer realm="coopload"')])
+        length = headers.get(b"content-length")
+        if length is not None:
+            try:
+                n = int(length)
+            except ValueError:
+                return await _send_error(send, 400, "content-length", "Content-Length is not an integer")
+            if n > self.max_body:
+                return await _send_error(send, 413, "(request)",
+                                         f"body of {n} bytes is over the {self.max_body}-byte limit")
+        if scope["method"] not in ("POST", "PUT", "PATCH"):
+            return await self.app(scope, receive, send)
+        # Read the whole body here (bounded), so chunked uploads are capped too.
+        chunks, total = [], 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # client went away
+                return
+            chunk = message.get("body", b"")
+            total += len(chunk)
+            if total > self.max_body:
+                return await _send_error(send, 413, "(request)",
+                                         f"body is over the {self.max_body}-byte limit")
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        replayed = False
+
+        async def replay():
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        return await self.app(scope, replay, send)

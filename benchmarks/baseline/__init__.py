@@ -1,0 +1,9 @@
+"""A frozen copy of the allocator's hot path as it was before the performance
+work (allocator/core.py, limits.py, compensation.py, grasp.py at the first
+commit), kept as the straightforward reference: tests/test_hotpath.py checks
+that the optimised Allocator returns the same numbers, and the solver
+benchmark can report the speed-up against it. Never optimise this copy."""
+
+from .core import Allocator as BaselineAllocator
+
+__all__ = ["BaselineAllocator"]

@@ -1,0 +1,95 @@
+"""The paper's analytic compensation (eqs. 12-18), generalised to K arms.
+
+F_a(alpha) = G^W F_o^d + N(alpha). Each disturbed arm d is compensated by the
+other compensating arms C_d = C \\ {d} (C itself when d is its only member):
+
+    N = -sum_d  G^W_{C_d} G_d F_d^ext,        N zero outside C_d,
+
+and per axis (alpha in [0, 1]^6, object axes):
+
+    N(alpha) = -sum_d G^W_{C_d} R6 diag(alpha) R6^T G_d F_d^ext.
+
+Both are linear in alpha, N(alpha) = B alpha, with B of shape 6K x 1 (scalar)
+or 6K x 6 (per axis). This module only builds B; it knows nothing of limits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .grasp import grasp_block, weighted_inverse
+
+
+def compensator_sets(compensating: np.ndarray) -> list[tuple[int, ...]]:
+    """C_d for every arm d (the arms that absorb d's disturbance)."""
+    c = tuple(int(i) for i in np.flatnonzero(compensating))
+    out = []
+    for d in range(len(compensating)):
+        others = tuple(i for i in c if i != d)
+        out.append(others if others else c)
+    return out
+
+
+def restricted_inverse(g: np.ndarray, w_diag: np.ndarray, arms: tuple[int, ...]) -> np.ndarray:
+    """G^W_S embedded in 6K rows: the weighted inverse over the arms in S only."""
+    cols = np.concatenate([np.arange(6 * i, 6 * i + 6) for i in arms])
+    out = np.zeros((g.shape[1], 6))
+    out[cols] = weighted_inverse(g[:, cols], w_diag[cols])
+    return out
+
+
+@dataclass
+class Compensation:
+    """N(alpha) = B @ alpha and the object wrench it cancels (all world axes).
+
+    ``w_comp`` (6,) is the sum of G_d F_d^ext over the disturbances that have a
+    compensator; with C non-empty it equals w_ext = G F^ext.
+    ``d_alpha`` (6 x p) is the object-wrench change per unit alpha, -G B, so that
+    G F_a(alpha) = F_o^d - d_alpha @ alpha.
+    """
+
+    b: np.ndarray
+    w_comp: np.ndarray
+    d_alpha: np.ndarray
+
+
+def compensation(
+    g: np.ndarray,
+    w_diag: np.ndarray,
+    grasps: np.ndarray,
+    disturbances: np.ndarray,
+    compensating: np.ndarray,
+    r6: np.ndarray | None = None,
+    sets: list[tuple[int, ...]] | None = None,
+) -> Compensation:
+    """Build N(alpha) = B alpha for disturbances F^ext (K x 6, world axes).
+
+    ``r6`` given selects per-axis alpha (object axes, R6 = blockdiag(R, R)).
+    """
+    k = len(disturbances)
+    per_axis = r6 is not None
+    b = np.zeros((6 * k, 6 if per_axis else 1))
+    w_comp = np.zeros(6)
+    sets = compensator_sets(compensating) if sets is None else sets
+    inverses: dict[tuple[int, ...], np.ndarray] = {}
+    for d in range(k):
+        f_ext = disturbances[d]
+        if not sets[d] or not np.any(f_ext):
+            continue
+        if sets[d] not in inverses:
+            inverses[sets[d]] = restricted_inverse(g, w_diag, sets[d])
+        inv = inverses[sets[d]]
+        wrench_at_com = grasp_block(grasps[d]) @ f_ext
+        w_comp += wrench_at_com
+        if per_axis:
+            b -= inv @ (r6 * (r6.T @ wrench_at_com))  # G^W R6 diag(u), u = R6^T G_d F_d
+        else:
+            b[:, 0] -= inv @ wrench_at_com
+    return Compensation(b=b, w_comp=w_comp, d_alpha=-(g @ b))
+
+
+def analytic_wrenches(f_nominal: np.ndarray, comp: Compensation, alpha) -> np.ndarray:
+    """F_a(alpha) = G^W F_o^d + B alpha (6K,)."""
+    return f_nominal + comp.b @ np.atleast_1d(np.asarray(alpha, dtype=float))
