@@ -93,3 +93,55 @@ def compensation(
 def analytic_wrenches(f_nominal: np.ndarray, comp: Compensation, alpha) -> np.ndarray:
     """F_a(alpha) = G^W F_o^d + B alpha (6K,)."""
     return f_nominal + comp.b @ np.atleast_1d(np.asarray(alpha, dtype=float))
+
+
+class CompensationPlan:
+    """``compensation`` for a fixed structure (K, C, W, alpha mode), per tick.
+
+    The sets C_d and their column indices are found once. A single-arm set
+    {c} needs no inverse: G^W_{c} = G_c^-1 = 2 I - G_c exactly (G_c is
+    [[I, 0], [S(r_c), I]]), whatever the weights. Larger sets use
+    ``weighted_inverse`` as ``compensation`` does. ``g`` is the tick's G.
+    """
+
+    def __init__(self, compensating: np.ndarray, w_diag: np.ndarray, per_axis: bool,
+                 sets: list[tuple[int, ...]] | None = None):
+        self.k = len(compensating)
+        self.w_diag = w_diag
+        self.per_axis = per_axis
+        self.p = 6 if per_axis else 1
+        self.sets = compensator_sets(compensating) if sets is None else sets
+        self._cols = {s: np.concatenate([np.arange(6 * i, 6 * i + 6) for i in s])
+                      for s in set(self.sets) if len(s) > 1}
+        self._two_eye = 2.0 * np.eye(6)
+
+    def __call__(self, g: np.ndarray, disturbances: np.ndarray, r6: np.ndarray | None = None) -> Compensation:
+        k = self.k
+        b = np.zeros((6 * k, self.p))
+        w_comp = np.zeros(6)
+        hit = disturbances.any(axis=1).tolist()
+        inverses: dict[tuple[int, ...], np.ndarray] = {}
+        for d in range(k):
+            s = self.sets[d]
+            if not s or not hit[d]:
+                continue
+            wrench_at_com = g[:, 6 * d : 6 * d + 6] @ disturbances[d]
+            w_comp += wrench_at_com
+            u = (r6 * (r6.T @ wrench_at_com)) if self.per_axis else wrench_at_com
+            if len(s) == 1:
+                c = s[0]
+                inv_c = self._two_eye - g[:, 6 * c : 6 * c + 6]
+                if self.per_axis:
+                    b[6 * c : 6 * c + 6] -= inv_c @ u
+                else:
+                    b[6 * c : 6 * c + 6, 0] -= inv_c @ u
+                continue
+            if s not in inverses:
+                cols = self._cols[s]
+                inverses[s] = (cols, weighted_inverse(g[:, cols], self.w_diag[cols]))
+            cols, inv = inverses[s]
+            if self.per_axis:
+                b[cols] -= inv @ u
+            else:
+                b[cols, 0] -= inv @ u
+        return Compensation(b=b, w_comp=w_comp, d_alpha=-(g @ b))

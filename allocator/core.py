@@ -15,10 +15,12 @@ arm c0 takes -G_c0^-1 G_j y_j = -[[I, 0], [S(r_j - r_c0), I]] y_j.
 Lexicographic objective, in two stages (each an exact solve):
 
 1. an LP, max sum(alpha) over the limits (skipped when alpha is given);
-2. a QP over y with alpha held in [alpha* - 1e-7, alpha*]:
-   min 1/2 (Zy)^T W^-1 (Zy) + rho/2 (alpha - alpha*)^2, i.e. the F closest
-   to F_a(alpha*) in the W^-1 metric, since F - F_a(alpha) = Z y.
+2. a QP over y with alpha held at alpha*: min 1/2 (Zy)^T W^-1 (Zy), i.e.
+   the F closest to F_a(alpha*) in the W^-1 metric, since F - F_a(alpha) = Z y.
    Skipped when y is empty (K = 2 with one compensator: F = F_a(alpha*)).
+   For scalar alpha, stage 1's alpha is polished by an exact ratio test, so
+   stage 2 is feasible by construction; should a backend still refuse it
+   (per-axis alpha from a loose LP), alpha is backed off by 1e-7 once.
 
 The reported alpha is therefore within 1e-7 of the largest feasible alpha.
 Rows are divided by their limit, so every row reads "fraction of the limit".
@@ -31,10 +33,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .compensation import Compensation, compensation, compensator_sets
+from .compensation import Compensation, CompensationPlan, compensator_sets
 from .diagnose import FEASIBILITY_TOL, minimal_violation
-from .grasp import grasp_block, grasp_matrix, share_weights, wrench_rotation
-from .limits import InternalLimit, TickData, TorqueLimit
+from .grasp import GraspMatrixBuilder, WrenchRotationBuffer, share_weights, weighted_inverse_cholesky
+from .limits import InternalLimit, LimitRows, TorqueLimit
 from .solvers import DEFAULT_SOLVER, make_backend, solver_info
 
 METHODS = ("qp", "analytic")
@@ -96,10 +98,35 @@ def _ratio_test(A: np.ndarray, h: np.ndarray, x: np.ndarray) -> float:
     tolerance; with K = 2 and one compensator (no y) it is the exact alpha*.
     """
     a = A[:, -1]
-    slack = h - A[:, :-1] @ x[:-1]
+    slack = h - A[:, :-1] @ x[:-1] if len(x) > 1 else h
     up = a > 1e-12
-    alpha = min(1.0, float(np.min(slack[up] / a[up]))) if np.any(up) else 1.0
+    ratios = (slack[up] / a[up]).tolist()  # a handful of rows: Python's min is cheaper
+    alpha = min(1.0, min(ratios)) if ratios else 1.0
     return alpha if alpha >= 0.0 else float(x[-1])
+
+
+def _unit_interval(v: np.ndarray) -> np.ndarray:
+    """np.clip(v, 0, 1), without np.clip's per-call overhead."""
+    return np.minimum(np.maximum(v, 0.0), 1.0)
+
+
+def _readonly(v: np.ndarray) -> np.ndarray:
+    v.flags.writeable = False
+    return v
+
+
+class _Tick:
+    """One tick's numbers shared by the assembly and the report (world axes).
+
+    g: G (6 x 6K); g_w: G^W; L, c: every limit's value = L F + c (rows in the
+    order of ``Allocator.rows`` then the fixed limits); f_ext: F^ext (6K,).
+    """
+
+    __slots__ = ("jacobians", "biases", "g", "g_w", "r6", "f_ext", "L", "c")
+
+    def __init__(self, jacobians, biases, g, g_w, r6, f_ext, L, c):
+        self.jacobians, self.biases, self.g, self.g_w = jacobians, biases, g, g_w
+        self.r6, self.f_ext, self.L, self.c = r6, f_ext, L, c
 
 
 class Allocator:
@@ -107,7 +134,8 @@ class Allocator:
 
     Parameters are the structure (arms, which limits exist, alpha mode); the
     per-tick numbers (grasps, Jacobians, biases, disturbances, desired wrench,
-    object orientation) go to ``allocate``.
+    object orientation) go to ``allocate``. An Allocator reuses work arrays and
+    solver objects between ticks: use one per thread.
     """
 
     def __init__(
@@ -158,29 +186,58 @@ class Allocator:
         self.n_alpha = 0 if fixed_alpha else self.p
         self.nx = self.ny + self.n_alpha
         self._backends = {}
+        self._q2 = np.zeros(self.ny)
+        self._lb2, self._ub2 = np.full(self.ny, -np.inf), np.full(self.ny, np.inf)
         if method == "qp":
             make_backend(solver, 1, 1)  # fail early on an unknown or broken solver
         self.warm_start = warm_start
         self.time_limit_s = time_limit_s
+        self._prepare()
+
+    def _prepare(self):
+        """Everything about the structure that the per-tick code reuses."""
+        self._grasp_matrix = GraspMatrixBuilder(self.k)
+        self._wrench_rotation = WrenchRotationBuffer()
+        self._alpha_one = _readonly(np.ones(self.p))
+        self._w_col = self.w_diag[:, None]
+        self._compensation = CompensationPlan(self.compensating, self.w_diag, self.per_axis, self.sets)
+        # variable limits first (they make the QP rows), then the fixed checks
+        self._limit_rows = LimitRows(self.k, self.limits + self.fixed_limits)
+        self._n_var = len(self.rows)
+        self._bound_col = self._limit_rows.bound[: self._n_var, None]
+        self._fixed_threshold = self._limit_rows.bound[self._n_var :] * (1 + RESIDUAL_TOL)
+        # reused every tick: backends must not write into q, lb, ub (tests/test_hotpath.py checks)
+        self._lb = np.concatenate([np.full(self.ny, -np.inf), np.zeros(self.n_alpha)])
+        self._ub = np.concatenate([np.full(self.ny, np.inf), np.ones(self.n_alpha)])
+        self._q1 = np.concatenate([np.zeros(self.ny), -np.ones(self.p)])
+        self._identity_r6 = _readonly(np.eye(6))
+        self._no_disturbance = _readonly(np.zeros((self.k, 6)))
+        self._none = [None] * self.k
+        self._z = np.zeros((6 * self.k, self.ny))
+        for col, j in enumerate(self.comp_arms[1:]):
+            self._z[6 * j : 6 * j + 6, 6 * col : 6 * col + 6] = np.eye(6)
+        self._eye6 = np.eye(6)
 
     # -- per-tick assembly -------------------------------------------------
 
     def _backend(self, stage: int):
+        """Stage 1 runs over x = (y, alpha); stage 2 over y alone (alpha held)."""
         if stage not in self._backends:
+            n = self.nx if stage == 1 else self.ny
             self._backends[stage] = make_backend(
-                self.solver_name, self.nx, self.m, warm_start=self.warm_start,
+                self.solver_name, n, self.m, warm_start=self.warm_start,
                 time_limit_s=self.time_limit_s)
         return self._backends[stage]
 
-    def _null_basis(self, grasps: np.ndarray) -> np.ndarray:
-        z = np.zeros((6 * self.k, self.ny))
+    def _null_basis(self, g: np.ndarray) -> np.ndarray:
+        """Z (6K x ny); arm c0's block is -G_c0^-1 G_j = -(I + G_j - G_c0). Reused next tick."""
+        z = self._z
         if not self.ny:
             return z
         c0 = self.comp_arms[0]
+        g_c0 = g[:, 6 * c0 : 6 * c0 + 6]
         for col, j in enumerate(self.comp_arms[1:]):
-            cs = slice(6 * col, 6 * col + 6)
-            z[6 * j : 6 * j + 6, cs] = np.eye(6)
-            z[6 * c0 : 6 * c0 + 6, cs] = -grasp_block(grasps[j] - grasps[c0])
+            np.subtract(g_c0, self._eye6 + g[:, 6 * j : 6 * j + 6], out=z[6 * c0 : 6 * c0 + 6, 6 * col : 6 * col + 6])
         return z
 
     def allocate(
@@ -203,96 +260,99 @@ class Allocator:
         alpha: fixed alpha (scalar or 6) for method analytic or a fixed-alpha QP.
         """
         t0 = time.perf_counter()
+        k = self.k
         f_o = np.asarray(desired_wrench, dtype=float).reshape(6)
-        grasps = np.asarray(grasps, dtype=float).reshape(self.k, 3)
-        f_ext = (np.zeros((self.k, 6)) if disturbances is None
-                 else np.asarray(disturbances, dtype=float).reshape(self.k, 6))
-        rot = np.eye(3) if object_rotation is None else np.asarray(object_rotation, dtype=float)
-        r6 = wrench_rotation(rot)
-        jacobians = jacobians if jacobians is not None else [None] * self.k
-        biases = biases if biases is not None else [None] * self.k
+        grasps = np.asarray(grasps, dtype=float).reshape(k, 3)
+        f_ext = (self._no_disturbance if disturbances is None
+                 else np.asarray(disturbances, dtype=float).reshape(k, 6))
+        r6 = self._identity_r6 if object_rotation is None else \
+            self._wrench_rotation(np.asarray(object_rotation, dtype=float))
+        jacobians = jacobians if jacobians is not None else self._none
+        biases = biases if biases is not None else self._none
 
-        g = grasp_matrix(grasps)
-        wgt = self.w_diag[:, None] * g.T
-        g_w = wgt @ np.linalg.inv(g @ wgt)
-        comp = compensation(g, self.w_diag, grasps, f_ext, self.compensating,
-                            r6 if self.per_axis else None, self.sets)
+        g = self._grasp_matrix(grasps)
+        g_w = weighted_inverse_cholesky(g, self._w_col)
+        comp = self._compensation(g, f_ext, r6 if self.per_axis else None)
         f0 = g_w @ f_o
-        tick = TickData(jacobians, biases, np.eye(6 * self.k) - g_w @ g, r6, f_ext.ravel())
+        f_ext = f_ext.ravel()
 
         if self.method == "analytic" or alpha is not None:
-            a_fixed = self._alpha_vector(1.0 if alpha is None else alpha)
+            a_fixed = self._alpha_vector(alpha)  # None: alpha = 1
         else:
             a_fixed = None
 
-        if self.method == "analytic":
+        if self.method == "analytic":  # no rows needed: the report evaluates the limits
             f = f0 + comp.b @ a_fixed
-            return self._report("optimal", f, a_fixed, comp, f_o, g, tick, f0, t0, 0)
+            tick = _Tick(jacobians, biases, g, g_w, r6, f_ext, None, None)
+            return self._report("optimal", f, a_fixed, comp, f_o, tick, f0, t0, 0, f_a=f)
 
-        y_scale = max(1.0, float(np.max(np.abs(f_o))), float(np.max(np.abs(comp.w_comp))))
-        z = self._null_basis(grasps)
+        L, c = self._limit_rows.build(jacobians, biases, g, g_w, r6, f_ext)
+        tick = _Tick(jacobians, biases, g, g_w, r6, f_ext, L, c)
+
+        # y's scale (the problem's wrench magnitude); y is empty for K = 2 with one compensator
+        y_scale = max(1.0, float(np.abs(f_o).max()), float(np.abs(comp.w_comp).max())) if self.ny else 1.0
+        z = self._null_basis(g)
         if a_fixed is None:
-            m_map = np.hstack([z * y_scale, comp.b])
+            m_map = np.hstack([z * y_scale, comp.b]) if self.ny else comp.b
             offset = f0
         else:
             m_map = z * y_scale
             offset = f0 + comp.b @ a_fixed
-        A, h = self._rows(tick, offset, m_map)
+        values = L @ offset + c  # every limit at the offset point
+        A, h = self._rows(L, values, m_map)
 
-        fixed_excess = self._fixed_excess(tick, f0)
-        if fixed_excess:
-            return self._infeasible(fixed_excess, A, h, a_fixed, comp, f_o, g, tick, f0, t0, y_scale, z)
+        if self.fixed_limits:
+            fixed_excess = self._fixed_excess(L, c, f0, values if a_fixed is None else None)
+            if fixed_excess:
+                return self._infeasible(fixed_excess, A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z)
 
-        lb = np.concatenate([np.full(self.ny, -np.inf), np.zeros(self.n_alpha)])
-        ub = np.concatenate([np.full(self.ny, np.inf), np.ones(self.n_alpha)])
+        lb, ub = self._lb, self._ub
         iterations = 0
         if self.nx == 0:
             x = np.zeros(0)
             if self.m and np.max(-h) > RESIDUAL_TOL:
-                return self._infeasible([], A, h, a_fixed, comp, f_o, g, tick, f0, t0, y_scale, z)
+                return self._infeasible([], A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z)
         else:
             if self.n_alpha and not self.m:
                 x = np.concatenate([np.zeros(self.ny), np.ones(self.p)])  # nothing limits alpha
             elif self.n_alpha:
-                q = np.concatenate([np.zeros(self.ny), -np.ones(self.p)])
-                res = self._backend(1).solve(None, q, A, h, lb, ub)
+                res = self._backend(1).solve(None, self._q1, A, h, lb, ub)
                 iterations += res.iterations
                 if res.status != "optimal":
-                    return self._failure(res.status, A, h, lb, ub, a_fixed, comp, f_o, g, tick, f0, t0,
+                    return self._failure(res.status, A, h, lb, ub, a_fixed, comp, f_o, tick, f0, t0,
                                          y_scale, z)
                 x = res.x
                 if not self.per_axis:
                     x[self.ny] = _ratio_test(A, h, x)
             if self.ny:
-                H = np.zeros((self.nx, self.nx))
                 zw = z * (y_scale / np.sqrt(self.w_diag))[:, None]
                 hy = zw.T @ zw
-                norm = float(np.max(np.diag(hy)))
-                H[: self.ny, : self.ny] = hy / norm
-                q = np.zeros(self.nx)
-                lb2, ub2 = lb.copy(), ub.copy()
-                if self.n_alpha:
-                    a_star = np.clip(x[self.ny :], 0.0, 1.0)
-                    H[self.ny :, self.ny :] = np.eye(self.p)
-                    q[self.ny :] = -a_star
-                    lb2[self.ny :] = np.maximum(a_star - ALPHA_BAND, 0.0)
-                    ub2[self.ny :] = a_star
-                res = self._backend(2).solve(H, q, A, h, lb2, ub2)
-                iterations += res.iterations
+                hy /= float(np.max(np.diag(hy)))
+                a_y = A[:, : self.ny]
+                a_star = np.clip(x[self.ny :], 0.0, 1.0) if self.n_alpha else None
+                for back_off in (0.0, ALPHA_BAND):  # the second try absorbs a looser stage 1
+                    h2 = h if a_star is None else h - A[:, self.ny :] @ np.maximum(a_star - back_off, 0.0)
+                    res = self._backend(2).solve(hy, self._q2, a_y, h2, self._lb2, self._ub2)
+                    iterations += res.iterations
+                    if res.status == "optimal" or a_star is None:
+                        break
                 if res.status != "optimal":
-                    return self._failure(res.status, A, h, lb, ub, a_fixed, comp, f_o, g, tick, f0, t0,
+                    return self._failure(res.status, A, h, lb, ub, a_fixed, comp, f_o, tick, f0, t0,
                                          y_scale, z)
-                x = res.x
-                if self.n_alpha and not self.per_axis:
-                    x[self.ny] = min(float(a_star[0]), _ratio_test(A, h, x))
+                x = res.x if a_star is None else np.concatenate([res.x, np.maximum(a_star - back_off, 0.0)])
             if self.m and np.max(A @ x - h) > RESIDUAL_TOL:
-                return self._failure("failed", A, h, lb, ub, a_fixed, comp, f_o, g, tick, f0, t0,
+                return self._failure("failed", A, h, lb, ub, a_fixed, comp, f_o, tick, f0, t0,
                                      y_scale, z)
-        alpha_v = a_fixed if a_fixed is not None else np.clip(x[self.ny :], 0.0, 1.0)
-        f = f0 + comp.b @ alpha_v + z @ (y_scale * x[: self.ny])
-        return self._report("optimal", f, alpha_v, comp, f_o, g, tick, f0, t0, iterations)
+        alpha_v = a_fixed if a_fixed is not None else _unit_interval(x[self.ny :])
+        f_a = f0 + comp.b @ alpha_v
+        f = f_a + z @ (y_scale * x[: self.ny]) if self.ny else f_a
+        return self._report("optimal", f, alpha_v, comp, f_o, tick, f0, t0, iterations, f_a=f_a)
 
     def _alpha_vector(self, alpha) -> np.ndarray:
+        if alpha is None:
+            return self._alpha_one
+        if isinstance(alpha, (float, int)):
+            return np.full(self.p, float(alpha))
         a = np.atleast_1d(np.asarray(alpha, dtype=float))
         if a.size == 1:
             return np.full(self.p, float(a[0]))
@@ -300,47 +360,73 @@ class Allocator:
             raise ValueError(f"alpha has {a.size} components; {self.p} expected for this alpha_mode")
         return a
 
-    def _rows(self, tick: TickData, offset: np.ndarray, m_map: np.ndarray):
-        """Scaled rows A x <= h: +-(L M x + v0) <= bound, divided by bound."""
-        if not self.limits:
-            return np.zeros((0, m_map.shape[1])), np.zeros(0)
-        coeffs, values, bounds = [], [], []
-        for lim in self.limits:
-            lm, v0 = lim.affine(tick, offset, m_map)
-            coeffs.append(lm / lim.bound[:, None])
-            values.append(v0 / lim.bound)
-        c = np.vstack(coeffs)
-        v = np.concatenate(values)
-        return np.vstack([c, -c]), np.concatenate([1.0 - v, 1.0 + v])
+    def _rows(self, L: np.ndarray, values: np.ndarray, m_map: np.ndarray):
+        """Scaled rows A x <= h: +-(L M x + v0) <= bound, divided by bound.
 
-    def _fixed_excess(self, tick: TickData, f0: np.ndarray) -> list[dict]:
-        out = []
-        for lim in self.fixed_limits:
-            _, value = lim.affine(tick, f0, np.zeros((6 * self.k, 0)))
-            for name, v, b in zip(lim.names, value, lim.bound):
-                if abs(v) > b * (1 + RESIDUAL_TOL):
-                    out.append({"name": name, "value": float(v), "limit": float(b),
-                                "excess": float(abs(v) - b)})
-        return out
+        ``values`` is L offset + c for every limit; the first ``len(rows)`` are
+        the variable limits'.
+        """
+        n = self._n_var
+        A = np.empty((2 * n, m_map.shape[1]))
+        h = np.empty(2 * n)
+        if not n:
+            return A, h
+        np.divide(L[:n] @ m_map, self._bound_col, out=A[:n])
+        np.negative(A[:n], out=A[n:])
+        v = values[:n] / self._bound_col[:, 0]
+        np.subtract(1.0, v, out=h[:n])
+        np.add(1.0, v, out=h[n:])
+        return A, h
+
+    def _fixed_excess(self, L, c, f0: np.ndarray, values=None) -> list[dict]:
+        """The fixed limits (torques of arms outside C) at the nominal share f0."""
+        n = self._n_var
+        value = (L[n:] @ f0 + c[n:]) if values is None else values[n:]
+        bound = self._limit_rows.bound[n:]
+        over = np.abs(value) > self._fixed_threshold
+        if not over.any():
+            return []
+        over = over.nonzero()[0]
+        names = self._limit_rows.names
+        return [{"name": names[n + r], "value": float(value[r]), "limit": float(bound[r]),
+                 "excess": float(abs(value[r]) - bound[r])} for r in over.tolist()]
+
+    def _limit_report(self, torques: list, internal: np.ndarray):
+        """(active names, violations, max |value| / limit) over every limit, from
+        the reported torques and internal wrenches."""
+        rows = self._limit_rows
+        if not rows.n:
+            return [], [], 0.0
+        value = rows.values(torques, internal)
+        ratio = np.abs(value) / rows.bound
+        max_ratio = float(ratio.max())
+        if max_ratio < 1 - ACTIVE_TOL:
+            return [], [], max_ratio
+        names = rows.names
+        active = [names[r] for r in (ratio >= 1 - ACTIVE_TOL).nonzero()[0].tolist()]
+        if max_ratio <= 1 + RESIDUAL_TOL:
+            return active, [], max_ratio
+        violations = [{"name": names[r], "value": float(value[r]), "limit": float(rows.bound[r]),
+                       "excess": float(abs(value[r]) - rows.bound[r])}
+                      for r in (ratio > 1 + RESIDUAL_TOL).nonzero()[0].tolist()]
+        return active, violations, max_ratio
 
     # -- outcomes ------------------------------------------------------------
 
-    def _failure(self, status, A, h, lb, ub, a_fixed, comp, f_o, g, tick, f0, t0, y_scale, z):
+    def _failure(self, status, A, h, lb, ub, a_fixed, comp, f_o, tick, f0, t0, y_scale, z):
         """Solver did not return an acceptable point: is the problem infeasible?"""
         slack, x = minimal_violation(A, h, lb, ub)
         if np.sum(slack) > FEASIBILITY_TOL:
-            return self._infeasible([], A, h, a_fixed, comp, f_o, g, tick, f0, t0, y_scale, z,
+            return self._infeasible([], A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z,
                                     diagnosis=(slack, x))
         status = "timeout" if status == "timeout" else "solver_failed"
         alpha_v = a_fixed if a_fixed is not None else np.zeros(self.p)
-        return self._report(status, f0 + comp.b @ alpha_v, alpha_v, comp, f_o, g, tick, f0, t0, 0)
+        return self._report(status, f0 + comp.b @ alpha_v, alpha_v, comp, f_o, tick, f0, t0, 0)
 
-    def _infeasible(self, fixed, A, h, a_fixed, comp, f_o, g, tick, f0, t0, y_scale, z,
+    def _infeasible(self, fixed, A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z,
                     diagnosis=None):
         if diagnosis is None:
-            lb = np.concatenate([np.full(self.ny, -np.inf), np.zeros(self.n_alpha)])
-            ub = np.concatenate([np.full(self.ny, np.inf), np.ones(self.n_alpha)])
-            diagnosis = minimal_violation(A, h, lb, ub)
+            diagnosis = minimal_violation(A, h, self._lb, self._ub)
         slack, x = diagnosis
         conflicts = list(fixed)
         nrow = len(self.rows)
@@ -356,31 +442,28 @@ class Allocator:
             np.clip(x[self.ny :], 0, 1) if len(x) else np.zeros(self.p))
         y = x[: self.ny] if len(x) else np.zeros(self.ny)
         f = f0 + comp.b @ alpha_v + z @ (y_scale * y)
-        out = self._report("infeasible", f, alpha_v, comp, f_o, g, tick, f0, t0, 0)
+        out = self._report("infeasible", f, alpha_v, comp, f_o, tick, f0, t0, 0)
         out.conflicts = conflicts
         out.active_limits = [c["name"] for c in conflicts]
         return out
 
-    def _report(self, status, f, alpha_v, comp: Compensation, f_o, g, tick: TickData, f0, t0,
-                iterations) -> Allocation:
+    def _report(self, status, f, alpha_v, comp: Compensation, f_o, tick: _Tick, f0, t0,
+                iterations, f_a=None) -> Allocation:
+        """``f_a``: F_a(alpha) when the caller has it already (may be ``f`` itself)."""
         k = self.k
+        if f_a is None:
+            f_a = f0 + comp.b @ alpha_v
+        elif f_a is f:
+            f_a = f.copy()  # the reported arrays must not share memory
         wrenches = f.reshape(k, 6)
         torques = [None if tick.jacobians[i] is None
                    else tick.jacobians[i].T @ wrenches[i] + tick.biases[i] for i in range(k)]
-        internal_world = (tick.projector @ (f + tick.f_ext)).reshape(k, 6)
+        loaded = f + tick.f_ext
+        object_wrench = tick.g @ loaded
+        # (I - G^W G)(F + F^ext) without forming the 6K x 6K projector
+        internal_world = (loaded - tick.g_w @ object_wrench).reshape(k, 6)
         internal = internal_world @ tick.r6  # row-wise R6^T
-        object_wrench = g @ (f + tick.f_ext)
-        active, violations, max_ratio = [], [], 0.0
-        for lim in self.limits + self.fixed_limits:
-            _, value = lim.affine(tick, f, np.zeros((6 * k, 0)))
-            for name, v, b in zip(lim.names, value, lim.bound):
-                ratio = abs(v) / b
-                max_ratio = max(max_ratio, ratio)
-                if ratio >= 1 - ACTIVE_TOL and name not in active:
-                    active.append(name)
-                if ratio > 1 + RESIDUAL_TOL:
-                    violations.append({"name": name, "value": float(v), "limit": float(b),
-                                       "excess": float(abs(v) - b)})
+        active, violations, max_ratio = self._limit_report(torques, internal)
         alpha_out = alpha_v.copy() if self.per_axis else float(alpha_v[0])
         return Allocation(
             status=status, method=self.method,
@@ -389,7 +472,7 @@ class Allocator:
             object_wrench=object_wrench, residual=object_wrench - f_o,
             active_limits=active if status == "optimal" else [],
             violations=violations,
-            analytic_wrenches=(f0 + comp.b @ alpha_v).reshape(k, 6),
+            analytic_wrenches=f_a.reshape(k, 6),
             solve_time_us=(time.perf_counter() - t0) * 1e6, iterations=iterations,
             max_limit_ratio=max_ratio,
         )

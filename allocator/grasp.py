@@ -10,6 +10,7 @@ on the object's COM as G_i F_i with G_i = [[I, 0], [S(r_i), I]].
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -55,6 +56,19 @@ def weighted_inverse(g: np.ndarray, w_diag: np.ndarray | None = None) -> np.ndar
     return wgt @ np.linalg.inv(g @ wgt)
 
 
+def weighted_inverse_cholesky(g: np.ndarray, w_col: np.ndarray) -> np.ndarray:
+    """``weighted_inverse`` by one Cholesky solve: G W G^T is symmetric positive
+    definite, so G^W = (G W G^T)^-1 (W G^T)^T transposed, via LAPACK dposv
+    (about half the cost of numpy's general inverse on 6 x 6). ``w_col`` is
+    W's diagonal as a column. Raises LinAlgError like ``np.linalg.inv``.
+    """
+    wgt = w_col * g.T
+    _, x, info = _dposv(g @ wgt, wgt.T, overwrite_a=1)
+    if info:
+        raise np.linalg.LinAlgError("singular matrix" if info > 0 else f"dposv argument {-info}")
+    return x.T
+
+
 def rotation_from_quaternion(quat_wxyz) -> np.ndarray:
     """Rotation matrix of a (w, x, y, z) quaternion, normalised first."""
     w, x, y, z = np.asarray(quat_wxyz, dtype=float) / np.linalg.norm(quat_wxyz)
@@ -73,3 +87,40 @@ def wrench_rotation(rot: np.ndarray) -> np.ndarray:
     r6[:3, :3] = rot
     r6[3:, 3:] = rot
     return r6
+
+
+class GraspMatrixBuilder:
+    """G = [G_1 ... G_K] for a fixed K, filled in place each tick.
+
+    The identity blocks are written once; a tick only scatters the 6K entries
+    of the S(r_i) blocks. The returned array is reused by the next call (copy
+    it to keep it).
+    """
+
+    # S(v) = [[0, -z, y], [z, 0, -x], [-y, x, 0]]: (row, col, component of v, sign)
+    _SKEW = ((0, 1, 2, -1.0), (0, 2, 1, 1.0), (1, 0, 2, 1.0), (1, 2, 0, -1.0), (2, 0, 1, -1.0), (2, 1, 0, 1.0))
+
+    def __init__(self, k: int):
+        self.k = k
+        self._g = grasp_matrix(np.zeros((k, 3)))
+        entries = [(3 + r, 6 * i + c, 3 * i + comp, s) for i in range(k) for r, c, comp, s in self._SKEW]
+        rows, cols, src, sign = zip(*entries) if entries else ((), (), (), ())
+        self._at = (np.array(rows, dtype=np.intp), np.array(cols, dtype=np.intp))
+        self._src = np.array(src, dtype=np.intp)
+        self._sign = np.array(sign, dtype=float)
+
+    def __call__(self, grasps: np.ndarray) -> np.ndarray:
+        self._g[self._at] = grasps.ravel()[self._src] * self._sign
+        return self._g
+
+
+class WrenchRotationBuffer:
+    """``wrench_rotation`` into one reused 6 x 6 array (valid until the next call)."""
+
+    def __init__(self):
+        self._r6 = np.zeros((6, 6))
+
+    def __call__(self, rot: np.ndarray) -> np.ndarray:
+        self._r6[:3, :3] = rot
+        self._r6[3:, 3:] = rot
+        return self._r6

@@ -30,6 +30,9 @@ Positive = Annotated[float, Field(ge=1e-6, le=MAX_ABS, allow_inf_nan=False)]
 Limit = Annotated[float, Field(ge=MIN_LIMIT, le=MAX_LIMIT, allow_inf_nan=False)]
 Unit = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+#: Results are finite but not bounded (a wrench of the solution may exceed MAX_ABS).
+Real = Annotated[float, Field(allow_inf_nan=False)]
+RealVec3 = Annotated[list[Real], Field(min_length=3, max_length=3)]
 Quat = Annotated[list[Finite], Field(min_length=4, max_length=4)]
 
 
@@ -43,6 +46,13 @@ class Wrench(Strict):
     force: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0], description="Force [N], (x, y, z).")
     torque: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
                          description="Torque [N*m], (x, y, z), about the wrench's point of application.")
+
+
+class ResultWrench(Strict):
+    """A wrench in a result: force [N] and torque [N*m], in the frame stated by its field."""
+
+    force: RealVec3 = Field(description="Force [N], (x, y, z).")
+    torque: RealVec3 = Field(description="Torque [N*m], (x, y, z), about the wrench's point of application.")
 
 
 def _unit_quaternion(v: list[float]) -> list[float]:
@@ -200,12 +210,12 @@ class ArmResult(Strict):
     """One arm's share of the allocation: its wrench, torques and internal wrench."""
 
     name: str = Field(description="Arm name.")
-    grasp: Vec3 = Field(description="r_i used: COM to grasp point [m], world axes.")
-    wrench: Wrench = Field(description="F_i: wrench the end effector applies to the object at the grasp "
+    grasp: RealVec3 = Field(description="r_i used: COM to grasp point [m], world axes.")
+    wrench: ResultWrench = Field(description="F_i: wrench the end effector applies to the object at the grasp "
                            "point, world axes.")
-    analytic_wrench: Wrench = Field(description="F_a,i(alpha): the paper's analytic wrench at the same alpha.")
+    analytic_wrench: ResultWrench = Field(description="F_a,i(alpha): the paper's analytic wrench at the same alpha.")
     torque: list[float] | None = Field(description="tau_i = J_i^T F_i + b_i [N*m]; null without a joint model.")
-    internal_wrench: Wrench = Field(description="This arm's block of (I - G^W G)(F + F^ext), object axes.")
+    internal_wrench: ResultWrench = Field(description="This arm's block of (I - G^W G)(F + F^ext), object axes.")
 
 
 class AllocationResponse(Strict):
@@ -218,8 +228,8 @@ class AllocationResponse(Strict):
     solver: str | None = Field(description="Backend used (null for analytic).")
     alpha: float | list[float] = Field(description="Compensation factor used (6 in per_axis mode).")
     arms: list[ArmResult] = Field(description="Per-arm results, in request order.")
-    object_wrench: Wrench = Field(description="G (F + F^ext): net wrench on the object at the COM, world axes.")
-    residual: Wrench = Field(description="object_wrench - desired_wrench, world axes.")
+    object_wrench: ResultWrench = Field(description="G (F + F^ext): net wrench on the object at the COM, world axes.")
+    residual: ResultWrench = Field(description="object_wrench - desired_wrench, world axes.")
     active_limits: list[str] = Field(description="Limits at their bound (optimal), or in conflict (infeasible).")
     conflicts: list[LimitExcess] = Field(default_factory=list, description="Infeasible: limits that must "
                                          "give way, and by how much, in the least-violation (L1) sense.")
@@ -254,8 +264,8 @@ class AlphaPair(Strict):
 class WrenchPair(Strict):
     """One wrench per method, world axes, at the object COM."""
 
-    analytic: Wrench = Field(description="Analytic allocation's value [N, N*m], world axes, at the COM.")
-    qp: Wrench = Field(description="QP's value [N, N*m], world axes, at the COM.")
+    analytic: ResultWrench = Field(description="Analytic allocation's value [N, N*m], world axes, at the COM.")
+    qp: ResultWrench = Field(description="QP's value [N, N*m], world axes, at the COM.")
 
 
 class NormsPair(Strict):
@@ -269,7 +279,7 @@ class ArmDifference(Strict):
     """How the QP's wrench for one arm differs from the analytic one."""
 
     name: str = Field(description="Arm name.")
-    wrench: Wrench = Field(description="F_i(QP) - F_i(analytic): at the grasp point, world axes [N, N*m].")
+    wrench: ResultWrench = Field(description="F_i(QP) - F_i(analytic): at the grasp point, world axes [N, N*m].")
     norms: Norms = Field(description="Norms of that difference [N, N*m].")
 
 

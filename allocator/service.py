@@ -7,18 +7,21 @@ concurrent threads never share one.
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections import OrderedDict
 
 import numpy as np
+import orjson
 
 from .core import Allocation, Allocator, ArmConfig
 from .grasp import rotation_from_quaternion
 from .robot import ArmKinematics, pose_matrix
-from .schema import (AllocationRequest, AllocationResponse, AlphaPair, ArmDifference, ArmResult, CompareResponse,
-                     Comparison, LimitExcess, Norms, NormsPair, Wrench, WrenchPair)
+from .schema import (AllocationRequest, AllocationResponse, AlphaPair, ArmDifference, CompareResponse, Comparison,
+                     Norms, NormsPair, ResultWrench, Wrench, WrenchPair)
 
 _CACHE_SIZE = 64
+_log = logging.getLogger("allocator.service")
 _local = threading.local()
 
 
@@ -57,8 +60,8 @@ def _wrench_vec(w: Wrench | None) -> np.ndarray:
     return np.zeros(6) if w is None else np.array(w.force + w.torque, dtype=float)
 
 
-def _wrench(v) -> Wrench:
-    return Wrench(force=[float(x) for x in v[:3]], torque=[float(x) for x in v[3:6]])
+def _wrench(v) -> ResultWrench:
+    return ResultWrench(force=[float(x) for x in v[:3]], torque=[float(x) for x in v[3:6]])
 
 
 def _limit3(v) -> list[float]:
@@ -141,72 +144,98 @@ def allocate(request: AllocationRequest, method: str | None = None) -> Allocatio
     alpha = 0, or the fixed alpha). Raises ``RequestError`` for requests that
     are inconsistent after the schema or numerically degenerate.
     """
+    return to_response(*solve(request, method))
+
+
+def allocate_json(request: AllocationRequest, method: str | None = None) -> bytes:
+    """``allocate`` straight to JSON bytes (the HTTP hot path): the same document as
+    ``allocate(...).model_dump_json()``, built from plain lists and written by orjson."""
+    return orjson.dumps(response_dict(*solve(request, method)))
+
+
+def solve(request: AllocationRequest, method: str | None = None):
+    """(core Allocation, arm configs, grasps) for one request; see ``allocate``."""
     configs, grasps, jacobians, biases, disturbances = resolve(request)
     alloc = allocator_for(request, configs, method)
     args = (_wrench_vec(request.desired_wrench), grasps, disturbances, jacobians, biases,
             rotation_from_quaternion(request.object_orientation))
     try:
         with np.errstate(all="ignore"):
-            result = alloc.allocate(*args, alpha=request.alpha)
+            try:
+                result = alloc.allocate(*args, alpha=request.alpha)
+            except (RuntimeError, ArithmeticError) as exc:  # e.g. the diagnosis LP rejects the numbers
+                if alloc.method != "qp":
+                    raise
+                _log.warning("allocation failed (%s); answering solver_failed", exc)
+                result = _fallback(request, configs, args, "solver_failed")
             limit_us = None if request.time_limit_ms is None else request.time_limit_ms * 1e3
             if (alloc.method == "qp" and limit_us is not None and result.status in ("optimal", "infeasible")
                     and result.solve_time_us > limit_us):
-                result = _timed_out(request, configs, args, result)
+                result = _fallback(request, configs, args, "timeout", late=result)
     except np.linalg.LinAlgError as exc:
         raise RequestError("(request)", f"numerically degenerate request ({exc}); check the scales of "
                            "grasps, Jacobians and share weights") from None
     if not _finite(result):
         raise RequestError("(request)", "the allocation is not finite for these numbers (an ill-conditioned "
                            "grasp or Jacobian); check the scales of grasps, Jacobians and share weights")
-    return to_response(result, configs, grasps)
+    return result, configs, grasps
 
 
-def _timed_out(request: AllocationRequest, configs, args, late: Allocation) -> Allocation:
-    """The core's timeout fallback (nominal share, alpha = 0 or the fixed alpha) for a late answer."""
+def _fallback(request: AllocationRequest, configs, args, status: str, late: Allocation | None = None):
+    """The core's answer when no solution is accepted: nominal share at alpha = 0 (or the fixed
+    alpha), with ``status`` ('timeout' or 'solver_failed')."""
     fallback = allocator_for(request, configs, "analytic").allocate(
         *args, alpha=0.0 if request.alpha is None else request.alpha)
-    fallback.status, fallback.method, fallback.solver = "timeout", "qp", request.solver
+    fallback.status, fallback.method, fallback.solver = status, "qp", request.solver
     fallback.active_limits, fallback.conflicts = [], []
-    fallback.iterations = late.iterations
-    fallback.solve_time_us += late.solve_time_us
+    if late is not None:
+        fallback.iterations = late.iterations
+        fallback.solve_time_us += late.solve_time_us
     return fallback
 
 
 def _finite(r: Allocation) -> bool:
-    parts = [r.wrenches, r.internal, r.object_wrench, r.residual, np.atleast_1d(r.alpha),
-             r.analytic_wrenches, [r.max_limit_ratio]] + [t for t in r.torques if t is not None]
+    parts = [np.ravel(r.wrenches), np.ravel(r.internal), np.ravel(r.object_wrench), np.ravel(r.residual),
+             np.ravel(r.alpha), [r.max_limit_ratio]]
+    if r.analytic_wrenches is not None:
+        parts.append(np.ravel(r.analytic_wrenches))
+    parts += [t for t in r.torques if t is not None]
     parts += [[c["excess"], c["limit"], c.get("value") or 0.0] for c in r.conflicts + r.violations]
-    return all(np.all(np.isfinite(p)) for p in parts)
+    return bool(np.isfinite(np.concatenate(parts)).all())
 
 
-def _wrench_fast(v) -> Wrench:
-    return Wrench.model_construct(force=[float(x) for x in v[:3]], torque=[float(x) for x in v[3:6]])
+def _wrench_dict(v) -> dict:
+    v = np.asarray(v, dtype=float).tolist()
+    return {"force": v[:3], "torque": v[3:6]}
 
 
-def _excess(d: dict) -> LimitExcess:
-    return LimitExcess.model_construct(name=d["name"], limit=float(d["limit"]),
-                                       value=None if d.get("value") is None else float(d["value"]),
-                                       excess=float(d["excess"]))
+def _excess_dict(d: dict) -> dict:
+    return {"name": d["name"], "limit": float(d["limit"]),
+            "value": None if d.get("value") is None else float(d["value"]), "excess": float(d["excess"])}
+
+
+def response_dict(r: Allocation, configs, grasps) -> dict:
+    """The response as plain JSON types, keys in AllocationResponse's order."""
+    arms = [{"name": c.name, "grasp": np.asarray(grasps[i], dtype=float).tolist(),
+             "wrench": _wrench_dict(r.wrenches[i]), "analytic_wrench": _wrench_dict(r.analytic_wrenches[i]),
+             "torque": None if r.torques[i] is None else np.asarray(r.torques[i], dtype=float).tolist(),
+             "internal_wrench": _wrench_dict(r.internal[i])}
+            for i, c in enumerate(configs)]
+    alpha = np.asarray(r.alpha, dtype=float).tolist()
+    return {"status": r.status, "method": r.method, "solver": r.solver, "alpha": alpha, "arms": arms,
+            "object_wrench": _wrench_dict(r.object_wrench), "residual": _wrench_dict(r.residual),
+            "active_limits": list(r.active_limits), "conflicts": [_excess_dict(c) for c in r.conflicts],
+            "violations": [_excess_dict(v) for v in r.violations],
+            "max_limit_ratio": float(r.max_limit_ratio), "solve_time_us": float(r.solve_time_us),
+            "iterations": int(r.iterations), "frame": "world"}
 
 
 def to_response(r: Allocation, configs, grasps) -> AllocationResponse:
-    """Response model from a core Allocation (numbers already checked finite: no re-validation)."""
-    arms = [ArmResult.model_construct(
-                name=c.name, grasp=[float(x) for x in grasps[i]], wrench=_wrench_fast(r.wrenches[i]),
-                analytic_wrench=_wrench_fast(r.analytic_wrenches[i]),
-                torque=None if r.torques[i] is None else [float(x) for x in r.torques[i]],
-                internal_wrench=_wrench_fast(r.internal[i]))
-            for i, c in enumerate(configs)]
-    alpha = [float(a) for a in r.alpha] if isinstance(r.alpha, np.ndarray) else float(r.alpha)
-    return AllocationResponse.model_construct(
-        status=r.status, method=r.method, solver=r.solver, alpha=alpha, arms=arms,
-        object_wrench=_wrench_fast(r.object_wrench), residual=_wrench_fast(r.residual),
-        active_limits=list(r.active_limits), conflicts=[_excess(c) for c in r.conflicts],
-        violations=[_excess(v) for v in r.violations], max_limit_ratio=float(r.max_limit_ratio),
-        solve_time_us=float(r.solve_time_us), iterations=int(r.iterations), frame="world")
+    """The validated response model (the schema re-checks every number)."""
+    return AllocationResponse.model_validate(response_dict(r, configs, grasps))
 
 
-def _norms(w: Wrench) -> Norms:
+def _norms(w: ResultWrench) -> Norms:
     return Norms(force=float(np.linalg.norm(w.force)), torque=float(np.linalg.norm(w.torque)))
 
 

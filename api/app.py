@@ -10,7 +10,10 @@ generic FastAPI body path or orjson over ``model_dump()``.
 
 from __future__ import annotations
 
+import logging
 from importlib import metadata
+
+import orjson
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -31,6 +34,8 @@ from .security import MAX_BODY, TOKEN_ENV, Guard, token_from_env
 
 _FROM_ENV = object()
 JSON = "application/json"
+log = logging.getLogger("coopload.api")
+_INTERNAL = [{"field": "(server)", "message": "internal error; the server log has the details"}]
 
 
 def _version() -> str:
@@ -68,8 +73,62 @@ def parse_request(body: bytes) -> AllocationRequest:
         raise ApiError(422, errors) from None
 
 
-def _json(model) -> Response:
-    return Response(model.model_dump_json(), media_type=JSON)
+def _error_bytes(errors: list[dict]) -> bytes:
+    return orjson.dumps({"detail": errors})
+
+
+def handle(body: bytes, run) -> tuple[int, bytes]:
+    """One POST body -> (HTTP status, JSON bytes): 200, 422 with field paths, or 500 without
+    details. ``run`` maps an AllocationRequest to JSON bytes. Shared by the FastAPI routes and
+    the hot path, so both answer alike."""
+    try:
+        return 200, run(parse_request(body))
+    except ApiError as exc:
+        return exc.status, _error_bytes(exc.errors)
+    except service.RequestError as exc:
+        return 422, _error_bytes([{"field": exc.field, "message": exc.message}])
+    except Exception:  # never a traceback to the client
+        log.exception("allocation failed")
+        return 500, _error_bytes(_INTERNAL)
+
+
+def _compare_json(req: AllocationRequest) -> bytes:
+    return service.compare(req).model_dump_json().encode()
+
+
+HANDLERS = {"/v1/allocate": service.allocate_json, "/v1/compare": _compare_json}
+
+
+class HotPath:
+    """POST /v1/allocate and /v1/compare straight to ``handle``, past FastAPI's routing and
+    dependency machinery (measured at about 130 us a request on the benchmark machine). The
+    FastAPI routes run the same ``handle``; they document the endpoints and are the fallback.
+    Sits inside ``Guard``, so the token and size checks come first."""
+
+    def __init__(self, app, offload: bool = False):
+        self.app, self.offload = app, offload
+
+    async def __call__(self, scope, receive, send):
+        run = HANDLERS.get(scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
+        if run is None:
+            return await self.app(scope, receive, send)
+        chunks = []
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                return
+            chunks.append(message.get("body", b""))
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        if self.offload:
+            status, payload = await run_in_threadpool(handle, body, run)
+        else:
+            status, payload = handle(body, run)
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(payload)).encode())]})
+        await send({"type": "http.response.body", "body": payload})
 
 
 _ERRORS = {
@@ -92,9 +151,16 @@ _REQUEST_BODY = {"requestBody": {"required": True, "content": {JSON: {
                          {"name": "arm2", "grasp": [0.25, 0.0, 0.0]}]}}}}}
 
 
-def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offload: bool = True) -> FastAPI:
-    """The service. ``token``: bearer token for /v1 (default: ``COOPLOAD_TOKEN``; None or "" for none).
-    ``offload``: run allocations in the threadpool (True) or on the event loop."""
+def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offload: bool = False,
+               hot_path: bool = True) -> FastAPI:
+    """The service.
+
+    token: bearer token for /v1 (default: ``COOPLOAD_TOKEN``; None or "" for none).
+    offload: run allocations in the threadpool (True) or on the event loop (False, the
+      default: an allocation is short CPU work under the GIL, and the thread hop measured
+      about 200 us a request). Warm solvers are cached per thread either way.
+    hot_path: serve the POST endpoints through ``HotPath`` (False: through FastAPI only).
+    """
     if token is _FROM_ENV:
         token = token_from_env()
     token = token or None
@@ -115,8 +181,8 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
     async def allocate(request: Request):
         """The allocator's request in, its response out (as `coopload allocate`). Infeasible limits give
         200 with status 'infeasible' and the conflicting limits; a time limit that is hit gives 'timeout'."""
-        req = parse_request(await request.body())
-        return _json(await call(service.allocate, req))
+        status, payload = await call(handle, await request.body(), service.allocate_json)
+        return Response(payload, status_code=status, media_type=JSON)
 
     @app.post("/v1/compare", response_model=CompareResponse, responses=_BODY_ERRORS,
               openapi_extra=_REQUEST_BODY, tags=["allocation"], summary="Analytic allocation against the QP")
@@ -124,8 +190,8 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
         """The analytic allocation (alpha from the request, default 1) and the QP on the same request
         (the request's 'method' is ignored), with the limits the analytic one violates and by how much,
         alpha for each, the wrench difference per arm and the residual disturbance on the object."""
-        req = parse_request(await request.body())
-        return _json(await call(service.compare, req))
+        status, payload = await call(handle, await request.body(), _compare_json)
+        return Response(payload, status_code=status, media_type=JSON)
 
     @app.get("/v1/solvers", response_model=SolversResponse, responses=_ERRORS, tags=["catalog"],
              summary="QP backends")
@@ -166,7 +232,7 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
 
     @app.exception_handler(Exception)
     async def _server_error(_request, _exc: Exception):  # never a traceback to the client
-        return _error(500, [{"field": "(server)", "message": "internal error; the server log has the details"}])
+        return _error(500, _INTERNAL)
 
     def openapi():
         if app.openapi_schema is None:
@@ -187,7 +253,9 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
         return app.openapi_schema
 
     app.openapi = openapi
-    app.add_middleware(Guard, token=token, max_body=max_body)
+    if hot_path:
+        app.add_middleware(HotPath, offload=offload)
+    app.add_middleware(Guard, token=token, max_body=max_body)  # outermost: auth and size first
     return app
 
 

@@ -88,6 +88,21 @@ class Setup:
         return np.vstack(rows), np.concatenate(consts), np.concatenate(bounds)
 
 
+_SETUPS: dict[int, tuple[dict, Setup]] = {}
+
+
+def setup_of(p: dict) -> Setup:
+    """Setup(p), cached for the life of the problem dict (checks run per tick)."""
+    hit = _SETUPS.get(id(p))
+    if hit is not None and hit[0] is p:
+        return hit[1]
+    if len(_SETUPS) > 4096:
+        _SETUPS.clear()
+    s = Setup(p)
+    _SETUPS[id(p)] = (p, s)
+    return s
+
+
 def solve_reference(p: dict):
     """(status, alpha (p,), F (6K,)) of max sum(alpha), by HiGHS on the full problem."""
     s = Setup(p)
@@ -121,7 +136,7 @@ def check(p: dict, wrenches, alpha) -> dict:
     equality: |G F + D alpha - F_o^d|_inf and |F_i - (G^W F_o^d)_i|_inf (i outside C),
     relative to the problem's wrench scale; limits: max(|value| / bound - 1, 0).
     """
-    s = Setup(p)
+    s = setup_of(p)
     f = np.asarray(wrenches, float).ravel()
     a = np.atleast_1d(np.asarray(alpha, float))
     eq = np.max(np.abs(s.G @ f + s.D @ a - s.fo)) / s.scale

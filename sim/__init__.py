@@ -1,0 +1,12 @@
+"""MuJoCo validation of coopload: two iiwa14 arms holding a rod (the paper's experiment).
+
+sim/ imports allocator/; allocator/ never imports sim/. Modules:
+
+* scene.py: the MjSpec-composed scene, the Pinocchio arm models, IK, grasp welds;
+* controller.py: object computed-torque control, allocation, low-level torques;
+* hotpath.py / _kernel.c / kernel.py: the same tick arithmetic at loop speed;
+* observer.py: the momentum observer (eqs. 3-4);
+* scenarios.py: paper, link, limits, fragile and the 1 kHz loop;
+* metrics.py, plots.py, render.py, experiment.py: outputs; cli.py: ``coopload simulate``;
+* bench.py: ``measure_real_time_factor`` for benchmarks/sim_speed.py.
+"""

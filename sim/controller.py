@@ -34,6 +34,7 @@ import pinocchio as pin
 
 from allocator import Allocator, ArmConfig
 
+from .hotpath import TwoArmAllocation, cross
 from .scene import N_JOINTS, Scene
 
 G = 9.81
@@ -70,18 +71,23 @@ class Controller:
 
     ``alpha``: the fixed alpha for method ``analytic`` (0 = none, 1 = full).
     ``internal_limit``: ((fx, fy, fz), (tx, ty, tz)) object axes, for the QP.
+    ``fast``: True uses sim.hotpath (the allocator's backend and ratio test,
+    specialised to this structure); False calls ``allocator.Allocator.allocate``
+    every tick (the reference, ~4x slower). Both give the same alpha and torques.
     """
 
     def __init__(self, scene: Scene, method: str = "qp", alpha: float = 1.0, solver: str = "daqp",
-                 gains: Gains | None = None, t_move: float = 8.0, internal_limit=None):
+                 gains: Gains | None = None, t_move: float = 8.0, internal_limit=None, fast: bool = True):
         self.scene = scene
         self.gains = gains or Gains()
         self.method = method
         self.alpha = alpha
         self.t_move = t_move
+        self.fast = fast
         cfg = scene.cfg
         self.p_start = np.array(cfg.com_start, dtype=float)
         self.p_goal = np.array(cfg.com_goal, dtype=float)
+        self.delta = self.p_goal - self.p_start
         self.mass = scene.rod_mass
         self.inertia = scene.rod_inertia  # principal, object axes (box: principal = object axes)
         g = self.gains
@@ -91,56 +97,81 @@ class Controller:
                           torque_limit=tuple(float(x) for x in a.torque_limit))
                 for i, a in enumerate(scene.arms)]
         self.allocator = Allocator(arms, method=method, solver=solver, internal_limit=internal_limit)
+        self.hot = TwoArmAllocation(scene.arms[1].torque_limit, internal_limit, method, solver)
         self.q_posture = [q.copy() for q in scene.configuration(cfg.com_goal)]
-        self.eye7 = np.eye(N_JOINTS)
+        self.fallbacks = 0  # ticks the hot path handed to Allocator.allocate
+        self._gram = np.zeros((2, 6, 6))
+        self._rhs = np.zeros((2, 6, 2))
 
     def reference(self, t: float):
         s, ds, dds = min_jerk(t, self.t_move)
-        delta = self.p_goal - self.p_start
-        return self.p_start + s * delta, ds * delta, dds * delta
+        return self.p_start + s * self.delta, ds * self.delta, dds * self.delta
 
     def object_wrench(self, t, pos, rot, vel, omega) -> tuple[np.ndarray, np.ndarray]:
-        """F_o^d (world axes, at the COM) and the pose error (6: m, rad)."""
+        """F_o^d (world axes, at the COM) and the pose error (6: m, rad, world axes)."""
+        g = self.gains
         p_d, v_d, a_d = self.reference(t)
-        e_p = pos - p_d
-        e_r = pin.log3(rot)  # R_d = I: log(R R_d^T)
-        a_lin = a_d - self.gains.kd_lin * (vel - v_d) - self.gains.kp_lin * e_p
-        # rotational acceleration in object axes, gains scaled by the inertia
-        a_rot_obj = -(self.kd_rot * (rot.T @ omega)) - self.kp_rot * (rot.T @ e_r)
-        i_w = rot @ (self.inertia[:, None] * rot.T)
+        e = np.empty(6)
+        e[:3] = pos - p_d
+        e[3:] = pin.log3(rot)  # R_d = I: log(R R_d^T), world axes
         f = np.empty(6)
-        f[:3] = self.mass * a_lin
+        f[:3] = self.mass * (a_d - g.kd_lin * (vel - v_d) - g.kp_lin * e[:3])
         f[2] += self.mass * G
-        f[3:] = rot @ (self.inertia * a_rot_obj) + np.cross(omega, i_w @ omega)
-        return f, np.concatenate([e_p, e_r])
+        w_o = omega @ rot  # R^T omega, object axes
+        # M_o xdd_r with the rotational gains scaled by the inertia, plus omega x I omega
+        f[3:] = rot @ (self.inertia * (-self.kd_rot * w_o - self.kp_rot * (e[3:] @ rot))) \
+            + cross(omega, rot @ (self.inertia * w_o))
+        return f, e
 
-    def arm_terms(self, arm, q, dq):
-        """Jacobian (6x7 world-aligned at the flange), grasp position, bias incl. the null-space term."""
+    def _pin(self, arm, q, dq):
         m, d = arm.model, arm.data
         pin.computeJointJacobians(m, d, q)
         pin.updateFramePlacements(m, d)
         jac = pin.getFrameJacobian(m, d, arm.frame, pin.LOCAL_WORLD_ALIGNED)
         nle = pin.nonLinearEffects(m, d, q, dq)
-        proj = self.eye7 - jac.T @ np.linalg.solve(jac @ jac.T, jac)
-        idx = 0 if arm is self.scene.arms[0] else 1
-        tau0 = -self.gains.null_kp * (q - self.q_posture[idx]) - self.gains.null_kd * dq
-        return jac, d.oMf[arm.frame].translation + arm.base, nle + proj @ tau0
+        return jac, d.oMf[arm.frame].translation + arm.base, nle
 
-    def compute(self, t, qs, dqs, pos, rot, vel, omega, f_ext1):
+    def compute(self, t, qs, dqs, pos, rot, vel, omega, f_ext1=None, tau_ext1=None):
         """One tick. qs, dqs: per arm (7,). pos, rot, vel, omega: rod COM state, world axes.
 
-        f_ext1: the disturbance wrench the controller is told (or estimates) at
-        arm-1's grasp point (6, world axes). Returns (torques (14,), allocation, error (6,)).
+        f_ext1: the disturbance wrench the controller is told at arm-1's grasp
+        point (6, world axes); or tau_ext1: arm-1's estimated external joint
+        torque (7), mapped to F_1^ext = (J_1^T)^+ tau_ext1 with this tick's J_1.
+        Returns (torques (14,), alpha, internal (2, 6) object axes, error (6,),
+        F_1^ext used (6,), status).
         """
         f_o, err = self.object_wrench(t, pos, rot, vel, omega)
-        jacs, grasps, biases = [], [], []
-        for arm, q, dq in zip(self.scene.arms, qs, dqs):
-            j, p, b = self.arm_terms(arm, q, dq)
-            jacs.append(j)
-            grasps.append(p - pos)
-            biases.append(b)
+        g = self.gains
+        j1, p1, n1 = self._pin(self.scene.arms[0], qs[0], dqs[0])
+        j2, p2, n2 = self._pin(self.scene.arms[1], qs[1], dqs[1])
+        t01 = -g.null_kp * (qs[0] - self.q_posture[0]) - g.null_kd * dqs[0]
+        t02 = -g.null_kp * (qs[1] - self.q_posture[1]) - g.null_kd * dqs[1]
+        # one batched solve: (J J^T)^-1 J tau0 per arm (null-space projection), and (J_1^T)^+ tau_ext
+        gram, rhs = self._gram, self._rhs
+        gram[0] = j1 @ j1.T
+        gram[1] = j2 @ j2.T
+        rhs[0, :, 0] = j1 @ t01
+        rhs[1, :, 0] = j2 @ t02
+        if tau_ext1 is not None:
+            rhs[0, :, 1] = j1 @ tau_ext1
+        x = np.linalg.solve(gram, rhs)
+        b1 = n1 + t01 - j1.T @ x[0, :, 0]  # C dq + g + P tau0
+        b2 = n2 + t02 - j2.T @ x[1, :, 0]
+        if tau_ext1 is not None:
+            f1 = x[0, :, 1].copy()
+        elif f_ext1 is not None:
+            f1 = np.asarray(f_ext1, dtype=float)
+        else:
+            f1 = np.zeros(6)
+        r1, r2 = p1 - pos, p2 - pos
+        alpha_fixed = self.alpha if self.method == "analytic" else None
+        if self.fast:
+            alpha, _, tau1, tau2, internal, ok = self.hot.solve(
+                f_o, r1, r2, f1, j1, j2, b1, b2, rot, 1.0 if alpha_fixed is None else alpha_fixed)
+            if ok:
+                return np.concatenate([tau1, tau2]), alpha, internal, err, f1, "optimal"
+            self.fallbacks += 1
         dist = np.zeros((2, 6))
-        dist[0] = f_ext1
-        res = self.allocator.allocate(f_o, grasps, dist, jacs, biases, rot,
-                                      alpha=self.alpha if self.method == "analytic" else None)
-        return np.concatenate(res.torques), res, err
+        dist[0] = f1
+        res = self.allocator.allocate(f_o, [r1, r2], dist, [j1, j2], [b1, b2], rot, alpha=alpha_fixed)
+        return np.concatenate(res.torques), float(res.alpha), res.internal, err, f1, res.status

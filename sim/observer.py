@@ -12,7 +12,9 @@ constant 1/K_I per joint. (The paper's eq. (4) writes the same filter with the
 opposite sign convention for r.) Without tau_g the observer would report the
 grasp load -- the rod's weight and the compensation wrench -- as a collision;
 it is subtracted here as a wrist force/torque sensor measures it (in MuJoCo:
-the weld constraint's joint force).
+the weld constraint's joint force, ``qfrc_constraint`` on the arm's dofs; the
+arms stay clear of their joint limits, so the welds are the only constraints --
+tests/test_sim_observer.py checks the row count).
 
 Dynamics are Pinocchio's (``M`` from CRBA, ``C`` from computeCoriolisMatrix,
 ``g`` from computeGeneralizedGravity). Units: N*m, rad, s.

@@ -116,7 +116,7 @@ def build_spec(cfg: SceneConfig) -> mujoco.MjSpec:
                           name2="rod", objtype=mujoco.mjtObj.mjOBJ_BODY,
                           solref=list(cfg.weld_solref), solimp=list(cfg.weld_solimp))
     if cfg.cameras:
-        spec.worldbody.add_camera(name="front", pos=[0.0, 2.3, 0.75], xyaxes=[-1, 0, 0, 0, -0.3, 1])
+        spec.worldbody.add_camera(name="front", pos=[0.0, 1.95, 0.55], xyaxes=[-1, 0, 0, 0, -0.15, 1])
         spec.worldbody.add_camera(name="side", pos=[1.9, 1.2, 0.6], xyaxes=[-0.5, 0.866, 0, -0.15, -0.09, 1])
     return spec
 

@@ -96,7 +96,11 @@ def reference_wrenches(p, alpha):
     b_eq = b_eq - a_eq[:, -1] * alpha
     b_ub = b_ub - a_ub[:, -1] * alpha
     P = np.diag(1 / w)
-    x = qpsolvers.solve_qp(P, -P @ fa, a_ub[:, :-1] if len(b_ub) else None, b_ub if len(b_ub) else None,
-                           a_eq[:, :-1], b_eq, solver="clarabel", tol_gap_abs=1e-11, tol_gap_rel=1e-11,
-                           tol_feas=1e-11)
-    return x
+    # at alpha* the feasible set can shrink to a point: try an active-set solver too
+    for solver, opts in (("clarabel", dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)),
+                         ("quadprog", {})):
+        x = qpsolvers.solve_qp(P, -P @ fa, a_ub[:, :-1] if len(b_ub) else None, b_ub if len(b_ub) else None,
+                               a_eq[:, :-1], b_eq, solver=solver, **opts)
+        if x is not None:
+            return x
+    raise AssertionError(f"reference QP found no solution at alpha = {alpha}")

@@ -56,6 +56,16 @@ class Backend:
     def _solve_lp(self, q, A, h, lb, ub) -> RawResult:
         return self._solve_qp(np.zeros((self.n, self.n)), q, A, h, lb, ub)
 
+    def _prepare_rows(self, A, h, lb, ub):
+        """The constraints in the backend's own format, built once for a sequence
+        of solves on the same rows (the proximal LP). Default: as given."""
+        return A, h, lb, ub
+
+    def _solve_prepared(self, H, q, rows, first: bool) -> RawResult:
+        """``_solve_qp`` on prepared rows; ``first`` is False when only q changed
+        since the previous call (same H and rows)."""
+        return self._solve_qp(H, q, *rows)
+
     def _proximal_lp(self, q, A, h, lb, ub, max_outer: int = 50) -> RawResult:
         """Proximal-point method for an LP: x+ = argmin q^T x + rho/2 |x - x_k|^2.
 
@@ -63,11 +73,12 @@ class Backend:
         (Polyak & Tretyakov 1973); with a small rho the first step usually lands.
         """
         rho = self.prox_rho
-        x = np.clip(np.zeros(self.n), lb, ub)
+        x = np.minimum(np.maximum(0.0, lb), ub)  # np.clip(0, lb, ub)
         H = rho * np.eye(self.n)
         iterations = 0
-        for _ in range(max_outer):
-            res = self._solve_qp(H, q - rho * x, A, h, lb, ub)
+        rows = self._prepare_rows(A, h, lb, ub)  # the same rows for every step
+        for outer in range(max_outer):
+            res = self._solve_prepared(H, q - rho * x, rows, outer == 0)
             iterations += res.iterations
             if res.status != "optimal":
                 return RawResult(None, res.status, iterations)
@@ -79,4 +90,5 @@ class Backend:
 
 
 def finite(v: np.ndarray) -> np.ndarray:
-    return np.clip(v, -BIG, BIG)
+    """np.clip(v, -BIG, BIG) (a new array), without np.clip's per-call overhead."""
+    return np.minimum(np.maximum(v, -BIG), BIG)

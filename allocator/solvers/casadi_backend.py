@@ -1,6 +1,8 @@
 """CasADi's conic interface with its bundled HiGHS plugin (LP and convex QP).
 The conic function is built once per structure (dense patterns) and reused."""
 
+import time
+
 import casadi
 import numpy as np
 
@@ -15,6 +17,7 @@ class CasadiBackend(Backend):
     def __init__(self, n, m, warm_start=True, time_limit_s=None):
         super().__init__(n, m, warm_start, time_limit_s)
         self._funcs = {}
+        self._spent = {}  # wall time used by each conic function since it was built [s]
 
     def _function(self, lp: bool):
         if lp not in self._funcs:
@@ -32,7 +35,18 @@ class CasadiBackend(Backend):
         args = dict(g=q, a=A, lba=-np.inf, uba=h, lbx=lb, ubx=ub)
         if not lp:
             args["h"] = H
-        out = f(**args)
+        if self.time_limit_s is None:
+            out = f(**args)
+        else:
+            # The HiGHS instance inside a conic function keeps its run time across calls, so
+            # "time_limit" is a lifetime budget there; rebuild the function (~0.2 ms) once half
+            # of it is used, so that every call gets at least half of time_limit_s.
+            t0 = time.perf_counter()
+            out = f(**args)
+            self._spent[lp] = self._spent.get(lp, 0.0) + time.perf_counter() - t0
+            if self._spent[lp] > 0.5 * self.time_limit_s:
+                self._funcs.pop(lp, None)
+                self._spent[lp] = 0.0
         stats = f.stats()
         ok = stats.get("success", False)
         status = str(stats.get("return_status", ""))

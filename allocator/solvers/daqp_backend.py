@@ -4,7 +4,7 @@ A zero Hessian (stage 1) is handled by DAQP's own proximal iterations."""
 import daqp
 import numpy as np
 
-from .base import Backend, RawResult, finite
+from .base import BIG, Backend, RawResult, finite
 
 
 class DaqpBackend(Backend):
@@ -14,10 +14,12 @@ class DaqpBackend(Backend):
     def __init__(self, n, m, warm_start=True, time_limit_s=None):
         super().__init__(n, m, warm_start, time_limit_s)
         self._sense = np.zeros(n + m, dtype=np.int32)
+        self._free_rows = np.full(m, -BIG)
 
     def _call(self, H, q, A, h, lb, ub, **settings):
-        upper = np.concatenate([finite(ub), finite(h)])
-        lower = np.concatenate([finite(lb), np.full(self.m, -1e20)])
+        # simple bounds first, then the rows; one clip each (fresh arrays: daqp owns them)
+        upper = finite(np.concatenate((ub, h)))
+        lower = finite(np.concatenate((lb, self._free_rows)))
         x, _, flag, info = daqp.solve(
             np.ascontiguousarray(H), q, np.ascontiguousarray(A), upper, lower,
             self._sense.copy(), **settings)

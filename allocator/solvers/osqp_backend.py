@@ -1,13 +1,14 @@
 """OSQP, a first-order ADMM solver. The allocation problem reaches it already
 row-normalised by the limits (see allocator.problem), OSQP adds its own Ruiz
 scaling, and solution polishing recovers the active set, so results reach
-about 1e-7 (eps 1e-9 requested) instead of ADMM's usual 1e-3."""
+about 1e-7 (eps 1e-9 requested) instead of ADMM's usual 1e-3. Free bounds go
+in as +-inf: OSQP treats 1e20 as a real bound, which stalls ADMM."""
 
 import numpy as np
 import osqp
 from scipy import sparse
 
-from .base import Backend, RawResult, finite
+from .base import Backend, RawResult
 
 
 def _dense_csc(mat: np.ndarray) -> sparse.csc_matrix:
@@ -45,9 +46,9 @@ class OsqpBackend(Backend):
             if self.time_limit_s is not None:
                 settings["time_limit"] = self.time_limit_s
             self._solver.setup(P=_full_upper(H), q=q, A=_dense_csc(a_full),
-                               l=finite(lower), u=finite(upper), **settings)
+                               l=lower, u=upper, **settings)
         else:
-            self._solver.update(q=q, l=finite(lower), u=finite(upper),
+            self._solver.update(q=q, l=lower, u=upper,
                                 Px=H[self._triu[0], self._triu[1]][_triu_order(self.n)],
                                 Ax=a_full.T.ravel())
         res = self._solver.solve(raise_error=False)

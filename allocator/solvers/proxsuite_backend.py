@@ -31,15 +31,26 @@ class ProxsuiteBackend(Backend):
         qp.settings.eps_dual_inf = 1e-9
         if self.time_limit_s is not None:
             qp.settings.max_iter = 100000
-        qp.init(H, q, None, None, A, -np.full(self.m, 1e20), finite(h), finite(lb), finite(ub))
+        qp.init(H, q, None, None, A, -np.full(self.m, 1e20), h, lb, ub)
         self._qp = qp
 
+    def _prepare_rows(self, A, h, lb, ub):
+        return A, finite(h), finite(lb), finite(ub)
+
     def _solve_qp(self, H, q, A, h, lb, ub):
-        if self._qp is None or not self.warm_start:
+        return self._solve_prepared(H, q, self._prepare_rows(A, h, lb, ub), True)
+
+    def _solve_prepared(self, H, q, rows, first):
+        A, h, lb, ub = rows
+        if self._qp is None or (first and not self.warm_start):
             self._make(H, q, A, h, lb, ub)
         else:
-            self._qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            self._qp.update(H, q, None, None, A, None, finite(h), finite(lb), finite(ub))
+            if self.warm_start:
+                self._qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            if first:
+                self._qp.update(H, q, None, None, A, None, h, lb, ub)
+            else:  # a later proximal step: same H and rows, only q moved
+                self._qp.update(None, q, None, None, None, None, None, None, None)
         self._qp.solve()
         info = self._qp.results.info
         status = info.status

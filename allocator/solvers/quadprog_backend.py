@@ -12,16 +12,22 @@ class QuadprogBackend(Backend):
     package = "quadprog"
     native_lp = False
 
-    def _solve_qp(self, H, q, A, h, lb, ub):
+    def _prepare_rows(self, A, h, lb, ub):
         # quadprog: min 1/2 x^T G x - a^T x  s.t.  C^T x >= b
         finite_lb = np.isfinite(lb)
         finite_ub = np.isfinite(ub)
         eye = np.eye(self.n)
         c = np.vstack([-A, eye[finite_lb], -eye[finite_ub]]).T
         b = np.concatenate([-h, lb[finite_lb], -ub[finite_ub]])
+        return np.ascontiguousarray(c), b
+
+    def _solve_qp(self, H, q, A, h, lb, ub):
+        return self._solve_prepared(H, q, self._prepare_rows(A, h, lb, ub), True)
+
+    def _solve_prepared(self, H, q, rows, first):
+        c, b = rows
         try:
-            x, *_rest, iters, _lagr, _act = quadprog.solve_qp(
-                np.ascontiguousarray(H), -q, np.ascontiguousarray(c), b, 0)
+            x, *_rest, iters, _lagr, _act = quadprog.solve_qp(np.ascontiguousarray(H), -q, c, b, 0)
         except ValueError as exc:
             if "inconsistent" in str(exc):
                 return RawResult(None, "infeasible")

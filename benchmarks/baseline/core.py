@@ -158,6 +158,8 @@ class Allocator:
         self.n_alpha = 0 if fixed_alpha else self.p
         self.nx = self.ny + self.n_alpha
         self._backends = {}
+        self._q2 = np.zeros(self.ny)
+        self._lb2, self._ub2 = np.full(self.ny, -np.inf), np.full(self.ny, np.inf)
         if method == "qp":
             make_backend(solver, 1, 1)  # fail early on an unknown or broken solver
         self.warm_start = warm_start
@@ -167,8 +169,9 @@ class Allocator:
 
     def _backend(self, stage: int):
         if stage not in self._backends:
+            n = self.nx if stage == 1 else self.ny
             self._backends[stage] = make_backend(
-                self.solver_name, self.nx, self.m, warm_start=self.warm_start,
+                self.solver_name, n, self.m, warm_start=self.warm_start,
                 time_limit_s=self.time_limit_s)
         return self._backends[stage]
 
@@ -264,25 +267,21 @@ class Allocator:
                 if not self.per_axis:
                     x[self.ny] = _ratio_test(A, h, x)
             if self.ny:
-                H = np.zeros((self.nx, self.nx))
                 zw = z * (y_scale / np.sqrt(self.w_diag))[:, None]
                 hy = zw.T @ zw
-                norm = float(np.max(np.diag(hy)))
-                H[: self.ny, : self.ny] = hy / norm
-                q = np.zeros(self.nx)
-                lb2, ub2 = lb.copy(), ub.copy()
-                if self.n_alpha:
-                    a_star = np.clip(x[self.ny :], 0.0, 1.0)
-                    H[self.ny :, self.ny :] = np.eye(self.p)
-                    q[self.ny :] = -a_star
-                    lb2[self.ny :] = np.maximum(a_star - ALPHA_BAND, 0.0)
-                    ub2[self.ny :] = a_star
-                res = self._backend(2).solve(H, q, A, h, lb2, ub2)
-                iterations += res.iterations
+                hy /= float(np.max(np.diag(hy)))
+                a_y = A[:, : self.ny]
+                a_star = np.clip(x[self.ny :], 0.0, 1.0) if self.n_alpha else None
+                for back_off in (0.0, ALPHA_BAND):  # the second try absorbs a looser stage 1
+                    h2 = h if a_star is None else h - A[:, self.ny :] @ np.maximum(a_star - back_off, 0.0)
+                    res = self._backend(2).solve(hy, self._q2, a_y, h2, self._lb2, self._ub2)
+                    iterations += res.iterations
+                    if res.status == "optimal" or a_star is None:
+                        break
                 if res.status != "optimal":
                     return self._failure(res.status, A, h, lb, ub, a_fixed, comp, f_o, g, tick, f0, t0,
                                          y_scale, z)
-                x = res.x
+                x = res.x if a_star is None else np.concatenate([res.x, np.maximum(a_star - back_off, 0.0)])
                 if self.n_alpha and not self.per_axis:
                     x[self.ny] = min(float(a_star[0]), _ratio_test(A, h, x))
             if self.m and np.max(A @ x - h) > RESIDUAL_TOL:

@@ -1,0 +1,200 @@
+"""``coopload bench ...``: solvers, compare, api, sim. Each writes NAME.md, NAME.json
+and NAME.png under ``--out`` (default results/); ``--quick`` is a small run (< 1 min)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+from pathlib import Path
+
+import typer
+
+bench_app = typer.Typer(no_args_is_help=True, add_completion=False,
+                        help="Benchmarks: solvers, QP vs analytic, the HTTP service, the simulation.")
+
+OUT = typer.Option(Path("results"), "--out", help="Directory for the .md, .json and .png outputs.")
+QUICK = typer.Option(False, "--quick", help="A small run (well under a minute).")
+SEED = typer.Option(0, "--seed", help="Seed of the problem family.")
+FAMILY = typer.Option(None, "--family", help="Load this family file (JSON) instead of generating one.")
+
+
+def _progress(total: int, desc: str):
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, file=sys.stderr, disable=None, leave=False, dynamic_ncols=True)
+
+
+@contextlib.contextmanager
+def _quiet_c_stdout():
+    """Silence what C solvers print to fd 1 (OSQP's polishing notes) while benchmarking."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _family(out: Path, size: int, seed: int, path: Path | None) -> tuple[dict, Path]:
+    from . import family as fam
+
+    if path is not None:
+        return fam.load(path), path
+    target = out / "family.json"
+    with _progress(size * len(fam.REGIMES), "family") as bar:
+        family = fam.generate(per_regime=size, seed=seed, progress=bar)
+    fam.save(family, target)
+    return family, target
+
+
+def _family_meta(family: dict, path: Path) -> dict:
+    return {"size": len(family["problems"]), "per_regime": family["per_regime"], "seed": family["seed"],
+            "file": str(path)}
+
+
+def _meta(family: dict, path: Path, **extra) -> dict:
+    from .report import machine, now
+    return {"machine": machine(), "date": now(), "family": _family_meta(family, path), **extra}
+
+
+def _end(meta: dict) -> None:
+    meta["load_average_end"] = list(os.getloadavg())
+
+
+@bench_app.command()
+def solvers(out: Path = OUT, quick: bool = QUICK, size: int = typer.Option(None, "--size",
+            help="Problems per regime (default 60, quick 6)."), seed: int = SEED, family: Path = FAMILY,
+            repeats: int = typer.Option(None, "--repeats", help="Ticks per problem (default 20, quick 3)."),
+            only: str = typer.Option(None, "--solvers", help="Comma-separated subset of paths "
+                                     "(proxsuite_warm, proxsuite_cold, osqp, daqp, quadprog, clarabel, "
+                                     "piqp, casadi, analytic).")):
+    """Every backend (and the analytic path) per regime: success, hot-path and raw times."""
+    from . import report
+    from . import solvers_bench as sb
+
+    out.mkdir(parents=True, exist_ok=True)
+    size = size or (6 if quick else 60)
+    repeats = repeats or (3 if quick else 20)
+    fam_data, fam_path = _family(out, size, seed, family)
+    paths = sb.PATHS
+    if only:
+        wanted = [s.strip() for s in only.split(",") if s.strip()]
+        unknown = set(wanted) - {p[0] for p in sb.PATHS}
+        if unknown:
+            typer.echo(f"error: --solvers: unknown {', '.join(sorted(unknown))}", err=True)
+            raise typer.Exit(2)
+        paths = tuple(p for p in sb.PATHS if p[0] in wanted)
+    meta = _meta(fam_data, fam_path, repeats=repeats)
+    t0 = time.time()
+    with _progress(len(fam_data["problems"]) * len(paths), "solvers") as bar, _quiet_c_stdout():
+        rows = sb.run(fam_data, repeats=repeats, paths=paths, progress=bar)
+    _end(meta)
+    meta["wall_time_s"] = time.time() - t0
+    targets = sb.targets(rows)
+    report.solvers_plot(rows, out / "solvers.png")
+    (out / "solvers.md").write_text(report.solvers_markdown(rows, targets, meta))
+    clean = [{k: v for k, v in r.items() if k != "times_us"} for r in rows]
+    report.write_json(out / "solvers.json", {**meta, "rows": clean, "targets": targets})
+    typer.echo(f"wrote {out / 'solvers.md'}, {out / 'solvers.json'}, {out / 'solvers.png'} "
+               f"({meta['wall_time_s']:.0f} s)")
+
+
+@bench_app.command()
+def compare(out: Path = OUT, quick: bool = QUICK, size: int = typer.Option(None, "--size",
+            help="Problems per regime (default 60, quick 6)."), seed: int = SEED, family: Path = FAMILY,
+            solver: str = typer.Option("daqp", "--solver", help="QP backend.")):
+    """QP against analytic (alpha = 1): limit violations, alpha, residual disturbance."""
+    from . import compare_bench as cb
+    from . import report
+
+    out.mkdir(parents=True, exist_ok=True)
+    size = size or (6 if quick else 60)
+    fam_data, fam_path = _family(out, size, seed, family)
+    meta = _meta(fam_data, fam_path, solver=solver)
+    with _progress(len(fam_data["problems"]), "compare") as bar, _quiet_c_stdout():
+        rows, detail = cb.run(fam_data, solver=solver, progress=bar)
+    _end(meta)
+    report.compare_plot(detail, out / "compare.png")
+    (out / "compare.md").write_text(report.compare_markdown(rows, meta))
+    report.write_json(out / "compare.json", {**meta, "rows": rows})
+    typer.echo(f"wrote {out / 'compare.md'}, {out / 'compare.json'}, {out / 'compare.png'}")
+
+
+@bench_app.command()
+def api(out: Path = OUT, quick: bool = QUICK,
+        solver: str = typer.Option("proxsuite", "--solver"),
+        workers: int = typer.Option(2, "--workers", help="Server processes for the throughput runs."),
+        seconds: float = typer.Option(None, "--seconds", help="Throughput duration (default 10, quick 2).")):
+    """HTTP latency (p50, p99) and throughput at 1 and 16 clients (benchmarks/api_latency.py)."""
+    from . import report
+    try:
+        from .api_latency import measure_api
+    except ImportError as exc:
+        typer.echo(f"error: benchmarks/api_latency.py (measure_api) is not available: {exc}", err=True)
+        raise typer.Exit(1)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds = seconds or (2.0 if quick else 10.0)
+    requests = 300 if quick else 3000
+    meta = {"machine": report.machine(), "date": report.now(), "solver": solver}
+    runs = []
+    for clients in (1, 16):
+        runs.append(measure_api(requests=requests, workers=workers, clients=clients, seconds=seconds,
+                                solver=solver))
+    _end(meta)
+    res = {"request": runs[0].get("request"), "runs": runs}
+    report.api_plot(res, out / "api.png")
+    (out / "api.md").write_text(report.api_markdown(res, meta))
+    report.write_json(out / "api.json", {**meta, **res})
+    typer.echo(f"wrote {out / 'api.md'}, {out / 'api.json'}, {out / 'api.png'}")
+
+
+@bench_app.command()
+def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option("daqp", "--solver"),
+        duration: float = typer.Option(None, "--duration", help="Simulated seconds (default: the whole "
+                                       "scenario; quick 3)."),
+        repeats: int = typer.Option(None, "--repeats", help="Runs, best reported (default 3, quick 1).")):
+    """Real-time factor of the paper scenario, analytic and QP in the loop (sim/bench.py)."""
+    from . import report
+    try:
+        from sim.bench import measure_real_time_factor
+    except ImportError as exc:
+        typer.echo(f"error: sim.bench.measure_real_time_factor is not available: {exc}", err=True)
+        raise typer.Exit(1)
+    out.mkdir(parents=True, exist_ok=True)
+    duration = duration if duration is not None else (3.0 if quick else None)
+    repeats = repeats or (1 if quick else 3)
+    meta = {"machine": report.machine(), "date": report.now(), "solver": solver}
+    runs = []
+    with _progress(2, "sim") as bar:
+        for run in ("analytic", "qp"):
+            runs.append(measure_real_time_factor("paper", run, duration, solver, repeats=repeats))
+            bar.update(1)
+    _end(meta)
+    res = {"runs": runs}
+    report.sim_plot(res, out / "sim.png")
+    (out / "sim.md").write_text(report.sim_markdown(res, meta))
+    report.write_json(out / "sim.json", {**meta, **res})
+    typer.echo(f"wrote {out / 'sim.md'}, {out / 'sim.json'}, {out / 'sim.png'}")
+
+
+@bench_app.command()
+def readme(out: Path = OUT, path: Path = typer.Option(Path("README.md"), "--readme")):
+    """Refresh the README's benchmarks section from the JSON files in --out."""
+    from .readme import update
+
+    update(path, out)
+    typer.echo(f"updated the benchmarks section of {path} from {out}")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(bench_app, name="bench")

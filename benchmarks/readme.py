@@ -1,0 +1,119 @@
+"""Rewrite the README's benchmarks block from results/*.json (``coopload bench readme``).
+
+Only the text between ``<!-- section:benchmarks -->`` and
+``<!-- /section:benchmarks -->`` is replaced.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .family import REGIMES
+
+START, END = "<!-- section:benchmarks -->", "<!-- /section:benchmarks -->"
+
+
+def _load(path: Path):
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _machine(d: dict) -> str:
+    m = d["machine"]
+    load = ", ".join(f"{x:.1f}" for x in m["load_average"])
+    end = d.get("load_average_end")
+    tail = f" → {', '.join(f'{x:.1f}' for x in end)}" if end else ""
+    return f"{d['date']} on {m['cpu']} ({m['cores']} cores), load average {load}{tail}"
+
+
+def _f(v, spec=".0f"):
+    return "–" if v is None else format(v, spec)
+
+
+def block(results: Path, rel: str = "results") -> str:
+    out = [START, "## Benchmarks", "",
+           "```bash",
+           ".venv/bin/coopload bench solvers   # every backend + the analytic path, per regime",
+           ".venv/bin/coopload bench compare   # QP against analytic (alpha = 1)",
+           ".venv/bin/coopload bench api       # HTTP latency and throughput, 1 and 16 clients",
+           ".venv/bin/coopload bench sim       # real-time factor of the paper scenario",
+           ".venv/bin/coopload bench readme    # refresh this section from results/*.json",
+           "```",
+           "",
+           "Each writes `NAME.md` (tables), `NAME.json` and `NAME.png` to `results/` (`--out DIR`), "
+           "`--quick` is a small run. The problem family (`benchmarks/family.py`: the iiwa14 pair "
+           "holding a rod at seeded random configurations, 0–100 N disturbances plus torques on one "
+           "arm or both; regimes `unbound`, `torque`, `internal`, `infeasible`, `share_k3`, "
+           "`per_axis`) is saved to `results/family.json` for other tools. Success is judged against "
+           "an independent SciPy HiGHS LP on the full, unscaled problem (`benchmarks/reference.py`): "
+           "alpha within 1e-6 and all residuals within 1e-6, never the solver's own flag.", ""]
+    s = _load(results / "solvers.json")
+    if s:
+        rows = s["rows"]
+        regimes = [g for g in REGIMES if any(r["regime"] == g for r in rows)]
+        by = {(r["solver"], r["regime"]): r for r in rows}
+        paths = list(dict.fromkeys(r["solver"] for r in rows))
+        out += [f"### Solvers ({_machine(s)}; {s['family']['size']} problems, {s['repeats']} ticks each)", "",
+                "Median / p99 hot-path time in µs (`Allocator.allocate`: build, solve, checks, report), "
+                "then the raw solver calls' median, and success. Full tables: "
+                f"[`{rel}/solvers.md`]({rel}/solvers.md).", "",
+                "| solver | " + " | ".join(regimes) + " |", "|---|" + "---|" * len(regimes)]
+        for p in paths:
+            cells = []
+            for g in regimes:
+                r = by.get((p, g))
+                cells.append("–" if r is None else
+                             f"{_f(r['median_us'])} / {_f(r['p99_us'])} (raw {_f(r['raw_median_us'])}) "
+                             f"{100 * r['success_rate']:.0f}%")
+            out.append(f"| {p} | " + " | ".join(cells) + " |")
+        t = s.get("targets", {})
+        out.append("")
+        if t.get("best_backend"):
+            out.append(f"- Best backend: **{t['best_backend']}**; hot path / raw solver call "
+                       f"{t['hot_over_raw_worst']:.1f}× at worst (target ≤ 2×: "
+                       f"{'met' if t['hot_over_raw_met'] else 'not met'}). The hot path around the "
+                       "solver is a few dozen small numpy operations (tens of µs); daqp's own call is "
+                       "a few µs, so the ratio is met only by the slower backends "
+                       + ", ".join(f"{k} {v:.1f}×" for k, v in sorted(t["all_hot_over_raw"].items(),
+                                                                     key=lambda x: x[1])) + ".")
+        if "analytic_over_closed_form_worst" in t:
+            out.append(f"- Analytic path / cached closed-form numpy: {t['analytic_over_closed_form_worst']:.2f}× "
+                       f"at worst (target ≤ 1.5×: {'met' if t['analytic_met'] else 'not met'}).")
+        out += ["- In `infeasible` the time is SciPy's HiGHS slack LP that names the conflicting limits.",
+                "", f"![solver times]({rel}/solvers.png)", ""]
+    c = _load(results / "compare.json")
+    if c:
+        out += [f"### QP against analytic ({_machine(c)}; solver {c['solver']})", "",
+                "| regime | analytic breaks a limit | largest excess, median / max | QP α median / min | "
+                "residual force on the object, QP median / max [N] |", "|---|---|---|---|---|"]
+        for r in c["rows"]:
+            vm = "–" if r["violation_median"] is None else f"{100 * r['violation_median']:.0f}%"
+            vx = "–" if r["violation_max"] is None else f"{100 * r['violation_max']:.0f}%"
+            out.append(f"| {r['regime']} | {100 * r['analytic_violation_rate']:.0f}% | {vm} / {vx} | "
+                       f"{_f(r['qp_alpha_median'], '.2f')} / {_f(r['qp_alpha_min'], '.2f')} | "
+                       f"{_f(r['qp_residual_force_median'], '.1f')} / {_f(r['qp_residual_force_max'], '.1f')} |")
+        out += ["", "The analytic solution always cancels the disturbance (zero residual) and breaks a limit "
+                "whenever one binds; the QP keeps every limit and leaves (1 − α) of it. Details: "
+                f"[`{rel}/compare.md`]({rel}/compare.md).", "", f"![QP vs analytic]({rel}/compare.png)", ""]
+    a = _load(results / "api.json")
+    if a:
+        out += [f"### HTTP service ({_machine(a)})", "", "| clients | latency p50 / p99 [ms] | throughput [req/s] |",
+                "|---|---|---|"]
+        for run in a["runs"]:
+            out.append(f"| {run['throughput']['clients']} | {run['latency']['p50_ms']:.2f} / "
+                       f"{run['latency']['p99_ms']:.2f} | {run['throughput']['req_per_s']:.0f} |")
+        out += ["", f"![api]({rel}/api.png)", ""]
+    m = _load(results / "sim.json")
+    if m:
+        out += [f"### Simulation ({_machine(m)})", "", "| run | real-time factor | µs per tick |", "|---|---|---|"]
+        for run in m["runs"]:
+            out.append(f"| {run['run']} | {run['real_time_factor']:.1f}× | {run['us_per_tick']:.1f} |")
+        out += ["", f"![sim]({rel}/sim.png)", ""]
+    out.append(END)
+    return "\n".join(out)
+
+
+def update(readme: Path, results: Path) -> None:
+    text = readme.read_text()
+    i, j = text.index(START), text.index(END) + len(END)
+    readme.write_text(text[:i] + block(results) + text[j:])

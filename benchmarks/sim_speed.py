@@ -1,0 +1,46 @@
+"""Speed of the MuJoCo validation loop: the ``paper`` scenario (120 s at 1 kHz) with the QP
+deciding alpha every tick. Target: >= 15x real time (120 s in <= 8 s) on a 2-core machine.
+
+    .venv/bin/python benchmarks/sim_speed.py [--duration 120] [--repeats 3] [--solver daqp]
+                                             [--run qp] [--numpy] [--json]
+
+Prints the wall time, real-time factor and microseconds per tick. ``--numpy`` times the
+numpy path (no compiled kernel) for comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from sim.bench import measure_real_time_factor  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=120.0, help="simulated seconds (default 120)")
+    ap.add_argument("--repeats", type=int, default=3, help="runs; the best is reported (default 3)")
+    ap.add_argument("--solver", default="daqp")
+    ap.add_argument("--run", default="qp", choices=("none", "analytic", "qp"))
+    ap.add_argument("--numpy", action="store_true", help="time the numpy path instead of the kernel")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    a = ap.parse_args(argv)
+    if a.duration <= 0 or a.repeats < 1:
+        ap.error("--duration must be > 0 and --repeats >= 1")
+    r = measure_real_time_factor("paper", a.run, a.duration, a.solver, fast=not a.numpy, repeats=a.repeats)
+    if a.json:
+        print(json.dumps(r, indent=2))
+    else:
+        path = "compiled kernel" if r["kernel"] else "numpy"
+        print(f"paper/{a.run} ({path}, solver {a.solver}): {r['sim_time_s']:.0f} s simulated in "
+              f"{r['wall_time_s']:.2f} s (best of {a.repeats}) -> {r['real_time_factor']:.1f}x real time, "
+              f"{r['us_per_tick']:.1f} us/tick on {r['cpu_count']} cores (load average {r['load_average_1min']:.1f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,212 @@
+"""``coopload bench solvers``: every backend and the analytic path on the family.
+
+For each path and problem, a fresh ``Allocator`` (made outside the timing)
+runs ``repeats`` consecutive ticks on the same numbers: the first tick pays
+any solver setup, the rest are warm, as in a control loop holding still. Each
+path is run once, untimed, before its first problem (library loading, e.g.
+CasADi's HiGHS plugin). Garbage collection is off while timing. Two
+passes: one times the whole ``allocate`` call (the hot path: build, solve,
+checks, report), one times only the solver library's own calls inside it
+(benchmarks.native) on the very same matrices. For the analytic path the
+"raw" yardstick is the cached closed-form numpy evaluation
+(benchmarks.closed_form). Every returned solution is checked against the
+independent HiGHS reference (benchmarks.reference).
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+
+import numpy as np
+
+from allocator.solvers import backend_class
+
+from . import family as fam
+from . import reference
+from .closed_form import ClosedFormAnalytic
+from .native import native_clock
+
+#: (label, solver, warm_start); "analytic" is the closed-form path
+PATHS = (
+    ("proxsuite_warm", "proxsuite", True),
+    ("proxsuite_cold", "proxsuite", False),
+    ("osqp", "osqp", True),
+    ("daqp", "daqp", True),
+    ("quadprog", "quadprog", True),
+    ("clarabel", "clarabel", True),
+    ("piqp", "piqp", True),
+    ("casadi", "casadi", True),
+    ("analytic", None, True),
+)
+SUCCESS_TOL = 1e-6  # alpha error and residuals
+TIME_LIMIT_S = 0.01  # given to every allocator; failures are charged at it
+SHIFT_US = 10.0  # shifted geometric mean shift (qpbenchmark method), in microseconds
+
+
+def shifted_gmean(times_us, shift=SHIFT_US) -> float:
+    t = np.asarray(times_us, float)
+    return float(np.exp(np.mean(np.log(t + shift))) - shift)
+
+
+def _alpha_error(p, alpha) -> float:
+    """|alpha - alpha*| (scalar); per axis, |sum(alpha) - sum(alpha*)|: the LP's
+    optimal alpha vector need not be unique, its sum is."""
+    ref = np.asarray(p["ref_alpha"], float)
+    a = np.atleast_1d(np.asarray(alpha, float))
+    return float(abs(a.sum() - ref.sum())) if p["alpha_mode"] == "per_axis" else float(abs(a[0] - ref[0]))
+
+
+def judge(p, res) -> dict:
+    """Success of one allocation against the reference (not the solver's flag)."""
+    if p["ref_status"] == "infeasible":
+        ok = res.status == "infeasible"
+        return {"ok": ok, "reason": None if ok else f"status {res.status}", "alpha_error": None,
+                "primal": None}
+    chk = reference.check(p, res.wrenches, res.alpha)
+    err = _alpha_error(p, res.alpha)
+    if res.status != "optimal":
+        reason = f"status {res.status}"
+    elif err > SUCCESS_TOL:
+        reason = "alpha error"
+    elif chk["primal"] > SUCCESS_TOL:
+        reason = "residual"
+    else:
+        reason = None
+    return {"ok": reason is None, "reason": reason, "alpha_error": err, "primal": chk["primal"]}
+
+
+def _path_allocator(p, solver, warm):
+    if solver is None:
+        return fam.make_allocator(p, method="analytic")
+    alloc = fam.make_allocator(p, method="qp", solver=solver, warm_start=warm)
+    alloc.time_limit_s = TIME_LIMIT_S
+    return alloc
+
+
+def run_path(problems, solver, warm, repeats):
+    """Hot and raw times (us, every tick) and the judgement of every tick."""
+    hot, raw, per_problem, verdicts = [], [], [], []
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for p in problems:
+            arrays = fam.tick_arrays(p)
+            alloc = _path_allocator(p, solver, warm)
+            times, results = [], []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                res = alloc.allocate(*arrays)
+                times.append((time.perf_counter() - t) * 1e6)
+                results.append(res)
+            hot += times
+            per_problem.append(times)
+            verdicts.append([judge(p, r) for r in results])
+            if solver is None:
+                cf = ClosedFormAnalytic(p)
+                for _ in range(repeats):
+                    t = time.perf_counter()
+                    cf(*arrays)
+                    raw.append((time.perf_counter() - t) * 1e6)
+            else:
+                with native_clock() as clock:
+                    alloc = _path_allocator(p, solver, warm)
+                    for _ in range(repeats):
+                        clock.reset()
+                        alloc.allocate(*arrays)
+                        raw.append(clock.total * 1e6)
+    finally:
+        if gc_was:
+            gc.enable()
+    return hot, raw, per_problem, verdicts
+
+
+def summarise(label, solver, regime, hot, raw, per_problem, verdicts) -> dict:
+    ok = [all(v["ok"] for v in vs) for vs in verdicts]
+    charged = [float(np.median(t)) if good else TIME_LIMIT_S * 1e6 for t, good in zip(per_problem, ok)]
+    errs = [v["alpha_error"] for vs in verdicts for v in vs if v["alpha_error"] is not None]
+    prim = [v["primal"] for vs in verdicts for v in vs if v["primal"] is not None]
+    reasons: dict[str, int] = {}
+    for vs, good in zip(verdicts, ok):
+        if not good:
+            r = next(v["reason"] for v in vs if not v["ok"])
+            reasons[r] = reasons.get(r, 0) + 1
+    row = {
+        "solver": label, "regime": regime, "problems": len(per_problem),
+        "success_rate": float(np.mean(ok)) if ok else math.nan,
+        "median_us": float(np.median(hot)), "p99_us": float(np.percentile(hot, 99)),
+        "raw_median_us": float(np.median(raw)), "raw_p99_us": float(np.percentile(raw, 99)),
+        "shifted_gmean": shifted_gmean(charged),  # normalised in normalise()
+        "shifted_gmean_us": shifted_gmean(charged),
+        "max_primal_residual": float(max(prim)) if prim else None,
+        "max_alpha_error": float(max(errs)) if errs else None,
+        "failures": reasons,
+    }
+    row["hot_over_raw"] = row["median_us"] / row["raw_median_us"] if row["raw_median_us"] > 0 else None
+    if solver is not None:
+        tol = backend_class(solver).tolerance
+        row["backend_tolerance"] = tol
+        if tol > SUCCESS_TOL:  # a looser solver: its success at its own tolerance too
+            loose = [all(v["ok"] or (v["reason"] in ("alpha error", "residual")
+                                     and v["alpha_error"] <= tol and v["primal"] <= tol) for v in vs)
+                     for vs in verdicts]
+            row["success_rate_at_backend_tolerance"] = float(np.mean(loose))
+    row["times_us"] = hot  # for the plot; dropped from the JSON
+    return row
+
+
+def normalise(rows):
+    """shifted_gmean relative to the best path of each regime (best = 1.0)."""
+    for regime in {r["regime"] for r in rows}:
+        group = [r for r in rows if r["regime"] == regime]
+        best = min(r["shifted_gmean_us"] for r in group)
+        for r in group:
+            r["shifted_gmean"] = r["shifted_gmean_us"] / best if best > 0 else math.nan
+
+
+def targets(rows) -> dict:
+    """The issue's ratio targets, measured in this run."""
+    feasible = [r for r in rows if r["regime"] in fam.FEASIBLE_REGIMES]
+    qp = sorted({r["solver"] for r in rows} - {"analytic"})
+    score = {s: float(np.exp(np.mean([np.log(r["shifted_gmean"]) for r in feasible if r["solver"] == s])))
+             for s in qp}
+    best = min(score, key=score.get) if score else None
+    out = {"best_backend": best, "best_backend_score": score.get(best)}
+    if best is not None:
+        br = [r for r in feasible if r["solver"] == best]
+        out["hot_over_raw"] = {r["regime"]: r["hot_over_raw"] for r in br}
+        out["hot_over_raw_worst"] = max(r["hot_over_raw"] for r in br)
+        out["hot_over_raw_target"] = 2.0
+        out["hot_over_raw_met"] = out["hot_over_raw_worst"] <= 2.0
+    an = [r for r in rows if r["solver"] == "analytic"]
+    if an:
+        out["analytic_over_closed_form"] = {r["regime"]: r["hot_over_raw"] for r in an}
+        out["analytic_over_closed_form_worst"] = max(r["hot_over_raw"] for r in an)
+        out["analytic_target"] = 1.5
+        out["analytic_met"] = out["analytic_over_closed_form_worst"] <= 1.5
+    out["all_hot_over_raw"] = {s: float(np.median([r["hot_over_raw"] for r in feasible if r["solver"] == s]))
+                               for s in qp}
+    out["feasible_success"] = {s: float(np.mean([r["success_rate"] for r in feasible if r["solver"] == s]))
+                               for s in sorted({r["solver"] for r in rows})}
+    return out
+
+
+def run(family: dict, repeats: int = 10, paths=PATHS, progress=None) -> list[dict]:
+    groups = fam.by_regime(family)
+    rows = []
+    for label, solver, warm in paths:
+        # load the library once, untimed (CasADi loads its HiGHS plugin on the first solve)
+        for p in family["problems"][:1]:
+            fam.call(_path_allocator(p, solver, warm), p)
+        for regime, problems in groups.items():
+            if not problems:
+                continue
+            if progress is not None:
+                progress.set_description(f"{label:<15} {regime}")
+            hot, raw, per_problem, verdicts = run_path(problems, solver, warm, repeats)
+            rows.append(summarise(label, solver, regime, hot, raw, per_problem, verdicts))
+            if progress is not None:
+                progress.update(len(problems))
+    normalise(rows)
+    return rows

@@ -1,0 +1,49 @@
+"""``coopload simulate SCENARIO --out DIR``: the MuJoCo validation scenarios."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def simulate(
+        scenario: str = typer.Argument(..., help="paper | link | limits | fragile"),
+        out: str = typer.Option(..., "--out", help="Output directory (metrics.json, errors.png, frames/, "
+                                "results.csv)."),
+        runs: str = typer.Option(None, "--runs", help="Comma-separated subset of the scenario's runs, "
+                                 "e.g. none,qp (default: all)."),
+        duration: float = typer.Option(None, "--duration", help="Simulated time [s] (default 120; the push "
+                                       "ends at min(90, duration))."),
+        solver: str = typer.Option("daqp", "--solver", help="QP backend for the qp runs."),
+        frames: bool = typer.Option(True, "--frames/--no-frames", help="Offscreen renders (MUJOCO_GL=egl)."),
+        reference: bool = typer.Option(False, "--reference", help="Call allocator.Allocator.allocate every "
+                                       "tick instead of the specialised hot path (same numbers, slower)."),
+    ):
+        """Run a validation scenario in MuJoCo (two iiwa14 arms holding a rod, 1 kHz)."""
+        import os
+
+        # offscreen rendering: MuJoCo reads MUJOCO_GL when it is first imported
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        from allocator.solvers import SOLVER_NAMES
+
+        from .experiment import ScenarioError, run
+        if solver not in SOLVER_NAMES:
+            typer.echo(f"error: --solver: unknown solver {solver!r}; available: {', '.join(SOLVER_NAMES)}",
+                       err=True)
+            raise typer.Exit(2)
+        run_list = [r.strip() for r in runs.split(",") if r.strip()] if runs else None
+        try:
+            metrics = run(scenario, out, run_list, duration, solver, frames=frames, fast=not reference)
+        except ScenarioError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
+        except OSError as exc:
+            typer.echo(f"error: --out: {out}: {exc.strerror or exc}", err=True)
+            raise typer.Exit(2)
+        for name, m in metrics["runs"].items():
+            e = m["max_abs_error"]
+            typer.echo(f"{name:9s} max|err| z {e['z']:.3e} m  pitch {e['pitch']:.3e} rad  "
+                       f"alpha {m['alpha']['mean']:.3f}  max tau ratio arm2 {m['max_torque_ratio']['arm2']:.3f}  "
+                       f"{m['real_time_factor']:.1f}x real time")
+        typer.echo(f"wrote {out}/metrics.json, errors.png, results.csv")

@@ -1,0 +1,471 @@
+"""In-process tests of the HTTP service (FastAPI TestClient): every endpoint, every error class."""
+
+from __future__ import annotations
+
+import asyncio
+import copy
+import json
+import math
+import warnings
+from pathlib import Path
+
+import httpx
+import pytest
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")  # starlette's note about httpx2
+    from fastapi.testclient import TestClient
+
+from allocator.schema import MAX_ARMS, MAX_JOINTS, AllocationRequest
+from allocator.service import allocate as service_allocate
+from allocator.solvers import SOLVER_NAMES, available_solvers
+from api.app import create_app
+from benchmarks.api_latency import k2_request
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = json.loads((ROOT / "examples" / "paper.json").read_text())
+IIWA_Q = [0.0, 0.6, 0.0, -1.2, 0.0, 0.9, 0.0]
+
+
+@pytest.fixture(scope="module")
+def client():
+    with TestClient(create_app(token=None)) as c:
+        yield c
+
+
+def _strip(resp: dict) -> dict:
+    """Response without what depends on the run: time, and iterations (warm-start history)."""
+    out = copy.deepcopy(resp)
+    for r in (out, out.get("analytic"), out.get("qp")):
+        if isinstance(r, dict):
+            r.pop("solve_time_us", None)
+            r.pop("iterations", None)
+    return out
+
+
+def _close(a, b, tol=1e-6):
+    """Recursive equality of JSON values, floats to a relative/absolute tolerance."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k], tol) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_close(x, y, tol) for x, y in zip(a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        return math.isclose(a, b, rel_tol=tol, abs_tol=tol)
+    return a == b
+
+
+def _errors(r) -> dict[str, str]:
+    body = r.json()
+    assert set(body) == {"detail"} and body["detail"], body
+    for e in body["detail"]:
+        assert set(e) == {"field", "message"} and e["message"], e
+    return {e["field"]: e["message"] for e in body["detail"]}
+
+
+def robot_request() -> dict:
+    return {"object_position": [0.0, 0.0, 0.9],
+            "desired_wrench": {"force": [0.0, 0.0, 40.0], "torque": [0.0, 0.0, 0.0]},
+            "arms": [{"robot": "iiwa14", "q": IIWA_Q, "base": {"position": [-0.8, 0.0, 0.0]},
+                      "disturbance": {"force": [0.0, 0.0, 20.0], "torque": [0.0, 0.0, 0.0]}},
+                     {"robot": "iiwa14", "q": IIWA_Q,
+                      "base": {"position": [0.8, 0.0, 0.0], "orientation": [0.0, 0.0, 0.0, 1.0]}}]}
+
+
+def infeasible_request() -> dict:
+    req = k2_request()
+    req["arms"][0]["torque_limit"] = [1.0] * 7  # the hit arm cannot even hold its nominal share
+    return req
+
+
+# -- liveness, catalogues, docs ------------------------------------------------------------
+
+
+def test_healthz(client):
+    r = client.get("/healthz")
+    assert r.status_code == 200
+    assert r.json()["status"] == "ok" and r.json()["auth"] is False
+
+
+def test_solvers_lists_every_backend(client):
+    r = client.get("/v1/solvers")
+    assert r.status_code == 200
+    body = r.json()
+    assert body["default"] in SOLVER_NAMES
+    assert [s["name"] for s in body["solvers"]] == list(SOLVER_NAMES)
+    for s in body["solvers"]:
+        assert s["available"] is (s["name"] in available_solvers())
+        if s["available"]:
+            assert s["version"] and s["tolerance"] > 0 and s["error"] is None
+    assert {s["name"] for s in body["solvers"] if s["native_time_limit"]} == {"osqp", "clarabel", "casadi"}
+
+
+def test_robots_lists_joints_limits_frames(client):
+    r = client.get("/v1/robots")
+    assert r.status_code == 200
+    (iiwa,) = [b for b in r.json()["robots"] if b["name"] == "iiwa14"]
+    assert iiwa["n_joints"] == 7 and len(iiwa["joints"]) == 7
+    assert [j["torque_limit"] for j in iiwa["joints"]] == [320, 320, 176, 176, 110, 40, 40]
+    for j in iiwa["joints"]:
+        lo, hi = j["position_limit"]
+        assert lo < 0 < hi
+    assert iiwa["end_effector_frame"] in iiwa["frames"]
+
+
+def test_openapi_and_docs(client):
+    spec = client.get("/openapi.json").json()
+    assert {"/v1/allocate", "/v1/compare", "/v1/solvers", "/v1/robots", "/healthz"} <= set(spec["paths"])
+    body = spec["paths"]["/v1/allocate"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    assert body == {"$ref": "#/components/schemas/AllocationRequest"}
+    assert client.get("/docs").status_code == 200
+
+
+def test_every_schema_field_is_documented(client):
+    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    assert {"AllocationRequest", "AllocationResponse", "CompareResponse", "ArmRequest", "Wrench"} <= set(schemas)
+    missing = [f"{name}.{prop}" for name, s in schemas.items()
+               for prop, p in s.get("properties", {}).items() if not p.get("description")]
+    assert not missing, f"fields without a description: {missing}"
+    for name, s in schemas.items():
+        assert s.get("description"), f"schema {name} has no description"
+
+
+def test_no_cors_by_default(client):
+    r = client.options("/v1/allocate", headers={"Origin": "https://evil.example",
+                                                "Access-Control-Request-Method": "POST"})
+    assert "access-control-allow-origin" not in r.headers
+    r = client.get("/v1/solvers", headers={"Origin": "https://evil.example"})
+    assert r.status_code == 200 and "access-control-allow-origin" not in r.headers
+
+
+# -- allocation ----------------------------------------------------------------------------
+
+
+def test_allocate_matches_the_python_api_and_cli(client):
+    r = client.post("/v1/allocate", json=PAPER)
+    assert r.status_code == 200, r.text
+    expected = service_allocate(AllocationRequest.model_validate(PAPER)).model_dump(mode="json")
+    assert _close(_strip(r.json()), _strip(expected))
+    assert r.json()["status"] == "optimal" and r.json()["alpha"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("solver", available_solvers())
+def test_allocate_every_solver(client, solver):
+    r = client.post("/v1/allocate", json=k2_request(solver))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["status"] == "optimal" and body["solver"] == solver
+    assert body["max_limit_ratio"] <= 1 + 1e-6
+    reference = client.post("/v1/allocate", json=k2_request("proxsuite")).json()
+    assert body["alpha"] == pytest.approx(reference["alpha"], abs=1e-6)
+    assert 0 < body["alpha"] < 1 and body["active_limits"]
+
+
+def test_allocate_analytic_and_per_axis(client):
+    req = k2_request()
+    req["method"] = "analytic"
+    body = client.post("/v1/allocate", json=req).json()
+    assert body["method"] == "analytic" and body["solver"] is None and body["alpha"] == 1.0
+    assert body["violations"]  # the analytic allocation breaks the internal limits here
+
+    req = k2_request()
+    req["alpha_mode"] = "per_axis"
+    body = client.post("/v1/allocate", json=req).json()
+    assert body["status"] == "optimal" and len(body["alpha"]) == 6
+    assert all(0 <= a <= 1 for a in body["alpha"])
+
+    req["method"], req["alpha"] = "analytic", [1, 0.5, 0, 1, 1, 1]
+    body = client.post("/v1/allocate", json=req).json()
+    assert body["alpha"] == [1, 0.5, 0, 1, 1, 1]
+
+
+def test_allocate_robot_model_arms(client):
+    req = robot_request()
+    r = client.post("/v1/allocate", json=req)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    expected = service_allocate(AllocationRequest.model_validate(req)).model_dump(mode="json")
+    assert _close(_strip(body), _strip(expected))
+    assert all(len(a["torque"]) == 7 for a in body["arms"])
+
+
+def test_infeasible_is_200_with_conflicts(client):
+    req = infeasible_request()
+    r = client.post("/v1/allocate", json=req)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["status"] == "infeasible"
+    assert body["conflicts"] and all(c["excess"] > 0 for c in body["conflicts"])
+    assert all(c["name"].startswith("arm1.torque[") for c in body["conflicts"])
+    expected = service_allocate(AllocationRequest.model_validate(req)).model_dump(mode="json")
+    assert [c["name"] for c in body["conflicts"]] == [c["name"] for c in expected["conflicts"]]
+
+
+@pytest.mark.parametrize("solver", ["proxsuite", "daqp", "osqp"])
+def test_time_limit_reports_timeout(client, solver):
+    req = k2_request(solver)
+    req["time_limit_ms"] = 1e-6  # 1 ns: no backend can meet it
+    r = client.post("/v1/allocate", json=req)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["status"] == "timeout" and body["method"] == "qp" and body["solver"] == solver
+    assert body["alpha"] == 0.0  # the fallback: nominal share, no compensation
+    req["time_limit_ms"] = 10_000
+    assert client.post("/v1/allocate", json=req).json()["status"] == "optimal"
+
+
+def test_compare(client):
+    req = k2_request()
+    r = client.post("/v1/compare", json=req)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    a, q, d = body["analytic"], body["qp"], body["differences"]
+    assert a["method"] == "analytic" and q["method"] == "qp"
+    assert d["alpha"] == {"analytic": 1.0, "qp": q["alpha"]} and q["alpha"] < 1
+    assert d["analytic_violations"] == a["violations"] and d["analytic_violations"]
+    assert d["analytic_max_limit_ratio"] > 1 >= d["qp_max_limit_ratio"] - 1e-6
+    for diff, aa, qa in zip(d["wrench_difference"], a["arms"], q["arms"]):
+        got = diff["wrench"]["force"] + diff["wrench"]["torque"]
+        want = [x - y for x, y in zip(qa["wrench"]["force"] + qa["wrench"]["torque"],
+                                      aa["wrench"]["force"] + aa["wrench"]["torque"])]
+        assert got == pytest.approx(want, abs=1e-9)
+        assert diff["norms"]["force"] == pytest.approx(math.hypot(*got[:3]), abs=1e-9)
+    assert d["residual"] == {"analytic": a["residual"], "qp": q["residual"]}
+    assert d["residual_norm"]["analytic"]["force"] == pytest.approx(0.0, abs=1e-9)  # alpha = 1 compensates
+    assert d["residual_norm"]["qp"]["force"] > 0
+
+    req["alpha"] = 0.25  # alpha from the request: fixed for both methods
+    d = client.post("/v1/compare", json=req).json()["differences"]
+    assert d["alpha"] == {"analytic": 0.25, "qp": 0.25}
+
+
+def test_compare_infeasible(client):
+    body = client.post("/v1/compare", json=infeasible_request()).json()
+    assert body["qp"]["status"] == "infeasible" and body["qp"]["conflicts"]
+    assert body["differences"]["analytic_violations"]
+
+
+# -- errors --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("path", ["/v1/allocate", "/v1/compare"])
+def test_invalid_field_is_422_with_path(client, path):
+    req = k2_request()
+    req["arms"][0]["jacobian"][2] = req["arms"][0]["jacobian"][2][:5]
+    r = client.post(path, json=req)
+    assert r.status_code == 422
+    errors = _errors(r)
+    assert "arms.0" in errors and "rows differ" in errors["arms.0"]
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity"])
+def test_non_finite_literals_name_the_field(client, literal):
+    req = k2_request()
+    req["arms"][1]["bias"][3] = "__X__"
+    text = json.dumps(req).replace('"__X__"', literal)
+    r = client.post("/v1/allocate", content=text, headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert _errors(r) == {"arms.1.bias.3": "Input should be a finite number"}
+
+
+@pytest.mark.parametrize("body", [b"not json", b'{"arms": [', b"\xff\xfe", b"{'arms': []}"])
+def test_not_json_is_422(client, body):
+    r = client.post("/v1/allocate", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    (message,) = _errors(r).values()
+    assert "not valid JSON" in message
+
+
+@pytest.mark.parametrize("body,needle", [(b"", "empty"), (b"[]", "object"), (b"42", "object"),
+                                         (b"{}", "Field required")])
+def test_wrong_top_level_is_422(client, body, needle):
+    r = client.post("/v1/allocate", content=body)
+    assert r.status_code == 422
+    assert any(needle in m for m in _errors(r).values())
+
+
+def test_schema_errors_are_actionable(client):
+    cases = [
+        ({"solver": "gurobi"}, "solver", "unknown solver"),
+        ({"method": "magic"}, "method", "'qp' or 'analytic'"),
+        ({"bogus": 1}, "bogus", "Extra inputs"),
+        ({"alpha": 2}, "alpha", "less than or equal to 1"),
+        ({"time_limit_ms": -1}, "time_limit_ms", "greater than 0"),
+        ({"desired_wrench": {"force": [1, 2]}}, "desired_wrench.force", "at least 3"),
+    ]
+    for patch, field, needle in cases:
+        req = {**k2_request(), **patch}
+        r = client.post("/v1/allocate", json=req)
+        assert r.status_code == 422, patch
+        errors = _errors(r)
+        assert field in errors and needle in errors[field], (patch, errors)
+
+
+def test_too_many_arms_or_joints_is_422(client):
+    arm = {"grasp": [0.1, 0.0, 0.0]}
+    r = client.post("/v1/allocate", json={"arms": [arm] * (MAX_ARMS + 1)})
+    assert r.status_code == 422 and "arms" in _errors(r)
+    assert client.post("/v1/allocate", json={"arms": [arm] * MAX_ARMS}).status_code == 200
+
+    n = MAX_JOINTS + 1
+    wide = {"grasp": [0.1, 0.0, 0.0], "jacobian": [[0.0] * n for _ in range(6)], "bias": [0.0] * n}
+    r = client.post("/v1/allocate", json={"arms": [wide, arm]})
+    assert r.status_code == 422
+    assert any(f.startswith("arms.0.jacobian") or f.startswith("arms.0.bias") for f in _errors(r))
+
+
+def test_post_schema_request_error_is_422(client):
+    req = robot_request()
+    req["arms"][0]["q"] = IIWA_Q[:5]
+    r = client.post("/v1/allocate", json=req)
+    assert r.status_code == 422
+    errors = _errors(r)
+    assert "arms.0.q" in errors and "7 joints" in errors["arms.0.q"]
+
+
+def test_oversized_body_is_413(client):
+    big = b'{"arms": [], "pad": "' + b"x" * (1 << 20) + b'"}'
+    r = client.post("/v1/allocate", content=big)
+    assert r.status_code == 413
+    assert "limit" in _errors(r)["(request)"]
+
+    def chunks():  # no Content-Length: counted while streaming
+        for _ in range(20):
+            yield b"x" * 65536
+
+    r = client.post("/v1/allocate", content=chunks())
+    assert r.status_code == 413
+
+
+def test_unknown_path_and_method(client):
+    r = client.get("/v1/nothing")
+    assert r.status_code == 404 and "no such endpoint" in _errors(r)["(request)"]
+    r = client.put("/v1/allocate", json=PAPER)
+    assert r.status_code == 405 and r.headers["allow"] == "POST"
+    _errors(r)
+
+
+def test_internal_error_has_no_traceback(monkeypatch):
+    import allocator.service as svc
+
+    def boom(_req, method=None):
+        raise RuntimeError("secret internals")
+
+    monkeypatch.setattr(svc, "solve", boom)
+    with TestClient(create_app(token=None), raise_server_exceptions=False) as c:
+        r = c.post("/v1/allocate", json=PAPER)
+    assert r.status_code == 500
+    assert "secret" not in r.text and "Traceback" not in r.text
+    _errors(r)
+
+
+# -- tokens ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def secured():
+    with TestClient(create_app(token="s3cret-token")) as c:
+        yield c
+
+
+@pytest.mark.parametrize("headers", [{}, {"Authorization": "Bearer wrong"}, {"Authorization": "s3cret-token"},
+                                     {"Authorization": "Basic s3cret-token"}, {"Authorization": "Bearer "},
+                                     {"Authorization": "Bearer s3cret-token-and-more"}])
+def test_token_rejects_missing_and_wrong(secured, headers):
+    for method, path in [("GET", "/v1/solvers"), ("GET", "/v1/robots"), ("POST", "/v1/allocate"),
+                         ("POST", "/v1/compare"), ("GET", "/v1/unknown")]:
+        r = secured.request(method, path, json=PAPER if method == "POST" else None, headers=headers)
+        assert r.status_code == 401, (method, path, headers)
+        assert r.headers["www-authenticate"].startswith("Bearer")
+        assert "authorization" in _errors(r)
+
+
+def test_token_accepts_the_right_one(secured):
+    auth = {"Authorization": "Bearer s3cret-token"}
+    assert secured.post("/v1/allocate", json=PAPER, headers=auth).status_code == 200
+    assert secured.get("/v1/solvers", headers={"authorization": "bearer s3cret-token"}).status_code == 200
+    assert secured.get("/healthz").status_code == 200  # liveness and docs stay open
+    assert secured.get("/openapi.json").status_code == 200
+    assert secured.get("/healthz").json()["auth"] is True
+
+
+def test_token_from_environment(monkeypatch):
+    monkeypatch.setenv("COOPLOAD_TOKEN", "from-env")
+    with TestClient(create_app()) as c:
+        assert c.get("/v1/solvers").status_code == 401
+        assert c.get("/v1/solvers", headers={"Authorization": "Bearer from-env"}).status_code == 200
+    monkeypatch.setenv("COOPLOAD_TOKEN", "")
+    with TestClient(create_app()) as c:
+        assert c.get("/v1/solvers").status_code == 200
+
+
+def test_token_check_is_constant_time_compare():
+    from api import security
+
+    digest = security._digest(b"abc")
+    assert security.token_matches(b"Bearer abc", digest)
+    assert not security.token_matches(b"Bearer abd", digest)
+    assert not security.token_matches(None, digest)
+
+
+# -- concurrency -----------------------------------------------------------------------------
+
+
+def _variants() -> list[dict]:
+    out = []
+    for solver in ("proxsuite", "daqp", "osqp"):
+        for scale in (0.5, 1.0, 1.5):
+            req = k2_request(solver)
+            req["desired_wrench"]["force"][2] *= scale
+            req["arms"][0]["disturbance"]["force"][2] *= 2 - scale
+            out.append(req)
+    out.append(robot_request())
+    out.append(infeasible_request())
+    return out
+
+
+@pytest.mark.parametrize("offload,hot_path", [(True, True), (False, True), (True, False)])
+def test_concurrent_requests_equal_sequential(offload, hot_path):
+    app = create_app(token=None, offload=offload, hot_path=hot_path)
+    variants = _variants()
+    with TestClient(app) as c:
+        sequential = [_strip(c.post("/v1/allocate", json=v).json()) for v in variants]
+
+    async def burst():
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as ac:
+            jobs = [ac.post("/v1/allocate", json=variants[i % len(variants)]) for i in range(8 * len(variants))]
+            return await asyncio.gather(*jobs)
+
+    responses = asyncio.run(burst())
+    for i, r in enumerate(responses):
+        assert r.status_code == 200
+        assert _close(_strip(r.json()), sequential[i % len(variants)], tol=1e-6), i
+
+
+def test_serve_binds_loopback_by_default(monkeypatch):
+    import uvicorn
+    from typer.testing import CliRunner
+
+    from coopload.cli import app
+
+    seen = {}
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: seen.update(kw, target=a[0]))
+    monkeypatch.delenv("COOPLOAD_TOKEN", raising=False)
+    r = CliRunner().invoke(app, ["serve", "--port", "8765"])
+    assert r.exit_code == 0, r.output
+    assert seen["host"] == "127.0.0.1" and seen["port"] == 8765 and seen["workers"] == 1
+    assert seen["target"] == "api.app:create_app" and seen["factory"] is True
+    assert "http://127.0.0.1:8765/docs" in r.output
+
+
+def test_hot_path_answers_like_the_fastapi_routes():
+    bodies = [json.dumps(PAPER).encode(), json.dumps(k2_request()).encode(), json.dumps(robot_request()).encode(),
+              json.dumps(infeasible_request()).encode(), b"nope", b"", b"[]", b'{"arms": [{"grasp": [NaN, 0, 0]}]}',
+              json.dumps({**robot_request(), "arms": [{**robot_request()["arms"][0], "q": [0.0]}]}).encode()]
+    with TestClient(create_app(token=None)) as hot, TestClient(create_app(token=None, hot_path=False)) as plain:
+        for path in ("/v1/allocate", "/v1/compare"):
+            for body in bodies:
+                a, b = hot.post(path, content=body), plain.post(path, content=body)
+                assert a.status_code == b.status_code, (path, body[:40])
+                assert a.headers["content-type"] == b.headers["content-type"] == "application/json"
+                assert _close(_strip(a.json()), _strip(b.json())), (path, body[:40])

@@ -1,0 +1,80 @@
+"""The momentum observer (eqs. 3-4): convergence on a known torque, grasp-load rejection, link push."""
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from allocator.robot import base_model, model_path
+from sim.metrics import run_metrics
+from sim.observer import MomentumObserver
+from sim.scenarios import Simulation, get, shortened
+
+
+def test_observer_converges_on_a_known_injected_torque():
+    """One arm, held by a joint PD + gravity compensation; a known tau_ext injected from t = 0.1 s."""
+    m = mujoco.MjModel.from_xml_path(model_path("iiwa14"))
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    q_home = d.qpos.copy()
+    pm = pin.Model(base_model("iiwa14"))
+    pd = pm.createData()
+    gain = 50.0
+    obs = MomentumObserver(pm, gain, m.opt.timestep)
+    tau_ext = np.array([3.0, -5.0, 2.0, 4.0, -1.0, 0.5, 0.3])
+    tau_prev = None
+    r_at = {}
+    for k in range(600):
+        t = k * m.opt.timestep
+        q, dq = d.qpos.copy(), d.qvel.copy()
+        r = obs.update(q, dq, tau_prev)
+        r_at[k] = r.copy()
+        d.qfrc_applied[:] = tau_ext if t >= 0.1 else 0.0
+        d.ctrl[:] = pin.computeGeneralizedGravity(pm, pd, q) + 100 * (q_home - q) - 10 * dq
+        mujoco.mj_step(m, d)
+        tau_prev = d.qfrc_actuator.copy()
+    assert np.max(np.abs(r_at[99])) < 2e-3  # no false alarm while the arm moves (discretisation only)
+    # first-order response: 1 - exp(-1) after one time constant 1/K = 20 ms
+    frac = r_at[100 + 20] / tau_ext
+    assert np.allclose(frac, 1 - np.exp(-1), atol=0.03)
+    assert np.allclose(r_at[599], tau_ext, atol=5e-3)  # N m: 0.1 % of the largest component
+
+
+@pytest.fixture(scope="module")
+def link_runs():
+    sc = shortened(get("link"), 10.0, 13.0, 13.2)
+    out = {}
+    for spec in sc.runs:
+        sim = Simulation(sc, spec)
+        r = sim.execute()
+        r.nefc = sim.scene.data.nefc  # constraint rows at the end of the run
+        out[spec.name] = (r, run_metrics(sc, r, sc.torque_limits))
+    return sc, out
+
+
+def test_observer_ignores_the_grasp_load(link_runs):
+    """Before the push the grasp carries the rod's weight; the observer must report ~0."""
+    _, runs = link_runs
+    # the wrist sensor is qfrc_constraint: only the two welds' 12 rows, no joint limit active
+    assert all(r.nefc == 12 for r, _ in runs.values())
+    r, _ = runs["qp"]
+    before = (r.t > 9.0) & (r.t < 10.0)
+    assert np.max(np.abs(r.tau_ext_est[before])) < 0.02  # N m
+
+
+def test_observer_tracks_the_link_push(link_runs):
+    _, runs = link_runs
+    for name in ("none", "qp"):
+        obs = runs[name][1]["observer"]
+        assert obs["max_abs_true_Nm"] > 2.0
+        assert obs["relative_max_error"] < 1e-3
+        assert obs["time_to_5pct_s"] < 0.1  # 3 time constants of 20 ms
+
+
+def test_observer_driven_compensation_cuts_the_error(link_runs):
+    _, runs = link_runs
+    none = runs["none"][1]["max_abs_error"]
+    assert none["z"] > 5e-3 and none["pitch"] > 0.01  # the elbow push is visible
+    for name in ("analytic", "qp"):
+        e = runs[name][1]["max_abs_error"]
+        assert none["z"] / e["z"] >= 20 and none["pitch"] / e["pitch"] >= 20
