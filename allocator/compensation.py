@@ -15,7 +15,7 @@ or 6K x 6 (per axis). This module only builds B; it knows nothing of limits.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -47,12 +47,17 @@ class Compensation:
     ``w_comp`` (6,) is the sum of G_d F_d^ext over the disturbances that have a
     compensator; with C non-empty it equals w_ext = G F^ext.
     ``d_alpha`` (6 x p) is the object-wrench change per unit alpha, -G B, so that
-    G F_a(alpha) = F_o^d - d_alpha @ alpha.
+    G F_a(alpha) = F_o^d - d_alpha @ alpha; computed on first use (the hot path
+    does not need it) from ``g``, the grasp matrix it was built with.
     """
 
     b: np.ndarray
     w_comp: np.ndarray
-    d_alpha: np.ndarray
+    g: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def d_alpha(self) -> np.ndarray:
+        return -(self.g @ self.b)
 
 
 def compensation(
@@ -87,7 +92,7 @@ def compensation(
             b -= inv @ (r6 * (r6.T @ wrench_at_com))  # G^W R6 diag(u), u = R6^T G_d F_d
         else:
             b[:, 0] -= inv @ wrench_at_com
-    return Compensation(b=b, w_comp=w_comp, d_alpha=-(g @ b))
+    return Compensation(b=b, w_comp=w_comp, g=g)
 
 
 def analytic_wrenches(f_nominal: np.ndarray, comp: Compensation, alpha) -> np.ndarray:
@@ -144,4 +149,4 @@ class CompensationPlan:
                 b[cols] -= inv @ u
             else:
                 b[cols, 0] -= inv @ u
-        return Compensation(b=b, w_comp=w_comp, d_alpha=-(g @ b))
+        return Compensation(b=b, w_comp=w_comp, g=g.copy())  # g is the caller's reused buffer

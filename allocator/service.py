@@ -163,10 +163,10 @@ def solve(request: AllocationRequest, method: str | None = None):
         with np.errstate(all="ignore"):
             try:
                 result = alloc.allocate(*args, alpha=request.alpha)
-            except (RuntimeError, ArithmeticError) as exc:  # e.g. the diagnosis LP rejects the numbers
+            except Exception:  # a backend or the diagnosis LP gave up on these numbers: solver_failed
                 if alloc.method != "qp":
                     raise
-                _log.warning("allocation failed (%s); answering solver_failed", exc)
+                _log.exception("QP allocation raised; answering status solver_failed")
                 result = _fallback(request, configs, args, "solver_failed")
             limit_us = None if request.time_limit_ms is None else request.time_limit_ms * 1e3
             if (alloc.method == "qp" and limit_us is not None and result.status in ("optimal", "infeasible")

@@ -223,6 +223,8 @@ def measure_api(requests: int = 3000, workers: int = 2, clients: int = 16, secon
     with serve(workers=latency_workers) as port:
         out["latency"] = {"server_workers": latency_workers, "client": "http.client, one keep-alive connection",
                           **latency(port, body, requests)}
+        if tool in ("auto", "wrk") and shutil.which("wrk"):  # the same with a C client: less client time
+            out["latency_wrk"] = throughput_wrk(port, body, 1, min(seconds, 5.0), threads=1)
     if tool == "auto":
         tool = "wrk" if shutil.which("wrk") else "httpx"
     with serve(workers=workers) as port:
@@ -240,6 +242,9 @@ def report(res: dict) -> str:
         f"p50 {lat['p50_ms']:.3f} ms, p90 {lat['p90_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms "
         f"(target p50 <= 1, p99 <= 3); allocator itself p50 {lat['allocator_p50_us']:.0f} us; "
         f"errors {lat['errors']}",
+        *([f"latency (wrk, one connection, {res['latency_wrk']['requests']} requests): "
+           f"p50 {res['latency_wrk']['p50_ms']:.3f} ms, p99 {res['latency_wrk']['p99_ms']:.3f} ms"]
+          if "latency_wrk" in res else []),
         f"throughput ({thr['tool']}, {thr['clients']} clients, {thr['server_workers']} workers, "
         f"{thr['seconds']:.1f} s): {thr['req_per_s']:.0f} req/s (target >= 1500), errors {thr['errors']}, "
         f"p50 {thr['p50_ms']:.2f} ms, p99 {thr['p99_ms']:.2f} ms",

@@ -70,7 +70,13 @@ def _machine_line(meta: dict) -> str:
 # -- solvers -----------------------------------------------------------------
 
 NOTES = {
-    "osqp": "first-order (ADMM) with polishing; eps 1e-9 requested, ~1e-7 reached",
+    "osqp": "first-order (ADMM) with polishing; eps 1e-9 requested, ~1e-7 reached. Its failures "
+            "are its own: ADMM does not converge within 20000 iterations on a few share_k3 and "
+            "per_axis problems (status solver_failed after the HiGHS feasibility check, or timeout "
+            "when a time limit is set); `osqp_eps1e-5` is the same backend at eps 1e-5, where alpha is still exact "
+            "after the ratio test and fewer problems fail",
+    "osqp_eps1e-5": "OSQP at a first-order tolerance (eps_abs = eps_rel = 1e-5), judged by the same 1e-6 "
+                    "criteria",
     "proxsuite_cold": "a new QP object and factorisation every call",
     "quadprog": "QP-only: stage 1 as a proximal-point sequence of QPs",
     "casadi": "HiGHS through CasADi's conic interface",
@@ -95,7 +101,8 @@ def solvers_markdown(rows, targets, meta) -> str:
         "library's own calls inside it, on the same matrices. Success: alpha within 1e-6 of the "
         "HiGHS reference (per axis: the sum of alpha) and every equality/limit residual within 1e-6, "
         "on every tick; in `infeasible`, status `infeasible`. Shifted geometric mean: shift 10 µs, "
-        "failures charged at the 10 ms time limit, best path of the regime = 1.0.",
+        "failures (and medians over 10 ms) charged at a 10 ms time limit, best path of the regime = 1.0. "
+        "Backends run with their default settings (no `time_limit_s`).",
         "",
         "## Summary: shifted geometric mean (1.0 = fastest in the regime) and success",
         "",

@@ -5,7 +5,8 @@ deciding alpha every tick. Target: >= 15x real time (120 s in <= 8 s) on a 2-cor
                                              [--run qp] [--numpy] [--json]
 
 Prints the wall time, real-time factor and microseconds per tick. ``--numpy`` times the
-numpy path (no compiled kernel) for comparison.
+reference loop (numpy, ``allocator.Allocator.allocate`` every tick) for comparison;
+COOPLOAD_NO_KERNEL=1 times the numpy hot path (sim/hotpath.py) without the compiled kernel.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="runs; the best is reported (default 3)")
     ap.add_argument("--solver", default="daqp")
     ap.add_argument("--run", default="qp", choices=("none", "analytic", "qp"))
-    ap.add_argument("--numpy", action="store_true", help="time the numpy path instead of the kernel")
+    ap.add_argument("--numpy", action="store_true", help="time the reference loop (Allocator.allocate every tick)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     a = ap.parse_args(argv)
     if a.duration <= 0 or a.repeats < 1:

@@ -15,7 +15,9 @@ independent HiGHS reference (benchmarks.reference).
 
 from __future__ import annotations
 
+import contextlib
 import gc
+import importlib
 import math
 import time
 
@@ -33,6 +35,7 @@ PATHS = (
     ("proxsuite_warm", "proxsuite", True),
     ("proxsuite_cold", "proxsuite", False),
     ("osqp", "osqp", True),
+    ("osqp_eps1e-5", "osqp", True),
     ("daqp", "daqp", True),
     ("quadprog", "quadprog", True),
     ("clarabel", "clarabel", True),
@@ -40,9 +43,26 @@ PATHS = (
     ("casadi", "casadi", True),
     ("analytic", None, True),
 )
+#: backend class attributes changed for a path (OSQP also at a first-order tolerance)
+OVERRIDES = {"osqp_eps1e-5": ("allocator.solvers.osqp_backend", "OsqpBackend", "eps", 1e-5)}
 SUCCESS_TOL = 1e-6  # alpha error and residuals
-TIME_LIMIT_S = 0.01  # given to every allocator; failures are charged at it
+TIME_LIMIT_S = 0.01  # failures, and solves slower than this, are charged at it (sh. gmean)
 SHIFT_US = 10.0  # shifted geometric mean shift (qpbenchmark method), in microseconds
+
+
+@contextlib.contextmanager
+def _override(label):
+    if label not in OVERRIDES:
+        yield
+        return
+    module, cls, attr, value = OVERRIDES[label]
+    target = getattr(importlib.import_module(module), cls)
+    saved = getattr(target, attr)
+    setattr(target, attr, value)
+    try:
+        yield
+    finally:
+        setattr(target, attr, saved)
 
 
 def shifted_gmean(times_us, shift=SHIFT_US) -> float:
@@ -80,9 +100,9 @@ def judge(p, res) -> dict:
 def _path_allocator(p, solver, warm):
     if solver is None:
         return fam.make_allocator(p, method="analytic")
-    alloc = fam.make_allocator(p, method="qp", solver=solver, warm_start=warm)
-    alloc.time_limit_s = TIME_LIMIT_S
-    return alloc
+    # default settings, as a caller gets them: no time_limit_s (only osqp, clarabel and casadi
+    # have a native one, and proxsuite raises its max_iter when one is given)
+    return fam.make_allocator(p, method="qp", solver=solver, warm_start=warm)
 
 
 def run_path(problems, solver, warm, repeats):
@@ -124,7 +144,8 @@ def run_path(problems, solver, warm, repeats):
 
 def summarise(label, solver, regime, hot, raw, per_problem, verdicts) -> dict:
     ok = [all(v["ok"] for v in vs) for vs in verdicts]
-    charged = [float(np.median(t)) if good else TIME_LIMIT_S * 1e6 for t, good in zip(per_problem, ok)]
+    limit_us = TIME_LIMIT_S * 1e6
+    charged = [min(float(np.median(t)), limit_us) if good else limit_us for t, good in zip(per_problem, ok)]
     errs = [v["alpha_error"] for vs in verdicts for v in vs if v["alpha_error"] is not None]
     prim = [v["primal"] for vs in verdicts for v in vs if v["primal"] is not None]
     reasons: dict[str, int] = {}
@@ -145,7 +166,7 @@ def summarise(label, solver, regime, hot, raw, per_problem, verdicts) -> dict:
     }
     row["hot_over_raw"] = row["median_us"] / row["raw_median_us"] if row["raw_median_us"] > 0 else None
     if solver is not None:
-        tol = backend_class(solver).tolerance
+        tol = OVERRIDES[label][3] if label in OVERRIDES else backend_class(solver).tolerance
         row["backend_tolerance"] = tol
         if tol > SUCCESS_TOL:  # a looser solver: its success at its own tolerance too
             loose = [all(v["ok"] or (v["reason"] in ("alpha error", "residual")
@@ -196,17 +217,18 @@ def run(family: dict, repeats: int = 10, paths=PATHS, progress=None) -> list[dic
     groups = fam.by_regime(family)
     rows = []
     for label, solver, warm in paths:
-        # load the library once, untimed (CasADi loads its HiGHS plugin on the first solve)
-        for p in family["problems"][:1]:
-            fam.call(_path_allocator(p, solver, warm), p)
-        for regime, problems in groups.items():
-            if not problems:
-                continue
-            if progress is not None:
-                progress.set_description(f"{label:<15} {regime}")
-            hot, raw, per_problem, verdicts = run_path(problems, solver, warm, repeats)
-            rows.append(summarise(label, solver, regime, hot, raw, per_problem, verdicts))
-            if progress is not None:
-                progress.update(len(problems))
+        with _override(label):
+            # load the library once, untimed (CasADi loads its HiGHS plugin on the first solve)
+            for p in family["problems"][:1]:
+                fam.call(_path_allocator(p, solver, warm), p)
+            for regime, problems in groups.items():
+                if not problems:
+                    continue
+                if progress is not None:
+                    progress.set_description(f"{label:<15} {regime}")
+                hot, raw, per_problem, verdicts = run_path(problems, solver, warm, repeats)
+                rows.append(summarise(label, solver, regime, hot, raw, per_problem, verdicts))
+                if progress is not None:
+                    progress.update(len(problems))
     normalise(rows)
     return rows

@@ -62,7 +62,10 @@ def load():
     _TRIED = True
     if os.environ.get("COOPLOAD_NO_KERNEL"):
         return None
-    src = _header() + (resources.files("sim") / "_kernel.c").read_text()
+    try:  # package data: pyproject's [tool.setuptools.package-data] must list sim/_kernel.c for wheels
+        src = _header() + (resources.files("sim") / "_kernel.c").read_text()
+    except OSError:
+        return None
     digest = hashlib.sha256(src.encode()).hexdigest()[:16]
     cache = os.path.join(tempfile.gettempdir(), f"coopload-kernel-{os.getuid()}")
     so = os.path.join(cache, f"kernel-{digest}.so")

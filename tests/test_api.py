@@ -443,18 +443,19 @@ def test_concurrent_requests_equal_sequential(offload, hot_path):
 
 
 def test_serve_binds_loopback_by_default(monkeypatch):
-    import uvicorn
     from typer.testing import CliRunner
 
+    import api.cli
     from coopload.cli import app
 
     seen = {}
-    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: seen.update(kw, target=a[0]))
+    monkeypatch.setattr(api.cli, "run_server", lambda config: seen.update(config=config))
     monkeypatch.delenv("COOPLOAD_TOKEN", raising=False)
     r = CliRunner().invoke(app, ["serve", "--port", "8765"])
     assert r.exit_code == 0, r.output
-    assert seen["host"] == "127.0.0.1" and seen["port"] == 8765 and seen["workers"] == 1
-    assert seen["target"] == "api.app:create_app" and seen["factory"] is True
+    config = seen["config"]
+    assert config.host == "127.0.0.1" and config.port == 8765 and config.workers == 1
+    assert config.app == "api.app:create_app" and config.factory is True
     assert "http://127.0.0.1:8765/docs" in r.output
 
 
@@ -469,3 +470,20 @@ def test_hot_path_answers_like_the_fastapi_routes():
                 assert a.status_code == b.status_code, (path, body[:40])
                 assert a.headers["content-type"] == b.headers["content-type"] == "application/json"
                 assert _close(_strip(a.json()), _strip(b.json())), (path, body[:40])
+
+
+def test_backend_exception_is_solver_failed_not_500(client, monkeypatch):
+    from allocator.core import Allocator
+
+    real = Allocator.allocate
+
+    def flaky(self, *args, **kwargs):
+        if self.method == "qp":
+            raise IndexError("Out of bounds on buffer access (axis 0)")  # as quadprog once did
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Allocator, "allocate", flaky)
+    r = client.post("/v1/allocate", json=k2_request())
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["status"] == "solver_failed" and body["alpha"] == 0.0 and body["method"] == "qp"

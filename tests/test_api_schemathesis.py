@@ -27,7 +27,7 @@ CHECKS = [not_a_server_error, response_schema_conformance, status_code_conforman
 
 @pytest.mark.timeout(120)
 @schema.parametrize()
-@settings(max_examples=60, derandomize=True, deadline=None, database=None,
+@settings(max_examples=100, derandomize=True, deadline=None, database=None,
           suppress_health_check=list(HealthCheck))
 def test_openapi_conformance(case):
     case.call_and_validate(checks=CHECKS)

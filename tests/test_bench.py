@@ -49,7 +49,7 @@ def test_solvers_outputs(solvers_out):
 def test_direct_solvers_succeed_on_the_tiny_family(solvers_out):
     rows = json.loads((solvers_out / "solvers.json").read_text())["rows"]
     for r in rows:
-        if r["solver"] not in ("analytic", "osqp"):
+        if r["solver"] not in ("analytic", "osqp", "osqp_eps1e-5"):
             assert r["success_rate"] == 1.0, r
     by = {(r["solver"], r["regime"]): r for r in rows}
     assert by[("analytic", "unbound")]["success_rate"] == 1.0
@@ -133,10 +133,10 @@ def test_shifted_gmean():
 
 def test_readme_block_is_rewritten_between_the_markers(solvers_out, tmp_path):
     readme = tmp_path / "README.md"
-    readme.write_text("# x\n\nbefore\n<!-- section:benchmarks -->\nold\n<!-- /section:benchmarks -->\nafter\n")
+    readme.write_text("# x\n\nbefore\n<!-- section:benchmarks -->\nSTALE-BLOCK\n<!-- /section:benchmarks -->\nafter\n")
     res = runner.invoke(app, ["bench", "readme", "--out", str(solvers_out), "--readme", str(readme)])
     assert res.exit_code == 0, res.output
     text = readme.read_text()
     assert text.startswith("# x\n\nbefore\n<!-- section:benchmarks -->") and text.endswith(
         "<!-- /section:benchmarks -->\nafter\n")
-    assert "old" not in text and "| daqp |" in text
+    assert "STALE-BLOCK" not in text and "| daqp |" in text

@@ -4,7 +4,7 @@ A zero Hessian (stage 1) is handled by DAQP's own proximal iterations."""
 import daqp
 import numpy as np
 
-from .base import BIG, Backend, RawResult, finite
+from .base import BIG, Backend, RawResult
 
 
 class DaqpBackend(Backend):
@@ -17,9 +17,10 @@ class DaqpBackend(Backend):
         self._free_rows = np.full(m, -BIG)
 
     def _call(self, H, q, A, h, lb, ub, **settings):
-        # simple bounds first, then the rows; one clip each (fresh arrays: daqp owns them)
-        upper = finite(np.concatenate((ub, h)))
-        lower = finite(np.concatenate((lb, self._free_rows)))
+        # simple bounds first, then the rows (fresh arrays: daqp owns them). Only +inf can
+        # occur above and -inf below (ub >= lb, rows finite), so one clip side each.
+        upper = np.minimum(np.concatenate((ub, h)), BIG)
+        lower = np.maximum(np.concatenate((lb, self._free_rows)), -BIG)
         x, _, flag, info = daqp.solve(
             np.ascontiguousarray(H), q, np.ascontiguousarray(A), upper, lower,
             self._sense.copy(), **settings)

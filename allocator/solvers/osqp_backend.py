@@ -23,6 +23,8 @@ class OsqpBackend(Backend):
     name = "osqp"
     package = "osqp"
     tolerance = 1e-7
+    #: eps_abs = eps_rel requested from OSQP (the benchmark also runs it looser)
+    eps = 1e-9
 
     def __init__(self, n, m, warm_start=True, time_limit_s=None):
         super().__init__(n, m, warm_start, time_limit_s)
@@ -39,7 +41,7 @@ class OsqpBackend(Backend):
         if self._solver is None or not self.warm_start:
             self._solver = osqp.OSQP()
             settings = dict(
-                verbose=False, eps_abs=1e-9, eps_rel=1e-9, polishing=True,
+                verbose=False, eps_abs=self.eps, eps_rel=self.eps, polishing=True,
                 max_iter=20000, warm_starting=self.warm_start, scaling=10,
                 eps_prim_inf=1e-9, eps_dual_inf=1e-9,
             )
