@@ -41,16 +41,14 @@ class ProxsuiteBackend(Backend):
         return self._solve_prepared(H, q, self._prepare_rows(A, h, lb, ub), True)
 
     def _solve_prepared(self, H, q, rows, first):
+        # Every step passes the whole problem again: updating only q between proximal
+        # steps was no faster and once left ProxQP at max_iter (benchmarks, share_k3).
         A, h, lb, ub = rows
-        if self._qp is None or (first and not self.warm_start):
+        if self._qp is None or not self.warm_start:
             self._make(H, q, A, h, lb, ub)
         else:
-            if self.warm_start:
-                self._qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            if first:
-                self._qp.update(H, q, None, None, A, None, h, lb, ub)
-            else:  # a later proximal step: same H and rows, only q moved
-                self._qp.update(None, q, None, None, None, None, None, None, None)
+            self._qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            self._qp.update(H, q, None, None, A, None, h, lb, ub)
         self._qp.solve()
         info = self._qp.results.info
         status = info.status
