@@ -415,7 +415,10 @@ class Allocator:
 
     def _failure(self, status, A, h, lb, ub, a_fixed, comp, f_o, tick, f0, t0, y_scale, z):
         """Solver did not return an acceptable point: is the problem infeasible?"""
-        slack, x = minimal_violation(A, h, lb, ub)
+        try:
+            slack, x = minimal_violation(A, h, lb, ub)
+        except RuntimeError:  # HiGHS refused the rows too (e.g. absurdly scaled input)
+            slack, x = np.zeros(A.shape[0]), np.zeros(A.shape[1])
         if np.sum(slack) > FEASIBILITY_TOL:
             return self._infeasible([], A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z,
                                     diagnosis=(slack, x))
@@ -426,7 +429,10 @@ class Allocator:
     def _infeasible(self, fixed, A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z,
                     diagnosis=None):
         if diagnosis is None:
-            diagnosis = minimal_violation(A, h, self._lb, self._ub)
+            try:
+                diagnosis = minimal_violation(A, h, self._lb, self._ub)
+            except RuntimeError:  # name what is known (the fixed checks) rather than fail
+                diagnosis = (np.zeros(A.shape[0]), np.zeros(A.shape[1]))
         slack, x = diagnosis
         conflicts = list(fixed)
         nrow = len(self.rows)

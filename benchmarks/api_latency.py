@@ -33,13 +33,15 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from allocator.solvers import DEFAULT_SOLVER
+
 ROOT = Path(__file__).resolve().parents[1]
 
 #: iiwa14 joint ratings [N*m]
 IIWA_LIMITS = [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0]
 
 
-def k2_request(solver: str = "proxsuite") -> dict:
+def k2_request(solver: str = DEFAULT_SOLVER) -> dict:
     """A K = 2 QP request: two iiwa14 arms facing each other, explicit Jacobians and
     biases (from the bundled model at a fixed pose), torque and internal limits;
     arm 1 is hit, and an internal-torque limit binds (alpha ~ 0.3)."""
@@ -213,7 +215,7 @@ def throughput_httpx(port: int, body: bytes, clients: int, seconds: float) -> di
 
 
 def measure_api(requests: int = 3000, workers: int = 2, clients: int = 16, seconds: float = 10.0,
-                solver: str = "proxsuite", tool: str = "auto", latency_workers: int = 1) -> dict:
+                solver: str = DEFAULT_SOLVER, tool: str = "auto", latency_workers: int = 1) -> dict:
     """Latency (one keep-alive client, ``latency_workers`` server process) and throughput
     (``clients`` connections, ``workers`` processes) of POST /v1/allocate; figures in a dict."""
     body = json.dumps(k2_request(solver)).encode()
@@ -257,7 +259,7 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--clients", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--solver", default="proxsuite")
+    ap.add_argument("--solver", default=DEFAULT_SOLVER)
     ap.add_argument("--tool", choices=["auto", "wrk", "httpx"], default="auto")
     ap.add_argument("--json", action="store_true", help="print the dict as JSON too")
     a = ap.parse_args(argv)

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import typer
 
+from allocator.solvers import DEFAULT_SOLVER
+
 bench_app = typer.Typer(no_args_is_help=True, add_completion=False,
                         help="Benchmarks: solvers, QP vs analytic, the HTTP service, the simulation.")
 
@@ -132,7 +134,7 @@ def compare(out: Path = OUT, quick: bool = QUICK, size: int = typer.Option(None,
 
 @bench_app.command()
 def api(out: Path = OUT, quick: bool = QUICK,
-        solver: str = typer.Option("proxsuite", "--solver"),
+        solver: str = typer.Option(DEFAULT_SOLVER, "--solver", help="QP backend of the request."),
         workers: int = typer.Option(2, "--workers", help="Server processes for the throughput runs."),
         seconds: float = typer.Option(None, "--seconds", help="Throughput duration (default 10, quick 2).")):
     """HTTP latency (p50, p99) and throughput at 1 and 16 clients (benchmarks/api_latency.py)."""

@@ -28,6 +28,7 @@ import numpy as np
 
 from allocator import Allocator, ArmConfig
 from allocator.robot import ArmKinematics, pose_matrix
+from allocator.solvers import DEFAULT_SOLVER
 
 from . import reference
 
@@ -135,7 +136,7 @@ def _disturb(rng, prob, both: bool):
     prob["compensates"] = [True] * k if both else [i not in hit for i in range(k)]
 
 
-def make_allocator(p: dict, method="qp", solver="proxsuite", warm_start=True) -> Allocator:
+def make_allocator(p: dict, method="qp", solver=DEFAULT_SOLVER, warm_start=True) -> Allocator:
     arms_cfg = [ArmConfig(name=f"arm{i + 1}", compensates=bool(p["compensates"][i]), n_joints=7,
                           torque_limit=tuple(p["torque_limit"][i]),
                           mass_share=p["mass_share"][i], inertia_share=p["inertia_share"][i])

@@ -101,7 +101,7 @@ def _path_allocator(p, solver, warm):
     if solver is None:
         return fam.make_allocator(p, method="analytic")
     # default settings, as a caller gets them: no time_limit_s (only osqp, clarabel and casadi
-    # have a native one, and proxsuite raises its max_iter when one is given)
+    # have a native one)
     return fam.make_allocator(p, method="qp", solver=solver, warm_start=warm)
 
 

@@ -22,7 +22,8 @@ _REGISTRY = {
 }
 
 SOLVER_NAMES = tuple(_REGISTRY)
-DEFAULT_SOLVER = "proxsuite"
+# fastest exact backend on these small dense problems (results/solvers.md)
+DEFAULT_SOLVER = "daqp"
 
 
 class UnknownSolverError(ValueError):

@@ -44,11 +44,15 @@ class Backend:
         self.time_limit_s = time_limit_s
 
     def solve(self, H, q, A, h, lb, ub) -> RawResult:
-        if H is None:
-            if self.native_lp:
-                return self._solve_lp(q, A, h, lb, ub)
-            return self._proximal_lp(q, A, h, lb, ub)
-        return self._solve_qp(H, q, A, h, lb, ub)
+        """Solve; a backend that raises reports "failed" (errors are uniform)."""
+        try:
+            if H is None:
+                if self.native_lp:
+                    return self._solve_lp(q, A, h, lb, ub)
+                return self._proximal_lp(q, A, h, lb, ub)
+            return self._solve_qp(H, q, A, h, lb, ub)
+        except Exception:  # noqa: BLE001 - the allocator then diagnoses with HiGHS
+            return RawResult(None, "failed")
 
     def _solve_qp(self, H, q, A, h, lb, ub) -> RawResult:  # pragma: no cover - interface
         raise NotImplementedError
@@ -84,7 +88,8 @@ class Backend:
                 return RawResult(None, res.status, iterations)
             step = np.max(np.abs(res.x - x)) if self.n else 0.0
             x = res.x
-            if step <= 1e-11 * max(1.0, np.max(np.abs(x))):
+            # stop at the backend's own accuracy: asking for more only adds solves
+            if step <= 10 * self.tolerance * max(1.0, np.max(np.abs(x))):
                 break
         return RawResult(x, "optimal", iterations)
 

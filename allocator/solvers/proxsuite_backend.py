@@ -8,6 +8,8 @@ import proxsuite
 
 from .base import Backend, RawResult, finite
 
+MAX_ITER = 2000
+
 
 class ProxsuiteBackend(Backend):
     name = "proxsuite"
@@ -29,8 +31,9 @@ class ProxsuiteBackend(Backend):
         # the default 1e-4 declares some well-posed problems infeasible
         qp.settings.eps_primal_inf = 1e-9
         qp.settings.eps_dual_inf = 1e-9
-        if self.time_limit_s is not None:
-            qp.settings.max_iter = 100000
+        # these problems take tens of iterations; a cap keeps a badly scaled one from
+        # holding the GIL for minutes (ProxQP has no time limit of its own)
+        qp.settings.max_iter = MAX_ITER
         qp.init(H, q, None, None, A, -np.full(self.m, 1e20), h, lb, ub)
         self._qp = qp
 

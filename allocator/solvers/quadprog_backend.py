@@ -32,4 +32,6 @@ class QuadprogBackend(Backend):
             if "inconsistent" in str(exc):
                 return RawResult(None, "infeasible")
             return RawResult(None, "failed")
+        except Exception:  # noqa: BLE001 - e.g. IndexError on degenerate input seen in fuzzing
+            return RawResult(None, "failed")
         return RawResult(np.asarray(x), "optimal", int(iters[0]))
