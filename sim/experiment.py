@@ -63,7 +63,6 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
         grab = None
         if frames:
             from .render import FrameGrabber
-            push = None
             force = np.array(sc.push_force)
 
             def push(d, sim=sim, force=force):

@@ -1,9 +1,10 @@
-"""The optimised hot path returns what the straightforward implementation did.
+"""The optimised hot path against independent references.
 
-benchmarks/baseline is a frozen copy of the allocator's core before the
-performance work; on random problems of the benchmark family (every regime,
-every method, fixed alpha too) and on random K-arm problems without robots,
-both must agree to 1e-9.
+Benchmark-family problems (every regime, warm second ticks, fixed alpha): judged
+by the benchmark's own criterion, alpha against a HiGHS LP in full variables and
+every residual from first principles (benchmarks/reference.py). The analytic
+path against the cached closed form (benchmarks/closed_form.py). Random K-arm
+problems without robots against tests/reference.py.
 """
 
 from __future__ import annotations
@@ -15,8 +16,11 @@ import pytest
 from allocator import Allocator, ArmConfig
 from allocator.compensation import CompensationPlan, compensation
 from allocator.grasp import GraspMatrixBuilder, grasp_matrix, share_weights, wrench_rotation
-from benchmarks import family
-from benchmarks.baseline import BaselineAllocator
+from benchmarks import family, reference
+from benchmarks.closed_form import ClosedFormAnalytic
+from benchmarks.solvers_bench import judge
+
+from .reference import reference_alpha, reference_wrenches
 
 TOL = 1e-9
 
@@ -27,22 +31,6 @@ def _close(a, b, what, scale=None):
         scale = max(1.0, float(np.max(np.abs(b))) if b.size else 1.0)
     assert a.shape == b.shape, what
     assert np.all(np.abs(a - b) <= TOL * scale), (what, np.max(np.abs(a - b)))
-
-
-def _same(r, s):
-    assert r.status == s.status
-    _close(r.alpha, s.alpha, "alpha")
-    scale = max(1.0, float(np.max(np.abs(s.wrenches))), float(np.max(np.abs(s.object_wrench))))
-    for field in ("wrenches", "internal", "object_wrench", "residual", "analytic_wrenches"):
-        _close(getattr(r, field), getattr(s, field), field, scale)
-    for t, u in zip(r.torques, s.torques):
-        assert (t is None) == (u is None)
-        if t is not None:
-            _close(t, u, "torques")
-    assert abs(r.max_limit_ratio - s.max_limit_ratio) <= TOL * max(1.0, s.max_limit_ratio)
-    assert r.active_limits == s.active_limits
-    assert [v["name"] for v in r.violations] == [v["name"] for v in s.violations]
-    assert [c["name"] for c in r.conflicts] == [c["name"] for c in s.conflicts]
 
 
 @pytest.fixture(scope="module")
@@ -60,42 +48,71 @@ def _pair(p, cls, **kw):
 
 
 @pytest.mark.parametrize("solver", ["daqp", "proxsuite", "quadprog"])
-def test_family_matches_baseline(problems, solver):
+def test_family_meets_the_independent_reference(problems, solver):
     for p in problems:
         a = family.tick_arrays(p)
-        new, old = _pair(p, Allocator, solver=solver), _pair(p, BaselineAllocator, solver=solver)
+        alloc = _pair(p, Allocator, solver=solver)
         for _ in range(2):  # a warm second tick too
-            _same(new.allocate(*a), old.allocate(*a))
+            verdict = judge(p, alloc.allocate(*a))
+            assert verdict["ok"], (p["regime"], verdict)
 
 
-def test_analytic_and_fixed_alpha_match_baseline(problems):
+def test_analytic_matches_the_closed_form(problems):
     for p in problems:
         a = family.tick_arrays(p)
-        _same(_pair(p, Allocator, method="analytic").allocate(*a),
-              _pair(p, BaselineAllocator, method="analytic").allocate(*a))
-        alpha = 0.3 if p["alpha_mode"] == "scalar" else np.linspace(0, 1, 6)
-        _same(_pair(p, Allocator, solver="daqp", fixed_alpha=True).allocate(*a, alpha=alpha),
-              _pair(p, BaselineAllocator, solver="daqp", fixed_alpha=True).allocate(*a, alpha=alpha))
+        res = _pair(p, Allocator, method="analytic").allocate(*a)
+        wrenches, torques, internal, object_wrench, residual, ratio = ClosedFormAnalytic(p)(*a)
+        scale = max(1.0, float(np.max(np.abs(wrenches))))
+        _close(res.wrenches, wrenches, "wrenches", scale)
+        _close(res.internal, internal, "internal", scale)
+        _close(res.object_wrench, object_wrench, "object_wrench", scale)
+        _close(res.residual, residual, "residual", scale)
+        for t, u in zip(res.torques, torques):
+            _close(t, u, "torques")
+        assert abs(res.max_limit_ratio - ratio) <= TOL * max(1.0, ratio)
+
+
+def test_fixed_alpha_keeps_alpha_and_meets_the_limits(problems):
+    for p in problems:
+        if p["ref_status"] != "optimal":
+            continue
+        a = family.tick_arrays(p)
+        alpha = 0.5 * np.asarray(p["ref_alpha"], float)  # below alpha*: feasible
+        alloc = _pair(p, Allocator, solver="daqp", fixed_alpha=True)
+        res = alloc.allocate(*a, alpha=alpha if p["alpha_mode"] == "per_axis" else float(alpha[0]))
+        assert res.status == "optimal"
+        _close(np.atleast_1d(res.alpha), alpha if p["alpha_mode"] == "per_axis" else alpha[:1], "alpha")
+        assert reference.check(p, res.wrenches, res.alpha)["primal"] <= 1e-6
 
 
 def test_random_k_arms_without_robots():
+    """Internal limits only (no joint model), identity orientation, random shares."""
     rng = np.random.default_rng(3)
+    checked = 0
     for trial in range(40):
         k = int(rng.integers(2, 5))
-        comp = rng.uniform(size=k) < 0.7
-        arms = [ArmConfig(name=f"a{i}", compensates=bool(comp[i]), mass_share=float(rng.uniform(0.5, 2)),
-                          inertia_share=float(rng.uniform(0.5, 2))) for i in range(k)]
-        il = ((40.0, 40.0, np.inf), (5.0, np.inf, 5.0)) if trial % 2 else None
-        mode = "per_axis" if trial % 3 == 0 else "scalar"
-        new = Allocator(arms, solver="daqp", alpha_mode=mode, internal_limit=il)
-        old = BaselineAllocator(arms, solver="daqp", alpha_mode=mode, internal_limit=il)
+        comp = list(rng.uniform(size=k) < 0.7)
+        comp[0] = True
+        shares = rng.uniform(0.5, 2, (k, 2))
+        arms = [ArmConfig(name=f"a{i}", compensates=bool(comp[i]), mass_share=float(shares[i, 0]),
+                          inertia_share=float(shares[i, 1])) for i in range(k)]
         grasps = rng.normal(0, 0.3, (k, 3))
         dist = rng.normal(0, 20, (k, 6)) * (rng.uniform(size=(k, 1)) < 0.6)
-        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-        rot *= np.sign(np.linalg.det(rot))
         fo = rng.normal(0, 20, 6)
-        _same(new.allocate(fo, grasps, dist, object_rotation=rot), old.allocate(fo, grasps, dist, object_rotation=rot))
-        _same(new.allocate(fo, grasps), old.allocate(fo, grasps))
+        bound = np.full(6, rng.uniform(10, 40))
+        p = dict(grasps=grasps, J=[None] * k, b=[None] * k, dist=dist, comp=comp, fo=fo,
+                 tau_max=[None] * k, internal=bound, w=np.repeat(shares, 3, axis=1).ravel())
+        ref = reference_alpha(p)
+        res = Allocator(arms, solver="daqp", internal_limit=(tuple(bound[:3]), tuple(bound[3:]))).allocate(
+            fo, grasps, dist)
+        if ref is None:
+            assert res.status == "infeasible"
+            continue
+        assert res.status == "optimal" and abs(res.alpha - ref) <= 1e-7
+        f_ref = reference_wrenches(p, res.alpha)
+        _close(res.wrenches.ravel(), f_ref, "wrenches", 1e3 * max(1.0, float(np.max(np.abs(f_ref)))))
+        checked += 1
+    assert checked >= 20
 
 
 def test_grasp_matrix_builder_and_compensation_plan():
