@@ -47,6 +47,15 @@ def _quiet_c_stdout():
         os.close(devnull)
 
 
+def _write(out: Path, name: str, markdown: str, payload: dict, note: str = ""):
+    """NAME.md and NAME.json beside the NAME.png the caller has drawn."""
+    from . import report
+
+    (out / f"{name}.md").write_text(markdown)
+    report.write_json(out / f"{name}.json", payload)
+    typer.echo(f"wrote {out / f'{name}.md'}, {out / f'{name}.json'}, {out / f'{name}.png'}{note}")
+
+
 def _family(out: Path, size: int, seed: int, path: Path | None) -> tuple[dict, Path]:
     from . import family as fam
 
@@ -104,11 +113,9 @@ def solvers(out: Path = OUT, quick: bool = QUICK, size: int = typer.Option(None,
     meta["wall_time_s"] = time.time() - t0
     targets = sb.targets(rows)
     report.solvers_plot(rows, out / "solvers.png")
-    (out / "solvers.md").write_text(report.solvers_markdown(rows, targets, meta))
     clean = [{k: v for k, v in r.items() if k != "times_us"} for r in rows]
-    report.write_json(out / "solvers.json", {**meta, "rows": clean, "targets": targets})
-    typer.echo(f"wrote {out / 'solvers.md'}, {out / 'solvers.json'}, {out / 'solvers.png'} "
-               f"({meta['wall_time_s']:.0f} s)")
+    _write(out, "solvers", report.solvers_markdown(rows, targets, meta),
+           {**meta, "rows": clean, "targets": targets}, f" ({meta['wall_time_s']:.0f} s)")
 
 
 @bench_app.command()
@@ -127,9 +134,7 @@ def compare(out: Path = OUT, quick: bool = QUICK, size: int = typer.Option(None,
         rows, detail = cb.run(fam_data, solver=solver, progress=bar)
     _end(meta)
     report.compare_plot(detail, out / "compare.png")
-    (out / "compare.md").write_text(report.compare_markdown(rows, meta))
-    report.write_json(out / "compare.json", {**meta, "rows": rows})
-    typer.echo(f"wrote {out / 'compare.md'}, {out / 'compare.json'}, {out / 'compare.png'}")
+    _write(out, "compare", report.compare_markdown(rows, meta), {**meta, "rows": rows})
 
 
 @bench_app.command()
@@ -155,13 +160,11 @@ def api(out: Path = OUT, quick: bool = QUICK,
     _end(meta)
     res = {"request": runs[0].get("request"), "runs": runs}
     report.api_plot(res, out / "api.png")
-    (out / "api.md").write_text(report.api_markdown(res, meta))
-    report.write_json(out / "api.json", {**meta, **res})
-    typer.echo(f"wrote {out / 'api.md'}, {out / 'api.json'}, {out / 'api.png'}")
+    _write(out, "api", report.api_markdown(res, meta), {**meta, **res})
 
 
 @bench_app.command()
-def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option("daqp", "--solver"),
+def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option(DEFAULT_SOLVER, "--solver", help="QP backend in the loop."),
         duration: float = typer.Option(None, "--duration", help="Simulated seconds (default: the whole "
                                        "scenario; quick 3)."),
         repeats: int = typer.Option(None, "--repeats", help="Runs, best reported (default 3, quick 1).")):
@@ -184,9 +187,7 @@ def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option("daqp",
     _end(meta)
     res = {"runs": runs}
     report.sim_plot(res, out / "sim.png")
-    (out / "sim.md").write_text(report.sim_markdown(res, meta))
-    report.write_json(out / "sim.json", {**meta, **res})
-    typer.echo(f"wrote {out / 'sim.md'}, {out / 'sim.json'}, {out / 'sim.png'}")
+    _write(out, "sim", report.sim_markdown(res, meta), {**meta, **res})
 
 
 @bench_app.command()
