@@ -95,11 +95,6 @@ def compensation(
     return Compensation(b=b, w_comp=w_comp, g=g)
 
 
-def analytic_wrenches(f_nominal: np.ndarray, comp: Compensation, alpha) -> np.ndarray:
-    """F_a(alpha) = G^W F_o^d + B alpha (6K,)."""
-    return f_nominal + comp.b @ np.atleast_1d(np.asarray(alpha, dtype=float))
-
-
 class CompensationPlan:
     """``compensation`` for a fixed structure (K, C, W, alpha mode), per tick.
 

@@ -37,7 +37,7 @@ from .compensation import Compensation, CompensationPlan, compensator_sets
 from .diagnose import FEASIBILITY_TOL, minimal_violation
 from .grasp import GraspMatrixBuilder, WrenchRotationBuffer, share_weights, weighted_inverse_cholesky
 from .limits import InternalLimit, LimitRows, TorqueLimit
-from .solvers import DEFAULT_SOLVER, make_backend, solver_info
+from .solvers import DEFAULT_SOLVER, make_backend
 
 METHODS = ("qp", "analytic")
 ALPHA_MODES = ("scalar", "per_axis")
@@ -484,4 +484,4 @@ class Allocator:
         )
 
 
-__all__ = ["Allocator", "ArmConfig", "Allocation", "METHODS", "ALPHA_MODES", "solver_info"]
+__all__ = ["Allocator", "ArmConfig", "Allocation", "METHODS", "ALPHA_MODES"]
