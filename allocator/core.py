@@ -37,6 +37,7 @@ from .compensation import Compensation, CompensationPlan, compensator_sets
 from .diagnose import FEASIBILITY_TOL, minimal_violation
 from .grasp import GraspMatrixBuilder, WrenchRotationBuffer, share_weights, weighted_inverse_cholesky
 from .limits import InternalLimit, LimitRows, TorqueLimit
+from .native import fastpath
 from .solvers import DEFAULT_SOLVER, make_backend
 
 METHODS = ("qp", "analytic")
@@ -217,6 +218,32 @@ class Allocator:
         for col, j in enumerate(self.comp_arms[1:]):
             self._z[6 * j : 6 * j + 6, 6 * col : 6 * col + 6] = np.eye(6)
         self._eye6 = np.eye(6)
+        self._stage_backends = (None, None)
+        self._kernel = self._make_kernel()
+
+    def _make_kernel(self):
+        """The compiled per-tick arithmetic (allocator/_fastpath.c) for this structure,
+        with the arrays it writes the QP rows into; None without a C compiler."""
+        module = fastpath()
+        if module is None:
+            return None
+        rows = []
+        for lim in self._limit_rows.limits:
+            torque = isinstance(lim, TorqueLimit)
+            index = lim.joints if torque else lim.components
+            rows += [(0 if torque else 1, lim.arm, int(i), float(b)) for i, b in zip(index, lim.bound)]
+        m, ny = self.m, self.ny
+        # the solvers' own bound buffers where they offer them (Backend.bind): h needs no copy
+        stage1 = self._backend(1) if self.method == "qp" and self.nx else None
+        stage2 = self._backend(2) if self.method == "qp" and ny else None
+        self._stage_backends = (stage1, stage2)
+        self._A1 = np.zeros((m, self.nx))
+        self._h1 = stage1.bind(self._lb, self._ub) if stage1 else np.zeros(m)
+        self._A2, self._H2 = np.zeros((m, ny)), np.zeros((ny, ny))
+        self._h2 = stage2.bind(self._lb2, self._ub2) if stage2 else np.zeros(m)
+        return module.Kernel(self.k, self.p, ny, self.n_alpha, int(self.method == "analytic"),
+                             self.w_diag, self.comp_arms, self.sets, rows, self._n_var,
+                             self._A1, self._h1, self._A2, self._h2, self._H2)
 
     # -- per-tick assembly -------------------------------------------------
 
@@ -260,6 +287,49 @@ class Allocator:
         alpha: fixed alpha (scalar or 6) for method analytic or a fixed-alpha QP.
         """
         t0 = time.perf_counter()
+        kernel = self._kernel
+        if kernel is not None:  # the compiled path; anything unusual goes the numpy way
+            code = kernel.assemble(desired_wrench, grasps, disturbances, jacobians, biases,
+                                   object_rotation, alpha)
+            iterations = 0
+            if code == 1:
+                res = self._stage_backends[0].solve_bound(None, self._q1, self._A1)
+                iterations = res.iterations
+                code = kernel.after_lp(res.x) if res.status == "optimal" else -1
+            if code == 2:
+                stage2 = self._stage_backends[1]
+                res = stage2.solve_bound(self._H2, self._q2, self._A2)
+                if res.status != "optimal" and kernel.back_off():
+                    iterations += res.iterations
+                    res = stage2.solve_bound(self._H2, self._q2, self._A2)
+                iterations += res.iterations
+                code = kernel.after_qp(res.x) if res.status == "optimal" else -1
+            if code == 0:
+                out = kernel.finish()
+                if out is not None:
+                    return self._compiled_report(out, t0, iterations)
+        return self._allocate_numpy(desired_wrench, grasps, disturbances, jacobians, biases,
+                                    object_rotation, alpha, t0)
+
+    def _compiled_report(self, out, t0, iterations) -> Allocation:
+        alpha, wrenches, torques, internal, object_wrench, residual, f_a, max_ratio, active, \
+            violated, values = out
+        names = self._limit_rows.names
+        violations = []
+        if violated:
+            bound = self._limit_rows.bound
+            violations = [{"name": names[r], "value": float(values[r]), "limit": float(bound[r]),
+                           "excess": float(abs(values[r]) - bound[r])} for r in violated]
+        # positional, in field order: about half the cost of keywords on this hot path
+        return Allocation("optimal", self.method, self.solver_name if self.method == "qp" else None,
+                          alpha, wrenches, torques, internal, object_wrench, residual,
+                          [names[r] for r in active] if active else [], violations, [], f_a,
+                          (time.perf_counter() - t0) * 1e6, iterations, max_ratio)
+
+    def _allocate_numpy(self, desired_wrench, grasps, disturbances, jacobians, biases,
+                        object_rotation, alpha, t0) -> Allocation:
+        """The same allocation in numpy: the reference for the compiled path, and the
+        path for input the kernel leaves alone and for infeasible or failed solves."""
         k = self.k
         f_o = np.asarray(desired_wrench, dtype=float).reshape(6)
         grasps = np.asarray(grasps, dtype=float).reshape(k, 3)

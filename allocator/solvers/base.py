@@ -54,6 +54,18 @@ class Backend:
         except Exception:  # noqa: BLE001 - the allocator then diagnoses with HiGHS
             return RawResult(None, "failed")
 
+    def bind(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        """Fix the simple bounds for the ``solve_bound`` calls that follow, and
+        return the array (m,) the caller writes each tick's h into. A backend may
+        hand out its own buffer, so that h needs no copy into its format."""
+        self._bound_lb, self._bound_ub = np.array(lb, float), np.array(ub, float)
+        self._bound_h = np.zeros(self.m)
+        return self._bound_h
+
+    def solve_bound(self, H, q, A) -> RawResult:
+        """``solve`` with the bounds given to ``bind`` and h in the array it returned."""
+        return self.solve(H, q, A, self._bound_h, self._bound_lb, self._bound_ub)
+
     def _solve_qp(self, H, q, A, h, lb, ub) -> RawResult:  # pragma: no cover - interface
         raise NotImplementedError
 

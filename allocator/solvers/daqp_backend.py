@@ -6,6 +6,8 @@ import numpy as np
 
 from .base import BIG, Backend, RawResult
 
+LP_SETTINGS = {"eps_prox": 1e-3}
+
 
 class DaqpBackend(Backend):
     name = "daqp"
@@ -14,25 +16,43 @@ class DaqpBackend(Backend):
     def __init__(self, n, m, warm_start=True, time_limit_s=None):
         super().__init__(n, m, warm_start, time_limit_s)
         self._sense = np.zeros(n + m, dtype=np.int32)
-        self._free_rows = np.full(m, -BIG)
+        # DAQP's format: simple bounds first, then the rows (A x <= h: rows' lower side -BIG)
+        self._upper, self._lower = np.zeros(n + m), np.full(n + m, -BIG)
+        self._zero_hessian = np.zeros((n, n))
 
-    def _call(self, H, q, A, h, lb, ub, **settings):
-        # simple bounds first, then the rows (fresh arrays: daqp owns them). Only +inf can
-        # occur above and -inf below (ub >= lb, rows finite), so one clip side each.
-        upper = np.minimum(np.concatenate((ub, h)), BIG)
-        lower = np.maximum(np.concatenate((lb, self._free_rows)), -BIG)
-        x, _, flag, info = daqp.solve(
-            np.ascontiguousarray(H), q, np.ascontiguousarray(A), upper, lower,
-            self._sense.copy(), **settings)
-        iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
-        if flag in (1, 2):  # 2: soft-optimal
-            return RawResult(np.array(x), "optimal", iters)
-        if flag == -1:
-            return RawResult(None, "infeasible", iters)
-        return RawResult(None, "failed", iters)
+    def _fill(self, h, lb, ub):
+        # only +inf can occur above and -inf below (ub >= lb, rows finite): one clip side each
+        n = self.n
+        np.minimum(ub, BIG, out=self._upper[:n])
+        np.maximum(lb, -BIG, out=self._lower[:n])
+        self._upper[n:] = h
+
+    def _call(self, H, q, A, settings):
+        self._sense.fill(0)  # DAQP may mark active constraints in it
+        try:
+            x, _, flag, info = daqp.solve(H if H.flags.c_contiguous else np.ascontiguousarray(H), q,
+                                          A if A.flags.c_contiguous else np.ascontiguousarray(A),
+                                          self._upper, self._lower, self._sense, **settings)
+        except Exception:  # noqa: BLE001 - uniform: the allocator then diagnoses
+            return RawResult(None, "failed")
+        iters = info.get("iterations", 0) if isinstance(info, dict) else 0
+        if flag == 1 or flag == 2:  # 2: soft-optimal; x is a fresh array per call
+            return RawResult(x, "optimal", iters)
+        return RawResult(None, "infeasible" if flag == -1 else "failed", iters)
+
+    def bind(self, lb, ub):
+        self._fill(np.zeros(self.m), lb, ub)
+        return self._upper[self.n :]  # the caller's h lives in DAQP's own bound array
+
+    def solve_bound(self, H, q, A):
+        if H is None:
+            return self._call(self._zero_hessian, q, A, LP_SETTINGS)
+        return self._call(H, q, A, {})
 
     def _solve_qp(self, H, q, A, h, lb, ub):
-        return self._call(H, q, A, h, lb, ub)
+        self._fill(h, lb, ub)
+        return self._call(H, q, A, {})
 
     def _solve_lp(self, q, A, h, lb, ub):
-        return self._call(np.zeros((self.n, self.n)), q, A, h, lb, ub, eps_prox=1e-3)
+        self._fill(h, lb, ub)
+        return self._call(self._zero_hessian, q, A, LP_SETTINGS)

@@ -1,0 +1,782 @@
+/* The allocator's per-tick arithmetic, compiled (a CPython extension).
+ *
+ * It computes exactly what allocator/core.py's numpy path computes, in the
+ * same order: G, G^W, N(alpha) = B alpha, the limit rows, the scaled QP rows,
+ * the ratio test, the residual check and the report. The solves stay in
+ * Python (allocator.solvers), on arrays this kernel writes in place:
+ *
+ *   code = k.assemble(f_o, grasps, disturbances, jacobians, biases, R, alpha)
+ *   1 -> stage 1 LP on (A1, h1); code = k.after_lp(x)
+ *   2 -> stage 2 QP on (H2, A2, h2); on refusal k.back_off() and again; k.after_qp(y)
+ *   0 -> out = k.finish()  (None: residual check failed)
+ *  -1 -> input the kernel does not take, or an outcome it does not report
+ *        (infeasible, solver failure): the numpy path handles it.
+ *
+ * Matrices are row-major. A wrench is (force, torque), world axes.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
+#include <numpy/arrayobject.h>
+#include <math.h>
+#include <string.h>
+
+#define RESIDUAL_TOL 1e-6
+#define ACTIVE_TOL 1e-6
+#define ALPHA_BAND 1e-7
+
+enum { ROW_TORQUE = 0, ROW_INTERNAL = 1 };
+
+typedef struct {
+    PyObject_HEAD
+    int k, n6, p, per_axis, ny, n_alpha, nx, analytic;
+    int n_var, n_rows, m, ncols;      /* ncols: columns of A1 this tick */
+    int n_comp, *comp;                /* compensating arms, in order */
+    int *all_arms;                    /* 0 .. k-1 */
+    int *set_len, *set_arms;          /* C_d for every arm d: k x k */
+    int *row_kind, *row_arm, *row_idx;
+    double *row_bound;
+    int *arm_need;                    /* joints a torque row needs from arm i (0: none) */
+    double *w;                        /* W's diagonal, 6k */
+    /* per-tick work */
+    double *G, *GW, *B, *Z, *L, *c, *f0, *fo, *fext, *grasp, *offset, *values, *mmap, *x;
+    double *Ms, *GWs;                 /* a restricted inverse (|C_d| > 1) */
+    double r6[36], wcomp[6], a_fixed[6], a_star[6], y_scale;
+    int has_fixed, have_astar, backed_off, state;
+    PyArrayObject *A1, *h1, *A2, *h2, *H2;
+    PyObject **jac, **bias;           /* this tick's arrays (owned refs) */
+    int *nj;                          /* joints of arm i this tick (-1: no Jacobian) */
+    double *mem;
+} Kernel;
+
+/* ---- small dense helpers ------------------------------------------------ */
+
+static int cholesky6(double *a, int n) {  /* in place, lower; 0 on success */
+    for (int j = 0; j < n; j++) {
+        double s = a[j * n + j];
+        for (int t = 0; t < j; t++) s -= a[j * n + t] * a[j * n + t];
+        if (!(s > 0.0)) return -1;
+        double d = sqrt(s);
+        a[j * n + j] = d;
+        for (int i = j + 1; i < n; i++) {
+            double v = a[i * n + j];
+            for (int t = 0; t < j; t++) v -= a[i * n + t] * a[j * n + t];
+            a[i * n + j] = v / d;
+        }
+    }
+    return 0;
+}
+
+static void chol_solve(const double *l, int n, double *b) {
+    for (int i = 0; i < n; i++) {
+        double v = b[i];
+        for (int t = 0; t < i; t++) v -= l[i * n + t] * b[t];
+        b[i] = v / l[i * n + i];
+    }
+    for (int i = n - 1; i >= 0; i--) {
+        double v = b[i];
+        for (int t = i + 1; t < n; t++) v -= l[t * n + i] * b[t];
+        b[i] = v / l[i * n + i];
+    }
+}
+
+/* G^W over the arms in `arms` (count na): rows 6*na x 6, into gw (row r for
+ * the r-th selected column). G is 6 x n6. Returns -1 when G W G^T is singular. */
+static int weighted_inverse(const Kernel *s, const int *arms, int na, double *m, double *gw) {
+    const int n6 = s->n6;
+    memset(m, 0, 36 * sizeof(double));
+    for (int q = 0; q < na; q++)
+        for (int cidx = 6 * arms[q]; cidx < 6 * arms[q] + 6; cidx++) {
+            const double wc = s->w[cidx];
+            for (int i = 0; i < 6; i++) {
+                const double gi = s->G[i * n6 + cidx] * wc;
+                if (gi == 0.0) continue;
+                for (int j = 0; j < 6; j++) m[i * 6 + j] += gi * s->G[j * n6 + cidx];
+            }
+        }
+    if (cholesky6(m, 6)) return -1;
+    int r = 0;
+    for (int q = 0; q < na; q++)
+        for (int cidx = 6 * arms[q]; cidx < 6 * arms[q] + 6; cidx++, r++) {
+            double *row = gw + 6 * r;
+            for (int i = 0; i < 6; i++) row[i] = s->w[cidx] * s->G[i * n6 + cidx];
+            chol_solve(m, 6, row);
+        }
+    return 0;
+}
+
+/* ---- input conversion ---------------------------------------------------- */
+
+/* A float64 C-contiguous array of exactly `size` elements, or NULL (no error set). */
+static PyArrayObject *as_doubles(PyObject *o, npy_intp size) {
+    PyArrayObject *a = (PyArrayObject *)PyArray_FROMANY(o, NPY_DOUBLE, 0, 0, NPY_ARRAY_IN_ARRAY);
+    if (a == NULL) { PyErr_Clear(); return NULL; }
+    if (PyArray_SIZE(a) != size) { Py_DECREF(a); return NULL; }
+    return a;
+}
+
+static int copy_in(PyObject *o, double *dst, npy_intp size) {
+    PyArrayObject *a = as_doubles(o, size);
+    if (a == NULL) return -1;
+    memcpy(dst, PyArray_DATA(a), size * sizeof(double));
+    Py_DECREF(a);
+    return 0;
+}
+
+static void drop_tick_refs(Kernel *s) {
+    for (int i = 0; i < s->k; i++) {
+        Py_CLEAR(s->jac[i]);
+        Py_CLEAR(s->bias[i]);
+        s->nj[i] = -1;
+    }
+}
+
+/* The per-arm Jacobians (6 x n ndarrays) and biases (n); -1: let numpy decide. */
+static int take_robot(Kernel *s, PyObject *jacs, PyObject *biases) {
+    const int k = s->k;
+    if (jacs != Py_None && (!PySequence_Check(jacs) || PySequence_Size(jacs) != k)) return -1;
+    if (biases != Py_None && (!PySequence_Check(biases) || PySequence_Size(biases) != k)) return -1;
+    for (int i = 0; i < k; i++) {
+        PyObject *j = jacs == Py_None ? NULL : PySequence_GetItem(jacs, i);
+        if (j == NULL && jacs != Py_None) { PyErr_Clear(); return -1; }
+        if (j == NULL || j == Py_None) {
+            Py_XDECREF(j);
+            if (s->arm_need[i]) return -1;  /* a torque limit without a Jacobian */
+            continue;
+        }
+        if (!PyArray_Check(j) || PyArray_NDIM((PyArrayObject *)j) != 2
+            || PyArray_DIM((PyArrayObject *)j, 0) != 6) { Py_DECREF(j); return -1; }
+        npy_intp n = PyArray_DIM((PyArrayObject *)j, 1);
+        PyArrayObject *ja = as_doubles(j, 6 * n);
+        Py_DECREF(j);
+        if (ja == NULL || n < s->arm_need[i]) { Py_XDECREF(ja); return -1; }
+        PyObject *b = biases == Py_None ? NULL : PySequence_GetItem(biases, i);
+        if (b == NULL || b == Py_None) { Py_XDECREF(b); Py_DECREF(ja); PyErr_Clear(); return -1; }
+        if (!PyArray_Check(b)) { Py_DECREF(b); Py_DECREF(ja); return -1; }
+        PyArrayObject *ba = as_doubles(b, n);
+        Py_DECREF(b);
+        if (ba == NULL) { Py_DECREF(ja); return -1; }
+        s->jac[i] = (PyObject *)ja;
+        s->bias[i] = (PyObject *)ba;
+        s->nj[i] = (int)n;
+    }
+    return 0;
+}
+
+/* ---- the tick ------------------------------------------------------------- */
+
+static void grasp_matrix(Kernel *s) {
+    const int n6 = s->n6;
+    for (int i = 0; i < s->k; i++) {
+        const double *r = s->grasp + 3 * i;
+        double *g = s->G + 6 * i;
+        /* S(r) in rows 3-5, columns 0-2 of the block; identities set at init */
+        g[3 * n6 + 1] = -r[2]; g[3 * n6 + 2] = r[1];
+        g[4 * n6 + 0] = r[2];  g[4 * n6 + 2] = -r[0];
+        g[5 * n6 + 0] = -r[1]; g[5 * n6 + 1] = r[0];
+    }
+}
+
+/* B (6k x p) and w_comp: N(alpha) = B alpha (allocator/compensation.py). */
+static int build_compensation(Kernel *s) {
+    const int k = s->k, n6 = s->n6, p = s->p;
+    memset(s->B, 0, (size_t)n6 * p * sizeof(double));
+    memset(s->wcomp, 0, sizeof s->wcomp);
+    for (int d = 0; d < k; d++) {
+        const int ns = s->set_len[d];
+        const double *fe = s->fext + 6 * d;
+        int hit = 0;
+        for (int t = 0; t < 6; t++) hit |= fe[t] != 0.0;
+        if (!ns || !hit) continue;
+        double wd[6];
+        for (int i = 0; i < 6; i++) {
+            double v = 0.0;
+            for (int t = 0; t < 6; t++) v += s->G[i * n6 + 6 * d + t] * fe[t];
+            wd[i] = v;
+            s->wcomp[i] += v;
+        }
+        double u[36];  /* 6 x p */
+        if (s->per_axis) {
+            for (int b = 0; b < 6; b++) {
+                double proj = 0.0;
+                for (int l = 0; l < 6; l++) proj += s->r6[l * 6 + b] * wd[l];
+                for (int a = 0; a < 6; a++) u[a * 6 + b] = s->r6[a * 6 + b] * proj;
+            }
+        } else {
+            for (int a = 0; a < 6; a++) u[a] = wd[a];
+        }
+        const int *arms = s->set_arms + d * k;
+        if (ns == 1) {  /* G_c^-1 = 2 I - G_c */
+            const int cc = arms[0];
+            for (int a = 0; a < 6; a++)
+                for (int col = 0; col < p; col++) {
+                    double v = 0.0;
+                    for (int l = 0; l < 6; l++) {
+                        const double inv = (a == l ? 2.0 : 0.0) - s->G[a * n6 + 6 * cc + l];
+                        v += inv * u[l * p + col];
+                    }
+                    s->B[(6 * cc + a) * p + col] -= v;
+                }
+            continue;
+        }
+        if (weighted_inverse(s, arms, ns, s->Ms, s->GWs)) return -1;
+        for (int q = 0; q < ns; q++)
+            for (int a = 0; a < 6; a++) {
+                const double *row = s->GWs + 6 * (6 * q + a);
+                for (int col = 0; col < p; col++) {
+                    double v = 0.0;
+                    for (int l = 0; l < 6; l++) v += row[l] * u[l * p + col];
+                    s->B[(6 * arms[q] + a) * p + col] -= v;
+                }
+            }
+    }
+    return 0;
+}
+
+/* L (n_rows x 6k) and c: every limit's value = L F + c (allocator/limits.py). */
+static void build_limit_rows(Kernel *s) {
+    const int n6 = s->n6;
+    for (int r = 0; r < s->n_rows; r++) {
+        const int arm = s->row_arm[r], idx = s->row_idx[r];
+        double *lr = s->L + (size_t)r * n6;
+        if (s->row_kind[r] == ROW_TORQUE) {
+            const double *j = (const double *)PyArray_DATA((PyArrayObject *)s->jac[arm]);
+            const int n = s->nj[arm];
+            for (int l = 0; l < 6; l++) lr[6 * arm + l] = j[l * n + idx];
+            s->c[r] = ((const double *)PyArray_DATA((PyArrayObject *)s->bias[arm]))[idx];
+            continue;
+        }
+        /* row idx of R6^T (I - G^W G) restricted to arm's six rows */
+        for (int col = 0; col < n6; col++) {
+            double v = 0.0;
+            for (int l = 0; l < 6; l++) {
+                const double rl = s->r6[l * 6 + idx];
+                if (rl == 0.0) continue;
+                const int i = 6 * arm + l;
+                double pij = (i == col) ? 1.0 : 0.0;
+                for (int t = 0; t < 6; t++) pij -= s->GW[i * 6 + t] * s->G[t * n6 + col];
+                v += rl * pij;
+            }
+            lr[col] = v;
+        }
+        double cv = 0.0;
+        for (int col = 0; col < n6; col++) cv += lr[col] * s->fext[col];
+        s->c[r] = cv;
+    }
+}
+
+static int stage2_rows(Kernel *s, double back_off) {
+    /* h2 = h1 - A1[:, ny:] a, a = max(a_star - back_off, 0); A2 = A1[:, :ny] */
+    const int m = s->m, ny = s->ny, nc = s->ncols;
+    const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+    double *A2 = PyArray_DATA(s->A2), *h2 = PyArray_DATA(s->h2);
+    double a[6];
+    const int na = nc - ny;
+    for (int t = 0; t < na; t++) a[t] = s->have_astar ? fmax(s->a_star[t] - back_off, 0.0) : 0.0;
+    for (int r = 0; r < m; r++) {
+        const double *row = A1 + (size_t)r * nc;
+        memcpy(A2 + (size_t)r * ny, row, ny * sizeof(double));
+        double v = h1[r];
+        if (s->have_astar)
+            for (int t = 0; t < na; t++) v -= row[ny + t] * a[t];
+        h2[r] = v;
+    }
+    return 2;
+}
+
+static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "assemble takes 7 arguments");
+        return NULL;
+    }
+    const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny;
+    drop_tick_refs(s);
+    s->state = -1;
+#define FALLBACK do { drop_tick_refs(s); return PyLong_FromLong(-1); } while (0)
+    if (copy_in(args[0], s->fo, 6) || copy_in(args[1], s->grasp, 3 * k)) FALLBACK;
+    if (args[2] == Py_None) memset(s->fext, 0, n6 * sizeof(double));
+    else if (copy_in(args[2], s->fext, n6)) FALLBACK;
+    memset(s->r6, 0, sizeof s->r6);
+    if (args[5] == Py_None) {
+        for (int i = 0; i < 6; i++) s->r6[i * 7] = 1.0;
+    } else {
+        double rot[9];
+        if (copy_in(args[5], rot, 9)) FALLBACK;
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) s->r6[i * 6 + j] = s->r6[(i + 3) * 6 + j + 3] = rot[i * 3 + j];
+    }
+    const int fixed = args[6] != Py_None;
+    if (fixed) {  /* a scalar, or p components */
+        PyArrayObject *a = (PyArrayObject *)PyArray_FROMANY(args[6], NPY_DOUBLE, 0, 0, NPY_ARRAY_IN_ARRAY);
+        if (a == NULL) { PyErr_Clear(); FALLBACK; }
+        const npy_intp na = PyArray_SIZE(a);
+        const double *ad = PyArray_DATA(a);
+        if (na == 1) for (int t = 0; t < p; t++) s->a_fixed[t] = ad[0];
+        else if (na == p) for (int t = 0; t < p; t++) s->a_fixed[t] = ad[t];
+        else { Py_DECREF(a); FALLBACK; }
+        Py_DECREF(a);
+    } else {
+        for (int t = 0; t < p; t++) s->a_fixed[t] = 1.0;
+    }
+    if (!s->analytic && fixed != (s->n_alpha == 0)) FALLBACK;  /* the numpy path's business */
+    if (take_robot(s, args[3], args[4])) FALLBACK;
+
+    grasp_matrix(s);
+    if (weighted_inverse(s, s->all_arms, k, s->Ms, s->GW)) FALLBACK;
+    if (build_compensation(s)) FALLBACK;
+    for (int r = 0; r < n6; r++) {
+        double v = 0.0;
+        for (int t = 0; t < 6; t++) v += s->GW[r * 6 + t] * s->fo[t];
+        s->f0[r] = v;
+    }
+    s->have_astar = 0;
+    s->backed_off = 0;
+    s->has_fixed = fixed || s->analytic;
+    if (s->analytic) { s->state = 0; return PyLong_FromLong(0); }
+
+    build_limit_rows(s);
+    s->y_scale = 1.0;
+    if (ny) {
+        double ys = 1.0;
+        for (int t = 0; t < 6; t++) ys = fmax(ys, fmax(fabs(s->fo[t]), fabs(s->wcomp[t])));
+        s->y_scale = ys;
+        const int c0 = s->comp[0];
+        for (int col = 0; col + 1 < s->n_comp; col++) {
+            const int j = s->comp[col + 1];
+            for (int a = 0; a < 6; a++)
+                for (int b = 0; b < 6; b++)
+                    s->Z[(6 * c0 + a) * ny + 6 * col + b] =
+                        s->G[a * n6 + 6 * c0 + b] - (a == b ? 1.0 : 0.0) - s->G[a * n6 + 6 * j + b];
+        }
+    }
+    /* M = [Z y_scale, B] (alpha free) or Z y_scale (alpha fixed); offset = f0 (+ B alpha) */
+    const int nc = s->ncols = fixed ? ny : ny + p;
+    for (int r = 0; r < n6; r++) {
+        for (int t = 0; t < ny; t++) s->mmap[r * nc + t] = s->Z[r * ny + t] * s->y_scale;
+        double off = s->f0[r];
+        for (int t = 0; t < p; t++) {
+            if (fixed) off += s->B[r * p + t] * s->a_fixed[t];
+            else s->mmap[r * nc + ny + t] = s->B[r * p + t];
+        }
+        s->offset[r] = off;
+    }
+    const int nv = s->n_var;
+    double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+    for (int r = 0; r < s->n_rows; r++) {
+        const double *lr = s->L + (size_t)r * n6;
+        double v = s->c[r];
+        for (int col = 0; col < n6; col++) v += lr[col] * s->offset[col];
+        s->values[r] = v;
+        if (r >= nv) {  /* a fixed limit (an arm outside C) already over: infeasible */
+            if (fabs(v) > s->row_bound[r] * (1 + RESIDUAL_TOL)) FALLBACK;
+            continue;
+        }
+        for (int t = 0; t < nc; t++) {
+            double a = 0.0;
+            for (int col = 0; col < n6; col++) a += lr[col] * s->mmap[col * nc + t];
+            a /= s->row_bound[r];
+            A1[r * nc + t] = a;
+            A1[(r + nv) * nc + t] = -a;
+        }
+        const double vs = v / s->row_bound[r];
+        h1[r] = 1.0 - vs;
+        h1[r + nv] = 1.0 + vs;
+    }
+    if (ny) {  /* stage 2's Hessian: Zw^T Zw / max diag, Zw = Z y_scale / sqrt(w) */
+        double *H2 = PyArray_DATA(s->H2);
+        double dmax = 0.0;
+        for (int a = 0; a < ny; a++)
+            for (int b = 0; b < ny; b++) {
+                double v = 0.0;
+                for (int r = 0; r < n6; r++) {
+                    const double za = s->Z[r * ny + a], zb = s->Z[r * ny + b];
+                    if (za != 0.0 && zb != 0.0) v += za * zb * s->y_scale * s->y_scale / s->w[r];
+                }
+                H2[a * ny + b] = v;
+                if (a == b) dmax = fmax(dmax, v);
+            }
+        for (int t = 0; t < ny * ny; t++) H2[t] /= dmax;
+    }
+    if (s->nx == 0) {
+        for (int r = 0; r < s->m; r++) if (-h1[r] > RESIDUAL_TOL) FALLBACK;  /* infeasible */
+        s->state = 0;
+        return PyLong_FromLong(0);
+    }
+    if (s->n_alpha && s->m) { s->state = 1; return PyLong_FromLong(1); }
+    if (s->n_alpha) {  /* nothing limits alpha */
+        for (int t = 0; t < ny; t++) s->x[t] = 0.0;
+        for (int t = 0; t < p; t++) s->x[ny + t] = s->a_star[t] = 1.0;
+        s->have_astar = 1;
+        if (!ny) { s->state = 0; return PyLong_FromLong(0); }
+    }
+    s->state = stage2_rows(s, 0.0);
+    return PyLong_FromLong(s->state);
+#undef FALLBACK
+}
+
+static int read_solution(PyObject *o, double *dst, int n) {
+    PyArrayObject *a = as_doubles(o, n);
+    if (a == NULL) return -1;
+    memcpy(dst, PyArray_DATA(a), n * sizeof(double));
+    Py_DECREF(a);
+    return 0;
+}
+
+static PyObject *Kernel_after_lp(Kernel *s, PyObject *x) {
+    if (s->state != 1) { PyErr_SetString(PyExc_RuntimeError, "after_lp out of order"); return NULL; }
+    const int ny = s->ny, nc = s->ncols, m = s->m;
+    if (read_solution(x, s->x, s->nx)) { s->state = -1; return PyLong_FromLong(-1); }
+    if (!s->per_axis) {  /* exact ratio test on alpha with y held (core._ratio_test) */
+        const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+        double smallest = HUGE_VAL;
+        int any = 0;
+        for (int r = 0; r < m; r++) {
+            const double a = A1[r * nc + nc - 1];
+            if (!(a > 1e-12)) continue;
+            double slack = h1[r];
+            for (int t = 0; t < nc - 1; t++) slack -= A1[r * nc + t] * s->x[t];
+            smallest = fmin(smallest, slack / a);
+            any = 1;
+        }
+        const double alpha = any ? fmin(1.0, smallest) : 1.0;
+        if (alpha >= 0.0) s->x[nc - 1] = alpha;
+    }
+    if (!ny) { s->state = 0; return PyLong_FromLong(0); }
+    for (int t = 0; t < s->p; t++) s->a_star[t] = fmin(fmax(s->x[ny + t], 0.0), 1.0);
+    s->have_astar = 1;
+    s->state = stage2_rows(s, 0.0);
+    return PyLong_FromLong(s->state);
+}
+
+static PyObject *Kernel_back_off(Kernel *s, PyObject *unused) {
+    if (s->state != 2 || !s->have_astar || s->backed_off) Py_RETURN_FALSE;
+    s->backed_off = 1;
+    stage2_rows(s, ALPHA_BAND);
+    Py_RETURN_TRUE;
+}
+
+static PyObject *Kernel_after_qp(Kernel *s, PyObject *y) {
+    if (s->state != 2) { PyErr_SetString(PyExc_RuntimeError, "after_qp out of order"); return NULL; }
+    if (read_solution(y, s->x, s->ny)) { s->state = -1; return PyLong_FromLong(-1); }
+    if (s->have_astar)
+        for (int t = 0; t < s->p; t++)
+            s->x[s->ny + t] = fmax(s->a_star[t] - (s->backed_off ? ALPHA_BAND : 0.0), 0.0);
+    s->state = 0;
+    return PyLong_FromLong(0);
+}
+
+static PyObject *new_vector(npy_intp n, double **data) {
+    PyObject *a = PyArray_SimpleNew(1, &n, NPY_DOUBLE);
+    if (a) *data = PyArray_DATA((PyArrayObject *)a);
+    return a;
+}
+
+static PyObject *new_matrix(npy_intp r, npy_intp c, double **data) {
+    npy_intp dims[2] = {r, c};
+    PyObject *a = PyArray_SimpleNew(2, dims, NPY_DOUBLE);
+    if (a) *data = PyArray_DATA((PyArrayObject *)a);
+    return a;
+}
+
+/* (alpha, wrenches, torques, internal, object_wrench, residual, analytic_wrenches,
+ *  max_limit_ratio, active rows, violated rows, row values) or None. */
+static PyObject *Kernel_finish(Kernel *s, PyObject *unused) {
+    if (s->state != 0) { PyErr_SetString(PyExc_RuntimeError, "finish out of order"); return NULL; }
+    s->state = -1;
+    const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny, nx = s->nx;
+    if (!s->analytic && s->m && nx) {  /* every row met, whatever the solver claimed */
+        const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+        const int nc = s->ncols;
+        for (int r = 0; r < s->m; r++) {
+            double v = -h1[r];
+            for (int t = 0; t < nc; t++) v += A1[r * nc + t] * s->x[t];
+            if (v > RESIDUAL_TOL) { drop_tick_refs(s); Py_RETURN_NONE; }
+        }
+    }
+    double alpha[6];
+    for (int t = 0; t < p; t++)
+        alpha[t] = s->has_fixed ? s->a_fixed[t] : fmin(fmax(s->x[ny + t], 0.0), 1.0);
+    double *f, *fa, *iw, *ow, *res, *av = NULL;
+    PyObject *wrenches = new_matrix(k, 6, &f), *analytic = new_matrix(k, 6, &fa);
+    PyObject *internal = new_matrix(k, 6, &iw), *obj = new_vector(6, &ow), *resid = new_vector(6, &res);
+    PyObject *alpha_out = s->per_axis ? new_vector(6, &av) : PyFloat_FromDouble(alpha[0]);
+    PyObject *torques = PyList_New(k);
+    PyObject *values = NULL, *active = NULL, *violated = NULL, *out = NULL;
+    if (!wrenches || !analytic || !internal || !obj || !resid || !alpha_out || !torques) goto done;
+    if (av) memcpy(av, alpha, 6 * sizeof(double));
+    double loaded[6 * 64], *ld = n6 <= 6 * 64 ? loaded : PyMem_Malloc(n6 * sizeof(double));
+    if (ld == NULL) { PyErr_NoMemory(); goto done; }
+    for (int r = 0; r < n6; r++) {
+        double v = s->f0[r];
+        for (int t = 0; t < p; t++) v += s->B[r * p + t] * alpha[t];
+        fa[r] = v;
+        for (int t = 0; t < ny; t++) v += s->Z[r * ny + t] * s->y_scale * s->x[t];
+        f[r] = v;
+        ld[r] = v + s->fext[r];
+    }
+    for (int i = 0; i < 6; i++) {
+        double v = 0.0;
+        for (int col = 0; col < n6; col++) v += s->G[i * n6 + col] * ld[col];
+        ow[i] = v;
+        res[i] = v - s->fo[i];
+    }
+    for (int i = 0; i < k; i++) {
+        double tmp[6];
+        for (int l = 0; l < 6; l++) {
+            const int r = 6 * i + l;
+            double v = ld[r];
+            for (int t = 0; t < 6; t++) v -= s->GW[r * 6 + t] * ow[t];
+            tmp[l] = v;
+        }
+        for (int q = 0; q < 6; q++) {
+            double v = 0.0;
+            for (int l = 0; l < 6; l++) v += tmp[l] * s->r6[l * 6 + q];
+            iw[6 * i + q] = v;
+        }
+        PyObject *tau;
+        if (s->nj[i] < 0) {
+            tau = Py_None;
+            Py_INCREF(tau);
+        } else {
+            const int n = s->nj[i];
+            double *td;
+            tau = new_vector(n, &td);
+            if (tau == NULL) { if (ld != loaded) PyMem_Free(ld); goto done; }
+            const double *j = PyArray_DATA((PyArrayObject *)s->jac[i]);
+            const double *b = PyArray_DATA((PyArrayObject *)s->bias[i]);
+            for (int q = 0; q < n; q++) {
+                double v = b[q];
+                for (int l = 0; l < 6; l++) v += j[l * n + q] * f[6 * i + l];
+                td[q] = v;
+            }
+        }
+        PyList_SET_ITEM(torques, i, tau);
+    }
+    if (ld != loaded) PyMem_Free(ld);
+    double *vals;
+    values = new_vector(s->n_rows, &vals);
+    active = PyList_New(0);
+    violated = PyList_New(0);
+    if (!values || !active || !violated) goto done;
+    double max_ratio = 0.0;
+    for (int r = 0; r < s->n_rows; r++) {
+        const int arm = s->row_arm[r], idx = s->row_idx[r];
+        const double v = s->row_kind[r] == ROW_TORQUE
+            ? ((const double *)PyArray_DATA((PyArrayObject *)PyList_GET_ITEM(torques, arm)))[idx]
+            : iw[6 * arm + idx];
+        vals[r] = v;
+        const double ratio = fabs(v) / s->row_bound[r];
+        if (ratio > max_ratio) max_ratio = ratio;
+        if (ratio >= 1 - ACTIVE_TOL || ratio > 1 + RESIDUAL_TOL) {
+            PyObject *idx_obj = PyLong_FromLong(r);
+            if (idx_obj == NULL) goto done;
+            int err = 0;
+            if (ratio >= 1 - ACTIVE_TOL) err |= PyList_Append(active, idx_obj);
+            if (ratio > 1 + RESIDUAL_TOL) err |= PyList_Append(violated, idx_obj);
+            Py_DECREF(idx_obj);
+            if (err) goto done;
+        }
+    }
+    PyObject *ratio_obj = PyFloat_FromDouble(max_ratio);
+    if (ratio_obj == NULL) goto done;
+    out = PyTuple_Pack(11, alpha_out, wrenches, torques, internal, obj, resid, analytic,
+                       ratio_obj, active, violated, values);
+    Py_DECREF(ratio_obj);
+done:
+    Py_XDECREF(alpha_out); Py_XDECREF(wrenches); Py_XDECREF(torques); Py_XDECREF(internal);
+    Py_XDECREF(obj); Py_XDECREF(resid); Py_XDECREF(analytic); Py_XDECREF(values);
+    Py_XDECREF(active); Py_XDECREF(violated);
+    drop_tick_refs(s);
+    return out;
+}
+
+/* ---- construction ----------------------------------------------------------- */
+
+static int int_list(PyObject *seq, int *dst, int n, const char *what) {
+    PyObject *f = PySequence_Fast(seq, what);
+    if (f == NULL) return -1;
+    if (PySequence_Fast_GET_SIZE(f) != n) {
+        PyErr_Format(PyExc_ValueError, "%s: %d entries expected", what, n);
+        Py_DECREF(f);
+        return -1;
+    }
+    for (int i = 0; i < n; i++) {
+        long v = PyLong_AsLong(PySequence_Fast_GET_ITEM(f, i));
+        if (v == -1 && PyErr_Occurred()) { Py_DECREF(f); return -1; }
+        dst[i] = (int)v;
+    }
+    Py_DECREF(f);
+    return 0;
+}
+
+static PyArrayObject *work_array(PyObject *o, npy_intp rows, npy_intp cols, const char *what) {
+    if (!PyArray_Check(o) || PyArray_TYPE((PyArrayObject *)o) != NPY_DOUBLE
+        || !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)o) || !PyArray_ISWRITEABLE((PyArrayObject *)o)
+        || PyArray_SIZE((PyArrayObject *)o) != rows * cols) {
+        PyErr_Format(PyExc_ValueError, "%s: a writeable C-contiguous float64 array of %zd x %zd expected",
+                     what, (Py_ssize_t)rows, (Py_ssize_t)cols);
+        return NULL;
+    }
+    Py_INCREF(o);
+    return (PyArrayObject *)o;
+}
+
+/* Kernel(k, p, ny, n_alpha, analytic, w, comp, sets, rows, n_var, A1, h1, A2, h2, H2)
+ * sets: per arm the tuple C_d; rows: (kind, arm, index, bound) for every limit row,
+ * the variable ones (n_var) first. */
+static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
+    int k, p, ny, n_alpha, analytic, n_var;
+    PyObject *w, *comp, *sets, *rows, *A1, *h1, *A2, *h2, *H2;
+    if (!PyArg_ParseTuple(args, "iiiipOOOOiOOOOO", &k, &p, &ny, &n_alpha, &analytic, &w, &comp, &sets,
+                          &rows, &n_var, &A1, &h1, &A2, &h2, &H2))
+        return -1;
+    if (k < 1 || (p != 1 && p != 6) || ny < 0 || n_alpha < 0 || n_var < 0) {
+        PyErr_SetString(PyExc_ValueError, "bad structure");
+        return -1;
+    }
+    s->k = k; s->n6 = 6 * k; s->p = p; s->per_axis = p == 6; s->ny = ny; s->n_alpha = n_alpha;
+    s->nx = ny + n_alpha; s->analytic = analytic; s->n_var = n_var; s->m = 2 * n_var;
+    PyObject *rf = PySequence_Fast(rows, "rows");
+    if (rf == NULL) return -1;
+    const int n_rows = s->n_rows = (int)PySequence_Fast_GET_SIZE(rf);
+    const int n6 = s->n6, nc = s->nx > 0 ? s->nx : 1;
+    const size_t doubles = (size_t)n6                       /* w */
+        + 6 * (size_t)n6 + (size_t)n6 * 6 + (size_t)n6 * p   /* G, GW, B */
+        + (size_t)n6 * (ny ? ny : 1) + (size_t)n_rows * n6 + n_rows  /* Z, L, c */
+        + n6 + 6 + n6 + 3 * (size_t)k + n6 + n_rows          /* f0, fo, fext, grasp, offset, values */
+        + (size_t)n6 * (ny + p) + nc + 36 + (size_t)n6 * 6 + n_rows; /* mmap, x, Ms, GWs, bound */
+    s->mem = PyMem_Calloc(doubles, sizeof(double));
+    const size_t ints = 2 * (size_t)k + (size_t)k * k + 3 * (size_t)n_rows + 3 * (size_t)k;
+    int *imem = PyMem_Calloc(ints, sizeof(int));
+    s->jac = PyMem_Calloc(k, sizeof(PyObject *));
+    s->bias = PyMem_Calloc(k, sizeof(PyObject *));
+    if (!s->mem || !imem || !s->jac || !s->bias) { Py_DECREF(rf); PyErr_NoMemory(); return -1; }
+    double *d = s->mem;
+    s->w = d; d += n6;
+    s->G = d; d += 6 * n6;
+    s->GW = d; d += n6 * 6;
+    s->B = d; d += n6 * p;
+    s->Z = d; d += n6 * (ny ? ny : 1);
+    s->L = d; d += (size_t)n_rows * n6;
+    s->c = d; d += n_rows;
+    s->f0 = d; d += n6;
+    s->fo = d; d += 6;
+    s->fext = d; d += n6;
+    s->grasp = d; d += 3 * k;
+    s->offset = d; d += n6;
+    s->values = d; d += n_rows;
+    s->mmap = d; d += n6 * (ny + p);
+    s->x = d; d += nc;
+    s->Ms = d; d += 36;
+    s->GWs = d; d += n6 * 6;
+    s->row_bound = d; d += n_rows;
+    s->comp = imem; imem += k;
+    s->all_arms = imem; imem += k;
+    s->set_len = imem; imem += k;
+    s->set_arms = imem; imem += k * k;
+    s->row_kind = imem; imem += n_rows;
+    s->row_arm = imem; imem += n_rows;
+    s->row_idx = imem; imem += n_rows;
+    s->arm_need = imem; imem += k;
+    s->nj = imem; imem += k;
+    for (int i = 0; i < k; i++) { s->all_arms[i] = i; s->nj[i] = -1; }
+
+    PyArrayObject *wa = as_doubles(w, n6);
+    if (wa == NULL) { Py_DECREF(rf); PyErr_SetString(PyExc_ValueError, "w: 6k weights expected"); return -1; }
+    memcpy(s->w, PyArray_DATA(wa), n6 * sizeof(double));
+    Py_DECREF(wa);
+    s->n_comp = (int)PySequence_Size(comp);
+    if (s->n_comp < 0 || s->n_comp > k || int_list(comp, s->comp, s->n_comp, "comp")) { Py_DECREF(rf); return -1; }
+    if (ny != 6 * (s->n_comp > 1 ? s->n_comp - 1 : 0)) {
+        Py_DECREF(rf);
+        PyErr_SetString(PyExc_ValueError, "ny does not match the compensating arms");
+        return -1;
+    }
+    if (PySequence_Size(sets) != k) { Py_DECREF(rf); PyErr_SetString(PyExc_ValueError, "sets: k entries expected"); return -1; }
+    for (int i = 0; i < k; i++) {
+        PyObject *si = PySequence_GetItem(sets, i);
+        if (si == NULL) { Py_DECREF(rf); return -1; }
+        int n = (int)PySequence_Size(si);
+        int bad = n < 0 || n > k || int_list(si, s->set_arms + i * k, n, "set");
+        Py_DECREF(si);
+        if (bad) { Py_DECREF(rf); if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "bad set"); return -1; }
+        s->set_len[i] = n;
+    }
+    for (int r = 0; r < n_rows; r++) {
+        int kind, arm, idx;
+        double bound;
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(rf, r), "iiid", &kind, &arm, &idx, &bound)) { Py_DECREF(rf); return -1; }
+        if (arm < 0 || arm >= k || idx < 0 || (kind == ROW_INTERNAL && idx > 5) || !(bound > 0)) {
+            Py_DECREF(rf);
+            PyErr_SetString(PyExc_ValueError, "bad limit row");
+            return -1;
+        }
+        s->row_kind[r] = kind; s->row_arm[r] = arm; s->row_idx[r] = idx; s->row_bound[r] = bound;
+        if (kind == ROW_TORQUE && idx + 1 > s->arm_need[arm]) s->arm_need[arm] = idx + 1;
+    }
+    Py_DECREF(rf);
+    for (int i = 0; i < k; i++) {  /* G's identity blocks; a tick writes S(r_i) */
+        for (int a = 0; a < 6; a++) s->G[a * n6 + 6 * i + a] = 1.0;
+    }
+    for (int col = 0; col + 1 < s->n_comp; col++) {  /* Z's identity blocks */
+        const int j = s->comp[col + 1];
+        for (int a = 0; a < 6; a++) s->Z[(6 * j + a) * ny + 6 * col + a] = 1.0;
+    }
+    const int m = s->m, a1c = s->nx;
+    if (!(s->A1 = work_array(A1, m, a1c, "A1")) || !(s->h1 = work_array(h1, m, 1, "h1"))
+        || !(s->A2 = work_array(A2, m, ny, "A2")) || !(s->h2 = work_array(h2, m, 1, "h2"))
+        || !(s->H2 = work_array(H2, ny, ny, "H2")))
+        return -1;
+    s->state = -1;
+    return 0;
+}
+
+static void Kernel_dealloc(Kernel *s) {
+    if (s->jac) drop_tick_refs(s);
+    Py_XDECREF(s->A1); Py_XDECREF(s->h1); Py_XDECREF(s->A2); Py_XDECREF(s->h2); Py_XDECREF(s->H2);
+    PyMem_Free(s->mem);
+    PyMem_Free(s->comp);
+    PyMem_Free(s->jac);
+    PyMem_Free(s->bias);
+    Py_TYPE(s)->tp_free((PyObject *)s);
+}
+
+static PyMethodDef Kernel_methods[] = {
+    {"assemble", (PyCFunction)(void (*)(void))Kernel_assemble, METH_FASTCALL,
+     "assemble(f_o, grasps, disturbances, jacobians, biases, rotation, alpha) -> code"},
+    {"after_lp", (PyCFunction)Kernel_after_lp, METH_O, "after_lp(x) -> code"},
+    {"back_off", (PyCFunction)Kernel_back_off, METH_NOARGS, "back_off() -> bool"},
+    {"after_qp", (PyCFunction)Kernel_after_qp, METH_O, "after_qp(y) -> code"},
+    {"finish", (PyCFunction)Kernel_finish, METH_NOARGS, "finish() -> tuple or None"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject KernelType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "_fastpath.Kernel",
+    .tp_basicsize = sizeof(Kernel),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The allocator's compiled per-tick arithmetic (see allocator/_fastpath.c).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Kernel_init,
+    .tp_dealloc = (destructor)Kernel_dealloc,
+    .tp_methods = Kernel_methods,
+};
+
+static struct PyModuleDef fastpath_module = {
+    PyModuleDef_HEAD_INIT, "_fastpath", "The allocator's compiled per-tick arithmetic.", -1, NULL, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__fastpath(void) {
+    import_array();
+    if (PyType_Ready(&KernelType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&fastpath_module);
+    if (m == NULL) return NULL;
+    Py_INCREF(&KernelType);
+    if (PyModule_AddObject(m, "Kernel", (PyObject *)&KernelType) < 0) {
+        Py_DECREF(&KernelType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
