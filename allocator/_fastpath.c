@@ -41,6 +41,7 @@ typedef struct {
     /* per-tick work */
     double *G, *GW, *B, *Z, *L, *c, *f0, *fo, *fext, *grasp, *offset, *values, *mmap, *x;
     double *Ms, *GWs;                 /* a restricted inverse (|C_d| > 1) */
+    double *RP;                       /* one arm's rotated projector rows (6 x 6k) */
     double r6[36], wcomp[6], a_fixed[6], a_star[6], y_scale;
     int has_fixed, have_astar, backed_off, state;
     PyArrayObject *A1, *h1, *A2, *h2, *H2;
@@ -51,64 +52,116 @@ typedef struct {
 
 /* ---- small dense helpers ------------------------------------------------ */
 
-static int cholesky6(double *a, int n) {  /* in place, lower; 0 on success */
-    for (int j = 0; j < n; j++) {
-        double s = a[j * n + j];
-        for (int t = 0; t < j; t++) s -= a[j * n + t] * a[j * n + t];
-        if (!(s > 0.0)) return -1;
-        double d = sqrt(s);
-        a[j * n + j] = d;
-        for (int i = j + 1; i < n; i++) {
-            double v = a[i * n + j];
-            for (int t = 0; t < j; t++) v -= a[i * n + t] * a[j * n + t];
-            a[i * n + j] = v / d;
+static inline void cross(const double *a, const double *b, double *out) {
+    out[0] = a[1] * b[2] - a[2] * b[1];
+    out[1] = a[2] * b[0] - a[0] * b[2];
+    out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* Inverse of a symmetric positive definite 6 x 6 matrix (Cholesky); -1 if it is not. */
+static int spd_inverse6(const double *a, double *inv) {
+    double l[36], rdiag[6];
+    for (int j = 0; j < 6; j++) {
+        double sum = a[j * 6 + j];
+        for (int t = 0; t < j; t++) sum -= l[j * 6 + t] * l[j * 6 + t];
+        if (!(sum > 0.0)) return -1;
+        const double d = sqrt(sum);
+        l[j * 6 + j] = d;
+        rdiag[j] = 1.0 / d;
+        for (int i = j + 1; i < 6; i++) {
+            double v = a[i * 6 + j];
+            for (int t = 0; t < j; t++) v -= l[i * 6 + t] * l[j * 6 + t];
+            l[i * 6 + j] = v * rdiag[j];
         }
+    }
+    for (int col = 0; col < 6; col++) {  /* solve L L^T x = e_col */
+        double y[6];
+        for (int i = 0; i < 6; i++) {
+            double v = i == col ? 1.0 : 0.0;
+            for (int t = 0; t < i; t++) v -= l[i * 6 + t] * y[t];
+            y[i] = v * rdiag[i];
+        }
+        for (int i = 5; i >= 0; i--) {
+            double v = y[i];
+            for (int t = i + 1; t < 6; t++) v -= l[t * 6 + i] * y[t];
+            y[i] = v * rdiag[i];
+        }
+        for (int i = 0; i < 6; i++) inv[i * 6 + col] = y[i];
     }
     return 0;
 }
 
-static void chol_solve(const double *l, int n, double *b) {
-    for (int i = 0; i < n; i++) {
-        double v = b[i];
-        for (int t = 0; t < i; t++) v -= l[i * n + t] * b[t];
-        b[i] = v / l[i * n + i];
+/* G^W over the arms in `arms` (count na) into gw (6 na x 6, in the arms' order):
+ * W_S G_S^T M^-1 with M = G_S W_S G_S^T = [[m I, -S(c)], [S(c), Q]], m = sum m_i,
+ * c = sum m_i r_i, Q = sum (j_i I + m_i (|r_i|^2 I - r_i r_i^T)); and arm i's rows
+ * W_i G_i^T M^-1 = [m_i (M^-1_top - S(r_i) M^-1_bottom); j_i M^-1_bottom].
+ * Returns -1 when M is singular. */
+static int weighted_inverse(const Kernel *s, const int *arms, int na, double *minv, double *gw) {
+    double msum = 0.0, c[3] = {0.0, 0.0, 0.0}, q[9] = {0.0};
+    for (int t = 0; t < na; t++) {
+        const double *r = s->grasp + 3 * arms[t];
+        const double mi = s->w[6 * arms[t]], ji = s->w[6 * arms[t] + 3];
+        const double rr = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+        msum += mi;
+        for (int e = 0; e < 3; e++) {
+            c[e] += mi * r[e];
+            for (int f = 0; f < 3; f++) q[e * 3 + f] += mi * ((e == f ? rr : 0.0) - r[e] * r[f]) + (e == f ? ji : 0.0);
+        }
     }
-    for (int i = n - 1; i >= 0; i--) {
-        double v = b[i];
-        for (int t = i + 1; t < n; t++) v -= l[t * n + i] * b[t];
-        b[i] = v / l[i * n + i];
+    double m[36] = {0.0};
+    const double sc[9] = {0.0, -c[2], c[1], c[2], 0.0, -c[0], -c[1], c[0], 0.0};
+    for (int e = 0; e < 3; e++) {
+        m[e * 6 + e] = msum;
+        for (int f = 0; f < 3; f++) {
+            m[e * 6 + 3 + f] = -sc[e * 3 + f];
+            m[(3 + e) * 6 + f] = sc[e * 3 + f];
+            m[(3 + e) * 6 + 3 + f] = q[e * 3 + f];
+        }
     }
-}
-
-/* G^W over the arms in `arms` (count na): rows 6*na x 6, into gw (row r for
- * the r-th selected column). G is 6 x n6. Returns -1 when G W G^T is singular. */
-static int weighted_inverse(const Kernel *s, const int *arms, int na, double *m, double *gw) {
-    const int n6 = s->n6;
-    memset(m, 0, 36 * sizeof(double));
-    for (int q = 0; q < na; q++)
-        for (int cidx = 6 * arms[q]; cidx < 6 * arms[q] + 6; cidx++) {
-            const double wc = s->w[cidx];
-            for (int i = 0; i < 6; i++) {
-                const double gi = s->G[i * n6 + cidx] * wc;
-                if (gi == 0.0) continue;
-                for (int j = 0; j < 6; j++) m[i * 6 + j] += gi * s->G[j * n6 + cidx];
+    if (spd_inverse6(m, minv)) return -1;
+    for (int t = 0; t < na; t++) {
+        const double *r = s->grasp + 3 * arms[t];
+        const double mi = s->w[6 * arms[t]], ji = s->w[6 * arms[t] + 3];
+        double *g = gw + 36 * t;
+        for (int col = 0; col < 6; col++) {
+            const double bot[3] = {minv[18 + col], minv[24 + col], minv[30 + col]};
+            double rxb[3];
+            cross(r, bot, rxb);
+            for (int e = 0; e < 3; e++) {
+                g[e * 6 + col] = mi * (minv[e * 6 + col] - rxb[e]);
+                g[(3 + e) * 6 + col] = ji * bot[e];
             }
         }
-    if (cholesky6(m, 6)) return -1;
-    int r = 0;
-    for (int q = 0; q < na; q++)
-        for (int cidx = 6 * arms[q]; cidx < 6 * arms[q] + 6; cidx++, r++) {
-            double *row = gw + 6 * r;
-            for (int i = 0; i < 6; i++) row[i] = s->w[cidx] * s->G[i * n6 + cidx];
-            chol_solve(m, 6, row);
-        }
+    }
     return 0;
+}
+
+/* G v for a stacked wrench v (6k): (sum f_i, sum r_i x f_i + t_i). */
+static void grasp_times(const Kernel *s, const double *v, double *out) {
+    for (int e = 0; e < 6; e++) out[e] = 0.0;
+    for (int i = 0; i < s->k; i++) {
+        const double *f = v + 6 * i;
+        double rxf[3];
+        cross(s->grasp + 3 * i, f, rxf);
+        for (int e = 0; e < 3; e++) {
+            out[e] += f[e];
+            out[3 + e] += rxf[e] + f[3 + e];
+        }
+    }
 }
 
 /* ---- input conversion ---------------------------------------------------- */
 
 /* A float64 C-contiguous array of exactly `size` elements, or NULL (no error set). */
 static PyArrayObject *as_doubles(PyObject *o, npy_intp size) {
+    if (PyArray_CheckExact(o)) {  /* the common case, without PyArray_FromAny's machinery */
+        PyArrayObject *arr = (PyArrayObject *)o;
+        if (PyArray_TYPE(arr) == NPY_DOUBLE && PyArray_ISCARRAY_RO(arr) && PyArray_ISNOTSWAPPED(arr)) {
+            if (PyArray_SIZE(arr) != size) return NULL;
+            Py_INCREF(o);
+            return arr;
+        }
+    }
     PyArrayObject *a = (PyArrayObject *)PyArray_FROMANY(o, NPY_DOUBLE, 0, 0, NPY_ARRAY_IN_ARRAY);
     if (a == NULL) { PyErr_Clear(); return NULL; }
     if (PyArray_SIZE(a) != size) { Py_DECREF(a); return NULL; }
@@ -188,13 +241,13 @@ static int build_compensation(Kernel *s) {
         int hit = 0;
         for (int t = 0; t < 6; t++) hit |= fe[t] != 0.0;
         if (!ns || !hit) continue;
-        double wd[6];
-        for (int i = 0; i < 6; i++) {
-            double v = 0.0;
-            for (int t = 0; t < 6; t++) v += s->G[i * n6 + 6 * d + t] * fe[t];
-            wd[i] = v;
-            s->wcomp[i] += v;
+        double wd[6];  /* G_d F_d^ext */
+        cross(s->grasp + 3 * d, fe, wd + 3);
+        for (int e = 0; e < 3; e++) {
+            wd[e] = fe[e];
+            wd[3 + e] += fe[3 + e];
         }
+        for (int e = 0; e < 6; e++) s->wcomp[e] += wd[e];
         double u[36];  /* 6 x p */
         if (s->per_axis) {
             for (int b = 0; b < 6; b++) {
@@ -206,17 +259,17 @@ static int build_compensation(Kernel *s) {
             for (int a = 0; a < 6; a++) u[a] = wd[a];
         }
         const int *arms = s->set_arms + d * k;
-        if (ns == 1) {  /* G_c^-1 = 2 I - G_c */
+        if (ns == 1) {  /* G_c^-1 = 2 I - G_c = [[I, 0], [-S(r_c), I]] */
             const int cc = arms[0];
-            for (int a = 0; a < 6; a++)
-                for (int col = 0; col < p; col++) {
-                    double v = 0.0;
-                    for (int l = 0; l < 6; l++) {
-                        const double inv = (a == l ? 2.0 : 0.0) - s->G[a * n6 + 6 * cc + l];
-                        v += inv * u[l * p + col];
-                    }
-                    s->B[(6 * cc + a) * p + col] -= v;
+            for (int col = 0; col < p; col++) {
+                const double uf[3] = {u[col], u[p + col], u[2 * p + col]};
+                double rxu[3];
+                cross(s->grasp + 3 * cc, uf, rxu);
+                for (int e = 0; e < 3; e++) {
+                    s->B[(6 * cc + e) * p + col] -= uf[e];
+                    s->B[(6 * cc + 3 + e) * p + col] -= u[(3 + e) * p + col] - rxu[e];
                 }
+            }
             continue;
         }
         if (weighted_inverse(s, arms, ns, s->Ms, s->GWs)) return -1;
@@ -236,6 +289,8 @@ static int build_compensation(Kernel *s) {
 /* L (n_rows x 6k) and c: every limit's value = L F + c (allocator/limits.py). */
 static void build_limit_rows(Kernel *s) {
     const int n6 = s->n6;
+    int rotated_arm = -1;
+    double *rp = s->RP;  /* R6^T (I - G^W G), the six rows of one arm */
     for (int r = 0; r < s->n_rows; r++) {
         const int arm = s->row_arm[r], idx = s->row_idx[r];
         double *lr = s->L + (size_t)r * n6;
@@ -246,19 +301,32 @@ static void build_limit_rows(Kernel *s) {
             s->c[r] = ((const double *)PyArray_DATA((PyArrayObject *)s->bias[arm]))[idx];
             continue;
         }
-        /* row idx of R6^T (I - G^W G) restricted to arm's six rows */
-        for (int col = 0; col < n6; col++) {
-            double v = 0.0;
-            for (int l = 0; l < 6; l++) {
-                const double rl = s->r6[l * 6 + idx];
-                if (rl == 0.0) continue;
-                const int i = 6 * arm + l;
-                double pij = (i == col) ? 1.0 : 0.0;
-                for (int t = 0; t < 6; t++) pij -= s->GW[i * 6 + t] * s->G[t * n6 + col];
-                v += rl * pij;
+        if (arm != rotated_arm) {  /* rows of one arm are consecutive */
+            rotated_arm = arm;
+            double t6[36];  /* T = R6^T G^W_arm (6 x 6) */
+            for (int q = 0; q < 6; q++)
+                for (int col = 0; col < 6; col++) {
+                    double v = 0.0;
+                    for (int l = 0; l < 6; l++) v += s->r6[l * 6 + q] * s->GW[(6 * arm + l) * 6 + col];
+                    t6[q * 6 + col] = v;
+                }
+            /* RP = R6^T E_arm - T G, with T G_j = [T_f + T_t S(r_j), T_t] and (v^T S(r)) = v x r */
+            for (int q = 0; q < 6; q++) {
+                const double *tq = t6 + q * 6;
+                for (int j = 0; j < s->k; j++) {
+                    double txr[3];
+                    cross(tq + 3, s->grasp + 3 * j, txr);
+                    double *out = rp + q * n6 + 6 * j;
+                    for (int e = 0; e < 3; e++) {
+                        out[e] = -(tq[e] + txr[e]);
+                        out[3 + e] = -tq[3 + e];
+                    }
+                    if (j == arm)
+                        for (int b = 0; b < 6; b++) out[b] += s->r6[b * 6 + q];
+                }
             }
-            lr[col] = v;
         }
+        memcpy(lr, rp + (size_t)idx * n6, n6 * sizeof(double));
         double cv = 0.0;
         for (int col = 0; col < n6; col++) cv += lr[col] * s->fext[col];
         s->c[r] = cv;
@@ -364,8 +432,11 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
     double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
     for (int r = 0; r < s->n_rows; r++) {
         const double *lr = s->L + (size_t)r * n6;
+        /* a torque row touches its arm's six columns only */
+        const int lo = s->row_kind[r] == ROW_TORQUE ? 6 * s->row_arm[r] : 0;
+        const int hi = s->row_kind[r] == ROW_TORQUE ? lo + 6 : n6;
         double v = s->c[r];
-        for (int col = 0; col < n6; col++) v += lr[col] * s->offset[col];
+        for (int col = lo; col < hi; col++) v += lr[col] * s->offset[col];
         s->values[r] = v;
         if (r >= nv) {  /* a fixed limit (an arm outside C) already over: infeasible */
             if (fabs(v) > s->row_bound[r] * (1 + RESIDUAL_TOL)) FALLBACK;
@@ -373,7 +444,7 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
         }
         for (int t = 0; t < nc; t++) {
             double a = 0.0;
-            for (int col = 0; col < n6; col++) a += lr[col] * s->mmap[col * nc + t];
+            for (int col = lo; col < hi; col++) a += lr[col] * s->mmap[col * nc + t];
             a /= s->row_bound[r];
             A1[r * nc + t] = a;
             A1[(r + nv) * nc + t] = -a;
@@ -514,12 +585,8 @@ static PyObject *Kernel_finish(Kernel *s, PyObject *unused) {
         f[r] = v;
         ld[r] = v + s->fext[r];
     }
-    for (int i = 0; i < 6; i++) {
-        double v = 0.0;
-        for (int col = 0; col < n6; col++) v += s->G[i * n6 + col] * ld[col];
-        ow[i] = v;
-        res[i] = v - s->fo[i];
-    }
+    grasp_times(s, ld, ow);
+    for (int i = 0; i < 6; i++) res[i] = ow[i] - s->fo[i];
     for (int i = 0; i < k; i++) {
         double tmp[6];
         for (int l = 0; l < 6; l++) {
@@ -644,7 +711,8 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         + 6 * (size_t)n6 + (size_t)n6 * 6 + (size_t)n6 * p   /* G, GW, B */
         + (size_t)n6 * (ny ? ny : 1) + (size_t)n_rows * n6 + n_rows  /* Z, L, c */
         + n6 + 6 + n6 + 3 * (size_t)k + n6 + n_rows          /* f0, fo, fext, grasp, offset, values */
-        + (size_t)n6 * (ny + p) + nc + 36 + (size_t)n6 * 6 + n_rows; /* mmap, x, Ms, GWs, bound */
+        + (size_t)n6 * (ny + p) + nc + 36 + (size_t)n6 * 6 + n_rows  /* mmap, x, Ms, GWs, bound */
+        + 6 * (size_t)n6;                                    /* RP */
     s->mem = PyMem_Calloc(doubles, sizeof(double));
     const size_t ints = 2 * (size_t)k + (size_t)k * k + 3 * (size_t)n_rows + 3 * (size_t)k;
     int *imem = PyMem_Calloc(ints, sizeof(int));
@@ -670,6 +738,7 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     s->Ms = d; d += 36;
     s->GWs = d; d += n6 * 6;
     s->row_bound = d; d += n_rows;
+    s->RP = d; d += 6 * n6;
     s->comp = imem; imem += k;
     s->all_arms = imem; imem += k;
     s->set_len = imem; imem += k;

@@ -28,11 +28,9 @@ class DaqpBackend(Backend):
         self._upper[n:] = h
 
     def _call(self, H, q, A, settings):
-        self._sense.fill(0)  # DAQP may mark active constraints in it
+        # DAQP reads sense and leaves it as it is (tests/test_solvers_daqp.py): no reset
         try:
-            x, _, flag, info = daqp.solve(H if H.flags.c_contiguous else np.ascontiguousarray(H), q,
-                                          A if A.flags.c_contiguous else np.ascontiguousarray(A),
-                                          self._upper, self._lower, self._sense, **settings)
+            x, _, flag, info = daqp.solve(H, q, A, self._upper, self._lower, self._sense, **settings)
         except Exception:  # noqa: BLE001 - uniform: the allocator then diagnoses
             return RawResult(None, "failed")
         iters = info.get("iterations", 0) if isinstance(info, dict) else 0
@@ -45,14 +43,15 @@ class DaqpBackend(Backend):
         return self._upper[self.n :]  # the caller's h lives in DAQP's own bound array
 
     def solve_bound(self, H, q, A):
+        """H (or None) and A C-contiguous float64, as the compiled kernel writes them."""
         if H is None:
             return self._call(self._zero_hessian, q, A, LP_SETTINGS)
         return self._call(H, q, A, {})
 
     def _solve_qp(self, H, q, A, h, lb, ub):
         self._fill(h, lb, ub)
-        return self._call(H, q, A, {})
+        return self._call(np.ascontiguousarray(H), q, np.ascontiguousarray(A), {})
 
     def _solve_lp(self, q, A, h, lb, ub):
         self._fill(h, lb, ub)
-        return self._call(self._zero_hessian, q, A, LP_SETTINGS)
+        return self._call(self._zero_hessian, q, np.ascontiguousarray(A), LP_SETTINGS)
