@@ -35,7 +35,12 @@ import numpy as np
 
 from .compensation import Compensation, CompensationPlan, compensator_sets
 from .diagnose import FEASIBILITY_TOL, minimal_violation
-from .grasp import GraspMatrixBuilder, WrenchRotationBuffer, share_weights, weighted_inverse_cholesky
+from .grasp import (
+    GraspMatrixBuilder,
+    WrenchRotationBuffer,
+    share_weights,
+    weighted_inverse_cholesky,
+)
 from .limits import InternalLimit, LimitRows, TorqueLimit
 from .native import fastpath
 from .solvers import DEFAULT_SOLVER, make_backend

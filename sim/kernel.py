@@ -1,7 +1,7 @@
 """Build and load sim/_kernel.c (ctypes), the compiled per-tick arithmetic.
 
-Compiled once per source version with the system C compiler (``cc``, or $CC)
-into the temp directory; when no compiler is there, ``load()`` returns None and
+Compiled once per source version by allocator.native (the system C compiler,
+``cc`` or $CC, into the temp directory); when no compiler is there, ``load()`` returns None and
 the loop runs the numpy path (sim/hotpath.py), which computes the same numbers
 (tests/test_sim_hotpath.py) about 3x slower.
 """
@@ -9,14 +9,12 @@ the loop runs the numpy path (sim/hotpath.py), which computes the same numbers
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 from importlib import resources
 
 import numpy as np
+
+from allocator.native import compile_c
+from allocator.native import disabled as native_disabled
 
 # Buffer layout: name -> length (doubles), in order.
 FIELDS = [
@@ -60,34 +58,15 @@ def load():
     if _TRIED:
         return _LIB
     _TRIED = True
-    if os.environ.get("COOPLOAD_NO_KERNEL"):
+    if native_disabled():
         return None
     try:  # package data: pyproject's [tool.setuptools.package-data] must list sim/_kernel.c for wheels
         src = _header() + (resources.files("sim") / "_kernel.c").read_text()
     except OSError:
         return None
-    digest = hashlib.sha256(src.encode()).hexdigest()[:16]
-    cache = os.path.join(tempfile.gettempdir(), f"coopload-kernel-{os.getuid()}")
-    so = os.path.join(cache, f"kernel-{digest}.so")
-    if not os.path.exists(so):
-        cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-        if cc is None:
-            return None
-        os.makedirs(cache, exist_ok=True)
-        fd, csrc = tempfile.mkstemp(suffix=".c", dir=cache)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(src)
-        tmp_so = csrc[:-2] + ".so"
-        try:
-            subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", tmp_so, csrc, "-lm"], check=True,
-                           capture_output=True, timeout=120)
-            os.replace(tmp_so, so)  # atomic: concurrent builders never see a partial file
-        except (OSError, subprocess.SubprocessError):
-            return None
-        finally:
-            for p in (csrc, tmp_so):
-                if os.path.exists(p):
-                    os.remove(p)
+    so = compile_c(src, "kernel")
+    if so is None:
+        return None
     lib = ctypes.CDLL(so)
     lib.tick_pre.argtypes = [ctypes.c_void_p] * 8
     lib.tick_pre.restype = ctypes.c_int

@@ -28,7 +28,7 @@ class DaqpBackend(Backend):
         self._upper[n:] = h
 
     def _call(self, H, q, A, settings):
-        # DAQP reads sense and leaves it as it is (tests/test_solvers_daqp.py): no reset
+        # DAQP reads sense and leaves it as it is (tests/test_fastpath.py): no reset
         try:
             x, _, flag, info = daqp.solve(H, q, A, self._upper, self._lower, self._sense, **settings)
         except Exception:  # noqa: BLE001 - uniform: the allocator then diagnoses
