@@ -39,15 +39,20 @@ typedef struct {
     int *arm_need;                    /* joints a torque row needs from arm i (0: none) */
     double *w;                        /* W's diagonal, 6k */
     /* per-tick work */
-    double *G, *GW, *B, *Z, *L, *c, *f0, *fo, *fext, *grasp, *offset, *values, *mmap, *x;
+    double *G, *GW, *B, *Z, *f0, *fo, *fext, *grasp, *offset, *values, *mmap, *x;
     double *Ms, *GWs;                 /* a restricted inverse (|C_d| > 1) */
-    double *RP;                       /* one arm's rotated projector rows (6 x 6k) */
+    double *PM, *PO;                  /* (I - G^W G) M (6k x ncols); scratch for 3 vectors of 6k */
+    int has_internal;
     double r6[36], wcomp[6], a_fixed[6], a_star[6], y_scale;
     int has_fixed, have_astar, backed_off, state;
     PyArrayObject *A1, *h1, *A2, *h2, *H2;
     PyObject **jac, **bias;           /* this tick's arrays (owned refs) */
     int *nj;                          /* joints of arm i this tick (-1: no Jacobian) */
     double *mem;
+    /* bound Python objects (bind) */
+    PyObject *stage1, *stage2, *q1, *q2, *allocation_type, *method_name, *solver_name, *names, *clock;
+    PyObject *key_status, *key_x, *key_iterations, *key_name, *key_value, *key_limit, *key_excess;
+    PyObject *str_optimal;
 } Kernel;
 
 /* ---- small dense helpers ------------------------------------------------ */
@@ -58,43 +63,12 @@ static inline void cross(const double *a, const double *b, double *out) {
     out[2] = a[0] * b[1] - a[1] * b[0];
 }
 
-/* Inverse of a symmetric positive definite 6 x 6 matrix (Cholesky); -1 if it is not. */
-static int spd_inverse6(const double *a, double *inv) {
-    double l[36], rdiag[6];
-    for (int j = 0; j < 6; j++) {
-        double sum = a[j * 6 + j];
-        for (int t = 0; t < j; t++) sum -= l[j * 6 + t] * l[j * 6 + t];
-        if (!(sum > 0.0)) return -1;
-        const double d = sqrt(sum);
-        l[j * 6 + j] = d;
-        rdiag[j] = 1.0 / d;
-        for (int i = j + 1; i < 6; i++) {
-            double v = a[i * 6 + j];
-            for (int t = 0; t < j; t++) v -= l[i * 6 + t] * l[j * 6 + t];
-            l[i * 6 + j] = v * rdiag[j];
-        }
-    }
-    for (int col = 0; col < 6; col++) {  /* solve L L^T x = e_col */
-        double y[6];
-        for (int i = 0; i < 6; i++) {
-            double v = i == col ? 1.0 : 0.0;
-            for (int t = 0; t < i; t++) v -= l[i * 6 + t] * y[t];
-            y[i] = v * rdiag[i];
-        }
-        for (int i = 5; i >= 0; i--) {
-            double v = y[i];
-            for (int t = i + 1; t < 6; t++) v -= l[t * 6 + i] * y[t];
-            y[i] = v * rdiag[i];
-        }
-        for (int i = 0; i < 6; i++) inv[i * 6 + col] = y[i];
-    }
-    return 0;
-}
-
 /* G^W over the arms in `arms` (count na) into gw (6 na x 6, in the arms' order):
  * W_S G_S^T M^-1 with M = G_S W_S G_S^T = [[m I, -S(c)], [S(c), Q]], m = sum m_i,
- * c = sum m_i r_i, Q = sum (j_i I + m_i (|r_i|^2 I - r_i r_i^T)); and arm i's rows
- * W_i G_i^T M^-1 = [m_i (M^-1_top - S(r_i) M^-1_bottom); j_i M^-1_bottom].
+ * c = sum m_i r_i, Q = sum (j_i I + m_i (|r_i|^2 I - r_i r_i^T)). By the Schur
+ * complement P = Q + S(c)^2 / m (symmetric positive definite, 3 x 3):
+ * M^-1 = [[I/m - S(c) P^-1 S(c) / m^2, S(c) P^-1 / m], [-P^-1 S(c) / m, P^-1]],
+ * and arm i's rows W_i G_i^T M^-1 = [m_i (M^-1_top - S(r_i) M^-1_bottom); j_i M^-1_bottom].
  * Returns -1 when M is singular. */
 static int weighted_inverse(const Kernel *s, const int *arms, int na, double *minv, double *gw) {
     double msum = 0.0, c[3] = {0.0, 0.0, 0.0}, q[9] = {0.0};
@@ -108,17 +82,39 @@ static int weighted_inverse(const Kernel *s, const int *arms, int na, double *mi
             for (int f = 0; f < 3; f++) q[e * 3 + f] += mi * ((e == f ? rr : 0.0) - r[e] * r[f]) + (e == f ? ji : 0.0);
         }
     }
-    double m[36] = {0.0};
+    if (!(msum > 0.0)) return -1;
+    const double im = 1.0 / msum, cc = c[0] * c[0] + c[1] * c[1] + c[2] * c[2];
+    double pm[9], pi[9];  /* P = Q + (c c^T - |c|^2 I) / m, and its inverse */
+    for (int e = 0; e < 3; e++)
+        for (int f = 0; f < 3; f++) pm[e * 3 + f] = q[e * 3 + f] + (c[e] * c[f] - (e == f ? cc : 0.0)) * im;
+    pi[0] = pm[4] * pm[8] - pm[5] * pm[7];
+    pi[1] = pm[2] * pm[7] - pm[1] * pm[8];
+    pi[2] = pm[1] * pm[5] - pm[2] * pm[4];
+    const double det = pm[0] * pi[0] + pm[3] * pi[1] + pm[6] * pi[2];
+    /* P is symmetric positive definite unless M is singular (to rounding) */
+    if (!(det > 1e-300) || !(pm[0] > 0.0)) return -1;
+    const double id = 1.0 / det;
+    pi[3] = pm[5] * pm[6] - pm[3] * pm[8];
+    pi[4] = pm[0] * pm[8] - pm[2] * pm[6];
+    pi[5] = pm[2] * pm[3] - pm[0] * pm[5];
+    pi[6] = pm[3] * pm[7] - pm[4] * pm[6];
+    pi[7] = pm[1] * pm[6] - pm[0] * pm[7];
+    pi[8] = pm[0] * pm[4] - pm[1] * pm[3];
+    for (int e = 0; e < 9; e++) pi[e] *= id;
+    double sp[9];  /* S(c) P^-1: row e is c x (column f of P^-1) ... computed entrywise */
     const double sc[9] = {0.0, -c[2], c[1], c[2], 0.0, -c[0], -c[1], c[0], 0.0};
-    for (int e = 0; e < 3; e++) {
-        m[e * 6 + e] = msum;
+    for (int e = 0; e < 3; e++)
+        for (int f = 0; f < 3; f++)
+            sp[e * 3 + f] = sc[e * 3 + 0] * pi[0 * 3 + f] + sc[e * 3 + 1] * pi[1 * 3 + f] + sc[e * 3 + 2] * pi[2 * 3 + f];
+    for (int e = 0; e < 3; e++)
         for (int f = 0; f < 3; f++) {
-            m[e * 6 + 3 + f] = -sc[e * 3 + f];
-            m[(3 + e) * 6 + f] = sc[e * 3 + f];
-            m[(3 + e) * 6 + 3 + f] = q[e * 3 + f];
+            /* S(c) P^-1 S(c): (sp S(c))[e][f]; P^-1 S(c) = -(S(c) P^-1)^T since both symmetric/skew */
+            const double sps = sp[e * 3 + 0] * sc[0 * 3 + f] + sp[e * 3 + 1] * sc[1 * 3 + f] + sp[e * 3 + 2] * sc[2 * 3 + f];
+            minv[e * 6 + f] = (e == f ? im : 0.0) - sps * im * im;
+            minv[e * 6 + 3 + f] = sp[e * 3 + f] * im;
+            minv[(3 + e) * 6 + f] = sp[f * 3 + e] * im;  /* -P^-1 S(c) / m = (S(c) P^-1)^T / m */
+            minv[(3 + e) * 6 + 3 + f] = pi[e * 3 + f];
         }
-    }
-    if (spd_inverse6(m, minv)) return -1;
     for (int t = 0; t < na; t++) {
         const double *r = s->grasp + 3 * arms[t];
         const double mi = s->w[6 * arms[t]], ji = s->w[6 * arms[t] + 3];
@@ -286,50 +282,14 @@ static int build_compensation(Kernel *s) {
     return 0;
 }
 
-/* L (n_rows x 6k) and c: every limit's value = L F + c (allocator/limits.py). */
-static void build_limit_rows(Kernel *s) {
-    const int n6 = s->n6;
-    int rotated_arm = -1;
-    double *rp = s->RP;  /* R6^T (I - G^W G), the six rows of one arm */
-    for (int r = 0; r < s->n_rows; r++) {
-        const int arm = s->row_arm[r], idx = s->row_idx[r];
-        double *lr = s->L + (size_t)r * n6;
-        if (s->row_kind[r] == ROW_TORQUE) {
-            const double *j = (const double *)PyArray_DATA((PyArrayObject *)s->jac[arm]);
-            const int n = s->nj[arm];
-            for (int l = 0; l < 6; l++) lr[6 * arm + l] = j[l * n + idx];
-            s->c[r] = ((const double *)PyArray_DATA((PyArrayObject *)s->bias[arm]))[idx];
-            continue;
-        }
-        if (arm != rotated_arm) {  /* rows of one arm are consecutive */
-            rotated_arm = arm;
-            double t6[36];  /* T = R6^T G^W_arm (6 x 6) */
-            for (int q = 0; q < 6; q++)
-                for (int col = 0; col < 6; col++) {
-                    double v = 0.0;
-                    for (int l = 0; l < 6; l++) v += s->r6[l * 6 + q] * s->GW[(6 * arm + l) * 6 + col];
-                    t6[q * 6 + col] = v;
-                }
-            /* RP = R6^T E_arm - T G, with T G_j = [T_f + T_t S(r_j), T_t] and (v^T S(r)) = v x r */
-            for (int q = 0; q < 6; q++) {
-                const double *tq = t6 + q * 6;
-                for (int j = 0; j < s->k; j++) {
-                    double txr[3];
-                    cross(tq + 3, s->grasp + 3 * j, txr);
-                    double *out = rp + q * n6 + 6 * j;
-                    for (int e = 0; e < 3; e++) {
-                        out[e] = -(tq[e] + txr[e]);
-                        out[3 + e] = -tq[3 + e];
-                    }
-                    if (j == arm)
-                        for (int b = 0; b < 6; b++) out[b] += s->r6[b * 6 + q];
-                }
-            }
-        }
-        memcpy(lr, rp + (size_t)idx * n6, n6 * sizeof(double));
-        double cv = 0.0;
-        for (int col = 0; col < n6; col++) cv += lr[col] * s->fext[col];
-        s->c[r] = cv;
+/* (I - G^W G) v for a stacked wrench v (6k): the internal part of v, world axes. */
+static void internal_part(const Kernel *s, const double *v, double *out) {
+    double gv[6];
+    grasp_times(s, v, gv);
+    for (int r = 0; r < s->n6; r++) {
+        double x = v[r];
+        for (int t = 0; t < 6; t++) x -= s->GW[r * 6 + t] * gv[t];
+        out[r] = x;
     }
 }
 
@@ -402,7 +362,6 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
     s->has_fixed = fixed || s->analytic;
     if (s->analytic) { s->state = 0; return PyLong_FromLong(0); }
 
-    build_limit_rows(s);
     s->y_scale = 1.0;
     if (ny) {
         double ys = 1.0;
@@ -428,28 +387,55 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
         }
         s->offset[r] = off;
     }
+    /* Every limit is affine in F = offset + M x. Torque rows: J_j^T F_arm + b_j. Internal
+     * rows: (R6^T (I - G^W G)(F + F^ext))_arm, so (I - G^W G) is applied to M's columns
+     * and to offset + F^ext once (pm, po) rather than formed as a matrix. */
+    double *pm = s->PM, *po = s->PO;
+    if (s->has_internal) {
+        double col[6 * 64], *cv = n6 <= 6 * 64 ? col : s->PO + n6;
+        for (int r = 0; r < n6; r++) cv[r] = s->offset[r] + s->fext[r];
+        internal_part(s, cv, po);
+        for (int t = 0; t < nc; t++) {
+            for (int r = 0; r < n6; r++) cv[r] = s->mmap[r * nc + t];
+            internal_part(s, cv, s->PO + 2 * n6);
+            for (int r = 0; r < n6; r++) pm[r * nc + t] = s->PO[2 * n6 + r];
+        }
+    }
     const int nv = s->n_var;
     double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
     for (int r = 0; r < s->n_rows; r++) {
-        const double *lr = s->L + (size_t)r * n6;
-        /* a torque row touches its arm's six columns only */
-        const int lo = s->row_kind[r] == ROW_TORQUE ? 6 * s->row_arm[r] : 0;
-        const int hi = s->row_kind[r] == ROW_TORQUE ? lo + 6 : n6;
-        double v = s->c[r];
-        for (int col = lo; col < hi; col++) v += lr[col] * s->offset[col];
+        const int arm = s->row_arm[r], idx = s->row_idx[r];
+        double coef[6];  /* the row as weights on the arm's six components */
+        const double *lin, *aff;
+        double v;
+        if (s->row_kind[r] == ROW_TORQUE) {
+            const int n = s->nj[arm];
+            const double *j = (const double *)PyArray_DATA((PyArrayObject *)s->jac[arm]);
+            for (int l = 0; l < 6; l++) coef[l] = j[l * n + idx];
+            v = ((const double *)PyArray_DATA((PyArrayObject *)s->bias[arm]))[idx];
+            lin = s->mmap;
+            aff = s->offset;
+        } else {
+            for (int l = 0; l < 6; l++) coef[l] = s->r6[l * 6 + idx];  /* column idx of R6 */
+            v = 0.0;
+            lin = pm;
+            aff = po;
+        }
+        for (int l = 0; l < 6; l++) v += coef[l] * aff[6 * arm + l];
         s->values[r] = v;
         if (r >= nv) {  /* a fixed limit (an arm outside C) already over: infeasible */
             if (fabs(v) > s->row_bound[r] * (1 + RESIDUAL_TOL)) FALLBACK;
             continue;
         }
+        const double ib = 1.0 / s->row_bound[r];
         for (int t = 0; t < nc; t++) {
             double a = 0.0;
-            for (int col = lo; col < hi; col++) a += lr[col] * s->mmap[col * nc + t];
-            a /= s->row_bound[r];
+            for (int l = 0; l < 6; l++) a += coef[l] * lin[(6 * arm + l) * nc + t];
+            a *= ib;
             A1[r * nc + t] = a;
             A1[(r + nv) * nc + t] = -a;
         }
-        const double vs = v / s->row_bound[r];
+        const double vs = v * ib;
         h1[r] = 1.0 - vs;
         h1[r + nv] = 1.0 + vs;
     }
@@ -549,10 +535,26 @@ static PyObject *new_matrix(npy_intp r, npy_intp c, double **data) {
     return a;
 }
 
-/* (alpha, wrenches, torques, internal, object_wrench, residual, analytic_wrenches,
- *  max_limit_ratio, active rows, violated rows, row values) or None. */
-static PyObject *Kernel_finish(Kernel *s, PyObject *unused) {
+/* A violation entry {"name", "value", "limit", "excess"} for row r. */
+static PyObject *violation(Kernel *s, int r, double v) {
+    PyObject *d = PyDict_New();
+    if (d == NULL) return NULL;
+    PyObject *value = PyFloat_FromDouble(v), *limit = PyFloat_FromDouble(s->row_bound[r]);
+    PyObject *excess = PyFloat_FromDouble(fabs(v) - s->row_bound[r]);
+    int err = !value || !limit || !excess
+        || PyDict_SetItem(d, s->key_name, PyTuple_GET_ITEM(s->names, r))
+        || PyDict_SetItem(d, s->key_value, value) || PyDict_SetItem(d, s->key_limit, limit)
+        || PyDict_SetItem(d, s->key_excess, excess);
+    Py_XDECREF(value); Py_XDECREF(limit); Py_XDECREF(excess);
+    if (err) { Py_DECREF(d); return NULL; }
+    return d;
+}
+
+/* The Allocation for this tick (allocator.core.Allocation, positional in field order),
+ * or None when the residual check fails. t0: time.perf_counter() at the call's start. */
+static PyObject *finish(Kernel *s, double t0, long iterations) {
     if (s->state != 0) { PyErr_SetString(PyExc_RuntimeError, "finish out of order"); return NULL; }
+    if (s->allocation_type == NULL) { PyErr_SetString(PyExc_RuntimeError, "finish before bind"); return NULL; }
     s->state = -1;
     const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny, nx = s->nx;
     if (!s->analytic && s->m && nx) {  /* every row met, whatever the solver claimed */
@@ -567,13 +569,24 @@ static PyObject *Kernel_finish(Kernel *s, PyObject *unused) {
     double alpha[6];
     for (int t = 0; t < p; t++)
         alpha[t] = s->has_fixed ? s->a_fixed[t] : fmin(fmax(s->x[ny + t], 0.0), 1.0);
-    double *f, *fa, *iw, *ow, *res, *av = NULL;
-    PyObject *wrenches = new_matrix(k, 6, &f), *analytic = new_matrix(k, 6, &fa);
-    PyObject *internal = new_matrix(k, 6, &iw), *obj = new_vector(6, &ow), *resid = new_vector(6, &res);
-    PyObject *alpha_out = s->per_axis ? new_vector(6, &av) : PyFloat_FromDouble(alpha[0]);
-    PyObject *torques = PyList_New(k);
-    PyObject *values = NULL, *active = NULL, *violated = NULL, *out = NULL;
-    if (!wrenches || !analytic || !internal || !obj || !resid || !alpha_out || !torques) goto done;
+    enum { STATUS, METHOD, SOLVER, ALPHA, WRENCHES, TORQUES, INTERNAL, OBJECT, RESIDUAL, ACTIVE,
+           VIOLATIONS, CONFLICTS, ANALYTIC, TIME, ITERATIONS, RATIO, NFIELDS };
+    PyObject *f[NFIELDS] = {NULL};
+    PyObject *out = NULL;
+    double *fw, *fa, *iw, *ow, *res, *av = NULL;
+    f[WRENCHES] = new_matrix(k, 6, &fw);
+    f[ANALYTIC] = new_matrix(k, 6, &fa);
+    f[INTERNAL] = new_matrix(k, 6, &iw);
+    f[OBJECT] = new_vector(6, &ow);
+    f[RESIDUAL] = new_vector(6, &res);
+    f[ALPHA] = s->per_axis ? new_vector(6, &av) : PyFloat_FromDouble(alpha[0]);
+    f[TORQUES] = PyList_New(k);
+    f[ACTIVE] = PyList_New(0);
+    f[VIOLATIONS] = PyList_New(0);
+    f[CONFLICTS] = PyList_New(0);
+    f[ITERATIONS] = PyLong_FromLong(iterations);
+    for (int t = 0; t < NFIELDS; t++)
+        if (t != STATUS && t != METHOD && t != SOLVER && t != TIME && t != RATIO && f[t] == NULL) goto done;
     if (av) memcpy(av, alpha, 6 * sizeof(double));
     double loaded[6 * 64], *ld = n6 <= 6 * 64 ? loaded : PyMem_Malloc(n6 * sizeof(double));
     if (ld == NULL) { PyErr_NoMemory(); goto done; }
@@ -582,7 +595,7 @@ static PyObject *Kernel_finish(Kernel *s, PyObject *unused) {
         for (int t = 0; t < p; t++) v += s->B[r * p + t] * alpha[t];
         fa[r] = v;
         for (int t = 0; t < ny; t++) v += s->Z[r * ny + t] * s->y_scale * s->x[t];
-        f[r] = v;
+        fw[r] = v;
         ld[r] = v + s->fext[r];
     }
     grasp_times(s, ld, ow);
@@ -595,9 +608,10 @@ static PyObject *Kernel_finish(Kernel *s, PyObject *unused) {
             for (int t = 0; t < 6; t++) v -= s->GW[r * 6 + t] * ow[t];
             tmp[l] = v;
         }
-        for (int q = 0; q < 6; q++) {
+        for (int q = 0; q < 6; q++) {  /* row-wise R6^T: object axes */
+            const int l0 = q < 3 ? 0 : 3;
             double v = 0.0;
-            for (int l = 0; l < 6; l++) v += tmp[l] * s->r6[l * 6 + q];
+            for (int l = l0; l < l0 + 3; l++) v += tmp[l] * s->r6[l * 6 + q];
             iw[6 * i + q] = v;
         }
         PyObject *tau;
@@ -613,48 +627,132 @@ static PyObject *Kernel_finish(Kernel *s, PyObject *unused) {
             const double *b = PyArray_DATA((PyArrayObject *)s->bias[i]);
             for (int q = 0; q < n; q++) {
                 double v = b[q];
-                for (int l = 0; l < 6; l++) v += j[l * n + q] * f[6 * i + l];
+                for (int l = 0; l < 6; l++) v += j[l * n + q] * fw[6 * i + l];
                 td[q] = v;
             }
         }
-        PyList_SET_ITEM(torques, i, tau);
+        PyList_SET_ITEM(f[TORQUES], i, tau);
     }
     if (ld != loaded) PyMem_Free(ld);
-    double *vals;
-    values = new_vector(s->n_rows, &vals);
-    active = PyList_New(0);
-    violated = PyList_New(0);
-    if (!values || !active || !violated) goto done;
     double max_ratio = 0.0;
     for (int r = 0; r < s->n_rows; r++) {
         const int arm = s->row_arm[r], idx = s->row_idx[r];
         const double v = s->row_kind[r] == ROW_TORQUE
-            ? ((const double *)PyArray_DATA((PyArrayObject *)PyList_GET_ITEM(torques, arm)))[idx]
+            ? ((const double *)PyArray_DATA((PyArrayObject *)PyList_GET_ITEM(f[TORQUES], arm)))[idx]
             : iw[6 * arm + idx];
-        vals[r] = v;
         const double ratio = fabs(v) / s->row_bound[r];
         if (ratio > max_ratio) max_ratio = ratio;
-        if (ratio >= 1 - ACTIVE_TOL || ratio > 1 + RESIDUAL_TOL) {
-            PyObject *idx_obj = PyLong_FromLong(r);
-            if (idx_obj == NULL) goto done;
-            int err = 0;
-            if (ratio >= 1 - ACTIVE_TOL) err |= PyList_Append(active, idx_obj);
-            if (ratio > 1 + RESIDUAL_TOL) err |= PyList_Append(violated, idx_obj);
-            Py_DECREF(idx_obj);
-            if (err) goto done;
+        if (ratio >= 1 - ACTIVE_TOL && PyList_Append(f[ACTIVE], PyTuple_GET_ITEM(s->names, r))) goto done;
+        if (ratio > 1 + RESIDUAL_TOL) {
+            PyObject *d = violation(s, r, v);
+            if (d == NULL || PyList_Append(f[VIOLATIONS], d)) { Py_XDECREF(d); goto done; }
+            Py_DECREF(d);
         }
     }
-    PyObject *ratio_obj = PyFloat_FromDouble(max_ratio);
-    if (ratio_obj == NULL) goto done;
-    out = PyTuple_Pack(11, alpha_out, wrenches, torques, internal, obj, resid, analytic,
-                       ratio_obj, active, violated, values);
-    Py_DECREF(ratio_obj);
+    f[RATIO] = PyFloat_FromDouble(max_ratio);
+    PyObject *now = PyObject_CallNoArgs(s->clock);
+    if (now == NULL || f[RATIO] == NULL) { Py_XDECREF(now); goto done; }
+    f[TIME] = PyFloat_FromDouble((PyFloat_AsDouble(now) - t0) * 1e6);
+    Py_DECREF(now);
+    if (f[TIME] == NULL) goto done;
+    f[STATUS] = s->str_optimal; Py_INCREF(f[STATUS]);
+    f[METHOD] = s->method_name; Py_INCREF(f[METHOD]);
+    f[SOLVER] = s->solver_name; Py_INCREF(f[SOLVER]);
+    out = PyObject_Vectorcall(s->allocation_type, f, NFIELDS, NULL);
 done:
-    Py_XDECREF(alpha_out); Py_XDECREF(wrenches); Py_XDECREF(torques); Py_XDECREF(internal);
-    Py_XDECREF(obj); Py_XDECREF(resid); Py_XDECREF(analytic); Py_XDECREF(values);
-    Py_XDECREF(active); Py_XDECREF(violated);
+    for (int t = 0; t < NFIELDS; t++) Py_XDECREF(f[t]);
     drop_tick_refs(s);
     return out;
+}
+
+static PyObject *Kernel_finish(Kernel *s, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) { PyErr_SetString(PyExc_TypeError, "finish(t0, iterations)"); return NULL; }
+    const double t0 = PyFloat_AsDouble(args[0]);
+    const long it = PyLong_AsLong(args[1]);
+    if (PyErr_Occurred()) return NULL;
+    return finish(s, t0, it);
+}
+
+/* One stage's solve through the bound backend: 1 optimal (x in *x_out, new ref), 0 not. */
+static int solve_stage(Kernel *s, PyObject *fn, PyObject *H, PyObject *q, PyObject *A, long *iterations,
+                       PyObject **x_out) {
+    PyObject *args[3] = {H, q, A};
+    PyObject *res = PyObject_Vectorcall(fn, args, 3, NULL);
+    if (res == NULL) { PyErr_Clear(); return 0; }  /* the numpy path meets it again and decides */
+    PyObject *status = PyObject_GetAttr(res, s->key_status);
+    PyObject *it = PyObject_GetAttr(res, s->key_iterations);
+    if (it != NULL) { *iterations += PyLong_AsLong(it); Py_DECREF(it); }
+    int ok = status != NULL && PyUnicode_Check(status) && PyUnicode_Compare(status, s->str_optimal) == 0;
+    Py_XDECREF(status);
+    if (ok) {
+        *x_out = PyObject_GetAttr(res, s->key_x);
+        ok = *x_out != NULL;
+    }
+    Py_DECREF(res);
+    if (PyErr_Occurred()) { PyErr_Clear(); Py_XDECREF(*x_out); *x_out = NULL; return 0; }
+    return ok;
+}
+
+/* run(f_o, grasps, disturbances, jacobians, biases, rotation, alpha, t0) -> Allocation or None:
+ * the whole tick, with the solves through the backends given to bind. None: the numpy
+ * path answers (input the kernel does not take, infeasible, a solver failure). */
+static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 8) { PyErr_SetString(PyExc_TypeError, "run takes 8 arguments"); return NULL; }
+    if (s->allocation_type == NULL) { PyErr_SetString(PyExc_RuntimeError, "run before bind"); return NULL; }
+    const double t0 = PyFloat_AsDouble(args[7]);
+    if (t0 == -1.0 && PyErr_Occurred()) return NULL;
+    PyObject *c = Kernel_assemble(s, args, 7);
+    if (c == NULL) return NULL;
+    long code = PyLong_AsLong(c), iterations = 0;
+    Py_DECREF(c);
+    PyObject *x = NULL;
+    if (code == 1) {
+        if (!solve_stage(s, s->stage1, Py_None, s->q1, (PyObject *)s->A1, &iterations, &x)) goto fallback;
+        c = Kernel_after_lp(s, x);
+        Py_CLEAR(x);
+        if (c == NULL) return NULL;
+        code = PyLong_AsLong(c);
+        Py_DECREF(c);
+    }
+    if (code == 2) {
+        int ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
+        if (!ok && s->have_astar && !s->backed_off) {  /* absorb a looser stage 1 once */
+            s->backed_off = 1;
+            stage2_rows(s, ALPHA_BAND);
+            ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
+        }
+        if (!ok) goto fallback;
+        c = Kernel_after_qp(s, x);
+        Py_CLEAR(x);
+        if (c == NULL) return NULL;
+        code = PyLong_AsLong(c);
+        Py_DECREF(c);
+    }
+    if (code == 0) return finish(s, t0, iterations);
+fallback:
+    s->state = -1;
+    drop_tick_refs(s);
+    Py_RETURN_NONE;
+}
+
+/* bind(stage1_solve, stage2_solve, q1, q2, allocation_type, method, solver, names, clock) */
+static PyObject *Kernel_bind(Kernel *s, PyObject *args) {
+    PyObject *st1, *st2, *q1, *q2, *type, *method, *solver, *names, *clock;
+    if (!PyArg_ParseTuple(args, "OOOOOUOO!O", &st1, &st2, &q1, &q2, &type, &method, &solver,
+                          &PyTuple_Type, &names, &clock))
+        return NULL;
+    if (PyTuple_GET_SIZE(names) != s->n_rows) {
+        PyErr_SetString(PyExc_ValueError, "names: one per limit row");
+        return NULL;
+    }
+    PyObject **slots[] = {&s->stage1, &s->stage2, &s->q1, &s->q2, &s->allocation_type, &s->method_name,
+                          &s->solver_name, &s->names, &s->clock};
+    PyObject *vals[] = {st1, st2, q1, q2, type, method, solver, names, clock};
+    for (int t = 0; t < 9; t++) {
+        Py_INCREF(vals[t]);
+        Py_XSETREF(*slots[t], vals[t]);
+    }
+    Py_RETURN_NONE;
 }
 
 /* ---- construction ----------------------------------------------------------- */
@@ -709,10 +807,10 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     const int n6 = s->n6, nc = s->nx > 0 ? s->nx : 1;
     const size_t doubles = (size_t)n6                       /* w */
         + 6 * (size_t)n6 + (size_t)n6 * 6 + (size_t)n6 * p   /* G, GW, B */
-        + (size_t)n6 * (ny ? ny : 1) + (size_t)n_rows * n6 + n_rows  /* Z, L, c */
+        + (size_t)n6 * (ny ? ny : 1)                          /* Z */
         + n6 + 6 + n6 + 3 * (size_t)k + n6 + n_rows          /* f0, fo, fext, grasp, offset, values */
         + (size_t)n6 * (ny + p) + nc + 36 + (size_t)n6 * 6 + n_rows  /* mmap, x, Ms, GWs, bound */
-        + 6 * (size_t)n6;                                    /* RP */
+        + (size_t)n6 * (ny + p) + 4 * (size_t)n6;           /* PM, PO */
     s->mem = PyMem_Calloc(doubles, sizeof(double));
     const size_t ints = 2 * (size_t)k + (size_t)k * k + 3 * (size_t)n_rows + 3 * (size_t)k;
     int *imem = PyMem_Calloc(ints, sizeof(int));
@@ -725,8 +823,6 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     s->GW = d; d += n6 * 6;
     s->B = d; d += n6 * p;
     s->Z = d; d += n6 * (ny ? ny : 1);
-    s->L = d; d += (size_t)n_rows * n6;
-    s->c = d; d += n_rows;
     s->f0 = d; d += n6;
     s->fo = d; d += 6;
     s->fext = d; d += n6;
@@ -738,7 +834,8 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     s->Ms = d; d += 36;
     s->GWs = d; d += n6 * 6;
     s->row_bound = d; d += n_rows;
-    s->RP = d; d += 6 * n6;
+    s->PM = d; d += n6 * (ny + p);
+    s->PO = d; d += 4 * n6;
     s->comp = imem; imem += k;
     s->all_arms = imem; imem += k;
     s->set_len = imem; imem += k;
@@ -782,6 +879,7 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         }
         s->row_kind[r] = kind; s->row_arm[r] = arm; s->row_idx[r] = idx; s->row_bound[r] = bound;
         if (kind == ROW_TORQUE && idx + 1 > s->arm_need[arm]) s->arm_need[arm] = idx + 1;
+        if (kind == ROW_INTERNAL) s->has_internal = 1;
     }
     Py_DECREF(rf);
     for (int i = 0; i < k; i++) {  /* G's identity blocks; a tick writes S(r_i) */
@@ -796,6 +894,17 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         || !(s->A2 = work_array(A2, m, ny, "A2")) || !(s->h2 = work_array(h2, m, 1, "h2"))
         || !(s->H2 = work_array(H2, ny, ny, "H2")))
         return -1;
+    s->key_status = PyUnicode_InternFromString("status");
+    s->key_x = PyUnicode_InternFromString("x");
+    s->key_iterations = PyUnicode_InternFromString("iterations");
+    s->key_name = PyUnicode_InternFromString("name");
+    s->key_value = PyUnicode_InternFromString("value");
+    s->key_limit = PyUnicode_InternFromString("limit");
+    s->key_excess = PyUnicode_InternFromString("excess");
+    s->str_optimal = PyUnicode_InternFromString("optimal");
+    if (!s->key_status || !s->key_x || !s->key_iterations || !s->key_name || !s->key_value
+        || !s->key_limit || !s->key_excess || !s->str_optimal)
+        return -1;
     s->state = -1;
     return 0;
 }
@@ -803,6 +912,11 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
 static void Kernel_dealloc(Kernel *s) {
     if (s->jac) drop_tick_refs(s);
     Py_XDECREF(s->A1); Py_XDECREF(s->h1); Py_XDECREF(s->A2); Py_XDECREF(s->h2); Py_XDECREF(s->H2);
+    PyObject **refs[] = {&s->stage1, &s->stage2, &s->q1, &s->q2, &s->allocation_type, &s->method_name,
+                         &s->solver_name, &s->names, &s->clock, &s->key_status, &s->key_x,
+                         &s->key_iterations, &s->key_name, &s->key_value, &s->key_limit, &s->key_excess,
+                         &s->str_optimal};
+    for (size_t t = 0; t < sizeof refs / sizeof refs[0]; t++) Py_CLEAR(*refs[t]);
     PyMem_Free(s->mem);
     PyMem_Free(s->comp);
     PyMem_Free(s->jac);
@@ -816,7 +930,12 @@ static PyMethodDef Kernel_methods[] = {
     {"after_lp", (PyCFunction)Kernel_after_lp, METH_O, "after_lp(x) -> code"},
     {"back_off", (PyCFunction)Kernel_back_off, METH_NOARGS, "back_off() -> bool"},
     {"after_qp", (PyCFunction)Kernel_after_qp, METH_O, "after_qp(y) -> code"},
-    {"finish", (PyCFunction)Kernel_finish, METH_NOARGS, "finish() -> tuple or None"},
+    {"finish", (PyCFunction)(void (*)(void))Kernel_finish, METH_FASTCALL,
+     "finish(t0, iterations) -> Allocation or None"},
+    {"run", (PyCFunction)(void (*)(void))Kernel_run, METH_FASTCALL,
+     "run(f_o, grasps, disturbances, jacobians, biases, rotation, alpha, t0) -> Allocation or None"},
+    {"bind", (PyCFunction)Kernel_bind, METH_VARARGS,
+     "bind(stage1_solve, stage2_solve, q1, q2, allocation_type, method, solver, names, clock)"},
     {NULL, NULL, 0, NULL},
 };
 

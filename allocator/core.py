@@ -246,9 +246,14 @@ class Allocator:
         self._h1 = stage1.bind(self._lb, self._ub) if stage1 else np.zeros(m)
         self._A2, self._H2 = np.zeros((m, ny)), np.zeros((ny, ny))
         self._h2 = stage2.bind(self._lb2, self._ub2) if stage2 else np.zeros(m)
-        return module.Kernel(self.k, self.p, ny, self.n_alpha, int(self.method == "analytic"),
-                             self.w_diag, self.comp_arms, self.sets, rows, self._n_var,
-                             self._A1, self._h1, self._A2, self._h2, self._H2)
+        kernel = module.Kernel(self.k, self.p, ny, self.n_alpha, int(self.method == "analytic"),
+                               self.w_diag, self.comp_arms, self.sets, rows, self._n_var,
+                               self._A1, self._h1, self._A2, self._h2, self._H2)
+        kernel.bind(stage1.solve_bound if stage1 else None, stage2.solve_bound if stage2 else None,
+                    self._q1, self._q2, Allocation, self.method,
+                    self.solver_name if self.method == "qp" else None,
+                    tuple(self._limit_rows.names), time.perf_counter)
+        return kernel
 
     # -- per-tick assembly -------------------------------------------------
 
@@ -292,44 +297,13 @@ class Allocator:
         alpha: fixed alpha (scalar or 6) for method analytic or a fixed-alpha QP.
         """
         t0 = time.perf_counter()
-        kernel = self._kernel
-        if kernel is not None:  # the compiled path; anything unusual goes the numpy way
-            code = kernel.assemble(desired_wrench, grasps, disturbances, jacobians, biases,
-                                   object_rotation, alpha)
-            iterations = 0
-            if code == 1:
-                res = self._stage_backends[0].solve_bound(None, self._q1, self._A1)
-                iterations = res.iterations
-                code = kernel.after_lp(res.x) if res.status == "optimal" else -1
-            if code == 2:
-                stage2 = self._stage_backends[1]
-                res = stage2.solve_bound(self._H2, self._q2, self._A2)
-                if res.status != "optimal" and kernel.back_off():
-                    iterations += res.iterations
-                    res = stage2.solve_bound(self._H2, self._q2, self._A2)
-                iterations += res.iterations
-                code = kernel.after_qp(res.x) if res.status == "optimal" else -1
-            if code == 0:
-                out = kernel.finish()
-                if out is not None:
-                    return self._compiled_report(out, t0, iterations)
+        if self._kernel is not None:  # the compiled path; anything unusual goes the numpy way
+            out = self._kernel.run(desired_wrench, grasps, disturbances, jacobians, biases,
+                                   object_rotation, alpha, t0)
+            if out is not None:
+                return out
         return self._allocate_numpy(desired_wrench, grasps, disturbances, jacobians, biases,
                                     object_rotation, alpha, t0)
-
-    def _compiled_report(self, out, t0, iterations) -> Allocation:
-        alpha, wrenches, torques, internal, object_wrench, residual, f_a, max_ratio, active, \
-            violated, values = out
-        names = self._limit_rows.names
-        violations = []
-        if violated:
-            bound = self._limit_rows.bound
-            violations = [{"name": names[r], "value": float(values[r]), "limit": float(bound[r]),
-                           "excess": float(abs(values[r]) - bound[r])} for r in violated]
-        # positional, in field order: about half the cost of keywords on this hot path
-        return Allocation("optimal", self.method, self.solver_name if self.method == "qp" else None,
-                          alpha, wrenches, torques, internal, object_wrench, residual,
-                          [names[r] for r in active] if active else [], violations, [], f_a,
-                          (time.perf_counter() - t0) * 1e6, iterations, max_ratio)
 
     def _allocate_numpy(self, desired_wrench, grasps, disturbances, jacobians, biases,
                         object_rotation, alpha, t0) -> Allocation:

@@ -211,7 +211,7 @@ def test_out_of_order_calls_are_refused():
     arms, args = _pair()
     kernel = Allocator(arms)._kernel
     with pytest.raises(RuntimeError):
-        kernel.finish()
+        kernel.finish(0.0, 0)
     with pytest.raises(RuntimeError):
         kernel.after_qp(np.zeros(0))
     assert kernel.assemble(*args, None) == 1
