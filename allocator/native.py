@@ -35,10 +35,13 @@ def compile_c(source: str, stem: str, flags: tuple[str, ...] = (), suffix: str =
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if cc is None:
         return None
-    os.makedirs(cache, exist_ok=True)
-    fd, csrc = tempfile.mkstemp(suffix=".c", dir=cache)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(source)
+    try:
+        os.makedirs(cache, exist_ok=True)
+        fd, csrc = tempfile.mkstemp(suffix=".c", dir=cache)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(source)
+    except OSError:  # no writable temp directory: run without compiled code
+        return None
     tmp_so = csrc[:-2] + suffix
     try:
         subprocess.run([cc, "-O2", "-shared", "-fPIC", *flags, "-o", tmp_so, csrc, "-lm"], check=True,

@@ -18,14 +18,14 @@ import numpy as np
 import pytest
 
 from allocator import Allocator, ArmConfig
-from allocator.native import fastpath
+from allocator.native import disabled, fastpath
 from benchmarks import family
 
 FIELDS = ("alpha", "wrenches", "internal", "object_wrench", "residual", "analytic_wrenches",
           "max_limit_ratio")
 
-pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
-                                reason="no C compiler: the numpy path runs alone")
+pytestmark = pytest.mark.skipif(disabled() or (shutil.which("cc") is None and shutil.which("gcc") is None),
+                                reason="no C compiler, or COOPLOAD_NO_KERNEL: the numpy path runs alone")
 
 
 def test_the_kernel_builds_and_loads():
