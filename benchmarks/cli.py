@@ -112,10 +112,20 @@ def solvers(out: Path = OUT, quick: bool = QUICK, size: int = typer.Option(None,
     _end(meta)
     meta["wall_time_s"] = time.time() - t0
     targets = sb.targets(rows)
+    split = []
+    if targets.get("best_backend") in {p[0] for p in sb.PATHS}:
+        from . import breakdown
+        from . import family as fam
+
+        best = next(p for p in sb.PATHS if p[0] == targets["best_backend"])
+        if best[1] is not None and best[0] not in sb.OVERRIDES:
+            split = breakdown.measure(fam.by_regime(fam_data), best[1], repeats=200 if quick else 2000)
+    meta["wall_time_s"] = time.time() - t0
     report.solvers_plot(rows, out / "solvers.png")
     clean = [{k: v for k, v in r.items() if k != "times_us"} for r in rows]
-    _write(out, "solvers", report.solvers_markdown(rows, targets, meta),
-           {**meta, "rows": clean, "targets": targets}, f" ({meta['wall_time_s']:.0f} s)")
+    _write(out, "solvers", report.solvers_markdown(rows, targets, meta, split),
+           {**meta, "rows": clean, "targets": targets, "breakdown": split},
+           f" ({meta['wall_time_s']:.0f} s)")
 
 
 @bench_app.command()

@@ -70,17 +70,21 @@ def block(results: Path, rel: str = "results") -> str:
         out.append("")
         if t.get("best_backend"):
             out.append(f"- Best backend: **{t['best_backend']}**; hot path / raw solver call "
-                       f"{t['hot_over_raw_worst']:.1f}× at worst (target ≤ 2×: "
-                       f"{'met' if t['hot_over_raw_met'] else 'not met'}). The hot path around the "
-                       "solver is a few dozen small numpy operations (tens of µs); daqp's own call is "
-                       "a few µs, so the ratio is met only by the slower backends "
-                       + ", ".join(f"{k} {v:.1f}×" for k, v in sorted(t["all_hot_over_raw"].items(),
-                                                                     key=lambda x: x[1])) + ".")
+                       f"{t['hot_over_raw_worst']:.2f}× at worst (target ≤ 2×: "
+                       f"{'met' if t['hot_over_raw_met'] else 'not met'}). Every backend, median over "
+                       "the feasible regimes: "
+                       + ", ".join(f"{k} {v:.2f}×" for k, v in sorted(t["all_hot_over_raw"].items(),
+                                                                      key=lambda x: x[1])) + ".")
         if "analytic_over_closed_form_worst" in t:
             out.append(f"- Analytic path / cached closed-form numpy: {t['analytic_over_closed_form_worst']:.2f}× "
                        f"at worst (target ≤ 1.5×: {'met' if t['analytic_met'] else 'not met'}).")
-        out += ["- In `infeasible` the time is SciPy's HiGHS slack LP that names the conflicting limits.",
-                "", f"![solver times]({rel}/solvers.png)", ""]
+        out += ["- In `infeasible` the time is SciPy's HiGHS slack LP that names the conflicting limits.", ""]
+        if s.get("breakdown"):
+            from .breakdown import table
+
+            out += [f"Where the time goes ({s['breakdown'][0]['solver']}, µs, each piece timed on its own; "
+                    "`benchmarks/breakdown.py`):", "", *table(s["breakdown"]), ""]
+        out += [f"![solver times]({rel}/solvers.png)", ""]
     c = _load(results / "compare.json")
     if c:
         out += [f"### QP against analytic ({_machine(c)}; solver {c['solver']})", "",

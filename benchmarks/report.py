@@ -85,7 +85,7 @@ NOTES = {
 }
 
 
-def solvers_markdown(rows, targets, meta) -> str:
+def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
     paths = list(dict.fromkeys(r["solver"] for r in rows))
     regimes = [g for g in REGIMES if any(r["regime"] == g for r in rows)]
     by = {(r["solver"], r["regime"]): r for r in rows}
@@ -153,7 +153,14 @@ def solvers_markdown(rows, targets, meta) -> str:
         out.append(f"- Analytic path / cached closed-form numpy, median: {per}; worst "
                    f"{t['analytic_over_closed_form_worst']:.2f} against ≤ 1.5: **{ok}**.")
     fs = ", ".join(f"{s} {100 * v:.0f}%" for s, v in t["feasible_success"].items())
-    out += [f"- Success on the feasible regimes: {fs}.", "", "## Notes", ""]
+    out += [f"- Success on the feasible regimes: {fs}.", ""]
+    if breakdown:
+        from .breakdown import table
+
+        out += [f"## Where the hot path's time goes ({breakdown[0]['solver']}, µs, best of 5 batches)", "",
+                "Each piece timed on its own on the regime's first problem (benchmarks/breakdown.py); "
+                "the last column is what is left of `allocate` around them.", "", *table(breakdown), ""]
+    out += ["## Notes", ""]
     for s in paths:
         if s in NOTES:
             out.append(f"- **{s}**: {NOTES[s]}.")

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from allocator.native import fastpath
 from benchmarks import family as fam
 from benchmarks import reference
 from benchmarks.native import native_clock
-from benchmarks.solvers_bench import PATHS, judge, shifted_gmean
+from benchmarks.solvers_bench import OVERRIDES, PATHS, judge, shifted_gmean
 from coopload.cli import app
 
 ROW_KEYS = {"solver", "regime", "success_rate", "median_us", "p99_us", "raw_median_us", "shifted_gmean",
@@ -40,6 +41,12 @@ def test_solvers_outputs(solvers_out):
         assert r["median_us"] > 0 and r["p99_us"] >= r["median_us"] * 0.999
     for regime in fam.REGIMES:  # normalised: the best path of each regime is 1.0
         assert min(r["shifted_gmean"] for r in rows if r["regime"] == regime) == pytest.approx(1.0)
+    if fastpath() is not None and data["targets"]["best_backend"] not in OVERRIDES:
+        # the piece-by-piece split of the best backend's hot path
+        assert data["breakdown"], "no breakdown"
+        for b in data["breakdown"]:
+            assert b["regime"] in fam.REGIMES and b["solver"] == data["targets"]["best_backend"]
+            assert all(b[k] > 0 for k in ("total_us", "assemble_us", "backend_call_us", "raw_solver_us"))
     text = (solvers_out / "solvers.md").read_text()
     assert "| solver |" in text and "Targets" in text
     assert (solvers_out / "solvers.png").stat().st_size > 1000

@@ -1,0 +1,105 @@
+"""Where the hot path's time goes, piece by piece (best backend, stage-1 regimes).
+
+On the first problem of a regime that needs stage 1 only, with warm objects, each piece is timed on
+its own by repeating it (best of several batches, so other processes add as
+little as possible): the compiled assembly (G, G^W, N(alpha), the scaled rows),
+the backend call and inside it the solver library's own call (raw), the
+compiled finish (ratio test, residual check, torques, internal wrenches, limit
+report, the Allocation), and the whole ``allocate``. What is left is the
+Python around them. share_k3 is left out: its ticks need stage 2 as well, where
+the same pieces run twice.
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+
+
+from . import family as fam
+from .native import native_clock
+
+REGIMES = ("unbound", "torque", "internal", "per_axis")
+
+
+def _best_us(fn, repeats: int, batches: int = 5) -> float:
+    best = float("inf")
+    for _ in range(batches):
+        t = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        best = min(best, (time.perf_counter() - t) / repeats)
+    return best * 1e6
+
+
+def measure(problems_by_regime: dict, solver: str, repeats: int = 2000) -> list[dict]:
+    rows = []
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for regime in REGIMES:
+            found = None
+            for p in problems_by_regime.get(regime) or []:
+                alloc = fam.make_allocator(p, solver=solver)
+                if p["ref_status"] == "optimal" and alloc._kernel is not None and alloc.nx and not alloc.ny:
+                    found = p, alloc
+                    break
+            if found is None:
+                continue
+            p, alloc = found
+            kernel = alloc._kernel
+            arrays = fam.tick_arrays(p)
+            alloc.allocate(*arrays)
+            backend = alloc._stage_backends[0]
+            q1, A1 = alloc._q1, alloc._A1
+
+            def assemble():
+                kernel.assemble(*arrays, None)
+
+            def solve():
+                return backend.solve_bound(None, q1, A1)
+
+            def assemble_and_finish():
+                kernel.assemble(*arrays, None)
+                kernel.after_lp(x)
+                kernel.finish(0.0, 0)
+
+            assemble()
+            x = solve().x
+            total = _best_us(lambda: alloc.allocate(*arrays), repeats)
+            t_assemble = _best_us(assemble, repeats)
+            t_backend = _best_us(solve, repeats)
+            t_finish = _best_us(assemble_and_finish, repeats) - t_assemble
+            with native_clock() as clock:
+                clock.reset()
+                for _ in range(repeats):
+                    solve()
+                raw = clock.total / repeats * 1e6
+            kernel.assemble(*arrays, None)  # leave the kernel in a clean state
+            kernel.after_lp(x)
+            kernel.finish(0.0, 0)
+            rows.append({
+                "regime": regime, "solver": solver, "total_us": total, "assemble_us": t_assemble,
+                "backend_call_us": t_backend, "raw_solver_us": raw, "finish_us": t_finish,
+                "python_us": total - t_assemble - t_backend - t_finish,
+                "rows": int(alloc.m), "variables": int(alloc.nx),
+            })
+    finally:
+        if gc_was:
+            gc.enable()
+    return rows
+
+
+def table(rows: list[dict]) -> list[str]:
+    if not rows:
+        return []
+    out = ["| regime | rows × vars | allocate | compiled assembly | backend call (raw solver) | "
+           "compiled finish | Python around them |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['regime']} | {r['rows']} × {r['variables']} | {r['total_us']:.2f} | "
+                   f"{r['assemble_us']:.2f} | {r['backend_call_us']:.2f} ({r['raw_solver_us']:.2f}) | "
+                   f"{r['finish_us']:.2f} | {max(r['python_us'], 0.0):.2f} |")
+    return out
+
+
+__all__ = ["measure", "table", "REGIMES"]
