@@ -30,6 +30,11 @@ def _f(v, spec=".0f"):
     return "–" if v is None else format(v, spec)
 
 
+def _us(v):
+    """A time in µs: one decimal below 100 µs, where the compiled paths live."""
+    return "–" if v is None else format(v, ".1f" if v < 100 else ".0f")
+
+
 def block(results: Path, rel: str = "results") -> str:
     out = [START, "## Benchmarks", "",
            "```bash",
@@ -63,7 +68,7 @@ def block(results: Path, rel: str = "results") -> str:
             for g in regimes:
                 r = by.get((p, g))
                 cells.append("–" if r is None else
-                             f"{_f(r['median_us'])} / {_f(r['p99_us'])} (raw {_f(r['raw_median_us'])}) "
+                             f"{_us(r['median_us'])} / {_us(r['p99_us'])} (raw {_us(r['raw_median_us'])}) "
                              f"{100 * r['success_rate']:.0f}%")
             out.append(f"| {p} | " + " | ".join(cells) + " |")
         t = s.get("targets", {})
