@@ -148,6 +148,15 @@ static void grasp_times(const Kernel *s, const double *v, double *out) {
 
 /* ---- input conversion ---------------------------------------------------- */
 
+/* Clear an Exception (the numpy path meets it again and decides); 0 if it was one.
+ * KeyboardInterrupt, SystemExit and the like stay set: -1. */
+static int clear_exception(void) {
+    if (!PyErr_ExceptionMatches(PyExc_Exception)) return -1;
+    PyErr_Clear();
+    return 0;
+}
+
+
 /* A float64 C-contiguous array of exactly `size` elements, or NULL (no error set). */
 static PyArrayObject *as_doubles(PyObject *o, npy_intp size) {
     if (PyArray_CheckExact(o)) {  /* the common case, without PyArray_FromAny's machinery */
@@ -159,7 +168,7 @@ static PyArrayObject *as_doubles(PyObject *o, npy_intp size) {
         }
     }
     PyArrayObject *a = (PyArrayObject *)PyArray_FROMANY(o, NPY_DOUBLE, 0, 0, NPY_ARRAY_IN_ARRAY);
-    if (a == NULL) { PyErr_Clear(); return NULL; }
+    if (a == NULL) { clear_exception(); return NULL; }  /* a KeyboardInterrupt stays set */
     if (PyArray_SIZE(a) != size) { Py_DECREF(a); return NULL; }
     return a;
 }
@@ -187,7 +196,7 @@ static int take_robot(Kernel *s, PyObject *jacs, PyObject *biases) {
     if (biases != Py_None && (!PySequence_Check(biases) || PySequence_Size(biases) != k)) return -1;
     for (int i = 0; i < k; i++) {
         PyObject *j = jacs == Py_None ? NULL : PySequence_GetItem(jacs, i);
-        if (j == NULL && jacs != Py_None) { PyErr_Clear(); return -1; }
+        if (j == NULL && jacs != Py_None) { clear_exception(); return -1; }
         if (j == NULL || j == Py_None) {
             Py_XDECREF(j);
             if (s->arm_need[i]) return -1;  /* a torque limit without a Jacobian */
@@ -200,7 +209,7 @@ static int take_robot(Kernel *s, PyObject *jacs, PyObject *biases) {
         Py_DECREF(j);
         if (ja == NULL || n < s->arm_need[i]) { Py_XDECREF(ja); return -1; }
         PyObject *b = biases == Py_None ? NULL : PySequence_GetItem(biases, i);
-        if (b == NULL || b == Py_None) { Py_XDECREF(b); Py_DECREF(ja); PyErr_Clear(); return -1; }
+        if (b == NULL || b == Py_None) { Py_XDECREF(b); Py_DECREF(ja); clear_exception(); return -1; }
         if (!PyArray_Check(b)) { Py_DECREF(b); Py_DECREF(ja); return -1; }
         PyArrayObject *ba = as_doubles(b, n);
         Py_DECREF(b);
@@ -320,7 +329,7 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
     const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny;
     drop_tick_refs(s);
     s->state = -1;
-#define FALLBACK do { drop_tick_refs(s); return PyLong_FromLong(-1); } while (0)
+#define FALLBACK do { drop_tick_refs(s); if (PyErr_Occurred()) return NULL; return PyLong_FromLong(-1); } while (0)
     if (copy_in(args[0], s->fo, 6) || copy_in(args[1], s->grasp, 3 * k)) FALLBACK;
     if (args[2] == Py_None) memset(s->fext, 0, n6 * sizeof(double));
     else if (copy_in(args[2], s->fext, n6)) FALLBACK;
@@ -336,7 +345,7 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
     const int fixed = args[6] != Py_None;
     if (fixed) {  /* a scalar, or p components */
         PyArrayObject *a = (PyArrayObject *)PyArray_FROMANY(args[6], NPY_DOUBLE, 0, 0, NPY_ARRAY_IN_ARRAY);
-        if (a == NULL) { PyErr_Clear(); FALLBACK; }
+        if (a == NULL) { clear_exception(); FALLBACK; }
         const npy_intp na = PyArray_SIZE(a);
         const double *ad = PyArray_DATA(a);
         if (na == 1) for (int t = 0; t < p; t++) s->a_fixed[t] = ad[0];
@@ -482,7 +491,7 @@ static int read_solution(PyObject *o, double *dst, int n) {
 static PyObject *Kernel_after_lp(Kernel *s, PyObject *x) {
     if (s->state != 1) { PyErr_SetString(PyExc_RuntimeError, "after_lp out of order"); return NULL; }
     const int ny = s->ny, nc = s->ncols, m = s->m;
-    if (read_solution(x, s->x, s->nx)) { s->state = -1; return PyLong_FromLong(-1); }
+    if (read_solution(x, s->x, s->nx)) { s->state = -1; return PyErr_Occurred() ? NULL : PyLong_FromLong(-1); }
     if (!s->per_axis) {  /* exact ratio test on alpha with y held (core._ratio_test) */
         const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
         double smallest = HUGE_VAL;
@@ -514,7 +523,7 @@ static PyObject *Kernel_back_off(Kernel *s, PyObject *unused) {
 
 static PyObject *Kernel_after_qp(Kernel *s, PyObject *y) {
     if (s->state != 2) { PyErr_SetString(PyExc_RuntimeError, "after_qp out of order"); return NULL; }
-    if (read_solution(y, s->x, s->ny)) { s->state = -1; return PyLong_FromLong(-1); }
+    if (read_solution(y, s->x, s->ny)) { s->state = -1; return PyErr_Occurred() ? NULL : PyLong_FromLong(-1); }
     if (s->have_astar)
         for (int t = 0; t < s->p; t++)
             s->x[s->ny + t] = fmax(s->a_star[t] - (s->backed_off ? ALPHA_BAND : 0.0), 0.0);
@@ -673,12 +682,14 @@ static PyObject *Kernel_finish(Kernel *s, PyObject *const *args, Py_ssize_t narg
     return finish(s, t0, it);
 }
 
-/* One stage's solve through the bound backend: 1 optimal (x in *x_out, new ref), 0 not. */
+/* One stage's solve through the bound backend: 1 optimal (x in *x_out, new ref), 0 not,
+ * -1 an error that must propagate. */
 static int solve_stage(Kernel *s, PyObject *fn, PyObject *H, PyObject *q, PyObject *A, long *iterations,
                        PyObject **x_out) {
     PyObject *args[3] = {H, q, A};
+    *x_out = NULL;
     PyObject *res = PyObject_Vectorcall(fn, args, 3, NULL);
-    if (res == NULL) { PyErr_Clear(); return 0; }  /* the numpy path meets it again and decides */
+    if (res == NULL) return clear_exception();
     PyObject *status = PyObject_GetAttr(res, s->key_status);
     PyObject *it = PyObject_GetAttr(res, s->key_iterations);
     if (it != NULL) { *iterations += PyLong_AsLong(it); Py_DECREF(it); }
@@ -689,7 +700,10 @@ static int solve_stage(Kernel *s, PyObject *fn, PyObject *H, PyObject *q, PyObje
         ok = *x_out != NULL;
     }
     Py_DECREF(res);
-    if (PyErr_Occurred()) { PyErr_Clear(); Py_XDECREF(*x_out); *x_out = NULL; return 0; }
+    if (PyErr_Occurred()) {
+        Py_CLEAR(*x_out);
+        return clear_exception();
+    }
     return ok;
 }
 
@@ -706,8 +720,11 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
     long code = PyLong_AsLong(c), iterations = 0;
     Py_DECREF(c);
     PyObject *x = NULL;
+    int ok;
     if (code == 1) {
-        if (!solve_stage(s, s->stage1, Py_None, s->q1, (PyObject *)s->A1, &iterations, &x)) goto fallback;
+        ok = solve_stage(s, s->stage1, Py_None, s->q1, (PyObject *)s->A1, &iterations, &x);
+        if (ok < 0) goto error;
+        if (!ok) goto fallback;
         c = Kernel_after_lp(s, x);
         Py_CLEAR(x);
         if (c == NULL) return NULL;
@@ -715,12 +732,13 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         Py_DECREF(c);
     }
     if (code == 2) {
-        int ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
-        if (!ok && s->have_astar && !s->backed_off) {  /* absorb a looser stage 1 once */
+        ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
+        if (ok == 0 && s->have_astar && !s->backed_off) {  /* absorb a looser stage 1 once */
             s->backed_off = 1;
             stage2_rows(s, ALPHA_BAND);
             ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
         }
+        if (ok < 0) goto error;
         if (!ok) goto fallback;
         c = Kernel_after_qp(s, x);
         Py_CLEAR(x);
@@ -733,6 +751,10 @@ fallback:
     s->state = -1;
     drop_tick_refs(s);
     Py_RETURN_NONE;
+error:
+    s->state = -1;
+    drop_tick_refs(s);
+    return NULL;
 }
 
 /* bind(stage1_solve, stage2_solve, q1, q2, allocation_type, method, solver, names, clock) */

@@ -249,3 +249,19 @@ def test_daqp_leaves_its_sense_array_alone():
         x, _, flag, _ = daqp.solve(np.zeros((n, n)), rng.normal(size=n), A, upper, lower, sense,
                                    eps_prox=1e-3)
         assert flag == 1 and not sense.any()
+
+
+def test_an_interrupt_during_the_solve_is_not_swallowed(monkeypatch):
+    import allocator.solvers.daqp_backend as daqp_backend
+
+    arms, args = _pair()
+    alloc = Allocator(arms)
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(daqp_backend.daqp, "solve", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        alloc.allocate(*args)
+    monkeypatch.undo()
+    assert alloc.allocate(*args).status == "optimal"  # and the kernel is usable again
