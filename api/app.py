@@ -25,6 +25,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from allocator import service
 from allocator.errors import format_validation_error
+from allocator.native import fastpath
 from allocator.schema import MAX_ARMS, MAX_JOINTS, AllocationRequest, AllocationResponse, CompareResponse
 from allocator.robot import robot_catalog
 from allocator.solvers import DEFAULT_SOLVER, solver_info
@@ -164,6 +165,7 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
     if token is _FROM_ENV:
         token = token_from_env()
     token = token or None
+    fastpath()  # build (or load) the compiled allocator now, not on the first request
     app = FastAPI(
         title="coopload", version=_version(), separate_input_output_schemas=False,
         description="Load distribution for K arms rigidly holding one object, with collision compensation "
