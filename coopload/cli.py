@@ -66,13 +66,22 @@ def allocate(source: str = typer.Argument(..., help="Request JSON file, or - for
 
 @app.command()
 def solvers():
-    """List the QP backends, their versions and stated accuracy."""
+    """List the QP backends, their versions and stated accuracy, and whether the
+    allocator's per-tick arithmetic runs compiled."""
+    from allocator.native import DISABLE_ENV, disabled, fastpath
     from allocator.solvers import solver_info
 
     for s in solver_info():
         state = f"{s['package']} {s['version']}, tol {s['tolerance']:.0e}" if s["available"] \
             else f"unavailable: {s['error']}"
         typer.echo(f"{s['name']:<10} {state}")
+    if fastpath() is not None:
+        kernel = "compiled (allocator/_fastpath.c)"
+    elif disabled():
+        kernel = f"numpy ({DISABLE_ENV} is set)"
+    else:
+        kernel = "numpy (no C compiler or Python headers found)"
+    typer.echo(f"{'hot path':<10} {kernel}")
 
 
 for _module in ("sim.cli", "api.cli", "benchmarks.cli"):
