@@ -265,3 +265,32 @@ def test_an_interrupt_during_the_solve_is_not_swallowed(monkeypatch):
         alloc.allocate(*args)
     monkeypatch.undo()
     assert alloc.allocate(*args).status == "optimal"  # and the kernel is usable again
+
+
+def test_stage_two_back_off_matches_the_numpy_path(monkeypatch):
+    """A backend that refuses every first stage-2 solve: both paths back alpha off by 1e-7."""
+    from allocator.solvers import daqp_backend
+    from allocator.solvers.base import RawResult
+
+    real_call = daqp_backend.DaqpBackend._call
+    refused = {"n": 0}
+
+    def refusing(self, H, q, A, settings):
+        if H is not self._zero_hessian:  # a stage-2 QP
+            refused["n"] += 1
+            if refused["n"] % 2:
+                return RawResult(None, "failed")
+        return real_call(self, H, q, A, settings)
+
+    monkeypatch.setattr(daqp_backend.DaqpBackend, "_call", refusing)
+    problems = [p for p in family.generate(per_regime=4, seed=9)["problems"] if p["regime"] == "share_k3"]
+    for p in problems:
+        alloc = family.make_allocator(p)
+        twin = family.make_allocator(p)
+        twin._kernel = None
+        a = family.tick_arrays(p)
+        got, want = alloc.allocate(*a), twin.allocate(*a)
+        _same(got, want, p["regime"])
+        if p["ref_status"] == "optimal" and float(np.max(p["ref_alpha"])) > 1e-6:
+            assert abs(got.alpha - float(p["ref_alpha"][0])) <= 2e-7  # backed off by at most 1e-7
+    assert refused["n"] >= 2 * len(problems)
