@@ -83,7 +83,8 @@ def block(results: Path, rel: str = "results") -> str:
         if "analytic_over_closed_form_worst" in t:
             out.append(f"- Analytic path / cached closed-form numpy: {t['analytic_over_closed_form_worst']:.2f}× "
                        f"at worst (target ≤ 1.5×: {'met' if t['analytic_met'] else 'not met'}).")
-        out += ["- In `infeasible` the time is SciPy's HiGHS slack LP that names the conflicting limits.", ""]
+        out += ["- In `infeasible` the time is the numpy path and the L1 slack LP that names the conflicting "
+                "limits (allocator/diagnose.py).", ""]
         if s.get("breakdown"):
             from .breakdown import table
 

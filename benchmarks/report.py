@@ -135,8 +135,9 @@ def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
                        f"{_fmt(r['raw_median_us'])} | {_fmt(r['raw_p99_us'])} | {_fmt(r['hot_over_raw'], '.2f')} | "
                        f"{_fmt(r['shifted_gmean'], '.2f')} | {_sci(r['max_primal_residual'])} | "
                        f"{_sci(r['max_alpha_error'])} | {fails} |")
-    out += ["", "In `infeasible` the time is mostly the SciPy HiGHS slack LP that names the conflicting "
-            "limits (allocator/diagnose.py), which the raw column does not count.", ""]
+    out += ["", "In `infeasible` the time is the numpy path and the L1 slack LP that names the conflicting "
+            "limits (allocator/diagnose.py: DAQP, KKT-checked, else HiGHS), which the raw column does not "
+            "count.", ""]
     out += ["## Targets (ratios measured in this run)", ""]
     t = targets
     if t.get("best_backend"):

@@ -74,3 +74,50 @@ def test_internal_limit_binds_alpha():
     out = ana.allocate(np.zeros(6), R, [[0, 0, 25.0, 0, 0, 0], [0] * 6])
     assert out.violations[0]["name"] == "arm1.internal.force[2]"
     assert out.violations[0]["excess"] == pytest.approx(5.0, abs=1e-9)
+
+
+def _random_slack_lps(count=200, seed=8):
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        ny = int(rng.choice([0, 6, 12]))
+        p = int(rng.choice([1, 6]))
+        half = int(rng.integers(3, 20))
+        a = rng.normal(size=(half, ny + p))
+        v = rng.normal(scale=1.5, size=half)
+        A = np.vstack([a, -a])  # the allocator's +-row pairs
+        h = np.concatenate([1 - v, 1 + v])
+        lb = np.concatenate([np.full(ny, -np.inf), np.zeros(p)])
+        ub = np.concatenate([np.full(ny, np.inf), np.ones(p)])
+        yield A, h, lb, ub
+
+
+def test_certified_daqp_diagnosis_is_as_good_as_highs():
+    """The fast diagnosis reaches HiGHS's minimal total violation, or hands over to it."""
+    from allocator.diagnose import _certified_daqp, _highs
+
+    certified = 0
+    for A, h, lb, ub in _random_slack_lps():
+        want_s, _ = _highs(A, h, lb, ub)
+        got = _certified_daqp(A, h, lb, ub)
+        if got is None:
+            continue
+        certified += 1
+        s, x = got
+        assert abs(s.sum() - want_s.sum()) <= 1e-8 * max(1.0, want_s.sum())
+        assert np.all(s >= 0) and np.all(A @ x - s <= h + 1e-8)
+        assert np.all(x >= lb - 1e-9) and np.all(x <= ub + 1e-9)
+    assert certified >= 180
+
+
+def test_diagnosis_falls_back_to_highs(monkeypatch):
+    import allocator.diagnose as diagnose
+
+    A, h, lb, ub = next(_random_slack_lps(1, seed=3))
+    want = diagnose.minimal_violation(A, h, lb, ub)
+
+    def broken(*a, **k):
+        raise ValueError("no")
+
+    monkeypatch.setattr(diagnose.daqp, "solve", broken)
+    got = diagnose.minimal_violation(A, h, lb, ub)
+    assert abs(got[0].sum() - want[0].sum()) <= 1e-8 * max(1.0, want[0].sum())
