@@ -5,12 +5,15 @@
  * the ratio test, the residual check and the report. The solves stay in
  * Python (allocator.solvers), on arrays this kernel writes in place:
  *
- *   code = k.assemble(f_o, grasps, disturbances, jacobians, biases, R, alpha)
- *   1 -> stage 1 LP on (A1, h1); code = k.after_lp(x)
- *   2 -> stage 2 QP on (H2, A2, h2); on refusal k.back_off() and again; k.after_qp(y)
- *   0 -> out = k.finish()  (None: residual check failed)
+ *   k.run(f_o, grasps, disturbances, jacobians, biases, R, alpha, t0) -> Allocation or None
+ *
+ * chains the steps below (each also a method, for tests and benchmarks/breakdown.py):
+ *   code = assemble(...)
+ *   1 -> stage 1 LP on (A1, h1); code = after_lp(x)
+ *   2 -> stage 2 QP on (H2, A2, h2); on refusal, alpha backed off once and again; after_qp(y)
+ *   0 -> finish(t0, iterations): the Allocation (None: residual check failed)
  *  -1 -> input the kernel does not take, or an outcome it does not report
- *        (infeasible, solver failure): the numpy path handles it.
+ *        (infeasible, solver failure): run returns None and the numpy path answers.
  *
  * Matrices are row-major. A wrench is (force, torque), world axes.
  */
@@ -39,9 +42,9 @@ typedef struct {
     int *arm_need;                    /* joints a torque row needs from arm i (0: none) */
     double *w;                        /* W's diagonal, 6k */
     /* per-tick work */
-    double *G, *GW, *B, *Z, *f0, *fo, *fext, *grasp, *offset, *values, *mmap, *x;
+    double *GW, *B, *Z, *f0, *fo, *fext, *grasp, *offset, *mmap, *x;
     double *Ms, *GWs;                 /* a restricted inverse (|C_d| > 1) */
-    double *PM, *PO;                  /* (I - G^W G) M (6k x ncols); scratch for 3 vectors of 6k */
+    double *PM, *PO;                  /* (I - G^W G) M (6k x ncols); PO: four 6k vectors (below) */
     int has_internal;
     double r6[36], wcomp[6], a_fixed[6], a_star[6], y_scale;
     int has_fixed, have_astar, backed_off, state;
@@ -223,18 +226,6 @@ static int take_robot(Kernel *s, PyObject *jacs, PyObject *biases) {
 
 /* ---- the tick ------------------------------------------------------------- */
 
-static void grasp_matrix(Kernel *s) {
-    const int n6 = s->n6;
-    for (int i = 0; i < s->k; i++) {
-        const double *r = s->grasp + 3 * i;
-        double *g = s->G + 6 * i;
-        /* S(r) in rows 3-5, columns 0-2 of the block; identities set at init */
-        g[3 * n6 + 1] = -r[2]; g[3 * n6 + 2] = r[1];
-        g[4 * n6 + 0] = r[2];  g[4 * n6 + 2] = -r[0];
-        g[5 * n6 + 0] = -r[1]; g[5 * n6 + 1] = r[0];
-    }
-}
-
 /* B (6k x p) and w_comp: N(alpha) = B alpha (allocator/compensation.py). */
 static int build_compensation(Kernel *s) {
     const int k = s->k, n6 = s->n6, p = s->p;
@@ -321,15 +312,15 @@ static int stage2_rows(Kernel *s, double back_off) {
     return 2;
 }
 
-static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 7) {
-        PyErr_SetString(PyExc_TypeError, "assemble takes 7 arguments");
-        return NULL;
-    }
+/* Steps return their next code (0, 1, 2), -1 (hand over to the numpy path) or ERROR
+ * (a Python exception is set). */
+#define ERROR (-2)
+
+static int assemble(Kernel *s, PyObject *const *args) {
     const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny;
     drop_tick_refs(s);
     s->state = -1;
-#define FALLBACK do { drop_tick_refs(s); if (PyErr_Occurred()) return NULL; return PyLong_FromLong(-1); } while (0)
+#define FALLBACK do { drop_tick_refs(s); return PyErr_Occurred() ? ERROR : -1; } while (0)
     if (copy_in(args[0], s->fo, 6) || copy_in(args[1], s->grasp, 3 * k)) FALLBACK;
     if (args[2] == Py_None) memset(s->fext, 0, n6 * sizeof(double));
     else if (copy_in(args[2], s->fext, n6)) FALLBACK;
@@ -358,7 +349,6 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
     if (!s->analytic && fixed != (s->n_alpha == 0)) FALLBACK;  /* the numpy path's business */
     if (take_robot(s, args[3], args[4])) FALLBACK;
 
-    grasp_matrix(s);
     if (weighted_inverse(s, s->all_arms, k, s->Ms, s->GW)) FALLBACK;
     if (build_compensation(s)) FALLBACK;
     for (int r = 0; r < n6; r++) {
@@ -369,20 +359,23 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
     s->have_astar = 0;
     s->backed_off = 0;
     s->has_fixed = fixed || s->analytic;
-    if (s->analytic) { s->state = 0; return PyLong_FromLong(0); }
+    if (s->analytic) { s->state = 0; return 0; }
 
     s->y_scale = 1.0;
     if (ny) {
         double ys = 1.0;
         for (int t = 0; t < 6; t++) ys = fmax(ys, fmax(fabs(s->fo[t]), fabs(s->wcomp[t])));
         s->y_scale = ys;
+        /* arm c0's block of column j: G_c0 - I - G_j = [[-I, 0], [S(r_c0 - r_j), -I]] */
         const int c0 = s->comp[0];
         for (int col = 0; col + 1 < s->n_comp; col++) {
-            const int j = s->comp[col + 1];
+            const double *r0 = s->grasp + 3 * c0, *rj = s->grasp + 3 * s->comp[col + 1];
+            const double d[3] = {r0[0] - rj[0], r0[1] - rj[1], r0[2] - rj[2]};
+            const double sd[9] = {0.0, -d[2], d[1], d[2], 0.0, -d[0], -d[1], d[0], 0.0};
+            double *zb = s->Z + (size_t)(6 * c0) * ny + 6 * col;
             for (int a = 0; a < 6; a++)
                 for (int b = 0; b < 6; b++)
-                    s->Z[(6 * c0 + a) * ny + 6 * col + b] =
-                        s->G[a * n6 + 6 * c0 + b] - (a == b ? 1.0 : 0.0) - s->G[a * n6 + 6 * j + b];
+                    zb[a * ny + b] = (a == b ? -1.0 : 0.0) + (a >= 3 && b < 3 ? sd[(a - 3) * 3 + b] : 0.0);
         }
     }
     /* M = [Z y_scale, B] (alpha free) or Z y_scale (alpha fixed); offset = f0 (+ B alpha) */
@@ -401,7 +394,7 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
      * and to offset + F^ext once (pm, po) rather than formed as a matrix. */
     double *pm = s->PM, *po = s->PO;
     if (s->has_internal) {
-        double col[6 * 64], *cv = n6 <= 6 * 64 ? col : s->PO + n6;
+        double *cv = s->PO + n6;  /* PO: po, a column, its internal part, finish's loaded F */
         for (int r = 0; r < n6; r++) cv[r] = s->offset[r] + s->fext[r];
         internal_part(s, cv, po);
         for (int t = 0; t < nc; t++) {
@@ -431,7 +424,6 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
             aff = po;
         }
         for (int l = 0; l < 6; l++) v += coef[l] * aff[6 * arm + l];
-        s->values[r] = v;
         if (r >= nv) {  /* a fixed limit (an arm outside C) already over: infeasible */
             if (fabs(v) > s->row_bound[r] * (1 + RESIDUAL_TOL)) FALLBACK;
             continue;
@@ -466,17 +458,16 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
     if (s->nx == 0) {
         for (int r = 0; r < s->m; r++) if (-h1[r] > RESIDUAL_TOL) FALLBACK;  /* infeasible */
         s->state = 0;
-        return PyLong_FromLong(0);
+        return 0;
     }
-    if (s->n_alpha && s->m) { s->state = 1; return PyLong_FromLong(1); }
+    if (s->n_alpha && s->m) { s->state = 1; return 1; }
     if (s->n_alpha) {  /* nothing limits alpha */
         for (int t = 0; t < ny; t++) s->x[t] = 0.0;
         for (int t = 0; t < p; t++) s->x[ny + t] = s->a_star[t] = 1.0;
         s->have_astar = 1;
-        if (!ny) { s->state = 0; return PyLong_FromLong(0); }
+        if (!ny) { s->state = 0; return 0; }
     }
-    s->state = stage2_rows(s, 0.0);
-    return PyLong_FromLong(s->state);
+    return s->state = stage2_rows(s, 0.0);
 #undef FALLBACK
 }
 
@@ -488,10 +479,10 @@ static int read_solution(PyObject *o, double *dst, int n) {
     return 0;
 }
 
-static PyObject *Kernel_after_lp(Kernel *s, PyObject *x) {
-    if (s->state != 1) { PyErr_SetString(PyExc_RuntimeError, "after_lp out of order"); return NULL; }
+static int after_lp(Kernel *s, PyObject *x) {
+    if (s->state != 1) { PyErr_SetString(PyExc_RuntimeError, "after_lp out of order"); return ERROR; }
     const int ny = s->ny, nc = s->ncols, m = s->m;
-    if (read_solution(x, s->x, s->nx)) { s->state = -1; return PyErr_Occurred() ? NULL : PyLong_FromLong(-1); }
+    if (read_solution(x, s->x, s->nx)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
     if (!s->per_axis) {  /* exact ratio test on alpha with y held (core._ratio_test) */
         const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
         double smallest = HUGE_VAL;
@@ -507,29 +498,34 @@ static PyObject *Kernel_after_lp(Kernel *s, PyObject *x) {
         const double alpha = any ? fmin(1.0, smallest) : 1.0;
         if (alpha >= 0.0) s->x[nc - 1] = alpha;
     }
-    if (!ny) { s->state = 0; return PyLong_FromLong(0); }
+    if (!ny) return s->state = 0;
     for (int t = 0; t < s->p; t++) s->a_star[t] = fmin(fmax(s->x[ny + t], 0.0), 1.0);
     s->have_astar = 1;
-    s->state = stage2_rows(s, 0.0);
-    return PyLong_FromLong(s->state);
+    return s->state = stage2_rows(s, 0.0);
 }
 
-static PyObject *Kernel_back_off(Kernel *s, PyObject *unused) {
-    if (s->state != 2 || !s->have_astar || s->backed_off) Py_RETURN_FALSE;
-    s->backed_off = 1;
-    stage2_rows(s, ALPHA_BAND);
-    Py_RETURN_TRUE;
-}
-
-static PyObject *Kernel_after_qp(Kernel *s, PyObject *y) {
-    if (s->state != 2) { PyErr_SetString(PyExc_RuntimeError, "after_qp out of order"); return NULL; }
-    if (read_solution(y, s->x, s->ny)) { s->state = -1; return PyErr_Occurred() ? NULL : PyLong_FromLong(-1); }
+static int after_qp(Kernel *s, PyObject *y) {
+    if (s->state != 2) { PyErr_SetString(PyExc_RuntimeError, "after_qp out of order"); return ERROR; }
+    if (read_solution(y, s->x, s->ny)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
     if (s->have_astar)
         for (int t = 0; t < s->p; t++)
             s->x[s->ny + t] = fmax(s->a_star[t] - (s->backed_off ? ALPHA_BAND : 0.0), 0.0);
-    s->state = 0;
-    return PyLong_FromLong(0);
+    return s->state = 0;
 }
+
+static PyObject *boxed(int code) { return code == ERROR ? NULL : PyLong_FromLong(code); }
+
+static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "assemble takes 7 arguments");
+        return NULL;
+    }
+    return boxed(assemble(s, args));
+}
+
+static PyObject *Kernel_after_lp(Kernel *s, PyObject *x) { return boxed(after_lp(s, x)); }
+
+static PyObject *Kernel_after_qp(Kernel *s, PyObject *y) { return boxed(after_qp(s, y)); }
 
 static PyObject *new_vector(npy_intp n, double **data) {
     PyObject *a = PyArray_SimpleNew(1, &n, NPY_DOUBLE);
@@ -597,8 +593,7 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
     for (int t = 0; t < NFIELDS; t++)
         if (t != STATUS && t != METHOD && t != SOLVER && t != TIME && t != RATIO && f[t] == NULL) goto done;
     if (av) memcpy(av, alpha, 6 * sizeof(double));
-    double loaded[6 * 64], *ld = n6 <= 6 * 64 ? loaded : PyMem_Malloc(n6 * sizeof(double));
-    if (ld == NULL) { PyErr_NoMemory(); goto done; }
+    double *ld = s->PO + 3 * n6;  /* F + F^ext */
     for (int r = 0; r < n6; r++) {
         double v = s->f0[r];
         for (int t = 0; t < p; t++) v += s->B[r * p + t] * alpha[t];
@@ -631,7 +626,7 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
             const int n = s->nj[i];
             double *td;
             tau = new_vector(n, &td);
-            if (tau == NULL) { if (ld != loaded) PyMem_Free(ld); goto done; }
+            if (tau == NULL) goto done;
             const double *j = PyArray_DATA((PyArrayObject *)s->jac[i]);
             const double *b = PyArray_DATA((PyArrayObject *)s->bias[i]);
             for (int q = 0; q < n; q++) {
@@ -642,7 +637,6 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
         }
         PyList_SET_ITEM(f[TORQUES], i, tau);
     }
-    if (ld != loaded) PyMem_Free(ld);
     double max_ratio = 0.0;
     for (int r = 0; r < s->n_rows; r++) {
         const int arm = s->row_arm[r], idx = s->row_idx[r];
@@ -715,21 +709,15 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
     if (s->allocation_type == NULL) { PyErr_SetString(PyExc_RuntimeError, "run before bind"); return NULL; }
     const double t0 = PyFloat_AsDouble(args[7]);
     if (t0 == -1.0 && PyErr_Occurred()) return NULL;
-    PyObject *c = Kernel_assemble(s, args, 7);
-    if (c == NULL) return NULL;
-    long code = PyLong_AsLong(c), iterations = 0;
-    Py_DECREF(c);
+    long iterations = 0;
     PyObject *x = NULL;
-    int ok;
+    int ok, code = assemble(s, args);
     if (code == 1) {
         ok = solve_stage(s, s->stage1, Py_None, s->q1, (PyObject *)s->A1, &iterations, &x);
         if (ok < 0) goto error;
         if (!ok) goto fallback;
-        c = Kernel_after_lp(s, x);
+        code = after_lp(s, x);
         Py_CLEAR(x);
-        if (c == NULL) return NULL;
-        code = PyLong_AsLong(c);
-        Py_DECREF(c);
     }
     if (code == 2) {
         ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
@@ -740,13 +728,11 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         }
         if (ok < 0) goto error;
         if (!ok) goto fallback;
-        c = Kernel_after_qp(s, x);
+        code = after_qp(s, x);
         Py_CLEAR(x);
-        if (c == NULL) return NULL;
-        code = PyLong_AsLong(c);
-        Py_DECREF(c);
     }
     if (code == 0) return finish(s, t0, iterations);
+    if (code == ERROR) goto error;
 fallback:
     s->state = -1;
     drop_tick_refs(s);
@@ -828,9 +814,9 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     const int n_rows = s->n_rows = (int)PySequence_Fast_GET_SIZE(rf);
     const int n6 = s->n6, nc = s->nx > 0 ? s->nx : 1;
     const size_t doubles = (size_t)n6                       /* w */
-        + 6 * (size_t)n6 + (size_t)n6 * 6 + (size_t)n6 * p   /* G, GW, B */
+        + (size_t)n6 * 6 + (size_t)n6 * p                    /* GW, B */
         + (size_t)n6 * (ny ? ny : 1)                          /* Z */
-        + n6 + 6 + n6 + 3 * (size_t)k + n6 + n_rows          /* f0, fo, fext, grasp, offset, values */
+        + n6 + 6 + n6 + 3 * (size_t)k + n6                   /* f0, fo, fext, grasp, offset */
         + (size_t)n6 * (ny + p) + nc + 36 + (size_t)n6 * 6 + n_rows  /* mmap, x, Ms, GWs, bound */
         + (size_t)n6 * (ny + p) + 4 * (size_t)n6;           /* PM, PO */
     s->mem = PyMem_Calloc(doubles, sizeof(double));
@@ -841,7 +827,6 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     if (!s->mem || !imem || !s->jac || !s->bias) { Py_DECREF(rf); PyErr_NoMemory(); return -1; }
     double *d = s->mem;
     s->w = d; d += n6;
-    s->G = d; d += 6 * n6;
     s->GW = d; d += n6 * 6;
     s->B = d; d += n6 * p;
     s->Z = d; d += n6 * (ny ? ny : 1);
@@ -850,7 +835,6 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     s->fext = d; d += n6;
     s->grasp = d; d += 3 * k;
     s->offset = d; d += n6;
-    s->values = d; d += n_rows;
     s->mmap = d; d += n6 * (ny + p);
     s->x = d; d += nc;
     s->Ms = d; d += 36;
@@ -904,9 +888,6 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         if (kind == ROW_INTERNAL) s->has_internal = 1;
     }
     Py_DECREF(rf);
-    for (int i = 0; i < k; i++) {  /* G's identity blocks; a tick writes S(r_i) */
-        for (int a = 0; a < 6; a++) s->G[a * n6 + 6 * i + a] = 1.0;
-    }
     for (int col = 0; col + 1 < s->n_comp; col++) {  /* Z's identity blocks */
         const int j = s->comp[col + 1];
         for (int a = 0; a < 6; a++) s->Z[(6 * j + a) * ny + 6 * col + a] = 1.0;
@@ -950,7 +931,6 @@ static PyMethodDef Kernel_methods[] = {
     {"assemble", (PyCFunction)(void (*)(void))Kernel_assemble, METH_FASTCALL,
      "assemble(f_o, grasps, disturbances, jacobians, biases, rotation, alpha) -> code"},
     {"after_lp", (PyCFunction)Kernel_after_lp, METH_O, "after_lp(x) -> code"},
-    {"back_off", (PyCFunction)Kernel_back_off, METH_NOARGS, "back_off() -> bool"},
     {"after_qp", (PyCFunction)Kernel_after_qp, METH_O, "after_qp(y) -> code"},
     {"finish", (PyCFunction)(void (*)(void))Kernel_finish, METH_FASTCALL,
      "finish(t0, iterations) -> Allocation or None"},

@@ -17,9 +17,10 @@ import daqp
 import numpy as np
 from scipy.optimize import linprog
 
+from .solvers.base import BIG
+
 FEASIBILITY_TOL = 1e-7
 KKT_TOL = 1e-9  # stationarity, activity and feasibility, relative to the data's scale
-BIG = 1e20
 
 
 def minimal_violation(A, h, lb, ub):
