@@ -15,11 +15,11 @@ or 6K x 6 (per axis). This module only builds B; it knows nothing of limits.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from .grasp import grasp_block, weighted_inverse
+from .grasp import weighted_inverse
 
 
 def compensator_sets(compensating: np.ndarray) -> list[tuple[int, ...]]:
@@ -32,76 +32,26 @@ def compensator_sets(compensating: np.ndarray) -> list[tuple[int, ...]]:
     return out
 
 
-def restricted_inverse(g: np.ndarray, w_diag: np.ndarray, arms: tuple[int, ...]) -> np.ndarray:
-    """G^W_S embedded in 6K rows: the weighted inverse over the arms in S only."""
-    cols = np.concatenate([np.arange(6 * i, 6 * i + 6) for i in arms])
-    out = np.zeros((g.shape[1], 6))
-    out[cols] = weighted_inverse(g[:, cols], w_diag[cols])
-    return out
-
-
 @dataclass
 class Compensation:
     """N(alpha) = B @ alpha and the object wrench it cancels (all world axes).
 
     ``w_comp`` (6,) is the sum of G_d F_d^ext over the disturbances that have a
     compensator; with C non-empty it equals w_ext = G F^ext.
-    ``d_alpha`` (6 x p) is the object-wrench change per unit alpha, -G B, so that
-    G F_a(alpha) = F_o^d - d_alpha @ alpha; computed on first use (the hot path
-    does not need it) from ``g``, the grasp matrix it was built with.
+    Shapes: b (6K, p), w_comp (6,).
     """
 
     b: np.ndarray
     w_comp: np.ndarray
-    g: np.ndarray = field(repr=False, default=None)
-
-    @property
-    def d_alpha(self) -> np.ndarray:
-        return -(self.g @ self.b)
-
-
-def compensation(
-    g: np.ndarray,
-    w_diag: np.ndarray,
-    grasps: np.ndarray,
-    disturbances: np.ndarray,
-    compensating: np.ndarray,
-    r6: np.ndarray | None = None,
-    sets: list[tuple[int, ...]] | None = None,
-) -> Compensation:
-    """Build N(alpha) = B alpha for disturbances F^ext (K x 6, world axes).
-
-    ``r6`` given selects per-axis alpha (object axes, R6 = blockdiag(R, R)).
-    """
-    k = len(disturbances)
-    per_axis = r6 is not None
-    b = np.zeros((6 * k, 6 if per_axis else 1))
-    w_comp = np.zeros(6)
-    sets = compensator_sets(compensating) if sets is None else sets
-    inverses: dict[tuple[int, ...], np.ndarray] = {}
-    for d in range(k):
-        f_ext = disturbances[d]
-        if not sets[d] or not np.any(f_ext):
-            continue
-        if sets[d] not in inverses:
-            inverses[sets[d]] = restricted_inverse(g, w_diag, sets[d])
-        inv = inverses[sets[d]]
-        wrench_at_com = grasp_block(grasps[d]) @ f_ext
-        w_comp += wrench_at_com
-        if per_axis:
-            b -= inv @ (r6 * (r6.T @ wrench_at_com))  # G^W R6 diag(u), u = R6^T G_d F_d
-        else:
-            b[:, 0] -= inv @ wrench_at_com
-    return Compensation(b=b, w_comp=w_comp, g=g)
 
 
 class CompensationPlan:
-    """``compensation`` for a fixed structure (K, C, W, alpha mode), per tick.
+    """N(alpha) = B alpha for a fixed structure (K, C, W, alpha mode), built per tick.
 
     The sets C_d and their column indices are found once. A single-arm set
     {c} needs no inverse: G^W_{c} = G_c^-1 = 2 I - G_c exactly (G_c is
     [[I, 0], [S(r_c), I]]), whatever the weights. Larger sets use
-    ``weighted_inverse`` as ``compensation`` does. ``g`` is the tick's G.
+    ``weighted_inverse``. ``g`` is the tick's G.
     """
 
     def __init__(self, compensating: np.ndarray, w_diag: np.ndarray, per_axis: bool,
@@ -144,4 +94,4 @@ class CompensationPlan:
                 b[cols] -= inv @ u
             else:
                 b[cols, 0] -= inv @ u
-        return Compensation(b=b, w_comp=w_comp, g=g.copy())  # g is the caller's reused buffer
+        return Compensation(b=b, w_comp=w_comp)

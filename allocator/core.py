@@ -1,4 +1,4 @@
-"""The allocation problem and its warm hot path (no pydantic here).
+"""The allocation engine: a fixed structure, a built problem per tick, and its solve.
 
 Decision variables. Every feasible F can be written
 
@@ -12,9 +12,13 @@ by construction, and the QP runs over x = (y, alpha) with inequality rows only.
 Z is explicit: y_j is arm j's extra wrench (j in C after the first, c0), and
 arm c0 takes -G_c0^-1 G_j y_j = -[[I, 0], [S(r_j - r_c0), I]] y_j.
 
+Every limit contributes rows value = L F + c, lower <= value <= upper
+(allocator.limits); with F = offset + M x they become A x <= h, each row
+divided by its scale so that it reads "fraction of the limit".
+
 Lexicographic objective, in two stages (each an exact solve):
 
-1. an LP, max sum(alpha) over the limits (skipped when alpha is given);
+1. an LP, max sum(alpha) over the rows (skipped when alpha is given);
 2. a QP over y with alpha held at alpha*: min 1/2 (Zy)^T W^-1 (Zy), i.e.
    the F closest to F_a(alpha*) in the W^-1 metric, since F - F_a(alpha) = Z y.
    Skipped when y is empty (K = 2 with one compensator: F = F_a(alpha*)).
@@ -22,42 +26,56 @@ Lexicographic objective, in two stages (each an exact solve):
    stage 2 is feasible by construction; should a backend still refuse it
    (per-axis alpha from a loose LP), alpha is backed off by 1e-7 once.
 
-The reported alpha is therefore within 1e-7 of the largest feasible alpha.
-Rows are divided by their limit, so every row reads "fraction of the limit".
+When no alpha >= 0 meets the limits, the answer is the least-violation point:
+the smallest total violation (sum of row excesses, in fractions of the
+limits), and among those the F closest to the nominal share F_a(0) in the
+W^-1 metric.
+
+``Allocator.build`` makes an ``AllocationProblem`` (a value: its matrices and
+row names), ``Allocator.solve`` solves it; ``Allocator.allocate`` does both,
+through the compiled kernel (allocator/_fastpath.c) when it is built.
 """
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .compensation import Compensation, CompensationPlan, compensator_sets
+from .compensation import CompensationPlan, compensator_sets
 from .diagnose import FEASIBILITY_TOL, minimal_violation
-from .grasp import (
-    GraspMatrixBuilder,
-    WrenchRotationBuffer,
-    share_weights,
-    weighted_inverse_cholesky,
-)
-from .limits import InternalLimit, LimitRows, TorqueLimit
-from .native import fastpath
+from .grasp import GraspMatrixBuilder, share_weights, weighted_inverse, wrench_rotation
+from .limits import InternalLimit, Limit, LimitRows, Tick, TorqueLimit
 from .solvers import DEFAULT_SOLVER, make_backend
+
+try:  # DiagnosisTimeout is new in allocator/diagnose.py; a TimeoutError in any case
+    from .diagnose import DiagnosisTimeout
+except ImportError:  # pragma: no cover - until the diagnosis module provides it
+    DiagnosisTimeout = TimeoutError
 
 METHODS = ("qp", "analytic")
 ALPHA_MODES = ("scalar", "per_axis")
+STATUSES = ("optimal", "infeasible", "solver_failed", "timeout")
 ALPHA_BAND = 1e-7  # stage 2 may give back at most this much alpha
 ACTIVE_TOL = 1e-6  # a row within this fraction of its limit is "active"
 RESIDUAL_TOL = 1e-6  # a solution must meet every limit to this fraction
+
+Vector3 = tuple[float, float, float]
 
 
 @dataclass(frozen=True)
 class ArmConfig:
     """Structure of one arm (what stays fixed across control ticks).
 
-    torque_limit: |tau_j| bound per joint [N*m]; inf (or None) for no limit.
+    n_joints: joints n of the arm's model, when it has one (then every tick's
+      Jacobian must be 6 x n); None: taken from torque_limit, or any n.
+    torque_limit: |tau_j| bound per joint [N*m]; inf for no limit.
     mass_share, inertia_share: load-share weights m_i, j_i (> 0).
+    internal_limit: ((fx, fy, fz), (tx, ty, tz)) bound on this arm's internal
+      wrench, object axes [N, N*m], inf for none; None: the Allocator's default.
     """
 
     name: str
@@ -66,6 +84,7 @@ class ArmConfig:
     torque_limit: tuple[float, ...] | None = None
     mass_share: float = 1.0
     inertia_share: float = 1.0
+    internal_limit: tuple[Vector3, Vector3] | None = None
 
 
 @dataclass
@@ -77,24 +96,84 @@ class LimitRow:
 @dataclass
 class Allocation:
     """Result of one allocation. Wrenches are (force, torque) rows, world axes,
-    at each grasp point; ``internal`` is in object axes."""
+    at each grasp point; ``internal`` is in object axes.
 
-    status: str  # optimal | infeasible | solver_failed | timeout
+    status: optimal | infeasible | solver_failed | timeout.
+    alpha: the compensation factor of the returned wrenches (a float, or (6,) per
+      axis); None when infeasible (the wrenches are then the least-violation ones).
+    wrenches: (K, 6) [N, N*m]. torques: per arm (n_i,) [N*m] or None.
+    internal: (K, 6) object axes. object_wrench, residual: (6,) at the COM.
+    analytic_wrenches: (K, 6) F_a(alpha) (F_a(0) when alpha is None).
+    """
+
+    status: str
     method: str
     solver: str | None
-    alpha: float | np.ndarray
-    wrenches: np.ndarray  # K x 6
-    torques: list  # per arm (n_i,) or None
-    internal: np.ndarray  # K x 6, object axes
-    object_wrench: np.ndarray  # 6, world axes, at the COM
-    residual: np.ndarray  # object_wrench - desired
+    alpha: float | np.ndarray | None
+    wrenches: np.ndarray
+    torques: list
+    internal: np.ndarray
+    object_wrench: np.ndarray
+    residual: np.ndarray
     active_limits: list[str] = field(default_factory=list)
     violations: list[dict] = field(default_factory=list)  # limits exceeded: name, value, limit, excess
     conflicts: list[dict] = field(default_factory=list)  # infeasible: limits that must give way
-    analytic_wrenches: np.ndarray | None = None  # F_a(alpha), K x 6
+    analytic_wrenches: np.ndarray | None = None
     solve_time_us: float = 0.0
     iterations: int = 0
-    max_limit_ratio: float = 0.0  # max |value| / limit over all limits
+    max_limit_ratio: float = 0.0  # max over the rows of (value / limit), 1 at the bound
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class AllocationProblem:
+    """One tick's allocation problem, built (``Allocator.build``); world axes.
+
+    Limit rows (all of them, the variable ones first): value = L F + c, with
+    lower <= value <= upper and scale the row's unit per fraction of its limit.
+    Decision variables x = (y, alpha) (alpha absent when fixed): F = offset + M x.
+    Stage 1 (an LP): minimise q1 . x subject to A x <= h and lb <= x <= ub; A has
+    one row per finite side of each variable row (``a_row_source`` gives that row).
+    Stage 2 (a QP over y, alpha held): minimise 1/2 y^T H2 y under the same rows.
+
+    Shapes: L (n_rows, 6K), c (n_rows,), offset (6K,), M (6K, nx), A (m, nx),
+    h (m,), f0 = F_a(0) = G^W F_o^d and B (6K, p) with F_a(alpha) = f0 + B alpha,
+    Z (6K, ny) (y is scaled by y_scale: F = ... + Z y_scale y).
+    """
+
+    tick: Tick
+    row_names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    scale: np.ndarray
+    L: np.ndarray
+    c: np.ndarray
+    n_var: int
+    offset: np.ndarray
+    M: np.ndarray
+    A: np.ndarray
+    h: np.ndarray
+    a_row_source: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    q1: np.ndarray
+    H2: np.ndarray
+    f0: np.ndarray
+    B: np.ndarray
+    Z: np.ndarray
+    y_scale: float
+    grasp_matrix: np.ndarray
+    weighted_inverse: np.ndarray
+    rotation6: np.ndarray
+    alpha_fixed: np.ndarray | None
+    fixed_excess: list[dict]
+    warnings: list[str]
+    t0: float
+    deadline: float | None
+
+    @property
+    def variables(self) -> int:
+        return self.A.shape[1]
 
 
 def _ratio_test(A: np.ndarray, h: np.ndarray, x: np.ndarray) -> float:
@@ -111,426 +190,568 @@ def _ratio_test(A: np.ndarray, h: np.ndarray, x: np.ndarray) -> float:
     return alpha if alpha >= 0.0 else float(x[-1])
 
 
-def _unit_interval(v: np.ndarray) -> np.ndarray:
-    """np.clip(v, 0, 1), without np.clip's per-call overhead."""
-    return np.minimum(np.maximum(v, 0.0), 1.0)
-
-
 def _readonly(v: np.ndarray) -> np.ndarray:
     v.flags.writeable = False
     return v
 
 
-class _Tick:
-    """One tick's numbers shared by the assembly and the report (world axes).
-
-    g: G (6 x 6K); g_w: G^W; L, c: every limit's value = L F + c (rows in the
-    order of ``Allocator.rows`` then the fixed limits); f_ext: F^ext (6K,).
-    """
-
-    __slots__ = ("jacobians", "biases", "g", "g_w", "r6", "f_ext", "L", "c")
-
-    def __init__(self, jacobians, biases, g, g_w, r6, f_ext, L, c):
-        self.jacobians, self.biases, self.g, self.g_w = jacobians, biases, g, g_w
-        self.r6, self.f_ext, self.L, self.c = r6, f_ext, L, c
+def _finite_array(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a float array of ``shape`` with finite entries, or ValueError naming it."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: not an array of numbers") from None
+    if a.shape != shape:
+        if a.size == math.prod(shape) and a.ndim <= 1 and len(shape) == 1:
+            a = a.reshape(shape)
+        else:
+            raise ValueError(f"{name}: shape {a.shape}; expected {shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or infinity")
+    return a
 
 
 class Allocator:
-    """A fixed problem structure with a warm solver: call ``allocate`` each tick.
+    """A fixed problem structure with warm solvers: call ``allocate`` each tick.
 
-    Parameters are the structure (arms, which limits exist, alpha mode); the
-    per-tick numbers (grasps, Jacobians, biases, disturbances, desired wrench,
-    object orientation) go to ``allocate``. An Allocator reuses work arrays and
-    solver objects between ticks: use one per thread.
+    arms: the arms' structure (ArmConfig each). method: 'qp' (largest alpha within
+    the limits) or 'analytic' (the paper's F_a(alpha), limits only reported).
+    alpha_mode: 'scalar' or 'per_axis' (alpha per object axis). internal_limit:
+    default ((fx, fy, fz), (tx, ty, tz)) bound on every arm's internal wrench,
+    object axes [N, N*m]. fixed_alpha: the QP takes alpha from each call.
+    time_limit_s: bound on each allocation [s], diagnosis included. limits: extra
+    Limit objects (allocator.limits), after the built-in torque and internal ones.
+
+    The per-tick numbers go to ``allocate`` (or ``build``). An Allocator reuses
+    work arrays and solver objects between ticks: use one per thread.
     """
 
     def __init__(
         self,
-        arms: list[ArmConfig],
+        arms: Sequence[ArmConfig],
         *,
         method: str = "qp",
         solver: str = DEFAULT_SOLVER,
         alpha_mode: str = "scalar",
-        internal_limit: tuple | None = None,
+        internal_limit: tuple[Vector3, Vector3] | None = None,
         fixed_alpha: bool = False,
         warm_start: bool = True,
         time_limit_s: float | None = None,
+        limits: Sequence[Limit] = (),
     ):
         if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
+            raise ValueError(f"method: unknown {method!r}; available: {', '.join(METHODS)}")
         if alpha_mode not in ALPHA_MODES:
-            raise ValueError(f"unknown alpha_mode {alpha_mode!r}; available: {', '.join(ALPHA_MODES)}")
+            raise ValueError(f"alpha_mode: unknown {alpha_mode!r}; available: {', '.join(ALPHA_MODES)}")
+        if time_limit_s is not None and not (time_limit_s > 0 and math.isfinite(time_limit_s)):
+            raise ValueError(f"time_limit_s: {time_limit_s!r}; a finite number > 0 expected")
         self.arms = list(arms)
+        if not self.arms:
+            raise ValueError("arms: at least one arm is needed")
         self.k = len(self.arms)
         self.method = method
         self.solver_name = solver
         self.per_axis = alpha_mode == "per_axis"
         self.p = 6 if self.per_axis else 1
-        self.fixed_alpha = fixed_alpha
         self.compensating = np.array([a.compensates for a in self.arms], dtype=bool)
         self.comp_arms = [int(i) for i in np.flatnonzero(self.compensating)]
         self.sets = compensator_sets(self.compensating)
         self.w_diag = share_weights([a.mass_share for a in self.arms], [a.inertia_share for a in self.arms])
+        if not np.all(np.isfinite(self.w_diag)) or np.any(self.w_diag <= 0):
+            raise ValueError("arms: mass_share and inertia_share must be finite and > 0")
         self.ny = 6 * max(len(self.comp_arms) - 1, 0)
-
-        # Limits that involve the variables, and fixed checks (torques of arms
-        # that do not compensate: their wrench is fixed at the nominal share).
-        self.limits, self.fixed_limits = [], []
-        for i, arm in enumerate(self.arms):
-            if arm.torque_limit is not None:
-                lim = TorqueLimit(i, arm.name, np.array(arm.torque_limit, dtype=float))
-                if len(lim.bound):
-                    (self.limits if arm.compensates else self.fixed_limits).append(lim)
-        if internal_limit is not None:
-            force, torque = internal_limit
-            for i, arm in enumerate(self.arms):
-                lim = InternalLimit(i, arm.name, force, torque)
-                if len(lim.bound):
-                    self.limits.append(lim)
-        self.rows = [LimitRow(n, b) for lim in self.limits for n, b in zip(lim.names, lim.bound)]
-        self.m = 2 * len(self.rows)
-        self.n_alpha = 0 if fixed_alpha else self.p
+        # without a compensating arm alpha has no effect: it is fixed at 0 (and said so)
+        self.fixed_alpha = fixed_alpha or not self.comp_arms
+        self.n_alpha = 0 if self.fixed_alpha else self.p
         self.nx = self.ny + self.n_alpha
-        self._backends = {}
-        self._q2 = np.zeros(self.ny)
-        self._lb2, self._ub2 = np.full(self.ny, -np.inf), np.full(self.ny, np.inf)
-        if method == "qp":
-            make_backend(solver, 1, 1)  # fail early on an unknown or broken solver
+        self.n_joints = [self._joint_count(i, a) for i, a in enumerate(self.arms)]
+        self.limits, self.n_var_limits = self._make_limits(internal_limit, limits)
+        self._index_rows()
         self.warm_start = warm_start
         self.time_limit_s = time_limit_s
+        self._backends: dict[int, object] = {}
+        if method == "qp":
+            make_backend(solver, 1, 1)  # fail early on an unknown or broken solver
         self._prepare()
+
+    # -- structure -----------------------------------------------------------
+
+    @staticmethod
+    def _joint_count(i: int, arm: ArmConfig) -> int:
+        n = arm.n_joints
+        if arm.torque_limit is not None:
+            if n is not None and len(arm.torque_limit) != n:
+                raise ValueError(f"arms[{i}].torque_limit: {len(arm.torque_limit)} entries; arm "
+                                 f"{arm.name!r} has {n} joints")
+            n = len(arm.torque_limit)
+        return -1 if n is None else int(n)
+
+    def _make_limits(self, internal_limit, extra: Sequence[Limit]) -> tuple[list[Limit], int]:
+        """The built-in limits then ``extra``; variable ones first, then the fixed checks."""
+        built: list[Limit] = []
+        for i, arm in enumerate(self.arms):
+            if arm.torque_limit is not None:
+                bound = np.array([np.inf if b is None else b for b in arm.torque_limit], dtype=float)
+                if np.any(np.isnan(bound)) or np.any(bound <= 0):
+                    raise ValueError(f"arms[{i}].torque_limit: bounds must be > 0 (inf for none)")
+                if np.isfinite(bound).any():
+                    built.append(TorqueLimit(i, arm.name, bound))
+        for i, arm in enumerate(self.arms):
+            own = arm.internal_limit if arm.internal_limit is not None else internal_limit
+            if own is None:
+                continue
+            force, torque = own
+            bound = np.concatenate([np.broadcast_to(np.asarray(force, float), (3,)),
+                                    np.broadcast_to(np.asarray(torque, float), (3,))])
+            if np.any(np.isnan(bound)) or np.any(bound <= 0):
+                where = f"arms[{i}].internal_limit" if arm.internal_limit is not None else "internal_limit"
+                raise ValueError(f"{where}: bounds must be > 0 (inf for none)")
+            if np.isfinite(bound).any():
+                built.append(InternalLimit(i, arm.name, bound[:3], bound[3:]))
+        for j, lim in enumerate(extra):
+            if not isinstance(lim, Limit):
+                raise ValueError(f"limits[{j}]: {type(lim).__name__} is not an allocator.limits.Limit")
+            if not 0 <= lim.arm < self.k:
+                raise ValueError(f"limits[{j}]: arm {lim.arm} out of range (K = {self.k})")
+            built.append(lim)
+        fixed = [lim for lim in built if not self.compensating[lim.arm] and not lim.reads_internal]
+        variable = [lim for lim in built if lim not in fixed]
+        names = [n for lim in variable + fixed for n in lim.names]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ValueError(f"limits: row names must be unique; repeated: {', '.join(dupes)}")
+        return variable + fixed, len(variable)
+
+    def _index_rows(self):
+        lims = self.limits
+        cat = (lambda xs: np.concatenate(xs) if xs else np.zeros(0))
+        self.row_names = tuple(n for lim in lims for n in lim.names)
+        self.row_lower = _readonly(cat([lim.lower for lim in lims]))
+        self.row_upper = _readonly(cat([lim.upper for lim in lims]))
+        self.row_scale = _readonly(cat([lim.scale for lim in lims]))
+        self.row_arm = _readonly(np.array([lim.arm for lim in lims for _ in lim.names], dtype=np.intp))
+        self.row_symmetric = _readonly(self.row_lower == -self.row_upper)
+        self.n_var = sum(lim.n_rows for lim in lims[: self.n_var_limits])
+        self._limit_slices = []
+        r = 0
+        for lim in lims:
+            self._limit_slices.append(slice(r, r + lim.n_rows))
+            r += lim.n_rows
+        nv = self.n_var
+        up = np.flatnonzero(np.isfinite(self.row_upper[:nv]))
+        lo = np.flatnonzero(np.isfinite(self.row_lower[:nv]))
+        self._up_rows, self._lo_rows = up, lo
+        self.a_row_source = _readonly(np.concatenate([up, lo]).astype(np.intp))
+        self.m = len(self.a_row_source)
+        self.reads_internal = any(lim.reads_internal for lim in lims)
+        self.rows = [LimitRow(self.row_names[r], float(self.row_upper[r])) for r in range(nv)]
 
     def _prepare(self):
         """Everything about the structure that the per-tick code reuses."""
-        self._grasp_matrix = GraspMatrixBuilder(self.k)
-        self._wrench_rotation = WrenchRotationBuffer()
-        self._alpha_one = _readonly(np.ones(self.p))
-        self._w_col = self.w_diag[:, None]
+        k = self.k
+        self._grasp_matrix = GraspMatrixBuilder(k)
         self._compensation = CompensationPlan(self.compensating, self.w_diag, self.per_axis, self.sets)
-        # variable limits first (they make the QP rows), then the fixed checks
-        self._limit_rows = LimitRows(self.k, self.limits + self.fixed_limits)
-        self._n_var = len(self.rows)
-        self._bound_col = self._limit_rows.bound[: self._n_var, None]
-        self._fixed_threshold = self._limit_rows.bound[self._n_var :] * (1 + RESIDUAL_TOL)
-        # reused every tick: backends must not write into q, lb, ub (tests/test_hotpath.py checks)
         self._lb = np.concatenate([np.full(self.ny, -np.inf), np.zeros(self.n_alpha)])
         self._ub = np.concatenate([np.full(self.ny, np.inf), np.ones(self.n_alpha)])
-        self._q1 = np.concatenate([np.zeros(self.ny), -np.ones(self.p)])
-        self._identity_r6 = _readonly(np.eye(6))
-        self._no_disturbance = _readonly(np.zeros((self.k, 6)))
-        self._none = [None] * self.k
-        self._z = np.zeros((6 * self.k, self.ny))
+        self._q1 = np.concatenate([np.zeros(self.ny), -np.ones(self.n_alpha)])
+        self._q2 = np.zeros(self.ny)
+        self._lb2, self._ub2 = np.full(self.ny, -np.inf), np.full(self.ny, np.inf)
+        self._zero_alpha = _readonly(np.zeros(self.p))
+        self._one_alpha = _readonly(np.ones(self.p))
+        self._z = np.zeros((6 * k, self.ny))
         for col, j in enumerate(self.comp_arms[1:]):
             self._z[6 * j : 6 * j + 6, 6 * col : 6 * col + 6] = np.eye(6)
         self._eye6 = np.eye(6)
-        self._stage_backends = (None, None)
         self._kernel = self._make_kernel()
 
     def _make_kernel(self):
-        """The compiled per-tick arithmetic (allocator/_fastpath.c) for this structure,
-        with the arrays it writes the QP rows into; None without a C compiler."""
-        module = fastpath()
-        if module is None:
+        try:
+            from .kernel import make_kernel
+        except ImportError:  # pragma: no cover - the compiled glue is optional
             return None
-        rows = []
-        for lim in self._limit_rows.limits:
-            torque = isinstance(lim, TorqueLimit)
-            index = lim.joints if torque else lim.components
-            rows += [(0 if torque else 1, lim.arm, int(i), float(b)) for i, b in zip(index, lim.bound)]
-        m, ny = self.m, self.ny
-        # the solvers' own bound buffers where they offer them (Backend.bind): h needs no copy
-        stage1 = self._backend(1) if self.method == "qp" and self.nx else None
-        stage2 = self._backend(2) if self.method == "qp" and ny else None
-        self._stage_backends = (stage1, stage2)
-        self._A1 = np.zeros((m, self.nx))
-        self._h1 = stage1.bind(self._lb, self._ub) if stage1 else np.zeros(m)
-        self._A2, self._H2 = np.zeros((m, ny)), np.zeros((ny, ny))
-        self._h2 = stage2.bind(self._lb2, self._ub2) if stage2 else np.zeros(m)
-        kernel = module.Kernel(self.k, self.p, ny, self.n_alpha, int(self.method == "analytic"),
-                               self.w_diag, self.comp_arms, self.sets, rows, self._n_var,
-                               self._A1, self._h1, self._A2, self._h2, self._H2)
-        kernel.bind(stage1.solve_bound if stage1 else None, stage2.solve_bound if stage2 else None,
-                    self._q1, self._q2, Allocation, self.method,
-                    self.solver_name if self.method == "qp" else None,
-                    tuple(self._limit_rows.names), time.perf_counter)
-        return kernel
-
-    # -- per-tick assembly -------------------------------------------------
+        return make_kernel(self)
 
     def _backend(self, stage: int):
         """Stage 1 runs over x = (y, alpha); stage 2 over y alone (alpha held)."""
         if stage not in self._backends:
             n = self.nx if stage == 1 else self.ny
             self._backends[stage] = make_backend(
-                self.solver_name, n, self.m, warm_start=self.warm_start,
-                time_limit_s=self.time_limit_s)
+                self.solver_name, n, self.m, warm_start=self.warm_start, time_limit_s=self.time_limit_s)
         return self._backends[stage]
 
+    # -- one tick --------------------------------------------------------------
+
+    def allocate(self, desired_wrench, grasps, disturbances=None, jacobians=None, biases=None,
+                 object_rotation=None, alpha=None) -> Allocation:
+        """Allocate the desired object wrench F_o^d; see ``build`` for the arguments."""
+        t0 = time.perf_counter()
+        deadline = None if self.time_limit_s is None else t0 + self.time_limit_s
+        for backend in self._backends.values():
+            backend.deadline = deadline
+        if self._kernel is not None:  # the compiled path; anything unusual goes the numpy way
+            out = self._kernel.run(desired_wrench, grasps, disturbances, jacobians, biases,
+                                   object_rotation, alpha, t0)
+            if out is not None:
+                return out
+        return self.solve(self.build(desired_wrench, grasps, disturbances, jacobians, biases,
+                                     object_rotation, alpha, _t0=t0))
+
+    def _allocate_numpy(self, desired_wrench, grasps, disturbances, jacobians, biases, object_rotation,
+                        alpha, t0) -> Allocation:
+        """The numpy path alone (the reference for the compiled one)."""
+        return self.solve(self.build(desired_wrench, grasps, disturbances, jacobians, biases,
+                                     object_rotation, alpha, _t0=t0))
+
+    def tick(self, desired_wrench, grasps, disturbances=None, jacobians=None, biases=None,
+             object_rotation=None) -> Tick:
+        """The validated per-tick inputs (see ``build``), or ValueError naming the argument."""
+        k = self.k
+        f_o = _finite_array(desired_wrench, "desired_wrench", (6,))
+        r = _finite_array(grasps, "grasps", (k, 3))
+        f_ext = np.zeros((k, 6)) if disturbances is None else _finite_array(disturbances, "disturbances", (k, 6))
+        rot = np.eye(3) if object_rotation is None else _finite_array(object_rotation, "object_rotation", (3, 3))
+        jacs, bs = self._joint_models(jacobians, biases)
+        return Tick(f_o, r, f_ext, rot, jacs, bs)
+
+    def _joint_models(self, jacobians, biases):
+        k = self.k
+        if jacobians is None and biases is None:
+            return [None] * k, [None] * k
+        if jacobians is None or biases is None:
+            raise ValueError("jacobians, biases: give both or neither")
+        for name, seq in (("jacobians", jacobians), ("biases", biases)):
+            if isinstance(seq, np.ndarray) and seq.ndim < 2 or not hasattr(seq, "__len__") or len(seq) != k:
+                raise ValueError(f"{name}: one entry per arm expected ({k})")
+        jacs, bs = [], []
+        for i in range(k):
+            j, b = jacobians[i], biases[i]
+            if j is None and b is None:
+                jacs.append(None)
+                bs.append(None)
+                continue
+            if j is None or b is None:
+                raise ValueError(f"jacobians[{i}], biases[{i}]: give both or neither")
+            ja = np.asarray(j, dtype=float) if not isinstance(j, np.ndarray) or j.dtype != float else j
+            n = self.n_joints[i]
+            if ja.ndim != 2 or ja.shape[0] != 6 or (n >= 0 and ja.shape[1] != n):
+                want = f"(6, {n})" if n >= 0 else "(6, n)"
+                raise ValueError(f"jacobians[{i}]: shape {ja.shape}; expected {want} for arm "
+                                 f"{self.arms[i].name!r}")
+            jacs.append(_finite_array(ja, f"jacobians[{i}]", ja.shape))
+            bs.append(_finite_array(b, f"biases[{i}]", (ja.shape[1],)))
+        return jacs, bs
+
+    def _alpha_vector(self, alpha) -> np.ndarray | None:
+        """The fixed alpha for this tick (p,), or None when the QP decides it."""
+        if not self.comp_arms:
+            return self._zero_alpha
+        if alpha is None:
+            return self._one_alpha if self.method == "analytic" else None
+        try:
+            a = np.atleast_1d(np.asarray(alpha, dtype=float))
+        except (TypeError, ValueError):
+            raise ValueError("alpha: not a number") from None
+        if a.ndim != 1 or a.size not in (1, self.p):
+            raise ValueError(f"alpha: {a.size} components; 1 or {self.p} expected for this alpha_mode")
+        if not np.all((a >= 0) & (a <= 1)):
+            raise ValueError("alpha: every component must be a number in [0, 1]")
+        return np.full(self.p, float(a[0])) if a.size == 1 else a
+        # (a fixed alpha on a QP without fixed_alpha is refused in build)
+
+    def build(self, desired_wrench, grasps, disturbances=None, jacobians=None, biases=None,
+              object_rotation=None, alpha=None, *, _t0: float | None = None) -> AllocationProblem:
+        """The allocation problem of one tick.
+
+        desired_wrench: F_o^d, (6,) at the object COM, world axes [N, N*m].
+        grasps: (K, 3) r_i, COM to grasp point, world axes [m].
+        disturbances: (K, 6) F_i^ext at each grasp point, world axes [N, N*m]; None: zero.
+        jacobians: per arm (6, n_i) at the grasp point, LOCAL_WORLD_ALIGNED [m/rad], or None.
+        biases: per arm (n_i,) gravity + Coriolis torque [N*m], or None (with its Jacobian).
+        object_rotation: (3, 3) object to world; None: identity.
+        alpha: fixed alpha (a number, or 6 per axis) for 'analytic' or a fixed-alpha QP.
+        Raises ValueError naming the argument for non-finite numbers and wrong shapes.
+        """
+        t0 = time.perf_counter() if _t0 is None else _t0
+        tick = self.tick(desired_wrench, grasps, disturbances, jacobians, biases, object_rotation)
+        a_fixed = self._alpha_vector(alpha)
+        if self.method == "qp" and a_fixed is not None and not self.fixed_alpha:
+            raise ValueError("alpha: this QP Allocator optimises alpha (make it with fixed_alpha=True)")
+        if self.method == "qp" and a_fixed is None and self.fixed_alpha:
+            raise ValueError("alpha: this Allocator was made with fixed_alpha=True; give alpha")
+        k, ny = self.k, self.ny
+        f_o, f_ext_k = tick.desired_wrench, tick.disturbances
+        r6 = wrench_rotation(tick.rotation)
+        g = self._grasp_matrix(tick.grasps).copy()
+        try:
+            g_w = weighted_inverse(g, self.w_diag)
+        except np.linalg.LinAlgError:
+            raise ValueError("grasps: G W G^T is singular for these grasp points and share weights") from None
+        comp = self._compensation(g, f_ext_k, r6 if self.per_axis else None)
+        f0 = g_w @ f_o
+        f_ext = f_ext_k.ravel()
+        warnings = []
+        if not self.comp_arms and np.any(f_ext):
+            hit = [self.arms[i].name for i in range(k) if np.any(f_ext_k[i])]
+            warnings.append(f"no arm can compensate: {', '.join(hit)} disturbed and no arm has compensates "
+                            "true; alpha is 0 and the disturbance stays on the object (see residual)")
+
+        L, c = self._rows(tick, g, g_w, r6, f_ext)
+        y_scale = max(1.0, float(np.abs(f_o).max()), float(np.abs(comp.w_comp).max())) if ny else 1.0
+        z = self._null_basis(g)
+        if a_fixed is None:
+            m_map = np.hstack([z * y_scale, comp.b])
+            offset = f0
+        else:
+            m_map = z * y_scale
+            offset = f0 + comp.b @ a_fixed
+        nv = self.n_var
+        values = L[:nv] @ offset + c[:nv]
+        lm = L[:nv] @ m_map
+        s = self.row_scale[:nv]
+        up, lo = self._up_rows, self._lo_rows
+        A = np.concatenate([lm[up] / s[up, None], -lm[lo] / s[lo, None]])
+        h = np.concatenate([self.row_upper[up] / s[up] - values[up] / s[up],
+                            values[lo] / s[lo] - self.row_lower[lo] / s[lo]])
+        if ny:
+            zw = z * (y_scale / np.sqrt(self.w_diag))[:, None]
+            h2 = zw.T @ zw
+            h2 /= float(np.max(np.diag(h2)))
+        else:
+            h2 = np.zeros((0, 0))
+        fixed_excess = self._fixed_excess(L, c, f0)
+        return AllocationProblem(
+            tick=tick, row_names=self.row_names, lower=self.row_lower, upper=self.row_upper,
+            scale=self.row_scale, L=L, c=c, n_var=nv, offset=offset, M=m_map, A=A, h=h,
+            a_row_source=self.a_row_source, lb=self._lb if a_fixed is None else self._lb[:ny],
+            ub=self._ub if a_fixed is None else self._ub[:ny],
+            q1=self._q1 if a_fixed is None else np.zeros(ny), H2=h2, f0=f0, B=comp.b, Z=z.copy(),
+            y_scale=y_scale, grasp_matrix=g, weighted_inverse=g_w, rotation6=r6, alpha_fixed=a_fixed,
+            fixed_excess=fixed_excess, warnings=warnings, t0=t0,
+            deadline=None if self.time_limit_s is None else t0 + self.time_limit_s)
+
+    def _rows(self, tick: Tick, g, g_w, r6, f_ext) -> tuple[np.ndarray, np.ndarray]:
+        """Every limit's rows as value = L F + c over the stacked F (6K)."""
+        k = self.k
+        n = len(self.row_names)
+        L = np.zeros((n, 6 * k))
+        c = np.zeros(n)
+        projector = None
+        for lim, rows in zip(self.limits, self._limit_slices):
+            out = lim.compute_rows(tick)
+            w, v, off = self._checked_rows(lim, out)
+            a = slice(6 * lim.arm, 6 * lim.arm + 6)
+            if w is not None:
+                L[rows, a] = w
+            if off is not None:
+                c[rows] = off
+            if v is not None:
+                if projector is None:
+                    projector = np.eye(6 * k) - g_w @ g
+                # I_i = R6^T [P (F + F^ext)]_i
+                internal_map = (v @ r6.T) @ projector[a]
+                L[rows] += internal_map
+                c[rows] += internal_map @ f_ext
+        return L, c
+
+    @staticmethod
+    def _checked_rows(lim: Limit, out) -> tuple:
+        who = f"limit {lim.names[0] if lim.names else type(lim).__name__}"
+        if not isinstance(out, LimitRows):
+            raise ValueError(f"{who}: compute_rows returned {type(out).__name__}, not LimitRows")
+        if lim.reads_internal is False and out.internal is not None:
+            raise ValueError(f"{who}: internal rows from a limit with reads_internal False")
+        n = lim.n_rows
+        parts = []
+        for part, shape in ((out.wrench, (n, 6)), (out.internal, (n, 6)), (out.offset, (n,))):
+            if part is None:
+                parts.append(None)
+                continue
+            a = np.asarray(part, dtype=float)
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise ValueError(f"{who}: rows of shape {a.shape} (expected {shape}, finite)")
+            parts.append(a)
+        return tuple(parts)
+
     def _null_basis(self, g: np.ndarray) -> np.ndarray:
-        """Z (6K x ny); arm c0's block is -G_c0^-1 G_j = -(I + G_j - G_c0). Reused next tick."""
+        """Z (6K x ny); arm c0's block is -G_c0^-1 G_j = G_c0 - I - G_j. Reused next tick."""
         z = self._z
         if not self.ny:
             return z
         c0 = self.comp_arms[0]
         g_c0 = g[:, 6 * c0 : 6 * c0 + 6]
         for col, j in enumerate(self.comp_arms[1:]):
-            np.subtract(g_c0, self._eye6 + g[:, 6 * j : 6 * j + 6], out=z[6 * c0 : 6 * c0 + 6, 6 * col : 6 * col + 6])
+            np.subtract(g_c0, self._eye6 + g[:, 6 * j : 6 * j + 6],
+                        out=z[6 * c0 : 6 * c0 + 6, 6 * col : 6 * col + 6])
         return z
 
-    def allocate(
-        self,
-        desired_wrench,
-        grasps,
-        disturbances=None,
-        jacobians=None,
-        biases=None,
-        object_rotation=None,
-        alpha=None,
-    ) -> Allocation:
-        """Allocate the desired object wrench F_o^d (6, world axes, at the COM).
-
-        grasps: K x 3 [m], COM to grasp point, world axes.
-        disturbances: K x 6 F^ext at each grasp point (force N, torque N*m).
-        jacobians: per arm 6 x n (LOCAL_WORLD_ALIGNED at the grasp point) or None.
-        biases: per arm n [N*m] (gravity + Coriolis) or None.
-        object_rotation: 3 x 3, object to world (identity by default).
-        alpha: fixed alpha (scalar or 6) for method analytic or a fixed-alpha QP.
-        """
-        t0 = time.perf_counter()
-        if self._kernel is not None:  # the compiled path; anything unusual goes the numpy way
-            out = self._kernel.run(desired_wrench, grasps, disturbances, jacobians, biases,
-                                   object_rotation, alpha, t0)
-            if out is not None:
-                return out
-        return self._allocate_numpy(desired_wrench, grasps, disturbances, jacobians, biases,
-                                    object_rotation, alpha, t0)
-
-    def _allocate_numpy(self, desired_wrench, grasps, disturbances, jacobians, biases,
-                        object_rotation, alpha, t0) -> Allocation:
-        """The same allocation in numpy: the reference for the compiled path, and the
-        path for input the kernel leaves alone and for infeasible or failed solves."""
-        k = self.k
-        f_o = np.asarray(desired_wrench, dtype=float).reshape(6)
-        grasps = np.asarray(grasps, dtype=float).reshape(k, 3)
-        f_ext = (self._no_disturbance if disturbances is None
-                 else np.asarray(disturbances, dtype=float).reshape(k, 6))
-        r6 = self._identity_r6 if object_rotation is None else \
-            self._wrench_rotation(np.asarray(object_rotation, dtype=float))
-        jacobians = jacobians if jacobians is not None else self._none
-        biases = biases if biases is not None else self._none
-
-        g = self._grasp_matrix(grasps)
-        g_w = weighted_inverse_cholesky(g, self._w_col)
-        comp = self._compensation(g, f_ext, r6 if self.per_axis else None)
-        f0 = g_w @ f_o
-        f_ext = f_ext.ravel()
-
-        if self.method == "analytic" or alpha is not None:
-            a_fixed = self._alpha_vector(alpha)  # None: alpha = 1
-        else:
-            a_fixed = None
-
-        if self.method == "analytic":  # no rows needed: the report evaluates the limits
-            f = f0 + comp.b @ a_fixed
-            tick = _Tick(jacobians, biases, g, g_w, r6, f_ext, None, None)
-            return self._report("optimal", f, a_fixed, comp, f_o, tick, f0, t0, 0, f_a=f)
-
-        L, c = self._limit_rows.build(jacobians, biases, g, g_w, r6, f_ext)
-        tick = _Tick(jacobians, biases, g, g_w, r6, f_ext, L, c)
-
-        # y's scale (the problem's wrench magnitude); y is empty for K = 2 with one compensator
-        y_scale = max(1.0, float(np.abs(f_o).max()), float(np.abs(comp.w_comp).max())) if self.ny else 1.0
-        z = self._null_basis(g)
-        if a_fixed is None:
-            m_map = np.hstack([z * y_scale, comp.b]) if self.ny else comp.b
-            offset = f0
-        else:
-            m_map = z * y_scale
-            offset = f0 + comp.b @ a_fixed
-        values = L @ offset + c  # every limit at the offset point
-        A, h = self._rows(L, values, m_map)
-
-        if self.fixed_limits:
-            fixed_excess = self._fixed_excess(L, c, f0, values if a_fixed is None else None)
-            if fixed_excess:
-                return self._infeasible(fixed_excess, A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z)
-
-        lb, ub = self._lb, self._ub
-        iterations = 0
-        if self.nx == 0:
-            x = np.zeros(0)
-            if self.m and np.max(-h) > RESIDUAL_TOL:
-                return self._infeasible([], A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z)
-        else:
-            if self.n_alpha and not self.m:
-                x = np.concatenate([np.zeros(self.ny), np.ones(self.p)])  # nothing limits alpha
-            elif self.n_alpha:
-                res = self._backend(1).solve(None, self._q1, A, h, lb, ub)
-                iterations += res.iterations
-                if res.status != "optimal":
-                    return self._failure(res.status, A, h, lb, ub, a_fixed, comp, f_o, tick, f0, t0,
-                                         y_scale, z)
-                x = res.x
-                if not self.per_axis:
-                    x[self.ny] = _ratio_test(A, h, x)
-            if self.ny:
-                zw = z * (y_scale / np.sqrt(self.w_diag))[:, None]
-                hy = zw.T @ zw
-                hy /= float(np.max(np.diag(hy)))
-                a_y = A[:, : self.ny]
-                a_star = np.clip(x[self.ny :], 0.0, 1.0) if self.n_alpha else None
-                for back_off in (0.0, ALPHA_BAND):  # the second try absorbs a looser stage 1
-                    h2 = h if a_star is None else h - A[:, self.ny :] @ np.maximum(a_star - back_off, 0.0)
-                    res = self._backend(2).solve(hy, self._q2, a_y, h2, self._lb2, self._ub2)
-                    iterations += res.iterations
-                    if res.status == "optimal" or a_star is None:
-                        break
-                if res.status != "optimal":
-                    return self._failure(res.status, A, h, lb, ub, a_fixed, comp, f_o, tick, f0, t0,
-                                         y_scale, z)
-                x = res.x if a_star is None else np.concatenate([res.x, np.maximum(a_star - back_off, 0.0)])
-            if self.m and np.max(A @ x - h) > RESIDUAL_TOL:
-                return self._failure("failed", A, h, lb, ub, a_fixed, comp, f_o, tick, f0, t0,
-                                     y_scale, z)
-        alpha_v = a_fixed if a_fixed is not None else _unit_interval(x[self.ny :])
-        f_a = f0 + comp.b @ alpha_v
-        f = f_a + z @ (y_scale * x[: self.ny]) if self.ny else f_a
-        return self._report("optimal", f, alpha_v, comp, f_o, tick, f0, t0, iterations, f_a=f_a)
-
-    def _alpha_vector(self, alpha) -> np.ndarray:
-        if alpha is None:
-            return self._alpha_one
-        if isinstance(alpha, (float, int)):
-            return np.full(self.p, float(alpha))
-        a = np.atleast_1d(np.asarray(alpha, dtype=float))
-        if a.size == 1:
-            return np.full(self.p, float(a[0]))
-        if a.size != self.p:
-            raise ValueError(f"alpha has {a.size} components; {self.p} expected for this alpha_mode")
-        return a
-
-    def _rows(self, L: np.ndarray, values: np.ndarray, m_map: np.ndarray):
-        """Scaled rows A x <= h: +-(L M x + v0) <= bound, divided by bound.
-
-        ``values`` is L offset + c for every limit; the first ``len(rows)`` are
-        the variable limits'.
-        """
-        n = self._n_var
-        A = np.empty((2 * n, m_map.shape[1]))
-        h = np.empty(2 * n)
-        if not n:
-            return A, h
-        np.divide(L[:n] @ m_map, self._bound_col, out=A[:n])
-        np.negative(A[:n], out=A[n:])
-        v = values[:n] / self._bound_col[:, 0]
-        np.subtract(1.0, v, out=h[:n])
-        np.add(1.0, v, out=h[n:])
-        return A, h
-
-    def _fixed_excess(self, L, c, f0: np.ndarray, values=None) -> list[dict]:
-        """The fixed limits (torques of arms outside C) at the nominal share f0."""
-        n = self._n_var
-        value = (L[n:] @ f0 + c[n:]) if values is None else values[n:]
-        bound = self._limit_rows.bound[n:]
-        over = np.abs(value) > self._fixed_threshold
-        if not over.any():
+    def _fixed_excess(self, L, c, f0: np.ndarray) -> list[dict]:
+        """The fixed checks (rows of arms outside C) at the nominal share f0."""
+        nv = self.n_var
+        if nv == len(self.row_names):
             return []
-        over = over.nonzero()[0]
-        names = self._limit_rows.names
-        return [{"name": names[n + r], "value": float(value[r]), "limit": float(bound[r]),
-                 "excess": float(abs(value[r]) - bound[r])} for r in over.tolist()]
+        value = L[nv:] @ f0 + c[nv:]
+        return [self._excess(nv + r, float(v)) for r, v in enumerate(value.tolist())
+                if self._ratio(nv + r, v) > 1 + RESIDUAL_TOL]
 
-    def _limit_report(self, torques: list, internal: np.ndarray):
-        """(active names, violations, max |value| / limit) over every limit, from
-        the reported torques and internal wrenches."""
-        rows = self._limit_rows
-        if not rows.n:
-            return [], [], 0.0
-        value = rows.values(torques, internal)
-        ratio = np.abs(value) / rows.bound
-        max_ratio = float(ratio.max())
-        if max_ratio < 1 - ACTIVE_TOL:
-            return [], [], max_ratio
-        names = rows.names
-        active = [names[r] for r in (ratio >= 1 - ACTIVE_TOL).nonzero()[0].tolist()]
-        if max_ratio <= 1 + RESIDUAL_TOL:
-            return active, [], max_ratio
-        violations = [{"name": names[r], "value": float(value[r]), "limit": float(rows.bound[r]),
-                       "excess": float(abs(value[r]) - rows.bound[r])}
-                      for r in (ratio > 1 + RESIDUAL_TOL).nonzero()[0].tolist()]
-        return active, violations, max_ratio
+    def _ratio(self, r: int, v: float) -> float:
+        s = self.row_scale[r]
+        return 1.0 + max((v - self.row_upper[r]) / s, (self.row_lower[r] - v) / s)
 
-    # -- outcomes ------------------------------------------------------------
+    def _excess(self, r: int, v: float) -> dict:
+        upper, lower = float(self.row_upper[r]), float(self.row_lower[r])
+        over = v > upper
+        limit = upper if over or self.row_symmetric[r] else lower
+        return {"name": self.row_names[r], "value": v, "limit": limit,
+                "excess": (v - upper) if over else (lower - v)}
 
-    def _failure(self, status, A, h, lb, ub, a_fixed, comp, f_o, tick, f0, t0, y_scale, z):
-        """Solver did not return an acceptable point: is the problem infeasible?"""
+    # -- the solve --------------------------------------------------------------
+
+    def solve(self, problem: AllocationProblem) -> Allocation:
+        """Solve a built problem: the largest alpha, then the nearest F (see the module doc)."""
+        pb = problem
+        if self.method == "analytic":
+            return self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0)
+        if pb.fixed_excess:
+            return self._infeasible(pb, 0)
+        ny, iterations = self.ny, 0
+        A, h = pb.A, pb.h
+        if self.nx == 0 or (pb.alpha_fixed is not None and ny == 0):
+            if self.m and np.max(-h) > RESIDUAL_TOL:
+                return self._infeasible(pb, 0)
+            return self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0)
+        if self._late(pb):
+            return self._fallback(pb, "timeout", 0)
+        if pb.alpha_fixed is None and not self.m:
+            x = np.concatenate([np.zeros(ny), np.ones(self.p)])  # nothing limits alpha
+        elif pb.alpha_fixed is None:
+            res = self._backend(1).solve(None, pb.q1, A, h, pb.lb, pb.ub)
+            iterations += res.iterations
+            if res.status != "optimal":
+                return self._failure(pb, res.status, iterations)
+            x = res.x
+            if not self.per_axis:
+                x[ny] = _ratio_test(A, h, x)
+        else:
+            x = np.zeros(ny)
+        if ny:
+            a_y = A[:, :ny]
+            a_star = np.clip(x[ny:], 0.0, 1.0) if pb.alpha_fixed is None else None
+            for back_off in (0.0, ALPHA_BAND):  # the second try absorbs a looser stage 1
+                if self._late(pb):
+                    return self._fallback(pb, "timeout", iterations)
+                h2 = h if a_star is None else h - A[:, ny:] @ np.maximum(a_star - back_off, 0.0)
+                res = self._backend(2).solve(pb.H2, self._q2, a_y, h2, self._lb2, self._ub2)
+                iterations += res.iterations
+                if res.status == "optimal" or a_star is None:
+                    break
+            if res.status != "optimal":
+                return self._failure(pb, res.status, iterations)
+            x = res.x if a_star is None else np.concatenate([res.x, np.maximum(a_star - back_off, 0.0)])
+        if self.m and np.max(A @ x - h) > RESIDUAL_TOL:
+            return self._failure(pb, "failed", iterations)
+        if self._late(pb):
+            return self._fallback(pb, "timeout", iterations)
+        f = pb.offset + pb.M @ x
+        alpha_v = pb.alpha_fixed if pb.alpha_fixed is not None else np.clip(x[ny:], 0.0, 1.0)
+        return self._report(pb, "optimal", f, alpha_v, iterations)
+
+    @staticmethod
+    def _late(pb: AllocationProblem) -> bool:
+        return pb.deadline is not None and time.perf_counter() > pb.deadline
+
+    def _failure(self, pb: AllocationProblem, status: str, iterations: int) -> Allocation:
+        """No acceptable point from the backend: infeasible, timeout or solver_failed?"""
+        if status == "timeout" or self._late(pb):
+            return self._fallback(pb, "timeout", iterations)
+        return self._infeasible(pb, iterations, failed_status="solver_failed")
+
+    def _fallback(self, pb: AllocationProblem, status: str, iterations: int) -> Allocation:
+        """Timeout or solver failure: the nominal share F_a(0) (or the fixed alpha)."""
+        alpha_v = pb.alpha_fixed if pb.alpha_fixed is not None else self._zero_alpha
+        f = pb.f0 + pb.B @ alpha_v
+        return self._report(pb, status, f, alpha_v, iterations)
+
+    def _infeasible(self, pb: AllocationProblem, iterations: int,
+                    failed_status: str | None = None) -> Allocation:
+        """The least-violation point, and the limits that must give way.
+
+        ``failed_status``: when the rows turn out feasible (the backend failed on a
+        feasible problem), answer the fallback with this status instead.
+        """
+        A, h = pb.A, pb.h
+        n = A.shape[1]
+        # among the least-violation points, the F closest to F_a(0) in the W^-1 metric:
+        # F - F_a(0) = M x + (offset - f0)
+        w_inv = (1.0 / self.w_diag)[:, None]
+        d = pb.offset - pb.f0
+        hess = pb.M.T @ (w_inv * pb.M)
+        lin = pb.M.T @ (w_inv[:, 0] * d)
+        top = float(np.max(np.diag(hess))) if n else 0.0
+        if top > 0:
+            hess, lin = hess / top, lin / top
         try:
-            slack, x = minimal_violation(A, h, lb, ub)
-        except RuntimeError:  # HiGHS refused the rows too (e.g. absurdly scaled input)
-            slack, x = np.zeros(A.shape[0]), np.zeros(A.shape[1])
-        if np.sum(slack) > FEASIBILITY_TOL:
-            return self._infeasible([], A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z,
-                                    diagnosis=(slack, x))
-        status = "timeout" if status == "timeout" else "solver_failed"
-        alpha_v = a_fixed if a_fixed is not None else np.zeros(self.p)
-        return self._report(status, f0 + comp.b @ alpha_v, alpha_v, comp, f_o, tick, f0, t0, 0)
-
-    def _infeasible(self, fixed, A, h, a_fixed, comp, f_o, tick, f0, t0, y_scale, z,
-                    diagnosis=None):
-        if diagnosis is None:
-            try:
-                diagnosis = minimal_violation(A, h, self._lb, self._ub)
-            except RuntimeError:  # name what is known (the fixed checks) rather than fail
-                diagnosis = (np.zeros(A.shape[0]), np.zeros(A.shape[1]))
-        slack, x = diagnosis
-        conflicts = list(fixed)
-        nrow = len(self.rows)
+            slack, x = minimal_violation(A, h, pb.lb, pb.ub, hessian=hess if n else None,
+                                         linear=lin if n else None, deadline=pb.deadline)
+        except DiagnosisTimeout:
+            return self._fallback(pb, "timeout", iterations)
+        except RuntimeError:  # neither solver could decide: name what is known
+            if failed_status and not pb.fixed_excess:
+                return self._fallback(pb, failed_status, iterations)
+            slack, x = np.zeros(A.shape[0]), np.zeros(n)
+        if failed_status and not pb.fixed_excess and np.sum(slack) <= FEASIBILITY_TOL:
+            return self._fallback(pb, failed_status, iterations)
+        conflicts = list(pb.fixed_excess)
         seen = {c["name"] for c in conflicts}
-        for r in range(A.shape[0]):
-            if slack[r] > FEASIBILITY_TOL:
-                row = self.rows[r % nrow]
-                if row.name not in seen:
-                    seen.add(row.name)
-                    conflicts.append({"name": row.name, "limit": row.bound,
-                                      "excess": float(slack[r] * row.bound)})
-        alpha_v = a_fixed if a_fixed is not None else (
-            np.clip(x[self.ny :], 0, 1) if len(x) else np.zeros(self.p))
-        y = x[: self.ny] if len(x) else np.zeros(self.ny)
-        f = f0 + comp.b @ alpha_v + z @ (y_scale * y)
-        out = self._report("infeasible", f, alpha_v, comp, f_o, tick, f0, t0, 0)
+        for a_row in np.flatnonzero(slack > FEASIBILITY_TOL).tolist():
+            r = int(pb.a_row_source[a_row])
+            name = self.row_names[r]
+            if name in seen:
+                continue
+            seen.add(name)
+            upper_side = a_row < len(self._up_rows)
+            bound = float(self.row_upper[r]) if upper_side or self.row_symmetric[r] else float(self.row_lower[r])
+            conflicts.append({"name": name, "limit": bound, "excess": float(slack[a_row] * self.row_scale[r])})
+        f = pb.offset + pb.M @ x if n else pb.offset.copy()
+        out = self._report(pb, "infeasible", f, None, iterations)
         out.conflicts = conflicts
         out.active_limits = [c["name"] for c in conflicts]
         return out
 
-    def _report(self, status, f, alpha_v, comp: Compensation, f_o, tick: _Tick, f0, t0,
-                iterations, f_a=None) -> Allocation:
-        """``f_a``: F_a(alpha) when the caller has it already (may be ``f`` itself)."""
+    def _report(self, pb: AllocationProblem, status: str, f: np.ndarray, alpha_v, iterations: int) -> Allocation:
         k = self.k
-        if f_a is None:
-            f_a = f0 + comp.b @ alpha_v
-        elif f_a is f:
-            f_a = f.copy()  # the reported arrays must not share memory
-        wrenches = f.reshape(k, 6)
-        torques = [None if tick.jacobians[i] is None
-                   else tick.jacobians[i].T @ wrenches[i] + tick.biases[i] for i in range(k)]
-        loaded = f + tick.f_ext
-        object_wrench = tick.g @ loaded
+        tick = pb.tick
+        f_a = pb.f0 + pb.B @ (alpha_v if alpha_v is not None else self._zero_alpha)
+        wrenches = np.array(f, dtype=float).reshape(k, 6)
+        torques = [None if tick.jacobians[i] is None else tick.jacobians[i].T @ wrenches[i] + tick.biases[i]
+                   for i in range(k)]
+        loaded = wrenches.ravel() + tick.disturbances.ravel()
+        object_wrench = pb.grasp_matrix @ loaded
         # (I - G^W G)(F + F^ext) without forming the 6K x 6K projector
-        internal_world = (loaded - tick.g_w @ object_wrench).reshape(k, 6)
-        internal = internal_world @ tick.r6  # row-wise R6^T
-        active, violations, max_ratio = self._limit_report(torques, internal)
-        alpha_out = alpha_v.copy() if self.per_axis else float(alpha_v[0])
+        internal = (loaded - pb.weighted_inverse @ object_wrench).reshape(k, 6) @ pb.rotation6
+        active, violations, max_ratio = self._limit_report(pb.L @ wrenches.ravel() + pb.c)
+        if alpha_v is None:
+            alpha_out = None
+        else:
+            alpha_out = np.array(alpha_v, dtype=float) if self.per_axis else float(alpha_v[0])
         return Allocation(
             status=status, method=self.method,
             solver=self.solver_name if self.method == "qp" else None,
             alpha=alpha_out, wrenches=wrenches, torques=torques, internal=internal,
-            object_wrench=object_wrench, residual=object_wrench - f_o,
-            active_limits=active if status == "optimal" else [],
-            violations=violations,
-            analytic_wrenches=f_a.reshape(k, 6),
-            solve_time_us=(time.perf_counter() - t0) * 1e6, iterations=iterations,
-            max_limit_ratio=max_ratio,
-        )
+            object_wrench=object_wrench, residual=object_wrench - tick.desired_wrench,
+            active_limits=active if status == "optimal" else [], violations=violations,
+            analytic_wrenches=f_a.reshape(k, 6), solve_time_us=(time.perf_counter() - pb.t0) * 1e6,
+            iterations=iterations, max_limit_ratio=max_ratio, warnings=list(pb.warnings))
+
+    def _limit_report(self, value: np.ndarray):
+        """(active names, violations, max ratio) over every row, from the row values."""
+        if not len(value):
+            return [], [], 0.0
+        s = self.row_scale
+        ratio = 1.0 + np.maximum((value - self.row_upper) / s, (self.row_lower - value) / s)
+        max_ratio = float(ratio.max())
+        active = [self.row_names[r] for r in np.flatnonzero(ratio >= 1 - ACTIVE_TOL).tolist()]
+        violations = [self._excess(r, float(value[r])) for r in np.flatnonzero(ratio > 1 + RESIDUAL_TOL).tolist()]
+        return active, violations, max_ratio
 
 
-__all__ = ["Allocator", "ArmConfig", "Allocation", "METHODS", "ALPHA_MODES"]
+__all__ = ["Allocator", "ArmConfig", "Allocation", "AllocationProblem", "METHODS", "ALPHA_MODES", "STATUSES"]

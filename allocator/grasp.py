@@ -46,23 +46,15 @@ def share_weights(mass_shares: np.ndarray, inertia_shares: np.ndarray) -> np.nda
 
 
 def weighted_inverse(g: np.ndarray, w_diag: np.ndarray | None = None) -> np.ndarray:
-    """G^W = W G^T (G W G^T)^-1, a right inverse of G (G G^W = I).
+    """G^W = W G^T (G W G^T)^-1, a right inverse of G (G G^W = I). Shape (6K, 6).
 
     With W = I this is the Moore-Penrose pseudo-inverse G^+ that the paper uses.
     With load-share weights (m_i, j_i) it is the non-squeezing inverse of
     Erhart & Hirche (2015): a larger share gives that arm more of the load.
+    G W G^T is symmetric positive definite, so one Cholesky solve (LAPACK dposv)
+    gives it. Raises LinAlgError when G W G^T is singular.
     """
-    wgt = g.T if w_diag is None else w_diag[:, None] * g.T
-    return wgt @ np.linalg.inv(g @ wgt)
-
-
-def weighted_inverse_cholesky(g: np.ndarray, w_col: np.ndarray) -> np.ndarray:
-    """``weighted_inverse`` by one Cholesky solve: G W G^T is symmetric positive
-    definite, so G^W = (G W G^T)^-1 (W G^T)^T transposed, via LAPACK dposv
-    (about half the cost of numpy's general inverse on 6 x 6). ``w_col`` is
-    W's diagonal as a column. Raises LinAlgError like ``np.linalg.inv``.
-    """
-    wgt = w_col * g.T
+    wgt = g.T if w_diag is None else np.asarray(w_diag, dtype=float)[:, None] * g.T
     _, x, info = _dposv(g @ wgt, wgt.T, overwrite_a=1)
     if info:
         raise np.linalg.LinAlgError("singular matrix" if info > 0 else f"dposv argument {-info}")
@@ -112,15 +104,3 @@ class GraspMatrixBuilder:
     def __call__(self, grasps: np.ndarray) -> np.ndarray:
         self._g[self._at] = grasps.ravel()[self._src] * self._sign
         return self._g
-
-
-class WrenchRotationBuffer:
-    """``wrench_rotation`` into one reused 6 x 6 array (valid until the next call)."""
-
-    def __init__(self):
-        self._r6 = np.zeros((6, 6))
-
-    def __call__(self, rot: np.ndarray) -> np.ndarray:
-        self._r6[:3, :3] = rot
-        self._r6[3:, 3:] = rot
-        return self._r6

@@ -1,118 +1,147 @@
-"""Limits that contribute inequality rows to the allocation QP (one class each).
+"""Limits: each kind contributes its rows to the allocation problem through one method.
 
-Every limit is a vector quantity that is affine in the end-effector wrenches F
-(6K, world axes), value = L F + c, and is bounded component-wise:
-|value_k| <= bound_k. Given the affine parametrisation F = f0 + M x of the
-decision variables, a limit returns (L M, L f0 + c); the problem builder turns
-that into two scaled rows per component. Components with an infinite bound are
-dropped when the limit is made, so the row count is fixed for a given structure.
+A limit belongs to one arm i and bounds a vector quantity that is affine in
+that arm's wrench F_i (world axes, at its grasp point) and in its internal
+wrench I_i (object axes, the arm's block of R6^T (I - G^W G)(F + F^ext)):
+
+    value = W F_i + V I_i + c,        lower <= value <= upper   (component-wise)
+
+``compute_rows(tick)`` returns (W, V, c) for one control tick as ``LimitRows``
+(None for a term that is absent). Which rows exist, their names, bounds and
+scales belong to the limit and stay fixed for an ``Allocator``; only W, V and c
+may change from tick to tick. The allocator substitutes its parametrisation of
+F, scales every row by ``scale`` (so a row reads "fraction of the limit"),
+and never needs to know which kind a row came from; the compiled path reads
+the same rows. A new kind is a subclass that sets the structure in
+``__init__`` and implements ``compute_rows``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 
-@dataclass
-class TickData:
-    """What limits need to know at one instant (all world axes unless said)."""
+class Tick(NamedTuple):
+    """What a limit may read at one control tick (world axes unless said).
 
-    jacobians: list  # per arm: (6 x n_i) at the grasp point, LOCAL_WORLD_ALIGNED, or None
-    biases: list  # per arm: (n_i,) gravity + Coriolis torque [N*m], or None
-    projector: np.ndarray  # I - G^W G (6K x 6K)
-    r6: np.ndarray  # blockdiag(R, R), object orientation
-    f_ext: np.ndarray  # disturbances F^ext stacked (6K,)
-
-
-class TorqueLimit:
-    """|tau_ij| <= bound_j with tau_i = J_i^T F_i + b_i [N*m]."""
-
-    def __init__(self, arm: int, arm_name: str, bound: np.ndarray):
-        bound = np.asarray(bound, dtype=float)
-        self.arm = arm
-        self.joints = np.flatnonzero(np.isfinite(bound))
-        self.bound = bound[self.joints]
-        self.names = [f"{arm_name}.torque[{j}]" for j in self.joints]
-
-    def affine(self, tick: TickData, f0: np.ndarray, m: np.ndarray):
-        jt = tick.jacobians[self.arm].T[self.joints]
-        s = slice(6 * self.arm, 6 * self.arm + 6)
-        return jt @ m[s], jt @ f0[s] + tick.biases[self.arm][self.joints]
-
-
-class InternalLimit:
-    """|internal wrench of arm i, object axes| <= bound (force N, torque N*m).
-
-    internal = R6^T [(I - G^W G)(F + F^ext)]_i.
+    The arrays are valid during the call only: the allocator reuses them.
     """
+
+    desired_wrench: np.ndarray  #: (6,) F_o^d at the COM [N, N*m]
+    grasps: np.ndarray  #: (K, 3) COM to grasp point r_i [m]
+    disturbances: np.ndarray  #: (K, 6) F_i^ext at each grasp point [N, N*m]
+    rotation: np.ndarray  #: (3, 3) object to world
+    jacobians: list  #: per arm (6, n_i) at the grasp point, LOCAL_WORLD_ALIGNED [m/rad], or None
+    biases: list  #: per arm (n_i,) gravity + Coriolis torque [N*m], or None
+
+
+class LimitRows(NamedTuple):
+    """One limit's rows at one tick: value = wrench @ F_i + internal @ I_i + offset.
+
+    wrench: (n, 6) coefficients on the arm's wrench F_i (world axes), or None.
+    internal: (n, 6) coefficients on the arm's internal wrench I_i (object axes), or None.
+    offset: (n,) constant part, in the row's unit, or None for zero.
+    """
+
+    wrench: np.ndarray | None
+    internal: np.ndarray | None
+    offset: np.ndarray | None
+
+
+class Limit:
+    """Base class of every limit kind (see the module docstring).
+
+    Attributes set by ``__init__`` (the structure):
+      arm: index of the arm whose F_i and I_i the rows read.
+      names: one name per row, e.g. 'arm2.torque[3]'.
+      lower, upper: (n,) bounds in the row's unit; -inf / +inf for an open side.
+      scale: (n,) > 0, the row's unit per "fraction of the limit" (the bound itself
+        for a symmetric |value| <= bound).
+      reads_internal: whether ``compute_rows`` gives internal coefficients. A limit
+        that reads only F_i of an arm that does not compensate is a fixed check
+        (F_i is fixed at the nominal share), not a QP row.
+    """
+
+    arm: int
+    names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    scale: np.ndarray
+    reads_internal: bool = False
+
+    def __init__(self, arm: int, names, lower, upper, scale=None):
+        self.arm = int(arm)
+        self.names = tuple(names)
+        self.lower = np.array(lower, dtype=float).reshape(-1)
+        self.upper = np.array(upper, dtype=float).reshape(-1)
+        n = len(self.names)
+        if self.lower.shape != (n,) or self.upper.shape != (n,):
+            raise ValueError(f"{type(self).__name__}: lower and upper need {n} entries, one per name")
+        if np.any(np.isnan(self.lower)) or np.any(np.isnan(self.upper)) or np.any(self.lower > self.upper):
+            raise ValueError(f"{type(self).__name__}: need lower <= upper for every row")
+        if scale is None:
+            scale = np.maximum(np.abs(np.where(np.isfinite(self.upper), self.upper, 0.0)),
+                               np.abs(np.where(np.isfinite(self.lower), self.lower, 0.0)))
+        self.scale = np.array(scale, dtype=float).reshape(-1)
+        if self.scale.shape != (n,) or not np.all(np.isfinite(self.scale)) or np.any(self.scale <= 0):
+            raise ValueError(f"{type(self).__name__}: scale needs {n} finite entries > 0")
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.names)
+
+    def compute_rows(self, tick: Tick) -> LimitRows:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class BoxLimit(Limit):
+    """|value_k| <= bound_k: a symmetric limit, scaled by its bound."""
+
+    def __init__(self, arm: int, names, bound):
+        bound = np.asarray(bound, dtype=float).reshape(-1)
+        if not np.all(np.isfinite(bound)) or np.any(bound <= 0):
+            raise ValueError(f"{type(self).__name__}: bounds must be finite and > 0")
+        super().__init__(arm, names, -bound, bound, bound)
+
+
+class TorqueLimit(BoxLimit):
+    """|tau_ij| <= bound_j, tau_i = J_i^T F_i + b_i [N*m]; joints with an infinite bound are left out."""
+
+    def __init__(self, arm: int, arm_name: str, bound):
+        bound = np.asarray(bound, dtype=float).reshape(-1)
+        self.joints = np.flatnonzero(np.isfinite(bound))
+        self.n_joints = len(bound)
+        self._all = len(self.joints) == self.n_joints
+        super().__init__(arm, [f"{arm_name}.torque[{j}]" for j in self.joints], bound[self.joints])
+
+    def compute_rows(self, tick: Tick) -> LimitRows:
+        jac, bias = tick.jacobians[self.arm], tick.biases[self.arm]
+        if jac is None:
+            raise ValueError(f"jacobians[{self.arm}]: this arm has a torque limit, so it needs its "
+                             f"Jacobian (6 x {self.n_joints}) and bias")
+        if self._all:
+            return LimitRows(jac.T, None, bias)
+        return LimitRows(jac.T[self.joints], None, bias[self.joints])
+
+
+class InternalLimit(BoxLimit):
+    """|I_i,k| <= bound_k on arm i's internal wrench, object axes (force N, torque N*m)."""
+
+    reads_internal = True
 
     def __init__(self, arm: int, arm_name: str, force_bound, torque_bound):
-        bound = np.concatenate([np.asarray(force_bound, float), np.asarray(torque_bound, float)])
-        self.arm = arm
+        bound = np.concatenate([np.broadcast_to(np.asarray(force_bound, float), (3,)),
+                                np.broadcast_to(np.asarray(torque_bound, float), (3,))])
         self.components = np.flatnonzero(np.isfinite(bound))
-        self.bound = bound[self.components]
         labels = [f"force[{k}]" for k in range(3)] + [f"torque[{k}]" for k in range(3)]
-        self.names = [f"{arm_name}.internal.{labels[c]}" for c in self.components]
+        super().__init__(arm, [f"{arm_name}.internal.{labels[c]}" for c in self.components],
+                         bound[self.components])
+        self._rows = LimitRows(None, np.eye(6)[self.components], None)
 
-    def affine(self, tick: TickData, f0: np.ndarray, m: np.ndarray):
-        s = slice(6 * self.arm, 6 * self.arm + 6)
-        rows = (tick.r6.T @ tick.projector[s])[self.components]
-        return rows @ m, rows @ (f0 + tick.f_ext)
+    def compute_rows(self, tick: Tick) -> LimitRows:
+        return self._rows
 
 
-class LimitRows:
-    """Every limit's components stacked, in order, as one affine map of F.
-
-    value = L F + c (one row per bounded component, ``bound`` > 0). The row
-    layout (which arm, joints and components) is fixed at construction; a tick
-    only writes the Jacobian blocks, the biases and, when internal limits
-    exist, R6^T (I - G^W G) into preallocated arrays. The arrays are reused by
-    the next ``build``.
-    """
-
-    def __init__(self, k: int, limits: list):
-        self.k = k
-        self.limits = list(limits)
-        self.names = [n for lim in self.limits for n in lim.names]
-        self.bound = np.concatenate([lim.bound for lim in self.limits]) if self.limits else np.zeros(0)
-        self.n = len(self.bound)
-        self.L = np.zeros((self.n, 6 * k))
-        self.c = np.zeros(self.n)
-        self._torque, self._internal, self._parts = [], [], []
-        row = 0
-        for lim in self.limits:
-            rows = slice(row, row + len(lim.bound))
-            if isinstance(lim, TorqueLimit):
-                every = len(lim.joints) == int(lim.joints.max()) + 1 if len(lim.joints) else True
-                sel = slice(0, len(lim.joints)) if every else lim.joints
-                self._torque.append((lim.arm, rows, sel))
-            else:
-                sel = slice(None) if len(lim.components) == 6 else lim.components
-                self._internal.append((lim.arm, rows, sel))
-            self._parts.append((isinstance(lim, TorqueLimit), lim.arm, sel))
-            row = rows.stop
-        self._eye = np.eye(6 * k)
-        int_rows = [np.arange(r.start, r.stop) for _, r, _ in self._internal]
-        self._int_rows = np.concatenate(int_rows) if int_rows else None
-
-    def values(self, torques: list, internal: np.ndarray) -> np.ndarray:
-        """Every row's value from already computed torques (per arm) and
-        internal wrenches (K x 6, object axes), in row order."""
-        return np.concatenate([torques[arm][sel] if is_torque else internal[arm][sel]
-                               for is_torque, arm, sel in self._parts])
-
-    def build(self, jacobians, biases, g=None, g_w=None, r6=None, f_ext=None):
-        """Fill and return (L, c) for this tick (g, g_w, r6, f_ext needed for internal limits)."""
-        L, c = self.L, self.c
-        for arm, rows, joints in self._torque:
-            L[rows, 6 * arm : 6 * arm + 6] = jacobians[arm].T[joints]
-            c[rows] = biases[arm][joints]
-        if self._internal:
-            # R6^T [(I - G^W G)]_i for every arm at once: (K, 6, 6K)
-            rotated = np.matmul(r6.T, (self._eye - g_w @ g).reshape(self.k, 6, 6 * self.k))
-            for arm, rows, comps in self._internal:
-                L[rows] = rotated[arm][comps]
-            c[self._int_rows] = L[self._int_rows] @ f_ext
-        return L, c
+__all__ = ["Tick", "LimitRows", "Limit", "BoxLimit", "TorqueLimit", "InternalLimit"]

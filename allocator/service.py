@@ -130,19 +130,19 @@ def allocator_for(request: AllocationRequest, configs, method: str | None = None
         internal_limit=internal, fixed_alpha=request.alpha is not None, time_limit_s=time_limit))
 
 
-#: Backends that stop on their own at ``time_limit_ms``; the others are checked after the solve.
+#: Backends that stop on their own at ``time_limit_ms``; the others are bounded by iteration caps and
+#: the allocator's checks between stages.
 NATIVE_TIME_LIMIT = frozenset({"osqp", "clarabel", "casadi"})
 
 
 def allocate(request: AllocationRequest, method: str | None = None) -> AllocationResponse:
     """Solve one request (``method`` overrides the request's, for comparisons).
 
-    ``time_limit_ms`` (QP only) bounds the allocator's time for the request. A
-    backend with a native limit stops at it (status ``timeout`` from the core);
-    for every backend the elapsed time is also checked here, and a late answer
-    becomes ``timeout`` with the core's fallback wrenches (nominal share at
-    alpha = 0, or the fixed alpha). Raises ``RequestError`` for requests that
-    are inconsistent after the schema or numerically degenerate.
+    ``time_limit_ms`` (QP only) bounds the allocator's time for the request,
+    diagnosis included (``Allocator``'s time_limit_s): past it the status is
+    ``timeout`` and the wrenches are the nominal share at alpha = 0 (or the
+    fixed alpha). Raises ``RequestError`` for requests that are inconsistent
+    after the schema or numerically degenerate.
     """
     return to_response(*solve(request, method))
 
@@ -159,44 +159,35 @@ def solve(request: AllocationRequest, method: str | None = None):
     alloc = allocator_for(request, configs, method)
     args = (_wrench_vec(request.desired_wrench), grasps, disturbances, jacobians, biases,
             rotation_from_quaternion(request.object_orientation))
-    try:
-        with np.errstate(all="ignore"):
-            try:
-                result = alloc.allocate(*args, alpha=request.alpha)
-            except Exception:  # a backend or the diagnosis LP gave up on these numbers: solver_failed
-                if alloc.method != "qp":
-                    raise
-                _log.exception("QP allocation raised; answering status solver_failed")
-                result = _fallback(request, configs, args, "solver_failed")
-            limit_us = None if request.time_limit_ms is None else request.time_limit_ms * 1e3
-            if (alloc.method == "qp" and limit_us is not None and result.status in ("optimal", "infeasible")
-                    and result.solve_time_us > limit_us):
-                result = _fallback(request, configs, args, "timeout", late=result)
-    except np.linalg.LinAlgError as exc:
-        raise RequestError("(request)", f"numerically degenerate request ({exc}); check the scales of "
-                           "grasps, Jacobians and share weights") from None
+    with np.errstate(all="ignore"):
+        try:
+            result = alloc.allocate(*args, alpha=request.alpha)
+        except ValueError as exc:  # the allocator's own checks (e.g. singular grasps)
+            raise RequestError("(request)", f"{exc}; check the scales of grasps, Jacobians and share "
+                               "weights") from None
+        except Exception:  # a backend or the diagnosis gave up on these numbers: solver_failed
+            if alloc.method != "qp":
+                raise
+            _log.exception("QP allocation raised; answering status solver_failed")
+            result = _fallback(request, configs, args, "solver_failed")
     if not _finite(result):
         raise RequestError("(request)", "the allocation is not finite for these numbers (an ill-conditioned "
                            "grasp or Jacobian); check the scales of grasps, Jacobians and share weights")
     return result, configs, grasps
 
 
-def _fallback(request: AllocationRequest, configs, args, status: str, late: Allocation | None = None):
-    """The core's answer when no solution is accepted: nominal share at alpha = 0 (or the fixed
-    alpha), with ``status`` ('timeout' or 'solver_failed')."""
+def _fallback(request: AllocationRequest, configs, args, status: str) -> Allocation:
+    """The nominal share at alpha = 0 (or the fixed alpha), with ``status``."""
     fallback = allocator_for(request, configs, "analytic").allocate(
         *args, alpha=0.0 if request.alpha is None else request.alpha)
     fallback.status, fallback.method, fallback.solver = status, "qp", request.solver
     fallback.active_limits, fallback.conflicts = [], []
-    if late is not None:
-        fallback.iterations = late.iterations
-        fallback.solve_time_us += late.solve_time_us
     return fallback
 
 
 def _finite(r: Allocation) -> bool:
     parts = [np.ravel(r.wrenches), np.ravel(r.internal), np.ravel(r.object_wrench), np.ravel(r.residual),
-             np.ravel(r.alpha), [r.max_limit_ratio]]
+             np.ravel(0.0 if r.alpha is None else r.alpha), [r.max_limit_ratio]]
     if r.analytic_wrenches is not None:
         parts.append(np.ravel(r.analytic_wrenches))
     parts += [t for t in r.torques if t is not None]
@@ -221,13 +212,13 @@ def response_dict(r: Allocation, configs, grasps) -> dict:
              "torque": None if r.torques[i] is None else np.asarray(r.torques[i], dtype=float).tolist(),
              "internal_wrench": _wrench_dict(r.internal[i])}
             for i, c in enumerate(configs)]
-    alpha = np.asarray(r.alpha, dtype=float).tolist()
+    alpha = None if r.alpha is None else np.asarray(r.alpha, dtype=float).tolist()
     return {"status": r.status, "method": r.method, "solver": r.solver, "alpha": alpha, "arms": arms,
             "object_wrench": _wrench_dict(r.object_wrench), "residual": _wrench_dict(r.residual),
             "active_limits": list(r.active_limits), "conflicts": [_excess_dict(c) for c in r.conflicts],
             "violations": [_excess_dict(v) for v in r.violations],
             "max_limit_ratio": float(r.max_limit_ratio), "solve_time_us": float(r.solve_time_us),
-            "iterations": int(r.iterations), "frame": "world"}
+            "iterations": int(r.iterations), "frame": "world", "warnings": list(r.warnings)}
 
 
 def to_response(r: Allocation, configs, grasps) -> AllocationResponse:

@@ -157,7 +157,7 @@ def test_reported_torque_and_internal_wrench():
 
 
 def test_unknown_method_and_mode_are_named():
-    with pytest.raises(ValueError, match="unknown method 'lp'; available: qp, analytic"):
+    with pytest.raises(ValueError, match="method: unknown 'lp'; available: qp, analytic"):
         Allocator([ArmConfig("a", True)], method="lp")
     with pytest.raises(ValueError, match="alpha_mode"):
         Allocator([ArmConfig("a", True)], alpha_mode="vector")

@@ -14,13 +14,13 @@ import pytest
 
 
 from allocator import Allocator, ArmConfig
-from allocator.compensation import CompensationPlan, compensation
+from allocator.compensation import CompensationPlan, compensator_sets
 from allocator.grasp import GraspMatrixBuilder, grasp_matrix, share_weights, wrench_rotation
 from benchmarks import family, reference
 from benchmarks.closed_form import ClosedFormAnalytic
 from benchmarks.solvers_bench import judge
 
-from .reference import reference_alpha, reference_wrenches
+from .reference import G_of, reference_alpha, reference_wrenches, weighted_pinv
 
 TOL = 1e-9
 
@@ -122,6 +122,7 @@ def test_grasp_matrix_builder_and_compensation_plan():
         for _ in range(3):
             r = rng.normal(size=(k, 3))
             assert np.array_equal(build(r), grasp_matrix(r))
+    checked = 0
     for trial in range(100):
         k = int(rng.integers(2, 5))
         comp = rng.uniform(size=k) < 0.6
@@ -130,11 +131,21 @@ def test_grasp_matrix_builder_and_compensation_plan():
         w = share_weights(rng.uniform(0.5, 2, k), rng.uniform(0.5, 2, k))
         g = grasp_matrix(r)
         r6 = wrench_rotation(np.linalg.qr(rng.normal(size=(3, 3)))[0])
+        sets = compensator_sets(comp)
         for per_axis in (False, True):
-            ref = compensation(g, w, r, fe, comp, r6 if per_axis else None)
+            # N(alpha) = B alpha from its definition: -sum_d G^W_{C_d} [R6 diag(alpha) R6^T] G_d F_d^ext
+            b_ref = np.zeros((6 * k, 6 if per_axis else 1))
+            for d in range(k):
+                if not sets[d] or not fe[d].any():
+                    continue
+                cols = np.concatenate([np.arange(6 * i, 6 * i + 6) for i in sets[d]])
+                wd = G_of(r)[:, 6 * d : 6 * d + 6] @ fe[d]
+                u = r6 @ np.diag(r6.T @ wd) if per_axis else wd[:, None]
+                b_ref[cols] -= weighted_pinv(G_of(r)[:, cols], w[cols]) @ u
             got = CompensationPlan(comp, w, per_axis)(g, fe, r6 if per_axis else None)
-            for x, y in ((got.b, ref.b), (got.w_comp, ref.w_comp), (got.d_alpha, ref.d_alpha)):
-                _close(x, y, "compensation")
+            _close(got.b, b_ref, "compensation")
+            checked += 1
+    assert checked == 200
 
 
 @pytest.mark.parametrize("solver", ["proxsuite", "osqp", "daqp", "quadprog", "clarabel", "piqp", "casadi"])
