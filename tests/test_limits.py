@@ -1,0 +1,254 @@
+"""The limit protocol: a new kind written here alone, the built problem as a value,
+per-arm internal limits, the checks on the inputs, and the contract on odd outcomes
+(no compensator, infeasible). Each is judged against an independent formulation in
+full variables (F, alpha) (tests/reference.py)."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+import qpsolvers
+from scipy.optimize import linprog
+
+from allocator import Allocator, ArmConfig
+from allocator.limits import Limit, LimitRows, Tick
+
+from .problems import random_problem
+from .reference import G_of, analytic, full_constraints, weighted_pinv
+
+
+class ForceBox(Limit):
+    """|f_x|, |f_y|, |f_z| <= bound on arm i's force (world axes) [N]: a box around a force-norm bound."""
+
+    def __init__(self, arm: int, name: str, bound: float):
+        super().__init__(arm, [f"{name}.force_box[{a}]" for a in "xyz"], [-bound] * 3, [bound] * 3)
+        self._rows = LimitRows(np.eye(3, 6), None, None)
+
+    def compute_rows(self, tick: Tick) -> LimitRows:
+        return self._rows
+
+
+class PressAtLeast(Limit):
+    """A one-sided row: arm i pushes along world z by at least ``minimum`` [N] (f_z >= minimum)."""
+
+    def __init__(self, arm: int, name: str, minimum: float, scale: float = 10.0):
+        super().__init__(arm, [f"{name}.press_z"], [minimum], [np.inf], [scale])
+        self._rows = LimitRows(np.eye(6)[2:3], None, None)
+
+    def compute_rows(self, tick: Tick) -> LimitRows:
+        return self._rows
+
+
+def _full_rows_with(p, extra):
+    """The full problem's rows plus ``extra``: a list of (arm, rows (n, 6), lower, upper) on F_arm."""
+    a_eq, b_eq, a_ub, b_ub = full_constraints(p)
+    n = a_eq.shape[1]
+    rows, rhs = [a_ub], [b_ub]
+    for arm, coef, lower, upper in extra:
+        block = np.zeros((len(coef), n))
+        block[:, 6 * arm : 6 * arm + 6] = coef
+        for sign, bound in ((1, upper), (-1, lower)):
+            keep = np.isfinite(bound)
+            rows.append(sign * block[keep])
+            rhs.append(sign * np.asarray(bound, float)[keep])
+    return a_eq, b_eq, np.vstack(rows), np.concatenate(rhs)
+
+
+def _lp_alpha(a_eq, b_eq, a_ub, b_ub):
+    n = a_eq.shape[1]
+    c = np.zeros(n)
+    c[-1] = -1
+    res = linprog(c, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=b_eq,
+                  bounds=[(None, None)] * (n - 1) + [(0, 1)], method="highs",
+                  options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10})
+    return None if res.status == 2 else float(res.x[-1])
+
+
+def _arms(p):
+    return [ArmConfig(f"arm{i + 1}", p["comp"][i], 7, tuple(p["tau_max"][i])) for i in range(len(p["grasps"]))]
+
+
+@pytest.mark.parametrize("solver", ["daqp", "quadprog", "proxsuite"])
+def test_a_new_limit_kind_defined_here_gets_alpha_from_an_independent_lp(solver):
+    """A force box written in this file alone binds alpha; the allocator agrees with HiGHS on (F, alpha)."""
+    checked = binding = 0
+    for seed in range(40):
+        k = 2 + seed % 3
+        p = random_problem(300 + seed, k, n_comp=k - 1, tight=False)
+        fa1, f0, _, _ = analytic(p["fo"], p["grasps"], p["dist"], p["comp"])
+        # the busiest arm's nominal force: full compensation needs more for most seeds
+        bound = float(np.max(np.abs(f0.reshape(k, 6)[:, :3])))
+        extra = [ForceBox(i, f"arm{i + 1}", bound) for i in range(k)]
+        ref = _lp_alpha(*_full_rows_with(p, [(i, np.eye(3, 6), [-bound] * 3, [bound] * 3) for i in range(k)]))
+        res = Allocator(_arms(p), solver=solver, limits=extra).allocate(
+            p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        if ref is None:
+            assert res.status == "infeasible"
+            continue
+        assert res.status == "optimal", seed
+        assert abs(res.alpha - ref) <= 1e-6, (seed, res.alpha, ref)
+        assert np.all(np.abs(res.wrenches[:, :3]) <= bound * (1 + 1e-6))
+        binding += res.alpha < 1 - 1e-6 and any(".force_box[" in n for n in res.active_limits)
+        checked += 1
+    assert checked >= 35 and binding >= 15, (checked, binding)
+
+
+def test_a_one_sided_row_binds_alpha_like_the_independent_lp():
+    """arm2 must keep pressing up by at least some force: a lower bound only, no upper side."""
+    checked = 0
+    for seed in range(20):
+        p = random_problem(500 + seed, 2, n_comp=1, tight=False)
+        fa1, f0, _, _ = analytic(p["fo"], p["grasps"], p["dist"], p["comp"])
+        fz0, fz1 = f0[8], fa1[8]
+        if abs(fz1 - fz0) < 1.0:
+            continue
+        minimum = min(fz0, fz1) + 0.3 * abs(fz1 - fz0) if fz1 < fz0 else fz0 - 1.0
+        ref = _lp_alpha(*_full_rows_with(p, [(1, np.eye(6)[2:3], [minimum], [np.inf])]))
+        res = Allocator(_arms(p), limits=[PressAtLeast(1, "arm2", minimum)]).allocate(
+            p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        assert ref is not None and res.status == "optimal"
+        assert abs(res.alpha - ref) <= 1e-7
+        assert res.wrenches[1, 2] >= minimum - 1e-6
+        checked += 1
+    assert checked >= 10
+
+
+def test_the_built_problem_is_a_value_that_another_solver_can_solve():
+    """build() exposes the rows; HiGHS on (A, h, lb, ub) finds the same alpha, and solve(build()) == allocate()."""
+    checked = 0
+    for seed in range(15):
+        p = random_problem(700 + seed, 3, n_comp=2, internal=True)
+        internal = (tuple(p["internal"][:3]), tuple(p["internal"][3:]))
+        alloc = Allocator(_arms(p), internal_limit=internal)
+        pb = alloc.build(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        assert pb.A.shape == (len(pb.h), pb.variables) and len(pb.row_names) == pb.L.shape[0]
+        assert pb.L.shape[1] == 6 * 3 and pb.M.shape == (18, pb.variables)
+        assert all(name in alloc.row_names for name in pb.row_names)
+        res = linprog(pb.q1, A_ub=pb.A, b_ub=pb.h, bounds=list(zip(pb.lb, pb.ub)), method="highs")
+        direct = alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        solved = alloc.solve(pb)
+        if res.status == 2:
+            assert direct.status == solved.status == "infeasible"
+            continue
+        assert direct.status == solved.status == "optimal"
+        assert abs(res.x[-1] - solved.alpha) <= 1e-6
+        np.testing.assert_allclose(solved.wrenches, direct.wrenches, atol=1e-9)
+        # the rows say what the report says: value = L F + c at the answer
+        value = pb.L @ solved.wrenches.ravel() + pb.c
+        ratio = np.abs(value) / pb.upper
+        assert abs(ratio.max() - solved.max_limit_ratio) <= 1e-9
+        checked += 1
+    assert checked >= 8
+
+
+def test_per_arm_internal_limit_overrides_the_default():
+    """arm2 carries its own internal bound; arm1 the request-level one."""
+    r = np.array([[-0.25, 0, 0], [0.25, 0, 0]])
+    dist = [[0, 0, 25.0, 0, 0, 0], [0] * 6]
+    inf = (np.inf,) * 3
+    default = ((np.inf, np.inf, 100.0), inf)
+    arms = [ArmConfig("arm1", False), ArmConfig("arm2", True, internal_limit=((np.inf, np.inf, 20.0), inf))]
+    alloc = Allocator(arms, internal_limit=default)
+    assert alloc.row_names == ("arm1.internal.force[2]", "arm2.internal.force[2]")
+    res = alloc.allocate(np.zeros(6), r, dist)
+    # by hand (tests/test_allocator_infeasible.py): arm2's 20 N binds at alpha = 1 - 5 / share
+    share = 12.5 + 0.25 * 6.25 / 2.125
+    assert res.alpha == pytest.approx(1 - 5 / share, abs=1e-9)
+    assert res.active_limits == ["arm2.internal.force[2]"]
+
+
+def test_no_compensating_arm_says_so_instead_of_alpha_one():
+    r = np.array([[-0.25, 0, 0], [0.25, 0, 0]])
+    both_hit = [[0, 0, 25.0, 0, 0, 0], [0, 0, -5.0, 0, 0, 0]]
+    checked = 0
+    for method in ("qp", "analytic"):
+        for arms, grasps, dist in (([ArmConfig("solo", False)], r[:1], both_hit[:1]),
+                                   ([ArmConfig("arm1", False), ArmConfig("arm2", False)], r, both_hit)):
+            res = Allocator(arms, method=method).allocate([0, 0, 10.0, 0, 0, 0], grasps, dist)
+            assert res.status == "optimal" and res.alpha == 0.0
+            assert res.warnings and "no arm can compensate" in res.warnings[0]
+            g = G_of(grasps)
+            np.testing.assert_allclose(res.residual, g @ np.ravel(dist), atol=1e-9)
+            checked += 1
+        # undisturbed: nothing to say
+        res = Allocator([ArmConfig("solo", False)], method=method).allocate([0, 0, 10.0, 0, 0, 0], r[:1])
+        assert res.warnings == []
+    assert checked == 4
+
+
+def _least_violation_reference(pb, alloc):
+    """Independent: in (x, s), min sum(s), then min |F - F_a(0)|^2_{W^-1} with sum(s) at its minimum."""
+    m, n = pb.A.shape
+    a_ub = np.hstack([pb.A, -np.eye(m)])
+    bounds = [(lo if np.isfinite(lo) else None, up if np.isfinite(up) else None) for lo, up in zip(pb.lb, pb.ub)]
+    lp = linprog(np.r_[np.zeros(n), np.ones(m)], A_ub=a_ub, b_ub=pb.h, bounds=bounds + [(0, None)] * m,
+                 method="highs")
+    assert lp.status == 0
+    s_star = lp.fun
+    w_inv = 1.0 / alloc.w_diag
+    hess = np.zeros((n + m, n + m))
+    hess[:n, :n] = pb.M.T @ (w_inv[:, None] * pb.M) + 1e-12 * np.eye(n)
+    lin = np.zeros(n + m)
+    lin[:n] = pb.M.T @ (w_inv * (pb.offset - pb.f0))
+    g = np.vstack([a_ub, np.r_[np.zeros(n), np.ones(m)][None]])
+    hh = np.r_[pb.h, s_star + 1e-9]
+    lb = np.r_[[b if b is not None else -1e20 for b, _ in bounds], np.zeros(m)]
+    ub = np.r_[[b if b is not None else 1e20 for _, b in bounds], np.full(m, 1e20)]
+    z = qpsolvers.solve_qp(hess, lin, g, hh, lb=lb, ub=ub, solver="clarabel",
+                           tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    assert z is not None
+    return s_star, pb.offset + pb.M @ z[:n]
+
+
+def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal_share():
+    checked = 0
+    for seed in range(60):
+        p = random_problem(900 + seed, 3, n_comp=2, internal=True)
+        p["internal"] = p["internal"] * 0.15  # too tight: infeasible for most seeds
+        internal = (tuple(p["internal"][:3]), tuple(p["internal"][3:]))
+        alloc = Allocator(_arms(p), internal_limit=internal)
+        res = alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        if res.status != "infeasible":
+            continue
+        assert res.alpha is None and res.conflicts
+        pb = alloc.build(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        s_star, f_ref = _least_violation_reference(pb, alloc)
+        # each conflict's excess is in its limit's unit; as fractions of the limits they add up to s*
+        total = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts)
+        assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)
+        scale = max(1.0, float(np.max(np.abs(f_ref))))
+        np.testing.assert_allclose(res.wrenches.ravel(), f_ref, atol=1e-5 * scale)
+        checked += 1
+    assert checked >= 10
+
+
+def test_inputs_are_checked_and_named():
+    arms = [ArmConfig("arm1", False, 7, (50.0,) * 7), ArmConfig("arm2", True, 7, (50.0,) * 7)]
+    alloc = Allocator(arms)
+    r = np.array([[-0.25, 0, 0], [0.25, 0, 0]])
+    j, b = [np.eye(6, 7)] * 2, [np.zeros(7)] * 2
+    ok = dict(desired_wrench=np.zeros(6), grasps=r, disturbances=np.zeros((2, 6)), jacobians=j, biases=b)
+    cases = [
+        ("desired_wrench", dict(desired_wrench=[np.nan, 0, 0, 0, 0, 0])),
+        ("disturbances", dict(disturbances=[[np.inf, 0, 0, 0, 0, 0], [0] * 6])),
+        ("grasps", dict(grasps=r[:1])),
+        ("desired_wrench", dict(desired_wrench=np.zeros(5))),
+        ("jacobians[1]", dict(jacobians=[np.eye(6, 7), np.eye(6, 5)])),
+        ("biases[0]", dict(biases=[np.zeros(6), np.zeros(7)])),
+        ("object_rotation", dict(object_rotation=np.eye(2))),
+    ]
+    checked = 0
+    for field, change in cases:
+        with pytest.raises(ValueError, match="^" + re.escape(field)):
+            alloc.allocate(**{**ok, **change})
+        checked += 1
+    assert checked == len(cases)
+    with pytest.raises(ValueError, match=r"^arms\[0\]\.torque_limit: 2 entries"):
+        Allocator([ArmConfig("a", True, 7, (1.0, 1.0))])
+    with pytest.raises(ValueError, match=r"^jacobians\[1\]: this arm has a torque limit"):
+        alloc.allocate(np.zeros(6), r, None, [np.eye(6, 7), None], [np.zeros(7), None])
+    with pytest.raises(ValueError, match=r"^alpha"):
+        Allocator(arms, method="analytic").allocate(np.zeros(6), r, None, j, b, alpha=1.5)
+    assert np.allclose(weighted_pinv(G_of(r), np.ones(12)), np.linalg.pinv(G_of(r)))
