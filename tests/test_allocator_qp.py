@@ -72,6 +72,7 @@ def test_backends_warm_start_across_ticks(solver):
     """One Allocator, many ticks of a drifting problem: answers equal a cold solve."""
     arms = None
     alloc = None
+    optimal = 0
     for t in range(6):
         p = random_problem(100 + t, 3, 2)
         if alloc is None:
@@ -86,6 +87,8 @@ def test_backends_warm_start_across_ticks(solver):
             continue
         assert res.status == "optimal"
         assert abs(res.alpha - ref) <= 1e-6
+        optimal += 1
+    assert optimal >= 1  # seeds 100-105: one feasible tick, five infeasible ones
 
 
 @settings(max_examples=40, deadline=None)

@@ -73,9 +73,11 @@ def test_analytic_matches_the_closed_form(problems):
 
 
 def test_fixed_alpha_keeps_alpha_and_meets_the_limits(problems):
+    checked = 0
     for p in problems:
         if p["ref_status"] != "optimal":
             continue
+        checked += 1
         a = family.tick_arrays(p)
         alpha = 0.5 * np.asarray(p["ref_alpha"], float)  # below alpha*: feasible
         alloc = _pair(p, Allocator, solver="daqp", fixed_alpha=True)
@@ -83,6 +85,7 @@ def test_fixed_alpha_keeps_alpha_and_meets_the_limits(problems):
         assert res.status == "optimal"
         _close(np.atleast_1d(res.alpha), alpha if p["alpha_mode"] == "per_axis" else alpha[:1], "alpha")
         assert reference.check(p, res.wrenches, res.alpha)["primal"] <= 1e-6
+    assert checked >= len(problems) // 2
 
 
 def test_random_k_arms_without_robots():
