@@ -197,16 +197,19 @@ def _readonly(v: np.ndarray) -> np.ndarray:
 
 def _finite_array(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
     """``value`` as a float array of ``shape`` with finite entries, or ValueError naming it."""
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: not an array of numbers") from None
+    if isinstance(value, np.ndarray) and value.dtype == np.float64:
+        a = value
+    else:
+        try:
+            a = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name}: not an array of numbers") from None
     if a.shape != shape:
-        if a.size == math.prod(shape) and a.ndim <= 1 and len(shape) == 1:
+        if len(shape) == 1 and a.ndim <= 1 and a.size == shape[0]:
             a = a.reshape(shape)
         else:
             raise ValueError(f"{name}: shape {a.shape}; expected {shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name}: contains NaN or infinity")
     return a
 
@@ -566,8 +569,8 @@ class Allocator:
             if part is None:
                 parts.append(None)
                 continue
-            a = np.asarray(part, dtype=float)
-            if a.shape != shape or not np.all(np.isfinite(a)):
+            a = part if isinstance(part, np.ndarray) else np.asarray(part, dtype=float)
+            if a.shape != shape or not np.isfinite(a).all():
                 raise ValueError(f"{who}: rows of shape {a.shape} (expected {shape}, finite)")
             parts.append(a)
         return tuple(parts)
@@ -590,12 +593,13 @@ class Allocator:
         if nv == len(self.row_names):
             return []
         value = L[nv:] @ f0 + c[nv:]
-        return [self._excess(nv + r, float(v)) for r, v in enumerate(value.tolist())
-                if self._ratio(nv + r, v) > 1 + RESIDUAL_TOL]
+        over = self._ratios(value, slice(nv, None)) > 1 + RESIDUAL_TOL
+        return [self._excess(nv + r, float(value[r])) for r in np.flatnonzero(over).tolist()]
 
-    def _ratio(self, r: int, v: float) -> float:
-        s = self.row_scale[r]
-        return 1.0 + max((v - self.row_upper[r]) / s, (self.row_lower[r] - v) / s)
+    def _ratios(self, value: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
+        """Each row's value as a fraction of its limit: 1 + the larger excess over a side, per scale."""
+        s = self.row_scale[rows]
+        return 1.0 + np.maximum((value - self.row_upper[rows]) / s, (self.row_lower[rows] - value) / s)
 
     def _excess(self, r: int, v: float) -> dict:
         upper, lower = float(self.row_upper[r]), float(self.row_lower[r])
@@ -746,8 +750,7 @@ class Allocator:
         """(active names, violations, max ratio) over every row, from the row values."""
         if not len(value):
             return [], [], 0.0
-        s = self.row_scale
-        ratio = 1.0 + np.maximum((value - self.row_upper) / s, (self.row_lower - value) / s)
+        ratio = self._ratios(value)
         max_ratio = float(ratio.max())
         active = [self.row_names[r] for r in np.flatnonzero(ratio >= 1 - ACTIVE_TOL).tolist()]
         violations = [self._excess(r, float(value[r])) for r in np.flatnonzero(ratio > 1 + RESIDUAL_TOL).tolist()]
