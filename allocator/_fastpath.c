@@ -1,9 +1,13 @@
 /* The allocator's per-tick arithmetic, compiled (a CPython extension).
  *
- * It computes exactly what allocator/core.py's numpy path computes, in the
- * same order: G, G^W, N(alpha) = B alpha, the limit rows, the scaled QP rows,
- * the ratio test, the residual check and the report. The solves stay in
- * Python (allocator.solvers), on arrays this kernel writes in place:
+ * It computes exactly what allocator/core.py's numpy path computes (Allocator.build,
+ * then Allocator.solve), in the same order: G^W, N(alpha) = B alpha, Z, the map
+ * F = offset + M x, every limit's rows, the scaled QP rows, the ratio test, the
+ * residual check and the report. It knows no limit kind: each limit's
+ * compute_rows(tick) (allocator/limits.py) gives value = wrench F_i + internal I_i
+ * + offset for its arm i, and the kernel substitutes F. The limits and the solves
+ * stay in Python (allocator.solvers), on arrays this kernel writes in place;
+ * allocator/kernel.py builds it for an Allocator.
  *
  *   k.run(f_o, grasps, disturbances, jacobians, biases, R, alpha, t0) -> Allocation or None
  *
@@ -12,13 +16,16 @@
  *   1 -> stage 1 LP on (A1, h1); code = after_lp(x)
  *   2 -> stage 2 QP on (H2, A2, h2); on refusal, alpha backed off once and again; after_qp(y)
  *   0 -> finish(t0, iterations): the Allocation (None: residual check failed)
- *  -1 -> input the kernel does not take, or an outcome it does not report
- *        (infeasible, solver failure): run returns None and the numpy path answers.
+ *  -1 -> input the kernel does not take (wrong, or an unusual form), rows a limit
+ *        gives that are not of the contract's form, or an outcome it does not
+ *        report (infeasible, solver failure): run returns None and the numpy path
+ *        answers, or raises the error that names the field.
  *
  * Matrices are row-major. A wrench is (force, torque), world axes.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <structmember.h>
 #define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
 #include <numpy/arrayobject.h>
 #include <math.h>
@@ -28,31 +35,36 @@
 #define ACTIVE_TOL 1e-6
 #define ALPHA_BAND 1e-7
 
-enum { ROW_TORQUE = 0, ROW_INTERNAL = 1 };
-
 typedef struct {
     PyObject_HEAD
     int k, n6, p, per_axis, ny, n_alpha, nx, analytic;
-    int n_var, n_rows, m, ncols;      /* ncols: columns of A1 this tick */
-    int n_comp, *comp;                /* compensating arms, in order */
-    int *all_arms;                    /* 0 .. k-1 */
-    int *set_len, *set_arms;          /* C_d for every arm d: k x k */
-    int *row_kind, *row_arm, *row_idx;
-    double *row_bound;
-    int *arm_need;                    /* joints a torque row needs from arm i (0: none) */
-    double *w;                        /* W's diagonal, 6k */
+    int n_var, n_rows, m, n_up, ncols;  /* n_up: the "upper" A-rows (first); ncols: A1's columns this tick */
+    int n_comp, *comp;                  /* compensating arms, in order */
+    int *all_arms;                      /* 0 .. k-1 */
+    int *set_len, *set_arms;            /* C_d for every arm d: k x k */
+    int *n_joints;                      /* joints arm i's Jacobian must have (-1: any) */
+    int n_limits, *limit_len;           /* rows of each limit */
+    int *limit_internal;                /* the limit's reads_internal */
+    int *row_arm, *a_src;               /* each row's arm; each A-row's row */
+    double *lower, *upper, *scale;      /* per row */
+    double *wco, *uco, *cco;            /* this tick's rows: wrench (6), internal (6), offset */
+    double *w;                          /* W's diagonal, 6k */
     /* per-tick work */
-    double *GW, *B, *Z, *f0, *fo, *fext, *grasp, *offset, *mmap, *x;
-    double *Ms, *GWs;                 /* a restricted inverse (|C_d| > 1) */
-    double *PM, *PO;                  /* (I - G^W G) M (6k x ncols); PO: four 6k vectors (below) */
-    int has_internal;
+    double *GW, *B, *Z, *f0, *offset, *mmap, *x, *LM, *vrow;
+    double *Ms, *GWs;                   /* a restricted inverse (|C_d| > 1) */
+    double *PM, *PO;                    /* (I - G^W G) M (6k x ncols); PO: four 6k vectors (below) */
+    double *fo, *grasp, *fext, *rot;    /* the data of the Tick's arrays */
+    int has_internal;                   /* some limit reads internal wrenches */
     double r6[36], wcomp[6], a_fixed[6], a_star[6], y_scale;
+    double time_limit;                  /* [s] from t0; past it the numpy path answers "timeout" */
     int has_fixed, have_astar, backed_off, state;
     PyArrayObject *A1, *h1, *A2, *h2, *H2;
-    PyObject **jac, **bias;           /* this tick's arrays (owned refs) */
-    int *nj;                          /* joints of arm i this tick (-1: no Jacobian) */
+    PyObject *tick, *tick_jac, *tick_bias;  /* the Tick handed to compute_rows, its two lists */
+    PyObject *limit_fns;                /* tuple: each limit's bound compute_rows */
+    PyObject *rows_type;                /* allocator.limits.LimitRows */
+    PyObject **jac, **bias;             /* this tick's arrays (owned refs) */
+    int *nj;                            /* joints of arm i this tick (-1: no Jacobian) */
     double *mem;
-    /* bound Python objects (bind) */
     PyObject *stage1, *stage2, *q1, *q2, *allocation_type, *method_name, *solver_name, *names, *clock;
     PyObject *key_status, *key_x, *key_iterations, *key_name, *key_value, *key_limit, *key_excess;
     PyObject *str_optimal;
@@ -64,6 +76,11 @@ static inline void cross(const double *a, const double *b, double *out) {
     out[0] = a[1] * b[2] - a[2] * b[1];
     out[1] = a[2] * b[0] - a[0] * b[2];
     out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* 1 + how far v is past the nearer side of row r, in its scale (|v| / b for |v| <= b). */
+static inline double row_ratio(const Kernel *s, int r, double v) {
+    return 1.0 + fmax((v - s->upper[r]) / s->scale[r], (s->lower[r] - v) / s->scale[r]);
 }
 
 /* G^W over the arms in `arms` (count na) into gw (6 na x 6, in the arms' order):
@@ -149,7 +166,8 @@ static void grasp_times(const Kernel *s, const double *v, double *out) {
     }
 }
 
-/* ---- input conversion ---------------------------------------------------- */
+
+/* ---- input ------------------------------------------------------------------ */
 
 /* Clear an Exception (the numpy path meets it again and decides); 0 if it was one.
  * KeyboardInterrupt, SystemExit and the like stay set: -1. */
@@ -159,67 +177,155 @@ static int clear_exception(void) {
     return 0;
 }
 
+/* 0 when every entry is finite (x * 0 is then 0 exactly, else NaN), -1 otherwise. */
+static inline int nonfinite(const double *v, npy_intp n) {
+    double acc = 0.0;
+    for (npy_intp t = 0; t < n; t++) acc += v[t] * 0.0;
+    return acc == 0.0 ? 0 : -1;
+}
 
-/* A float64 C-contiguous array of exactly `size` elements, or NULL (no error set). */
-static PyArrayObject *as_doubles(PyObject *o, npy_intp size) {
+/* A float64 C-contiguous array of o, or NULL (no error set; an interrupt stays set). */
+static PyArrayObject *as_doubles(PyObject *o) {
     if (PyArray_CheckExact(o)) {  /* the common case, without PyArray_FromAny's machinery */
         PyArrayObject *arr = (PyArrayObject *)o;
         if (PyArray_TYPE(arr) == NPY_DOUBLE && PyArray_ISCARRAY_RO(arr) && PyArray_ISNOTSWAPPED(arr)) {
-            if (PyArray_SIZE(arr) != size) return NULL;
             Py_INCREF(o);
             return arr;
         }
     }
     PyArrayObject *a = (PyArrayObject *)PyArray_FROMANY(o, NPY_DOUBLE, 0, 0, NPY_ARRAY_IN_ARRAY);
-    if (a == NULL) { clear_exception(); return NULL; }  /* a KeyboardInterrupt stays set */
-    if (PyArray_SIZE(a) != size) { Py_DECREF(a); return NULL; }
+    if (a == NULL) clear_exception();
     return a;
 }
 
-static int copy_in(PyObject *o, double *dst, npy_intp size) {
-    PyArrayObject *a = as_doubles(o, size);
+/* Whether a has exactly the shape (d0) or (d0, d1) (d1 < 0: one dimension). */
+static inline int has_shape(PyArrayObject *a, npy_intp d0, npy_intp d1) {
+    if (d1 < 0) return PyArray_NDIM(a) == 1 && PyArray_DIM(a, 0) == d0;
+    return PyArray_NDIM(a) == 2 && PyArray_DIM(a, 0) == d0 && PyArray_DIM(a, 1) == d1;
+}
+
+/* Copy o, finite and of shape (d0[, d1]), into dst; -1 when it is not. */
+static int copy_in(PyObject *o, double *dst, npy_intp d0, npy_intp d1) {
+    PyArrayObject *a = as_doubles(o);
     if (a == NULL) return -1;
-    memcpy(dst, PyArray_DATA(a), size * sizeof(double));
+    const npy_intp n = PyArray_SIZE(a);
+    int bad = !has_shape(a, d0, d1);
+    if (!bad) {
+        memcpy(dst, PyArray_DATA(a), n * sizeof(double));
+        bad = nonfinite(dst, n);
+    }
     Py_DECREF(a);
-    return 0;
+    return bad ? -1 : 0;
 }
 
 static void drop_tick_refs(Kernel *s) {
     for (int i = 0; i < s->k; i++) {
+        if (s->jac[i] == NULL && s->bias[i] == NULL) continue;
         Py_CLEAR(s->jac[i]);
         Py_CLEAR(s->bias[i]);
         s->nj[i] = -1;
+        Py_INCREF(Py_None);
+        PyList_SetItem(s->tick_jac, i, Py_None);
+        Py_INCREF(Py_None);
+        PyList_SetItem(s->tick_bias, i, Py_None);
     }
 }
 
-/* The per-arm Jacobians (6 x n ndarrays) and biases (n); -1: let numpy decide. */
+/* Arm i's Jacobian (6 x n, n = n_joints[i] when known) and bias (n), finite, as float64
+ * C arrays: kept for the tick and put into the Tick's lists. -1: let numpy decide. */
+static int take_arm(Kernel *s, int i, PyObject *j, PyObject *b) {
+    if (j == Py_None && b == Py_None) return 0;
+    if (!PyArray_Check(j) || !PyArray_Check(b) || PyArray_NDIM((PyArrayObject *)j) != 2
+        || PyArray_DIM((PyArrayObject *)j, 0) != 6) return -1;
+    const npy_intp n = PyArray_DIM((PyArrayObject *)j, 1);
+    if (s->n_joints[i] >= 0 && n != s->n_joints[i]) return -1;
+    PyArrayObject *ja = as_doubles(j);
+    if (ja == NULL) return -1;
+    PyArrayObject *ba = as_doubles(b);
+    if (ba == NULL || !has_shape(ba, n, -1) || nonfinite(PyArray_DATA(ja), 6 * n) || nonfinite(PyArray_DATA(ba), n)) {
+        Py_DECREF(ja);
+        Py_XDECREF(ba);
+        return -1;
+    }
+    s->jac[i] = (PyObject *)ja;
+    s->bias[i] = (PyObject *)ba;
+    s->nj[i] = (int)n;
+    Py_INCREF(ja);
+    PyList_SetItem(s->tick_jac, i, (PyObject *)ja);
+    Py_INCREF(ba);
+    PyList_SetItem(s->tick_bias, i, (PyObject *)ba);
+    return 0;
+}
+
+/* The per-arm Jacobians and biases: None, or k items each. -1: let numpy decide. */
 static int take_robot(Kernel *s, PyObject *jacs, PyObject *biases) {
-    const int k = s->k;
-    if (jacs != Py_None && (!PySequence_Check(jacs) || PySequence_Size(jacs) != k)) return -1;
-    if (biases != Py_None && (!PySequence_Check(biases) || PySequence_Size(biases) != k)) return -1;
-    for (int i = 0; i < k; i++) {
-        PyObject *j = jacs == Py_None ? NULL : PySequence_GetItem(jacs, i);
-        if (j == NULL && jacs != Py_None) { clear_exception(); return -1; }
-        if (j == NULL || j == Py_None) {
-            Py_XDECREF(j);
-            if (s->arm_need[i]) return -1;  /* a torque limit without a Jacobian */
-            continue;
+    if (jacs == Py_None && biases == Py_None) return 0;
+    if (jacs == Py_None || biases == Py_None) return -1;
+    PyObject *jf = PySequence_Fast(jacs, ""), *bf = jf ? PySequence_Fast(biases, "") : NULL;
+    int bad = bf == NULL || PySequence_Fast_GET_SIZE(jf) != s->k || PySequence_Fast_GET_SIZE(bf) != s->k;
+    for (int i = 0; i < s->k && !bad; i++)
+        bad = take_arm(s, i, PySequence_Fast_GET_ITEM(jf, i), PySequence_Fast_GET_ITEM(bf, i));
+    Py_XDECREF(jf);
+    Py_XDECREF(bf);
+    if (PyErr_Occurred()) clear_exception();
+    return bad ? -1 : 0;
+}
+
+/* Alpha given to this tick: a scalar or p finite numbers in [0, 1], into a_fixed. */
+static int take_alpha(Kernel *s, PyObject *o) {
+    PyArrayObject *a = as_doubles(o);
+    if (a == NULL) return -1;
+    const npy_intp na = PyArray_SIZE(a);
+    const double *ad = PyArray_DATA(a);
+    int bad = PyArray_NDIM(a) > 1 || (na != 1 && na != s->p);
+    for (int t = 0; t < s->p && !bad; t++) {
+        const double v = ad[na == 1 ? 0 : t];
+        bad = !(v >= 0.0 && v <= 1.0);  /* NaN too */
+        s->a_fixed[t] = v;
+    }
+    Py_DECREF(a);
+    return bad ? -1 : 0;
+}
+
+/* An (n, cols) float64 array of any strides (cols 0: an (n,) vector) into dst, None as
+ * zeros; -1 when it is anything else or has a non-finite entry. */
+static int read_rows(PyObject *o, int n, int cols, double *dst) {
+    const int width = cols ? cols : 1;
+    if (o == Py_None) {
+        memset(dst, 0, (size_t)n * width * sizeof(double));
+        return 0;
+    }
+    if (!PyArray_Check(o)) return -1;
+    PyArrayObject *a = (PyArrayObject *)o;
+    if (!has_shape(a, n, cols ? cols : -1) || PyArray_TYPE(a) != NPY_DOUBLE || !PyArray_ISNOTSWAPPED(a)
+        || !PyArray_ISALIGNED(a))
+        return -1;
+    const char *base = PyArray_BYTES(a);
+    const npy_intp s0 = PyArray_STRIDE(a, 0), s1 = cols ? PyArray_STRIDE(a, 1) : 0;
+    for (int r = 0; r < n; r++)
+        for (int c = 0; c < width; c++) dst[r * width + c] = *(const double *)(base + r * s0 + c * s1);
+    return nonfinite(dst, (npy_intp)n * width);
+}
+
+/* Every limit's compute_rows(tick), read into wco, uco, cco. 0; -1: let numpy decide (an
+ * Exception, or rows not of the form LimitRows(wrench, internal, offset) promises). */
+static int take_rows(Kernel *s) {
+    int r0 = 0;
+    for (int l = 0; l < s->n_limits; l++) {
+        const int n = s->limit_len[l];
+        PyObject *res = PyObject_CallOneArg(PyTuple_GET_ITEM(s->limit_fns, l), s->tick);
+        if (res == NULL) {
+            clear_exception();
+            return -1;
         }
-        if (!PyArray_Check(j) || PyArray_NDIM((PyArrayObject *)j) != 2
-            || PyArray_DIM((PyArrayObject *)j, 0) != 6) { Py_DECREF(j); return -1; }
-        npy_intp n = PyArray_DIM((PyArrayObject *)j, 1);
-        PyArrayObject *ja = as_doubles(j, 6 * n);
-        Py_DECREF(j);
-        if (ja == NULL || n < s->arm_need[i]) { Py_XDECREF(ja); return -1; }
-        PyObject *b = biases == Py_None ? NULL : PySequence_GetItem(biases, i);
-        if (b == NULL || b == Py_None) { Py_XDECREF(b); Py_DECREF(ja); clear_exception(); return -1; }
-        if (!PyArray_Check(b)) { Py_DECREF(b); Py_DECREF(ja); return -1; }
-        PyArrayObject *ba = as_doubles(b, n);
-        Py_DECREF(b);
-        if (ba == NULL) { Py_DECREF(ja); return -1; }
-        s->jac[i] = (PyObject *)ja;
-        s->bias[i] = (PyObject *)ba;
-        s->nj[i] = (int)n;
+        int bad = !PyObject_TypeCheck(res, (PyTypeObject *)s->rows_type) || PyTuple_GET_SIZE(res) != 3
+            || (!s->limit_internal[l] && PyTuple_GET_ITEM(res, 1) != Py_None)
+            || read_rows(PyTuple_GET_ITEM(res, 0), n, 6, s->wco + 6 * r0)
+            || read_rows(PyTuple_GET_ITEM(res, 1), n, 6, s->uco + 6 * r0)
+            || read_rows(PyTuple_GET_ITEM(res, 2), n, 0, s->cco + r0);
+        Py_DECREF(res);
+        if (bad) return -1;
+        r0 += n;
     }
     return 0;
 }
@@ -316,38 +422,90 @@ static int stage2_rows(Kernel *s, double back_off) {
  * (a Python exception is set). */
 #define ERROR (-2)
 
+/* Every row at F = offset + M x: L_r M into LM (n_var x nc), the value at offset into vrow,
+ * the fixed rows checked at f0. L_r M = wrench_r . M_arm + (R6 internal_r) . (P M)_arm with
+ * P = I - G^W G, since I_arm = R6^T (P (F + F^ext))_arm. -1: a fixed row is already over. */
+static int limit_rows(Kernel *s) {
+    const int nc = s->ncols, nv = s->n_var;
+    const double *pm = s->PM, *po = s->PO;
+    for (int r = 0; r < s->n_rows; r++) {
+        const int arm = s->row_arm[r];
+        const double *wr = s->wco + 6 * r, *ur = s->uco + 6 * r;
+        if (r >= nv) {  /* a fixed limit reads F_arm only, and F_arm = f0_arm */
+            double v = s->cco[r];
+            for (int l = 0; l < 6; l++) v += wr[l] * s->f0[6 * arm + l];
+            if (row_ratio(s, r, v) > 1 + RESIDUAL_TOL) return -1;
+            continue;
+        }
+        double ru[6] = {0.0};  /* R6 internal_r: the internal coefficients in world axes */
+        if (s->has_internal)
+            for (int l = 0; l < 6; l++) {
+                const int q0 = l < 3 ? 0 : 3;
+                for (int q = q0; q < q0 + 3; q++) ru[l] += s->r6[l * 6 + q] * ur[q];
+            }
+        double v = s->cco[r];
+        for (int l = 0; l < 6; l++) v += wr[l] * s->offset[6 * arm + l];
+        if (s->has_internal)
+            for (int l = 0; l < 6; l++) v += ru[l] * po[6 * arm + l];
+        s->vrow[r] = v;
+        double *lm = s->LM + (size_t)r * nc;
+        for (int t = 0; t < nc; t++) {
+            double a = 0.0;
+            for (int l = 0; l < 6; l++) a += wr[l] * s->mmap[(6 * arm + l) * nc + t];
+            if (s->has_internal)
+                for (int l = 0; l < 6; l++) a += ru[l] * pm[(6 * arm + l) * nc + t];
+            lm[t] = a;
+        }
+    }
+    return 0;
+}
+
+/* A1 x <= h1: an "upper" row (L_r M x + v_r)/s_r <= upper_r/s_r for every variable row
+ * with a finite upper side, then a "lower" row -(L_r M x + v_r)/s_r <= -lower_r/s_r. */
+static void scaled_rows(Kernel *s) {
+    const int nc = s->ncols;
+    double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+    for (int a = 0; a < s->m; a++) {
+        const int r = s->a_src[a];
+        const double sc = s->scale[r], *lm = s->LM + (size_t)r * nc;
+        double *row = A1 + (size_t)a * nc;
+        if (a < s->n_up) {
+            for (int t = 0; t < nc; t++) row[t] = lm[t] / sc;
+            h1[a] = s->upper[r] / sc - s->vrow[r] / sc;
+        } else {
+            for (int t = 0; t < nc; t++) row[t] = -lm[t] / sc;
+            h1[a] = s->vrow[r] / sc - s->lower[r] / sc;
+        }
+    }
+}
+
 static int assemble(Kernel *s, PyObject *const *args) {
     const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny;
     drop_tick_refs(s);
     s->state = -1;
 #define FALLBACK do { drop_tick_refs(s); return PyErr_Occurred() ? ERROR : -1; } while (0)
-    if (copy_in(args[0], s->fo, 6) || copy_in(args[1], s->grasp, 3 * k)) FALLBACK;
+    if (copy_in(args[0], s->fo, 6, -1) || copy_in(args[1], s->grasp, k, 3)) FALLBACK;
     if (args[2] == Py_None) memset(s->fext, 0, n6 * sizeof(double));
-    else if (copy_in(args[2], s->fext, n6)) FALLBACK;
-    memset(s->r6, 0, sizeof s->r6);
+    else if (copy_in(args[2], s->fext, k, 6)) FALLBACK;
     if (args[5] == Py_None) {
-        for (int i = 0; i < 6; i++) s->r6[i * 7] = 1.0;
-    } else {
-        double rot[9];
-        if (copy_in(args[5], rot, 9)) FALLBACK;
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) s->r6[i * 6 + j] = s->r6[(i + 3) * 6 + j + 3] = rot[i * 3 + j];
-    }
-    const int fixed = args[6] != Py_None;
-    if (fixed) {  /* a scalar, or p components */
-        PyArrayObject *a = (PyArrayObject *)PyArray_FROMANY(args[6], NPY_DOUBLE, 0, 0, NPY_ARRAY_IN_ARRAY);
-        if (a == NULL) { clear_exception(); FALLBACK; }
-        const npy_intp na = PyArray_SIZE(a);
-        const double *ad = PyArray_DATA(a);
-        if (na == 1) for (int t = 0; t < p; t++) s->a_fixed[t] = ad[0];
-        else if (na == p) for (int t = 0; t < p; t++) s->a_fixed[t] = ad[t];
-        else { Py_DECREF(a); FALLBACK; }
-        Py_DECREF(a);
+        memset(s->rot, 0, 9 * sizeof(double));
+        s->rot[0] = s->rot[4] = s->rot[8] = 1.0;
+    } else if (copy_in(args[5], s->rot, 3, 3)) FALLBACK;
+    memset(s->r6, 0, sizeof s->r6);
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) s->r6[i * 6 + j] = s->r6[(i + 3) * 6 + j + 3] = s->rot[i * 3 + j];
+    const int fixed = !s->n_comp || args[6] != Py_None;
+    if (!s->n_comp) {  /* alpha has no effect without a compensator: 0, whatever was given */
+        for (int t = 0; t < p; t++) s->a_fixed[t] = 0.0;
+    } else if (fixed) {
+        if (take_alpha(s, args[6])) FALLBACK;
     } else {
         for (int t = 0; t < p; t++) s->a_fixed[t] = 1.0;
     }
     if (!s->analytic && fixed != (s->n_alpha == 0)) FALLBACK;  /* the numpy path's business */
-    if (take_robot(s, args[3], args[4])) FALLBACK;
+    if (!s->n_comp)  /* no compensator: the numpy path warns of a disturbance */
+        for (int r = 0; r < n6; r++) if (s->fext[r] != 0.0) FALLBACK;
+    if (take_robot(s, args[3], args[4]) || take_rows(s)) FALLBACK;
 
     if (weighted_inverse(s, s->all_arms, k, s->Ms, s->GW)) FALLBACK;
     if (build_compensation(s)) FALLBACK;
@@ -359,7 +517,7 @@ static int assemble(Kernel *s, PyObject *const *args) {
     s->have_astar = 0;
     s->backed_off = 0;
     s->has_fixed = fixed || s->analytic;
-    if (s->analytic) { s->state = 0; return 0; }
+    if (s->analytic) { s->state = 0; return 0; }  /* no rows needed: the report evaluates the limits */
 
     s->y_scale = 1.0;
     if (ny) {
@@ -389,57 +547,21 @@ static int assemble(Kernel *s, PyObject *const *args) {
         }
         s->offset[r] = off;
     }
-    /* Every limit is affine in F = offset + M x. Torque rows: J_j^T F_arm + b_j. Internal
-     * rows: (R6^T (I - G^W G)(F + F^ext))_arm, so (I - G^W G) is applied to M's columns
-     * and to offset + F^ext once (pm, po) rather than formed as a matrix. */
-    double *pm = s->PM, *po = s->PO;
+    /* When a limit reads internal wrenches, (I - G^W G) is applied to M's columns and to
+     * offset + F^ext once (PM, PO) rather than formed as a matrix. */
     if (s->has_internal) {
-        double *cv = s->PO + n6;  /* PO: po, a column, its internal part, finish's loaded F */
+        double *cv = s->PO + n6;  /* PO: P(offset + F^ext), a column, its internal part, finish's loaded F */
         for (int r = 0; r < n6; r++) cv[r] = s->offset[r] + s->fext[r];
-        internal_part(s, cv, po);
+        internal_part(s, cv, s->PO);
         for (int t = 0; t < nc; t++) {
             for (int r = 0; r < n6; r++) cv[r] = s->mmap[r * nc + t];
             internal_part(s, cv, s->PO + 2 * n6);
-            for (int r = 0; r < n6; r++) pm[r * nc + t] = s->PO[2 * n6 + r];
+            for (int r = 0; r < n6; r++) s->PM[r * nc + t] = s->PO[2 * n6 + r];
         }
     }
-    const int nv = s->n_var;
-    double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
-    for (int r = 0; r < s->n_rows; r++) {
-        const int arm = s->row_arm[r], idx = s->row_idx[r];
-        double coef[6];  /* the row as weights on the arm's six components */
-        const double *lin, *aff;
-        double v;
-        if (s->row_kind[r] == ROW_TORQUE) {
-            const int n = s->nj[arm];
-            const double *j = (const double *)PyArray_DATA((PyArrayObject *)s->jac[arm]);
-            for (int l = 0; l < 6; l++) coef[l] = j[l * n + idx];
-            v = ((const double *)PyArray_DATA((PyArrayObject *)s->bias[arm]))[idx];
-            lin = s->mmap;
-            aff = s->offset;
-        } else {
-            for (int l = 0; l < 6; l++) coef[l] = s->r6[l * 6 + idx];  /* column idx of R6 */
-            v = 0.0;
-            lin = pm;
-            aff = po;
-        }
-        for (int l = 0; l < 6; l++) v += coef[l] * aff[6 * arm + l];
-        if (r >= nv) {  /* a fixed limit (an arm outside C) already over: infeasible */
-            if (fabs(v) > s->row_bound[r] * (1 + RESIDUAL_TOL)) FALLBACK;
-            continue;
-        }
-        const double ib = 1.0 / s->row_bound[r];
-        for (int t = 0; t < nc; t++) {
-            double a = 0.0;
-            for (int l = 0; l < 6; l++) a += coef[l] * lin[(6 * arm + l) * nc + t];
-            a *= ib;
-            A1[r * nc + t] = a;
-            A1[(r + nv) * nc + t] = -a;
-        }
-        const double vs = v * ib;
-        h1[r] = 1.0 - vs;
-        h1[r + nv] = 1.0 + vs;
-    }
+    if (limit_rows(s)) FALLBACK;  /* infeasible */
+    scaled_rows(s);
+    const double *h1 = PyArray_DATA(s->h1);
     if (ny) {  /* stage 2's Hessian: Zw^T Zw / max diag, Zw = Z y_scale / sqrt(w) */
         double *H2 = PyArray_DATA(s->H2);
         double dmax = 0.0;
@@ -471,18 +593,10 @@ static int assemble(Kernel *s, PyObject *const *args) {
 #undef FALLBACK
 }
 
-static int read_solution(PyObject *o, double *dst, int n) {
-    PyArrayObject *a = as_doubles(o, n);
-    if (a == NULL) return -1;
-    memcpy(dst, PyArray_DATA(a), n * sizeof(double));
-    Py_DECREF(a);
-    return 0;
-}
-
 static int after_lp(Kernel *s, PyObject *x) {
     if (s->state != 1) { PyErr_SetString(PyExc_RuntimeError, "after_lp out of order"); return ERROR; }
     const int ny = s->ny, nc = s->ncols, m = s->m;
-    if (read_solution(x, s->x, s->nx)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
+    if (copy_in(x, s->x, s->nx, -1)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
     if (!s->per_axis) {  /* exact ratio test on alpha with y held (core._ratio_test) */
         const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
         double smallest = HUGE_VAL;
@@ -506,7 +620,7 @@ static int after_lp(Kernel *s, PyObject *x) {
 
 static int after_qp(Kernel *s, PyObject *y) {
     if (s->state != 2) { PyErr_SetString(PyExc_RuntimeError, "after_qp out of order"); return ERROR; }
-    if (read_solution(y, s->x, s->ny)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
+    if (copy_in(y, s->x, s->ny, -1)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
     if (s->have_astar)
         for (int t = 0; t < s->p; t++)
             s->x[s->ny + t] = fmax(s->a_star[t] - (s->backed_off ? ALPHA_BAND : 0.0), 0.0);
@@ -540,17 +654,19 @@ static PyObject *new_matrix(npy_intp r, npy_intp c, double **data) {
     return a;
 }
 
-/* A violation entry {"name", "value", "limit", "excess"} for row r. */
+/* A violation entry {"name", "value", "limit", "excess"} for row r: the side it is past
+ * (a symmetric row names its upper bound). */
 static PyObject *violation(Kernel *s, int r, double v) {
+    const double lo = s->lower[r], up = s->upper[r];
+    const double limit = v > up || lo == -up ? up : lo, excess = v > up ? v - up : lo - v;
     PyObject *d = PyDict_New();
     if (d == NULL) return NULL;
-    PyObject *value = PyFloat_FromDouble(v), *limit = PyFloat_FromDouble(s->row_bound[r]);
-    PyObject *excess = PyFloat_FromDouble(fabs(v) - s->row_bound[r]);
-    int err = !value || !limit || !excess
+    PyObject *value = PyFloat_FromDouble(v), *lim = PyFloat_FromDouble(limit), *exc = PyFloat_FromDouble(excess);
+    int err = !value || !lim || !exc
         || PyDict_SetItem(d, s->key_name, PyTuple_GET_ITEM(s->names, r))
-        || PyDict_SetItem(d, s->key_value, value) || PyDict_SetItem(d, s->key_limit, limit)
-        || PyDict_SetItem(d, s->key_excess, excess);
-    Py_XDECREF(value); Py_XDECREF(limit); Py_XDECREF(excess);
+        || PyDict_SetItem(d, s->key_value, value) || PyDict_SetItem(d, s->key_limit, lim)
+        || PyDict_SetItem(d, s->key_excess, exc);
+    Py_XDECREF(value); Py_XDECREF(lim); Py_XDECREF(exc);
     if (err) { Py_DECREF(d); return NULL; }
     return d;
 }
@@ -559,7 +675,6 @@ static PyObject *violation(Kernel *s, int r, double v) {
  * or None when the residual check fails. t0: time.perf_counter() at the call's start. */
 static PyObject *finish(Kernel *s, double t0, long iterations) {
     if (s->state != 0) { PyErr_SetString(PyExc_RuntimeError, "finish out of order"); return NULL; }
-    if (s->allocation_type == NULL) { PyErr_SetString(PyExc_RuntimeError, "finish before bind"); return NULL; }
     s->state = -1;
     const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny, nx = s->nx;
     if (!s->analytic && s->m && nx) {  /* every row met, whatever the solver claimed */
@@ -578,7 +693,7 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
            VIOLATIONS, CONFLICTS, ANALYTIC, TIME, ITERATIONS, RATIO, NFIELDS };
     PyObject *f[NFIELDS] = {NULL};
     PyObject *out = NULL;
-    double *fw, *fa, *iw, *ow, *res, *av = NULL;
+    double *fw = NULL, *fa = NULL, *iw = NULL, *ow = NULL, *res = NULL, *av = NULL;
     f[WRENCHES] = new_matrix(k, 6, &fw);
     f[ANALYTIC] = new_matrix(k, 6, &fa);
     f[INTERNAL] = new_matrix(k, 6, &iw);
@@ -618,7 +733,7 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
             for (int l = l0; l < l0 + 3; l++) v += tmp[l] * s->r6[l * 6 + q];
             iw[6 * i + q] = v;
         }
-        PyObject *tau;
+        PyObject *tau;  /* tau_i = J_i^T F_i + b_i: reported, whatever the limits */
         if (s->nj[i] < 0) {
             tau = Py_None;
             Py_INCREF(tau);
@@ -637,13 +752,14 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
         }
         PyList_SET_ITEM(f[TORQUES], i, tau);
     }
-    double max_ratio = 0.0;
+    /* every row at the returned F: ratio = 1 + (how far past the nearer side) / scale */
+    double max_ratio = s->n_rows ? -HUGE_VAL : 0.0;
     for (int r = 0; r < s->n_rows; r++) {
-        const int arm = s->row_arm[r], idx = s->row_idx[r];
-        const double v = s->row_kind[r] == ROW_TORQUE
-            ? ((const double *)PyArray_DATA((PyArrayObject *)PyList_GET_ITEM(f[TORQUES], arm)))[idx]
-            : iw[6 * arm + idx];
-        const double ratio = fabs(v) / s->row_bound[r];
+        const int arm = s->row_arm[r];
+        const double *wr = s->wco + 6 * r, *ur = s->uco + 6 * r;
+        double v = s->cco[r];
+        for (int l = 0; l < 6; l++) v += wr[l] * fw[6 * arm + l] + ur[l] * iw[6 * arm + l];
+        const double ratio = row_ratio(s, r, v);
         if (ratio > max_ratio) max_ratio = ratio;
         if (ratio >= 1 - ACTIVE_TOL && PyList_Append(f[ACTIVE], PyTuple_GET_ITEM(s->names, r))) goto done;
         if (ratio > 1 + RESIDUAL_TOL) {
@@ -655,8 +771,14 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
     f[RATIO] = PyFloat_FromDouble(max_ratio);
     PyObject *now = PyObject_CallNoArgs(s->clock);
     if (now == NULL || f[RATIO] == NULL) { Py_XDECREF(now); goto done; }
-    f[TIME] = PyFloat_FromDouble((PyFloat_AsDouble(now) - t0) * 1e6);
+    const double elapsed = PyFloat_AsDouble(now) - t0;
     Py_DECREF(now);
+    if (!s->analytic && nx && elapsed > s->time_limit) {  /* late: the numpy path answers "timeout" */
+        out = Py_None;
+        Py_INCREF(out);
+        goto done;
+    }
+    f[TIME] = PyFloat_FromDouble(elapsed * 1e6);
     if (f[TIME] == NULL) goto done;
     f[STATUS] = s->str_optimal; Py_INCREF(f[STATUS]);
     f[METHOD] = s->method_name; Py_INCREF(f[METHOD]);
@@ -702,11 +824,10 @@ static int solve_stage(Kernel *s, PyObject *fn, PyObject *H, PyObject *q, PyObje
 }
 
 /* run(f_o, grasps, disturbances, jacobians, biases, rotation, alpha, t0) -> Allocation or None:
- * the whole tick, with the solves through the backends given to bind. None: the numpy
+ * the whole tick, with the solves through the stage backends. None: the numpy
  * path answers (input the kernel does not take, infeasible, a solver failure). */
 static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 8) { PyErr_SetString(PyExc_TypeError, "run takes 8 arguments"); return NULL; }
-    if (s->allocation_type == NULL) { PyErr_SetString(PyExc_RuntimeError, "run before bind"); return NULL; }
     const double t0 = PyFloat_AsDouble(args[7]);
     if (t0 == -1.0 && PyErr_Occurred()) return NULL;
     long iterations = 0;
@@ -743,26 +864,6 @@ error:
     return NULL;
 }
 
-/* bind(stage1_solve, stage2_solve, q1, q2, allocation_type, method, solver, names, clock) */
-static PyObject *Kernel_bind(Kernel *s, PyObject *args) {
-    PyObject *st1, *st2, *q1, *q2, *type, *method, *solver, *names, *clock;
-    if (!PyArg_ParseTuple(args, "OOOOOUOO!O", &st1, &st2, &q1, &q2, &type, &method, &solver,
-                          &PyTuple_Type, &names, &clock))
-        return NULL;
-    if (PyTuple_GET_SIZE(names) != s->n_rows) {
-        PyErr_SetString(PyExc_ValueError, "names: one per limit row");
-        return NULL;
-    }
-    PyObject **slots[] = {&s->stage1, &s->stage2, &s->q1, &s->q2, &s->allocation_type, &s->method_name,
-                          &s->solver_name, &s->names, &s->clock};
-    PyObject *vals[] = {st1, st2, q1, q2, type, method, solver, names, clock};
-    for (int t = 0; t < 9; t++) {
-        Py_INCREF(vals[t]);
-        Py_XSETREF(*slots[t], vals[t]);
-    }
-    Py_RETURN_NONE;
-}
-
 /* ---- construction ----------------------------------------------------------- */
 
 static int int_list(PyObject *seq, int *dst, int n, const char *what) {
@@ -782,121 +883,213 @@ static int int_list(PyObject *seq, int *dst, int n, const char *what) {
     return 0;
 }
 
-static PyArrayObject *work_array(PyObject *o, npy_intp rows, npy_intp cols, const char *what) {
+/* o as a float64 C-contiguous array of `size` elements (writeable when asked), new ref or NULL. */
+static PyArrayObject *work_array(PyObject *o, npy_intp size, int writeable, const char *what) {
     if (!PyArray_Check(o) || PyArray_TYPE((PyArrayObject *)o) != NPY_DOUBLE
-        || !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)o) || !PyArray_ISWRITEABLE((PyArrayObject *)o)
-        || PyArray_SIZE((PyArrayObject *)o) != rows * cols) {
-        PyErr_Format(PyExc_ValueError, "%s: a writeable C-contiguous float64 array of %zd x %zd expected",
-                     what, (Py_ssize_t)rows, (Py_ssize_t)cols);
+        || !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)o) || !PyArray_ISNOTSWAPPED((PyArrayObject *)o)
+        || (writeable && !PyArray_ISWRITEABLE((PyArrayObject *)o)) || PyArray_SIZE((PyArrayObject *)o) != size) {
+        PyErr_Format(PyExc_ValueError, "%s: a%s C-contiguous float64 array of %zd entries expected", what,
+                     writeable ? " writeable" : "", (Py_ssize_t)size);
         return NULL;
     }
     Py_INCREF(o);
     return (PyArrayObject *)o;
 }
 
-/* Kernel(k, p, ny, n_alpha, analytic, w, comp, sets, rows, n_var, A1, h1, A2, h2, H2)
- * sets: per arm the tuple C_d; rows: (kind, arm, index, bound) for every limit row,
- * the variable ones (n_var) first. */
+/* A copy of `size` doubles of o into dst, or -1 with a ValueError. */
+static int copy_structure(PyObject *o, double *dst, npy_intp size, const char *what) {
+    PyArrayObject *a = as_doubles(o);
+    if (a == NULL || PyArray_SIZE(a) != size) {
+        Py_XDECREF(a);
+        PyErr_Format(PyExc_ValueError, "%s: %zd numbers expected", what, (Py_ssize_t)size);
+        return -1;
+    }
+    memcpy(dst, PyArray_DATA(a), size * sizeof(double));
+    Py_DECREF(a);
+    return 0;
+}
+
+/* The Tick compute_rows reads: (desired_wrench (6), grasps (k, 3), disturbances (k, 6),
+ * rotation (3, 3), jacobians [k], biases [k]); the kernel writes into its arrays. */
+static int take_tick(Kernel *s, PyObject *tick) {
+    if (!PyTuple_Check(tick) || PyTuple_GET_SIZE(tick) != 6) {
+        PyErr_SetString(PyExc_ValueError, "tick: a Tick of six fields expected");
+        return -1;
+    }
+    const npy_intp sizes[4] = {6, 3 * (npy_intp)s->k, 6 * (npy_intp)s->k, 9};
+    double **data[4] = {&s->fo, &s->grasp, &s->fext, &s->rot};
+    for (int t = 0; t < 4; t++) {
+        PyArrayObject *a = work_array(PyTuple_GET_ITEM(tick, t), sizes[t], 0, "tick array");
+        if (a == NULL) return -1;
+        *data[t] = PyArray_DATA(a);
+        Py_DECREF(a);  /* the tick holds it */
+    }
+    PyObject *jl = PyTuple_GET_ITEM(tick, 4), *bl = PyTuple_GET_ITEM(tick, 5);
+    if (!PyList_CheckExact(jl) || !PyList_CheckExact(bl) || PyList_GET_SIZE(jl) != s->k
+        || PyList_GET_SIZE(bl) != s->k) {
+        PyErr_SetString(PyExc_ValueError, "tick: jacobians and biases lists of k entries expected");
+        return -1;
+    }
+    Py_INCREF(tick); s->tick = tick;
+    Py_INCREF(jl); s->tick_jac = jl;
+    Py_INCREF(bl); s->tick_bias = bl;
+    return 0;
+}
+
+static char *init_keywords[] = {
+    "k", "p", "ny", "n_alpha", "analytic", "w", "comp", "sets", "n_joints", "limits", "n_var", "lower",
+    "upper", "scale", "names", "tick", "rows_type", "A1", "h1", "A2", "h2", "H2", "stage1", "stage2", "q1",
+    "q2", "allocation", "method", "solver", "time_limit", "clock", NULL};
+
+/* Kernel(*, k, p, ny, n_alpha, analytic, w, comp, sets, n_joints, limits, n_var, lower, upper,
+ *        scale, names, tick, rows_type, A1, h1, A2, h2, H2, stage1, stage2, q1, q2, allocation,
+ *        method, solver, time_limit, clock): see allocator/kernel.py. limits: (compute_rows, arm,
+ * rows, reads_internal) per limit, the variable ones (the first n_var rows) first. */
 static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     int k, p, ny, n_alpha, analytic, n_var;
-    PyObject *w, *comp, *sets, *rows, *A1, *h1, *A2, *h2, *H2;
-    if (!PyArg_ParseTuple(args, "iiiipOOOOiOOOOO", &k, &p, &ny, &n_alpha, &analytic, &w, &comp, &sets,
-                          &rows, &n_var, &A1, &h1, &A2, &h2, &H2))
+    double time_limit;
+    PyObject *w, *comp, *sets, *n_joints, *limits, *lower, *upper, *scale, *names, *tick, *rows_type;
+    PyObject *A1, *h1, *A2, *h2, *H2, *st1, *st2, *q1, *q2, *type, *method, *solver, *clock;
+    if (s->mem != NULL) { PyErr_SetString(PyExc_RuntimeError, "Kernel is built once"); return -1; }
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "$iiiipOOOOOiOOOO!OO!OOOOOOOOOOUOdO", init_keywords, &k, &p,
+                                     &ny, &n_alpha, &analytic, &w, &comp, &sets, &n_joints, &limits, &n_var,
+                                     &lower, &upper, &scale, &PyTuple_Type, &names, &tick, &PyType_Type,
+                                     &rows_type, &A1, &h1, &A2, &h2, &H2, &st1, &st2, &q1, &q2, &type,
+                                     &method, &solver, &time_limit, &clock))
         return -1;
+    if (!(time_limit > 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "time_limit: > 0 (inf for none)");
+        return -1;
+    }
+    s->time_limit = time_limit;
     if (k < 1 || (p != 1 && p != 6) || ny < 0 || n_alpha < 0 || n_var < 0) {
         PyErr_SetString(PyExc_ValueError, "bad structure");
         return -1;
     }
+    PyObject *lf = PySequence_Fast(limits, "limits");
+    if (lf == NULL) return -1;
+    const int n_limits = s->n_limits = (int)PySequence_Fast_GET_SIZE(lf);
+    const int n_rows = s->n_rows = (int)PyTuple_GET_SIZE(names);
     s->k = k; s->n6 = 6 * k; s->p = p; s->per_axis = p == 6; s->ny = ny; s->n_alpha = n_alpha;
-    s->nx = ny + n_alpha; s->analytic = analytic; s->n_var = n_var; s->m = 2 * n_var;
-    PyObject *rf = PySequence_Fast(rows, "rows");
-    if (rf == NULL) return -1;
-    const int n_rows = s->n_rows = (int)PySequence_Fast_GET_SIZE(rf);
-    const int n6 = s->n6, nc = s->nx > 0 ? s->nx : 1;
-    const size_t doubles = (size_t)n6                       /* w */
-        + (size_t)n6 * 6 + (size_t)n6 * p                    /* GW, B */
-        + (size_t)n6 * (ny ? ny : 1)                          /* Z */
-        + n6 + 6 + n6 + 3 * (size_t)k + n6                   /* f0, fo, fext, grasp, offset */
-        + (size_t)n6 * (ny + p) + nc + 36 + (size_t)n6 * 6 + n_rows  /* mmap, x, Ms, GWs, bound */
-        + (size_t)n6 * (ny + p) + 4 * (size_t)n6;           /* PM, PO */
+    s->nx = ny + n_alpha; s->analytic = analytic; s->n_var = n_var;
+    const int n6 = s->n6, nc = s->nx > 0 ? s->nx : 1, np_ = ny + p;
+    const size_t doubles = (size_t)n6                             /* w */
+        + (size_t)n6 * 6 + (size_t)n6 * p                          /* GW, B */
+        + (size_t)n6 * (ny ? ny : 1) + 2 * (size_t)n6               /* Z, f0, offset */
+        + (size_t)n6 * np_ + nc + (size_t)n_var * np_ + n_var       /* mmap, x, LM, vrow */
+        + 36 + (size_t)n6 * 6                                      /* Ms, GWs */
+        + 16 * (size_t)n_rows                                      /* lower, upper, scale, wco, uco, cco */
+        + (size_t)n6 * np_ + 4 * (size_t)n6;                       /* PM, PO */
+    const size_t ints = 6 * (size_t)k + (size_t)k * k + (size_t)n_rows + 2 * (size_t)n_var + 2 * (size_t)n_limits;
     s->mem = PyMem_Calloc(doubles, sizeof(double));
-    const size_t ints = 2 * (size_t)k + (size_t)k * k + 3 * (size_t)n_rows + 3 * (size_t)k;
-    int *imem = PyMem_Calloc(ints, sizeof(int));
+    int *imem = s->comp = PyMem_Calloc(ints, sizeof(int));
     s->jac = PyMem_Calloc(k, sizeof(PyObject *));
     s->bias = PyMem_Calloc(k, sizeof(PyObject *));
-    if (!s->mem || !imem || !s->jac || !s->bias) { Py_DECREF(rf); PyErr_NoMemory(); return -1; }
+    if (!s->mem || !imem || !s->jac || !s->bias) { Py_DECREF(lf); PyErr_NoMemory(); return -1; }
     double *d = s->mem;
     s->w = d; d += n6;
     s->GW = d; d += n6 * 6;
     s->B = d; d += n6 * p;
     s->Z = d; d += n6 * (ny ? ny : 1);
     s->f0 = d; d += n6;
-    s->fo = d; d += 6;
-    s->fext = d; d += n6;
-    s->grasp = d; d += 3 * k;
     s->offset = d; d += n6;
-    s->mmap = d; d += n6 * (ny + p);
+    s->mmap = d; d += n6 * np_;
     s->x = d; d += nc;
+    s->LM = d; d += (size_t)n_var * np_;
+    s->vrow = d; d += n_var;
     s->Ms = d; d += 36;
     s->GWs = d; d += n6 * 6;
-    s->row_bound = d; d += n_rows;
-    s->PM = d; d += n6 * (ny + p);
+    s->lower = d; d += n_rows;
+    s->upper = d; d += n_rows;
+    s->scale = d; d += n_rows;
+    s->wco = d; d += 6 * (size_t)n_rows;
+    s->uco = d; d += 6 * (size_t)n_rows;
+    s->cco = d; d += n_rows;
+    s->PM = d; d += n6 * np_;
     s->PO = d; d += 4 * n6;
-    s->comp = imem; imem += k;
+    imem += k;  /* comp */
     s->all_arms = imem; imem += k;
     s->set_len = imem; imem += k;
     s->set_arms = imem; imem += k * k;
-    s->row_kind = imem; imem += n_rows;
-    s->row_arm = imem; imem += n_rows;
-    s->row_idx = imem; imem += n_rows;
-    s->arm_need = imem; imem += k;
+    s->n_joints = imem; imem += k;
     s->nj = imem; imem += k;
+    s->row_arm = imem; imem += n_rows;
+    s->a_src = imem; imem += 2 * n_var;
+    s->limit_len = imem; imem += n_limits;
+    s->limit_internal = imem; imem += n_limits;
     for (int i = 0; i < k; i++) { s->all_arms[i] = i; s->nj[i] = -1; }
 
-    PyArrayObject *wa = as_doubles(w, n6);
-    if (wa == NULL) { Py_DECREF(rf); PyErr_SetString(PyExc_ValueError, "w: 6k weights expected"); return -1; }
-    memcpy(s->w, PyArray_DATA(wa), n6 * sizeof(double));
-    Py_DECREF(wa);
-    s->n_comp = (int)PySequence_Size(comp);
-    if (s->n_comp < 0 || s->n_comp > k || int_list(comp, s->comp, s->n_comp, "comp")) { Py_DECREF(rf); return -1; }
-    if (ny != 6 * (s->n_comp > 1 ? s->n_comp - 1 : 0)) {
-        Py_DECREF(rf);
+    int bad = copy_structure(w, s->w, n6, "w") || copy_structure(lower, s->lower, n_rows, "lower")
+        || copy_structure(upper, s->upper, n_rows, "upper") || copy_structure(scale, s->scale, n_rows, "scale")
+        || int_list(n_joints, s->n_joints, k, "n_joints");
+    s->n_comp = bad ? -1 : (int)PySequence_Size(comp);
+    if (!bad && (s->n_comp < 0 || s->n_comp > k || int_list(comp, s->comp, s->n_comp, "comp"))) bad = 1;
+    if (!bad && ny != 6 * (s->n_comp > 1 ? s->n_comp - 1 : 0)) {
         PyErr_SetString(PyExc_ValueError, "ny does not match the compensating arms");
-        return -1;
+        bad = 1;
     }
-    if (PySequence_Size(sets) != k) { Py_DECREF(rf); PyErr_SetString(PyExc_ValueError, "sets: k entries expected"); return -1; }
-    for (int i = 0; i < k; i++) {
+    if (!bad && PySequence_Size(sets) != k) {
+        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "sets: k entries expected");
+        bad = 1;
+    }
+    for (int i = 0; i < k && !bad; i++) {
         PyObject *si = PySequence_GetItem(sets, i);
-        if (si == NULL) { Py_DECREF(rf); return -1; }
-        int n = (int)PySequence_Size(si);
-        int bad = n < 0 || n > k || int_list(si, s->set_arms + i * k, n, "set");
-        Py_DECREF(si);
-        if (bad) { Py_DECREF(rf); if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "bad set"); return -1; }
+        const int n = si ? (int)PySequence_Size(si) : -1;
+        bad = n < 0 || n > k || int_list(si, s->set_arms + i * k, n, "set");
+        Py_XDECREF(si);
         s->set_len[i] = n;
     }
-    for (int r = 0; r < n_rows; r++) {
-        int kind, arm, idx;
-        double bound;
-        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(rf, r), "iiid", &kind, &arm, &idx, &bound)) { Py_DECREF(rf); return -1; }
-        if (arm < 0 || arm >= k || idx < 0 || (kind == ROW_INTERNAL && idx > 5) || !(bound > 0)) {
-            Py_DECREF(rf);
-            PyErr_SetString(PyExc_ValueError, "bad limit row");
+    PyObject *fns = bad ? NULL : PyTuple_New(n_limits);
+    int r0 = 0;
+    for (int l = 0; l < n_limits && fns; l++) {
+        PyObject *fn;
+        int arm, len, internal;
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(lf, l), "Oiip", &fn, &arm, &len, &internal)) { bad = 1; break; }
+        if (arm < 0 || arm >= k || len < 0 || r0 + len > n_rows || !PyCallable_Check(fn)) {
+            PyErr_SetString(PyExc_ValueError, "bad limit");
+            bad = 1;
+            break;
+        }
+        Py_INCREF(fn);
+        PyTuple_SET_ITEM(fns, l, fn);
+        s->limit_len[l] = len;
+        s->limit_internal[l] = internal;
+        s->has_internal |= internal;
+        for (int r = r0; r < r0 + len; r++) s->row_arm[r] = arm;
+        r0 += len;
+    }
+    Py_DECREF(lf);
+    s->limit_fns = fns;
+    if (bad || fns == NULL) { if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "bad structure"); return -1; }
+    if (r0 != n_rows || n_var > n_rows) {
+        PyErr_SetString(PyExc_ValueError, "limits: their rows must add up to the names, n_var at most that");
+        return -1;
+    }
+    for (int r = 0; r < n_rows; r++)
+        if (!(s->scale[r] > 0.0) || !(s->lower[r] <= s->upper[r])) {
+            PyErr_SetString(PyExc_ValueError, "rows need lower <= upper and scale > 0");
             return -1;
         }
-        s->row_kind[r] = kind; s->row_arm[r] = arm; s->row_idx[r] = idx; s->row_bound[r] = bound;
-        if (kind == ROW_TORQUE && idx + 1 > s->arm_need[arm]) s->arm_need[arm] = idx + 1;
-        if (kind == ROW_INTERNAL) s->has_internal = 1;
-    }
-    Py_DECREF(rf);
+    /* the stage-1 layout: the upper sides in row order, then the lower sides */
+    for (int r = 0; r < n_var; r++) if (isfinite(s->upper[r])) s->a_src[s->m++] = r;
+    s->n_up = s->m;
+    for (int r = 0; r < n_var; r++) if (isfinite(s->lower[r])) s->a_src[s->m++] = r;
     for (int col = 0; col + 1 < s->n_comp; col++) {  /* Z's identity blocks */
         const int j = s->comp[col + 1];
         for (int a = 0; a < 6; a++) s->Z[(6 * j + a) * ny + 6 * col + a] = 1.0;
     }
-    const int m = s->m, a1c = s->nx;
-    if (!(s->A1 = work_array(A1, m, a1c, "A1")) || !(s->h1 = work_array(h1, m, 1, "h1"))
-        || !(s->A2 = work_array(A2, m, ny, "A2")) || !(s->h2 = work_array(h2, m, 1, "h2"))
-        || !(s->H2 = work_array(H2, ny, ny, "H2")))
+    const int m = s->m;
+    if (take_tick(s, tick) || !(s->A1 = work_array(A1, (npy_intp)m * s->nx, 1, "A1"))
+        || !(s->h1 = work_array(h1, m, 1, "h1")) || !(s->A2 = work_array(A2, (npy_intp)m * ny, 1, "A2"))
+        || !(s->h2 = work_array(h2, m, 1, "h2")) || !(s->H2 = work_array(H2, (npy_intp)ny * ny, 1, "H2")))
         return -1;
+    PyObject **slots[] = {&s->stage1, &s->stage2, &s->q1, &s->q2, &s->allocation_type, &s->method_name,
+                          &s->solver_name, &s->names, &s->clock, &s->rows_type};
+    PyObject *vals[] = {st1, st2, q1, q2, type, method, solver, names, clock, rows_type};
+    for (size_t t = 0; t < sizeof vals / sizeof vals[0]; t++) {
+        Py_INCREF(vals[t]);
+        *slots[t] = vals[t];
+    }
     s->key_status = PyUnicode_InternFromString("status");
     s->key_x = PyUnicode_InternFromString("x");
     s->key_iterations = PyUnicode_InternFromString("iterations");
@@ -913,10 +1106,11 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
 }
 
 static void Kernel_dealloc(Kernel *s) {
-    if (s->jac) drop_tick_refs(s);
-    Py_XDECREF(s->A1); Py_XDECREF(s->h1); Py_XDECREF(s->A2); Py_XDECREF(s->h2); Py_XDECREF(s->H2);
-    PyObject **refs[] = {&s->stage1, &s->stage2, &s->q1, &s->q2, &s->allocation_type, &s->method_name,
-                         &s->solver_name, &s->names, &s->clock, &s->key_status, &s->key_x,
+    if (s->jac && s->bias && s->tick_jac) drop_tick_refs(s);
+    PyObject **refs[] = {(PyObject **)&s->A1, (PyObject **)&s->h1, (PyObject **)&s->A2, (PyObject **)&s->h2,
+                         (PyObject **)&s->H2, &s->tick, &s->tick_jac, &s->tick_bias, &s->limit_fns,
+                         &s->stage1, &s->stage2, &s->q1, &s->q2, &s->allocation_type, &s->method_name,
+                         &s->solver_name, &s->names, &s->clock, &s->rows_type, &s->key_status, &s->key_x,
                          &s->key_iterations, &s->key_name, &s->key_value, &s->key_limit, &s->key_excess,
                          &s->str_optimal};
     for (size_t t = 0; t < sizeof refs / sizeof refs[0]; t++) Py_CLEAR(*refs[t]);
@@ -927,6 +1121,20 @@ static void Kernel_dealloc(Kernel *s) {
     Py_TYPE(s)->tp_free((PyObject *)s);
 }
 
+static PyMemberDef Kernel_members[] = {  /* the arrays and callables it works with, for benchmarks */
+    {"A1", T_OBJECT_EX, offsetof(Kernel, A1), READONLY, "stage 1 rows (m x nx), written each tick"},
+    {"h1", T_OBJECT_EX, offsetof(Kernel, h1), READONLY, "stage 1 right-hand side (m)"},
+    {"A2", T_OBJECT_EX, offsetof(Kernel, A2), READONLY, "stage 2 rows (m x ny)"},
+    {"h2", T_OBJECT_EX, offsetof(Kernel, h2), READONLY, "stage 2 right-hand side (m)"},
+    {"H2", T_OBJECT_EX, offsetof(Kernel, H2), READONLY, "stage 2 Hessian (ny x ny)"},
+    {"q1", T_OBJECT_EX, offsetof(Kernel, q1), READONLY, "stage 1 linear term"},
+    {"q2", T_OBJECT_EX, offsetof(Kernel, q2), READONLY, "stage 2 linear term"},
+    {"stage1", T_OBJECT_EX, offsetof(Kernel, stage1), READONLY, "stage 1 solve_bound(H, q, A), or None"},
+    {"stage2", T_OBJECT_EX, offsetof(Kernel, stage2), READONLY, "stage 2 solve_bound(H, q, A), or None"},
+    {"tick", T_OBJECT_EX, offsetof(Kernel, tick), READONLY, "the Tick the limits read"},
+    {NULL, 0, 0, 0, NULL},
+};
+
 static PyMethodDef Kernel_methods[] = {
     {"assemble", (PyCFunction)(void (*)(void))Kernel_assemble, METH_FASTCALL,
      "assemble(f_o, grasps, disturbances, jacobians, biases, rotation, alpha) -> code"},
@@ -936,14 +1144,12 @@ static PyMethodDef Kernel_methods[] = {
      "finish(t0, iterations) -> Allocation or None"},
     {"run", (PyCFunction)(void (*)(void))Kernel_run, METH_FASTCALL,
      "run(f_o, grasps, disturbances, jacobians, biases, rotation, alpha, t0) -> Allocation or None"},
-    {"bind", (PyCFunction)Kernel_bind, METH_VARARGS,
-     "bind(stage1_solve, stage2_solve, q1, q2, allocation_type, method, solver, names, clock)"},
     {NULL, NULL, 0, NULL},
 };
 
 static PyTypeObject KernelType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "_fastpath.Kernel",
+    .tp_name = "allocator._fastpath.Kernel",
     .tp_basicsize = sizeof(Kernel),
     .tp_flags = Py_TPFLAGS_DEFAULT,
     .tp_doc = "The allocator's compiled per-tick arithmetic (see allocator/_fastpath.c).",
@@ -951,6 +1157,7 @@ static PyTypeObject KernelType = {
     .tp_init = (initproc)Kernel_init,
     .tp_dealloc = (destructor)Kernel_dealloc,
     .tp_methods = Kernel_methods,
+    .tp_members = Kernel_members,
 };
 
 static struct PyModuleDef fastpath_module = {

@@ -388,9 +388,10 @@ class Allocator:
                  object_rotation=None, alpha=None) -> Allocation:
         """Allocate the desired object wrench F_o^d; see ``build`` for the arguments."""
         t0 = time.perf_counter()
-        deadline = None if self.time_limit_s is None else t0 + self.time_limit_s
-        for backend in self._backends.values():
-            backend.deadline = deadline
+        if self.time_limit_s is not None:
+            deadline = t0 + self.time_limit_s
+            for backend in self._backends.values():
+                backend.deadline = deadline
         if self._kernel is not None:  # the compiled path; anything unusual goes the numpy way
             out = self._kernel.run(desired_wrench, grasps, disturbances, jacobians, biases,
                                    object_rotation, alpha, t0)
@@ -628,7 +629,9 @@ class Allocator:
         if pb.alpha_fixed is None and not self.m:
             x = np.concatenate([np.zeros(ny), np.ones(self.p)])  # nothing limits alpha
         elif pb.alpha_fixed is None:
-            res = self._backend(1).solve(None, pb.q1, A, h, pb.lb, pb.ub)
+            backend = self._backend(1)
+            backend.deadline = pb.deadline
+            res = backend.solve(None, pb.q1, A, h, pb.lb, pb.ub)
             iterations += res.iterations
             if res.status != "optimal":
                 return self._failure(pb, res.status, iterations)
@@ -644,14 +647,16 @@ class Allocator:
                 if self._late(pb):
                     return self._fallback(pb, "timeout", iterations)
                 h2 = h if a_star is None else h - A[:, ny:] @ np.maximum(a_star - back_off, 0.0)
-                res = self._backend(2).solve(pb.H2, self._q2, a_y, h2, self._lb2, self._ub2)
+                backend = self._backend(2)
+                backend.deadline = pb.deadline
+                res = backend.solve(pb.H2, self._q2, a_y, h2, self._lb2, self._ub2)
                 iterations += res.iterations
                 if res.status == "optimal" or a_star is None:
                     break
             if res.status != "optimal":
                 return self._failure(pb, res.status, iterations)
             x = res.x if a_star is None else np.concatenate([res.x, np.maximum(a_star - back_off, 0.0)])
-        if self.m and np.max(A @ x - h) > RESIDUAL_TOL:
+        if not np.isfinite(x).all() or (self.m and np.max(A @ x - h) > RESIDUAL_TOL):
             return self._failure(pb, "failed", iterations)
         if self._late(pb):
             return self._fallback(pb, "timeout", iterations)

@@ -2,8 +2,9 @@
 
 On the first problem of a regime that needs stage 1 only, with warm objects, each piece is timed on
 its own by repeating it (best of several batches, so other processes add as
-little as possible): the compiled assembly (G, G^W, N(alpha), the scaled rows),
-the backend call and inside it the solver library's own call (raw), the
+little as possible): the compiled assembly (input checks, G, G^W, N(alpha), the
+limits' rows and the scaled QP rows; of it, the limits' own ``compute_rows`` in
+Python), the backend call and inside it the solver library's own call (raw), the
 compiled finish (ratio test, residual check, torques, internal wrenches, limit
 report, the Allocation), and the whole ``allocate``. What is left is the
 Python around them. share_k3 is left out: its ticks need stage 2 as well, where
@@ -50,14 +51,19 @@ def measure(problems_by_regime: dict, solver: str, repeats: int = 2000) -> list[
             kernel = alloc._kernel
             arrays = fam.tick_arrays(p)
             alloc.allocate(*arrays)
-            backend = alloc._stage_backends[0]
-            q1, A1 = alloc._q1, alloc._A1
+            stage1, q1, A1 = kernel.stage1, kernel.q1, kernel.A1
+            tick = alloc.tick(*arrays)
+            row_fns = [lim.compute_rows for lim in alloc.limits]
 
             def assemble():
                 kernel.assemble(*arrays, None)
 
+            def limit_rows():
+                for fn in row_fns:
+                    fn(tick)
+
             def solve():
-                return backend.solve_bound(None, q1, A1)
+                return stage1(None, q1, A1)
 
             def assemble_and_finish():
                 kernel.assemble(*arrays, None)
@@ -68,6 +74,7 @@ def measure(problems_by_regime: dict, solver: str, repeats: int = 2000) -> list[
             x = solve().x
             total = _best_us(lambda: alloc.allocate(*arrays), repeats)
             t_assemble = _best_us(assemble, repeats)
+            t_limits = _best_us(limit_rows, repeats)
             t_backend = _best_us(solve, repeats)
             t_finish = _best_us(assemble_and_finish, repeats) - t_assemble
             with native_clock() as clock:
@@ -80,6 +87,7 @@ def measure(problems_by_regime: dict, solver: str, repeats: int = 2000) -> list[
             kernel.finish(0.0, 0)
             rows.append({
                 "regime": regime, "solver": solver, "total_us": total, "assemble_us": t_assemble,
+                "limit_rows_us": t_limits,
                 "backend_call_us": t_backend, "raw_solver_us": raw, "finish_us": t_finish,
                 "python_us": total - t_assemble - t_backend - t_finish,
                 "rows": int(alloc.m), "variables": int(alloc.nx),
@@ -93,11 +101,13 @@ def measure(problems_by_regime: dict, solver: str, repeats: int = 2000) -> list[
 def table(rows: list[dict]) -> list[str]:
     if not rows:
         return []
-    out = ["| regime | rows × vars | allocate | compiled assembly | backend call (raw solver) | "
+    out = ["| regime | rows × vars | allocate | compiled assembly (limits' rows) | backend call (raw solver) | "
            "compiled finish | Python around them |", "|---|---|---|---|---|---|---|"]
     for r in rows:
+        limits = f" ({r['limit_rows_us']:.2f})" if "limit_rows_us" in r else ""  # older results lack it
         out.append(f"| {r['regime']} | {r['rows']} × {r['variables']} | {r['total_us']:.2f} | "
-                   f"{r['assemble_us']:.2f} | {r['backend_call_us']:.2f} ({r['raw_solver_us']:.2f}) | "
+                   f"{r['assemble_us']:.2f}{limits} | "
+                   f"{r['backend_call_us']:.2f} ({r['raw_solver_us']:.2f}) | "
                    f"{r['finish_us']:.2f} | {max(r['python_us'], 0.0):.2f} |")
     return out
 

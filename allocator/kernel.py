@@ -1,0 +1,60 @@
+"""The compiled per-tick kernel (allocator/_fastpath.c) for an Allocator.
+
+``make_kernel(allocator)`` hands the kernel the Allocator's fixed structure once:
+the arms, the compensating sets, the load shares, the rows of every limit (bounds,
+scales, names, and per limit its arm, its row count, whether it reads internal
+wrenches, and its bound ``compute_rows``), the stage backends and the arrays
+they read. The kernel knows no limit kind: each tick it fills one ``Tick`` (its
+arrays are reused and read-only to the limits), calls every ``compute_rows`` and
+substitutes F into the returned rows, exactly as ``Allocator.build`` does.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .limits import LimitRows, Tick
+from .native import fastpath
+
+
+def _tick(k: int) -> Tick:
+    """The Tick the kernel fills each tick: desired wrench, grasps, disturbances, rotation."""
+    arrays = [np.zeros(6), np.zeros((k, 3)), np.zeros((k, 6)), np.eye(3)]
+    for a in arrays:
+        a.flags.writeable = False  # the limits read them; only the kernel writes
+    return Tick(*arrays, [None] * k, [None] * k)
+
+
+def make_kernel(allocator):
+    """The compiled kernel for ``allocator``'s structure, or None when it was not built."""
+    module = fastpath()
+    if module is None:
+        return None
+    from .core import Allocation  # core imports this module
+
+    a = allocator
+    qp = a.method == "qp"
+    m, ny = a.m, a.ny
+    # the solvers' own bound buffers where they offer them (Backend.bind): h needs no copy
+    stage1 = a._backend(1) if qp and a.nx else None
+    stage2 = a._backend(2) if qp and ny else None
+    return module.Kernel(
+        k=a.k, p=a.p, ny=ny, n_alpha=a.n_alpha, analytic=not qp, w=a.w_diag, comp=a.comp_arms,
+        sets=a.sets, n_joints=a.n_joints,
+        limits=[(lim.compute_rows, lim.arm, lim.n_rows, lim.reads_internal) for lim in a.limits],
+        n_var=a.n_var, lower=a.row_lower, upper=a.row_upper, scale=a.row_scale, names=a.row_names,
+        tick=_tick(a.k), rows_type=LimitRows,
+        A1=np.zeros((m, a.nx)), h1=stage1.bind(a._lb, a._ub) if stage1 else np.zeros(m),
+        A2=np.zeros((m, ny)), h2=stage2.bind(a._lb2, a._ub2) if stage2 else np.zeros(m),
+        H2=np.zeros((ny, ny)),
+        stage1=stage1.solve_bound if stage1 else None, stage2=stage2.solve_bound if stage2 else None,
+        q1=a._q1, q2=a._q2, allocation=Allocation, method=a.method,
+        solver=a.solver_name if qp else None,
+        time_limit=math.inf if a.time_limit_s is None else float(a.time_limit_s),
+        clock=time.perf_counter)
+
+
+__all__ = ["make_kernel"]
