@@ -232,3 +232,132 @@ def run(family: dict, repeats: int = 10, paths=PATHS, progress=None) -> list[dic
                     progress.update(len(problems))
     normalise(rows)
     return rows
+
+
+# -- the largest legal problem: every backend's worst call ----------------------------------------
+
+#: the structure caps of a request: arms, joints per arm, per-axis alpha (p = 6)
+LARGEST_K, LARGEST_JOINTS, LARGEST_P = 8, 12, 6
+LARGEST_VARIANTS = ("tight", "infeasible")
+
+
+def _skew(r):
+    return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+
+
+def largest_problem(seed: int, variant: str = "tight") -> dict:
+    """Stage-1 LP and stage-2 QP of the largest legal problem, in the allocator's scaled form.
+
+    8 arms (all compensating, arm 0 disturbed), 12 joints each, per-axis alpha, torque and
+    internal limits on every arm: x = (y, alpha) with 42 + 6 variables and 2 * (8 * 12 + 8 * 6)
+    = 288 rows. Unit load shares and object axes = world axes (the row structure is what a
+    backend sees; the allocator's own rows differ only in these numbers). ``tight``: limits
+    set between the torques at alpha = 0 and alpha = 1, so that many rows bind; ``infeasible``:
+    limits below what alpha = 0 needs on many rows. Returns ``lp`` = (q, A, h, lb, ub) and
+    ``qp`` = (H, q, A, h, lb, ub): y alone with alpha held at the LP's optimum (HiGHS) less
+    1e-7, or at 0 for the infeasible variant.
+    """
+    if variant not in LARGEST_VARIANTS:
+        raise ValueError(f"variant: {variant!r}; one of {LARGEST_VARIANTS}")
+    rng = np.random.default_rng(seed)
+    k, nj, p = LARGEST_K, LARGEST_JOINTS, LARGEST_P
+    g = np.zeros((6, 6 * k))
+    for i in range(k):
+        r = rng.uniform(-0.5, 0.5, 3)
+        g[:, 6 * i : 6 * i + 6] = np.block([[np.eye(3), np.zeros((3, 3))], [_skew(r), np.eye(3)]])
+    g_w = np.linalg.pinv(g)
+    proj = np.eye(6 * k) - g_w @ g
+    z = np.linalg.svd(g)[2][6:].T  # orthonormal basis of G's null space (48 x 42)
+    f_ext = np.zeros(6 * k)
+    f_ext[:6] = np.concatenate([rng.normal(size=3) * 40.0, rng.normal(size=3) * 4.0])
+    g_c = g[:, 6:]  # compensators C_0: arms 1..7
+    gw_c = np.zeros((6 * k, 6))
+    gw_c[6:] = np.linalg.pinv(g_c)
+    w_ext = g[:, :6] @ f_ext[:6]
+    b = -gw_c * w_ext  # per-axis N: column j scales axis j of w_ext
+    w_des = np.array([0.0, 0.0, 60.0, 0.0, 0.0, 0.0]) + rng.normal(size=6) * 5.0
+    f0 = g_w @ w_des
+    y_scale = max(np.linalg.norm(w_des), np.linalg.norm(f_ext))
+    m_full = np.hstack([z * y_scale, b])  # F = f0 + M x
+    rows_lm, rows_v, rows_v1 = [], [], []
+    for i in range(k):
+        jac = rng.normal(scale=0.4, size=(6, nj))
+        bias = rng.normal(scale=5.0, size=nj)
+        blk = slice(6 * i, 6 * i + 6)
+        rows_lm.append(jac.T @ m_full[blk])
+        rows_v.append(jac.T @ f0[blk] + bias)
+        rows_v1.append(jac.T @ (f0 + b.sum(1))[blk] + bias)
+        pm = proj @ m_full
+        rows_lm.append(pm[blk])
+        rows_v.append((proj @ (f0 + f_ext))[blk])
+        rows_v1.append((proj @ (f0 + b.sum(1) + f_ext))[blk])
+    lm, v, v1 = np.vstack(rows_lm), np.concatenate(rows_v), np.concatenate(rows_v1)
+    if variant == "tight":  # x = 0 (alpha = 0) meets every row; alpha = 1 breaks many
+        bound = np.abs(v) + rng.uniform(0.05, 1.0, len(v)) * np.maximum(np.abs(v1) - np.abs(v), 0.0) \
+            + 1e-3 * (np.abs(v) + 1.0)
+    else:
+        bound = np.abs(v) * rng.uniform(0.2, 1.5, len(v)) + 1e-3
+    a_up = lm / bound[:, None]
+    a = np.vstack([a_up, -a_up])
+    h = np.concatenate([1 - v / bound, 1 + v / bound])
+    ny = z.shape[1]
+    lb = np.concatenate([np.full(ny, -np.inf), np.zeros(p)])
+    ub = np.concatenate([np.full(ny, np.inf), np.ones(p)])
+    q = np.concatenate([np.zeros(ny), -np.ones(p)])
+    alpha = np.zeros(p)
+    if variant == "tight":
+        from scipy.optimize import linprog
+
+        lp = linprog(q, A_ub=a, b_ub=h, bounds=list(zip([None] * ny + [0.0] * p, [None] * ny + [1.0] * p)),
+                     method="highs")
+        if lp.status == 0:
+            alpha = np.maximum(lp.x[ny:] - 1e-7, 0.0)
+    hess = y_scale ** 2 * (z.T @ z)
+    qp = (hess, np.zeros(ny), np.ascontiguousarray(a[:, :ny]), h - a[:, ny:] @ alpha,
+          np.full(ny, -np.inf), np.full(ny, np.inf))
+    return {"seed": seed, "variant": variant, "lp": (q, a, h, lb, ub), "qp": qp}
+
+
+def worst_case(solvers=None, seeds=range(10), repeats: int = 2, deadline_s: float | None = None) -> list[dict]:
+    """Each backend's worst wall time [s] for one call on the largest legal problem (stage-1 LP
+    and stage-2 QP, tight and infeasible), fresh object and warm object; ``deadline_s``: each
+    call gets a deadline that far ahead, and ``overrun_s`` is the worst time past it."""
+    from allocator.solvers import SOLVER_NAMES, make_backend
+
+    out = []
+    problems = [largest_problem(s, v) for v in LARGEST_VARIANTS for s in seeds]
+    for name in solvers or SOLVER_NAMES:
+        for stage in ("lp", "qp"):
+            worst, overrun, statuses = 0.0, 0.0, {}
+            for prob in problems:
+                args = prob[stage]
+                h_mat = None if stage == "lp" else args[0]
+                rest = args if stage == "lp" else args[1:]
+                backend = make_backend(name, rest[1].shape[1], rest[1].shape[0])
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    backend.deadline = None if deadline_s is None else t0 + deadline_s
+                    res = backend.solve(h_mat, *rest)
+                    dt = time.perf_counter() - t0
+                    worst = max(worst, dt)
+                    if deadline_s is not None:
+                        overrun = max(overrun, dt - deadline_s)
+                    key = f"{prob['variant']}:{res.status}"
+                    statuses[key] = statuses.get(key, 0) + 1
+            out.append({"solver": name, "stage": stage, "worst_s": worst, "overrun_s": overrun,
+                        "statuses": statuses})
+    return out
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:2] == ["--worst"]:  # [--deadline-ms X] [solver ...]
+        argv, deadline = sys.argv[2:], None
+        if argv[:1] == ["--deadline-ms"]:
+            deadline, argv = float(argv[1]) / 1e3, argv[2:]
+        print(f"load average: {open('/proc/loadavg').read().split()[:3]}")
+        for row in worst_case(argv or None, deadline_s=deadline):
+            print(f"{row['solver']:>10} {row['stage']}: worst {row['worst_s'] * 1e3:8.2f} ms, past the deadline "
+                  f"{row['overrun_s'] * 1e3:8.2f} ms  {row['statuses']}")
+        print(f"load average: {open('/proc/loadavg').read().split()[:3]}")

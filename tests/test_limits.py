@@ -218,8 +218,18 @@ def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal
         # each conflict's excess is in its limit's unit; as fractions of the limits they add up to s*
         total = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts)
         assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)
+        # the point: violation at s* (to the diagnosis' 1e-9 relative budget), then no farther from
+        # F_a(0) than the reference. The least-violation set can be a thin sliver, so the wrenches
+        # themselves are compared loosely.
+        x = np.linalg.lstsq(pb.M, res.wrenches.ravel() - pb.offset, rcond=None)[0]
+        np.testing.assert_allclose(pb.offset + pb.M @ x, res.wrenches.ravel(), atol=1e-9)
+        violation = np.maximum(pb.A @ x - pb.h, 0).sum()
+        assert violation <= s_star * (1 + 1e-8) + 1e-8
+        w_inv = 1.0 / alloc.w_diag
+        dist = lambda f: 0.5 * (f - pb.f0) @ (w_inv * (f - pb.f0))  # noqa: E731
+        assert dist(res.wrenches.ravel()) <= dist(f_ref) * (1 + 1e-6) + 1e-9
         scale = max(1.0, float(np.max(np.abs(f_ref))))
-        np.testing.assert_allclose(res.wrenches.ravel(), f_ref, atol=1e-5 * scale)
+        np.testing.assert_allclose(res.wrenches.ravel(), f_ref, atol=1e-2 * scale)
         checked += 1
     assert checked >= 10
 

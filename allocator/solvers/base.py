@@ -8,15 +8,24 @@ Standard form, in the scaled variables of the allocation problem:
 H is None for a linear programme (stage 1: the largest alpha). A backend object
 is made once per problem structure (n variables, m rows) and may keep warm
 state between calls: that is the control-loop hot path.
+
+Time: ``deadline`` (absolute ``time.perf_counter()`` seconds, or None) is set
+by the caller before a tick. A solve asked for past it answers "timeout" at
+once, a backend with a native limit gets the time left (and ``time_limit_s``
+when that is shorter), one without gets iteration caps, and every answer that
+comes back past the deadline becomes "timeout".
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from time import perf_counter
 
 import numpy as np
 
 BIG = 1e20  # stands for infinity where a solver wants finite numbers
+#: the least time limit handed to a solver (several read 0 as "no limit")
+MIN_LIMIT_S = 1e-6
 
 
 @dataclass
@@ -42,17 +51,39 @@ class Backend:
         self.n, self.m = n, m
         self.warm_start = warm_start
         self.time_limit_s = time_limit_s
+        #: absolute perf_counter() time after which answers are "timeout"; None: no deadline
+        self.deadline: float | None = None
 
     def solve(self, H, q, A, h, lb, ub) -> RawResult:
         """Solve; a backend that raises reports "failed" (errors are uniform)."""
+        deadline = self.deadline
+        if deadline is not None and perf_counter() >= deadline:
+            return RawResult(None, "timeout")
         try:
             if H is None:
                 if self.native_lp:
-                    return self._solve_lp(q, A, h, lb, ub)
-                return self._proximal_lp(q, A, h, lb, ub)
-            return self._solve_qp(H, q, A, h, lb, ub)
+                    res = self._solve_lp(q, A, h, lb, ub)
+                else:
+                    res = self._proximal_lp(q, A, h, lb, ub)
+            else:
+                res = self._solve_qp(H, q, A, h, lb, ub)
         except Exception:  # noqa: BLE001 - the allocator then diagnoses with HiGHS
-            return RawResult(None, "failed")
+            res = RawResult(None, "failed")
+        if deadline is not None and perf_counter() > deadline:
+            return RawResult(None, "timeout", res.iterations)
+        return res
+
+    def call_limit(self) -> float | None:
+        """Seconds a native time limit should allow this call: the shorter of
+        ``time_limit_s`` and the time left before ``deadline``; None: no limit."""
+        limit = self.time_limit_s
+        if self.deadline is not None:
+            left = self.deadline - perf_counter()
+            limit = left if limit is None else min(limit, left)
+        return None if limit is None else max(limit, MIN_LIMIT_S)
+
+    def past_deadline(self) -> bool:
+        return self.deadline is not None and perf_counter() > self.deadline
 
     def bind(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
         """Fix the simple bounds for the ``solve_bound`` calls that follow, and
@@ -94,6 +125,8 @@ class Backend:
         iterations = 0
         rows = self._prepare_rows(A, h, lb, ub)  # the same rows for every step
         for outer in range(max_outer):
+            if self.past_deadline():  # each step is bounded; the sequence is checked between them
+                return RawResult(None, "timeout", iterations)
             res = self._solve_prepared(H, q - rho * x, rows, outer == 0)
             iterations += res.iterations
             if res.status != "optimal":

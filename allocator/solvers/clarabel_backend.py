@@ -1,10 +1,14 @@
 """Clarabel, an interior-point conic solver (LP and QP natively)."""
 
+import math
+
 import clarabel
 import numpy as np
 from scipy import sparse
 
 from .base import Backend, RawResult
+
+MAX_ITER = 200  # Clarabel's default, stated: with time_limit it bounds every call
 
 
 class ClarabelBackend(Backend):
@@ -18,10 +22,11 @@ class ClarabelBackend(Backend):
         self._settings.tol_gap_abs = 1e-10
         self._settings.tol_gap_rel = 1e-10
         self._settings.tol_feas = 1e-10
-        if time_limit_s is not None:
-            self._settings.time_limit = time_limit_s
+        self._settings.max_iter = MAX_ITER
 
     def _solve_qp(self, H, q, A, h, lb, ub):
+        limit = self.call_limit()
+        self._settings.time_limit = math.inf if limit is None else limit
         finite_lb = np.isfinite(lb)
         finite_ub = np.isfinite(ub)
         eye = np.eye(self.n)

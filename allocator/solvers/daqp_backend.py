@@ -1,12 +1,15 @@
 """DAQP, a dual active-set solver (called directly, not through qpsolvers).
 A zero Hessian (stage 1) is handled by DAQP's own proximal iterations."""
 
+from time import perf_counter
+
 import daqp
 import numpy as np
 
 from .base import BIG, Backend, RawResult
 
 LP_SETTINGS = {"eps_prox": 1e-3}
+TIME_LIMIT_FLAG = -7  # DAQP's exit flag for its time_limit setting
 
 
 class DaqpBackend(Backend):
@@ -29,13 +32,22 @@ class DaqpBackend(Backend):
 
     def _call(self, H, q, A, settings):
         # DAQP reads sense and leaves it as it is (tests/test_fastpath.py): no reset
+        deadline = self.deadline
+        if deadline is not None or self.time_limit_s is not None:
+            if deadline is not None and perf_counter() >= deadline:
+                return RawResult(None, "timeout")
+            settings = {**settings, "time_limit": self.call_limit()}
         try:
             x, _, flag, info = daqp.solve(H, q, A, self._upper, self._lower, self._sense, **settings)
         except Exception:  # noqa: BLE001 - uniform: the allocator then diagnoses
             return RawResult(None, "failed")
         iters = info.get("iterations", 0) if isinstance(info, dict) else 0
+        if deadline is not None and perf_counter() > deadline:
+            return RawResult(None, "timeout", iters)
         if flag == 1 or flag == 2:  # 2: soft-optimal; x is a fresh array per call
             return RawResult(x, "optimal", iters)
+        if flag == TIME_LIMIT_FLAG:
+            return RawResult(None, "timeout", iters)
         return RawResult(None, "infeasible" if flag == -1 else "failed", iters)
 
     def bind(self, lb, ub):

@@ -5,6 +5,8 @@ import piqp
 
 from .base import Backend, RawResult
 
+MAX_ITER = 250  # PIQP's default
+
 
 class PiqpBackend(Backend):
     name = "piqp"
@@ -24,8 +26,9 @@ class PiqpBackend(Backend):
             s.verbose = False
             s.eps_abs = 1e-10
             s.eps_rel = 1e-10
-            if self.time_limit_s is not None:
-                s.max_iter = 1000
+            # PIQP has no time limit: the iteration cap bounds a call (benchmarks.solvers_bench
+            # .worst_case measures it on the largest legal problem)
+            s.max_iter = MAX_ITER
             self._solver.setup(H, q, None, None, A, h_l, h, lb, ub)
         else:
             self._solver.update(P=H, c=q, G=A, h_l=h_l, h_u=h, x_l=lb, x_u=ub)

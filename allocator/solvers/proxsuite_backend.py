@@ -8,7 +8,10 @@ import proxsuite
 
 from .base import Backend, RawResult, finite
 
-MAX_ITER = 2000
+# ProxQP has no time limit: these caps bound a call (outer x inner iterations; the
+# allocator diagnoses a capped solve, so slow infeasibility detection is not needed)
+MAX_ITER = 100
+MAX_ITER_IN = 30
 
 
 class ProxsuiteBackend(Backend):
@@ -34,6 +37,7 @@ class ProxsuiteBackend(Backend):
         # these problems take tens of iterations; a cap keeps a badly scaled one from
         # holding the GIL for minutes (ProxQP has no time limit of its own)
         qp.settings.max_iter = MAX_ITER
+        qp.settings.max_iter_in = MAX_ITER_IN
         qp.init(H, q, None, None, A, -np.full(self.m, 1e20), h, lb, ub)
         self._qp = qp
 
