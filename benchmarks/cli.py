@@ -194,6 +194,10 @@ def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option(DEFAULT
         for run in ("analytic", "qp"):
             runs.append(measure_real_time_factor("paper", run, duration, solver, repeats=repeats))
             bar.update(1)
+    for r in runs:
+        typer.echo(f"paper/{r['run']}: {r['real_time_factor']:.1f}x real time, {r['us_per_tick']:.1f} us/tick "
+                   f"(load average {r.get('load_average_1min', float('nan')):.2f} before, "
+                   f"{r.get('load_average_end', float('nan')):.2f} after)")
     _end(meta)
     res = {"runs": runs}
     report.sim_plot(res, out / "sim.png")

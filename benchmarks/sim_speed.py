@@ -1,12 +1,12 @@
 """Speed of the MuJoCo validation loop: the ``paper`` scenario (120 s at 1 kHz) with the QP
-deciding alpha every tick. Target: >= 15x real time (120 s in <= 8 s) on a 2-core machine.
+deciding alpha every tick (``Allocator.allocate`` each tick). Target: >= 30x real time on a quiet
+machine; the load average is printed with every figure.
 
     .venv/bin/python benchmarks/sim_speed.py [--duration 120] [--repeats 3] [--solver daqp]
-                                             [--run qp] [--numpy] [--json]
+                                             [--run qp] [--json]
 
-Prints the wall time, real-time factor and microseconds per tick. ``--numpy`` times the
-reference loop (numpy, ``allocator.Allocator.allocate`` every tick) for comparison;
-COOPLOAD_NO_KERNEL=1 times the numpy hot path (sim/hotpath.py) without the compiled kernel.
+Prints the wall time, real-time factor and microseconds per tick, and which path the allocator
+runs (COOPLOAD_NO_KERNEL=1: its numpy path).
 """
 
 from __future__ import annotations
@@ -27,19 +27,18 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="runs; the best is reported (default 3)")
     ap.add_argument("--solver", default="daqp")
     ap.add_argument("--run", default="qp", choices=("none", "analytic", "qp"))
-    ap.add_argument("--numpy", action="store_true", help="time the reference loop (Allocator.allocate every tick)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     a = ap.parse_args(argv)
     if a.duration <= 0 or a.repeats < 1:
         ap.error("--duration must be > 0 and --repeats >= 1")
-    r = measure_real_time_factor("paper", a.run, a.duration, a.solver, fast=not a.numpy, repeats=a.repeats)
+    r = measure_real_time_factor("paper", a.run, a.duration, a.solver, repeats=a.repeats)
     if a.json:
         print(json.dumps(r, indent=2))
     else:
-        path = "compiled kernel" if r["kernel"] else "numpy"
-        print(f"paper/{a.run} ({path}, solver {a.solver}): {r['sim_time_s']:.0f} s simulated in "
-              f"{r['wall_time_s']:.2f} s (best of {a.repeats}) -> {r['real_time_factor']:.1f}x real time, "
-              f"{r['us_per_tick']:.1f} us/tick on {r['cpu_count']} cores (load average {r['load_average_1min']:.1f})")
+        print(f"paper/{a.run} (allocator {r['allocator_path']}, solver {a.solver}): {r['sim_time_s']:.0f} s "
+              f"simulated in {r['wall_time_s']:.2f} s (best of {a.repeats}) -> {r['real_time_factor']:.1f}x real "
+              f"time, {r['us_per_tick']:.1f} us/tick on {r['cpu_count']} cores (load average "
+              f"{r['load_average_1min']:.2f} before, {r['load_average_end']:.2f} after)")
     return 0
 
 

@@ -3,9 +3,9 @@
 sim/ imports allocator/; allocator/ never imports sim/. Modules:
 
 * scene.py: the MjSpec-composed scene, the Pinocchio arm models, IK, grasp welds;
-* controller.py: object computed-torque control, allocation, low-level torques;
-* hotpath.py / _kernel.c / kernel.py: the same tick arithmetic at loop speed;
+* controller.py: object computed-torque control, ``Allocator.allocate`` every tick, low-level torques;
 * observer.py: the momentum observer (eqs. 3-4);
+* weld.py: the internal wrench measured from MuJoCo's grasp-weld forces;
 * scenarios.py: paper, link, limits, fragile and the 1 kHz loop;
 * metrics.py, plots.py, render.py, experiment.py: outputs; cli.py: ``coopload simulate``;
 * bench.py: ``measure_real_time_factor`` for benchmarks/sim_speed.py.

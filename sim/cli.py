@@ -17,8 +17,6 @@ def register(app: typer.Typer) -> None:
                                        "ends at min(90, duration))."),
         solver: str = typer.Option("daqp", "--solver", help="QP backend for the qp runs."),
         frames: bool = typer.Option(True, "--frames/--no-frames", help="Offscreen renders (MUJOCO_GL=egl)."),
-        reference: bool = typer.Option(False, "--reference", help="Call allocator.Allocator.allocate every "
-                                       "tick instead of the specialised hot path (same numbers, slower)."),
     ):
         """Run a validation scenario in MuJoCo (two iiwa14 arms holding a rod, 1 kHz)."""
         import os
@@ -34,7 +32,7 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(2)
         run_list = [r.strip() for r in runs.split(",") if r.strip()] if runs else None
         try:
-            metrics = run(scenario, out, run_list, duration, solver, frames=frames, fast=not reference)
+            metrics = run(scenario, out, run_list, duration, solver, frames=frames)
         except ScenarioError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)

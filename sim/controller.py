@@ -1,4 +1,4 @@
-"""The paper's controller (eqs. 19-22) on the dual-arm scene.
+"""The paper's controller (eqs. 19-22) on the multi-arm scene.
 
 High level (object, world axes, at the COM):
 
@@ -10,10 +10,13 @@ stiffness and damping [N*m/rad, N*m*s/rad] and divided by the rod's principal
 inertia: M_o xdd_r then gives the same stiffness on every axis. Scalar
 acceleration gains would leave roll (I_xx = 9.2e-4 kg m^2, 200x less than
 pitch) with almost no stiffness against the arms' own inertia, and it swings.
+With R_d = I the rotational part is
 
-Load distribution (17)/(21): ``allocator.Allocator`` -- method ``analytic``
-(alpha given: 0 = no compensation, 1 = the paper) or ``qp`` (alpha* decided
-each tick under the torque and internal-stress limits).
+    F_o,rot = -k_rot e_r + R (-d_rot w + w x I_o w),     w = R^T omega (object axes).
+
+Load distribution (17)/(21): ``allocator.Allocator.allocate`` every tick --
+method ``analytic`` (alpha given: 0 = no compensation, 1 = the paper) or ``qp``
+(alpha* decided each tick under the torque and internal-stress limits).
 
 Low level (22), per arm, Pinocchio dynamics of the same MJCF:
 
@@ -23,6 +26,9 @@ P_i = I - J_i^T (J_i J_i^T)^-1 J_i, the projector onto null(J_i): it makes no
 end-effector wrench, and it settles the redundant arm's self-motion. The
 null-space term is handed to the allocator as part of the bias b_i, so the
 QP's torque limits hold for the torque actually commanded.
+
+Any number of arms and joints per arm: the arms' (J_i J_i^T) solves run as one
+block-diagonal Cholesky solve, the arms' posture terms as one vector.
 """
 
 from __future__ import annotations
@@ -31,13 +37,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dposv
 
 from allocator import Allocator, ArmConfig
 
-from .hotpath import TwoArmAllocation, cross
-from .scene import N_JOINTS, Scene
-
-G = 9.81
+from .scene import Scene
 
 
 @dataclass
@@ -66,112 +70,167 @@ def min_jerk(t: float, t_move: float):
     return s, ds, dds
 
 
+def cross(a, b):
+    """3-vector cross product (np.cross costs ~15 us a call on 3-vectors)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 class Controller:
-    """Computes the 14 motor torques from the measured state, once per tick.
+    """Computes every arm's motor torques from the measured state, once per tick.
 
     ``alpha``: the fixed alpha for method ``analytic`` (0 = none, 1 = full).
     ``internal_limit``: ((fx, fy, fz), (tx, ty, tz)) object axes, for the QP.
-    ``fast``: True uses sim.hotpath (the allocator's backend and ratio test,
-    specialised to this structure); False calls ``allocator.Allocator.allocate``
-    every tick (the reference, ~4x slower). Both give the same alpha and torques.
+    ``compensates``: per arm (default: every arm but the first, the pushed one).
     """
 
     def __init__(self, scene: Scene, method: str = "qp", alpha: float = 1.0, solver: str = "daqp",
-                 gains: Gains | None = None, t_move: float = 8.0, internal_limit=None, fast: bool = True):
+                 gains: Gains | None = None, t_move: float = 8.0, internal_limit=None, compensates=None):
         self.scene = scene
-        self.gains = gains or Gains()
+        self.gains = g = gains or Gains()
         self.method = method
         self.alpha = alpha
         self.t_move = t_move
-        self.fast = fast
         cfg = scene.cfg
         self.p_start = np.array(cfg.com_start, dtype=float)
         self.p_goal = np.array(cfg.com_goal, dtype=float)
         self.delta = self.p_goal - self.p_start
         self.mass = scene.rod_mass
         self.inertia = scene.rod_inertia  # principal, object axes (box: principal = object axes)
-        g = self.gains
-        self.kp_rot = g.k_rot / self.inertia  # per object axis [1/s^2]
-        self.kd_rot = g.d_rot / self.inertia
-        arms = [ArmConfig(name=a.name, compensates=(i == 1), n_joints=N_JOINTS,
-                          torque_limit=tuple(float(x) for x in a.torque_limit))
-                for i, a in enumerate(scene.arms)]
-        self.allocator = Allocator(arms, method=method, solver=solver, internal_limit=internal_limit)
-        self.hot = TwoArmAllocation(scene.arms[1].torque_limit, internal_limit, method, solver)
-        self.q_posture = [q.copy() for q in scene.configuration(cfg.com_goal)]
-        self.fallbacks = 0  # ticks the hot path handed to Allocator.allocate
-        self._gram = np.zeros((2, 6, 6))
-        self._rhs = np.zeros((2, 6, 2))
+        self.up = -np.array(scene.model.opt.gravity, dtype=float)  # -g [m/s^2]: what holding the rod takes
+        arms = scene.arms
+        self.k = len(arms)
+        comp = [i > 0 for i in range(self.k)] if compensates is None else list(compensates)
+        self.allocator = Allocator(
+            [ArmConfig(name=a.name, compensates=bool(c), n_joints=len(a.torque_limit),
+                       torque_limit=tuple(float(x) for x in a.torque_limit)) for a, c in zip(arms, comp)],
+            method=method, solver=solver, internal_limit=internal_limit)
+        self.alpha_fixed = float(alpha) if method == "analytic" else None
+        # joints of all arms stacked (arm order); the block-diagonal Jacobian of all arms
+        self.n_joints = [a.model.nv for a in arms]
+        self.jslice = []
+        o = 0
+        for n in self.n_joints:
+            self.jslice.append(slice(o, o + n))
+            o += n
+        self.n_total = o
+        self.q_posture = np.concatenate(scene.configuration(cfg.com_goal))
+        self._kq0 = g.null_kp * self.q_posture
+        self._jblk = np.zeros((6 * self.k, self.n_total))
+        self._jviews = [self._jblk[6 * i : 6 * i + 6, s] for i, s in enumerate(self.jslice)]
+        self._nle = np.zeros(self.n_total)
+        self._nle_views = [self._nle[s] for s in self.jslice]
+        self._rhs2 = np.zeros((6 * self.k, 2))
+        self._zero_ext = np.zeros((self.k, 6))
+        self._lwa = pin.LOCAL_WORLD_ALIGNED
+        # after the move the reference is constant: F_o's linear feed-forward m (a_d + kd v_d + g)
+        self._ff_static = self.mass * self.up
+        self._pd_static = self.p_goal.copy()
+        self._mkp = self.mass * g.kp_lin
+        self._mkd = self.mass * g.kd_lin
+        self._pd_static_l = self.p_goal.tolist()
+        self._ff_static_l = self._ff_static.tolist()
+        self._delta_l, self._p_start_l = self.delta.tolist(), self.p_start.tolist()
+        self._inertia_l = self.inertia.tolist()
+        self._bias = np.zeros(self.n_total)
+        self._bias_views = [self._bias[s] for s in self.jslice]
+        self._jacs = [None] * self.k
 
     def reference(self, t: float):
         s, ds, dds = min_jerk(t, self.t_move)
         return self.p_start + s * self.delta, ds * self.delta, dds * self.delta
 
-    def object_wrench(self, t, pos, rot, vel, omega) -> tuple[np.ndarray, np.ndarray]:
-        """F_o^d (world axes, at the COM) and the pose error (6: m, rad, world axes)."""
-        g = self.gains
-        p_d, v_d, a_d = self.reference(t)
-        e = np.empty(6)
-        e[:3] = pos - p_d
-        e[3:] = pin.log3(rot)  # R_d = I: log(R R_d^T), world axes
-        f = np.empty(6)
-        f[:3] = self.mass * (a_d - g.kd_lin * (vel - v_d) - g.kp_lin * e[:3])
-        f[2] += self.mass * G
-        w_o = omega @ rot  # R^T omega, object axes
-        # M_o xdd_r with the rotational gains scaled by the inertia, plus omega x I omega
-        f[3:] = rot @ (self.inertia * (-self.kd_rot * w_o - self.kp_rot * (e[3:] @ rot))) \
-            + cross(omega, rot @ (self.inertia * w_o))
-        return f, e
+    def object_wrench(self, t, pos, rot, vel, w_body):
+        """F_o^d (world axes, at the COM) and the pose error (6: m, rad, world axes).
 
-    def _pin(self, arm, q, dq):
-        m, d = arm.model, arm.data
-        pin.computeJointJacobians(m, d, q)
-        pin.updateFramePlacements(m, d)
-        jac = pin.getFrameJacobian(m, d, arm.frame, pin.LOCAL_WORLD_ALIGNED)
-        nle = pin.nonLinearEffects(m, d, q, dq)
-        return jac, d.oMf[arm.frame].translation + arm.base, nle
-
-    def compute(self, t, qs, dqs, pos, rot, vel, omega, f_ext1=None, tau_ext1=None):
-        """One tick. qs, dqs: per arm (7,). pos, rot, vel, omega: rod COM state, world axes.
-
-        f_ext1: the disturbance wrench the controller is told at arm-1's grasp
-        point (6, world axes); or tau_ext1: arm-1's estimated external joint
-        torque (7), mapped to F_1^ext = (J_1^T)^+ tau_ext1 with this tick's J_1.
-        Returns (torques (14,), alpha, internal (2, 6) object axes, error (6,),
-        F_1^ext used (6,), status).
+        pos, vel: COM position and velocity (world); rot: object to world;
+        w_body: angular velocity in object axes (MuJoCo's free-joint qvel).
         """
-        f_o, err = self.object_wrench(t, pos, rot, vel, omega)
+        # 3-vector arithmetic on Python floats: a numpy call costs more than the flops it saves
         g = self.gains
-        j1, p1, n1 = self._pin(self.scene.arms[0], qs[0], dqs[0])
-        j2, p2, n2 = self._pin(self.scene.arms[1], qs[1], dqs[1])
-        t01 = -g.null_kp * (qs[0] - self.q_posture[0]) - g.null_kd * dqs[0]
-        t02 = -g.null_kp * (qs[1] - self.q_posture[1]) - g.null_kd * dqs[1]
-        # one batched solve: (J J^T)^-1 J tau0 per arm (null-space projection), and (J_1^T)^+ tau_ext
-        gram, rhs = self._gram, self._rhs
-        gram[0] = j1 @ j1.T
-        gram[1] = j2 @ j2.T
-        rhs[0, :, 0] = j1 @ t01
-        rhs[1, :, 0] = j2 @ t02
-        if tau_ext1 is not None:
-            rhs[0, :, 1] = j1 @ tau_ext1
-        x = np.linalg.solve(gram, rhs)
-        b1 = n1 + t01 - j1.T @ x[0, :, 0]  # C dq + g + P tau0
-        b2 = n2 + t02 - j2.T @ x[1, :, 0]
-        if tau_ext1 is not None:
-            f1 = x[0, :, 1].copy()
-        elif f_ext1 is not None:
-            f1 = np.asarray(f_ext1, dtype=float)
+        if t >= self.t_move:
+            pdx, pdy, pdz = self._pd_static_l
+            ffx, ffy, ffz = self._ff_static_l
         else:
-            f1 = np.zeros(6)
-        r1, r2 = p1 - pos, p2 - pos
-        alpha_fixed = self.alpha if self.method == "analytic" else None
-        if self.fast:
-            alpha, _, tau1, tau2, internal, ok = self.hot.solve(
-                f_o, r1, r2, f1, j1, j2, b1, b2, rot, 1.0 if alpha_fixed is None else alpha_fixed)
-            if ok:
-                return np.concatenate([tau1, tau2]), alpha, internal, err, f1, "optimal"
-            self.fallbacks += 1
-        dist = np.zeros((2, 6))
-        dist[0] = f1
-        res = self.allocator.allocate(f_o, [r1, r2], dist, [j1, j2], [b1, b2], rot, alpha=alpha_fixed)
-        return np.concatenate(res.torques), float(res.alpha), res.internal, err, f1, res.status
+            s, ds, dds = min_jerk(t, self.t_move)
+            (dx, dy, dz), (sx, sy, sz) = self._delta_l, self._p_start_l
+            c = self.mass * dds + self._mkd * ds
+            ux, uy, uz = self._ff_static_l
+            pdx, pdy, pdz = sx + s * dx, sy + s * dy, sz + s * dz
+            ffx, ffy, ffz = c * dx + ux, c * dy + uy, c * dz + uz
+        px, py, pz = pos.tolist()
+        vx, vy, vz = vel.tolist()
+        wx, wy, wz = w_body.tolist()
+        e_r = pin.log3(rot)  # R_d = I: log(R R_d^T), world axes
+        rx, ry, rz = e_r.tolist()
+        ex, ey, ez = px - pdx, py - pdy, pz - pdz
+        mkd, mkp, kr, dr = self._mkd, self._mkp, g.k_rot, g.d_rot
+        ix, iy, iz = self._inertia_l
+        # c = w x (I w) - d_rot w, object axes; F_rot = R c - k_rot e_r
+        cx = wy * iz * wz - wz * iy * wy - dr * wx
+        cy = wz * ix * wx - wx * iz * wz - dr * wy
+        cz = wx * iy * wy - wy * ix * wx - dr * wz
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot.tolist()
+        f = np.array([ffx - mkd * vx - mkp * ex, ffy - mkd * vy - mkp * ey, ffz - mkd * vz - mkp * ez,
+                      r00 * cx + r01 * cy + r02 * cz - kr * rx, r10 * cx + r11 * cy + r12 * cz - kr * ry,
+                      r20 * cx + r21 * cy + r22 * cz - kr * rz])
+        return f, np.array([ex, ey, ez, rx, ry, rz])
+
+    def compute(self, t, qs, dqs, pos, rot, vel, w_body, flanges, f_ext=None, tau_ext=None, q_all=None,
+                dq_all=None):
+        """One tick: returns (the Allocation, pose error (6,), F^ext used (K, 6), grasps (K, 3)).
+
+        qs, dqs: per arm joint positions/velocities (q_all, dq_all: the same
+        stacked, when the caller has them as one array); pos, rot, vel, w_body:
+        the rod state (see ``object_wrench``); flanges: (K, 3) grasp points,
+        world. f_ext: (K, 6) disturbance wrenches the controller is told (world
+        axes, at the grasp points) or None; tau_ext: per arm None or an
+        estimated external joint torque, mapped to F_i^ext = (J_i^T)^+ tau_ext,i
+        with this tick's J_i (it replaces that arm's row of f_ext). The
+        Allocation's torques are the motor torques tau_i.
+        """
+        f_o, err = self.object_wrench(t, pos, rot, vel, w_body)
+        g = self.gains
+        cfj, nle, lwa = pin.computeFrameJacobian, pin.nonLinearEffects, self._lwa
+        jacs = self._jacs
+        for i, a in enumerate(self.scene.arms):
+            q = qs[i]
+            jac = cfj(a.model, a.data, q, a.frame, lwa)  # forward kinematics + flange Jacobian
+            self._jviews[i][...] = jac
+            self._nle_views[i][...] = nle(a.model, a.data, q, dqs[i])
+            jacs[i] = jac
+        if q_all is None:
+            q_all = np.concatenate(qs) if self.k > 1 else qs[0]
+            dq_all = np.concatenate(dqs) if self.k > 1 else dqs[0]
+        tau0 = self._kq0 - g.null_kp * q_all - g.null_kd * dq_all  # posture torque, every arm
+        jb = self._jblk
+        gram = jb.dot(jb.T)  # block diagonal: one Cholesky solve for every arm's (J J^T)^-1
+        if tau_ext is None:
+            _, x, info = dposv(gram, jb.dot(tau0))
+            x0 = x
+        else:
+            rhs = self._rhs2
+            rhs[:, 0] = jb.dot(tau0)
+            t_ext = np.zeros(self.n_total)
+            for i, te in enumerate(tau_ext):
+                if te is not None:
+                    t_ext[self.jslice[i]] = te
+            rhs[:, 1] = jb.dot(t_ext)
+            _, x, info = dposv(gram, rhs)
+            x0 = x[:, 0]
+        if info:
+            raise np.linalg.LinAlgError(f"J J^T singular at t = {t:.3f} s (an arm at a singularity)")
+        bias = self._bias  # C dq + g + P tau0, every arm (the allocator reads it in this call)
+        np.add(self._nle, tau0, out=bias)
+        bias -= jb.T.dot(x0)
+        if tau_ext is not None:
+            f_ext = (self._zero_ext if f_ext is None else np.array(f_ext, dtype=float)).copy()
+            for i, te in enumerate(tau_ext):
+                if te is not None:
+                    f_ext[i] = x[6 * i : 6 * i + 6, 1]
+        elif f_ext is None:
+            f_ext = self._zero_ext
+        grasps = flanges - pos
+        res = self.allocator.allocate(f_o, grasps, f_ext, jacs, self._bias_views, rot, alpha=self.alpha_fixed)
+        return res, err, f_ext, grasps

@@ -48,7 +48,7 @@ def _frame_times(sc: Scenario) -> dict:
 
 
 def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", frames: bool = True,
-        progress: bool = True, fast: bool = True) -> dict:
+        progress: bool = True) -> dict:
     """Run scenario ``name`` into directory ``out``; returns the metrics dict (also written)."""
     sc = configure(name, runs, duration)
     os.makedirs(out, exist_ok=True)
@@ -59,7 +59,7 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
         bar = tqdm(total=sc.duration * len(sc.runs), unit="sim s", desc=f"{sc.name}",
                    bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]")
     for spec in sc.runs:
-        sim = Simulation(sc, spec, solver=solver, fast=fast)
+        sim = Simulation(sc, spec, solver=solver)
         grab = None
         if frames:
             from .render import FrameGrabber
@@ -89,8 +89,6 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
     metrics = {"scenario": sc.params(sims[0].scene.cfg) | {"solver": solver,
                                                            "runs": [r.name for r in sc.runs]},
                "runs": {r.spec.name: run_metrics(sc, r, limits) for r in results}}
-    for r, sim in zip(results, sims):
-        metrics["runs"][r.spec.name]["hot_path_fallback_ticks"] = sim.ctrl.fallbacks
     m = metrics["runs"]
     if "none" in m:
         metrics["reduction_vs_none"] = {
@@ -116,6 +114,7 @@ def _csv(path, results, limits):
                 "alpha"] + [f"tau_arm{a}_j{j}_Nm" for a in (1, 2) for j in range(1, 8)] + \
                ["max_torque_ratio_arm1", "max_torque_ratio_arm2"] + \
                [f"internal_arm{a}_{c}" for a in (1, 2) for c in ("fx", "fy", "fz", "tx", "ty", "tz")] + \
+               [f"internal_measured_arm{a}_{c}" for a in (1, 2) for c in ("fx", "fy", "fz", "tx", "ty", "tz")] + \
                [f"f1_ext_used_{c}" for c in ("fx", "fy", "fz", "tx", "ty", "tz")]
         has_obs = any(r.tau_ext_true is not None for r in results)
         if has_obs:
@@ -126,7 +125,8 @@ def _csv(path, results, limits):
             ratio = np.abs(r.torque[idx]) / lim
             cols = [r.t[idx, None], r.error[idx], r.alpha[idx, None], r.torque[idx],
                     ratio[:, :7].max(1)[:, None], ratio[:, 7:].max(1)[:, None],
-                    r.internal[idx].reshape(len(idx), 12), r.f_ext_used[idx]]
+                    r.internal[idx].reshape(len(idx), 12), r.internal_measured[idx].reshape(len(idx), 12),
+                    r.f_ext_used[idx]]
             if has_obs:
                 cols += [r.tau_ext_true[idx], r.tau_ext_est[idx]]
             block = np.hstack(cols)

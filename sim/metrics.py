@@ -34,7 +34,9 @@ def run_metrics(sc: Scenario, r: RunResult, torque_limits) -> dict:
         "max_abs_error": _axes(np.max(np.abs(e), axis=0)),
         "rms_error": _axes(np.sqrt(np.mean(e**2, axis=0))),
         "error_at_push": _axes(r.error[k_push]),
-        "alpha": {"min": float(a.min()), "mean": float(a.mean()), "max": float(a.max())},
+        # NaN alpha (infeasible ticks) is left out of the statistics and counted
+        "alpha": {"min": float(np.nanmin(a)), "mean": float(np.nanmean(a)), "max": float(np.nanmax(a)),
+                  "infeasible_ticks": int(np.isnan(a).sum())},
         "max_torque_ratio": {"arm1": float(ratio[:, :7].max()), "arm2": float(ratio[:, 7:].max())},
         "max_applied_torque_ratio": {"arm1": float(applied_ratio[:, :7].max()),
                                      "arm2": float(applied_ratio[:, 7:].max())},
@@ -46,6 +48,12 @@ def run_metrics(sc: Scenario, r: RunResult, torque_limits) -> dict:
                   "torque": np.max(np.abs(r.internal[:, i, 3:]), axis=0).tolist(),
                   "frame": "object axes"}
             for i, arm in enumerate(("arm1", "arm2"))},
+        "max_internal_measured": {
+            arm: {"force": np.max(np.abs(r.internal_measured[:, i, :3]), axis=0).tolist(),
+                  "torque": np.max(np.abs(r.internal_measured[:, i, 3:]), axis=0).tolist(),
+                  "frame": "object axes"}
+            for i, arm in enumerate(("arm1", "arm2"))},
+        "internal_steady_state": internal_agreement(sc, r),
         "allocation_not_optimal_ticks": int(r.status.sum()),
         "wall_time_s": r.wall_time_s,
         "sim_time_s": float(len(t) * (t[1] - t[0])),
@@ -76,6 +84,42 @@ def run_metrics(sc: Scenario, r: RunResult, torque_limits) -> dict:
         ref = np.linalg.norm(r.tau_ext_true[k0:k1], axis=1).max()
         below = np.flatnonzero(dd > 0.05 * ref)
         out["observer"]["time_to_5pct_s"] = float((below[-1] + 1) * (t[1] - t[0])) if len(below) else 0.0
+    return out
+
+
+STEADY_S = 1.0  # steady state: the last second of the push
+
+
+def internal_agreement(sc: Scenario, r: RunResult) -> dict:
+    """Measured (MuJoCo's weld forces) against predicted (the allocator) internal wrench in steady state.
+
+    Means over the last STEADY_S of the push, per arm, object axes. The relative
+    difference of a block is |measured - predicted| / |predicted| (Euclidean
+    norm of the 3-vector force or torque); ``max_relative_difference`` is the
+    largest over the arms' force and torque blocks whose prediction is above
+    1e-6 of the largest prediction (a block predicted ~0 has no relative scale).
+    """
+    t = r.t
+    t1 = min(sc.push_end, t[-1] + (t[1] - t[0]))
+    sel = (t >= t1 - STEADY_S) & (t < t1)
+    meas = r.internal_measured[sel].mean(axis=0)
+    pred = r.internal[sel].mean(axis=0)
+    out = {"window_s": [float(t1 - STEADY_S), float(t1)], "frame": "object axes", "arms": {}}
+    scale = max(float(np.max(np.abs(pred))), 1e-300)
+    worst = 0.0
+    for i, arm in enumerate(("arm1", "arm2")):
+        entry = {"measured": {"force": meas[i, :3].tolist(), "torque": meas[i, 3:].tolist()},
+                 "predicted": {"force": pred[i, :3].tolist(), "torque": pred[i, 3:].tolist()}}
+        for part, s in (("force", slice(0, 3)), ("torque", slice(3, 6))):
+            ref = float(np.linalg.norm(pred[i, s]))
+            diff = float(np.linalg.norm(meas[i, s] - pred[i, s]))
+            rel = diff / ref if ref > 1e-6 * scale else None
+            entry[f"{part}_abs_difference"] = diff
+            entry[f"{part}_relative_difference"] = rel
+            if rel is not None:
+                worst = max(worst, rel)
+        out["arms"][arm] = entry
+    out["max_relative_difference"] = worst
     return out
 
 

@@ -75,23 +75,30 @@ def torques(sc, results, limits, path):
 
 
 def internal(sc, results, path):
-    """Internal wrench of each arm (object axes) against the limit, the components the limit bounds."""
+    """Internal wrench of each arm (object axes) against the limit, the components the limit bounds:
+    the allocator's prediction (solid) and the welds' measured wrench (dashed)."""
     lim = sc.internal_limit
     comps = [(0, 2, "arm1 f_z [N]"), (0, 4, "arm1 m_y [N m]"), (1, 2, "arm2 f_z [N]"), (1, 4, "arm2 m_y [N m]")]
     fig, axs = plt.subplots(2, 2, figsize=(10, 5), sharex=True)
     for ax, (arm, c, label) in zip(axs.ravel(), comps):
         _shade(ax, sc)
         for r in results:
-            ax.plot(r.t[::STEP], np.abs(r.internal[::STEP, arm, c]), color=COLORS.get(r.spec.name), label=r.spec.name)
+            color = COLORS.get(r.spec.name)
+            ax.plot(r.t[::STEP], np.abs(r.internal[::STEP, arm, c]), color=color, lw=1.5,
+                    label=f"{r.spec.name} predicted")
+            ax.plot(r.t[::STEP], np.abs(r.internal_measured[::STEP, arm, c]), color=color, ls="--", lw=1,
+                    label=f"{r.spec.name} measured (welds)")
         if lim is not None:
             bound = (lim[0] + lim[1])[c]
             if np.isfinite(bound):
                 ax.axhline(bound, color="k", lw=1, label="limit")
         ax.set_ylabel(f"|{label}|", fontsize=8)
         ax.grid(alpha=0.3)
-    axs[0, 0].legend(fontsize=7)
+    axs[0, 0].legend(fontsize=6)
     for ax in axs[-1]:
         ax.set_xlabel("t [s]")
+    fig.suptitle(f"{sc.name}: internal wrench, allocator prediction (solid) and MuJoCo weld forces (dashed)",
+                 fontsize=9)
     _save(fig, path)
 
 

@@ -28,12 +28,11 @@ from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
-import pinocchio as pin
 
-from .controller import Controller, Gains
-from .hotpath import cross
+from .controller import Controller, Gains, cross
 from .observer import MomentumObserver
-from .scene import N_JOINTS, RATINGS, Scene, SceneConfig
+from .scene import RATINGS, Scene, SceneConfig
+from .weld import WeldProbe, grasp_wrenches, internal_object_axes
 
 PUSH_FORCE = (0.0, 0.0, 25.0)  # [N], world axes
 LINK_PUSH_BODY = "arm1/link4"
@@ -135,14 +134,17 @@ class RunResult:
     spec: RunSpec
     t: np.ndarray
     error: np.ndarray  # (n, 6): COM position error [m], rotation-vector error [rad], world axes
-    alpha: np.ndarray
+    alpha: np.ndarray  # (n,) NaN on ticks the allocator found infeasible
     torque: np.ndarray  # (n, 14) commanded torque [N*m]
     applied: np.ndarray  # (n, 14) torque MuJoCo applied (clipped to its ctrlrange) [N*m]
-    internal: np.ndarray  # (n, 2, 6): allocator's internal wrench, object axes
+    internal: np.ndarray  # (n, 2, 6): the allocator's internal wrench (prediction), object axes
+    internal_measured: np.ndarray  # (n, 2, 6): (I - G^W G) of the welds' wrenches on the rod, object axes
+    weld_wrench: np.ndarray  # (n, 2, 6): wrench each weld applies to the rod, world axes, at its grasp point
+    grasps: np.ndarray  # (n, 2, 3): r_i, COM to grasp point, world axes [m]
     f_ext_used: np.ndarray  # (n, 6): F_1^ext given to the allocator
     tau_ext_true: np.ndarray | None  # (n, 7) J_c^T f on arm-1 (link scenario)
     tau_ext_est: np.ndarray | None  # (n, 7) observer residual r
-    status: np.ndarray  # (n,) allocator status != optimal marks
+    status: np.ndarray  # (n,) True where the allocator's status was not optimal
     wall_time_s: float
     frames: dict = field(default_factory=dict)
 
@@ -150,15 +152,14 @@ class RunResult:
 class Simulation:
     """One run of a scenario on a fresh scene."""
 
-    def __init__(self, scenario: Scenario, run: RunSpec, solver: str = "daqp", scene: Scene | None = None,
-                 fast: bool = True):
+    def __init__(self, scenario: Scenario, run: RunSpec, solver: str = "daqp", scene: Scene | None = None):
         self.scenario = scenario
         self.run = run
         cfg = SceneConfig(torque_limits=scenario.torque_limits)
         self.scene = scene if scene is not None else Scene(cfg)
         self.ctrl = Controller(self.scene, method=run.method, alpha=run.alpha, solver=solver,
                                gains=scenario.gains, t_move=scenario.t_move,
-                               internal_limit=scenario.internal_limit, fast=fast)
+                               internal_limit=scenario.internal_limit)
         m = self.scene.model
         self.flange_site = m.site("arm1/flange").id
         self.push_body = m.body(LINK_PUSH_BODY).id if scenario.push_at == "link4" else self.scene.link7[0]
@@ -172,238 +173,133 @@ class Simulation:
         return d.site_xpos[self.flange_site].copy()
 
     def execute(self, duration: float | None = None, progress=None, render=None) -> RunResult:
-        """Run the loop. ``render(t, data)`` is called once per tick when given (for frames).
+        """Run the loop: mj_step1 -> controller (Allocator.allocate) -> mj_step2, every tick.
 
-        With ``fast`` and a C compiler the per-tick arithmetic runs in sim/_kernel.c
-        (same equations as the numpy path); otherwise in numpy.
+        ``render(t, data)`` is called once per tick when given (for frames).
         """
         duration = self.scenario.duration if duration is None else duration
-        self.used_kernel = False
-        if self.ctrl.fast:
-            from .kernel import load
-            lib = load()
-            if lib is not None:
-                self.used_kernel = True
-                return self._execute_kernel(lib, duration, progress, render)
-        return self._execute_python(duration, progress, render)
-
-    def _execute_kernel(self, lib, duration: float, progress=None, render=None) -> RunResult:
-        """The loop with the compiled kernel: Pinocchio in Python, the arithmetic in C."""
-        from allocator.core import _ratio_test
-
-        from .kernel import REC, KernelBuffer
-
         sc, scene, ctrl = self.scenario, self.scene, self.ctrl
         m, d = scene.model, scene.data
         scene.reset()
         dt = m.opt.timestep
         n = int(round(duration / dt))
-        a1, a2 = scene.arms
+        arms = scene.arms
+        k_arms = len(arms)
+        a1 = arms[0]
+        nj = [len(a.torque_limit) for a in arms]
         link = sc.push_at == "link4"
-        buf = KernelBuffer()
-        g = ctrl.gains
-        for name, val in (("qadr1", a1.qadr), ("qadr2", a2.qadr), ("dadr1", a1.dadr), ("dadr2", a2.dadr),
-                          ("rod_dadr", scene.rod_dadr), ("t_move", ctrl.t_move), ("p_start", ctrl.p_start),
-                          ("delta", ctrl.delta), ("mass", ctrl.mass), ("inertia", ctrl.inertia),
-                          ("kp_lin", g.kp_lin), ("kd_lin", g.kd_lin), ("kp_rot", ctrl.kp_rot),
-                          ("kd_rot", ctrl.kd_rot), ("null_kp", g.null_kp), ("null_kd", g.null_kd),
-                          ("qpost1", ctrl.q_posture[0]), ("qpost2", ctrl.q_posture[1]),
-                          ("tq_bound", a2.torque_limit), ("in_bound", np.inf), ("use_tau_ext", float(link)),
-                          ("obs_on", float(link)), ("obs_gain", sc.observer_gain), ("dt", dt),
-                          ("site1", m.site(f"{a1.name}/flange").id), ("site2", m.site(f"{a2.name}/flange").id)):
-            buf.set(name, val)
-        hot = ctrl.hot
-        if len(hot.in_idx):
-            full = np.full(6, np.inf)
-            full[hot.in_idx] = hot.in_bound
-            buf.set("in_bound", full)
-        n_rows = hot.n_rows
-        A = buf.A_rows[: 2 * n_rows].reshape(-1, 1)
-        h = buf.h_rows[: 2 * n_rows]
-        qp = ctrl.method == "qp"
-        backend = hot.backend
-        qv, lb, ub = hot.q, hot.lb, hot.ub
-        alpha_fixed = float(ctrl.alpha)
-        rb = scene.rod_body
-        addr = (buf.addr, d.qpos.ctypes.data, d.qvel.ctypes.data, d.xpos.ctypes.data + 8 * 3 * rb,
-                d.xmat.ctypes.data + 8 * 9 * rb, d.qfrc_actuator.ctypes.data, d.qfrc_constraint.ctypes.data,
-                d.site_xpos.ctypes.data)
-        ctrl_addr = d.ctrl.ctypes.data
-        pre, post = lib.tick_pre, lib.tick_post
-        q1s, q2s = slice(a1.qadr, a1.qadr + N_JOINTS), slice(a2.qadr, a2.qadr + N_JOINTS)
-        s1, s2 = slice(a1.dadr, a1.dadr + N_JOINTS), slice(a2.dadr, a2.dadr + N_JOINTS)
-        m1, d1, f1, m2, d2, f2 = a1.model, a1.data, a1.frame, a2.model, a2.data, a2.frame
-        J1, J2, nle1, nle2 = buf.J1, buf.J2, buf.nle1, buf.nle2
-        M1, C1, g1 = buf.M1, buf.C1, buf.g1
-        t_cell = buf.t
-        rec = buf.rec
-        recs = np.zeros((n, len(rec)))
-        applied = np.zeros((n, 2 * N_JOINTS))
-        status = np.zeros(n, dtype=bool)
-        tau_true = np.zeros((n, N_JOINTS)) if link else None
-        f1_in = buf.f1_in
         force = np.array(sc.push_force, dtype=float)
-        jacp = np.zeros((3, m.nv))
-        push_body = self.push_body
-        xfrc = d.xfrc_applied
+        # MjData arrays are fixed buffers that mj_step overwrites: these views stay valid
         qpos, qvel = d.qpos, d.qvel
-        t_on, t_off = sc.push_start, sc.push_end
-        pushing_prev = False
+        qs = [qpos[a.qadr : a.qadr + n_] for a, n_ in zip(arms, nj)]
+        dqs = [qvel[a.dadr : a.dadr + n_] for a, n_ in zip(arms, nj)]
+        rb, rd = scene.rod_body, scene.rod_dadr
+        pos, rot = d.xpos[rb], d.xmat[rb].reshape(3, 3)
+        vel, w_body = qvel[rd : rd + 3], qvel[rd + 3 : rd + 6]
+        sites = [m.site(f"{a.name}/flange").id for a in arms]
+        site_xpos = d.site_xpos
+        flanges = (site_xpos[sites[0] : sites[0] + k_arms] if sites == list(range(sites[0], sites[0] + k_arms))
+                   else None)
+        ctrl_views = []
+        acts = []
+        for a, n_ in zip(arms, nj):
+            act = m.actuator(f"{a.name}/motor1").id
+            ctrl_views.append(d.ctrl[act : act + n_])
+            acts.append(np.arange(act, act + n_))
+        dofs = np.concatenate([np.arange(a.dadr, a.dadr + n_) for a, n_ in zip(arms, nj)])
+        qadrs = np.concatenate([np.arange(a.qadr, a.qadr + n_) for a, n_ in zip(arms, nj)])
+        acts = np.concatenate(acts)
+        # one view over every arm where their addresses are adjacent (they are here)
+        ctrl_all, applied_all = _view(d.ctrl, acts), _view(d.qfrc_actuator, dofs)
+        q_all, dq_all = _view(qpos, qadrs), _view(qvel, dofs)
+        if q_all is None or dq_all is None:
+            q_all = dq_all = None  # not adjacent: the controller stacks them
         qfrc_act = d.qfrc_actuator
-        # the two arms' dofs, one slice when they are adjacent (they are: 0-6, 7-13)
-        arm_dofs = (slice(a1.dadr, a1.dadr + 2 * N_JOINTS) if a2.dadr == a1.dadr + N_JOINTS
-                    else np.r_[a1.dadr : a1.dadr + N_JOINTS, a2.dadr : a2.dadr + N_JOINTS])
-        LWA = pin.LOCAL_WORLD_ALIGNED
-        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
-        cfj, nle_f = pin.computeFrameJacobian, pin.nonLinearEffects
+        probe = WeldProbe(m, d, scene.weld, rb, rd)
+        s1 = slice(a1.dadr, a1.dadr + nj[0])
+
+        err = np.zeros((n, 6))
+        alpha = np.zeros(n)
+        torque = np.zeros((n, sum(nj)))
+        applied = np.zeros((n, sum(nj)))
+        internal = np.zeros((n, k_arms, 6))
+        weld_q = np.zeros((n, k_arms, 6))
+        grasps = np.zeros((n, k_arms, 3))
+        rots = np.zeros((n, 3, 3))
+        f_used = np.zeros((n, 6))
+        status = np.zeros(n, dtype=bool)
+        tau_true = np.zeros((n, nj[0])) if link else None
+        tau_est = np.zeros((n, nj[0])) if link else None
+        jacp = np.zeros((3, m.nv))
+        push_body, xfrc = self.push_body, d.xfrc_applied
+        t_on, t_off = sc.push_start, sc.push_end
+        f_tell = np.zeros((k_arms, 6))
+        f_tell_push = f_tell.copy()
+        f_tell_push[0, :3] = force
+        tau_ext = [None] * k_arms
+        tau_prev = tau_grasp_prev = None
+        step1, step2, compute = mujoco.mj_step1, mujoco.mj_step2, ctrl.compute
+        nan = float("nan")
         wall0 = time.perf_counter()
         for k in range(n):
             t = k * dt
             step1(m, d)
-            q1, dq1, q2, dq2 = qpos[q1s], qvel[s1], qpos[q2s], qvel[s2]
-            J1[...] = cfj(m1, d1, q1, f1, LWA)  # forward kinematics + flange Jacobian
-            nle1[...] = nle_f(m1, d1, q1, dq1)
-            J2[...] = cfj(m2, d2, q2, f2, LWA)
-            nle2[...] = nle_f(m2, d2, q2, dq2)
-            if link:
-                M1[...] = pin.crba(m1, d1, q1)
-                C1[...] = pin.computeCoriolisMatrix(m1, d1, q1, dq1)
-                g1[...] = pin.computeGeneralizedGravity(m1, d1, q1)
             pushing = t_on <= t < t_off
             if pushing:
                 p = self.push_point(d)
                 xfrc[push_body, :3] = force
                 xfrc[push_body, 3:] = cross(p - d.xipos[push_body], force)
-                if link:
+            elif k and t_on <= t - dt < t_off:
+                xfrc[push_body] = 0.0
+            fl = flanges if flanges is not None else site_xpos[sites]
+            if link:
+                r = self.observer.update(qs[0], dqs[0], tau_prev, tau_grasp_prev)
+                tau_est[k] = r
+                tau_ext[0] = r
+                if pushing:
                     mujoco.mj_jac(m, d, jacp, None, p, push_body)
                     tau_true[k] = jacp[:, s1].T @ force
-                else:
-                    f1_in[:3] = force
-            elif pushing_prev:
-                xfrc[push_body] = 0.0
-                f1_in[:] = 0.0
-            pushing_prev = pushing
-            t_cell[0] = t
-            rows = pre(*addr)
-            if rows < 0:
-                raise RuntimeError(f"kernel: singular Gram matrix at t = {t:.3f} s")
-            if qp:
-                if rows:
-                    res = backend.solve(None, qv, A, h, lb, ub)
-                    if res.status == "optimal":
-                        alpha = _ratio_test(A, h, res.x)
-                    else:  # hand the tick to Allocator.allocate (diagnoses infeasibility)
-                        alpha = self._fallback_alpha(buf)
-                        status[k] = True
-                else:
-                    alpha = 1.0
+                res, e, f_ext, g_k = compute(t, qs, dqs, pos, rot, vel, w_body, fl, None, tau_ext, q_all, dq_all)
             else:
-                alpha = alpha_fixed
-            post(buf.addr, alpha, ctrl_addr)
+                res, e, f_ext, g_k = compute(t, qs, dqs, pos, rot, vel, w_body, fl,
+                                             f_tell_push if pushing else f_tell, None, q_all, dq_all)
+            tq = res.torques
+            if tq[0] is not None:  # otherwise hold the last torques
+                for c, v in zip(ctrl_views, tq):
+                    c[...] = v
+            a_k = res.alpha
+            alpha[k] = nan if a_k is None else a_k
+            status[k] = res.status != "optimal"
             step2(m, d)
-            recs[k] = rec
-            applied[k] = qfrc_act[arm_dofs]
-            if render is not None:
-                render(t, d)
-            if progress is not None and k % 1000 == 999:
-                progress.update(1000 * dt)
-        wall = time.perf_counter() - wall0
-        err = recs[:, REC["ERR"] : REC["ERR"] + 6]
-        return RunResult(self.run, np.arange(n) * dt, err.copy(), recs[:, REC["ALPHA"]].copy(),
-                         recs[:, REC["TAU"] : REC["TAU"] + 14].copy(), applied,
-                         recs[:, REC["INT"] : REC["INT"] + 12].reshape(n, 2, 6).copy(),
-                         recs[:, REC["F1"] : REC["F1"] + 6].copy(), tau_true,
-                         recs[:, REC["OBS"] : REC["OBS"] + 7].copy() if link else None, status, wall)
-
-    def _fallback_alpha(self, buf) -> float:
-        """alpha from allocator.Allocator.allocate for this tick (the LP did not return optimal)."""
-        ctrl = self.ctrl
-        self.ctrl.fallbacks += 1
-        d = self.scene.data
-        rb = self.scene.rod_body
-        pos = d.xpos[rb]
-        rot = d.xmat[rb].reshape(3, 3)
-        r1 = buf.p1 - pos  # flange positions the kernel read (world)
-        r2 = buf.p2 - pos
-        dist = np.zeros((2, 6))
-        dist[0] = buf.f1_used
-        res = ctrl.allocator.allocate(buf.f_o.copy(), [r1, r2], dist, [buf.J1.copy(), buf.J2.copy()],
-                                      [buf.b1.copy(), buf.b2.copy()], rot.copy())
-        return float(res.alpha)
-
-    def _execute_python(self, duration: float, progress=None, render=None) -> RunResult:
-        """The loop in numpy (sim/controller.py, sim/observer.py)."""
-        sc, scene = self.scenario, self.scene
-        m, d = scene.model, scene.data
-        scene.reset()
-        dt = m.opt.timestep
-        n = int(round(duration / dt))
-        a1, a2 = scene.arms
-        rb, rd = scene.rod_body, scene.rod_dadr
-        link = sc.push_at == "link4"
-        force = np.array(sc.push_force, dtype=float)
-        err = np.zeros((n, 6))
-        alpha = np.zeros(n)
-        torque = np.zeros((n, 2 * N_JOINTS))
-        applied = np.zeros((n, 2 * N_JOINTS))
-        internal = np.zeros((n, 2, 6))
-        f_used = np.zeros((n, 6))
-        status = np.zeros(n, dtype=bool)
-        tau_true = np.zeros((n, N_JOINTS)) if link else None
-        tau_est = np.zeros((n, N_JOINTS)) if link else None
-        jacp = np.zeros((3, m.nv))
-        s1, s2 = slice(a1.dadr, a1.dadr + N_JOINTS), slice(a2.dadr, a2.dadr + N_JOINTS)
-        q1s, q2s = slice(a1.qadr, a1.qadr + N_JOINTS), slice(a2.qadr, a2.qadr + N_JOINTS)
-        tau_prev = None
-        tau_grasp_prev = None
-        wall0 = time.perf_counter()
-        for k in range(n):
-            t = k * dt
-            mujoco.mj_step1(m, d)
-            q1, dq1 = d.qpos[q1s].copy(), d.qvel[s1].copy()
-            q2, dq2 = d.qpos[q2s].copy(), d.qvel[s2].copy()
-            pos = d.xpos[rb].copy()
-            rot = d.xmat[rb].reshape(3, 3).copy()
-            vel = d.qvel[rd : rd + 3].copy()
-            omega = rot @ d.qvel[rd + 3 : rd + 6]
-            pushing = sc.push_start <= t < sc.push_end
-            d.xfrc_applied[self.push_body] = 0.0
-            if pushing:
-                p = self.push_point(d)
-                d.xfrc_applied[self.push_body, :3] = force
-                d.xfrc_applied[self.push_body, 3:] = np.cross(p - d.xipos[self.push_body], force)
             if link:
-                r = self.observer.update(q1, dq1, tau_prev, tau_grasp_prev)
-                tau_est[k] = r
-                if pushing:
-                    mujoco.mj_jac(m, d, jacp, None, p, self.push_body)
-                    tau_true[k] = jacp[:, s1].T @ force
-                out = self.ctrl.compute(t, (q1, q2), (dq1, dq2), pos, rot, vel, omega,
-                                        tau_ext1=r)
-            else:
-                f_tell = np.concatenate([force, np.zeros(3)]) if pushing else np.zeros(6)
-                out = self.ctrl.compute(t, (q1, q2), (dq1, dq2), pos, rot, vel, omega, f_tell)
-            tau, a_k, int_k, e, f_tell, st = out
-            d.ctrl[:] = tau
-            mujoco.mj_step2(m, d)
-            if link:
-                tau_prev = d.qfrc_actuator[s1].copy()
+                tau_prev = qfrc_act[s1].copy()
                 tau_grasp_prev = d.qfrc_constraint[s1].copy()  # the wrist F/T sensor: J^T F_wrist
+            probe.read(weld_q[k])
             err[k] = e
-            alpha[k] = a_k
-            torque[k] = tau
-            applied[k, :N_JOINTS] = d.qfrc_actuator[s1]
-            applied[k, N_JOINTS:] = d.qfrc_actuator[s2]
-            internal[k] = int_k
-            f_used[k] = f_tell
-            status[k] = st != "optimal"
+            torque[k] = ctrl_all if ctrl_all is not None else d.ctrl[acts]
+            applied[k] = applied_all if applied_all is not None else qfrc_act[dofs]
+            internal[k] = res.internal
+            f_used[k] = f_ext[0]
+            grasps[k] = g_k
+            rots[k] = rot
             if render is not None:
                 render(t, d)
             if progress is not None and k % 1000 == 999:
                 progress.update(1000 * dt)
         wall = time.perf_counter() - wall0
-        return RunResult(self.run, np.arange(n) * dt, err, alpha, torque, applied, internal, f_used,
-                         tau_true, tau_est, status, wall)
+        if n:
+            probe.check_rows()
+        welds = grasp_wrenches(weld_q, grasps, rots)
+        measured = internal_object_axes(welds, grasps, rots, ctrl.allocator.w_diag)
+        return RunResult(self.run, np.arange(n) * dt, err, alpha, torque, applied, internal, measured, welds,
+                         grasps, f_used, tau_true, tau_est, status, wall)
+
+
+def _view(a: np.ndarray, idx: np.ndarray):
+    """a[idx] as a view when idx is a run of adjacent indices (None otherwise)."""
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return a[idx[0] : idx[0] + len(idx)]
+    return None
 
 
 def get(name: str) -> Scenario:

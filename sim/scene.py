@@ -91,6 +91,8 @@ def build_spec(cfg: SceneConfig) -> mujoco.MjSpec:
     spec.modelname = "coopload_dual_iiwa14"
     spec.option.timestep = cfg.timestep
     spec.option.gravity = [0.0, 0.0, -9.81]
+    # no geom collides (every contype/conaffinity is 0): skip the collision pass
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
     spec.visual.global_.offwidth = 640
     spec.visual.global_.offheight = 480
     spec.worldbody.add_light(pos=[0, 0.3, 2.5], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
