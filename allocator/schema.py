@@ -7,33 +7,71 @@ torque taken about the wrench's own point of application.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo,
+                      ValidatorFunctionWrapHandler, field_validator, model_validator)
+from pydantic_core import PydanticCustomError, ValidationError
 
-from .robot import ROBOTS
+from .robot import ROBOTS, base_model
 from .solvers import DEFAULT_SOLVER, SOLVER_NAMES
 
-MAX_ARMS = 16
-MAX_JOINTS = 64
+#: Most arms in one request: cooperative manipulation uses 2 to 4 arms; 8 leaves room for a
+#: multi-robot cell while keeping a request's work (and the schema's size) bounded.
+MAX_ARMS = 8
+#: Most joints per arm: a 7-DOF arm plus a few extra axes (a linear rail, a torso, a tool
+#: joint). Small, so the schema can spell out "every row of the Jacobian has n entries".
+MAX_JOINTS = 12
 #: Largest magnitude accepted for any number (SI units). Far past any physical
 #: cooperative-manipulation value, and small enough that every product the
 #: allocator forms stays finite, so a request can never overflow to inf/NaN.
 MAX_ABS = 1e6
+#: Largest |coordinate| of a position [m] (grasp vectors, object and base positions, tool offsets):
+#: a work cell, not a planet. With share weights in [MIN_SHARE, MAX_SHARE] this bounds the
+#: condition number of G W G^T, so every request the schema accepts has a well-defined G^W.
+MAX_POSITION = 10.0
+MIN_SHARE, MAX_SHARE = 1e-3, 1e3
 #: Limits (torque and internal bounds) lie in [MIN_LIMIT, MAX_LIMIT].
 MIN_LIMIT, MAX_LIMIT = 1e-6, 1e9
-#: Longest time limit a request may ask for [ms].
-MAX_TIME_LIMIT_MS = 60_000.0
+#: Time limits a request may ask for [ms]: from 1 us (below any solve: a request that must time
+#: out) to MAX_TIME_LIMIT_MS.
+MIN_TIME_LIMIT_MS = 1e-3
+#: Longest time limit a request may ask for [ms]. An allocation takes microseconds to a few
+#: milliseconds; 1 s is far above that and well under the worker watchdog (10 s), so no
+#: request can hold a worker long enough to stall the service.
+MAX_TIME_LIMIT_MS = 1000.0
+#: Joints of each bundled robot (the length of its q, dq and torque_limit).
+ROBOT_JOINTS = {name: int(base_model(name).nv) for name in ROBOTS}
 
 Finite = Annotated[float, Field(ge=-MAX_ABS, le=MAX_ABS, allow_inf_nan=False)]
-Positive = Annotated[float, Field(ge=1e-6, le=MAX_ABS, allow_inf_nan=False)]
+ShareWeight = Annotated[float, Field(ge=MIN_SHARE, le=MAX_SHARE, allow_inf_nan=False)]
 Limit = Annotated[float, Field(ge=MIN_LIMIT, le=MAX_LIMIT, allow_inf_nan=False)]
 Unit = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Coordinate = Annotated[float, Field(ge=-MAX_POSITION, le=MAX_POSITION, allow_inf_nan=False)]
+Position = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
 #: Results are finite but not bounded (a wrench of the solution may exceed MAX_ABS).
 Real = Annotated[float, Field(allow_inf_nan=False)]
 RealVec3 = Annotated[list[Real], Field(min_length=3, max_length=3)]
-Quat = Annotated[list[Finite], Field(min_length=4, max_length=4)]
+Joints = Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)]
+JointLimits = Annotated[list[Limit | None], Field(min_length=1, max_length=MAX_JOINTS)]
+
+
+def _nonzero_quaternion(v: list[float]) -> list[float]:
+    # Scale by the largest component first, so any non-zero finite quaternion normalises
+    # (the schema says exactly this: not all four components zero).
+    big = max(abs(c) for c in v)
+    if big == 0:
+        raise PydanticCustomError("quaternion", "quaternion must be non-zero (w, x, y, z)")
+    u = [c / big for c in v]
+    norm = math.sqrt(sum(c * c for c in u))
+    return [c / norm for c in u]
+
+
+#: A quaternion with at least one non-zero component (schema: "contains a number other than 0").
+Quat = Annotated[list[Finite], Field(min_length=4, max_length=4, json_schema_extra={"contains": {"not": {"const": 0}}}),
+                 AfterValidator(_nonzero_quaternion)]
 
 
 class Strict(BaseModel):
@@ -55,27 +93,23 @@ class ResultWrench(Strict):
     torque: RealVec3 = Field(description="Torque [N*m], (x, y, z), about the wrench's point of application.")
 
 
-def _unit_quaternion(v: list[float]) -> list[float]:
-    if sum(c * c for c in v) < 1e-12:
-        raise ValueError("quaternion must be non-zero (w, x, y, z)")
-    return v
-
-
 class Pose(Strict):
     """A rigid transform: position [m] and orientation quaternion (w, x, y, z)."""
 
-    position: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0], description="Translation [m].")
+    position: Position = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                               description=f"Translation [m], each coordinate within +-{MAX_POSITION:g}.")
     orientation: Quat = Field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0],
-                              description="Rotation as a quaternion (w, x, y, z); normalised before use.")
-
-    _check_quat = field_validator("orientation")(_unit_quaternion)
+                              description="Rotation as a quaternion (w, x, y, z), any non-zero scale; "
+                              "normalised before use.")
 
 
 class Share(Strict):
     """Load-share weights of one arm: W = blockdiag(mass I3, inertia I3)."""
 
-    mass: Positive = Field(1.0, description="Force share weight m_i (1e-6 to 1e6, dimensionless).")
-    inertia: Positive = Field(1.0, description="Torque share weight j_i (1e-6 to 1e6, dimensionless).")
+    mass: ShareWeight = Field(1.0, description=f"Force share weight m_i ({MIN_SHARE:g} to {MAX_SHARE:g}, "
+                              "dimensionless).")
+    inertia: ShareWeight = Field(1.0, description=f"Torque share weight j_i ({MIN_SHARE:g} to {MAX_SHARE:g}, "
+                                 "dimensionless).")
 
 
 class LimitVector(Strict):
@@ -87,112 +121,215 @@ class LimitVector(Strict):
         None, description="|internal torque| bound per object axis [N*m]: 3 numbers (null = none) or one for all.")
 
 
-class ArmRequest(Strict):
-    """One arm: where it grasps, what disturbs it, and its joint-space model.
-
-    Give either an explicit model (``jacobian`` + ``bias``) or a bundled robot
-    (``robot`` + ``q``); not both. Without either, torques are not computed.
-    """
-
+class _Arm(Strict):
     name: str | None = Field(None, min_length=1, max_length=64,
-                             description="Arm name used in results and limit names; default arm1, arm2, ...")
-    grasp: Vec3 | None = Field(None, description="r_i: object COM to grasp point [m], world axes. "
-                               "Required unless the arm gives a robot model (then from forward kinematics).")
+                             description="Arm name used in results and limit names; default arm1, arm2, ... "
+                             "(1-based position). A name that repeats an earlier arm's is reported as "
+                             "'<name>#<position>', so results and limit names stay unambiguous.")
     disturbance: Wrench | None = Field(None, description="F_i^ext: the collision's equivalent wrench at this "
                                        "arm's grasp point, world axes [N, N*m].")
     compensates: bool | None = Field(None, description="May this arm carry compensation? Default: false if "
                                      "the arm is disturbed (non-zero disturbance), true otherwise.")
     share: Share = Field(default_factory=Share, description="Load-share weights (default 1, 1: G^+).")
-    jacobian: Annotated[list[Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)]],
-                        Field(min_length=6, max_length=6)] | None = Field(
-        None, description="J_i, 6 x n: grasp-point Jacobian, world-aligned axes (rows vx vy vz wx wy wz).")
-    bias: Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)] | None = Field(
-        None, description="b_i, n: gravity + Coriolis joint torques [N*m], so tau = J^T F + b.")
-    torque_limit: Annotated[list[Limit | None], Field(min_length=1, max_length=MAX_JOINTS)] | None = Field(
-        None, description="|tau_j| bound per joint [N*m] (null = none). Robot arms default to the ratings.")
-    robot: Literal[tuple(ROBOTS)] | None = Field(None, description="Bundled robot model name (GET /v1/robots).")
-    q: Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)] | None = Field(
-        None, description="Joint positions [rad] (robot arms).")
-    dq: Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)] | None = Field(
-        None, description="Joint velocities [rad/s] (robot arms); default zero.")
-    base: Pose | None = Field(None, description="Robot base pose in the world (robot arms); default identity.")
-    tool: Pose | None = Field(None, description="Grasp frame relative to the flange (robot arms); default identity.")
+    internal_limit: LimitVector | None = Field(
+        None, description="Bound on this arm's internal wrench, object axes; overrides the request's "
+        "internal_limit for this arm (default: the request's).")
 
-    @model_validator(mode="after")
-    def _consistent(self):
-        robot_fields = [f for f in ("robot", "q", "dq", "base", "tool") if getattr(self, f) is not None]
-        explicit = [f for f in ("jacobian", "bias") if getattr(self, f) is not None]
-        if robot_fields and explicit:
-            raise ValueError(f"give either the robot-model fields ({', '.join(robot_fields)}) or an explicit "
-                             f"model ({', '.join(explicit)}), not both")
-        if robot_fields:
-            if self.robot is None or self.q is None:
-                raise ValueError("a robot-model arm needs both 'robot' and 'q'")
-            if self.grasp is not None:
+
+_GRASP = Field(description=f"r_i: object COM to grasp point [m], world axes, each coordinate within "
+               f"+-{MAX_POSITION:g}.")
+
+
+class GraspArm(_Arm):
+    """An arm known only by its grasp point: no joint model, so no torques and no torque limits."""
+
+    grasp: Position = _GRASP
+
+    @model_validator(mode="before")
+    @classmethod
+    def _explain(cls, data):
+        if isinstance(data, dict):
+            if "torque_limit" in data:
+                raise ValueError("'torque_limit' needs a joint model ('jacobian' + 'bias', or 'robot' + 'q')")
+            if "grasp" not in data:
+                raise ValueError("'grasp' is required (or give a robot model with 'robot' and 'q')")
+        return data
+
+
+def _jacobian_widths(schema: dict) -> None:
+    # One branch per joint count n: every Jacobian row, the bias and the torque limits have n entries.
+    # (Inside allOf, so client generators read the model as one object, not a union.)
+    schema["allOf"] = [{"anyOf": [{"properties": {
+        "jacobian": {"items": {"minItems": n, "maxItems": n}},
+        "bias": {"minItems": n, "maxItems": n},
+        "torque_limit": {"anyOf": [{"type": "array", "minItems": n, "maxItems": n}, {"type": "null"}]}}}
+        for n in range(1, MAX_JOINTS + 1)]}]
+
+
+class JacobianArm(_Arm):
+    """An arm with an explicit joint model: tau = J^T F + b, with J 6 x n and b of n entries."""
+
+    model_config = ConfigDict(json_schema_extra=_jacobian_widths)
+
+    grasp: Position = _GRASP
+    jacobian: Annotated[list[Joints], Field(min_length=6, max_length=6)] = Field(
+        description=f"J_i, 6 x n (n = 1 to {MAX_JOINTS}, the same in every row): grasp-point Jacobian, "
+        "world-aligned axes (rows vx vy vz wx wy wz).")
+    bias: Joints = Field(description="b_i, n entries: gravity + Coriolis joint torques [N*m], so tau = J^T F + b.")
+    torque_limit: JointLimits | None = Field(None, description="|tau_j| bound per joint [N*m], n entries "
+                                             "(null = none).")
+
+    @field_validator("jacobian")
+    @classmethod
+    def _rectangular(cls, v):
+        n = len(v[0])
+        if any(len(row) != n for row in v):
+            raise ValueError(f"'jacobian' rows differ in length ({[len(r) for r in v]}); all 6 must have "
+                             f"n = {n} entries")
+        return v
+
+    @field_validator("bias", "torque_limit")
+    @classmethod
+    def _width(cls, v, info: ValidationInfo):
+        jac = info.data.get("jacobian")
+        if v is not None and jac is not None and len(v) != len(jac[0]):
+            raise ValueError(f"'{info.field_name}' has {len(v)} entries; the jacobian has n = {len(jac[0])} "
+                             "columns")
+        return v
+
+
+def _robot_joints(schema: dict) -> None:
+    # One branch per bundled robot: q, dq and torque_limit have that robot's joint count.
+    branches = []
+    for name, n in ROBOT_JOINTS.items():
+        sized = {"minItems": n, "maxItems": n}
+        branches.append({"properties": {"robot": {"const": name}, "q": sized, "dq": sized,
+                                        "torque_limit": {"anyOf": [{"type": "array", **sized}, {"type": "null"}]}}})
+    schema["allOf"] = [{"anyOf": branches}]
+
+
+class RobotArm(_Arm):
+    """An arm given by a bundled robot model (GET /v1/robots): Pinocchio supplies J, b, the torque
+    ratings and the grasp point (forward kinematics, so the request needs object_position)."""
+
+    model_config = ConfigDict(json_schema_extra=_robot_joints)
+
+    robot: Literal[tuple(ROBOTS)] = Field(description="Bundled robot model name (GET /v1/robots).")
+    q: Joints = Field(description="Joint positions [rad], one per joint of the robot.")
+    dq: Joints | None = Field(None, description="Joint velocities [rad/s], one per joint; default zero.")
+    torque_limit: JointLimits | None = Field(None, description="|tau_j| bound per joint [N*m], one per joint "
+                                             "(null = none); default: the robot's ratings.")
+    base: Pose | None = Field(None, description="Robot base pose in the world; default identity.")
+    tool: Pose | None = Field(None, description="Grasp frame relative to the flange; default identity.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _explain(cls, data):
+        if isinstance(data, dict):
+            explicit = [f for f in ("jacobian", "bias") if f in data]
+            if explicit:
+                robot_fields = [f for f in ("robot", "q", "dq", "base", "tool") if f in data]
+                raise ValueError(f"give either the robot-model fields ({', '.join(robot_fields)}) or an "
+                                 f"explicit model ({', '.join(explicit)}), not both")
+            if "grasp" in data:
                 raise ValueError("'grasp' comes from forward kinematics for a robot-model arm; omit it")
-            return self
-        if self.grasp is None:
-            raise ValueError("'grasp' is required (or give a robot model with 'robot' and 'q')")
-        if (self.jacobian is None) != (self.bias is None):
-            raise ValueError("'jacobian' and 'bias' go together")
-        if self.jacobian is not None:
-            n = len(self.jacobian[0])
-            if any(len(row) != n for row in self.jacobian):
-                raise ValueError(f"'jacobian' rows differ in length; all 6 must have n = {n} entries")
-            if len(self.bias) != n:
-                raise ValueError(f"'bias' has {len(self.bias)} entries; the jacobian has n = {n} columns")
-            if self.torque_limit is not None and len(self.torque_limit) != n:
-                raise ValueError(f"'torque_limit' has {len(self.torque_limit)} entries; n = {n} joints")
-        elif self.torque_limit is not None:
-            raise ValueError("'torque_limit' needs a joint model ('jacobian' + 'bias', or 'robot' + 'q')")
-        return self
+        return data
+
+    @field_validator("q", "dq", "torque_limit")
+    @classmethod
+    def _joint_count(cls, v, info: ValidationInfo):
+        robot = info.data.get("robot")
+        if v is not None and robot is not None and len(v) != ROBOT_JOINTS[robot]:
+            n = ROBOT_JOINTS[robot]
+            raise ValueError(f"{robot} has {n} joints; '{info.field_name}' needs {n} entries (got {len(v)})")
+        return v
+
+
+_ROBOT_KEYS = ("robot", "q", "dq", "base", "tool")
+_EXPLICIT_KEYS = ("jacobian", "bias")
+
+
+def _arm_kind(v) -> str | None:
+    if isinstance(v, _Arm):
+        return type(v).__name__
+    if not isinstance(v, dict):
+        return None
+    if any(k in v for k in _ROBOT_KEYS):
+        return "RobotArm"
+    return "JacobianArm" if any(k in v for k in _EXPLICIT_KEYS) else "GraspArm"
+
+
+#: One arm: robot model + q, explicit Jacobian + bias, or grasp-only (told apart by their fields;
+#: listed most specific first, the order in which generated clients try them).
+ArmRequest = Annotated[
+    Annotated[RobotArm, Tag("RobotArm")] | Annotated[JacobianArm, Tag("JacobianArm")]
+    | Annotated[GraspArm, Tag("GraspArm")],
+    Discriminator(_arm_kind, custom_error_type="arm", custom_error_message=(
+        "an arm is an object: grasp-only {grasp}, explicit model {grasp, jacobian, bias} or robot model "
+        "{robot, q}"))]
+#: Names of the arm kinds, as they appear (and are dropped) in validation error paths.
+ARM_KINDS = ("RobotArm", "JacobianArm", "GraspArm")
+
+SolverName = Literal[tuple(SOLVER_NAMES)]
+
+
+def _request_rules(schema: dict) -> None:
+    # The cross-field rules, in JSON Schema, so that every body the schema accepts is served.
+    schema["allOf"] = [
+        {"if": {"properties": {"alpha": {"type": "array"}}, "required": ["alpha"]},
+         "then": {"properties": {"alpha_mode": {"const": "per_axis"}}, "required": ["alpha_mode"]}},
+        {"if": {"properties": {"arms": {"contains": {"required": ["robot"]}}}, "required": ["arms"]},
+         "then": {"properties": {"object_position": {"type": "array"}}, "required": ["object_position"]}},
+    ]
 
 
 class AllocationRequest(Strict):
     """Allocate a desired object wrench to K arms, compensating disturbances."""
 
+    model_config = ConfigDict(json_schema_extra=_request_rules)
+
     method: Literal["qp", "analytic"] = Field("qp", description="'qp': largest alpha within the limits; "
                                               "'analytic': the paper's F = G^W F_o^d + alpha N.")
-    solver: str = Field(DEFAULT_SOLVER, description=f"QP backend: one of {', '.join(SOLVER_NAMES)}.")
+    solver: SolverName = Field(DEFAULT_SOLVER, description="QP backend (GET /v1/solvers).")
     desired_wrench: Wrench = Field(default_factory=Wrench, description="F_o^d at the object COM, world axes.")
     object_orientation: Quat = Field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0],
-                                     description="Object orientation in the world, quaternion (w, x, y, z).")
-    object_position: Vec3 | None = Field(None, description="Object COM in the world [m]; required when an arm "
-                                         "gives a robot model (its grasp follows from forward kinematics).")
+                                     description="Object orientation in the world, quaternion (w, x, y, z), "
+                                     "any non-zero scale; normalised before use.")
+    object_position: Position | None = Field(None, description="Object COM in the world [m]; required when an "
+                                             "arm gives a robot model (its grasp follows from forward "
+                                             "kinematics).")
     alpha: Unit | Annotated[list[Unit], Field(min_length=6, max_length=6)] | None = Field(
-        None, description="Compensation factor in [0, 1] (6 per object axis in per_axis mode). "
-        "null: 1 for 'analytic', optimised for 'qp'; a number fixes it for both.")
+        None, description="Compensation factor in [0, 1]; a list of 6 (one per object axis) only in "
+        "alpha_mode 'per_axis', where one number applies to all 6. null: 1 for 'analytic', optimised for "
+        "'qp'; a value fixes it for both.")
     alpha_mode: Literal["scalar", "per_axis"] = Field("scalar", description="One alpha, or one per object "
                                                       "axis (force x y z, torque x y z).")
     internal_limit: LimitVector | None = Field(None, description="Bound on each arm's internal wrench, "
-                                               "object axes (QP constraint; reported for analytic).")
-    time_limit_ms: Annotated[float, Field(gt=0, le=MAX_TIME_LIMIT_MS, allow_inf_nan=False)] | None = Field(
-        None, description="Time limit for this allocation [ms], solver stages included (QP only). Backends "
-        "with a native limit (osqp, clarabel, casadi) stop at it; for every backend the allocator's time is "
-        "checked after the solve. If it was exceeded the status is 'timeout' and the wrenches are the "
-        "fallback (nominal share, alpha = 0 or the fixed alpha).")
+                                               "object axes (QP constraint; reported for analytic); an arm's "
+                                               "own internal_limit overrides it.")
+    time_limit_ms: Annotated[float, Field(ge=MIN_TIME_LIMIT_MS, le=MAX_TIME_LIMIT_MS, allow_inf_nan=False)] | None = Field(
+        None, description=f"Time limit for this allocation [ms], {MIN_TIME_LIMIT_MS:g} to {MAX_TIME_LIMIT_MS:g}, solver stages "
+        "included (QP only). Backends with a native limit (osqp, clarabel, casadi) stop at it; for every "
+        "backend the allocator's time is checked after the solve. If it was exceeded the status is 'timeout' "
+        "and the wrenches are the fallback (nominal share, alpha = 0 or the fixed alpha).")
     arms: Annotated[list[ArmRequest], Field(min_length=1, max_length=MAX_ARMS)] = Field(
-        description=f"The arms holding the object (1 to {MAX_ARMS}).")
+        description=f"The arms holding the object (1 to {MAX_ARMS}): each grasp-only, with an explicit "
+        "joint model, or a bundled robot model.")
 
-    @field_validator("solver")
+    @field_validator("solver", mode="wrap")
     @classmethod
-    def _known_solver(cls, v: str) -> str:
-        if v not in SOLVER_NAMES:
-            raise ValueError(f"unknown solver {v!r}; available: {', '.join(SOLVER_NAMES)}")
-        return v
-
-    _check_quat = field_validator("object_orientation")(_unit_quaternion)
+    def _known_solver(cls, v, handler: ValidatorFunctionWrapHandler):
+        try:
+            return handler(v)
+        except ValidationError:
+            raise ValueError(f"unknown solver {v!r}; available: {', '.join(SOLVER_NAMES)}") from None
 
     @model_validator(mode="after")
     def _consistent(self):
         if isinstance(self.alpha, list) and self.alpha_mode != "per_axis":
             raise ValueError("alpha is a list of 6 only in alpha_mode 'per_axis'")
-        if any(a.robot for a in self.arms) and self.object_position is None:
+        if any(isinstance(a, RobotArm) for a in self.arms) and self.object_position is None:
             raise ValueError("'object_position' is required when an arm gives a robot model")
-        names = [a.name for a in self.arms if a.name]
-        dupes = sorted({n for n in names if names.count(n) > 1})
-        if dupes:
-            raise ValueError(f"arm names must be unique; repeated: {', '.join(dupes)}")
         return self
 
 
@@ -224,9 +361,13 @@ class AllocationResponse(Strict):
     status: Literal["optimal", "infeasible", "solver_failed", "timeout"] = Field(
         description="'optimal'; 'infeasible': no alpha >= 0 meets the limits (see conflicts); "
         "'solver_failed' or 'timeout': the backend gave no acceptable answer.")
-    method: str = Field(description="'qp' or 'analytic'.")
-    solver: str | None = Field(description="Backend used (null for analytic).")
-    alpha: float | list[float] = Field(description="Compensation factor used (6 in per_axis mode).")
+    method: Literal["qp", "analytic"] = Field(description="'qp' or 'analytic'.")
+    solver: SolverName | None = Field(description="Backend used (null for analytic).")
+    alpha: float | list[float] | None = Field(
+        description="Compensation factor (6 per object axis in per_axis mode), in [0, 1]. 'optimal': the "
+        "alpha of the returned wrenches (the largest the limits allow for 'qp', the request's for "
+        "'analytic' or a fixed alpha). 'timeout' and 'solver_failed': the fallback's (0, or the fixed "
+        "alpha). 'infeasible': null, as no alpha >= 0 meets the limits.")
     arms: list[ArmResult] = Field(description="Per-arm results, in request order.")
     object_wrench: ResultWrench = Field(description="G (F + F^ext): net wrench on the object at the COM, world axes.")
     residual: ResultWrench = Field(description="object_wrench - desired_wrench, world axes.")
@@ -240,6 +381,8 @@ class AllocationResponse(Strict):
     iterations: int = Field(description="Solver iterations (both stages).")
     frame: str = Field("world", description="Axes of wrenches and grasps ('world'); internal wrenches are "
                        "in object axes.")
+    warnings: list[str] = Field(default_factory=list, description="Things the caller should know about "
+                                "this answer (e.g. a disturbance that no arm may compensate); empty if none.")
 
 
 # -- comparison of the analytic allocation with the QP (POST /v1/compare) ------------------
@@ -255,10 +398,10 @@ class Norms(Strict):
 class AlphaPair(Strict):
     """alpha of each method (6 per object axis in per_axis mode, dimensionless, in [0, 1])."""
 
-    analytic: float | list[float] = Field(description="alpha of the analytic allocation (the request's, "
-                                          "default 1).")
-    qp: float | list[float] = Field(description="alpha of the QP (the largest the limits allow, or the "
-                                    "request's when it fixes alpha).")
+    analytic: float | list[float] | None = Field(description="alpha of the analytic allocation (the "
+                                                 "request's, default 1).")
+    qp: float | list[float] | None = Field(description="alpha of the QP (the largest the limits allow, or the "
+                                           "request's when it fixes alpha; null when infeasible).")
 
 
 class WrenchPair(Strict):

@@ -18,7 +18,7 @@ from .core import Allocation, Allocator, ArmConfig
 from .grasp import rotation_from_quaternion
 from .robot import ArmKinematics, pose_matrix
 from .schema import (AllocationRequest, AllocationResponse, AlphaPair, ArmDifference, CompareResponse, Comparison,
-                     Norms, NormsPair, ResultWrench, Wrench, WrenchPair)
+                     JacobianArm, Norms, NormsPair, ResultWrench, RobotArm, Wrench, WrenchPair)
 
 _CACHE_SIZE = 64
 _log = logging.getLogger("allocator.service")
@@ -73,36 +73,38 @@ def _limit3(v) -> list[float]:
 
 
 def resolve(request: AllocationRequest):
-    """Per-tick numbers and the structure of the request (explicit or robot arms)."""
+    """Per-tick numbers and the structure of the request (explicit or robot arms).
+
+    Arm names are made unique: a name that repeats an earlier arm's (given or default) becomes
+    '<name>#<position>' (1-based), so limit names and results stay unambiguous."""
     names, configs, grasps, jacobians, biases, disturbances = [], [], [], [], [], []
     obj_pos = None if request.object_position is None else np.array(request.object_position)
     for i, arm in enumerate(request.arms):
         name = arm.name or f"arm{i + 1}"
+        if name in names:
+            name = f"{name}#{i + 1}"
         f_ext = _wrench_vec(arm.disturbance)
         compensates = arm.compensates if arm.compensates is not None else not np.any(f_ext)
         limit = None
-        if arm.robot is not None:
+        if isinstance(arm, RobotArm):  # q, dq and torque_limit lengths are checked by the schema
             kin = _kinematics(arm)
-            if len(arm.q) != kin.n or (arm.dq is not None and len(arm.dq) != kin.n):
-                raise RequestError(f"arms.{i}.q", f"{arm.robot} has {kin.n} joints; q and dq need {kin.n} "
-                                   f"entries (got {len(arm.q)}{'' if arm.dq is None else f', {len(arm.dq)}'})")
-            if arm.torque_limit is not None and len(arm.torque_limit) != kin.n:
-                raise RequestError(f"arms.{i}.torque_limit",
-                                   f"{arm.robot} has {kin.n} joints; got {len(arm.torque_limit)} limits")
             st = kin.state(arm.q, arm.dq)
             jac, bias, grasp = st.jacobian, st.bias, st.position - obj_pos
             limit = kin.torque_limit if arm.torque_limit is None else arm.torque_limit
-        elif arm.jacobian is not None:
+        elif isinstance(arm, JacobianArm):
             jac, bias, grasp = np.array(arm.jacobian), np.array(arm.bias), np.array(arm.grasp)
             limit = arm.torque_limit
         else:
             jac, bias, grasp = None, None, np.array(arm.grasp)
         if limit is not None:
             limit = tuple(np.inf if x is None else float(x) for x in limit)
+        il = arm.internal_limit
         names.append(name)
         configs.append(ArmConfig(name=name, compensates=bool(compensates),
                                  n_joints=None if jac is None else jac.shape[1], torque_limit=limit,
-                                 mass_share=arm.share.mass, inertia_share=arm.share.inertia))
+                                 mass_share=arm.share.mass, inertia_share=arm.share.inertia,
+                                 internal_limit=None if il is None else (tuple(_limit3(il.force)),
+                                                                         tuple(_limit3(il.torque)))))
         grasps.append(grasp)
         jacobians.append(jac)
         biases.append(bias)

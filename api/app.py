@@ -16,6 +16,7 @@ from importlib import metadata
 import orjson
 
 from fastapi import FastAPI, Request
+from fastapi_offline import FastAPIOffline
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
@@ -25,7 +26,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from allocator import service
 from allocator.errors import format_validation_error
-from allocator.native import fastpath
+from allocator.native import kernel_state
 from allocator.schema import MAX_ARMS, MAX_JOINTS, AllocationRequest, AllocationResponse, CompareResponse
 from allocator.robot import robot_catalog
 from allocator.solvers import DEFAULT_SOLVER, solver_info
@@ -165,21 +166,25 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
     if token is _FROM_ENV:
         token = token_from_env()
     token = token or None
-    fastpath()  # build (or load) the compiled allocator now, not on the first request
-    app = FastAPI(
+    hot = kernel_state()  # load the compiled allocator now, not on the first request
+    # Swagger UI and ReDoc served from the package's own copies (fastapi-offline): /docs works
+    # without internet access; the validator badge (an external request) is off.
+    app = FastAPIOffline(
         title="coopload", version=_version(), separate_input_output_schemas=False,
+        swagger_ui_parameters={"validatorUrl": None},
         description="Load distribution for K arms rigidly holding one object, with collision compensation "
         "through internal stress (Aladele & Hutchinson, recast as a QP). SI units (m, N, N*m, rad, s); "
         "vectors in world axes unless a field says otherwise; internal wrenches and internal limits in "
         "object axes. Errors: {\"detail\": [{\"field\", \"message\"}]}.")
     call = run_in_threadpool if offload else _inline
 
-    @app.get("/healthz", response_model=Health, tags=["service"], summary="Liveness")
+    @app.get("/healthz", response_model=Health, tags=["service"], summary="Liveness", operation_id="health")
     async def healthz():
-        return Health(status="ok", version=app.version, auth=token is not None)
+        return Health(status="ok", version=app.version, auth=token is not None, hot_path=hot)
 
     @app.post("/v1/allocate", response_model=AllocationResponse, responses=_BODY_ERRORS,
-              openapi_extra=_REQUEST_BODY, tags=["allocation"], summary="Allocate a desired object wrench")
+              openapi_extra=_REQUEST_BODY, tags=["allocation"], summary="Allocate a desired object wrench",
+              operation_id="allocate")
     async def allocate(request: Request):
         """The allocator's request in, its response out (as `coopload allocate`). Infeasible limits give
         200 with status 'infeasible' and the conflicting limits; a time limit that is hit gives 'timeout'."""
@@ -187,7 +192,8 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
         return Response(payload, status_code=status, media_type=JSON)
 
     @app.post("/v1/compare", response_model=CompareResponse, responses=_BODY_ERRORS,
-              openapi_extra=_REQUEST_BODY, tags=["allocation"], summary="Analytic allocation against the QP")
+              openapi_extra=_REQUEST_BODY, tags=["allocation"], summary="Analytic allocation against the QP",
+              operation_id="compare")
     async def compare(request: Request):
         """The analytic allocation (alpha from the request, default 1) and the QP on the same request
         (the request's 'method' is ignored), with the limits the analytic one violates and by how much,
@@ -196,14 +202,15 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
         return Response(payload, status_code=status, media_type=JSON)
 
     @app.get("/v1/solvers", response_model=SolversResponse, responses=_ERRORS, tags=["catalog"],
-             summary="QP backends")
+             summary="QP backends", operation_id="list_solvers")
     async def solvers():
-        """Every backend with its package version, availability and accuracy."""
-        return SolversResponse(default=DEFAULT_SOLVER, solvers=[
+        """Every backend with its package version, availability and accuracy, and which path the
+        allocator's per-tick arithmetic takes."""
+        return SolversResponse(default=DEFAULT_SOLVER, hot_path=hot, solvers=[
             {**s, "native_time_limit": s["name"] in service.NATIVE_TIME_LIMIT} for s in solver_info()])
 
     @app.get("/v1/robots", response_model=RobotsResponse, responses=_ERRORS, tags=["catalog"],
-             summary="Bundled robot models")
+             summary="Bundled robot models", operation_id="list_robots")
     async def robots():
         """Joints (position limits in rad, torque ratings in N*m), frames and end-effector frame of each
         bundled robot model."""
@@ -245,8 +252,11 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
             for name, definition in schema.pop("$defs", {}).items():
                 components.setdefault(name, definition)
             components["AllocationRequest"] = schema
+            spec["components"]["securitySchemes"] = {"bearer": {
+                "type": "http", "scheme": "bearer",
+                "description": f"The token the server was started with ({TOKEN_ENV}); required on /v1 when "
+                "set. A server started without one lists no requirement and ignores the header."}}
             if token is not None:
-                spec["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
                 for path, item in spec["paths"].items():
                     if path.startswith("/v1/"):
                         for op in item.values():

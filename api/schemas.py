@@ -7,6 +7,10 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 
+HOT_PATH = ("Which path the allocator's per-tick arithmetic takes in this process: 'compiled' "
+            "(allocator/_fastpath.c) or 'numpy: <why the compiled one is not loaded>'.")
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -43,6 +47,7 @@ class SolversResponse(_Model):
     """The QP backends."""
 
     default: str = Field(description="Backend used when a request names none.")
+    hot_path: str = Field(description=HOT_PATH)
     solvers: list[SolverInfo] = Field(description="All backends, available or not.")
 
 
@@ -79,3 +84,4 @@ class Health(_Model):
     status: Literal["ok"] = Field(description="'ok' while the process serves requests.")
     version: str = Field(description="coopload version.")
     auth: bool = Field(description="Whether /v1 requests need a bearer token (COOPLOAD_TOKEN is set).")
+    hot_path: str = Field(description=HOT_PATH)

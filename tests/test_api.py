@@ -16,7 +16,7 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # starlette's note about httpx2
     from fastapi.testclient import TestClient
 
-from allocator.schema import MAX_ARMS, MAX_JOINTS, AllocationRequest
+from allocator.schema import MAX_ARMS, MAX_JOINTS, MAX_TIME_LIMIT_MS, MIN_TIME_LIMIT_MS, AllocationRequest
 from allocator.service import allocate as service_allocate
 from allocator.solvers import SOLVER_NAMES, available_solvers
 from api.app import create_app
@@ -121,7 +121,8 @@ def test_openapi_and_docs(client):
 
 def test_every_schema_field_is_documented(client):
     schemas = client.get("/openapi.json").json()["components"]["schemas"]
-    assert {"AllocationRequest", "AllocationResponse", "CompareResponse", "ArmRequest", "Wrench"} <= set(schemas)
+    assert {"AllocationRequest", "AllocationResponse", "CompareResponse", "GraspArm", "JacobianArm", "RobotArm",
+            "Wrench"} <= set(schemas)
     missing = [f"{name}.{prop}" for name, s in schemas.items()
                for prop, p in s.get("properties", {}).items() if not p.get("description")]
     assert not missing, f"fields without a description: {missing}"
@@ -203,14 +204,16 @@ def test_infeasible_is_200_with_conflicts(client):
 @pytest.mark.parametrize("solver", ["proxsuite", "daqp", "osqp"])
 def test_time_limit_reports_timeout(client, solver):
     req = k2_request(solver)
-    req["time_limit_ms"] = 1e-6  # 1 ns: no backend can meet it
+    req["time_limit_ms"] = MIN_TIME_LIMIT_MS  # 1 us: no backend can meet it
     r = client.post("/v1/allocate", json=req)
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["status"] == "timeout" and body["method"] == "qp" and body["solver"] == solver
     assert body["alpha"] == 0.0  # the fallback: nominal share, no compensation
-    req["time_limit_ms"] = 10_000
+    req["time_limit_ms"] = MAX_TIME_LIMIT_MS
     assert client.post("/v1/allocate", json=req).json()["status"] == "optimal"
+    req["time_limit_ms"] = MAX_TIME_LIMIT_MS * 1.001
+    assert "time_limit_ms" in _errors(client.post("/v1/allocate", json=req))
 
 
 def test_compare(client):
@@ -254,7 +257,7 @@ def test_invalid_field_is_422_with_path(client, path):
     r = client.post(path, json=req)
     assert r.status_code == 422
     errors = _errors(r)
-    assert "arms.0" in errors and "rows differ" in errors["arms.0"]
+    assert "arms.0.jacobian" in errors and "rows differ" in errors["arms.0.jacobian"]
 
 
 @pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity"])
@@ -289,7 +292,7 @@ def test_schema_errors_are_actionable(client):
         ({"method": "magic"}, "method", "'qp' or 'analytic'"),
         ({"bogus": 1}, "bogus", "Extra inputs"),
         ({"alpha": 2}, "alpha", "less than or equal to 1"),
-        ({"time_limit_ms": -1}, "time_limit_ms", "greater than 0"),
+        ({"time_limit_ms": -1}, "time_limit_ms", f"greater than or equal to {MIN_TIME_LIMIT_MS}"),
         ({"desired_wrench": {"force": [1, 2]}}, "desired_wrench.force", "at least 3"),
     ]
     for patch, field, needle in cases:
@@ -455,7 +458,7 @@ def test_serve_binds_loopback_by_default(monkeypatch):
     assert r.exit_code == 0, r.output
     config = seen["config"]
     assert config.host == "127.0.0.1" and config.port == 8765 and config.workers == 1
-    assert config.app == "api.app:create_app" and config.factory is True
+    assert config.app == "api.server:create_app" and config.factory is True
     assert "http://127.0.0.1:8765/docs" in r.output
 
 
@@ -487,3 +490,184 @@ def test_backend_exception_is_solver_failed_not_500(client, monkeypatch):
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["status"] == "solver_failed" and body["alpha"] == 0.0 and body["method"] == "qp"
+
+
+# -- the spec states the rules (issue #9) ------------------------------------------------------
+
+
+def _spec(token=None) -> dict:
+    with TestClient(create_app(token=token)) as c:
+        return c.get("/openapi.json").json()
+
+
+def test_spec_types_solver_arms_quaternion_and_ids():
+    spec = _spec()
+    schemas = spec["components"]["schemas"]
+    props = schemas["AllocationRequest"]["properties"]
+    assert props["solver"]["enum"] == list(SOLVER_NAMES)
+    arm_refs = [b["$ref"].rsplit("/", 1)[1] for b in props["arms"]["items"]["oneOf"]]
+    assert arm_refs == ["RobotArm", "JacobianArm", "GraspArm"]  # most specific first, for generated clients
+    for name in arm_refs:
+        assert schemas[name]["additionalProperties"] is False, name
+    assert schemas["JacobianArm"]["required"] == ["grasp", "jacobian", "bias"]
+    assert schemas["RobotArm"]["required"] == ["robot", "q"]
+    for quat in (props["object_orientation"], schemas["Pose"]["properties"]["orientation"]):
+        assert quat["contains"] == {"not": {"const": 0}} and quat["minItems"] == quat["maxItems"] == 4
+    widths = schemas["JacobianArm"]["allOf"][0]["anyOf"]
+    assert len(widths) == MAX_JOINTS
+    assert widths[6]["properties"]["bias"] == {"minItems": 7, "maxItems": 7}
+    ids = {op["operationId"] for item in spec["paths"].values() for op in item.values()}
+    assert ids == {"allocate", "compare", "list_solvers", "list_robots", "health"}
+    response = schemas["AllocationResponse"]["properties"]
+    assert {"type": "null"} in response["alpha"]["anyOf"] and "infeasible" in response["alpha"]["description"]
+    assert response["warnings"]["type"] == "array"
+
+
+def test_spec_declares_the_bearer_scheme():
+    for token in (None, "s3cret-token"):
+        spec = _spec(token)
+        assert spec["components"]["securitySchemes"] == {"bearer": {
+            "type": "http", "scheme": "bearer",
+            "description": spec["components"]["securitySchemes"]["bearer"]["description"]}}
+        checked = 0
+        for path, item in spec["paths"].items():
+            for op in item.values():
+                if path.startswith("/v1/") and token is not None:
+                    assert op["security"] == [{"bearer": []}], path
+                else:  # no token: nothing required; /healthz is always open
+                    assert "security" not in op, path
+                checked += 1
+        assert checked == 5
+
+
+def test_spec_rules_agree_with_the_validator():
+    """Each cross-field rule: a body the schema refuses is refused by the service with the field
+    named, and the same body with the rule met is served."""
+    import jsonschema_rs
+
+    spec = _spec()
+    # the request schema with the components beside it, so its "#/components/..." refs resolve
+    request_schema = {**spec["components"]["schemas"]["AllocationRequest"], "components": spec["components"]}
+    validator = jsonschema_rs.validator_for(request_schema)
+    req = k2_request()
+    arm = req["arms"][0]
+    cases = [  # (bad body, field named, fix)
+        ({**req, "alpha": [1.0] * 6}, "(request)", {"alpha_mode": "per_axis"}),
+        ({**req, "object_orientation": [0.0, -0.0, 0.0, 0.0]}, "object_orientation",
+         {"object_orientation": [0.0, 0.0, 0.0, 1e-300]}),
+        ({**req, "arms": [{**arm, "bias": arm["bias"][:6]}, req["arms"][1]]}, "arms.0.bias",
+         {"arms": req["arms"]}),
+        ({**req, "arms": [{**arm, "torque_limit": [100.0] * 8}, req["arms"][1]]}, "arms.0.torque_limit",
+         {"arms": req["arms"]}),
+        ({**robot_request(), "object_position": None}, "(request)", {"object_position": [0.0, 0.0, 0.9]}),
+        ({**robot_request(), "arms": [{"robot": "iiwa14", "q": IIWA_Q[:6]}, robot_request()["arms"][1]]},
+         "arms.0.q", {"arms": robot_request()["arms"]}),
+    ]
+    checked = 0
+    with TestClient(create_app(token=None)) as c:
+        for bad, field, fix in cases:
+            assert not validator.is_valid(bad), field
+            r = c.post("/v1/allocate", json=bad)
+            assert r.status_code == 422 and field in _errors(r), (field, r.text)
+            good = {**bad, **fix}
+            assert validator.is_valid(good), field
+            assert c.post("/v1/allocate", json=good).status_code == 200, field
+            checked += 1
+    assert checked == len(cases)
+
+
+def test_any_nonzero_quaternion_scale(client):
+    req = k2_request()
+    req["object_orientation"] = [0.0, 0.0, 0.0, 1.0]  # 180 degrees about z
+    want = _strip(client.post("/v1/allocate", json=req).json())
+    for scale in (1e-300, 5e-324, 1e6):
+        req["object_orientation"] = [0.0, 0.0, 0.0, scale]
+        r = client.post("/v1/allocate", json=req)
+        assert r.status_code == 200 and _close(_strip(r.json()), want), scale
+
+
+def test_per_arm_internal_limit_overrides_the_request_one(client):
+    req = k2_request()
+    assert req["internal_limit"]  # the benchmark request binds one internal limit
+    base = client.post("/v1/allocate", json=req).json()
+    assert base["status"] == "optimal" and 0 < base["alpha"] < 1
+    loose = {"force": 1e6, "torque": 1e6}
+    same = copy.deepcopy(req)
+    for arm in same["arms"]:
+        arm["internal_limit"] = req["internal_limit"]
+    assert _close(_strip(client.post("/v1/allocate", json=same).json()), _strip(base))
+    freed = copy.deepcopy(req)
+    for arm in freed["arms"]:
+        arm["internal_limit"] = loose
+    body = client.post("/v1/allocate", json=freed).json()
+    assert body["status"] == "optimal" and body["alpha"] > base["alpha"]
+    assert not any(".internal." in name for name in body["active_limits"])
+    one = copy.deepcopy(req)  # only arm2 freed: arm1 keeps the request's limit
+    one["arms"][1]["internal_limit"] = loose
+    body = client.post("/v1/allocate", json=one).json()
+    assert all(not n.startswith("arm2.internal.") for n in body["active_limits"]), body["active_limits"]
+
+
+def test_repeated_arm_names_stay_unambiguous(client):
+    req = k2_request()
+    req["arms"][0]["name"] = req["arms"][1]["name"] = "left"
+    body = client.post("/v1/allocate", json=req).json()
+    assert [a["name"] for a in body["arms"]] == ["left", "left#2"]
+    req["arms"][0]["name"], req["arms"][1]["name"] = "arm2", None  # collides with the default of arm 2
+    body = client.post("/v1/allocate", json=req).json()
+    assert [a["name"] for a in body["arms"]] == ["arm2", "arm2#2"]
+
+
+def test_infeasible_alpha_is_null(client):
+    body = client.post("/v1/allocate", json=infeasible_request()).json()
+    assert body["status"] == "infeasible" and body["alpha"] is None
+    assert body["warnings"] == [] or all(isinstance(w, str) for w in body["warnings"])
+
+
+def test_union_errors_name_the_field(client):
+    arm = k2_request()["arms"][0]
+    cases = [
+        ({"grasp": [0.1, 0.0, 0.0], "torque_limit": [1.0]}, "arms.0", "needs a joint model"),
+        ({"robot": "iiwa14", "q": IIWA_Q, "jacobian": arm["jacobian"]}, "arms.0", "not both"),
+        ({"robot": "iiwa14", "q": IIWA_Q, "grasp": [0.0, 0.0, 0.0]}, "arms.0", "forward kinematics"),
+        ({"disturbance": {"force": [0.0, 0.0, 1.0]}}, "arms.0", "'grasp' is required"),
+        ({"grasp": [0.1, 0.0, 0.0], "jacobian": arm["jacobian"]}, "arms.0.bias", "Field required"),
+        ("arm1", "arms.0", "an arm is an object"),
+        ({"grasp": [11.0, 0.0, 0.0]}, "arms.0.grasp.0", "less than or equal to 10"),
+    ]
+    checked = 0
+    for bad, field, needle in cases:
+        r = client.post("/v1/allocate", json={"object_position": [0.0, 0.0, 0.0], "arms": [bad]})
+        errors = _errors(r)
+        assert r.status_code == 422 and field in errors and needle in errors[field], (bad, errors)
+        checked += 1
+    assert checked == len(cases)
+
+
+# -- /docs offline, and which allocator path runs ---------------------------------------------
+
+
+def test_docs_are_served_offline(client):
+    import re
+
+    checked = 0
+    for page in ("/docs", "/redoc"):
+        r = client.get(page)
+        assert r.status_code == 200 and "text/html" in r.headers["content-type"]
+        assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}", r.text, re.IGNORECASE), page  # no external host
+        assets = re.findall(r'(?:src|href)="([^"]+)"', r.text) + re.findall(r"url: '([^']+)'", r.text)
+        assert assets, page
+        for url in assets:
+            asset = client.get(url)
+            assert asset.status_code == 200 and asset.content, (page, url)
+            checked += 1
+    assert checked >= 5  # swagger js, css, favicon, openapi.json; redoc js
+
+
+def test_health_and_solvers_say_which_path_runs(client):
+    from allocator.native import kernel_state
+
+    state = kernel_state()
+    assert state == "compiled" or state.startswith("numpy: ")
+    assert client.get("/healthz").json()["hot_path"] == state
+    assert client.get("/v1/solvers").json()["hot_path"] == state

@@ -1,28 +1,41 @@
-"""Property-based test of the OpenAPI spec (schemathesis): for every operation, generated
-requests (valid and invalid) never get a 5xx and every response matches the spec."""
+"""Property-based tests of the OpenAPI spec (schemathesis).
+
+- Every operation: generated requests (valid and invalid) never get a 5xx, and every
+  response matches the spec.
+- The POST endpoints, schema-valid bodies only: every body the spec accepts is served
+  (200), i.e. the spec states every rule the service enforces (schemathesis's positive-data
+  acceptance check, ST202).
+"""
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import pytest
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, given, settings
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     import schemathesis
+    from fastapi.testclient import TestClient
     from schemathesis.checks import not_a_server_error
+    from schemathesis.generation import GenerationMode
     from schemathesis.specs.openapi.checks import (
         content_type_conformance,
+        positive_data_acceptance,
         response_schema_conformance,
         status_code_conformance,
     )
 
 from api.app import create_app
 
-schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(token=None))
+APP = create_app(token=None)
+schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
 
-CHECKS = [not_a_server_error, response_schema_conformance, status_code_conformance, content_type_conformance]
+CHECKS = [not_a_server_error, response_schema_conformance, status_code_conformance, content_type_conformance,
+          positive_data_acceptance]
+POSITIVE_EXAMPLES = 150
 
 
 @pytest.mark.timeout(120)
@@ -31,3 +44,30 @@ CHECKS = [not_a_server_error, response_schema_conformance, status_code_conforman
           suppress_health_check=list(HealthCheck))
 def test_openapi_conformance(case):
     case.call_and_validate(checks=CHECKS)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("path", ["/v1/allocate", "/v1/compare"])
+def test_every_schema_valid_body_is_served(path):
+    """Schema-valid bodies only (positive mode), sent as JSON text: each must get 200 with a body
+    that matches the response schema. Counts what it checked."""
+    operation = schema[path]["POST"]
+    statuses: dict[int, int] = {}
+    rejected: list[tuple[int, str, str]] = []
+    with TestClient(APP) as client:
+
+        @settings(max_examples=POSITIVE_EXAMPLES, derandomize=True, deadline=None, database=None,
+                  suppress_health_check=list(HealthCheck))
+        @given(operation.as_strategy(generation_mode=GenerationMode.POSITIVE))
+        def check(case):
+            body = json.dumps(case.body, allow_nan=False)
+            r = client.post(path, content=body, headers={"content-type": "application/json"})
+            statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
+            if r.status_code != 200:
+                rejected.append((r.status_code, r.text[:300], body[:300]))
+            else:
+                operation.validate_response(r)
+
+        check()
+    assert not rejected, f"{len(rejected)} schema-valid bodies refused; first: {rejected[0]}"
+    assert sum(statuses.values()) >= POSITIVE_EXAMPLES, statuses
