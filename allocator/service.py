@@ -134,7 +134,7 @@ def allocator_for(request: AllocationRequest, configs, method: str | None = None
 
 #: Backends that stop on their own at ``time_limit_ms``; the others are bounded by iteration caps and
 #: the allocator's checks between stages.
-NATIVE_TIME_LIMIT = frozenset({"osqp", "clarabel", "casadi"})
+NATIVE_TIME_LIMIT = frozenset({"daqp", "osqp", "clarabel", "casadi"})
 
 
 def allocate(request: AllocationRequest, method: str | None = None) -> AllocationResponse:
@@ -172,6 +172,10 @@ def solve(request: AllocationRequest, method: str | None = None):
                 raise
             _log.exception("QP allocation raised; answering status solver_failed")
             result = _fallback(request, configs, args, "solver_failed")
+    for i, (arm, config) in enumerate(zip(request.arms, configs)):
+        if arm.name is not None and config.name != arm.name:
+            result.warnings.append(f"arms.{i}.name: {arm.name!r} repeats an earlier arm's name; this arm is "
+                                   f"{config.name!r} in the results and limit names")
     if not _finite(result):
         raise RequestError("(request)", "the allocation is not finite for these numbers (an ill-conditioned "
                            "grasp or Jacobian); check the scales of grasps, Jacobians and share weights")

@@ -96,7 +96,7 @@ def test_solvers_lists_every_backend(client):
         assert s["available"] is (s["name"] in available_solvers())
         if s["available"]:
             assert s["version"] and s["tolerance"] > 0 and s["error"] is None
-    assert {s["name"] for s in body["solvers"] if s["native_time_limit"]} == {"osqp", "clarabel", "casadi"}
+    assert {s["name"] for s in body["solvers"] if s["native_time_limit"]} == {"daqp", "osqp", "clarabel", "casadi"}
 
 
 def test_robots_lists_joints_limits_frames(client):
@@ -613,9 +613,12 @@ def test_repeated_arm_names_stay_unambiguous(client):
     req["arms"][0]["name"] = req["arms"][1]["name"] = "left"
     body = client.post("/v1/allocate", json=req).json()
     assert [a["name"] for a in body["arms"]] == ["left", "left#2"]
+    assert body["warnings"] == ["arms.1.name: 'left' repeats an earlier arm's name; this arm is 'left#2' in "
+                                "the results and limit names"]
     req["arms"][0]["name"], req["arms"][1]["name"] = "arm2", None  # collides with the default of arm 2
     body = client.post("/v1/allocate", json=req).json()
     assert [a["name"] for a in body["arms"]] == ["arm2", "arm2#2"]
+    assert body["warnings"] == []  # the second arm gave no name: nothing it asked for was changed
 
 
 def test_infeasible_alpha_is_null(client):
