@@ -68,19 +68,16 @@ def allocate(source: str = typer.Argument(..., help="Request JSON file, or - for
 def solvers():
     """List the QP backends, their versions and stated accuracy, and whether the
     allocator's per-tick arithmetic runs compiled."""
-    from allocator.native import DISABLE_ENV, disabled, fastpath
+    from allocator.native import kernel_file, kernel_state
     from allocator.solvers import solver_info
 
     for s in solver_info():
         state = f"{s['package']} {s['version']}, tol {s['tolerance']:.0e}" if s["available"] \
             else f"unavailable: {s['error']}"
         typer.echo(f"{s['name']:<10} {state}")
-    if fastpath() is not None:
-        kernel = "compiled (allocator/_fastpath.c)"
-    elif disabled():
-        kernel = f"numpy ({DISABLE_ENV} is set)"
-    else:
-        kernel = "numpy (no C compiler or Python headers found)"
+    kernel = kernel_state()
+    if kernel == "compiled":
+        kernel = f"compiled ({kernel_file()})"
     typer.echo(f"{'hot path':<10} {kernel}")
 
 
@@ -94,8 +91,21 @@ for _module in ("sim.cli", "api.cli", "benchmarks.cli"):
         print(f"warning: {_module} commands unavailable: {_exc}", file=sys.stderr)
 
 
+# top-level module -> the extra that installs it (pyproject.toml), for a command run without it
+EXTRAS = {"fastapi": "api", "fastapi_offline": "api", "starlette": "api", "uvicorn": "api", "httptools": "api",
+          "uvloop": "api", "mujoco": "sim", "matplotlib": "sim,bench", "tqdm": "sim,bench", "httpx": "bench"}
+
+
 def main():
-    app()
+    try:
+        app()
+    except ModuleNotFoundError as exc:
+        extra = EXTRAS.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(f"error: {exc}: this command needs an optional part of coopload; "
+              f"install it with: pip install 'coopload[{extra}]'", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Create .venv and install coopload with its test extras (idempotent).
+# Create .venv and install coopload with every extra (idempotent). pip builds the
+# compiled allocator (allocator/_fastpath.c, setup.py) during the install.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -13,9 +14,35 @@ if ! ldconfig -p 2>/dev/null | grep -q libEGL.so.1 || ! ldconfig -p 2>/dev/null 
       libegl1 libgl1 libgles2 libosmesa6 libgl1-mesa-dri >/dev/null) || echo "warning: could not install EGL/OSMesa" >&2
   fi
 fi
+# Reinstall when the metadata or the C source changed since the last install, or
+# when the built extension went missing while a compiler is there to build it.
 stamp=.venv/.coopload-installed
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+needs_install() {
+  [ -f "$stamp" ] || return 0
+  local f
+  for f in pyproject.toml setup.py allocator/_fastpath.c; do
+    [ "$f" -nt "$stamp" ] && return 0
+  done
+  if ! compgen -G "allocator/_fastpath*.so" >/dev/null && command -v "${CC:-cc}" >/dev/null; then
+    return 0
+  fi
+  return 1
+}
+if needs_install; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[test]"
+  .venv/bin/python -m pip install -q -e ".[api,sim,bench,test]"
   touch "$stamp"
+  # pip hides the build's output when the install succeeds: say here which path the allocator runs.
+  state=$(env -u COOPLOAD_NO_KERNEL .venv/bin/python -c "import logging; logging.disable(); from allocator.native import kernel_state; print(kernel_state())") \
+    || state="unknown: allocator does not import"
+  if [ "$state" != compiled ]; then
+    cat >&2 <<EOF
+******************************************************************************
+coopload: the compiled allocator is NOT active ($state).
+coopload: the numpy path will run, about 10x slower. Install a C compiler and the
+coopload: Python headers (Debian: build-essential python3-dev), then rerun this script
+coopload: (see the build's reason with: .venv/bin/pip install -v -e . --no-deps).
+******************************************************************************
+EOF
+  fi
 fi

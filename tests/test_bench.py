@@ -35,18 +35,26 @@ def test_solvers_outputs(solvers_out):
     rows = data["rows"]
     assert {r["solver"] for r in rows} == {p[0] for p in PATHS}
     assert {r["regime"] for r in rows} == set(fam.REGIMES)
+    checked = 0
     for r in rows:
         assert ROW_KEYS <= set(r)
         assert 0.0 <= r["success_rate"] <= 1.0
         assert r["median_us"] > 0 and r["p99_us"] >= r["median_us"] * 0.999
+        checked += 1
+    assert checked == len(PATHS) * len(fam.REGIMES)
+    checked = 0
     for regime in fam.REGIMES:  # normalised: the best path of each regime is 1.0
         assert min(r["shifted_gmean"] for r in rows if r["regime"] == regime) == pytest.approx(1.0)
+        checked += 1
+    assert checked == len(fam.REGIMES)
     if fastpath() is not None and data["targets"]["best_backend"] not in OVERRIDES:
         # the piece-by-piece split of the best backend's hot path
-        assert data["breakdown"], "no breakdown"
+        checked = 0
         for b in data["breakdown"]:
             assert b["regime"] in fam.REGIMES and b["solver"] == data["targets"]["best_backend"]
             assert all(b[k] > 0 for k in ("total_us", "assemble_us", "backend_call_us", "raw_solver_us"))
+            checked += 1
+        assert checked >= 1, "no breakdown"
     text = (solvers_out / "solvers.md").read_text()
     assert "| solver |" in text and "Targets" in text
     assert (solvers_out / "solvers.png").stat().st_size > 1000
@@ -55,9 +63,13 @@ def test_solvers_outputs(solvers_out):
 
 def test_direct_solvers_succeed_on_the_tiny_family(solvers_out):
     rows = json.loads((solvers_out / "solvers.json").read_text())["rows"]
+    loose = {"analytic", "osqp", "osqp_eps1e-5"}
+    checked = 0
     for r in rows:
-        if r["solver"] not in ("analytic", "osqp", "osqp_eps1e-5"):
+        if r["solver"] not in loose:
             assert r["success_rate"] == 1.0, r
+            checked += 1
+    assert checked == len({label for label, _, _ in PATHS} - loose) * len(fam.REGIMES) > 0
     by = {(r["solver"], r["regime"]): r for r in rows}
     assert by[("analytic", "unbound")]["success_rate"] == 1.0
     assert by[("analytic", "torque")]["success_rate"] == 0.0
@@ -92,12 +104,15 @@ def test_api_and_sim_wrappers(monkeypatch, tmp_path):
 
     monkeypatch.setattr(api_latency, "measure_api", fake_api)
     monkeypatch.setattr(sim.bench, "measure_real_time_factor", fake_sim)
+    checked = 0
     for cmd, name in (("api", "api"), ("sim", "sim")):
         res = runner.invoke(app, ["bench", cmd, "--quick", "--out", str(tmp_path)])
         assert res.exit_code == 0, res.output
         data = json.loads((tmp_path / f"{name}.json").read_text())
         assert {"machine", "date", "runs"} <= set(data) and len(data["runs"]) == 2
         assert (tmp_path / f"{name}.png").exists() and (tmp_path / f"{name}.md").exists()
+        checked += 1
+    assert checked == 2
 
 
 def test_family_is_seeded_and_round_trips(tmp_path):
@@ -112,25 +127,32 @@ def test_family_is_seeded_and_round_trips(tmp_path):
 
 def test_reference_and_judge():
     problems = fam.generate(per_regime=2, seed=1)["problems"]
+    judged = perturbed = 0
     for p in problems:
         res = fam.call(fam.make_allocator(p, solver="daqp"), p)
         v = judge(p, res)
         assert v["ok"], (p["id"], v)
+        judged += 1
         if p["ref_status"] == "optimal":
             bad = res.wrenches.copy()
             bad[0, 0] += 1.0
             assert reference.check(p, bad, res.alpha)["primal"] > 1e-6
+            perturbed += 1
+    assert judged == 2 * len(fam.REGIMES)
+    assert perturbed == sum(p["ref_status"] == "optimal" for p in problems) >= 1
 
 
 def test_native_clock_counts_solver_time():
     p = fam.generate(per_regime=1, seed=2, regimes=("torque",))["problems"][0]
-    for label, solver, warm in PATHS:
-        if solver is None:
-            continue
+    backends = [(label, solver, warm) for label, solver, warm in PATHS if solver is not None]
+    checked = 0
+    for label, solver, warm in backends:
         with native_clock() as clock:
             alloc = fam.make_allocator(p, solver=solver, warm_start=warm)
             fam.call(alloc, p)
         assert clock.calls >= 1 and clock.total > 0, label
+        checked += 1
+    assert checked == len(backends) >= 7
 
 
 def test_shifted_gmean():
