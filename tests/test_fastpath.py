@@ -12,6 +12,7 @@ raises or answers as it always did.
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 import time
@@ -21,13 +22,15 @@ import pytest
 
 from allocator import Allocator, ArmConfig
 from allocator.limits import BoxLimit, Limit, LimitRows
-from allocator.native import disabled, fastpath
+from allocator.native import disabled, fastpath, kernel_state
 from benchmarks import family
 
 FIELDS = ("wrenches", "internal", "object_wrench", "residual", "analytic_wrenches", "max_limit_ratio")
 
-pytestmark = pytest.mark.skipif(disabled() or (shutil.which("cc") is None and shutil.which("gcc") is None),
-                                reason="no C compiler, or COOPLOAD_NO_KERNEL: the numpy path runs alone")
+# with a compiler at hand the extension must have been built at install: only its absence excuses a skip
+_NO_COMPILER = kernel_state() != "compiled" and not (os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc"))
+pytestmark = pytest.mark.skipif(disabled() or _NO_COMPILER,
+                                reason="COOPLOAD_NO_KERNEL, or no C compiler built the extension: the numpy path runs alone")
 
 
 class ForceBox(BoxLimit):
