@@ -1,20 +1,28 @@
 """``coopload serve``: the HTTP service under uvicorn (registered by coopload/cli.py).
 
-Workers always run under uvicorn's process supervisor, even with ``--workers 1``:
-it pings each worker every half second and kills and restarts one that does not
-answer within ``--worker-timeout`` seconds. A backend that holds the GIL in a
-runaway solve (see the README's API section) therefore costs at most that long,
-and never leaves the service without a worker.
+Workers always run under uvicorn's process supervisor, even with ``--workers 1``,
+and nothing one request does stalls the service for long:
+
+- ``--worker-timeout``: a worker whose request has been working for longer is killed
+  (by its own watchdog thread, ``api/server.py``, or by the supervisor, which pings
+  each worker every half second, when the request holds the GIL) and the supervisor
+  starts a new one; that worker's open connections drop.
+- request heads over 16 KiB get 431; a head not complete within ``--header-timeout``
+  gets 408 and the connection closes; a body not complete within ``--body-timeout``
+  of its head closes it; an idle keep-alive connection closes after
+  ``--keep-alive-timeout``.
 """
 
 from __future__ import annotations
 
 import ipaddress
+import os
 import sys
 
 import typer
 
-from .security import TOKEN_ENV, token_from_env
+from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_HEAD, TOKEN_ENV,
+                       WORKER_TIMEOUT_ENV, token_from_env)
 
 
 def _url(host: str, port: int) -> str:
@@ -34,10 +42,31 @@ def _is_loopback(host: str) -> bool:
 
 
 def run_server(config) -> None:
-    """Run uvicorn's supervisor over ``config.workers`` worker processes."""
+    """Run uvicorn's supervisor over ``config.workers`` worker processes. The workers are
+    spawned: their watchdog reads the timeout from the environment they inherit."""
     from uvicorn.supervisors import Multiprocess
 
+    os.environ[WORKER_TIMEOUT_ENV] = f"{config.timeout_worker_healthcheck:g}"
     Multiprocess(config, sockets=[config.bind_socket()]).run()
+
+
+def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, worker_timeout: float = 10,
+                header_timeout: float = HEADER_TIMEOUT, body_timeout: float = BODY_TIMEOUT,
+                keep_alive_timeout: float = KEEP_ALIVE_TIMEOUT, access_log: bool = False,
+                log_level: str = "warning"):
+    """The uvicorn Config of ``coopload serve``; the protocol (api/server.py) reads its
+    settings from it in each worker."""
+    import uvicorn
+
+    config = uvicorn.Config("api.server:create_app", factory=True, host=host, port=port, workers=workers,
+                            http="api.server:BoundedHttpToolsProtocol", log_level=log_level,
+                            access_log=access_log, server_header=False, proxy_headers=False,
+                            timeout_graceful_shutdown=5, timeout_keep_alive=keep_alive_timeout,
+                            timeout_worker_healthcheck=worker_timeout)
+    config.coopload_max_head = MAX_HEAD
+    config.coopload_header_timeout = float(header_timeout)
+    config.coopload_body_timeout = float(body_timeout)
+    return config
 
 
 def register(app: typer.Typer) -> None:
@@ -46,23 +75,27 @@ def register(app: typer.Typer) -> None:
         host: str = typer.Option("127.0.0.1", help="Address to bind (loopback by default)."),
         port: int = typer.Option(8000, min=1, max=65535, help="TCP port."),
         workers: int = typer.Option(1, min=1, max=64, help="Worker processes."),
-        worker_timeout: int = typer.Option(10, min=1, help="Restart a worker that stops answering for this "
-                                           "many seconds."),
+        worker_timeout: float = typer.Option(10, min=0.1, help="Kill and replace a worker whose request has "
+                                             "been working (not waiting on its client) for this many "
+                                             "seconds, or that stops answering the supervisor's ping."),
+        header_timeout: float = typer.Option(HEADER_TIMEOUT, min=0.1, help="Seconds a connection has to send "
+                                             "a complete request head (request line and headers, at most "
+                                             f"{MAX_HEAD // 1024} KiB): 408 and closed after."),
+        body_timeout: float = typer.Option(BODY_TIMEOUT, min=0.1, help="Seconds a request body has to arrive "
+                                           "after its head: closed after."),
+        keep_alive_timeout: float = typer.Option(KEEP_ALIVE_TIMEOUT, min=0.1, help="Close a keep-alive "
+                                                 "connection idle for this many seconds."),
         access_log: bool = typer.Option(False, help="Log every request (costs latency)."),
         log_level: str = typer.Option("warning", help="uvicorn log level."),
     ):
         """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs."""
-        import uvicorn
-
         token = token_from_env()
         if not _is_loopback(host) and token is None:
             typer.echo(f"warning: binding {host} without {TOKEN_ENV}: anyone who can reach it may call it",
                        err=True)
         base = _url(host, port)
-        config = uvicorn.Config("api.app:create_app", factory=True, host=host, port=port, workers=workers,
-                                log_level=log_level, access_log=access_log, server_header=False,
-                                proxy_headers=False, timeout_graceful_shutdown=5,
-                                timeout_worker_healthcheck=worker_timeout)
+        config = make_config(host, port, workers, worker_timeout, header_timeout, body_timeout,
+                             keep_alive_timeout, access_log, log_level)
         typer.echo(f"coopload service on {base} (docs: {base}/docs; auth: "
                    f"{'bearer token' if token else 'none'}; workers: {workers})")
         sys.stdout.flush()

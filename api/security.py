@@ -6,6 +6,8 @@
   ``hmac.compare_digest``, so not even the token's length leaks).
 - Bodies over ``max_body`` bytes get 413, whether announced by
   ``Content-Length`` or streamed in chunks (counted while reading).
+- Request heads (request line and headers) over ``MAX_HEAD`` bytes get 431 from the
+  HTTP protocol itself (``api/server.py``), before any parsing of the request.
 - No CORS headers are ever added (no CORS middleware): browsers on other
   origins cannot call the service.
 
@@ -22,6 +24,12 @@ import orjson
 
 TOKEN_ENV = "COOPLOAD_TOKEN"
 MAX_BODY = 1 << 20  # 1 MiB
+MAX_HEAD = 16 << 10  # 16 KiB: request line and headers together (browsers send about 1 to 2 KiB)
+# Read deadlines of `coopload serve` (api/server.py enforces them), in seconds
+HEADER_TIMEOUT = 10.0  # for a whole request head
+BODY_TIMEOUT = 30.0  # for a body after its head: 1 MiB at about 0.3 Mbit/s
+KEEP_ALIVE_TIMEOUT = 5.0  # idle between requests (uvicorn's default)
+WORKER_TIMEOUT_ENV = "COOPLOAD_WORKER_TIMEOUT"  # set by `coopload serve` for its workers' watchdog
 PROTECTED_PREFIX = "/v1"
 
 

@@ -13,6 +13,17 @@ Starts ``coopload serve`` on a free loopback port, then measures
    when installed (``apt-get install wrk``), else an async httpx client.
 
 ``measure_api(...)`` returns the figures as a dict (for ``coopload bench api``).
+
+    .venv/bin/python benchmarks/api_latency.py --stall [--stall-seconds 3] [--out results]
+
+measures instead whether one client can stall another: for each solver and each
+variant of the worst legal request (``worst_request``: the schema's most arms and
+joints, tight torque limits, internal limits, per-axis alpha), that request alone
+(round trip and the allocator's own time), then one client posting it in a loop
+while a second client posts the small K = 2 request; p50/p99/max of the second
+client's round trip, against one worker (both connections on it: the worst case).
+The figures go into ``results/api.json`` (key ``stall``) and a section of
+``results/api.md``.
 """
 
 from __future__ import annotations
@@ -21,6 +32,7 @@ import argparse
 import asyncio
 import http.client
 import json
+import math
 import os
 import shutil
 import signal
@@ -29,6 +41,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -67,6 +80,45 @@ def k2_request(solver: str = DEFAULT_SOLVER) -> dict:
             "arms": arms}
 
 
+#: variants of the worst legal request: (name, torque-limit rule, time_limit_ms)
+WORST_VARIANTS = (("infeasible", "below gravity", 1.0), ("binding", "gravity + 10 N*m", 1.0),
+                  ("binding, no time limit", "gravity + 10 N*m", None))
+
+
+def worst_request(solver: str = DEFAULT_SOLVER, variant: str = "infeasible", seed: int = 0) -> dict:
+    """The heaviest legal request: ``MAX_ARMS`` arms of ``MAX_JOINTS`` joints (explicit random
+    Jacobians and gravity torques, seeded), two of them hit, torque limits on every joint,
+    internal-wrench limits, per-axis alpha. ``variant`` (see ``WORST_VARIANTS``):
+    'infeasible' puts the torque limits below the gravity torques (the slack-LP diagnosis
+    runs); 'binding' 10 N*m above them, where an internal-force limit holds alpha_z below 1
+    and torque limits bind (both stages do the work)."""
+    import numpy as np
+
+    from allocator.schema import MAX_ARMS, MAX_JOINTS
+
+    rule = {name: (r, t) for name, r, t in WORST_VARIANTS}
+    torque_rule, time_limit_ms = rule[variant]
+    rng = np.random.default_rng(seed)
+    arms = []
+    for i in range(MAX_ARMS):
+        angle = 2 * np.pi * i / MAX_ARMS
+        jac = rng.normal(scale=0.5, size=(6, MAX_JOINTS))
+        bias = rng.normal(scale=5.0, size=MAX_JOINTS)
+        limit = 0.2 * np.abs(bias) + 0.01 if torque_rule == "below gravity" else np.abs(bias) + 10.0
+        grasp = [round(0.5 * float(np.cos(angle)), 6), round(0.5 * float(np.sin(angle)), 6), 0.0]
+        arms.append({"name": f"arm{i + 1}", "grasp": grasp,
+                     "jacobian": jac.round(6).tolist(), "bias": bias.round(6).tolist(),
+                     "torque_limit": limit.round(6).tolist()})
+    arms[0]["disturbance"] = {"force": [0.0, 0.0, 60.0], "torque": [0.0, 5.0, 0.0]}
+    arms[1]["disturbance"] = {"force": [20.0, 0.0, 0.0], "torque": [0.0, 0.0, 3.0]}
+    req = {"method": "qp", "solver": solver, "alpha_mode": "per_axis",
+           "desired_wrench": {"force": [0.0, 0.0, 80.0], "torque": [0.0, 0.0, 0.0]},
+           "internal_limit": {"force": [56.0, 56.0, 56.0], "torque": [15.0, 15.0, 15.0]}, "arms": arms}
+    if time_limit_ms is not None:
+        req["time_limit_ms"] = time_limit_ms
+    return req
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -96,22 +148,28 @@ def wait_healthy(port: int, timeout: float = 30.0, proc: subprocess.Popen | None
 
 
 @contextmanager
-def serve(workers: int = 1, port: int | None = None, env: dict | None = None):
-    """``coopload serve`` on a free loopback port; yields the port, stops it by PID."""
+def serve(workers: int = 1, port: int | None = None, env: dict | None = None, args: tuple = ()):
+    """``coopload serve`` on a free loopback port; yields the port, stops it by PID. Its log
+    goes to a temporary file (an unread pipe would fill and block the worker that logs)."""
     port = port or free_port()
-    proc = subprocess.Popen(_coopload() + ["serve", "--port", str(port), "--workers", str(workers)],
-                            cwd=ROOT, env={**os.environ, **(env or {})},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    try:
-        wait_healthy(port, proc=proc)
-        yield port
-    finally:
-        os.killpg(proc.pid, signal.SIGTERM)  # the server's process group: its PID
+    with tempfile.TemporaryFile() as errors:
+        proc = subprocess.Popen(_coopload() + ["serve", "--port", str(port), "--workers", str(workers), *args],
+                                cwd=ROOT, env={**os.environ, **(env or {})},
+                                stdout=subprocess.DEVNULL, stderr=errors, start_new_session=True)
         try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+            try:
+                wait_healthy(port, proc=proc)
+            except (RuntimeError, TimeoutError) as exc:
+                errors.seek(0)
+                raise RuntimeError(f"{exc}; server log: {errors.read()[-4000:].decode(errors='replace')}") from None
+            yield port
+        finally:
+            os.killpg(proc.pid, signal.SIGTERM)  # the server's process group: its PID
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
 
 
 def _pct(xs: list[float], p: float) -> float:
@@ -236,6 +294,140 @@ def measure_api(requests: int = 3000, workers: int = 2, clients: int = 16, secon
     return out
 
 
+def _headers() -> dict:
+    headers = {"Content-Type": "application/json"}
+    token = os.environ.get("COOPLOAD_TOKEN")
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    return headers
+
+
+def _posts(port: int, body: bytes, n: int | None = None, stop: threading.Event | None = None,
+           seconds: float | None = None) -> list[tuple[float, int, bytes]]:
+    """(round trip [ms], status, body) of sequential POSTs on one keep-alive connection:
+    ``n`` of them, or until ``stop`` is set or ``seconds`` have passed."""
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+    headers, out = _headers(), []
+    end = math.inf if seconds is None else time.perf_counter() + seconds
+    while (n is None or len(out) < n) and not (stop is not None and stop.is_set()) and time.perf_counter() < end:
+        t0 = time.perf_counter()
+        conn.request("POST", "/v1/allocate", body, headers)
+        resp = conn.getresponse()
+        data = resp.read()
+        out.append(((time.perf_counter() - t0) * 1e3, resp.status, data))
+    conn.close()
+    return out
+
+
+def _summary(posts: list[tuple[float, int, bytes]]) -> dict:
+    ms = [p[0] for p in posts]
+    return {"requests": len(ms), "errors": sum(p[1] != 200 for p in posts),
+            "p50_ms": _pct(ms, 50), "p99_ms": _pct(ms, 99), "max_ms": max(ms)}
+
+
+def measure_stall(solvers=None, variants=None, seconds: float = 3.0, alone: int = 20, workers: int = 1) -> dict:
+    """For each solver and variant of ``worst_request``: that request alone (``alone`` times,
+    after one warm-up), then a loop of it from one client while a second client posts the
+    small ``k2_request`` for ``seconds``; figures in a dict (see the module docstring)."""
+    from allocator.solvers import SOLVER_NAMES
+
+    solvers = list(solvers or SOLVER_NAMES)
+    variants = [v for v in WORST_VARIANTS if variants is None or v[0] in variants]
+    small = json.dumps(k2_request()).encode()
+    example = worst_request()
+    res = {"worst_request": f"the schema's most arms and joints ({len(example['arms'])} arms x "
+                            f"{len(example['arms'][0]['bias'])} joints), explicit random Jacobians, two arms hit, "
+                            "torque limits on every joint, internal limits, per-axis alpha, "
+                            f"{len(json.dumps(example))} B body",
+           "small_request": f"K=2 QP ({len(small)} B), solver {DEFAULT_SOLVER}", "server_workers": workers,
+           "client": "http.client, one keep-alive connection each; the looping client runs in a thread",
+           "seconds": seconds, "load_before": list(os.getloadavg()), "rows": []}
+    with serve(workers=workers) as port:
+        _posts(port, small, 50)  # warm the small request's allocator
+        for solver in solvers:
+            for variant, torque_rule, time_limit_ms in variants:
+                body = json.dumps(worst_request(solver, variant)).encode()
+                first = _posts(port, body, 1)[0]
+                posts = _posts(port, body, alone)
+                statuses = sorted({json.loads(p[2]).get("status", "?") if p[1] == 200 else f"HTTP {p[1]}"
+                                   for p in [first] + posts})
+                solve_us = [json.loads(p[2])["solve_time_us"] for p in posts if p[1] == 200]
+                stop, loop = threading.Event(), []
+                looper = threading.Thread(target=lambda: loop.extend(_posts(port, body, stop=stop)), daemon=True)
+                load = os.getloadavg()[0]
+                looper.start()
+                time.sleep(0.05)  # the loop is under way
+                second = _posts(port, small, seconds=seconds)
+                stop.set()
+                looper.join(timeout=120)
+                row = {"solver": solver, "variant": variant, "torque_limits": torque_rule,
+                       "time_limit_ms": time_limit_ms, "status": statuses, "load": load,
+                       "alone": {"first_ms": first[0], **_summary(posts),
+                                 "allocator_p50_us": _pct(solve_us, 50) if solve_us else None,
+                                 "allocator_max_us": max(solve_us) if solve_us else None},
+                       "loop": _summary(loop) if loop else {"requests": 0},
+                       "second_client": _summary(second)}
+                res["rows"].append(row)
+                print(stall_line(row), file=sys.stderr, flush=True)
+    res["load_after"] = list(os.getloadavg())
+    res["worst_second_client_p99_ms"] = max(r["second_client"]["p99_ms"] for r in res["rows"])
+    return res
+
+
+def stall_line(row: dict) -> str:
+    a, s = row["alone"], row["second_client"]
+    return (f"{row['solver']:>9} {row['variant']:<24} {'/'.join(row['status']):<20} alone p50 {a['p50_ms']:7.2f} "
+            f"max {a['max_ms']:7.2f} ms (allocator p50 {a['allocator_p50_us'] or 0:8.0f} us); second client "
+            f"p50 {s['p50_ms']:6.2f} p99 {s['p99_ms']:6.2f} max {s['max_ms']:7.2f} ms over {s['requests']} "
+            f"requests ({s['errors']} errors, {row['loop']['requests']} looped); load {row['load']:.2f}")
+
+
+def stall_markdown(res: dict) -> str:
+    out = ["## One client cannot stall another", "",
+           f"Worst legal request: {res['worst_request']}. Small request: {res['small_request']}. "
+           f"{res['server_workers']} server worker; {res['client']}; {res['seconds']:g} s per row. "
+           f"Load average before {', '.join(f'{x:.2f}' for x in res['load_before'])}, after "
+           f"{', '.join(f'{x:.2f}' for x in res['load_after'])} (benchmarks/api_latency.py --stall, "
+           f"{res.get('date', '')}).", "",
+           "| solver | variant | time_limit_ms | status | worst alone p50 / max [ms] | allocator p50 [us] | "
+           "second client p50 / p99 / max [ms] | second client requests (errors) | load |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        a, s = r["alone"], r["second_client"]
+        out.append(f"| {r['solver']} | {r['variant']} | {r['time_limit_ms'] if r['time_limit_ms'] else '-'} | "
+                   f"{', '.join(r['status'])} | {a['p50_ms']:.2f} / {a['max_ms']:.2f} | "
+                   f"{a['allocator_p50_us'] or 0:.0f} | {s['p50_ms']:.2f} / {s['p99_ms']:.2f} / {s['max_ms']:.2f} | "
+                   f"{s['requests']} ({s['errors']}) | {r['load']:.2f} |")
+    out += ["", f"Target: the second client's p99 under 50 ms; worst here "
+            f"{res['worst_second_client_p99_ms']:.2f} ms.", ""]
+    return "\n".join(out)
+
+
+_STALL_BEGIN, _STALL_END = "<!-- stall -->", "<!-- /stall -->"
+
+
+def write_stall(res: dict, out: Path = ROOT / "results") -> None:
+    """Put the figures into ``out/api.json`` (key ``stall``) and ``out/api.md`` (its own section,
+    replaced on each run), keeping what ``coopload bench api`` wrote there."""
+    from benchmarks import report
+
+    out.mkdir(parents=True, exist_ok=True)
+    res = {"date": report.now(), "machine": report.machine(), **res}
+    path = out / "api.json"
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data["stall"] = res
+    report.write_json(path, data)
+    md = out / "api.md"
+    text = md.read_text() if md.exists() else "# HTTP service\n"
+    section = f"{_STALL_BEGIN}\n{stall_markdown(res)}{_STALL_END}\n"
+    if _STALL_BEGIN in text and _STALL_END in text:
+        head, rest = text.split(_STALL_BEGIN, 1)
+        text = head + section + rest.split(_STALL_END, 1)[1].lstrip("\n")
+    else:
+        text = text.rstrip("\n") + "\n\n" + section
+    md.write_text(text)
+
+
 def report(res: dict) -> str:
     lat, thr = res["latency"], res["throughput"]
     return "\n".join([
@@ -262,7 +454,21 @@ def main(argv=None):
     ap.add_argument("--solver", default=DEFAULT_SOLVER)
     ap.add_argument("--tool", choices=["auto", "wrk", "httpx"], default="auto")
     ap.add_argument("--json", action="store_true", help="print the dict as JSON too")
+    ap.add_argument("--stall", action="store_true", help="measure one client stalling another instead "
+                    "(see above) and write it into OUT/api.json and OUT/api.md")
+    ap.add_argument("--stall-seconds", type=float, default=3.0, help="second client's time per row")
+    ap.add_argument("--solvers", default=None, help="comma-separated solvers for --stall (default: all)")
+    ap.add_argument("--out", type=Path, default=ROOT / "results")
     a = ap.parse_args(argv)
+    if a.stall:
+        res = measure_stall(a.solvers.split(",") if a.solvers else None, seconds=a.stall_seconds)
+        print(f"stall: load average before {res['load_before']}, after {res['load_after']}; worst second-client "
+              f"p99 {res['worst_second_client_p99_ms']:.2f} ms (target < 50)")
+        write_stall(res, a.out)
+        print(f"wrote {a.out / 'api.json'} (stall), {a.out / 'api.md'}")
+        if a.json:
+            print(json.dumps(res, indent=2))
+        return
     res = measure_api(a.requests, a.workers, a.clients, a.seconds, a.solver, a.tool)
     print(report(res))
     if a.json:

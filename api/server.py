@@ -1,0 +1,270 @@
+"""The worker side of ``coopload serve``: bounded reads and a watchdog on the requests themselves.
+
+- ``BoundedHttpToolsProtocol`` (uvicorn's httptools protocol, passed as ``http=``):
+  the request head (request line and headers) is capped at ``MAX_HEAD`` bytes in all,
+  counted while it arrives, so an oversized head is refused with 431 after at most
+  one socket read past the cap instead of being buffered and parsed; a head must be
+  complete within ``--header-timeout`` seconds of the connection being ready for it
+  (slowloris: 408 and close), and a body within ``--body-timeout`` seconds of its head
+  (close). Idle keep-alive connections close after uvicorn's ``timeout_keep_alive``.
+  The deadlines are plain floats checked by one periodic sweep per worker, so a
+  request pays no timer handle for them.
+- ``Watchdog`` (ASGI middleware, outermost): times each request's server-side work,
+  excluding the time it waits on its client (``receive``/``send``), so a slow client
+  cannot get a worker killed. A thread kills its own process (SIGKILL) when one
+  request has been working for longer than ``--worker-timeout``; uvicorn's supervisor
+  then starts a new worker. This covers work that lets other threads run (Python or
+  GIL-releasing C code: the supervisor's ping is then answered by another thread and
+  never fires); work that holds the GIL starves that thread and the ping alike, and
+  the supervisor kills the worker.
+- ``create_app()``: the factory ``coopload serve`` runs (``api.app.create_app`` inside
+  the watchdog). With ``COOPLOAD_TEST_SLOW_MS`` set, and only then, it also mounts
+  ``GET /_test/slow``, which computes in Python for that long: the end-to-end tests'
+  stuck request.
+"""
+
+from __future__ import annotations
+
+import faulthandler
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+
+import httptools
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+from .security import BODY_TIMEOUT, HEADER_TIMEOUT, MAX_HEAD, WORKER_TIMEOUT_ENV, error_body
+
+TEST_SLOW_ENV = "COOPLOAD_TEST_SLOW_MS"
+TEST_SLOW_PATH = "/_test/slow"
+
+log = logging.getLogger("uvicorn.error")
+_now = time.monotonic
+
+
+class _HeadTooLarge(Exception):
+    pass
+
+
+def _sweep(loop, connections, period: float) -> None:
+    now = _now()
+    for proto in tuple(connections):
+        if getattr(proto, "read_deadline", math.inf) < now:
+            proto.read_timed_out()
+    loop.call_later(period, _sweep, loop, connections, period)
+
+
+class BoundedHttpToolsProtocol(HttpToolsProtocol):
+    """uvicorn's httptools protocol with a cap on the request head and read deadlines.
+    Settings come from the uvicorn Config (``coopload_max_head``, ``coopload_header_timeout``,
+    ``coopload_body_timeout``), which travels to the spawned workers."""
+
+    def __init__(self, config, server_state, app_state, _loop=None):
+        super().__init__(config, server_state, app_state, _loop)
+        self.max_head = int(getattr(config, "coopload_max_head", MAX_HEAD))
+        self.header_timeout = float(getattr(config, "coopload_header_timeout", HEADER_TIMEOUT))
+        self.body_timeout = float(getattr(config, "coopload_body_timeout", BODY_TIMEOUT))
+        self.read_deadline = math.inf
+        self._head_done = False  # the current request's head has been parsed
+        self._head_bytes = 0  # bytes of the current head in earlier reads
+        self._chunk = 0  # size of the read being parsed
+        self._message_ended = False  # a message ended inside the read being parsed
+        if not getattr(server_state, "coopload_sweep", False):  # one sweep per worker
+            server_state.coopload_sweep = True
+            period = max(0.05, min(1.0, self.header_timeout / 4, self.body_timeout / 4))
+            self.loop.call_later(period, _sweep, self.loop, server_state.connections, period)
+
+    def connection_made(self, transport) -> None:
+        super().connection_made(transport)
+        self.read_deadline = _now() + self.header_timeout
+
+    def data_received(self, data: bytes) -> None:
+        # uvicorn's data_received, plus the count of head bytes
+        self._unset_keepalive_if_required()
+        self._chunk = len(data)
+        self._message_ended = False
+        try:
+            self.parser.feed_data(data)
+        except httptools.HttpParserCallbackError as exc:
+            if isinstance(exc.__context__, _HeadTooLarge):
+                return self._refuse_head()
+            return self._bad_request()
+        except httptools.HttpParserError:
+            return self._bad_request()
+        except httptools.HttpParserUpgrade:
+            if self._should_upgrade():
+                self.handle_websocket_upgrade()
+            else:
+                self._unsupported_upgrade_warning()
+            return
+        if not self._head_done:
+            if self._message_ended:  # the read held the end of one message and the start of the next
+                return
+            self._head_bytes += self._chunk
+            if self._head_bytes > self.max_head:
+                self._refuse_head()
+
+    def _bad_request(self) -> None:
+        msg = "Invalid HTTP request received."
+        self.logger.warning(msg)
+        self.send_400_response(msg)
+
+    def on_headers_complete(self) -> None:
+        if self._head_bytes + self._chunk > self.max_head and self._head_size() > self.max_head:
+            raise _HeadTooLarge
+        self._head_done = True
+        self.read_deadline = _now() + self.body_timeout
+        super().on_headers_complete()
+
+    def _head_size(self) -> int:
+        # request line and header lines as sent, give or take optional whitespace
+        size = len(self.url) + 20  # method, spaces, "HTTP/1.1", line ends
+        for name, value in self.headers:
+            size += len(name) + len(value) + 4
+        return size
+
+    def on_message_complete(self) -> None:
+        self._head_done, self._head_bytes, self._message_ended = False, 0, True
+        if self.cycle is not None and self.cycle.response_complete:  # answered early (413): next head
+            self.read_deadline = _now() + self.header_timeout
+        else:
+            self.read_deadline = math.inf  # the app has the request now; the watchdog times it
+        super().on_message_complete()
+
+    def on_response_complete(self) -> None:
+        super().on_response_complete()
+        if not self.transport.is_closing():
+            self.read_deadline = _now() + self.header_timeout
+
+    def read_timed_out(self) -> None:
+        """Called by the sweep when a head or body is late."""
+        self.read_deadline = math.inf
+        if self.transport.is_closing():
+            return
+        if not self._head_done and self._head_bytes and self._idle_cycle():
+            self._write_error(408, f"the request head was not complete within {self.header_timeout:g} s")
+        self.transport.close()
+
+    def _idle_cycle(self) -> bool:
+        return self.cycle is None or self.cycle.response_complete
+
+    def _refuse_head(self) -> None:
+        self.logger.warning("Request head over %d bytes refused.", self.max_head)
+        if self._idle_cycle():  # not in the middle of another response on this connection
+            self._write_error(431, f"the request head (request line and headers) is over the "
+                                   f"{self.max_head}-byte limit")
+        self.read_deadline = math.inf
+        self.transport.close()
+
+    def _write_error(self, status: int, message: str) -> None:
+        body = error_body("(headers)", message)
+        reason = {408: b"Request Timeout", 431: b"Request Header Fields Too Large"}[status]
+        self.transport.write(b"".join([
+            b"HTTP/1.1 %d %s\r\n" % (status, reason), b"content-type: application/json\r\n",
+            b"content-length: %d\r\n" % len(body), b"connection: close\r\n\r\n", body]))
+
+
+class Watchdog:
+    """Kills this worker process when one request has been working longer than ``timeout``
+    seconds (time spent waiting on the client excluded); the supervisor replaces it."""
+
+    def __init__(self, app, timeout: float, period: float | None = None):
+        self.app = app
+        self.timeout = float(timeout)
+        self.period = period or max(0.05, min(0.5, self.timeout / 4))
+        self.busy: dict[int, list] = {}  # id -> [start of the current working stretch or None, method, path]
+        self._thread: threading.Thread | None = None
+
+    def _start(self) -> None:
+        self._thread = threading.Thread(target=self._watch, name="coopload-watchdog", daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        while True:
+            time.sleep(self.period)
+            try:
+                now = _now()
+                for entry in list(self.busy.values()):
+                    start = entry[0]
+                    if start is not None and now - start > self.timeout:
+                        self._kill(entry, now - start)
+            except Exception:  # keep watching
+                log.exception("watchdog")
+
+    def _kill(self, entry: list, elapsed: float) -> None:
+        log.error("watchdog: %s %s has been working for %.1f s, over --worker-timeout %g s: killing worker "
+                  "process %d so that the supervisor starts a new one; its threads' stacks follow",
+                  entry[1], entry[2], elapsed, self.timeout, os.getpid())
+        try:
+            faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        except (OSError, ValueError, AttributeError):  # no usable stderr
+            pass
+        for handler in logging.getLogger().handlers + log.handlers:
+            handler.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        if self._thread is None:
+            self._start()
+        entry = [_now(), scope["method"], scope["path"]]
+        key = id(entry)
+        busy = self.busy
+        busy[key] = entry
+
+        async def timed_receive():
+            entry[0] = None
+            try:
+                return await receive()
+            finally:
+                entry[0] = _now()
+
+        async def timed_send(message):
+            entry[0] = None
+            try:
+                return await send(message)
+            finally:
+                entry[0] = _now()
+
+        try:
+            return await self.app(scope, timed_receive, timed_send)
+        finally:
+            del busy[key]
+
+
+class SlowRoute:
+    """``GET /_test/slow``: computes in Python (the GIL is released between bytecodes, so
+    other threads run) for ``seconds``, then answers. Mounted only under ``COOPLOAD_TEST_SLOW_MS``."""
+
+    def __init__(self, app, seconds: float):
+        self.app, self.seconds = app, float(seconds)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["path"] != TEST_SLOW_PATH:
+            return await self.app(scope, receive, send)
+        end, spins = _now() + self.seconds, 0
+        while _now() < end:
+            spins += 1
+        body = b'{"status": "done", "spins": %d}' % spins
+        await send({"type": "http.response.start", "status": 200,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(body))]})
+        await send({"type": "http.response.body", "body": body})
+
+
+def create_app():
+    """The app ``coopload serve`` runs in each worker (a uvicorn factory)."""
+    from .app import create_app as make_app
+
+    app = make_app()
+    slow_ms = os.environ.get(TEST_SLOW_ENV)
+    if slow_ms:
+        log.warning("%s is set: serving the test route GET %s (%s ms of computing)", TEST_SLOW_ENV,
+                    TEST_SLOW_PATH, slow_ms)
+        app = SlowRoute(app, float(slow_ms) / 1e3)
+    timeout = float(os.environ.get(WORKER_TIMEOUT_ENV) or 0)
+    return Watchdog(app, timeout) if timeout > 0 else app
