@@ -3,6 +3,8 @@
 ProxQP's infeasibility test misfires on LPs (a zero Hessian lets the iterate
 run off), so stage 1 goes through the shared proximal-point LP instead."""
 
+from time import perf_counter
+
 import numpy as np
 import proxsuite
 
@@ -25,6 +27,8 @@ class ProxsuiteBackend(Backend):
         super().__init__(n, m, warm_start, time_limit_s)
         self._qp = None
         self._h_is_zero = None
+        # seconds per inner iteration, the largest seen: under a deadline the caps shrink to fit
+        self._sec_per_iter = 0.0
 
     def _make(self, H, q, A, h, lb, ub):
         qp = proxsuite.proxqp.dense.QP(self.n, 0, self.m, True)
@@ -56,8 +60,12 @@ class ProxsuiteBackend(Backend):
         else:
             self._qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             self._qp.update(H, q, None, None, A, None, h, lb, ub)
+        if not self._fit_caps():
+            return RawResult(None, "timeout")
+        t = perf_counter()
         self._qp.solve()
         info = self._qp.results.info
+        self._sec_per_iter = max(self._sec_per_iter, (perf_counter() - t) / max(info.iter, 1))
         status = info.status
         S = proxsuite.proxqp.QPSolverOutput
         if status == S.PROXQP_SOLVED:
@@ -67,3 +75,18 @@ class ProxsuiteBackend(Backend):
             return RawResult(None, "infeasible", info.iter)
         self._qp = None
         return RawResult(None, "failed", info.iter)
+
+    def _fit_caps(self) -> bool:
+        """ProxQP cannot be stopped mid-solve: under a deadline, cap its iterations to the time
+        left at the cost per iteration seen so far (False: not even one iteration fits)."""
+        settings = self._qp.settings
+        left = self.call_limit() if self.deadline is not None else None
+        if left is None or not self._sec_per_iter:
+            settings.max_iter, settings.max_iter_in = MAX_ITER, MAX_ITER_IN
+            return True
+        total = int(left / self._sec_per_iter)
+        if total < 1:
+            return False
+        settings.max_iter_in = min(MAX_ITER_IN, total)
+        settings.max_iter = max(1, min(MAX_ITER, total // settings.max_iter_in))
+        return True
