@@ -151,8 +151,10 @@ def compare(out: Path = OUT, quick: bool = QUICK, size: int = typer.Option(None,
 def api(out: Path = OUT, quick: bool = QUICK,
         solver: str = typer.Option(DEFAULT_SOLVER, "--solver", help="QP backend of the request."),
         workers: int = typer.Option(2, "--workers", help="Server processes for the throughput runs."),
-        seconds: float = typer.Option(None, "--seconds", help="Throughput duration (default 10, quick 2).")):
-    """HTTP latency (p50, p99) and throughput at 1 and 16 clients (benchmarks/api_latency.py)."""
+        seconds: float = typer.Option(None, "--seconds", help="Throughput duration (default 10, quick 2)."),
+        stall: bool = typer.Option(True, "--stall/--no-stall", help="Also measure a second client's latency "
+                                   "while the worst legal request runs (every solver; quick: daqp, proxsuite).")):
+    """HTTP latency (p50, p99), throughput at 1 and 16 clients, and the stall test (benchmarks/api_latency.py)."""
     from . import report
     try:
         from .api_latency import measure_api
@@ -171,6 +173,12 @@ def api(out: Path = OUT, quick: bool = QUICK,
     res = {"request": runs[0].get("request"), "runs": runs}
     report.api_plot(res, out / "api.png")
     _write(out, "api", report.api_markdown(res, meta), {**meta, **res})
+    if stall:
+        from .api_latency import measure_stall, write_stall
+        found = measure_stall(["daqp", "proxsuite"] if quick else None, seconds=1.0 if quick else 3.0)
+        write_stall(found, out)
+        typer.echo(f"stall: worst second-client p99 {found['worst_second_client_p99_ms']:.2f} ms (target < 50); "
+                   f"load average {found['load_before']} -> {found['load_after']}")
 
 
 @bench_app.command()

@@ -106,7 +106,8 @@ def test_api_and_sim_wrappers(monkeypatch, tmp_path):
     monkeypatch.setattr(sim.bench, "measure_real_time_factor", fake_sim)
     checked = 0
     for cmd, name in (("api", "api"), ("sim", "sim")):
-        res = runner.invoke(app, ["bench", cmd, "--quick", "--out", str(tmp_path)])
+        extra = ["--no-stall"] if cmd == "api" else []  # the stall rows start real servers (test_api_server.py)
+        res = runner.invoke(app, ["bench", cmd, "--quick", "--out", str(tmp_path), *extra])
         assert res.exit_code == 0, res.output
         data = json.loads((tmp_path / f"{name}.json").read_text())
         assert {"machine", "date", "runs"} <= set(data) and len(data["runs"]) == 2
