@@ -50,6 +50,9 @@ class LimitRows(NamedTuple):
     offset: np.ndarray | None
 
 
+_new_tuple = tuple.__new__
+
+
 class Limit:
     """Base class of every limit kind (see the module docstring).
 
@@ -121,9 +124,9 @@ class TorqueLimit(BoxLimit):
         if jac is None:
             raise ValueError(f"jacobians[{self.arm}]: this arm has a torque limit, so it needs its "
                              f"Jacobian (6 x {self.n_joints}) and bias")
-        if self._all:
-            return LimitRows(jac.T, None, bias)
-        return LimitRows(jac.T[self.joints], None, bias[self.joints])
+        if self._all:  # tuple.__new__: a third cheaper than LimitRows(...) on the per-tick path
+            return _new_tuple(LimitRows, (jac.T, None, bias))
+        return _new_tuple(LimitRows, (jac.T[self.joints], None, bias[self.joints]))
 
 
 class InternalLimit(BoxLimit):
