@@ -1,0 +1,96 @@
+"""POST /v1/allocate and /v1/compare: thin routes over ``allocator.service``.
+
+Both parse and validate the body in one step with pydantic's JSON parser
+(``model_validate_json``: JSON ``NaN`` / ``Infinity`` literals reach the schema and
+fail on their field) and write the response with pydantic's JSON serialiser; both
+measured faster than the generic FastAPI body path or orjson over ``model_dump()``.
+``handle`` is the whole of a request; ``HANDLERS`` gives it to ``api.hotpath.HotPath``
+too, so the routes here document the endpoints and are the fallback.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import APIRouter, Request
+from fastapi.responses import Response
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from allocator import service
+from allocator.errors import format_validation_error
+from allocator.schema import AllocationRequest, AllocationResponse, CompareResponse
+
+from ..deps import settings
+from ..errors import BODY_ERRORS, INTERNAL, ApiError, error_bytes
+from ..openapi import JSON, REQUEST_BODY
+
+ALLOCATE, COMPARE = "/v1/allocate", "/v1/compare"
+log = logging.getLogger("coopload.api")
+router = APIRouter()
+
+
+def parse_request(body: bytes) -> AllocationRequest:
+    """Body bytes -> AllocationRequest, or ApiError(422) naming each bad field."""
+    if not body.strip():
+        raise ApiError(422, [{"field": "(request)", "message": "the body is empty: send one allocation "
+                              "request as a JSON object (see /docs and examples/paper.json)"}])
+    try:
+        return AllocationRequest.model_validate_json(body)
+    except ValidationError as exc:
+        errors = format_validation_error(exc)
+        for e in errors:
+            if e["message"].startswith("Invalid JSON"):
+                e["message"] = (f"the body is not valid JSON ({e['message'][len('Invalid JSON: '):]}); "
+                                "send one allocation request as a JSON object")
+        raise ApiError(422, errors) from None
+
+
+def handle(body: bytes, run) -> tuple[int, bytes]:
+    """One POST body -> (HTTP status, JSON bytes): 200, 422 with field paths, or 500 without
+    details. ``run`` maps an AllocationRequest to JSON bytes. Shared by the FastAPI routes and
+    the hot path, so both answer alike."""
+    try:
+        return 200, run(parse_request(body))
+    except ApiError as exc:
+        return exc.status, error_bytes(exc.errors)
+    except service.RequestError as exc:
+        return 422, error_bytes([{"field": exc.field, "message": exc.message}])
+    except Exception:  # never a traceback to the client
+        log.exception("allocation failed")
+        return 500, error_bytes(INTERNAL)
+
+
+def _compare_json(req: AllocationRequest) -> bytes:
+    return service.compare(req).model_dump_json().encode()
+
+
+# path -> what turns its AllocationRequest into JSON bytes (the hot path's map as well)
+HANDLERS = {ALLOCATE: service.allocate_json, COMPARE: _compare_json}
+
+
+async def _inline(fn, *args):
+    return fn(*args)
+
+
+async def _answer(request: Request, run) -> Response:
+    call = run_in_threadpool if settings(request).offload else _inline
+    status, payload = await call(handle, await request.body(), run)
+    return Response(payload, status_code=status, media_type=JSON)
+
+
+@router.post(ALLOCATE, response_model=AllocationResponse, responses=BODY_ERRORS, openapi_extra=REQUEST_BODY,
+             tags=["allocation"], summary="Allocate a desired object wrench", operation_id="allocate")
+async def allocate(request: Request):
+    """The allocator's request in, its response out (as `coopload allocate`). Infeasible limits give
+    200 with status 'infeasible' and the conflicting limits; a time limit that is hit gives 'timeout'."""
+    return await _answer(request, service.allocate_json)
+
+
+@router.post(COMPARE, response_model=CompareResponse, responses=BODY_ERRORS, openapi_extra=REQUEST_BODY,
+             tags=["allocation"], summary="Analytic allocation against the QP", operation_id="compare")
+async def compare(request: Request):
+    """The analytic allocation (alpha from the request, default 1) and the QP on the same request
+    (the request's 'method' is ignored), with the limits the analytic one violates and by how much,
+    alpha for each, the wrench difference per arm and the residual disturbance on the object."""
+    return await _answer(request, _compare_json)
