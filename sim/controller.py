@@ -136,6 +136,12 @@ class Controller:
         self._bias = np.zeros(self.n_total)
         self._bias_views = [self._bias[s] for s in self.jslice]
         self._jacs = [None] * self.k
+        # bound once: attribute lookups cost more than some of the per-tick arithmetic
+        self._pin = [(a.model, a.data, a.frame, jv, nv) for a, jv, nv in zip(arms, self._jviews, self._nle_views)]
+        self._cfj, self._nle_fn, self._log3 = pin.computeFrameJacobian, pin.nonLinearEffects, pin.log3
+        self._array = np.array
+        self._null_kp, self._null_kd = g.null_kp, g.null_kd
+        self._allocate = self.allocator.allocate
 
     def reference(self, t: float):
         s, ds, dds = min_jerk(t, self.t_move)
@@ -146,8 +152,13 @@ class Controller:
 
         pos, vel: COM position and velocity (world); rot: object to world;
         w_body: angular velocity in object axes (MuJoCo's free-joint qvel).
+        The error is a tuple of floats (the loop records it as it is).
         """
-        # 3-vector arithmetic on Python floats: a numpy call costs more than the flops it saves
+        return self._object_wrench(t, pos.tolist(), rot, vel.tolist() + w_body.tolist())
+
+    def _object_wrench(self, t, pos, rot, vel6):
+        # 3-vector arithmetic on Python floats: a numpy call costs more than the flops it saves.
+        # pos: [x, y, z]; vel6: [vx, vy, vz, wx, wy, wz] (w in object axes), lists of floats
         g = self.gains
         if t >= self.t_move:
             pdx, pdy, pdz = self._pd_static_l
@@ -159,11 +170,9 @@ class Controller:
             ux, uy, uz = self._ff_static_l
             pdx, pdy, pdz = sx + s * dx, sy + s * dy, sz + s * dz
             ffx, ffy, ffz = c * dx + ux, c * dy + uy, c * dz + uz
-        px, py, pz = pos.tolist()
-        vx, vy, vz = vel.tolist()
-        wx, wy, wz = w_body.tolist()
-        e_r = pin.log3(rot)  # R_d = I: log(R R_d^T), world axes
-        rx, ry, rz = e_r.tolist()
+        px, py, pz = pos
+        vx, vy, vz, wx, wy, wz = vel6
+        rx, ry, rz = self._log3(rot).tolist()  # R_d = I: log(R R_d^T), world axes
         ex, ey, ez = px - pdx, py - pdy, pz - pdz
         mkd, mkp, kr, dr = self._mkd, self._mkp, g.k_rot, g.d_rot
         ix, iy, iz = self._inertia_l
@@ -172,14 +181,14 @@ class Controller:
         cy = wz * ix * wx - wx * iz * wz - dr * wy
         cz = wx * iy * wy - wy * ix * wx - dr * wz
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot.tolist()
-        f = np.array([ffx - mkd * vx - mkp * ex, ffy - mkd * vy - mkp * ey, ffz - mkd * vz - mkp * ez,
-                      r00 * cx + r01 * cy + r02 * cz - kr * rx, r10 * cx + r11 * cy + r12 * cz - kr * ry,
-                      r20 * cx + r21 * cy + r22 * cz - kr * rz])
-        return f, np.array([ex, ey, ez, rx, ry, rz])
+        f = self._array([ffx - mkd * vx - mkp * ex, ffy - mkd * vy - mkp * ey, ffz - mkd * vz - mkp * ez,
+                         r00 * cx + r01 * cy + r02 * cz - kr * rx, r10 * cx + r11 * cy + r12 * cz - kr * ry,
+                         r20 * cx + r21 * cy + r22 * cz - kr * rz])
+        return f, (ex, ey, ez, rx, ry, rz)
 
     def compute(self, t, qs, dqs, pos, rot, vel, w_body, flanges, f_ext=None, tau_ext=None, q_all=None,
-                dq_all=None):
-        """One tick: returns (the Allocation, pose error (6,), F^ext used (K, 6), grasps (K, 3)).
+                dq_all=None, grasps_out=None):
+        """One tick: returns (the Allocation, pose error (6 floats), F^ext used (K, 6), grasps (K, 3)).
 
         qs, dqs: per arm joint positions/velocities (q_all, dq_all: the same
         stacked, when the caller has them as one array); pos, rot, vel, w_body:
@@ -188,26 +197,35 @@ class Controller:
         axes, at the grasp points) or None; tau_ext: per arm None or an
         estimated external joint torque, mapped to F_i^ext = (J_i^T)^+ tau_ext,i
         with this tick's J_i (it replaces that arm's row of f_ext). The
-        Allocation's torques are the motor torques tau_i.
+        Allocation's torques are the motor torques tau_i. ``grasps_out``: a
+        (K, 3) float64 C-contiguous array to write the grasps into (else a new one).
         """
-        f_o, err = self.object_wrench(t, pos, rot, vel, w_body)
-        g = self.gains
-        cfj, nle, lwa = pin.computeFrameJacobian, pin.nonLinearEffects, self._lwa
+        return self.compute6(t, qs, dqs, pos, rot, vel.tolist() + w_body.tolist(), flanges, f_ext, tau_ext,
+                             q_all, dq_all, grasps_out)
+
+    def compute6(self, t, qs, dqs, pos, rot, vel6, flanges, f_ext=None, tau_ext=None, q_all=None, dq_all=None,
+                 grasps_out=None):
+        """``compute`` with the rod's velocity and body angular velocity as one list of 6 floats."""
+        f_o, err = self._object_wrench(t, pos.tolist(), rot, vel6)
+        cfj, nle, lwa = self._cfj, self._nle_fn, self._lwa
         jacs = self._jacs
-        for i, a in enumerate(self.scene.arms):
+        for i, (model, data, frame, jview, nview) in enumerate(self._pin):
             q = qs[i]
-            jac = cfj(a.model, a.data, q, a.frame, lwa)  # forward kinematics + flange Jacobian
-            self._jviews[i][...] = jac
-            self._nle_views[i][...] = nle(a.model, a.data, q, dqs[i])
+            jac = cfj(model, data, q, frame, lwa)  # forward kinematics + flange Jacobian
+            jview[...] = jac
+            nview[...] = nle(model, data, q, dqs[i])
             jacs[i] = jac
         if q_all is None:
             q_all = np.concatenate(qs) if self.k > 1 else qs[0]
             dq_all = np.concatenate(dqs) if self.k > 1 else dqs[0]
-        tau0 = self._kq0 - g.null_kp * q_all - g.null_kd * dq_all  # posture torque, every arm
+        tau0 = self._kq0 - self._null_kp * q_all  # posture torque, every arm
+        tau0 -= self._null_kd * dq_all
         jb = self._jblk
-        gram = jb.dot(jb.T)  # block diagonal: one Cholesky solve for every arm's (J J^T)^-1
+        # block diagonal: one Cholesky solve for every arm's (J J^T)^-1. J J^T is symmetric: its
+        # transpose is Fortran-ordered, as LAPACK reads it, so f2py passes it without a copy
+        gram = jb.dot(jb.T).T
         if tau_ext is None:
-            _, x, info = dposv(gram, jb.dot(tau0))
+            _, x, info = dposv(gram, jb.dot(tau0), overwrite_a=1, overwrite_b=1)
             x0 = x
         else:
             rhs = self._rhs2
@@ -217,7 +235,7 @@ class Controller:
                 if te is not None:
                     t_ext[self.jslice[i]] = te
             rhs[:, 1] = jb.dot(t_ext)
-            _, x, info = dposv(gram, rhs)
+            _, x, info = dposv(gram, rhs, overwrite_a=1)
             x0 = x[:, 0]
         if info:
             raise np.linalg.LinAlgError(f"J J^T singular at t = {t:.3f} s (an arm at a singularity)")
@@ -231,6 +249,6 @@ class Controller:
                     f_ext[i] = x[6 * i : 6 * i + 6, 1]
         elif f_ext is None:
             f_ext = self._zero_ext
-        grasps = flanges - pos
-        res = self.allocator.allocate(f_o, grasps, f_ext, jacs, self._bias_views, rot, alpha=self.alpha_fixed)
+        grasps = np.subtract(flanges, pos, out=grasps_out)
+        res = self._allocate(f_o, grasps, f_ext, jacs, self._bias_views, rot, alpha=self.alpha_fixed)
         return res, err, f_ext, grasps

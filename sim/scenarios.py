@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 import mujoco
 import numpy as np
 
-from .controller import Controller, Gains, cross
+from .controller import Controller, Gains
 from .observer import MomentumObserver
 from .scene import RATINGS, Scene, SceneConfig
 from .weld import WeldProbe, grasp_wrenches, internal_object_axes
@@ -189,13 +189,14 @@ class Simulation:
         nj = [len(a.torque_limit) for a in arms]
         link = sc.push_at == "link4"
         force = np.array(sc.push_force, dtype=float)
+        fx, fy, fz = force.tolist()
         # MjData arrays are fixed buffers that mj_step overwrites: these views stay valid
         qpos, qvel = d.qpos, d.qvel
         qs = [qpos[a.qadr : a.qadr + n_] for a, n_ in zip(arms, nj)]
         dqs = [qvel[a.dadr : a.dadr + n_] for a, n_ in zip(arms, nj)]
         rb, rd = scene.rod_body, scene.rod_dadr
         pos, rot = d.xpos[rb], d.xmat[rb].reshape(3, 3)
-        vel, w_body = qvel[rd : rd + 3], qvel[rd + 3 : rd + 6]
+        vel6 = qvel[rd : rd + 6]  # COM velocity (world), angular velocity (object axes)
         sites = [m.site(f"{a.name}/flange").id for a in arms]
         site_xpos = d.site_xpos
         flanges = (site_xpos[sites[0] : sites[0] + k_arms] if sites == list(range(sites[0], sites[0] + k_arms))
@@ -215,43 +216,52 @@ class Simulation:
         if q_all is None or dq_all is None:
             q_all = dq_all = None  # not adjacent: the controller stacks them
         qfrc_act = d.qfrc_actuator
-        probe = WeldProbe(m, d, scene.weld, rb, rd)
+        read_welds = WeldProbe(m, d, scene.weld, rb, rd).reader()
         s1 = slice(a1.dadr, a1.dadr + nj[0])
 
-        err = np.zeros((n, 6))
-        alpha = np.zeros(n)
+        # the loop writes each record straight into its row; err, alpha and status go to lists
+        # (an append costs less than a row write) and become arrays after the loop
+        err, alpha_l, status_l = [], [], []
         torque = np.zeros((n, sum(nj)))
         applied = np.zeros((n, sum(nj)))
         internal = np.zeros((n, k_arms, 6))
         weld_q = np.zeros((n, k_arms, 6))
         grasps = np.zeros((n, k_arms, 3))
         rots = np.zeros((n, 3, 3))
-        f_used = np.zeros((n, 6))
-        status = np.zeros(n, dtype=bool)
+        f_used = np.zeros((n, 6)) if link else None  # told: the push itself, filled in after the loop
         tau_true = np.zeros((n, nj[0])) if link else None
         tau_est = np.zeros((n, nj[0])) if link else None
         jacp = np.zeros((3, m.nv))
-        push_body, xfrc = self.push_body, d.xfrc_applied
+        push_body = self.push_body
+        xfrc_row, xipos_b = d.xfrc_applied[push_body], d.xipos[push_body]
+        push_site = site_xpos[self.flange_site]
+        link_pos, link_rot = d.xpos[push_body], d.xmat[push_body].reshape(3, 3)
+        link_point = np.array(LINK_PUSH_POINT)
         t_on, t_off = sc.push_start, sc.push_end
         f_tell = np.zeros((k_arms, 6))
         f_tell_push = f_tell.copy()
         f_tell_push[0, :3] = force
         tau_ext = [None] * k_arms
         tau_prev = tau_grasp_prev = None
-        step1, step2, compute = mujoco.mj_step1, mujoco.mj_step2, ctrl.compute
-        nan = float("nan")
+        step1, step2, compute = mujoco.mj_step1, mujoco.mj_step2, ctrl.compute6
+        err_append, alpha_append, status_append = err.append, alpha_l.append, status_l.append
+        ctrl_pairs = list(zip(ctrl_views, range(k_arms)))
         wall0 = time.perf_counter()
         for k in range(n):
             t = k * dt
             step1(m, d)
             pushing = t_on <= t < t_off
             if pushing:
-                p = self.push_point(d)
-                xfrc[push_body, :3] = force
-                xfrc[push_body, 3:] = cross(p - d.xipos[push_body], force)
+                # xfrc_applied acts at the body's COM: the push at p is (f, (p - COM) x f)
+                p = link_pos + link_rot @ link_point if link else push_site
+                px, py, pz = p.tolist()
+                cx, cy, cz = xipos_b.tolist()
+                a0, a1_, a2 = px - cx, py - cy, pz - cz
+                xfrc_row[:] = (fx, fy, fz, a1_ * fz - a2 * fy, a2 * fx - a0 * fz, a0 * fy - a1_ * fx)
             elif k and t_on <= t - dt < t_off:
-                xfrc[push_body] = 0.0
+                xfrc_row[:] = 0.0
             fl = flanges if flanges is not None else site_xpos[sites]
+            g_k = grasps[k]
             if link:
                 r = self.observer.update(qs[0], dqs[0], tau_prev, tau_grasp_prev)
                 tau_est[k] = r
@@ -259,39 +269,45 @@ class Simulation:
                 if pushing:
                     mujoco.mj_jac(m, d, jacp, None, p, push_body)
                     tau_true[k] = jacp[:, s1].T @ force
-                res, e, f_ext, g_k = compute(t, qs, dqs, pos, rot, vel, w_body, fl, None, tau_ext, q_all, dq_all)
+                res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6.tolist(), fl, None, tau_ext, q_all, dq_all,
+                                           g_k)
+                f_used[k] = f_ext[0]
             else:
-                res, e, f_ext, g_k = compute(t, qs, dqs, pos, rot, vel, w_body, fl,
-                                             f_tell_push if pushing else f_tell, None, q_all, dq_all)
+                res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6.tolist(), fl,
+                                           f_tell_push if pushing else f_tell, None, q_all, dq_all, g_k)
             tq = res.torques
             if tq[0] is not None:  # otherwise hold the last torques
-                for c, v in zip(ctrl_views, tq):
-                    c[...] = v
-            a_k = res.alpha
-            alpha[k] = nan if a_k is None else a_k
-            status[k] = res.status != "optimal"
+                for c, i in ctrl_pairs:
+                    c[...] = tq[i]
+            alpha_append(res.alpha)
+            status_append(res.status)
+            err_append(e)
+            rots[k] = rot
+            internal[k] = res.internal
             step2(m, d)
             if link:
                 tau_prev = qfrc_act[s1].copy()
                 tau_grasp_prev = d.qfrc_constraint[s1].copy()  # the wrist F/T sensor: J^T F_wrist
-            probe.read(weld_q[k])
-            err[k] = e
+            read_welds(weld_q[k])
             torque[k] = ctrl_all if ctrl_all is not None else d.ctrl[acts]
             applied[k] = applied_all if applied_all is not None else qfrc_act[dofs]
-            internal[k] = res.internal
-            f_used[k] = f_ext[0]
-            grasps[k] = g_k
-            rots[k] = rot
             if render is not None:
                 render(t, d)
             if progress is not None and k % 1000 == 999:
                 progress.update(1000 * dt)
         wall = time.perf_counter() - wall0
         if n:
-            probe.check_rows()
+            read_welds.check_rows()
+        t_all = np.arange(n) * dt
+        err = np.array(err, dtype=float).reshape(n, 6)
+        alpha = np.array([np.nan if a is None else a for a in alpha_l], dtype=float)  # NaN: infeasible
+        status = np.array([s_ != "optimal" for s_ in status_l], dtype=bool)
+        if not link:
+            on = (t_on <= t_all) & (t_all < t_off)
+            f_used = np.where(on[:, None], f_tell_push[0], f_tell[0])
         welds = grasp_wrenches(weld_q, grasps, rots)
         measured = internal_object_axes(welds, grasps, rots, ctrl.allocator.w_diag)
-        return RunResult(self.run, np.arange(n) * dt, err, alpha, torque, applied, internal, measured, welds,
+        return RunResult(self.run, t_all, err, alpha, torque, applied, internal, measured, welds,
                          grasps, f_used, tau_true, tau_est, status, wall)
 
 

@@ -65,6 +65,25 @@ class WeldProbe:
         jrod = d.efc_J[: n * self.nv].reshape(n, self.nv)[:, self.rod]
         np.dot(self.lam_blk, jrod, out=out)
 
+    def reader(self):
+        """``read`` as a function of ``out`` alone, its lookups bound once (for the loop).
+
+        It has ``check_rows`` as an attribute. efc_force and efc_J are fetched every call:
+        MuJoCo places them anew in its arena each step.
+        """
+        d, n, nv, rod = self.data, self.n_rows, self.nv, self.rod
+        lam_blk, dot, mul = self.lam_blk, np.dot, np.multiply
+        mask = np.zeros_like(lam_blk)  # 1 on weld i's own rows: lam_blk = mask * lambda in one call
+        for i in range(self.k):
+            mask[i, ROWS_PER_WELD * i : ROWS_PER_WELD * (i + 1)] = 1.0
+
+        def read(out):
+            mul(mask, d.efc_force[:n], out=lam_blk)
+            dot(lam_blk, d.efc_J[: n * nv].reshape(n, nv)[:, rod], out=out)
+
+        read.check_rows = self.check_rows
+        return read
+
 
 def grasp_wrenches(rod_force, grasps, rot):
     """W_i at the grasp points (world axes) from the welds' rod-dof forces.
