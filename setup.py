@@ -1,9 +1,11 @@
-"""Build of the compiled allocator kernel (allocator/_fastpath.c); the rest of the
+"""Build of the compiled allocator kernel (allocator/_fastpath.c) and of the simulation
+controller's (sim/_controller.c); the rest of the
 package metadata is in pyproject.toml.
 
-The extension is optional: when it cannot be built (no C compiler, no Python
-headers) the install still succeeds, prints why, and the allocator runs its
-numpy path, which computes the same numbers more slowly.
+Both extensions are optional: when one cannot be built (no C compiler, no Python
+headers) the install still succeeds, prints why, and the allocator (or the
+simulation's controller) runs its numpy path, which computes the same numbers
+more slowly.
 """
 
 from __future__ import annotations
@@ -14,12 +16,17 @@ from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
 NOT_BUILT = "coopload: the compiled allocator was NOT built"
+# what each optional extension is, and what runs without it
+WHAT = {"allocator._fastpath": (NOT_BUILT, "the numpy path will run, about 10x slower"),
+        "sim._controller": ("coopload: the compiled simulation controller was NOT built",
+                            "the simulation's numpy controller will run, slower")}
 
 
-def warn_not_built(reason: str) -> None:
+def warn_not_built(reason: str, ext: str = "allocator._fastpath") -> None:
     bar = "*" * 78
-    text = (f"\n{bar}\n{NOT_BUILT} ({reason});\n"
-            "coopload: the numpy path will run, about 10x slower.\n"
+    what, fallback = WHAT.get(ext, (f"coopload: {ext} was NOT built", "its numpy path will run"))
+    text = (f"\n{bar}\n{what} ({reason});\n"
+            f"coopload: {fallback}.\n"
             "coopload: install a C compiler and the Python headers (Debian: build-essential python3-dev),\n"
             "coopload: then reinstall (bash scripts/setup.sh, or pip install -e .).\n"
             f"{bar}\n")
@@ -53,15 +60,19 @@ class OptionalBuildExt(build_ext):
 
     def build_extension(self, ext):
         if self.numpy_missing:
-            warn_not_built("numpy is not importable at build time")
+            warn_not_built("numpy is not importable at build time", ext.name)
             return
         try:
             super().build_extension(ext)
         except Exception as exc:  # noqa: BLE001 - CompileError, LinkError, missing Python.h, ...
-            warn_not_built(f"{type(exc).__name__}: {exc}")
+            warn_not_built(f"{type(exc).__name__}: {exc}", ext.name)
 
 
 setup(
-    ext_modules=[Extension("allocator._fastpath", ["allocator/_fastpath.c"], libraries=["m"], optional=True)],
+    ext_modules=[Extension("allocator._fastpath", ["allocator/_fastpath.c"], libraries=["m"], optional=True),
+                 # the simulation controller's per-tick arithmetic (sim/controller.py falls back to numpy);
+                 # no FMA contraction: its object wrench rounds as the numpy path's Python floats do
+                 Extension("sim._controller", ["sim/_controller.c"], libraries=["m"],
+                           extra_compile_args=["-ffp-contract=off"], optional=True)],
     cmdclass={"build_ext": OptionalBuildExt},
 )

@@ -320,12 +320,13 @@ def api_plot(res: dict, path: Path) -> None:
 def sim_markdown(res: dict, meta: dict) -> str:
     out = ["# Simulation speed", "", f"Machine: {_machine_line(meta)}.", "",
            "| scenario | allocation in the loop | solver | simulated [s] | wall (best) [s] | real-time factor | "
-           "µs per tick | allocator path | load average (1 min, before / after) |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "µs per tick | allocator path | controller path | load average (1 min, before / after) |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["runs"]:
         out.append(f"| {r['scenario']} | {r['run']} | {r['solver']} | {r['sim_time_s']:.1f} | "
                    f"{r['wall_time_s']:.2f} | {r['real_time_factor']:.1f}× | {r['us_per_tick']:.1f} | "
-                   f"{r.get('allocator_path', '?')} | {r.get('load_average_1min', float('nan')):.2f} / "
+                   f"{r.get('allocator_path', '?')} | {r.get('controller_path', '?')} | "
+                   f"{r.get('load_average_1min', float('nan')):.2f} / "
                    f"{r.get('load_average_end', float('nan')):.2f} |")
     out += ["", "Target: ≥ 30× real time for the whole tick, `Allocator.allocate` every tick, on a quiet "
             "machine (sim/bench.py, `measure_real_time_factor`).", ""]

@@ -3,10 +3,11 @@ deciding alpha every tick (``Allocator.allocate`` each tick). Target: >= 30x rea
 machine; the load average is printed with every figure.
 
     .venv/bin/python benchmarks/sim_speed.py [--duration 120] [--repeats 3] [--solver daqp]
-                                             [--run qp] [--json]
+                                             [--run qp] [--controller auto] [--json]
 
 Prints the wall time, real-time factor and microseconds per tick, and which path the allocator
-runs (COOPLOAD_NO_KERNEL=1: its numpy path).
+and the controller's law run (COOPLOAD_NO_KERNEL=1: both numpy; ``--controller numpy``: the
+controller's numpy law and weld probe, the allocator unchanged, for an A/B against the compiled one).
 """
 
 from __future__ import annotations
@@ -27,15 +28,22 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="runs; the best is reported (default 3)")
     ap.add_argument("--solver", default="daqp")
     ap.add_argument("--run", default="qp", choices=("none", "analytic", "qp"))
+    ap.add_argument("--controller", default="auto", choices=("auto", "compiled", "numpy"),
+                    help="the controller's law: compiled when built (auto), or forced")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     a = ap.parse_args(argv)
     if a.duration <= 0 or a.repeats < 1:
         ap.error("--duration must be > 0 and --repeats >= 1")
-    r = measure_real_time_factor("paper", a.run, a.duration, a.solver, repeats=a.repeats)
+    compiled = {"auto": None, "compiled": True, "numpy": False}[a.controller]
+    try:
+        r = measure_real_time_factor("paper", a.run, a.duration, a.solver, repeats=a.repeats, compiled=compiled)
+    except RuntimeError as exc:  # --controller compiled without the built extension
+        ap.error(str(exc))
     if a.json:
         print(json.dumps(r, indent=2))
     else:
-        print(f"paper/{a.run} (allocator {r['allocator_path']}, solver {a.solver}): {r['sim_time_s']:.0f} s "
+        print(f"paper/{a.run} (allocator {r['allocator_path']}, controller {r['controller_path']}, solver "
+              f"{a.solver}): {r['sim_time_s']:.0f} s "
               f"simulated in {r['wall_time_s']:.2f} s (best of {a.repeats}) -> {r['real_time_factor']:.1f}x real "
               f"time, {r['us_per_tick']:.1f} us/tick on {r['cpu_count']} cores (load average "
               f"{r['load_average_1min']:.2f} before, {r['load_average_end']:.2f} after)")

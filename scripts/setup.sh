@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create .venv and install coopload with every extra (idempotent). pip builds the
-# compiled allocator (allocator/_fastpath.c, setup.py) during the install.
+# compiled allocator (allocator/_fastpath.c) and the simulation's control law
+# (sim/_controller.c) during the install (setup.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -20,11 +21,12 @@ stamp=.venv/.coopload-installed
 needs_install() {
   [ -f "$stamp" ] || return 0
   local f
-  for f in pyproject.toml setup.py allocator/_fastpath.c; do
+  for f in pyproject.toml setup.py allocator/_fastpath.c sim/_controller.c; do
     [ "$f" -nt "$stamp" ] && return 0
   done
-  if ! compgen -G "allocator/_fastpath*.so" >/dev/null && command -v "${CC:-cc}" >/dev/null; then
-    return 0
+  if command -v "${CC:-cc}" >/dev/null; then
+    compgen -G "allocator/_fastpath*.so" >/dev/null || return 0
+    compgen -G "sim/_controller*.so" >/dev/null || return 0
   fi
   return 1
 }

@@ -4,6 +4,7 @@ sim/ imports allocator/; allocator/ never imports sim/. Modules:
 
 * scene.py: the MjSpec-composed scene, the Pinocchio arm models, IK, grasp welds;
 * controller.py: object computed-torque control, ``Allocator.allocate`` every tick, low-level torques;
+  its per-tick arithmetic compiled in _controller.c (built at install; numpy when not built);
 * observer.py: the momentum observer (eqs. 3-4);
 * weld.py: the internal wrench measured from MuJoCo's grasp-weld forces;
 * scenarios.py: paper, link, limits, fragile and the 1 kHz loop;

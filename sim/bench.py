@@ -8,12 +8,13 @@ import time
 
 
 def measure_real_time_factor(scenario: str = "paper", run: str = "qp", duration: float | None = None,
-                             solver: str = "daqp", repeats: int = 1) -> dict:
+                             solver: str = "daqp", repeats: int = 1, compiled: bool | None = None) -> dict:
     """Simulate ``scenario``'s ``run`` (default: the full 120 s of ``paper`` with the QP in the
     loop) ``repeats`` times; return the best wall time and the real-time factor.
 
     Returns {scenario, run, solver, sim_time_s, wall_time_s (best), wall_times_s, real_time_factor,
-    us_per_tick, allocator_path ("compiled" or "numpy: <why>", allocator.native), cpu_count,
+    us_per_tick, allocator_path ("compiled" or "numpy: <why>", allocator.native), controller_path
+    (the same for the controller's law, sim/controller.py; ``compiled=False`` runs its numpy law), cpu_count,
     python, load_average_1min (before) and load_average_end (after), measured_at}.
     Setup (scene build, IK) is not timed; the loop is: mj_step1, Pinocchio terms of both
     arms, controller, ``Allocator.allocate``, mj_step2, the weld-force probe, recording.
@@ -27,7 +28,7 @@ def measure_real_time_factor(scenario: str = "paper", run: str = "qp", duration:
     load0 = os.getloadavg()
     walls = []
     for _ in range(repeats):
-        sim = Simulation(sc, spec, solver=solver)
+        sim = Simulation(sc, spec, solver=solver, compiled=compiled)
         res = sim.execute()
         walls.append(res.wall_time_s)
     best = min(walls)
@@ -36,7 +37,7 @@ def measure_real_time_factor(scenario: str = "paper", run: str = "qp", duration:
         "scenario": scenario, "run": run, "solver": solver, "sim_time_s": sc.duration,
         "wall_time_s": best, "wall_times_s": walls, "real_time_factor": sc.duration / best,
         "us_per_tick": best / n * 1e6,
-        "allocator_path": _allocator_path(),
+        "allocator_path": _allocator_path(), "controller_path": sim.ctrl.path,
         "cpu_count": os.cpu_count(), "python": platform.python_version(),
         # other processes share the cores: the load average says how contended the timing was
         "load_average_1min": load0[0], "load_average_end": os.getloadavg()[0],

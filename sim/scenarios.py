@@ -150,16 +150,19 @@ class RunResult:
 
 
 class Simulation:
-    """One run of a scenario on a fresh scene."""
+    """One run of a scenario on a fresh scene (``compiled``: the controller's law and the weld probe:
+    None compiled when built, False numpy; see ``Controller``)."""
 
-    def __init__(self, scenario: Scenario, run: RunSpec, solver: str = "daqp", scene: Scene | None = None):
+    def __init__(self, scenario: Scenario, run: RunSpec, solver: str = "daqp", scene: Scene | None = None,
+                 compiled: bool | None = None):
         self.scenario = scenario
         self.run = run
+        self.compiled = compiled
         cfg = SceneConfig(torque_limits=scenario.torque_limits)
         self.scene = scene if scene is not None else Scene(cfg)
         self.ctrl = Controller(self.scene, method=run.method, alpha=run.alpha, solver=solver,
                                gains=scenario.gains, t_move=scenario.t_move,
-                               internal_limit=scenario.internal_limit)
+                               internal_limit=scenario.internal_limit, compiled=compiled)
         m = self.scene.model
         self.flange_site = m.site("arm1/flange").id
         self.push_body = m.body(LINK_PUSH_BODY).id if scenario.push_at == "link4" else self.scene.link7[0]
@@ -216,7 +219,7 @@ class Simulation:
         if q_all is None or dq_all is None:
             q_all = dq_all = None  # not adjacent: the controller stacks them
         qfrc_act = d.qfrc_actuator
-        read_welds = WeldProbe(m, d, scene.weld, rb, rd).reader()
+        read_welds = WeldProbe(m, d, scene.weld, rb, rd).reader(compiled=self.compiled)
         s1 = slice(a1.dadr, a1.dadr + nj[0])
 
         # the loop writes each record straight into its row; err, alpha and status go to lists
@@ -269,11 +272,11 @@ class Simulation:
                 if pushing:
                     mujoco.mj_jac(m, d, jacp, None, p, push_body)
                     tau_true[k] = jacp[:, s1].T @ force
-                res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6.tolist(), fl, None, tau_ext, q_all, dq_all,
+                res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl, None, tau_ext, q_all, dq_all,
                                            g_k)
                 f_used[k] = f_ext[0]
             else:
-                res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6.tolist(), fl,
+                res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl,
                                            f_tell_push if pushing else f_tell, None, q_all, dq_all, g_k)
             tq = res.torques
             if tq[0] is not None:  # otherwise hold the last torques

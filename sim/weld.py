@@ -65,13 +65,25 @@ class WeldProbe:
         jrod = d.efc_J[: n * self.nv].reshape(n, self.nv)[:, self.rod]
         np.dot(self.lam_blk, jrod, out=out)
 
-    def reader(self):
+    def reader(self, compiled: bool | None = None):
         """``read`` as a function of ``out`` alone, its lookups bound once (for the loop).
 
         It has ``check_rows`` as an attribute. efc_force and efc_J are fetched every call:
-        MuJoCo places them anew in its arena each step.
+        MuJoCo places them anew in its arena each step. ``compiled``: None takes the
+        controller's compiled module (sim/_controller.c) when it was built, False numpy.
         """
         d, n, nv, rod = self.data, self.n_rows, self.nv, self.rod
+        from .controller import kernel
+
+        mod = kernel() if compiled is not False else None
+        if mod is not None:  # the same product without the numpy calls (~2 us a tick of ~30)
+            fn, k, r0 = mod.weld_rod_forces, self.k, rod.start
+
+            def read_c(out):
+                fn(d.efc_force, d.efc_J, k, nv, r0, out)
+
+            read_c.check_rows = self.check_rows
+            return read_c
         lam_blk, dot, mul = self.lam_blk, np.dot, np.multiply
         mask = np.zeros_like(lam_blk)  # 1 on weld i's own rows: lam_blk = mask * lambda in one call
         for i in range(self.k):

@@ -199,7 +199,8 @@ def _build_ext(tmp_path: Path, cc: str) -> subprocess.CompletedProcess:
     """`setup.py build_ext` of a copy of the build files, with the given compiler."""
     src = tmp_path / "src"
     (src / "allocator").mkdir(parents=True)
-    for name in ("setup.py", "pyproject.toml", "README.md", "allocator/_fastpath.c"):
+    (src / "sim").mkdir()
+    for name in ("setup.py", "pyproject.toml", "README.md", "allocator/_fastpath.c", "sim/_controller.c"):
         shutil.copy(ROOT / name, src / name)
     env = {**os.environ, "CC": cc}
     # a new session has no terminal: the warning goes to the captured stderr only
