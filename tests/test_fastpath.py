@@ -465,19 +465,18 @@ def test_an_interrupt_in_a_limit_is_not_swallowed():
 def test_stage_two_back_off_matches_the_numpy_path(monkeypatch):
     """A backend that refuses every first stage-2 solve: both paths back alpha off by 1e-7."""
     from allocator.solvers import daqp_backend
-    from allocator.solvers.base import RawResult
 
-    real_call = daqp_backend.DaqpBackend._call
+    real_solve = daqp_backend.daqp.solve
     refused = {"n": 0}
 
-    def refusing(self, H, q, A, settings):
-        if H is not self._zero_hessian:  # a stage-2 QP
+    def refusing(H, *args, **kwargs):
+        if np.any(H):  # a stage-2 QP (stage 1 passes a zero Hessian)
             refused["n"] += 1
             if refused["n"] % 2:
-                return RawResult(None, "failed")
-        return real_call(self, H, q, A, settings)
+                return None, None, -3, {}  # DAQP's "failed" exit flag, in its return shape
+        return real_solve(H, *args, **kwargs)
 
-    monkeypatch.setattr(daqp_backend.DaqpBackend, "_call", refusing)
+    monkeypatch.setattr(daqp_backend.daqp, "solve", refusing)
     problems = [p for p in family.generate(per_regime=4, seed=9)["problems"] if p["regime"] == "share_k3"]
     checked = 0
     for p in problems:

@@ -8,7 +8,8 @@ import numpy as np
 
 from .base import BIG, Backend, RawResult
 
-LP_SETTINGS = {"eps_prox": 1e-3}
+LP_EPS_PROX = 1e-3
+LP_SETTINGS = {"eps_prox": LP_EPS_PROX}
 TIME_LIMIT_FLAG = -7  # DAQP's exit flag for its time_limit setting
 
 
@@ -33,22 +34,22 @@ class DaqpBackend(Backend):
     def _call(self, H, q, A, settings):
         # DAQP reads sense and leaves it as it is (tests/test_fastpath.py): no reset
         deadline = self.deadline
-        if deadline is not None or self.time_limit_s is not None:
-            if deadline is not None and perf_counter() >= deadline:
-                return RawResult(None, "timeout")
-            settings = {**settings, "time_limit": self.call_limit()}
+        if deadline is None and self.time_limit_s is None:  # the per-tick path: nothing to time
+            try:
+                x, _, flag, info = daqp.solve(H, q, A, self._upper, self._lower, self._sense, **settings)
+            except Exception:  # noqa: BLE001 - uniform: the allocator then diagnoses
+                return RawResult(None, "failed")
+            return _result(x, flag, info)
+        if deadline is not None and perf_counter() >= deadline:
+            return RawResult(None, "timeout")
         try:
-            x, _, flag, info = daqp.solve(H, q, A, self._upper, self._lower, self._sense, **settings)
+            x, _, flag, info = daqp.solve(H, q, A, self._upper, self._lower, self._sense,
+                                          **settings, time_limit=self.call_limit())
         except Exception:  # noqa: BLE001 - uniform: the allocator then diagnoses
             return RawResult(None, "failed")
-        iters = info.get("iterations", 0) if isinstance(info, dict) else 0
         if deadline is not None and perf_counter() > deadline:
-            return RawResult(None, "timeout", iters)
-        if flag == 1 or flag == 2:  # 2: soft-optimal; x is a fresh array per call
-            return RawResult(x, "optimal", iters)
-        if flag == TIME_LIMIT_FLAG:
-            return RawResult(None, "timeout", iters)
-        return RawResult(None, "infeasible" if flag == -1 else "failed", iters)
+            return RawResult(None, "timeout", _iterations(info))
+        return _result(x, flag, info)
 
     def bind(self, lb, ub):
         self._fill(np.zeros(self.m), lb, ub)
@@ -56,6 +57,16 @@ class DaqpBackend(Backend):
 
     def solve_bound(self, H, q, A):
         """H (or None) and A C-contiguous float64, as the compiled kernel writes them."""
+        if self.deadline is None and self.time_limit_s is None:  # the per-tick path: one frame
+            try:
+                if H is None:
+                    x, _, flag, info = daqp.solve(self._zero_hessian, q, A, self._upper, self._lower,
+                                                  self._sense, eps_prox=LP_EPS_PROX)
+                else:
+                    x, _, flag, info = daqp.solve(H, q, A, self._upper, self._lower, self._sense)
+            except Exception:  # noqa: BLE001 - uniform: the allocator then diagnoses
+                return RawResult(None, "failed")
+            return _result(x, flag, info)
         if H is None:
             return self._call(self._zero_hessian, q, A, LP_SETTINGS)
         return self._call(H, q, A, {})
@@ -67,3 +78,16 @@ class DaqpBackend(Backend):
     def _solve_lp(self, q, A, h, lb, ub):
         self._fill(h, lb, ub)
         return self._call(self._zero_hessian, q, np.ascontiguousarray(A), LP_SETTINGS)
+
+
+def _iterations(info) -> int:
+    return info.get("iterations", 0) if isinstance(info, dict) else 0
+
+
+def _result(x, flag, info) -> RawResult:
+    """DAQP's exit flag as a RawResult (2: soft-optimal; x is a fresh array per call)."""
+    if flag == 1 or flag == 2:
+        return RawResult(x, "optimal", _iterations(info))
+    if flag == TIME_LIMIT_FLAG:
+        return RawResult(None, "timeout", _iterations(info))
+    return RawResult(None, "infeasible" if flag == -1 else "failed", _iterations(info))
