@@ -45,6 +45,7 @@ typedef struct {
     int *n_joints;                      /* joints arm i's Jacobian must have (-1: any) */
     int n_limits, *limit_len;           /* rows of each limit */
     int *limit_internal;                /* the limit's reads_internal */
+    int *limit_const, *limit_read;      /* constant_rows, and whether they have been read */
     int *row_arm, *a_src;               /* each row's arm; each A-row's row */
     double *lower, *upper, *scale;      /* per row */
     double *wco, *uco, *cco;            /* this tick's rows: wrench (6), internal (6), offset */
@@ -313,6 +314,10 @@ static int take_rows(Kernel *s) {
     int r0 = 0;
     for (int l = 0; l < s->n_limits; l++) {
         const int n = s->limit_len[l];
+        if (s->limit_read[l]) {  /* constant rows, read on an earlier tick */
+            r0 += n;
+            continue;
+        }
         PyObject *res = PyObject_CallOneArg(PyTuple_GET_ITEM(s->limit_fns, l), s->tick);
         if (res == NULL) {
             clear_exception();
@@ -325,6 +330,7 @@ static int take_rows(Kernel *s) {
             || read_rows(PyTuple_GET_ITEM(res, 2), n, 0, s->cco + r0);
         Py_DECREF(res);
         if (bad) return -1;
+        s->limit_read[l] = s->limit_const[l];
         r0 += n;
     }
     return 0;
@@ -980,7 +986,7 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         + 36 + (size_t)n6 * 6                                      /* Ms, GWs */
         + 16 * (size_t)n_rows                                      /* lower, upper, scale, wco, uco, cco */
         + (size_t)n6 * np_ + 4 * (size_t)n6;                       /* PM, PO */
-    const size_t ints = 6 * (size_t)k + (size_t)k * k + (size_t)n_rows + 2 * (size_t)n_var + 2 * (size_t)n_limits;
+    const size_t ints = 6 * (size_t)k + (size_t)k * k + (size_t)n_rows + 2 * (size_t)n_var + 4 * (size_t)n_limits;
     s->mem = PyMem_Calloc(doubles, sizeof(double));
     int *imem = s->comp = PyMem_Calloc(ints, sizeof(int));
     s->jac = PyMem_Calloc(k, sizeof(PyObject *));
@@ -1017,6 +1023,8 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     s->a_src = imem; imem += 2 * n_var;
     s->limit_len = imem; imem += n_limits;
     s->limit_internal = imem; imem += n_limits;
+    s->limit_const = imem; imem += n_limits;
+    s->limit_read = imem; imem += n_limits;
     for (int i = 0; i < k; i++) { s->all_arms[i] = i; s->nj[i] = -1; }
 
     int bad = copy_structure(w, s->w, n6, "w") || copy_structure(lower, s->lower, n_rows, "lower")
@@ -1043,8 +1051,11 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     int r0 = 0;
     for (int l = 0; l < n_limits && fns; l++) {
         PyObject *fn;
-        int arm, len, internal;
-        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(lf, l), "Oiip", &fn, &arm, &len, &internal)) { bad = 1; break; }
+        int arm, len, internal, constant;
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(lf, l), "Oiipp", &fn, &arm, &len, &internal, &constant)) {
+            bad = 1;
+            break;
+        }
         if (arm < 0 || arm >= k || len < 0 || r0 + len > n_rows || !PyCallable_Check(fn)) {
             PyErr_SetString(PyExc_ValueError, "bad limit");
             bad = 1;
@@ -1054,6 +1065,7 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         PyTuple_SET_ITEM(fns, l, fn);
         s->limit_len[l] = len;
         s->limit_internal[l] = internal;
+        s->limit_const[l] = constant;
         s->has_internal |= internal;
         for (int r = r0; r < r0 + len; r++) s->row_arm[r] = arm;
         r0 += len;

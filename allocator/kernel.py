@@ -44,7 +44,8 @@ def make_kernel(allocator):
     return module.Kernel(
         k=a.k, p=a.p, ny=ny, n_alpha=a.n_alpha, analytic=not qp, w=a.w_diag, comp=a.comp_arms,
         sets=a.sets, n_joints=a.n_joints,
-        limits=[(lim.compute_rows, lim.arm, lim.n_rows, lim.reads_internal) for lim in a.limits],
+        limits=[(lim.compute_rows, lim.arm, lim.n_rows, lim.reads_internal, lim.constant_rows)
+                for lim in a.limits],
         n_var=a.n_var, lower=a.row_lower, upper=a.row_upper, scale=a.row_scale, names=a.row_names,
         tick=_tick(a.k), rows_type=LimitRows,
         A1=np.zeros((m, a.nx)), h1=stage1.bind(a._lb, a._ub) if stage1 else np.zeros(m),

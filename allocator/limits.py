@@ -65,6 +65,8 @@ class Limit:
       reads_internal: whether ``compute_rows`` gives internal coefficients. A limit
         that reads only F_i of an arm that does not compensate is a fixed check
         (F_i is fixed at the nominal share), not a QP row.
+      constant_rows: whether ``compute_rows`` gives the same rows at every tick (the
+        compiled path then reads them once).
     """
 
     arm: int
@@ -73,6 +75,7 @@ class Limit:
     upper: np.ndarray
     scale: np.ndarray
     reads_internal: bool = False
+    constant_rows: bool = False
 
     def __init__(self, arm: int, names, lower, upper, scale=None):
         self.arm = int(arm)
@@ -133,6 +136,7 @@ class InternalLimit(BoxLimit):
     """|I_i,k| <= bound_k on arm i's internal wrench, object axes (force N, torque N*m)."""
 
     reads_internal = True
+    constant_rows = True
 
     def __init__(self, arm: int, arm_name: str, force_bound, torque_bound):
         bound = np.concatenate([np.broadcast_to(np.asarray(force_bound, float), (3,)),

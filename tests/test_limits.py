@@ -262,3 +262,25 @@ def test_inputs_are_checked_and_named():
     with pytest.raises(ValueError, match=r"^alpha"):
         Allocator(arms, method="analytic").allocate(np.zeros(6), r, None, j, b, alpha=1.5)
     assert np.allclose(weighted_pinv(G_of(r), np.ones(12)), np.linalg.pinv(G_of(r)))
+
+
+def test_constant_rows_are_read_once_by_the_compiled_path():
+    """A limit that declares constant_rows is asked once; its rows still bind every tick."""
+
+    class CountedBox(ForceBox):
+        constant_rows = True
+        calls = 0
+
+        def compute_rows(self, tick):
+            CountedBox.calls += 1
+            return super().compute_rows(tick)
+
+    p = random_problem(321, 2, n_comp=1, tight=False)
+    _, f0, _, _ = analytic(p["fo"], p["grasps"], p["dist"], p["comp"])
+    bound = float(np.max(np.abs(f0.reshape(2, 6)[:, :3])))
+    alloc = Allocator(_arms(p), limits=[CountedBox(1, "arm2", bound)])
+    results = [alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"]) for _ in range(10)]
+    want = alloc.solve(alloc.build(p["fo"], p["grasps"], p["dist"], p["J"], p["b"]))
+    assert all(r.status == want.status and r.alpha == pytest.approx(want.alpha, abs=1e-12) for r in results)
+    asked = CountedBox.calls - 1  # build() above asked once more
+    assert asked == (1 if alloc._kernel is not None else 10)
