@@ -18,7 +18,7 @@ from .deps import Settings
 from .errors import ApiError, add_error_handlers
 from .hotpath import HotPath
 from .openapi import use_openapi
-from .routes import allocation, catalog, health
+from .routes import allocation, catalog, health, page
 from .routes.allocation import HANDLERS, handle, parse_request
 from .security import MAX_BODY, Guard, token_from_env
 
@@ -62,6 +62,7 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
     app.include_router(health.router)
     app.include_router(allocation.router)
     app.include_router(catalog.router)
+    app.include_router(page.router)  # the compare page at / and GET /v1/examples
 
     add_error_handlers(app)
     use_openapi(app, secured=token is not None)

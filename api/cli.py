@@ -96,7 +96,7 @@ def register(app: typer.Typer) -> None:
         base = _url(host, port)
         config = make_config(host, port, workers, worker_timeout, header_timeout, body_timeout,
                              keep_alive_timeout, access_log, log_level)
-        typer.echo(f"coopload service on {base} (docs: {base}/docs; auth: "
+        typer.echo(f"coopload service on {base} (compare page: {base}/; docs: {base}/docs; auth: "
                    f"{'bearer token' if token else 'none'}; workers: {workers})")
         sys.stdout.flush()
         run_server(config)

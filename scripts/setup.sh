@@ -15,6 +15,14 @@ if ! ldconfig -p 2>/dev/null | grep -q libEGL.so.1 || ! ldconfig -p 2>/dev/null 
       libegl1 libgl1 libgles2 libosmesa6 libgl1-mesa-dri >/dev/null) || echo "warning: could not install EGL/OSMesa" >&2
   fi
 fi
+# The compare page's browser tests (tests/test_page.py) drive Debian's headless Chromium through
+# Playwright; Playwright's own browser download is never used.
+if ! command -v chromium >/dev/null && [ -z "${COOPLOAD_CHROMIUM:-}" ]; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+      || echo "warning: could not install chromium: the browser tests will skip" >&2
+  fi
+fi
 # Reinstall when the metadata or the C source changed since the last install, or
 # when the built extension went missing while a compiler is there to build it.
 stamp=.venv/.coopload-installed

@@ -8,6 +8,6 @@ sim/ imports allocator/; allocator/ never imports sim/. Modules:
 * observer.py: the momentum observer (eqs. 3-4);
 * weld.py: the internal wrench measured from MuJoCo's grasp-weld forces;
 * scenarios.py: paper, link, limits, fragile and the 1 kHz loop;
-* metrics.py, plots.py, render.py, experiment.py: outputs; cli.py: ``coopload simulate``;
+* metrics.py, plots.py, render.py, video.py, experiment.py: outputs; cli.py: ``coopload simulate``;
 * bench.py: ``measure_real_time_factor`` for benchmarks/sim_speed.py.
 """

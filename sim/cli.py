@@ -17,6 +17,13 @@ def register(app: typer.Typer) -> None:
                                        "ends at min(90, duration))."),
         solver: str = typer.Option("daqp", "--solver", help="QP backend for the qp runs."),
         frames: bool = typer.Option(True, "--frames/--no-frames", help="Offscreen renders (MUJOCO_GL=egl)."),
+        figures: bool = typer.Option(False, "--figures", help="Also the Fig. 2 montage of the frames "
+                                     "(frames/fig2.png and .pdf)."),
+        video: bool = typer.Option(False, "--video", help="MP4 per run and the runs side by side, under "
+                                   "OUT/video/ (offscreen, imageio-ffmpeg's ffmpeg)."),
+        video_speedup: float = typer.Option(4.0, "--video-speedup", help="Simulated seconds per video "
+                                            "second (1: real time)."),
+        video_size: str = typer.Option("480x360", "--video-size", help="One run's panel, WIDTHxHEIGHT px."),
     ):
         """Run a validation scenario in MuJoCo (two iiwa14 arms holding a rod, 1 kHz)."""
         import os
@@ -31,8 +38,16 @@ def register(app: typer.Typer) -> None:
                        err=True)
             raise typer.Exit(2)
         run_list = [r.strip() for r in runs.split(",") if r.strip()] if runs else None
+        vs = None
+        if video:
+            from .video import settings
+            try:
+                vs = settings(video_speedup, video_size)
+            except ValueError as exc:
+                typer.echo(f"error: {exc}", err=True)
+                raise typer.Exit(2)
         try:
-            metrics = run(scenario, out, run_list, duration, solver, frames=frames)
+            metrics = run(scenario, out, run_list, duration, solver, frames=frames, figures=figures, video=vs)
         except ScenarioError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
@@ -44,4 +59,10 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"{name:9s} max|err| z {e['z']:.3e} m  pitch {e['pitch']:.3e} rad  "
                        f"alpha {m['alpha']['mean']:.3f}  max tau ratio arm2 {m['max_torque_ratio']['arm2']:.3f}  "
                        f"{m['real_time_factor']:.1f}x real time")
-        typer.echo(f"wrote {out}/metrics.json, errors.png, results.csv")
+        typer.echo(f"wrote {out}/metrics.json, results.csv, figures: "
+                   + ", ".join(f for v in metrics["figures"].values() for f in v["files"]))
+        if "video" in metrics:
+            v = metrics["video"]
+            typer.echo(f"video: {out}/{v['files']['side_by_side']} ({v['frames_per_run']} frames, "
+                       f"{v['speedup']:g}x real time), per run: {', '.join(v['files']['runs'].values())}; "
+                       f"{v['wall_s']:.1f} s wall, {v['wall_s_per_simulated_s']:.2f} s per simulated s")

@@ -1,67 +1,89 @@
 """Regenerate the committed outputs under docs/sim/ (README figures and metrics).
 
-    MUJOCO_GL=egl .venv/bin/python -m sim.docs [--out docs/sim] [scenario ...]
+    MUJOCO_GL=egl .venv/bin/python -m sim.docs [--out docs/sim] [--no-video] [scenario ...]
 
 Runs each scenario in full (``coopload simulate``), keeps metrics.json and the
-plots, the paper's frames and a Fig. 2 montage (frames/fig2.png); drops
-results.csv (~11 MB a scenario; ``coopload simulate`` writes it) and the other
-scenarios' frames.
+figures (PNG and PDF); for ``paper`` also the frames of its Fig. 2 montage
+(frames/fig2.png, .pdf) and, from its side-by-side video, the still
+(video/still.png) with the command that makes the video (video/README.md).
+Drops results.csv (~11 MB a scenario), the MP4s (``coopload simulate --video``
+writes them; git ignores them) and the frames the montage does not use.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 
 from .experiment import run
 from .scenarios import SCENARIOS
 
-KEEP_FRAMES = ("none_before_front.png", "none_during_front.png", "qp_during_front.png",
-               "none_during_side.png", "qp_during_side.png")
+VIDEO_SCENARIO = "paper"
 
 
-def montage(frames_dir: str, path: str) -> None:
-    import matplotlib
+def _video_readme(out: str, name: str, metrics: dict) -> None:
+    v = metrics["video"]
+    # the command as a user runs it: into out/, not over docs/
+    cmd = v["command"].replace(f"--out {out}", f"--out out/{name}")
+    v["command"] = cmd
+    still = metrics["figures"]["video_still"]
+    still["caption"] = still["caption"].rsplit("Made by: ", 1)[0] + f"Made by: {cmd}"
+    with open(os.path.join(out, "metrics.json"), "w") as fh:
+        json.dump(metrics, fh, indent=2)
+    text = f"""# {name}: video
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+![still]({os.path.basename(still['files'][0])})
 
-    panels = [("none_before_front.png", "before the push (t = 33 s)"),
-              ("none_during_front.png", "push, no compensation (t = 62.5 s)"),
-              ("qp_during_front.png", "push, QP compensation (t = 62.5 s)"),
-              ("none_during_side.png", "push, no compensation (side)"),
-              ("qp_during_side.png", "push, QP compensation (side)")]
-    fig, axs = plt.subplots(2, 3, figsize=(12, 6))
-    for ax in axs.ravel():
-        ax.axis("off")
-    for ax, (f, title) in zip(axs.ravel(), panels):
-        ax.imshow(plt.imread(os.path.join(frames_dir, f)))
-        ax.set_title(title, fontsize=9)
-    axs[1, 2].text(0.0, 0.5, "front view from +y: arm-1 (pushed, red arrow)\non the right, arm-2 on the left.\n"
-                   "25 N +z at arm-1's flange.", fontsize=9, va="center")
-    fig.tight_layout()
-    fig.savefig(path, dpi=70)
-    plt.close(fig)
+{still['caption']}
+
+```bash
+{cmd}
+```
+
+writes `out/{name}/{v['files']['side_by_side']}` (the runs side by side, {v['side_by_side_size_px'][0]} x
+{v['side_by_side_size_px'][1]} px) and one MP4 per run ({', '.join(f'`{f}`' for f in v['files']['runs'].values())}),
+{v['frames_per_run']} frames at {v['fps']} fps, {v['speedup']:g}x real time. The MP4s are not committed.
+When this still was made, the video took {v['wall_s']:.0f} s of wall time for {v['simulated_s']:.0f} s simulated
+({v['wall_s_per_simulated_s']:.2f} s per simulated second: rendering {v['render_in_loop_s']:.0f} s, compose
+and encode {v['compose_s']:.0f} s; ffmpeg {v['ffmpeg_cpu_s']:.0f} s CPU), load average
+{', '.join(f'{x:.2f}' for x in v['load_average'])}.
+"""
+    with open(os.path.join(out, "video", "README.md"), "w") as fh:
+        fh.write(text)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=os.path.join("docs", "sim"))
+    ap.add_argument("--no-video", action="store_true", help=f"skip {VIDEO_SCENARIO}'s video (and its still)")
     ap.add_argument("scenarios", nargs="*", default=list(SCENARIOS))
     a = ap.parse_args(argv)
     for name in a.scenarios:
         out = os.path.join(a.out, name)
         if os.path.isdir(out):
             shutil.rmtree(out)
-        run(name, out, frames=(name == "paper"))
+        video = None
+        if name == VIDEO_SCENARIO and not a.no_video:
+            from .video import settings
+            video = settings()
+        first = name == VIDEO_SCENARIO
+        metrics = run(name, out, frames=first, figures=first, video=video)
         os.remove(os.path.join(out, "results.csv"))
         frames = os.path.join(out, "frames")
         if os.path.isdir(frames):
-            montage(frames, os.path.join(frames, "fig2.png"))
+            fig2 = metrics["figures"].get("fig2", {})
+            keep = {os.path.basename(f) for f in fig2.get("files", []) + fig2.get("frames", [])}
             for f in os.listdir(frames):
-                if f not in KEEP_FRAMES and f != "fig2.png":
+                if f not in keep:
                     os.remove(os.path.join(frames, f))
+        vdir = os.path.join(out, "video")
+        if os.path.isdir(vdir):
+            for f in os.listdir(vdir):
+                if f.endswith(".mp4"):
+                    os.remove(os.path.join(vdir, f))
+            _video_readme(out, name, metrics)
     return 0
 
 

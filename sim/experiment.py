@@ -1,4 +1,4 @@
-"""Run a scenario end to end: every run, metrics.json, results.csv, plots, frames."""
+"""Run a scenario end to end: every run, metrics.json, results.csv, figures, frames, videos."""
 
 from __future__ import annotations
 
@@ -41,44 +41,106 @@ def configure(name: str, runs=None, duration=None) -> Scenario:
     return sc
 
 
-def _frame_times(sc: Scenario) -> dict:
+def frame_times(sc: Scenario) -> dict:
+    """Tick times [s] of the still frames: 2 s before the push and the middle of the push."""
     before = max(sc.push_start - 2.0, 0.0)
     during = min(sc.push_start + 0.5 * (sc.push_end - sc.push_start), sc.duration - 0.01)
     return {"before": round(before, 3), "during": round(during, 3)}
 
 
+def video_command(sc: Scenario, out: str, runs, duration, solver: str, vs) -> str:
+    """The ``coopload simulate`` command that makes this scenario's video."""
+    cmd = f"MUJOCO_GL=egl coopload simulate {sc.name} --out {out}"
+    if runs:
+        cmd += f" --runs {','.join(runs)}"
+    if duration is not None:
+        cmd += f" --duration {duration:g}"
+    if solver != "daqp":
+        cmd += f" --solver {solver}"
+    return cmd + f" --no-frames --video --video-speedup {vs.speedup:g} --video-size {vs.size[0]}x{vs.size[1]}"
+
+
 def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", frames: bool = True,
-        progress: bool = True) -> dict:
-    """Run scenario ``name`` into directory ``out``; returns the metrics dict (also written)."""
+        progress: bool = True, figures: bool = False, video=None) -> dict:
+    """Run scenario ``name`` into directory ``out``; returns the metrics dict (also written).
+
+    ``figures``: also the Fig. 2 montage (frames/fig2.png, .pdf; needs ``frames``).
+    ``video``: a ``sim.video.VideoSettings`` for MP4s under ``out/video/`` (see sim/video.py), or None.
+    """
     sc = configure(name, runs, duration)
+    if figures and not frames:
+        raise ScenarioError("--figures needs the frames: drop --no-frames")
     os.makedirs(out, exist_ok=True)
-    results, sims = [], []
+    vdir = os.path.join(out, "video")
+    if video is not None:
+        import resource
+
+        from . import video as vid
+        os.makedirs(vdir, exist_ok=True)
+        child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    results, sims, recorders, raw = [], [], [], []
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=sc.duration * len(sc.runs), unit="sim s", desc=f"{sc.name}",
                    bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]")
+    video_close_s = 0.0
     for spec in sc.runs:
         sim = Simulation(sc, spec, solver=solver)
-        grab = None
+        callbacks = []
+        grab = rec = None
         if frames:
             from .render import FrameGrabber
             force = np.array(sc.push_force)
 
             def push(d, sim=sim, force=force):
-                t = d.time
-                return (sim.push_point(d), force) if sc.push_start <= t < sc.push_end else None
-            grab = FrameGrabber(sim.scene.model, os.path.join(out, "frames"), spec.name, _frame_times(sc),
+                return (sim.push_point(d), force) if sc.push_start <= d.time < sc.push_end else None
+            grab = FrameGrabber(sim.scene.model, os.path.join(out, "frames"), spec.name, frame_times(sc),
                                 push=push)
+            callbacks.append(grab)
+        if video is not None:
+            path = os.path.join(vdir, f".{spec.name}.raw.mp4")
+            try:
+                rec = vid.record(sim, path, video)
+            except vid.RenderUnavailable as exc:
+                if bar is not None:
+                    bar.close()
+                raise ScenarioError(f"--video: offscreen rendering is unavailable ({exc}); "
+                                    "set MUJOCO_GL=egl or osmesa") from None
+            callbacks.append(rec)
+            recorders.append(rec)
+            raw.append(path)
+        render = None
+        if len(callbacks) == 1:
+            render = callbacks[0]
+        elif callbacks:
+            def render(t, d, cbs=tuple(callbacks)):
+                for cb in cbs:
+                    cb(t, d)
         if bar is not None:
             bar.set_postfix_str(spec.name)
-        r = sim.execute(progress=bar, render=grab)
+        try:
+            r = sim.execute(progress=bar, render=render)
+        finally:
+            if rec is not None:
+                video_close_s += rec.close()
+        # the loop's time without the rendering done inside it
+        in_loop = (grab.render_s if grab is not None else 0.0) + (rec.render_s if rec is not None else 0.0)
+        r = replace(r, wall_time_s=r.wall_time_s - in_loop)
+        r.render_s = in_loop
         if grab is not None:
             if grab.error:
                 import warnings
                 warnings.warn(f"no frames: offscreen rendering failed ({grab.error}); "
                               "set MUJOCO_GL=egl or osmesa", stacklevel=2)
                 frames = False
+            dt = r.t[1] - r.t[0]
+
+            def lines(t, r=r, dt=dt):
+                from .render import format_alpha
+                k = min(int(round(t / dt)), len(r.t) - 1)
+                return [r.spec.name, f"t = {t + dt:.2f} s", format_alpha(r.alpha[k])]
+            grab.save(lines)
             grab.close()
             r.frames = {os.path.basename(p): p for p in grab.saved}
         results.append(r)
@@ -88,21 +150,63 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
     limits = sc.torque_limits
     metrics = {"scenario": sc.params(sims[0].scene.cfg) | {"solver": solver,
                                                            "runs": [r.name for r in sc.runs]},
-               "runs": {r.spec.name: run_metrics(sc, r, limits) for r in results}}
+               "runs": {r.spec.name: run_metrics(sc, r, limits) | {"render_in_loop_s": r.render_s}
+                        for r in results}}
     m = metrics["runs"]
     if "none" in m:
         metrics["reduction_vs_none"] = {
             k: {ax: reduction(m["none"], v, ax) for ax in ("z", "pitch")} for k, v in m.items() if k != "none"}
+    figs = {"errors": plots.errors(sc, results, os.path.join(out, "errors.png")),
+            "alpha": plots.alpha(sc, results, os.path.join(out, "alpha.png")),
+            "torques": plots.torques(sc, results, limits, os.path.join(out, "torques.png")),
+            "internal": plots.internal(sc, results, os.path.join(out, "internal.png"))}
+    if sc.push_at == "link4":
+        figs["observer"] = plots.observer(sc, results, os.path.join(out, "observer.png"))
+    if figures and frames:
+        shots = {f: p for r in results for f, p in r.frames.items()}
+        by = {r.spec.name: r for r in results}
+
+        def alpha_at(run, t):
+            r = by[run]
+            return float(r.alpha[min(int(round(t / (r.t[1] - r.t[0]))), len(r.t) - 1)])
+        fig2 = plots.montage(sc, shots, frame_times(sc), alpha_at, os.path.join(out, "frames", "fig2.png"))
+        if fig2 is not None:
+            fig2["files"] = [os.path.join("frames", f) for f in fig2["files"]]
+            fig2["frames"] = [os.path.join("frames", f) for f in fig2["frames"]]
+            figs["fig2"] = fig2
+    metrics["figures"] = {k: v for k, v in figs.items() if v is not None}
+    if video is not None:
+        info = vid.compose(vdir, sc, results, raw, [rec.n for rec in recorders], video,
+                           still_t=frame_times(sc)["during"])
+        child1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        render_s = sum(rec.render_s for rec in recorders)
+        sim_s = sum(mm["sim_time_s"] for mm in m.values())
+        wall = render_s + video_close_s + info["compose_s"]
+        rel = {k: os.path.relpath(v, out) for k, v in info["files"].items() if isinstance(v, str)}
+        rel["runs"] = {k: os.path.relpath(v, out) for k, v in info["files"]["runs"].items()}
+        metrics["video"] = {
+            "command": video_command(sc, out, runs, duration, solver, video),
+            "files": rel, "intermediates": "deleted (video/.<run>.raw.mp4, near-lossless)",
+            "fps": video.fps, "speedup": video.speedup, "camera": video.camera,
+            "panel_size_px": list(video.size), "side_by_side_size_px": list(info["side_by_side_size_px"]),
+            "frames_per_run": info["frames"], "video_duration_s": info["frames"] / video.fps,
+            "overlay": "run name, method, t, alpha, z and pitch error; the push as a red arrow while it acts",
+            "render_in_loop_s": render_s, "encoder_wait_s": video_close_s, "compose_s": info["compose_s"],
+            "wall_s": wall, "ffmpeg_cpu_s": (child1.ru_utime + child1.ru_stime) - (child0.ru_utime + child0.ru_stime),
+            "simulated_s": sim_s, "wall_s_per_simulated_s": wall / sim_s if sim_s else None,
+            "load_average": list(os.getloadavg()),
+        }
+        if "still" in info["files"]:
+            metrics["figures"]["video_still"] = {
+                "files": [rel["still"]],
+                "caption": (f"{sc.name}: a frame of the side-by-side video ({', '.join(r.spec.name for r in results)}"
+                            f") at t = {frame_times(sc)['during']:g} s, {video.speedup:g}x real time; each panel "
+                            "names its run and shows t, alpha and the pose error, the push drawn as a red arrow. "
+                            f"Made by: {metrics['video']['command']}")}
     metrics["generated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     with open(os.path.join(out, "metrics.json"), "w") as fh:
         json.dump(metrics, fh, indent=2)
     _csv(os.path.join(out, "results.csv"), results, limits)
-    plots.errors(sc, results, os.path.join(out, "errors.png"))
-    plots.alpha(sc, results, os.path.join(out, "alpha.png"))
-    plots.torques(sc, results, limits, os.path.join(out, "torques.png"))
-    plots.internal(sc, results, os.path.join(out, "internal.png"))
-    if sc.push_at == "link4":
-        plots.observer(sc, results, os.path.join(out, "observer.png"))
     return metrics
 
 

@@ -517,7 +517,7 @@ def test_spec_types_solver_arms_quaternion_and_ids():
     assert len(widths) == MAX_JOINTS
     assert widths[6]["properties"]["bias"] == {"minItems": 7, "maxItems": 7}
     ids = {op["operationId"] for item in spec["paths"].values() for op in item.values()}
-    assert ids == {"allocate", "compare", "list_solvers", "list_robots", "health"}
+    assert ids == {"allocate", "compare", "list_solvers", "list_robots", "list_examples", "health"}
     response = schemas["AllocationResponse"]["properties"]
     assert {"type": "null"} in response["alpha"]["anyOf"] and "infeasible" in response["alpha"]["description"]
     assert response["warnings"]["type"] == "array"
@@ -537,7 +537,7 @@ def test_spec_declares_the_bearer_scheme():
                 else:  # no token: nothing required; /healthz is always open
                     assert "security" not in op, path
                 checked += 1
-        assert checked == 5
+        assert checked == 6
 
 
 def test_spec_rules_agree_with_the_validator():

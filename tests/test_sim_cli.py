@@ -15,6 +15,11 @@ runner = CliRunner()
     (["simulate", "paper", "--out", "x", "--runs", "none,bogus"], "unknown run 'bogus'"),
     (["simulate", "paper", "--out", "x", "--duration", "5"], "--duration must be"),
     (["simulate", "paper", "--out", "x", "--solver", "magic"], "unknown solver 'magic'"),
+    (["simulate", "paper", "--out", "x", "--video", "--video-size", "7x5"], "--video-size: 7x5"),
+    (["simulate", "paper", "--out", "x", "--video", "--video-size", "big"], "--video-size: 'big'"),
+    (["simulate", "paper", "--out", "x", "--video", "--video-speedup", "0"], "--video-speedup"),
+    (["simulate", "paper", "--out", "x", "--video", "--video-speedup", "nan"], "--video-speedup"),
+    (["simulate", "paper", "--out", "x", "--figures", "--no-frames"], "--figures needs the frames"),
 ])
 def test_bad_input_exits_2_without_traceback(args, message):
     res = runner.invoke(app, args)
@@ -36,5 +41,5 @@ def test_short_run_writes_metrics_csv_and_plots(tmp_path):
         assert key in m["runs"]["qp"]
     assert set(m["runs"]["qp"]["max_abs_error"]) == {"x", "y", "z", "roll", "pitch", "yaw"}
     assert m["runs"]["none"]["max_abs_error"]["z"] > 100 * m["runs"]["qp"]["max_abs_error"]["z"]
-    for f in ("errors.png", "alpha.png", "torques.png", "internal.png", "results.csv"):
+    for f in ("errors.png", "errors.pdf", "alpha.png", "torques.png", "internal.png", "results.csv"):
         assert (out / f).stat().st_size > 1000
