@@ -1,4 +1,5 @@
-"""The compiled allocator kernel, ``allocator._fastpath``, and which path runs.
+"""The compiled extensions (the allocator's kernel ``allocator._fastpath``, the simulation's
+control law ``sim._controller``) and which path runs.
 
 The extension is built from allocator/_fastpath.c by the build backend at
 install time (setup.py; ``pip install`` or ``bash scripts/setup.sh``) and lives
@@ -17,42 +18,54 @@ import os
 DISABLE_ENV = "COOPLOAD_NO_KERNEL"
 MODULE = "allocator._fastpath"
 
-_FASTPATH: dict = {}
+_LOADED: dict[str, tuple] = {}
 
 
 def disabled() -> bool:
+    """COOPLOAD_NO_KERNEL set: every compiled path (allocator and simulation) is off."""
     return bool(os.environ.get(DISABLE_ENV))
 
 
-def _load():
+def _import(module_name: str, what: str):
+    """(module or None, state) for an extension built at install: "compiled" or "numpy: <why>"."""
     if disabled():
         return None, f"numpy: disabled by {DISABLE_ENV}"
     try:
-        module = importlib.import_module(MODULE)
+        module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
-        if exc.name != MODULE:
-            return None, f"numpy: {MODULE} failed to import: {exc}"
-        state = "numpy: the compiled allocator was not built at install (no C compiler or Python headers?)"
+        if exc.name != module_name:
+            return None, f"numpy: {module_name} failed to import: {exc}"
+        state = f"numpy: {what} was not built at install (no C compiler or Python headers?)"
         # once per process: the install's own warning is hidden by pip when the install succeeds
-        logging.getLogger("coopload").warning("coopload: %s; about 10x slower (reinstall with a C compiler)",
-                                              state)
+        logging.getLogger("coopload").warning("coopload: %s; the numpy path is slower (reinstall with a "
+                                              "C compiler)", state)
         return None, state
     except ImportError as exc:  # built, but unloadable (ABI mismatch, missing symbol, ...)
-        return None, f"numpy: {MODULE} failed to import: {exc}"
+        return None, f"numpy: {module_name} failed to import: {exc}"
     return module, "compiled"
+
+
+def extension(module_name: str, what: str):
+    """The compiled extension ``module_name`` (built at install), or None; imported once."""
+    if module_name not in _LOADED:
+        _LOADED[module_name] = _import(module_name, what)
+    return _LOADED[module_name][0]
+
+
+def extension_state(module_name: str, what: str) -> str:
+    """Which path ``module_name``'s arithmetic takes: "compiled", or "numpy: <why>"."""
+    extension(module_name, what)
+    return _LOADED[module_name][1]
 
 
 def fastpath():
     """The compiled allocator kernel module, or None (the numpy path runs)."""
-    if "module" not in _FASTPATH:
-        _FASTPATH["module"], _FASTPATH["state"] = _load()
-    return _FASTPATH["module"]
+    return extension(MODULE, "the compiled allocator")
 
 
 def kernel_state() -> str:
     """Which path the allocator's per-tick arithmetic takes: "compiled", or "numpy: <why>"."""
-    fastpath()
-    return _FASTPATH["state"]
+    return extension_state(MODULE, "the compiled allocator")
 
 
 def kernel_file() -> str | None:

@@ -35,8 +35,6 @@ Pinocchio (J_i, C_i dq_i + g_i) and the allocator are called from here.
 
 from __future__ import annotations
 
-import importlib
-import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,7 +42,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dposv
 
 from allocator import Allocator, ArmConfig
-from allocator.native import DISABLE_ENV  # one switch for every compiled path
+from allocator.native import extension, extension_state  # one loader, one switch (COOPLOAD_NO_KERNEL)
 
 from .scene import Scene
 
@@ -75,35 +73,17 @@ def min_jerk(t: float, t_move: float):
     return s, ds, dds
 
 
-_KERNEL: dict = {}
 KERNEL_MODULE = "sim._controller"
-
-
-def _load_kernel():
-    if os.environ.get(DISABLE_ENV):
-        return None, f"numpy: disabled by {DISABLE_ENV}"
-    try:
-        module = importlib.import_module(KERNEL_MODULE)
-    except ModuleNotFoundError as exc:
-        if exc.name != KERNEL_MODULE:
-            return None, f"numpy: {KERNEL_MODULE} failed to import: {exc}"
-        return None, "numpy: the compiled controller was not built at install (no C compiler or Python headers?)"
-    except ImportError as exc:  # built, but unloadable (ABI mismatch, ...)
-        return None, f"numpy: {KERNEL_MODULE} failed to import: {exc}"
-    return module, "compiled"
 
 
 def kernel():
     """The compiled controller module (sim/_controller.c, built at install), or None: numpy runs."""
-    if "module" not in _KERNEL:
-        _KERNEL["module"], _KERNEL["state"] = _load_kernel()
-    return _KERNEL["module"]
+    return extension(KERNEL_MODULE, "the compiled controller")
 
 
 def kernel_state() -> str:
     """Which path the controller's per-tick arithmetic takes: "compiled", or "numpy: <why>"."""
-    kernel()
-    return _KERNEL["state"]
+    return extension_state(KERNEL_MODULE, "the compiled controller")
 
 
 class ControlLaw:

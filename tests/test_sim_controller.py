@@ -15,12 +15,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from allocator.native import DISABLE_ENV
 from sim import controller as ctl
 from sim.controller import ControlLaw, kernel, kernel_state
 
 # with a compiler at hand the extension must have been built at install: only its absence excuses a skip
 _NO_COMPILER = kernel_state() != "compiled" and not (os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc"))
-needs_kernel = pytest.mark.skipif(kernel() is None and (bool(os.environ.get(ctl.DISABLE_ENV)) or _NO_COMPILER),
+needs_kernel = pytest.mark.skipif(kernel() is None and (bool(os.environ.get(DISABLE_ENV)) or _NO_COMPILER),
                                   reason="COOPLOAD_NO_KERNEL, or no C compiler built sim._controller")
 
 
@@ -278,9 +279,11 @@ def test_wrong_input_is_refused_by_both_naming_the_field():
 
 
 def test_no_kernel_env_selects_the_numpy_law(monkeypatch):
-    monkeypatch.setenv(ctl.DISABLE_ENV, "1")
-    module, state = ctl._load_kernel()
-    assert module is None and state == f"numpy: disabled by {ctl.DISABLE_ENV}"
+    from allocator import native
+
+    monkeypatch.setenv(DISABLE_ENV, "1")
+    monkeypatch.setattr(native, "_LOADED", {})  # import afresh under the switch
+    assert ctl.kernel() is None and ctl.kernel_state() == f"numpy: disabled by {DISABLE_ENV}"
 
 
 # ---- in the loop -------------------------------------------------------------------------
