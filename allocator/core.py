@@ -46,15 +46,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .compensation import CompensationPlan, compensator_sets
-from .diagnose import FEASIBILITY_TOL, minimal_violation
+from .diagnose import FEASIBILITY_TOL, DiagnosisTimeout, minimal_violation
 from .grasp import GraspMatrixBuilder, share_weights, weighted_inverse, wrench_rotation
+from .kernel import make_kernel
 from .limits import InternalLimit, Limit, LimitRows, Tick, TorqueLimit
 from .solvers import DEFAULT_SOLVER, make_backend
-
-try:  # DiagnosisTimeout is new in allocator/diagnose.py; a TimeoutError in any case
-    from .diagnose import DiagnosisTimeout
-except ImportError:  # pragma: no cover - until the diagnosis module provides it
-    DiagnosisTimeout = TimeoutError
 
 METHODS = ("qp", "analytic")
 ALPHA_MODES = ("scalar", "per_axis")
@@ -85,12 +81,6 @@ class ArmConfig:
     mass_share: float = 1.0
     inertia_share: float = 1.0
     internal_limit: tuple[Vector3, Vector3] | None = None
-
-
-@dataclass
-class LimitRow:
-    name: str
-    bound: float
 
 
 @dataclass
@@ -347,7 +337,6 @@ class Allocator:
         self.a_row_source = _readonly(np.concatenate([up, lo]).astype(np.intp))
         self.m = len(self.a_row_source)
         self.reads_internal = any(lim.reads_internal for lim in lims)
-        self.rows = [LimitRow(self.row_names[r], float(self.row_upper[r])) for r in range(nv)]
 
     def _prepare(self):
         """Everything about the structure that the per-tick code reuses."""
@@ -365,14 +354,8 @@ class Allocator:
         for col, j in enumerate(self.comp_arms[1:]):
             self._z[6 * j : 6 * j + 6, 6 * col : 6 * col + 6] = np.eye(6)
         self._eye6 = np.eye(6)
-        self._kernel = self._make_kernel()
+        self._kernel = make_kernel(self)  # None when the extension was not built
 
-    def _make_kernel(self):
-        try:
-            from .kernel import make_kernel
-        except ImportError:  # pragma: no cover - the compiled glue is optional
-            return None
-        return make_kernel(self)
 
     def _backend(self, stage: int):
         """Stage 1 runs over x = (y, alpha); stage 2 over y alone (alpha held)."""
@@ -397,12 +380,6 @@ class Allocator:
                                    object_rotation, alpha, t0)
             if out is not None:
                 return out
-        return self.solve(self.build(desired_wrench, grasps, disturbances, jacobians, biases,
-                                     object_rotation, alpha, _t0=t0))
-
-    def _allocate_numpy(self, desired_wrench, grasps, disturbances, jacobians, biases, object_rotation,
-                        alpha, t0) -> Allocation:
-        """The numpy path alone (the reference for the compiled one)."""
         return self.solve(self.build(desired_wrench, grasps, disturbances, jacobians, biases,
                                      object_rotation, alpha, _t0=t0))
 
