@@ -7,6 +7,7 @@ from allocator import Allocator, ArmConfig
 from allocator.solvers import SOLVER_NAMES
 
 from .problems import random_problem
+from .test_diagnose import _small_lps
 from .reference import analytic
 
 R = np.array([[-0.25, 0, 0], [0.25, 0, 0]])
@@ -77,18 +78,7 @@ def test_internal_limit_binds_alpha():
 
 
 def _random_slack_lps(count=200, seed=8):
-    rng = np.random.default_rng(seed)
-    for _ in range(count):
-        ny = int(rng.choice([0, 6, 12]))
-        p = int(rng.choice([1, 6]))
-        half = int(rng.integers(3, 20))
-        a = rng.normal(size=(half, ny + p))
-        v = rng.normal(scale=1.5, size=half)
-        A = np.vstack([a, -a])  # the allocator's +-row pairs
-        h = np.concatenate([1 - v, 1 + v])
-        lb = np.concatenate([np.full(ny, -np.inf), np.zeros(p)])
-        ub = np.concatenate([np.full(ny, np.inf), np.ones(p)])
-        yield A, h, lb, ub
+    return _small_lps(count, seed, max_half=20)
 
 
 def test_certified_daqp_diagnosis_is_as_good_as_highs():

@@ -13,13 +13,13 @@ from allocator.diagnose import DiagnosisTimeout, minimal_violation
 from benchmarks.solvers_bench import largest_problem
 
 
-def _small_lps(count, seed):
+def _small_lps(count, seed, max_half: int = 30):
     """The allocator's row pattern (+-row pairs, x = (y, alpha)), mostly infeasible."""
     rng = np.random.default_rng(seed)
     for _ in range(count):
         ny = int(rng.choice([0, 6, 12]))
         p = int(rng.choice([1, 6]))
-        half = int(rng.integers(3, 30))
+        half = int(rng.integers(3, max_half))
         a = rng.normal(size=(half, ny + p))
         v = rng.normal(scale=1.5, size=half)
         A = np.vstack([a, -a])
