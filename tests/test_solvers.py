@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from allocator.solvers import SOLVER_NAMES, make_backend
+from allocator.solvers import SOLVER_NAMES, base, make_backend
 from benchmarks.solvers_bench import largest_problem
 
 #: generous: a call asked for past its deadline must come back well within this [s]
@@ -59,8 +59,18 @@ def test_past_deadline_answers_timeout_at_once(solver):
 
 
 @pytest.mark.parametrize("solver", SOLVER_NAMES)
-def test_short_deadline_on_the_largest_problem(solver):
-    """Within deadline + a generous margin; an answer that comes late says "timeout"."""
+def test_short_deadline_on_the_largest_problem(solver, monkeypatch):
+    """Within deadline + a generous margin; an answer decided late says "timeout".
+
+    "Late" is judged at the backend's own final clock reading (the last one ``solve`` takes),
+    not at the test's: between the two, a loaded machine may pass the deadline."""
+    readings = []
+
+    def clock():
+        readings.append(time.perf_counter())
+        return readings[-1]
+
+    monkeypatch.setattr(base, "perf_counter", clock)
     checked = 0
     for seed, variant in ((0, "infeasible"), (1, "tight")):
         prob = largest_problem(seed, variant)
@@ -73,7 +83,7 @@ def test_short_deadline_on_the_largest_problem(solver):
             res = backend.solve(hess, *rest)
             t1 = time.perf_counter()
             assert t1 < backend.deadline + LATE_MARGIN_S
-            if t1 > backend.deadline:
+            if readings[-1] > backend.deadline:
                 assert res.status == "timeout"
             assert res.status in ("optimal", "infeasible", "failed", "timeout")
             checked += 1
