@@ -34,6 +34,7 @@
 #define RESIDUAL_TOL 1e-6
 #define ACTIVE_TOL 1e-6
 #define ALPHA_BAND 1e-7
+#define STAGE2_ROOM 1e-12  /* core.py STAGE2_ROOM: rounding-level room for stage 2 at alpha* */
 
 typedef struct {
     PyObject_HEAD
@@ -69,6 +70,14 @@ typedef struct {
     PyObject *stage1, *stage2, *q1, *q2, *allocation_type, *method_name, *solver_name, *names, *clock;
     PyObject *key_status, *key_x, *key_iterations, *key_name, *key_value, *key_limit, *key_excess;
     PyObject *str_optimal;
+    /* contacts (Kernel.contact): lambda columns after the internal ones, and the rest grip */
+    int ny_int, n_press, contact_ready, *press_arm;  /* ny = ny_int + n_press */
+    double *press_dir;                  /* 6 per lambda, object axes */
+    int grip_m, grip_up, grip_n, *grip_src;  /* the grip's A-rows (upper sides first), its variables */
+    double *Zg, *grip, grip_scale;      /* Z_all (6k x grip_n), F_grip (6k) */
+    PyArrayObject *A0, *h0, *H0;
+    PyObject *stage0, *q0, *key_grip;
+    double **limit_obj, *limit_obj_data;  /* per limit: its object_rows (n x 6), or NULL */
 } Kernel;
 
 /* ---- small dense helpers ------------------------------------------------ */
@@ -318,6 +327,23 @@ static int take_rows(Kernel *s) {
             r0 += n;
             continue;
         }
+        if (s->limit_obj && s->limit_obj[l]) {  /* rows fixed to the object: wrench = A blockdiag(R^T, R^T) */
+            const int arm = s->row_arm[r0];
+            const double *fe = s->fext + 6 * arm, *R = s->rot;
+            for (int r = 0; r < n; r++) {
+                const double *a = s->limit_obj[l] + 6 * r;
+                double *w = s->wco + 6 * (r0 + r), c = 0.0;
+                for (int j = 0; j < 3; j++) {
+                    w[j] = a[0] * R[3 * j] + a[1] * R[3 * j + 1] + a[2] * R[3 * j + 2];
+                    w[3 + j] = a[3] * R[3 * j] + a[4] * R[3 * j + 1] + a[5] * R[3 * j + 2];
+                }
+                for (int j = 0; j < 6; j++) c += w[j] * fe[j];
+                s->cco[r0 + r] = c;
+                memset(s->uco + 6 * (r0 + r), 0, 6 * sizeof(double));
+            }
+            r0 += n;
+            continue;
+        }
         PyObject *res = PyObject_CallOneArg(PyTuple_GET_ITEM(s->limit_fns, l), s->tick);
         if (res == NULL) {
             clear_exception();
@@ -417,8 +443,10 @@ static int stage2_rows(Kernel *s, double back_off) {
         const double *row = A1 + (size_t)r * nc;
         memcpy(A2 + (size_t)r * ny, row, ny * sizeof(double));
         double v = h1[r];
-        if (s->have_astar)
+        if (s->have_astar) {
             for (int t = 0; t < na; t++) v -= row[ny + t] * a[t];
+            v += STAGE2_ROOM;
+        }
         h2[r] = v;
     }
     return 2;
@@ -485,8 +513,85 @@ static void scaled_rows(Kernel *s) {
     }
 }
 
+static int assemble_rest(Kernel *s);
+
+/* The rest grip's rows at the plain share f0 (allocator/core.py Allocator.grip_problem):
+ * A0 y <= h0 over F = f0 + Z_all grip_scale y, the rest-grip rows read at rest (value =
+ * wrench F_arm), and H0 = Zw^T Zw / max diag. 0: f0 already holds (F_grip = 0); 3: the
+ * grip QP must be solved; -1: the numpy path decides (K = 1 and a row is not met). */
+static int grip_rows(Kernel *s) {
+    const int n6 = s->n6, gn = s->grip_n, gm = s->grip_m;
+    memset(s->grip, 0, n6 * sizeof(double));
+    double ys = 1.0;
+    for (int t = 0; t < 6; t++) ys = fmax(ys, fabs(s->fo[t]));
+    s->grip_scale = ys;
+    const double r0[3] = {s->grasp[0], s->grasp[1], s->grasp[2]};
+    for (int col = 0; col + 1 < s->k; col++) {  /* arm 0's block of column j: G_0 - I - G_j */
+        const double *rj = s->grasp + 3 * (col + 1);
+        const double d[3] = {r0[0] - rj[0], r0[1] - rj[1], r0[2] - rj[2]};
+        const double sd[9] = {0.0, -d[2], d[1], d[2], 0.0, -d[0], -d[1], d[0], 0.0};
+        for (int a = 0; a < 6; a++)
+            for (int b = 0; b < 6; b++)
+                s->Zg[a * gn + 6 * col + b] = (a == b ? -1.0 : 0.0) + (a >= 3 && b < 3 ? sd[(a - 3) * 3 + b] : 0.0);
+    }
+    double *A0 = PyArray_DATA(s->A0), *h0 = PyArray_DATA(s->h0);
+    double hmin = HUGE_VAL;
+    for (int a = 0; a < gm; a++) {
+        const int r = s->grip_src[a], arm = s->row_arm[r];
+        const double *wr = s->wco + 6 * r, sc = s->scale[r];
+        double v = 0.0;
+        for (int l = 0; l < 6; l++) v += wr[l] * s->f0[6 * arm + l];
+        const double sign = a < s->grip_up ? 1.0 : -1.0;
+        for (int t = 0; t < gn; t++) {
+            double c = 0.0;
+            for (int l = 0; l < 6; l++) c += wr[l] * s->Zg[(6 * arm + l) * gn + t];
+            A0[a * gn + t] = sign * c * ys / sc;
+        }
+        h0[a] = a < s->grip_up ? (s->upper[r] - v) / sc : (v - s->lower[r]) / sc;
+        hmin = fmin(hmin, h0[a]);
+    }
+    if (!gm || hmin >= 0.0) return 0;
+    if (!gn) return -1;
+    double *H0 = PyArray_DATA(s->H0);
+    double dmax = 0.0;
+    for (int a = 0; a < gn; a++)
+        for (int b = 0; b < gn; b++) {
+            double v = 0.0;
+            for (int r = 0; r < n6; r++) {
+                const double za = s->Zg[r * gn + a], zb = s->Zg[r * gn + b];
+                if (za != 0.0 && zb != 0.0) v += za * zb * ys * ys / s->w[r];
+            }
+            H0[a * gn + b] = v;
+            if (a == b) dmax = fmax(dmax, v);
+        }
+    for (int t = 0; t < gn * gn; t++) H0[t] /= dmax;
+    return 3;
+}
+
+/* The grip QP's answer y: checked against its rows, F_grip = Z_all grip_scale y added to f0,
+ * then the rest of the assembly. */
+static int after_grip(Kernel *s, PyObject *y) {
+    if (s->state != 3) { PyErr_SetString(PyExc_RuntimeError, "after_grip out of order"); return ERROR; }
+    const int gn = s->grip_n, gm = s->grip_m;
+    double yv[48];
+    if (gn > 48 || copy_in(y, yv, gn, -1)) { s->state = -1; drop_tick_refs(s); return PyErr_Occurred() ? ERROR : -1; }
+    const double *A0 = PyArray_DATA(s->A0), *h0 = PyArray_DATA(s->h0);
+    for (int a = 0; a < gm; a++) {
+        double v = -h0[a];
+        for (int t = 0; t < gn; t++) v += A0[a * gn + t] * yv[t];
+        if (!(v <= RESIDUAL_TOL)) { s->state = -1; drop_tick_refs(s); return -1; }
+    }
+    for (int r = 0; r < s->n6; r++) {
+        double v = 0.0;
+        for (int t = 0; t < gn; t++) v += s->Zg[r * gn + t] * (yv[t] * s->grip_scale);
+        s->grip[r] = v;
+        s->f0[r] += v;
+    }
+    return assemble_rest(s);
+}
+
 static int assemble(Kernel *s, PyObject *const *args) {
-    const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny;
+    const int k = s->k, n6 = s->n6, p = s->p;
     drop_tick_refs(s);
     s->state = -1;
 #define FALLBACK do { drop_tick_refs(s); return PyErr_Occurred() ? ERROR : -1; } while (0)
@@ -509,6 +614,7 @@ static int assemble(Kernel *s, PyObject *const *args) {
         for (int t = 0; t < p; t++) s->a_fixed[t] = 1.0;
     }
     if (!s->analytic && fixed != (s->n_alpha == 0)) FALLBACK;  /* the numpy path's business */
+    if (s->n_press && !s->contact_ready) FALLBACK;
     if (!s->n_comp)  /* no compensator: the numpy path warns of a disturbance */
         for (int r = 0; r < n6; r++) if (s->fext[r] != 0.0) FALLBACK;
     if (take_robot(s, args[3], args[4]) || take_rows(s)) FALLBACK;
@@ -523,6 +629,19 @@ static int assemble(Kernel *s, PyObject *const *args) {
     s->have_astar = 0;
     s->backed_off = 0;
     s->has_fixed = fixed || s->analytic;
+    if (s->grip_m) {
+        const int g = grip_rows(s);
+        if (g < 0) FALLBACK;
+        if (g == 3) { s->state = 3; return 3; }
+    }
+    return assemble_rest(s);
+#undef FALLBACK
+}
+
+/* assemble, from f0 (F_grip included) on. */
+static int assemble_rest(Kernel *s) {
+    const int n6 = s->n6, p = s->p, ny = s->ny, fixed = s->has_fixed;
+#define FALLBACK do { drop_tick_refs(s); return PyErr_Occurred() ? ERROR : -1; } while (0)
     if (s->analytic) { s->state = 0; return 0; }  /* no rows needed: the report evaluates the limits */
 
     s->y_scale = 1.0;
@@ -540,6 +659,24 @@ static int assemble(Kernel *s, PyObject *const *args) {
             for (int a = 0; a < 6; a++)
                 for (int b = 0; b < 6; b++)
                     zb[a * ny + b] = (a == b ? -1.0 : 0.0) + (a >= 3 && b < 3 ? sd[(a - 3) * 3 + b] : 0.0);
+        }
+        /* a pressing arm i's column: R6 press on arm i, (G_c0 - I - G_i) R6 press on arm c0 */
+        for (int q = 0; q < s->n_press; q++) {
+            const int col = s->ny_int + q, i = s->press_arm[q];
+            const double *dq = s->press_dir + 6 * q, *ri = s->grasp + 3 * i, *r0 = s->grasp + 3 * c0;
+            double vf[3], vt[3], rxv[3];
+            for (int a = 0; a < 3; a++) {
+                vf[a] = s->rot[a * 3] * dq[0] + s->rot[a * 3 + 1] * dq[1] + s->rot[a * 3 + 2] * dq[2];
+                vt[a] = s->rot[a * 3] * dq[3] + s->rot[a * 3 + 1] * dq[4] + s->rot[a * 3 + 2] * dq[5];
+            }
+            const double d[3] = {r0[0] - ri[0], r0[1] - ri[1], r0[2] - ri[2]};
+            cross(d, vf, rxv);
+            for (int a = 0; a < 3; a++) {
+                s->Z[(6 * i + a) * ny + col] = vf[a];
+                s->Z[(6 * i + 3 + a) * ny + col] = vt[a];
+                s->Z[(6 * c0 + a) * ny + col] = -vf[a];
+                s->Z[(6 * c0 + 3 + a) * ny + col] = rxv[a] - vt[a];
+            }
         }
     }
     /* M = [Z y_scale, B] (alpha free) or Z y_scale (alpha fixed); offset = f0 (+ B alpha) */
@@ -644,6 +781,8 @@ static PyObject *Kernel_assemble(Kernel *s, PyObject *const *args, Py_ssize_t na
 }
 
 static PyObject *Kernel_after_lp(Kernel *s, PyObject *x) { return boxed(after_lp(s, x)); }
+
+static PyObject *Kernel_after_grip(Kernel *s, PyObject *y) { return boxed(after_grip(s, y)); }
 
 static PyObject *Kernel_after_qp(Kernel *s, PyObject *y) { return boxed(after_qp(s, y)); }
 
@@ -790,6 +929,13 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
     f[METHOD] = s->method_name; Py_INCREF(f[METHOD]);
     f[SOLVER] = s->solver_name; Py_INCREF(f[SOLVER]);
     out = PyObject_Vectorcall(s->allocation_type, f, NFIELDS, NULL);
+    if (out != NULL && s->grip_m) {  /* Allocation.grip: F_grip (k x 6) */
+        double *gd;
+        PyObject *g = new_matrix(k, 6, &gd);
+        if (g != NULL) memcpy(gd, s->grip, n6 * sizeof(double));
+        if (g == NULL || PyObject_SetAttr(out, s->key_grip, g)) Py_CLEAR(out);
+        Py_XDECREF(g);
+    }
 done:
     for (int t = 0; t < NFIELDS; t++) Py_XDECREF(f[t]);
     drop_tick_refs(s);
@@ -836,9 +982,16 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
     if (nargs != 8) { PyErr_SetString(PyExc_TypeError, "run takes 8 arguments"); return NULL; }
     const double t0 = PyFloat_AsDouble(args[7]);
     if (t0 == -1.0 && PyErr_Occurred()) return NULL;
-    long iterations = 0;
+    long iterations = 0, grip_iterations = 0;  /* the grip's are not counted (as in core.py) */
     PyObject *x = NULL;
     int ok, code = assemble(s, args);
+    if (code == 3) {
+        ok = solve_stage(s, s->stage0, (PyObject *)s->H0, s->q0, (PyObject *)s->A0, &grip_iterations, &x);
+        if (ok < 0) goto error;
+        if (!ok) goto fallback;
+        code = after_grip(s, x);
+        Py_CLEAR(x);
+    }
     if (code == 1) {
         ok = solve_stage(s, s->stage1, Py_None, s->q1, (PyObject *)s->A1, &iterations, &x);
         if (ok < 0) goto error;
@@ -1032,7 +1185,9 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         || int_list(n_joints, s->n_joints, k, "n_joints");
     s->n_comp = bad ? -1 : (int)PySequence_Size(comp);
     if (!bad && (s->n_comp < 0 || s->n_comp > k || int_list(comp, s->comp, s->n_comp, "comp"))) bad = 1;
-    if (!bad && ny != 6 * (s->n_comp > 1 ? s->n_comp - 1 : 0)) {
+    s->ny_int = 6 * (s->n_comp > 1 ? s->n_comp - 1 : 0);
+    s->n_press = ny - s->ny_int;  /* lambda columns: Kernel.contact gives them */
+    if (!bad && (s->n_press < 0 || (s->n_press && s->n_comp < 1))) {
         PyErr_SetString(PyExc_ValueError, "ny does not match the compensating arms");
         bad = 1;
     }
@@ -1117,6 +1272,84 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     return 0;
 }
 
+/* contact(*, press_arms, press_dirs, grip_src, grip_up, grip_n, A0, h0, H0, q0, stage0): the
+ * lambda columns (arm and object-axes direction per column, ny - 6 (|C| - 1) of them) and the
+ * rest grip (its A-rows' source rows, upper sides first; grip_n = 6 (k - 1) variables; the
+ * arrays its solve reads; stage0 the grip backend's solve_bound). Once, after Kernel(...). */
+static PyObject *Kernel_contact(Kernel *s, PyObject *args, PyObject *kw) {
+    static char *keys[] = {"press_arms", "press_dirs", "grip_src", "grip_up", "grip_n", "A0", "h0", "H0", "q0",
+                           "stage0", "object_rows", NULL};
+    PyObject *pa, *pd, *gs, *A0, *h0, *H0, *q0, *st0, *orows;
+    int gup, gn;
+    if (s->mem == NULL || s->contact_ready) { PyErr_SetString(PyExc_RuntimeError, "contact: once, after init"); return NULL; }
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOOiiOOOOOO", keys, &pa, &pd, &gs, &gup, &gn, &A0, &h0, &H0, &q0,
+                                     &st0, &orows))
+        return NULL;
+    /* object_rows: per limit None or an (n, 6) array (Limit.object_rows), copied */
+    if (PySequence_Size(orows) != s->n_limits) { PyErr_SetString(PyExc_ValueError, "object_rows: one per limit"); return NULL; }
+    size_t obj_doubles = 0;
+    for (int l = 0; l < s->n_limits; l++) {
+        PyObject *o = PySequence_GetItem(orows, l);
+        if (o == NULL) return NULL;
+        if (o != Py_None) obj_doubles += 6 * (size_t)s->limit_len[l];
+        Py_DECREF(o);
+    }
+    s->limit_obj = PyMem_Calloc(s->n_limits + 1, sizeof(double *));
+    s->limit_obj_data = PyMem_Calloc(obj_doubles + 1, sizeof(double));
+    if (s->limit_obj == NULL || s->limit_obj_data == NULL) { PyErr_NoMemory(); return NULL; }
+    double *od = s->limit_obj_data;
+    for (int l = 0; l < s->n_limits; l++) {
+        PyObject *o = PySequence_GetItem(orows, l);
+        if (o == NULL) return NULL;
+        if (o != Py_None) {
+            const int bad = copy_structure(o, od, 6 * (npy_intp)s->limit_len[l], "object_rows");
+            Py_DECREF(o);
+            if (bad) return NULL;
+            s->limit_obj[l] = od;
+            od += 6 * s->limit_len[l];
+        } else {
+            Py_DECREF(o);
+        }
+    }
+    const Py_ssize_t gm = PySequence_Size(gs);
+    if (gm < 0) return NULL;
+    if (gup < 0 || gup > gm || gn != (gm ? 6 * (s->k - 1) : 0) || gn > 48) {
+        PyErr_SetString(PyExc_ValueError, "contact: bad grip structure");
+        return NULL;
+    }
+    s->press_arm = PyMem_Calloc(s->n_press + 1 + gm, sizeof(int));
+    s->grip_src = s->press_arm + s->n_press + 1;
+    s->press_dir = PyMem_Calloc(6 * (size_t)s->n_press + (size_t)s->n6 * (gn + 1) + s->n6, sizeof(double));
+    if (!s->press_arm || !s->press_dir) { PyErr_NoMemory(); return NULL; }
+    s->Zg = s->press_dir + 6 * s->n_press;
+    s->grip = s->Zg + (size_t)s->n6 * (gn + 1);
+    if (int_list(pa, s->press_arm, s->n_press, "press_arms")
+        || copy_structure(pd, s->press_dir, 6 * (npy_intp)s->n_press, "press_dirs")
+        || int_list(gs, s->grip_src, (int)gm, "grip_src"))
+        return NULL;
+    for (int q = 0; q < s->n_press; q++)
+        if (s->press_arm[q] < 0 || s->press_arm[q] >= s->k) { PyErr_SetString(PyExc_ValueError, "press_arms"); return NULL; }
+    for (Py_ssize_t a = 0; a < gm; a++)
+        if (s->grip_src[a] < 0 || s->grip_src[a] >= s->n_rows) { PyErr_SetString(PyExc_ValueError, "grip_src"); return NULL; }
+    for (int col = 0; col + 1 < s->k && gn; col++)  /* Z_all's identity blocks: arm j = col + 1 */
+        for (int a = 0; a < 6; a++) s->Zg[(6 * (col + 1) + a) * gn + 6 * col + a] = 1.0;
+    s->grip_m = (int)gm;
+    s->grip_up = gup;
+    s->grip_n = gn;
+    if (gm) {
+        if (!(s->A0 = work_array(A0, gm * gn, 1, "A0")) || !(s->h0 = work_array(h0, gm, 1, "h0"))
+            || !(s->H0 = work_array(H0, (npy_intp)gn * gn, 1, "H0")))
+            return NULL;
+        if (gn && !PyCallable_Check(st0)) { PyErr_SetString(PyExc_ValueError, "stage0: callable"); return NULL; }
+    }
+    Py_INCREF(st0); s->stage0 = st0;
+    Py_INCREF(q0); s->q0 = q0;
+    s->key_grip = PyUnicode_InternFromString("grip");
+    if (s->key_grip == NULL) return NULL;
+    s->contact_ready = 1;
+    Py_RETURN_NONE;
+}
+
 static void Kernel_dealloc(Kernel *s) {
     if (s->jac && s->bias && s->tick_jac) drop_tick_refs(s);
     PyObject **refs[] = {(PyObject **)&s->A1, (PyObject **)&s->h1, (PyObject **)&s->A2, (PyObject **)&s->h2,
@@ -1124,8 +1357,13 @@ static void Kernel_dealloc(Kernel *s) {
                          &s->stage1, &s->stage2, &s->q1, &s->q2, &s->allocation_type, &s->method_name,
                          &s->solver_name, &s->names, &s->clock, &s->rows_type, &s->key_status, &s->key_x,
                          &s->key_iterations, &s->key_name, &s->key_value, &s->key_limit, &s->key_excess,
-                         &s->str_optimal};
+                         &s->str_optimal, (PyObject **)&s->A0, (PyObject **)&s->h0, (PyObject **)&s->H0,
+                         &s->stage0, &s->q0, &s->key_grip};
     for (size_t t = 0; t < sizeof refs / sizeof refs[0]; t++) Py_CLEAR(*refs[t]);
+    PyMem_Free(s->press_arm);
+    PyMem_Free(s->limit_obj);
+    PyMem_Free(s->limit_obj_data);
+    PyMem_Free(s->press_dir);
     PyMem_Free(s->mem);
     PyMem_Free(s->comp);
     PyMem_Free(s->jac);
@@ -1151,6 +1389,9 @@ static PyMethodDef Kernel_methods[] = {
     {"assemble", (PyCFunction)(void (*)(void))Kernel_assemble, METH_FASTCALL,
      "assemble(f_o, grasps, disturbances, jacobians, biases, rotation, alpha) -> code"},
     {"after_lp", (PyCFunction)Kernel_after_lp, METH_O, "after_lp(x) -> code"},
+    {"after_grip", (PyCFunction)Kernel_after_grip, METH_O, "after_grip(y) -> code"},
+    {"contact", (PyCFunction)(void (*)(void))Kernel_contact, METH_VARARGS | METH_KEYWORDS,
+     "contact(*, press_arms, press_dirs, grip_src, grip_up, grip_n, A0, h0, H0, q0, stage0)"},
     {"after_qp", (PyCFunction)Kernel_after_qp, METH_O, "after_qp(y) -> code"},
     {"finish", (PyCFunction)(void (*)(void))Kernel_finish, METH_FASTCALL,
      "finish(t0, iterations) -> Allocation or None"},

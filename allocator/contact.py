@@ -79,7 +79,7 @@ def _number(value, where: str) -> float:
     return x
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ContactSpec:
     """One arm's pad (object axes; see the module docstring). Checked when made.
 
@@ -125,6 +125,16 @@ class ContactSpec:
         object.__setattr__(self, "mu", mu)
         object.__setattr__(self, "half_size", (float(hs[0]), float(hs[1])))
         object.__setattr__(self, "min_normal_force", fmin)
+
+    def _key(self) -> tuple:
+        return (tuple(self.normal.tolist()), tuple(self.tangent.tolist()), self.mu, self.half_size,
+                self.min_normal_force)
+
+    def __eq__(self, other):  # by value (the arrays), so that equal specs share a cached Allocator
+        return isinstance(other, ContactSpec) and self._key() == other._key()
+
+    def __hash__(self):
+        return hash(self._key())
 
     @property
     def frame(self) -> np.ndarray:
@@ -181,16 +191,44 @@ def cone_margin(spec: ContactSpec, rotation, f_i, f_ext_i=None) -> tuple[float, 
     return float(slack[k]), ROW_LABELS[k]
 
 
+@dataclass(frozen=True)
+class ContactState:
+    """One contact arm's reported state.
+
+    wrench: (6,) w_c, the wrench the pad applies to the object at its centre, contact
+      axes [N, N*m]. margin: the smallest slack over the 17 rows, in that row's unit
+      (N or N*m); negative outside the cone. row: that row's label (ROW_LABELS).
+    """
+
+    wrench: np.ndarray
+    margin: float
+    row: str
+
+
+def contact_state(spec: ContactSpec, rotation, f_i, f_ext_i=None) -> ContactState:
+    """The ContactState of arm wrench f_i (6,) and disturbance f_ext_i (6,), world axes."""
+    w_c = contact_wrench(spec, rotation, f_i, f_ext_i)
+    slack = cone_slacks(spec, w_c)
+    k = int(np.argmin(slack))
+    return ContactState(w_c, float(slack[k]), ROW_LABELS[k])
+
+
 class ContactWrenchCone(Limit):
     """Arm i's contact wrench w_c stays in its pad's contact wrench cone (17 rows).
 
     The rows read F_i only (world axes): wrench = A blockdiag(Rc^T, Rc^T) and
     offset = wrench @ F_i^ext, with Rc from the tick's object rotation. For an arm
     outside C they are a fixed check at the nominal share (the Limit protocol).
-    ``force_scale`` [N] > 0 sets the rows' scale (module docstring).
+    ``force_scale`` [N] > 0 sets the rows' scale (module docstring). With
+    ``rest_grip`` (the default, and what ArmConfig.contact makes) the rest grip must
+    meet the rows (holds_at_rest) and an arm outside C may press harder along its
+    normal (press = (normal, 0) times lambda's unit, object axes); without it they are
+    plain limit rows. The rows are fixed to the object (``object_rows``, (17, 6)), so
+    the compiled path rotates them itself.
     """
 
-    def __init__(self, arm: int, arm_name: str, spec: ContactSpec, force_scale: float = 1.0):
+    def __init__(self, arm: int, arm_name: str, spec: ContactSpec, force_scale: float = 1.0,
+                 rest_grip: bool = True):
         if not isinstance(spec, ContactSpec):
             raise ValueError(f"contact: a ContactSpec expected, not {type(spec).__name__}")
         fs = _number(force_scale, "force_scale")
@@ -203,20 +241,33 @@ class ContactWrenchCone(Limit):
                          fs * np.linalg.norm(a, axis=1))
         # the cone on object axes: A blockdiag(B^T, B^T), B the contact frame; R^T is applied per tick
         b = spec.frame
-        self._force = np.ascontiguousarray(a[:, :3] @ b.T)
-        self._torque = np.ascontiguousarray(a[:, 3:] @ b.T)
-        self._wrench = np.zeros((len(ROW_LABELS), 6))
-        self._offset = np.zeros(len(ROW_LABELS))
+        n = len(ROW_LABELS)
+        # (2n, 3): row 2r is row r's force part, 2r + 1 its torque part, so that one matmul
+        # with R^T into a (2n, 3) buffer is the (n, 6) rows (a view of it)
+        self._parts = np.ascontiguousarray(np.stack([a[:, :3] @ b.T, a[:, 3:] @ b.T], axis=1).reshape(2 * n, 3))
+        self._buffer = np.zeros((2 * n, 3))
+        self._wrench = self._buffer.reshape(n, 6)
+        self._offset = np.zeros(n)
+        object_rows = np.hstack([a[:, :3] @ b.T, a[:, 3:] @ b.T])  # the same rows, (n, 6)
+        object_rows.flags.writeable = False
+        self.object_rows = object_rows
+        self.holds_at_rest = bool(rest_grip)
+        if rest_grip:
+            # lambda's unit: between 1 (its column then reads like alpha's) and the squeeze a
+            # unit wrench needs through friction (1/mu) or the centre of pressure (1/X [1/m]),
+            # where lambda* is of order 1; the geometric mean conditions the LP best (ProxQP)
+            unit = math.sqrt(max(1.0 / spec.mu, 1.0 / min(spec.half_size)))
+            press = np.concatenate([unit * spec.normal, np.zeros(3)])
+            press.flags.writeable = False
+            self.press = press
 
     def compute_rows(self, tick: Tick) -> LimitRows:
         """The rows at this tick; the arrays are reused by the next call (the engine copies them)."""
-        rot_t = tick.rotation.T
         w = self._wrench
-        np.matmul(self._force, rot_t, out=w[:, :3])
-        np.matmul(self._torque, rot_t, out=w[:, 3:])
+        np.matmul(self._parts, tick.rotation.T, out=self._buffer)
         np.matmul(w, tick.disturbances[self.arm], out=self._offset)
         return _new_tuple(LimitRows, (w, None, self._offset))  # as TorqueLimit: cheaper than LimitRows(...)
 
 
-__all__ = ["ContactSpec", "ContactWrenchCone", "ROW_LABELS", "cone_matrix", "contact_wrench", "cone_slacks",
+__all__ = ["ContactSpec", "ContactState", "contact_state", "ContactWrenchCone", "ROW_LABELS", "cone_matrix", "contact_wrench", "cone_slacks",
            "cone_margin"]

@@ -31,6 +31,14 @@ the smallest total violation (sum of row excesses, in fractions of the
 limits), and among those the F closest to the nominal share F_a(0) in the
 W^-1 metric.
 
+Contact grasps (issue 12, allocator/contact.py). Limits with ``holds_at_rest``
+(a pad's cone) first fix the rest grip F_grip, the least internal wrench in the
+W^-1 metric that holds the object inside them with no disturbance (a QP over
+the null space of G, every arm; ``grip_problem``), and F_a(alpha) = G^W F_o^d +
+F_grip + B alpha. A limit with ``press`` on an arm outside C adds a column to Z:
+that arm may push harder along it (lambda >= 0, y's last entries), balanced by
+arm c0; its rows are then variable rows, not fixed checks.
+
 ``Allocator.build`` makes an ``AllocationProblem`` (a value: its matrices and
 row names), ``Allocator.solve`` solves it; ``Allocator.allocate`` does both,
 through the compiled kernel (allocator/_fastpath.c) when it is built.
@@ -46,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .compensation import CompensationPlan, compensator_sets
+from .contact import ContactSpec, ContactState, ContactWrenchCone, contact_state
 from .diagnose import FEASIBILITY_TOL, DiagnosisTimeout, minimal_violation
 from .grasp import GraspMatrixBuilder, share_weights, weighted_inverse, wrench_rotation
 from .kernel import make_kernel
@@ -57,6 +66,9 @@ ALPHA_MODES = ("scalar", "per_axis")
 STATUSES = ("optimal", "infeasible", "solver_failed", "timeout")
 ALPHA_BAND = 1e-7  # stage 2 may give back at most this much alpha
 ACTIVE_TOL = 1e-6  # a row within this fraction of its limit is "active"
+#: stage 2's rows at alpha* get this much room (fraction of the limit): alpha* comes from an exact
+#: ratio test, so a refusal at rounding level (a row 1e-16 past) is spurious
+STAGE2_ROOM = 1e-12
 RESIDUAL_TOL = 1e-6  # a solution must meet every limit to this fraction
 
 Vector3 = tuple[float, float, float]
@@ -72,6 +84,8 @@ class ArmConfig:
     mass_share, inertia_share: load-share weights m_i, j_i (> 0).
     internal_limit: ((fx, fy, fz), (tx, ty, tz)) bound on this arm's internal
       wrench, object axes [N, N*m], inf for none; None: the Allocator's default.
+    contact: a pad (allocator.contact.ContactSpec, object axes) whose contact wrench
+      must stay in its friction / centre-of-pressure cone; None: a rigid grasp.
     """
 
     name: str
@@ -81,6 +95,7 @@ class ArmConfig:
     mass_share: float = 1.0
     inertia_share: float = 1.0
     internal_limit: tuple[Vector3, Vector3] | None = None
+    contact: ContactSpec | None = None
 
 
 @dataclass
@@ -94,6 +109,10 @@ class Allocation:
     wrenches: (K, 6) [N, N*m]. torques: per arm (n_i,) [N*m] or None.
     internal: (K, 6) object axes. object_wrench, residual: (6,) at the COM.
     analytic_wrenches: (K, 6) F_a(alpha) (F_a(0) when alpha is None).
+    grip: (K, 6) the rest grip F_grip inside F_a [N, N*m]; None when no limit holds
+      at rest (no contact arm: F_grip = 0).
+    contacts: per arm a ContactState (contact wrench in contact axes, its margin to
+      the cone) for contact arms, None for rigid ones; [] when no arm has a contact.
     """
 
     status: str
@@ -113,6 +132,17 @@ class Allocation:
     iterations: int = 0
     max_limit_ratio: float = 0.0  # max over the rows of (value / limit), 1 at the bound
     warnings: list[str] = field(default_factory=list)
+    grip: np.ndarray | None = None
+    #: (specs, rotation, disturbances) for ``contacts``, which is computed when read
+    contact_data: tuple | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def contacts(self) -> list[ContactState | None]:
+        if self.contact_data is None:
+            return []
+        specs, rotation, disturbances = self.contact_data
+        return [None if spec is None else contact_state(spec, rotation, self.wrenches[i], disturbances[i])
+                for i, spec in enumerate(specs)]
 
 
 @dataclass
@@ -121,13 +151,14 @@ class AllocationProblem:
 
     Limit rows (all of them, the variable ones first): value = L F + c, with
     lower <= value <= upper and scale the row's unit per fraction of its limit.
-    Decision variables x = (y, alpha) (alpha absent when fixed): F = offset + M x.
+    Decision variables x = (y, alpha) (alpha absent when fixed): F = offset + M x;
+    y = (internal wrenches of C, then lambda >= 0 per pressing arm, Allocator.press).
     Stage 1 (an LP): minimise q1 . x subject to A x <= h and lb <= x <= ub; A has
     one row per finite side of each variable row (``a_row_source`` gives that row).
     Stage 2 (a QP over y, alpha held): minimise 1/2 y^T H2 y under the same rows.
 
     Shapes: L (n_rows, 6K), c (n_rows,), offset (6K,), M (6K, nx), A (m, nx),
-    h (m,), f0 = F_a(0) = G^W F_o^d and B (6K, p) with F_a(alpha) = f0 + B alpha,
+    h (m,), f0 = F_a(0) = G^W F_o^d + grip and B (6K, p) with F_a(alpha) = f0 + B alpha,
     Z (6K, ny) (y is scaled by y_scale: F = ... + Z y_scale y).
     """
 
@@ -160,6 +191,9 @@ class AllocationProblem:
     warnings: list[str]
     t0: float
     deadline: float | None
+    grip: np.ndarray | None = None  #: (6K,) F_grip, or None without rest-grip rows
+    #: rows no grip can meet; "timeout" / "solver_failed": the grip could not be decided
+    grip_conflicts: list[dict] | str = field(default_factory=list)
 
     @property
     def variables(self) -> int:
@@ -213,7 +247,15 @@ class Allocator:
     default ((fx, fy, fz), (tx, ty, tz)) bound on every arm's internal wrench,
     object axes [N, N*m]. fixed_alpha: the QP takes alpha from each call.
     time_limit_s: bound on each allocation [s], diagnosis included. limits: extra
-    Limit objects (allocator.limits), after the built-in torque and internal ones.
+    Limit objects (allocator.limits), after the built-in torque, internal and
+    contact ones. contact_force_scale: the cone rows' unit [N] (ContactWrenchCone's
+    force_scale): the order of the forces the pads carry keeps the rows well scaled.
+
+    Rest grip: when some limit has holds_at_rest (a contact arm), F_grip is the
+    least-norm internal wrench (W^-1 metric, G F_grip = 0, every arm) that puts
+    G^W F_o^d + F_grip inside those rows with no disturbance; F_a(alpha) =
+    G^W F_o^d + F_grip + N(alpha) for both methods. A QP arm outside C whose limit
+    has ``press`` gets lambda >= 0 (F_i = F_a(0)_i + lambda R6 press, balanced by C).
 
     The per-tick numbers go to ``allocate`` (or ``build``). An Allocator reuses
     work arrays and solver objects between ticks: use one per thread.
@@ -231,6 +273,7 @@ class Allocator:
         warm_start: bool = True,
         time_limit_s: float | None = None,
         limits: Sequence[Limit] = (),
+        contact_force_scale: float = 1.0,
     ):
         if method not in METHODS:
             raise ValueError(f"method: unknown {method!r}; available: {', '.join(METHODS)}")
@@ -252,13 +295,20 @@ class Allocator:
         self.w_diag = share_weights([a.mass_share for a in self.arms], [a.inertia_share for a in self.arms])
         if not np.all(np.isfinite(self.w_diag)) or np.any(self.w_diag <= 0):
             raise ValueError("arms: mass_share and inertia_share must be finite and > 0")
-        self.ny = 6 * max(len(self.comp_arms) - 1, 0)
+        self.ny_internal = 6 * max(len(self.comp_arms) - 1, 0)
         # without a compensating arm alpha has no effect: it is fixed at 0 (and said so)
         self.fixed_alpha = fixed_alpha or not self.comp_arms
         self.n_alpha = 0 if self.fixed_alpha else self.p
-        self.nx = self.ny + self.n_alpha
         self.n_joints = [self._joint_count(i, a) for i, a in enumerate(self.arms)]
+        if not (isinstance(contact_force_scale, (int, float)) and math.isfinite(contact_force_scale)
+                and contact_force_scale > 0):
+            raise ValueError(f"contact_force_scale: {contact_force_scale!r}; a finite number > 0 [N] expected")
+        self.contact_force_scale = float(contact_force_scale)
+        self.press: list[tuple[int, np.ndarray]] = []  # (arm, direction in object axes) per lambda
         self.limits, self.n_var_limits = self._make_limits(internal_limit, limits)
+        self.ny = self.ny_internal + len(self.press)
+        self.nx = self.ny + self.n_alpha
+        self.grip_limits = [j for j, lim in enumerate(self.limits) if lim.holds_at_rest]
         self._index_rows()
         self.warm_start = warm_start
         self.time_limit_s = time_limit_s
@@ -301,13 +351,32 @@ class Allocator:
                 raise ValueError(f"{where}: bounds must be > 0 (inf for none)")
             if np.isfinite(bound).any():
                 built.append(InternalLimit(i, arm.name, bound[:3], bound[3:]))
+        for i, arm in enumerate(self.arms):
+            if arm.contact is not None:
+                if not isinstance(arm.contact, ContactSpec):
+                    raise ValueError(f"arms[{i}].contact: a ContactSpec expected, not {type(arm.contact).__name__}")
+                built.append(ContactWrenchCone(i, arm.name, arm.contact, self.contact_force_scale))
         for j, lim in enumerate(extra):
             if not isinstance(lim, Limit):
                 raise ValueError(f"limits[{j}]: {type(lim).__name__} is not an allocator.limits.Limit")
             if not 0 <= lim.arm < self.k:
                 raise ValueError(f"limits[{j}]: arm {lim.arm} out of range (K = {self.k})")
             built.append(lim)
-        fixed = [lim for lim in built if not self.compensating[lim.arm] and not lim.reads_internal]
+        # lambda: a QP arm outside C may press along a limit's direction, balanced by C
+        pressing = set()
+        for lim in built:
+            if lim.press is None or self.compensating[lim.arm] or not self.comp_arms or self.method != "qp":
+                continue
+            d = np.asarray(lim.press, dtype=float).reshape(-1)
+            if d.shape != (6,) or not np.isfinite(d).all() or not np.any(d):
+                raise ValueError(f"limit {lim.names[0]}: press must be 6 finite numbers, not all zero")
+            if lim.arm in pressing:
+                raise ValueError(f"arms[{lim.arm}]: more than one limit gives a press direction")
+            pressing.add(lim.arm)
+            self.press.append((lim.arm, d))
+        moving = self.compensating.copy()
+        moving[list(pressing)] = True
+        fixed = [lim for lim in built if not moving[lim.arm] and not lim.reads_internal]
         variable = [lim for lim in built if lim not in fixed]
         names = [n for lim in variable + fixed for n in lim.names]
         dupes = sorted({n for n in names if names.count(n) > 1})
@@ -343,26 +412,54 @@ class Allocator:
         k = self.k
         self._grasp_matrix = GraspMatrixBuilder(k)
         self._compensation = CompensationPlan(self.compensating, self.w_diag, self.per_axis, self.sets)
-        self._lb = np.concatenate([np.full(self.ny, -np.inf), np.zeros(self.n_alpha)])
-        self._ub = np.concatenate([np.full(self.ny, np.inf), np.ones(self.n_alpha)])
+        n_int, n_press = self.ny_internal, len(self.press)
+        self._lb2 = np.concatenate([np.full(n_int, -np.inf), np.zeros(n_press)])  # lambda >= 0
+        self._ub2 = np.full(self.ny, np.inf)
+        self._lb = np.concatenate([self._lb2, np.zeros(self.n_alpha)])
+        self._ub = np.concatenate([self._ub2, np.ones(self.n_alpha)])
         self._q1 = np.concatenate([np.zeros(self.ny), -np.ones(self.n_alpha)])
         self._q2 = np.zeros(self.ny)
-        self._lb2, self._ub2 = np.full(self.ny, -np.inf), np.full(self.ny, np.inf)
         self._zero_alpha = _readonly(np.zeros(self.p))
         self._one_alpha = _readonly(np.ones(self.p))
         self._z = np.zeros((6 * k, self.ny))
         for col, j in enumerate(self.comp_arms[1:]):
             self._z[6 * j : 6 * j + 6, 6 * col : 6 * col + 6] = np.eye(6)
         self._eye6 = np.eye(6)
+        self._prepare_grip()
+        # the pads, for Allocation.contacts; None without any
+        self._specs = tuple(a.contact for a in self.arms) if any(a.contact is not None for a in self.arms) else None
         self._kernel = make_kernel(self)  # None when the extension was not built
+
+    def _prepare_grip(self):
+        """The rest grip's fixed structure: its rows (finite sides) and variables."""
+        self.grip_n = self.grip_m = 0
+        if not self.grip_limits:
+            self._grip_source, self._grip_up = np.zeros(0, np.intp), np.zeros(0, np.intp)
+            self._grip_lb = self._grip_ub = self._grip_q = np.zeros(0)
+            return
+        rows = np.concatenate([np.arange(self._limit_slices[j].start, self._limit_slices[j].stop)
+                               for j in self.grip_limits]) if self.grip_limits else np.zeros(0, np.intp)
+        self._grip_rows = rows.astype(np.intp)
+        up = rows[np.isfinite(self.row_upper[rows])]
+        lo = rows[np.isfinite(self.row_lower[rows])]
+        self._grip_up, self._grip_lo = up, lo
+        self._grip_source = np.concatenate([up, lo]).astype(np.intp)
+        self.grip_m = len(self._grip_source)
+        self.grip_n = 6 * (self.k - 1) if self.grip_limits else 0
+        self._grip_lb, self._grip_ub = np.full(self.grip_n, -np.inf), np.full(self.grip_n, np.inf)
+        self._grip_q = np.zeros(self.grip_n)
+        self._grip_z = np.zeros((6 * self.k, self.grip_n))
+        for col in range(self.k - 1 if self.grip_limits else 0):
+            j = col + 1
+            self._grip_z[6 * j : 6 * j + 6, 6 * col : 6 * col + 6] = np.eye(6)
 
 
     def _backend(self, stage: int):
-        """Stage 1 runs over x = (y, alpha); stage 2 over y alone (alpha held)."""
+        """Stage 0 is the rest grip; stage 1 runs over x = (y, alpha); stage 2 over y alone (alpha held)."""
         if stage not in self._backends:
-            n = self.nx if stage == 1 else self.ny
+            n, m = {0: (self.grip_n, self.grip_m), 1: (self.nx, self.m), 2: (self.ny, self.m)}[stage]
             self._backends[stage] = make_backend(
-                self.solver_name, n, self.m, warm_start=self.warm_start, time_limit_s=self.time_limit_s)
+                self.solver_name, n, m, warm_start=self.warm_start, time_limit_s=self.time_limit_s)
         return self._backends[stage]
 
     # -- one tick --------------------------------------------------------------
@@ -379,6 +476,10 @@ class Allocator:
             out = self._kernel.run(desired_wrench, grasps, disturbances, jacobians, biases,
                                    object_rotation, alpha, t0)
             if out is not None:
+                if self._specs:
+                    rot = np.eye(3) if object_rotation is None else np.array(object_rotation, dtype=float)
+                    dist = np.zeros((self.k, 6)) if disturbances is None else np.array(disturbances, dtype=float)
+                    out.contact_data = (self._specs, rot, dist)
                 return out
         return self.solve(self.build(desired_wrench, grasps, disturbances, jacobians, biases,
                                      object_rotation, alpha, _t0=t0))
@@ -471,14 +572,17 @@ class Allocator:
         f0 = g_w @ f_o
         f_ext = f_ext_k.ravel()
         warnings = []
+        L, c = self._rows(tick, g, g_w, r6, f_ext)
+        grip, grip_conflicts = None, []
+        if self.grip_limits:
+            grip, grip_conflicts = self._grip(L, g, f0, f_o, t0)
+            f0 = f0 + grip
         if not self.comp_arms and np.any(f_ext):
             hit = [self.arms[i].name for i in range(k) if np.any(f_ext_k[i])]
             warnings.append(f"no arm can compensate: {', '.join(hit)} disturbed and no arm has compensates "
                             "true; alpha is 0 and the disturbance stays on the object (see residual)")
-
-        L, c = self._rows(tick, g, g_w, r6, f_ext)
         y_scale = max(1.0, float(np.abs(f_o).max()), float(np.abs(comp.w_comp).max())) if ny else 1.0
-        z = self._null_basis(g)
+        z = self._null_basis(g, r6)
         if a_fixed is None:
             m_map = np.hstack([z * y_scale, comp.b])
             offset = f0
@@ -508,7 +612,72 @@ class Allocator:
             q1=self._q1 if a_fixed is None else np.zeros(ny), H2=h2, f0=f0, B=comp.b, Z=z.copy(),
             y_scale=y_scale, grasp_matrix=g, weighted_inverse=g_w, rotation6=r6, alpha_fixed=a_fixed,
             fixed_excess=fixed_excess, warnings=warnings, t0=t0,
-            deadline=None if self.time_limit_s is None else t0 + self.time_limit_s)
+            deadline=None if self.time_limit_s is None else t0 + self.time_limit_s,
+            grip=grip, grip_conflicts=grip_conflicts)
+
+    def grip_problem(self, L: np.ndarray, g: np.ndarray, f_plain: np.ndarray, y_scale: float):
+        """The rest grip as a QP over y (6(K-1),), F_grip = Z_all y_scale y:
+        (H, A, h): minimise 1/2 y^T H y subject to A y <= h, the rest-grip rows at
+        F = f_plain + F_grip (f_plain = G^W F_o^d) with no disturbance, scaled.
+
+        L: the tick's rows (n_rows, 6K) (a rest-grip row is value = L F + L F^ext,
+        so at rest value = L F); g: G (6, 6K). Z_all spans G Z = 0 over every arm:
+        arm 0 takes -G_0^-1 G_j y_j.
+        """
+        z = self._grip_z
+        g0 = g[:, :6]
+        for col in range(self.k - 1):
+            j = col + 1
+            np.subtract(g0, self._eye6 + g[:, 6 * j : 6 * j + 6], out=z[:6, 6 * col : 6 * col + 6])
+        rows = self._grip_rows
+        s = self.row_scale
+        lm = L[rows] @ z * y_scale
+        value = L[rows] @ f_plain
+        up, lo = self._grip_up, self._grip_lo
+        iu = np.searchsorted(rows, up)
+        il = np.searchsorted(rows, lo)
+        A = np.concatenate([lm[iu] / s[up, None], -lm[il] / s[lo, None]])
+        h = np.concatenate([(self.row_upper[up] - value[iu]) / s[up], (value[il] - self.row_lower[lo]) / s[lo]])
+        zw = z * (y_scale / np.sqrt(self.w_diag))[:, None]
+        hess = zw.T @ zw
+        if self.grip_n:
+            hess /= float(np.max(np.diag(hess)))
+        return hess, A, h
+
+    def _grip(self, L, g, f_plain, f_o, t0: float) -> tuple[np.ndarray, list[dict]]:
+        """(F_grip (6K,), conflicts): the rest grip; conflicts name the rows no grip meets
+        ("timeout" or "solver_failed" when that could not be decided, F_grip = 0)."""
+        y_scale = max(1.0, float(np.abs(f_o).max()))
+        hess, A, h = self.grip_problem(L, g, f_plain, y_scale)
+        n = self.grip_n
+        if not len(h) or np.min(h) >= 0.0:
+            return np.zeros(6 * self.k), []  # the plain share already holds
+        deadline = None if self.time_limit_s is None else t0 + self.time_limit_s
+        y = None
+        if n:
+            backend = self._backend(0)
+            backend.deadline = deadline
+            res = backend.solve(hess, self._grip_q, A, h, self._grip_lb, self._grip_ub)
+            if res.status == "optimal" and np.isfinite(res.x).all() and np.max(A @ res.x - h) <= RESIDUAL_TOL:
+                y = res.x
+        if y is None:  # infeasible, or the backend failed: the least violation decides
+            try:
+                slack, y = minimal_violation(A, h, self._grip_lb, self._grip_ub,
+                                             hessian=hess if n else None, deadline=deadline)
+            except DiagnosisTimeout:
+                return np.zeros(6 * self.k), "timeout"  # solve answers with the nominal share
+            except RuntimeError:  # neither diagnosis solver settled these numbers
+                return np.zeros(6 * self.k), "solver_failed"
+            conflicts = []
+            for a_row in np.flatnonzero(slack > FEASIBILITY_TOL).tolist():
+                r = int(self._grip_source[a_row])
+                upper_side = a_row < len(self._grip_up)
+                bound = float(self.row_upper[r]) if upper_side or self.row_symmetric[r] else float(self.row_lower[r])
+                conflicts.append({"name": self.row_names[r], "limit": bound,
+                                  "excess": float(slack[a_row] * self.row_scale[r])})
+            if conflicts:
+                return self._grip_z @ (y * y_scale) if n else np.zeros(6 * self.k), conflicts
+        return self._grip_z @ (y * y_scale), []
 
     def _rows(self, tick: Tick, g, g_w, r6, f_ext) -> tuple[np.ndarray, np.ndarray]:
         """Every limit's rows as value = L F + c over the stacked F (6K)."""
@@ -553,8 +722,12 @@ class Allocator:
             parts.append(a)
         return tuple(parts)
 
-    def _null_basis(self, g: np.ndarray) -> np.ndarray:
-        """Z (6K x ny); arm c0's block is -G_c0^-1 G_j = G_c0 - I - G_j. Reused next tick."""
+    def _null_basis(self, g: np.ndarray, r6: np.ndarray) -> np.ndarray:
+        """Z (6K x ny); arm c0's block is -G_c0^-1 G_j = G_c0 - I - G_j. Reused next tick.
+
+        A pressing arm i's column (after the internal ones): R6 press on arm i, and
+        (G_c0 - I - G_i) R6 press on arm c0, so that G Z = 0 still.
+        """
         z = self._z
         if not self.ny:
             return z
@@ -563,6 +736,10 @@ class Allocator:
         for col, j in enumerate(self.comp_arms[1:]):
             np.subtract(g_c0, self._eye6 + g[:, 6 * j : 6 * j + 6],
                         out=z[6 * c0 : 6 * c0 + 6, 6 * col : 6 * col + 6])
+        for col, (i, d) in enumerate(self.press, start=self.ny_internal):
+            v = r6 @ d
+            z[6 * i : 6 * i + 6, col] = v
+            z[6 * c0 : 6 * c0 + 6, col] = (g_c0 - self._eye6 - g[:, 6 * i : 6 * i + 6]) @ v
         return z
 
     def _fixed_excess(self, L, c, f0: np.ndarray) -> list[dict]:
@@ -591,6 +768,10 @@ class Allocator:
     def solve(self, problem: AllocationProblem) -> Allocation:
         """Solve a built problem: the largest alpha, then the nearest F (see the module doc)."""
         pb = problem
+        if isinstance(pb.grip_conflicts, str):
+            return self._fallback(pb, pb.grip_conflicts, 0)
+        if pb.grip_conflicts:
+            return self._grip_infeasible(pb)
         if self.method == "analytic":
             return self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0)
         if pb.fixed_excess:
@@ -623,7 +804,7 @@ class Allocator:
             for back_off in (0.0, ALPHA_BAND):  # the second try absorbs a looser stage 1
                 if self._late(pb):
                     return self._fallback(pb, "timeout", iterations)
-                h2 = h if a_star is None else h - A[:, ny:] @ np.maximum(a_star - back_off, 0.0)
+                h2 = h if a_star is None else h - A[:, ny:] @ np.maximum(a_star - back_off, 0.0) + STAGE2_ROOM
                 backend = self._backend(2)
                 backend.deadline = pb.deadline
                 res = backend.solve(pb.H2, self._q2, a_y, h2, self._lb2, self._ub2)
@@ -640,6 +821,16 @@ class Allocator:
         f = pb.offset + pb.M @ x
         alpha_v = pb.alpha_fixed if pb.alpha_fixed is not None else np.clip(x[ny:], 0.0, 1.0)
         return self._report(pb, "optimal", f, alpha_v, iterations)
+
+    def _grip_infeasible(self, pb: AllocationProblem) -> Allocation:
+        """No grip holds the object at rest: the least-violation grip, its conflicting rows."""
+        alpha_v = pb.alpha_fixed if pb.alpha_fixed is not None else self._zero_alpha
+        out = self._report(pb, "infeasible", pb.f0 + pb.B @ alpha_v, None, 0)
+        out.conflicts = list(pb.grip_conflicts)
+        out.active_limits = [c["name"] for c in pb.grip_conflicts]
+        out.warnings.append("rest grip infeasible: no internal wrench holds the object at rest within "
+                            "the contact rows named in conflicts")
+        return out
 
     @staticmethod
     def _late(pb: AllocationProblem) -> bool:
@@ -726,7 +917,9 @@ class Allocator:
             object_wrench=object_wrench, residual=object_wrench - tick.desired_wrench,
             active_limits=active if status == "optimal" else [], violations=violations,
             analytic_wrenches=f_a.reshape(k, 6), solve_time_us=(time.perf_counter() - pb.t0) * 1e6,
-            iterations=iterations, max_limit_ratio=max_ratio, warnings=list(pb.warnings))
+            iterations=iterations, max_limit_ratio=max_ratio, warnings=list(pb.warnings),
+            grip=None if pb.grip is None else pb.grip.reshape(k, 6),
+            contact_data=(self._specs, tick.rotation.copy(), tick.disturbances.copy()) if self._specs else None)
 
     def _limit_report(self, value: np.ndarray):
         """(active names, violations, max ratio) over every row, from the row values."""

@@ -1,6 +1,8 @@
 """The compiled per-tick kernel (allocator/_fastpath.c) for an Allocator.
 
-``make_kernel(allocator)`` hands the kernel the Allocator's fixed structure once:
+``make_kernel(allocator)`` hands the kernel the Allocator's fixed structure once
+(and, for contact structures, the pressing arms' lambda columns and the rest grip's
+rows through ``Kernel.contact``):
 the arms, the compensating sets, the load shares, the rows of every limit (bounds,
 scales, names, and per limit its arm, its row count, whether it reads internal
 wrenches, and its bound ``compute_rows``), the stage backends and the arrays
@@ -41,7 +43,7 @@ def make_kernel(allocator):
     # the solvers' own bound buffers where they offer them (Backend.bind): h needs no copy
     stage1 = a._backend(1) if qp and a.nx else None
     stage2 = a._backend(2) if qp and ny else None
-    return module.Kernel(
+    kernel = module.Kernel(
         k=a.k, p=a.p, ny=ny, n_alpha=a.n_alpha, analytic=not qp, w=a.w_diag, comp=a.comp_arms,
         sets=a.sets, n_joints=a.n_joints,
         limits=[(lim.compute_rows, lim.arm, lim.n_rows, lim.reads_internal, lim.constant_rows)
@@ -56,6 +58,19 @@ def make_kernel(allocator):
         solver=a.solver_name if qp else None,
         time_limit=math.inf if a.time_limit_s is None else float(a.time_limit_s),
         clock=time.perf_counter)
+    if a.press or a.grip_limits or any(lim.object_rows is not None for lim in a.limits):
+        # the lambda columns, the rest grip (Allocator.grip_problem), rows fixed to the object
+        stage0 = a._backend(0) if a.grip_n else None
+        kernel.contact(
+            press_arms=[i for i, _ in a.press],
+            press_dirs=np.array([d for _, d in a.press], dtype=float).reshape(-1),
+            grip_src=a._grip_source.tolist(), grip_up=len(a._grip_up), grip_n=a.grip_n,
+            A0=np.zeros((a.grip_m, a.grip_n)),
+            h0=stage0.bind(a._grip_lb, a._grip_ub) if stage0 else np.zeros(a.grip_m),
+            H0=np.zeros((a.grip_n, a.grip_n)), q0=a._grip_q,
+            stage0=stage0.solve_bound if stage0 else None,
+            object_rows=[lim.object_rows for lim in a.limits])
+    return kernel
 
 
 __all__ = ["make_kernel"]

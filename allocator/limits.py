@@ -67,6 +67,18 @@ class Limit:
         (F_i is fixed at the nominal share), not a QP row.
       constant_rows: whether ``compute_rows`` gives the same rows at every tick (the
         compiled path then reads them once).
+      holds_at_rest: the rest grip (allocator.core) must meet these rows with no
+        disturbance. Such a limit's rows read the arm's total wrench only:
+        value = wrench (F_i + F_i^ext), i.e. internal None and offset = wrench F_i^ext,
+        so that at rest they are value = wrench F_i.
+      press: None, or (6,) a wrench direction in object axes along which arm i, when
+        outside C, may add lambda >= 0 (F_i = F_a(0)_i + lambda R6 press), balanced by
+        the compensating arms (a pad pressing harder along its normal); its length is
+        lambda's unit (pick it so that lambda* is of order 1: it conditions the LP).
+      object_rows: None, or (n, 6) coefficients in object axes on the arm's total wrench,
+        for a limit whose ``compute_rows`` gives exactly wrench = object_rows
+        blockdiag(R^T, R^T), internal None, offset = wrench F_i^ext (rows fixed to the
+        object): the compiled path then forms them itself instead of calling it.
     """
 
     arm: int
@@ -76,6 +88,9 @@ class Limit:
     scale: np.ndarray
     reads_internal: bool = False
     constant_rows: bool = False
+    holds_at_rest: bool = False
+    press: np.ndarray | None = None
+    object_rows: np.ndarray | None = None
 
     def __init__(self, arm: int, names, lower, upper, scale=None):
         self.arm = int(arm)

@@ -1,56 +1,52 @@
-"""Robot kinematics and dynamics from Pinocchio, on the bundled MJCF models.
+"""Robot kinematics and dynamics from Pinocchio, for any robot of the library.
 
-The same MJCF file is loaded by MuJoCo in sim/; Pinocchio keeps its sites as
-frames, so the "flange" site is the end-effector frame in both engines.
+A robot is a ``library.RobotDescription`` (bundled, or registered in the store) or its name;
+its reduced Pinocchio model has a frame named "flange" at the chosen end effector (for the
+bundled MJCF, the "flange" site, which MuJoCo in sim/ reads from the same file).
 """
 
 from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from functools import lru_cache
-from importlib import resources
 
 import numpy as np
 import pinocchio as pin
 
 from .grasp import rotation_from_quaternion, wrench_rotation
+from .library import FLANGE, RobotDescription, bundled, catalog_entry, describe, pinocchio_model
 
-ROBOTS = {"iiwa14": "iiwa14.xml"}
-FLANGE = "flange"
+#: Bundled robots and their description files (kept for the callers that read the file by name).
+ROBOTS = {name: d.path for name, d in bundled().items()}
 TOOL_FRAME = "coopload_tool"
 GRAVITY = np.array([0.0, 0.0, -9.81])
 
 
 def model_path(robot: str) -> str:
-    if robot not in ROBOTS:
-        raise ValueError(f"unknown robot {robot!r}; available: {', '.join(ROBOTS)}")
-    return str(resources.files("allocator") / "models" / ROBOTS[robot])
+    """The description file of a bundled robot."""
+    b = bundled()
+    if robot not in b:
+        raise ValueError(f"unknown robot {robot!r}; available: {', '.join(b)}")
+    return b[robot].path
 
 
-@lru_cache(maxsize=None)
-def base_model(robot: str) -> pin.Model:
-    """The robot's Pinocchio model (shared, read-only: copy before changing)."""
-    return pin.buildModelFromMJCF(model_path(robot))
+def base_model(robot: str | RobotDescription) -> pin.Model:
+    """The robot's reduced Pinocchio model (shared, read-only: copy before changing)."""
+    return pinocchio_model(robot if isinstance(robot, RobotDescription) else describe(robot))
 
 
-def robot_catalog() -> list[dict]:
-    """Joints, limits and frames of every bundled robot (SI units)."""
-    out = []
-    for name in ROBOTS:
-        m = base_model(name)
-        joints = []
-        for j in range(1, m.njoints):
-            iq = m.joints[j].idx_q
-            joints.append({
-                "name": m.names[j],
-                "position_limit": [float(m.lowerPositionLimit[iq]), float(m.upperPositionLimit[iq])],
-                "torque_limit": float(m.effortLimit[m.joints[j].idx_v]),
-            })
-        frames = [f.name for f in m.frames if f.type in (pin.FrameType.OP_FRAME, pin.FrameType.BODY)]
-        out.append({"name": name, "n_joints": m.nv, "joints": joints, "frames": frames,
-                    "end_effector_frame": FLANGE, "model_file": ROBOTS[name],
-                    "mass_kg": float(sum(i.mass for i in m.inertias))})
+def robot_catalog(store=None) -> list[dict]:
+    """Catalog entries (joints, limits [rad, N*m], frames, mass [kg], source) of every robot:
+    bundled first, then the store's registered ones."""
+    from . import registry
+
+    out = [catalog_entry(d) for d in bundled().values()]
+    store = store if store is not None else registry.default_store()
+    for d in store.all():
+        try:
+            out.append(catalog_entry(d))
+        except ValueError:  # pragma: no cover - stored robots were validated when added
+            continue
     return out
 
 
@@ -63,7 +59,7 @@ class ArmState:
     """One arm at one instant, world axes.
 
     jacobian: 6 x n at the grasp point, rows linear then angular (LOCAL_WORLD_ALIGNED).
-    bias: gravity + Coriolis joint torque b = C(q, dq) dq + g(q) [N*m].
+    bias: gravity + Coriolis joint torque b = C(q, dq) dq + g(q) [N*m], tool mass included.
     position, rotation: grasp frame in the world [m].
     """
 
@@ -74,37 +70,74 @@ class ArmState:
 
 
 class ArmKinematics:
-    """An arm of a bundled robot, on a base pose, with a tool offset past the flange.
+    """An arm of any library robot, on a base pose, with a tool past the flange.
 
-    Not thread-safe (it owns one pinocchio Data); make one per thread.
+    robot: a name (bundled or registered) or a RobotDescription.
+    base: base pose in the world; tool: grasp frame relative to the flange.
+    tool_mass [kg] and tool_com [m, in the tool frame]: a rigid tool whose weight the bias includes
+    (a point mass added to the flange's body).
+    Not thread-safe for concurrent ``state`` calls beyond its lock; make one per thread.
     """
 
-    def __init__(self, robot: str, base: pin.SE3 | None = None, tool: pin.SE3 | None = None):
-        self.robot = robot
-        self.model = pin.Model(base_model(robot))
+    def __init__(self, robot: str | RobotDescription, base: pin.SE3 | None = None, tool: pin.SE3 | None = None,
+                 tool_mass: float = 0.0, tool_com=None):
+        desc = robot if isinstance(robot, RobotDescription) else describe(robot)
+        self.robot = desc.name
+        self.description = desc
+        self.model = pin.Model(pinocchio_model(desc))
         self.base = base if base is not None else pin.SE3.Identity()
         flange = self.model.getFrameId(FLANGE)
         fr = self.model.frames[flange]
-        placement = fr.placement * (tool if tool is not None else pin.SE3.Identity())
+        tool = tool if tool is not None else pin.SE3.Identity()
+        placement = fr.placement * tool
         self.frame = self.model.addFrame(
             pin.Frame(TOOL_FRAME, fr.parentJoint, flange, placement, pin.FrameType.OP_FRAME))
-        # gravity seen from the base frame, so a tilted base gets the right bias
-        self.model.gravity = pin.Motion(self.base.rotation.T @ GRAVITY, np.zeros(3))
-        self.data = self.model.createData()
+        if tool_mass:
+            com = np.zeros(3) if tool_com is None else np.asarray(tool_com, dtype=float)
+            j = fr.parentJoint
+            self.model.inertias[j] = self.model.inertias[j] + placement.act(
+                pin.Inertia(float(tool_mass), com, np.zeros((3, 3))))
+        # The base pose is folded into the model (joints and frames hung from the universe), so
+        # Pinocchio's world is the request's world: no rotation of J or of the pose per tick.
+        m = self.model
+        for j in range(1, m.njoints):
+            if m.parents[j] == 0:
+                m.jointPlacements[j] = self.base * m.jointPlacements[j]
+        for f in m.frames:
+            if f.parentJoint == 0 and f.name != "universe":
+                f.placement = self.base * f.placement
+        m.gravity = pin.Motion(GRAVITY, np.zeros(3))
+        self.data = m.createData()
         self.r6_base = wrench_rotation(self.base.rotation)
         self.n = self.model.nv
         self.torque_limit = np.array(self.model.effortLimit, dtype=float)
+        self.torque_limits = tuple(float(x) for x in self.torque_limit)  # as ArmConfig takes them
+        self._zero = np.zeros(self.n)
+        # The grasp frame's placement is updated in place by every Jacobian call: keep a view of
+        # its translation (a reference into self.data), so each tick copies 3 numbers.
+        self._placement = self.data.oMf[self.frame]
+        self._position = self._placement.translation
         self.lock = threading.Lock()
 
-    def state(self, q, dq=None) -> ArmState:
-        q = np.asarray(q, dtype=float)
-        dq = np.zeros(self.n) if dq is None else np.asarray(dq, dtype=float)
-        m, d = self.model, self.data
+    def jacobian_bias_position(self, q, dq=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The hot path's part of ``state``: (J 6 x n, C order; b [N*m], n; grasp position [m], 3),
+        world axes. q, dq: n joint positions [rad or m] and velocities (None: at rest)."""
         with self.lock:
-            pin.computeJointJacobians(m, d, q)
-            pin.updateFramePlacements(m, d)
-            j_base = pin.getFrameJacobian(m, d, self.frame, pin.LOCAL_WORLD_ALIGNED)
-            bias = pin.nonLinearEffects(m, d, q, dq)
-            pose = self.base * d.oMf[self.frame]
-        return ArmState(self.r6_base @ j_base, bias.copy(), pose.translation.copy(),
-                        pose.rotation.copy())
+            return self._compute(q, dq)
+
+    def state(self, q, dq=None) -> ArmState:
+        """J, b, grasp position and rotation at (q, dq); see ``ArmState``."""
+        with self.lock:
+            jac, bias, pos = self._compute(q, dq)
+            return ArmState(jac, bias, pos, self._placement.rotation.copy())
+
+    def _compute(self, q, dq):
+        q = np.asarray(q, dtype=float)
+        dq = self._zero if dq is None else np.asarray(dq, dtype=float)
+        m, d = self.model, self.data
+        # forward kinematics, this frame's placement (d.oMf) and its Jacobian in one call; C order:
+        # Pinocchio returns Eigen's column-major copy, the compiled kernel reads rows
+        jac = np.ascontiguousarray(pin.computeFrameJacobian(m, d, q, self.frame, pin.LOCAL_WORLD_ALIGNED))
+        # RNEA at zero acceleration: nonLinearEffects' value, as a fresh array
+        bias = pin.rnea(m, d, q, dq, self._zero)
+        return jac, bias, self._position.copy()

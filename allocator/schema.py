@@ -11,10 +11,10 @@ import math
 from typing import Annotated, Literal
 
 from pydantic import (AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo,
-                      ValidatorFunctionWrapHandler, field_validator, model_validator)
+                      ValidatorFunctionWrapHandler, WithJsonSchema, field_validator, model_validator)
 from pydantic_core import PydanticCustomError, ValidationError
 
-from .robot import ROBOTS, base_model
+from .library import NAME_PATTERN, bundled, pinocchio_model
 from .solvers import DEFAULT_SOLVER, SOLVER_NAMES
 
 #: Most arms in one request: cooperative manipulation uses 2 to 4 arms; 8 leaves room for a
@@ -41,8 +41,11 @@ MIN_TIME_LIMIT_MS = 1e-3
 #: milliseconds; 1 s is far above that and well under the worker watchdog (10 s), so no
 #: request can hold a worker long enough to stall the service.
 MAX_TIME_LIMIT_MS = 1000.0
-#: Joints of each bundled robot (the length of its q, dq and torque_limit).
-ROBOT_JOINTS = {name: int(base_model(name).nv) for name in ROBOTS}
+#: Joints of each bundled robot (the length of its q, dq and torque_limit). Registered robots are
+#: checked when a request is resolved (allocator/service.py).
+ROBOT_JOINTS = {name: int(pinocchio_model(d).nv) for name, d in bundled().items()}
+#: Heaviest tool an arm may carry [kg].
+MAX_TOOL_MASS = 1000.0
 
 Finite = Annotated[float, Field(ge=-MAX_ABS, le=MAX_ABS, allow_inf_nan=False)]
 ShareWeight = Annotated[float, Field(ge=MIN_SHARE, le=MAX_SHARE, allow_inf_nan=False)]
@@ -103,6 +106,15 @@ class Pose(Strict):
                               "normalised before use.")
 
 
+class Tool(Pose):
+    """The grasp frame relative to the flange, and the tool's mass, so that the bias holds its weight."""
+
+    mass: Annotated[float, Field(ge=0, le=MAX_TOOL_MASS, allow_inf_nan=False)] = Field(
+        0.0, description=f"Tool mass [kg], 0 to {MAX_TOOL_MASS:g}; its weight joins the bias b.")
+    com: Position = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                          description="Tool centre of mass [m], in the tool (grasp) frame.")
+
+
 class Share(Strict):
     """Load-share weights of one arm: W = blockdiag(mass I3, inertia I3)."""
 
@@ -121,6 +133,43 @@ class LimitVector(Strict):
         None, description="|internal torque| bound per object axis [N*m]: 3 numbers (null = none) or one for all.")
 
 
+#: Largest friction coefficient a contact may declare (rubber on rubber is ~1-2).
+MAX_MU = 10.0
+_UNIT_TOL = 1e-6  # unit length and perpendicularity of a contact's axes
+
+
+class Contact(Strict):
+    """A flat rectangular pad pressed against the object (issue 12); object axes.
+
+    The contact frame is (tangent, normal x tangent, normal); the grasp point is the
+    pad's centre. The pad's wrench on the object must stay in its friction /
+    centre-of-pressure cone (allocator/contact.py, 17 rows 'armN.contact.<row>').
+    """
+
+    normal: Vec3 = Field(description="Unit vector from the pad into the object, object axes.")
+    tangent: Vec3 = Field(description="Unit vector perpendicular to normal, object axes: the contact "
+                          "frame's x (y = normal x tangent).")
+    mu: Annotated[float, Field(gt=0, le=MAX_MU, allow_inf_nan=False)] = Field(
+        description=f"Friction coefficient (> 0, at most {MAX_MU:g}).")
+    half_size: Annotated[list[Annotated[float, Field(gt=0, le=MAX_POSITION, allow_inf_nan=False)]],
+                         Field(min_length=2, max_length=2)] = Field(
+        description="[X, Y]: the pad's half extents along the contact frame's x and y [m].")
+    min_normal_force: Annotated[float, Field(ge=0, le=MAX_ABS, allow_inf_nan=False)] = Field(
+        0.0, description="Least normal force the pad must keep [N].")
+
+    @field_validator("normal", "tangent")
+    @classmethod
+    def _unit(cls, v, info: ValidationInfo):
+        n = math.sqrt(sum(c * c for c in v))
+        if abs(n - 1.0) > _UNIT_TOL:
+            raise ValueError(f"length {n:.6g}; a unit vector expected")
+        if info.field_name == "tangent" and "normal" in info.data:
+            dot = sum(a * b for a, b in zip(v, info.data["normal"]))
+            if abs(dot) > _UNIT_TOL:
+                raise ValueError(f"not perpendicular to the normal (dot product {dot:.3g})")
+        return v
+
+
 class _Arm(Strict):
     name: str | None = Field(None, min_length=1, max_length=64,
                              description="Arm name used in results and limit names; default arm1, arm2, ... "
@@ -134,6 +183,8 @@ class _Arm(Strict):
     internal_limit: LimitVector | None = Field(
         None, description="Bound on this arm's internal wrench, object axes; overrides the request's "
         "internal_limit for this arm (default: the request's).")
+    contact: Contact | None = Field(None, description="A pad holding the object by friction (its cone rows "
+                                    "join the limits, and a rest grip squeezes the object); null: rigid.")
 
 
 _GRASP = Field(description=f"r_i: object COM to grasp point [m], world axes, each coordinate within "
@@ -199,7 +250,8 @@ class JacobianArm(_Arm):
 
 
 def _robot_joints(schema: dict) -> None:
-    # One branch per bundled robot: q, dq and torque_limit have that robot's joint count.
+    # One branch per bundled robot: q, dq and torque_limit have that robot's joint count. Registered
+    # robots are not in the static document (it lists the bundled names); they are accepted by name.
     branches = []
     for name, n in ROBOT_JOINTS.items():
         sized = {"minItems": n, "maxItems": n}
@@ -209,18 +261,22 @@ def _robot_joints(schema: dict) -> None:
 
 
 class RobotArm(_Arm):
-    """An arm given by a bundled robot model (GET /v1/robots): Pinocchio supplies J, b, the torque
-    ratings and the grasp point (forward kinematics, so the request needs object_position)."""
+    """An arm given by a robot model, bundled or registered (GET /v1/robots): Pinocchio supplies J, b,
+    the torque ratings and the grasp point (forward kinematics, so the request needs object_position)."""
 
     model_config = ConfigDict(json_schema_extra=_robot_joints)
 
-    robot: Literal[tuple(ROBOTS)] = Field(description="Bundled robot model name (GET /v1/robots).")
+    robot: Annotated[str, Field(pattern=NAME_PATTERN),
+                     WithJsonSchema({"type": "string", "enum": list(ROBOT_JOINTS)})] = Field(
+        description="Robot name (GET /v1/robots): a bundled one (listed here) or one registered with POST "
+        "/v1/robots (accepted by name; checked when the request is resolved).")
     q: Joints = Field(description="Joint positions [rad], one per joint of the robot.")
     dq: Joints | None = Field(None, description="Joint velocities [rad/s], one per joint; default zero.")
     torque_limit: JointLimits | None = Field(None, description="|tau_j| bound per joint [N*m], one per joint "
                                              "(null = none); default: the robot's ratings.")
     base: Pose | None = Field(None, description="Robot base pose in the world; default identity.")
-    tool: Pose | None = Field(None, description="Grasp frame relative to the flange; default identity.")
+    tool: Tool | None = Field(None, description="Grasp frame relative to the flange (default identity), and "
+                              "the tool's mass and centre of mass (default none).")
 
     @model_validator(mode="before")
     @classmethod
@@ -239,7 +295,7 @@ class RobotArm(_Arm):
     @classmethod
     def _joint_count(cls, v, info: ValidationInfo):
         robot = info.data.get("robot")
-        if v is not None and robot is not None and len(v) != ROBOT_JOINTS[robot]:
+        if v is not None and robot in ROBOT_JOINTS and len(v) != ROBOT_JOINTS[robot]:
             n = ROBOT_JOINTS[robot]
             raise ValueError(f"{robot} has {n} joints; '{info.field_name}' needs {n} entries (got {len(v)})")
         return v
@@ -343,6 +399,17 @@ class LimitExcess(Strict):
     excess: float = Field(description="How far |value| is past the limit, same unit (>= 0).")
 
 
+class ContactResult(Strict):
+    """A contact arm's pad: its wrench on the object and how far inside its cone it is."""
+
+    wrench: ResultWrench = Field(description="w_c = blockdiag(Rc^T, Rc^T)(F_i + F_i^ext): the pad's wrench on "
+                                 "the object at its centre, contact axes (tangent, normal x tangent, normal) "
+                                 "[N, N*m]; force[2] is the normal force.")
+    margin: float = Field(description="Smallest slack over the cone's rows, in that row's unit (N for "
+                          "min_normal and friction rows, N*m for cop and yaw rows); < 0: outside the cone.")
+    margin_row: str = Field(description="That row's name, e.g. 'arm1.contact.friction_x+'.")
+
+
 class ArmResult(Strict):
     """One arm's share of the allocation: its wrench, torques and internal wrench."""
 
@@ -353,6 +420,10 @@ class ArmResult(Strict):
     analytic_wrench: ResultWrench = Field(description="F_a,i(alpha): the paper's analytic wrench at the same alpha.")
     torque: list[float] | None = Field(description="tau_i = J_i^T F_i + b_i [N*m]; null without a joint model.")
     internal_wrench: ResultWrench = Field(description="This arm's block of (I - G^W G)(F + F^ext), object axes.")
+    grip: ResultWrench | None = Field(None, description="This arm's part of the rest grip F_grip (included in "
+                                      "wrench and analytic_wrench), world axes; null without contact arms.")
+    contact: ContactResult | None = Field(None, description="Contact arms: the pad's wrench and its margin "
+                                          "to the cone; null for a rigid arm.")
 
 
 class AllocationResponse(Strict):

@@ -14,8 +14,10 @@ from collections import OrderedDict
 import numpy as np
 import orjson
 
+from .contact import ContactSpec
 from .core import Allocation, Allocator, ArmConfig
 from .grasp import rotation_from_quaternion
+from .library import UnknownRobot, describe
 from .robot import ArmKinematics, pose_matrix
 from .schema import (AllocationRequest, AllocationResponse, AlphaPair, ArmDifference, CompareResponse, Comparison,
                      JacobianArm, Norms, NormsPair, ResultWrench, RobotArm, Wrench, WrenchPair)
@@ -48,12 +50,38 @@ def _pose_key(p):
     return None if p is None else (tuple(p.position), tuple(p.orientation))
 
 
-def _kinematics(arm) -> ArmKinematics:
-    key = (arm.robot, _pose_key(arm.base), _pose_key(arm.tool))
-    return _cached("kinematics", key, lambda: ArmKinematics(
-        arm.robot,
-        None if arm.base is None else pose_matrix(arm.base.position, arm.base.orientation),
-        None if arm.tool is None else pose_matrix(arm.tool.position, arm.tool.orientation)))
+def _kinematics(arm, i: int = 0, looked_up: dict | None = None) -> ArmKinematics:
+    """The arm's warm model: bundled or registered robot (looked up once per request, so a robot
+    added or replaced by another worker is current), base pose, tool offset and tool mass."""
+    desc = None if looked_up is None else looked_up.get(arm.robot)
+    if desc is None:
+        try:
+            desc = describe(arm.robot)
+        except UnknownRobot as exc:
+            raise RequestError(f"arms.{i}.robot", str(exc)) from None
+        if looked_up is not None:
+            looked_up[arm.robot] = desc
+    tool = arm.tool
+    key = (desc.key, _pose_key(arm.base), None if tool is None else (_pose_key(tool), tool.mass, tuple(tool.com)))
+    cache = _cache("kinematics")
+    kin = cache.get(key)
+    if kin is None:
+        kin = _cached("kinematics", key, lambda: ArmKinematics(
+            desc,
+            None if arm.base is None else pose_matrix(arm.base.position, arm.base.orientation),
+            None if tool is None else pose_matrix(tool.position, tool.orientation),
+            0.0 if tool is None else tool.mass, None if tool is None else tool.com))
+    else:
+        cache.move_to_end(key)
+    n = kin.n
+    if len(arm.q) != n or (arm.dq is not None and len(arm.dq) != n) or (
+            arm.torque_limit is not None and len(arm.torque_limit) != n):
+        for f in ("q", "dq", "torque_limit"):
+            v = getattr(arm, f)
+            if v is not None and len(v) != n:
+                raise RequestError(f"arms.{i}.{f}", f"{desc.name} has {n} joints; '{f}' needs {n} entries "
+                                   f"(got {len(v)})")
+    return kin
 
 
 def _wrench_vec(w: Wrench | None) -> np.ndarray:
@@ -78,6 +106,7 @@ def resolve(request: AllocationRequest):
     Arm names are made unique: a name that repeats an earlier arm's (given or default) becomes
     '<name>#<position>' (1-based), so limit names and results stay unambiguous."""
     names, configs, grasps, jacobians, biases, disturbances = [], [], [], [], [], []
+    robots = {}  # robot name -> description, for this request
     obj_pos = None if request.object_position is None else np.array(request.object_position)
     for i, arm in enumerate(request.arms):
         name = arm.name or f"arm{i + 1}"
@@ -86,17 +115,17 @@ def resolve(request: AllocationRequest):
         f_ext = _wrench_vec(arm.disturbance)
         compensates = arm.compensates if arm.compensates is not None else not np.any(f_ext)
         limit = None
-        if isinstance(arm, RobotArm):  # q, dq and torque_limit lengths are checked by the schema
-            kin = _kinematics(arm)
-            st = kin.state(arm.q, arm.dq)
-            jac, bias, grasp = st.jacobian, st.bias, st.position - obj_pos
-            limit = kin.torque_limit if arm.torque_limit is None else arm.torque_limit
+        if isinstance(arm, RobotArm):  # robot name and joint counts are checked by _kinematics
+            kin = _kinematics(arm, i, robots)
+            jac, bias, grasp = kin.jacobian_bias_position(arm.q, arm.dq)
+            grasp -= obj_pos
+            limit = kin.torque_limits if arm.torque_limit is None else arm.torque_limit
         elif isinstance(arm, JacobianArm):
             jac, bias, grasp = np.array(arm.jacobian), np.array(arm.bias), np.array(arm.grasp)
             limit = arm.torque_limit
         else:
             jac, bias, grasp = None, None, np.array(arm.grasp)
-        if limit is not None:
+        if limit is not None and not isinstance(limit, tuple):  # a robot's ratings come as a tuple
             limit = tuple(np.inf if x is None else float(x) for x in limit)
         il = arm.internal_limit
         names.append(name)
@@ -104,7 +133,8 @@ def resolve(request: AllocationRequest):
                                  n_joints=None if jac is None else jac.shape[1], torque_limit=limit,
                                  mass_share=arm.share.mass, inertia_share=arm.share.inertia,
                                  internal_limit=None if il is None else (tuple(_limit3(il.force)),
-                                                                         tuple(_limit3(il.torque)))))
+                                                                         tuple(_limit3(il.torque))),
+                                 contact=_contact_spec(arm.contact, i)))
         grasps.append(grasp)
         jacobians.append(jac)
         biases.append(bias)
@@ -120,16 +150,32 @@ class RequestError(ValueError):
         self.field, self.message = field, message
 
 
+def _contact_spec(c, i: int) -> ContactSpec | None:
+    if c is None:
+        return None
+    return ContactSpec(c.normal, c.tangent, c.mu, tuple(c.half_size), c.min_normal_force,
+                       where=f"arms.{i}.contact")
+
+
+def _contact_force_scale(request: AllocationRequest) -> float:
+    """The cone rows' unit [N]: the desired force's order of magnitude (a power of 10, so that
+    requests of one kind share a cached Allocator)."""
+    f = max(1.0, float(np.linalg.norm(request.desired_wrench.force)))
+    return float(10.0 ** round(np.log10(f)))
+
+
 def allocator_for(request: AllocationRequest, configs, method: str | None = None) -> Allocator:
     method = method or request.method
     il = request.internal_limit
     internal = None if il is None else (tuple(_limit3(il.force)), tuple(_limit3(il.torque)))
     time_limit = None if request.time_limit_ms is None else request.time_limit_ms / 1e3
+    scale = _contact_force_scale(request) if any(c.contact is not None for c in configs) else 1.0
     key = (method, request.solver, request.alpha_mode, internal, request.alpha is not None,
-           time_limit, tuple(configs))
+           time_limit, tuple(configs), scale)
     return _cached("allocators", key, lambda: Allocator(
         configs, method=method, solver=request.solver, alpha_mode=request.alpha_mode,
-        internal_limit=internal, fixed_alpha=request.alpha is not None, time_limit_s=time_limit))
+        internal_limit=internal, fixed_alpha=request.alpha is not None, time_limit_s=time_limit,
+        contact_force_scale=scale))
 
 
 #: Backends that stop on their own at ``time_limit_ms``; the others are bounded by iteration caps and
@@ -157,10 +203,23 @@ def allocate_json(request: AllocationRequest, method: str | None = None) -> byte
 
 def solve(request: AllocationRequest, method: str | None = None):
     """(core Allocation, arm configs, grasps) for one request; see ``allocate``."""
-    configs, grasps, jacobians, biases, disturbances = resolve(request)
+    return solve_resolved(request, *resolve(request), method=method)
+
+
+def solve_resolved(request: AllocationRequest, configs, grasps, jacobians, biases, disturbances,
+                   method: str | None = None):
+    """``solve`` on numbers already resolved (``resolve``'s five): streaming sessions
+    (allocator/session.py) resolve each tick from their warm kinematics and come in here."""
     alloc = allocator_for(request, configs, method)
     args = (_wrench_vec(request.desired_wrench), grasps, disturbances, jacobians, biases,
             rotation_from_quaternion(request.object_orientation))
+    return run_allocator(request, alloc, configs, args), configs, grasps
+
+
+def run_allocator(request: AllocationRequest, alloc: Allocator, configs, args) -> Allocation:
+    """``alloc.allocate(*args)`` with the service's error handling, fallback and checks (``args``:
+    desired wrench, grasps, disturbances, Jacobians, biases, object rotation). Sessions keep
+    ``alloc`` (``allocator_for``'s) and come in here each tick."""
     with np.errstate(all="ignore"):
         try:
             result = alloc.allocate(*args, alpha=request.alpha)
@@ -179,7 +238,7 @@ def solve(request: AllocationRequest, method: str | None = None):
     if not _finite(result):
         raise RequestError("(request)", "the allocation is not finite for these numbers (an ill-conditioned "
                            "grasp or Jacobian); check the scales of grasps, Jacobians and share weights")
-    return result, configs, grasps
+    return result
 
 
 def _fallback(request: AllocationRequest, configs, args, status: str) -> Allocation:
@@ -211,12 +270,21 @@ def _excess_dict(d: dict) -> dict:
             "value": None if d.get("value") is None else float(d["value"]), "excess": float(d["excess"])}
 
 
+def _contact_dict(r: Allocation, i: int, name: str) -> dict | None:
+    st = r.contacts[i] if r.contacts else None
+    if st is None:
+        return None
+    return {"wrench": _wrench_dict(st.wrench), "margin": float(st.margin), "margin_row": f"{name}.contact.{st.row}"}
+
+
 def response_dict(r: Allocation, configs, grasps) -> dict:
     """The response as plain JSON types, keys in AllocationResponse's order."""
     arms = [{"name": c.name, "grasp": np.asarray(grasps[i], dtype=float).tolist(),
              "wrench": _wrench_dict(r.wrenches[i]), "analytic_wrench": _wrench_dict(r.analytic_wrenches[i]),
              "torque": None if r.torques[i] is None else np.asarray(r.torques[i], dtype=float).tolist(),
-             "internal_wrench": _wrench_dict(r.internal[i])}
+             "internal_wrench": _wrench_dict(r.internal[i]),
+             "grip": None if r.grip is None else _wrench_dict(r.grip[i]),
+             "contact": _contact_dict(r, i, c.name)}
             for i, c in enumerate(configs)]
     alpha = None if r.alpha is None else np.asarray(r.alpha, dtype=float).tolist()
     return {"status": r.status, "method": r.method, "solver": r.solver, "alpha": alpha, "arms": arms,

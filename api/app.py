@@ -18,7 +18,7 @@ from .deps import Settings
 from .errors import ApiError, add_error_handlers
 from .hotpath import HotPath
 from .openapi import use_openapi
-from .routes import allocation, catalog, health, page
+from .routes import allocation, capacity, catalog, health, page, robots, sessions
 from .routes.allocation import HANDLERS, handle, parse_request
 from .security import MAX_BODY, Guard, token_from_env
 
@@ -62,7 +62,10 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
     app.include_router(health.router)
     app.include_router(allocation.router)
     app.include_router(catalog.router)
+    app.include_router(capacity.router)  # POST /v1/capacity (issue 13)
+    app.include_router(robots.router)  # /v1/robots: the catalog and the registry
     app.include_router(page.router)  # the compare page at / and GET /v1/examples
+    app.include_router(sessions.router)  # WebSocket /v1/sessions (issue 11)
 
     add_error_handlers(app)
     use_openapi(app, secured=token is not None)

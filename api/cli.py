@@ -21,7 +21,7 @@ import sys
 
 import typer
 
-from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_HEAD, TOKEN_ENV,
+from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_FRAME, MAX_HEAD, TOKEN_ENV,
                        WORKER_TIMEOUT_ENV, token_from_env)
 
 
@@ -62,11 +62,30 @@ def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, wor
                             http="api.server:BoundedHttpToolsProtocol", log_level=log_level,
                             access_log=access_log, server_header=False, proxy_headers=False,
                             timeout_graceful_shutdown=5, timeout_keep_alive=keep_alive_timeout,
-                            timeout_worker_healthcheck=worker_timeout)
+                            timeout_worker_healthcheck=worker_timeout,
+                            # WebSocket /v1/sessions: frames capped by the protocol (1009), no deflate
+                            ws_max_size=MAX_FRAME, ws_per_message_deflate=False)
     config.coopload_max_head = MAX_HEAD
     config.coopload_header_timeout = float(header_timeout)
     config.coopload_body_timeout = float(body_timeout)
     return config
+
+
+def _robot_store(data_dir: str | None, database_url: str | None) -> None:
+    """The workers inherit the store's location through the environment (allocator/registry.py)."""
+    from allocator import registry
+
+    if data_dir:
+        os.environ[registry.DATA_DIR_ENV] = os.path.abspath(data_dir)
+        os.environ.pop(registry.DATABASE_URL_ENV, None)
+    if database_url:
+        os.environ[registry.DATABASE_URL_ENV] = database_url
+    try:  # made here once, so a bad location fails before any worker starts
+        registry.RobotStore(registry.database_url()).dispose()
+    except Exception as exc:  # noqa: BLE001
+        typer.echo(f"error: {'--database-url' if database_url else '--data-dir'}: cannot open the robot store: "
+                   f"{exc}", err=True)
+        raise typer.Exit(2)
 
 
 def register(app: typer.Typer) -> None:
@@ -87,9 +106,14 @@ def register(app: typer.Typer) -> None:
                                                  "connection idle for this many seconds."),
         access_log: bool = typer.Option(False, help="Log every request (costs latency)."),
         log_level: str = typer.Option("warning", help="uvicorn log level."),
+        data_dir: str = typer.Option(None, "--data-dir", help="Data directory of the robot registry (default: "
+                                     "COOPLOAD_DATA_DIR, else ~/.local/share/coopload): <data dir>/robots.db."),
+        database_url: str = typer.Option(None, "--database-url", help="SQLAlchemy URL of the robot registry "
+                                         "(overrides --data-dir; e.g. a server database shared by replicas)."),
     ):
         """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs."""
         token = token_from_env()
+        _robot_store(data_dir, database_url)
         if not _is_loopback(host) and token is None:
             typer.echo(f"warning: binding {host} without {TOKEN_ENV}: anyone who can reach it may call it",
                        err=True)

@@ -51,33 +51,6 @@ class SolversResponse(_Model):
     solvers: list[SolverInfo] = Field(description="All backends, available or not.")
 
 
-class RobotJoint(_Model):
-    """One actuated joint of a bundled robot."""
-
-    name: str = Field(description="Joint name in the model.")
-    position_limit: list[float] = Field(description="[lower, upper] joint position [rad].")
-    torque_limit: float = Field(description="Rated |torque| [N*m]; the default 'torque_limit' of a robot arm.")
-
-
-class RobotInfo(_Model):
-    """One bundled robot model (usable as an arm's 'robot')."""
-
-    name: str = Field(description="Model name, the value of an arm's 'robot'.")
-    n_joints: int = Field(description="Number of joints n: the length of 'q', 'dq' and 'torque_limit'.")
-    joints: list[RobotJoint] = Field(description="Joints from base to flange, in 'q' order.")
-    frames: list[str] = Field(description="Named frames of the model (bodies and sites).")
-    end_effector_frame: str = Field(description="Frame at which the Jacobian is taken (before the arm's "
-                                    "'tool' offset); its Jacobian is world-aligned (LOCAL_WORLD_ALIGNED).")
-    model_file: str = Field(description="MJCF file of the model, shared with the MuJoCo simulation.")
-    mass_kg: float = Field(description="Total mass of the robot's links [kg].")
-
-
-class RobotsResponse(_Model):
-    """The bundled robot models."""
-
-    robots: list[RobotInfo] = Field(description="All bundled robots.")
-
-
 class Health(_Model):
     """Liveness."""
 

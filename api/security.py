@@ -4,6 +4,9 @@
   ``Authorization: Bearer <token>``; a missing or wrong token gets 401. The
   comparison is constant-time (SHA-256 digests compared with
   ``hmac.compare_digest``, so not even the token's length leaks).
+- WebSockets under ``/v1`` (``/v1/sessions``) need the same token, as ``Authorization: Bearer``
+  on the handshake or, from browsers, as the subprotocol ``bearer.<token>`` beside
+  ``coopload.v1``; a missing or wrong one is accepted and closed at once with 4401.
 - Bodies over ``max_body`` bytes get 413, whether announced by
   ``Content-Length`` or streamed in chunks (counted while reading).
 - Request heads (request line and headers) over ``MAX_HEAD`` bytes get 431 from the
@@ -31,6 +34,12 @@ BODY_TIMEOUT = 30.0  # for a body after its head: 1 MiB at about 0.3 Mbit/s
 KEEP_ALIVE_TIMEOUT = 5.0  # idle between requests (uvicorn's default)
 WORKER_TIMEOUT_ENV = "COOPLOAD_WORKER_TIMEOUT"  # set by `coopload serve` for its workers' watchdog
 PROTECTED_PREFIX = "/v1"
+MAX_FRAME = 256 << 10  # 256 KiB: largest WebSocket frame (a tick of 8 arms x 12 joints is ~10 KiB)
+#: WebSocket subprotocols: the server answers SUBPROTOCOL when offered; a browser, which cannot set
+#: headers, sends its token as a second one, TOKEN_SUBPROTOCOL_PREFIX + token (HTTP token characters).
+SUBPROTOCOL = "coopload.v1"
+TOKEN_SUBPROTOCOL_PREFIX = "bearer."
+CLOSE_UNAUTHORIZED = 4401
 
 
 def token_from_env() -> str | None:
@@ -65,6 +74,33 @@ async def _send_error(send, status: int, field: str, message: str, extra_headers
     await send({"type": "http.response.body", "body": body})
 
 
+def _protected(path: str) -> bool:
+    return path == PROTECTED_PREFIX or path.startswith(PROTECTED_PREFIX + "/")
+
+
+def websocket_token_ok(scope, expected_digest: bytes) -> bool:
+    """A WebSocket handshake's token: ``Authorization: Bearer <token>``, or the subprotocol
+    ``bearer.<token>`` (browsers), compared in constant time."""
+    header = dict(scope["headers"]).get(b"authorization")
+    if header:
+        return token_matches(header, expected_digest)
+    for p in scope.get("subprotocols") or ():
+        if p.startswith(TOKEN_SUBPROTOCOL_PREFIX):
+            return token_matches(b"bearer " + p[len(TOKEN_SUBPROTOCOL_PREFIX):].encode(), expected_digest)
+    return token_matches(None, expected_digest)
+
+
+async def _refuse_websocket(scope, receive, send):
+    # accept, then close with 4401: a browser sees the code (a refused handshake shows only 1006)
+    if (await receive())["type"] != "websocket.connect":
+        return
+    offered = scope.get("subprotocols") or ()
+    await send({"type": "websocket.accept", "subprotocol": SUBPROTOCOL if SUBPROTOCOL in offered else None})
+    await send({"type": "websocket.close", "code": CLOSE_UNAUTHORIZED,
+                "reason": f"missing or wrong token (Authorization: Bearer, or subprotocol "
+                f"{TOKEN_SUBPROTOCOL_PREFIX}<token>)"})
+
+
 class Guard:
     """Bearer-token check for /v1 and the body-size cap, before any routing or parsing."""
 
@@ -74,6 +110,9 @@ class Guard:
         self._digest = None if not token else _digest(token.encode())
 
     async def __call__(self, scope, receive, send):
+        if scope["type"] == "websocket" and self._digest is not None and _protected(scope["path"]):
+            if not websocket_token_ok(scope, self._digest):
+                return await _refuse_websocket(scope, receive, send)
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         path = scope["path"]

@@ -213,6 +213,54 @@ def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option(DEFAULT
 
 
 @bench_app.command()
+def stream(out: Path = OUT, quick: bool = QUICK,
+           duration: float = typer.Option(None, "--duration", help="Seconds of 1 kHz ticks (default 60, quick 5)."),
+           spin_us: float = typer.Option(0.0, "--spin-us", min=0.0, help="Busy-poll this long after each answer "
+                                         "on the server and the client [µs]; 0: both block between ticks.")):
+    """Streaming sessions at 1 kHz: WebSocket round trip (JSON, msgpack), HTTP per tick and the in-process
+    Session.step, K = 2 iiwa14 with observers (benchmarks/stream_bench.py)."""
+    from . import stream_bench as sb
+
+    res = sb.measure_stream(duration if duration is not None else (5.0 if quick else 60.0), spin_us)
+    sb.write(res, out)
+    typer.echo(sb.markdown(res))
+    typer.echo(f"wrote {out / 'stream.md'}, {out / 'stream.json'}, {out / 'stream.png'}")
+
+
+@bench_app.command()
+def sweep(out: Path = OUT, quick: bool = QUICK):
+    """Capacity sweeps: LPs/s in process, local and on Ray with 1 and 2 workers, Ray's cost per task,
+    and a cost model for 1e8 LPs (benchmarks/sweep_bench.py)."""
+    from . import sweep_bench as swb
+
+    out.mkdir(parents=True, exist_ok=True)
+    with _progress(swb.STEPS, "sweep") as bar:
+        res = swb.run(quick=quick, progress=bar)
+    swb.plot(res, out / "sweep.png")
+    _write(out, "sweep", swb.markdown(res), res)
+    typer.echo(f"sweep: parallel efficiency {100 * res['parallel_efficiency']:.0f}%, sweep/hot path "
+               f"{res['sweep_over_hot_path']:.2f}x (CPU time {res['sweep_over_hot_path_cpu']:.2f}x); "
+               f"load average {res['meta']['load_average_start']} -> "
+               f"{res['meta']['load_average_end']}")
+
+
+@bench_app.command()
+def robots(out: Path = OUT, quick: bool = QUICK):
+    """Robot-model arms against explicit-Jacobian arms: in process per arm, and over HTTP
+    (benchmarks/robots_bench.py)."""
+    from . import robots_bench as rb
+
+    out.mkdir(parents=True, exist_ok=True)
+    res = rb.run(quick=quick)
+    (out / "robots.md").write_text(rb.markdown(res))
+    from .report import write_json
+
+    write_json(out / "robots.json", res)
+    typer.echo(rb.markdown(res))
+    typer.echo(f"wrote {out / 'robots.md'}, {out / 'robots.json'}")
+
+
+@bench_app.command()
 def readme(out: Path = OUT, path: Path = typer.Option(Path("README.md"), "--readme")):
     """Refresh the README's benchmarks section from the JSON files in --out."""
     from .readme import update

@@ -14,8 +14,13 @@ margin); ``torque`` torque-bound (rated or derated limits, alpha* < 1);
 ``internal`` internal-stress-bound (rated torques allow alpha = 1, the internal
 limit does not); ``infeasible`` (derated so that even alpha = 0 breaks a
 limit); ``share_k3`` K = 3 with random load shares; ``per_axis`` per-axis
-alpha, torque-bound. Every problem carries its reference (benchmarks.reference,
-SciPy HiGHS on the full problem). ``save``/``load`` use plain JSON.
+alpha, torque-bound; ``contact`` (issue 12) the two flanges hold the rod by
+friction pads pressed along its axis (mu 0.6-1, 4 x 4 cm to 6 x 6 cm, at least
+1 N each), rated or derated torque limits, a 0-40 N / 0-1 N*m push on one arm:
+the rest grip, the pushed pad's lambda and the 34 cone rows are in the QP.
+Every problem carries its reference (benchmarks.reference, SciPy HiGHS on the
+full problem; benchmarks.contact_reference for ``contact``). ``save``/``load``
+use plain JSON.
 """
 
 from __future__ import annotations
@@ -27,16 +32,20 @@ from pathlib import Path
 import numpy as np
 
 from allocator import Allocator, ArmConfig
+from allocator.contact import ContactSpec
 from allocator.robot import ArmKinematics, pose_matrix
 from allocator.solvers import DEFAULT_SOLVER
 
-from . import reference
+from . import contact_reference, reference
 
-REGIMES = ("unbound", "torque", "internal", "infeasible", "share_k3", "per_axis")
+#: the rigid-grasp regimes (the rod held by welds); REGIMES adds the contact one
+RIGID_REGIMES = ("unbound", "torque", "internal", "infeasible", "share_k3", "per_axis")
+REGIMES = RIGID_REGIMES + ("contact",)
 FEASIBLE_REGIMES = tuple(r for r in REGIMES if r != "infeasible")
 Q_NOMINAL = np.array([0.0, 0.7, 0.0, -1.2, 0.0, 0.8, 0.0])
 Q_SPREAD = 0.35
 GRAVITY = 9.81
+CONTACT_FORCE_SCALE = 10.0  # [N]: the order of the pads' forces (Allocator contact_force_scale)
 
 
 def _yaw(deg):
@@ -136,15 +145,23 @@ def _disturb(rng, prob, both: bool):
     prob["compensates"] = [True] * k if both else [i not in hit for i in range(k)]
 
 
+def _contact_spec(c):
+    if c is None:
+        return None
+    return ContactSpec(c["normal"], c["tangent"], c["mu"], tuple(c["half_size"]), c.get("min_normal_force", 0.0))
+
+
 def make_allocator(p: dict, method="qp", solver=DEFAULT_SOLVER, warm_start=True) -> Allocator:
+    pads = p.get("contact") or [None] * p["k"]
     arms_cfg = [ArmConfig(name=f"arm{i + 1}", compensates=bool(p["compensates"][i]), n_joints=7,
                           torque_limit=tuple(p["torque_limit"][i]),
-                          mass_share=p["mass_share"][i], inertia_share=p["inertia_share"][i])
+                          mass_share=p["mass_share"][i], inertia_share=p["inertia_share"][i],
+                          contact=_contact_spec(pads[i]))
                 for i in range(p["k"])]
     il = p.get("internal_limit")
     return Allocator(arms_cfg, method=method, solver=solver, alpha_mode=p["alpha_mode"],
                      internal_limit=None if il is None else (tuple(il[0]), tuple(il[1])),
-                     warm_start=warm_start)
+                     warm_start=warm_start, contact_force_scale=CONTACT_FORCE_SCALE)
 
 
 def call(alloc: Allocator, p: dict, arrays=None, alpha=None):
@@ -228,6 +245,8 @@ def _make(rng, regime):
         if regime == "share_k3":
             return p
         return p if total < len(p["ref_alpha"]) - 1e-6 else None
+    if regime == "contact":
+        return _make_contact(rng, p)
     if regime == "internal":
         _with_reference(p)  # torque limits only: must allow alpha = 1
         if p["ref_status"] != "optimal" or p["ref_alpha"][0] < 1 - 1e-9:
@@ -244,6 +263,31 @@ def _make(rng, regime):
         ok = p["ref_status"] == "optimal" and p["ref_alpha"][0] < 1 - 1e-6
         return p if ok else None
     raise ValueError(f"unknown regime {regime!r}")
+
+
+def _make_contact(rng, p):
+    """Pads on the rod's end faces (rod axis = object x): arm1's normal +x, arm2's -x."""
+    mu, half = float(rng.uniform(0.6, 1.0)), float(rng.uniform(0.02, 0.03))
+    p["contact"] = [{"normal": [s, 0.0, 0.0], "tangent": [0.0, 0.0, 1.0], "mu": mu, "half_size": [half, half],
+                     "min_normal_force": 1.0} for s in (1.0, -1.0)]
+    hit = int(rng.integers(0, 2))
+    dist = np.zeros((2, 6))
+    u = rng.normal(size=3)
+    v = rng.normal(size=3)
+    dist[hit] = np.concatenate([u / np.linalg.norm(u) * rng.uniform(0, 40), v / np.linalg.norm(v) * rng.uniform(0, 1)])
+    p["disturbances"], p["disturbed"] = dist.tolist(), [hit]
+    p["compensates"] = [i != hit for i in range(2)]
+    if rng.uniform() < 0.6:  # derated: the torques bind
+        der = _derate(rng, p)
+        if der is None:
+            return None
+        p["derate"] = float(der[0])
+        p["torque_limit"] = [(np.asarray(r) * der[0]).tolist() for r in p["rated"]]
+    status, alpha, grip = contact_reference.solve_reference(p)
+    if status != "optimal":
+        return None
+    p["ref_status"], p["ref_alpha"], p["ref_grip"] = status, [float(alpha[0])], grip.tolist()
+    return p
 
 
 def generate(per_regime: int = 50, seed: int = 0, regimes=REGIMES, progress=None) -> dict:

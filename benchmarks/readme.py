@@ -42,6 +42,9 @@ def block(results: Path, rel: str = "results") -> str:
            ".venv/bin/coopload bench compare   # QP against analytic (alpha = 1)",
            ".venv/bin/coopload bench api       # HTTP latency and throughput, 1 and 16 clients",
            ".venv/bin/coopload bench sim       # real-time factor of the paper scenario",
+           ".venv/bin/coopload bench robots    # robot-model arms against explicit-Jacobian arms",
+           ".venv/bin/coopload bench stream    # streaming sessions at 1 kHz: WebSocket, HTTP, in process",
+           ".venv/bin/coopload bench sweep     # capacity sweeps: LPs/s on 1 and 2 Ray workers, cost model",
            ".venv/bin/coopload bench readme    # refresh this section from results/*.json",
            "```",
            "",
@@ -49,7 +52,7 @@ def block(results: Path, rel: str = "results") -> str:
            "`--quick` is a small run. The problem family (`benchmarks/family.py`: the iiwa14 pair "
            "holding a rod at seeded random configurations, 0–100 N disturbances plus torques on one "
            "arm or both; regimes `unbound`, `torque`, `internal`, `infeasible`, `share_k3`, "
-           "`per_axis`) is saved to `results/family.json` for other tools. Success is judged against "
+           "`per_axis`, and `contact`: the rod held by two friction pads) is saved to `results/family.json` for other tools. Success is judged against "
            "an independent SciPy HiGHS LP on the full, unscaled problem (`benchmarks/reference.py`): "
            "alpha within 1e-6 and all residuals within 1e-6, never the solver's own flag.", ""]
     s = _load(results / "solvers.json")
@@ -119,6 +122,15 @@ def block(results: Path, rel: str = "results") -> str:
         for run in m["runs"]:
             out.append(f"| {run['run']} | {run['real_time_factor']:.1f}× | {run['us_per_tick']:.1f} |")
         out += ["", f"![sim]({rel}/sim.png)", ""]
+    st = _load(results / "stream.json")
+    if st:
+        out += [f"### Streaming sessions at 1 kHz ({_machine(st)}; {st['duration_s']:g} s, {st['arms']})", "",
+                "| part | p50 / p99 / p99.9 [µs] | over 1 ms | load average (before → after) |", "|---|---|---|---|"]
+        for name, p in st["parts"].items():
+            la = p.get("load_average", [[], []])
+            out.append(f"| {name} | {p['p50_us']:.0f} / {p['p99_us']:.0f} / {p['p99_9_us']:.0f} | "
+                       f"{p['over_1ms']} ({100 * p['over_1ms_fraction']:.2f} %) | {la[0]} → {la[1]} |")
+        out += ["", f"![stream]({rel}/stream.png)", ""]
     out.append(END)
     return "\n".join(out)
 

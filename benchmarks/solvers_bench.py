@@ -26,7 +26,7 @@ import numpy as np
 from allocator.solvers import backend_class
 
 from . import family as fam
-from . import reference
+from . import contact_reference, reference
 from .closed_form import ClosedFormAnalytic
 from .native import native_clock
 
@@ -84,7 +84,7 @@ def judge(p, res) -> dict:
         ok = res.status == "infeasible"
         return {"ok": ok, "reason": None if ok else f"status {res.status}", "alpha_error": None,
                 "primal": None}
-    chk = reference.check(p, res.wrenches, res.alpha)
+    chk = (contact_reference if p.get("contact") else reference).check(p, res.wrenches, res.alpha)
     err = _alpha_error(p, res.alpha)
     if res.status != "optimal":
         reason = f"status {res.status}"

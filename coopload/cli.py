@@ -81,7 +81,8 @@ def solvers():
     typer.echo(f"{'hot path':<10} {kernel}")
 
 
-for _module in ("sim.cli", "api.cli", "benchmarks.cli"):
+for _module in ("sim.cli", "api.cli", "benchmarks.cli", "sweep.cli", "coopload.capacity_cli",
+                "coopload.robots_cli"):
     try:
         importlib.import_module(_module).register(app)
     except ModuleNotFoundError as _exc:
@@ -93,7 +94,8 @@ for _module in ("sim.cli", "api.cli", "benchmarks.cli"):
 
 # top-level module -> the extra that installs it (pyproject.toml), for a command run without it
 EXTRAS = {"fastapi": "api", "fastapi_offline": "api", "starlette": "api", "uvicorn": "api", "httptools": "api",
-          "uvloop": "api", "mujoco": "sim", "matplotlib": "sim,bench", "tqdm": "sim,bench", "httpx": "bench"}
+          "uvloop": "api", "mujoco": "sim", "matplotlib": "sim,bench", "tqdm": "sim,bench", "httpx": "bench",
+          "ray": "sweep", "pyarrow": "sweep", "yaml": "sweep"}
 
 
 def main():

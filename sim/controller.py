@@ -247,9 +247,12 @@ class Controller:
         arms = scene.arms
         self.k = len(arms)
         comp = [i > 0 for i in range(self.k)] if compensates is None else list(compensates)
+        # a scene that holds the object by pads says so (sim/squeeze.py): per arm a ContactSpec or None
+        contacts = scene.contact_specs() if hasattr(scene, "contact_specs") else [None] * self.k
         self.allocator = Allocator(
             [ArmConfig(name=a.name, compensates=bool(c), n_joints=len(a.torque_limit),
-                       torque_limit=tuple(float(x) for x in a.torque_limit)) for a, c in zip(arms, comp)],
+                       torque_limit=tuple(float(x) for x in a.torque_limit), contact=s)
+             for a, c, s in zip(arms, comp, contacts)],
             method=method, solver=solver, internal_limit=internal_limit)
         self.alpha_fixed = float(alpha) if method == "analytic" else None
         self.n_joints = [a.model.nv for a in arms]

@@ -6,6 +6,8 @@ Runs each scenario in full (``coopload simulate``), keeps metrics.json and the
 figures (PNG and PDF); for ``paper`` also the frames of its Fig. 2 montage
 (frames/fig2.png, .pdf) and, from its side-by-side video, the still
 (video/still.png) with the command that makes the video (video/README.md).
+The other teams (``TEAMS``: the Panda pair in ``paper`` and ``limits``, the K = 3
+``plate``) go to their own directories, with the montage but no video.
 Drops results.csv (~11 MB a scenario), the MP4s (``coopload simulate --video``
 writes them; git ignores them) and the frames the montage does not use.
 """
@@ -21,6 +23,11 @@ from .experiment import run
 from .scenarios import SCENARIOS
 
 VIDEO_SCENARIO = "paper"
+# docs/sim/<dir>: (scenario, robots, frames and the Fig. 2 montage) for the other teams; no videos
+TEAMS = {"panda": ("paper", ("panda", "panda"), True),
+         "panda_limits": ("limits", ("panda", "panda"), False),
+         "plate": ("plate", None, True),
+         "squeeze": ("squeeze", None, True)}
 
 
 def _video_readme(out: str, name: str, metrics: dict) -> None:
@@ -58,7 +65,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=os.path.join("docs", "sim"))
     ap.add_argument("--no-video", action="store_true", help=f"skip {VIDEO_SCENARIO}'s video (and its still)")
-    ap.add_argument("scenarios", nargs="*", default=list(SCENARIOS))
+    ap.add_argument("scenarios", nargs="*", default=list(dict.fromkeys(list(SCENARIOS) + list(TEAMS))),
+                    help=f"scenarios, or team directories: {', '.join(TEAMS)}")
     a = ap.parse_args(argv)
     for name in a.scenarios:
         out = os.path.join(a.out, name)
@@ -68,8 +76,8 @@ def main(argv=None) -> int:
         if name == VIDEO_SCENARIO and not a.no_video:
             from .video import settings
             video = settings()
-        first = name == VIDEO_SCENARIO
-        metrics = run(name, out, frames=first, figures=first, video=video)
+        scenario, robots, first = TEAMS.get(name, (name, None, name == VIDEO_SCENARIO))
+        metrics = run(scenario, out, frames=first, figures=first, video=video, robots=robots)
         os.remove(os.path.join(out, "results.csv"))
         frames = os.path.join(out, "frames")
         if os.path.isdir(frames):

@@ -12,7 +12,7 @@ import numpy as np
 
 from . import plots
 from .metrics import run_metrics, reduction
-from .scenarios import Scenario, Simulation, get
+from .scenarios import Scenario, get
 
 CSV_STEP = 10  # results.csv at 100 Hz
 
@@ -21,12 +21,16 @@ class ScenarioError(ValueError):
     """Bad scenario, run or duration (the CLI turns it into exit status 2)."""
 
 
-def configure(name: str, runs=None, duration=None) -> Scenario:
+def configure(name: str, runs=None, duration=None, robots=None) -> Scenario:
+    """Scenario ``name`` with the CLI's options; ``robots``: one library robot per arm (None: its own)."""
+    from .scene import SceneError
     try:
-        sc = get(name)
+        sc = get(name, robots)
     except KeyError:
         from .scenarios import SCENARIOS
         raise ScenarioError(f"unknown scenario {name!r}; available: {', '.join(SCENARIOS)}") from None
+    except SceneError as exc:
+        raise ScenarioError(f"--{exc}") from None
     if runs:
         known = {r.name: r for r in sc.runs}
         bad = [r for r in runs if r not in known]
@@ -61,13 +65,13 @@ def video_command(sc: Scenario, out: str, runs, duration, solver: str, vs) -> st
 
 
 def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", frames: bool = True,
-        progress: bool = True, figures: bool = False, video=None) -> dict:
+        progress: bool = True, figures: bool = False, video=None, robots=None) -> dict:
     """Run scenario ``name`` into directory ``out``; returns the metrics dict (also written).
 
     ``figures``: also the Fig. 2 montage (frames/fig2.png, .pdf; needs ``frames``).
     ``video``: a ``sim.video.VideoSettings`` for MP4s under ``out/video/`` (see sim/video.py), or None.
     """
-    sc = configure(name, runs, duration)
+    sc = configure(name, runs, duration, robots)
     if figures and not frames:
         raise ScenarioError("--figures needs the frames: drop --no-frames")
     os.makedirs(out, exist_ok=True)
@@ -86,15 +90,16 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
                    bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]")
     video_close_s = 0.0
     for spec in sc.runs:
-        sim = Simulation(sc, spec, solver=solver)
+        sim = sc.simulation(spec, solver=solver)
         callbacks = []
         grab = rec = None
         if frames:
             from .render import FrameGrabber
-            force = np.array(sc.push_force)
+            force = np.array(sim.scenario.push_force)  # the run's own (squeeze's rest run has none)
 
             def push(d, sim=sim, force=force):
-                return (sim.push_point(d), force) if sc.push_start <= d.time < sc.push_end else None
+                on = sc.push_start <= d.time < sc.push_end and np.any(force)
+                return (sim.push_point(d), force) if on else None
             grab = FrameGrabber(sim.scene.model, os.path.join(out, "frames"), spec.name, frame_times(sc),
                                 push=push)
             callbacks.append(grab)
@@ -148,10 +153,17 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
     if bar is not None:
         bar.close()
     limits = sc.torque_limits
-    metrics = {"scenario": sc.params(sims[0].scene.cfg) | {"solver": solver,
-                                                           "runs": [r.name for r in sc.runs]},
+    scene = sims[0].scene
+    metrics = {"scenario": sc.params(scene.cfg) | {"solver": solver, "runs": [r.name for r in sc.runs],
+                                                   "robots": [a.robot for a in scene.arms],
+                                                   "bases_m": [a.base.tolist() for a in scene.arms],
+                                                   "base_yaws_rad": list(scene.layout.yaws),
+                                                   "placement": ("the rule of sim/scene.py"
+                                                                 if scene.layout.placed_by_rule else "the paper's")},
                "runs": {r.spec.name: run_metrics(sc, r, limits) | {"render_in_loop_s": r.render_s}
                         for r in results}}
+    if sc.push_at == "link4" and scene.arms[0].robot != "iiwa14":
+        metrics["scenario"]["push"]["applied_at"] = f"{scene.model.body(sims[0].push_body).name} (body origin)"
     m = metrics["runs"]
     if "none" in m:
         metrics["reduction_vs_none"] = {
@@ -160,6 +172,9 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
             "alpha": plots.alpha(sc, results, os.path.join(out, "alpha.png")),
             "torques": plots.torques(sc, results, limits, os.path.join(out, "torques.png")),
             "internal": plots.internal(sc, results, os.path.join(out, "internal.png"))}
+    extra_metrics, extra_figs = sc.report(sims, results, out)  # a scenario's own (squeeze: slip, cone)
+    metrics.update(extra_metrics)
+    figs.update(extra_figs)
     if sc.push_at == "link4":
         figs["observer"] = plots.observer(sc, results, os.path.join(out, "observer.png"))
     if figures and frames:
@@ -211,26 +226,33 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
 
 
 def _csv(path, results, limits):
-    lim = np.concatenate([np.asarray(limits[0], float), np.asarray(limits[1], float)])
+    lims = [np.asarray(x, float) for x in limits]
+    lim = np.concatenate(lims)
+    arms = range(1, len(lims) + 1)
+    offs = np.cumsum([0] + [len(x) for x in lims])
+    comps = ("fx", "fy", "fz", "tx", "ty", "tz")
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         head = ["run", "t_s", "err_x_m", "err_y_m", "err_z_m", "err_roll_rad", "err_pitch_rad", "err_yaw_rad",
-                "alpha"] + [f"tau_arm{a}_j{j}_Nm" for a in (1, 2) for j in range(1, 8)] + \
-               ["max_torque_ratio_arm1", "max_torque_ratio_arm2"] + \
-               [f"internal_arm{a}_{c}" for a in (1, 2) for c in ("fx", "fy", "fz", "tx", "ty", "tz")] + \
-               [f"internal_measured_arm{a}_{c}" for a in (1, 2) for c in ("fx", "fy", "fz", "tx", "ty", "tz")] + \
-               [f"f1_ext_used_{c}" for c in ("fx", "fy", "fz", "tx", "ty", "tz")]
+                "alpha"] + [f"tau_arm{a}_j{j}_Nm" for a, x in zip(arms, lims) for j in range(1, len(x) + 1)] + \
+               [f"max_torque_ratio_arm{a}" for a in arms] + \
+               [f"internal_arm{a}_{c}" for a in arms for c in comps] + \
+               [f"internal_measured_arm{a}_{c}" for a in arms for c in comps] + \
+               [f"f1_ext_used_{c}" for c in comps]
         has_obs = any(r.tau_ext_true is not None for r in results)
+        n1 = len(lims[0])
         if has_obs:
-            head += [f"tau_ext_true_j{j}_Nm" for j in range(1, 8)] + [f"tau_ext_est_j{j}_Nm" for j in range(1, 8)]
+            head += [f"tau_ext_true_j{j}_Nm" for j in range(1, n1 + 1)] + \
+                [f"tau_ext_est_j{j}_Nm" for j in range(1, n1 + 1)]
         w.writerow(head)
         for r in results:
             idx = np.arange(0, len(r.t), CSV_STEP)
             ratio = np.abs(r.torque[idx]) / lim
-            cols = [r.t[idx, None], r.error[idx], r.alpha[idx, None], r.torque[idx],
-                    ratio[:, :7].max(1)[:, None], ratio[:, 7:].max(1)[:, None],
-                    r.internal[idx].reshape(len(idx), 12), r.internal_measured[idx].reshape(len(idx), 12),
-                    r.f_ext_used[idx]]
+            k = len(lims)
+            cols = [r.t[idx, None], r.error[idx], r.alpha[idx, None], r.torque[idx]] + \
+                [ratio[:, a:b].max(1)[:, None] for a, b in zip(offs[:-1], offs[1:])] + \
+                [r.internal[idx].reshape(len(idx), 6 * k), r.internal_measured[idx].reshape(len(idx), 6 * k),
+                 r.f_ext_used[idx]]
             if has_obs:
                 cols += [r.tau_ext_true[idx], r.tau_ext_est[idx]]
             block = np.hstack(cols)

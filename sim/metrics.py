@@ -14,6 +14,11 @@ from .scenarios import RunResult, Scenario
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
 
+def arm_labels(k: int) -> tuple[str, ...]:
+    """The arms' names in metrics.json: arm1 ... armK."""
+    return tuple(f"arm{i + 1}" for i in range(k))
+
+
 def _axes(v) -> dict:
     return {a: float(x) for a, x in zip(AXES, v)}
 
@@ -23,7 +28,11 @@ def run_metrics(sc: Scenario, r: RunResult, torque_limits) -> dict:
     w0, w1 = sc.window
     win = (t >= w0) & (t < w1)  # the push acts for t < push_end
     e = r.error[win]
-    lim = np.concatenate([np.asarray(torque_limits[0], float), np.asarray(torque_limits[1], float)])
+    lims = [np.asarray(x, float) for x in torque_limits]
+    lim = np.concatenate(lims)
+    arms = arm_labels(len(lims))
+    offs = np.cumsum([0] + [len(x) for x in lims])
+    per_arm = [slice(a, b) for a, b in zip(offs[:-1], offs[1:])]
     ratio = np.abs(r.torque) / lim
     applied_ratio = np.abs(r.applied) / lim
     k_push = min(int(round(sc.push_start / (t[1] - t[0]))), len(t) - 1)
@@ -37,9 +46,8 @@ def run_metrics(sc: Scenario, r: RunResult, torque_limits) -> dict:
         # NaN alpha (infeasible ticks) is left out of the statistics and counted
         "alpha": {"min": float(np.nanmin(a)), "mean": float(np.nanmean(a)), "max": float(np.nanmax(a)),
                   "infeasible_ticks": int(np.isnan(a).sum())},
-        "max_torque_ratio": {"arm1": float(ratio[:, :7].max()), "arm2": float(ratio[:, 7:].max())},
-        "max_applied_torque_ratio": {"arm1": float(applied_ratio[:, :7].max()),
-                                     "arm2": float(applied_ratio[:, 7:].max())},
+        "max_torque_ratio": {a: float(ratio[:, s].max()) for a, s in zip(arms, per_arm)},
+        "max_applied_torque_ratio": {a: float(applied_ratio[:, s].max()) for a, s in zip(arms, per_arm)},
         # largest commanded excess over a limit [N*m] (0: within; ~1e-15: at the bound, roundoff)
         "max_torque_excess_Nm": float(max(np.max(np.abs(r.torque) - lim), 0.0)),
         "saturated_ticks": int(np.sum(np.any(ratio > 1.0 + 1e-9, axis=1))),
@@ -47,12 +55,12 @@ def run_metrics(sc: Scenario, r: RunResult, torque_limits) -> dict:
             arm: {"force": np.max(np.abs(r.internal[:, i, :3]), axis=0).tolist(),
                   "torque": np.max(np.abs(r.internal[:, i, 3:]), axis=0).tolist(),
                   "frame": "object axes"}
-            for i, arm in enumerate(("arm1", "arm2"))},
+            for i, arm in enumerate(arms)},
         "max_internal_measured": {
             arm: {"force": np.max(np.abs(r.internal_measured[:, i, :3]), axis=0).tolist(),
                   "torque": np.max(np.abs(r.internal_measured[:, i, 3:]), axis=0).tolist(),
                   "frame": "object axes"}
-            for i, arm in enumerate(("arm1", "arm2"))},
+            for i, arm in enumerate(arms)},
         "internal_steady_state": internal_agreement(sc, r),
         "allocation_not_optimal_ticks": int(r.status.sum()),
         "wall_time_s": r.wall_time_s,
@@ -107,7 +115,7 @@ def internal_agreement(sc: Scenario, r: RunResult) -> dict:
     out = {"window_s": [float(t1 - STEADY_S), float(t1)], "frame": "object axes", "arms": {}}
     scale = max(float(np.max(np.abs(pred))), 1e-300)
     worst = 0.0
-    for i, arm in enumerate(("arm1", "arm2")):
+    for i, arm in enumerate(arm_labels(pred.shape[0])):
         entry = {"measured": {"force": meas[i, :3].tolist(), "torque": meas[i, 3:].tolist()},
                  "predicted": {"force": pred[i, :3].tolist(), "torque": pred[i, 3:].tolist()}}
         for part, s in (("force", slice(0, 3)), ("torque", slice(3, 6))):

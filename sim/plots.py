@@ -195,8 +195,9 @@ def internal(sc, results, path) -> dict:
     """Internal wrench of each arm (object axes) against the limit, the components the limit bounds:
     the allocator's prediction (run style) and the welds' measured wrench (dotted)."""
     lim = sc.internal_limit
-    comps = [(0, 2, "arm1 f_z [N]"), (0, 4, "arm1 m_y [N m]"), (1, 2, "arm2 f_z [N]"), (1, 4, "arm2 m_y [N m]")]
-    fig, axs = plt.subplots(2, 2, figsize=(10, 5.5), sharex=True)
+    k = results[0].internal.shape[1]  # one row of panels per arm
+    comps = [(a, c, f"arm{a + 1} {what}") for a in range(k) for c, what in ((2, "f_z [N]"), (4, "m_y [N m]"))]
+    fig, axs = plt.subplots(k, 2, figsize=(10, 2.75 * k), sharex=True, squeeze=False)
     for ax, (arm, c, label) in zip(axs.ravel(), comps):
         _shade(ax, sc)
         for r in results:

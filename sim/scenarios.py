@@ -19,6 +19,14 @@ Scenarios (``SCENARIOS``):
 * ``fragile``: an internal-wrench limit on the rod, |f_z| <= 18 N and |m_y| <= 8 N*m
   per arm (object axes); without compensation the push itself loads 11.8 N / 2.9 N*m,
   full compensation 25 N / 12.5 N*m. Runs analytic, qp.
+* ``plate``: K = 3, three iiwa14 hold a 0.4 x 0.4 x 0.01 m aluminium plate (placed by
+  sim/scene.py's rule); ``paper``'s push on arm-1, arm-2 and arm-3 share the
+  compensation. Runs none, analytic, qp.
+
+Every scenario runs on any team of library robots (``get(name, robots)``,
+``coopload simulate --robots``): ``for_team`` gives it the team's ratings and, where
+a robot is weaker than the iiwa14, a smaller push (and ``limits`` its own derated
+joint). The loop is the same for every K and every robot.
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ import numpy as np
 
 from .controller import Controller, Gains
 from .observer import MomentumObserver
-from .scene import RATINGS, Scene, SceneConfig
+from .scene import PAPER_TEAM, RATINGS, Scene, SceneConfig, SceneError
 from .weld import WeldProbe, grasp_wrenches, internal_object_axes
 
 PUSH_FORCE = (0.0, 0.0, 25.0)  # [N], world axes
@@ -59,11 +67,27 @@ class Scenario:
     push_end: float = 90.0
     push_force: tuple = PUSH_FORCE
     push_at: str = "flange"  # "flange" (told to the controller) or "link4" (observed)
-    torque_limits: tuple = (RATINGS, RATINGS)
+    torque_limits: tuple | None = (RATINGS, RATINGS)  # per arm [N*m]; None: the robots' ratings
     internal_limit: tuple | None = None  # ((fx, fy, fz), (tx, ty, tz)) object axes
+    robots: tuple = PAPER_TEAM  # library robot per arm (sim/scene.py places any team)
+    scene_kw: dict = field(default_factory=dict)  # SceneConfig fields of the held object (plate: size, grasps)
+    derate: bool = False  # limits: derate the joint the compensation loads most (``for_team``)
+    push_scale: float = 1.0  # the push and internal limits relative to the paper's (``for_team``)
     observer_gain: float = 50.0  # [1/s]
     t_move: float = 8.0  # start -> goal min-jerk duration [s]
     gains: Gains = field(default_factory=Gains)
+
+    def scene_config(self) -> SceneConfig:
+        """The scene this scenario runs on: its robots, their limits and its object."""
+        return SceneConfig(robots=tuple(self.robots), torque_limits=self.torque_limits, **self.scene_kw)
+
+    def simulation(self, run: RunSpec, solver: str = "daqp", **kw) -> "Simulation":
+        """One run of this scenario (a scenario with its own scene returns its own Simulation)."""
+        return Simulation(self, run, solver=solver, **kw)
+
+    def report(self, sims: list, results: list, out: str) -> tuple[dict, dict]:
+        """Scenario-specific (metrics, figures) for metrics.json beside the common ones; none here."""
+        return {}, {}
 
     @property
     def window(self) -> tuple[float, float]:
@@ -78,7 +102,8 @@ class Scenario:
                                     if self.push_at == "link4" else "arm1/flange"),
                      "controller_told": self.push_at == "flange"},
             "window_s": list(self.window),
-            "torque_limits_Nm": {"arm1": list(self.torque_limits[0]), "arm2": list(self.torque_limits[1])},
+            "robots": list(self.robots), "push_scale": self.push_scale,
+            "torque_limits_Nm": {f"arm{i + 1}": list(lim) for i, lim in enumerate(self.torque_limits or ())},
             "internal_limit": (None if self.internal_limit is None else
                                {"force_N": list(self.internal_limit[0]), "torque_Nm": list(self.internal_limit[1]),
                                 "frame": "object axes"}),
@@ -90,7 +115,7 @@ class Scenario:
                     "mass_kg": scene_cfg.rod_mass, "weight_N": scene_cfg.rod_mass * 9.81,
                     "inertia_kg_m2": scene_cfg.rod_inertia.tolist()},
             "grasps_object_frame_m": scene_cfg.grasp_points().tolist(),
-            "bases_m": [list(b) for b in scene_cfg.base_positions],
+            "bases_m": [list(b) for b in (scene_cfg.base_positions or ())],  # the run fills in the resolved ones
             "tool_mass_kg": 0.0,
         }
 
@@ -106,7 +131,22 @@ LIMITS_VALUE = 7.0  # [N*m] derated from 110: the push alone needs ~3, full comp
 FRAGILE_LIMIT = ((np.inf, np.inf, 18.0), (np.inf, 8.0, np.inf))  # [N], [N*m], object axes
 
 
+_REGISTERED: dict = {}  # name -> factory() of a Scenario defined in its own module (see register)
+
+
+def register(name: str, factory) -> None:
+    """Add a scenario made by ``factory()`` (e.g. one with its own scene and Simulation subclass)."""
+    global SCENARIOS
+    _REGISTERED[name] = factory
+    if name not in SCENARIOS:
+        SCENARIOS = SCENARIOS + (name,)
+
+
 def scenarios() -> dict[str, Scenario]:
+    return _builtin() | {name: f() for name, f in _REGISTERED.items()}
+
+
+def _builtin() -> dict[str, Scenario]:
     both = [RunSpec("none", "analytic", 0.0), RunSpec("analytic", "analytic", 1.0), RunSpec("qp", "qp")]
     return {
         "paper": Scenario("paper", "25 N +z at arm-1's end effector, t = 35-90 s; the controller is told "
@@ -116,12 +156,113 @@ def scenarios() -> dict[str, Scenario]:
         "limits": Scenario("limits", f"arm-2 joint {LIMITS_JOINT + 1} derated to {LIMITS_VALUE} N m in the "
                            "allocator and in MuJoCo, below what full compensation needs.",
                            [RunSpec("analytic", "analytic", 1.0), RunSpec("qp", "qp")],
-                           torque_limits=_derated(LIMITS_JOINT, LIMITS_VALUE)),
+                           torque_limits=_derated(LIMITS_JOINT, LIMITS_VALUE), derate=True),
         "fragile": Scenario("fragile", "internal-wrench limit on the rod (object axes): |f_z| <= 18 N, "
                             "|m_y| <= 8 N m per arm; full compensation loads 25 N and 12.5 N m (arm-2).",
                             [RunSpec("analytic", "analytic", 1.0), RunSpec("qp", "qp")],
                             internal_limit=FRAGILE_LIMIT),
+        "plate": Scenario("plate", "three arms hold an aluminium plate; 25 N +z at arm-1's end effector, "
+                          "t = 35-90 s, told to the controller; arm-2 and arm-3 share the compensation.", both,
+                          torque_limits=None, robots=PLATE_TEAM, scene_kw=dict(PLATE)),
     }
+
+
+# K = 3: a 0.4 x 0.4 x 0.01 m aluminium plate (4.32 kg), grasped near three edge midpoints
+PLATE_TEAM = ("iiwa14", "iiwa14", "iiwa14")
+PLATE = {"rod_size": (0.4, 0.4, 0.01), "rod_density": 2700.0,
+         "grasps": ((-0.18, 0.0, 0.0), (0.18, -0.1, 0.0), (0.18, 0.1, 0.0))}
+LOAD_FRACTION = 0.6  # for_team: full compensation may load a joint to this fraction of its rating
+
+
+def quasi_static_torques(scene: Scene, push) -> tuple[list, list, list]:
+    """Every arm's joint torques [N*m] at the goal pose, the object held still (gravity only):
+    holding alone, with ``push`` (N, world) at arm-1's flange uncompensated (alpha = 0), and fully
+    compensated (alpha = 1) by the other arms, from the analytic allocation."""
+    import pinocchio as pin
+
+    from allocator import Allocator, ArmConfig
+
+    cfg = scene.cfg
+    com = np.asarray(cfg.com_goal, dtype=float)
+    jacs, biases, grasps = [], [], []
+    for arm, q in zip(scene.arms, scene.configuration(com)):
+        jacs.append(pin.computeFrameJacobian(arm.model, arm.data, q, arm.frame, pin.LOCAL_WORLD_ALIGNED).copy())
+        biases.append(pin.computeGeneralizedGravity(arm.model, arm.data, q).copy())
+        pin.framesForwardKinematics(arm.model, arm.data, q)
+        grasps.append(arm.data.oMf[arm.frame].translation + arm.base - com)
+    alloc = Allocator([ArmConfig(name=a.name, compensates=i > 0, n_joints=a.model.nv)
+                       for i, a in enumerate(scene.arms)], method="analytic")
+    f_o = np.array([0.0, 0.0, scene.rod_mass * 9.81, 0.0, 0.0, 0.0])
+    k = len(scene.arms)
+    f_ext = np.zeros((k, 6))
+    f_ext[0, :3] = push
+    grasps = np.array(grasps)
+
+    def tau(f, alpha):
+        res = alloc.allocate(f_o, grasps, f, jacs, biases, np.eye(3), alpha=alpha)
+        return [np.asarray(t, dtype=float) for t in res.torques]
+    return tau(np.zeros((k, 6)), 0.0), tau(f_ext, 0.0), tau(f_ext, 1.0)
+
+
+def for_team(sc: Scenario, robots=None) -> Scenario:
+    """``sc`` for a team of robots (default: its own), with the team's limits and a push it can take.
+
+    The paper team (two iiwa14) keeps the paper's numbers. Any other team:
+
+    * torque limits: each robot's ratings;
+    * push: 25 N, or less when full compensation at the goal pose (quasi-static, gravity included)
+      would load a joint of any arm beyond LOAD_FRACTION of its rating: then the push is scaled by
+      the largest factor (``push_scale``) that keeps every joint within it; an internal-wrench
+      limit (``fragile``) is scaled by the same factor;
+    * ``limits`` (``derate``): arm-2's joint that full compensation loads most (relative to its
+      rating) is derated to halfway between what it carries without and with full compensation.
+    """
+    robots = tuple(sc.robots if robots is None else robots)
+    if type(sc) is not Scenario and robots != tuple(sc.robots):
+        raise SceneError(f"robots: scenario {sc.name!r} runs only on its own scene ({', '.join(sc.robots)})")
+    if robots == PAPER_TEAM and tuple(sc.robots) == PAPER_TEAM and sc.torque_limits is not None:
+        return sc
+    sc = replace(sc, robots=robots, torque_limits=None)
+    scene = Scene(sc.scene_config())
+    ratings = [np.asarray(x, dtype=float) for x in scene.cfg.torque_limits]
+    push = np.asarray(sc.push_force, dtype=float)
+    hold, none, full = quasi_static_torques(scene, push)
+
+    def worst(s):
+        return max(float(np.max(np.abs(h + s * (t - h)) / r)) for taus in (none, full)
+                   for h, t, r in zip(hold, taus, ratings))
+    if max(float(np.max(np.abs(h) / r)) for h, r in zip(hold, ratings)) > LOAD_FRACTION:
+        raise SceneError(f"robots: holding the object alone loads a joint beyond {LOAD_FRACTION:.0%} of its rating")
+    scale = 1.0
+    if worst(1.0) > LOAD_FRACTION:
+        lo, hi = 0.0, 1.0
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if worst(mid) <= LOAD_FRACTION else (lo, mid)
+        scale = float(np.floor(lo * 100) / 100)  # a round push: 0.01 of the paper's steps
+    limits = [tuple(float(x) for x in r) for r in ratings]
+    internal = sc.internal_limit
+    if internal is not None and scale != 1.0:
+        internal = tuple(tuple(v * scale for v in part) for part in internal)
+    description = sc.description
+    if sc.derate:
+        a = 1 if len(ratings) > 1 else 0
+        t_none = np.abs(hold[a] + scale * (none[a] - hold[a]))
+        t_full = np.abs(hold[a] + scale * (full[a] - hold[a]))
+        j = int(np.argmax((t_full - t_none) / ratings[a]))
+        value = float(np.round(0.5 * (t_none[j] + t_full[j]), 2))
+        lim = list(limits[a])
+        lim[j] = value
+        limits[a] = tuple(lim)
+        description = (f"arm-{a + 1} joint {j + 1} derated from {ratings[a][j]:g} to {value:g} N m in the "
+                       f"allocator and in MuJoCo: without compensation it carries {t_none[j]:.2f}, with full "
+                       f"compensation {t_full[j]:.2f} N m.")
+    if scale != 1.0:
+        description += (f" For {', '.join(robots)}: the push is {scale:g} x the paper's "
+                        f"({np.linalg.norm(push) * scale:g} N)" + (", the internal limits likewise" if internal else "")
+                        + f", so that full compensation keeps every joint within {LOAD_FRACTION:.0%} of its rating.")
+    return replace(sc, torque_limits=tuple(limits), push_force=tuple(float(x) for x in scale * push),
+                   internal_limit=internal, push_scale=scale, description=description)
 
 
 SCENARIOS = tuple(scenarios())
@@ -158,21 +299,39 @@ class Simulation:
         self.scenario = scenario
         self.run = run
         self.compiled = compiled
-        cfg = SceneConfig(torque_limits=scenario.torque_limits)
-        self.scene = scene if scene is not None else Scene(cfg)
+        self.scene = scene if scene is not None else Scene(scenario.scene_config())
         self.ctrl = Controller(self.scene, method=run.method, alpha=run.alpha, solver=solver,
                                gains=scenario.gains, t_move=scenario.t_move,
                                internal_limit=scenario.internal_limit, compiled=compiled)
         m = self.scene.model
         self.flange_site = m.site("arm1/flange").id
-        self.push_body = m.body(LINK_PUSH_BODY).id if scenario.push_at == "link4" else self.scene.link7[0]
+        self.link_point = np.array(LINK_PUSH_POINT)
+        if scenario.push_at == "link4":
+            self.push_body, self.link_point = self.elbow()
+        else:
+            self.push_body = self.scene.flange_bodies[0]
         self.observer = (MomentumObserver(self.scene.arms[0].model, scenario.observer_gain, m.opt.timestep)
                          if scenario.push_at == "link4" else None)
+
+    def grasp_reader(self, n_ticks: int):
+        """What the loop calls after every step to read the grasps' wrenches on the object, ``read(out)``
+        with out (K, 6) (sim/weld.py's format), and ``read.check_rows()`` after the run: the weld probe."""
+        s = self.scene
+        return WeldProbe(s.model, s.data, s.weld, s.rod_body, s.rod_dadr).reader(compiled=self.compiled)
+
+    def elbow(self) -> tuple[int, np.ndarray]:
+        """Where ``link`` pushes arm-1: the iiwa14's link 4 at LINK_PUSH_POINT; another robot's body of
+        its middle joint (joint 4 of 7, 3 of 6: the elbow) at that body's origin."""
+        m, arm = self.scene.model, self.scene.arms[0]
+        if arm.robot == "iiwa14":
+            return m.body(LINK_PUSH_BODY).id, np.array(LINK_PUSH_POINT)
+        joint = self.scene.layout.specs[0].joints[(arm.model.nv - 1) // 2]
+        return int(m.jnt_bodyid[m.joint(f"{arm.name}/{joint}").id]), np.zeros(3)
 
     def push_point(self, d) -> np.ndarray:
         if self.scenario.push_at == "link4":
             b = self.push_body
-            return d.xpos[b] + d.xmat[b].reshape(3, 3) @ np.array(LINK_PUSH_POINT)
+            return d.xpos[b] + d.xmat[b].reshape(3, 3) @ self.link_point
         return d.site_xpos[self.flange_site].copy()
 
     def execute(self, duration: float | None = None, progress=None, render=None) -> RunResult:
@@ -219,7 +378,7 @@ class Simulation:
         if q_all is None or dq_all is None:
             q_all = dq_all = None  # not adjacent: the controller stacks them
         qfrc_act = d.qfrc_actuator
-        read_welds = WeldProbe(m, d, scene.weld, rb, rd).reader(compiled=self.compiled)
+        read_welds = self.grasp_reader(n)
         s1 = slice(a1.dadr, a1.dadr + nj[0])
 
         # the loop writes each record straight into its row; err, alpha and status go to lists
@@ -239,7 +398,7 @@ class Simulation:
         xfrc_row, xipos_b = d.xfrc_applied[push_body], d.xipos[push_body]
         push_site = site_xpos[self.flange_site]
         link_pos, link_rot = d.xpos[push_body], d.xmat[push_body].reshape(3, 3)
-        link_point = np.array(LINK_PUSH_POINT)
+        link_point = self.link_point
         t_on, t_off = sc.push_start, sc.push_end
         f_tell = np.zeros((k_arms, 6))
         f_tell_push = f_tell.copy()
@@ -321,13 +480,19 @@ def _view(a: np.ndarray, idx: np.ndarray):
     return None
 
 
-def get(name: str) -> Scenario:
+def get(name: str, robots=None) -> Scenario:
+    """Scenario ``name``, for ``robots`` (a team, one library robot per arm; default: its own), see
+    ``for_team``. Raises KeyError for an unknown name, SceneError for a team it cannot take."""
     all_ = scenarios()
     if name not in all_:
         raise KeyError(name)
-    return all_[name]
+    return for_team(all_[name], robots)
 
 
 def shortened(sc: Scenario, push_start: float, push_end: float, duration: float) -> Scenario:
     """The same scenario on a shorter timeline (for tests and quick looks)."""
     return replace(sc, push_start=push_start, push_end=push_end, duration=duration)
+
+
+# scenarios in their own modules subclass Simulation: imported once this module is complete
+from . import squeeze as _squeeze  # noqa: E402,F401  (registers "squeeze")

@@ -77,7 +77,7 @@ def test_base_pose_and_tool_offset(mj):
 
     def potential(qq):
         pin.centerOfMass(model, data, qq)
-        com_world = base.act(data.com[0])
+        com_world = data.com[0]  # the model carries its base pose
         return -data.mass[0] * (np.array([0, 0, -9.81]) @ com_world)  # moving links only
 
     grad = np.array([(potential(q + e) - potential(q - e)) / (2 * eps) for e in np.eye(7) * eps])
@@ -105,3 +105,40 @@ def test_robot_arm_request_takes_grasp_from_forward_kinematics():
         f = np.array(arm.wrench.force + arm.wrench.torque)
         np.testing.assert_allclose(arm.torque, st.jacobian.T @ f + st.bias, atol=1e-9)
     assert res.alpha == pytest.approx(1.0)
+
+
+def test_the_hot_path_state_is_the_full_state():
+    """``jacobian_bias_position`` (the service's per-tick call: a kept view of the grasp frame's
+    translation, RNEA at zero acceleration) gives ``state``'s J, b and position, and those match a
+    fresh Pinocchio computation, for every bundled robot on a rotated base with a tool and its
+    mass; the returned arrays are copies that later calls leave alone."""
+    from allocator.library import bundled
+
+    rng = np.random.default_rng(3)
+    checked = 0
+    for name in bundled():
+        base = pose_matrix([0.3, -0.2, 0.1], [np.cos(0.4), 0.0, np.sin(0.4), 0.0])
+        tool = pose_matrix([0.0, 0.02, 0.1], [1.0, 0.0, 0.0, 0.0])
+        kin = ArmKinematics(name, base, tool, tool_mass=0.8, tool_com=[0.0, 0.0, 0.05])
+        ref_data = kin.model.createData()
+        lo, hi = kin.model.lowerPositionLimit, kin.model.upperPositionLimit
+        first = None
+        for _ in range(5):
+            q, dq = rng.uniform(np.maximum(lo, -3), np.minimum(hi, 3)), rng.uniform(-1, 1, kin.n)
+            jac, bias, pos = kin.jacobian_bias_position(q, dq)
+            st = kin.state(q, dq)
+            assert jac.flags.c_contiguous and jac.shape == (6, kin.n)
+            np.testing.assert_array_equal(jac, st.jacobian)
+            np.testing.assert_array_equal(bias, st.bias)
+            np.testing.assert_array_equal(pos, st.position)
+            J = pin.computeFrameJacobian(kin.model, ref_data, q, kin.frame, pin.LOCAL_WORLD_ALIGNED)
+            np.testing.assert_allclose(jac, J, atol=1e-12)
+            np.testing.assert_allclose(bias, pin.nonLinearEffects(kin.model, ref_data, q, dq), atol=1e-10)
+            np.testing.assert_allclose(pos, ref_data.oMf[kin.frame].translation, atol=1e-12)
+            np.testing.assert_allclose(st.rotation, ref_data.oMf[kin.frame].rotation, atol=1e-12)
+            if first is None:
+                first = (q, pos.copy(), pos)
+            checked += 1
+        np.testing.assert_array_equal(first[2], first[1])  # not a view: later ticks did not move it
+        np.testing.assert_array_equal(kin.jacobian_bias_position(first[0])[2], first[1])  # dq = None: at rest
+    assert checked == 5 * len(bundled()) == 35

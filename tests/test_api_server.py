@@ -69,7 +69,7 @@ def test_real_server_over_http(server):
         assert body["status"] == "optimal" and 0 < body["alpha"] < 1
         cmp = c.post("/v1/compare", json=k2_request(), headers=auth).json()
         assert cmp["differences"]["alpha"]["qp"] == pytest.approx(body["alpha"])
-        assert [s["name"] for s in c.get("/v1/robots", headers=auth).json()["robots"]] == ["iiwa14"]
+        assert [s["name"] for s in c.get("/v1/robots", headers=auth).json()["robots"]][0] == "iiwa14"
 
         bad = c.post("/v1/allocate", content=b'{"arms": [{"grasp": [NaN, 0, 0]}]}', headers=auth)
         assert bad.status_code == 422

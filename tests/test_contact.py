@@ -287,7 +287,9 @@ def test_alpha_with_contact_cones_matches_an_independent_lp(solver):
         p, rot, specs = _scene(seed)
         k = len(p["grasps"])
         arms = [ArmConfig(f"arm{i + 1}", p["comp"][i], 7, tuple(p["tau_max"][i])) for i in range(k)]
-        limits = [ContactWrenchCone(i, f"arm{i + 1}", s, force_scale=10.0) for i, s in enumerate(specs) if s]
+        # plain cone rows (no rest grip, no pressing): the rows alone against the LP
+        limits = [ContactWrenchCone(i, f"arm{i + 1}", s, force_scale=10.0, rest_grip=False)
+                  for i, s in enumerate(specs) if s]
         # cold starts: the two paths then see the same solver state
         alloc = Allocator(arms, solver=solver, limits=limits, warm_start=False)
         args = (p["fo"], p["grasps"], p["dist"], p["J"], p["b"], rot)

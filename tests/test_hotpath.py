@@ -35,7 +35,7 @@ def _close(a, b, what, scale=None):
 
 @pytest.fixture(scope="module")
 def problems():
-    return family.generate(per_regime=4, seed=7)["problems"]
+    return family.generate(per_regime=4, seed=7, regimes=family.RIGID_REGIMES)["problems"]
 
 
 def _pair(p, cls, **kw):

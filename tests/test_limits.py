@@ -284,3 +284,71 @@ def test_constant_rows_are_read_once_by_the_compiled_path():
     assert all(r.status == want.status and r.alpha == pytest.approx(want.alpha, abs=1e-12) for r in results)
     asked = CountedBox.calls - 1  # build() above asked once more
     assert asked == (1 if alloc._kernel is not None else 10)
+
+
+class RestingPlate(Limit):
+    """A kind defined here alone, with every contact-era attribute: arm i's total wrench pushes the
+    object along its object-axes normal n by at least ``minimum`` [N] (value = n . f >= minimum), at
+    rest too (holds_at_rest); outside C the arm may press harder along n (press); the rows are fixed
+    to the object (object_rows), so the compiled path forms them itself."""
+
+    holds_at_rest = True
+
+    def __init__(self, arm: int, name: str, normal, minimum: float):
+        super().__init__(arm, [f"{name}.plate"], [minimum], [np.inf], [10.0])
+        n = np.asarray(normal, float) / np.linalg.norm(normal)
+        self.object_rows = np.concatenate([n, np.zeros(3)])[None]
+        self.press = 2.0 * np.concatenate([n, np.zeros(3)])
+        self.calls = 0
+
+    def compute_rows(self, tick: Tick) -> LimitRows:
+        self.calls += 1
+        w = np.zeros((1, 6))
+        w[0, :3] = self.object_rows[0, :3] @ tick.rotation.T
+        return LimitRows(w, None, w @ tick.disturbances[self.arm])
+
+
+def test_grip_press_and_object_rows_of_a_kind_defined_here():
+    """Two plates squeezing a rod along x: the rest grip meets both minima with the least internal
+    force (an independent closed form: each plate's n . f at the plain share, raised to the minimum
+    by an equal and opposite squeeze), the pushed arm presses, and the kernel equals numpy."""
+    from allocator.native import fastpath
+
+    checked = 0
+    rng = np.random.default_rng(4)
+    for trial in range(12):
+        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        rot *= np.sign(np.linalg.det(rot))
+        a = rng.uniform(0.1, 0.3)
+        grasps = np.array([rot @ [-a, 0, 0], rot @ [a, 0, 0]])
+        fo = rng.normal(0, 10, 6)
+        minimum = rng.uniform(5, 40)
+        plates = lambda: [RestingPlate(0, "arm1", [1, 0, 0], minimum),  # noqa: E731
+                          RestingPlate(1, "arm2", [-1, 0, 0], minimum)]
+        arms = [ArmConfig("arm1", False), ArmConfig("arm2", True)]
+        limits = plates()
+        alloc = Allocator(arms, limits=limits)
+        twin = Allocator(arms, limits=plates())
+        twin._kernel = None
+        assert alloc._kernel is not None or fastpath() is None
+        assert len(alloc.press) == 1 and alloc.grip_limits
+        dist = np.zeros((2, 6))
+        dist[0, :3] = rng.normal(0, 10, 3)
+        res, ref = alloc.allocate(fo, grasps, dist, object_rotation=rot), twin.allocate(fo, grasps, dist,
+                                                                                         object_rotation=rot)
+        assert res.status == ref.status == "optimal"
+        if alloc._kernel is not None:  # the kernel formed the rows from object_rows
+            assert limits[0].calls == limits[1].calls == 0
+        np.testing.assert_allclose(res.wrenches, ref.wrenches, atol=1e-9 * 40)
+        np.testing.assert_allclose(res.grip, ref.grip, atol=1e-9 * 40)
+        # the grip by hand: x = R e_x; plate values at the plain share, squeeze s x / -s x (G F = 0)
+        x = rot[:, 0]
+        plain = weighted_pinv(G_of(grasps), np.ones(12)) @ fo
+        v1, v2 = plain[:3] @ x, -(plain[6:9] @ x)
+        s = max(0.0, minimum - v1, minimum - v2)
+        np.testing.assert_allclose(res.grip.ravel(), np.r_[s * x, 0, 0, 0, -s * x, 0, 0, 0], atol=1e-9 * 40)
+        # every plate row met with the push on (the pushed arm pressing harder when it must)
+        assert (res.wrenches[0, :3] + dist[0, :3]) @ x >= minimum - 1e-7
+        assert -(res.wrenches[1, :3] + dist[1, :3]) @ x >= minimum - 1e-7
+        checked += 1
+    assert checked == 12

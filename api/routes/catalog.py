@@ -1,16 +1,15 @@
-"""GET /v1/solvers and /v1/robots: what the allocator can use."""
+"""GET /v1/solvers: what the allocator can use (the robots are in ``api/routes/robots.py``)."""
 
 from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
 from allocator import service
-from allocator.robot import robot_catalog
 from allocator.solvers import DEFAULT_SOLVER, solver_info
 
 from ..deps import settings
 from ..errors import AUTH_ERRORS
-from ..schemas import RobotsResponse, SolversResponse
+from ..schemas import SolversResponse
 
 router = APIRouter()
 
@@ -22,11 +21,3 @@ async def solvers(request: Request):
     allocator's per-tick arithmetic takes."""
     return SolversResponse(default=DEFAULT_SOLVER, hot_path=settings(request).hot_path, solvers=[
         {**s, "native_time_limit": s["name"] in service.NATIVE_TIME_LIMIT} for s in solver_info()])
-
-
-@router.get("/v1/robots", response_model=RobotsResponse, responses=AUTH_ERRORS, tags=["catalog"],
-            summary="Bundled robot models", operation_id="list_robots")
-async def robots():
-    """Joints (position limits in rad, torque ratings in N*m), frames and end-effector frame of each
-    bundled robot model."""
-    return RobotsResponse(robots=robot_catalog())

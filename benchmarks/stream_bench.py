@@ -1,0 +1,260 @@
+"""Streaming sessions at 1 kHz (prints figures; not a timed test): ``coopload bench stream``.
+
+    .venv/bin/python -m benchmarks.stream_bench [--duration 60] [--spin-us 1500] [--out results]
+
+K = 2 iiwa14 arms (examples/paper_iiwa.json's pose, a slow joint sine on both arms), both
+with momentum observers; arm 1 is pushed (a static 25 N at its grasp, from the 0.2 s mark)
+and the other compensates. One ``coopload serve`` worker on a free loopback port. In one run:
+
+1. ``Session.step`` in process (the same ticks, no network);
+2. the WebSocket session, JSON frames, paced at 1 kHz for ``--duration`` s: each tick sent
+   at its slot (or at once when the previous answer came late; no catch-up burst), its round
+   trip measured at the client; p50, p99, p99.9 and the ticks over the 1 ms deadline;
+3. the same with msgpack frames (a tenth of the duration, at least 2 s);
+4. HTTP per tick: POST /v1/allocate of each tick's equivalent request (its disturbance
+   from the in-process session), sequential on one keep-alive connection;
+5. with ``--spin-us``, parts 2 and 3 again on a server started with COOPLOAD_SESSION_SPIN_US and a
+   client with ``spin_us`` (both busy-poll after each answer instead of sleeping: ``_spin``).
+
+The load average is read before and after each part. Writes stream.md, stream.json and
+stream.png under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import orjson
+
+ROOT = Path(__file__).resolve().parents[1]
+PERIOD = 1e-3  # [s]: the 1 kHz control tick
+DEADLINE_US = 1000.0
+F_PUSH = np.array([0.0, 0.0, 25.0, 0.0, 0.0, 0.0])  # arm 1's disturbance at its grasp [N, N*m]
+F_WRIST = np.array([0.0, 0.0, 16.95, 0.0, 0.0, 0.0])  # each arm's share of the rod's weight [N]
+
+
+def stream_setup(n_ticks: int, period: float = PERIOD, push_from: float = 0.2):
+    """(SessionOpen dict, ticks): the joints on a 0.5 Hz, 0.02 rad sine, tau from inverse dynamics
+    (tau = M ddq + C dq + g + J^T F_wrist - J^T F_ext), the wrist wrench measured."""
+    import pinocchio as pin
+
+    from allocator.robot import ArmKinematics, pose_matrix
+
+    req = json.loads((ROOT / "examples" / "paper_iiwa.json").read_text())
+    arms = [{"name": a["name"], "robot": a["robot"], "base": a["base"]} for a in req["arms"]]
+    spec = {"method": "qp", "solver": "daqp", "observer": {"gain": 50.0, "threshold": 0.5, "release": 0.5},
+            "arms": arms}
+    kins = [ArmKinematics(a["robot"], pose_matrix(a["base"]["position"], a["base"]["orientation"]))
+            for a in req["arms"]]
+    q0 = [np.array(a["q"]) for a in req["arms"]]
+    wrist = {"force": F_WRIST[:3].tolist(), "torque": F_WRIST[3:].tolist()}
+    ticks = []
+    for k in range(n_ticks):
+        t = k * period
+        s, c = np.sin(np.pi * t), np.cos(np.pi * t)
+        per_arm = []
+        for i, (kin, q_0) in enumerate(zip(kins, q0)):
+            q, dq = q_0 + 0.02 * s, np.full(len(q_0), 0.02 * np.pi * c)
+            ddq = np.full(len(q_0), -0.02 * np.pi**2 * s)
+            st = kin.state(q, dq)
+            tau = pin.rnea(kin.model, kin.data, q, dq, ddq) + st.jacobian.T @ F_WRIST
+            if i == 0 and t >= push_from:
+                tau = tau - st.jacobian.T @ F_PUSH
+            per_arm.append({"q": q.tolist(), "dq": dq.tolist(), "tau": tau.tolist(), "wrist_wrench": wrist})
+        ticks.append({"type": "tick", "seq": k, "t": t, "desired_wrench": req["desired_wrench"],
+                      "object_position": req["object_position"], "object_orientation": [1.0, 0.0, 0.0, 0.0],
+                      "arms": per_arm})
+    return spec, ticks
+
+
+def _pct(xs, p) -> float:
+    return float(np.percentile(np.asarray(xs, dtype=float), p)) if len(xs) else float("nan")
+
+
+def _stats(us, extra: dict | None = None) -> dict:
+    us = np.asarray(us, dtype=float)
+    out = {"n": int(len(us)), "p50_us": _pct(us, 50), "p99_us": _pct(us, 99), "p99_9_us": _pct(us, 99.9),
+           "max_us": float(us.max()) if len(us) else float("nan"),
+           "over_1ms": int(np.sum(us > DEADLINE_US)),
+           "over_1ms_fraction": float(np.mean(us > DEADLINE_US)) if len(us) else float("nan")}
+    return out | (extra or {})
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def in_process(spec, ticks) -> tuple[dict, list]:
+    """Session.step on every tick; returns (figures, the equivalent /v1/allocate bodies of some ticks)."""
+    from allocator.session import Session
+
+    s = Session(spec)
+    times, cu, bodies = [], [], []
+    step_every = max(1, len(ticks) // 2000)
+    for k, tick in enumerate(ticks):
+        t0 = time.perf_counter()
+        r = s.step(tick)
+        times.append((time.perf_counter() - t0) * 1e6)
+        cu.append(r.compute_us)
+        if k % step_every == 0:
+            bodies.append(orjson.dumps(s.allocation_request()))
+    return _stats(times[200:]), bodies
+
+
+def _wait_until(t_target: float) -> None:
+    # sleep to ~0.2 ms before the slot, then spin (time.sleep alone overshoots by ~0.1 ms)
+    while True:
+        left = t_target - time.perf_counter()
+        if left <= 0:
+            return
+        if left > 3e-4:
+            time.sleep(left - 2e-4)
+
+
+def websocket(base: str, spec, ticks, encoding: str, token: str | None, spin_us: float = 0.0) -> dict:
+    """One session paced at 1 kHz; round trips at the client."""
+    from coopload.client import Client
+
+    rtt, server, skipped = [], [], 0
+    with Client(base, token=token or "") as c, c.session(spec, encoding=encoding, spin_us=spin_us) as s:
+        for tick in ticks[:200]:  # warm-up (not paced)
+            s.step(tick)
+        t_slot = time.perf_counter()
+        for tick in ticks[200:]:
+            t_slot += PERIOD
+            _wait_until(t_slot)
+            t0 = time.perf_counter()
+            r = s.step(tick)
+            t1 = time.perf_counter()
+            rtt.append((t1 - t0) * 1e6)
+            server.append(r.compute_us)
+            skipped += r.skipped
+            if t1 > t_slot + PERIOD:  # late: the next tick goes now, not in a burst
+                t_slot = t1 - PERIOD
+    return _stats(rtt, {"server_compute_p50_us": _pct(server, 50), "server_compute_p99_us": _pct(server, 99),
+                        "skipped": skipped})
+
+
+def http_per_tick(port: int, bodies: list[bytes], token: str | None) -> dict:
+    headers = {"Content-Type": "application/json"}
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    conn.connect()
+    import socket
+    conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    times = []
+    for i, body in enumerate(bodies):
+        t0 = time.perf_counter()
+        conn.request("POST", "/v1/allocate", body, headers)
+        resp = conn.getresponse()
+        resp.read()
+        if resp.status != 200:
+            raise RuntimeError(f"POST /v1/allocate: {resp.status}")
+        if i >= 50:
+            times.append((time.perf_counter() - t0) * 1e6)
+    conn.close()
+    return _stats(times)
+
+
+def measure_stream(duration: float = 60.0, spin_us: float = 0.0) -> dict:
+    from .api_latency import serve
+    from .report import machine, now
+
+    n = int(round(duration / PERIOD)) + 200
+    spec, ticks = stream_setup(n)
+    res = {"machine": machine(), "date": now(), "duration_s": duration, "period_s": PERIOD,
+           "arms": "K = 2 iiwa14, observers (K_I 50 1/s, threshold 0.5 N m), qp/daqp", "spin_us": spin_us,
+           "parts": {}}
+    parts = res["parts"]
+    load0 = _load()
+    parts["in_process"], bodies = in_process(spec, ticks)
+    parts["in_process"]["load_average"] = [load0, _load()]
+    token = os.environ.get("COOPLOAD_TOKEN") or None
+    # blocking first (the default); with spin_us, the same again with the server and the client busy-polling
+    for spin, suffix in [(0.0, "")] + ([(spin_us, "_spin")] if spin_us > 0 else []):
+        with serve(1, env={"COOPLOAD_SESSION_SPIN_US": f"{spin:g}"}) as port:
+            base = f"http://127.0.0.1:{port}"
+            for enc, share in (("json", 1.0), ("msgpack", 0.1)):
+                m = max(2000, int(round(share * duration / PERIOD)))
+                load0 = _load()
+                name = f"websocket_{enc}{suffix}"
+                parts[name] = websocket(base, spec, ticks[: m + 200], enc, token, spin)
+                parts[name]["load_average"] = [load0, _load()]
+            if not suffix:
+                load0 = _load()
+                parts["http_per_tick"] = http_per_tick(port, bodies, token)
+                parts["http_per_tick"]["load_average"] = [load0, _load()]
+    return res
+
+
+def markdown(res: dict) -> str:
+    lines = [f"# Streaming sessions at 1 kHz ({res['date']})", "",
+             f"{res['arms']}; {res['duration_s']:g} s paced at {1 / res['period_s']:g} Hz (JSON); machine: "
+             f"{res['machine'].get('cpu', '')}, {res['machine'].get('cores', '')} cores. Parts ending in _spin: "
+             f"the server and the client busy-poll {res.get('spin_us', 0):g} µs after each answer "
+             "(COOPLOAD_SESSION_SPIN_US, Client.session(spin_us=...)); the others block between ticks.", "",
+             "| part | ticks | p50 [µs] | p99 [µs] | p99.9 [µs] | max [µs] | over 1 ms | server compute p50 [µs] | "
+             "load average (before → after) |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, p in res["parts"].items():
+        la = p.get("load_average", [[], []])
+        server = p.get("server_compute_p50_us")
+        lines.append(f"| {name} | {p['n']} | {p['p50_us']:.0f} | {p['p99_us']:.0f} | {p['p99_9_us']:.0f} | "
+                     f"{p['max_us']:.0f} | {p['over_1ms']} ({100 * p['over_1ms_fraction']:.2f} %) | "
+                     f"{'' if server is None else f'{server:.0f}'} | {la[0]} → {la[1]} |")
+    lines += ["", "Targets on a quiet machine (WebSocket round trip): p50 ≤ 250 µs, p99 ≤ 600 µs, ≤ 0.1 % of "
+              "ticks over 1 ms. in_process: Session.step alone; http_per_tick: POST /v1/allocate of each tick's "
+              "equivalent request on one keep-alive connection.", ""]
+    return "\n".join(lines)
+
+
+def plot(res: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    names = list(res["parts"])
+    for key, label in (("p50_us", "p50"), ("p99_us", "p99"), ("p99_9_us", "p99.9")):
+        ax.plot(names, [res["parts"][n][key] for n in names], marker="o", label=label)
+    ax.axhline(DEADLINE_US, color="r", ls="--", lw=1, label="1 ms deadline")
+    ax.set_yscale("log")
+    ax.set_ylabel("latency [µs]")
+    la = res["parts"].get("websocket_json", {}).get("load_average", [[None], [None]])
+    ax.set_title(f"streaming sessions at 1 kHz, {res['date']}, load average {la[0][0]} → {la[1][0]}", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
+def write(res: dict, out: Path) -> None:
+    from .report import write_json
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "stream.md").write_text(markdown(res))
+    write_json(out / "stream.json", res)
+    plot(res, out / "stream.png")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="Seconds of 1 kHz JSON ticks (default 60).")
+    ap.add_argument("--spin-us", type=float, default=0.0,
+                    help="Also run the WebSocket parts with the server and the client busy-polling this long after "
+                    "each answer [us] (COOPLOAD_SESSION_SPIN_US, Client.session(spin_us=...)); 0 (default): not.")
+    ap.add_argument("--out", type=Path, default=ROOT / "results")
+    a = ap.parse_args(argv)
+    res = measure_stream(a.duration, a.spin_us)
+    write(res, a.out)
+    print(markdown(res))
+
+
+if __name__ == "__main__":
+    main()
