@@ -9,6 +9,8 @@ problems without robots against tests/reference.py.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -168,6 +170,12 @@ def test_casadi_time_limit_is_per_call_not_per_lifetime(problems):
     p = next(q for q in problems if q["regime"] == "torque")
     arms = [ArmConfig(name=f"arm{i + 1}", compensates=bool(p["compensates"][i]), n_joints=7,
                       torque_limit=tuple(p["torque_limit"][i])) for i in range(p["k"])]
-    alloc = Allocator(arms, solver="casadi", time_limit_s=0.005)
+    # a limit no single call comes near, even on a loaded machine, but that the calls' summed time
+    # passes many times over: a lifetime clock would time out part-way
+    limit = 0.05
+    alloc = Allocator(arms, solver="casadi", time_limit_s=limit)
     a = family.tick_arrays(p)
-    assert all(alloc.allocate(*a).status == "optimal" for _ in range(150))
+    t0 = time.perf_counter()
+    statuses = [alloc.allocate(*a).status for _ in range(1000)]
+    assert time.perf_counter() - t0 > 3 * limit  # the lifetime total did pass the limit
+    assert statuses.count("optimal") == 1000
