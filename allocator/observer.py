@@ -63,14 +63,15 @@ class MomentumObserver:
         m, d = self.model, self.data
         q = np.asarray(q, dtype=float)
         dq = np.asarray(dq, dtype=float)
-        grav = pin.computeGeneralizedGravity(m, d, q).copy()
-        p = pin.rnea(m, d, q, self._zero, dq) - grav  # M(q) dq, without forming M
+        grav = pin.computeGeneralizedGravity(m, d, q)  # the binding returns a fresh array
+        p = pin.rnea(m, d, q, self._zero, dq)
+        p -= grav  # M(q) dq, without forming M
         if self.p0 is None:
             self.p0 = p
             return self.r
         step = self.dt if dt is None else dt
-        cor = pin.computeCoriolisMatrix(m, d, q, dq)
-        base = cor.T @ dq - grav
+        base = pin.computeCoriolisMatrix(m, d, q, dq).T.dot(dq)  # C^T dq (.dot: the same gemv as @, less overhead)
+        base -= grav
         if tau is not None:
             base += tau
         if tau_known is not None:

@@ -449,7 +449,7 @@ class Session:
                 wrist = a.commanded
             # the object's torque on the arm, -J^T F_wrist, enters the observer as a known external
             # torque: its residual is then r + J^T F_wrist through r's own filter (see the docstring)
-            tau_coll = a.observer.update(q, dq, x[2], -(jac.T @ wrist), dt=dt)
+            tau_coll = a.observer.update(q, dq, x[2], -(jac.T.dot(wrist)), dt=dt)
             mag = np.abs(tau_coll)
             a.hit = bool((mag >= a.release).any()) if a.hit else bool((mag > a.threshold).any())
             a.disturbance = _isolate(jac, tau_coll) if a.hit else np.zeros(6)
@@ -534,10 +534,10 @@ def _isolate(jac: np.ndarray, tau: np.ndarray) -> np.ndarray:
     (smallest pivot above 1e-6 of the largest: condition number below ~1e12), else least squares
     (the Moore-Penrose solution for a rank-deficient J)."""
     jjt = jac @ jac.T
-    chol, f, info = _dposv(jjt, jac @ tau, lower=0)
+    chol, f, info = _dposv(jjt, jac.dot(tau), lower=0)
     if info == 0:
-        piv = np.abs(np.diag(chol))
-        if piv.min() > 1e-6 * piv.max():
+        piv = chol.diagonal().tolist()  # Cholesky pivots: positive (6 floats: builtins beat ufuncs)
+        if min(piv) > 1e-6 * max(piv):
             return f
     return np.linalg.lstsq(jac.T, tau, rcond=None)[0]
 

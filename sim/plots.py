@@ -244,7 +244,7 @@ def observer(sc, results, path) -> dict | None:
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     files = _save(fig, path)
-    cap = (f"{sc.name}: the momentum observer's residual r (dashed) against the true external joint torque "
+    cap = (f"{sc.name}: the session's collision torque τ_coll (momentum observer, grasp load removed; dashed) against the true external joint torque "
            f"J_c^T f (wide, pale) on arm1's joints 1-4, from 1 s before to 1.5 s after the push starts "
            f"({r.spec.name} run, every tick).")
     return {"files": files, "caption": cap}

@@ -3,7 +3,8 @@
 
 ``coopload simulate link --service URL`` (or ``--local-service``: ``coopload serve`` on a free
 loopback port) runs the scenario's MuJoCo loop here (``sim.scenarios.Simulation.execute``, the
-same loop as every run), and each tick:
+same loop as every run; ``Simulation(...)`` of an observed scenario is a ``SessionSimulation``), and
+each tick:
 
 - the controller computes F_o^d and every arm's null-space posture term (``Controller.compute6``);
 - the tick goes to the session: per arm q, dq, the torque the motors applied over the last step
@@ -12,10 +13,11 @@ same loop as every run), and each tick:
 - the session's observers detect and isolate the collision, its allocation gives each arm's
   torque J^T F + b, and the loop commands that plus the arm's null-space term.
 
-The in-process run (``--session``, or ``session=None`` here) does the same with a ``Session``
-object, so the two runs' metrics agree (JSON carries every float exactly): ``compare_metrics``.
-Unlike ``Simulation`` (whose observer feeds F^ext = (J^T)^+ r to the allocator on every tick),
-the session compensates only while an arm is detected as hit (``threshold``, ``release``).
+The in-process run (plain ``coopload simulate link``, ``--session``, or ``step=None`` here) does
+the same with an ``allocator.session.Session`` object, so the two runs' metrics agree (JSON carries
+every float exactly): ``compare_metrics``. The session compensates only while an arm is detected as
+hit: some |tau_coll,j| above THRESHOLD (scaled by the scenario's ``push_scale``), until all are below
+RELEASE times it.
 """
 
 from __future__ import annotations
@@ -37,14 +39,19 @@ import numpy as np
 
 from .scenarios import Scenario, Simulation
 
-THRESHOLD = 0.5  # [N*m] detection threshold per joint (the link push reaches ~3.3 N*m)
-RELEASE = 0.5
+# [N*m] detection threshold per joint for push_scale 1: the link push reaches ~3.3 N*m on the iiwa14,
+# the residual before it stays below 0.02 N*m (tests/test_sim_observer.py)
+THRESHOLD = 0.5
+RELEASE = 0.5  # a detection ends when every |tau_coll,j| < RELEASE * threshold
 
 
-def session_spec(sim: Simulation, threshold: float = THRESHOLD, release: float = RELEASE,
+def session_spec(sim: Simulation, threshold: float | None = None, release: float = RELEASE,
                  encoding: str = "json", solver: str = "daqp") -> dict:
-    """The SessionOpen of a run: the scene's robots on their bases, the run's method and limits."""
+    """The SessionOpen of a run: the scene's robots on their bases, the run's method and limits
+    (``threshold`` [N*m], None: THRESHOLD times the scenario's push_scale)."""
     sc, run = sim.scenario, sim.run
+    if threshold is None:
+        threshold = THRESHOLD * sc.push_scale
     arms = []
     for a in sim.scene.arms:
         arms.append({"name": a.name, "robot": a.robot,
@@ -69,32 +76,22 @@ class _Answer:
         self.torques, self.alpha, self.status, self.internal = torques, alpha, status, internal
 
 
-class _NoObserver:
-    """Stands in for Simulation's own observer: the session observes."""
-
-    def __init__(self, n: int):
-        self.r = np.zeros(n)
-
-    def update(self, *args, **kw):
-        return self.r
-
-
 class SessionSimulation(Simulation):
     """One run of a scenario with the observer and the allocation in a session.
 
     step: ``callable(tick dict) -> TickResult``: ``Session.step`` or a client session's ``step``
-    (None: an in-process Session made here from ``session_spec``).
+    (None: an in-process Session made here from ``session_spec``). ``Simulation(sc, ...)`` of an
+    observed scenario makes one of these with the defaults.
     """
 
-    def __init__(self, scenario: Scenario, run, step=None, solver: str = "daqp", threshold: float = THRESHOLD,
-                 release: float = RELEASE, **kw):
-        super().__init__(scenario, run, solver=solver, **kw)
+    def __init__(self, scenario: Scenario, run, solver: str = "daqp", scene=None, compiled=None, *, step=None,
+                 threshold: float | None = None, release: float = RELEASE):
+        super().__init__(scenario, run, solver=solver, scene=scene, compiled=compiled)
         self.spec = session_spec(self, threshold, release, solver=solver)
         if step is None:
             from allocator.session import Session
             step = Session(self.spec).step
         self.step = step
-        self.observer = _NoObserver(len(self.scene.arms[0].torque_limit))
         self._law = self.ctrl.compute6
         self.ctrl.compute6 = self._compute
         m = self.scene.model
@@ -137,8 +134,8 @@ class SessionSimulation(Simulation):
 
     def execute(self, duration=None, progress=None, render=None):
         result = super().execute(duration, progress, render)
-        if result.tau_ext_est is not None:
-            result.tau_ext_est = np.array(self.tau_ext)
+        if result.tau_ext_true is not None:
+            result.tau_ext_est = np.array(self.tau_ext).reshape(len(result.t), -1)
         return result
 
 
@@ -191,7 +188,7 @@ def _stats(us) -> dict:
 
 
 def run_sessions(sc: Scenario, service: str | None = None, solver: str = "daqp", token: str | None = None,
-                 threshold: float = THRESHOLD, release: float = RELEASE, encoding: str = "json") -> dict:
+                 threshold: float | None = None, release: float = RELEASE, encoding: str = "json") -> dict:
     """Every run of ``sc`` through a session (on ``service``, or in process when None).
     Returns {"results": [RunResult], "sims": [...], "session": {...}}."""
     results, sims, info = [], [], {}
@@ -202,10 +199,11 @@ def run_sessions(sc: Scenario, service: str | None = None, solver: str = "daqp",
     try:
         for spec in sc.runs:
             if client is None:
-                sim = SessionSimulation(sc, spec, None, solver, threshold, release)
+                sim = SessionSimulation(sc, spec, solver, threshold=threshold, release=release)
                 results.append(sim.execute())
             else:
-                sim = SessionSimulation(sc, spec, lambda tick: None, solver, threshold, release)
+                sim = SessionSimulation(sc, spec, solver, step=lambda tick: None, threshold=threshold,
+                                        release=release)
                 with client.session(dict(sim.spec, encoding=encoding)) as s:
                     sim.step = s.step
                     results.append(sim.execute())
@@ -218,7 +216,8 @@ def run_sessions(sc: Scenario, service: str | None = None, solver: str = "daqp",
             client.close()
     return {"results": results, "sims": sims,
             "session": {"where": service or "in process", "encoding": encoding if service else None,
-                        "threshold_Nm": threshold, "release": release, "runs": info}}
+                        "threshold_Nm": sims[0].spec["observer"]["threshold"] if sims else threshold,
+                        "release": release, "runs": info}}
 
 
 #: Metrics that measure the machine, not the physics (left out of the comparison).
@@ -257,7 +256,7 @@ def compare_metrics(a: dict, b: dict) -> dict:
 
 
 def run(name: str, out: str, service: str | None = None, local: bool = False, runs=None, duration=None,
-        solver: str = "daqp", compare: bool = True, token: str | None = None, threshold: float = THRESHOLD,
+        solver: str = "daqp", compare: bool = True, token: str | None = None, threshold: float | None = None,
         encoding: str = "json", robots=None) -> dict:
     """``coopload simulate NAME --service URL | --local-service | --session``: metrics.json (the runs
     through the session) and, with ``compare``, the in-process Session run and the difference."""

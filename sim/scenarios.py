@@ -10,8 +10,9 @@ Scenarios (``SCENARIOS``):
 * ``paper``: 25 N +z at arm-1's flange, t in [35, 90) s of 120 s; the
   controller is told F_1^ext. Runs none (alpha = 0), analytic (alpha = 1), qp.
 * ``link``: the same push at a point on arm-1's link 4 (the elbow); the
-  controller is not told: a momentum observer estimates tau_ext, mapped to
-  F_1^ext = (J_1^T)^+ tau_ext. Runs none, analytic, qp.
+  controller is not told: the product's streaming ``Session`` (sim/remote.py) observes
+  tau_ext (momentum observer, the weld's force as the wrist F/T reading), detects and
+  isolates the hit, F_1^ext = (J_1^T)^+ tau_coll, and allocates. Runs none, analytic, qp.
 * ``limits``: arm-2 joint 5 (0-based index 4) derated from 110 to 7 N*m, in the
   allocator and in MuJoCo: holding the rod needs ~1 N*m there, the push without
   compensation ~3, full compensation ~11.4. Runs analytic (alpha = 1, the motor
@@ -38,7 +39,6 @@ import mujoco
 import numpy as np
 
 from .controller import Controller, Gains
-from .observer import MomentumObserver
 from .scene import PAPER_TEAM, RATINGS, Scene, SceneConfig, SceneError
 from .weld import WeldProbe, grasp_wrenches, internal_object_axes
 
@@ -151,8 +151,8 @@ def _builtin() -> dict[str, Scenario]:
     return {
         "paper": Scenario("paper", "25 N +z at arm-1's end effector, t = 35-90 s; the controller is told "
                           "F_1^ext (the paper's Fig. 2-3 experiment).", both),
-        "link": Scenario("link", "25 N +z on arm-1's link 4 (elbow); not told: a momentum observer "
-                         "estimates tau_ext, mapped to F_1^ext = (J_1^T)^+ r.", both, push_at="link4"),
+        "link": Scenario("link", "25 N +z on arm-1's link 4 (elbow); not told: the streaming Session's "
+                         "momentum observer detects it, F_1^ext = (J_1^T)^+ tau_coll.", both, push_at="link4"),
         "limits": Scenario("limits", f"arm-2 joint {LIMITS_JOINT + 1} derated to {LIMITS_VALUE} N m in the "
                            "allocator and in MuJoCo, below what full compensation needs.",
                            [RunSpec("analytic", "analytic", 1.0), RunSpec("qp", "qp")],
@@ -284,7 +284,7 @@ class RunResult:
     grasps: np.ndarray  # (n, 2, 3): r_i, COM to grasp point, world axes [m]
     f_ext_used: np.ndarray  # (n, 6): F_1^ext given to the allocator
     tau_ext_true: np.ndarray | None  # (n, 7) J_c^T f on arm-1 (link scenario)
-    tau_ext_est: np.ndarray | None  # (n, 7) observer residual r
+    tau_ext_est: np.ndarray | None  # (n, 7) the session's tau_coll (observer residual, grasp load removed)
     status: np.ndarray  # (n,) True where the allocator's status was not optimal
     wall_time_s: float
     frames: dict = field(default_factory=dict)
@@ -292,7 +292,16 @@ class RunResult:
 
 class Simulation:
     """One run of a scenario on a fresh scene (``compiled``: the controller's law and the weld probe:
-    None compiled when built, False numpy; see ``Controller``)."""
+    None compiled when built, False numpy; see ``Controller``). An observed scenario (``push_at``
+    "link4") is a ``sim.remote.SessionSimulation``: its observer, detection, isolation and
+    allocation are a streaming ``Session``'s, the product's one pipeline."""
+
+    def __new__(cls, scenario: Scenario | None = None, *args, **kw):
+        if cls is Simulation and scenario is not None and scenario.push_at == "link4":
+            from .remote import SessionSimulation
+
+            cls = SessionSimulation
+        return super().__new__(cls)
 
     def __init__(self, scenario: Scenario, run: RunSpec, solver: str = "daqp", scene: Scene | None = None,
                  compiled: bool | None = None):
@@ -310,8 +319,6 @@ class Simulation:
             self.push_body, self.link_point = self.elbow()
         else:
             self.push_body = self.scene.flange_bodies[0]
-        self.observer = (MomentumObserver(self.scene.arms[0].model, scenario.observer_gain, m.opt.timestep)
-                         if scenario.push_at == "link4" else None)
 
     def grasp_reader(self, n_ticks: int):
         """What the loop calls after every step to read the grasps' wrenches on the object, ``read(out)``
@@ -392,7 +399,7 @@ class Simulation:
         rots = np.zeros((n, 3, 3))
         f_used = np.zeros((n, 6)) if link else None  # told: the push itself, filled in after the loop
         tau_true = np.zeros((n, nj[0])) if link else None
-        tau_est = np.zeros((n, nj[0])) if link else None
+        tau_est = None  # link: the session's tau_coll (SessionSimulation.execute)
         jacp = np.zeros((3, m.nv))
         push_body = self.push_body
         xfrc_row, xipos_b = d.xfrc_applied[push_body], d.xipos[push_body]
@@ -403,8 +410,6 @@ class Simulation:
         f_tell = np.zeros((k_arms, 6))
         f_tell_push = f_tell.copy()
         f_tell_push[0, :3] = force
-        tau_ext = [None] * k_arms
-        tau_prev = tau_grasp_prev = None
         step1, step2, compute = mujoco.mj_step1, mujoco.mj_step2, ctrl.compute6
         err_append, alpha_append, status_append = err.append, alpha_l.append, status_l.append
         ctrl_pairs = list(zip(ctrl_views, range(k_arms)))
@@ -425,14 +430,11 @@ class Simulation:
             fl = flanges if flanges is not None else site_xpos[sites]
             g_k = grasps[k]
             if link:
-                r = self.observer.update(qs[0], dqs[0], tau_prev, tau_grasp_prev)
-                tau_est[k] = r
-                tau_ext[0] = r
                 if pushing:
                     mujoco.mj_jac(m, d, jacp, None, p, push_body)
                     tau_true[k] = jacp[:, s1].T @ force
-                res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl, None, tau_ext, q_all, dq_all,
-                                           g_k)
+                # not told: the session (SessionSimulation's compute6) observes and isolates the push
+                res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl, None, None, q_all, dq_all, g_k)
                 f_used[k] = f_ext[0]
             else:
                 res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl,
@@ -447,9 +449,6 @@ class Simulation:
             rots[k] = rot
             internal[k] = res.internal
             step2(m, d)
-            if link:
-                tau_prev = qfrc_act[s1].copy()
-                tau_grasp_prev = d.qfrc_constraint[s1].copy()  # the wrist F/T sensor: J^T F_wrist
             read_welds(weld_q[k])
             torque[k] = ctrl_all if ctrl_all is not None else d.ctrl[acts]
             applied[k] = applied_all if applied_all is not None else qfrc_act[dofs]

@@ -1,4 +1,5 @@
-"""The momentum observer (eqs. 3-4): convergence on a known torque, grasp-load rejection, link push."""
+"""The momentum observer (eqs. 3-4): convergence on a known torque, grasp-load rejection, link push
+(the link scenario observes, detects and isolates through the streaming Session)."""
 
 import mujoco
 import numpy as np
@@ -8,6 +9,7 @@ import pytest
 from allocator.robot import base_model, model_path
 from sim.metrics import run_metrics
 from sim.observer import MomentumObserver
+from sim.remote import SessionSimulation
 from sim.scenarios import Simulation, get, shortened
 
 
@@ -50,6 +52,8 @@ def link_runs():
         sim = Simulation(sc, spec)
         r = sim.execute()
         r.nefc = sim.scene.data.nefc  # constraint rows at the end of the run
+        r.hits = np.array(sim.hits)  # (n, K) the session's detection per tick
+        r.session = isinstance(sim, SessionSimulation)
         out[spec.name] = (r, run_metrics(sc, r, sc.torque_limits))
     return sc, out
 
@@ -80,3 +84,21 @@ def test_observer_driven_compensation_cuts_the_error(link_runs):
     for name in ("analytic", "qp"):
         e = runs[name][1]["max_abs_error"]
         assert none["z"] / e["z"] >= 20 and none["pitch"] / e["pitch"] >= 20
+
+
+def test_link_detects_through_the_session(link_runs):
+    """The in-process link run is a Session run: arm 1 is hit from just after contact to the push's
+    end (3000 ticks), never before it, and arm 2 never (noise below the threshold)."""
+    sc, runs = link_runs
+    checked = 0
+    for name, (r, _) in runs.items():
+        assert r.session, name
+        on = (r.t >= sc.push_start) & (r.t < sc.push_end)
+        assert not r.hits[r.t < sc.push_start].any() and not r.hits[:, 1].any()
+        first = np.flatnonzero(r.hits[:, 0])[0]
+        assert 0 <= r.t[first] - sc.push_start < 0.02  # within one observer time constant
+        assert r.hits[first:, 0][on[first:]].all()  # held until the push ends
+        # while hit, the allocation is given the isolated disturbance; otherwise none
+        assert np.all(r.f_ext_used[~r.hits[:, 0]] == 0) and np.abs(r.f_ext_used[r.hits[:, 0], 2]).max() > 1.0
+        checked += 1
+    assert checked == len(sc.runs) == 3
