@@ -19,7 +19,7 @@ def measure_real_time_factor(scenario: str = "paper", run: str = "qp", duration:
     Setup (scene build, IK) is not timed; the loop is: mj_step1, Pinocchio terms of both
     arms, controller, ``Allocator.allocate``, mj_step2, the weld-force probe, recording.
     """
-    from .scenarios import Simulation, get, shortened
+    from .scenarios import get, shortened
 
     sc = get(scenario)
     if duration is not None and duration != sc.duration:
@@ -28,7 +28,7 @@ def measure_real_time_factor(scenario: str = "paper", run: str = "qp", duration:
     load0 = os.getloadavg()
     walls = []
     for _ in range(repeats):
-        sim = Simulation(sc, spec, solver=solver, compiled=compiled)
+        sim = sc.simulation(spec, solver=solver, compiled=compiled)
         res = sim.execute()
         walls.append(res.wall_time_s)
     best = min(walls)

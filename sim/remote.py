@@ -3,7 +3,7 @@
 
 ``coopload simulate link --service URL`` (or ``--local-service``: ``coopload serve`` on a free
 loopback port) runs the scenario's MuJoCo loop here (``sim.scenarios.Simulation.execute``, the
-same loop as every run; ``Simulation(...)`` of an observed scenario is a ``SessionSimulation``), and
+same loop as every run; ``Scenario.simulation`` of an observed scenario is a ``SessionSimulation``), and
 each tick:
 
 - the controller computes F_o^d and every arm's null-space posture term (``Controller.compute6``);
@@ -80,7 +80,7 @@ class SessionSimulation(Simulation):
     """One run of a scenario with the observer and the allocation in a session.
 
     step: ``callable(tick dict) -> TickResult``: ``Session.step`` or a client session's ``step``
-    (None: an in-process Session made here from ``session_spec``). ``Simulation(sc, ...)`` of an
+    (None: an in-process Session made here from ``session_spec``). ``sc.simulation(...)`` of an
     observed scenario makes one of these with the defaults.
     """
 

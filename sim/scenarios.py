@@ -82,7 +82,12 @@ class Scenario:
         return SceneConfig(robots=tuple(self.robots), torque_limits=self.torque_limits, **self.scene_kw)
 
     def simulation(self, run: RunSpec, solver: str = "daqp", **kw) -> "Simulation":
-        """One run of this scenario (a scenario with its own scene returns its own Simulation)."""
+        """One run of this scenario (a scenario with its own scene returns its own Simulation; an observed
+        one, pushed where the controller is not told, runs its detection and allocation through a Session)."""
+        if self.push_at == "link4":
+            from .remote import SessionSimulation
+
+            return SessionSimulation(self, run, solver=solver, **kw)
         return Simulation(self, run, solver=solver, **kw)
 
     def report(self, sims: list, results: list, out: str) -> tuple[dict, dict]:
@@ -295,13 +300,6 @@ class Simulation:
     None compiled when built, False numpy; see ``Controller``). An observed scenario (``push_at``
     "link4") is a ``sim.remote.SessionSimulation``: its observer, detection, isolation and
     allocation are a streaming ``Session``'s, the product's one pipeline."""
-
-    def __new__(cls, scenario: Scenario | None = None, *args, **kw):
-        if cls is Simulation and scenario is not None and scenario.push_at == "link4":
-            from .remote import SessionSimulation
-
-            cls = SessionSimulation
-        return super().__new__(cls)
 
     def __init__(self, scenario: Scenario, run: RunSpec, solver: str = "daqp", scene: Scene | None = None,
                  compiled: bool | None = None):

@@ -5,7 +5,7 @@ import pytest
 
 from allocator.grasp import grasp_matrix, weighted_inverse
 from sim.metrics import run_metrics
-from sim.scenarios import Simulation, get, shortened
+from sim.scenarios import get, shortened
 from sim.weld import internal_object_axes
 
 PUSH = (10.0, 13.0)  # after the 8 s move; steady state = the last second of the push
@@ -17,7 +17,7 @@ def qp_runs():
     for name in ("paper", "fragile"):
         sc = shortened(get(name), *PUSH, PUSH[1] + 0.1)
         spec = next(r for r in sc.runs if r.name == "qp")
-        r = Simulation(sc, spec).execute()
+        r = sc.simulation(spec).execute()
         out[name] = (sc, r, run_metrics(sc, r, sc.torque_limits))
     return out
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from sim.metrics import run_metrics
-from sim.scenarios import LIMITS_JOINT, Simulation, get, shortened
+from sim.scenarios import LIMITS_JOINT, get, shortened
 
 PUSH = (10.0, 14.0)
 
@@ -13,7 +13,7 @@ def _runs(name):
     sc = shortened(get(name), *PUSH, PUSH[1] + 0.2)
     out = {}
     for spec in sc.runs:
-        r = Simulation(sc, spec).execute()
+        r = sc.simulation(spec).execute()
         out[spec.name] = (r, run_metrics(sc, r, sc.torque_limits))
     return sc, out
 

@@ -10,7 +10,7 @@ from allocator.robot import base_model, model_path
 from sim.metrics import run_metrics
 from sim.observer import MomentumObserver
 from sim.remote import SessionSimulation
-from sim.scenarios import Simulation, get, shortened
+from sim.scenarios import get, shortened
 
 
 def test_observer_converges_on_a_known_injected_torque():
@@ -49,7 +49,7 @@ def link_runs():
     sc = shortened(get("link"), 10.0, 13.0, 13.2)
     out = {}
     for spec in sc.runs:
-        sim = Simulation(sc, spec)
+        sim = sc.simulation(spec)
         r = sim.execute()
         r.nefc = sim.scene.data.nefc  # constraint rows at the end of the run
         r.hits = np.array(sim.hits)  # (n, K) the session's detection per tick

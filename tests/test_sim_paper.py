@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from sim.metrics import run_metrics
-from sim.scenarios import Simulation, get, shortened
+from sim.scenarios import get, shortened
 
 PUSH = (10.0, 13.0)  # after the 8 s move has settled
 DURATION = 13.2
@@ -15,7 +15,7 @@ def paper_runs():
     sc = shortened(get("paper"), *PUSH, DURATION)
     out = {}
     for spec in sc.runs:
-        r = Simulation(sc, spec).execute()
+        r = sc.simulation(spec).execute()
         out[spec.name] = (r, run_metrics(sc, r, sc.torque_limits))
     return sc, out
 

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from coopload.cli import app
 from sim import robots as sim_robots
 from sim.metrics import run_metrics
-from sim.scenarios import LOAD_FRACTION, Simulation, get, shortened
+from sim.scenarios import LOAD_FRACTION, get, shortened
 from sim.scene import BASE_REACH_FRACTIONS, MIN_MARGIN, Scene, SceneConfig, SceneError
 
 PUSH = (10.0, 13.0)
@@ -26,7 +26,7 @@ def _runs(name, robots=None, runs=None):
     out = {}
     for spec in sc.runs:
         if runs is None or spec.name in runs:
-            r = Simulation(sc, spec).execute()
+            r = sc.simulation(spec).execute()
             out[spec.name] = (r, run_metrics(sc, r, sc.torque_limits))
     return sc, out
 

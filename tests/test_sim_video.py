@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from coopload.cli import app
 from sim import video
 from sim.render import RenderUnavailable, make_renderer
-from sim.scenarios import Simulation, get, shortened
+from sim.scenarios import get, shortened
 
 imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg is not installed (coopload[sim])")
 runner = CliRunner()
@@ -21,7 +21,7 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def offscreen():
     sc = shortened(get("paper"), 0.5, 1.5, 2.0)
-    sim = Simulation(sc, sc.runs[0])
+    sim = sc.simulation(sc.runs[0])
     try:
         make_renderer(sim.scene.model, 32, 32).close()
     except RenderUnavailable as exc:
@@ -40,7 +40,7 @@ def test_two_simulated_seconds_give_the_expected_frames_and_overlays(offscreen, 
     vs = video.settings(speedup=1.0, size="160x120")
     results, raws, counts = [], [], []
     for spec in [r for r in sc.runs if r.name in ("analytic", "qp")]:
-        sim = Simulation(sc, spec)
+        sim = sc.simulation(spec)
         raw = str(tmp_path / f".{spec.name}.raw.mp4")
         rec = video.record(sim, raw, vs)
         results.append(sim.execute(render=rec))
