@@ -51,7 +51,7 @@ from typing import Annotated, Literal
 import numpy as np
 import orjson
 from scipy.linalg.lapack import dposv as _dposv
-from pydantic import Field, ValidationError, create_model
+from pydantic import BaseModel, Field, ValidationError, create_model
 from pydantic_core import PydanticCustomError
 
 from . import service
@@ -222,36 +222,26 @@ def _wv(d: dict) -> np.ndarray:
     return np.array(list(d["force"]) + list(d["torque"]), dtype=float)
 
 
-def _errors(exc: ValidationError) -> SessionError:
-    errors = format_validation_error(exc)
-    for e in errors:
-        if e["message"].startswith("Invalid JSON"):
-            e["message"] = f"the frame is not valid JSON ({e['message'][len('Invalid JSON: '):]})"
-    return SessionError(errors)
+def _parse(model: type[BaseModel], data):
+    """A ``model`` from an instance, a dict, or JSON bytes/str; SessionError naming each bad field."""
+    if isinstance(data, model):
+        return data
+    try:
+        if isinstance(data, (bytes, bytearray, str)):
+            return model.model_validate_json(data)
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise SessionError(format_validation_error(exc, document="frame")) from None
 
 
 def parse_open(data) -> SessionOpen:
     """A SessionOpen from a model, a dict, or JSON bytes/str; SessionError naming each bad field."""
-    if isinstance(data, SessionOpen):
-        return data
-    try:
-        if isinstance(data, (bytes, bytearray, str)):
-            return SessionOpen.model_validate_json(data)
-        return SessionOpen.model_validate(data)
-    except ValidationError as exc:
-        raise _errors(exc) from None
+    return _parse(SessionOpen, data)
 
 
 def parse_tick(data) -> SessionTick:
     """A SessionTick from a model, a dict, or JSON bytes/str; SessionError naming each bad field."""
-    if isinstance(data, SessionTick):
-        return data
-    try:
-        if isinstance(data, (bytes, bytearray, str)):
-            return SessionTick.model_validate_json(data)
-        return SessionTick.model_validate(data)
-    except ValidationError as exc:
-        raise _errors(exc) from None
+    return _parse(SessionTick, data)
 
 
 def _joint_count(robot: str, i: int) -> int:
@@ -299,7 +289,7 @@ class Session:
             self.request = AllocationRequest.model_validate(body)
             configs = service.resolve(self.request)[0]
         except ValidationError as exc:
-            raise _errors(exc) from None
+            raise SessionError(format_validation_error(exc, document="frame")) from None
         except service.RequestError as exc:
             raise SessionError([{"field": exc.field, "message": exc.message}]) from None
         # the kinematics objects the service resolved (tool and base folded in)

@@ -38,12 +38,8 @@ def parse_request(body: bytes) -> AllocationRequest:
     try:
         return AllocationRequest.model_validate_json(body)
     except ValidationError as exc:
-        errors = format_validation_error(exc)
-        for e in errors:
-            if e["message"].startswith("Invalid JSON"):
-                e["message"] = (f"the body is not valid JSON ({e['message'][len('Invalid JSON: '):]}); "
-                                "send one allocation request as a JSON object")
-        raise ApiError(422, errors) from None
+        raise ApiError(422, format_validation_error(
+            exc, document="body", hint="; send one allocation request as a JSON object")) from None
 
 
 def handle(body: bytes, run) -> tuple[int, bytes]:

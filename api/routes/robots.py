@@ -62,13 +62,7 @@ def _parse(body: bytes) -> RobotRegistration:
     try:
         return RobotRegistration.model_validate_json(body)
     except ValidationError as exc:
-        errors = format_validation_error(exc)
-        for e in errors:
-            if len(e["field"]) > 200:  # a huge dict key (locked_joints.<name>): name it, shortened
-                e["field"] = f"{e['field'][:200]}... ({len(e['field'])} characters)"
-            if e["message"].startswith("Invalid JSON"):
-                e["message"] = f"the body is not valid JSON ({e['message'][len('Invalid JSON: '):]})"
-        raise ApiError(422, errors) from None
+        raise ApiError(422, format_validation_error(exc, document="body")) from None
 
 
 def _register(reg: RobotRegistration) -> dict:
