@@ -35,8 +35,6 @@ import json
 import math
 import os
 import shutil
-import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -47,6 +45,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from allocator.solvers import DEFAULT_SOLVER
+from api import local
+from api.local import free_port, wait_healthy  # noqa: F401  (the benchmarks' and tests' names)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -119,57 +119,11 @@ def worst_request(solver: str = DEFAULT_SOLVER, variant: str = "infeasible", see
     return req
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _coopload() -> list[str]:
-    exe = Path(sys.executable).with_name("coopload")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "coopload.cli"]
-
-
-def wait_healthy(port: int, timeout: float = 30.0, proc: subprocess.Popen | None = None) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}")
-        try:
-            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=1)
-            conn.request("GET", "/healthz")
-            if conn.getresponse().status == 200:
-                conn.close()
-                return
-        except OSError:
-            pass
-        time.sleep(0.1)
-    raise TimeoutError(f"no /healthz on port {port} after {timeout} s")
-
-
 @contextmanager
 def serve(workers: int = 1, port: int | None = None, env: dict | None = None, args: tuple = ()):
-    """``coopload serve`` on a free loopback port; yields the port, stops it by PID. Its log
-    goes to a temporary file (an unread pipe would fill and block the worker that logs)."""
-    port = port or free_port()
-    with tempfile.TemporaryFile() as errors:
-        proc = subprocess.Popen(_coopload() + ["serve", "--port", str(port), "--workers", str(workers), *args],
-                                cwd=ROOT, env={**os.environ, **(env or {})},
-                                stdout=subprocess.DEVNULL, stderr=errors, start_new_session=True)
-        try:
-            try:
-                wait_healthy(port, proc=proc)
-            except (RuntimeError, TimeoutError) as exc:
-                errors.seek(0)
-                raise RuntimeError(f"{exc}; server log: {errors.read()[-4000:].decode(errors='replace')}") from None
-            yield port
-        finally:
-            os.killpg(proc.pid, signal.SIGTERM)  # the server's process group: its PID
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+    """``api.local.serve`` from the source tree's root (GET /v1/examples reads its examples/)."""
+    with local.serve(workers, port, env, args, cwd=ROOT) as p:
+        yield p
 
 
 def _pct(xs: list[float], p: float) -> float:

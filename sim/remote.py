@@ -25,14 +25,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
-import socket
-import subprocess
-import sys
-import tempfile
 import time
 from contextlib import contextmanager
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -139,46 +133,13 @@ class SessionSimulation(Simulation):
         return result
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def local_service(timeout: float = 60.0):
     """``coopload serve`` on a free loopback port for the duration; yields its base URL."""
-    import httpx
+    from api.local import serve
 
-    port = _free_port()
-    exe = Path(sys.executable).with_name("coopload")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-c", "from coopload.cli import main; main()"]
-    with tempfile.TemporaryFile() as log:
-        proc = subprocess.Popen(cmd + ["serve", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=log,
-                                start_new_session=True)
-        base = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + timeout
-            while True:
-                if proc.poll() is not None:
-                    log.seek(0)
-                    raise RuntimeError(f"the local service exited: {log.read()[-2000:].decode(errors='replace')}")
-                try:
-                    if httpx.get(f"{base}/healthz", timeout=1, trust_env=False).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"no /healthz from the local service within {timeout:g} s")
-                time.sleep(0.1)
-            yield base
-        finally:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+    with serve(timeout=timeout) as port:
+        yield f"http://127.0.0.1:{port}"
 
 
 def _stats(us) -> dict:
