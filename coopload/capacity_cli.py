@@ -10,10 +10,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-
-def _fail(field: str, message: str):
-    typer.echo(f"error: {field}: {message}", err=True)
-    raise typer.Exit(2)
+from coopload.cli_input import fail, validated
 
 
 def capacity(source: str = typer.Argument(..., help="Capacity request JSON (an allocation request, plus "
@@ -26,33 +23,26 @@ def capacity(source: str = typer.Argument(..., help="Capacity request JSON (an a
              polytope: bool = typer.Option(True, "--polytope/--no-polytope", help="Compute the force polytope.")):
     """How large a disturbance on one arm the others absorb: s_full and s_any per direction [N], the
     binding limits, and the exact polytope of fully compensable forces (JSON on stdout)."""
-    from pydantic import ValidationError
 
     from allocator.capacity import capacity as run
     from allocator.capacity_schema import CapacityRequest
-    from allocator.errors import format_validation_error
     from allocator.service import RequestError
     from coopload.cli import _read_json
 
     data = _read_json(source)
     if not isinstance(data, dict):
-        _fail("(request)", "one capacity request (a JSON object) expected")
+        fail("(request)", "one capacity request (a JSON object) expected")
     if directions is not None:
         data.pop("directions", None)
         data["n_directions"] = directions
     if disturbed is not None:
         data["disturbed"] = int(disturbed) if disturbed.lstrip("-").isdigit() else disturbed
     data["polytope"] = polytope if plot is None else True
-    try:
-        request = CapacityRequest.model_validate(data)
-    except ValidationError as exc:
-        for e in format_validation_error(exc):
-            typer.echo(f"error: {e['field']}: {e['message']}", err=True)
-        raise typer.Exit(2)
+    request = validated(CapacityRequest, data)
     try:
         response = run(request)
     except RequestError as exc:
-        _fail(exc.field, exc.message)
+        fail(exc.field, exc.message)
     if plot is not None:
         plot_capacity(response, plot)
     json.dump(response.model_dump(mode="json"), sys.stdout, indent=2)

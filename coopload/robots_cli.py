@@ -12,6 +12,8 @@ from pathlib import Path
 
 import typer
 
+from coopload.cli_input import fail, validated
+
 robots = typer.Typer(add_completion=False, no_args_is_help=True,
                      help="Bundled and registered robots (URDF/MJCF), kept in the data directory's store.")
 
@@ -20,18 +22,13 @@ _DATA_DIR = typer.Option(None, "--data-dir", help="Data directory (default: COOP
 _URL = typer.Option(None, "--database-url", help="SQLAlchemy database URL of the store (overrides --data-dir).")
 
 
-def _fail(field: str, message: str):
-    typer.echo(f"error: {field}: {message}", err=True)
-    raise typer.Exit(2)
-
-
 def _store(data_dir: str | None, url: str | None):
     from allocator import registry
 
     try:
         return registry.configure(data_dir, url)
     except Exception as exc:  # noqa: BLE001 - a bad URL or an unwritable folder, said in one line
-        _fail("--database-url" if url else "--data-dir", f"cannot open the store: {exc}")
+        fail("--database-url" if url else "--data-dir", f"cannot open the store: {exc}")
 
 
 def _format_of(path: Path, text: str) -> str:
@@ -50,15 +47,15 @@ def _read_description(file: Path) -> str:
         with open(file, "rb") as f:
             data = f.read(MAX_DESCRIPTION_BYTES + 4)  # a BOM, then one byte over the cap
     except OSError as exc:
-        _fail(str(file), f"cannot read: {exc.strerror}")
+        fail(str(file), f"cannot read: {exc.strerror}")
     if data.startswith(b"\xef\xbb\xbf"):
         data = data[3:]
     if len(data) > MAX_DESCRIPTION_BYTES:
-        _fail("description", f"{file} is over {MAX_DESCRIPTION_BYTES} bytes")
+        fail("description", f"{file} is over {MAX_DESCRIPTION_BYTES} bytes")
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        _fail("description", f"{file} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start})")
+        fail("description", f"{file} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start})")
 
 
 @robots.command("add")
@@ -73,11 +70,9 @@ def add(
     data_dir: str | None = _DATA_DIR, database_url: str | None = _URL,
 ):
     """Register a robot from a URDF or MJCF file and print its catalog entry (JSON)."""
-    from pydantic import ValidationError
 
     from allocator import registry
     from allocator.description import DescriptionError
-    from allocator.errors import format_validation_error
     from allocator.robot_schema import RobotRegistration
 
     text = _read_description(file)
@@ -85,33 +80,28 @@ def add(
     for item in lock:
         j, sep, v = item.partition("=")
         if not sep or not j:
-            _fail("--lock", f"{item!r}: expected JOINT=VALUE")
+            fail("--lock", f"{item!r}: expected JOINT=VALUE")
         try:
             locked[j] = float(v)
         except ValueError:
-            _fail(f"locked_joints.{j}", f"{v!r} is not a number")
+            fail(f"locked_joints.{j}", f"{v!r} is not a number")
     limits = None
     if torque_limit is not None:
         try:
             limits = [float(x) for x in torque_limit.split(",") if x.strip()]
         except ValueError:
-            _fail("torque_limit", f"{torque_limit!r}: expected comma-separated numbers")
+            fail("torque_limit", f"{torque_limit!r}: expected comma-separated numbers")
     body = {"name": name, "format": fmt or _format_of(file, text), "description": text,
             "end_effector": end_effector, "locked_joints": locked, "torque_limit": limits}
-    try:
-        reg = RobotRegistration.model_validate(body)
-    except ValidationError as exc:
-        for e in format_validation_error(exc):
-            typer.echo(f"error: {e['field']}: {e['message']}", err=True)
-        raise typer.Exit(2)
+    reg = validated(RobotRegistration, body)
     store = _store(data_dir, database_url)
     try:
         entry = registry.register(reg, store)
     except DescriptionError as exc:
-        _fail(exc.field, exc.message)
+        fail(exc.field, exc.message)
     except registry.NameTaken as exc:
         field, _, message = str(exc).partition(": ")
-        _fail(field, message)
+        fail(field, message)
     json.dump(entry, sys.stdout, indent=2)
     sys.stdout.write("\n")
 
@@ -123,7 +113,7 @@ def list_(source: str | None = typer.Option(None, "--source", help="bundled or u
     from allocator.robot import robot_catalog
 
     if source not in (None, "bundled", "user"):
-        _fail("--source", f"{source!r} is not 'bundled' or 'user'")
+        fail("--source", f"{source!r} is not 'bundled' or 'user'")
     store = _store(data_dir, database_url)
     for e in robot_catalog(store):
         if source is None or e["source"] == source:
@@ -141,7 +131,7 @@ def show(name: str = typer.Argument(..., help="Robot name."), data_dir: str | No
     try:
         entry = catalog_entry(describe(name, store))
     except UnknownRobot as exc:
-        _fail("name", str(exc))
+        fail("name", str(exc))
     json.dump(entry, sys.stdout, indent=2)
     sys.stdout.write("\n")
 
@@ -156,9 +146,9 @@ def remove(name: str = typer.Argument(..., help="Registered robot name."), data_
     try:
         removed = store.remove(name)
     except registry.BundledRobot as exc:
-        _fail("name", str(exc).partition(": ")[2])
+        fail("name", str(exc).partition(": ")[2])
     if not removed:
-        _fail("name", f"no registered robot {name!r}")
+        fail("name", f"no registered robot {name!r}")
     typer.echo(f"removed {name}")
 
 
