@@ -37,9 +37,10 @@ def _cache(name: str) -> OrderedDict:
 
 def _cached(name: str, key, make):
     c = _cache(name)
-    if key in c:
+    value = c.get(key)  # one lookup on the per-request path (values are never None)
+    if value is not None:
         c.move_to_end(key)
-        return c[key]
+        return value
     value = c[key] = make()
     if len(c) > _CACHE_SIZE:
         c.popitem(last=False)
@@ -63,16 +64,11 @@ def _kinematics(arm, i: int = 0, looked_up: dict | None = None) -> ArmKinematics
             looked_up[arm.robot] = desc
     tool = arm.tool
     key = (desc.key, _pose_key(arm.base), None if tool is None else (_pose_key(tool), tool.mass, tuple(tool.com)))
-    cache = _cache("kinematics")
-    kin = cache.get(key)
-    if kin is None:
-        kin = _cached("kinematics", key, lambda: ArmKinematics(
-            desc,
-            None if arm.base is None else pose_matrix(arm.base.position, arm.base.orientation),
-            None if tool is None else pose_matrix(tool.position, tool.orientation),
-            0.0 if tool is None else tool.mass, None if tool is None else tool.com))
-    else:
-        cache.move_to_end(key)
+    kin = _cached("kinematics", key, lambda: ArmKinematics(
+        desc,
+        None if arm.base is None else pose_matrix(arm.base.position, arm.base.orientation),
+        None if tool is None else pose_matrix(tool.position, tool.orientation),
+        0.0 if tool is None else tool.mass, None if tool is None else tool.com))
     n = kin.n
     if len(arm.q) != n or (arm.dq is not None and len(arm.dq) != n) or (
             arm.torque_limit is not None and len(arm.torque_limit) != n):
