@@ -59,7 +59,8 @@ def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, wor
     import uvicorn
 
     config = uvicorn.Config("api.server:create_app", factory=True, host=host, port=port, workers=workers,
-                            http="api.server:BoundedHttpToolsProtocol", log_level=log_level,
+                            http="api.server:BoundedHttpToolsProtocol", ws="api.server:SessionWebSocketProtocol",
+                            log_level=log_level,
                             access_log=access_log, server_header=False, proxy_headers=False,
                             timeout_graceful_shutdown=5, timeout_keep_alive=keep_alive_timeout,
                             timeout_worker_healthcheck=worker_timeout,

@@ -40,6 +40,7 @@ MAX_FRAME = 256 << 10  # 256 KiB: largest WebSocket frame (a tick of 8 arms x 12
 SUBPROTOCOL = "coopload.v1"
 TOKEN_SUBPROTOCOL_PREFIX = "bearer."
 CLOSE_UNAUTHORIZED = 4401
+UNAUTHORIZED_REASON = f"missing or wrong token (Authorization: Bearer, or subprotocol {TOKEN_SUBPROTOCOL_PREFIX}<token>)"
 
 
 def token_from_env() -> str | None:
@@ -79,15 +80,25 @@ def _protected(path: str) -> bool:
 
 
 def websocket_token_ok(scope, expected_digest: bytes) -> bool:
-    """A WebSocket handshake's token: ``Authorization: Bearer <token>``, or the subprotocol
-    ``bearer.<token>`` (browsers), compared in constant time."""
-    header = dict(scope["headers"]).get(b"authorization")
-    if header:
-        return token_matches(header, expected_digest)
-    for p in scope.get("subprotocols") or ():
+    """A WebSocket handshake's token (an ASGI scope's headers and subprotocols): see ``token_offered``."""
+    return token_offered(dict(scope["headers"]).get(b"authorization"), scope.get("subprotocols") or (),
+                         expected_digest)
+
+
+def token_offered(authorization: bytes | None, subprotocols, expected_digest: bytes) -> bool:
+    """``Authorization: Bearer <token>``, or the subprotocol ``bearer.<token>`` (browsers),
+    compared in constant time."""
+    if authorization:
+        return token_matches(authorization, expected_digest)
+    for p in subprotocols:
         if p.startswith(TOKEN_SUBPROTOCOL_PREFIX):
             return token_matches(b"bearer " + p[len(TOKEN_SUBPROTOCOL_PREFIX):].encode(), expected_digest)
     return token_matches(None, expected_digest)
+
+
+def token_digest(token: str | None) -> bytes | None:
+    """What ``token_matches`` compares against; None for no token."""
+    return _digest(token.encode()) if token else None
 
 
 async def _refuse_websocket(scope, receive, send):
@@ -97,8 +108,7 @@ async def _refuse_websocket(scope, receive, send):
     offered = scope.get("subprotocols") or ()
     await send({"type": "websocket.accept", "subprotocol": SUBPROTOCOL if SUBPROTOCOL in offered else None})
     await send({"type": "websocket.close", "code": CLOSE_UNAUTHORIZED,
-                "reason": f"missing or wrong token (Authorization: Bearer, or subprotocol "
-                f"{TOKEN_SUBPROTOCOL_PREFIX}<token>)"})
+                "reason": UNAUTHORIZED_REASON})
 
 
 class Guard:
@@ -107,7 +117,7 @@ class Guard:
     def __init__(self, app, token: str | None = None, max_body: int = MAX_BODY):
         self.app = app
         self.max_body = int(max_body)
-        self._digest = None if not token else _digest(token.encode())
+        self._digest = token_digest(token)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] == "websocket" and self._digest is not None and _protected(scope["path"]):

@@ -17,6 +17,10 @@
   GIL-releasing C code: the supervisor's ping is then answered by another thread and
   never fires); work that holds the GIL starves that thread and the ping alike, and
   the supervisor kills the worker.
+- ``SessionWebSocketProtocol`` (uvicorn's sans-I/O WebSocket protocol, passed as ``ws=``):
+  WebSocket /v1/sessions served in the socket's read callback (``SessionChannel``: the
+  frames of one read are one batch, answered before the next read); other WebSocket paths go
+  to the app as usual.
 - ``create_app()``: the factory ``coopload serve`` runs (``api.app.create_app`` inside
   the watchdog). With ``COOPLOAD_TEST_SLOW_MS`` set, and only then, it also mounts
   ``GET /_test/slow``, which computes in Python for that long: the end-to-end tests'
@@ -34,10 +38,18 @@ import sys
 import threading
 import time
 
+import gc
+from urllib.parse import unquote
+
 import httptools
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+from websockets.frames import Opcode
+from websockets.http11 import Request
 
-from .security import BODY_TIMEOUT, HEADER_TIMEOUT, MAX_HEAD, WORKER_TIMEOUT_ENV, error_body
+from .routes import sessions
+from .security import (BODY_TIMEOUT, CLOSE_UNAUTHORIZED, HEADER_TIMEOUT, MAX_HEAD, UNAUTHORIZED_REASON,
+                       WORKER_TIMEOUT_ENV, error_body, token_digest, token_from_env, token_offered)
 
 TEST_SLOW_ENV = "COOPLOAD_TEST_SLOW_MS"
 TEST_SLOW_PATH = "/_test/slow"
@@ -168,6 +180,168 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
             b"content-length: %d\r\n" % len(body), b"connection: close\r\n\r\n", body]))
 
 
+class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
+    """uvicorn's sans-I/O WebSocket protocol with /v1/sessions served in the read callback: each
+    read's complete messages go to the connection's ``SessionChannel`` as one batch and its answers
+    are written at once (no ASGI task, queue, read pause or task switch per frame). The token is
+    checked as ``Guard`` checks it (``COOPLOAD_TOKEN``, the one ``create_app`` reads); a refused or
+    over-cap session is accepted and closed with its code. While the client does not read its
+    answers, reading pauses (no unbounded write buffer). Other WebSocket paths: uvicorn's ASGI hand-off."""
+
+    channel: sessions.SessionChannel | None = None
+    _idle_timer = None
+    _spin_until = 0.0
+    _spinning = False
+
+    def handle_events(self) -> None:
+        for event in self.conn.events_received():
+            if isinstance(event, Request):
+                self.handle_connect(event)
+            elif self.channel is None:
+                self._to_app(event)
+            else:
+                self._to_channel(event)
+        if self.channel is not None and self._batch:
+            messages, self._batch = self._batch, []
+            if not self.close_sent and not self.transport.is_closing():
+                self._serve(messages)
+
+    def _to_app(self, event) -> None:
+        op = event.opcode
+        if op is Opcode.TEXT:
+            self.handle_text(event)
+        elif op is Opcode.BINARY:
+            self.handle_bytes(event)
+        elif op is Opcode.CONT:
+            self.handle_cont(event)
+        elif op is Opcode.PING:
+            self.handle_ping()
+        elif op is Opcode.PONG:
+            self.handle_pong(event)
+        elif op is Opcode.CLOSE:
+            self.handle_close(event)
+
+    def _to_channel(self, event) -> None:
+        op = event.opcode
+        if op is Opcode.TEXT or op is Opcode.BINARY:
+            self.curr_msg_data_type = "text" if op is Opcode.TEXT else "bytes"
+            self.frames = [event.data]
+        elif op is Opcode.CONT:
+            self.frames.append(event.data)
+        elif op is Opcode.CLOSE:
+            self._batch = []  # the client has stopped reading
+            self.handle_close(event)
+            return
+        else:
+            return self._to_app(event)  # pings and pongs as uvicorn answers them
+        if event.fin:
+            data = self.frames[0] if len(self.frames) == 1 else b"".join(self.frames)
+            self.frames = []
+            if self.curr_msg_data_type == "text":
+                try:
+                    data = data.decode()
+                except UnicodeDecodeError:
+                    self.conn.fail(1007, "a text frame that is not UTF-8")
+                    return self.handle_parser_exception()
+            self._batch.append(data)
+
+    def handle_connect(self, event: Request) -> None:
+        if unquote(event.path.partition("?")[0]) != sessions.PATH:
+            return super().handle_connect(event)
+        self.request = event
+        self.response = self.conn.accept(event)
+        self.handshake_initiated = self.handshake_complete = True
+        if self.response.status_code != 101:  # not a WebSocket handshake: websockets' answer, then close
+            self.close_sent = True
+            self.conn.send_response(self.response)
+            self.transport.write(b"".join(self.conn.data_to_send()))
+            self.transport.close()
+            return
+        offered = [p.strip() for header in event.headers.get_all("Sec-WebSocket-Protocol") for p in header.split(",")]
+        subprotocol = sessions.accepted_subprotocol(offered)
+        if subprotocol:
+            self.response.headers["Sec-WebSocket-Protocol"] = subprotocol
+        self.conn.send_response(self.response)
+        self.transport.write(b"".join(self.conn.data_to_send()))
+        self.start_keepalive()
+        self.channel, self._batch = sessions.SessionChannel(), []
+        digest = token_digest(token_from_env())
+        authorization = event.headers.get("Authorization")
+        if digest is not None and not token_offered(authorization and authorization.encode("latin-1"), offered,
+                                                    digest):
+            return self._close(CLOSE_UNAUTHORIZED, UNAUTHORIZED_REASON)
+        refused = self.channel.admit()
+        if refused is not None:
+            return self._close(*refused)
+        self._idle_timeout, self._spin = sessions.idle_timeout(), sessions.spin_seconds()
+        self._idle_timer = self.loop.call_later(self._idle_timeout, self._check_idle)
+
+    def _serve(self, messages: list) -> None:
+        try:
+            frames, close = self.channel.receive(messages)
+        except Exception:  # never a traceback to the client
+            log.exception("session failed")
+            frames, close = [], (sessions.CLOSE_INTERNAL, "internal error; the server log has the details")
+        conn = self.conn
+        for binary, payload in frames:
+            conn.send_binary(payload) if binary else conn.send_text(payload)
+        if close is not None:
+            return self._close(*close)
+        self.transport.write(b"".join(conn.data_to_send()))
+        if self._spin:
+            self._spin_until = time.perf_counter() + self._spin
+            if not self._spinning:
+                self._spinning = True
+                self.loop.call_soon(self._keep_spinning)
+
+    def _keep_spinning(self) -> None:
+        # a ready callback makes the event loop poll without blocking: the loop stays on the CPU
+        if time.perf_counter() < self._spin_until and not self.close_sent and not self.transport.is_closing():
+            self.loop.call_soon(self._keep_spinning)
+        else:
+            self._spinning = False
+
+    def _check_idle(self) -> None:
+        self._idle_timer = None
+        if self.close_sent or self.transport.is_closing():
+            return
+        refused = self.channel.idle(time.monotonic(), self._idle_timeout)
+        if refused is not None:
+            return self._close(*refused)
+        self._idle_timer = self.loop.call_later(max(0.01, self.channel.last + self._idle_timeout - time.monotonic()),
+                                                self._check_idle)
+
+    def _close(self, code: int, reason: str) -> None:
+        if self.close_sent or self.transport.is_closing():
+            return
+        self.conn.send_close(code, reason)
+        self.transport.write(b"".join(self.conn.data_to_send()))
+        self.close_sent = True
+        self._end_session()
+        self.close_timer = self.loop.call_later(self.close_timeout, self.transport.close)
+
+    def _end_session(self) -> None:
+        if self.channel is not None:
+            self.channel.release()
+        if self._idle_timer is not None:
+            self._idle_timer.cancel()
+            self._idle_timer = None
+
+    def pause_writing(self) -> None:
+        super().pause_writing()
+        if self.channel is not None:
+            self.transport.pause_reading()
+
+    def resume_writing(self) -> None:
+        super().resume_writing()
+        if self.channel is not None and not self.transport.is_closing():
+            self.transport.resume_reading()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._end_session()
+        super().connection_lost(exc)
+
+
 class Watchdog:
     """Kills this worker process when one request has been working longer than ``timeout``
     seconds (time spent waiting on the client excluded); the supervisor replaces it."""
@@ -267,4 +441,9 @@ def create_app():
                     TEST_SLOW_PATH, slow_ms)
         app = SlowRoute(app, float(slow_ms) / 1e3)
     timeout = float(os.environ.get(WORKER_TIMEOUT_ENV) or 0)
-    return Watchdog(app, timeout) if timeout > 0 else app
+    app = Watchdog(app, timeout) if timeout > 0 else app
+    # The worker's start-up objects (the app, the solvers, the robot library) never become garbage:
+    # kept out of the collector, its full collections stay short for the sessions' 1 ms ticks.
+    gc.collect()
+    gc.freeze()
+    return app

@@ -238,3 +238,67 @@ def test_a_frame_over_the_limit_closes_with_1009(base):
             s.ws.recv(10)
         assert s.ws.close_code == 1009
     _wait_for_sessions_to_end()
+
+
+def test_the_channel_serves_the_newest_tick_of_a_batch():
+    """SessionChannel, transport-free: opens in order, then one answer per batch (the newest
+    tick, the others counted in ``skipped``), a bad tick's error frame, a close inside a batch."""
+    from api.routes.sessions import SessionChannel
+
+    ticks = static_ticks(12, dt=0.005)
+    text = [orjson.dumps(t).decode() for t in ticks]
+    ch = SessionChannel()
+    assert ch.admit() is None
+    try:
+        bad_open = orjson.dumps({"type": "open", "arms": "x"}).decode()
+        frames, close = ch.receive([bad_open, orjson.dumps({"type": "open", **session_spec()}).decode(), text[0]])
+        docs = [orjson.loads(p) for _, p in frames]
+        assert close is None and [d["type"] for d in docs] == ["error", "opened", "result"]
+        assert docs[0]["detail"][0]["field"].startswith("arms") and docs[2]["seq"] == 0
+        frames, close = ch.receive(text[1:6])  # five ticks at once: the newest is served
+        (binary, payload), = frames
+        doc = orjson.loads(payload)
+        assert not binary and close is None and (doc["seq"], doc["skipped"]) == (5, 4)
+        frames, _ = ch.receive([text[6], "{not json"])  # the newest is bad: its error frame
+        assert [orjson.loads(p)["type"] for _, p in frames] == ["error"]
+        frames, _ = ch.receive([text[7]])  # and the session goes on
+        assert orjson.loads(frames[0][1])["seq"] == 7
+        frames, close = ch.receive([text[8], '{"type": "close"}', text[9]])
+        assert frames == [] and close == (1000, "")
+    finally:
+        ch.release()
+
+
+def test_the_asgi_route_serves_the_same_protocol():
+    """Under another ASGI server (Starlette's TestClient here), /v1/sessions is the same protocol:
+    the token, the answers of the in-process Session, error frames and close codes."""
+    from starlette.testclient import TestClient
+
+    from allocator.session import Session
+    from api.app import create_app
+
+    ticks = static_ticks(20, dt=0.005)
+    near = Session(session_spec())
+    want = [near.step(t) for t in ticks]
+    checked = 0
+    with TestClient(create_app(token=TOKEN)) as tc:
+        with tc.websocket_connect("/v1/sessions", subprotocols=["coopload.v1"]) as ws:  # no token
+            msg = ws.receive()
+            assert msg["type"] == "websocket.close" and msg["code"] == 4401
+        with tc.websocket_connect("/v1/sessions", subprotocols=["coopload.v1", f"bearer.{TOKEN}"]) as ws:
+            ws.send_text(orjson.dumps({"type": "open", **session_spec()}).decode())
+            assert orjson.loads(ws.receive_text())["type"] == "opened"
+            for tick, w in zip(ticks, want):
+                ws.send_text(orjson.dumps(tick).decode())
+                r = orjson.loads(ws.receive_text())
+                assert (r["seq"], r["status"], r["alpha"]) == (w.seq, w.status, w.alpha)
+                for a, b in zip(r["arms"], w.arms):
+                    assert a["tau_ext"] == b.tau_ext.tolist() and a["hit"] == b.hit
+                    checked += 1
+            ws.send_text(orjson.dumps(dict(ticks[-1], t=0.0)).decode())
+            err = orjson.loads(ws.receive_text())
+            assert err["type"] == "error" and err["detail"][0]["field"] == "t"
+            ws.send_text('{"type": "close"}')
+            msg = ws.receive()
+            assert msg["type"] == "websocket.close" and msg["code"] == 1000
+    assert checked == 2 * len(ticks)

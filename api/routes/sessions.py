@@ -3,8 +3,8 @@
 Protocol (every frame one JSON object in a text frame, or one msgpack map in a binary frame):
 
 1. Connect. With ``COOPLOAD_TOKEN`` set the token goes in ``Authorization: Bearer <token>`` or,
-   from a browser, as a subprotocol: ``new WebSocket(url, ["coopload.v1", "bearer." + token])``
-   (``api/security.py`` checks it before this route runs; a wrong one is closed with 4401).
+   from a browser, as a subprotocol: ``new WebSocket(url, ["coopload.v1", "bearer." + token])``;
+   a missing or wrong one is accepted and closed at once with 4401 (a browser sees the code).
 2. ``{"type": "open", ...SessionOpen}`` -> ``{"type": "opened", "session", "encoding", ...}``.
    ``encoding`` ('json' or 'msgpack') sets the frames after it. A bad open gets an error frame
    and may be sent again.
@@ -13,18 +13,21 @@ Protocol (every frame one JSON object in a text frame, or one msgpack map in a b
    session stays usable.
 4. ``{"type": "close"}`` (or closing the socket) ends it (close code 1000).
 
-Load: a reader task takes frames off the socket as they come and keeps only the newest
-tick not yet served; the next step serves that one and says in ``skipped`` how many it
-replaced (unanswered). A client sending faster than it is served so never builds a
-queue: latency stays one step. The observers integrate over the whole time since the
-last tick served (dt from the ticks' ``t``: the newest sample's torque held over the gap),
-so their integral stays consistent and r still tends to tau_ext.
+Load: the frames that arrived together are taken as one batch; only the newest tick of a batch
+is stepped, and its answer says in ``skipped`` how many earlier ones it replaced (unanswered).
+A client sending faster than it is served so never builds a queue: latency stays one step. The
+observers integrate over the whole time since the last tick served (dt from the ticks' ``t``:
+the newest sample's torque held over the gap), so their integral stays consistent and r still
+tends to tau_ext.
 
-Latency: the step runs inline in the event loop (no thread pool: it is far shorter than a tick),
-nothing is logged per frame, and permessage-deflate is off (api/cli.py). A worker that sleeps
-between ticks wakes up slower (caches and, on a VM, the virtual CPU go cold):
-``COOPLOAD_SESSION_SPIN_US`` > 0 makes the loop busy-poll that long after each answer, for a
-session on a dedicated core (it keeps one core busy while the session streams).
+Two transports run this one protocol (``SessionChannel``): ``coopload serve`` steps the session in
+the socket's read callback itself (``api.server.SessionWebSocketProtocol``: no ASGI task, queue,
+read pause or task switch per frame, which at 1 kHz are a large part of a round trip); the ASGI
+route below serves the same protocol under any other ASGI server. Nothing is logged per frame,
+and permessage-deflate is off (api/cli.py). A worker that sleeps between ticks wakes up slower
+(caches and, on a VM, the virtual CPU go cold): ``COOPLOAD_SESSION_SPIN_US`` > 0 makes the event
+loop busy-poll that long after each answer, for a session on a dedicated core (it keeps one core
+busy while the session streams).
 
 Close codes: 1000 normal; 1009 frame over ``MAX_FRAME`` bytes; 1011 internal error;
 4401 missing or wrong token; 4408 idle for ``COOPLOAD_SESSION_IDLE_S`` seconds (default
@@ -66,6 +69,7 @@ CLOSE_CODES = {CLOSE_NORMAL: "closed by the client", CLOSE_TOO_BIG: f"a frame ov
 
 _active = 0  # sessions open on this worker
 _ids = itertools.count(1)
+_JSON_NUMPY, _MSGPACK_NUMPY = orjson.OPT_SERIALIZE_NUMPY, ormsgpack.OPT_SERIALIZE_NUMPY  # result frames
 
 
 def _setting(name: str, default: float) -> float:
@@ -76,167 +80,214 @@ def _setting(name: str, default: float) -> float:
     return value if value > 0 else default
 
 
-class _Frames:
-    """The reader side: frames off the socket, the newest unserved tick kept."""
-
-    def __init__(self, ws: WebSocket):
-        self.receive = ws.receive
-        self.pending = None  # (kind, payload): kind 'frame', 'raw' (undecodable), 'big', 'closed'
-        self.replaced = 0
-        self.closed = False
-        self.last = time.monotonic()
-        self.ready = asyncio.Event()
-
-    async def run(self):
-        receive = self.receive
-        try:
-            while True:
-                msg = await receive()
-                self.last = time.monotonic()
-                if msg["type"] == "websocket.disconnect":
-                    self.closed = True
-                    self._put(("closed", None), urgent=True)
-                    return
-                data = msg.get("bytes")
-                binary = data is not None
-                if not binary:
-                    data = msg.get("text") or ""
-                if len(data) > MAX_FRAME:
-                    self._put(("big", len(data)))
-                    return
-                try:
-                    obj = ormsgpack.unpackb(data) if binary else orjson.loads(data)
-                except (orjson.JSONDecodeError, ormsgpack.MsgpackDecodeError, TypeError, ValueError):
-                    # JSON text goes to pydantic's parser, which names the field of a NaN or Infinity
-                    self._put(("raw", _NOT_MSGPACK if binary else data))
-                    continue
-                if isinstance(obj, dict) and obj.get("type") == "close":
-                    self._put(("closed", None), urgent=True)
-                    return
-                self._put(("frame", obj))
-        except Exception:  # the socket went away under us
-            self._put(("closed", None), urgent=True)
-
-    def _put(self, item, urgent: bool = False):
-        if self.pending is not None and self.pending[0] in ("frame", "raw") and not urgent and item[0] in ("frame", "raw"):
-            self.replaced += 1
-        self.pending = item
-        self.ready.set()
-
-    def take(self):
-        item, skipped = self.pending, self.replaced
-        self.pending, self.replaced = None, 0
-        self.ready.clear()
-        return item, skipped
+def idle_timeout() -> float:
+    """[s] a session may go without a frame (``COOPLOAD_SESSION_IDLE_S``)."""
+    return _setting(IDLE_ENV, IDLE_TIMEOUT)
 
 
-_JSON_NUMPY, _MSGPACK_NUMPY = orjson.OPT_SERIALIZE_NUMPY, ormsgpack.OPT_SERIALIZE_NUMPY  # result frames
-_NOT_MSGPACK = object()  # a binary frame that msgpack could not read
+def spin_seconds() -> float:
+    """[s] to busy-poll after each answer (``COOPLOAD_SESSION_SPIN_US``); 0: none."""
+    return _setting(SPIN_ENV, 0.0) * 1e-6
 
 
-def _not_msgpack() -> SessionError:
-    return SessionError([{"field": "(frame)", "message": "a binary frame is one msgpack map; this one is not "
-                          "valid msgpack"}])
+def accepted_subprotocol(offered) -> str | None:
+    return SUBPROTOCOL if SUBPROTOCOL in (offered or ()) else None
 
 
 def _error(detail: list[dict], seq=None) -> dict:
     return {"type": "error", "seq": seq, "detail": detail}
 
 
+def _errors(exc: service.RequestError) -> list[dict]:
+    return getattr(exc, "errors", None) or [{"field": exc.field, "message": exc.message}]
+
+
+_NOT_MSGPACK = [{"field": "(frame)", "message": "a binary frame is one msgpack map; this one is not valid msgpack"}]
+_NOT_OBJECT = [{"field": "(frame)", "message": "a tick is an object"}]
+_OPEN_FIRST = [{"field": "type", "message": "the first frame opens the session: "
+                "{\"type\": \"open\", \"arms\": [...], ...}"}]
+
+
+class SessionChannel:
+    """One connection's session protocol without its transport: messages in, frames out.
+
+    ``admit()`` first (the worker's session cap), then ``receive(messages)`` with the data
+    messages that arrived together, in order (``str``: a text frame, ``bytes``: a binary one).
+    It returns ``(frames, close)``: the frames to send, each ``(binary, payload bytes)``, and
+    ``None`` or the ``(code, reason)`` to close with after them. ``release()`` when the
+    connection is gone. Not thread-safe: one transport callback at a time."""
+
+    def __init__(self):
+        self.session: Session | None = None
+        self.binary = False  # the answers' encoding: msgpack (binary) or JSON (text)
+        self.last = time.monotonic()  # when the last message came [s, monotonic]
+        self._admitted = False
+
+    def admit(self) -> tuple[int, str] | None:
+        """Take one of this worker's session slots; (4429, reason) when none is left."""
+        global _active
+        cap = int(_setting(MAX_SESSIONS_ENV, MAX_SESSIONS))
+        if _active >= cap:
+            return CLOSE_TOO_MANY, f"this worker serves {cap} sessions already; retry later"
+        _active += 1
+        self._admitted = True
+        return None
+
+    def release(self) -> None:
+        global _active
+        if self._admitted:
+            self._admitted = False
+            _active -= 1
+
+    def idle(self, now: float, timeout: float) -> tuple[int, str] | None:
+        """(4408, reason) when no message came for ``timeout`` seconds before ``now``."""
+        if now - self.last >= timeout:
+            return CLOSE_IDLE, f"no frame for {timeout:g} s"
+        return None
+
+    def encode(self, frame: dict) -> tuple[bool, bytes]:
+        if self.binary:
+            return True, ormsgpack.packb(frame, option=_MSGPACK_NUMPY)
+        return False, orjson.dumps(frame, option=_JSON_NUMPY)
+
+    def receive(self, messages: list) -> tuple[list, tuple[int, str] | None]:
+        self.last = time.monotonic()
+        out = []
+        for i, message in enumerate(messages):
+            if len(message) > MAX_FRAME:  # the protocol's own cap catches these first under coopload serve
+                return out, (CLOSE_TOO_BIG, f"frame of {len(message)} bytes is over the {MAX_FRAME}-byte limit")
+            if self.session is None:  # opens are taken in order
+                if _is_close(message):
+                    return out, (CLOSE_NORMAL, "")
+                out.append(self.encode(self._open(message)))
+                continue
+            rest = messages[i:]
+            if any(_is_close(m) for m in rest):  # the client has stopped reading: no answer
+                return out, (CLOSE_NORMAL, "")
+            newest = rest[-1]
+            if len(newest) > MAX_FRAME:
+                return out, (CLOSE_TOO_BIG, f"frame of {len(newest)} bytes is over the {MAX_FRAME}-byte limit")
+            out.append(self.encode(self._tick(newest, len(rest) - 1)))
+            break
+        return out, None
+
+    def _open(self, message) -> dict:
+        payload = _decode(message)
+        try:
+            if payload is _BAD_MSGPACK:
+                raise SessionError(_NOT_MSGPACK)
+            if payload is _RAW:
+                session = Session(message)  # pydantic names the field (a JSON NaN included)
+            elif not isinstance(payload, dict) or payload.get("type", "open") != "open":
+                raise SessionError(_OPEN_FIRST)
+            else:
+                session = Session(payload)
+        except (SessionError, service.RequestError) as exc:
+            return _error(_errors(exc))
+        self.session = session
+        self.binary = session.spec.encoding == "msgpack"
+        return {"type": "opened", "session": next(_ids), "encoding": session.spec.encoding,
+                "idle_timeout_s": idle_timeout(), "max_frame_bytes": MAX_FRAME, **session.describe()}
+
+    def _tick(self, message, skipped: int) -> dict:
+        payload = _decode(message)
+        seq = payload.get("seq") if isinstance(payload, dict) else None
+        try:
+            if payload is _BAD_MSGPACK:
+                raise SessionError(_NOT_MSGPACK)
+            if payload is _RAW:
+                payload = message  # pydantic names the field
+            elif not isinstance(payload, dict):
+                raise SessionError(_NOT_OBJECT)
+            return self.session.step(payload, skipped).to_frame()
+        except (SessionError, service.RequestError) as exc:
+            return _error(_errors(exc), seq if type(seq) is int else None)
+
+
+_RAW = object()  # a text frame that is not JSON: the model's parser names the problem
+_BAD_MSGPACK = object()  # a binary frame that msgpack could not read
+
+
+def _decode(message):
+    """A message's document, _RAW or _BAD_MSGPACK."""
+    try:
+        if isinstance(message, str):
+            return orjson.loads(message)
+        return ormsgpack.unpackb(message)
+    except (orjson.JSONDecodeError, ormsgpack.MsgpackDecodeError, TypeError, ValueError):
+        return _RAW if isinstance(message, str) else _BAD_MSGPACK
+
+
+def _is_close(message) -> bool:
+    # {"type": "close"}; a tick never holds the word, so only such messages are decoded here
+    if (b"close" if isinstance(message, (bytes, bytearray)) else "close") not in message:
+        return False
+    doc = _decode(message)
+    return isinstance(doc, dict) and doc.get("type") == "close"
+
+
 @router.websocket(PATH)
 async def sessions(ws: WebSocket):
-    global _active
-    offered = ws.scope.get("subprotocols") or []
-    await ws.accept(subprotocol=SUBPROTOCOL if SUBPROTOCOL in offered else None)
-    cap = int(_setting(MAX_SESSIONS_ENV, MAX_SESSIONS))
-    if _active >= cap:
-        await ws.close(CLOSE_TOO_MANY, f"this worker serves {cap} sessions already; retry later")
+    """The ASGI transport of ``SessionChannel``, for other ASGI servers (``coopload serve`` runs
+    api.server's). A reader task gathers the messages that come while a step runs, so a batch is
+    whatever arrived since the last one, as in the read callback. No busy-polling here."""
+    await ws.accept(subprotocol=accepted_subprotocol(ws.scope.get("subprotocols")))
+    channel = SessionChannel()
+    refused = channel.admit()
+    if refused is not None:
+        await ws.close(*refused)
         return
-    _active += 1
-    idle = _setting(IDLE_ENV, IDLE_TIMEOUT)
-    spin = _setting(SPIN_ENV, 0.0) * 1e-6
-    frames = _Frames(ws)
-    reader = asyncio.ensure_future(frames.run())
-    loop = asyncio.get_running_loop()
-    watch = None
+    batch: list = []
+    ready = asyncio.Event()
+    gone = False
 
-    def idle_check():
-        nonlocal watch
-        if time.monotonic() - frames.last >= idle:
-            frames._put(("idle", None), urgent=True)
-        else:
-            watch = loop.call_later(max(0.01, idle - (time.monotonic() - frames.last)), idle_check)
+    async def read():
+        nonlocal gone
+        try:
+            while True:
+                msg = await ws.receive()
+                if msg["type"] == "websocket.disconnect":
+                    break
+                data = msg.get("bytes")
+                batch.append(data if data is not None else msg.get("text") or "")
+                ready.set()
+        except Exception:  # the socket went away under us
+            pass
+        gone = True
+        ready.set()
 
-    watch = loop.call_later(idle, idle_check)
-    session: Session | None = None
-    binary = False
-    send = ws.send
-
-    async def reply(frame: dict):
-        if binary:
-            await send({"type": "websocket.send", "bytes": ormsgpack.packb(frame, option=_MSGPACK_NUMPY)})
-        else:
-            await send({"type": "websocket.send", "text": orjson.dumps(frame, option=_JSON_NUMPY).decode()})
-
+    reader = asyncio.ensure_future(read())
+    timeout = idle_timeout()
     code, reason = CLOSE_NORMAL, ""
     try:
         while True:
-            if spin and not frames.ready.is_set():  # stay on the CPU for the next tick (see the docstring)
-                end = time.perf_counter() + spin
-                while not frames.ready.is_set() and time.perf_counter() < end:
-                    await asyncio.sleep(0)
-            await frames.ready.wait()
-            (kind, payload), skipped = frames.take()
-            if kind == "closed":
-                break
-            if kind == "idle":
-                code, reason = CLOSE_IDLE, f"no frame for {idle:g} s"
-                break
-            if kind == "big":
-                code, reason = CLOSE_TOO_BIG, f"frame of {payload} bytes is over the {MAX_FRAME}-byte limit"
-                break
-            if session is None:
-                try:
-                    if payload is _NOT_MSGPACK:
-                        raise _not_msgpack()
-                    if kind == "raw":
-                        session = Session(payload)  # pydantic names the field (JSON NaN included)
-                    elif not isinstance(payload, dict) or payload.get("type", "open") != "open":
-                        raise SessionError([{"field": "type", "message": "the first frame opens the session: "
-                                             "{\"type\": \"open\", \"arms\": [...], ...}"}])
-                    else:
-                        session = Session(payload)
-                except (SessionError, service.RequestError) as exc:
-                    await reply(_error(getattr(exc, "errors", None) or [{"field": exc.field, "message": exc.message}]))
-                    continue
-                binary = session.spec.encoding == "msgpack"
-                await reply({"type": "opened", "session": next(_ids), "encoding": session.spec.encoding,
-                             "idle_timeout_s": idle, "max_frame_bytes": MAX_FRAME, **session.describe()})
-                continue
-            seq = payload.get("seq") if kind == "frame" and isinstance(payload, dict) else None
             try:
-                if payload is _NOT_MSGPACK:
-                    raise _not_msgpack()
-                if kind == "frame" and not isinstance(payload, dict):
-                    raise SessionError([{"field": "(frame)", "message": "a tick is an object"}])
-                result = session.step(payload, skipped)  # inline: a step is far shorter than a tick
-            except (SessionError, service.RequestError) as exc:
-                await reply(_error(getattr(exc, "errors", None) or [{"field": exc.field, "message": exc.message}],
-                                   seq if isinstance(seq, int) else None))
+                await asyncio.wait_for(ready.wait(), max(0.01, timeout - (time.monotonic() - channel.last)))
+            except asyncio.TimeoutError:
+                refused = channel.idle(time.monotonic(), timeout)
+                if refused is not None:
+                    code, reason = refused
+                    break
                 continue
-            await reply(result.to_frame())
+            ready.clear()
+            messages, batch[:] = batch[:], []
+            frames, close = channel.receive(messages) if messages else ([], None)
+            for binary, payload in frames:
+                await ws.send_bytes(payload) if binary else await ws.send_text(payload.decode())
+            if close is not None:
+                code, reason = close
+                break
+            if gone:
+                return
     except WebSocketDisconnect:  # gone while we answered
-        frames.closed = True
+        return
     except Exception:  # never a traceback to the client
         log.exception("session failed")
         code, reason = CLOSE_INTERNAL, "internal error; the server log has the details"
     finally:
-        _active -= 1
-        if watch is not None:
-            watch.cancel()
+        channel.release()
         reader.cancel()
-    if not frames.closed:
-        try:
-            await ws.close(code, reason)
-        except Exception:  # already gone
-            pass
+    try:
+        await ws.close(code, reason)
+    except Exception:  # already gone
+        pass
