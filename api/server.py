@@ -297,6 +297,7 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
     def _keep_spinning(self) -> None:
         # a ready callback makes the event loop poll without blocking: the loop stays on the CPU
         if time.perf_counter() < self._spin_until and not self.close_sent and not self.transport.is_closing():
+            os.sched_yield()  # any other task runnable here (the kernel's network work) goes first
             self.loop.call_soon(self._keep_spinning)
         else:
             self._spinning = False

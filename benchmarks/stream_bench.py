@@ -23,6 +23,7 @@ stream.png under ``--out``.
 from __future__ import annotations
 
 import argparse
+import gc
 import http.client
 import json
 import os
@@ -169,6 +170,10 @@ def measure_stream(duration: float = 60.0, spin_us: float = 0.0) -> dict:
 
     n = int(round(duration / PERIOD)) + 200
     spec, ticks = stream_setup(n)
+    # the 60,000 prepared ticks are the harness's, not the client's: kept out of the collector so that
+    # its full collections (tens of ms over them) do not land in the round trips
+    gc.collect()
+    gc.freeze()
     res = {"machine": machine(), "date": now(), "duration_s": duration, "period_s": PERIOD,
            "arms": "K = 2 iiwa14, observers (K_I 50 1/s, threshold 0.5 N m), qp/daqp", "spin_us": spin_us,
            "parts": {}}

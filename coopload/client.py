@@ -241,6 +241,7 @@ class _Direct:
             except (BlockingIOError, InterruptedError, ssl.SSLWantReadError):
                 if time.perf_counter() >= end:
                     return None
+                os.sched_yield()  # any other task runnable here goes first
 
     def _read(self, timeout: float | None) -> list:
         if timeout is not None and timeout <= 0:

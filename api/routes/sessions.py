@@ -26,8 +26,9 @@ read pause or task switch per frame, which at 1 kHz are a large part of a round 
 route below serves the same protocol under any other ASGI server. Nothing is logged per frame,
 and permessage-deflate is off (api/cli.py). A worker that sleeps between ticks wakes up slower
 (caches and, on a VM, the virtual CPU go cold): ``COOPLOAD_SESSION_SPIN_US`` > 0 makes the event
-loop busy-poll that long after each answer, for a session on a dedicated core (it keeps one core
-busy while the session streams).
+loop busy-poll that long after each answer (yielding the core to any other runnable task on each
+turn, so the kernel's network work is not held up), for a session on a core of its own: it keeps
+one core busy while the session streams. ``coopload serve``'s transport only.
 
 Close codes: 1000 normal; 1009 frame over ``MAX_FRAME`` bytes; 1011 internal error;
 4401 missing or wrong token; 4408 idle for ``COOPLOAD_SESSION_IDLE_S`` seconds (default
