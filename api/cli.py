@@ -15,6 +15,7 @@ and nothing one request does stalls the service for long:
 
 from __future__ import annotations
 
+import enum
 import ipaddress
 import os
 import sys
@@ -50,16 +51,22 @@ def run_server(config) -> None:
     Multiprocess(config, sockets=[config.bind_socket()]).run()
 
 
+#: ``--session-transport``: the uvicorn WebSocket protocol each choice runs.
+SESSION_TRANSPORTS = {"callback": "api.server:SessionWebSocketProtocol", "asgi": "websockets-sansio"}
+
+
 def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, worker_timeout: float = 10,
                 header_timeout: float = HEADER_TIMEOUT, body_timeout: float = BODY_TIMEOUT,
                 keep_alive_timeout: float = KEEP_ALIVE_TIMEOUT, access_log: bool = False,
-                log_level: str = "warning"):
+                log_level: str = "warning", session_transport: str = "callback"):
     """The uvicorn Config of ``coopload serve``; the protocol (api/server.py) reads its
-    settings from it in each worker."""
+    settings from it in each worker. ``session_transport``: 'callback' (sessions stepped in the
+    WebSocket read callback, api/server.py) or 'asgi' (uvicorn's own WebSocket protocol and the
+    ASGI route: the comparison ``coopload bench stream`` makes)."""
     import uvicorn
 
     config = uvicorn.Config("api.server:create_app", factory=True, host=host, port=port, workers=workers,
-                            http="api.server:BoundedHttpToolsProtocol", ws="api.server:SessionWebSocketProtocol",
+                            http="api.server:BoundedHttpToolsProtocol", ws=SESSION_TRANSPORTS[session_transport],
                             log_level=log_level,
                             access_log=access_log, server_header=False, proxy_headers=False,
                             timeout_graceful_shutdown=5, timeout_keep_alive=keep_alive_timeout,
@@ -89,6 +96,11 @@ def _robot_store(data_dir: str | None, database_url: str | None) -> None:
         raise typer.Exit(2)
 
 
+class SessionTransport(str, enum.Enum):
+    callback = "callback"
+    asgi = "asgi"
+
+
 def register(app: typer.Typer) -> None:
     @app.command()
     def serve(
@@ -111,6 +123,10 @@ def register(app: typer.Typer) -> None:
                                      "COOPLOAD_DATA_DIR, else ~/.local/share/coopload): <data dir>/robots.db."),
         database_url: str = typer.Option(None, "--database-url", help="SQLAlchemy URL of the robot registry "
                                          "(overrides --data-dir; e.g. a server database shared by replicas)."),
+        session_transport: SessionTransport = typer.Option(
+            "callback", help="How WebSocket /v1/sessions is served: 'callback' steps each session in the "
+            "socket's read callback (the fast path); 'asgi' through uvicorn's own WebSocket protocol and the "
+            "ASGI route (for comparison)."),
     ):
         """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs."""
         token = token_from_env()
@@ -120,7 +136,7 @@ def register(app: typer.Typer) -> None:
                        err=True)
         base = _url(host, port)
         config = make_config(host, port, workers, worker_timeout, header_timeout, body_timeout,
-                             keep_alive_timeout, access_log, log_level)
+                             keep_alive_timeout, access_log, log_level, session_transport.value)
         typer.echo(f"coopload service on {base} (compare page: {base}/; docs: {base}/docs; auth: "
                    f"{'bearer token' if token else 'none'}; workers: {workers})")
         sys.stdout.flush()

@@ -14,7 +14,10 @@ and the other compensates. One ``coopload serve`` worker on a free loopback port
 4. HTTP per tick: POST /v1/allocate of each tick's equivalent request (its disturbance
    from the in-process session), sequential on one keep-alive connection;
 5. with ``--spin-us``, parts 2 and 3 again on a server started with COOPLOAD_SESSION_SPIN_US and a
-   client with ``spin_us`` (both busy-poll after each answer instead of sleeping: ``_spin``).
+   client with ``spin_us`` (both busy-poll after each answer instead of sleeping: ``_spin``);
+6. part 2 for a quarter of the duration on a server started with ``--session-transport asgi``
+   (uvicorn's own WebSocket protocol and the ASGI route instead of the read-callback transport:
+   ``_asgi``).
 
 The load average is read before and after each part. Writes stream.md, stream.json and
 stream.png under ``--out``.
@@ -196,6 +199,12 @@ def measure_stream(duration: float = 60.0, spin_us: float = 0.0) -> dict:
                 load0 = _load()
                 parts["http_per_tick"] = http_per_tick(port, bodies, token)
                 parts["http_per_tick"]["load_average"] = [load0, _load()]
+    # the same JSON session through uvicorn's own WebSocket protocol and the ASGI route
+    with serve(1, env={"COOPLOAD_SESSION_SPIN_US": "0"}, args=("--session-transport", "asgi")) as port:
+        m = max(2000, int(round(0.25 * duration / PERIOD)))
+        load0 = _load()
+        parts["websocket_json_asgi"] = websocket(f"http://127.0.0.1:{port}", spec, ticks[: m + 200], "json", token)
+        parts["websocket_json_asgi"]["load_average"] = [load0, _load()]
     return res
 
 
@@ -204,7 +213,9 @@ def markdown(res: dict) -> str:
              f"{res['arms']}; {res['duration_s']:g} s paced at {1 / res['period_s']:g} Hz (JSON); machine: "
              f"{res['machine'].get('cpu', '')}, {res['machine'].get('cores', '')} cores. Parts ending in _spin: "
              f"the server and the client busy-poll {res.get('spin_us', 0):g} µs after each answer "
-             "(COOPLOAD_SESSION_SPIN_US, Client.session(spin_us=...)); the others block between ticks.", "",
+             "(COOPLOAD_SESSION_SPIN_US, Client.session(spin_us=...)); the others block between ticks. "
+             "_asgi: served by `coopload serve --session-transport asgi` (uvicorn's WebSocket protocol and the "
+             "ASGI route) instead of the read callback.", "",
              "| part | ticks | p50 [µs] | p99 [µs] | p99.9 [µs] | max [µs] | over 1 ms | server compute p50 [µs] | "
              "load average (before → after) |", "|---|---|---|---|---|---|---|---|---|"]
     for name, p in res["parts"].items():
