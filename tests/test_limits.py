@@ -6,6 +6,7 @@ full variables (F, alpha) (tests/reference.py)."""
 from __future__ import annotations
 
 import re
+import warnings
 
 import numpy as np
 import pytest
@@ -196,9 +197,13 @@ def _least_violation_reference(pb, alloc):
     hh = np.r_[pb.h, s_star + 1e-9]
     lb = np.r_[[b if b is not None else -1e20 for b, _ in bounds], np.zeros(m)]
     ub = np.r_[[b if b is not None else 1e20 for _, b in bounds], np.full(m, 1e20)]
-    z = qpsolvers.solve_qp(hess, lin, g, hh, lb=lb, ub=ub, solver="clarabel",
-                           tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
-    assert z is not None
+    with warnings.catch_warnings():  # an "AlmostSolved" status is taken, and checked just below
+        warnings.simplefilter("ignore")
+        sol = qpsolvers.solve_problem(qpsolvers.Problem(hess, lin, g, hh, lb=lb, ub=ub), solver="clarabel",
+                                      tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    # the least-violation set can be a thin sliver: Clarabel may stop at its reduced accuracy there
+    assert str(sol.extras["status"]) in ("Solved", "AlmostSolved"), sol.extras["status"]
+    z = sol.x
     return s_star, pb.offset + pb.M @ z[:n]
 
 

@@ -12,7 +12,7 @@ from .base import Backend, RawResult, finite
 
 # ProxQP has no time limit: these caps bound a call (outer x inner iterations; the
 # allocator diagnoses a capped solve, so slow infeasibility detection is not needed)
-MAX_ITER = 300
+MAX_ITER = 1000
 MAX_ITER_IN = 30
 
 
