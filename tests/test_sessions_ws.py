@@ -302,3 +302,45 @@ def test_the_asgi_route_serves_the_same_protocol():
             msg = ws.receive()
             assert msg["type"] == "websocket.close" and msg["code"] == 1000
     assert checked == 2 * len(ticks)
+
+
+def test_a_full_write_buffer_pauses_reading():
+    """The read-callback transport stops reading while its answers are not drained (the transport's
+    write buffer over its high-water mark), and reads again when they are: a client that never reads
+    cannot make the server buffer without bound. (On loopback the kernel's socket buffers hold
+    megabytes of answers first, and a batch's answer replaces hundreds of flooded ticks.)"""
+    import asyncio
+
+    from api.cli import make_config
+    from api.server import SessionWebSocketProtocol
+
+    class Transport:
+        def __init__(self):
+            self.calls = []
+
+        def pause_reading(self):
+            self.calls.append("pause")
+
+        def resume_reading(self):
+            self.calls.append("resume")
+
+        def is_closing(self):
+            return False
+
+    config = make_config()
+    config.load()
+    loop = asyncio.new_event_loop()
+    try:
+        from uvicorn.server import ServerState
+
+        proto = SessionWebSocketProtocol(config, ServerState(), {}, _loop=loop)
+        proto.transport = Transport()
+        proto.pause_writing()  # no session yet: uvicorn's own behaviour (nothing paused)
+        proto.resume_writing()
+        assert proto.transport.calls == []
+        proto.channel = object()  # a session is being served
+        proto.pause_writing()
+        proto.resume_writing()
+        assert proto.transport.calls == ["pause", "resume"]
+    finally:
+        loop.close()
