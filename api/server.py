@@ -266,9 +266,7 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
         self.start_keepalive()
         self.channel, self._batch = sessions.SessionChannel(), []
         digest = token_digest(token_from_env())
-        authorization = event.headers.get("Authorization")
-        if digest is not None and not token_offered(authorization and authorization.encode("latin-1"), offered,
-                                                    digest):
+        if digest is not None and not token_offered(_authorization(event.headers), offered, digest):
             return self._close(CLOSE_UNAUTHORIZED, UNAUTHORIZED_REASON)
         refused = self.channel.admit()
         if refused is not None:
@@ -330,7 +328,7 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
 
     def pause_writing(self) -> None:
         super().pause_writing()
-        if self.channel is not None:
+        if self.channel is not None and not self.transport.is_closing():
             self.transport.pause_reading()
 
     def resume_writing(self) -> None:
@@ -341,6 +339,14 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
     def connection_lost(self, exc: Exception | None) -> None:
         self._end_session()
         super().connection_lost(exc)
+
+
+def _authorization(headers) -> bytes | None:
+    # one Authorization header, as bytes; several are refused (never matched), none is None
+    values = headers.get_all("Authorization")
+    if not values:
+        return None
+    return values[0].encode("latin-1") if len(values) == 1 else b"several Authorization headers"
 
 
 class Watchdog:

@@ -344,3 +344,15 @@ def test_a_full_write_buffer_pauses_reading():
         assert proto.transport.calls == ["pause", "resume"]
     finally:
         loop.close()
+
+
+def test_two_authorization_headers_are_refused(base):
+    from websockets.sync.client import connect
+
+    url = base.replace("http", "ws") + "/v1/sessions"
+    with connect(url, subprotocols=["coopload.v1"], compression=None, proxy=None,
+                 additional_headers=[("Authorization", f"Bearer {TOKEN}"), ("Authorization", f"Bearer {TOKEN}")]) as ws:
+        with pytest.raises(Exception):
+            ws.recv(10)
+        assert ws.close_code == 4401
+    _wait_for_sessions_to_end()
