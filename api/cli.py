@@ -96,9 +96,7 @@ def _robot_store(data_dir: str | None, database_url: str | None) -> None:
         raise typer.Exit(2)
 
 
-class SessionTransport(str, enum.Enum):
-    callback = "callback"
-    asgi = "asgi"
+SessionTransport = enum.Enum("SessionTransport", {name: name for name in SESSION_TRANSPORTS}, type=str)
 
 
 def register(app: typer.Typer) -> None:

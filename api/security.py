@@ -43,6 +43,11 @@ CLOSE_UNAUTHORIZED = 4401
 UNAUTHORIZED_REASON = f"missing or wrong token (Authorization: Bearer, or subprotocol {TOKEN_SUBPROTOCOL_PREFIX}<token>)"
 
 
+def accepted_subprotocol(offered) -> str | None:
+    """The subprotocol a WebSocket handshake is answered with: SUBPROTOCOL when offered."""
+    return SUBPROTOCOL if SUBPROTOCOL in (offered or ()) else None
+
+
 def token_from_env() -> str | None:
     """The bearer token from ``COOPLOAD_TOKEN`` (None when unset or empty)."""
     return os.environ.get(TOKEN_ENV) or None
@@ -105,8 +110,7 @@ async def _refuse_websocket(scope, receive, send):
     # accept, then close with 4401: a browser sees the code (a refused handshake shows only 1006)
     if (await receive())["type"] != "websocket.connect":
         return
-    offered = scope.get("subprotocols") or ()
-    await send({"type": "websocket.accept", "subprotocol": SUBPROTOCOL if SUBPROTOCOL in offered else None})
+    await send({"type": "websocket.accept", "subprotocol": accepted_subprotocol(scope.get("subprotocols"))})
     await send({"type": "websocket.close", "code": CLOSE_UNAUTHORIZED,
                 "reason": UNAUTHORIZED_REASON})
 

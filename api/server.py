@@ -30,6 +30,7 @@
 from __future__ import annotations
 
 import faulthandler
+import gc
 import logging
 import math
 import os
@@ -37,8 +38,6 @@ import signal
 import sys
 import threading
 import time
-
-import gc
 from urllib.parse import unquote
 
 import httptools
@@ -49,7 +48,8 @@ from websockets.http11 import Request
 
 from .routes import sessions
 from .security import (BODY_TIMEOUT, CLOSE_UNAUTHORIZED, HEADER_TIMEOUT, MAX_HEAD, UNAUTHORIZED_REASON,
-                       WORKER_TIMEOUT_ENV, error_body, token_digest, token_from_env, token_offered)
+                       WORKER_TIMEOUT_ENV, accepted_subprotocol, error_body, token_digest, token_from_env,
+                       token_offered)
 
 TEST_SLOW_ENV = "COOPLOAD_TEST_SLOW_MS"
 TEST_SLOW_PATH = "/_test/slow"
@@ -258,7 +258,7 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
             self.transport.close()
             return
         offered = [p.strip() for header in event.headers.get_all("Sec-WebSocket-Protocol") for p in header.split(",")]
-        subprotocol = sessions.accepted_subprotocol(offered)
+        subprotocol = accepted_subprotocol(offered)
         if subprotocol:
             self.response.headers["Sec-WebSocket-Protocol"] = subprotocol
         self.conn.send_response(self.response)

@@ -51,7 +51,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from allocator import service
 from allocator.session import Session, SessionError
 
-from ..security import CLOSE_UNAUTHORIZED, MAX_FRAME, SUBPROTOCOL
+from ..security import CLOSE_UNAUTHORIZED, MAX_FRAME, accepted_subprotocol
 
 log = logging.getLogger("coopload.api")
 router = APIRouter()
@@ -89,10 +89,6 @@ def idle_timeout() -> float:
 def spin_seconds() -> float:
     """[s] to busy-poll after each answer (``COOPLOAD_SESSION_SPIN_US``); 0: none."""
     return _setting(SPIN_ENV, 0.0) * 1e-6
-
-
-def accepted_subprotocol(offered) -> str | None:
-    return SUBPROTOCOL if SUBPROTOCOL in (offered or ()) else None
 
 
 def _error(detail: list[dict], seq=None) -> dict:
@@ -155,20 +151,17 @@ class SessionChannel:
         self.last = time.monotonic()
         out = []
         for i, message in enumerate(messages):
-            if len(message) > MAX_FRAME:  # the protocol's own cap catches these first under coopload serve
-                return out, (CLOSE_TOO_BIG, f"frame of {len(message)} bytes is over the {MAX_FRAME}-byte limit")
+            close = _close_for(message)
+            if close is not None:
+                return out, close
             if self.session is None:  # opens are taken in order
-                if _is_close(message):
-                    return out, (CLOSE_NORMAL, "")
                 out.append(self.encode(self._open(message)))
                 continue
-            rest = messages[i:]
-            if any(_is_close(m) for m in rest):  # the client has stopped reading: no answer
-                return out, (CLOSE_NORMAL, "")
-            newest = rest[-1]
-            if len(newest) > MAX_FRAME:
-                return out, (CLOSE_TOO_BIG, f"frame of {len(newest)} bytes is over the {MAX_FRAME}-byte limit")
-            out.append(self.encode(self._tick(newest, len(rest) - 1)))
+            later = messages[i + 1:]  # the newest tick is served; a close among them ends the session
+            close = next((c for c in map(_close_for, later) if c is not None), None)
+            if close is not None:
+                return out, close
+            out.append(self.encode(self._tick(later[-1] if later else message, len(later))))
             break
         return out, None
 
@@ -219,12 +212,15 @@ def _decode(message):
         return _RAW if isinstance(message, str) else _BAD_MSGPACK
 
 
-def _is_close(message) -> bool:
-    # {"type": "close"}; a tick never holds the word, so only such messages are decoded here
+def _close_for(message) -> tuple[int, str] | None:
+    """(1009, reason) for a message over MAX_FRAME, (1000, "") for {"type": "close"}, else None."""
+    if len(message) > MAX_FRAME:  # the protocol's own cap catches these first under coopload serve
+        return CLOSE_TOO_BIG, f"frame of {len(message)} bytes is over the {MAX_FRAME}-byte limit"
+    # a tick never holds the word, so only such messages are decoded here
     if (b"close" if isinstance(message, (bytes, bytearray)) else "close") not in message:
-        return False
+        return None
     doc = _decode(message)
-    return isinstance(doc, dict) and doc.get("type") == "close"
+    return (CLOSE_NORMAL, "") if isinstance(doc, dict) and doc.get("type") == "close" else None
 
 
 @router.websocket(PATH)
@@ -272,7 +268,7 @@ async def sessions(ws: WebSocket):
                 continue
             ready.clear()
             messages, batch[:] = batch[:], []
-            frames, close = channel.receive(messages) if messages else ([], None)
+            frames, close = channel.receive(messages)
             for binary, payload in frames:
                 await ws.send_bytes(payload) if binary else await ws.send_text(payload.decode())
             if close is not None:
