@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from coopload.cli_input import fail, validated
+from coopload.cli_input import fail, read_json, validated
 
 
 def capacity(source: str = typer.Argument(..., help="Capacity request JSON (an allocation request, plus "
@@ -27,9 +27,8 @@ def capacity(source: str = typer.Argument(..., help="Capacity request JSON (an a
     from allocator.capacity import capacity as run
     from allocator.capacity_schema import CapacityRequest
     from allocator.service import RequestError
-    from coopload.cli import _read_json
 
-    data = _read_json(source)
+    data = read_json(source)
     if not isinstance(data, dict):
         fail("(request)", "one capacity request (a JSON object) expected")
     if directions is not None:

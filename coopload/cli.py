@@ -6,27 +6,12 @@ from __future__ import annotations
 import importlib
 import json
 import sys
-from pathlib import Path
 
 import typer
 from pydantic import ValidationError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Load distribution for cooperative manipulation (SI units, world axes).")
-
-
-def _read_json(source: str):
-    try:
-        text = sys.stdin.read() if source == "-" else Path(source).read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        typer.echo(f"error: {source}: cannot read: {exc.strerror if isinstance(exc, OSError) else exc}", err=True)
-        raise typer.Exit(2)
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        typer.echo(f"error: {source}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}",
-                   err=True)
-        raise typer.Exit(2)
 
 
 @app.command()
@@ -37,7 +22,9 @@ def allocate(source: str = typer.Argument(..., help="Request JSON file, or - for
     from allocator.schema import AllocationRequest
     from allocator.service import RequestError, allocate as run
 
-    data = _read_json(source)
+    from coopload.cli_input import read_json
+
+    data = read_json(source)
     batch = isinstance(data, list)
     items = data if batch else [data]
     if not items:

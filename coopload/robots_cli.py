@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from coopload.cli_input import fail, validated
+from coopload.cli_input import InputError, decode, fail, read_bytes, shown, validated
 
 robots = typer.Typer(add_completion=False, no_args_is_help=True,
                      help="Bundled and registered robots (URDF/MJCF), kept in the data directory's store.")
@@ -39,23 +39,14 @@ def _format_of(path: Path, text: str) -> str:
 
 
 def _read_description(file: Path) -> str:
-    """The file's text: UTF-8 (a BOM allowed), at most MAX_DESCRIPTION_BYTES; read no further
-    (a device or a huge file costs nothing)."""
+    """The file's text: a regular file, UTF-8 (a BOM allowed), at most MAX_DESCRIPTION_BYTES; read
+    no further (a device, a pipe or a huge file costs nothing)."""
     from allocator.description import MAX_DESCRIPTION_BYTES
 
     try:
-        with open(file, "rb") as f:
-            data = f.read(MAX_DESCRIPTION_BYTES + 4)  # a BOM, then one byte over the cap
-    except OSError as exc:
-        fail(str(file), f"cannot read: {exc.strerror}")
-    if data.startswith(b"\xef\xbb\xbf"):
-        data = data[3:]
-    if len(data) > MAX_DESCRIPTION_BYTES:
-        fail("description", f"{file} is over {MAX_DESCRIPTION_BYTES} bytes")
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        fail("description", f"{file} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start})")
+        return decode(read_bytes(file, MAX_DESCRIPTION_BYTES), shown(file))
+    except InputError as exc:
+        fail("description", str(exc))
 
 
 @robots.command("add")

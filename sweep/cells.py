@@ -19,7 +19,7 @@ from allocator.capacity import CapacityModel
 from allocator.service import RequestError
 
 from .grid import CellBuilder, dimensions
-from .spec import Sweep, load_spec
+from .spec import MAX_CELLS, Sweep, load_spec
 
 #: result columns after the grid's, in order: name -> (Arrow type, unit / meaning)
 RESULT_COLUMNS = {
@@ -57,7 +57,8 @@ class ChunkWorker:
     Allocator per problem structure). One per process or thread."""
 
     def __init__(self, document: dict):
-        self.sweep: Sweep = load_spec(document)
+        # the driver checked the cell count against its caller's cap; a document holds no paths
+        self.sweep: Sweep = load_spec(document, max_cells=MAX_CELLS)
         self.builder = CellBuilder(self.sweep)
         self.directions = self.sweep.directions[:, :3] if self.sweep.force_only else self.sweep.directions
         self.schema = arrow_schema(self.sweep)

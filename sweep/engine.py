@@ -13,10 +13,12 @@ Both engines run the same ChunkWorker code on the same chunks, so their numbers 
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
 import os
+import stat
 import sys
 import time
 from dataclasses import dataclass, field
@@ -24,6 +26,8 @@ from pathlib import Path
 
 from .cells import RESULT_COLUMNS, ChunkStats, ChunkWorker, arrow_schema, column_names
 from .grid import dimensions
+from coopload.cli_input import MAX_INPUT_BYTES, InputError, decode, parse_json, read_bytes, shown
+
 from .spec import SpecError, Sweep
 
 MANIFEST = "manifest.json"
@@ -72,66 +76,144 @@ def fingerprint(document: dict) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temp name, then rename: a killed process leaves the old file or the whole new
-    one. (No fsync: the sweep survives a killed process, not a lost disk cache; a power cut costs
-    at most the parts the kernel had not flushed, and the reader rejects a damaged part.)"""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+_NOFOLLOW = os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+#: largest manifest read back (it holds the spec, whose file is at most MAX_INPUT_BYTES)
+MAX_MANIFEST_BYTES = 16 * MAX_INPUT_BYTES
 
 
-def write_part(path: Path, data: bytes) -> None:
-    _atomic_write(path, data)
+class OutDir:
+    """OUT and OUT/parts as open directories: every file in them is opened relative to these
+    descriptors with O_NOFOLLOW, so a symbolic link put there (OUT/parts itself, a part, a temp
+    name, sweep.parquet) is refused or replaced, never followed. OUT itself is the user's path."""
+
+    def __init__(self, out: Path):
+        self.path = Path(out)
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            self.fd = os.open(self.path, os.O_RDONLY | os.O_DIRECTORY | getattr(os, "O_CLOEXEC", 0))
+        except OSError as exc:
+            raise SpecError([("--out", f"{shown(self.path)}: cannot use it as the output directory: "
+                                       f"{exc.strerror or exc}")]) from None
+        self.parts = None
+
+    def open_parts(self) -> None:
+        try:
+            os.mkdir(PARTS, dir_fd=self.fd)
+        except FileExistsError:
+            pass
+        try:
+            self.parts = os.open(PARTS, os.O_RDONLY | os.O_DIRECTORY | _NOFOLLOW, dir_fd=self.fd)
+        except OSError as exc:
+            why = exc.strerror
+            if exc.errno in (errno.ELOOP, errno.ENOTDIR):  # Linux says ENOTDIR for a link to a directory
+                link = stat.S_ISLNK(os.stat(PARTS, dir_fd=self.fd, follow_symlinks=False).st_mode)
+                why = "a symbolic link (not followed)" if link else "not a directory"
+            raise SpecError([("--out", f"{shown(self.path / PARTS)}: {why}; remove it or use another "
+                                       "directory")]) from None
+
+    def close(self) -> None:
+        for fd in (self.fd, self.parts):
+            if fd is not None:
+                os.close(fd)
+        self.fd = self.parts = None
+
+    def write(self, name: str, data: bytes, parts: bool = False) -> None:
+        """Write to a temp name (created new, never through a link), then rename over ``name``: a
+        killed process leaves the old file or the whole new one. (No fsync: the sweep survives a
+        killed process, not a lost disk cache; a power cut costs at most the parts the kernel had
+        not flushed, and the reader rejects a damaged part.)"""
+        if os.sep in name or name.startswith("."):
+            raise ValueError(f"not a plain file name: {name!r}")
+        d = self.parts if parts else self.fd
+        tmp = f".{name}.{os.getpid()}.tmp"
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW
+        try:
+            fd = os.open(tmp, flags, 0o644, dir_fd=d)
+        except FileExistsError:  # a dead process's temp file (or a link planted at the name)
+            os.unlink(tmp, dir_fd=d)
+            fd = os.open(tmp, flags, 0o644, dir_fd=d)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, name, src_dir_fd=d, dst_dir_fd=d)
+
+    def read_part(self, chunk: int):
+        """The part file of ``chunk`` opened for reading, or None when it is not a regular file."""
+        try:
+            fd = os.open(_part(chunk), os.O_RDONLY | os.O_NONBLOCK | _NOFOLLOW, dir_fd=self.parts)
+        except OSError:
+            return None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            return None
+        return os.fdopen(fd, "rb")
+
+    def clear_temps(self) -> None:
+        """A killed run's half-written parts (unlinking a name never follows it)."""
+        for name in os.listdir(self.parts):
+            if name.startswith(".chunk-") and name.endswith(".tmp"):
+                os.unlink(name, dir_fd=self.parts)
 
 
-def _part(out: Path, chunk: int) -> Path:
-    return out / PARTS / f"chunk-{chunk:06d}.parquet"
+def _part(chunk: int) -> str:
+    return f"chunk-{chunk:06d}.parquet"
 
 
-def finished_chunks(out: Path, n_chunks: int) -> set[int]:
-    """Chunks whose part file is on disk and readable (a part is renamed into place whole)."""
+def finished_chunks(out: OutDir, n_chunks: int) -> set[int]:
+    """Chunks whose part file is a regular file and readable (a part is renamed into place whole)."""
     import pyarrow.parquet as pq
 
     done = set()
     for c in range(n_chunks):
-        p = _part(out, c)
-        if p.exists():
+        f = out.read_part(c)
+        if f is None:
+            continue
+        with f:
             try:
-                pq.read_metadata(p)
+                pq.read_metadata(f)
             except Exception:  # noqa: BLE001 - a damaged part is recomputed
                 continue
-            done.add(c)
+        done.add(c)
     return done
 
 
-def prepare(sweep: Sweep, out: Path, chunk_size: int | None, workers: int) -> tuple[int, int]:
+def _old_manifest(out: OutDir) -> dict | None:
+    try:
+        os.stat(MANIFEST, dir_fd=out.fd, follow_symlinks=False)
+    except FileNotFoundError:
+        return None
+    try:
+        old = parse_json(decode(read_bytes(MANIFEST, MAX_MANIFEST_BYTES, under=out.path), MANIFEST), MANIFEST)
+    except InputError as exc:
+        raise SpecError([("--out", f"{shown(out.path / MANIFEST)} is not a sweep manifest ({exc.problem})")]) from None
+    if not isinstance(old, dict) or not isinstance(old.get("chunk_size"), int) or not isinstance(old.get("chunks"), int):
+        raise SpecError([("--out", f"{shown(out.path / MANIFEST)} is not a sweep manifest")])
+    return old
+
+
+def prepare(sweep: Sweep, out: OutDir, chunk_size: int | None, workers: int) -> tuple[int, int]:
     """Check or write the manifest; (chunk size, number of chunks). Raises SpecError when ``out``
     holds another sweep, or was chunked differently."""
     from .grid import cell_count
 
     doc = sweep.document()
     cells = cell_count(sweep)
-    mpath = out / MANIFEST
-    if mpath.exists():
-        try:
-            old = json.loads(mpath.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise SpecError([("--out", f"{mpath} is not a sweep manifest ({exc})")]) from None
+    old = _old_manifest(out)
+    if old is not None:
         if old.get("fingerprint") != fingerprint(doc):
-            raise SpecError([("--out", f"{out} holds the results of a different spec; use another directory")])
+            raise SpecError([("--out", f"{shown(out.path)} holds the results of a different spec; use another "
+                                       "directory")])
         if chunk_size is not None and chunk_size != old["chunk_size"]:
-            raise SpecError([("--chunk-size", f"{out} was written with chunk size {old['chunk_size']}; "
+            raise SpecError([("--chunk-size", f"{shown(out.path)} was written with chunk size {old['chunk_size']}; "
                                               "resume with that size or use another directory")])
+        out.open_parts()
         return int(old["chunk_size"]), int(old["chunks"])
     size = chunk_size or sweep.spec.chunk_size or max(1, min(64, math.ceil(cells / (4 * max(1, workers)))))
     chunks = math.ceil(cells / size)
-    (out / PARTS).mkdir(parents=True, exist_ok=True)
+    out.open_parts()
     manifest = {"version": MANIFEST_VERSION, "fingerprint": fingerprint(doc), "cells": cells, "chunk_size": size,
                 "chunks": chunks, "columns": column_names(dimensions(sweep)),
                 "units": {n: u for n, (_, u) in RESULT_COLUMNS.items()}, "spec": doc}
-    _atomic_write(mpath, json.dumps(manifest, indent=1).encode())
+    out.write(MANIFEST, json.dumps(manifest, indent=1).encode())
     return size, chunks
 
 
@@ -149,17 +231,24 @@ def run_sweep(sweep: Sweep, out: Path, *, engine: str = "ray", address: str | No
               workers: int | None = None, chunk_size: int | None = None, progress: bool = True,
               plots: bool = True) -> SweepResult:
     """Run (or resume) ``sweep`` into ``out``; see the module docstring."""
-    from .grid import cell_count
 
     if engine not in ("ray", "local"):
         raise SpecError([("--engine", f"{engine!r}; 'ray' or 'local'")])
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out_dir = OutDir(out)
+    try:
+        return _run(sweep, out_dir, engine, address, workers, chunk_size, progress, plots)
+    finally:
+        out_dir.close()
+
+
+def _run(sweep: Sweep, out: OutDir, engine: str, address: str | None, workers: int | None,
+         chunk_size: int | None, progress: bool, plots: bool) -> SweepResult:
+    from .grid import cell_count
+
     cells = cell_count(sweep)
     n_workers = 1 if engine == "local" else (workers or os.cpu_count() or 1)
     size, n_chunks = prepare(sweep, out, chunk_size, n_workers)
-    for stale in (out / PARTS).glob(".chunk-*.tmp"):  # a killed run's half-written part
-        stale.unlink(missing_ok=True)
+    out.clear_temps()
     done = finished_chunks(out, n_chunks)
     todo = [c for c in range(n_chunks) if c not in done]
     schema = arrow_schema(sweep)
@@ -172,7 +261,7 @@ def run_sweep(sweep: Sweep, out: Path, *, engine: str = "ray", address: str | No
     with _bar(cells, skipped_cells, progress) as bar:
         def finished(chunk: int, data: bytes, st: ChunkStats):
             tw = time.perf_counter()
-            write_part(_part(out, chunk), data)
+            out.write(_part(chunk), data, parts=True)
             written[0] += time.perf_counter() - tw
             stats.append(st)
             bar.update(st.cells)
@@ -189,9 +278,9 @@ def run_sweep(sweep: Sweep, out: Path, *, engine: str = "ray", address: str | No
     pngs = []
     if plots:
         from .plot import heatmaps
-        pngs = heatmaps(sweep, out / TABLE, out)
-    return SweepResult(out, engine, n_workers, cells, n_chunks, size, len(done), len(todo), seconds,
-                       sum(s.lps for s in stats), table, startup, written[0], pngs, stats)
+        pngs = heatmaps(sweep, table, out)
+    return SweepResult(out.path, engine, n_workers, cells, n_chunks, size, len(done), len(todo), seconds,
+                       sum(s.lps for s in stats), out.path / TABLE, startup, written[0], pngs, stats)
 
 
 def _run_ray(doc: dict, work: list[tuple[int, range]], address: str | None, workers: int | None,
@@ -249,14 +338,20 @@ def _run_ray(doc: dict, work: list[tuple[int, range]], address: str | None, work
             ray.shutdown()
 
 
-def combine(out: Path, n_chunks: int, schema) -> Path:
-    """Concatenate the part files into sweep.parquet, sorted by cell."""
+def combine(out: OutDir, n_chunks: int, schema):
+    """Concatenate the part files into sweep.parquet, sorted by cell; the table."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    tables = [pq.read_table(_part(out, c), schema=schema) for c in range(n_chunks)]
+    tables = []
+    for c in range(n_chunks):
+        f = out.read_part(c)
+        if f is None:
+            raise SweepError(f"chunk {c}", f"{shown(out.path / PARTS / _part(c))} is gone or not a regular file")
+        with f:
+            tables.append(pq.read_table(f, schema=schema))
     table = pa.concat_tables(tables).sort_by("cell")
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
-    _atomic_write(out / TABLE, sink.getvalue().to_pybytes())
-    return out / TABLE
+    out.write(TABLE, sink.getvalue().to_pybytes())
+    return table

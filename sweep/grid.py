@@ -9,6 +9,7 @@ the object (the request's q is the initial guess, and the answer, when nothing m
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,7 +74,8 @@ def dimensions(sweep: Sweep) -> list[Dimension]:
 
 
 def cell_count(sweep: Sweep) -> int:
-    return int(np.prod([len(d.values) for d in dimensions(sweep)], dtype=np.int64))
+    # Python ints: six axes of MAX_AXIS values overflow int64 (and would slip past the cap)
+    return math.prod(len(d.values) for d in dimensions(sweep))
 
 
 def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:

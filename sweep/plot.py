@@ -4,6 +4,7 @@ Blank cells have no finite value: out of reach, infeasible, or no limit binds (i
 
 from __future__ import annotations
 
+import re
 from itertools import combinations
 from pathlib import Path
 
@@ -18,18 +19,25 @@ LABELS = {"pos_x": "object x [m]", "pos_y": "object y [m]", "pos_z": "object z [
           "pitch": "pitch [rad]", "yaw": "yaw [rad]", "spread": "grasp spread s", "orientation": "orientation #"}
 
 
-def heatmaps(sweep: Sweep, table_path: Path, out: Path) -> list[Path]:
+def _file_part(name: str) -> str:
+    """An axis name as part of a file name: an arm's name may hold '/' or '..'."""
+    return re.sub(r"[^A-Za-z0-9_-]", "_", name)
+
+
+def heatmaps(sweep: Sweep, table, out) -> list[Path]:
+    """PNGs of ``table`` (the sweep's pyarrow Table) written into ``out`` (engine.OutDir)."""
+    import io
+
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import pyarrow.parquet as pq
 
     dims = dimensions(sweep)
     shape = tuple(len(d.values) for d in dims)
     axes = [i for i, d in enumerate(dims) if d.numeric and len(d.values) >= 2]
     if len(axes) < 2:
         return []
-    table = pq.read_table(table_path, columns=["cell", "s_full_min", "alpha_star"]).to_pydict()
+    table = table.select(["cell", "s_full_min", "alpha_star"]).to_pydict()
     order = np.argsort(table["cell"])
     s = np.asarray(table["s_full_min"], dtype=float)[order].reshape(shape)
     a = np.asarray(table["alpha_star"], dtype=float)[order].reshape(shape)
@@ -52,8 +60,10 @@ def heatmaps(sweep: Sweep, table_path: Path, out: Path) -> list[Path]:
             ax.set_title(title, fontsize=10)
         fig.suptitle((held + "; " if held else "") + "blank: no value (grasp out of reach, or no limit binds)",
                      fontsize=9)
-        path = out / f"heatmap_{dims[i].name}_{dims[j].name}.png"
-        fig.savefig(path, dpi=90)
+        name = f"heatmap_{_file_part(dims[i].name)}_{_file_part(dims[j].name)}.png"
+        png = io.BytesIO()
+        fig.savefig(png, format="png", dpi=90)
         plt.close(fig)
-        paths.append(path)
+        out.write(name, png.getvalue())
+        paths.append(out.path / name)
     return paths

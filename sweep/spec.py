@@ -18,7 +18,6 @@ grasp frame's orientation relative to the object, are unchanged. s = 1 is the re
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -26,12 +25,15 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, model_validator
 
 from allocator.errors import format_validation_error
-from allocator.schema import MAX_ABS, AllocationRequest, JacobianArm, Pose, Quat, RobotArm
+from allocator.schema import MAX_ABS, MAX_ARMS, AllocationRequest, JacobianArm, Pose, Quat, RobotArm
+from coopload.cli_input import InputError, load_document, shown
 
 #: Most values on one grid axis, and most cells and LPs in one sweep (a sweep past these is a
-#: cluster job split into several specs, each still resumable).
+#: cluster job split into several specs, each still resumable). DEFAULT_MAX_CELLS: the cap unless
+#: the caller (``coopload sweep --max-cells``) raises it; a spec's own max_cells only lowers it.
 MAX_AXIS = 10_000
 MAX_CELLS = 1_000_000
+DEFAULT_MAX_CELLS = 100_000
 MAX_LPS = 100_000_000
 MAX_DIRECTIONS = 100_000
 
@@ -134,9 +136,10 @@ class Grid(_Strict):
     object_position: PositionGrid | None = None
     object_orientation: OrientationGrid | None = None
     grasp_spread: SpreadGrid | None = None
-    base: dict[str, Annotated[list[Pose], Field(min_length=1, max_length=MAX_AXIS)]] | None = Field(
-        None, description="Robot arm name -> list of base poses (world).")
-    disturbed: Annotated[list[str | Annotated[int, Field(ge=0)]], Field(min_length=1)] | None = Field(
+    base: Annotated[dict[str, Annotated[list[Pose], Field(min_length=1, max_length=MAX_AXIS)]],
+                    Field(max_length=MAX_ARMS)] | None = Field(None, description="Robot arm name -> list of base "
+                                                                "poses (world).")
+    disturbed: Annotated[list[str | Annotated[int, Field(ge=0)]], Field(min_length=1, max_length=MAX_ARMS)] | None = Field(
         None, description="Disturbed arms: names or 0-based indices.")
 
 
@@ -150,18 +153,19 @@ Direction = Annotated[list[Num], Field(min_length=3, max_length=6)]
 
 
 class SweepSpec(_Strict):
-    """What to sweep. ``request``: a path to a request JSON (relative to the spec file) or the
-    request inline. ``directions``: unit disturbance directions at the disturbed arm's grasp
+    """What to sweep. ``request``: a path to a request file (JSON, or YAML; relative to the spec
+    file's directory and inside it, see load_spec) or the request inline. ``directions``: unit disturbance directions at the disturbed arm's grasp
     point, world axes: 3 numbers (force only) or 6 (force, torque), normalised to unit Euclidean
     norm; or ``{fibonacci: N}``. ``disturbance_magnitude`` [N, or the norm of the 6-vector]: alpha*
     is the QP's answer to a disturbance of this size along each cell's least-capacity direction."""
 
-    request: str | dict
+    request: Annotated[str, Field(min_length=1, max_length=4096)] | dict
     grid: Grid = Field(default_factory=Grid)
     directions: Annotated[Annotated[list[Direction], Field(min_length=1, max_length=MAX_DIRECTIONS), Tag("values")]
                           | Annotated[Fibonacci, Tag("range")], Discriminator(_kind)]
     disturbance_magnitude: Annotated[float, Field(gt=0, le=MAX_ABS, allow_inf_nan=False)]
-    max_cells: int = Field(100_000, ge=1, le=MAX_CELLS, description="Refuse a grid with more cells.")
+    max_cells: int | None = Field(None, ge=1, le=MAX_CELLS, description="Refuse a grid with more cells (this "
+                                  "only lowers the caller's cap, DEFAULT_MAX_CELLS unless raised).")
     chunk_size: int | None = Field(None, ge=1, le=100_000, description="Cells per task (CLI overrides).")
 
 
@@ -178,25 +182,64 @@ def _pydantic_errors(exc: ValidationError, prefix: str) -> list[tuple[str, str]]
     return [(f, "; or ".join(m)) for f, m in merged.items()]
 
 
-def read_document(path: Path) -> dict:
-    """The YAML or JSON document at ``path`` (JSON is read as YAML's subset unless it ends .json)."""
+def read_document(path: Path, under: Path | None = None, echo: bool = True):
+    """The YAML or JSON document (``.json``) in the regular file ``path``, under the size cap
+    (coopload.cli_input's rules; ``under``: the directory it must lie in). Raises SpecError."""
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError([(str(path), f"cannot read: {getattr(exc, 'strerror', None) or exc}")]) from None
-    if path.suffix == ".json":
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise SpecError([(str(path), f"invalid JSON at line {exc.lineno} column {exc.colno}: "
-                                         f"{exc.msg}")]) from None
-    import yaml
+        return load_document(path, under=under, echo=echo)
+    except InputError as exc:
+        raise SpecError([(exc.where, exc.problem)]) from None
+
+
+def _request_file(raw: str, base_dir: Path | None, allow_outside: bool):
+    """The request document a spec names: a regular file inside ``base_dir`` unless allow_outside
+    (base_dir None: the caller's own document, paths taken as given). Errors name the file and
+    the problem, never its content."""
+    confined = base_dir is not None and not allow_outside
+    path = Path(raw) if confined or Path(raw).is_absolute() else (base_dir or Path(".")) / raw
     try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1} column {mark.column + 1}" if mark else ""
-        raise SpecError([(str(path), f"invalid YAML{where}: {getattr(exc, 'problem', None) or exc}")]) from None
+        return load_document(path, under=base_dir if confined else None, echo=False)
+    except InputError as exc:
+        hint = (" (a spec names files in its own directory or below; coopload sweep --allow-outside reads "
+                "others)") if exc.problem.startswith("outside") else ""
+        raise SpecError([("request", f"{exc.where}: {exc.problem}{hint}")]) from None
+
+
+def _schema_names(model) -> set[str]:
+    """Every field name of ``model`` and the models inside it: what a field path may quote."""
+    from typing import get_args
+
+    names, models, seen = set(), [model], set()
+    while models:
+        m = models.pop()
+        if m in seen:
+            continue
+        seen.add(m)
+        for name, f in m.model_fields.items():
+            names.update({name, f.alias} - {None})
+            todo = [f.annotation]
+            while todo:
+                t = todo.pop()
+                if isinstance(t, type) and issubclass(t, BaseModel):
+                    models.append(t)
+                todo.extend(get_args(t))
+    return names
+
+
+def _scrubbed(errors: list[tuple[str, str]], where: str) -> list[tuple[str, str]]:
+    """A file's validation errors with every key the schema does not know left out of the field
+    path (the file may be anything: its keys are its content)."""
+    known = _schema_names(AllocationRequest)
+    out: dict[str, list[str]] = {}
+    for field, message in errors:
+        parts = field.split(".")
+        clean = [p if i == 0 or p.isdigit() or p in known else "?" for i, p in enumerate(parts)]
+        if message == "Extra inputs are not permitted" and clean[-1] == "?":
+            clean, message = clean[:-1], f"unknown key (the keys of {where} are not quoted)"
+        msgs = out.setdefault(".".join(clean), [])
+        if message not in msgs:
+            msgs.append(message)
+    return [(f, "; ".join(m)) for f, m in out.items()]
 
 
 def arm_names(request: AllocationRequest) -> list[str]:
@@ -234,13 +277,19 @@ def fibonacci_sphere(n: int) -> np.ndarray:
     return np.asarray(fibonacci_directions(n), dtype=float)
 
 
-def load_spec(source: Path | str | dict, base_dir: Path | None = None) -> Sweep:
-    """Read and check a spec (a path to YAML/JSON, or the parsed document). Raises SpecError."""
+def load_spec(source: Path | str | dict, base_dir: Path | None = None, *, allow_outside: bool = False,
+              max_cells: int = DEFAULT_MAX_CELLS) -> Sweep:
+    """Read and check a spec (a path to YAML/JSON, or the parsed document). Raises SpecError.
+
+    A request path is read relative to the spec file's directory (or ``base_dir``) and must lie
+    inside it, unless ``allow_outside``; a document given with no base_dir is the caller's own,
+    its paths taken as given. ``max_cells``: the caller's cap on cells, which the spec's own
+    ``max_cells`` can lower, never raise (at most MAX_CELLS)."""
     if isinstance(source, (str, Path)):
         path = Path(source)
         data, base_dir = read_document(path), path.parent
     else:
-        data, base_dir = source, base_dir or Path(".")
+        data = source
     if not isinstance(data, dict):
         raise SpecError([("(spec)", "the spec is a mapping with keys request, grid, directions, "
                                     "disturbance_magnitude")])
@@ -250,21 +299,14 @@ def load_spec(source: Path | str | dict, base_dir: Path | None = None) -> Sweep:
         raise SpecError(_pydantic_errors(exc, "")) from None
     errors: list[tuple[str, str]] = []
     raw = spec.request
-    if isinstance(raw, str):
-        rpath = Path(raw) if Path(raw).is_absolute() else base_dir / raw
-        try:
-            raw = read_document(rpath) if rpath.suffix != ".json" else json.loads(rpath.read_text())
-        except SpecError as exc:
-            raise SpecError([("request", m) for _, m in exc.errors]) from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise SpecError([("request", f"cannot read {rpath}: {getattr(exc, 'strerror', None) or exc}")]) from None
-        except json.JSONDecodeError as exc:
-            raise SpecError([("request", f"{rpath}: invalid JSON at line {exc.lineno} column {exc.colno}: "
-                                         f"{exc.msg}")]) from None
+    from_file = isinstance(raw, str)
+    if from_file:
+        raw = _request_file(raw, base_dir, allow_outside)
     try:
         request = AllocationRequest.model_validate(raw)
     except ValidationError as exc:
-        raise SpecError(_pydantic_errors(exc, "request")) from None
+        found = _pydantic_errors(exc, "request")
+        raise SpecError(_scrubbed(found, shown(spec.request)) if from_file else found) from None
     if request.method != "qp":
         errors.append(("request.method", "capacity is the QP's question; use method 'qp'"))
     if request.alpha is not None:
@@ -337,8 +379,10 @@ def load_spec(source: Path | str | dict, base_dir: Path | None = None) -> Sweep:
     sweep = Sweep(spec, request, disturbed, directions, force_only)
     from .grid import cell_count  # the grid's dimensions need the checked spec
     n = cell_count(sweep)
-    if n > spec.max_cells:
-        errors.append(("grid", f"{n} cells is more than max_cells = {spec.max_cells}"))
+    cap = min(max_cells, MAX_CELLS, spec.max_cells or MAX_CELLS)
+    if n > cap:
+        errors.append(("grid", f"{n} cells is more than max_cells = {cap} (the spec's max_cells can lower "
+                               f"the cap, coopload sweep --max-cells raise it, up to {MAX_CELLS})"))
     if n * len(directions) > MAX_LPS:
         errors.append(("directions", f"{n} cells x {len(directions)} directions = {n * len(directions)} LPs, "
                                      f"more than {MAX_LPS:.0e} in one sweep"))
@@ -347,5 +391,5 @@ def load_spec(source: Path | str | dict, base_dir: Path | None = None) -> Sweep:
     return sweep
 
 
-__all__ = ["Axis", "Fibonacci", "Grid", "Range", "SpecError", "Sweep", "SweepSpec", "arm_names", "axis_values",
+__all__ = ["DEFAULT_MAX_CELLS", "MAX_CELLS", "Axis", "Fibonacci", "Grid", "Range", "SpecError", "Sweep", "SweepSpec", "arm_names", "axis_values",
            "fibonacci_sphere", "load_spec"]

@@ -145,8 +145,9 @@ def test_the_cli(tmp_path):
 
 
 def test_the_cli_reads_only_utf8_text_under_the_cap(tmp_path):
-    """A non-UTF-8 file, a file over the cap (read no further than the cap) and a device are refused
-    as ``error: description: ...`` with exit 2; a UTF-8 BOM is allowed."""
+    """A non-UTF-8 file, a file over the cap (read no further than the cap) and a device (not a
+    regular file: refused before any read) are refused as ``error: description: ...`` with exit 2;
+    a UTF-8 BOM is allowed."""
     from allocator.description import MAX_DESCRIPTION_BYTES
     from coopload.cli import app
 
@@ -161,7 +162,7 @@ def test_the_cli_reads_only_utf8_text_under_the_cap(tmp_path):
     dd = ["--data-dir", str(tmp_path / "data")]
     cases = [(latin, "error: description: ", "not UTF-8 text (byte 0xe9"),
              (huge, "error: description: ", f"over {MAX_DESCRIPTION_BYTES} bytes"),
-             (Path("/dev/zero"), "error: description: ", "over")]
+             (Path("/dev/zero"), "error: description: ", "not a regular file")]
     checked = 0
     for path, start, word in cases:
         t0 = time.perf_counter()

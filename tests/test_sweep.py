@@ -148,7 +148,7 @@ def test_base_grid_and_following_bases():
 
 # -- bad specs: refused before anything runs ------------------------------------------------------
 
-GOOD = {"request": IIWA, "grid": {"object_position": {"x": {"start": -0.1, "stop": 0.1, "num": 3}}},
+GOOD = {"request": "iiwa.json", "grid": {"object_position": {"x": {"start": -0.1, "stop": 0.1, "num": 3}}},
         "directions": {"fibonacci": 8}, "disturbance_magnitude": 25.0}
 
 
@@ -193,6 +193,7 @@ def test_bad_specs_are_refused_before_anything_runs(tmp_path):
     from coopload.cli import app
 
     runner = CliRunner()
+    (tmp_path / "iiwa.json").write_text(Path(IIWA).read_text())  # a spec names files beside it
     checked = 0
     for i, (change, field, message) in enumerate(BAD_SPECS):
         path = tmp_path / f"bad{i}.json"
@@ -219,7 +220,7 @@ def test_bad_specs_are_refused_before_anything_runs(tmp_path):
     assert not (tmp_path / "o").exists()
     assert checked == len(BAD_SPECS) + 4
     with pytest.raises(SpecError):
-        load_spec(_bad(lambda d: d.update(bogus=1)), base_dir=ROOT)
+        load_spec(_bad(lambda d: d.update(bogus=1)), base_dir=ROOT / "examples")
 
 
 # -- Ray against local, and resuming after a kill -------------------------------------------------
@@ -238,7 +239,8 @@ def _kill_group(proc: subprocess.Popen) -> None:
 
 
 def test_ray_run_killed_and_resumed_equals_a_local_run(tmp_path):
-    spec = {"request": IIWA,
+    (tmp_path / "iiwa.json").write_text(Path(IIWA).read_text())
+    spec = {"request": "iiwa.json",
             "grid": {"object_position": {"x": {"start": -0.12, "stop": 0.12, "num": 10},
                                          "z": {"start": -0.05, "stop": 0.15, "num": 10}},
                      "disturbed": ["arm1", "arm2"]},
