@@ -169,6 +169,8 @@ def parse_yaml(text: str, where: str, echo: bool = True):
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1} column {mark.column + 1}" if mark else ""
         problem = getattr(exc, "problem", None)
+        if problem and "nesting depth" in problem:  # libyaml's own limit, met while scanning ahead
+            raise InputError(where, f"nested deeper than {MAX_DEPTH} levels") from None
         raise InputError(where, f"invalid YAML{at}" + (f": {problem}" if echo and problem else "")) from None
     except RecursionError:
         raise InputError(where, f"nested deeper than {MAX_DEPTH} levels") from None

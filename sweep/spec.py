@@ -169,7 +169,7 @@ class SweepSpec(_Strict):
     chunk_size: int | None = Field(None, ge=1, le=100_000, description="Cells per task (CLI overrides).")
 
 
-_TAGS = {"range", "values", "str", "int", "dict", "function-after", "constrained-float"}
+_TAGS = {"range", "values", "str", "int", "dict", "function-after", "constrained-float", "constrained-str"}
 
 
 def _pydantic_errors(exc: ValidationError, prefix: str) -> list[tuple[str, str]]:
