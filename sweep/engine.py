@@ -202,6 +202,9 @@ def prepare(sweep: Sweep, out: OutDir, chunk_size: int | None, workers: int) -> 
         if old.get("fingerprint") != fingerprint(doc):
             raise SpecError([("--out", f"{shown(out.path)} holds the results of a different spec; use another "
                                        "directory")])
+        if old["chunk_size"] < 1 or old["chunks"] != math.ceil(cells / old["chunk_size"]):  # edited by hand
+            raise SpecError([("--out", f"{shown(out.path / MANIFEST)}: its chunking does not fit this spec's "
+                                       f"{cells} cells; use another directory")])
         if chunk_size is not None and chunk_size != old["chunk_size"]:
             raise SpecError([("--chunk-size", f"{shown(out.path)} was written with chunk size {old['chunk_size']}; "
                                               "resume with that size or use another directory")])

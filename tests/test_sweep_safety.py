@@ -344,3 +344,14 @@ def test_load_spec_confines_a_given_base_dir(tree):
     with pytest.raises(SpecError) as exc:
         load_spec(doc, base_dir=tree / "specs", allow_outside=True)
     assert "SECRET" not in str(exc.value)
+
+
+def test_a_manifest_edited_to_a_huge_chunk_count_is_refused(tree):
+    out = tree / "out"
+    r = cli("sweep", _good(tree), "--engine", "local", "--out", out, "--no-plots", "--no-progress", cwd=tree)
+    assert r.rc == 0, r.stderr
+    manifest = json.loads((out / "manifest.json").read_text())
+    for edit in ({"chunks": 10 ** 12}, {"chunk_size": 0}, {"chunk_size": "3"}):
+        (out / "manifest.json").write_text(json.dumps({**manifest, **edit}))
+        r = cli("sweep", _good(tree), "--engine", "local", "--out", out, cwd=tree)
+        r.refused(f"error: --out: {out / 'manifest.json'}", "")

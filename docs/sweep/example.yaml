@@ -2,6 +2,7 @@
 # internal-force limit 18 N, internal-torque limit 8 N*m), arm 1 hit: where can the rod's COM be
 # carried in the x-z plane, and how far apart may the arms hold it, so that a push is still
 # fully absorbed? The arms follow the rod by inverse kinematics (bases fixed).
+# The request lies outside this directory: run with --allow-outside.
 request: ../../examples/paper_iiwa_limits.json
 grid:
   object_position:
