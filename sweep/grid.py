@@ -209,7 +209,10 @@ class CellBuilder:
             if isinstance(arm, GraspArm):
                 r_obj = self.r0.T @ np.array(arm.grasp)
                 r_obj[0] *= spread
-                arms.append(arm.model_copy(update={"grasp": (rot @ r_obj).tolist()}))
+                grasp = rot @ r_obj
+                if np.any(np.abs(grasp) > MAX_POSITION):  # model_copy skips the schema's bound
+                    return None, None, None, 0.0, f"{name}: spread grasp outside +-{MAX_POSITION:g} m"
+                arms.append(arm.model_copy(update={"grasp": grasp.tolist()}))
                 continue
             if not isinstance(arm, RobotArm):  # explicit Jacobian: the spec allows no pose change
                 arms.append(arm)

@@ -322,7 +322,7 @@ def load_spec(source: Path | str | dict, base_dir: Path | None = None, *, allow_
             return None
         if key in names:
             return names.index(key)
-        errors.append((field, f"no arm named {key!r}; the request's arms are {', '.join(names)}"))
+        errors.append((field, f"no arm named '{shown(key)}'; the request's arms are {', '.join(names)}"))
         return None
 
     if grid.disturbed is not None:
@@ -349,9 +349,9 @@ def load_spec(source: Path | str | dict, base_dir: Path | None = None, *, allow_
                                                "(a grasp is relative to the COM)"))
     if grid.base is not None:
         for key in grid.base:
-            i = arm_index(key, f"grid.base.{key}")
+            i = arm_index(key, f"grid.base.{shown(key)}")
             if i is not None and not isinstance(request.arms[i], RobotArm):
-                errors.append((f"grid.base.{key}", "only a robot-model arm has a base pose"))
+                errors.append((f"grid.base.{shown(key)}", "only a robot-model arm has a base pose"))
     # directions
     if isinstance(spec.directions, Fibonacci):
         dirs3 = fibonacci_sphere(spec.directions.fibonacci)

@@ -249,11 +249,15 @@ def test_nan_huge_lists_and_long_keys_are_refused_briefly(tree):
               "directions: {fibonacci: 8}\ndisturbance_magnitude: 1\n", "error: grid.object_position.x.start: "),
              ("dirs.json", json.dumps(spec_doc(directions=[[0, 0, 1]] * 100_001)), "error: directions: "),
              ("arms.json", json.dumps({**spec_doc(), "grid": {"disturbed": ["arm1"] * 9}}), "error: grid.disturbed: "),
-             ("path.json", json.dumps(spec_doc(request="x" * 5000)), "error: request: ")]
+             ("path.json", json.dumps(spec_doc(request="x" * 5000)), "error: request: "),
+             ("key.json", json.dumps({**spec_doc(), "grid": {"disturbed": ["k" * 1_000_000]}}),
+              "error: grid.disturbed.0: no arm named 'kkk")]
     checked = 0
     for name, text, start in cases:
         (specs / name).write_text(text)
-        cli("sweep", specs / name, "--out", tree / "out", cwd=tree).refused(start)
+        r = cli("sweep", specs / name, "--out", tree / "out", cwd=tree)
+        r.refused(start)
+        assert len(r.stderr) < 1000, name
         checked += 1
     # 50 000 zero directions: 20 lines and a count, not 50 000 lines
     r = cli("sweep", write_spec(tree, spec_doc(directions=[[0, 0, 0]] * 50_000)), "--out", tree / "out", cwd=tree)
@@ -355,3 +359,15 @@ def test_a_manifest_edited_to_a_huge_chunk_count_is_refused(tree):
         (out / "manifest.json").write_text(json.dumps({**manifest, **edit}))
         r = cli("sweep", _good(tree), "--engine", "local", "--out", out, cwd=tree)
         r.refused(f"error: --out: {out / 'manifest.json'}", "")
+
+
+def test_a_spread_past_the_schema_bound_is_a_refused_cell_not_a_computed_one():
+    from sweep.grid import CellBuilder
+
+    req = json.loads((ROOT / "examples" / "paper.json").read_text())
+    sweep = load_spec({"request": req, "grid": {"grasp_spread": {"scale": [1.0, 1e5]}},
+                       "directions": {"fibonacci": 8}, "disturbance_magnitude": 25.0})
+    builder = CellBuilder(sweep)
+    ok, far = builder.build(0), builder.build(1)
+    assert ok.request is not None and ok.problem is None
+    assert far.request is None and far.problem == "arm1: spread grasp outside +-10 m"
