@@ -24,10 +24,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .cells import RESULT_COLUMNS, ChunkStats, ChunkWorker, arrow_schema, column_names
-from .grid import dimensions
 from coopload.cli_input import MAX_INPUT_BYTES, InputError, decode, parse_json, read_bytes, shown
 
+from .cells import RESULT_COLUMNS, ChunkStats, ChunkWorker, arrow_schema, column_names
+from .grid import dimensions
 from .spec import SpecError, Sweep
 
 MANIFEST = "manifest.json"
@@ -185,7 +185,7 @@ def _old_manifest(out: OutDir) -> dict | None:
         old = parse_json(decode(read_bytes(MANIFEST, MAX_MANIFEST_BYTES, under=out.path), MANIFEST), MANIFEST)
     except InputError as exc:
         raise SpecError([("--out", f"{shown(out.path / MANIFEST)} is not a sweep manifest ({exc.problem})")]) from None
-    if not isinstance(old, dict) or not isinstance(old.get("chunk_size"), int) or not isinstance(old.get("chunks"), int):
+    if not (isinstance(old, dict) and isinstance(old.get("chunk_size"), int) and isinstance(old.get("chunks"), int)):
         raise SpecError([("--out", f"{shown(out.path / MANIFEST)} is not a sweep manifest")])
     return old
 

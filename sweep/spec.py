@@ -139,7 +139,8 @@ class Grid(_Strict):
     base: Annotated[dict[str, Annotated[list[Pose], Field(min_length=1, max_length=MAX_AXIS)]],
                     Field(max_length=MAX_ARMS)] | None = Field(None, description="Robot arm name -> list of base "
                                                                 "poses (world).")
-    disturbed: Annotated[list[str | Annotated[int, Field(ge=0)]], Field(min_length=1, max_length=MAX_ARMS)] | None = Field(
+    disturbed: Annotated[list[str | Annotated[int, Field(ge=0)]],
+                         Field(min_length=1, max_length=MAX_ARMS)] | None = Field(
         None, description="Disturbed arms: names or 0-based indices.")
 
 
@@ -154,10 +155,11 @@ Direction = Annotated[list[Num], Field(min_length=3, max_length=6)]
 
 class SweepSpec(_Strict):
     """What to sweep. ``request``: a path to a request file (JSON, or YAML; relative to the spec
-    file's directory and inside it, see load_spec) or the request inline. ``directions``: unit disturbance directions at the disturbed arm's grasp
-    point, world axes: 3 numbers (force only) or 6 (force, torque), normalised to unit Euclidean
-    norm; or ``{fibonacci: N}``. ``disturbance_magnitude`` [N, or the norm of the 6-vector]: alpha*
-    is the QP's answer to a disturbance of this size along each cell's least-capacity direction."""
+    file's directory and inside it, see load_spec) or the request inline. ``directions``: unit
+    disturbance directions at the disturbed arm's grasp point, world axes: 3 numbers (force only)
+    or 6 (force, torque), normalised to unit Euclidean norm; or ``{fibonacci: N}``.
+    ``disturbance_magnitude`` [N, or the norm of the 6-vector]: alpha* is the QP's answer to a
+    disturbance of this size along each cell's least-capacity direction."""
 
     request: Annotated[str, Field(min_length=1, max_length=4096)] | dict
     grid: Grid = Field(default_factory=Grid)
@@ -391,5 +393,6 @@ def load_spec(source: Path | str | dict, base_dir: Path | None = None, *, allow_
     return sweep
 
 
-__all__ = ["DEFAULT_MAX_CELLS", "MAX_CELLS", "Axis", "Fibonacci", "Grid", "Range", "SpecError", "Sweep", "SweepSpec", "arm_names", "axis_values",
+__all__ = ["DEFAULT_MAX_CELLS", "MAX_CELLS", "Axis", "Fibonacci", "Grid", "Range", "SpecError", "Sweep", "SweepSpec",
+           "arm_names", "axis_values",
            "fibonacci_sphere", "load_spec"]

@@ -76,7 +76,8 @@ def spec_doc(request="iiwa.json", **extra) -> dict:
 def tree(tmp_path):
     """tmp/secret (outside), tmp/specs/ (a spec's directory: the request, a FIFO, links out)."""
     (tmp_path / "secret").write_text(SECRET)
-    (tmp_path / "secret.json").write_text(json.dumps({"SECRET-KEY": 1, "arms": [{"grasp": [0, 0, 0], "SECRET-ARM": 2}]}))
+    arms = [{"grasp": [0, 0, 0], "SECRET-ARM": 2}]
+    (tmp_path / "secret.json").write_text(json.dumps({"SECRET-KEY": 1, "arms": arms}))
     specs = tmp_path / "specs"
     (specs / "sub").mkdir(parents=True)
     (specs / "iiwa.json").write_text(IIWA.read_text())
