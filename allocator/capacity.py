@@ -548,13 +548,16 @@ class CapacityModel:
         a = np.concatenate([cols[self._up], -cols[self._lo]])
         return np.where(np.abs(a) > ZERO_COEF, a, 0.0)
 
+    def _rhs(self) -> np.ndarray:
+        """The room of every A x <= b row at the nominal share (upper sides, then lower sides)."""
+        b = np.concatenate([self._hi[self._up] - self._v0[self._up], self._v0[self._lo] - self._lw[self._lo]])
+        return np.where((b < 0) & (b >= -NOMINAL_TOL), 0.0, b)  # a nominal row at its bound is at it
+
     def _lp(self, key: str, cols: np.ndarray, extra: np.ndarray | None, lo, hi) -> _WarmLP:
         """The warm LP ``key`` over the rows lw <= v0 + cols @ x <= hi (+ ``extra`` rows <= 0)."""
         lp = self._lps.get(key)
         if lp is None:
-            a = self._side(cols)
-            b = np.concatenate([self._hi[self._up] - self._v0[self._up], self._v0[self._lo] - self._lw[self._lo]])
-            b = np.where((b < 0) & (b >= -NOMINAL_TOL), 0.0, b)  # a nominal row at its bound is at it
+            a, b = self._side(cols), self._rhs()
             if extra is not None:
                 a, b = np.vstack([a, extra]), np.concatenate([b, np.zeros(len(extra))])
             lp = self._lps[key] = _WarmLP(a, b, np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
@@ -654,6 +657,9 @@ def force_polytope(model: CapacityModel, *, box: float = DEFAULT_BOX, deadline: 
     from scipy.spatial import ConvexHull, QhullError
 
     deadline = model._deadline(deadline)
+    fast = _halfspace_polytope(model, box)
+    if fast is not None:
+        return fast
     lps = 0
 
     def support(n, clip):
@@ -727,6 +733,46 @@ def force_polytope(model: CapacityModel, *, box: float = DEFAULT_BOX, deadline: 
     return _assemble(pts[hull.vertices], certified, clip, "ok", lps, True)
 
 
+def _halfspace_polytope(model: CapacityModel, box: float) -> Polytope | None:
+    """The polytope when y is empty: then it is {f : a f <= b} outright (the rows' own half-spaces),
+    and qhull's half-space intersection gives its vertices without an LP; each vertex is then solved
+    exactly from the planes through it. None where this does not apply (y not empty, the origin not
+    strictly inside, or a box plane would be a face): force_polytope's support method decides."""
+    from scipy.spatial import HalfspaceIntersection, QhullError
+
+    if model.ny or not model.nominal_feasible:
+        return None
+    a, b = model._side(model._full[:, :3]), model._rhs()
+    norm = np.linalg.norm(a, axis=1)
+    live = norm > 0  # a row that does not read f holds at the nominal share (nominal feasible)
+    n, off, src = a[live] / norm[live, None], b[live] / norm[live], model._src[live]
+    if not len(off) or np.min(off) <= FACET_TOL * max(1.0, float(np.max(off))):
+        return None  # the origin on a face (or no face): no interior point for free
+    box_n = np.vstack([np.eye(3), -np.eye(3)])
+    n, off = np.vstack([n, box_n]), np.concatenate([off, np.full(6, float(box))])
+    try:
+        hs = HalfspaceIntersection(np.column_stack([n, -off]), np.zeros(3))
+    except QhullError:
+        return None
+    facets = np.asarray(hs.dual_facets) if len({len(f) for f in hs.dual_facets}) == 1 else None
+    if facets is None or facets.shape[1] != 3 or facets.max() >= len(src):
+        return None  # a box plane bounds the set (unbounded, or larger than the box), or a merged facet
+    try:  # exact: each vertex solved from the three planes qhull found through it
+        points = np.linalg.solve(n[facets], off[facets][:, :, None])[:, :, 0]
+    except np.linalg.LinAlgError:
+        return None
+    tol = FACET_TOL * max(1.0, float(np.abs(points).max()))
+    near = np.abs(points[:, None, :] - points[None, :, :]).max(axis=2) <= tol
+    vertices = points[~np.triu(near, 1).any(axis=0)]  # the first of each cluster
+    real_n, real_off = n[: len(src)], off[: len(src)]
+    same = (np.abs(real_n[:, None, :] - real_n[None, :, :]).max(axis=2) < 1e-9) \
+        & (np.abs(real_off[:, None] - real_off[None, :]) <= tol)
+    carries = np.sum(np.abs(vertices @ real_n.T - real_off) <= tol, axis=0) >= 3
+    faces = [(real_n[j], float(real_off[j]), model._names(src[same[j]]))
+             for j in np.flatnonzero(carries & ~np.triu(same, 1).any(axis=0))]
+    return _assemble(vertices, faces, None, "ok", 0, True)
+
+
 def _unique(pts: np.ndarray, tol: float) -> np.ndarray:
     keep: list[np.ndarray] = []
     for p in pts:
@@ -774,7 +820,8 @@ def _ccw(vertices: np.ndarray, idx: np.ndarray, normal: np.ndarray) -> tuple[int
     centre = p.mean(axis=0)
     e1 = p[0] - centre
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(normal, e1)
+    e2 = np.array([normal[1] * e1[2] - normal[2] * e1[1], normal[2] * e1[0] - normal[0] * e1[2],
+                   normal[0] * e1[1] - normal[1] * e1[0]])  # normal x e1 (np.cross costs more than the rest)
     ang = np.arctan2((p - centre) @ e2, (p - centre) @ e1)
     return tuple(int(i) for i in idx[np.argsort(ang)])
 

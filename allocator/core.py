@@ -55,7 +55,7 @@ import numpy as np
 
 from .compensation import CompensationPlan, compensator_sets
 from .contact import ContactSpec, ContactState, ContactWrenchCone, contact_state
-from .diagnose import FEASIBILITY_TOL, DiagnosisTimeout, minimal_violation
+from .diagnose import FEASIBILITY_TOL, Diagnosis, DiagnosisTimeout
 from .grasp import GraspMatrixBuilder, share_weights, weighted_inverse, wrench_rotation
 from .kernel import make_kernel
 from .limits import InternalLimit, Limit, LimitRows, Tick, TorqueLimit
@@ -313,6 +313,8 @@ class Allocator:
         self.warm_start = warm_start
         self.time_limit_s = time_limit_s
         self._backends: dict[int, object] = {}
+        # the least-violation diagnoses (infeasible tick, rest grip), warm between ticks
+        self._diagnose, self._diagnose_grip = Diagnosis(), Diagnosis()
         if method == "qp":
             make_backend(solver, 1, 1)  # fail early on an unknown or broken solver
         self._prepare()
@@ -662,8 +664,8 @@ class Allocator:
                 y = res.x
         if y is None:  # infeasible, or the backend failed: the least violation decides
             try:
-                slack, y = minimal_violation(A, h, self._grip_lb, self._grip_ub,
-                                             hessian=hess if n else None, deadline=deadline)
+                slack, y = self._diagnose_grip(A, h, self._grip_lb, self._grip_ub,
+                                               hessian=hess if n else None, deadline=deadline)
             except DiagnosisTimeout:
                 return np.zeros(6 * self.k), "timeout"  # solve answers with the nominal share
             except RuntimeError:  # neither diagnosis solver settled these numbers
@@ -867,8 +869,8 @@ class Allocator:
         if top > 0:
             hess, lin = hess / top, lin / top
         try:
-            slack, x = minimal_violation(A, h, pb.lb, pb.ub, hessian=hess if n else None,
-                                         linear=lin if n else None, deadline=pb.deadline)
+            slack, x = self._diagnose(A, h, pb.lb, pb.ub, hessian=hess if n else None,
+                                      linear=lin if n else None, deadline=pb.deadline)
         except DiagnosisTimeout:
             return self._fallback(pb, "timeout", iterations)
         except RuntimeError:  # neither solver could decide: name what is known

@@ -38,6 +38,11 @@ STAGE2_SLACK_TOL = 1e-9
 CHECK_TOL = 1e-6
 #: DAQP (dense, (n + m)^2) only below this many unknowns n + m; HiGHS / Clarabel above
 DAQP_MAX_UNKNOWNS = 160
+#: a row is read as tight (a guess, checked) within this of its bound, relative to max(1, |h|)
+CLASS_TOL = 1e-7
+#: a stage-1 multiplier within this of 0 or 1 (of the largest bound multiplier, for those) is read as 0 or 1
+FACE_TOL = 1e-9
+DAQP_EQUALITY = 5
 DAQP_TIME_LIMIT_FLAG = -7
 STAGE2_EPS_PROX = 1e-6
 
@@ -55,22 +60,49 @@ def minimal_violation(A, h, lb, ub, *, hessian=None, linear=None, deadline=None)
     ``deadline``: absolute ``time.perf_counter()`` seconds; ``DiagnosisTimeout``
     past it. ``RuntimeError`` when no solver settles the problem.
     """
+    return _minimal_violation(A, h, lb, ub, hessian, linear, deadline, None)
+
+
+class Diagnosis:
+    """``minimal_violation`` for a sequence of ticks of one structure (a control loop).
+
+    It keeps each stage's certified working set (the constraints held at the optimum) and
+    tries it first on the next call: one KKT linear system whose solution is kept only when
+    it meets the KKT conditions, as every answer here is; otherwise the stage is solved
+    afresh. Not thread-safe (one per Allocator, as its backends).
+    """
+
+    def __init__(self):
+        self._memory: dict = {}
+
+    def __call__(self, A, h, lb, ub, *, hessian=None, linear=None, deadline=None):
+        return _minimal_violation(A, h, lb, ub, hessian, linear, deadline, self._memory)
+
+    def forget(self) -> None:
+        self._memory.clear()
+
+
+def _minimal_violation(A, h, lb, ub, hessian, linear, deadline, memory):
     A, h, lb, ub, hessian, linear = _checked(A, h, lb, ub, hessian, linear)
     m, n = A.shape
     _check_time(deadline)
     if n == 0:
         return np.maximum(-h, 0.0), np.zeros(0)
-    small = n + m <= DAQP_MAX_UNKNOWNS
-    found = _certified_daqp(A, h, lb, ub, deadline=deadline) if small else None
-    if found is None:
-        found = _highs(A, h, lb, ub, deadline=deadline)
-    slack, x = found
+    stage1 = _stage1(A, h, lb, ub, memory, deadline)
+    if stage1 is None:
+        slack, x = _highs(A, h, lb, ub, deadline=deadline)
+        remember(memory, ("lp", m, n), _classes(A, h, lb, ub, x))
+    else:
+        slack, x = np.maximum(stage1[0][n:], 0.0), stage1[0][:n]
     if hessian is None:
         return slack, x
     _check_time(deadline)
     budget = float(np.sum(slack)) * (1 + STAGE2_SLACK_TOL) + STAGE2_SLACK_TOL
     lin = np.zeros(n) if linear is None else linear
-    x2 = _stage2_daqp(A, h, lb, ub, hessian, lin, budget, deadline) if small else None
+    x2 = None if stage1 is None else \
+        _stage2_face(A, h, lb, ub, hessian, lin, stage1[1], budget, memory, deadline)
+    if x2 is None and n + m <= DAQP_MAX_UNKNOWNS:
+        x2 = _stage2_daqp(A, h, lb, ub, hessian, lin, budget, deadline)
     if x2 is None:
         x2 = _stage2_clarabel(A, h, lb, ub, hessian, lin, budget, x, deadline)
     return np.maximum(A @ x2 - h, 0.0), x2
@@ -118,61 +150,22 @@ def _time_left(deadline):
 
 
 # -- DAQP over z = (x, s), KKT-certified -----------------------------------------------------
+#
+# A stage is the QP min 1/2 z^T hz z + cost^T z subject to lower <= (z, rows z) <= upper (the
+# first len(z) entries are simple bounds), held as the tuple ``form``. Its answer is kept only
+# when z and its multipliers meet the KKT conditions, which for a convex QP prove optimality.
 
 
-def _daqp_kkt(hz, cost, rows, upper, lower, deadline, eps_prox=1e-3):
-    """DAQP on min 1/2 z^T hz z + cost^T z, lower <= (z, rows z) <= upper (the first
-    len(z) entries are simple bounds). Returns z, or None unless z and DAQP's
-    multipliers meet the KKT conditions (which, for a convex QP, prove optimality)."""
-    nz = len(cost)
-    settings = {"eps_prox": eps_prox}
-    left = _time_left(deadline)
-    if left is not None:
-        settings["time_limit"] = left
-    try:
-        z, _, flag, info = daqp.solve(hz, cost, rows, upper, lower,
-                                      np.zeros(len(upper), dtype=np.int32), **settings)
-    except Exception:  # noqa: BLE001 - the next solver decides instead
-        return None
-    if flag == DAQP_TIME_LIMIT_FLAG:
-        raise DiagnosisTimeout("the infeasibility diagnosis ran past its deadline")
-    if flag not in (1, 2) or not isinstance(info, dict) or info.get("lam") is None:
-        return None
-    z, lam = np.asarray(z, float), np.asarray(info["lam"], float)
-    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(lam))):
-        return None
-    # lam > 0 at an upper bound, < 0 at a lower one, 0 when inactive (an active-set method's)
-    value = np.concatenate([z, rows @ z])
-    finite_upper = upper[np.abs(upper) < BIG]
-    scale = max(1.0, float(np.max(np.abs(finite_upper))) if finite_upper.size else 1.0,
-                float(np.max(np.abs(rows))) if rows.size else 1.0)
-    stationarity = hz @ z + cost + lam[:nz] + rows.T @ lam[nz:]
-    tol = KKT_TOL * scale
-    if np.max(np.abs(stationarity)) > tol * max(1.0, float(np.max(np.abs(lam)))):
-        return None
-    if np.any(value > upper + tol) or np.any(value < lower - tol):
-        return None
-    at_upper, at_lower = lam > 0, lam < 0
-    if np.any(np.abs(value[at_upper] - upper[at_upper]) > tol) or \
-            np.any(np.abs(value[at_lower] - lower[at_lower]) > tol):
-        return None
-    return z
-
-
-def _certified_daqp(A, h, lb, ub, deadline=None):
-    """Stage 1 by DAQP over z = (x, s), or None unless KKT-certified."""
+def _stage1_form(A, h, lb, ub):
     m, n = A.shape
     rows = np.hstack([A, -np.eye(m)])
     cost = np.concatenate([np.zeros(n), np.ones(m)])
     upper = np.concatenate([np.minimum(ub, BIG), np.full(m, BIG), h])
     lower = np.concatenate([np.maximum(lb, -BIG), np.zeros(m), np.full(m, -BIG)])
-    z = _daqp_kkt(np.zeros((n + m, n + m)), cost, rows, upper, lower, deadline)
-    if z is None:
-        return None
-    return np.maximum(z[n:], 0.0), z[:n]
+    return np.zeros((n + m, n + m)), cost, rows, upper, lower
 
 
-def _stage2_daqp(A, h, lb, ub, hessian, linear, budget, deadline):
+def _stage2_form(A, h, lb, ub, hessian, linear, budget):
     m, n = A.shape
     rows = np.vstack([np.hstack([A, -np.eye(m)]), np.concatenate([np.zeros(n), np.ones(m)])])
     hz = np.zeros((n + m, n + m))
@@ -180,10 +173,202 @@ def _stage2_daqp(A, h, lb, ub, hessian, linear, budget, deadline):
     cost = np.concatenate([linear, np.zeros(m)])
     upper = np.concatenate([np.minimum(ub, BIG), np.full(m, BIG), h, [budget]])
     lower = np.concatenate([np.maximum(lb, -BIG), np.zeros(m), np.full(m + 1, -BIG)])
+    return hz, cost, rows, upper, lower
+
+
+def _kkt_ok(form, z, lam) -> bool:
+    """z and lam (> 0 at an upper bound, < 0 at a lower one, 0 when inactive) meet the KKT
+    conditions of ``form`` (stationarity, feasibility, activity where lam != 0) to KKT_TOL,
+    relative to the data's scale; False on any NaN."""
+    hz, cost, rows, upper, lower = form
+    nz = len(cost)
+    value = np.concatenate([z, rows @ z])
+    bound = np.abs(upper)
+    tol = KKT_TOL * max(1.0, float(np.max(bound, where=bound < BIG, initial=0.0)),
+                        float(np.max(np.abs(rows), initial=0.0)))
+    stationarity = hz @ z + cost + lam[:nz] + rows.T @ lam[nz:]
+    held = np.where(lam > 0, upper, np.where(lam < 0, lower, value))
+    worst = np.array([np.max(np.abs(stationarity)) / max(1.0, np.max(np.abs(lam))), np.max(value - upper),
+                      np.max(lower - value), np.max(np.abs(value - held))])
+    return bool(np.max(worst) <= tol)
+
+
+def _daqp(form, deadline, eps_prox, sense=None):
+    """DAQP's (z, lam) on ``form``, whether or not they are optimal; None when it fails."""
+    hz, cost, rows, upper, lower = form
+    settings = {"eps_prox": eps_prox}
+    left = _time_left(deadline)
+    if left is not None:
+        settings["time_limit"] = left
+    if sense is None:
+        sense = np.zeros(len(upper), dtype=np.int32)
+    try:
+        z, _, flag, info = daqp.solve(hz, cost, rows, upper, lower, sense, **settings)
+    except Exception:  # noqa: BLE001 - the next solver decides instead
+        return None
+    if flag == DAQP_TIME_LIMIT_FLAG:
+        raise DiagnosisTimeout("the infeasibility diagnosis ran past its deadline")
+    if flag not in (1, 2) or not isinstance(info, dict) or info.get("lam") is None:
+        return None
+    return np.asarray(z, float), np.asarray(info["lam"], float)
+
+
+def _daqp_kkt(hz, cost, rows, upper, lower, deadline, eps_prox=1e-3):
+    """DAQP on the stage (hz, cost, rows, upper, lower); z, or None unless KKT-certified."""
+    form = (hz, cost, rows, upper, lower)
+    found = _daqp(form, deadline, eps_prox)
+    return found[0] if found is not None and _kkt_ok(form, *found) else None
+
+
+def _stage2_daqp(A, h, lb, ub, hessian, linear, budget, deadline):
+    """Stage 2 over z = (x, s) with the budget as a row, or None unless KKT-certified."""
     # DAQP ends its proximal iterations with a residual of about eps_prox * (last step):
     # a small eps_prox keeps that inside the certificate's tolerance
-    z = _daqp_kkt(hz, cost, rows, upper, lower, deadline, eps_prox=STAGE2_EPS_PROX)
-    return None if z is None else np.minimum(np.maximum(z[:n], lb), ub)
+    z = _daqp_kkt(*_stage2_form(A, h, lb, ub, hessian, linear, budget), deadline, eps_prox=STAGE2_EPS_PROX)
+    return None if z is None else np.minimum(np.maximum(z[:A.shape[1]], lb), ub)
+
+
+# -- warm start: the optimum on a guessed set of active constraints ----------------------------
+#
+# Given which constraints hold with equality at the optimum, the optimum solves one linear
+# KKT system; the solution, with every multiplier, is kept only if it passes _kkt_ok, so a
+# wrong guess costs one small solve and never a wrong answer. The guess is the previous
+# tick's (``memory``), else the one read off DAQP's answer.
+
+
+def _classes(A, h, lb, ub, x):
+    """Stage 1's guess read off a point x: (tight rows, violated rows, x at lb, x at ub)."""
+    r = A @ x - h
+    tol = CLASS_TOL * max(1.0, float(np.max(np.abs(h))) if len(h) else 1.0)
+    at_lo = np.abs(x - lb) <= tol
+    return np.abs(r) <= tol, r > tol, at_lo, (np.abs(x - ub) <= tol) & ~at_lo
+
+
+def _stage1_on(A, h, lb, ub, classes):
+    """Stage 1's (z, lam) at the vertex the guess names, or None unless KKT-certified: x solves
+    a_i x = h_i (tight rows) and the bounds held, the tight rows' multipliers balance the
+    violated rows' gradient."""
+    tight, violated, at_lo, at_up = classes
+    m, n = A.shape
+    t_idx, b_idx = np.flatnonzero(tight), np.flatnonzero(at_lo | at_up)
+    t, b = len(t_idx), len(b_idx)
+    if t + b != n:
+        return None
+    c = np.zeros((n, n))  # the held constraints, one per row
+    c[:t] = A[t_idx]
+    c[np.arange(t, n), b_idx] = 1.0
+    try:
+        x = np.linalg.solve(c, np.concatenate([h[t_idx], np.where(at_lo, lb, ub)[b_idx]]))
+        mult = np.linalg.solve(c.T, -A[violated].sum(axis=0))
+    except np.linalg.LinAlgError:
+        return None
+    lam_row = violated.astype(float)
+    lam_row[t_idx] = mult[:t]
+    lam_x = np.zeros(n)
+    lam_x[b_idx] = mult[t:]
+    z = np.concatenate([x, np.where(violated & ~tight, A @ x - h, 0.0)])
+    lam = np.concatenate([lam_x, lam_row - 1.0, lam_row])
+    return (z, lam) if _kkt_ok(_stage1_form(A, h, lb, ub), z, lam) else None
+
+
+def _stage1(A, h, lb, ub, memory, deadline):
+    """Stage 1's certified (z, lam), or None: on the previous tick's guess, else by DAQP (small
+    problems), else at the vertex read off DAQP's answer."""
+    m, n = A.shape
+    key = ("lp", m, n)
+    guess = memory.get(key) if memory is not None else None
+    found = None if guess is None else _stage1_on(A, h, lb, ub, guess)
+    if found is None and n + m <= DAQP_MAX_UNKNOWNS:
+        form = _stage1_form(A, h, lb, ub)
+        found = _daqp(form, deadline, 1e-3)
+        if found is not None and not _kkt_ok(form, *found):
+            found = _stage1_on(A, h, lb, ub, _classes(A, h, lb, ub, found[0][:n]))
+    remember(memory, key, None if found is None else _classes(A, h, lb, ub, found[0][:n]))
+    return found
+
+
+def remember(memory, key, guess):
+    if memory is not None:
+        if guess is None:
+            memory.pop(key, None)
+        else:
+            memory[key] = guess
+
+
+def _certified_daqp(A, h, lb, ub, deadline=None):
+    """Stage 1 over z = (x, s), or None unless KKT-certified."""
+    found = _stage1(A, h, lb, ub, None, deadline)
+    if found is None:
+        return None
+    n = A.shape[1]
+    return np.maximum(found[0][n:], 0.0), found[0][:n]
+
+
+# -- stage 2 on stage 1's optimal face, in x alone ----------------------------------------------
+#
+# With stage 1's multipliers y (rows) and mu (bounds), complementary slackness describes every
+# least-violation x (for a linear programme, any optimal dual does): a_i x = h_i where
+# 0 < y_i < 1, a_i x >= h_i where y_i = 1, a_i x <= h_i where y_i = 0, x_j at its bound where
+# mu_j != 0. Stage 2 is then a QP in x alone (no slacks, no budget row) that DAQP solves
+# exactly when H is positive definite, its answer checked as above and against the budget.
+
+
+def _face_form(A, h, lb, ub, hessian, linear, lam1):
+    """(form, sense) of stage 2 on the face that stage 1's multipliers lam1 describe."""
+    m, n = A.shape
+    y, mu = lam1[n + m:], lam1[:n]
+    tol = FACE_TOL * max(1.0, float(np.max(np.abs(mu))) if n else 1.0)
+    upper = np.concatenate([np.where(mu < -tol, lb, np.minimum(ub, BIG)), np.where(y >= 1 - FACE_TOL, BIG, h)])
+    lower = np.concatenate([np.where(mu > tol, ub, np.maximum(lb, -BIG)), np.where(y <= FACE_TOL, -BIG, h)])
+    sense = np.where(upper == lower, DAQP_EQUALITY, 0).astype(np.int32)
+    return (hessian, linear, A, upper, lower), sense
+
+
+def _working_set(form, lam):
+    """(indices, at the upper side) of the equalities and of the constraints with a multiplier."""
+    upper, lower = form[3], form[4]
+    idx = np.flatnonzero((lam != 0) | (upper == lower))
+    return idx, (lam[idx] > 0) | (upper[idx] == lower[idx])
+
+
+def _on_working_set(form, working):
+    """The optimum of ``form`` with the constraints of ``working`` held as equalities (one KKT
+    linear system), as (x, lam) when it meets the KKT conditions; else None."""
+    hz, cost, rows, upper, lower = form
+    idx, at_upper = working
+    nz, w = len(cost), len(idx)
+    kkt = np.zeros((nz + w, nz + w))
+    kkt[:nz, :nz] = hz
+    simple = idx < nz
+    c = np.zeros((w, nz))
+    c[np.flatnonzero(simple), idx[simple]] = 1.0
+    c[~simple] = rows[idx[~simple] - nz]
+    kkt[nz:, :nz], kkt[:nz, nz:] = c, c.T
+    rhs = np.concatenate([-cost, np.where(at_upper, upper[idx], lower[idx])])
+    try:
+        sol = np.linalg.solve(kkt, rhs)
+    except np.linalg.LinAlgError:
+        return None
+    lam = np.zeros(len(upper))
+    lam[idx] = sol[nz:]
+    return (sol[:nz], lam) if _kkt_ok(form, sol[:nz], lam) else None
+
+
+def _stage2_face(A, h, lb, ub, hessian, linear, lam1, budget, memory, deadline):
+    """Stage 2's x on stage 1's face, or None unless certified and within the budget."""
+    m, n = A.shape
+    form, sense = _face_form(A, h, lb, ub, hessian, linear, lam1)
+    key = ("face", m, n)
+    guess = memory.get(key) if memory is not None else None
+    found = None if guess is None else _on_working_set(form, guess)
+    if found is None:
+        found = _daqp(form, deadline, 0.0, sense)
+        if found is not None and not _kkt_ok(form, *found):
+            found = _on_working_set(form, _working_set(form, found[1]))
+    if found is not None and np.sum(np.maximum(A @ found[0] - h, 0.0)) > budget:
+        found = None
+    remember(memory, key, None if found is None else _working_set(form, found[1]))
+    return None if found is None else np.minimum(np.maximum(found[0], lb), ub)
 
 
 # -- HiGHS (stage 1) and Clarabel (stage 2), time-limited -------------------------------------

@@ -15,6 +15,7 @@ import json
 import os
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +70,121 @@ def measure(n_directions: int = 256) -> list[dict]:
                      "s_full_method": model.evaluate(force[:1], s_any=False)[0].method,
                      "s_full_lp_us": lp_full * 1e6, "s_full_and_any_lp_us": any_ * 1e6, "alpha_us": alpha * 1e6})
     return rows
+
+
+# -- the force polytope against pycapacity (K = 2, one compensating arm, torque limits only) ------------
+
+
+def iiwa_pair() -> dict:
+    """The paper's iiwa14 pair at its rated torques, no internal limit: arm 1 disturbed, arm 2 compensates."""
+    return json.loads((ROOT / "examples" / "paper_iiwa.json").read_text())
+
+
+def random_pair(seed: int = 0) -> dict:
+    """Two explicit 6 x 7 Jacobians (seeded), torque limits only: arm 1 disturbed, arm 2 compensates."""
+    rng = np.random.default_rng(seed)
+    arms = [{"name": f"arm{i + 1}", "grasp": grasp, "jacobian": rng.normal(scale=0.4, size=(6, 7)).tolist(),
+             "bias": rng.uniform(-3, 3, 7).tolist(), "torque_limit": rng.uniform(40, 80, 7).tolist()}
+            for i, grasp in enumerate(([-0.3, 0.0, 0.0], [0.3, 0.1, 0.0]))]
+    arms[0]["disturbance"] = {"force": [0.0, 0.0, 10.0], "torque": [0.0, 0.0, 0.0]}
+    return {"desired_wrench": {"force": [0.0, 0.0, 30.0], "torque": [0.0, 0.5, 0.0]}, "arms": arms}
+
+
+def pycapacity_problem(request: AllocationRequest, d: int = 0):
+    """pycapacity's force_polytope inputs for the same set, from the request's physics alone (not the
+    capacity model's rows): the compensating arm c cancels F_d^ext = [f; 0] on the object, so
+    N_c = -[f; (r_d - r_c) x f] and tau_c = tau_c0 + J_c^T N_c, tau_c0 its torques at the nominal share.
+    Returns (Jacobian (3, n), t_max, t_min, t_bias)."""
+    from allocator.service import allocator_for, resolve
+
+    configs, grasps, jacobians, biases, _ = resolve(request)
+    c = next(i for i in range(len(configs)) if i != d)
+    r = np.asarray(grasps[d]) - np.asarray(grasps[c])
+    skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+    jac = -(np.asarray(jacobians[c]).T @ np.vstack([np.eye(3), skew])).T
+    configs[d] = replace(configs[d], compensates=False)
+    nominal = allocator_for(request, configs).allocate(
+        np.r_[request.desired_wrench.force, request.desired_wrench.torque], grasps, None, jacobians, biases)
+    limit = np.asarray(configs[c].torque_limit, dtype=float)
+    return jac, limit, -limit, np.asarray(nominal.torques[c])
+
+
+def _planes(vertices: np.ndarray, tol: float):
+    """The distinct facet planes (unit normal, offset) of the hull of ``vertices``."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(vertices).equations
+    planes: list = []
+    for e in eq:
+        if not any(np.abs(e[:3] - p[:3]).max() < 1e-6 and abs(e[3] - p[3]) <= tol for p in planes):
+            planes.append(e)
+    return np.array(planes)
+
+
+def _vertex_error(vertices: np.ndarray, jac, t_max, t_min, t_bias) -> float:
+    """Largest distance [N] of a vertex from the exact vertex of the torque planes through it (its
+    least-squares point): the rows tau = t_bias + J^T f at a bound within 1e-9 (of the largest offset) of it."""
+    a = np.vstack([jac.T, -jac.T])
+    b = np.concatenate([t_max - t_bias, t_bias - t_min])
+    norm = np.linalg.norm(a, axis=1)
+    a, b = a / norm[:, None], b / norm
+    worst = 0.0
+    for v in vertices:
+        on = np.abs(a @ v - b) <= 1e-9 * max(1.0, float(np.abs(b).max()))
+        worst = max(worst, float(np.linalg.norm(np.linalg.lstsq(a[on], b[on], rcond=None)[0] - v)))
+    return worst
+
+
+def against_pycapacity(runs: int = 21) -> list[dict]:
+    """coopload's force polytope and pycapacity's (faces included) on the same set, timed side by side
+    (interleaved, median of ``runs``): vertex gap (Hausdorff) [N], faces, each one's vertex error [N]."""
+    from pycapacity.robot import force_polytope as pyc_polytope
+
+    rows = []
+    for name, req in (("iiwa14 pair", iiwa_pair()), ("random 6x7 pair", random_pair())):
+        request = AllocationRequest.model_validate(req)
+        model = CapacityModel(request, 0)
+        args = pycapacity_problem(request, 0)
+        ours_t, theirs_t = [], []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            ours = force_polytope(model)
+            t1 = time.perf_counter()
+            theirs = pyc_polytope(*args, options={"calculate_faces": True})
+            t2 = time.perf_counter()
+            ours_t.append(t1 - t0)
+            theirs_t.append(t2 - t1)
+        pv = np.asarray(theirs.vertices, dtype=float).T
+        gap = max(max(np.linalg.norm(pv - v, axis=1).min() for v in ours.vertices),
+                  max(np.linalg.norm(ours.vertices - v, axis=1).min() for v in pv))
+        tol = 1e-6 * max(1.0, float(np.abs(pv).max()))
+        rows.append({"case": name, "coopload_ms": statistics.median(ours_t) * 1e3,
+                     "pycapacity_ms": statistics.median(theirs_t) * 1e3,
+                     "ratio": statistics.median(ours_t) / statistics.median(theirs_t),
+                     "vertices": len(ours.vertices), "pycapacity_vertices": len(_unique_rows(pv, tol)),
+                     "faces": len(ours.b), "pycapacity_faces": len(_planes(pv, tol)), "vertex_gap_n": gap,
+                     "coopload_vertex_error_n": _vertex_error(ours.vertices, *args),
+                     "pycapacity_vertex_error_n": _vertex_error(pv, *args), "method": ours.status})
+    return rows
+
+
+def _unique_rows(pts: np.ndarray, tol: float) -> np.ndarray:
+    keep: list = []
+    for p in pts:
+        if not any(np.abs(p - q).max() <= tol for q in keep):
+            keep.append(p)
+    return np.array(keep)
+
+
+def pycapacity_markdown(rows: list[dict]) -> str:
+    out = ["| case | coopload [ms] | pycapacity [ms] | ratio | vertices (pycapacity) | faces (pycapacity) | "
+           "vertex gap [N] | vertex error coopload / pycapacity [N] |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['case']} | {r['coopload_ms']:.3f} | {r['pycapacity_ms']:.3f} | {r['ratio']:.2f}x | "
+                   f"{r['vertices']} ({r['pycapacity_vertices']}) | {r['faces']} ({r['pycapacity_faces']}) | "
+                   f"{r['vertex_gap_n']:.1e} | {r['coopload_vertex_error_n']:.1e} / "
+                   f"{r['pycapacity_vertex_error_n']:.1e} |")
+    return "\n".join(out)
 
 
 def main():
