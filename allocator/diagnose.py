@@ -32,17 +32,17 @@ from .solvers.base import BIG
 
 FEASIBILITY_TOL = 1e-7
 KKT_TOL = 1e-9  # stationarity, activity and feasibility, relative to the data's scale
+#: the same for an answer solved exactly on a guessed working set: a wrong guess shows (as a row past its
+#: bound, or a multiplier of the wrong sign) far above rounding, and must not pass as a near-optimum
+EXACT_TOL = 1e-11
 #: stage 2's budget on the total violation: s* (1 + tol) + tol
 STAGE2_SLACK_TOL = 1e-9
 #: Clarabel's stage-2 answer, checked: KKT residuals relative to the data's scale
 CHECK_TOL = 1e-6
 #: DAQP (dense, (n + m)^2) only below this many unknowns n + m; HiGHS / Clarabel above
 DAQP_MAX_UNKNOWNS = 160
-#: a row is read as tight (a guess, checked) within this of its bound, relative to max(1, |h|)
+#: a row is read as tight, a slack as zero (a guess, checked) within this, relative to the data's scale
 CLASS_TOL = 1e-7
-#: a stage-1 multiplier within this of 0 or 1 (of the largest bound multiplier, for those) is read as 0 or 1
-FACE_TOL = 1e-9
-DAQP_EQUALITY = 5
 DAQP_TIME_LIMIT_FLAG = -7
 STAGE2_EPS_PROX = 1e-6
 
@@ -99,12 +99,10 @@ def _minimal_violation(A, h, lb, ub, hessian, linear, deadline, memory):
     _check_time(deadline)
     budget = float(np.sum(slack)) * (1 + STAGE2_SLACK_TOL) + STAGE2_SLACK_TOL
     lin = np.zeros(n) if linear is None else linear
-    x2 = None if stage1 is None else \
-        _stage2_face(A, h, lb, ub, hessian, lin, stage1[1], budget, memory, deadline)
-    if x2 is None and n + m <= DAQP_MAX_UNKNOWNS:
-        x2 = _stage2_daqp(A, h, lb, ub, hessian, lin, budget, deadline)
+    x2 = _stage2(A, h, lb, ub, hessian, lin, budget, memory, deadline)
     if x2 is None:
         x2 = _stage2_clarabel(A, h, lb, ub, hessian, lin, budget, x, deadline)
+        remember(memory, ("qp", m, n), None)
     return np.maximum(A @ x2 - h, 0.0), x2
 
 
@@ -176,19 +174,21 @@ def _stage2_form(A, h, lb, ub, hessian, linear, budget):
     return hz, cost, rows, upper, lower
 
 
-def _kkt_ok(form, z, lam) -> bool:
+def _kkt_ok(form, z, lam, rel=KKT_TOL) -> bool:
     """z and lam (> 0 at an upper bound, < 0 at a lower one, 0 when inactive) meet the KKT
-    conditions of ``form`` (stationarity, feasibility, activity where lam != 0) to KKT_TOL,
+    conditions of ``form`` (stationarity, feasibility, activity where lam != 0) to ``rel``,
     relative to the data's scale; False on any NaN."""
     hz, cost, rows, upper, lower = form
     nz = len(cost)
     value = np.concatenate([z, rows @ z])
     bound = np.abs(upper)
-    tol = KKT_TOL * max(1.0, float(np.max(bound, where=bound < BIG, initial=0.0)),
+    tol = rel * max(1.0, float(np.max(bound, where=bound < BIG, initial=0.0)),
                         float(np.max(np.abs(rows), initial=0.0)))
     stationarity = hz @ z + cost + lam[:nz] + rows.T @ lam[nz:]
-    held = np.where(lam > 0, upper, np.where(lam < 0, lower, value))
-    worst = np.array([np.max(np.abs(stationarity)) / max(1.0, np.max(np.abs(lam))), np.max(value - upper),
+    big = max(1.0, np.max(np.abs(lam)))
+    # a multiplier within tol of 0 may have either sign (dual feasibility to tol): no side to hold
+    held = np.where(lam > tol * big, upper, np.where(lam < -tol * big, lower, value))
+    worst = np.array([np.max(np.abs(stationarity)) / big, np.max(value - upper),
                       np.max(lower - value), np.max(np.abs(value - held))])
     return bool(np.max(worst) <= tol)
 
@@ -218,14 +218,6 @@ def _daqp_kkt(hz, cost, rows, upper, lower, deadline, eps_prox=1e-3):
     form = (hz, cost, rows, upper, lower)
     found = _daqp(form, deadline, eps_prox)
     return found[0] if found is not None and _kkt_ok(form, *found) else None
-
-
-def _stage2_daqp(A, h, lb, ub, hessian, linear, budget, deadline):
-    """Stage 2 over z = (x, s) with the budget as a row, or None unless KKT-certified."""
-    # DAQP ends its proximal iterations with a residual of about eps_prox * (last step):
-    # a small eps_prox keeps that inside the certificate's tolerance
-    z = _daqp_kkt(*_stage2_form(A, h, lb, ub, hessian, linear, budget), deadline, eps_prox=STAGE2_EPS_PROX)
-    return None if z is None else np.minimum(np.maximum(z[:A.shape[1]], lb), ub)
 
 
 # -- warm start: the optimum on a guessed set of active constraints ----------------------------
@@ -268,7 +260,7 @@ def _stage1_on(A, h, lb, ub, classes):
     lam_x[b_idx] = mult[t:]
     z = np.concatenate([x, np.where(violated & ~tight, A @ x - h, 0.0)])
     lam = np.concatenate([lam_x, lam_row - 1.0, lam_row])
-    return (z, lam) if _kkt_ok(_stage1_form(A, h, lb, ub), z, lam) else None
+    return (z, lam) if _kkt_ok(_stage1_form(A, h, lb, ub), z, lam, EXACT_TOL) else None
 
 
 def _stage1(A, h, lb, ub, memory, deadline):
@@ -304,31 +296,22 @@ def _certified_daqp(A, h, lb, ub, deadline=None):
     return np.maximum(found[0][n:], 0.0), found[0][:n]
 
 
-# -- stage 2 on stage 1's optimal face, in x alone ----------------------------------------------
-#
-# With stage 1's multipliers y (rows) and mu (bounds), complementary slackness describes every
-# least-violation x (for a linear programme, any optimal dual does): a_i x = h_i where
-# 0 < y_i < 1, a_i x >= h_i where y_i = 1, a_i x <= h_i where y_i = 0, x_j at its bound where
-# mu_j != 0. Stage 2 is then a QP in x alone (no slacks, no budget row) that DAQP solves
-# exactly when H is positive definite, its answer checked as above and against the budget.
+# -- stage 2, warm: the previous tick's working set ----------------------------------------------
 
 
-def _face_form(A, h, lb, ub, hessian, linear, lam1):
-    """(form, sense) of stage 2 on the face that stage 1's multipliers lam1 describe."""
-    m, n = A.shape
-    y, mu = lam1[n + m:], lam1[:n]
-    tol = FACE_TOL * max(1.0, float(np.max(np.abs(mu))) if n else 1.0)
-    upper = np.concatenate([np.where(mu < -tol, lb, np.minimum(ub, BIG)), np.where(y >= 1 - FACE_TOL, BIG, h)])
-    lower = np.concatenate([np.where(mu > tol, ub, np.maximum(lb, -BIG)), np.where(y <= FACE_TOL, -BIG, h)])
-    sense = np.where(upper == lower, DAQP_EQUALITY, 0).astype(np.int32)
-    return (hessian, linear, A, upper, lower), sense
-
-
-def _working_set(form, lam):
-    """(indices, at the upper side) of the equalities and of the constraints with a multiplier."""
-    upper, lower = form[3], form[4]
-    idx = np.flatnonzero((lam != 0) | (upper == lower))
-    return idx, (lam[idx] > 0) | (upper[idx] == lower[idx])
+def _working_set(found, n, m):
+    """(indices, at the upper side) of the constraints a stage's (z, lam) holds: those with a
+    multiplier, and, since an active-set method leaves some held constraints with a zero
+    multiplier, each slack's row where s_i > 0 and its bound s_i >= 0 where s_i = 0 (a slack
+    whose row has a multiplier is read as set by that row)."""
+    z, lam = found
+    held = lam != 0
+    s, row_held = z[n:n + m], held[n + m:n + 2 * m]
+    positive = s > CLASS_TOL * max(1.0, float(np.max(s, initial=0.0)))
+    held[n:n + m] |= ~positive & ~row_held
+    held[n + m:n + 2 * m] |= positive
+    idx = np.flatnonzero(held)
+    return idx, np.where(lam[idx] != 0, lam[idx] > 0, idx >= n + m)
 
 
 def _on_working_set(form, working):
@@ -351,24 +334,25 @@ def _on_working_set(form, working):
         return None
     lam = np.zeros(len(upper))
     lam[idx] = sol[nz:]
-    return (sol[:nz], lam) if _kkt_ok(form, sol[:nz], lam) else None
+    return (sol[:nz], lam) if _kkt_ok(form, sol[:nz], lam, EXACT_TOL) else None
 
 
-def _stage2_face(A, h, lb, ub, hessian, linear, lam1, budget, memory, deadline):
-    """Stage 2's x on stage 1's face, or None unless certified and within the budget."""
+def _stage2(A, h, lb, ub, hessian, linear, budget, memory, deadline):
+    """Stage 2's certified x, or None: on the previous tick's working set, else by DAQP (small
+    problems), else on DAQP's working set."""
     m, n = A.shape
-    form, sense = _face_form(A, h, lb, ub, hessian, linear, lam1)
-    key = ("face", m, n)
+    form = _stage2_form(A, h, lb, ub, hessian, linear, budget)
+    key = ("qp", m, n)
     guess = memory.get(key) if memory is not None else None
     found = None if guess is None else _on_working_set(form, guess)
-    if found is None:
-        found = _daqp(form, deadline, 0.0, sense)
+    if found is None and n + m <= DAQP_MAX_UNKNOWNS:
+        # DAQP ends its proximal iterations with a residual of about eps_prox * (last step):
+        # a small eps_prox keeps that inside the certificate's tolerance
+        found = _daqp(form, deadline, STAGE2_EPS_PROX)
         if found is not None and not _kkt_ok(form, *found):
-            found = _on_working_set(form, _working_set(form, found[1]))
-    if found is not None and np.sum(np.maximum(A @ found[0] - h, 0.0)) > budget:
-        found = None
-    remember(memory, key, None if found is None else _working_set(form, found[1]))
-    return None if found is None else np.minimum(np.maximum(found[0], lb), ub)
+            found = _on_working_set(form, _working_set(found, n, m))
+    remember(memory, key, None if found is None else _working_set(found, n, m))
+    return None if found is None else np.minimum(np.maximum(found[0][:n], lb), ub)
 
 
 # -- HiGHS (stage 1) and Clarabel (stage 2), time-limited -------------------------------------
