@@ -12,10 +12,17 @@ allocator: the wrench closest to the nominal share).
 Off the hot path (only when a tick is infeasible or a solve failed), but still
 inside the control loop's tick. Small problems go to DAQP over z = (x, s),
 whose answer is kept only when it meets the optimality (KKT) conditions,
-checked here; DAQP's dense formulation grows as (n + m)^2, so larger problems,
-and any small one DAQP does not settle, go to HiGHS (stage 1, an exact simplex
-vertex) and Clarabel (stage 2, an interior point, whose answer is checked the
-same way), both with a time limit from ``deadline``.
+checked here; where it does not, the exact optimum on DAQP's working set (one
+linear KKT system) is tried and checked the same way. DAQP's dense formulation
+grows as (n + m)^2, so larger problems, and any small one not settled so, go to
+HiGHS (stage 1, an exact simplex vertex) and Clarabel (stage 2, an interior
+point, whose answer is checked), both with a time limit from ``deadline``.
+
+A loop on the edge of feasibility diagnoses tick after tick: ``Diagnosis`` keeps
+each stage's working set (stage 1: which rows are tight or violated, which bounds
+hold; stage 2: the constraints DAQP held) and first solves the next tick exactly
+on it, kept only when it passes the KKT check at ``EXACT_TOL``; a changed working
+set falls through to the solvers above.
 """
 
 from __future__ import annotations
@@ -182,15 +189,14 @@ def _kkt_ok(form, z, lam, rel=KKT_TOL) -> bool:
     nz = len(cost)
     value = np.concatenate([z, rows @ z])
     bound = np.abs(upper)
-    tol = rel * max(1.0, float(np.max(bound, where=bound < BIG, initial=0.0)),
-                        float(np.max(np.abs(rows), initial=0.0)))
+    tol = rel * max(1.0, float(bound.max(where=bound < BIG, initial=0.0)), float(np.abs(rows).max(initial=0.0)))
     stationarity = hz @ z + cost + lam[:nz] + rows.T @ lam[nz:]
-    big = max(1.0, np.max(np.abs(lam)))
+    big = max(1.0, float(np.abs(lam).max()))
     # a multiplier within tol of 0 may have either sign (dual feasibility to tol): no side to hold
     held = np.where(lam > tol * big, upper, np.where(lam < -tol * big, lower, value))
-    worst = np.array([np.max(np.abs(stationarity)) / big, np.max(value - upper),
-                      np.max(lower - value), np.max(np.abs(value - held))])
-    return bool(np.max(worst) <= tol)
+    worst = max(float(np.abs(stationarity).max()) / big, float((value - upper).max()),
+                float((lower - value).max()), float(np.abs(value - held).max()))
+    return worst <= tol  # False on NaN
 
 
 def _daqp(form, deadline, eps_prox, sense=None):
@@ -270,7 +276,9 @@ def _stage1(A, h, lb, ub, memory, deadline):
     key = ("lp", m, n)
     guess = memory.get(key) if memory is not None else None
     found = None if guess is None else _stage1_on(A, h, lb, ub, guess)
-    if found is None and n + m <= DAQP_MAX_UNKNOWNS:
+    if found is not None:
+        return found  # the guess holds: keep it
+    if n + m <= DAQP_MAX_UNKNOWNS:
         form = _stage1_form(A, h, lb, ub)
         found = _daqp(form, deadline, 1e-3)
         if found is not None and not _kkt_ok(form, *found):
@@ -341,11 +349,15 @@ def _stage2(A, h, lb, ub, hessian, linear, budget, memory, deadline):
     """Stage 2's certified x, or None: on the previous tick's working set, else by DAQP (small
     problems), else on DAQP's working set."""
     m, n = A.shape
-    form = _stage2_form(A, h, lb, ub, hessian, linear, budget)
     key = ("qp", m, n)
     guess = memory.get(key) if memory is not None else None
+    if guess is None and n + m > DAQP_MAX_UNKNOWNS:
+        return None
+    form = _stage2_form(A, h, lb, ub, hessian, linear, budget)
     found = None if guess is None else _on_working_set(form, guess)
-    if found is None and n + m <= DAQP_MAX_UNKNOWNS:
+    if found is not None:
+        return np.minimum(np.maximum(found[0][:n], lb), ub)  # the guess holds: keep it
+    if n + m <= DAQP_MAX_UNKNOWNS:
         # DAQP ends its proximal iterations with a residual of about eps_prox * (last step):
         # a small eps_prox keeps that inside the certificate's tolerance
         found = _daqp(form, deadline, STAGE2_EPS_PROX)
