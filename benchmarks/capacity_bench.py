@@ -1,4 +1,5 @@
-"""Cost of a capacity query (allocator/capacity.py), per path: prints a table.
+"""Cost of a capacity query (allocator/capacity.py), per path, and the force polytope beside
+pycapacity's: prints the tables (``coopload bench capacity`` also writes them to results/).
 
     .venv/bin/python -m benchmarks.capacity_bench [--directions N]
 
@@ -187,23 +188,53 @@ def pycapacity_markdown(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def run(n_directions: int = 256, runs: int = 21) -> dict:
+    """Both tables, with the load average before and after (``coopload bench capacity``)."""
+    from .report import machine, now
+
+    before = os.getloadavg()
+    out = {"machine": machine(), "date": now(), "highs": highs_version(), "load_average_start": list(before),
+           "paths": measure(n_directions), "runs": runs}
+    try:
+        import pycapacity  # noqa: F401 - the optional [bench] dependency
+    except ImportError:
+        out["pycapacity"] = None
+    else:
+        out["pycapacity"] = against_pycapacity(runs)
+    out["load_average_end"] = list(os.getloadavg())
+    return out
+
+
+def markdown(res: dict) -> str:
+    la, lb = res["load_average_start"], res["load_average_end"]
+    out = [f"# Capacity ({res['date']}, HiGHS {res['highs']}; load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f} -> "
+           f"{lb[0]:.2f} {lb[1]:.2f} {lb[2]:.2f})", "", _paths_markdown(res["paths"]), "",
+           "## The force polytope beside pycapacity's", "",
+           f"K = 2, one compensating arm, torque limits only: the same set, timed interleaved in this run (median "
+           f"of {res['runs']}; pycapacity with its faces). Vertex gap: Hausdorff distance between the two vertex sets; "
+           "vertex error: distance of each vertex from the exact intersection of the torque planes through it.", ""]
+    out.append(pycapacity_markdown(res["pycapacity"]) if res["pycapacity"] is not None
+               else "pycapacity is not installed (`pip install 'coopload[bench]'`): not compared.")
+    return "\n".join(out) + "\n"
+
+
+def _paths_markdown(rows: list[dict]) -> str:
+    out = ["| case | rows | y | model build [ms] | polytope [ms] (vertices, faces, LPs) | s_full per force "
+           "direction [us] | s_full by LP [us] | s_full + s_any by LP [us] | alpha* (QP) [us] |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['case']} | {r['rows']} | {r['y']} | {r['build_ms']:.1f} | {r['polytope_ms']:.1f} "
+                   f"({r['vertices']}, {r['faces']}, {r['support_lps']}) | {r['s_full_force_us']:.1f} "
+                   f"({r['s_full_method']}) | {r['s_full_lp_us']:.0f} | {r['s_full_and_any_lp_us']:.0f} | "
+                   f"{r['alpha_us']:.1f} |")
+    return "\n".join(out)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--directions", type=int, default=256)
     args = ap.parse_args()
-    before = os.getloadavg()
-    rows = measure(args.directions)
-    after = os.getloadavg()
-    print(f"HiGHS {highs_version()}; load average {before[0]:.2f} {before[1]:.2f} {before[2]:.2f} -> "
-          f"{after[0]:.2f} {after[1]:.2f} {after[2]:.2f}")
-    print("| case | rows | y | model build [ms] | polytope [ms] (vertices, faces, LPs) | s_full per force "
-          "direction [us] | s_full by LP [us] | s_full + s_any by LP [us] | alpha* (QP) [us] |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['case']} | {r['rows']} | {r['y']} | {r['build_ms']:.1f} | {r['polytope_ms']:.1f} "
-              f"({r['vertices']}, {r['faces']}, {r['support_lps']}) | {r['s_full_force_us']:.1f} "
-              f"({r['s_full_method']}) | {r['s_full_lp_us']:.0f} | {r['s_full_and_any_lp_us']:.0f} | "
-              f"{r['alpha_us']:.1f} |")
+    print(markdown(run(args.directions)))
 
 
 if __name__ == "__main__":

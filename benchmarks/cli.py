@@ -120,12 +120,19 @@ def solvers(out: Path = OUT, quick: bool = QUICK, size: int = typer.Option(None,
         best = next(p for p in sb.PATHS if p[0] == targets["best_backend"])
         if best[1] is not None and best[0] not in sb.OVERRIDES:
             split = breakdown.measure(fam.by_regime(fam_data), best[1], repeats=200 if quick else 2000)
+    from . import infeasible_bench  # the infeasible tick against a feasible one of its structure
+
+    solver = next((p[1] for p in sb.PATHS if p[0] == targets.get("best_backend") and p[1]), "daqp")
+    infeasible = infeasible_bench.measure(fam_data, solver=solver, repeats=repeats)
     meta["wall_time_s"] = time.time() - t0
     report.solvers_plot(rows, out / "solvers.png")
     clean = [{k: v for k, v in r.items() if k != "times_us"} for r in rows]
-    _write(out, "solvers", report.solvers_markdown(rows, targets, meta, split),
-           {**meta, "rows": clean, "targets": targets, "breakdown": split},
+    _write(out, "solvers", report.solvers_markdown(rows, targets, meta, split) + infeasible_bench.markdown(infeasible),
+           {**meta, "rows": clean, "targets": targets, "breakdown": split, "infeasible_tick": infeasible},
            f" ({meta['wall_time_s']:.0f} s)")
+    if infeasible:
+        typer.echo(f"infeasible tick {infeasible['infeasible_us']:.1f} us, {infeasible['ratio']:.1f}x the feasible "
+                   f"twin ({infeasible['feasible_twin_us']:.1f} us; target <= 5x)")
 
 
 @bench_app.command()
@@ -242,6 +249,20 @@ def sweep(out: Path = OUT, quick: bool = QUICK):
                f"{res['sweep_over_hot_path']:.2f}x (CPU time {res['sweep_over_hot_path_cpu']:.2f}x); "
                f"load average {res['meta']['load_average_start']} -> "
                f"{res['meta']['load_average_end']}")
+
+
+@bench_app.command()
+def capacity(out: Path = OUT, quick: bool = QUICK):
+    """Capacity queries per path, and the force polytope beside pycapacity's (benchmarks/capacity_bench.py)."""
+    from . import capacity_bench as cb
+    from .report import write_json
+
+    out.mkdir(parents=True, exist_ok=True)
+    res = cb.run(n_directions=64 if quick else 256, runs=5 if quick else 21)
+    (out / "capacity.md").write_text(cb.markdown(res))
+    write_json(out / "capacity.json", res)
+    typer.echo(cb.markdown(res))
+    typer.echo(f"wrote {out / 'capacity.md'}, {out / 'capacity.json'}")
 
 
 @bench_app.command()
