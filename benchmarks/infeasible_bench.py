@@ -85,5 +85,5 @@ def markdown(r: dict) -> str:
         "| infeasible tick median (p99) [µs] | cold (first tick) | warm | feasible twin | ratio (target) | cold ratio |",
         "|---|---|---|---|---|---|",
         f"| {r['infeasible_us']:.1f} ({r['infeasible_p99_us']:.0f}) | {r['cold_us']:.1f} | "
-        f"{r['warm_us']:.1f} | {r['feasible_twin_us']:.1f} | {r['ratio']:.1f}x (<= {r['target']:g}x: "
+        f"{'–' if r['warm_us'] is None else format(r['warm_us'], '.1f')} | {r['feasible_twin_us']:.1f} | {r['ratio']:.1f}x (<= {r['target']:g}x: "
         f"{'met' if r['met'] else 'not met'}) | {r['cold_ratio']:.1f}x |", ""])
