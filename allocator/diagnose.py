@@ -270,19 +270,21 @@ def _stage1_on(A, h, lb, ub, classes):
 
 
 def _stage1(A, h, lb, ub, memory, deadline):
-    """Stage 1's certified (z, lam), or None: on the previous tick's guess, else by DAQP (small
-    problems), else at the vertex read off DAQP's answer."""
+    """Stage 1's certified (z, lam), or None: DAQP's (small problems), else at the vertex read off
+    DAQP's answer, else at the previous tick's vertex (``memory``)."""
     m, n = A.shape
     key = ("lp", m, n)
-    guess = memory.get(key) if memory is not None else None
-    found = None if guess is None else _stage1_on(A, h, lb, ub, guess)
-    if found is not None:
-        return found  # the guess holds: keep it
+    found = None
     if n + m <= DAQP_MAX_UNKNOWNS:
         form = _stage1_form(A, h, lb, ub)
         found = _daqp(form, deadline, 1e-3)
         if found is not None and not _kkt_ok(form, *found):
             found = _stage1_on(A, h, lb, ub, _classes(A, h, lb, ub, found[0][:n]))
+    guess = memory.get(key) if memory is not None and found is None else None
+    if guess is not None:
+        found = _stage1_on(A, h, lb, ub, guess)
+        if found is not None:
+            return found  # the guess holds: keep it
     remember(memory, key, None if found is None else _classes(A, h, lb, ub, found[0][:n]))
     return found
 
@@ -346,8 +348,8 @@ def _on_working_set(form, working):
 
 
 def _stage2(A, h, lb, ub, hessian, linear, budget, memory, deadline):
-    """Stage 2's certified x, or None: on the previous tick's working set, else by DAQP (small
-    problems), else on DAQP's working set."""
+    """Stage 2's certified x, or None: the exact optimum on the previous tick's working set
+    (``memory``), else DAQP's (small problems), else the exact optimum on DAQP's working set."""
     m, n = A.shape
     key = ("qp", m, n)
     guess = memory.get(key) if memory is not None else None

@@ -32,19 +32,27 @@ def _sequences(count, seed, ticks, step):
 
 @pytest.fixture
 def daqp_calls(monkeypatch):
+    """Stage 2's DAQP calls (its rows end with the budget's: one more row than A has)."""
     calls = []
     real = dg._daqp
-    monkeypatch.setattr(dg, "_daqp", lambda *a, **k: calls.append(1) or real(*a, **k))
+
+    def spy(form, *a, **k):
+        calls.append(form[2].shape[0] % 2 == 1)
+        return real(form, *a, **k)
+
+    monkeypatch.setattr(dg, "_daqp", spy)
     return calls
 
 
 def test_slowly_changing_ticks_warm_equal_cold_and_the_references(daqp_calls):
-    checked = infeasible = referenced = 0
+    checked = infeasible = referenced = warm_daqp = 0
     gap = 0.0
     for seq, lb, ub, hess, lin in _sequences(20, seed=31, ticks=12, step=1e-3):
         warm = Diagnosis()
         for A, h in seq:
+            before = sum(daqp_calls)
             slack, x = warm(A, h, lb, ub, hessian=hess, linear=lin)
+            warm_daqp += sum(daqp_calls) - before
             _check_point(A, h, lb, ub, slack, x)
             s_cold, x_cold = minimal_violation(A, h, lb, ub, hessian=hess, linear=lin)
             # the cold answer is DAQP's, KKT-checked to KKT_TOL (so within ~1e-8 here); the warm one
@@ -65,9 +73,8 @@ def test_slowly_changing_ticks_warm_equal_cold_and_the_references(daqp_calls):
             infeasible += s_star > 1e-6
     assert checked >= 150 and infeasible >= 80 and referenced >= 0.9 * checked
     assert gap <= 1e-7
-    # the warm ticks were settled on the previous tick's working sets: DAQP ran on the cold calls
-    # (two stages each) and on a small share of the warm ones
-    assert len(daqp_calls) <= 2 * checked * 1.25
+    # stage 2 of most ticks was settled on the previous tick's working set, without DAQP
+    assert warm_daqp <= 0.4 * checked, (warm_daqp, checked)
 
 
 def test_cold_ticks_through_one_diagnosis_are_fresh_answers():
