@@ -20,9 +20,11 @@ point, whose answer is checked), both with a time limit from ``deadline``.
 
 A loop on the edge of feasibility diagnoses tick after tick: ``Diagnosis`` keeps
 each stage's working set (stage 1: which rows are tight or violated, which bounds
-hold; stage 2: the constraints DAQP held) and first solves the next tick exactly
-on it, kept only when it passes the KKT check at ``EXACT_TOL``; a changed working
-set falls through to the solvers above.
+hold; stage 2: the constraints held) and solves the next tick exactly on it, kept
+only when it passes the KKT check at ``EXACT_TOL``: stage 2 tries it first (it
+spares DAQP and, where DAQP's answer fails its check, Clarabel), stage 1 after
+DAQP (which is cheaper when it certifies) and before HiGHS. A changed working set
+falls through to the solvers above.
 """
 
 from __future__ import annotations
@@ -74,9 +76,9 @@ class Diagnosis:
     """``minimal_violation`` for a sequence of ticks of one structure (a control loop).
 
     It keeps each stage's certified working set (the constraints held at the optimum) and
-    tries it first on the next call: one KKT linear system whose solution is kept only when
-    it meets the KKT conditions, as every answer here is; otherwise the stage is solved
-    afresh. Not thread-safe (one per Allocator, as its backends).
+    tries it on the next call (see the module doc): one KKT linear system whose solution is
+    kept only when it meets the KKT conditions, as every answer here is; otherwise the stage
+    is solved afresh. Not thread-safe (one per Allocator, as its backends).
     """
 
     def __init__(self):
