@@ -742,9 +742,10 @@ def _halfspace_polytope(model: CapacityModel, box: float) -> Polytope | None:
 
     if model.ny or not model.nominal_feasible:
         return None
-    a, b = model._side(model._full[:, :3]), model._rhs()
+    full = model._full[:, :3]  # unrounded (_side drops coefficients below ZERO_COEF, for the ratio test)
+    a, b = np.concatenate([full[model._up], -full[model._lo]]), model._rhs()
     norm = np.linalg.norm(a, axis=1)
-    live = norm > 0  # a row that does not read f holds at the nominal share (nominal feasible)
+    live = norm > ZERO_COEF  # a row that does not read f holds at the nominal share (nominal feasible)
     n, off, src = a[live] / norm[live, None], b[live] / norm[live], model._src[live]
     if not len(off) or np.min(off) <= FACET_TOL * max(1.0, float(np.max(off))):
         return None  # the origin on a face (or no face): no interior point for free
