@@ -87,7 +87,14 @@ def block(results: Path, rel: str = "results") -> str:
             out.append(f"- Analytic path / cached closed-form numpy: {t['analytic_over_closed_form_worst']:.2f}× "
                        f"at worst (target ≤ 1.5×: {'met' if t['analytic_met'] else 'not met'}).")
         out += ["- In `infeasible` the time is the numpy path and the L1 slack LP that names the conflicting "
-                "limits (allocator/diagnose.py).", ""]
+                "limits (allocator/diagnose.py)."]
+        inf = s.get("infeasible_tick")
+        if inf:  # benchmarks/infeasible_bench.py
+            out.append(f"- The infeasible tick ({inf['solver']}, {inf['kernel']} path): {_us(inf['infeasible_us'])} µs "
+                       f"against {_us(inf['feasible_twin_us'])} µs for a feasible twin of the same structure (torque "
+                       f"limits ×10), {inf['ratio']:.1f}× (target ≤ {inf['target']:g}×: "
+                       f"{'met' if inf['met'] else 'not met'}); cold (first) ticks {_us(inf['cold_us'])} µs.")
+        out.append("")
         if s.get("breakdown"):
             from .breakdown import table
 
