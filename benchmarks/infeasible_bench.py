@@ -77,13 +77,15 @@ def measure(family: dict, solver: str = "daqp", repeats: int = 20) -> dict:
 def markdown(r: dict) -> str:
     if not r:
         return ""
+    warm = "–" if r["warm_us"] is None else f"{r['warm_us']:.1f}"
     return "\n".join([
         "", "## The infeasible tick against a feasible tick of the same structure", "",
         f"{r['solver']}, {r['kernel']} path; {r['problems']} infeasible problems x {r['repeats']} ticks "
         f"(statuses {r['statuses']}); the twin: the same problem with torque limits x{TWIN_FACTOR:g}. "
         f"Load average {r['load_average'][0][0]:.2f} -> {r['load_average'][1][0]:.2f}.", "",
-        "| infeasible tick median (p99) [µs] | cold (first tick) | warm | feasible twin | ratio (target) | cold ratio |",
+        "| infeasible tick median (p99) [µs] | cold (first tick) | warm | feasible twin | ratio (target) | "
+        "cold ratio |",
         "|---|---|---|---|---|---|",
-        f"| {r['infeasible_us']:.1f} ({r['infeasible_p99_us']:.0f}) | {r['cold_us']:.1f} | "
-        f"{'–' if r['warm_us'] is None else format(r['warm_us'], '.1f')} | {r['feasible_twin_us']:.1f} | {r['ratio']:.1f}x (<= {r['target']:g}x: "
-        f"{'met' if r['met'] else 'not met'}) | {r['cold_ratio']:.1f}x |", ""])
+        f"| {r['infeasible_us']:.1f} ({r['infeasible_p99_us']:.0f}) | {r['cold_us']:.1f} | {warm} | "
+        f"{r['feasible_twin_us']:.1f} | {r['ratio']:.1f}x (<= {r['target']:g}x: {'met' if r['met'] else 'not met'}) | "
+        f"{r['cold_ratio']:.1f}x |", ""])

@@ -90,8 +90,8 @@ def block(results: Path, rel: str = "results") -> str:
                 "limits (allocator/diagnose.py)."]
         inf = s.get("infeasible_tick")
         if inf:  # benchmarks/infeasible_bench.py
-            out.append(f"- The infeasible tick ({inf['solver']}, {inf['kernel']} path): {_us(inf['infeasible_us'])} µs "
-                       f"against {_us(inf['feasible_twin_us'])} µs for a feasible twin of the same structure (torque "
+            out.append(f"- The infeasible tick ({inf['solver']}, {inf['kernel']} path): {_us(inf['infeasible_us'])} "
+                       f"µs against {_us(inf['feasible_twin_us'])} µs for a feasible twin of the same structure (torque "
                        f"limits ×10), {inf['ratio']:.1f}× (target ≤ {inf['target']:g}×: "
                        f"{'met' if inf['met'] else 'not met'}); cold (first) ticks {_us(inf['cold_us'])} µs.")
         out.append("")
