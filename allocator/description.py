@@ -40,12 +40,16 @@ import numpy as np
 import pinocchio as pin
 from defusedxml import DefusedXmlException
 
-from .library import FLANGE, FORMATS, RobotDescription, quote, reduce_model
+from .library import FLANGE, FORMATS, RobotDescription, frame_jacobian, quote, reduce_model
 
 #: Largest description accepted [bytes of UTF-8]: the largest bundled URDF is ~50 kB.
 MAX_DESCRIPTION_BYTES = 512 * 1024
-#: Most XML elements: bounds the work of checking and building.
-MAX_ELEMENTS = 20000
+#: Most XML elements: bounds the work of checking and building (the bundled panda URDF has ~200).
+MAX_ELEMENTS = 5000
+#: Most MJCF <site> elements: each becomes a frame of the model, kept in memory by every worker.
+MAX_SITES = 256
+#: Most MJCF <geom> / URDF <visual> and <collision> elements (stripped, but parsed first).
+MAX_GEOMS = 1024
 #: Most moving joints before locking (the reduced model must have at most schema.MAX_JOINTS).
 MAX_TOTAL_JOINTS = 64
 #: Most URDF links or MJCF bodies.
@@ -101,7 +105,8 @@ def parse(text: str, fmt: str) -> ET.Element:
         raise DescriptionError("description", "empty; give the URDF or MJCF text")
     size = len(text.encode("utf-8", "surrogatepass"))
     if size > MAX_DESCRIPTION_BYTES:
-        raise DescriptionError("description", f"{size} bytes; at most {MAX_DESCRIPTION_BYTES}")
+        raise DescriptionError("description", f"{size} bytes; at most {MAX_DESCRIPTION_BYTES} "
+                               "(MAX_DESCRIPTION_BYTES)")
     try:
         text.encode("utf-8")
     except UnicodeEncodeError as exc:
@@ -114,7 +119,7 @@ def parse(text: str, fmt: str) -> ET.Element:
         raise DescriptionError("description", f"not well-formed XML: {exc}") from None
     count = sum(1 for _ in root.iter())
     if count > MAX_ELEMENTS:
-        raise DescriptionError("description", f"{count} XML elements; at most {MAX_ELEMENTS}")
+        raise DescriptionError("description", f"{count} XML elements; at most {MAX_ELEMENTS} (MAX_ELEMENTS)")
     _check_depth(root)
     want = _ROOT[fmt]
     if root.tag != want:
@@ -136,6 +141,10 @@ def _check_depth(root: ET.Element) -> None:
         stack.extend((child, depth + 1) for child in el)
 
 
+_SITE_TAGS = {"urdf": (), "mjcf": ("site",)}
+_GEOM_TAGS = {"urdf": ("visual", "collision"), "mjcf": ("geom",)}
+
+
 def _check_counts(root: ET.Element, fmt: str) -> None:
     """Links/bodies and moving joints, counted in the XML before any model is built."""
     if fmt == "urdf":
@@ -145,7 +154,12 @@ def _check_counts(root: ET.Element, fmt: str) -> None:
         bodies, what = sum(1 for _ in root.iter("body")), "bodies"
         moving = sum(1 for _ in root.iter("joint")) + sum(1 for _ in root.iter("freejoint"))
     if bodies > MAX_BODIES:
-        raise DescriptionError("description", f"{bodies} {what}; at most {MAX_BODIES}")
+        raise DescriptionError("description", f"{bodies} {what}; at most {MAX_BODIES} (MAX_BODIES)")
+    for tags, cap, label in (_SITE_TAGS[fmt], MAX_SITES, "MAX_SITES"), (_GEOM_TAGS[fmt], MAX_GEOMS, "MAX_GEOMS"):
+        count = sum(1 for el in root.iter() if el.tag in tags)
+        if count > cap:
+            raise DescriptionError("description", f"{count} {'/'.join(f'<{t}>' for t in tags)} elements; at most "
+                                   f"{cap} ({label})")
     if moving > MAX_TOTAL_JOINTS:
         raise DescriptionError("description", f"{moving} joints; at most {MAX_TOTAL_JOINTS} before locking")
 
@@ -191,39 +205,126 @@ def _strip(root: ET.Element, fmt: str) -> None:
             el.set("inertiafromgeom", "false")  # the geoms are gone: inertials only
 
 
-#: Numeric attributes of the inertials (URDF <mass value>, <inertia ixx ...>; MJCF <inertial ...>).
-_INERTIAL_NUMBERS = {"mass": ("value",), "inertia": ("ixx", "ixy", "ixz", "iyy", "iyz", "izz"),
-                     "inertial": ("mass", "diaginertia", "fullinertia", "pos")}
+_ORIENT = {"quat": 4, "axisangle": 4, "euler": 3, "xyaxes": 6, "zaxis": 3}
+#: Every numeric attribute the parsers read, per element: how many numbers it holds. Each is parsed
+#: here, strictly: Pinocchio's MJCF parser leaves a field it cannot read uninitialised.
+_NUMBERS = {
+    "urdf": {"origin": {"xyz": 3, "rpy": 3}, "axis": {"xyz": 3},
+             "limit": {"lower": 1, "upper": 1, "effort": 1, "velocity": 1}, "mass": {"value": 1},
+             "inertia": dict.fromkeys(("ixx", "ixy", "ixz", "iyy", "iyz", "izz"), 1),
+             "dynamics": {"damping": 1, "friction": 1}, "calibration": {"rising": 1, "falling": 1},
+             "safety_controller": dict.fromkeys(("soft_lower_limit", "soft_upper_limit", "k_position",
+                                                 "k_velocity"), 1),
+             "mimic": {"multiplier": 1, "offset": 1}},
+    "mjcf": {"body": {"pos": 3, **_ORIENT}, "frame": {"pos": 3, **_ORIENT},
+             "inertial": {"pos": 3, **_ORIENT, "mass": 1, "diaginertia": 3, "fullinertia": 6},
+             "joint": {"pos": 3, "axis": 3, "range": 2, "actuatorfrcrange": 2, "ref": 1, "springref": 1,
+                       "damping": 1, "armature": 1, "frictionloss": 1, "stiffness": 1, "margin": 1},
+             "site": {"pos": 3, **_ORIENT, "size": (1, 2, 3), "fromto": 6},
+             "compiler": {"boundmass": 1, "boundinertia": 1, "settotalmass": 1},
+             "option": {"timestep": 1, "gravity": 3}},
+}
+#: Attributes that are positions [m]: bounded as joint offsets are.
+_POSITIONS = frozenset({"xyz", "pos", "fromto"})
+#: A decimal number as XML writers print it (no inf/nan, no '_' or hex as Python's float() reads).
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 
 
-def _check_inertial_numbers(root: ET.Element, fmt: str) -> None:
-    """Every inertial number finite (a parser would drop an unreadable inertial, silently: a massless
-    link), masses >= 0."""
-    owners = root.iter("link") if fmt == "urdf" else root.iter("body")
-    for owner in owners:
-        for inertial in owner.iterfind("inertial"):
-            _check_numbers(owner, [inertial] if fmt == "mjcf" else
-                           [e for e in inertial if e.tag in ("mass", "inertia")])
+def _attr(el: ET.Element, attr: str, parents: dict | None = None) -> str:
+    """``<joint name='j1'> <limit> effort``: the element and its nearest named ancestor."""
+    where, up = _where(el), el
+    while parents and up.get("name") is None and up in parents:
+        up = parents[up]
+        if up.get("name") is not None:
+            where = f"{_where(up)} {where}"
+    return f"{where} {quote(attr)[1:-1]}"
 
 
-def _check_numbers(owner: ET.Element, elements) -> None:
-    for el in elements:
-        for attr in _INERTIAL_NUMBERS[el.tag]:
-            value = el.get(attr)
-            if value is None:
-                continue
-            try:
-                numbers = [float(x) for x in value.split()]
-            except ValueError:
-                numbers = [math.nan]
-            is_mass = attr in ("value", "mass")
-            if not numbers or not all(math.isfinite(x) for x in numbers) or (is_mass and numbers[0] < 0):
-                raise DescriptionError("description", f"{_where(owner)} <{el.tag} {attr}={quote(value)}>: must be "
-                                       f"finite numbers{' (a mass >= 0 kg)' if is_mass else ''}")
+def numbers(el: ET.Element, attr: str, arity, parents: dict | None = None) -> list[float] | None:
+    """The numbers of ``el``'s attribute (None if absent): each a finite decimal within +-MAX_ABS
+    (+-MAX_OFFSET for positions), as many as ``arity`` says, or DescriptionError naming both."""
+    from .schema import MAX_ABS
+
+    value = el.get(attr)
+    if value is None:
+        return None
+    tokens = value.split()
+    counts = arity if isinstance(arity, tuple) else (arity,)
+    bound, unit = (MAX_OFFSET, " m") if attr in _POSITIONS else (MAX_ABS, "")
+    if len(tokens) not in counts or not all(_NUMBER.fullmatch(t) for t in tokens):
+        raise DescriptionError("description", f"{_attr(el, attr, parents)}={quote(value, 40)}: must be "
+                               f"{' or '.join(map(str, counts))} finite decimal number{'s' if counts[-1] > 1 else ''}")
+    out = [float(t) for t in tokens]
+    if not all(math.isfinite(x) and abs(x) <= bound for x in out):
+        raise DescriptionError("description", f"{_attr(el, attr, parents)}={quote(value, 40)}: every number must be finite "
+                               f"and within +-{bound:g}{unit}")
+    return out
+
+
+def _check_numbers(root: ET.Element, fmt: str) -> None:
+    """Every numeric attribute strictly parsed; then the ones whose meaning has a range."""
+    table = _NUMBERS[fmt]
+    parents = {child: el for el in root.iter() for child in el}
+    for el in root.iter():
+        spec = table.get(el.tag)
+        if spec:
+            values = {a: numbers(el, a, n, parents) for a, n in spec.items()}
+            _check_ranges(el, values, parents)
+    _check_masses(root, fmt, parents)
+
+
+def _check_ranges(el: ET.Element, v: dict, parents: dict) -> None:
+    pairs = [("range", v.get("range")), ("actuatorfrcrange", v.get("actuatorfrcrange"))]
+    if el.tag == "limit" and v["lower"] is not None and v["upper"] is not None:
+        pairs.append(("lower", [v["lower"][0], v["upper"][0]]))
+    for attr, pair in pairs:
+        if pair is not None and pair[0] > pair[1]:
+            what = "lower > upper" if attr == "lower" else "its first number > its second"
+            raise DescriptionError("description", f"{_attr(el, attr, parents)}: {what} ({pair[0]:g} > {pair[1]:g})")
+    for attr in ("effort", "velocity", "damping", "armature", "frictionloss", "stiffness"):
+        x = v.get(attr)
+        if x is not None and x[0] < 0:
+            raise DescriptionError("description", f"{_attr(el, attr, parents)}={x[0]:g}: must be >= 0")
+
+
+def _check_masses(root: ET.Element, fmt: str, parents: dict) -> None:
+    """Every inertial: a mass > 0 kg and a positive-definite inertia [kg*m^2], or all zeros (a massless
+    placeholder link, as URDF tool frames are)."""
+    for inertial in root.iter("inertial"):
+        if fmt == "urdf":
+            m_el, i_el = inertial.find("mass"), inertial.find("inertia")
+            if m_el is None or m_el.get("value") is None or i_el is None:
+                raise DescriptionError("description", f"{_attr(inertial, 'inertial', parents)}: needs <mass value> "
+                                       "and <inertia>")
+            mass, where = float(m_el.get("value")), _attr(m_el, "value", parents)
+            g = {k: float(i_el.get(k, "0")) for k in _NUMBERS["urdf"]["inertia"]}
+            inertia = np.array([[g["ixx"], g["ixy"], g["ixz"]], [g["ixy"], g["iyy"], g["iyz"]],
+                                [g["ixz"], g["iyz"], g["izz"]]])
+        else:
+            if inertial.get("mass") is None:
+                raise DescriptionError("description", f"{_attr(inertial, 'mass', parents)}: missing")
+            mass, where = float(inertial.get("mass")), _attr(inertial, "mass", parents)
+            inertia = _mjcf_inertia(inertial, parents)
+        if mass == 0 and not inertia.any():
+            continue
+        if not mass > 0:
+            raise DescriptionError("description", f"{where}={mass:g}: a mass must be > 0 kg (or the whole inertial "
+                                   "zero, for a massless link)")
+        if np.linalg.eigvalsh(inertia).min() <= 0:
+            where = _attr(i_el, "ixx..izz", parents) if fmt == "urdf" else _attr(inertial, "diaginertia", parents)
+            raise DescriptionError("description", f"{where}: the inertia must be positive-definite [kg*m^2]")
+
+
+def _mjcf_inertia(inertial: ET.Element, parents: dict) -> np.ndarray:
+    if inertial.get("fullinertia") is not None:
+        xx, yy, zz, xy, xz, yz = (float(t) for t in inertial.get("fullinertia").split())
+        return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+    if inertial.get("diaginertia") is None:
+        raise DescriptionError("description", f"{_attr(inertial, 'diaginertia', parents)}: missing (or fullinertia)")
+    return np.diag([float(t) for t in inertial.get("diaginertia").split()])
 
 
 def _check_inertials(root: ET.Element, fmt: str) -> None:
-    _check_inertial_numbers(root, fmt)
     if fmt == "urdf":
         links = {l.get("name"): l for l in root.iter("link")}
         for j in root.iter("joint"):
@@ -311,7 +412,7 @@ def _check_physics(model: pin.Model) -> None:
                                    f"axis; at most {MAX_OFFSET:g} m")
     data = model.createData()
     q, v = pin.neutral(model), np.zeros(model.nv)
-    jac = pin.computeFrameJacobian(model, data, q, model.getFrameId(FLANGE), pin.LOCAL_WORLD_ALIGNED)
+    jac = frame_jacobian(model, data, q, model.getFrameId(FLANGE))
     bias = pin.rnea(model, data, q, v, v)
     if not (np.isfinite(jac).all() and np.isfinite(bias).all()):
         raise DescriptionError("description", "the Jacobian or the gravity torques are not finite at the neutral "
@@ -332,6 +433,7 @@ def sanitise(text: str, fmt: str, has_torque_limit: bool = True, locked=()) -> s
         _check_urdf_limits(root, has_torque_limit, locked)
     _strip(root, fmt)
     _check_attributes(root)
+    _check_numbers(root, fmt)
     return ET.tostring(root, encoding="unicode")
 
 
@@ -387,10 +489,20 @@ def validate(name: str, fmt: str, text: str, end_effector: str, locked_joints: d
             raise DescriptionError("torque_limit", "every entry must be a finite number > 0 [N*m or N]")
         model.effortLimit = tl
     else:
-        for j in range(1, model.njoints):
-            e = float(model.effortLimit[model.joints[j].idx_v])
-            if not np.isfinite(e) or e <= 0:
-                raise DescriptionError("torque_limit", f"<joint name={quote(model.names[j])}> has no effort limit; "
-                                       "give one in the description (URDF <limit effort>, MJCF actuatorfrcrange) or "
-                                       "'torque_limit'")
+        _check_efforts(model)
     return desc, model
+
+
+def _check_efforts(model: pin.Model) -> None:
+    """Every free joint's rating from the description within the schema's [MIN_LIMIT, MAX_LIMIT]."""
+    from .schema import MAX_LIMIT, MIN_LIMIT
+
+    for j in range(1, model.njoints):
+        e = float(model.effortLimit[model.joints[j].idx_v])
+        joint = f"<joint name={quote(model.names[j])}>"
+        if e == 0 or e == math.inf:  # what the parsers leave for a missing effort
+            raise DescriptionError("torque_limit", f"{joint} has no effort limit; give one in the description (URDF "
+                                   "<limit effort>, MJCF actuatorfrcrange) or 'torque_limit'")
+        if not (np.isfinite(e) and MIN_LIMIT <= e <= MAX_LIMIT):
+            raise DescriptionError("description", f"{joint} effort (URDF <limit effort>, MJCF actuatorfrcrange's "
+                                   f"upper bound) is {e:g}; must be in [{MIN_LIMIT:g}, {MAX_LIMIT:g}] N*m or N")

@@ -225,6 +225,13 @@ def reduce_model(full: pin.Model, desc: RobotDescription) -> pin.Model:
     return model
 
 
+def frame_jacobian(model: pin.Model, data: pin.Data, q, frame: int) -> np.ndarray:
+    """The frame's 6 x nv Jacobian (LOCAL_WORLD_ALIGNED, C order), forward kinematics included.
+    Pinocchio's binding returns a 6 x 1 matrix as a flat 6-vector: shaped back here (a 1-joint arm)."""
+    jac = np.ascontiguousarray(pin.computeFrameJacobian(model, data, q, frame, pin.LOCAL_WORLD_ALIGNED))
+    return jac if jac.ndim == 2 else jac.reshape(6, model.nv)
+
+
 #: When a name is both a link and a joint (URDF), the link's (body) frame is the end effector.
 _FRAME_PREFERENCE = (pin.FrameType.OP_FRAME, pin.FrameType.BODY, pin.FrameType.FIXED_JOINT, pin.FrameType.JOINT)
 

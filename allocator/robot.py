@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 
 from .grasp import rotation_from_quaternion, wrench_rotation
-from .library import FLANGE, RobotDescription, bundled, catalog_entry, describe, pinocchio_model
+from .library import FLANGE, RobotDescription, bundled, catalog_entry, describe, frame_jacobian, pinocchio_model
 
 #: Bundled robots and their description files (kept for the callers that read the file by name).
 ROBOTS = {name: d.path for name, d in bundled().items()}
@@ -137,7 +137,7 @@ class ArmKinematics:
         m, d = self.model, self.data
         # forward kinematics, this frame's placement (d.oMf) and its Jacobian in one call; C order:
         # Pinocchio returns Eigen's column-major copy, the compiled kernel reads rows
-        jac = np.ascontiguousarray(pin.computeFrameJacobian(m, d, q, self.frame, pin.LOCAL_WORLD_ALIGNED))
+        jac = frame_jacobian(m, d, q, self.frame)
         # RNEA at zero acceleration: nonLinearEffects' value, as a fresh array
         bias = pin.rnea(m, d, q, dq, self._zero)
         return jac, bias, self._position.copy()

@@ -145,9 +145,9 @@ HOSTILE = [
     ("URDF plugin library", {"description": chain_urdf().replace(
         "</robot>", '<gazebo><plugin name="p" filename="/usr/lib/libx.so"/></gazebo></robot>')}, "description", "file"),
     # size: depth, counts, attribute values
-    ("depth bomb (5000 deep)", {"description": nested("a", 5000)}, "description", "nested"),
+    ("depth bomb (4000 deep)", {"description": nested("a", 4000)}, "description", "nested"),
     ("depth bomb (nested links)", {"description": nested("link", 3000)}, "description", "nested"),
-    ("depth bomb (MJCF bodies)", _mjcf(description=mjcf_chain(2000)), "description", "nested"),
+    ("depth bomb (MJCF bodies)", _mjcf(description=mjcf_chain(1000)), "description", "nested"),
     ("element bomb (70000 deep)", {"description": nested("a", 70000)}, "description", "elements"),
     ("100k deep (over the size cap)", {"description": nested("a", 100000)}, "description", "at most"),
     ("many moving joints", {"description": chain_urdf(200)}, "description", "at most 64"),
@@ -168,11 +168,11 @@ HOSTILE = [
     ("unreadable mass", {"description": chain_urdf().replace('<mass value="1.0"/>', '<mass value="heavy"/>')},
      "description", "finite"),
     ("negative mass", {"description": chain_urdf().replace('<mass value="1.0"/>', '<mass value="-1"/>')},
-     "description", ">= 0"),
+     "description", "<link name='l1'> <mass> value=-1: a mass must be > 0 kg"),
     ("infinite inertia", {"description": chain_urdf().replace('ixx="0.01"', 'ixx="inf"')}, "description", "finite"),
     ("NaN mass (MJCF)", _mjcf(description=MJCF_ARM.replace('mass="1"', 'mass="nan"')), "description", "finite"),
     ("huge joint offset", {"description": chain_urdf().replace('<origin xyz="0 0 0.2"/>', '<origin xyz="0 0 1e308"/>',
-                                                               1)}, "description", "at most 10 m"),
+                                                               1)}, "description", "within +-10 m"),
     ("zero joint axis", {"description": chain_urdf().replace('<axis xyz="0 0 1"/>', '<axis xyz="0 0 0"/>')},
      "description", "does not move the flange"),
 ]
