@@ -47,6 +47,9 @@ class RobotDescription:
     flange_offset: optional fixed offset from the end_effector frame to the flange: position [m]
       then quaternion (w, x, y, z), 7 numbers; None for none.
     package: where a bundled description comes from (for the catalog), "" for user robots.
+    catalog: a registered robot's catalog entry, computed once at registration (lists and lookups
+      never build a model); ``{"refused": {"field", "message"}}`` for a row stored before today's
+      checks that they refuse. None for bundled robots.
     """
 
     name: str
@@ -60,6 +63,7 @@ class RobotDescription:
     source: str = "bundled"
     flange_offset: tuple[float, ...] | None = None
     package: str = ""
+    catalog: dict | None = None
 
     @cached_property
     def key(self) -> tuple:
@@ -77,7 +81,29 @@ class UnknownRobot(KeyError):
         self.name, self.available = name, available
 
     def __str__(self) -> str:
-        return f"unknown robot {self.name!r}; available: {', '.join(self.available)}"
+        return f"unknown robot {quote(self.name)}; available: {listing(self.available)}"
+
+
+class RefusedRobot(UnknownRobot):
+    """A robot stored before today's checks, which refuse it: kept in the store, never used."""
+
+    def __init__(self, name: str, refusal: dict):
+        super().__init__(name, [])
+        self.refusal = refusal
+
+    def __str__(self) -> str:
+        return (f"robot {quote(self.name)} was registered before the current checks, which refuse it "
+                f"({self.refusal.get('field')}: {self.refusal.get('message')}); remove it and register it again")
+
+
+#: Most names a message lists (a store may hold thousands).
+MAX_LISTED = 20
+
+
+def listing(names: list[str]) -> str:
+    """``a, b, c`` -- the first MAX_LISTED names, each cut short, then how many more."""
+    shown = ", ".join(n if len(n) <= 64 else quote(n) for n in names[:MAX_LISTED])
+    return shown + (f", ... ({len(names) - MAX_LISTED} more)" if len(names) > MAX_LISTED else "")
 
 
 def quote(value, limit: int = 64) -> str:
@@ -158,6 +184,8 @@ def describe(name: str, store=None) -> RobotDescription:
     desc = (store if store is not None else _default_store()).get(name)
     if desc is None:
         raise UnknownRobot(name, names(store))
+    if desc.catalog is not None and "refused" in desc.catalog:
+        raise RefusedRobot(name, desc.catalog["refused"])
     return desc
 
 
@@ -245,8 +273,38 @@ def frame_id(model: pin.Model, name: str) -> int:
 
 
 _lock = threading.Lock()
-_models: dict[tuple, pin.Model] = {}
+_models: dict[tuple, tuple[pin.Model, int]] = {}  # key -> (model, estimated bytes), oldest first
 _MAX_MODELS = 64
+#: Memory the model cache may hold [MiB] (estimated per model); COOPLOAD_MODEL_CACHE_MB overrides.
+MODEL_CACHE_MB = 64
+MODEL_CACHE_ENV = "COOPLOAD_MODEL_CACHE_MB"
+
+
+def model_bytes(model: pin.Model) -> int:
+    """An upper estimate of a model's memory [bytes]: frames (names, placements) and joints (their
+    inertias, placements, limits) dominate."""
+    return 16384 + 1024 * model.nframes + 2048 * model.njoints
+
+
+def cache_budget() -> int:
+    """The model cache's budget [bytes]: COOPLOAD_MODEL_CACHE_MB (a positive number), else MODEL_CACHE_MB."""
+    try:
+        mb = float(os.environ.get(MODEL_CACHE_ENV, MODEL_CACHE_MB))
+    except ValueError:
+        mb = MODEL_CACHE_MB
+    return int((mb if mb > 0 else MODEL_CACHE_MB) * 2**20)
+
+
+def cache_model(desc: RobotDescription, model: pin.Model) -> None:
+    """Keep ``model`` as ``desc``'s reduced model; the least recently used go past _MAX_MODELS or the
+    memory budget (the newest stays, whatever its size)."""
+    size, budget = model_bytes(model), cache_budget()
+    with _lock:
+        _models.pop(desc.key, None)
+        _models[desc.key] = (model, size)
+        total = sum(b for _, b in _models.values())
+        while len(_models) > 1 and (len(_models) > _MAX_MODELS or total > budget):
+            total -= _models.pop(next(iter(_models)))[1]
 
 
 def pinocchio_model(desc: RobotDescription) -> pin.Model:
@@ -256,28 +314,40 @@ def pinocchio_model(desc: RobotDescription) -> pin.Model:
     the model order of the free joints: the order of ``q``, ``dq`` and ``torque_limit``. When
     ``desc.torque_limit`` is given it replaces the model's ``effortLimit``.
     """
-    key = desc.key
     with _lock:
-        m = _models.get(key)
-    if m is not None:
-        return m
+        hit = _models.pop(desc.key, None)
+        if hit is not None:
+            _models[desc.key] = hit  # the most recently used last
+            return hit[0]
     model = reduce_model(_load_full(desc), desc)
     if desc.torque_limit is not None:
         if len(desc.torque_limit) != model.nv:
             raise ValueError(f"torque_limit: {len(desc.torque_limit)} entries; the model has {model.nv} free "
                              "joints")
         model.effortLimit = np.array(desc.torque_limit, dtype=float)
-    with _lock:
-        if len(_models) >= _MAX_MODELS:
-            _models.pop(next(iter(_models)))
-        _models[key] = model
+    cache_model(desc, model)
     return model
 
 
 def catalog_entry(desc: RobotDescription) -> dict:
     """Joints (model order, position limits [rad or m], torque ratings [N*m or N]), frames, end
-    effector and total mass [kg] of one robot."""
-    m = pinocchio_model(desc)
+    effector and total mass [kg] of one robot: a registered robot's as stored (no model is built),
+    a bundled one's computed once per process."""
+    if desc.catalog is not None:
+        return dict(desc.catalog)
+    if desc.source == "bundled" and _bundled().get(desc.name) is desc:
+        return dict(_bundled_entry(desc.name))
+    return entry_of(desc, pinocchio_model(desc))
+
+
+@lru_cache(maxsize=None)
+def _bundled_entry(name: str) -> dict:
+    desc = _bundled()[name]
+    return entry_of(desc, pinocchio_model(desc))
+
+
+def entry_of(desc: RobotDescription, m: pin.Model) -> dict:
+    """The catalog entry of ``desc`` from its reduced model ``m``."""
     joints = []
     for j in range(1, m.njoints):
         iq, iv = m.joints[j].idx_q, m.joints[j].idx_v

@@ -15,6 +15,7 @@ connection commits); on other databases a one-row table that every write bumps.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import mmap
 import os
@@ -24,14 +25,17 @@ import threading
 import time
 from pathlib import Path
 
-from sqlalchemy import (Column, Float, Integer, MetaData, String, Table, Text, create_engine, delete, event, insert,
-                        select, update)
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy import (Column, Float, Integer, MetaData, String, Table, Text, create_engine, delete, event, func,
+                        insert, inspect, literal, select, text, update)
+from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 
-from .library import NAME_PATTERN, RobotDescription, bundled
+from .library import NAME_PATTERN, RobotDescription, bundled, quote
 
 DATA_DIR_ENV = "COOPLOAD_DATA_DIR"
 DATABASE_URL_ENV = "COOPLOAD_DATABASE_URL"
+#: Most registered robots a store holds; COOPLOAD_MAX_ROBOTS overrides.
+MAX_ROBOTS = 1000
+MAX_ROBOTS_ENV = "COOPLOAD_MAX_ROBOTS"
 _NAME_RE = re.compile(NAME_PATTERN)
 
 _meta = MetaData()
@@ -45,6 +49,8 @@ robots_table = Table(
     Column("torque_limit", Text, nullable=True),  # JSON list or NULL
     Column("flange_offset", Text, nullable=True),  # JSON list of 7 or NULL
     Column("created_at", Float, nullable=False),  # UNIX time [s]
+    # JSON catalog entry, computed at registration (NULL in rows stored before it: computed once)
+    Column("catalog", Text, nullable=True),
 )
 generation_table = Table("store_generation", _meta, Column("id", Integer, primary_key=True),
                          Column("generation", Integer, nullable=False))
@@ -56,6 +62,26 @@ class NameTaken(ValueError):
 
 class BundledRobot(ValueError):
     """A bundled robot cannot be removed (HTTP 403)."""
+
+
+class StoreFull(ValueError):
+    """The store holds MAX_ROBOTS (COOPLOAD_MAX_ROBOTS) robots already (HTTP 413)."""
+
+
+def max_robots() -> int:
+    """COOPLOAD_MAX_ROBOTS (a whole number >= 1), else MAX_ROBOTS; ValueError naming the variable."""
+    value = os.environ.get(MAX_ROBOTS_ENV)
+    if value is None:
+        return MAX_ROBOTS
+    if not value.strip().isdigit() or int(value) < 1:
+        raise ValueError(f"{MAX_ROBOTS_ENV}={quote(value)} must be a whole number >= 1")
+    return int(value)
+
+
+def _bundled_name(name: str) -> str | None:
+    """The bundled robot whose name is ``name`` ignoring case, or None."""
+    low = name.lower()
+    return next((b for b in bundled() if b.lower() == low), None)
 
 
 def data_dir(explicit: str | os.PathLike | None = None) -> Path:
@@ -77,7 +103,7 @@ def database_url(data_dir_path: str | os.PathLike | None = None) -> str:
 
 def check_name(name: str) -> None:
     if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise ValueError(f"name: {name!r} must match {NAME_PATTERN} (a letter, then letters, digits, '_', '-' "
+        raise ValueError(f"name: {quote(name)} must match {NAME_PATTERN} (a letter, then letters, digits, '_', '-' "
                          "or '.', at most 64)")
 
 
@@ -117,6 +143,30 @@ class RobotStore:
             self._version_conn = sqlite3.connect(path, timeout=30, check_same_thread=False)
         self._version_cursor = None if self._version_conn is None else self._version_conn.cursor()
         self._shm = None if self._version_conn is None else _wal_index(self._version_cursor, path)
+        self.max_robots = max_robots()
+        self._catalogs: tuple | None = None  # (generation, entries)
+        self._migrate()
+
+    def _migrate(self) -> None:
+        """Rows stored before the catalog column: the column added, each row's entry computed and
+        stored, once (a row today's checks refuse is kept, marked refused)."""
+        with self.engine.connect() as c:
+            columns = {col["name"] for col in inspect(c).get_columns("robots")}
+        if "catalog" not in columns:
+            try:
+                with self.engine.begin() as c:
+                    c.execute(text("ALTER TABLE robots ADD COLUMN catalog TEXT"))
+            except (OperationalError, ProgrammingError):  # another process added it first
+                pass
+        with self.engine.connect() as c:
+            rows = c.execute(select(robots_table).where(robots_table.c.catalog.is_(None))).mappings().all()
+        for row in rows:
+            entry = json.dumps(stored_entry(_description(row)))
+            with self.engine.begin() as c:
+                done = c.execute(update(robots_table).where(robots_table.c.name == row["name"],
+                                                            robots_table.c.catalog.is_(None)).values(catalog=entry))
+                if done.rowcount:
+                    self._bump(c)
 
     # -- reads ---------------------------------------------------------------------------------
     def generation(self):
@@ -171,6 +221,23 @@ class RobotStore:
                 self._cache[name] = desc
         return desc
 
+    def catalogs(self) -> list[dict]:
+        """The registered robots' stored catalog entries by name (refused rows left out): one query of
+        that column per change of the store, no model built."""
+        gen = self.generation()
+        cached = self._catalogs
+        if cached is not None and cached[0] == gen:
+            return cached[1]
+        with self.engine.connect() as c:
+            rows = c.execute(select(robots_table.c.catalog).order_by(robots_table.c.name)).all()
+        entries = [e for e in (json.loads(r[0]) for r in rows if r[0]) if "refused" not in e]
+        self._catalogs = (gen, entries)
+        return entries
+
+    def count(self) -> int:
+        with self.engine.connect() as c:
+            return int(c.execute(select(func.count()).select_from(robots_table)).scalar_one())
+
     def names(self) -> list[str]:
         with self.engine.connect() as c:
             return [r[0] for r in c.execute(select(robots_table.c.name).order_by(robots_table.c.name))]
@@ -182,26 +249,50 @@ class RobotStore:
 
     # -- writes --------------------------------------------------------------------------------
     def add(self, desc: RobotDescription) -> None:
-        """Store a validated user robot. Raises NameTaken for a bundled or registered name."""
+        """Store a validated user robot with its catalog entry (``desc.catalog``). Raises NameTaken for
+        a bundled or registered name (ignoring case) and StoreFull past ``max_robots``."""
         check_name(desc.name)
-        if desc.name in bundled():
-            raise NameTaken(f"name: {desc.name!r} is a bundled robot")
+        if desc.catalog is None:  # validated without register(): the entry computed here
+            entry = stored_entry(desc)
+            if "refused" in entry:
+                from .description import DescriptionError
+
+                raise DescriptionError(entry["refused"]["field"], entry["refused"]["message"])
+            desc = dataclasses.replace(desc, catalog=entry)
+        taken = _bundled_name(desc.name)
+        if taken is not None:
+            raise NameTaken(f"name: {quote(desc.name)} is the bundled robot {taken!r} (names are compared "
+                            "ignoring case)")
         values = dict(name=desc.name, format=desc.format, description=desc.text, end_effector=desc.end_effector,
                       locked_joints=json.dumps(desc.locked_joints),
                       torque_limit=None if desc.torque_limit is None else json.dumps(list(desc.torque_limit)),
                       flange_offset=None if desc.flange_offset is None else json.dumps(list(desc.flange_offset)),
-                      created_at=time.time())
+                      created_at=time.time(), catalog=json.dumps(desc.catalog))
+        same = func.lower(robots_table.c.name) == desc.name.lower()
+        # one statement: the name (ignoring case) and the count checked where the row is written
+        row = select(*[literal(v, robots_table.c[k].type) for k, v in values.items()]).where(
+            ~select(robots_table.c.name).where(same).exists(),
+            select(func.count()).select_from(robots_table).scalar_subquery() < self.max_robots)
         try:
             with self.engine.begin() as c:
-                c.execute(insert(robots_table).values(**values))
-                self._bump(c)
+                added = c.execute(insert(robots_table).from_select(list(values), row)).rowcount
+                other = None if added else c.execute(select(robots_table.c.name).where(same)).scalar()
+                if added:
+                    self._bump(c)
         except IntegrityError:
-            raise NameTaken(f"name: {desc.name!r} is already registered") from None
+            raise NameTaken(f"name: {quote(desc.name)} is already registered") from None
+        if added:
+            return
+        if other is not None:
+            raise NameTaken(f"name: {quote(desc.name)} is already registered"
+                            + ("" if other == desc.name else f" as {quote(other)} (names are compared ignoring case)"))
+        raise StoreFull(f"(store): the store holds {self.count()} robots; at most {self.max_robots} "
+                        f"({MAX_ROBOTS_ENV}): remove one first")
 
     def remove(self, name: str) -> bool:
         """Delete a user robot; False if it was not registered. Raises BundledRobot for a bundled one."""
         if name in bundled():
-            raise BundledRobot(f"name: {name!r} is a bundled robot and cannot be removed")
+            raise BundledRobot(f"name: {quote(name)} is a bundled robot and cannot be removed")
         with self.engine.begin() as c:
             n = c.execute(delete(robots_table).where(robots_table.c.name == name)).rowcount
             if n:
@@ -257,26 +348,61 @@ def _description(row) -> RobotDescription:
         end_effector=row["end_effector"],
         locked_joints={k: float(v) for k, v in json.loads(row["locked_joints"]).items()},
         torque_limit=None if tl is None else tuple(float(x) for x in json.loads(tl)), source="user",
-        flange_offset=None if fo is None else tuple(float(x) for x in json.loads(fo)))
+        flange_offset=None if fo is None else tuple(float(x) for x in json.loads(fo)),
+        catalog=None if row.get("catalog") is None else json.loads(row["catalog"]))
 
 
 def register(reg, store: RobotStore | None = None) -> dict:
     """Validate and store one ``robot_schema.RobotRegistration``; return its catalog entry.
 
-    Raises ``description.DescriptionError`` (field and message) for a refused description and
-    ``NameTaken`` for a bundled or registered name.
+    Raises ``description.DescriptionError`` (field and message) for a refused description,
+    ``NameTaken`` for a bundled or registered name (ignoring case) and ``StoreFull`` past the cap.
+    The entry is stored with the robot (lists never build a model) and the model kept warm here.
     """
     from .description import validate
-    from .library import catalog_entry
+    from .library import cache_model
 
     store = store if store is not None else default_store()
-    if reg.name in bundled():
-        raise NameTaken(f"name: {reg.name!r} is a bundled robot")
+    taken = _bundled_name(reg.name)
+    if taken is not None:
+        raise NameTaken(f"name: {quote(reg.name)} is the bundled robot {taken!r} (names are compared ignoring case)")
     fo = None if reg.flange_offset is None else (*reg.flange_offset.position, *reg.flange_offset.orientation)
-    desc, _model = validate(reg.name, reg.format, reg.description, reg.end_effector, reg.locked_joints,
-                            reg.torque_limit, fo)
+    desc, model = validate(reg.name, reg.format, reg.description, reg.end_effector, reg.locked_joints,
+                           reg.torque_limit, fo)
+    desc = dataclasses.replace(desc, catalog=_checked(desc, model))
     store.add(desc)
-    return catalog_entry(desc)
+    cache_model(desc, model)
+    return dict(desc.catalog)
+
+
+def _checked(desc: RobotDescription, model) -> dict:
+    """The catalog entry, held to the schema of GET /v1/robots (what lists serve unchecked)."""
+    from pydantic import ValidationError
+
+    from .description import DescriptionError
+    from .library import entry_of
+    from .robot_schema import RobotEntry
+
+    try:
+        return RobotEntry.model_validate(entry_of(desc, model)).model_dump()
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise DescriptionError("description", f"its catalog entry's {'.'.join(map(str, err['loc']))}: "
+                               f"{err['msg']}") from None
+
+
+def stored_entry(desc: RobotDescription) -> dict:
+    """The catalog entry of a robot stored without one, by today's checks; ``{"refused": {field,
+    message}}`` when they refuse it (the row is kept: its owner removes it)."""
+    from .description import DescriptionError, validate
+
+    try:
+        _, model = validate(desc.name, desc.format, desc.text, desc.end_effector, desc.locked_joints,
+                                  desc.torque_limit, desc.flange_offset)
+        return _checked(desc, model)
+    except (DescriptionError, ValueError) as exc:
+        field, message = (exc.field, exc.message) if isinstance(exc, DescriptionError) else ("description", str(exc))
+        return {"refused": {"field": field, "message": message}}
 
 
 _default: RobotStore | None = None

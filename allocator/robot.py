@@ -37,17 +37,11 @@ def base_model(robot: str | RobotDescription) -> pin.Model:
 
 def robot_catalog(store=None) -> list[dict]:
     """Catalog entries (joints, limits [rad, N*m], frames, mass [kg], source) of every robot:
-    bundled first, then the store's registered ones."""
+    bundled first, then the store's registered ones, as stored at registration (no model built)."""
     from . import registry
 
-    out = [catalog_entry(d) for d in bundled().values()]
     store = store if store is not None else registry.default_store()
-    for d in store.all():
-        try:
-            out.append(catalog_entry(d))
-        except ValueError:  # pragma: no cover - stored robots were validated when added
-            continue
-    return out
+    return [catalog_entry(d) for d in bundled().values()] + store.catalogs()
 
 
 def pose_matrix(position, orientation_wxyz) -> pin.SE3:

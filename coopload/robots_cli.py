@@ -99,7 +99,7 @@ def add(
         entry = registry.register(reg, store)
     except DescriptionError as exc:
         fail(exc.field, exc.message)
-    except registry.NameTaken as exc:
+    except (registry.NameTaken, registry.StoreFull) as exc:
         field, _, message = str(exc).partition(": ")
         fail(field, message)
     json.dump(entry, sys.stdout, indent=2)
@@ -141,6 +141,7 @@ def remove(name: str = typer.Argument(..., help="Registered robot name."), data_
            database_url: str | None = _URL):
     """Remove a registered robot (bundled ones cannot be removed)."""
     from allocator import registry
+    from allocator.library import quote
 
     store = _store(data_dir, database_url)
     try:
@@ -148,7 +149,7 @@ def remove(name: str = typer.Argument(..., help="Registered robot name."), data_
     except registry.BundledRobot as exc:
         fail("name", str(exc).partition(": ")[2])
     if not removed:
-        fail("name", f"no registered robot {name!r}")
+        fail("name", f"no registered robot {quote(name)}")
     typer.echo(f"removed {name}")
 
 

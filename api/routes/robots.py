@@ -1,8 +1,10 @@
 """/v1/robots: the robot catalog (bundled and registered robots) and the registry's writes.
 
 POST registers a URDF/MJCF robot (201 with its catalog entry; 409 for a taken name, bundled names
-included; 422 naming the field for a refused description; 413 over the body cap). GET lists
-(``?source=bundled|user``) or shows one (404 if unknown). DELETE removes a registered robot
+included, compared ignoring case; 422 naming the field for a refused description, caps included;
+413 over the body cap or when the store holds COOPLOAD_MAX_ROBOTS robots). GET lists
+(``?source=bundled|user``, from the entries stored at registration: no model is built) or shows
+one (404 if unknown; 422 for a robot stored before today's checks that they refuse). DELETE removes a registered robot
 (204; 404 if unknown; 403 for a bundled one, which is part of the package and cannot be
 removed). With ``COOPLOAD_TOKEN`` set every /v1 call, these included, needs the bearer token.
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import orjson
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 from pydantic import ValidationError
@@ -19,7 +22,7 @@ from starlette.concurrency import run_in_threadpool
 from allocator import registry
 from allocator.description import DescriptionError
 from allocator.errors import format_validation_error
-from allocator.library import UnknownRobot, catalog_entry, describe
+from allocator.library import RefusedRobot, UnknownRobot, catalog_entry, describe, quote
 from allocator.robot import robot_catalog
 from allocator.robot_schema import RobotEntry, RobotList, RobotRegistration
 
@@ -30,7 +33,8 @@ from ..schemas import ErrorResponse
 router = APIRouter()
 
 _NOT_FOUND = {404: {"model": ErrorResponse, "description": "No bundled or registered robot of that name."}}
-_BAD_PARAM = {422: {"model": ErrorResponse, "description": "A query or path parameter out of its range."}}
+_BAD_PARAM = {422: {"model": ErrorResponse, "description": "A query or path parameter out of its range; a robot "
+                    "stored before today's checks that they refuse."}}
 
 
 def _inline(schema: dict) -> dict:
@@ -72,12 +76,17 @@ def _register(reg: RobotRegistration) -> dict:
         raise ApiError(422, [{"field": exc.field, "message": exc.message}]) from None
     except registry.NameTaken as exc:
         raise ApiError(409, [{"field": "name", "message": str(exc).partition(": ")[2]}]) from None
+    except registry.StoreFull as exc:
+        field, _, message = str(exc).partition(": ")
+        raise ApiError(413, [{"field": field, "message": message}]) from None
 
 
 @router.post("/v1/robots", status_code=201, response_model=RobotEntry, tags=["robots"],
              summary="Register a robot (URDF or MJCF)", operation_id="add_robot", openapi_extra=REGISTRATION_BODY,
              responses={**BODY_ERRORS, 409: {"model": ErrorResponse, "description": "The name is taken (a "
-                                                                                    "bundled or registered robot)."}})
+                                             "bundled or registered robot, ignoring case)."},
+                        413: {"model": ErrorResponse, "description": "Body over the cap, or the store holds "
+                              "COOPLOAD_MAX_ROBOTS robots already."}})
 async def add_robot(request: Request):
     """Register a robot from its description text: checked (no DTD/entities, no file references,
     inertials and effort limits present, end effector known), stripped of geometry, built with
@@ -94,12 +103,16 @@ async def list_robots(source: Literal["bundled", "user"] | None = Query(
     """Joints (position limits in rad, torque ratings in N*m), frames, end effector and mass of each
     robot, with its source."""
     entries = await run_in_threadpool(robot_catalog)
-    return RobotList(robots=[e for e in entries if source is None or e["source"] == source])
+    # entries were held to RobotEntry when stored: serialised as they are, not validated again
+    body = orjson.dumps({"robots": [e for e in entries if source is None or e["source"] == source]})
+    return Response(body, media_type=JSON)
 
 
 def _entry(name: str) -> dict:
     try:
         return catalog_entry(describe(name))
+    except RefusedRobot as exc:
+        raise ApiError(422, [{"field": "name", "message": str(exc)}]) from None
     except UnknownRobot as exc:
         raise ApiError(404, [{"field": "name", "message": str(exc)}]) from None
 
@@ -108,7 +121,7 @@ def _entry(name: str) -> dict:
             tags=["robots"], summary="One robot", operation_id="get_robot")
 async def get_robot(name: str):
     """The catalog entry of one bundled or registered robot."""
-    return RobotEntry.model_validate(await run_in_threadpool(_entry, name))
+    return Response(orjson.dumps(await run_in_threadpool(_entry, name)), media_type=JSON)
 
 
 def _remove(name: str) -> None:
@@ -117,7 +130,7 @@ def _remove(name: str) -> None:
     except registry.BundledRobot as exc:
         raise ApiError(403, [{"field": "name", "message": str(exc).partition(": ")[2]}]) from None
     if not removed:
-        raise ApiError(404, [{"field": "name", "message": f"no registered robot {name!r}"}])
+        raise ApiError(404, [{"field": "name", "message": f"no registered robot {quote(name)}"}])
 
 
 @router.delete("/v1/robots/{name}", status_code=204, tags=["robots"], summary="Remove a registered robot",
