@@ -226,6 +226,8 @@ _NUMBERS = {
 }
 #: Attributes that are positions [m]: bounded as joint offsets are.
 _POSITIONS = frozenset({"xyz", "pos", "fromto"})
+#: Attributes that are force or torque ratings: bounded as the schema's limits are.
+_RATINGS = frozenset({"effort", "actuatorfrcrange"})
 #: A decimal number as XML writers print it (no inf/nan, no '_' or hex as Python's float() reads).
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 
@@ -243,21 +245,21 @@ def _attr(el: ET.Element, attr: str, parents: dict | None = None) -> str:
 def numbers(el: ET.Element, attr: str, arity, parents: dict | None = None) -> list[float] | None:
     """The numbers of ``el``'s attribute (None if absent): each a finite decimal within +-MAX_ABS
     (+-MAX_OFFSET for positions), as many as ``arity`` says, or DescriptionError naming both."""
-    from .schema import MAX_ABS
+    from .schema import MAX_ABS, MAX_LIMIT
 
     value = el.get(attr)
     if value is None:
         return None
     tokens = value.split()
     counts = arity if isinstance(arity, tuple) else (arity,)
-    bound, unit = (MAX_OFFSET, " m") if attr in _POSITIONS else (MAX_ABS, "")
+    bound, unit = (MAX_OFFSET, " m") if attr in _POSITIONS else (MAX_LIMIT, "") if attr in _RATINGS else (MAX_ABS, "")
     if len(tokens) not in counts or not all(_NUMBER.fullmatch(t) for t in tokens):
         raise DescriptionError("description", f"{_attr(el, attr, parents)}={quote(value, 40)}: must be "
                                f"{' or '.join(map(str, counts))} finite decimal number{'s' if counts[-1] > 1 else ''}")
     out = [float(t) for t in tokens]
     if not all(math.isfinite(x) and abs(x) <= bound for x in out):
-        raise DescriptionError("description", f"{_attr(el, attr, parents)}={quote(value, 40)}: every number must be finite "
-                               f"and within +-{bound:g}{unit}")
+        raise DescriptionError("description", f"{_attr(el, attr, parents)}={quote(value, 40)}: every number must be "
+                               f"finite and within +-{bound:g}{unit}")
     return out
 
 
