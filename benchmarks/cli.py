@@ -245,19 +245,22 @@ def sweep(out: Path = OUT, quick: bool = QUICK):
 
 
 @bench_app.command()
-def robots(out: Path = OUT, quick: bool = QUICK):
-    """Robot-model arms against explicit-Jacobian arms: in process per arm, and over HTTP
-    (benchmarks/robots_bench.py)."""
+def robots(out: Path = OUT, quick: bool = QUICK,
+           catalog_only: bool = typer.Option(False, "--catalog-only", help="Only the catalog part: GET "
+                                             "/v1/robots over 1000 robots, first allocations.")):
+    """Robot-model arms against explicit-Jacobian arms: in process per arm, and over HTTP; the
+    catalog over 1000 registered robots (benchmarks/robots_bench.py)."""
     from . import robots_bench as rb
 
     out.mkdir(parents=True, exist_ok=True)
-    res = rb.run(quick=quick)
-    (out / "robots.md").write_text(rb.markdown(res))
+    res = rb.run(quick=quick, catalog_only=catalog_only)
+    name = "robots_catalog" if catalog_only else "robots"
+    (out / f"{name}.md").write_text(rb.markdown(res))
     from .report import write_json
 
-    write_json(out / "robots.json", res)
+    write_json(out / f"{name}.json", res)
     typer.echo(rb.markdown(res))
-    typer.echo(f"wrote {out / 'robots.md'}, {out / 'robots.json'}")
+    typer.echo(f"wrote {out / f'{name}.md'}, {out / f'{name}.json'}")
 
 
 @bench_app.command()

@@ -11,6 +11,13 @@
 (b) Over HTTP: ``coopload serve`` (one worker), one keep-alive client, K = 2 robot-model requests
     (iiwa14, panda, the registered panda) and the explicit one, p50/p99 of the round trip.
 
+(c) The catalog (issue 18, item 1), over HTTP: ``coopload serve`` (one worker) over a store of
+    ``CATALOG_ROBOTS`` registered 7-joint arms (the bundled iiwa14 MJCF under other names): GET
+    /v1/robots (the first call after the start, then p50/p99), GET /v1/robots/{name}, and the first
+    allocation with a robot just registered: through this worker (POST then POST /v1/allocate),
+    and registered by another process (the worker builds its model on that first allocation).
+    ``--catalog-only`` runs this part alone.
+
 Writes ``robots.md`` and ``robots.json`` to ``--out``.
 """
 
@@ -203,10 +210,108 @@ def over_http(requests: int = 2000, warmup: int = 300, rounds: int = 10) -> dict
                    "allocator_p99_us": _pct(s, 99)} for name, (t, s, e) in acc.items()}
 
 
-def run(quick: bool = False) -> dict:
+#: Registered robots in the catalog part.
+CATALOG_ROBOTS = 1000
+
+
+def _iiwa_registration(name: str) -> dict:
+    from allocator.library import bundled
+
+    return {"name": name, "format": "mjcf", "description": Path(bundled()["iiwa14"].path).read_text(),
+            "end_effector": "flange"}
+
+
+def _call(conn, method: str, path: str, body: dict | None = None) -> tuple[int | str, bytes, float]:
+    """One request on ``conn``: (status or the exception's name, body, round trip [ms])."""
+    import http.client
+
+    headers = {"Content-Type": "application/json"}
+    if os.environ.get("COOPLOAD_TOKEN"):
+        headers["Authorization"] = f"Bearer {os.environ['COOPLOAD_TOKEN']}"
+    t0 = time.perf_counter()
+    try:
+        conn.request(method, path, None if body is None else json.dumps(body).encode(), headers)
+        resp = conn.getresponse()
+        status, data = resp.status, resp.read()
+    except (OSError, http.client.HTTPException) as exc:  # a worker killed by the watchdog, say
+        conn.close()
+        status, data = type(exc).__name__, b""
+    return status, data, (time.perf_counter() - t0) * 1e3
+
+
+def catalog(n_robots: int = CATALOG_ROBOTS, lists: int = 50, lookups: int = 200, fresh: int = 10) -> dict:
+    """GET /v1/robots and GET /v1/robots/{name} over ``n_robots`` registered robots, and the first
+    allocation of robots registered just before [ms]; see (c) above."""
+    import http.client
+
+    from allocator import registry
+    from allocator.robot_schema import RobotRegistration
+
+    from .api_latency import _pct, serve
+
+    with tempfile.TemporaryDirectory(prefix="coopload-bench-catalog-") as data:
+        store = registry.RobotStore(registry.database_url(data))
+        store.max_robots = n_robots + 3 * fresh  # an older store has no cap
+        t0 = time.perf_counter()
+        for i in range(n_robots + fresh):  # the last `fresh` ones: registered elsewhere, used once below
+            registry.register(RobotRegistration.model_validate(_iiwa_registration(f"arm{i:04d}")), store)
+        register_s = time.perf_counter() - t0
+        store.dispose()
+        env = {"COOPLOAD_MAX_ROBOTS": str(n_robots + 3 * fresh)}
+        with serve(workers=1, env=env, args=("--data-dir", data)) as port:
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+            status, body, first_ms = _call(conn, "GET", "/v1/robots")
+            listed = len(json.loads(body)["robots"]) if status == 200 else None
+            calls = [_call(conn, "GET", "/v1/robots") for _ in range(lists)]
+            list_ms, list_errors = [c[2] for c in calls], sum(c[0] != 200 for c in calls)
+            one_ms = [_call(conn, "GET", f"/v1/robots/arm{i % n_robots:04d}")[2] for i in range(lookups)]
+            q = POSES["iiwa14"][0]
+            here, elsewhere, statuses = [], [], []
+            for k in range(fresh):
+                name = f"fresh{k:02d}"
+                s1, _, _ = _call(conn, "POST", "/v1/robots", _iiwa_registration(name))
+                for target, robot in ((here, name), (elsewhere, f"arm{n_robots + k:04d}")):
+                    req = robot_request("iiwa14")
+                    for a in req["arms"]:
+                        a["robot"] = robot
+                    s2, _, ms = _call(conn, "POST", "/v1/allocate", req)
+                    target.append(ms)
+                    statuses.append((s1, s2))
+            conn.close()
+    return {"robots": n_robots, "register_in_process_s": register_s, "list_status": status, "listed": listed,
+            "list_bytes": len(body), "list_first_ms": first_ms, "list_p50_ms": _pct(list_ms, 50),
+            "list_p99_ms": _pct(list_ms, 99), "list_max_ms": max(list_ms), "list_errors": list_errors, "lookup_p50_ms": _pct(one_ms, 50),
+            "lookup_p99_ms": _pct(one_ms, 99), "first_allocation_registered_here_ms": here,
+            "first_allocation_registered_elsewhere_ms": elsewhere,
+            "first_allocation_worst_ms": max(here + elsewhere),
+            "all_ok": all(s == (201, 200) for s in statuses)}
+
+
+def catalog_markdown(c: dict) -> list[str]:
+    def ms(xs):
+        return ", ".join(f"{x:.1f}" for x in xs)
+
+    return ["", f"## The catalog over HTTP: {c['robots']} registered robots, one worker", "",
+            f"GET /v1/robots: first call after the start {c['list_first_ms']:.1f} ms, then p50 "
+            f"{c['list_p50_ms']:.1f} ms, p99 {c['list_p99_ms']:.1f} ms, max {c['list_max_ms']:.1f} ms "
+            f"({c['listed']} robots, {c['list_bytes'] / 1e3:.0f} kB, {c['list_errors']} failed; target < 50 ms: "
+            f"{'met' if c['list_p99_ms'] < 50 and not c['list_errors'] else 'NOT met'}). GET /v1/robots/{{name}}: p50 "
+            f"{c['lookup_p50_ms']:.2f} ms, p99 {c['lookup_p99_ms']:.2f} ms.", "",
+            "First allocation of a robot just registered [ms]: through this worker "
+            f"{ms(c['first_allocation_registered_here_ms'])}; "
+            f"registered by another process (model built then) {ms(c['first_allocation_registered_elsewhere_ms'])} "
+            f"(worst {c['first_allocation_worst_ms']:.1f} ms; target < 50 ms: "
+            f"{'met' if c['first_allocation_worst_ms'] < 50 else 'NOT met'}; all answered: {c['all_ok']})."]
+
+
+def run(quick: bool = False, catalog_only: bool = False) -> dict:
     from .report import machine, now
 
     meta = {"machine": machine(), "date": now(), "load_average_start": list(os.getloadavg())}
+    if catalog_only:
+        res = {"catalog": catalog()}
+        meta["load_average_end"] = list(os.getloadavg())
+        return {"meta": meta, **res}
     with tempfile.TemporaryDirectory(prefix="coopload-bench-robots-") as data:
         from allocator import registry
 
@@ -217,6 +322,7 @@ def run(quick: bool = False) -> dict:
         finally:
             registry.configure()  # back to the process's store
     res["http"] = over_http(requests=300 if quick else 3000, warmup=100 if quick else 300)
+    res["catalog"] = catalog(lists=20 if quick else 50, lookups=50 if quick else 200)
     meta["load_average_end"] = list(os.getloadavg())
     res["targets"] = targets(res)
     return {"meta": meta, **res}
@@ -234,7 +340,13 @@ def targets(res: dict) -> dict:
 
 
 def markdown(res: dict) -> str:
-    m, t = res["meta"], res["targets"]
+    m = res["meta"]
+    if "in_process" not in res:
+        return "\n".join([f"# The robot catalog ({m['date']}, {m['machine']['cpu']} ({m['machine']['cores']} cores), "
+                          f"load average {', '.join(f'{x:.1f}' for x in m['load_average_start'])} -> "
+                          f"{', '.join(f'{x:.1f}' for x in m['load_average_end'])})",
+                          *catalog_markdown(res["catalog"])]) + "\n"
+    t = res["targets"]
     lines = [f"# Robot-model arms against explicit-Jacobian arms ({m['date']}, {m['machine']['cpu']} "
              f"({m['machine']['cores']} cores), load average "
              f"{', '.join(f'{x:.1f}' for x in m['load_average_start'])} -> "
@@ -261,4 +373,6 @@ def markdown(res: dict) -> str:
                      f"{v['errors']} |")
     lines += ["", f"Robot-model p50, worst: {t['http_p50_ms_worst_robot_model']:.3f} ms (target <= 1 ms: "
               f"{'met' if t['http_p50_met'] else 'NOT met'})."]
+    if "catalog" in res:
+        lines += catalog_markdown(res["catalog"])
     return "\n".join(lines) + "\n"

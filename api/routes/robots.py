@@ -11,6 +11,7 @@ removed). With ``COOPLOAD_TOKEN`` set every /v1 call, these included, needs the 
 
 from __future__ import annotations
 
+import logging
 from typing import Literal
 
 import orjson
@@ -30,7 +31,18 @@ from ..errors import AUTH_ERRORS, BODY_ERRORS, ApiError
 from ..openapi import JSON
 from ..schemas import ErrorResponse
 
-router = APIRouter()
+log = logging.getLogger("coopload.api")
+
+
+def _warm() -> None:
+    """Open the store and read its catalog as the worker starts, not on its first request."""
+    try:
+        robot_catalog()
+    except Exception:  # noqa: BLE001 - the first request then says what is wrong
+        log.exception("robots: the store could not be read at start")
+
+
+router = APIRouter(on_startup=[_warm])
 
 _NOT_FOUND = {404: {"model": ErrorResponse, "description": "No bundled or registered robot of that name."}}
 _BAD_PARAM = {422: {"model": ErrorResponse, "description": "A query or path parameter out of its range; a robot "
