@@ -71,6 +71,8 @@ def add(
 ):
     """Register a robot from a URDF or MJCF file and print its catalog entry (JSON)."""
 
+    from sqlalchemy.exc import SQLAlchemyError
+
     from allocator import registry
     from allocator.description import DescriptionError
     from allocator.robot_schema import RobotRegistration
@@ -102,6 +104,8 @@ def add(
     except (registry.NameTaken, registry.StoreFull) as exc:
         field, _, message = str(exc).partition(": ")
         fail(field, message)
+    except SQLAlchemyError as exc:  # a locked or read-only database, said in one line
+        fail("--database-url" if database_url else "--data-dir", f"cannot write the store: {type(exc).__name__}")
     json.dump(entry, sys.stdout, indent=2)
     sys.stdout.write("\n")
 
