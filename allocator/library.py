@@ -286,13 +286,20 @@ def model_bytes(model: pin.Model) -> int:
     return 16384 + 1024 * model.nframes + 2048 * model.njoints
 
 
-def cache_budget() -> int:
-    """The model cache's budget [bytes]: COOPLOAD_MODEL_CACHE_MB (a positive number), else MODEL_CACHE_MB."""
+def cache_budget(strict: bool = False) -> int:
+    """The model cache's budget [bytes]: COOPLOAD_MODEL_CACHE_MB (a number > 0), else MODEL_CACHE_MB.
+    A bad value: ValueError naming it when ``strict`` (the store checks it as it opens, so
+    ``coopload serve`` refuses it before any worker starts), else the default."""
+    value = os.environ.get(MODEL_CACHE_ENV)
     try:
-        mb = float(os.environ.get(MODEL_CACHE_ENV, MODEL_CACHE_MB))
+        mb = MODEL_CACHE_MB if value is None else float(value)
+        if not (0 < mb < 2**40):
+            raise ValueError
     except ValueError:
+        if strict:
+            raise ValueError(f"{MODEL_CACHE_ENV}={quote(value)} must be a number of MiB > 0") from None
         mb = MODEL_CACHE_MB
-    return int((mb if mb > 0 else MODEL_CACHE_MB) * 2**20)
+    return int(mb * 2**20)
 
 
 def cache_model(desc: RobotDescription, model: pin.Model) -> None:

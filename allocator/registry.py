@@ -29,7 +29,7 @@ from sqlalchemy import (Column, Float, Integer, MetaData, String, Table, Text, c
                         insert, inspect, literal, select, text, update)
 from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 
-from .library import NAME_PATTERN, RobotDescription, bundled, quote
+from .library import NAME_PATTERN, RobotDescription, bundled, cache_budget, quote
 
 DATA_DIR_ENV = "COOPLOAD_DATA_DIR"
 DATABASE_URL_ENV = "COOPLOAD_DATABASE_URL"
@@ -144,6 +144,7 @@ class RobotStore:
         self._version_cursor = None if self._version_conn is None else self._version_conn.cursor()
         self._shm = None if self._version_conn is None else _wal_index(self._version_cursor, path)
         self.max_robots = max_robots()
+        cache_budget(strict=True)  # the setting checked where a bad one can stop the start
         self._catalogs: tuple | None = None  # (generation, entries)
         self._migrate()
 

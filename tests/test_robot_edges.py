@@ -7,6 +7,7 @@ ignoring case and cut short where echoed; the CLI's errors."""
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import subprocess
 from pathlib import Path
@@ -329,3 +330,19 @@ def test_the_cli_refuses_bad_files_with_exit_2_and_no_traceback(tmp_path):
                               capture_output=True, text=True, timeout=60, cwd=ROOT)
         assert proc.returncode == 2 and proc.stderr.startswith(start), (name, proc.stderr[-500:])
         assert "Traceback" not in proc.stderr and len(proc.stderr) < 400, (name, proc.stderr[-500:])
+
+
+@pytest.mark.timeout(120)
+def test_bad_cap_settings_stop_the_start(tmp_path):
+    """A bad COOPLOAD_MAX_ROBOTS or COOPLOAD_MODEL_CACHE_MB: `coopload serve` exits 2 naming it, before
+    any worker starts."""
+    from benchmarks.api_latency import free_port
+
+    for var, value, words in ((registry.MAX_ROBOTS_ENV, "many", "must be a whole number >= 1"),
+                              (registry.MAX_ROBOTS_ENV, "0", "must be a whole number >= 1"),
+                              (library.MODEL_CACHE_ENV, "nan", "must be a number of MiB > 0")):
+        proc = subprocess.run([*_coopload(), "serve", "--port", str(free_port()), "--data-dir", str(tmp_path)],
+                              env={**os.environ, var: value}, capture_output=True, text=True,
+                              timeout=60, cwd=ROOT)
+        assert proc.returncode == 2 and f"{var}='{value}' {words}" in proc.stderr, (var, proc.stderr[-500:])
+        assert "Traceback" not in proc.stderr
