@@ -6,9 +6,15 @@ parser read a file is refused or removed before Pinocchio sees the text:
 - DTDs, entities and external entities are refused (defusedxml; an XML bomb is refused at its
   DTD, before anything expands), as are texts that are not Unicode (lone surrogates), over
   ``MAX_DESCRIPTION_BYTES``, with more than ``MAX_ELEMENTS`` elements, nested deeper than
-  ``MAX_DEPTH``, with more than ``MAX_BODIES`` links/bodies or ``MAX_TOTAL_JOINTS`` moving
-  joints (counted before Pinocchio builds anything), or with an attribute over
+  ``MAX_DEPTH``, with more than ``MAX_BODIES`` links/bodies, ``MAX_SITES`` sites, ``MAX_GEOMS``
+  geoms (URDF visuals and collisions) or ``MAX_TOTAL_JOINTS`` moving joints (counted before
+  Pinocchio builds anything; the message names the cap), or with an attribute over
   ``MAX_ATTRIBUTE_CHARS`` once geometry is stripped.
+- Every numeric attribute the parsers read (``_NUMBERS``) is parsed here, strictly: its count of
+  plain decimal numbers, finite, within bounds; then lower <= upper, efforts and velocities >= 0,
+  each inertial a mass > 0 with a positive-definite inertia (or all zeros: a massless link), each
+  free joint's rating within the schema's [MIN_LIMIT, MAX_LIMIT]. The error names the element
+  (and its nearest named ancestor) and the attribute.
 - MJCF ``<include>`` (in any namespace) and XInclude are refused; so is any file reference that
   points at the server's disk (an absolute path, ``..``, ``file:`` or any URI scheme other than
   ``package://``) in any attribute that names a file or a directory (``filename``, ``file``,
@@ -16,8 +22,7 @@ parser read a file is refused or removed before Pinocchio sees the text:
 - Other geometry is ignored: URDF ``<visual>``/``<collision>``, MJCF ``<asset>``, ``<geom>`` and the
   compiler's directories are removed, so nothing is ever read from disk.
 - A URDF continuous joint is read as a revolute one within +-2 pi (q stays one angle [rad]).
-- A moving link or body without an inertial, an inertial number that is not finite (parsers
-  drop such an inertial without failing) or a negative mass, a joint without an effort limit
+- A moving link or body without an inertial, a joint without an effort limit
   (unless ``torque_limit`` is given), a multi-DOF (ball, free, planar) joint, a joint offset over
   ``MAX_OFFSET``, a free joint that does not move the flange, an unknown ``end_effector`` or
   locked joint, a model Pinocchio cannot build, and more free joints than ``schema.MAX_JOINTS``
