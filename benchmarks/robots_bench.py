@@ -280,8 +280,8 @@ def catalog(n_robots: int = CATALOG_ROBOTS, lists: int = 50, lookups: int = 200,
             conn.close()
     return {"robots": n_robots, "register_in_process_s": register_s, "list_status": status, "listed": listed,
             "list_bytes": len(body), "list_first_ms": first_ms, "list_p50_ms": _pct(list_ms, 50),
-            "list_p99_ms": _pct(list_ms, 99), "list_max_ms": max(list_ms), "list_errors": list_errors, "lookup_p50_ms": _pct(one_ms, 50),
-            "lookup_p99_ms": _pct(one_ms, 99), "first_allocation_registered_here_ms": here,
+            "list_p99_ms": _pct(list_ms, 99), "list_max_ms": max(list_ms), "list_errors": list_errors,
+            "lookup_p50_ms": _pct(one_ms, 50), "lookup_p99_ms": _pct(one_ms, 99), "first_allocation_registered_here_ms": here,
             "first_allocation_registered_elsewhere_ms": elsewhere,
             "first_allocation_worst_ms": max(here + elsewhere),
             "all_ok": all(s == (201, 200) for s in statuses)}

@@ -346,3 +346,27 @@ def test_bad_cap_settings_stop_the_start(tmp_path):
                               timeout=60, cwd=ROOT)
         assert proc.returncode == 2 and f"{var}='{value}' {words}" in proc.stderr, (var, proc.stderr[-500:])
         assert "Traceback" not in proc.stderr
+
+
+def test_a_one_joint_arm_streams_in_a_session(tmp_path):
+    """Session ticks with two one-hinge arms: each answers one torque, J^T F + b."""
+    from allocator.robot import ArmKinematics, pose_matrix
+    from allocator.robot_schema import RobotRegistration
+    from allocator.session import Session
+
+    store = registry.configure(tmp_path)
+    try:
+        registry.register(RobotRegistration.model_validate(_urdf("one_s", chain_urdf(1))), store)
+        bases = [{"position": [-0.3, 0, 0]}, {"position": [0.3, 0, 0], "orientation": [0, 0, 0, 1]}]
+        s = Session({"arms": [{"name": f"a{i}", "robot": "one_s", "base": b} for i, b in enumerate(bases)]})
+        for k in range(3):
+            r = s.step({"seq": k, "t": 0.01 * k, "object_position": [0, 0, 0.6],
+                        "desired_wrench": {"force": [0, 0, 5.0], "torque": [0, 0, 0]},
+                        "arms": [{"q": [0.3], "dq": [0.0], "tau": [0.0]}] * 2})
+            assert len(r.arms) == 2
+            for arm, b in zip(r.arms, bases):
+                st = ArmKinematics("one_s", pose_matrix(b["position"], b.get("orientation", [1, 0, 0, 0]))).state([0.3])
+                assert arm.torque.shape == (1,)
+                np.testing.assert_allclose(arm.torque, st.jacobian.T @ arm.wrench + st.bias, rtol=1e-9, atol=1e-9)
+    finally:
+        registry.configure()
