@@ -296,10 +296,11 @@ def test_names_are_compared_ignoring_case_and_cut_short_when_echoed(server):
     r = server.post("/v1/robots", json=_urdf("CHAIN", _CHAIN))
     assert r.status_code == 409 and "'CHAIN' is already registered as 'Chain'" in r.json()["detail"][0]["message"]
     huge = "x" * 12000
-    for r in (server.get(f"/v1/robots/{huge}"), server.delete(f"/v1/robots/{huge}"),
-              server.post("/v1/allocate", json=_allocate(huge, 2))):
-        assert r.status_code in (404, 422) and len(r.content) < 1000, (r.status_code, len(r.content))
-        assert "12000 characters" in r.json()["detail"][0]["message"] or r.status_code == 422
+    for r in (server.get(f"/v1/robots/{huge}"), server.delete(f"/v1/robots/{huge}")):
+        assert r.status_code == 404 and len(r.content) < 1000, (r.status_code, len(r.content))
+        assert "'xxxxxxxx" in r.json()["detail"][0]["message"] and "(12000 characters)" in r.text
+    r = server.post("/v1/allocate", json=_allocate(huge, 2))
+    assert r.status_code == 422 and len(r.content) < 1000 and r.json()["detail"][0]["field"] == "arms.0.robot"
     msg = server.get("/v1/robots/nope").json()["detail"][0]["message"]
     assert msg.startswith("unknown robot 'nope'; available: iiwa14, panda") and "Chain" in msg
     assert server.delete("/v1/robots/Chain").status_code == 204
