@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 
 from .grasp import rotation_from_quaternion, wrench_rotation
-from .library import FLANGE, RobotDescription, bundled, catalog_entry, describe, pinocchio_model
+from .library import FLANGE, RobotDescription, bundled, catalog_entry, describe, frame_jacobian, pinocchio_model
 
 #: Bundled robots and their description files (kept for the callers that read the file by name).
 ROBOTS = {name: d.path for name, d in bundled().items()}
@@ -37,17 +37,11 @@ def base_model(robot: str | RobotDescription) -> pin.Model:
 
 def robot_catalog(store=None) -> list[dict]:
     """Catalog entries (joints, limits [rad, N*m], frames, mass [kg], source) of every robot:
-    bundled first, then the store's registered ones."""
+    bundled first, then the store's registered ones, as stored at registration (no model built)."""
     from . import registry
 
-    out = [catalog_entry(d) for d in bundled().values()]
     store = store if store is not None else registry.default_store()
-    for d in store.all():
-        try:
-            out.append(catalog_entry(d))
-        except ValueError:  # pragma: no cover - stored robots were validated when added
-            continue
-    return out
+    return [catalog_entry(d) for d in bundled().values()] + store.catalogs()
 
 
 def pose_matrix(position, orientation_wxyz) -> pin.SE3:
@@ -137,7 +131,7 @@ class ArmKinematics:
         m, d = self.model, self.data
         # forward kinematics, this frame's placement (d.oMf) and its Jacobian in one call; C order:
         # Pinocchio returns Eigen's column-major copy, the compiled kernel reads rows
-        jac = np.ascontiguousarray(pin.computeFrameJacobian(m, d, q, self.frame, pin.LOCAL_WORLD_ALIGNED))
+        jac = frame_jacobian(m, d, q, self.frame)
         # RNEA at zero acceleration: nonLinearEffects' value, as a fresh array
         bias = pin.rnea(m, d, q, dq, self._zero)
         return jac, bias, self._position.copy()

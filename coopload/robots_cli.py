@@ -62,6 +62,8 @@ def add(
 ):
     """Register a robot from a URDF or MJCF file and print its catalog entry (JSON)."""
 
+    from sqlalchemy.exc import SQLAlchemyError
+
     from allocator import registry
     from allocator.description import DescriptionError
     from allocator.robot_schema import RobotRegistration
@@ -90,9 +92,11 @@ def add(
         entry = registry.register(reg, store)
     except DescriptionError as exc:
         fail(exc.field, exc.message)
-    except registry.NameTaken as exc:
+    except (registry.NameTaken, registry.StoreFull) as exc:
         field, _, message = str(exc).partition(": ")
         fail(field, message)
+    except SQLAlchemyError as exc:  # a locked or read-only database, said in one line
+        fail("--database-url" if database_url else "--data-dir", f"cannot write the store: {type(exc).__name__}")
     json.dump(entry, sys.stdout, indent=2)
     sys.stdout.write("\n")
 
@@ -132,6 +136,7 @@ def remove(name: str = typer.Argument(..., help="Registered robot name."), data_
            database_url: str | None = _URL):
     """Remove a registered robot (bundled ones cannot be removed)."""
     from allocator import registry
+    from allocator.library import quote
 
     store = _store(data_dir, database_url)
     try:
@@ -139,7 +144,7 @@ def remove(name: str = typer.Argument(..., help="Registered robot name."), data_
     except registry.BundledRobot as exc:
         fail("name", str(exc).partition(": ")[2])
     if not removed:
-        fail("name", f"no registered robot {name!r}")
+        fail("name", f"no registered robot {quote(name)}")
     typer.echo(f"removed {name}")
 
 
