@@ -15,7 +15,9 @@ import importlib
 import logging
 import os
 
-DISABLE_ENV = "COOPLOAD_NO_KERNEL"
+from . import settings
+
+DISABLE_ENV = settings.NO_KERNEL
 MODULE = "allocator._fastpath"
 
 _LOADED: dict[str, tuple] = {}
@@ -23,7 +25,7 @@ _LOADED: dict[str, tuple] = {}
 
 def disabled() -> bool:
     """COOPLOAD_NO_KERNEL set: every compiled path (allocator and simulation) is off."""
-    return bool(os.environ.get(DISABLE_ENV))
+    return settings.get(DISABLE_ENV)
 
 
 def _import(module_name: str, what: str):

@@ -28,10 +28,10 @@ from sqlalchemy import (Column, Float, Integer, MetaData, String, Table, Text, c
                         select, update)
 from sqlalchemy.exc import IntegrityError
 
+from . import settings
 from .library import NAME_PATTERN, RobotDescription, bundled
 
-DATA_DIR_ENV = "COOPLOAD_DATA_DIR"
-DATABASE_URL_ENV = "COOPLOAD_DATABASE_URL"
+DATA_DIR_ENV, DATABASE_URL_ENV = settings.DATA_DIR, settings.DATABASE_URL
 _NAME_RE = re.compile(NAME_PATTERN)
 
 _meta = MetaData()
@@ -62,16 +62,16 @@ def data_dir(explicit: str | os.PathLike | None = None) -> Path:
     """The data directory: ``explicit``, else COOPLOAD_DATA_DIR, else the per-user default."""
     if explicit:
         return Path(explicit)
-    if os.environ.get(DATA_DIR_ENV):
-        return Path(os.environ[DATA_DIR_ENV])
+    if settings.get(DATA_DIR_ENV):
+        return Path(settings.get(DATA_DIR_ENV))
     base = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local", "share")
     return Path(base) / "coopload"
 
 
 def database_url(data_dir_path: str | os.PathLike | None = None) -> str:
     """COOPLOAD_DATABASE_URL if set (and no explicit data dir), else SQLite in the data dir."""
-    if data_dir_path is None and os.environ.get(DATABASE_URL_ENV):
-        return os.environ[DATABASE_URL_ENV]
+    if data_dir_path is None and settings.get(DATABASE_URL_ENV):
+        return settings.get(DATABASE_URL_ENV)
     return f"sqlite:///{data_dir(data_dir_path) / 'robots.db'}"
 
 

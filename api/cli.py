@@ -7,6 +7,12 @@ and nothing one request does stalls the service for long:
   (by its own watchdog thread, ``api/server.py``, or by the supervisor, which pings
   each worker every half second, when the request holds the GIL) and the supervisor
   starts a new one; that worker's open connections drop.
+- expensive requests (capacity, robot registration, allocations with a long time limit) run on
+  ``--expensive-threads`` threads per worker behind a queue of ``--expensive-queue``; a full queue
+  answers 503 with Retry-After (``api/admission.py``);
+- per worker at most ``--max-connections`` HTTP connections (503 beyond), ``--max-client-connections``
+  from one client address (429 beyond) and ``--max-body-in-flight`` bytes of request bodies over
+  64 KiB (503 beyond, the body unread);
 - request heads over 16 KiB get 431; a head not complete within ``--header-timeout``
   gets 408 and the connection closes; a body not complete within ``--body-timeout``
   of its head closes it; an idle keep-alive connection closes after
@@ -22,8 +28,11 @@ import sys
 
 import typer
 
+from allocator import settings
+
 from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_FRAME, MAX_HEAD, TOKEN_ENV,
                        WORKER_TIMEOUT_ENV, token_from_env)
+from .server import MAX_BODY_IN_FLIGHT, MAX_CLIENT_CONNECTIONS, MAX_CONNECTIONS
 
 
 def _url(host: str, port: int) -> str:
@@ -48,6 +57,8 @@ def run_server(config) -> None:
     from uvicorn.supervisors import Multiprocess
 
     os.environ[WORKER_TIMEOUT_ENV] = f"{config.timeout_worker_healthcheck:g}"
+    os.environ[settings.EXPENSIVE_THREADS] = str(config.coopload_expensive_threads)
+    os.environ[settings.EXPENSIVE_QUEUE] = str(config.coopload_expensive_queue)
     Multiprocess(config, sockets=[config.bind_socket()]).run()
 
 
@@ -58,7 +69,10 @@ SESSION_TRANSPORTS = {"callback": "api.server:SessionWebSocketProtocol", "asgi":
 def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, worker_timeout: float = 10,
                 header_timeout: float = HEADER_TIMEOUT, body_timeout: float = BODY_TIMEOUT,
                 keep_alive_timeout: float = KEEP_ALIVE_TIMEOUT, access_log: bool = False,
-                log_level: str = "warning", session_transport: str = "callback"):
+                log_level: str = "warning", session_transport: str = "callback", *,
+                max_connections: int = MAX_CONNECTIONS, max_client_connections: int = MAX_CLIENT_CONNECTIONS,
+                max_body_in_flight: int = MAX_BODY_IN_FLIGHT, expensive_threads: int | None = None,
+                expensive_queue: int | None = None):
     """The uvicorn Config of ``coopload serve``; the protocol (api/server.py) reads its
     settings from it in each worker. ``session_transport``: 'callback' (sessions stepped in the
     WebSocket read callback, api/server.py) or 'asgi' (uvicorn's own WebSocket protocol and the
@@ -76,7 +90,16 @@ def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, wor
     config.coopload_max_head = MAX_HEAD
     config.coopload_header_timeout = float(header_timeout)
     config.coopload_body_timeout = float(body_timeout)
+    config.coopload_max_connections = int(max_connections)
+    config.coopload_max_client_connections = int(max_client_connections)
+    config.coopload_max_body_in_flight = int(max_body_in_flight)
+    config.coopload_expensive_threads = _default(expensive_threads, settings.EXPENSIVE_THREADS)
+    config.coopload_expensive_queue = _default(expensive_queue, settings.EXPENSIVE_QUEUE)
     return config
+
+
+def _default(value, name: str):
+    return settings.SETTINGS[name].default if value is None else value
 
 
 def _robot_store(data_dir: str | None, database_url: str | None) -> None:
@@ -96,7 +119,18 @@ def _robot_store(data_dir: str | None, database_url: str | None) -> None:
         raise typer.Exit(2)
 
 
+def check_settings() -> None:
+    """Every COOPLOAD_* setting valid, or one line naming the bad one and exit 2."""
+    try:
+        settings.check()
+    except settings.SettingError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
 SessionTransport = enum.Enum("SessionTransport", {name: name for name in SESSION_TRANSPORTS}, type=str)
+LogLevel = enum.Enum("LogLevel", {name: name for name in ("critical", "error", "warning", "info", "debug", "trace")},
+                     type=str)
 
 
 def register(app: typer.Typer) -> None:
@@ -116,7 +150,7 @@ def register(app: typer.Typer) -> None:
         keep_alive_timeout: float = typer.Option(KEEP_ALIVE_TIMEOUT, min=0.1, help="Close a keep-alive "
                                                  "connection idle for this many seconds."),
         access_log: bool = typer.Option(False, help="Log every request (costs latency)."),
-        log_level: str = typer.Option("warning", help="uvicorn log level."),
+        log_level: LogLevel = typer.Option("warning", help="uvicorn log level."),
         data_dir: str = typer.Option(None, "--data-dir", help="Data directory of the robot registry (default: "
                                      "COOPLOAD_DATA_DIR, else ~/.local/share/coopload): <data dir>/robots.db."),
         database_url: str = typer.Option(None, "--database-url", help="SQLAlchemy URL of the robot registry "
@@ -125,8 +159,22 @@ def register(app: typer.Typer) -> None:
             "callback", help="How WebSocket /v1/sessions is served: 'callback' steps each session in the "
             "socket's read callback (the fast path); 'asgi' through uvicorn's own WebSocket protocol and the "
             "ASGI route (for comparison)."),
+        max_connections: int = typer.Option(MAX_CONNECTIONS, min=0, help="HTTP connections one worker keeps "
+                                            "open; more are answered 503 and closed (0: no cap)."),
+        max_client_connections: int = typer.Option(MAX_CLIENT_CONNECTIONS, min=0, help="Of them, from one client "
+                                                   "address; more are answered 429 and closed (0: no cap)."),
+        max_body_in_flight: int = typer.Option(MAX_BODY_IN_FLIGHT, min=0, help="Bytes of request bodies over "
+                                               "64 KiB one worker receives or serves at once; a body that would go "
+                                               "over is answered 503 unread (0: no cap)."),
+        expensive_threads: int = typer.Option(settings.SETTINGS[settings.EXPENSIVE_THREADS].default, min=1, max=64,
+                                              help="Threads per worker for expensive requests (capacity, robot "
+                                              "registration, allocations with a time limit over 20 ms)."),
+        expensive_queue: int = typer.Option(settings.SETTINGS[settings.EXPENSIVE_QUEUE].default, min=0, max=10000,
+                                            help="Expensive requests that may wait per worker; more are answered "
+                                            "503 with Retry-After."),
     ):
         """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs."""
+        check_settings()
         token = token_from_env()
         _robot_store(data_dir, database_url)
         if not _is_loopback(host) and token is None:
@@ -134,7 +182,10 @@ def register(app: typer.Typer) -> None:
                        err=True)
         base = _url(host, port)
         config = make_config(host, port, workers, worker_timeout, header_timeout, body_timeout,
-                             keep_alive_timeout, access_log, log_level, session_transport.value)
+                             keep_alive_timeout, access_log, log_level.value, session_transport.value,
+                             max_connections=max_connections, max_client_connections=max_client_connections,
+                             max_body_in_flight=max_body_in_flight, expensive_threads=expensive_threads,
+                             expensive_queue=expensive_queue)
         typer.echo(f"coopload service on {base} (compare page: {base}/; docs: {base}/docs; auth: "
                    f"{'bearer token' if token else 'none'}; workers: {workers})")
         sys.stdout.flush()

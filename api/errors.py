@@ -31,6 +31,11 @@ BODY_ERRORS = {
           "non-finite numbers (JSON NaN/Infinity), a body that is not JSON."},
 }
 
+BUSY_ERRORS = {
+    503: {"model": ErrorResponse, "description": "This worker's queue of expensive requests is full: retry after "
+          "the Retry-After header's seconds."},
+}
+
 
 class ApiError(Exception):
     """An error answered with ``status`` and {"detail": [{"field", "message"}]}."""

@@ -1,16 +1,14 @@
-"""``HotPath``: POST /v1/allocate and /v1/compare straight to the allocation routes' ``handle``."""
+"""``HotPath``: POST /v1/allocate and /v1/compare straight to the allocation routes' ``answer``."""
 
 from __future__ import annotations
 
-from starlette.concurrency import run_in_threadpool
-
-from .routes.allocation import HANDLERS, handle
+from .routes.allocation import HANDLERS, answer
 
 
 class HotPath:
-    """POST /v1/allocate and /v1/compare straight to ``handle``, past FastAPI's routing and
+    """POST /v1/allocate and /v1/compare straight to ``answer``, past FastAPI's routing and
     dependency machinery (``benchmarks/api_latency.py`` measures the difference). The FastAPI
-    routes run the same ``handle``; they document the endpoints and are the fallback. Sits inside ``Guard``, so the token and size checks come first."""
+    routes run the same ``answer``; they document the endpoints and are the fallback. Sits inside ``Guard``, so the token and size checks come first."""
 
     def __init__(self, app, offload: bool = False):
         self.app, self.offload = app, offload
@@ -27,12 +25,8 @@ class HotPath:
             chunks.append(message.get("body", b""))
             if not message.get("more_body", False):
                 break
-        body = b"".join(chunks)
-        if self.offload:
-            status, payload = await run_in_threadpool(handle, body, run)
-        else:
-            status, payload = handle(body, run)
+        status, payload, extra = await answer(scope, b"".join(chunks), run, self.offload)
         await send({"type": "http.response.start", "status": status,
                     "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(payload)).encode())]})
+                                (b"content-length", str(len(payload)).encode()), *extra]})
         await send({"type": "http.response.body", "body": payload})

@@ -12,6 +12,7 @@ import sys
 import tempfile
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 
@@ -43,23 +44,56 @@ def wait_healthy(port: int, timeout: float = 30.0, proc: subprocess.Popen | None
     raise TimeoutError(f"no /healthz on port {port} after {timeout} s")
 
 
+def worker_pids(supervisor: int) -> set[int]:
+    """PIDs of a supervisor's worker processes (spawned: their command line runs spawn_main)."""
+    pids = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(fields[1]) == supervisor and b"spawn_main" in cmdline:
+            pids.add(int(stat.parent.name))
+    return pids
+
+
+@dataclass
+class Running:
+    """A started ``coopload serve``: its port, its supervisor process and its log (stderr)."""
+
+    port: int
+    proc: subprocess.Popen
+    _log: object
+
+    def workers(self) -> set[int]:
+        return worker_pids(self.proc.pid)
+
+    def log(self) -> str:
+        self._log.flush()
+        self._log.seek(0)
+        return self._log.read().decode(errors="replace")
+
+
 @contextmanager
-def serve(workers: int = 1, port: int | None = None, env: dict | None = None, args: tuple = (),
-          cwd: str | os.PathLike | None = None, timeout: float = 30.0):
-    """``coopload serve`` on a free loopback port; yields the port, stops it by PID. Its log
-    goes to a temporary file (an unread pipe would fill and block the worker that logs)."""
+def server(workers: int = 1, port: int | None = None, env: dict | None = None, args: tuple = (),
+           cwd: str | os.PathLike | None = None, timeout: float = 30.0, exe: list[str] | None = None):
+    """``coopload serve`` on a free loopback port; yields a ``Running``, stops it by PID. Its log
+    goes to a temporary file (an unread pipe would fill and block the worker that logs). ``exe``:
+    the command that runs coopload (default: this interpreter's)."""
     port = port or free_port()
     with tempfile.TemporaryFile() as errors:
-        proc = subprocess.Popen(_coopload() + ["serve", "--port", str(port), "--workers", str(workers), *args],
+        proc = subprocess.Popen((exe or _coopload()) + ["serve", "--port", str(port), "--workers", str(workers),
+                                                        *args],
                                 cwd=cwd, env={**os.environ, **(env or {})},
                                 stdout=subprocess.DEVNULL, stderr=errors, start_new_session=True)
+        running = Running(port, proc, errors)
         try:
             try:
                 wait_healthy(port, timeout=timeout, proc=proc)
             except (RuntimeError, TimeoutError) as exc:
-                errors.seek(0)
-                raise RuntimeError(f"{exc}; server log: {errors.read()[-4000:].decode(errors='replace')}") from None
-            yield port
+                raise RuntimeError(f"{exc}; server log: {running.log()[-4000:]}") from None
+            yield running
         finally:
             os.killpg(proc.pid, signal.SIGTERM)  # the server's process group: its PID
             try:
@@ -67,3 +101,11 @@ def serve(workers: int = 1, port: int | None = None, env: dict | None = None, ar
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
+
+
+@contextmanager
+def serve(workers: int = 1, port: int | None = None, env: dict | None = None, args: tuple = (),
+          cwd: str | os.PathLike | None = None, timeout: float = 30.0):
+    """``server(...)``, yielding only the port."""
+    with server(workers, port, env, args, cwd, timeout) as running:
+        yield running.port

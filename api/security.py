@@ -25,14 +25,16 @@ import os
 
 import orjson
 
-TOKEN_ENV = "COOPLOAD_TOKEN"
+from allocator import settings
+
+TOKEN_ENV = settings.TOKEN
 MAX_BODY = 1 << 20  # 1 MiB
 MAX_HEAD = 16 << 10  # 16 KiB: request line and headers together (browsers send about 1 to 2 KiB)
 # Read deadlines of `coopload serve` (api/server.py enforces them), in seconds
 HEADER_TIMEOUT = 10.0  # for a whole request head
 BODY_TIMEOUT = 30.0  # for a body after its head: 1 MiB at about 0.3 Mbit/s
 KEEP_ALIVE_TIMEOUT = 5.0  # idle between requests (uvicorn's default)
-WORKER_TIMEOUT_ENV = "COOPLOAD_WORKER_TIMEOUT"  # set by `coopload serve` for its workers' watchdog
+WORKER_TIMEOUT_ENV = settings.WORKER_TIMEOUT  # set by `coopload serve` for its workers' watchdog
 PROTECTED_PREFIX = "/v1"
 MAX_FRAME = 256 << 10  # 256 KiB: largest WebSocket frame (a tick of 8 arms x 12 joints is ~10 KiB)
 #: WebSocket subprotocols: the server answers SUBPROTOCOL when offered; a browser, which cannot set
@@ -50,7 +52,7 @@ def accepted_subprotocol(offered) -> str | None:
 
 def token_from_env() -> str | None:
     """The bearer token from ``COOPLOAD_TOKEN`` (None when unset or empty)."""
-    return os.environ.get(TOKEN_ENV) or None
+    return settings.get(TOKEN_ENV) or None
 
 
 def _digest(value: bytes) -> bytes:

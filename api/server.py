@@ -10,8 +10,9 @@
   The deadlines are plain floats checked by one periodic sweep per worker, so a
   request pays no timer handle for them.
 - ``Watchdog`` (ASGI middleware, outermost): times each request's server-side work,
-  excluding the time it waits on its client (``receive``/``send``), so a slow client
-  cannot get a worker killed. A thread kills its own process (SIGKILL) when one
+  excluding the time it waits on its client (``receive``/``send``) or in the queue of
+  expensive requests (``api/admission.py``), so neither a slow client nor a crowd of
+  expensive requests can get a worker killed. A thread kills its own process (SIGKILL) when one
   request has been working for longer than ``--worker-timeout``; uvicorn's supervisor
   then starts a new worker. This covers work that lets other threads run (Python or
   GIL-releasing C code: the supervisor's ping is then answered by another thread and
@@ -46,12 +47,19 @@ from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIO
 from websockets.frames import Opcode
 from websockets.http11 import Request
 
+from allocator import settings
+
+from .admission import WATCH_KEY
 from .routes import sessions
-from .security import (BODY_TIMEOUT, CLOSE_UNAUTHORIZED, HEADER_TIMEOUT, MAX_HEAD, UNAUTHORIZED_REASON,
+from .security import (BODY_TIMEOUT, CLOSE_UNAUTHORIZED, HEADER_TIMEOUT, MAX_BODY, MAX_HEAD, UNAUTHORIZED_REASON,
                        WORKER_TIMEOUT_ENV, accepted_subprotocol, error_body, token_digest, token_from_env,
                        token_offered)
 
-TEST_SLOW_ENV = "COOPLOAD_TEST_SLOW_MS"
+TEST_SLOW_ENV = settings.TEST_SLOW_MS
+# Caps per worker process (``coopload serve`` options; 0: none)
+MAX_CONNECTIONS = 512  # HTTP connections open
+MAX_CLIENT_CONNECTIONS = 64  # of them from one client address
+MAX_BODY_IN_FLIGHT = 32 << 20  # body bytes of requests being received or served
 TEST_SLOW_PATH = "/_test/slow"
 
 log = logging.getLogger("uvicorn.error")
@@ -60,6 +68,27 @@ _now = time.monotonic
 
 class _HeadTooLarge(Exception):
     pass
+
+
+class _Refused(Exception):
+    """A request refused from its head (its body would go over the worker's in-flight budget)."""
+
+
+#: bodies up to this size are never refused for the budget (uvicorn buffers this much per connection
+#: anyway): small requests are served while large bodies fill it; the connection caps bound them
+SMALL_BODY = 64 << 10
+LINGER = 1.0  # [s] a refused connection's further bytes are read and dropped this long, then it closes
+_REASONS = {408: b"Request Timeout", 429: b"Too Many Requests", 431: b"Request Header Fields Too Large",
+            503: b"Service Unavailable"}
+
+
+class _Limits:
+    """One worker's connection and body counts (on uvicorn's per-worker ServerState)."""
+
+    def __init__(self):
+        self.connections = 0  # admitted HTTP connections
+        self.per_client: dict = {}  # client address -> admitted connections
+        self.body_bytes = 0  # reserved body bytes of requests not yet answered
 
 
 def _sweep(loop, connections, period: float) -> None:
@@ -85,17 +114,58 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         self._head_bytes = 0  # bytes of the current head in earlier reads
         self._chunk = 0  # size of the read being parsed
         self._message_ended = False  # a message ended inside the read being parsed
+        self.max_connections = int(getattr(config, "coopload_max_connections", MAX_CONNECTIONS))
+        self.max_per_client = int(getattr(config, "coopload_max_client_connections", MAX_CLIENT_CONNECTIONS))
+        self.max_body_bytes = int(getattr(config, "coopload_max_body_in_flight", MAX_BODY_IN_FLIGHT))
+        self._peer = None  # the client address this connection is counted under; None: not counted
+        self._reserved: list[int] = []  # per request not yet answered: body bytes reserved
+        self._received = 0  # body bytes of the current request so far
+        self._refused = False  # answered with a refusal: further bytes are dropped
         if not getattr(server_state, "coopload_sweep", False):  # one sweep per worker
             server_state.coopload_sweep = True
+            server_state.coopload_limits = _Limits()
             period = max(0.05, min(1.0, self.header_timeout / 4, self.body_timeout / 4))
             self.loop.call_later(period, _sweep, self.loop, server_state.connections, period)
+        self.limits: _Limits = server_state.coopload_limits
 
     def connection_made(self, transport) -> None:
         super().connection_made(transport)
         self.read_deadline = _now() + self.header_timeout
+        limits, peer = self.limits, self.client[0] if self.client else ""
+        if self.max_connections and limits.connections >= self.max_connections:
+            return self._refuse(503, f"this worker has {limits.connections} connections open, its most "
+                                     f"(--max-connections {self.max_connections}); retry later")
+        held = limits.per_client.get(peer, 0)
+        if self.max_per_client and held >= self.max_per_client:
+            return self._refuse(429, f"this client address has {held} connections open to this worker, its "
+                                     f"most (--max-client-connections {self.max_per_client}); retry later")
+        limits.connections += 1
+        limits.per_client[peer] = held + 1
+        self._peer = peer
+
+    def _uncount(self) -> None:
+        limits, peer = self.limits, self._peer
+        if peer is not None:
+            self._peer = None
+            limits.connections -= 1
+            left = limits.per_client.pop(peer) - 1
+            if left:
+                limits.per_client[peer] = left
+        limits.body_bytes -= sum(self._reserved)
+        self._reserved.clear()
+
+    def connection_lost(self, exc) -> None:
+        self._uncount()
+        super().connection_lost(exc)
+
+    def handle_websocket_upgrade(self) -> None:
+        self._uncount()  # WebSocket connections have their own cap (COOPLOAD_MAX_SESSIONS)
+        super().handle_websocket_upgrade()
 
     def data_received(self, data: bytes) -> None:
         # uvicorn's data_received, plus the count of head bytes
+        if self._refused:  # read and dropped until the client closes or LINGER ends
+            return
         self._unset_keepalive_if_required()
         self._chunk = len(data)
         self._message_ended = False
@@ -104,6 +174,8 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         except httptools.HttpParserCallbackError as exc:
             if isinstance(exc.__context__, _HeadTooLarge):
                 return self._refuse_head()
+            if isinstance(exc.__context__, _Refused):
+                return self._refuse(503, str(exc.__context__))
             return self._bad_request()
         except httptools.HttpParserError:
             return self._bad_request()
@@ -130,7 +202,41 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
             raise _HeadTooLarge
         self._head_done = True
         self.read_deadline = _now() + self.body_timeout
+        if not (self.parser.should_upgrade() and self._should_upgrade()):
+            self._reserve(self._declared_length())
+            self._received = 0
         super().on_headers_complete()
+
+    def _declared_length(self) -> int:
+        for name, value in self.headers:
+            if name.lower() == b"content-length":
+                try:
+                    return min(int(value), MAX_BODY + 1)  # more is refused (413) unread by the app
+                except ValueError:
+                    return 0
+        return 0
+
+    def _reserve(self, n: int) -> None:
+        """Reserve ``n`` body bytes of the worker's in-flight budget for this request, or raise _Refused."""
+        limits = self.limits
+        if n > SMALL_BODY and self.max_body_bytes and limits.body_bytes + n > self.max_body_bytes:
+            raise _Refused(f"this worker is receiving {limits.body_bytes} bytes of request bodies; this one's "
+                           f"{n} more would go over its most (--max-body-in-flight {self.max_body_bytes}); "
+                           "retry later")
+        limits.body_bytes += n
+        self._reserved.append(n)
+
+    def on_body(self, body: bytes) -> None:
+        self._received += len(body)
+        if self._reserved and self._received > self._reserved[-1]:  # chunked, or longer than it said
+            extra, limits = self._received - self._reserved[-1], self.limits
+            if self._received > SMALL_BODY and self.max_body_bytes and limits.body_bytes + extra > self.max_body_bytes:
+                log.warning("A request body over this worker's --max-body-in-flight %d bytes: connection closed",
+                            self.max_body_bytes)
+                return self.transport.close()
+            limits.body_bytes += extra
+            self._reserved[-1] = self._received
+        super().on_body(body)
 
     def _head_size(self) -> int:
         # request line and header lines as sent, give or take optional whitespace
@@ -148,6 +254,8 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         super().on_message_complete()
 
     def on_response_complete(self) -> None:
+        if self._reserved:  # the oldest request not yet answered is this one: its body is released
+            self.limits.body_bytes -= self._reserved.pop(0)
         super().on_response_complete()
         if not self.transport.is_closing():
             self.read_deadline = _now() + self.header_timeout
@@ -157,6 +265,8 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         self.read_deadline = math.inf
         if self.transport.is_closing():
             return
+        if self._refused:
+            return self.transport.close()
         if not self._head_done and self._head_bytes and self._idle_cycle():
             self._write_error(408, f"the request head was not complete within {self.header_timeout:g} s")
         self.transport.close()
@@ -172,12 +282,23 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         self.read_deadline = math.inf
         self.transport.close()
 
-    def _write_error(self, status: int, message: str) -> None:
-        body = error_body("(headers)", message)
-        reason = {408: b"Request Timeout", 431: b"Request Header Fields Too Large"}[status]
+    def _refuse(self, status: int, message: str) -> None:
+        """Answer ``status`` with Retry-After, unread, then drop what the client still sends (so it
+        reads the answer rather than a reset) until it closes or LINGER ends."""
+        self.logger.warning("Refused: %s", message)
+        if self._idle_cycle():
+            self._write_error(status, message, field="(server)", retry_after=1)
+        self._refused = True
+        if self.transport.can_write_eof():
+            self.transport.write_eof()
+        self.read_deadline = _now() + LINGER
+
+    def _write_error(self, status: int, message: str, field: str = "(headers)", retry_after: int | None = None):
+        body = error_body(field, message)
+        extra = b"retry-after: %d\r\n" % retry_after if retry_after is not None else b""
         self.transport.write(b"".join([
-            b"HTTP/1.1 %d %s\r\n" % (status, reason), b"content-type: application/json\r\n",
-            b"content-length: %d\r\n" % len(body), b"connection: close\r\n\r\n", body]))
+            b"HTTP/1.1 %d %s\r\n" % (status, _REASONS[status]), b"content-type: application/json\r\n",
+            b"content-length: %d\r\n" % len(body), extra, b"connection: close\r\n\r\n", body]))
 
 
 class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
@@ -397,6 +518,7 @@ class Watchdog:
         key = id(entry)
         busy = self.busy
         busy[key] = entry
+        scope[WATCH_KEY] = entry  # admission (api/admission.py) stops the clock while the request is queued
 
         async def timed_receive():
             entry[0] = None
@@ -442,12 +564,12 @@ def create_app():
     from .app import create_app as make_app
 
     app = make_app()
-    slow_ms = os.environ.get(TEST_SLOW_ENV)
+    slow_ms = settings.get(TEST_SLOW_ENV)
     if slow_ms:
         log.warning("%s is set: serving the test route GET %s (%s ms of computing)", TEST_SLOW_ENV,
                     TEST_SLOW_PATH, slow_ms)
         app = SlowRoute(app, float(slow_ms) / 1e3)
-    timeout = float(os.environ.get(WORKER_TIMEOUT_ENV) or 0)
+    timeout = settings.get(WORKER_TIMEOUT_ENV)
     app = Watchdog(app, timeout) if timeout > 0 else app
     # The worker's start-up objects (the app, the solvers, the robot library) never become garbage:
     # kept out of the collector, its full collections stay short for the sessions' 1 ms ticks.

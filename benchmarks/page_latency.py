@@ -28,16 +28,17 @@ from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 
+from allocator import settings
 from benchmarks.api_latency import serve
 
 ROOT = Path(__file__).resolve().parents[1]
-CHROMIUM_ENV = "COOPLOAD_CHROMIUM"
+CHROMIUM_ENV = settings.CHROMIUM
 VIEWPORT = {"width": 1366, "height": 768}  # a laptop screen
 
 
 def find_chromium() -> str | None:
     """The system Chromium (``COOPLOAD_CHROMIUM``, else chromium on PATH; Debian: /usr/bin/chromium)."""
-    named = os.environ.get(CHROMIUM_ENV)
+    named = settings.get(CHROMIUM_ENV)
     if named:
         return named if Path(named).exists() else None
     for name in ("chromium", "chromium-browser", "google-chrome"):

@@ -99,6 +99,13 @@ EXTRAS = {"fastapi": "api", "fastapi_offline": "api", "starlette": "api", "uvico
 
 
 def main():
+    from allocator import settings
+
+    try:  # every COOPLOAD_* setting, before any command runs
+        settings.check()
+    except settings.SettingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
     try:
         app()
     except ModuleNotFoundError as exc:

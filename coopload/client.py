@@ -26,6 +26,7 @@ import httpx
 import orjson
 import ormsgpack
 
+from allocator import settings
 from allocator.session import SessionError, TickResult
 
 __all__ = ["Client", "AsyncClient", "Session", "AsyncSession", "SessionError", "SessionClosed", "TickResult"]
@@ -44,7 +45,7 @@ class SessionClosed(ConnectionError):
 
 
 def _token(token):
-    return (os.environ.get("COOPLOAD_TOKEN") or None) if token is None else (token or None)
+    return (settings.get(settings.TOKEN) or None) if token is None else (token or None)
 
 
 def _ws_url(base_url: str) -> str:

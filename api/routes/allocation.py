@@ -4,7 +4,7 @@ Both parse and validate the body in one step with pydantic's JSON parser
 (``model_validate_json``: JSON ``NaN`` / ``Infinity`` literals reach the schema and
 fail on their field) and write the response with pydantic's JSON serialiser; both
 measured faster than the generic FastAPI body path or orjson over ``model_dump()``.
-``handle`` is the whole of a request; ``HANDLERS`` gives it to ``api.hotpath.HotPath``
+``answer`` is the whole of a request; ``HANDLERS`` gives it to ``api.hotpath.HotPath``
 too, so the routes here document the endpoints and are the fallback.
 """
 
@@ -21,8 +21,9 @@ from allocator import service
 from allocator.errors import format_validation_error
 from allocator.schema import AllocationRequest, AllocationResponse, CompareResponse
 
+from ..admission import INLINE_TIME_LIMIT_MS, Busy, admission, text_headers
 from ..deps import settings
-from ..errors import BODY_ERRORS, INTERNAL, ApiError, error_bytes
+from ..errors import BODY_ERRORS, BUSY_ERRORS, INTERNAL, ApiError, error_bytes
 from ..openapi import JSON, REQUEST_BODY
 
 ALLOCATE, COMPARE = "/v1/allocate", "/v1/compare"
@@ -44,10 +45,37 @@ def parse_request(body: bytes) -> AllocationRequest:
 
 def handle(body: bytes, run) -> tuple[int, bytes]:
     """One POST body -> (HTTP status, JSON bytes): 200, 422 with field paths, or 500 without
-    details. ``run`` maps an AllocationRequest to JSON bytes. Shared by the FastAPI routes and
-    the hot path, so both answer alike."""
+    details. ``run`` maps an AllocationRequest to JSON bytes."""
     try:
-        return 200, run(parse_request(body))
+        req = parse_request(body)
+    except ApiError as exc:
+        return exc.status, error_bytes(exc.errors)
+    return solve(req, run)
+
+
+async def answer(scope, body: bytes, run, offload: bool = False) -> tuple[int, bytes, list]:
+    """``handle`` as the routes and the hot path serve it -> (status, JSON bytes, extra headers): a
+    request whose time limit is over ``INLINE_TIME_LIMIT_MS`` is expensive work (``api/admission.py``:
+    503 with Retry-After when its queue is full; Server-Timing with its queue wait), any other runs here
+    (or in the threadpool with ``offload``)."""
+    try:
+        req = parse_request(body)
+    except ApiError as exc:
+        return exc.status, error_bytes(exc.errors), []
+    if (req.time_limit_ms or 0.0) > INLINE_TIME_LIMIT_MS:
+        try:
+            (status, payload), timing = await admission().run(scope, req.time_limit_ms / 1e3, solve, req, run)
+        except Busy as busy:
+            return busy.response()
+        return status, payload, [timing]
+    status, payload = await run_in_threadpool(solve, req, run) if offload else solve(req, run)
+    return status, payload, []
+
+
+def solve(req: AllocationRequest, run) -> tuple[int, bytes]:
+    """A parsed request -> (200, JSON bytes), 422 for a request the service refuses, or 500."""
+    try:
+        return 200, run(req)
     except ApiError as exc:
         return exc.status, error_bytes(exc.errors)
     except service.RequestError as exc:
@@ -65,17 +93,12 @@ def _compare_json(req: AllocationRequest) -> bytes:
 HANDLERS = {ALLOCATE: service.allocate_json, COMPARE: _compare_json}
 
 
-async def _inline(fn, *args):
-    return fn(*args)
-
-
 async def _answer(request: Request, run) -> Response:
-    call = run_in_threadpool if settings(request).offload else _inline
-    status, payload = await call(handle, await request.body(), run)
-    return Response(payload, status_code=status, media_type=JSON)
+    status, payload, headers = await answer(request.scope, await request.body(), run, settings(request).offload)
+    return Response(payload, status_code=status, media_type=JSON, headers=text_headers(headers))
 
 
-@router.post(ALLOCATE, response_model=AllocationResponse, responses=BODY_ERRORS, openapi_extra=REQUEST_BODY,
+@router.post(ALLOCATE, response_model=AllocationResponse, responses={**BODY_ERRORS, **BUSY_ERRORS}, openapi_extra=REQUEST_BODY,
              tags=["allocation"], summary="Allocate a desired object wrench", operation_id="allocate")
 async def allocate(request: Request):
     """The allocator's request in, its response out (as `coopload allocate`). Infeasible limits give
@@ -83,7 +106,7 @@ async def allocate(request: Request):
     return await _answer(request, service.allocate_json)
 
 
-@router.post(COMPARE, response_model=CompareResponse, responses=BODY_ERRORS, openapi_extra=REQUEST_BODY,
+@router.post(COMPARE, response_model=CompareResponse, responses={**BODY_ERRORS, **BUSY_ERRORS}, openapi_extra=REQUEST_BODY,
              tags=["allocation"], summary="Analytic allocation against the QP", operation_id="compare")
 async def compare(request: Request):
     """The analytic allocation (alpha from the request, default 1) and the QP on the same request

@@ -2,7 +2,9 @@
 
 The body is parsed like the allocation routes' (pydantic's JSON parser: JSON ``NaN`` fails on its
 field) and errors are answered in the service's one shape. A query takes up to its
-``time_limit_ms`` (default 1 s), so it runs in the threadpool, never on the event loop.
+``time_limit_ms`` (default 1 s), so it is admitted as expensive work (``api/admission.py``): parsed
+and run on the worker's expensive threads, never on the event loop; 503 with ``Retry-After`` when
+their queue is full.
 """
 
 from __future__ import annotations
@@ -12,14 +14,14 @@ import logging
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from pydantic import ValidationError
-from starlette.concurrency import run_in_threadpool
 
 from allocator import service
 from allocator.capacity import capacity as run_capacity
-from allocator.capacity_schema import CapacityRequest, CapacityResponse
+from allocator.capacity_schema import MAX_CAPACITY_TIME_LIMIT_MS, CapacityRequest, CapacityResponse
 from allocator.errors import format_validation_error
 
-from ..errors import BODY_ERRORS, INTERNAL, error_bytes
+from ..admission import Busy, admission, text_headers
+from ..errors import BODY_ERRORS, BUSY_ERRORS, INTERNAL, error_bytes
 from ..openapi import JSON
 
 CAPACITY = "/v1/capacity"
@@ -46,15 +48,28 @@ BODY = {"requestBody": {"required": True, "content": {JSON: {
                 "disturbed": "arm1", "n_directions": 8, "polytope": True}}}}}
 
 
-def handle(body: bytes) -> tuple[int, bytes]:
-    """One POST body -> (HTTP status, JSON bytes): 200, 422 naming each bad field, or 500 without details."""
+#: bodies up to this size are parsed on the event loop, before admission, for their time limit
+INLINE_PARSE = 64 << 10
+
+
+def parse(body: bytes) -> CapacityRequest | tuple[int, bytes]:
+    """Body bytes -> CapacityRequest, or (422, JSON bytes naming each bad field)."""
     if not body.strip():
         return 422, error_bytes([{"field": "(request)", "message": "the body is empty: send one capacity "
                                   "request as a JSON object (see /docs)"}])
     try:
-        request = CapacityRequest.model_validate_json(body)
+        return CapacityRequest.model_validate_json(body)
     except ValidationError as exc:
         return 422, error_bytes(format_validation_error(exc))
+
+
+def compute(request: CapacityRequest | bytes) -> tuple[int, bytes]:
+    """A request (or its body) -> (HTTP status, JSON bytes): 200, 422 naming each bad field, or 500
+    without details."""
+    if isinstance(request, bytes):
+        request = parse(request)
+        if isinstance(request, tuple):
+            return request
     try:
         return 200, run_capacity(request).model_dump_json().encode()
     except service.RequestError as exc:
@@ -64,12 +79,24 @@ def handle(body: bytes) -> tuple[int, bytes]:
         return 500, error_bytes(INTERNAL)
 
 
-@router.post(CAPACITY, response_model=CapacityResponse, responses=BODY_ERRORS, openapi_extra=BODY,
+@router.post(CAPACITY, response_model=CapacityResponse, responses={**BODY_ERRORS, **BUSY_ERRORS}, openapi_extra=BODY,
              tags=["capacity"], summary="Compensation capacity and force polytope", operation_id="capacity")
 async def capacity(request: Request):
     """For the disturbed arm d and each direction u: s_full, the largest disturbance s u that is fully
     compensated (the QP feasible at alpha = 1), s_any, the largest at which the QP is feasible at all,
     and the limits that bind; and the exact polytope of fully compensable forces (vertices, faces).
-    Bounded by time_limit_ms (default 1000): what is not reached answers 'timeout'."""
-    status, payload = await run_in_threadpool(handle, await request.body())
-    return Response(payload, status_code=status, media_type=JSON)
+    Bounded by time_limit_ms (default 1000): what is not reached answers 'timeout'. The time waited in
+    this worker's queue of expensive requests comes in the Server-Timing header (queue;dur= [ms])."""
+    try:
+        admission().admit()  # a refusal costs no parsing
+        query, bound = await request.body(), MAX_CAPACITY_TIME_LIMIT_MS
+        if len(query) <= INLINE_PARSE:  # a small body is parsed here, for its own time limit
+            query = parse(query)
+            if isinstance(query, tuple):
+                return Response(query[1], status_code=query[0], media_type=JSON)
+            bound = query.time_limit_ms
+        (status, payload), timing = await admission().run(request.scope, bound / 1e3, compute, query)
+    except Busy as busy:
+        status, payload, headers = busy.response()
+        return Response(payload, status_code=status, media_type=JSON, headers=text_headers(headers))
+    return Response(payload, status_code=status, media_type=JSON, headers=text_headers([timing]))

@@ -23,7 +23,8 @@ from allocator.library import UnknownRobot, catalog_entry, describe
 from allocator.robot import robot_catalog
 from allocator.robot_schema import RobotEntry, RobotList, RobotRegistration
 
-from ..errors import AUTH_ERRORS, BODY_ERRORS, ApiError
+from ..admission import REGISTER_BOUND_S, Busy, admission, text_headers
+from ..errors import AUTH_ERRORS, BODY_ERRORS, BUSY_ERRORS, ApiError
 from ..openapi import JSON
 from ..schemas import ErrorResponse
 
@@ -76,15 +77,21 @@ def _register(reg: RobotRegistration) -> dict:
 
 @router.post("/v1/robots", status_code=201, response_model=RobotEntry, tags=["robots"],
              summary="Register a robot (URDF or MJCF)", operation_id="add_robot", openapi_extra=REGISTRATION_BODY,
-             responses={**BODY_ERRORS, 409: {"model": ErrorResponse, "description": "The name is taken (a "
+             responses={**BODY_ERRORS, **BUSY_ERRORS, 409: {"model": ErrorResponse, "description": "The name is taken (a "
                                                                                     "bundled or registered robot)."}})
 async def add_robot(request: Request):
     """Register a robot from its description text: checked (no DTD/entities, no file references,
     inertials and effort limits present, end effector known), stripped of geometry, built with
     Pinocchio and stored. Answers its catalog entry."""
-    reg = _parse(await request.body())
-    entry = await run_in_threadpool(_register, reg)
-    return Response(RobotEntry.model_validate(entry).model_dump_json(), status_code=201, media_type=JSON)
+    try:  # parsing and building are expensive work (api/admission.py): 503 when its queue is full
+        admission().admit()
+        reg = _parse(await request.body())
+        entry, timing = await admission().run(request.scope, REGISTER_BOUND_S, _register, reg)
+    except Busy as busy:
+        status, payload, headers = busy.response()
+        return Response(payload, status_code=status, media_type=JSON, headers=text_headers(headers))
+    return Response(RobotEntry.model_validate(entry).model_dump_json(), status_code=201, media_type=JSON,
+                    headers=text_headers([timing]))
 
 
 @router.get("/v1/robots", response_model=RobotList, responses={**AUTH_ERRORS, **_BAD_PARAM}, tags=["robots"],

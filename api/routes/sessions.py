@@ -41,14 +41,13 @@ from __future__ import annotations
 import asyncio
 import itertools
 import logging
-import os
 import time
 
 import orjson
 import ormsgpack
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from allocator import service
+from allocator import service, settings
 from allocator.session import Session, SessionError
 
 from ..security import CLOSE_UNAUTHORIZED, MAX_FRAME, accepted_subprotocol
@@ -57,10 +56,10 @@ log = logging.getLogger("coopload.api")
 router = APIRouter()
 
 PATH = "/v1/sessions"
-IDLE_ENV, MAX_SESSIONS_ENV = "COOPLOAD_SESSION_IDLE_S", "COOPLOAD_MAX_SESSIONS"
-SPIN_ENV = "COOPLOAD_SESSION_SPIN_US"  # busy-poll after each answer [us]; 0 (default): off
-IDLE_TIMEOUT = 30.0  # [s]
-MAX_SESSIONS = 16  # per worker process
+IDLE_ENV, MAX_SESSIONS_ENV = settings.SESSION_IDLE_S, settings.MAX_SESSIONS  # allocator/settings.py
+SPIN_ENV = settings.SESSION_SPIN_US  # busy-poll after each answer [us]; 0 (default): off
+IDLE_TIMEOUT = settings.SETTINGS[IDLE_ENV].default  # [s]
+MAX_SESSIONS = settings.SETTINGS[MAX_SESSIONS_ENV].default  # per worker process
 CLOSE_NORMAL, CLOSE_TOO_BIG, CLOSE_INTERNAL = 1000, 1009, 1011
 CLOSE_IDLE, CLOSE_TOO_MANY = 4408, 4429  # CLOSE_UNAUTHORIZED (4401): api/security.py
 #: Every close code a session can end with, and why.
@@ -73,22 +72,14 @@ _ids = itertools.count(1)
 _JSON_NUMPY, _MSGPACK_NUMPY = orjson.OPT_SERIALIZE_NUMPY, ormsgpack.OPT_SERIALIZE_NUMPY  # result frames
 
 
-def _setting(name: str, default: float) -> float:
-    try:
-        value = float(os.environ.get(name) or default)
-    except ValueError:
-        return default
-    return value if value > 0 else default
-
-
 def idle_timeout() -> float:
     """[s] a session may go without a frame (``COOPLOAD_SESSION_IDLE_S``)."""
-    return _setting(IDLE_ENV, IDLE_TIMEOUT)
+    return settings.get(IDLE_ENV)
 
 
 def spin_seconds() -> float:
     """[s] to busy-poll after each answer (``COOPLOAD_SESSION_SPIN_US``); 0: none."""
-    return _setting(SPIN_ENV, 0.0) * 1e-6
+    return settings.get(SPIN_ENV) * 1e-6
 
 
 def _error(detail: list[dict], seq=None) -> dict:
@@ -123,7 +114,7 @@ class SessionChannel:
     def admit(self) -> tuple[int, str] | None:
         """Take one of this worker's session slots; (4429, reason) when none is left."""
         global _active
-        cap = int(_setting(MAX_SESSIONS_ENV, MAX_SESSIONS))
+        cap = settings.get(MAX_SESSIONS_ENV)
         if _active >= cap:
             return CLOSE_TOO_MANY, f"this worker serves {cap} sessions already; retry later"
         _active += 1
