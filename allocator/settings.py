@@ -90,7 +90,7 @@ WORKER_TIMEOUT = _add("COOPLOAD_WORKER_TIMEOUT", number(0), 0.0,
                       "[s] the worker watchdog's limit (set by `coopload serve` for its workers; 0: off)")
 EXPENSIVE_THREADS = _add("COOPLOAD_EXPENSIVE_THREADS", integer(1, 64), 1,
                          "threads per worker that run expensive requests (set by `coopload serve`)")
-EXPENSIVE_QUEUE = _add("COOPLOAD_EXPENSIVE_QUEUE", integer(0, 10000), 8,
+EXPENSIVE_QUEUE = _add("COOPLOAD_EXPENSIVE_QUEUE", integer(0, 10000), 4,
                        "expensive requests that may wait per worker; more get 503 (set by `coopload serve`)")
 TEST_SLOW_MS = _add("COOPLOAD_TEST_SLOW_MS", number(0, 1e7), 0.0,
                     "[ms] mounts the end-to-end tests' stuck route GET /_test/slow; 0: not mounted")

@@ -45,7 +45,7 @@ class Busy(Exception):
 class Admission:
     """``threads`` threads for expensive work and room for ``queue`` more jobs waiting."""
 
-    def __init__(self, threads: int = 1, queue: int = 8):
+    def __init__(self, threads: int = 1, queue: int = 4):
         self.threads, self.queue = int(threads), int(queue)
         self._executor = ThreadPoolExecutor(self.threads, thread_name_prefix="coopload-expensive")
         self.pending = 0  # admitted and not finished: running or waiting

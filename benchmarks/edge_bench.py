@@ -55,15 +55,20 @@ def _load() -> float:
     return round(os.getloadavg()[0], 2)
 
 
-def queue_wait_ms(headers) -> float | None:
-    """The queue wait a response reports (``Server-Timing: queue;dur=<ms>``), or None."""
+def server_timing(headers) -> dict[str, float]:
+    """A response's ``Server-Timing`` entries: name -> dur [ms]."""
+    out = {}
     for entry in (headers.get("server-timing") or "").split(","):
         name, *params = [p.strip() for p in entry.split(";")]
-        if name == "queue":
-            for p in params:
-                if p.startswith("dur="):
-                    return float(p[4:])
-    return None
+        for p in params:
+            if p.startswith("dur="):
+                out[name] = float(p[4:])
+    return out
+
+
+def queue_wait_ms(headers) -> float | None:
+    """The queue wait a response reports (``Server-Timing: queue;dur=<ms>``), or None."""
+    return server_timing(headers).get("queue")
 
 
 def _post(port: int, path: str, body: bytes, timeout: float = 120, source: str | None = None) -> dict:
@@ -74,8 +79,10 @@ def _post(port: int, path: str, body: bytes, timeout: float = 120, source: str |
         conn.request("POST", path, body, {"Content-Type": "application/json"})
         resp = conn.getresponse()
         data = resp.read()
+        timing = server_timing(resp.headers)
         return {"ms": (time.perf_counter() - t0) * 1e3, "status": resp.status, "body": data,
-                "queue_ms": queue_wait_ms(resp.headers), "retry_after": resp.headers.get("retry-after")}
+                "queue_ms": timing.get("queue"), "work_ms": timing.get("work"),
+                "retry_after": resp.headers.get("retry-after")}
     except (OSError, http.client.HTTPException) as exc:
         return {"ms": (time.perf_counter() - t0) * 1e3, "status": None, "error": type(exc).__name__}
     finally:
@@ -133,6 +140,10 @@ def flood(running, n: int) -> dict:
             "queue_wait_reported": sum(r["queue_ms"] is not None for r in answered),
             "max_queue_ms": max((r["queue_ms"] or 0.0 for r in answered), default=None),
             "max_past_limit_plus_wait_ms": max(over, default=None),
+            "max_work_past_limit_ms": max((r["work_ms"] - CAPACITY_LIMIT_MS for r in answered if r["work_ms"]),
+                                          default=None),
+            "max_query_past_limit_ms": max((json.loads(r["body"])["time_us"] / 1e3 - CAPACITY_LIMIT_MS
+                                            for r in answered), default=None),
             "second": {"requests": len(ms), "errors": sum(s[1] != 200 for s in second),
                        "p50_ms": _pct(ms, 50), "p99_ms": _pct(ms, 99), "max_ms": max(ms)} if ms else None,
             "worker_replaced": running.workers() != before, "watchdog_kills": log.count("watchdog: ")}
