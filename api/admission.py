@@ -80,11 +80,14 @@ class Admission:
                 entry[0] = start
             return fn(*args)
 
-        try:
-            result = await asyncio.get_running_loop().run_in_executor(self._executor, job)
-        finally:
+        def done(_future) -> None:  # the place frees when the work ends, even if its request was cancelled
             self.pending -= 1
             self._bound -= bound_s
+
+        loop = asyncio.get_running_loop()
+        future = self._executor.submit(job)
+        future.add_done_callback(lambda f: loop.call_soon_threadsafe(done, f))
+        result = await asyncio.wrap_future(future)
         start = times[0]
         return result, server_timing(start - submitted, _now() - start)
 

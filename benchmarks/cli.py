@@ -261,6 +261,26 @@ def robots(out: Path = OUT, quick: bool = QUICK):
 
 
 @bench_app.command()
+def edge(out: Path = OUT, quick: bool = QUICK,
+         baseline: Path = typer.Option(None, "--baseline", help="Also measure DIR/.venv/bin/coopload (e.g. a "
+                                       "checkout of the previous version), in the same run.")):
+    """The service at its edges: concurrent worst-case capacity queries beside a plain client, and partial
+    request bodies (benchmarks/edge_bench.py)."""
+    from . import edge_bench as eb
+    from .report import write_json
+
+    if baseline is not None and not (baseline / ".venv" / "bin" / "coopload").exists():
+        typer.echo(f"error: --baseline: no {baseline / '.venv' / 'bin' / 'coopload'}", err=True)
+        raise typer.Exit(2)
+    out.mkdir(parents=True, exist_ok=True)
+    res = eb.measure((8,) if quick else (16, 40), 200 if quick else 1000, baseline)
+    (out / "edge.md").write_text(eb.markdown(res))
+    write_json(out / "edge.json", res)
+    typer.echo(eb.markdown(res))
+    typer.echo(f"wrote {out / 'edge.md'}, {out / 'edge.json'}")
+
+
+@bench_app.command()
 def readme(out: Path = OUT, path: Path = typer.Option(Path("README.md"), "--readme")):
     """Refresh the README's benchmarks section from the JSON files in --out."""
     from .readme import update

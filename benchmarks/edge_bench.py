@@ -1,7 +1,10 @@
 """The service at its edges: expensive work under concurrency and partial bodies (prints figures).
 
-    .venv/bin/python -m benchmarks.edge_bench [--concurrent 40] [--connections 1000]
-        [--server-root DIR]   # run DIR/.venv/bin/coopload instead (e.g. the unchanged base, for "before")
+    coopload bench edge [--baseline DIR] [--quick]
+    .venv/bin/python -m benchmarks.edge_bench [--concurrent 16 40] [--connections 1000] [--baseline DIR]
+
+``--baseline DIR``: the same scenarios against DIR/.venv/bin/coopload first (e.g. a checkout of the
+previous version), so both columns are measured in one run.
 
 Starts ``coopload serve`` (one worker, a temporary COOPLOAD_DATA_DIR) on a free loopback port, then:
 
@@ -205,7 +208,8 @@ def partial_bodies(running, n: int, length: int = 1_000_000) -> dict:
             "normal_client": {"status": normal["status"], "ms": round(normal["ms"], 1)}}
 
 
-def measure(concurrent=(16, 40), connections: int = 1000, server_root: Path | None = None) -> dict:
+def measure_server(concurrent=(16, 40), connections: int = 1000, server_root: Path | None = None) -> dict:
+    """Every scenario against one server (this tree's, or ``server_root``'s own .venv)."""
     exe = [str(server_root / ".venv" / "bin" / "coopload")] if server_root else None
     cwd = server_root or ROOT
     res = {"server": str(cwd), "rows": {}}
@@ -226,13 +230,78 @@ def measure(concurrent=(16, 40), connections: int = 1000, server_root: Path | No
     return res
 
 
+def measure(concurrent=(16, 40), connections: int = 1000, baseline: Path | None = None) -> dict:
+    """``measure_server`` for the baseline (if given), then this tree; with the machine and the date."""
+    from .report import machine, now
+
+    res = {"machine": machine(), "date": now(), "capacity_request": f"{len(json.dumps(capacity_request()))} B, "
+           f"8 arms x 12 joints, 4096 directions, polytope, time_limit_ms {CAPACITY_LIMIT_MS:g}",
+           "servers": {}}
+    if baseline is not None:
+        res["servers"]["baseline"] = measure_server(concurrent, connections, baseline)
+    res["servers"]["this"] = measure_server(concurrent, connections)
+    return res
+
+
+def _f(x, unit="") -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    return f"{x:.0f}{unit}" if isinstance(x, float) else f"{x}{unit}"
+
+
+def _figures(rows: dict) -> dict[str, str]:
+    out = {}
+    alone = rows["capacity alone"]
+    out["capacity alone: round trip [ms] (load)"] = f"{_f(alone['ms'])} ({alone['load']})"
+    for key, r in rows.items():
+        if not key.startswith("capacity flood"):
+            continue
+        n, sec = r["concurrent"], r["second"] or {}
+        out[f"{n} at once: second client p50 / p99 / max [ms] (load)"] = (
+            f"{sec.get('p50_ms', 0):.1f} / {sec.get('p99_ms', 0):.1f} / {sec.get('max_ms', 0):.1f} ({r['load']})")
+        out[f"{n} at once: answered / 503 with Retry-After / dropped"] = (
+            f"{r['answered']} / {r['refused_with_retry_after']} / {r['dropped']}")
+        out[f"{n} at once: worker killed (watchdog)"] = _f(r["worker_replaced"]) + f" ({r['watchdog_kills']})"
+        out[f"{n} at once: slowest answer [ms]"] = _f(r["max_ms"])
+        out[f"{n} at once: answers reporting their queue wait"] = f"{r['queue_wait_reported']} of {r['answered']}"
+        out[f"{n} at once: most past time limit + queue wait [ms]"] = _f(r["max_past_limit_plus_wait_ms"])
+        out[f"{n} at once: most past time limit by the query's own clock [ms]"] = _f(r.get("max_query_past_limit_ms"))
+    pb = rows["partial bodies"]
+    out[f"{pb['connections']} partial 1 MB bodies: worker RSS before -> after [MB] (load)"] = (
+        f"{_f(pb['rss_before_mb'])} -> {_f(pb['rss_after_mb'])} ({pb['load']})")
+    out[f"{pb['connections']} partial 1 MB bodies: growth [MB]"] = _f(pb["growth_mb"])
+    nc = pb["normal_client"]
+    out[f"{pb['connections']} partial 1 MB bodies: normal client (127.0.0.2)"] = f"HTTP {nc['status']}, {nc['ms']} ms"
+    return out
+
+
+def markdown(res: dict) -> str:
+    names = list(res["servers"])
+    figures = {name: _figures(res["servers"][name]["rows"]) for name in names}
+    lines = ["# The service at its edges", "",
+             f"One worker per server; capacity request: {res['capacity_request']}. {res['date']}, "
+             f"{res['machine'].get('cpu', '')} ({res['machine'].get('cores', '?')} cores, shared: the load "
+             "average is given with each figure). benchmarks/edge_bench.py.", "",
+             "| figure | " + " | ".join(f"{n} ({res['servers'][n]['server']})" for n in names) + " |",
+             "|---|" + "---|" * len(names)]
+    for key in figures[names[-1]]:
+        lines.append(f"| {key} | " + " | ".join(figures[n].get(key, "-") for n in names) + " |")
+    lines += ["", "Targets (40 at once): second client p99 < 50 ms, no worker killed, every answer within its time "
+              "limit plus its queue wait; partial bodies: growth < 100 MB, the normal client served."]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--concurrent", type=int, nargs="+", default=[16, 40])
     p.add_argument("--connections", type=int, default=1000)
-    p.add_argument("--server-root", type=Path, default=None)
+    p.add_argument("--baseline", type=Path, default=None)
     args = p.parse_args(argv)
-    print(json.dumps(measure(args.concurrent, args.connections, args.server_root), indent=1))
+    res = measure(args.concurrent, args.connections, args.baseline)
+    print(json.dumps(res, indent=1))
+    print(markdown(res))
 
 
 if __name__ == "__main__":
