@@ -22,6 +22,12 @@ from allocator import settings
 
 from .security import error_body
 
+# What one worker process takes in at most (``coopload serve`` options; 0: no cap); the HTTP protocol
+# (api/server.py) enforces them
+MAX_CONNECTIONS = 512  # HTTP connections open
+MAX_CLIENT_CONNECTIONS = 64  # of them from one client address
+MAX_BODY_IN_FLIGHT = 32 << 20  # bytes of request bodies over 64 KiB being received or served
+
 #: allocations and comparisons asking for a longer time limit [ms] than this are expensive
 INLINE_TIME_LIMIT_MS = 20.0
 #: [s] what a robot registration (parsing, Pinocchio) is counted as, for Retry-After

@@ -30,9 +30,9 @@ import typer
 
 from allocator import settings
 
+from .admission import MAX_BODY_IN_FLIGHT, MAX_CLIENT_CONNECTIONS, MAX_CONNECTIONS
 from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_FRAME, MAX_HEAD, TOKEN_ENV,
                        WORKER_TIMEOUT_ENV, token_from_env)
-from .server import MAX_BODY_IN_FLIGHT, MAX_CLIENT_CONNECTIONS, MAX_CONNECTIONS
 
 
 def _url(host: str, port: int) -> str:

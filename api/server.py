@@ -8,7 +8,12 @@
   (slowloris: 408 and close), and a body within ``--body-timeout`` seconds of its head
   (close). Idle keep-alive connections close after uvicorn's ``timeout_keep_alive``.
   The deadlines are plain floats checked by one periodic sweep per worker, so a
-  request pays no timer handle for them.
+  request pays no timer handle for them. Per worker, at most ``--max-connections`` HTTP
+  connections (503) and ``--max-client-connections`` from one address (429) are kept,
+  and bodies over ``SMALL_BODY`` reserve their length from ``--max-body-in-flight``
+  bytes at their head (503, the body unread, when it would go over); a refusal is
+  answered with Retry-After, then the connection's bytes are dropped for ``LINGER``
+  seconds (so its client reads the answer, not a reset) and it closes.
 - ``Watchdog`` (ASGI middleware, outermost): times each request's server-side work,
   excluding the time it waits on its client (``receive``/``send``) or in the queue of
   expensive requests (``api/admission.py``), so neither a slow client nor a crowd of
@@ -49,17 +54,13 @@ from websockets.http11 import Request
 
 from allocator import settings
 
-from .admission import WATCH_KEY
+from .admission import MAX_BODY_IN_FLIGHT, MAX_CLIENT_CONNECTIONS, MAX_CONNECTIONS, WATCH_KEY
 from .routes import sessions
 from .security import (BODY_TIMEOUT, CLOSE_UNAUTHORIZED, HEADER_TIMEOUT, MAX_BODY, MAX_HEAD, UNAUTHORIZED_REASON,
                        WORKER_TIMEOUT_ENV, accepted_subprotocol, error_body, token_digest, token_from_env,
                        token_offered)
 
 TEST_SLOW_ENV = settings.TEST_SLOW_MS
-# Caps per worker process (``coopload serve`` options; 0: none)
-MAX_CONNECTIONS = 512  # HTTP connections open
-MAX_CLIENT_CONNECTIONS = 64  # of them from one client address
-MAX_BODY_IN_FLIGHT = 32 << 20  # body bytes of requests being received or served
 TEST_SLOW_PATH = "/_test/slow"
 
 log = logging.getLogger("uvicorn.error")
