@@ -54,12 +54,12 @@ def _is_loopback(host: str) -> bool:
 def run_server(config) -> None:
     """Run uvicorn's supervisor over ``config.workers`` worker processes. The workers are
     spawned: their watchdog reads the timeout from the environment they inherit."""
-    from uvicorn.supervisors import Multiprocess
+    from .server import Supervisor
 
     os.environ[WORKER_TIMEOUT_ENV] = f"{config.timeout_worker_healthcheck:g}"
     os.environ[settings.EXPENSIVE_THREADS] = str(config.coopload_expensive_threads)
     os.environ[settings.EXPENSIVE_QUEUE] = str(config.coopload_expensive_queue)
-    Multiprocess(config, sockets=[config.bind_socket()]).run()
+    Supervisor(config, sockets=[config.bind_socket()]).run()
 
 
 #: ``--session-transport``: the uvicorn WebSocket protocol each choice runs.

@@ -27,6 +27,8 @@
   WebSocket /v1/sessions served in the socket's read callback (``SessionChannel``: the
   frames of one read are one batch, answered before the next read); other WebSocket paths go
   to the app as usual.
+- ``Supervisor``: uvicorn's process supervisor, which does not judge a worker by the ping
+  deadline while it is still starting (up to ``STARTUP_TIMEOUT``).
 - ``create_app()``: the factory ``coopload serve`` runs (``api.app.create_app`` inside
   the watchdog). With ``COOPLOAD_TEST_SLOW_MS`` set, and only then, it also mounts
   ``GET /_test/slow``, which computes in Python for that long: the end-to-end tests'
@@ -47,8 +49,10 @@ import time
 from urllib.parse import unquote
 
 import httptools
+from uvicorn.config import STARTUP_FAILURE
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+from uvicorn.supervisors.multiprocess import Multiprocess, Process
 from websockets.frames import Opcode
 from websockets.http11 import Request
 
@@ -539,6 +543,69 @@ class Watchdog:
             return await self.app(scope, timed_receive, timed_send)
         finally:
             del busy[key]
+
+
+#: [s] a worker that has not finished starting (imports, the app, the robot library) is given this long
+#: before the ping deadline (--worker-timeout) applies to it: a loaded machine can take longer to start it
+STARTUP_TIMEOUT = 120.0
+
+
+class Supervisor(Multiprocess):
+    """uvicorn's process supervisor, with a start-up grace: a worker still starting is pinged without a
+    deadline (one ping at a time, so no stale answers pile up) until it answers that it serves, or until
+    ``STARTUP_TIMEOUT``; after that, as uvicorn does, a worker that does not answer within
+    ``--worker-timeout`` is killed and replaced."""
+
+    def __init__(self, config, sockets, startup_timeout: float = STARTUP_TIMEOUT):
+        super().__init__(config, sockets)
+        self.startup_timeout = float(startup_timeout)
+        self._starting: dict = {}  # Process -> [when first seen, a ping is outstanding]
+        self._seen: set = set()
+
+    def _still_starting(self, process, now: float) -> bool:
+        if process not in self._seen:
+            self._seen.add(process)
+            self._starting[process] = [now, False]
+        state = self._starting.get(process)
+        if state is None:
+            return False
+        try:
+            if not state[1]:
+                process.parent_conn.send(b"ping")
+                state[1] = True
+            if process.parent_conn.poll(0):
+                state[1] = False
+                if process.parent_conn.recv():  # serving
+                    del self._starting[process]
+                    return False
+        except (OSError, EOFError):
+            del self._starting[process]
+            return False
+        if process.process.is_alive() and now - state[0] < self.startup_timeout:
+            return True
+        del self._starting[process]
+        return False
+
+    def keep_subprocess_alive(self) -> None:
+        if self.should_exit.is_set():
+            return
+        now = _now()
+        for idx, process in enumerate(self.processes):
+            if self._still_starting(process, now) or process.is_alive(timeout=self.config.timeout_worker_healthcheck):
+                continue
+            self._seen.discard(process)
+            process.kill()  # hung or dead: uvicorn's own handling from here
+            process.join()
+            if process.exitcode == STARTUP_FAILURE:
+                log.error("Child process [%s] failed to start, stopping the parent process.", process.pid)
+                self.should_exit.set()
+                return
+            if self.should_exit.is_set():
+                return
+            log.info("Child process [%s] died", process.pid)
+            process = Process(self.config, self.sockets)
+            process.start()
+            self.processes[idx] = process
 
 
 class SlowRoute:

@@ -223,3 +223,14 @@ def test_the_settings_reader_types_ranges_and_defaults(monkeypatch):
         monkeypatch.setenv(name, value)
         with pytest.raises(settings.SettingError, match=f"^{name}="):
             settings.get(name)
+
+
+@pytest.mark.timeout(180)
+def test_a_worker_is_not_killed_while_it_starts_slower_than_the_worker_timeout(data_env):
+    """--worker-timeout 1 s: shorter than a worker's start-up (spawn, imports, the app) on a loaded machine, which the
+    supervisor does not judge by the ping deadline; once serving, the same worker answers on."""
+    with local.server(1, env=data_env, args=("--worker-timeout", "1"), timeout=150) as running:
+        (worker,) = running.workers()
+        assert _post(running.port, "/v1/allocate", k2_request())["status"] == 200
+        assert running.workers() == {worker}
+        assert "died" not in running.log()
