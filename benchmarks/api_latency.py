@@ -44,6 +44,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from allocator import settings
 from allocator.solvers import DEFAULT_SOLVER
 from api import local
 from api.local import free_port, wait_healthy  # noqa: F401  (the benchmarks' and tests' names)
@@ -134,7 +135,7 @@ def _pct(xs: list[float], p: float) -> float:
 def latency(port: int, body: bytes, n: int = 3000, warmup: int = 300) -> dict:
     conn = http.client.HTTPConnection("127.0.0.1", port)
     headers = {"Content-Type": "application/json"}
-    token = os.environ.get("COOPLOAD_TOKEN")
+    token = settings.get(settings.TOKEN)
     if token:
         headers["Authorization"] = f"Bearer {token}"
     times, solve, errors = [], [], 0
@@ -171,7 +172,7 @@ end
 
 
 def throughput_wrk(port: int, body: bytes, clients: int, seconds: float, threads: int = 2) -> dict:
-    token = os.environ.get("COOPLOAD_TOKEN")
+    token = settings.get(settings.TOKEN)
     auth = f'wrk.headers["Authorization"] = "Bearer {token}"' if token else ""
     with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
         f.write(_WRK_LUA.format(body=body.decode(), auth=auth))
@@ -195,7 +196,7 @@ def throughput_httpx(port: int, body: bytes, clients: int, seconds: float) -> di
     import httpx
 
     headers = {"Content-Type": "application/json"}
-    token = os.environ.get("COOPLOAD_TOKEN")
+    token = settings.get(settings.TOKEN)
     if token:
         headers["Authorization"] = f"Bearer {token}"
 
@@ -250,7 +251,7 @@ def measure_api(requests: int = 3000, workers: int = 2, clients: int = 16, secon
 
 def _headers() -> dict:
     headers = {"Content-Type": "application/json"}
-    token = os.environ.get("COOPLOAD_TOKEN")
+    token = settings.get(settings.TOKEN)
     if token:
         headers["Authorization"] = f"Bearer {token}"
     return headers

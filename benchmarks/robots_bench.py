@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from allocator import settings
+
 K = 2
 USER_ROBOT = "panda_registered"
 #: Per robot: a comfortable configuration and the bases (x [m], yaw [rad]) of the two arms.
@@ -152,8 +154,8 @@ def _round_trips(port: int, body: bytes, n: int) -> tuple[list[float], list[floa
     import http.client
 
     headers = {"Content-Type": "application/json"}
-    if os.environ.get("COOPLOAD_TOKEN"):
-        headers["Authorization"] = f"Bearer {os.environ['COOPLOAD_TOKEN']}"
+    if settings.get(settings.TOKEN):
+        headers["Authorization"] = f"Bearer {settings.get(settings.TOKEN)}"
     conn = http.client.HTTPConnection("127.0.0.1", port)
     times, solve, errors = [], [], 0
     for _ in range(n):

@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 import orjson
 
+from allocator import settings
+
 ROOT = Path(__file__).resolve().parents[1]
 PERIOD = 1e-3  # [s]: the 1 kHz control tick
 DEADLINE_US = 1000.0
@@ -184,7 +186,7 @@ def measure_stream(duration: float = 60.0, spin_us: float = 0.0) -> dict:
     load0 = _load()
     parts["in_process"], bodies = in_process(spec, ticks)
     parts["in_process"]["load_average"] = [load0, _load()]
-    token = os.environ.get("COOPLOAD_TOKEN") or None
+    token = settings.get(settings.TOKEN) or None
     # blocking first (the default); with spin_us, the same again with the server and the client busy-polling
     for spin, suffix in [(0.0, "")] + ([(spin_us, "_spin")] if spin_us > 0 else []):
         with serve(1, env={"COOPLOAD_SESSION_SPIN_US": f"{spin:g}"}) as port:

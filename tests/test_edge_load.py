@@ -229,8 +229,8 @@ def test_the_settings_reader_types_ranges_and_defaults(monkeypatch):
 def test_a_worker_is_not_killed_while_it_starts_slower_than_the_worker_timeout(data_env):
     """--worker-timeout 1 s: shorter than a worker's start-up (spawn, imports, the app) on a loaded machine, which the
     supervisor does not judge by the ping deadline; once serving, the same worker answers on."""
-    with local.server(1, env=data_env, args=("--worker-timeout", "1"), timeout=150) as running:
+    with local.server(1, env=data_env, args=("--worker-timeout", "1", "--log-level", "info"), timeout=150) as running:
         (worker,) = running.workers()
         assert _post(running.port, "/v1/allocate", k2_request())["status"] == 200
         assert running.workers() == {worker}
-        assert "died" not in running.log()
+        assert "died" not in running.log()  # uvicorn logs each replaced worker at info
