@@ -98,16 +98,16 @@ async def _answer(request: Request, run) -> Response:
     return Response(payload, status_code=status, media_type=JSON, headers=text_headers(headers))
 
 
-@router.post(ALLOCATE, response_model=AllocationResponse, responses={**BODY_ERRORS, **BUSY_ERRORS}, openapi_extra=REQUEST_BODY,
-             tags=["allocation"], summary="Allocate a desired object wrench", operation_id="allocate")
+@router.post(ALLOCATE, response_model=AllocationResponse, responses={**BODY_ERRORS, **BUSY_ERRORS},
+             openapi_extra=REQUEST_BODY, tags=["allocation"], summary="Allocate a desired object wrench", operation_id="allocate")
 async def allocate(request: Request):
     """The allocator's request in, its response out (as `coopload allocate`). Infeasible limits give
     200 with status 'infeasible' and the conflicting limits; a time limit that is hit gives 'timeout'."""
     return await _answer(request, service.allocate_json)
 
 
-@router.post(COMPARE, response_model=CompareResponse, responses={**BODY_ERRORS, **BUSY_ERRORS}, openapi_extra=REQUEST_BODY,
-             tags=["allocation"], summary="Analytic allocation against the QP", operation_id="compare")
+@router.post(COMPARE, response_model=CompareResponse, responses={**BODY_ERRORS, **BUSY_ERRORS},
+             openapi_extra=REQUEST_BODY, tags=["allocation"], summary="Analytic allocation against the QP", operation_id="compare")
 async def compare(request: Request):
     """The analytic allocation (alpha from the request, default 1) and the QP on the same request
     (the request's 'method' is ignored), with the limits the analytic one violates and by how much,

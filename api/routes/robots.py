@@ -77,8 +77,9 @@ def _register(reg: RobotRegistration) -> dict:
 
 @router.post("/v1/robots", status_code=201, response_model=RobotEntry, tags=["robots"],
              summary="Register a robot (URDF or MJCF)", operation_id="add_robot", openapi_extra=REGISTRATION_BODY,
-             responses={**BODY_ERRORS, **BUSY_ERRORS, 409: {"model": ErrorResponse, "description": "The name is taken (a "
-                                                                                    "bundled or registered robot)."}})
+             responses={**BODY_ERRORS, **BUSY_ERRORS,
+                        409: {"model": ErrorResponse, "description": "The name is taken (a bundled or registered "
+                                                                     "robot)."}})
 async def add_robot(request: Request):
     """Register a robot from its description text: checked (no DTD/entities, no file references,
     inertials and effort limits present, end effector known), stripped of geometry, built with
