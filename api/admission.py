@@ -65,8 +65,8 @@ class Admission:
         """Raise ``Busy`` when no place is left (before any parsing: a refusal costs next to nothing)."""
         if self.pending >= self.threads + self.queue:
             raise Busy(self.retry_after(), f"this worker is running or queueing {self.pending} expensive requests, "
-                       f"its most (COOPLOAD_EXPENSIVE_THREADS {self.threads} + COOPLOAD_EXPENSIVE_QUEUE "
-                       f"{self.queue}); retry after {self.retry_after()} s")
+                       f"its most (--expensive-threads {self.threads} + --expensive-queue {self.queue}); "
+                       f"retry after {self.retry_after()} s")
 
     async def run(self, scope, bound_s: float, fn, *args):
         """``fn(*args)`` on the expensive threads -> (its result, the Server-Timing header). ``bound_s``:

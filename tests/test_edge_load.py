@@ -87,7 +87,7 @@ def test_a_full_expensive_queue_answers_503_with_retry_after_and_no_worker_is_ki
             assert r["status"] == 503, r
             assert int(r["headers"]["retry-after"]) >= 1
             (error,) = r["json"]["detail"]
-            assert error["field"] == "(server)" and "COOPLOAD_EXPENSIVE_QUEUE" in error["message"]
+            assert error["field"] == "(server)" and f"--expensive-queue {QUEUE}" in error["message"]
         for r in answered:
             timing = server_timing(r["headers"])
             wait, work = timing["queue"], timing["work"]
@@ -167,6 +167,30 @@ def test_partial_bodies_are_capped_per_client_and_per_worker_and_a_normal_client
             s.close()
         time.sleep(0.3)  # the counts come back down once the connections are gone
         assert _post(running.port, "/v1/allocate", k2_request())["status"] == 200
+        assert running.workers() == before
+
+
+@pytest.mark.timeout(120)
+def test_a_chunked_body_over_the_budget_is_cut_off_and_one_within_it_is_served(data_env):
+    with local.server(1, env=data_env, args=("--max-body-in-flight", "200000"), timeout=60) as running:
+        before = running.workers()
+        with socket.create_connection(("127.0.0.1", running.port), timeout=10) as s:
+            s.sendall(b"POST /v1/allocate HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n")
+            chunk = b"%x\r\n%s\r\n" % (1 << 16, b" " * (1 << 16))
+            try:  # closed once past the budget, long before the 8 MiB are sent
+                for _ in range(128):
+                    s.sendall(chunk)
+                s.sendall(b"0\r\n\r\n")
+                got = s.recv(65536)
+            except TimeoutError:
+                raise AssertionError("neither answered nor closed") from None
+            except OSError:  # reset while sending
+                got = b""
+            assert got == b"", "answered: the whole body was read"
+        assert "--max-body-in-flight 200000 bytes: connection closed" in running.log()
+        # a 150 kB body fits the budget: read and answered (422: spaces are not a request)
+        answered = _post(running.port, "/v1/allocate", b" " * 150_000)
+        assert answered["status"] == 422
         assert running.workers() == before
 
 
