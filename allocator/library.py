@@ -22,6 +22,8 @@ from importlib import metadata, resources
 import numpy as np
 import pinocchio as pin
 
+from . import settings
+
 #: Name of the frame added at the end effector (the flange) of every library model.
 FLANGE = "flange"
 FORMATS = ("urdf", "mjcf")
@@ -275,9 +277,7 @@ def frame_id(model: pin.Model, name: str) -> int:
 _lock = threading.Lock()
 _models: dict[tuple, tuple[pin.Model, int]] = {}  # key -> (model, estimated bytes), oldest first
 _MAX_MODELS = 64
-#: Memory the model cache may hold [MiB] (estimated per model); COOPLOAD_MODEL_CACHE_MB overrides.
-MODEL_CACHE_MB = 64
-MODEL_CACHE_ENV = "COOPLOAD_MODEL_CACHE_MB"
+MODEL_CACHE_ENV = settings.MODEL_CACHE_MB
 
 
 def model_bytes(model: pin.Model) -> int:
@@ -287,18 +287,15 @@ def model_bytes(model: pin.Model) -> int:
 
 
 def cache_budget(strict: bool = False) -> int:
-    """The model cache's budget [bytes]: COOPLOAD_MODEL_CACHE_MB (a number > 0), else MODEL_CACHE_MB.
-    A bad value: ValueError naming it when ``strict`` (the store checks it as it opens, so
-    ``coopload serve`` refuses it before any worker starts), else the default."""
-    value = os.environ.get(MODEL_CACHE_ENV)
+    """The model cache's budget [bytes] (COOPLOAD_MODEL_CACHE_MB). A bad value: SettingError naming it
+    when ``strict`` (the store checks it as it opens, so ``coopload serve`` refuses it before any
+    worker starts), else the default."""
     try:
-        mb = MODEL_CACHE_MB if value is None else float(value)
-        if not (0 < mb < 2**40):
-            raise ValueError
-    except ValueError:
+        mb = settings.get(MODEL_CACHE_ENV)
+    except settings.SettingError:
         if strict:
-            raise ValueError(f"{MODEL_CACHE_ENV}={quote(value)} must be a number of MiB > 0") from None
-        mb = MODEL_CACHE_MB
+            raise
+        mb = settings.SETTINGS[MODEL_CACHE_ENV].default
     return int(mb * 2**20)
 
 

@@ -29,13 +29,11 @@ from sqlalchemy import (Column, Float, Integer, MetaData, String, Table, Text, c
                         insert, inspect, literal, select, text, update)
 from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 
+from . import settings
 from .library import NAME_PATTERN, RobotDescription, bundled, cache_budget, quote
 
-DATA_DIR_ENV = "COOPLOAD_DATA_DIR"
-DATABASE_URL_ENV = "COOPLOAD_DATABASE_URL"
-#: Most registered robots a store holds; COOPLOAD_MAX_ROBOTS overrides.
-MAX_ROBOTS = 1000
-MAX_ROBOTS_ENV = "COOPLOAD_MAX_ROBOTS"
+DATA_DIR_ENV, DATABASE_URL_ENV = settings.DATA_DIR, settings.DATABASE_URL
+MAX_ROBOTS_ENV = settings.MAX_ROBOTS
 _NAME_RE = re.compile(NAME_PATTERN)
 
 _meta = MetaData()
@@ -69,13 +67,8 @@ class StoreFull(ValueError):
 
 
 def max_robots() -> int:
-    """COOPLOAD_MAX_ROBOTS (a whole number >= 1), else MAX_ROBOTS; ValueError naming the variable."""
-    value = os.environ.get(MAX_ROBOTS_ENV)
-    if value is None:
-        return MAX_ROBOTS
-    if not value.strip().isdigit() or int(value) < 1:
-        raise ValueError(f"{MAX_ROBOTS_ENV}={quote(value)} must be a whole number >= 1")
-    return int(value)
+    """Most registered robots a store holds (COOPLOAD_MAX_ROBOTS); SettingError naming it."""
+    return settings.get(MAX_ROBOTS_ENV)
 
 
 def _bundled_name(name: str) -> str | None:
@@ -88,16 +81,16 @@ def data_dir(explicit: str | os.PathLike | None = None) -> Path:
     """The data directory: ``explicit``, else COOPLOAD_DATA_DIR, else the per-user default."""
     if explicit:
         return Path(explicit)
-    if os.environ.get(DATA_DIR_ENV):
-        return Path(os.environ[DATA_DIR_ENV])
+    if settings.get(DATA_DIR_ENV):
+        return Path(settings.get(DATA_DIR_ENV))
     base = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local", "share")
     return Path(base) / "coopload"
 
 
 def database_url(data_dir_path: str | os.PathLike | None = None) -> str:
     """COOPLOAD_DATABASE_URL if set (and no explicit data dir), else SQLite in the data dir."""
-    if data_dir_path is None and os.environ.get(DATABASE_URL_ENV):
-        return os.environ[DATABASE_URL_ENV]
+    if data_dir_path is None and settings.get(DATABASE_URL_ENV):
+        return settings.get(DATABASE_URL_ENV)
     return f"sqlite:///{data_dir(data_dir_path) / 'robots.db'}"
 
 

@@ -339,13 +339,13 @@ def test_bad_cap_settings_stop_the_start(tmp_path):
     any worker starts."""
     from benchmarks.api_latency import free_port
 
-    for var, value, words in ((registry.MAX_ROBOTS_ENV, "many", "must be a whole number >= 1"),
-                              (registry.MAX_ROBOTS_ENV, "0", "must be a whole number >= 1"),
-                              (library.MODEL_CACHE_ENV, "nan", "must be a number of MiB > 0")):
+    for var, value, words in ((registry.MAX_ROBOTS_ENV, "many", "not an integer"),
+                              (registry.MAX_ROBOTS_ENV, "0", "must be >= 1"),
+                              (library.MODEL_CACHE_ENV, "nan", "must be > 0")):
         proc = subprocess.run([*_coopload(), "serve", "--port", str(free_port()), "--data-dir", str(tmp_path)],
                               env={**os.environ, var: value}, capture_output=True, text=True,
                               timeout=60, cwd=ROOT)
-        assert proc.returncode == 2 and f"{var}='{value}' {words}" in proc.stderr, (var, proc.stderr[-500:])
+        assert proc.returncode == 2 and f"{var}='{value}': {words}" in proc.stderr, (var, proc.stderr[-500:])
         assert "Traceback" not in proc.stderr
 
 
