@@ -63,7 +63,9 @@ from .solvers import DEFAULT_SOLVER, make_backend
 
 METHODS = ("qp", "analytic")
 ALPHA_MODES = ("scalar", "per_axis")
-STATUSES = ("optimal", "infeasible", "solver_failed", "timeout")
+STATUSES = ("optimal", "limit_violated", "infeasible", "solver_failed", "timeout")
+#: An analytic answer (method 'analytic') that breaks a limit: its ``violations`` name each one.
+LIMIT_VIOLATED = "limit_violated"
 ALPHA_BAND = 1e-7  # stage 2 may give back at most this much alpha
 ACTIVE_TOL = 1e-6  # a row within this fraction of its limit is "active"
 #: stage 2's rows at alpha* get this much room (fraction of the limit): alpha* comes from an exact
@@ -103,7 +105,8 @@ class Allocation:
     """Result of one allocation. Wrenches are (force, torque) rows, world axes,
     at each grasp point; ``internal`` is in object axes.
 
-    status: optimal | infeasible | solver_failed | timeout.
+    status: optimal | limit_violated (analytic, a limit broken: see violations) | infeasible |
+      solver_failed | timeout.
     alpha: the compensation factor of the returned wrenches (a float, or (6,) per
       axis); None when infeasible (the wrenches are then the least-violation ones).
     wrenches: (K, 6) [N, N*m]. torques: per arm (n_i,) [N*m] or None.
@@ -212,6 +215,13 @@ def _ratio_test(A: np.ndarray, h: np.ndarray, x: np.ndarray) -> float:
     ratios = (slack[up] / a[up]).tolist()  # a handful of rows: Python's min is cheaper
     alpha = min(1.0, min(ratios)) if ratios else 1.0
     return alpha if alpha >= 0.0 else float(x[-1])
+
+
+def _analytic_status(out: "Allocation") -> "Allocation":
+    """An analytic answer past a limit is not 'optimal': 'limit_violated' (QP statuses stay)."""
+    if out.violations and out.method == "analytic" and out.status == "optimal":
+        out.status = LIMIT_VIOLATED
+    return out
 
 
 def _readonly(v: np.ndarray) -> np.ndarray:
@@ -476,6 +486,7 @@ class Allocator:
             out = self._kernel.run(desired_wrench, grasps, disturbances, jacobians, biases,
                                    object_rotation, alpha, t0)
             if out is not None:
+                _analytic_status(out)
                 if self._specs:
                     rot = np.eye(3) if object_rotation is None else np.array(object_rotation, dtype=float)
                     dist = np.zeros((self.k, 6)) if disturbances is None else np.array(disturbances, dtype=float)
@@ -773,7 +784,7 @@ class Allocator:
         if pb.grip_conflicts:
             return self._grip_infeasible(pb)
         if self.method == "analytic":
-            return self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0)
+            return _analytic_status(self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0))
         if pb.fixed_excess:
             return self._infeasible(pb, 0)
         ny, iterations = self.ny, 0
@@ -932,4 +943,5 @@ class Allocator:
         return active, violations, max_ratio
 
 
-__all__ = ["Allocator", "ArmConfig", "Allocation", "AllocationProblem", "METHODS", "ALPHA_MODES", "STATUSES"]
+__all__ = ["Allocator", "ArmConfig", "Allocation", "AllocationProblem", "METHODS", "ALPHA_MODES", "STATUSES",
+           "LIMIT_VIOLATED"]

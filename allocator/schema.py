@@ -429,16 +429,18 @@ class ArmResult(Strict):
 class AllocationResponse(Strict):
     """The allocation: status, alpha, per-arm wrenches and torques, the object wrench and the limits."""
 
-    status: Literal["optimal", "infeasible", "solver_failed", "timeout"] = Field(
-        description="'optimal'; 'infeasible': no alpha >= 0 meets the limits (see conflicts); "
-        "'solver_failed' or 'timeout': the backend gave no acceptable answer.")
+    status: Literal["optimal", "limit_violated", "infeasible", "solver_failed", "timeout"] = Field(
+        description="'optimal': within every limit; 'limit_violated' (method 'analytic'): the paper's "
+        "wrenches break the limits listed in violations (do not command them as they are); 'infeasible': "
+        "no alpha >= 0 meets the limits (see conflicts); 'solver_failed' or 'timeout': the backend gave no "
+        "acceptable answer.")
     method: Literal["qp", "analytic"] = Field(description="'qp' or 'analytic'.")
     solver: SolverName | None = Field(description="Backend used (null for analytic).")
     alpha: float | list[float] | None = Field(
         description="Compensation factor (6 per object axis in per_axis mode), in [0, 1]. 'optimal': the "
         "alpha of the returned wrenches (the largest the limits allow for 'qp', the request's for "
-        "'analytic' or a fixed alpha). 'timeout' and 'solver_failed': the fallback's (0, or the fixed "
-        "alpha). 'infeasible': null, as no alpha >= 0 meets the limits.")
+        "'analytic' or a fixed alpha; 'limit_violated' too). 'timeout' and 'solver_failed': the "
+        "fallback's (0, or the fixed alpha). 'infeasible': null, as no alpha >= 0 meets the limits.")
     arms: list[ArmResult] = Field(description="Per-arm results, in request order.")
     object_wrench: ResultWrench = Field(description="G (F + F^ext): net wrench on the object at the COM, world axes.")
     residual: ResultWrench = Field(description="object_wrench - desired_wrench, world axes.")

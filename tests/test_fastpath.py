@@ -182,7 +182,8 @@ def _compare_random(seed: int, trials: int, extra_limits: bool) -> dict:
             want = twin.allocate(*args)
             _same(got, want, (trial, tick, kw))
             seen["ticks"] += 1
-            if got.status == "optimal" and not got.warnings:  # the kernel answers these itself
+            # the kernel answers these itself (an analytic answer past a limit: limit_violated)
+            if got.status in ("optimal", "limit_violated") and not got.warnings:
                 assert counter.n == before, (trial, tick, kw)
                 seen["compiled"] += 1
                 seen["custom_active"] += any(".force_box" in n or n.endswith((".push", ".grip"))
@@ -222,7 +223,7 @@ def test_family_matches_the_numpy_path(solver):
                 got = alloc.allocate(*a)
                 _same(got, twin.allocate(*a), (p["regime"], method, solver))
                 checked += 1
-                compiled += got.status == "optimal" and counter.n == before
+                compiled += got.status in ("optimal", "limit_violated") and counter.n == before
     assert checked == 4 * len(problems) and len(problems) >= 6 * 3
     feasible = sum(p["ref_status"] == "optimal" for p in problems)
     assert compiled >= 4 * feasible  # the kernel answered every feasible tick, whatever the backend

@@ -205,6 +205,11 @@ def test_a_limit_broken_by_the_analytic_answer_is_marked(chrome, base):
     answer = httpx.post(base + "/v1/compare", json=expected_request(page, example), timeout=10).json()
     broken = [v["name"] for v in answer["analytic"]["violations"]]
     assert broken and not answer["qp"]["violations"]  # this example: the analytic breaks limits, the QP none
+    # a broken limit is never shown as "optimal": the analytic column says limit_violated, in red
+    assert answer["analytic"]["status"] == "limit_violated" and answer["qp"]["status"] == "optimal"
+    assert page.text_content("#status-analytic") == "limit_violated"
+    assert "limit_violated" in page.get_attribute("#status-analytic", "class")
+    assert "do not command" in page.get_attribute("#status-analytic", "title")
     checked = 0
     for name in broken:
         row = page.locator(f'#col-analytic .bar-row[data-limit="{name}"]')

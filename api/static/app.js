@@ -282,6 +282,15 @@ function build(request, answer) {
   }
 }
 
+// what a controller may do with each status (the README's table "What to command, per status")
+const STATUS_MEANING = {
+  optimal: "within every limit: command these wrenches",
+  limit_violated: "the analytic answer breaks the limits listed below: do not command it as it is",
+  infeasible: "no alpha meets the limits: least-violation wrenches",
+  solver_failed: "the backend failed: nominal share, no compensation",
+  timeout: "past the time limit: nominal share, no compensation",
+};
+
 function alphaText(alpha) {
   if (alpha === null || alpha === undefined) return "– (infeasible)";
   if (Array.isArray(alpha)) return "[" + alpha.map((a) => a.toFixed(3)).join(", ") + "]";
@@ -296,6 +305,7 @@ function update(method, answer) {
   const status = $("status-" + method);
   status.textContent = a.status;
   status.className = "status " + a.status;
+  status.title = STATUS_MEANING[a.status] || "";
   $("ratio-" + method).textContent = fmt(a.max_limit_ratio);
   const f = a.residual.force;
   const t = a.residual.torque;
