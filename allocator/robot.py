@@ -14,12 +14,16 @@ import numpy as np
 import pinocchio as pin
 
 from .grasp import rotation_from_quaternion, wrench_rotation
+from .description import CONTINUOUS_RANGE
 from .library import FLANGE, RobotDescription, bundled, catalog_entry, describe, pinocchio_model
 
 #: Bundled robots and their description files (kept for the callers that read the file by name).
 ROBOTS = {name: d.path for name, d in bundled().items()}
 TOOL_FRAME = "coopload_tool"
 GRAVITY = np.array([0.0, 0.0, -9.81])
+#: A joint may sit this far past a position limit [rad or m] and still count as on it (a value read
+#: back from a controller that clamps to the limit, after a float round trip).
+POSITION_TOL = 1e-6
 
 
 def model_path(robot: str) -> str:
@@ -110,6 +114,7 @@ class ArmKinematics:
         self.data = m.createData()
         self.r6_base = wrench_rotation(self.base.rotation)
         self.n = self.model.nv
+        self._position_limits(desc)
         self.torque_limit = np.array(self.model.effortLimit, dtype=float)
         self.torque_limits = tuple(float(x) for x in self.torque_limit)  # as ArmConfig takes them
         self._zero = np.zeros(self.n)
@@ -118,6 +123,32 @@ class ArmKinematics:
         self._placement = self.data.oMf[self.frame]
         self._position = self._placement.translation
         self.lock = threading.Lock()
+
+    def _position_limits(self, desc: RobotDescription) -> None:
+        """q's bounds per joint (model order), POSITION_TOL included; a continuous joint has none."""
+        m = self.model
+        joints = [m.joints[j] for j in range(1, m.njoints)]
+        self.joint_names = tuple(m.names[j] for j in range(1, m.njoints))
+        self.prismatic = tuple("Prismatic" in jm.shortname() or jm.shortname().startswith("JointModelP")
+                               for jm in joints)
+        lo = np.array([m.lowerPositionLimit[jm.idx_q] for jm in joints], dtype=float)
+        hi = np.array([m.upperPositionLimit[jm.idx_q] for jm in joints], dtype=float)
+        # allocator.description reads a URDF continuous joint as revolute within exactly +-2 pi
+        # (the registered text keeps no other trace of it): those bounds are no limit
+        continuous = (desc.source == "user") & (lo == -CONTINUOUS_RANGE) & (hi == CONTINUOUS_RANGE)
+        lo[continuous], hi[continuous] = -np.inf, np.inf
+        self.position_limit = (lo, hi)
+        self._q_lo, self._q_hi = lo - POSITION_TOL, hi + POSITION_TOL
+        self._bounded = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
+
+    def joints_past_limits(self, q) -> list[int]:
+        """Indices of the joints of q [rad or m] past their position limits (POSITION_TOL allowed)."""
+        if not self._bounded:
+            return []
+        q = np.asarray(q, dtype=float)
+        if (q >= self._q_lo).all() and (q <= self._q_hi).all():
+            return []
+        return np.flatnonzero((q < self._q_lo) | (q > self._q_hi)).tolist()
 
     def jacobian_bias_position(self, q, dq=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The hot path's part of ``state``: (J 6 x n, C order; b [N*m], n; grasp position [m], 3),

@@ -44,8 +44,16 @@ MAX_TIME_LIMIT_MS = 1000.0
 #: Joints of each bundled robot (the length of its q, dq and torque_limit). Registered robots are
 #: checked when a request is resolved (allocator/service.py).
 ROBOT_JOINTS = {name: int(pinocchio_model(d).nv) for name, d in bundled().items()}
+#: Position limits [rad or m] of each bundled robot's joints (lower, upper), for the schema's q:
+#: the service refuses q past them (allocator.robot.ArmKinematics.joints_past_limits).
+ROBOT_POSITION_LIMITS = {name: [(float(lo), float(hi)) for lo, hi in zip(pinocchio_model(d).lowerPositionLimit,
+                                                                           pinocchio_model(d).upperPositionLimit)]
+                         for name, d in bundled().items()}
 #: Heaviest tool an arm may carry [kg].
 MAX_TOOL_MASS = 1000.0
+#: Farthest a robot-model arm's grasp point may lie from the object's COM before a warning [m]: half
+#: the length of a large hand-carried object (the paper's rod: 0.25 m).
+DEFAULT_GRASP_DISTANCE = 0.5
 
 Finite = Annotated[float, Field(ge=-MAX_ABS, le=MAX_ABS, allow_inf_nan=False)]
 ShareWeight = Annotated[float, Field(ge=MIN_SHARE, le=MAX_SHARE, allow_inf_nan=False)]
@@ -58,10 +66,23 @@ Position = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
 Real = Annotated[float, Field(allow_inf_nan=False)]
 RealVec3 = Annotated[list[Real], Field(min_length=3, max_length=3)]
 Joints = Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)]
+#: max_grasp_distance [m]: positive, at most the largest distance two positions can have.
+GraspDistance = Annotated[float, Field(gt=0, le=4 * MAX_POSITION, allow_inf_nan=False)]
 JointLimits = Annotated[list[Limit | None], Field(min_length=1, max_length=MAX_JOINTS)]
 
 
-def _nonzero_quaternion(v: list[float]) -> list[float]:
+#: A quaternion whose norm differs from 1 by more than this is normalised with a warning (a typo,
+#: or a rotation vector or Euler angles given as a quaternion).
+QUATERNION_NORM_TOL = 1e-3
+
+
+class UnitQuaternion(list):
+    """A normalised quaternion (w, x, y, z) that keeps the norm it was given with (``given_norm``)."""
+
+    __slots__ = ("given_norm",)
+
+
+def _nonzero_quaternion(v: list[float]) -> UnitQuaternion:
     # Scale by the largest component first, so any non-zero finite quaternion normalises
     # (the schema says exactly this: not all four components zero).
     big = max(abs(c) for c in v)
@@ -69,7 +90,18 @@ def _nonzero_quaternion(v: list[float]) -> list[float]:
         raise PydanticCustomError("quaternion", "quaternion must be non-zero (w, x, y, z)")
     u = [c / big for c in v]
     norm = math.sqrt(sum(c * c for c in u))
-    return [c / norm for c in u]
+    out = UnitQuaternion(c / norm for c in u)
+    out.given_norm = norm * big
+    return out
+
+
+def quaternion_warning(field: str, q) -> str | None:
+    """A warning when the quaternion at ``field`` was not of unit norm as given; None otherwise."""
+    n = getattr(q, "given_norm", 1.0)
+    if abs(n - 1.0) <= QUATERNION_NORM_TOL:
+        return None
+    return (f"{field}: quaternion of norm {n:.6g}, normalised before use; a rotation's quaternion has norm 1 "
+            "(w, x, y, z): check that it is not a rotation vector, Euler angles or a scaled copy")
 
 
 #: A quaternion with at least one non-zero component (schema: "contains a number other than 0").
@@ -255,7 +287,8 @@ def _robot_joints(schema: dict) -> None:
     branches = []
     for name, n in ROBOT_JOINTS.items():
         sized = {"minItems": n, "maxItems": n}
-        branches.append({"properties": {"robot": {"const": name}, "q": sized, "dq": sized,
+        within = {**sized, "prefixItems": [{"minimum": lo, "maximum": hi} for lo, hi in ROBOT_POSITION_LIMITS[name]]}
+        branches.append({"properties": {"robot": {"const": name}, "q": within, "dq": sized,
                                         "torque_limit": {"anyOf": [{"type": "array", **sized}, {"type": "null"}]}}})
     schema["allOf"] = [{"anyOf": branches}]
 
@@ -270,7 +303,9 @@ class RobotArm(_Arm):
                      WithJsonSchema({"type": "string", "enum": list(ROBOT_JOINTS)})] = Field(
         description="Robot name (GET /v1/robots): a bundled one (listed here) or one registered with POST "
         "/v1/robots (accepted by name; checked when the request is resolved).")
-    q: Joints = Field(description="Joint positions [rad], one per joint of the robot.")
+    q: Joints = Field(description="Joint positions [rad, or m for a prismatic joint], one per joint of the "
+                      "robot, each within its position limits (GET /v1/robots; a continuous joint has none): "
+                      "422 otherwise, naming the arm, the joint and its limits.")
     dq: Joints | None = Field(None, description="Joint velocities [rad/s], one per joint; default zero.")
     torque_limit: JointLimits | None = Field(None, description="|tau_j| bound per joint [N*m], one per joint "
                                              "(null = none); default: the robot's ratings.")
@@ -354,6 +389,11 @@ class AllocationRequest(Strict):
     object_position: Position | None = Field(None, description="Object COM in the world [m]; required when an "
                                              "arm gives a robot model (its grasp follows from forward "
                                              "kinematics).")
+    max_grasp_distance: GraspDistance = Field(
+        DEFAULT_GRASP_DISTANCE, description="A robot-model arm whose grasp point (forward kinematics) is "
+        "farther than this from object_position [m] gets a warning naming the arm and the distance: the "
+        "grasp should lie on the object (check the arm's base, tool and q, and object_position). Default "
+        f"{DEFAULT_GRASP_DISTANCE:g} m; raise it for a larger object.")
     alpha: Unit | Annotated[list[Unit], Field(min_length=6, max_length=6)] | None = Field(
         None, description="Compensation factor in [0, 1]; a list of 6 (one per object axis) only in "
         "alpha_mode 'per_axis', where one number applies to all 6. null: 1 for 'analytic', optimised for "

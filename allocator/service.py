@@ -8,6 +8,7 @@ concurrent threads never share one.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections import OrderedDict
 
@@ -20,7 +21,7 @@ from .grasp import rotation_from_quaternion
 from .library import UnknownRobot, describe
 from .robot import ArmKinematics, pose_matrix
 from .schema import (AllocationRequest, AllocationResponse, AlphaPair, ArmDifference, CompareResponse, Comparison,
-                     JacobianArm, Norms, NormsPair, ResultWrench, RobotArm, Wrench, WrenchPair)
+                     JacobianArm, Norms, NormsPair, ResultWrench, RobotArm, Wrench, WrenchPair, quaternion_warning)
 
 _CACHE_SIZE = 64
 _log = logging.getLogger("allocator.service")
@@ -77,7 +78,26 @@ def _kinematics(arm, i: int = 0, looked_up: dict | None = None) -> ArmKinematics
             if v is not None and len(v) != n:
                 raise RequestError(f"arms.{i}.{f}", f"{desc.name} has {n} joints; '{f}' needs {n} entries "
                                    f"(got {len(v)})")
+    past = kin.joints_past_limits(arm.q)
+    if past:
+        raise RequestError(f"arms.{i}.q", joint_limit_message(kin, arm.q, past, arm.name or f"arm{i + 1}"))
     return kin
+
+
+def joint_limit_message(kin: ArmKinematics, q, past: list[int], arm: str) -> str:
+    """What is wrong with q (``past``: kin.joints_past_limits(q)): the arm, each joint and its limits,
+    and a hint when q looks like degrees."""
+    lo, hi = kin.position_limit
+    parts = []
+    for j in past:
+        unit = "m" if kin.prismatic[j] else "rad"
+        parts.append(f"q[{j}] = {float(q[j]):.6g} {unit} is outside the position limits [{lo[j]:.6g}, "
+                     f"{hi[j]:.6g}] {unit} of joint {kin.joint_names[j]!r}")
+    msg = f"{arm} ({kin.robot}): " + "; ".join(parts)
+    angles = [float(x) for x, p in zip(q, kin.prismatic) if not p]
+    if angles and max(abs(a) for a in angles) > 2 * np.pi and all(abs(a - round(a)) < 1e-9 for a in angles):
+        msg += " (degrees? q is in radians: multiply degrees by pi/180)"
+    return msg
 
 
 def _wrench_vec(w: Wrench | None) -> np.ndarray:
@@ -231,10 +251,35 @@ def run_allocator(request: AllocationRequest, alloc: Allocator, configs, args) -
         if arm.name is not None and config.name != arm.name:
             result.warnings.append(f"arms.{i}.name: {arm.name!r} repeats an earlier arm's name; this arm is "
                                    f"{config.name!r} in the results and limit names")
+    result.warnings += _grasp_warnings(request, configs, args[1]) + _quaternion_warnings(request)
     if not _finite(result):
         raise RequestError("(request)", "the allocation is not finite for these numbers (an ill-conditioned "
                            "grasp or Jacobian); check the scales of grasps, Jacobians and share weights")
     return result
+
+
+def _grasp_warnings(request: AllocationRequest, configs, grasps: np.ndarray) -> list[str]:
+    """Robot-model arms whose grasp point (forward kinematics) is past max_grasp_distance from the COM."""
+    limit = request.max_grasp_distance
+    d2 = np.einsum("ij,ij->i", grasps, grasps)
+    if d2.max() <= limit * limit:  # the usual case: one comparison
+        return []
+    return [f"{configs[i].name}: its grasp point (forward kinematics) is {math.sqrt(d2[i]):.3g} m from "
+            f"object_position, more than max_grasp_distance ({limit:g} m): the grasp should lie on the object; "
+            "check the arm's base, tool and q (radians), and object_position"
+            for i, arm in enumerate(request.arms) if isinstance(arm, RobotArm) and d2[i] > limit * limit]
+
+
+def _quaternion_warnings(request: AllocationRequest) -> list[str]:
+    """Each quaternion of the request that was given with a norm other than 1."""
+    found = [quaternion_warning("object_orientation", request.object_orientation)]
+    for i, arm in enumerate(request.arms):
+        if isinstance(arm, RobotArm):
+            for part in ("base", "tool"):
+                pose = getattr(arm, part)
+                if pose is not None:
+                    found.append(quaternion_warning(f"arms.{i}.{part}.orientation", pose.orientation))
+    return [w for w in found if w is not None]
 
 
 def _fallback(request: AllocationRequest, configs, args, status: str) -> Allocation:

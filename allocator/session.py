@@ -58,9 +58,9 @@ from . import service
 from .errors import format_validation_error
 from .observer import MomentumObserver
 from .grasp import rotation_from_quaternion
-from .schema import (MAX_ABS, MAX_ARMS, MAX_JOINTS, MAX_POSITION, MAX_TIME_LIMIT_MS, MIN_TIME_LIMIT_MS,
-                     AllocationRequest, Joints, Limit, LimitVector, Position, Quat, RobotArm, SolverName, Strict,
-                     Unit, Wrench, _nonzero_quaternion)
+from .schema import (DEFAULT_GRASP_DISTANCE, MAX_ABS, MAX_ARMS, MAX_JOINTS, MAX_POSITION, MAX_TIME_LIMIT_MS,
+                     MIN_TIME_LIMIT_MS, AllocationRequest, GraspDistance, Joints, Limit, LimitVector, Position, Quat,
+                     RobotArm, SolverName, Strict, Unit, Wrench, _nonzero_quaternion, quaternion_warning)
 from .solvers import DEFAULT_SOLVER
 
 #: Largest observer gain K_I [1/s]: far above any practical filter bandwidth.
@@ -117,6 +117,9 @@ class SessionOpen(Strict):
                                           allow_inf_nan=False)] | None = Field(
         None, description="Time limit for each tick's allocation [ms] (QP only), as in POST /v1/allocate.")
     observer: ObserverSettings = Field(default_factory=ObserverSettings, description="Observer and detection.")
+    max_grasp_distance: GraspDistance = Field(
+        DEFAULT_GRASP_DISTANCE, description="As in POST /v1/allocate: a grasp point (forward kinematics) "
+        "farther than this from the tick's object_position [m] gets a warning naming the arm.")
     arms: Annotated[list[SessionArm], Field(min_length=1, max_length=MAX_ARMS)] = Field(
         description=f"The arms holding the object (1 to {MAX_ARMS}), robot models.")
 
@@ -265,6 +268,7 @@ class _Arm:
         self.release = release * threshold
         self.hit = False
         self.commanded = np.zeros(6)  # the previous tick's wrench: the default wrist wrench
+        self.grasp_load = self.commanded  # the wrist wrench the last tick removed (measured or commanded)
         self.disturbance = np.zeros(6)
         self.tau_coll = np.zeros(self.n)
         self.q = self.dq = np.zeros(self.n)  # the last tick's
@@ -282,7 +286,8 @@ class Session:
             arm["q"] = arm["dq"] = [0.0] * _joint_count(a.robot, i)
             arms.append(arm)
         body = {"method": spec.method, "solver": spec.solver, "alpha_mode": spec.alpha_mode, "alpha": spec.alpha,
-                "time_limit_ms": spec.time_limit_ms, "object_position": [0.0, 0.0, 0.0], "arms": arms}
+                "time_limit_ms": spec.time_limit_ms, "object_position": [0.0, 0.0, 0.0], "arms": arms,
+                "max_grasp_distance": spec.max_grasp_distance}
         if spec.internal_limit is not None:
             body["internal_limit"] = spec.internal_limit.model_dump()
         try:  # the structure, validated exactly as POST /v1/allocate validates a request
@@ -337,6 +342,18 @@ class Session:
         if self.last_t is not None and not tick.t > self.last_t:
             errors.append({"field": "t", "message": f"{tick.t!r} s is not after the previous tick's "
                            f"{self.last_t!r} s: tick times must increase"})
+        if errors:
+            raise SessionError(errors)
+
+    def _check_positions(self, samples) -> None:
+        # q within each joint's position limits, as POST /v1/allocate checks it; before the
+        # observers take the sample, so a refused tick changes nothing
+        errors = []
+        for i, ((x, _), a) in enumerate(zip(samples, self._arms)):
+            past = a.kin.joints_past_limits(x[0])
+            if past:
+                errors.append({"field": f"arms.{i}.q",
+                               "message": service.joint_limit_message(a.kin, x[0], past, self.names[i])})
         if errors:
             raise SessionError(errors)
 
@@ -428,6 +445,7 @@ class Session:
             self._check(tick)
             nums = self._numbers(tick)
         seq, t, desired, pos, quat, samples = nums
+        self._check_positions(samples)
         dt = None if self.last_t is None else t - self.last_t
         obj = np.asarray(pos, dtype=float)
         jacobians, biases, grasps, disturbances, disturbed = [], [], [], [], []
@@ -437,6 +455,7 @@ class Session:
             jac, bias, position = a.kin.jacobian_bias_position(q, dq)
             if wrist is None:
                 wrist = a.commanded
+            a.grasp_load = wrist
             # the object's torque on the arm, -J^T F_wrist, enters the observer as a known external
             # torque: its residual is then r + J^T F_wrist through r's own filter (see the docstring)
             tau_coll = a.observer.update(q, dq, x[2], -(jac.T.dot(wrist)), dt=dt)
@@ -470,7 +489,27 @@ class Session:
             alpha = float(alpha) if np.ndim(alpha) == 0 else np.asarray(alpha, dtype=float).tolist()
         return TickResult(seq, t, result.status, alpha, arms, np.array(result.object_wrench, dtype=float),
                           np.array(result.residual, dtype=float), (time.perf_counter() - t0) * 1e6, skipped,
-                          list(result.warnings))
+                          list(result.warnings) + self._tick_warnings(quat, samples))
+
+    def _tick_warnings(self, quat, samples) -> list[str]:
+        """The tick's orientation given off unit norm, and the signs of a tau without the grasp load:
+        every arm flagged hit, or a disturbance that is the arm's own grasp load."""
+        out = [w for w in (quaternion_warning("object_orientation", quat),) if w is not None]
+        hit = [i for i, a in enumerate(self._arms) if a.hit]
+        if not hit:
+            return out
+        signs = []
+        if len(hit) == len(self._arms) > 1:
+            signs.append(f"every arm is flagged hit ({', '.join(self.names)}), so none compensates (alpha 0)")
+        own = [i for i in hit if _same_wrench(self._arms[i].disturbance, self._arms[i].grasp_load)]
+        if own:
+            source = ("its wrist_wrench", "the wrench commanded on the previous tick")
+            which = ", ".join(f"{self.names[i]} ({source[samples[i][1] is None]})" for i in own)
+            signs.append(f"the estimated disturbance of {which} equals that arm's own grasp load (within "
+                         f"{GRASP_LOAD_MATCH:.0%})")
+        if signs:
+            out.append("; ".join(signs) + ": " + GRASP_LOAD_HINT)
+        return out
 
     def allocation_request(self) -> dict:
         """The POST /v1/allocate request that the last tick allocated (its disturbances included)."""
@@ -517,6 +556,19 @@ def _wrench6(w) -> np.ndarray | None:
 
 _WRENCH_KEYS = frozenset(Wrench.model_fields)
 _ZEROS3 = [0.0, 0.0, 0.0]
+
+
+#: A disturbance within this fraction (of the grasp load's norm) of an arm's grasp load "equals" it.
+GRASP_LOAD_MATCH = 0.1
+GRASP_LOAD_HINT = ("the likely cause is a measured tau without the grasp load: tau must include J^T F of the "
+                   "wrench F each arm applies to the object, which the session removes with the tick's "
+                   "wrist_wrench (or, without one, the wrench commanded on the previous tick); see README.md, "
+                   "'Streaming sessions', 'The grasp load in tau'")
+
+
+def _same_wrench(d: np.ndarray, load: np.ndarray) -> bool:
+    n = float(np.linalg.norm(load))
+    return n > 0.0 and float(np.linalg.norm(d - load)) <= GRASP_LOAD_MATCH * n
 
 
 def _isolate(jac: np.ndarray, tau: np.ndarray) -> np.ndarray:

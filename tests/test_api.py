@@ -582,10 +582,15 @@ def test_any_nonzero_quaternion_scale(client):
     req = k2_request()
     req["object_orientation"] = [0.0, 0.0, 0.0, 1.0]  # 180 degrees about z
     want = _strip(client.post("/v1/allocate", json=req).json())
+    assert not want["warnings"]
     for scale in (1e-300, 5e-324, 1e6):
         req["object_orientation"] = [0.0, 0.0, 0.0, scale]
         r = client.post("/v1/allocate", json=req)
-        assert r.status_code == 200 and _close(_strip(r.json()), want), scale
+        got = _strip(r.json())
+        # the same answer, and a warning that the quaternion was not of unit norm
+        warned = got.pop("warnings")
+        assert len(warned) == 1 and warned[0].startswith("object_orientation: quaternion of norm"), warned
+        assert r.status_code == 200 and _close(got, {k: v for k, v in want.items() if k != "warnings"}), scale
 
 
 def test_per_arm_internal_limit_overrides_the_request_one(client):
