@@ -590,6 +590,18 @@ static int after_grip(Kernel *s, PyObject *y) {
     return assemble_rest(s);
 }
 
+/* R orthonormal to ROTATION_TOL with det +1, as allocator/core.py _rotation checks it. */
+#define ROTATION_TOL 1e-6
+static int is_rotation(const double *r) {
+    for (int i = 0; i < 3; i++)
+        for (int j = i; j < 3; j++) {
+            const double d = r[3 * i] * r[3 * j] + r[3 * i + 1] * r[3 * j + 1] + r[3 * i + 2] * r[3 * j + 2];
+            if (!(fabs(d - (i == j ? 1.0 : 0.0)) <= ROTATION_TOL)) return 0;
+        }
+    return r[0] * (r[4] * r[8] - r[5] * r[7]) - r[1] * (r[3] * r[8] - r[5] * r[6])
+           + r[2] * (r[3] * r[7] - r[4] * r[6]) > 0.0;
+}
+
 static int assemble(Kernel *s, PyObject *const *args) {
     const int k = s->k, n6 = s->n6, p = s->p;
     drop_tick_refs(s);
@@ -601,7 +613,7 @@ static int assemble(Kernel *s, PyObject *const *args) {
     if (args[5] == Py_None) {
         memset(s->rot, 0, 9 * sizeof(double));
         s->rot[0] = s->rot[4] = s->rot[8] = 1.0;
-    } else if (copy_in(args[5], s->rot, 3, 3)) FALLBACK;
+    } else if (copy_in(args[5], s->rot, 3, 3) || !is_rotation(s->rot)) FALLBACK;  /* numpy names it */
     memset(s->r6, 0, sizeof s->r6);
     for (int i = 0; i < 3; i++)
         for (int j = 0; j < 3; j++) s->r6[i * 6 + j] = s->r6[(i + 3) * 6 + j + 3] = s->rot[i * 3 + j];

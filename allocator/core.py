@@ -248,6 +248,26 @@ def _finite_array(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
     return a
 
 
+#: object_rotation must be orthonormal to this (max |R R^T - I|) with det +1 (_fastpath.c: the same)
+ROTATION_TOL = 1e-6
+
+
+def _rotation(value) -> np.ndarray:
+    """``value`` as a (3, 3) rotation matrix (object to world), or ValueError saying what it is."""
+    r = _finite_array(value, "object_rotation", (3, 3))
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = r.tolist()  # 9 floats: builtins beat ufuncs
+    off = max(abs(a0 * a0 + a1 * a1 + a2 * a2 - 1.0), abs(b0 * b0 + b1 * b1 + b2 * b2 - 1.0),
+              abs(c0 * c0 + c1 * c1 + c2 * c2 - 1.0), abs(a0 * b0 + a1 * b1 + a2 * b2),
+              abs(a0 * c0 + a1 * c1 + a2 * c2), abs(b0 * c0 + b1 * c1 + b2 * c2))
+    if off > ROTATION_TOL:
+        raise ValueError(f"object_rotation: not a rotation matrix: R R^T differs from I by {off:.3g} (at most "
+                         f"{ROTATION_TOL:g}); give an orthonormal R (e.g. from a unit quaternion)")
+    det = a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
+    if not det > 0:
+        raise ValueError(f"object_rotation: determinant {det:.6g}: a reflection, not a rotation (det +1)")
+    return r
+
+
 class Allocator:
     """A fixed problem structure with warm solvers: call ``allocate`` each tick.
 
@@ -502,7 +522,7 @@ class Allocator:
         f_o = _finite_array(desired_wrench, "desired_wrench", (6,))
         r = _finite_array(grasps, "grasps", (k, 3))
         f_ext = np.zeros((k, 6)) if disturbances is None else _finite_array(disturbances, "disturbances", (k, 6))
-        rot = np.eye(3) if object_rotation is None else _finite_array(object_rotation, "object_rotation", (3, 3))
+        rot = np.eye(3) if object_rotation is None else _rotation(object_rotation)
         jacs, bs = self._joint_models(jacobians, biases)
         return Tick(f_o, r, f_ext, rot, jacs, bs)
 

@@ -33,6 +33,11 @@ pytestmark = pytest.mark.skipif(disabled() or _NO_COMPILER,
                                 reason="COOPLOAD_NO_KERNEL, or no C compiler built the extension: the numpy path runs alone")
 
 
+def _random_rotation(rng) -> np.ndarray:
+    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    return q * np.sign(np.linalg.det(q))  # det +1: a rotation, not a reflection (3 x 3: -Q flips it)
+
+
 class ForceBox(BoxLimit):
     """|f_x|, |f_y|, |f_z| <= bound on arm i's wrench (world axes): wrench rows only."""
 
@@ -168,7 +173,7 @@ def _compare_random(seed: int, trials: int, extra_limits: bool) -> dict:
         assert alloc._kernel is not None
         counter = _Counter(alloc)
         seen["fixed_checks"] += alloc.n_var < len(alloc.row_names)
-        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        rot = _random_rotation(rng)
         for tick in range(2):
             grasps = rng.normal(0, 0.3, (k, 3))
             dist = rng.normal(0, 15, (k, 6)) * (rng.uniform(size=(k, 1)) < 0.6)
