@@ -54,7 +54,7 @@ from scipy.optimize import linprog
 from .core import Allocator
 from .grasp import rotation_from_quaternion
 from .schema import AllocationRequest
-from .service import RequestError, _wrench_vec, allocator_for, resolve
+from .service import RequestError, _wrench_vec, allocator_for, resolve, validated
 
 #: a row binds when its slack is at most this fraction of its limit
 BINDING_TOL = 1e-9
@@ -811,13 +811,15 @@ def _num(x: float) -> float | None:
 
 
 def capacity(request) -> "CapacityResponse":
-    """One capacity query (allocator.capacity_schema.CapacityRequest) -> CapacityResponse.
+    """One capacity query (allocator.capacity_schema.CapacityRequest, or a dict of its fields, validated
+    as POST /v1/capacity validates its body) -> CapacityResponse.
 
     The whole query (model, directions, polytope) is bounded by ``time_limit_ms``. Raises RequestError
     naming the field for requests that cannot define a capacity.
     """
-    from .capacity_schema import CapacityResponse, DirectionResult, PolytopeFace, PolytopeResult
+    from .capacity_schema import CapacityRequest, CapacityResponse, DirectionResult, PolytopeFace, PolytopeResult
 
+    request = validated(request, CapacityRequest, "POST /v1/capacity")
     t0 = time.perf_counter()
     deadline = t0 + request.time_limit_ms / 1e3
     d = _disturbed_of(request)

@@ -121,6 +121,7 @@ def resolve(request: AllocationRequest):
 
     Arm names are made unique: a name that repeats an earlier arm's (given or default) becomes
     '<name>#<position>' (1-based), so limit names and results stay unambiguous."""
+    request = validated(request)
     names, configs, grasps, jacobians, biases, disturbances = [], [], [], [], [], []
     robots = {}  # robot name -> description, for this request
     obj_pos = None if request.object_position is None else np.array(request.object_position)
@@ -199,8 +200,20 @@ def allocator_for(request: AllocationRequest, configs, method: str | None = None
 NATIVE_TIME_LIMIT = frozenset({"daqp", "osqp", "clarabel", "casadi"})
 
 
-def allocate(request: AllocationRequest, method: str | None = None) -> AllocationResponse:
-    """Solve one request (``method`` overrides the request's, for comparisons).
+def validated(request, model: type = AllocationRequest, endpoint: str = "POST /v1/allocate"):
+    """``request`` as a ``model``: an instance as it is, a dict validated as the body of ``endpoint``
+    (pydantic's ValidationError names each bad field); TypeError for anything else."""
+    if isinstance(request, model):
+        return request
+    if isinstance(request, dict):
+        return model.model_validate(request)
+    raise TypeError(f"request: {type(request).__name__}; pass an {model.__module__}.{model.__name__} or a dict "
+                    f"of its fields (the JSON body of {endpoint}, as json.load gives it)")
+
+
+def allocate(request: AllocationRequest | dict, method: str | None = None) -> AllocationResponse:
+    """Solve one request (``method`` overrides the request's, for comparisons). A dict is validated
+    as POST /v1/allocate validates its body.
 
     ``time_limit_ms`` (QP only) bounds the allocator's time for the request,
     diagnosis included (``Allocator``'s time_limit_s): past it the status is
@@ -211,14 +224,15 @@ def allocate(request: AllocationRequest, method: str | None = None) -> Allocatio
     return to_response(*solve(request, method))
 
 
-def allocate_json(request: AllocationRequest, method: str | None = None) -> bytes:
+def allocate_json(request: AllocationRequest | dict, method: str | None = None) -> bytes:
     """``allocate`` straight to JSON bytes (the HTTP hot path): the same document as
     ``allocate(...).model_dump_json()``, built from plain lists and written by orjson."""
     return orjson.dumps(response_dict(*solve(request, method)))
 
 
-def solve(request: AllocationRequest, method: str | None = None):
+def solve(request: AllocationRequest | dict, method: str | None = None):
     """(core Allocation, arm configs, grasps) for one request; see ``allocate``."""
+    request = validated(request)
     return solve_resolved(request, *resolve(request), method=method)
 
 
@@ -345,9 +359,11 @@ def _norms(w: ResultWrench) -> Norms:
     return Norms(force=float(np.linalg.norm(w.force)), torque=float(np.linalg.norm(w.torque)))
 
 
-def compare(request: AllocationRequest) -> CompareResponse:
+def compare(request: AllocationRequest | dict) -> CompareResponse:
     """The analytic allocation (alpha from the request, default 1) and the QP on the same request,
-    with what differs: the limits the analytic one violates, alpha, per-arm wrenches, residuals."""
+    with what differs: the limits the analytic one violates, alpha, per-arm wrenches, residuals.
+    A dict is validated as POST /v1/compare validates its body."""
+    request = validated(request, endpoint="POST /v1/compare")
     analytic = allocate(request, method="analytic")
     qp = allocate(request, method="qp")
     diffs = []
