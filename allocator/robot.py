@@ -138,17 +138,13 @@ class ArmKinematics:
         continuous = (desc.source == "user") & (lo == -CONTINUOUS_RANGE) & (hi == CONTINUOUS_RANGE)
         lo[continuous], hi[continuous] = -np.inf, np.inf
         self.position_limit = (lo, hi)
-        self._q_lo, self._q_hi = lo - POSITION_TOL, hi + POSITION_TOL
-        self._bounded = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
+        # as Python floats: a handful of comparisons per tick are cheaper than ufuncs on 7 numbers
+        self._q_bounds = tuple(zip((lo - POSITION_TOL).tolist(), (hi + POSITION_TOL).tolist()))
 
     def joints_past_limits(self, q) -> list[int]:
         """Indices of the joints of q [rad or m] past their position limits (POSITION_TOL allowed)."""
-        if not self._bounded:
-            return []
-        q = np.asarray(q, dtype=float)
-        if (q >= self._q_lo).all() and (q <= self._q_hi).all():
-            return []
-        return np.flatnonzero((q < self._q_lo) | (q > self._q_hi)).tolist()
+        values = q.tolist() if isinstance(q, np.ndarray) else q
+        return [j for j, (x, (lo, hi)) in enumerate(zip(values, self._q_bounds)) if not lo <= x <= hi]
 
     def jacobian_bias_position(self, q, dq=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The hot path's part of ``state``: (J 6 x n, C order; b [N*m], n; grasp position [m], 3),

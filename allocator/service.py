@@ -274,14 +274,15 @@ def run_allocator(request: AllocationRequest, alloc: Allocator, configs, args) -
 
 def _grasp_warnings(request: AllocationRequest, configs, grasps: np.ndarray) -> list[str]:
     """Robot-model arms whose grasp point (forward kinematics) is past max_grasp_distance from the COM."""
-    limit = request.max_grasp_distance
-    d2 = np.einsum("ij,ij->i", grasps, grasps)
-    if d2.max() <= limit * limit:  # the usual case: one comparison
+    limit2 = request.max_grasp_distance ** 2
+    d2 = [x * x + y * y + z * z for x, y, z in grasps.tolist()]  # K numbers: builtins beat ufuncs
+    if max(d2) <= limit2:  # the usual case
         return []
+    limit = request.max_grasp_distance
     return [f"{configs[i].name}: its grasp point (forward kinematics) is {math.sqrt(d2[i]):.3g} m from "
             f"object_position, more than max_grasp_distance ({limit:g} m): the grasp should lie on the object; "
             "check the arm's base, tool and q (radians), and object_position"
-            for i, arm in enumerate(request.arms) if isinstance(arm, RobotArm) and d2[i] > limit * limit]
+            for i, arm in enumerate(request.arms) if isinstance(arm, RobotArm) and d2[i] > limit2]
 
 
 def _quaternion_warnings(request: AllocationRequest) -> list[str]:

@@ -567,8 +567,9 @@ GRASP_LOAD_HINT = ("the likely cause is a measured tau without the grasp load: t
 
 
 def _same_wrench(d: np.ndarray, load: np.ndarray) -> bool:
-    n = float(np.linalg.norm(load))
-    return n > 0.0 and float(np.linalg.norm(d - load)) <= GRASP_LOAD_MATCH * n
+    gap = d - load
+    n2 = float(load @ load)
+    return n2 > 0.0 and float(gap @ gap) <= GRASP_LOAD_MATCH ** 2 * n2
 
 
 def _isolate(jac: np.ndarray, tau: np.ndarray) -> np.ndarray:
