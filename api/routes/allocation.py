@@ -79,7 +79,9 @@ async def _answer(request: Request, run) -> Response:
              tags=["allocation"], summary="Allocate a desired object wrench", operation_id="allocate")
 async def allocate(request: Request):
     """The allocator's request in, its response out (as `coopload allocate`). Infeasible limits give
-    200 with status 'infeasible' and the conflicting limits; a time limit that is hit gives 'timeout'."""
+    200 with status 'infeasible' and the conflicting limits; a time limit that is hit gives 'timeout';
+    an analytic answer past a limit gives 'limit_violated' with the broken limits in 'violations'.
+    A robot arm's q past a joint's position limits gives 422 naming the arm, the joint and its limits."""
     return await _answer(request, service.allocate_json)
 
 
@@ -88,5 +90,6 @@ async def allocate(request: Request):
 async def compare(request: Request):
     """The analytic allocation (alpha from the request, default 1) and the QP on the same request
     (the request's 'method' is ignored), with the limits the analytic one violates and by how much,
-    alpha for each, the wrench difference per arm and the residual disturbance on the object."""
+    alpha for each, the wrench difference per arm and the residual disturbance on the object. The
+    analytic answer's status is 'limit_violated' when it breaks a limit, never 'optimal'."""
     return await _answer(request, _compare_json)
