@@ -61,9 +61,10 @@ def allocate_rows(n: int) -> list[dict]:
         elif alloc._kernel is None:
             continue
         with_rot, without, clock = [], [], time.perf_counter
+        rot = np.eye(3)  # the example's orientation, as a matrix (made once: not timed)
         for i in range(n + n // 10):  # the first tenth warms up
             t0 = clock()
-            alloc.allocate(*base, np.eye(3))
+            alloc.allocate(*base, rot)
             t1 = clock()
             alloc.allocate(*base, None)
             t2 = clock()
