@@ -243,7 +243,9 @@ def solve_resolved(request: AllocationRequest, configs, grasps, jacobians, biase
     alloc = allocator_for(request, configs, method)
     args = (_wrench_vec(request.desired_wrench), grasps, disturbances, jacobians, biases,
             rotation_from_quaternion(request.object_orientation))
-    return run_allocator(request, alloc, configs, args), configs, grasps
+    result = run_allocator(request, alloc, configs, args)
+    result.warnings += quaternion_warnings(request)
+    return result, configs, grasps
 
 
 def run_allocator(request: AllocationRequest, alloc: Allocator, configs, args) -> Allocation:
@@ -265,7 +267,7 @@ def run_allocator(request: AllocationRequest, alloc: Allocator, configs, args) -
         if arm.name is not None and config.name != arm.name:
             result.warnings.append(f"arms.{i}.name: {arm.name!r} repeats an earlier arm's name; this arm is "
                                    f"{config.name!r} in the results and limit names")
-    result.warnings += _grasp_warnings(request, configs, args[1]) + _quaternion_warnings(request)
+    result.warnings += _grasp_warnings(request, configs, args[1])
     if not _finite(result):
         raise RequestError("(request)", "the allocation is not finite for these numbers (an ill-conditioned "
                            "grasp or Jacobian); check the scales of grasps, Jacobians and share weights")
@@ -285,15 +287,15 @@ def _grasp_warnings(request: AllocationRequest, configs, grasps: np.ndarray) -> 
             for i, arm in enumerate(request.arms) if isinstance(arm, RobotArm) and d2[i] > limit2]
 
 
-def _quaternion_warnings(request: AllocationRequest) -> list[str]:
-    """Each quaternion of the request that was given with a norm other than 1."""
-    found = [quaternion_warning("object_orientation", request.object_orientation)]
+def quaternion_warnings(request) -> list[str]:
+    """Each quaternion of ``request`` (an AllocationRequest, or a session's SessionOpen: its arms' base
+    and tool poses) that was given with a norm other than 1."""
+    found = [quaternion_warning("object_orientation", getattr(request, "object_orientation", None))]
     for i, arm in enumerate(request.arms):
-        if isinstance(arm, RobotArm):
-            for part in ("base", "tool"):
-                pose = getattr(arm, part)
-                if pose is not None:
-                    found.append(quaternion_warning(f"arms.{i}.{part}.orientation", pose.orientation))
+        for part in ("base", "tool"):
+            pose = getattr(arm, part, None)
+            if pose is not None:
+                found.append(quaternion_warning(f"arms.{i}.{part}.orientation", pose.orientation))
     return [w for w in found if w is not None]
 
 

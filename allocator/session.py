@@ -309,6 +309,7 @@ class Session:
             thr = np.broadcast_to(np.asarray(threshold, dtype=float), (kin.n,)).copy()
             self._arms.append(_Arm(req_arm, kin, obs.gain, thr, obs.release))
         self.names = [c.name for c in configs]
+        self._open_warnings = service.quaternion_warnings(spec)  # the base and tool poses, as given
         self.n_joints = [a.n for a in self._arms]
         self._configs: dict[tuple, list] = {}  # per pattern of disturbed arms: resolve's ArmConfigs
         self.last_t: float | None = None
@@ -489,7 +490,7 @@ class Session:
             alpha = float(alpha) if np.ndim(alpha) == 0 else np.asarray(alpha, dtype=float).tolist()
         return TickResult(seq, t, result.status, alpha, arms, np.array(result.object_wrench, dtype=float),
                           np.array(result.residual, dtype=float), (time.perf_counter() - t0) * 1e6, skipped,
-                          list(result.warnings) + self._tick_warnings(quat, samples))
+                          list(result.warnings) + self._open_warnings + self._tick_warnings(quat, samples))
 
     def _tick_warnings(self, quat, samples) -> list[str]:
         """The tick's orientation given off unit norm, and the signs of a tau without the grasp load:
@@ -567,9 +568,12 @@ GRASP_LOAD_HINT = ("the likely cause is a measured tau without the grasp load: t
 
 
 def _same_wrench(d: np.ndarray, load: np.ndarray) -> bool:
-    gap = d - load
-    n2 = float(load @ load)
-    return n2 > 0.0 and float(gap @ gap) <= GRASP_LOAD_MATCH ** 2 * n2
+    # 6 floats, spelled out: builtins beat ufuncs and generators here (every tick of a collision)
+    a0, a1, a2, a3, a4, a5 = d.tolist()
+    b0, b1, b2, b3, b4, b5 = load.tolist()
+    n2 = b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3 + b4 * b4 + b5 * b5
+    e0, e1, e2, e3, e4, e5 = a0 - b0, a1 - b1, a2 - b2, a3 - b3, a4 - b4, a5 - b5
+    return 0.0 < n2 and e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5 <= GRASP_LOAD_MATCH ** 2 * n2
 
 
 def _isolate(jac: np.ndarray, tau: np.ndarray) -> np.ndarray:

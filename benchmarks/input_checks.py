@@ -6,8 +6,8 @@
    interleaved tick by tick.
 2. ``Session.step`` at rest at the paper's pose (two iiwa14, a push on arm 1, wrist wrenches
    given), and in the same run the checks it now makes per tick, each timed alone: the joints
-   against their position limits (both arms), the grasp-distance and quaternion warnings, the
-   grasp-load trap's warnings.
+   against their position limits (both arms), the grasp-distance warnings, the grasp-load trap's
+   and the tick quaternion's warnings.
 
 Run it on two trees (before / after a change) on one machine to compare whole ticks; within one
 run, the parts show what each check costs.
@@ -109,9 +109,8 @@ def session_rows(n: int) -> list[dict]:
     parts = {
         "joints_past_limits, both arms": (lambda: [a.kin.joints_past_limits(qi) for a, qi in zip(arms, q)])
         if arms and hasattr(arms[0].kin, "joints_past_limits") else None,
-        "grasp and quaternion warnings": (lambda: service._grasp_warnings(s.request, s._pattern((True, False))[0],
-                                                                          np.array([[-0.25, 0, 0], [0.25, 0, 0]]))
-                                          + service._quaternion_warnings(s.request))
+        "grasp-distance warnings": (lambda: service._grasp_warnings(s.request, s._pattern((True, False))[0],
+                                                                    np.array([[-0.25, 0, 0], [0.25, 0, 0]])))
         if hasattr(service, "_grasp_warnings") else None,
         "grasp-load trap warnings": (lambda: s._tick_warnings(s._quat, [(None, None)] * len(arms)))
         if hasattr(s, "_tick_warnings") else None,

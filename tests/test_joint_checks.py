@@ -232,6 +232,12 @@ def test_a_session_tick_quaternion_off_unit_norm_warns():
     tick = static_ticks(1, dt=0.005)[0]
     r = s.step(dict(tick, object_orientation=[0.0, 0.0, 0.0, 3.0]))
     assert any(w.startswith("object_orientation: quaternion of norm 3,") for w in r.warnings), r.warnings
+    spec = session_spec()
+    spec["arms"][0]["base"] = dict(spec["arms"][0]["base"], orientation=[2.0, 0.0, 0.0, 0.0])  # same rotation
+    s = Session(spec)
+    for tick in static_ticks(3, dt=0.005):
+        r = s.step(tick)
+        assert [w.split(":")[0] for w in r.warnings] == ["arms.0.base.orientation"], r.warnings
 
 
 # -- the Python API takes a dict -----------------------------------------------------------------
