@@ -4,7 +4,8 @@
    with its limits), compiled kernel and numpy path, each tick given the object rotation as a
    matrix (copied and checked: orthonormal, det +1) or None (identity: nothing to copy or check),
    interleaved tick by tick.
-2. ``Session.step`` at rest at the paper's pose (two iiwa14, a push on arm 1, wrist wrenches
+2. ``service.allocate_json`` on that request (the robot arms' kinematics and q check included).
+3. ``Session.step`` at rest at the paper's pose (two iiwa14, a push on arm 1, wrist wrenches
    given), and in the same run the checks it now makes per tick, each timed alone: the joints
    against their position limits (both arms), the grasp-distance warnings, the grasp-load trap's
    and the tick quaternion's warnings.
@@ -77,6 +78,14 @@ def allocate_rows(n: int) -> list[dict]:
     return rows
 
 
+def service_rows(n: int) -> list[dict]:
+    """``service.allocate_json`` on the validated robot-arm request (POST /v1/allocate's work after
+    parsing: kinematics, the q check, the allocation, the warnings, the JSON)."""
+    req = AllocationRequest.model_validate(json.loads(LIMITS.read_text()))
+    service.allocate_json(req)
+    return [{"what": "service.allocate_json", "median_us": _median_us(lambda: service.allocate_json(req), n)}]
+
+
 def _ticks(n: int, dt: float = 0.001) -> tuple[dict, list[dict]]:
     paper = json.loads(PAPER.read_text())
     spec = {"method": "qp", "solver": "daqp", "observer": {"gain": 50.0, "threshold": 0.5},
@@ -131,7 +140,7 @@ def main() -> None:
     for row in allocate_rows(args.ticks):
         print(f"{row['what']:<32} median {row['matrix_us']:8.2f} us with a rotation matrix, {row['none_us']:8.2f} us "
               f"with None; per-tick difference (median) {row['difference_us']:.2f} us")
-    for row in session_rows(args.ticks):
+    for row in service_rows(args.ticks) + session_rows(args.ticks):
         print(f"{row['what']:<32} median {row['median_us']:8.2f} us")
     print(f"load average {load()}")
 
