@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
+from operator import le
 
 import numpy as np
 import pinocchio as pin
@@ -139,12 +140,14 @@ class ArmKinematics:
         lo[continuous], hi[continuous] = -np.inf, np.inf
         self.position_limit = (lo, hi)
         # as Python floats: a handful of comparisons per tick are cheaper than ufuncs on 7 numbers
-        self._q_bounds = tuple(zip((lo - POSITION_TOL).tolist(), (hi + POSITION_TOL).tolist()))
+        self._q_lo, self._q_hi = (lo - POSITION_TOL).tolist(), (hi + POSITION_TOL).tolist()
 
     def joints_past_limits(self, q) -> list[int]:
         """Indices of the joints of q [rad or m] past their position limits (POSITION_TOL allowed)."""
         values = q.tolist() if isinstance(q, np.ndarray) else q
-        return [j for j, (x, (lo, hi)) in enumerate(zip(values, self._q_bounds)) if not lo <= x <= hi]
+        if all(map(le, self._q_lo, values)) and all(map(le, values, self._q_hi)):  # the usual case
+            return []
+        return [j for j, (x, lo, hi) in enumerate(zip(values, self._q_lo, self._q_hi)) if not lo <= x <= hi]
 
     def jacobian_bias_position(self, q, dq=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The hot path's part of ``state``: (J 6 x n, C order; b [N*m], n; grasp position [m], 3),

@@ -98,7 +98,7 @@ def _nonzero_quaternion(v: list[float]) -> UnitQuaternion:
 def quaternion_warning(field: str, q) -> str | None:
     """A warning when the quaternion at ``field`` was not of unit norm as given; None otherwise."""
     n = getattr(q, "given_norm", 1.0)
-    if abs(n - 1.0) <= QUATERNION_NORM_TOL:
+    if -QUATERNION_NORM_TOL <= n - 1.0 <= QUATERNION_NORM_TOL:
         return None
     return (f"{field}: quaternion of norm {n:.6g}, normalised before use; a rotation's quaternion has norm 1 "
             "(w, x, y, z): check that it is not a rotation vector, Euler angles or a scaled copy")

@@ -276,15 +276,14 @@ def run_allocator(request: AllocationRequest, alloc: Allocator, configs, args) -
 
 def _grasp_warnings(request: AllocationRequest, configs, grasps: np.ndarray) -> list[str]:
     """Robot-model arms whose grasp point (forward kinematics) is past max_grasp_distance from the COM."""
-    limit2 = request.max_grasp_distance ** 2
-    d2 = [x * x + y * y + z * z for x, y, z in grasps.tolist()]  # K numbers: builtins beat ufuncs
-    if max(d2) <= limit2:  # the usual case
-        return []
     limit = request.max_grasp_distance
-    return [f"{configs[i].name}: its grasp point (forward kinematics) is {math.sqrt(d2[i]):.3g} m from "
+    d = list(map(math.hypot, *grasps.T.tolist()))  # K numbers: builtins beat ufuncs
+    if max(d) <= limit:  # the usual case
+        return []
+    return [f"{configs[i].name}: its grasp point (forward kinematics) is {d[i]:.3g} m from "
             f"object_position, more than max_grasp_distance ({limit:g} m): the grasp should lie on the object; "
             "check the arm's base, tool and q (radians), and object_position"
-            for i, arm in enumerate(request.arms) if isinstance(arm, RobotArm) and d2[i] > limit2]
+            for i, arm in enumerate(request.arms) if isinstance(arm, RobotArm) and d[i] > limit]
 
 
 def quaternion_warnings(request) -> list[str]:
@@ -294,7 +293,7 @@ def quaternion_warnings(request) -> list[str]:
     for i, arm in enumerate(request.arms):
         for part in ("base", "tool"):
             pose = getattr(arm, part, None)
-            if pose is not None:
+            if pose is not None and quaternion_warning("", pose.orientation) is not None:  # rare: name it
                 found.append(quaternion_warning(f"arms.{i}.{part}.orientation", pose.orientation))
     return [w for w in found if w is not None]
 
