@@ -63,7 +63,9 @@ from .solvers import DEFAULT_SOLVER, make_backend
 
 METHODS = ("qp", "analytic")
 ALPHA_MODES = ("scalar", "per_axis")
-STATUSES = ("optimal", "infeasible", "solver_failed", "timeout")
+STATUSES = ("optimal", "limit_violated", "infeasible", "solver_failed", "timeout")
+#: An analytic answer (method 'analytic') that breaks a limit: its ``violations`` name each one.
+LIMIT_VIOLATED = "limit_violated"
 ALPHA_BAND = 1e-7  # stage 2 may give back at most this much alpha
 ACTIVE_TOL = 1e-6  # a row within this fraction of its limit is "active"
 #: stage 2's rows at alpha* get this much room (fraction of the limit): alpha* comes from an exact
@@ -103,7 +105,8 @@ class Allocation:
     """Result of one allocation. Wrenches are (force, torque) rows, world axes,
     at each grasp point; ``internal`` is in object axes.
 
-    status: optimal | infeasible | solver_failed | timeout.
+    status: optimal | limit_violated (analytic, a limit broken: see violations) | infeasible |
+      solver_failed | timeout.
     alpha: the compensation factor of the returned wrenches (a float, or (6,) per
       axis); None when infeasible (the wrenches are then the least-violation ones).
     wrenches: (K, 6) [N, N*m]. torques: per arm (n_i,) [N*m] or None.
@@ -214,6 +217,13 @@ def _ratio_test(A: np.ndarray, h: np.ndarray, x: np.ndarray) -> float:
     return alpha if alpha >= 0.0 else float(x[-1])
 
 
+def _analytic_status(out: "Allocation") -> "Allocation":
+    """An analytic answer past a limit is not 'optimal': 'limit_violated' (QP statuses stay)."""
+    if out.violations and out.method == "analytic" and out.status == "optimal":
+        out.status = LIMIT_VIOLATED
+    return out
+
+
 def _readonly(v: np.ndarray) -> np.ndarray:
     v.flags.writeable = False
     return v
@@ -236,6 +246,26 @@ def _finite_array(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
     if not np.isfinite(a).all():
         raise ValueError(f"{name}: contains NaN or infinity")
     return a
+
+
+#: object_rotation must be orthonormal to this (max |R R^T - I|) with det +1 (_fastpath.c: the same)
+ROTATION_TOL = 1e-6
+
+
+def _rotation(value) -> np.ndarray:
+    """``value`` as a (3, 3) rotation matrix (object to world), or ValueError saying what it is."""
+    r = _finite_array(value, "object_rotation", (3, 3))
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = r.tolist()  # 9 floats: builtins beat ufuncs
+    off = max(abs(a0 * a0 + a1 * a1 + a2 * a2 - 1.0), abs(b0 * b0 + b1 * b1 + b2 * b2 - 1.0),
+              abs(c0 * c0 + c1 * c1 + c2 * c2 - 1.0), abs(a0 * b0 + a1 * b1 + a2 * b2),
+              abs(a0 * c0 + a1 * c1 + a2 * c2), abs(b0 * c0 + b1 * c1 + b2 * c2))
+    if off > ROTATION_TOL:
+        raise ValueError(f"object_rotation: not a rotation matrix: R R^T differs from I by {off:.3g} (at most "
+                         f"{ROTATION_TOL:g}); give an orthonormal R (e.g. from a unit quaternion)")
+    det = a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
+    if not det > 0:
+        raise ValueError(f"object_rotation: determinant {det:.6g}: a reflection, not a rotation (det +1)")
+    return r
 
 
 class Allocator:
@@ -478,6 +508,7 @@ class Allocator:
             out = self._kernel.run(desired_wrench, grasps, disturbances, jacobians, biases,
                                    object_rotation, alpha, t0)
             if out is not None:
+                _analytic_status(out)
                 if self._specs:
                     rot = np.eye(3) if object_rotation is None else np.array(object_rotation, dtype=float)
                     dist = np.zeros((self.k, 6)) if disturbances is None else np.array(disturbances, dtype=float)
@@ -493,7 +524,7 @@ class Allocator:
         f_o = _finite_array(desired_wrench, "desired_wrench", (6,))
         r = _finite_array(grasps, "grasps", (k, 3))
         f_ext = np.zeros((k, 6)) if disturbances is None else _finite_array(disturbances, "disturbances", (k, 6))
-        rot = np.eye(3) if object_rotation is None else _finite_array(object_rotation, "object_rotation", (3, 3))
+        rot = np.eye(3) if object_rotation is None else _rotation(object_rotation)
         jacs, bs = self._joint_models(jacobians, biases)
         return Tick(f_o, r, f_ext, rot, jacs, bs)
 
@@ -775,7 +806,7 @@ class Allocator:
         if pb.grip_conflicts:
             return self._grip_infeasible(pb)
         if self.method == "analytic":
-            return self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0)
+            return _analytic_status(self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0))
         if pb.fixed_excess:
             return self._infeasible(pb, 0)
         ny, iterations = self.ny, 0
@@ -934,4 +965,5 @@ class Allocator:
         return active, violations, max_ratio
 
 
-__all__ = ["Allocator", "ArmConfig", "Allocation", "AllocationProblem", "METHODS", "ALPHA_MODES", "STATUSES"]
+__all__ = ["Allocator", "ArmConfig", "Allocation", "AllocationProblem", "METHODS", "ALPHA_MODES", "STATUSES",
+           "LIMIT_VIOLATED"]

@@ -8,6 +8,7 @@ concurrent threads never share one.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections import OrderedDict
 
@@ -20,7 +21,7 @@ from .grasp import rotation_from_quaternion
 from .library import UnknownRobot, describe
 from .robot import ArmKinematics, pose_matrix
 from .schema import (AllocationRequest, AllocationResponse, AlphaPair, ArmDifference, CompareResponse, Comparison,
-                     JacobianArm, Norms, NormsPair, ResultWrench, RobotArm, Wrench, WrenchPair)
+                     JacobianArm, Norms, NormsPair, ResultWrench, RobotArm, Wrench, WrenchPair, quaternion_warning)
 
 _CACHE_SIZE = 64
 _log = logging.getLogger("allocator.service")
@@ -77,7 +78,26 @@ def _kinematics(arm, i: int = 0, looked_up: dict | None = None) -> ArmKinematics
             if v is not None and len(v) != n:
                 raise RequestError(f"arms.{i}.{f}", f"{desc.name} has {n} joints; '{f}' needs {n} entries "
                                    f"(got {len(v)})")
+    past = kin.joints_past_limits(arm.q)
+    if past:
+        raise RequestError(f"arms.{i}.q", joint_limit_message(kin, arm.q, past, arm.name or f"arm{i + 1}"))
     return kin
+
+
+def joint_limit_message(kin: ArmKinematics, q, past: list[int], arm: str) -> str:
+    """What is wrong with q (``past``: kin.joints_past_limits(q)): the arm, each joint and its limits,
+    and a hint when q looks like degrees."""
+    lo, hi = kin.position_limit
+    parts = []
+    for j in past:
+        unit = "m" if kin.prismatic[j] else "rad"
+        parts.append(f"q[{j}] = {float(q[j]):.6g} {unit} is outside the position limits [{lo[j]:.6g}, "
+                     f"{hi[j]:.6g}] {unit} of joint {kin.joint_names[j]!r}")
+    msg = f"{arm} ({kin.robot}): " + "; ".join(parts)
+    angles = [float(x) for x, p in zip(q, kin.prismatic) if not p]
+    if angles and max(abs(a) for a in angles) > 2 * np.pi and all(abs(a - round(a)) < 1e-9 for a in angles):
+        msg += " (degrees? q is in radians: multiply degrees by pi/180)"
+    return msg
 
 
 def _wrench_vec(w: Wrench | None) -> np.ndarray:
@@ -101,6 +121,7 @@ def resolve(request: AllocationRequest):
 
     Arm names are made unique: a name that repeats an earlier arm's (given or default) becomes
     '<name>#<position>' (1-based), so limit names and results stay unambiguous."""
+    request = validated(request)
     names, configs, grasps, jacobians, biases, disturbances = [], [], [], [], [], []
     robots = {}  # robot name -> description, for this request
     obj_pos = None if request.object_position is None else np.array(request.object_position)
@@ -179,8 +200,20 @@ def allocator_for(request: AllocationRequest, configs, method: str | None = None
 NATIVE_TIME_LIMIT = frozenset({"daqp", "osqp", "clarabel", "casadi"})
 
 
-def allocate(request: AllocationRequest, method: str | None = None) -> AllocationResponse:
-    """Solve one request (``method`` overrides the request's, for comparisons).
+def validated(request, model: type = AllocationRequest, endpoint: str = "POST /v1/allocate"):
+    """``request`` as a ``model``: an instance as it is, a dict validated as the body of ``endpoint``
+    (pydantic's ValidationError names each bad field); TypeError for anything else."""
+    if isinstance(request, model):
+        return request
+    if isinstance(request, dict):
+        return model.model_validate(request)
+    raise TypeError(f"request: {type(request).__name__}; pass an {model.__module__}.{model.__name__} or a dict "
+                    f"of its fields (the JSON body of {endpoint}, as json.load gives it)")
+
+
+def allocate(request: AllocationRequest | dict, method: str | None = None) -> AllocationResponse:
+    """Solve one request (``method`` overrides the request's, for comparisons). A dict is validated
+    as POST /v1/allocate validates its body.
 
     ``time_limit_ms`` (QP only) bounds the allocator's time for the request,
     diagnosis included (``Allocator``'s time_limit_s): past it the status is
@@ -191,14 +224,15 @@ def allocate(request: AllocationRequest, method: str | None = None) -> Allocatio
     return to_response(*solve(request, method))
 
 
-def allocate_json(request: AllocationRequest, method: str | None = None) -> bytes:
+def allocate_json(request: AllocationRequest | dict, method: str | None = None) -> bytes:
     """``allocate`` straight to JSON bytes (the HTTP hot path): the same document as
     ``allocate(...).model_dump_json()``, built from plain lists and written by orjson."""
     return orjson.dumps(response_dict(*solve(request, method)))
 
 
-def solve(request: AllocationRequest, method: str | None = None):
+def solve(request: AllocationRequest | dict, method: str | None = None):
     """(core Allocation, arm configs, grasps) for one request; see ``allocate``."""
+    request = validated(request)
     return solve_resolved(request, *resolve(request), method=method)
 
 
@@ -209,7 +243,9 @@ def solve_resolved(request: AllocationRequest, configs, grasps, jacobians, biase
     alloc = allocator_for(request, configs, method)
     args = (_wrench_vec(request.desired_wrench), grasps, disturbances, jacobians, biases,
             rotation_from_quaternion(request.object_orientation))
-    return run_allocator(request, alloc, configs, args), configs, grasps
+    result = run_allocator(request, alloc, configs, args)
+    result.warnings += quaternion_warnings(request)
+    return result, configs, grasps
 
 
 def run_allocator(request: AllocationRequest, alloc: Allocator, configs, args) -> Allocation:
@@ -231,10 +267,35 @@ def run_allocator(request: AllocationRequest, alloc: Allocator, configs, args) -
         if arm.name is not None and config.name != arm.name:
             result.warnings.append(f"arms.{i}.name: {arm.name!r} repeats an earlier arm's name; this arm is "
                                    f"{config.name!r} in the results and limit names")
+    result.warnings += _grasp_warnings(request, configs, args[1])
     if not _finite(result):
         raise RequestError("(request)", "the allocation is not finite for these numbers (an ill-conditioned "
                            "grasp or Jacobian); check the scales of grasps, Jacobians and share weights")
     return result
+
+
+def _grasp_warnings(request: AllocationRequest, configs, grasps: np.ndarray) -> list[str]:
+    """Robot-model arms whose grasp point (forward kinematics) is past max_grasp_distance from the COM."""
+    limit = request.max_grasp_distance
+    d = list(map(math.hypot, *grasps.T.tolist()))  # K numbers: builtins beat ufuncs
+    if max(d) <= limit:  # the usual case
+        return []
+    return [f"{configs[i].name}: its grasp point (forward kinematics) is {d[i]:.3g} m from "
+            f"object_position, more than max_grasp_distance ({limit:g} m): the grasp should lie on the object; "
+            "check the arm's base, tool and q (radians), and object_position"
+            for i, arm in enumerate(request.arms) if isinstance(arm, RobotArm) and d[i] > limit]
+
+
+def quaternion_warnings(request) -> list[str]:
+    """Each quaternion of ``request`` (an AllocationRequest, or a session's SessionOpen: its arms' base
+    and tool poses) that was given with a norm other than 1."""
+    found = [quaternion_warning("object_orientation", getattr(request, "object_orientation", None))]
+    for i, arm in enumerate(request.arms):
+        for part in ("base", "tool"):
+            pose = getattr(arm, part, None)
+            if pose is not None and quaternion_warning("", pose.orientation) is not None:  # rare: name it
+                found.append(quaternion_warning(f"arms.{i}.{part}.orientation", pose.orientation))
+    return [w for w in found if w is not None]
 
 
 def _fallback(request: AllocationRequest, configs, args, status: str) -> Allocation:
@@ -300,9 +361,11 @@ def _norms(w: ResultWrench) -> Norms:
     return Norms(force=float(np.linalg.norm(w.force)), torque=float(np.linalg.norm(w.torque)))
 
 
-def compare(request: AllocationRequest) -> CompareResponse:
+def compare(request: AllocationRequest | dict) -> CompareResponse:
     """The analytic allocation (alpha from the request, default 1) and the QP on the same request,
-    with what differs: the limits the analytic one violates, alpha, per-arm wrenches, residuals."""
+    with what differs: the limits the analytic one violates, alpha, per-arm wrenches, residuals.
+    A dict is validated as POST /v1/compare validates its body."""
+    request = validated(request, endpoint="POST /v1/compare")
     analytic = allocate(request, method="analytic")
     qp = allocate(request, method="qp")
     diffs = []
