@@ -71,8 +71,17 @@ def derated_iiwa() -> dict:
     return req
 
 
+def partial_limits_request() -> dict:
+    """three_arm_request with null torque_limit entries (public API) on joints 0, 2 and 5 of every arm:
+    the limited joints are no prefix and their biases differ, so each row needs its own joint's bias."""
+    req = three_arm_request(3)
+    for arm in req["arms"]:
+        arm["torque_limit"] = [None if j in (0, 2, 5) else 0.45 * v for j, v in enumerate(arm["torque_limit"])]
+    return req
+
+
 CASES = {"iiwa_limits": (IIWA_LIMITS, 0), "three_arms": (three_arm_request(3), 0),
-         "iiwa_derated": (derated_iiwa(), "arm1")}
+         "iiwa_derated": (derated_iiwa(), "arm1"), "partial_limits": (partial_limits_request(), 0)}
 
 
 # -- the independent reference ------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from allocator import Allocator, ArmConfig
 from allocator.limits import Limit, LimitRows, Tick
 
 from .problems import random_problem
-from .reference import G_of, analytic, full_constraints, weighted_pinv
+from .reference import G_of, analytic, full_constraints, reference_alpha, reference_wrenches, weighted_pinv
 
 
 class ForceBox(Limit):
@@ -357,3 +357,51 @@ def test_grip_press_and_object_rows_of_a_kind_defined_here():
         assert -(res.wrenches[1, :3] + dist[1, :3]) @ x >= minimum - 1e-7
         checked += 1
     assert checked == 12
+
+
+def _partial_limits(seed):
+    """A tight random problem whose arms limit some joints only (None for the others, the public
+    API's null entries), never only the first ones, so each limited joint needs its own bias."""
+    p = random_problem(700 + seed, 2 + seed % 2, n_comp=1 + seed % 2, tight=True)
+    rng = np.random.default_rng(seed)
+    limited = []
+    for i, lim in enumerate(p["tau_max"]):
+        keep = rng.random(7) < 0.6
+        keep[1 + int(np.argmax(np.abs(p["J"][i].T @ np.ones(6))[1:]))] = True
+        keep[0] = False  # joint 0 free: the limited joints are never a prefix
+        p["tau_max"][i] = [float(v) if k else None for v, k in zip(lim, keep)]
+        limited.append(np.flatnonzero(keep))
+    return p, limited
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
+def test_torque_limits_on_some_joints_match_the_independent_lp(compiled):
+    """Null entries in torque_limit: alpha*, the wrenches and max_limit_ratio against the full-variable
+    HiGHS LP / QP of tests/reference.py and |J^T F + b| / limit over the limited joints, by hand."""
+    checked = binding = 0
+    for seed in range(12):
+        p, limited = _partial_limits(seed)
+        ref = reference_alpha(p)
+        alloc = Allocator(_arms(p), solver="daqp")
+        if not compiled:
+            alloc._kernel = None  # the numpy path: Allocator.solve(Allocator.build(...))
+        elif alloc._kernel is None:
+            pytest.skip("the compiled kernel is not built")
+        res = alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        if ref is None:
+            assert res.status == "infeasible", seed
+            continue
+        assert res.status == "optimal", seed
+        assert abs(res.alpha - ref) <= 1e-6, (seed, res.alpha, ref)
+        f_ref = reference_wrenches(p, res.alpha)
+        np.testing.assert_allclose(res.wrenches.ravel(), f_ref, atol=1e-5 * max(1, np.abs(f_ref).max()))
+        ratio = 0.0
+        for i, joints in enumerate(limited):
+            tau = p["J"][i].T @ f_ref[6 * i : 6 * i + 6] + p["b"][i]
+            np.testing.assert_allclose(res.torques[i], tau, atol=1e-5 * max(1, np.abs(tau).max()))
+            bound = np.array(p["tau_max"][i], dtype=float)[joints]
+            ratio = max(ratio, float(np.max(np.abs(tau[joints]) / bound)))
+        assert abs(res.max_limit_ratio - ratio) <= 1e-5, (seed, res.max_limit_ratio, ratio)
+        binding += ref < 1 - 1e-6
+        checked += 1
+    assert checked >= 8 and binding >= 4, (checked, binding)
