@@ -386,7 +386,7 @@ def test_torque_limits_on_some_joints_match_the_independent_lp(compiled):
         if not compiled:
             alloc._kernel = None  # the numpy path: Allocator.solve(Allocator.build(...))
         elif alloc._kernel is None:
-            pytest.skip("the compiled kernel is not built")
+            pytest.skip("COOPLOAD_NO_KERNEL, or no C compiler built the extension: the numpy path runs alone")
         res = alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
         if ref is None:
             assert res.status == "infeasible", seed
