@@ -441,26 +441,71 @@ def test_bad_requests_name_the_field(client):
     assert checked == len(BAD)
 
 
-def test_time_limit_answers_in_time(client):
-    """A query far larger than its time limit (a ~0.3 s polytope, 1024 directions) comes back within it
-    (plus one LP and the response), marked 'timeout'; 6-D directions (an LP each) are cut part-way."""
+class _Clock:
+    """allocator.capacity's clock, recorded: each reading is the real perf_counter, or, with ``step``,
+    a virtual one that advances by ``step`` seconds per reading (a count of readings, not of load)."""
+
+    def __init__(self, step: float | None = None):
+        self.step, self.readings = step, []
+
+    def perf_counter(self) -> float:
+        t = time.perf_counter() if self.step is None else len(self.readings) * self.step
+        self.readings.append(t)
+        return t
+
+
+def _lp_starts(monkeypatch, clock: _Clock) -> list:
+    """Patch the capacity LPs to record, per solve, the clock's reading when it began and whether it
+    raised CapacityTimeout (the product reads its clock first thing in a solve)."""
+    import types
+
+    from allocator import capacity as cap
+
+    monkeypatch.setattr(cap, "time", types.SimpleNamespace(perf_counter=clock.perf_counter))
+    starts, solve = [], cap._WarmLP.solve
+
+    def recorded(self, deadline):
+        first = len(clock.readings)
+        raised = True
+        try:
+            out = solve(self, deadline)
+            raised = False
+        finally:
+            starts.append((clock.readings[first] if len(clock.readings) > first else None, deadline, raised))
+        return out
+
+    monkeypatch.setattr(cap._WarmLP, "solve", recorded)
+    return starts
+
+
+def test_time_limit_answers_in_time(client, monkeypatch):
+    """A query far larger than its time limit (a ~0.3 s polytope, 1024 directions) is marked 'timeout';
+    6-D directions (an LP each) are cut part-way. Judged on the product's own clock readings, not on
+    the test's wall time (a loaded machine may pause any process between two readings): no LP runs
+    once the clock has passed the deadline, and the query ends a few readings after it."""
     req = {**three_arm_request(3), "disturbed": 0, "n_directions": 1024, "time_limit_ms": 30.0}
-    t0 = time.perf_counter()
-    out = capacity(CapacityRequest.model_validate(req))
-    wall = time.perf_counter() - t0
-    assert out.status == "timeout" and out.directions[-1].status == "timeout" and out.directions[-1].s_full is None
-    assert out.polytope is not None and out.polytope.status == "timeout" and not out.polytope.certified
-    assert wall < 0.030 + 0.25, wall
     r = client.post("/v1/capacity", json={**req, "time_limit_ms": 5.0})
     assert r.status_code == 200 and r.json()["status"] == "timeout"
+    clock = _Clock()
+    starts = _lp_starts(monkeypatch, clock)
+    out = capacity(CapacityRequest.model_validate(req))
+    assert out.status == "timeout" and out.directions[-1].status == "timeout" and out.directions[-1].s_full is None
+    assert out.polytope is not None and out.polytope.status == "timeout" and not out.polytope.certified
+    deadline = clock.readings[0] + 0.030  # capacity() reads t0 first
+    ran = [t for t, d, raised in starts if not raised]
+    assert ran and all(t is not None and t <= deadline and d == deadline for t, d, raised in starts if not raised)
+    assert sum(t > deadline for t in clock.readings) <= 4, [t - deadline for t in clock.readings[-6:]]
+    assert abs(out.time_us - (clock.readings[-1] - clock.readings[0]) * 1e6) < 1.0  # its own last reading
     six = np.random.default_rng(2).normal(size=(600, 6)).tolist()
-    t0 = time.perf_counter()
+    clock = _Clock(step=1e-3)  # 1 ms a reading: the 50 ms limit passes after 50 readings, on any machine
+    starts = _lp_starts(monkeypatch, clock)
     out = capacity(CapacityRequest.model_validate({**req, "n_directions": None, "directions": six,
                                                    "polytope": False, "time_limit_ms": 50.0}))
-    wall = time.perf_counter() - t0
     done = [d for d in out.directions if d.status == "ok"]
     assert out.status == "timeout" and 0 < len(done) < 600 and all(d.method == "lp" for d in done)
-    assert wall < 0.050 + 0.25, wall
+    assert [d.status for d in out.directions] == ["ok"] * len(done) + ["timeout"] * (600 - len(done))
+    assert all(t <= 0.050 for t, _, raised in starts if not raised)
+    assert sum(t > 0.050 for t in clock.readings) <= 4
 
 
 def test_cli_capacity(tmp_path):

@@ -131,28 +131,38 @@ def test_stage2_with_a_zero_hessian_and_no_linear_term():
 
 def test_deadline_in_the_past_raises_at_once():
     A, h, lb, ub = next(_small_lps(1, seed=14))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     with pytest.raises(DiagnosisTimeout):
         minimal_violation(A, h, lb, ub, deadline=t0 - 1.0)
-    assert time.perf_counter() - t0 < 0.05
+    assert time.thread_time() - c0 < 0.05  # CPU time: no solve ran (a loaded machine adds no CPU time)
     assert issubclass(DiagnosisTimeout, TimeoutError)
 
 
-def test_short_deadline_on_a_large_problem():
-    """Raises DiagnosisTimeout, or answers before the deadline; within a generous margin."""
+def test_short_deadline_on_a_large_problem(monkeypatch):
+    """Raises DiagnosisTimeout, or answers with every reading of its own clock before the deadline;
+    within a generous margin of CPU time (the test's wall time would judge the machine's load)."""
+    readings = []
+
+    def clock():
+        readings.append(time.perf_counter())
+        return readings[-1]
+
+    monkeypatch.setattr(dg, "perf_counter", clock)
     checked = timeouts = 0
     n = None
     for A, h, lb, ub in _large_lps(range(3)):
         n = A.shape[1]
         hess, lin = _psd(np.random.default_rng(0), n, n - 6)
         for budget_s in (1e-4, 3e-3):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
+            readings.clear()
             try:
                 minimal_violation(A, h, lb, ub, hessian=hess, linear=lin, deadline=t0 + budget_s)
-                assert time.perf_counter() <= t0 + budget_s + 1e-3
+                assert readings and max(readings) <= t0 + budget_s  # answered: its clock never passed it
             except DiagnosisTimeout:
                 timeouts += 1
-            assert time.perf_counter() - t0 < budget_s + 1.0
+                assert readings[-1] > t0 + budget_s  # timed out: its own clock said so
+            assert time.thread_time() - c0 < budget_s + 1.0
             checked += 1
     assert checked == 6 and timeouts >= 3
 

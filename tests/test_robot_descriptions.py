@@ -193,9 +193,9 @@ def _body(**over):
 def test_every_hostile_description_gets_422_naming_the_field(client):
     checked = 0
     for case, over, field, word in HOSTILE:
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU time of the process (the app runs in a thread of it), not wall time
         r = client.post("/v1/robots", json=_body(**over))
-        elapsed = time.perf_counter() - t0
+        elapsed = time.process_time() - t0
         assert r.status_code == 422, (case, r.status_code, r.text[:300])
         detail = r.json()["detail"]
         assert detail[0]["field"] == field, (case, detail)

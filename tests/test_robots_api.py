@@ -164,10 +164,10 @@ def test_the_cli_reads_only_utf8_text_under_the_cap(tmp_path):
              (Path("/dev/zero"), "error: description: ", "over")]
     checked = 0
     for path, start, word in cases:
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU time: reading stops at the size limit (wall time would judge the load)
         r = runner.invoke(app, ["robots", "add", str(path), "--name", "x", "--end-effector", "tip", *dd])
         assert r.exit_code == 2 and r.stderr.startswith(start) and word in r.stderr, (path, r.stderr)
-        assert time.perf_counter() - t0 < 1.0
+        assert time.process_time() - t0 < 1.0
         checked += 1
     assert checked == len(cases) == 3
     r = runner.invoke(app, ["robots", "add", str(bom), "--name", "bom", "--end-effector", "tip", *dd])

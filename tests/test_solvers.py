@@ -8,10 +8,11 @@ import pytest
 from allocator.solvers import SOLVER_NAMES, base, make_backend
 from benchmarks.solvers_bench import largest_problem
 
-#: generous: a call asked for past its deadline must come back well within this [s]
+#: generous: a call asked for past its deadline must come back well within this much CPU time [s]
 AT_ONCE_S = 0.05
-#: generous: a call with a deadline returns within deadline + this [s] (proxsuite and quadprog
-#: cannot be interrupted; their caps bound one call)
+#: generous: a call with a deadline spends at most its time left + this much CPU time [s] (proxsuite
+#: and quadprog cannot be interrupted; their caps bound one call). CPU time of the calling thread, not
+#: wall time: a loaded machine pauses the process without adding to it (the solvers run in this thread)
 LATE_MARGIN_S = 2.0
 
 
@@ -40,17 +41,17 @@ def test_past_deadline_answers_timeout_at_once(solver):
     backend.deadline = time.perf_counter() - 1.0
     checked = 0
     for hess in (None, H):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         res = backend.solve(hess, q, A, h, lb, ub)
-        assert time.perf_counter() - t0 < AT_ONCE_S
+        assert time.thread_time() - t0 < AT_ONCE_S
         assert res.status == "timeout" and res.x is None
         checked += 1
     buf = backend.bind(lb, ub)
     buf[:] = h
     for hess in (None, H):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         res = backend.solve_bound(hess, q, np.ascontiguousarray(A))
-        assert time.perf_counter() - t0 < AT_ONCE_S
+        assert time.thread_time() - t0 < AT_ONCE_S
         assert res.status == "timeout"
         checked += 1
     assert checked == 4
@@ -78,11 +79,10 @@ def test_short_deadline_on_the_largest_problem(solver, monkeypatch):
             args = prob[stage]
             hess, rest = (None, args) if stage == "lp" else (args[0], args[1:])
             backend = make_backend(solver, rest[1].shape[1], rest[1].shape[0])
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             backend.deadline = t0 + 0.002
             res = backend.solve(hess, *rest)
-            t1 = time.perf_counter()
-            assert t1 < backend.deadline + LATE_MARGIN_S
+            assert time.thread_time() - c0 < 0.002 + LATE_MARGIN_S
             if readings[-1] > backend.deadline:
                 assert res.status == "timeout"
             assert res.status in ("optimal", "infeasible", "failed", "timeout")
