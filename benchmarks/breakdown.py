@@ -6,8 +6,10 @@ little as possible): the compiled assembly (input checks, G, G^W, N(alpha), the
 limits' rows and the scaled QP rows; of it, the limits' own ``compute_rows`` in
 Python), the backend call and inside it the solver library's own call (raw), the
 compiled finish (ratio test, residual check, torques, internal wrenches, limit
-report, the Allocation), and the whole ``allocate``. What is left is the
-Python around them. share_k3 is left out: its ticks need stage 2 as well, where
+report, the Allocation), and the whole ``allocate``. The last column is not
+measured: it is ``allocate`` minus the three pieces, each timed alone, so it holds
+the Python around them plus any difference between timing pieces alone and
+together, and can come out negative. share_k3 is left out: its ticks need stage 2 as well, where
 the same pieces run twice.
 """
 
@@ -102,13 +104,13 @@ def table(rows: list[dict]) -> list[str]:
     if not rows:
         return []
     out = ["| regime | rows × vars | allocate | compiled assembly (limits' rows) | backend call (raw solver) | "
-           "compiled finish | Python around them |", "|---|---|---|---|---|---|---|"]
+           "compiled finish | remainder: allocate − the three (not timed) |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         limits = f" ({r['limit_rows_us']:.2f})" if "limit_rows_us" in r else ""  # older results lack it
         out.append(f"| {r['regime']} | {r['rows']} × {r['variables']} | {r['total_us']:.2f} | "
                    f"{r['assemble_us']:.2f}{limits} | "
                    f"{r['backend_call_us']:.2f} ({r['raw_solver_us']:.2f}) | "
-                   f"{r['finish_us']:.2f} | {max(r['python_us'], 0.0):.2f} |")
+                   f"{r['finish_us']:.2f} | {r['python_us']:.2f} |")
     return out
 
 

@@ -35,6 +35,34 @@ def _us(v):
     return "–" if v is None else format(v, ".1f" if v < 100 else ".0f")
 
 
+def api_rows(run: dict) -> list[str]:
+    """One run of ``measure_api``: its sequential latency, then its concurrent throughput run."""
+    lat, thr = run["latency"], run["throughput"]
+    rows = [f"| sequential ({lat.get('client', 'one keep-alive connection')}) | 1 | {lat.get('server_workers', 1)} | "
+            f"{lat['p50_ms']:.2f} / {lat['p99_ms']:.2f} | – |"]
+    under = (f"{thr['p50_ms']:.2f} / {thr['p99_ms']:.2f}" if thr.get("p50_ms") is not None else "–")
+    rows.append(f"| concurrent ({thr['tool']}, {thr['seconds']:.0f} s) | {thr['clients']} | {thr['server_workers']} | "
+                f"{under} | {thr['req_per_s']:.0f} |")
+    return rows
+
+
+def stream_part(name: str) -> str:
+    """What ``benchmarks/stream_bench.py`` times in a part, by its name."""
+    if name == "in_process":
+        return "`Session.step` in process, unpaced, no network"
+    if name == "http_per_tick":
+        return "POST /v1/allocate of sampled ticks' equivalent requests, sequential, unpaced"
+    how = "msgpack" if "msgpack" in name else "JSON"
+    extra = ", both sides busy-poll" if name.endswith("_spin") else ", uvicorn's ASGI WebSocket" if "asgi" in name else ""
+    return f"WebSocket round trip at the client, paced at 1 kHz, {how} frames{extra}"
+
+
+def _raw(v):
+    """The raw solver time: 0 means the native clock saw no call (infeasible: the numpy path's LP and
+    the diagnosis, which it does not wrap), so no figure."""
+    return "–" if not v else _us(v)
+
+
 def block(results: Path, rel: str = "results") -> str:
     out = [START, "## Benchmarks", "",
            "```bash",
@@ -61,9 +89,14 @@ def block(results: Path, rel: str = "results") -> str:
         regimes = [g for g in REGIMES if any(r["regime"] == g for r in rows)]
         by = {(r["solver"], r["regime"]): r for r in rows}
         paths = list(dict.fromkeys(r["solver"] for r in rows))
-        out += [f"### Solvers ({_machine(s)}; {s['family']['size']} problems, {s['repeats']} ticks each)", "",
+        out += [f"### Solvers ({_machine(s)}; {s['family']['size']} problems, {s['repeats']} identical ticks each)",
+                "",
+                f"Each problem is solved {s['repeats']} times in a row on the same numbers (the first tick pays "
+                "the setup): a control loop holding still, the best case for the warm-started backends "
+                "(`benchmarks/solvers_bench.py`).", "",
                 "Median / p99 hot-path time in µs (`Allocator.allocate`: build, solve, checks, report), "
-                "then the raw solver calls' median, and success. Full tables: "
+                "then the raw solver calls' median (analytic: the cached closed-form numpy; – where no "
+                "solver call was clocked), and success. Full tables: "
                 f"[`{rel}/solvers.md`]({rel}/solvers.md).", "",
                 "| solver | " + " | ".join(regimes) + " |", "|---|" + "---|" * len(regimes)]
         for p in paths:
@@ -71,7 +104,7 @@ def block(results: Path, rel: str = "results") -> str:
             for g in regimes:
                 r = by.get((p, g))
                 cells.append("–" if r is None else
-                             f"{_us(r['median_us'])} / {_us(r['p99_us'])} (raw {_us(r['raw_median_us'])}) "
+                             f"{_us(r['median_us'])} / {_us(r['p99_us'])} (raw {_raw(r['raw_median_us'])}) "
                              f"{100 * r['success_rate']:.0f}%")
             out.append(f"| {p} | " + " | ".join(cells) + " |")
         t = s.get("targets", {})
@@ -110,26 +143,37 @@ def block(results: Path, rel: str = "results") -> str:
                 f"[`{rel}/compare.md`]({rel}/compare.md).", "", f"![QP vs analytic]({rel}/compare.png)", ""]
     a = _load(results / "api.json")
     if a:
-        out += [f"### HTTP service ({_machine(a)})", "", "| clients | latency p50 / p99 [ms] | throughput [req/s] |",
-                "|---|---|---|"]
+        out += [f"### HTTP service ({_machine(a)})", "",
+                "| measurement | clients | server workers | round trip p50 / p99 [ms] | throughput [req/s] |",
+                "|---|---|---|---|---|"]
         for run in a["runs"]:
-            out.append(f"| {run['throughput']['clients']} | {run['latency']['p50_ms']:.2f} / "
-                       f"{run['latency']['p99_ms']:.2f} | {run['throughput']['req_per_s']:.0f} |")
-        out += ["", f"![api]({rel}/api.png)", ""]
+            out += api_rows(run)
+        out += ["", "Sequential: one client's requests one after another (one request at a time: no other "
+                "client's load); concurrent: that many keep-alive clients at once for the run's seconds, the round trip "
+                "under that load. `benchmarks/api_latency.py`; details: "
+                f"[`{rel}/api.md`]({rel}/api.md).", "", f"![api]({rel}/api.png)", ""]
     m = _load(results / "sim.json")
     if m:
-        out += [f"### Simulation ({_machine(m)})", "", "| run | real-time factor | µs per tick |", "|---|---|---|"]
+        out += [f"### Simulation ({_machine(m)})", "",
+                "The whole tick of the loop (MuJoCo step, both arms' dynamics, controller, `Allocator.allocate`, "
+                "weld probe, recording), scene setup not timed; best of the runs (`sim/bench.py`).", "",
+                "| scenario / run | simulated [s] | runs | real-time factor (best) | µs per tick |",
+                "|---|---|---|---|---|"]
         for run in m["runs"]:
-            out.append(f"| {run['run']} | {run['real_time_factor']:.1f}× | {run['us_per_tick']:.1f} |")
+            out.append(f"| {run.get('scenario', 'paper')} / {run['run']} | {run['sim_time_s']:.0f} | "
+                       f"{len(run.get('wall_times_s') or [1])} | {run['real_time_factor']:.1f}× | "
+                       f"{run['us_per_tick']:.1f} |")
         out += ["", f"![sim]({rel}/sim.png)", ""]
     st = _load(results / "stream.json")
     if st:
-        out += [f"### Streaming sessions at 1 kHz ({_machine(st)}; {st['duration_s']:g} s, {st['arms']})", "",
-                "| part | p50 / p99 / p99.9 [µs] | over 1 ms | load average (before → after) |", "|---|---|---|---|"]
+        out += [f"### Streaming sessions ({_machine(st)}; {st['duration_s']:g} s, {st['arms']})", "",
+                "| part | what is timed | ticks | p50 / p99 / p99.9 [µs] | over 1 ms | load average (before → after) |",
+                "|---|---|---|---|---|---|"]
         for name, p in st["parts"].items():
             la = p.get("load_average", [[], []])
-            out.append(f"| {name} | {p['p50_us']:.0f} / {p['p99_us']:.0f} / {p['p99_9_us']:.0f} | "
-                       f"{p['over_1ms']} ({100 * p['over_1ms_fraction']:.2f} %) | {la[0]} → {la[1]} |")
+            out.append(f"| {name} | {stream_part(name)} | {p['n']} | {p['p50_us']:.0f} / {p['p99_us']:.0f} / "
+                       f"{p['p99_9_us']:.0f} | {p['over_1ms']} ({100 * p['over_1ms_fraction']:.2f} %) | "
+                       f"{la[0]} → {la[1]} |")
         out += ["", f"![stream]({rel}/stream.png)", ""]
     out.append(END)
     return "\n".join(out)

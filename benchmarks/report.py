@@ -96,7 +96,9 @@ def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
         f"Machine: {_machine_line(meta)}.",
         "",
         f"Family: {fam['size']} problems ({fam['per_regime']} per regime, seed {fam['seed']}), "
-        f"{meta['repeats']} consecutive ticks each (the first pays the solver setup). Times in µs, "
+        f"{meta['repeats']} consecutive identical ticks each (the same numbers every tick: a control loop "
+        "holding still, the best case for warm-started backends; the first tick pays the solver setup). "
+        "Times in µs, "
         "hot = the whole `Allocator.allocate` call (build, solve, checks, report); raw = the solver "
         "library's own calls inside it, on the same matrices. Success: alpha within 1e-6 of the "
         "HiGHS reference (per axis: the sum of alpha) and every equality/limit residual within 1e-6, "
@@ -160,7 +162,9 @@ def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
 
         out += [f"## Where the hot path's time goes ({breakdown[0]['solver']}, µs, best of 5 batches)", "",
                 "Each piece timed on its own on the regime's first problem (benchmarks/breakdown.py); "
-                "the last column is what is left of `allocate` around them.", "", *table(breakdown), ""]
+                "the last column is not a measurement: `allocate` minus the three pieces timed alone "
+                "(the Python around them, plus the difference between timing alone and together).", "",
+                *table(breakdown), ""]
     out += ["## Notes", ""]
     for s in paths:
         if s in NOTES:
@@ -281,15 +285,18 @@ def compare_plot(detail, path: Path) -> None:
 def api_markdown(res: dict, meta: dict) -> str:
     out = ["# HTTP service", "", f"Machine: {_machine_line(meta)}.", "",
            f"Request: {res.get('request', '?')}.", "",
-           "| clients | server workers | latency p50 [ms] | latency p99 [ms] | throughput [req/s] | "
-           "throughput p50 / p99 [ms] | errors | tool |", "|---|---|---|---|---|---|---|---|"]
+           "| sequential latency p50 / p99 [ms] (1 client, workers) | concurrent clients | server workers | "
+           "throughput [req/s] | round trip under that load p50 / p99 [ms] | errors | tool |",
+           "|---|---|---|---|---|---|---|"]
     for run in res["runs"]:
         lat, thr = run["latency"], run["throughput"]
-        out.append(f"| {thr['clients']} | {thr['server_workers']} | {lat['p50_ms']:.3f} | {lat['p99_ms']:.3f} | "
-                   f"{thr['req_per_s']:.0f} | {thr['p50_ms']:.2f} / {thr['p99_ms']:.2f} | "
+        under = "–" if thr.get("p50_ms") is None else f"{thr['p50_ms']:.2f} / {thr['p99_ms']:.2f}"
+        out.append(f"| {lat['p50_ms']:.3f} / {lat['p99_ms']:.3f} (1, {lat.get('server_workers', 1)}) | "
+                   f"{thr['clients']} | {thr['server_workers']} | {thr['req_per_s']:.0f} | {under} | "
                    f"{thr['errors'] + lat.get('errors', 0)} | {thr['tool']} |")
-    out += ["", "Latency: one keep-alive client, sequential requests (benchmarks/api_latency.py); "
-            "throughput: that many concurrent keep-alive clients.", ""]
+    out += ["", "Sequential latency: one keep-alive client, one request after another, measured before each "
+            "throughput run (benchmarks/api_latency.py); it is not the latency under the concurrent clients, "
+            "which the round-trip column gives.", ""]
     return "\n".join(out)
 
 
@@ -341,7 +348,7 @@ def sim_plot(res: dict, path: Path) -> None:
     runs = res["runs"]
     fig, ax = plt.subplots(figsize=(5, 3.4))
     ax.bar([r["run"] for r in runs], [r["real_time_factor"] for r in runs])
-    ax.axhline(15, color="k", ls="--", lw=1, label="target 15×")
+    ax.axhline(30, color="k", ls="--", lw=1, label="target 30×")  # sim_speed.py / sim_markdown's target
     ax.set_ylabel("real-time factor")
     ax.set_title(f"{runs[0]['scenario']} scenario" if runs else "")
     ax.legend()

@@ -65,3 +65,20 @@ def test_a_long_gap_is_the_same_as_its_sub_steps_with_the_sample_held():
         np.testing.assert_allclose(r1, r5, rtol=1e-10, atol=1e-10)
         checked += 1
     assert checked == 5 and np.abs(r1).max() > 0.1
+
+
+def test_the_default_gain_is_50_per_second_and_integer_input_is_taken_as_float():
+    """K_I = 50 1/s unless given (the 20 ms time constant the docs and the session spec promise), and
+    JSON-style integer lists give the same r as floats."""
+    model = pin.Model(base_model("iiwa14"))
+    samples = _samples(model, [0.004, 0.03], seed=9)
+    ref = observer_reference(model, samples, 50.0)
+    obs = MomentumObserver(model)
+    for (q, dq, tau, known, dt), r_ref in zip(samples, ref):
+        np.testing.assert_allclose(obs.update(q, dq, tau, known, dt=dt), r_ref, rtol=1e-9, atol=1e-9)
+    ints = MomentumObserver(model, 50)
+    q, dq = [0, 1, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, 0]
+    floats = MomentumObserver(model, 50.0)
+    for dt in (None, 0.005, 0.05):
+        np.testing.assert_array_equal(ints.update(q, dq, [1] * 7, dt=dt),
+                                      floats.update(np.array(q, float), np.array(dq, float), np.ones(7), dt=dt))
