@@ -112,6 +112,7 @@ class Reference:
         default = bounds(request.internal_limit)  # an arm's own internal_limit overrides the request's
         self.internal = [bounds(a.internal_limit) if a.internal_limit is not None else default for a in request.arms]
         self.per_axis = request.alpha_mode == "per_axis"
+        self.names = [c.name for c in configs]
 
     def _rows(self, n_extra: int, ext_cols: np.ndarray):
         """Inequalities a z <= b over z = (F, extra...): torque and internal, with F^ext = ext_cols @ extra."""
@@ -190,6 +191,35 @@ class Reference:
         bounds = [(None, None)] * (6 * self.k) + [(0, None)] * (p + 1)
         return self._solve(cost, a_ub, b_ub, a_eq, b_eq, bounds)
 
+    def binding_at(self, u6, s: float, tol: float = 1e-6) -> set[str]:
+        """The limit rows at their bound with the disturbance s u6 fully compensated, F from a zero-cost
+        HiGHS LP at that s (unique when the engine has no internal-wrench freedom), named as the README
+        names rows: arm.torque[j], arm.internal.force[c] / arm.internal.torque[c]."""
+        ext = self._ext(u6)
+        a_ub, b_ub = self._rows(0, np.zeros((6 * self.k, 0)))
+        a_eq, b_eq = self._equalities(0, np.zeros((6, 0)))
+        b_eq = b_eq - np.concatenate([self.G @ ext * s, np.zeros(len(b_eq) - 6)])
+        a_ub_s, b_ub_s = self._rows(1, ext[:, None])
+        b_ub = b_ub_s - a_ub_s[:, -1] * s  # the internal rows read F^ext = s u6
+        res = linprog(np.zeros(6 * self.k), A_ub=a_ub, b_ub=b_ub + tol, A_eq=a_eq, b_eq=b_eq,
+                      bounds=[(None, None)] * (6 * self.k), method="highs")
+        assert res.status == 0, res.message
+        F, names = res.x, set()
+        for i in range(self.k):
+            if self.torque[i] is not None:
+                tau = self.jacs[i].T @ F[6 * i : 6 * i + 6] + self.biases[i]
+                for j in np.flatnonzero(np.isfinite(self.torque[i])):
+                    if abs(tau[j]) >= self.torque[i][j] * (1 - tol) - tol:
+                        names.add(f"{self.names[i]}.torque[{j}]")
+            if self.internal[i] is not None:
+                proj = np.eye(6 * self.k) - self.GW @ self.G
+                inner = (self.R6.T @ proj[6 * i : 6 * i + 6]) @ (F + ext * s)
+                for c in np.flatnonzero(np.isfinite(self.internal[i])):
+                    if abs(inner[c]) >= self.internal[i][c] * (1 - tol) - tol:
+                        part = "force" if c < 3 else "torque"
+                        names.add(f"{self.names[i]}.internal.{part}[{c % 3}]")
+        return names
+
     def support(self, n3, box: float | None = None) -> float:
         """max n . f over the forces f at arm d fully compensated: z = (F, f)."""
         ext_cols = np.zeros((6 * self.k, 3))
@@ -241,6 +271,36 @@ def test_s_full_and_s_any_match_an_independent_lp(name):
     assert checked == 2 * len(u) == 28
     methods = {r.method for r in results}  # every path: the closed form, the polytope's faces, LPs
     assert methods == ({"ratio_test", "lp"} if model.ny == 0 else {"polytope", "lp"}), methods
+
+
+@pytest.mark.parametrize("name", ["iiwa_limits", "iiwa_derated", "near_the_limit"])
+def test_ratio_test_binding_rows_and_small_capacities_match_the_reference(name):
+    """With no internal-wrench freedom s_full comes from the closed-form ratio test: its binding rows are
+    the rows the reference finds at their bound at s_full; near_the_limit (arm2's joint 5 rated just above
+    its nominal torque) has capacities well under 1 N, which must not read as 'none'."""
+    if name == "near_the_limit":
+        req = derated_iiwa()
+        configs, _, jacs, biases, _ = service.resolve(AllocationRequest.model_validate(req))
+        ref0 = Reference(req, 0)
+        tau0 = jacs[1].T @ ref0.F0[6:12] + biases[1]
+        req["arms"][1]["torque_limit"][4] = float(abs(tau0[4])) + 0.05
+        disturbed = "arm1"
+    else:
+        req, disturbed = CASES[name]
+    model = CapacityModel(AllocationRequest.model_validate(req), disturbed)
+    ref = Reference(req, model.disturbed)
+    assert model.ny == 0 and model.nominal_feasible
+    small = checked = 0
+    for r in model.evaluate(directions_for(13)):
+        s_ref = ref.s_full(r.direction)
+        assert close(r.s_full, s_ref), (r.direction, r.s_full, s_ref)
+        if not math.isfinite(s_ref):
+            continue
+        assert r.method == "ratio_test"
+        assert set(r.binding) == ref.binding_at(r.direction, s_ref), (r.direction, r.binding)
+        small += s_ref < 1.0
+        checked += 1
+    assert checked >= 10 and (small >= 3 if name == "near_the_limit" else True), (checked, small)
 
 
 def test_per_axis_s_any_matches_the_reference():
