@@ -361,7 +361,8 @@ def test_a_nominal_share_that_breaks_a_limit_is_said_so():
         assert close(r.s_full, ref.s_full(r.direction)) and close(r.s_any, ref.s_any(r.direction))
         checked += 1
     assert checked == 14
-    assert force_polytope(model).status == "empty" and math.isnan(ref.support([0.0, 0.0, 1.0]))
+    empty = force_polytope(model)
+    assert empty.status == "empty" and empty.bounded is True and math.isnan(ref.support([0.0, 0.0, 1.0]))
 
 
 def test_identity_derated_joint_only_torque_rows_bind():
@@ -431,6 +432,11 @@ def test_unbounded_polytope_is_clipped_and_said_so():
         assert bool(poly.face_rows[j]) != poly.box_faces[j]  # a limit's face names it; a box face none
         checked += 1
     assert checked == len(poly.b) == 6
+    # the support LP itself, unclipped: unbounded along +z and -z, finite across (the reference agrees)
+    for n3, unbounded in (([0.0, 0.0, 1.0], True), ([0.0, 0.0, -1.0], True), ([1.0, 0.0, 0.0], False)):
+        value, point, rows = model.support(np.array(n3))
+        assert (value == math.inf) == unbounded and (point is None) == unbounded, (n3, value)
+        assert close(value, ref.support(n3)), (n3, value, ref.support(n3))
 
 
 # -- requests, HTTP and the CLI ------------------------------------------------------------------------
