@@ -352,3 +352,15 @@ def test_bad_specs_name_the_field():
     # within the input tolerance, the frame is stored exactly orthonormal
     spec = ContactSpec(**{**good, "normal": [0, 1e-7, 1 + 1e-7]})
     np.testing.assert_allclose(spec.frame.T @ spec.frame, np.eye(3), atol=1e-15)
+
+
+def test_a_bad_force_scale_names_the_field_and_the_rows_are_read_only():
+    spec = ContactSpec([0, 0, 1], [1, 0, 0], 0.5, (0.04, 0.03), 2.0)
+    for bad in (-1.0, 0.0, "x", float("nan")):
+        with pytest.raises(ValueError, match=r"^force_scale: "):
+            ContactWrenchCone(0, "arm1", spec, force_scale=bad)
+    cone = ContactWrenchCone(0, "arm1", spec)
+    # the compiled path reads the rows fixed to the object once: nobody may change them after
+    assert not cone.object_rows.flags.writeable
+    with pytest.raises(ValueError):
+        cone.object_rows[0, 0] = 1.0

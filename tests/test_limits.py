@@ -207,13 +207,19 @@ def _least_violation_reference(pb, alloc):
     return s_star, pb.offset + pb.M @ z[:n]
 
 
-def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal_share():
+@pytest.mark.parametrize("shares", [None, ((1.0, 2.5, 0.6), (1.0, 0.5, 3.0))], ids=["equal", "load_shares"])
+def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal_share(shares):
+    """Load shares change the metric W^-1 of 'nearest': unequal ones tell W from W^-1."""
     checked = 0
-    for seed in range(60):
+    for seed in range(60 if shares is None else 30):
         p = random_problem(900 + seed, 3, n_comp=2, internal=True)
         p["internal"] = p["internal"] * 0.15  # too tight: infeasible for most seeds
         internal = (tuple(p["internal"][:3]), tuple(p["internal"][3:]))
-        alloc = Allocator(_arms(p), internal_limit=internal)
+        arms = _arms(p)
+        if shares is not None:
+            arms = [ArmConfig(a.name, a.compensates, a.n_joints, a.torque_limit, mass_share=ms, inertia_share=js)
+                    for a, ms, js in zip(arms, *shares)]
+        alloc = Allocator(arms, internal_limit=internal)
         res = alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
         if res.status != "infeasible":
             continue
@@ -222,7 +228,8 @@ def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal
         s_star, f_ref = _least_violation_reference(pb, alloc)
         # each conflict's excess is in its limit's unit; as fractions of the limits they add up to s*
         total = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts)
-        assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)
+        if shares is None:  # with load shares the reported excesses do not add up: see the xfail below
+            assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)
         # the point: violation at s* (to the diagnosis' 1e-9 relative budget), then no farther from
         # F_a(0) than the reference. The least-violation set can be a thin sliver, so the wrenches
         # themselves are compared loosely.
@@ -236,7 +243,27 @@ def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal
         scale = max(1.0, float(np.max(np.abs(f_ref))))
         np.testing.assert_allclose(res.wrenches.ravel(), f_ref, atol=1e-2 * scale)
         checked += 1
-    assert checked >= 10
+    assert checked >= (10 if shares is None else 5), checked
+
+
+@pytest.mark.xfail(strict=True, reason="product bug, left to allocator/core.py's owner: with unequal load "
+                   "shares the conflicts' excesses (fractions of their limits) add up to more than the least "
+                   "violation s* that the answer's own wrenches reach (seed 900: 46.82 against 46.00)")
+def test_conflict_excesses_add_up_to_the_least_violation_with_load_shares():
+    p = random_problem(900, 3, n_comp=2, internal=True)
+    p["internal"] = p["internal"] * 0.15
+    internal = (tuple(p["internal"][:3]), tuple(p["internal"][3:]))
+    arms = [ArmConfig(a.name, a.compensates, a.n_joints, a.torque_limit, mass_share=ms, inertia_share=js)
+            for a, ms, js in zip(_arms(p), (1.0, 2.5, 0.6), (1.0, 0.5, 3.0))]
+    alloc = Allocator(arms, internal_limit=internal)
+    res = alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+    assert res.status == "infeasible"
+    pb = alloc.build(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+    s_star, _ = _least_violation_reference(pb, alloc)
+    x = np.linalg.lstsq(pb.M, res.wrenches.ravel() - pb.offset, rcond=None)[0]
+    assert np.maximum(pb.A @ x - pb.h, 0).sum() <= s_star * (1 + 1e-8) + 1e-8  # the point is right
+    total = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts)
+    assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)  # the report is not
 
 
 def test_inputs_are_checked_and_named():
