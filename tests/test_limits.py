@@ -432,3 +432,35 @@ def test_torque_limits_on_some_joints_match_the_independent_lp(compiled):
         binding += ref < 1 - 1e-6
         checked += 1
     assert checked >= 8 and binding >= 4, (checked, binding)
+
+
+@pytest.mark.parametrize("raw_status", ["timeout", "failed"])
+def test_a_backend_that_times_out_or_fails_answers_so_with_the_nominal_share(raw_status, monkeypatch):
+    """The stage-1 backend answers 'timeout' (or fails) on every call: the allocation says 'timeout'
+    (or, failed, 'solver_failed' once the diagnosis finds the problem feasible), and a timeout answers with the
+    nominal share F_a(0) = G^W F_o^d (tests/reference.py), never a traceback."""
+    from allocator.solvers.base import RawResult
+
+    made = Allocator._backend
+
+    def backend(self, stage):
+        b = made(self, stage)
+        if stage == 1:
+            b.solve = lambda *a, **k: RawResult(None, raw_status)
+            b.solve_bound = lambda *a, **k: RawResult(None, raw_status)
+        return b
+
+    monkeypatch.setattr(Allocator, "_backend", backend)
+    checked = 0
+    for seed in range(4):
+        p = random_problem(40 + seed, 2 + seed % 2, n_comp=1)
+        res = Allocator(_arms(p), solver="daqp").allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        if raw_status == "timeout":
+            assert res.status == "timeout", (seed, res.status)
+            _, f0, _, _ = analytic(p["fo"], p["grasps"], p["dist"], p["comp"])
+            np.testing.assert_allclose(res.wrenches.ravel(), f0, atol=1e-9 * max(1.0, np.abs(f0).max()))
+        else:
+            # these problems are feasible (the reference LP finds alpha*): the diagnosis finds no violation
+            assert reference_alpha(p) is not None and res.status == "solver_failed", res.status
+        checked += 1
+    assert checked == 4
