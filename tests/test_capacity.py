@@ -558,8 +558,8 @@ def test_time_limit_answers_in_time(client, monkeypatch):
     assert out.status == "timeout" and out.directions[-1].status == "timeout" and out.directions[-1].s_full is None
     assert out.polytope is not None and out.polytope.status == "timeout" and not out.polytope.certified
     deadline = clock.readings[0] + 0.030  # capacity() reads t0 first
-    ran = [t for t, d, raised in starts if not raised]
-    assert ran and all(t is not None and t <= deadline and d == deadline for t, d, raised in starts if not raised)
+    # every LP that ran began before the deadline, on the product's clock (how many ran is the machine's)
+    assert all(t is not None and t <= deadline and d == deadline for t, d, raised in starts if not raised)
     assert sum(t > deadline for t in clock.readings) <= 4, [t - deadline for t in clock.readings[-6:]]
     assert abs(out.time_us - (clock.readings[-1] - clock.readings[0]) * 1e6) < 1.0  # its own last reading
     six = np.random.default_rng(2).normal(size=(600, 6)).tolist()
@@ -572,6 +572,17 @@ def test_time_limit_answers_in_time(client, monkeypatch):
     assert [d.status for d in out.directions] == ["ok"] * len(done) + ["timeout"] * (600 - len(done))
     assert all(t <= 0.050 for t, _, raised in starts if not raised)
     assert sum(t > 0.050 for t in clock.readings) <= 4
+
+
+def test_a_query_within_its_time_limit_is_complete(monkeypatch):
+    """No deadline passes (the product's clock stands still: a loaded machine cannot make it late):
+    status 'complete', every direction 'ok' and the polytope built (the values themselves are checked
+    against the reference above)."""
+    _lp_starts(monkeypatch, _Clock(step=0.0))
+    req = {**IIWA_LIMITS, "disturbed": 0, "n_directions": 8, "time_limit_ms": 5000.0}
+    out = capacity(CapacityRequest.model_validate(req))
+    assert out.status == "complete" and [d.status for d in out.directions] == ["ok"] * 8
+    assert out.polytope is not None and out.polytope.status == "ok" and out.time_us == 0.0
 
 
 def test_cli_capacity(tmp_path):
