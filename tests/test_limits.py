@@ -17,7 +17,7 @@ from allocator import Allocator, ArmConfig
 from allocator.limits import Limit, LimitRows, Tick
 
 from .problems import random_problem
-from .reference import G_of, analytic, full_constraints, weighted_pinv
+from .reference import G_of, analytic, full_constraints, reference_alpha, reference_wrenches, weighted_pinv
 
 
 class ForceBox(Limit):
@@ -207,13 +207,19 @@ def _least_violation_reference(pb, alloc):
     return s_star, pb.offset + pb.M @ z[:n]
 
 
-def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal_share():
+@pytest.mark.parametrize("shares", [None, ((1.0, 2.5, 0.6), (1.0, 0.5, 3.0))], ids=["equal", "load_shares"])
+def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal_share(shares):
+    """Load shares change the metric W^-1 of 'nearest': unequal ones tell W from W^-1."""
     checked = 0
-    for seed in range(60):
+    for seed in range(60 if shares is None else 30):
         p = random_problem(900 + seed, 3, n_comp=2, internal=True)
         p["internal"] = p["internal"] * 0.15  # too tight: infeasible for most seeds
         internal = (tuple(p["internal"][:3]), tuple(p["internal"][3:]))
-        alloc = Allocator(_arms(p), internal_limit=internal)
+        arms = _arms(p)
+        if shares is not None:
+            arms = [ArmConfig(a.name, a.compensates, a.n_joints, a.torque_limit, mass_share=ms, inertia_share=js)
+                    for a, ms, js in zip(arms, *shares)]
+        alloc = Allocator(arms, internal_limit=internal)
         res = alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
         if res.status != "infeasible":
             continue
@@ -222,7 +228,8 @@ def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal
         s_star, f_ref = _least_violation_reference(pb, alloc)
         # each conflict's excess is in its limit's unit; as fractions of the limits they add up to s*
         total = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts)
-        assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)
+        if shares is None:  # with load shares the reported excesses do not add up: see the xfail below
+            assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)
         # the point: violation at s* (to the diagnosis' 1e-9 relative budget), then no farther from
         # F_a(0) than the reference. The least-violation set can be a thin sliver, so the wrenches
         # themselves are compared loosely.
@@ -236,7 +243,27 @@ def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal
         scale = max(1.0, float(np.max(np.abs(f_ref))))
         np.testing.assert_allclose(res.wrenches.ravel(), f_ref, atol=1e-2 * scale)
         checked += 1
-    assert checked >= 10
+    assert checked >= (10 if shares is None else 5), checked
+
+
+@pytest.mark.xfail(strict=True, reason="product bug, left to allocator/core.py's owner: with unequal load "
+                   "shares the conflicts' excesses (fractions of their limits) add up to more than the least "
+                   "violation s* that the answer's own wrenches reach (seed 900: 46.82 against 46.00)")
+def test_conflict_excesses_add_up_to_the_least_violation_with_load_shares():
+    p = random_problem(900, 3, n_comp=2, internal=True)
+    p["internal"] = p["internal"] * 0.15
+    internal = (tuple(p["internal"][:3]), tuple(p["internal"][3:]))
+    arms = [ArmConfig(a.name, a.compensates, a.n_joints, a.torque_limit, mass_share=ms, inertia_share=js)
+            for a, ms, js in zip(_arms(p), (1.0, 2.5, 0.6), (1.0, 0.5, 3.0))]
+    alloc = Allocator(arms, internal_limit=internal)
+    res = alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+    assert res.status == "infeasible"
+    pb = alloc.build(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+    s_star, _ = _least_violation_reference(pb, alloc)
+    x = np.linalg.lstsq(pb.M, res.wrenches.ravel() - pb.offset, rcond=None)[0]
+    assert np.maximum(pb.A @ x - pb.h, 0).sum() <= s_star * (1 + 1e-8) + 1e-8  # the point is right
+    total = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts)
+    assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)  # the report is not
 
 
 def test_inputs_are_checked_and_named():
@@ -357,3 +384,83 @@ def test_grip_press_and_object_rows_of_a_kind_defined_here():
         assert -(res.wrenches[1, :3] + dist[1, :3]) @ x >= minimum - 1e-7
         checked += 1
     assert checked == 12
+
+
+def _partial_limits(seed):
+    """A tight random problem whose arms limit some joints only (None for the others, the public
+    API's null entries), never only the first ones, so each limited joint needs its own bias."""
+    p = random_problem(700 + seed, 2 + seed % 2, n_comp=1 + seed % 2, tight=True)
+    rng = np.random.default_rng(seed)
+    limited = []
+    for i, lim in enumerate(p["tau_max"]):
+        keep = rng.random(7) < 0.6
+        keep[1 + int(np.argmax(np.abs(p["J"][i].T @ np.ones(6))[1:]))] = True
+        keep[0] = False  # joint 0 free: the limited joints are never a prefix
+        p["tau_max"][i] = [float(v) if k else None for v, k in zip(lim, keep)]
+        limited.append(np.flatnonzero(keep))
+    return p, limited
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
+def test_torque_limits_on_some_joints_match_the_independent_lp(compiled):
+    """Null entries in torque_limit: alpha*, the wrenches and max_limit_ratio against the full-variable
+    HiGHS LP / QP of tests/reference.py and |J^T F + b| / limit over the limited joints, by hand."""
+    checked = binding = 0
+    for seed in range(12):
+        p, limited = _partial_limits(seed)
+        ref = reference_alpha(p)
+        alloc = Allocator(_arms(p), solver="daqp")
+        if not compiled:
+            alloc._kernel = None  # the numpy path: Allocator.solve(Allocator.build(...))
+        elif alloc._kernel is None:
+            pytest.skip("COOPLOAD_NO_KERNEL, or no C compiler built the extension: the numpy path runs alone")
+        res = alloc.allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        if ref is None:
+            assert res.status == "infeasible", seed
+            continue
+        assert res.status == "optimal", seed
+        assert abs(res.alpha - ref) <= 1e-6, (seed, res.alpha, ref)
+        f_ref = reference_wrenches(p, res.alpha)
+        np.testing.assert_allclose(res.wrenches.ravel(), f_ref, atol=1e-5 * max(1, np.abs(f_ref).max()))
+        ratio = 0.0
+        for i, joints in enumerate(limited):
+            tau = p["J"][i].T @ f_ref[6 * i : 6 * i + 6] + p["b"][i]
+            np.testing.assert_allclose(res.torques[i], tau, atol=1e-5 * max(1, np.abs(tau).max()))
+            bound = np.array(p["tau_max"][i], dtype=float)[joints]
+            ratio = max(ratio, float(np.max(np.abs(tau[joints]) / bound)))
+        assert abs(res.max_limit_ratio - ratio) <= 1e-5, (seed, res.max_limit_ratio, ratio)
+        binding += ref < 1 - 1e-6
+        checked += 1
+    assert checked >= 8 and binding >= 4, (checked, binding)
+
+
+@pytest.mark.parametrize("raw_status", ["timeout", "failed"])
+def test_a_backend_that_times_out_or_fails_answers_so_with_the_nominal_share(raw_status, monkeypatch):
+    """The stage-1 backend answers 'timeout' (or fails) on every call: the allocation says 'timeout'
+    (or, failed, 'solver_failed' once the diagnosis finds the problem feasible), and a timeout answers with the
+    nominal share F_a(0) = G^W F_o^d (tests/reference.py), never a traceback."""
+    from allocator.solvers.base import RawResult
+
+    made = Allocator._backend
+
+    def backend(self, stage):
+        b = made(self, stage)
+        if stage == 1:
+            b.solve = lambda *a, **k: RawResult(None, raw_status)
+            b.solve_bound = lambda *a, **k: RawResult(None, raw_status)
+        return b
+
+    monkeypatch.setattr(Allocator, "_backend", backend)
+    checked = 0
+    for seed in range(4):
+        p = random_problem(40 + seed, 2 + seed % 2, n_comp=1)
+        res = Allocator(_arms(p), solver="daqp").allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
+        if raw_status == "timeout":
+            assert res.status == "timeout", (seed, res.status)
+            _, f0, _, _ = analytic(p["fo"], p["grasps"], p["dist"], p["comp"])
+            np.testing.assert_allclose(res.wrenches.ravel(), f0, atol=1e-9 * max(1.0, np.abs(f0).max()))
+        else:
+            # these problems are feasible (the reference LP finds alpha*): the diagnosis finds no violation
+            assert reference_alpha(p) is not None and res.status == "solver_failed", res.status
+        checked += 1
+    assert checked == 4
