@@ -135,11 +135,12 @@ def _compensation(p: dict) -> tuple[np.ndarray, np.ndarray]:
     return N, w_comp
 
 
-def solve_reference(p: dict):
-    """(status, alpha (1,), F_grip (6K,) or None) of the contact problem."""
+def solve_reference(p: dict, wrenches: bool = False):
+    """(status, alpha (1,), F_grip (6K,) or None) of the contact problem; with ``wrenches``
+    a fourth entry, F (6K,) at the LP's vertex (None unless optimal)."""
     grip = rest_grip(p)
     if grip is None:
-        return "infeasible", None, None
+        return ("infeasible", None, None) + ((None,) if wrenches else ())
     k, rot = int(p["k"]), np.asarray(p["rotation"], float)
     dist = np.asarray(p["disturbances"], float)
     comp = p["compensates"]
@@ -180,10 +181,10 @@ def solve_reference(p: dict):
     res = linprog(cost, A_ub=np.vstack(a_ub), b_ub=np.concatenate(b_ub), A_eq=np.vstack(a_eq),
                   b_eq=np.concatenate(b_eq), bounds=bounds, method="highs", options=HIGHS_OPTIONS)
     if res.status == 2:
-        return "infeasible", None, grip
+        return ("infeasible", None, grip) + ((None,) if wrenches else ())
     if res.status != 0:
         raise RuntimeError(f"reference LP failed: {res.message}")
-    return "optimal", np.array([res.x[ia]]), grip
+    return ("optimal", np.array([res.x[ia]]), grip) + ((res.x[: 6 * k],) if wrenches else ())
 
 
 def check(p: dict, wrenches, alpha) -> dict:

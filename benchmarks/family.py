@@ -350,3 +350,100 @@ def by_regime(family: dict) -> dict[str, list[dict]]:
     for p in family["problems"]:
         out.setdefault(p["regime"], []).append(p)
     return out
+
+
+# -- degenerate vertices (issue 19): several limit rows active at the optimum -------------------
+
+#: shapes of the degenerate family: pads with tight torque limits (as found), and contact, rigid
+#: (K = 2, both arms compensating) and K = 3 problems with extra torque rows tightened onto the
+#: optimal vertex
+DEGENERATE_SHAPES = ("pads_tight", "pads_tightened", "rigid_tightened", "k3_tightened")
+ACTIVE_REL = 1e-9  # a torque row within this fraction of its limit at the reference is active
+
+
+def _tau_ratios(p: dict, f) -> np.ndarray:
+    """|tau_j| / limit_j of every joint at the stacked wrenches f (K x 7)."""
+    f = np.asarray(f, float).reshape(p["k"], 6)
+    return np.array([np.abs(np.asarray(j).T @ f[i] + np.asarray(b)) / np.asarray(t)
+                     for i, (j, b, t) in enumerate(zip(p["jacobians"], p["biases"], p["torque_limit"]))])
+
+
+def _reference_vertex(p: dict):
+    if p.get("contact"):
+        status, alpha, grip, f = contact_reference.solve_reference(p, wrenches=True)
+        return status, alpha, f, grip
+    status, alpha, f = reference.solve_reference(p)
+    return status, alpha, f, None
+
+
+def _tighten(rng, p: dict, f) -> None:
+    """Set 2-4 inactive joints' limits to their |tau| at the vertex f: the optimum stays, with
+    more rows active at it (a degenerate vertex by construction)."""
+    ratio = _tau_ratios(p, f)
+    free = [(i, j) for i in range(p["k"]) for j in range(7) if 0.05 < ratio[i, j] < 1 - 1e-6]
+    if len(free) < 2:
+        return
+    pick = rng.choice(len(free), size=min(len(free), int(rng.integers(2, 5))), replace=False)
+    limits = [list(t) for t in p["torque_limit"]]
+    for n in pick.tolist():
+        i, j = free[n]
+        limits[i][j] = float(limits[i][j] * ratio[i, j])
+    p["torque_limit"] = limits
+
+
+def _make_degenerate(rng, shape: str):
+    k = 3 if shape == "k3_tightened" else 2
+    p = _base_problem(rng, k)
+    if p is None:
+        return None
+    p.update(regime=shape, alpha_mode="scalar", mass_share=[1.0] * k, inertia_share=[1.0] * k,
+             internal_limit=None, torque_limit=[list(r) for r in p["rated"]])
+    if shape.startswith("pads"):
+        p = _make_contact(rng, p)
+        if p is None:
+            return None
+        der = _derate(rng, p, 0.0, 0.15) if shape == "pads_tight" else None
+        if der is not None:  # tight: just above what alpha = 0 needs
+            p["derate"] = float(der[0])
+            p["torque_limit"] = [(np.asarray(r) * der[0]).tolist() for r in p["rated"]]
+    else:
+        _disturb(rng, p, both=shape == "rigid_tightened")
+        der = _derate(rng, p)
+        if der is None:
+            return None
+        d = der[1] * rng.uniform(0.6, 1.0)  # tight (as share_k3): the internal freedom can redistribute
+        p["torque_limit"] = [(np.asarray(r) * d).tolist() for r in p["rated"]]
+    status, alpha, f, _ = _reference_vertex(p)
+    if status != "optimal" or alpha[0] >= 1 - 1e-6 or alpha[0] <= 1e-6:
+        return None
+    if shape.endswith("tightened"):
+        _tighten(rng, p, f)
+        status, alpha, f, _ = _reference_vertex(p)
+        if status != "optimal":
+            return None
+    active = int(np.sum(_tau_ratios(p, f) >= 1 - ACTIVE_REL))
+    if active < 2:  # not degenerate enough to test anything
+        return None
+    if p.get("contact"):
+        _, alpha, grip = contact_reference.solve_reference(p)
+        p["ref_grip"] = grip.tolist()
+    p["ref_status"], p["ref_alpha"], p["active_torque_rows"] = "optimal", [float(alpha[0])], active
+    return p
+
+
+def degenerate(per_shape: int = 5, seed: int = 0, shapes=DEGENERATE_SHAPES) -> dict:
+    """The degenerate-vertex family, reproducible from the seed (as ``generate``)."""
+    problems = []
+    for s_index, shape in enumerate(shapes):
+        rng = np.random.default_rng([seed, 100 + s_index])
+        got, tries = 0, 0
+        while got < per_shape:
+            tries += 1
+            if tries > 300 * per_shape:
+                raise RuntimeError(f"could not generate the {shape} shape")
+            p = _make_degenerate(rng, shape)
+            if p is not None:
+                p["id"] = f"{shape}-{got}"
+                problems.append(p)
+                got += 1
+    return {"seed": seed, "per_regime": per_shape, "regimes": list(shapes), "problems": problems}
