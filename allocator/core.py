@@ -59,11 +59,15 @@ from .diagnose import FEASIBILITY_TOL, DiagnosisTimeout, minimal_violation
 from .grasp import GraspMatrixBuilder, share_weights, weighted_inverse, wrench_rotation
 from .kernel import make_kernel
 from .limits import InternalLimit, Limit, LimitRows, Tick, TorqueLimit
-from .solvers import DEFAULT_SOLVER, make_backend
+from .solvers import DEFAULT_SOLVER, RawResult, make_backend
+from .solvers.crossover import finish
 
 METHODS = ("qp", "analytic")
 ALPHA_MODES = ("scalar", "per_axis")
 STATUSES = ("optimal", "infeasible", "solver_failed", "timeout")
+#: Allocation.accuracy: "exact" when every stage's answer passed its KKT certificate
+#: (allocator.solvers.crossover), "approximate" when one did not (the backend's tolerance)
+ACCURACIES = ("exact", "approximate")
 ALPHA_BAND = 1e-7  # stage 2 may give back at most this much alpha
 ACTIVE_TOL = 1e-6  # a row within this fraction of its limit is "active"
 #: stage 2's rows at alpha* get this much room (fraction of the limit): alpha* comes from an exact
@@ -113,6 +117,10 @@ class Allocation:
       at rest (no contact arm: F_grip = 0).
     contacts: per arm a ContactState (contact wrench in contact axes, its margin to
       the cone) for contact arms, None for rigid ones; [] when no arm has a contact.
+    accuracy: "exact" (every stage KKT-certified: alpha and the wrenches are the optimum
+      of the problem as posed, to the certificate's tolerances) or "approximate" (some
+      stage's answer could not be certified nor solved exactly: the backend's own
+      tolerance); None unless status is optimal.
     """
 
     status: str
@@ -135,6 +143,7 @@ class Allocation:
     grip: np.ndarray | None = None
     #: (specs, rotation, disturbances) for ``contacts``, which is computed when read
     contact_data: tuple | None = field(default=None, repr=False, compare=False)
+    accuracy: str | None = None
 
     @property
     def contacts(self) -> list[ContactState | None]:
@@ -194,6 +203,7 @@ class AllocationProblem:
     grip: np.ndarray | None = None  #: (6K,) F_grip, or None without rest-grip rows
     #: rows no grip can meet; "timeout" / "solver_failed": the grip could not be decided
     grip_conflicts: list[dict] | str = field(default_factory=list)
+    grip_exact: bool = True  #: the rest grip passed its KKT certificate (or none was needed)
 
     @property
     def variables(self) -> int:
@@ -313,6 +323,7 @@ class Allocator:
         self.warm_start = warm_start
         self.time_limit_s = time_limit_s
         self._backends: dict[int, object] = {}
+        self._exact_only = False  # set while _exact_retry runs
         if method == "qp":
             make_backend(solver, 1, 1)  # fail early on an unknown or broken solver
         self._prepare()
@@ -574,6 +585,7 @@ class Allocator:
         warnings = []
         L, c = self._rows(tick, g, g_w, r6, f_ext)
         grip, grip_conflicts = None, []
+        self._grip_certified = True
         if self.grip_limits:
             grip, grip_conflicts = self._grip(L, g, f0, f_o, t0)
             f0 = f0 + grip
@@ -613,7 +625,7 @@ class Allocator:
             y_scale=y_scale, grasp_matrix=g, weighted_inverse=g_w, rotation6=r6, alpha_fixed=a_fixed,
             fixed_excess=fixed_excess, warnings=warnings, t0=t0,
             deadline=None if self.time_limit_s is None else t0 + self.time_limit_s,
-            grip=grip, grip_conflicts=grip_conflicts)
+            grip=grip, grip_conflicts=grip_conflicts, grip_exact=self._grip_certified)
 
     def grip_problem(self, L: np.ndarray, g: np.ndarray, f_plain: np.ndarray, y_scale: float):
         """The rest grip as a QP over y (6(K-1),), F_grip = Z_all y_scale y:
@@ -658,8 +670,11 @@ class Allocator:
             backend = self._backend(0)
             backend.deadline = deadline
             res = backend.solve(hess, self._grip_q, A, h, self._grip_lb, self._grip_ub)
-            if res.status == "optimal" and np.isfinite(res.x).all() and np.max(A @ res.x - h) <= RESIDUAL_TOL:
-                y = res.x
+            if res.status in ("optimal", "failed"):  # the exact finish, or the exact method
+                y, self._grip_certified = finish(hess, self._grip_q, A, h, self._grip_lb, self._grip_ub,
+                                                 res.x if res.status == "optimal" else None, deadline)
+            if y is not None and not (np.isfinite(y).all() and np.max(A @ y - h) <= RESIDUAL_TOL):
+                y = None
         if y is None:  # infeasible, or the backend failed: the least violation decides
             try:
                 slack, y = minimal_violation(A, h, self._grip_lb, self._grip_ub,
@@ -773,7 +788,7 @@ class Allocator:
         if pb.grip_conflicts:
             return self._grip_infeasible(pb)
         if self.method == "analytic":
-            return self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0)
+            return self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0, pb.grip_exact)
         if pb.fixed_excess:
             return self._infeasible(pb, 0)
         ny, iterations = self.ny, 0
@@ -781,21 +796,18 @@ class Allocator:
         if self.nx == 0 or (pb.alpha_fixed is not None and ny == 0):
             if self.m and np.max(-h) > RESIDUAL_TOL:
                 return self._infeasible(pb, 0)
-            return self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0)
+            return self._report(pb, "optimal", pb.offset, pb.alpha_fixed, 0, pb.grip_exact)
         if self._late(pb):
             return self._fallback(pb, "timeout", 0)
+        exact = pb.grip_exact
         if pb.alpha_fixed is None and not self.m:
             x = np.concatenate([np.zeros(ny), np.ones(self.p)])  # nothing limits alpha
         elif pb.alpha_fixed is None:
-            backend = self._backend(1)
-            backend.deadline = pb.deadline
-            res = backend.solve(None, pb.q1, A, h, pb.lb, pb.ub)
+            res = self._stage(1, None, pb.q1, A, h, pb.lb, pb.ub, pb)
             iterations += res.iterations
-            if res.status != "optimal":
+            if res.x is None:
                 return self._failure(pb, res.status, iterations)
-            x = res.x
-            if not self.per_axis:
-                x[ny] = _ratio_test(A, h, x)
+            x, exact = res.x, exact and res.status == "exact"
         else:
             x = np.zeros(ny)
         if ny:
@@ -805,14 +817,13 @@ class Allocator:
                 if self._late(pb):
                     return self._fallback(pb, "timeout", iterations)
                 h2 = h if a_star is None else h - A[:, ny:] @ np.maximum(a_star - back_off, 0.0) + STAGE2_ROOM
-                backend = self._backend(2)
-                backend.deadline = pb.deadline
-                res = backend.solve(pb.H2, self._q2, a_y, h2, self._lb2, self._ub2)
+                res = self._stage(2, pb.H2, self._q2, a_y, h2, self._lb2, self._ub2, pb)
                 iterations += res.iterations
-                if res.status == "optimal" or a_star is None:
+                if res.x is not None or a_star is None:
                     break
-            if res.status != "optimal":
+            if res.x is None:
                 return self._failure(pb, res.status, iterations)
+            exact = exact and res.status == "exact" and back_off == 0.0
             x = res.x if a_star is None else np.concatenate([res.x, np.maximum(a_star - back_off, 0.0)])
         if not np.isfinite(x).all() or (self.m and np.max(A @ x - h) > RESIDUAL_TOL):
             return self._failure(pb, "failed", iterations)
@@ -820,7 +831,28 @@ class Allocator:
             return self._fallback(pb, "timeout", iterations)
         f = pb.offset + pb.M @ x
         alpha_v = pb.alpha_fixed if pb.alpha_fixed is not None else np.clip(x[ny:], 0.0, 1.0)
-        return self._report(pb, "optimal", f, alpha_v, iterations)
+        return self._report(pb, "optimal", f, alpha_v, iterations, exact)
+
+    def _stage(self, stage: int, H, q, A, h, lb, ub, pb: AllocationProblem) -> RawResult:
+        """One stage through its backend, then the exact finish (allocator.solvers.crossover).
+
+        RawResult status "exact" (certified) or "approximate" with x; x None: the backend's
+        status (infeasible, timeout, or failed when the exact method failed too).
+        """
+        backend = self._backend(stage)
+        backend.deadline = pb.deadline
+        # the backends' retry, when one answered wrongly: the exact method alone (_infeasible)
+        res = RawResult(None, "failed") if self._exact_only else backend.solve(H, q, A, h, lb, ub)
+        if res.status not in ("optimal", "failed") or self._late(pb):
+            return RawResult(None, res.status, res.iterations)
+        x = res.x if res.status == "optimal" and res.x is not None else None
+        if x is not None and H is None and not self.per_axis:
+            x = x.copy()
+            x[-1] = _ratio_test(A, h, x)  # exact alpha for this y (a certificate then often holds)
+        x, certified = finish(H, q, A, h, lb, ub, x, pb.deadline)
+        if x is None:
+            return RawResult(None, "failed", res.iterations)
+        return RawResult(x, "exact" if certified else "approximate", res.iterations)
 
     def _grip_infeasible(self, pb: AllocationProblem) -> Allocation:
         """No grip holds the object at rest: the least-violation grip, its conflicting rows."""
@@ -841,6 +873,22 @@ class Allocator:
         if status == "timeout" or self._late(pb):
             return self._fallback(pb, "timeout", iterations)
         return self._infeasible(pb, iterations, failed_status="solver_failed")
+
+    def _exact_retry(self, pb: AllocationProblem) -> Allocation | None:
+        """The stages by the exact method alone (allocator.solvers.crossover), once; None when it
+        does not reach an optimal answer either."""
+        if self._exact_only:
+            return None
+        self._exact_only = True
+        try:
+            out = self.solve(pb)
+        finally:
+            self._exact_only = False
+        if out.status != "optimal":
+            return None
+        out.warnings.append(f"{self.solver_name} did not solve this feasible problem; the exact method "
+                            "(allocator.solvers.crossover) answered")
+        return out
 
     def _fallback(self, pb: AllocationProblem, status: str, iterations: int) -> Allocation:
         """Timeout or solver failure: the nominal share F_a(0) (or the fixed alpha)."""
@@ -876,7 +924,8 @@ class Allocator:
                 return self._fallback(pb, failed_status, iterations)
             slack, x = np.zeros(A.shape[0]), np.zeros(n)
         if failed_status and not pb.fixed_excess and np.sum(slack) <= FEASIBILITY_TOL:
-            return self._fallback(pb, failed_status, iterations)
+            # feasible after all: the backend was wrong; the exact method answers, if it can
+            return self._exact_retry(pb) or self._fallback(pb, failed_status, iterations)
         conflicts = list(pb.fixed_excess)
         seen = {c["name"] for c in conflicts}
         for a_row in np.flatnonzero(slack > FEASIBILITY_TOL).tolist():
@@ -894,7 +943,8 @@ class Allocator:
         out.active_limits = [c["name"] for c in conflicts]
         return out
 
-    def _report(self, pb: AllocationProblem, status: str, f: np.ndarray, alpha_v, iterations: int) -> Allocation:
+    def _report(self, pb: AllocationProblem, status: str, f: np.ndarray, alpha_v, iterations: int,
+                exact: bool | None = None) -> Allocation:
         k = self.k
         tick = pb.tick
         f_a = pb.f0 + pb.B @ (alpha_v if alpha_v is not None else self._zero_alpha)
@@ -919,7 +969,8 @@ class Allocator:
             analytic_wrenches=f_a.reshape(k, 6), solve_time_us=(time.perf_counter() - pb.t0) * 1e6,
             iterations=iterations, max_limit_ratio=max_ratio, warnings=list(pb.warnings),
             grip=None if pb.grip is None else pb.grip.reshape(k, 6),
-            contact_data=(self._specs, tick.rotation.copy(), tick.disturbances.copy()) if self._specs else None)
+            contact_data=(self._specs, tick.rotation.copy(), tick.disturbances.copy()) if self._specs else None,
+            accuracy=None if status != "optimal" or exact is None else ("exact" if exact else "approximate"))
 
     def _limit_report(self, value: np.ndarray):
         """(active names, violations, max ratio) over every row, from the row values."""
