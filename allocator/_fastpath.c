@@ -78,6 +78,11 @@ typedef struct {
     PyArrayObject *A0, *h0, *H0;
     PyObject *stage0, *q0, *key_grip;
     double **limit_obj, *limit_obj_data;  /* per limit: its object_rows (n x 6), or NULL */
+    /* the exact finish (Kernel.exact): stage 1's bounds (stage 2's: the first ny), the grip's
+     * (free), work for the certificate, the Python crossover for what it does not settle */
+    int exact_ready, approx, *iwork;
+    double *lb1, *ub1, *glb, *gub, *ework;
+    PyObject *finisher, *key_accuracy, *str_exact, *str_approx;
 } Kernel;
 
 /* ---- small dense helpers ------------------------------------------------ */
@@ -420,6 +425,248 @@ static int build_compensation(Kernel *s) {
     return 0;
 }
 
+
+/* ---- the exact finish (allocator/solvers/crossover.py's certify, at its first threshold) ---- */
+
+#define CERT_TOL 1e-9      /* crossover.LADDER[0]: a row this close to its bound is in W */
+#define PRIMAL_TOL 1e-10   /* crossover.PRIMAL_TOL */
+#define DUAL_TOL 1e-9      /* crossover.DUAL_TOL */
+
+/* In-place Cholesky (lower, row-major) of a w x w symmetric matrix; 0 when it is not safely
+ * positive definite (a dependent row set). */
+static int cholesky(double *a, int w) {
+    double dmax = 0.0;
+    for (int i = 0; i < w; i++) dmax = fmax(dmax, a[i * w + i]);
+    for (int j = 0; j < w; j++) {
+        double d = a[j * w + j];
+        for (int t = 0; t < j; t++) d -= a[j * w + t] * a[j * w + t];
+        if (!(d > 1e-12 * dmax)) return 0;
+        d = sqrt(d);
+        a[j * w + j] = d;
+        for (int i = j + 1; i < w; i++) {
+            double v = a[i * w + j];
+            for (int t = 0; t < j; t++) v -= a[i * w + t] * a[j * w + t];
+            a[i * w + j] = v / d;
+        }
+    }
+    return 1;
+}
+
+static void lower_solve(const double *l, int w, double *b) {  /* L z = b */
+    for (int i = 0; i < w; i++) {
+        double v = b[i];
+        for (int t = 0; t < i; t++) v -= l[i * w + t] * b[t];
+        b[i] = v / l[i * w + i];
+    }
+}
+
+static void upper_solve(const double *l, int w, double *b) {  /* L^T z = b */
+    for (int i = w - 1; i >= 0; i--) {
+        double v = b[i];
+        for (int t = i + 1; t < w; t++) v -= l[t * w + i] * b[t];
+        b[i] = v / l[i * w + i];
+    }
+}
+
+static inline double dot(const double *a, const double *b, int n) {
+    double v = 0.0;
+    for (int t = 0; t < n; t++) v += a[t] * b[t];
+    return v;
+}
+
+/* Lawson-Hanson NNLS: mu >= 0 (w) minimising |E mu - f|, E's columns the w rows of rw_rows (n
+ * each). Returns the residual norm, or -1 when a least-squares subproblem is singular.
+ * work: w * w + 2 w + n doubles; pas: 2 w ints. */
+static double nnls(const double *rows, int w, int n, const double *f, double *mu, double *work, int *pas) {
+    double *g = work, *z = g + w * w, *res = z + w;
+    int *idx = pas + w;
+    for (int a = 0; a < w; a++) { mu[a] = 0.0; pas[a] = 0; }
+    double fs = 0.0;
+    for (int t = 0; t < n; t++) fs = fmax(fs, fabs(f[t]));
+    for (int outer = 0; outer <= 3 * w; outer++) {
+        for (int t = 0; t < n; t++) {
+            double v = f[t];
+            for (int a = 0; a < w; a++) if (mu[a] != 0.0) v -= rows[a * n + t] * mu[a];
+            res[t] = v;
+        }
+        int j = -1;
+        double best = 1e-13 * fmax(fs, 1.0);
+        for (int a = 0; a < w; a++) {
+            if (pas[a]) continue;
+            const double v = dot(rows + (size_t)a * n, res, n);
+            if (v > best) { best = v; j = a; }
+        }
+        if (j < 0) break;
+        pas[j] = 1;
+        for (int inner = 0; inner <= 3 * w; inner++) {
+            int np = 0;
+            for (int a = 0; a < w; a++) if (pas[a]) idx[np++] = a;
+            for (int p = 0; p < np; p++) {
+                for (int q = 0; q < np; q++) g[p * np + q] = dot(rows + (size_t)idx[p] * n, rows + (size_t)idx[q] * n, n);
+                z[p] = dot(rows + (size_t)idx[p] * n, f, n);
+            }
+            if (!cholesky(g, np)) return -1.0;
+            lower_solve(g, np, z);
+            upper_solve(g, np, z);
+            int positive = 1;
+            for (int p = 0; p < np; p++) if (!(z[p] > 0.0)) positive = 0;
+            if (positive) {
+                for (int p = 0; p < np; p++) mu[idx[p]] = z[p];
+                break;
+            }
+            double step = 1.0;
+            for (int p = 0; p < np; p++) {
+                const double m0 = mu[idx[p]];
+                if (!(z[p] > 0.0) && m0 - z[p] > 0.0) step = fmin(step, m0 / (m0 - z[p]));
+            }
+            for (int p = 0; p < np; p++) {
+                const int a = idx[p];
+                mu[a] += step * (z[p] - mu[a]);
+                if (mu[a] <= 1e-15) { mu[a] = 0.0; pas[a] = 0; }
+            }
+        }
+    }
+    double r2 = 0.0;
+    for (int t = 0; t < n; t++) {
+        double v = f[t];
+        for (int a = 0; a < w; a++) v -= rows[a * n + t] * mu[a];
+        r2 += v * v;
+    }
+    return sqrt(r2);
+}
+
+/* The point nearest x on {R_W z = r_W}: least-norm step (w <= n) or least squares (w > n).
+ * 0 when the rows are dependent. work: max(w, n)^2 + max(w, n) doubles. */
+static int onto_rows(const double *rows, const double *rw, int w, int n, const double *x, double *out,
+                     double *work) {
+    memcpy(out, x, n * sizeof(double));
+    if (!w) return 1;
+    double *g = work, *u = g + (size_t)(w > n ? w : n) * (w > n ? w : n);
+    if (w <= n) {
+        for (int a = 0; a < w; a++) {
+            for (int b = 0; b < w; b++) g[a * w + b] = dot(rows + (size_t)a * n, rows + (size_t)b * n, n);
+            u[a] = rw[a] - dot(rows + (size_t)a * n, x, n);
+        }
+        if (!cholesky(g, w)) return 0;
+        lower_solve(g, w, u);
+        upper_solve(g, w, u);
+        for (int a = 0; a < w; a++)
+            for (int t = 0; t < n; t++) out[t] += rows[a * n + t] * u[a];
+        return 1;
+    }
+    for (int i = 0; i < n; i++) {
+        for (int j = 0; j < n; j++) {
+            double v = 0.0;
+            for (int a = 0; a < w; a++) v += rows[a * n + i] * rows[a * n + j];
+            g[i * n + j] = v;
+        }
+        double v = 0.0;
+        for (int a = 0; a < w; a++) v += rows[a * n + i] * (rw[a] - dot(rows + (size_t)a * n, x, n));
+        u[i] = v;
+    }
+    if (!cholesky(g, n)) return 0;
+    lower_solve(g, n, u);
+    upper_solve(g, n, u);
+    for (int t = 0; t < n; t++) out[t] += u[t];
+    return 1;
+}
+
+/* Every row met by z, and the rows that carry a multiplier tight (complementarity). */
+static int kkt_met(const double *A, const double *h, const double *lb, const double *ub, int n, int m,
+                   const double *z, const double *rows, const double *rw, const double *mu, int w) {
+    for (int t = 0; t < n; t++) if (!isfinite(z[t])) return 0;
+    for (int i = 0; i < m; i++) if (dot(A + (size_t)i * n, z, n) - h[i] > PRIMAL_TOL) return 0;
+    for (int t = 0; t < n; t++)
+        if (z[t] - ub[t] > PRIMAL_TOL || lb[t] - z[t] > PRIMAL_TOL) return 0;
+    for (int a = 0; a < w; a++)
+        if (mu[a] > 0.0 && fabs(dot(rows + (size_t)a * n, z, n) - rw[a]) > PRIMAL_TOL) return 0;
+    return 1;
+}
+
+/* The KKT certificate of x for min 1/2 x^T H x + q^T x (H NULL: an LP) subject to A x <= h (m
+ * rows) and lb <= x <= ub, as crossover.certify at tol CERT_TOL: 1 with x replaced by the
+ * certified point, 0 when not certified here (the Python crossover then decides).
+ * work: Kernel.ework (exact()); iwork: Kernel.iwork. */
+static int certify_fast(const double *H, const double *q, const double *A, const double *h, const double *lb,
+                        const double *ub, int n, int m, double *x, double *work, int *iwork) {
+    const int cap = m + 2 * n;
+    double *rows = work, *rw = rows + (size_t)cap * n, *mu = rw + cap, *x2 = mu + cap, *grad = x2 + n;
+    double *scratch = grad + n;
+    int w = 0;
+    for (int i = 0; i < m; i++) {
+        const double *a = A + (size_t)i * n;
+        if (h[i] - dot(a, x, n) <= CERT_TOL) { memcpy(rows + (size_t)w * n, a, n * sizeof(double)); rw[w++] = h[i]; }
+    }
+    for (int t = 0; t < n; t++) {
+        if (isfinite(ub[t]) && ub[t] - x[t] <= CERT_TOL) {
+            memset(rows + (size_t)w * n, 0, n * sizeof(double));
+            rows[(size_t)w * n + t] = 1.0;
+            rw[w++] = ub[t];
+        }
+        if (isfinite(lb[t]) && x[t] - lb[t] <= CERT_TOL) {
+            memset(rows + (size_t)w * n, 0, n * sizeof(double));
+            rows[(size_t)w * n + t] = -1.0;
+            rw[w++] = -lb[t];
+        }
+    }
+    double qs = 1.0;
+    for (int t = 0; t < n; t++) qs = fmax(qs, fabs(q[t]));
+    if (H == NULL) {  /* the multipliers first: the LP's gradient is q wherever x is */
+        for (int t = 0; t < n; t++) grad[t] = -q[t];
+        const double res = w ? nnls(rows, w, n, grad, mu, scratch, iwork) : sqrt(dot(q, q, n));
+        if (res < 0.0 || res > DUAL_TOL * qs) return 0;
+        if (!onto_rows(rows, rw, w, n, x, x2, scratch) || !kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w)) {
+            int ws = 0;  /* only the rows carrying a multiplier */
+            for (int a = 0; a < w; a++)
+                if (mu[a] > 0.0) {
+                    memmove(rows + (size_t)ws * n, rows + (size_t)a * n, n * sizeof(double));
+                    rw[ws] = rw[a];
+                    mu[ws++] = mu[a];
+                }
+            if (!onto_rows(rows, rw, ws, n, x, x2, scratch) || !kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, ws))
+                return 0;
+        }
+        memcpy(x, x2, n * sizeof(double));
+        return 1;
+    }
+    if (w > n) {  /* the rows pin the point (least squares); else the minimiser on W (Schur) */
+        if (!onto_rows(rows, rw, w, n, x, x2, scratch)) return 0;
+    } else {
+        double *l = scratch, *u = l + (size_t)n * n, *v = u + n, *s = v + (size_t)n * (w + 1);
+        memcpy(l, H, (size_t)n * n * sizeof(double));
+        if (!cholesky(l, n)) return 0;
+        memcpy(u, q, n * sizeof(double));
+        lower_solve(l, n, u);
+        for (int a = 0; a < w; a++) {  /* v_a = L^-1 (row a) */
+            memcpy(v + (size_t)a * n, rows + (size_t)a * n, n * sizeof(double));
+            lower_solve(l, n, v + (size_t)a * n);
+        }
+        for (int a = 0; a < w; a++) {
+            for (int b = 0; b < w; b++) s[a * w + b] = dot(v + (size_t)a * n, v + (size_t)b * n, n);
+            mu[a] = -(rw[a] + dot(v + (size_t)a * n, u, n));
+        }
+        if (w && !cholesky(s, w)) return 0;
+        if (w) { lower_solve(s, w, mu); upper_solve(s, w, mu); }
+        for (int t = 0; t < n; t++) {
+            double val = u[t];
+            for (int a = 0; a < w; a++) val += v[(size_t)a * n + t] * mu[a];
+            x2[t] = val;
+        }
+        upper_solve(l, n, x2);
+        for (int t = 0; t < n; t++) x2[t] = -x2[t];
+    }
+    double gs = qs;
+    for (int i = 0; i < n; i++) {
+        grad[i] = -(q[i] + dot(H + (size_t)i * n, x2, n));
+        gs = fmax(gs, fabs(grad[i]));
+    }
+    const double res = w ? nnls(rows, w, n, grad, mu, scratch, iwork) : sqrt(dot(grad, grad, n));
+    if (res < 0.0 || res > DUAL_TOL * gs) return 0;
+    if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w)) return 0;
+    memcpy(x, x2, n * sizeof(double));
+    return 1;
+}
+
 /* (I - G^W G) v for a stacked wrench v (6k): the internal part of v, world axes. */
 static void internal_part(const Kernel *s, const double *v, double *out) {
     double gv[6];
@@ -455,6 +702,52 @@ static int stage2_rows(Kernel *s, double back_off) {
 /* Steps return their next code (0, 1, 2), -1 (hand over to the numpy path) or ERROR
  * (a Python exception is set). */
 #define ERROR (-2)
+
+static PyObject *new_vector(npy_intp n, double **data);
+
+/* A stage's answer x (n) that certify_fast did not settle, through the Python crossover
+ * (Kernel.exact's finisher(stage, x or None) -> (x, certified) or None); have_x 0: the exact
+ * method alone. 1: x replaced (s->approx set when not certified); 0: no answer; ERROR. */
+static int python_finish(Kernel *s, int stage, double *x, int n, int have_x) {
+    if (s->finisher == NULL) return 0;
+    PyObject *arg = Py_None;
+    if (have_x) {
+        double *d;
+        if ((arg = new_vector(n, &d)) == NULL) return ERROR;
+        memcpy(d, x, n * sizeof(double));
+    } else {
+        Py_INCREF(arg);
+    }
+    PyObject *st = PyLong_FromLong(stage);
+    PyObject *out = NULL;
+    if (st != NULL) {
+        PyObject *args[2] = {st, arg};
+        out = PyObject_Vectorcall(s->finisher, args, 2, NULL);
+    }
+    Py_XDECREF(st);
+    Py_DECREF(arg);
+    if (out == NULL) return clear_exception() ? ERROR : 0;
+    int got = 0;
+    if (PyTuple_Check(out) && PyTuple_GET_SIZE(out) == 2) {
+        const int cert = PyObject_IsTrue(PyTuple_GET_ITEM(out, 1));
+        if (cert >= 0 && copy_in(PyTuple_GET_ITEM(out, 0), x, n, -1) == 0) {
+            got = 1;
+            if (!cert) s->approx = 1;
+        }
+    }
+    Py_DECREF(out);
+    if (PyErr_Occurred()) return clear_exception() ? ERROR : 0;
+    return got;
+}
+
+/* certify_fast, else the Python crossover, on stage `stage`'s answer x (n): 1 x exact or
+ * the best known (s->approx then), 0 no answer, ERROR. */
+static int exact_finish(Kernel *s, int stage, const double *H, PyObject *q, const double *A, const double *h,
+                        const double *lb, const double *ub, int n, int m, double *x) {
+    if (!s->exact_ready) return 1;
+    if (certify_fast(H, PyArray_DATA((PyArrayObject *)q), A, h, lb, ub, n, m, x, s->ework, s->iwork)) return 1;
+    return python_finish(s, stage, x, n, 1);
+}
 
 /* Every row at F = offset + M x: L_r M into LM (n_var x nc), the value at offset into vrow,
  * the fixed rows checked at f0. L_r M = wrench_r . M_arm + (R6 internal_r) . (P M)_arm with
@@ -576,6 +869,8 @@ static int after_grip(Kernel *s, PyObject *y) {
     double yv[48];
     if (gn > 48 || copy_in(y, yv, gn, -1)) { s->state = -1; drop_tick_refs(s); return PyErr_Occurred() ? ERROR : -1; }
     const double *A0 = PyArray_DATA(s->A0), *h0 = PyArray_DATA(s->h0);
+    const int got = exact_finish(s, 0, PyArray_DATA(s->H0), s->q0, A0, h0, s->glb, s->gub, gn, gm, yv);
+    if (got != 1) { s->state = -1; drop_tick_refs(s); return got == ERROR ? ERROR : -1; }
     for (int a = 0; a < gm; a++) {
         double v = -h0[a];
         for (int t = 0; t < gn; t++) v += A0[a * gn + t] * yv[t];
@@ -628,6 +923,7 @@ static int assemble(Kernel *s, PyObject *const *args) {
     }
     s->have_astar = 0;
     s->backed_off = 0;
+    s->approx = 0;
     s->has_fixed = fixed || s->analytic;
     if (s->grip_m) {
         const int g = grip_rows(s);
@@ -755,19 +1051,31 @@ static int after_lp(Kernel *s, PyObject *x) {
         const double alpha = any ? fmin(1.0, smallest) : 1.0;
         if (alpha >= 0.0) s->x[nc - 1] = alpha;
     }
+    const int got = exact_finish(s, 1, NULL, s->q1, PyArray_DATA(s->A1), PyArray_DATA(s->h1), s->lb1, s->ub1,
+                                 nc, m, s->x);
+    if (got != 1) { s->state = -1; return got == ERROR ? ERROR : -1; }
     if (!ny) return s->state = 0;
     for (int t = 0; t < s->p; t++) s->a_star[t] = fmin(fmax(s->x[ny + t], 0.0), 1.0);
     s->have_astar = 1;
     return s->state = stage2_rows(s, 0.0);
 }
 
-static int after_qp(Kernel *s, PyObject *y) {
-    if (s->state != 2) { PyErr_SetString(PyExc_RuntimeError, "after_qp out of order"); return ERROR; }
-    if (copy_in(y, s->x, s->ny, -1)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
+/* stage 2's answer in s->x[:ny]: the exact finish, then alpha* (backed off when it was) */
+static int after_qp_values(Kernel *s) {
+    const int got = exact_finish(s, 2, PyArray_DATA(s->H2), s->q2, PyArray_DATA(s->A2), PyArray_DATA(s->h2),
+                                 s->lb1, s->ub1, s->ny, s->m, s->x);
+    if (got != 1) { s->state = -1; return got == ERROR ? ERROR : -1; }
+    if (s->backed_off) s->approx = 1;
     if (s->have_astar)
         for (int t = 0; t < s->p; t++)
             s->x[s->ny + t] = fmax(s->a_star[t] - (s->backed_off ? ALPHA_BAND : 0.0), 0.0);
     return s->state = 0;
+}
+
+static int after_qp(Kernel *s, PyObject *y) {
+    if (s->state != 2) { PyErr_SetString(PyExc_RuntimeError, "after_qp out of order"); return ERROR; }
+    if (copy_in(y, s->x, s->ny, -1)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
+    return after_qp_values(s);
 }
 
 static PyObject *boxed(int code) { return code == ERROR ? NULL : PyLong_FromLong(code); }
@@ -929,6 +1237,9 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
     f[METHOD] = s->method_name; Py_INCREF(f[METHOD]);
     f[SOLVER] = s->solver_name; Py_INCREF(f[SOLVER]);
     out = PyObject_Vectorcall(s->allocation_type, f, NFIELDS, NULL);
+    if (out != NULL && s->exact_ready
+        && PyObject_SetAttr(out, s->key_accuracy, s->approx ? s->str_approx : s->str_exact))
+        Py_CLEAR(out);
     if (out != NULL && s->grip_m) {  /* Allocation.grip: F_grip (k x 6) */
         double *gd;
         PyObject *g = new_matrix(k, 6, &gd);
@@ -1001,6 +1312,14 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
     }
     if (code == 2) {
         ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
+        if (ok == 0 && s->exact_ready) {  /* the backend refused: the exact method, at alpha* */
+            const int got = python_finish(s, 2, s->x, s->ny, 0);
+            if (got == ERROR) goto error;
+            if (got == 1) {
+                code = after_qp_values(s);
+                goto stage2_done;
+            }
+        }
         if (ok == 0 && s->have_astar && !s->backed_off) {  /* absorb a looser stage 1 once */
             s->backed_off = 1;
             stage2_rows(s, ALPHA_BAND);
@@ -1011,6 +1330,7 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         code = after_qp(s, x);
         Py_CLEAR(x);
     }
+stage2_done:
     if (code == 0) return finish(s, t0, iterations);
     if (code == ERROR) goto error;
 fallback:
@@ -1350,6 +1670,51 @@ static PyObject *Kernel_contact(Kernel *s, PyObject *args, PyObject *kw) {
     Py_RETURN_NONE;
 }
 
+/* exact(*, lb, ub, finisher): the exact finish (allocator/solvers/crossover.py): stage 1's
+ * simple bounds (nx each; stage 2's are their first ny) and finisher(stage, x or None) ->
+ * (x, certified) or None, the Python crossover for an answer certify_fast does not settle.
+ * Once, after Kernel(...) (and contact(...) when it is called). */
+static PyObject *Kernel_exact(Kernel *s, PyObject *args, PyObject *kw) {
+    static char *keys[] = {"lb", "ub", "finisher", NULL};
+    PyObject *lb, *ub, *fin;
+    if (s->mem == NULL || s->exact_ready) { PyErr_SetString(PyExc_RuntimeError, "exact: once, after init"); return NULL; }
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOO", keys, &lb, &ub, &fin)) return NULL;
+    if (!PyCallable_Check(fin)) { PyErr_SetString(PyExc_ValueError, "finisher: callable"); return NULL; }
+    const int nx = s->nx, gn = s->grip_n;
+    const int n = nx > gn ? nx : gn, m = s->m > s->grip_m ? s->m : s->grip_m;
+    const size_t cap = (size_t)m + 2 * (size_t)n;
+    /* certify_fast: rows, rw, mu, x2, grad, then its scratch (nnls, onto_rows or the Schur step) */
+    const size_t work = cap * n + 2 * cap + 2 * (size_t)n + cap * cap + 2 * cap + (size_t)n * n + (size_t)n * (cap + 2) + 16;
+    s->lb1 = PyMem_Calloc(2 * (size_t)nx + 2 * (size_t)gn + work + 1, sizeof(double));
+    s->iwork = PyMem_Calloc(2 * cap + 1, sizeof(int));
+    if (s->lb1 == NULL || s->iwork == NULL) { PyErr_NoMemory(); return NULL; }
+    s->ub1 = s->lb1 + nx;
+    s->glb = s->ub1 + nx;
+    s->gub = s->glb + gn;
+    s->ework = s->gub + gn;
+    for (int t = 0; t < gn; t++) { s->glb[t] = -HUGE_VAL; s->gub[t] = HUGE_VAL; }
+    PyObject *bounds[2] = {lb, ub};
+    double *dst[2] = {s->lb1, s->ub1};
+    for (int b = 0; b < 2; b++) {  /* infinite entries allowed: not copy_in */
+        PyArrayObject *a = as_doubles(bounds[b]);
+        const int ok = a != NULL && has_shape(a, nx, -1);
+        if (ok) memcpy(dst[b], PyArray_DATA(a), nx * sizeof(double));
+        Py_XDECREF(a);
+        if (!ok) {
+            if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "exact: lb, ub of nx entries");
+            return NULL;
+        }
+    }
+    Py_INCREF(fin);
+    s->finisher = fin;
+    s->key_accuracy = PyUnicode_InternFromString("accuracy");
+    s->str_exact = PyUnicode_InternFromString("exact");
+    s->str_approx = PyUnicode_InternFromString("approximate");
+    if (!s->key_accuracy || !s->str_exact || !s->str_approx) return NULL;
+    s->exact_ready = 1;
+    Py_RETURN_NONE;
+}
+
 static void Kernel_dealloc(Kernel *s) {
     if (s->jac && s->bias && s->tick_jac) drop_tick_refs(s);
     PyObject **refs[] = {(PyObject **)&s->A1, (PyObject **)&s->h1, (PyObject **)&s->A2, (PyObject **)&s->h2,
@@ -1358,9 +1723,12 @@ static void Kernel_dealloc(Kernel *s) {
                          &s->solver_name, &s->names, &s->clock, &s->rows_type, &s->key_status, &s->key_x,
                          &s->key_iterations, &s->key_name, &s->key_value, &s->key_limit, &s->key_excess,
                          &s->str_optimal, (PyObject **)&s->A0, (PyObject **)&s->h0, (PyObject **)&s->H0,
-                         &s->stage0, &s->q0, &s->key_grip};
+                         &s->stage0, &s->q0, &s->key_grip, &s->finisher, &s->key_accuracy, &s->str_exact,
+                         &s->str_approx};
     for (size_t t = 0; t < sizeof refs / sizeof refs[0]; t++) Py_CLEAR(*refs[t]);
     PyMem_Free(s->press_arm);
+    PyMem_Free(s->lb1);
+    PyMem_Free(s->iwork);
     PyMem_Free(s->limit_obj);
     PyMem_Free(s->limit_obj_data);
     PyMem_Free(s->press_dir);
@@ -1393,6 +1761,8 @@ static PyMethodDef Kernel_methods[] = {
     {"contact", (PyCFunction)(void (*)(void))Kernel_contact, METH_VARARGS | METH_KEYWORDS,
      "contact(*, press_arms, press_dirs, grip_src, grip_up, grip_n, A0, h0, H0, q0, stage0)"},
     {"after_qp", (PyCFunction)Kernel_after_qp, METH_O, "after_qp(y) -> code"},
+    {"exact", (PyCFunction)(void (*)(void))Kernel_exact, METH_VARARGS | METH_KEYWORDS,
+     "exact(*, lb, ub, finisher)"},
     {"finish", (PyCFunction)(void (*)(void))Kernel_finish, METH_FASTCALL,
      "finish(t0, iterations) -> Allocation or None"},
     {"run", (PyCFunction)(void (*)(void))Kernel_run, METH_FASTCALL,
