@@ -475,7 +475,7 @@ static inline double dot(const double *a, const double *b, int n) {
 }
 
 /* Lawson-Hanson NNLS: mu >= 0 (w) minimising |E mu - f|, E's columns the w rows of rw_rows (n
- * each). Returns the residual norm, or -1 when a least-squares subproblem is singular.
+ * each). Returns the residual norm (-1: a singular subproblem after a step).
  * work: w * w + 2 w + n doubles; pas: 2 w ints. */
 static double nnls(const double *rows, int w, int n, const double *f, double *mu, double *work, int *pas) {
     double *g = work, *z = g + w * w, *res = z + w;
@@ -505,7 +505,11 @@ static double nnls(const double *rows, int w, int n, const double *f, double *mu
                 for (int q = 0; q < np; q++) g[p * np + q] = dot(rows + (size_t)idx[p] * n, rows + (size_t)idx[q] * n, n);
                 z[p] = dot(rows + (size_t)idx[p] * n, f, n);
             }
-            if (!cholesky(g, np)) return -1.0;
+            if (!cholesky(g, np)) {  /* j is (numerically) in the span already: converged */
+                pas[j] = 0;
+                if (mu[j] != 0.0) return -1.0;
+                goto converged;
+            }
             lower_solve(g, np, z);
             upper_solve(g, np, z);
             int positive = 1;
@@ -526,6 +530,7 @@ static double nnls(const double *rows, int w, int n, const double *f, double *mu
             }
         }
     }
+converged:;
     double r2 = 0.0;
     for (int t = 0; t < n; t++) {
         double v = f[t];
@@ -535,40 +540,46 @@ static double nnls(const double *rows, int w, int n, const double *f, double *mu
     return sqrt(r2);
 }
 
-/* The point nearest x on {R_W z = r_W}: least-norm step (w <= n) or least squares (w > n).
- * 0 when the rows are dependent. work: max(w, n)^2 + max(w, n) doubles. */
-static int onto_rows(const double *rows, const double *rw, int w, int n, const double *x, double *out,
-                     double *work) {
+/* A greedy independent subset of the w vectors v (n each): their indices in sel (k of them) and
+ * the Cholesky factor of their Gram matrix in l (k x k, row-major, lower). A vector closer than
+ * 1e-6 rad to the span of those kept before is dropped (a dependent row of a degenerate W).
+ * l: w * w doubles; row: w doubles. Returns k. */
+static int independent(const double *v, int w, int n, int *sel, double *l, double *row) {
+    int k = 0;
+    for (int a = 0; a < w; a++) {
+        const double *va = v + (size_t)a * n;
+        const double nn = dot(va, va, n);
+        if (!(nn > 0.0)) continue;
+        double d = nn;
+        for (int j = 0; j < k; j++) {
+            double val = dot(va, v + (size_t)sel[j] * n, n);
+            for (int t = 0; t < j; t++) val -= row[t] * l[j * w + t];
+            row[j] = val / l[j * w + j];
+            d -= row[j] * row[j];
+        }
+        if (!(d > 1e-12 * nn)) continue;
+        for (int j = 0; j < k; j++) l[k * w + j] = row[j];
+        l[k * w + k] = sqrt(d);
+        sel[k++] = a;
+    }
+    for (int i = 0; i < k; i++)  /* compact to stride k (destinations never pass their sources) */
+        for (int j = 0; j <= i; j++) l[i * k + j] = l[i * w + j];
+    return k;
+}
+
+/* The point nearest x on {R_W z = r_W}, by the least-norm step onto an independent subset of
+ * W (the rest must then hold: the caller checks). work: w * w + 2 w doubles; sel: w ints. */
+static void onto_rows(const double *rows, const double *rw, int w, int n, const double *x, double *out,
+                      double *work, int *sel) {
     memcpy(out, x, n * sizeof(double));
-    if (!w) return 1;
-    double *g = work, *u = g + (size_t)(w > n ? w : n) * (w > n ? w : n);
-    if (w <= n) {
-        for (int a = 0; a < w; a++) {
-            for (int b = 0; b < w; b++) g[a * w + b] = dot(rows + (size_t)a * n, rows + (size_t)b * n, n);
-            u[a] = rw[a] - dot(rows + (size_t)a * n, x, n);
-        }
-        if (!cholesky(g, w)) return 0;
-        lower_solve(g, w, u);
-        upper_solve(g, w, u);
-        for (int a = 0; a < w; a++)
-            for (int t = 0; t < n; t++) out[t] += rows[a * n + t] * u[a];
-        return 1;
-    }
-    for (int i = 0; i < n; i++) {
-        for (int j = 0; j < n; j++) {
-            double v = 0.0;
-            for (int a = 0; a < w; a++) v += rows[a * n + i] * rows[a * n + j];
-            g[i * n + j] = v;
-        }
-        double v = 0.0;
-        for (int a = 0; a < w; a++) v += rows[a * n + i] * (rw[a] - dot(rows + (size_t)a * n, x, n));
-        u[i] = v;
-    }
-    if (!cholesky(g, n)) return 0;
-    lower_solve(g, n, u);
-    upper_solve(g, n, u);
-    for (int t = 0; t < n; t++) out[t] += u[t];
-    return 1;
+    if (!w) return;
+    double *l = work, *u = l + (size_t)w * w, *row = u + w;
+    const int k = independent(rows, w, n, sel, l, row);
+    for (int j = 0; j < k; j++) u[j] = rw[sel[j]] - dot(rows + (size_t)sel[j] * n, x, n);
+    lower_solve(l, k, u);
+    upper_solve(l, k, u);
+    for (int j = 0; j < k; j++)
+        for (int t = 0; t < n; t++) out[t] += rows[(size_t)sel[j] * n + t] * u[j];
 }
 
 /* Every row met by z, and the rows that carry a multiplier tight (complementarity). */
@@ -590,6 +601,7 @@ static int kkt_met(const double *A, const double *h, const double *lb, const dou
 static int certify_fast(const double *H, const double *q, const double *A, const double *h, const double *lb,
                         const double *ub, int n, int m, double *x, double *work, int *iwork) {
     const int cap = m + 2 * n;
+    int *sel = iwork + 2 * cap;
     double *rows = work, *rw = rows + (size_t)cap * n, *mu = rw + cap, *x2 = mu + cap, *grad = x2 + n;
     double *scratch = grad + n;
     int w = 0;
@@ -615,7 +627,8 @@ static int certify_fast(const double *H, const double *q, const double *A, const
         for (int t = 0; t < n; t++) grad[t] = -q[t];
         const double res = w ? nnls(rows, w, n, grad, mu, scratch, iwork) : sqrt(dot(q, q, n));
         if (res < 0.0 || res > DUAL_TOL * qs) return 0;
-        if (!onto_rows(rows, rw, w, n, x, x2, scratch) || !kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w)) {
+        onto_rows(rows, rw, w, n, x, x2, scratch, sel);
+        if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w)) {
             int ws = 0;  /* only the rows carrying a multiplier */
             for (int a = 0; a < w; a++)
                 if (mu[a] > 0.0) {
@@ -623,33 +636,30 @@ static int certify_fast(const double *H, const double *q, const double *A, const
                     rw[ws] = rw[a];
                     mu[ws++] = mu[a];
                 }
-            if (!onto_rows(rows, rw, ws, n, x, x2, scratch) || !kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, ws))
-                return 0;
+            onto_rows(rows, rw, ws, n, x, x2, scratch, sel);
+            if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, ws)) return 0;
         }
         memcpy(x, x2, n * sizeof(double));
         return 1;
     }
-    if (w > n) {  /* the rows pin the point (least squares); else the minimiser on W (Schur) */
-        if (!onto_rows(rows, rw, w, n, x, x2, scratch)) return 0;
-    } else {
-        double *l = scratch, *u = l + (size_t)n * n, *v = u + n, *s = v + (size_t)n * (w + 1);
+    {  /* the minimiser on W: x2 = -H^-1 (q + R_W^T mu), mu from the Schur complement on an
+        * independent subset of W (L H L^T = H; v_a = L^-1 row a) */
+        double *l = scratch, *u = l + (size_t)n * n, *v = u + n, *ls = v + (size_t)n * w, *row = ls + (size_t)w * w;
         memcpy(l, H, (size_t)n * n * sizeof(double));
         if (!cholesky(l, n)) return 0;
         memcpy(u, q, n * sizeof(double));
         lower_solve(l, n, u);
-        for (int a = 0; a < w; a++) {  /* v_a = L^-1 (row a) */
+        for (int a = 0; a < w; a++) {
             memcpy(v + (size_t)a * n, rows + (size_t)a * n, n * sizeof(double));
             lower_solve(l, n, v + (size_t)a * n);
         }
-        for (int a = 0; a < w; a++) {
-            for (int b = 0; b < w; b++) s[a * w + b] = dot(v + (size_t)a * n, v + (size_t)b * n, n);
-            mu[a] = -(rw[a] + dot(v + (size_t)a * n, u, n));
-        }
-        if (w && !cholesky(s, w)) return 0;
-        if (w) { lower_solve(s, w, mu); upper_solve(s, w, mu); }
+        const int k = independent(v, w, n, sel, ls, row);
+        for (int j = 0; j < k; j++) mu[j] = -(rw[sel[j]] + dot(v + (size_t)sel[j] * n, u, n));
+        lower_solve(ls, k, mu);
+        upper_solve(ls, k, mu);
         for (int t = 0; t < n; t++) {
             double val = u[t];
-            for (int a = 0; a < w; a++) val += v[(size_t)a * n + t] * mu[a];
+            for (int j = 0; j < k; j++) val += v[(size_t)sel[j] * n + t] * mu[j];
             x2[t] = val;
         }
         upper_solve(l, n, x2);
@@ -1684,9 +1694,9 @@ static PyObject *Kernel_exact(Kernel *s, PyObject *args, PyObject *kw) {
     const int n = nx > gn ? nx : gn, m = s->m > s->grip_m ? s->m : s->grip_m;
     const size_t cap = (size_t)m + 2 * (size_t)n;
     /* certify_fast: rows, rw, mu, x2, grad, then its scratch (nnls, onto_rows or the Schur step) */
-    const size_t work = cap * n + 2 * cap + 2 * (size_t)n + cap * cap + 2 * cap + (size_t)n * n + (size_t)n * (cap + 2) + 16;
+    const size_t work = cap * n + 2 * cap + 2 * (size_t)n + cap * cap + 3 * cap + (size_t)n * n + (size_t)n * (cap + 2) + 16;
     s->lb1 = PyMem_Calloc(2 * (size_t)nx + 2 * (size_t)gn + work + 1, sizeof(double));
-    s->iwork = PyMem_Calloc(2 * cap + 1, sizeof(int));
+    s->iwork = PyMem_Calloc(3 * cap + 1, sizeof(int));
     if (s->lb1 == NULL || s->iwork == NULL) { PyErr_NoMemory(); return NULL; }
     s->ub1 = s->lb1 + nx;
     s->glb = s->ub1 + nx;
@@ -1783,8 +1793,60 @@ static PyTypeObject KernelType = {
     .tp_members = Kernel_members,
 };
 
+/* certify(H or None, q, A, h, lb, ub, x) -> the certified x, or None: certify_fast on arrays
+ * (for the tests: it must agree with allocator/solvers/crossover.py's certify). */
+static PyObject *module_certify(PyObject *self, PyObject *args) {
+    PyObject *o[7];
+    if (!PyArg_ParseTuple(args, "OOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6])) return NULL;
+    PyArrayObject *a[7] = {NULL};
+    PyObject *out = NULL;
+    for (int i = 0; i < 7; i++) {
+        if (i == 0 && o[0] == Py_None) continue;
+        if ((a[i] = as_doubles(o[i])) == NULL) {
+            if (!PyErr_Occurred()) PyErr_SetString(PyExc_TypeError, "certify: arrays of numbers expected");
+            goto done;
+        }
+    }
+    const int n = (int)PyArray_SIZE(a[6]), m = (int)PyArray_SIZE(a[3]);
+    if (PyArray_SIZE(a[2]) != (npy_intp)m * n || PyArray_SIZE(a[1]) != n || PyArray_SIZE(a[4]) != n
+        || PyArray_SIZE(a[5]) != n || (a[0] && PyArray_SIZE(a[0]) != (npy_intp)n * n)) {
+        PyErr_SetString(PyExc_ValueError, "certify: inconsistent shapes");
+        goto done;
+    }
+    const size_t cap = (size_t)m + 2 * (size_t)n;
+    double *work = PyMem_Calloc(cap * n + 5 * cap + 2 * (size_t)n + cap * cap + (size_t)n * n + (size_t)n * (cap + 2) + 16, sizeof(double));
+    int *iwork = PyMem_Calloc(3 * cap + 1, sizeof(int));
+    double *xd;
+    PyObject *x = new_vector(n, &xd);
+    if (work && iwork && x) {
+        memcpy(xd, PyArray_DATA(a[6]), n * sizeof(double));
+        if (certify_fast(a[0] ? PyArray_DATA(a[0]) : NULL, PyArray_DATA(a[1]), PyArray_DATA(a[2]), PyArray_DATA(a[3]),
+                         PyArray_DATA(a[4]), PyArray_DATA(a[5]), n, m, xd, work, iwork)) {
+            out = x;
+            x = NULL;
+        } else {
+            out = Py_None;
+            Py_INCREF(out);
+        }
+    } else if (!PyErr_Occurred()) {
+        PyErr_NoMemory();
+    }
+    Py_XDECREF(x);
+    PyMem_Free(work);
+    PyMem_Free(iwork);
+done:
+    for (int i = 0; i < 7; i++) Py_XDECREF(a[i]);
+    return out;
+}
+
+static PyMethodDef module_methods[] = {
+    {"certify", module_certify, METH_VARARGS, "certify(H or None, q, A, h, lb, ub, x) -> x or None"},
+    {NULL, NULL, 0, NULL},
+};
+
 static struct PyModuleDef fastpath_module = {
-    PyModuleDef_HEAD_INIT, "_fastpath", "The allocator's compiled per-tick arithmetic.", -1, NULL, NULL, NULL, NULL, NULL,
+    PyModuleDef_HEAD_INIT, "_fastpath", "The allocator's compiled per-tick arithmetic.", -1, module_methods, NULL, NULL,
+    NULL, NULL,
 };
 
 PyMODINIT_FUNC PyInit__fastpath(void) {
