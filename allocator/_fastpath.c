@@ -1067,7 +1067,15 @@ static int after_lp(Kernel *s, PyObject *x) {
     if (!ny) return s->state = 0;
     for (int t = 0; t < s->p; t++) s->a_star[t] = fmin(fmax(s->x[ny + t], 0.0), 1.0);
     s->have_astar = 1;
-    return s->state = stage2_rows(s, 0.0);
+    s->state = stage2_rows(s, 0.0);
+    /* stage 1's y as stage 2's answer when it certifies (its vertex pins y, or is the nearest):
+     * then no stage-2 solve (crossover.stage2_from_vertex) */
+    if (s->exact_ready && certify_fast(PyArray_DATA(s->H2), PyArray_DATA((PyArrayObject *)s->q2), PyArray_DATA(s->A2),
+                                       PyArray_DATA(s->h2), s->lb1, s->ub1, ny, m, s->x, s->ework, s->iwork)) {
+        for (int t = 0; t < s->p; t++) s->x[ny + t] = s->a_star[t];
+        return s->state = 0;
+    }
+    return s->state;
 }
 
 /* stage 2's answer in s->x[:ny]: the exact finish, then alpha* (backed off when it was) */

@@ -60,7 +60,7 @@ from .grasp import GraspMatrixBuilder, share_weights, weighted_inverse, wrench_r
 from .kernel import make_kernel
 from .limits import InternalLimit, Limit, LimitRows, Tick, TorqueLimit
 from .solvers import DEFAULT_SOLVER, RawResult, make_backend
-from .solvers.crossover import finish
+from .solvers.crossover import finish, vertex_answer
 
 METHODS = ("qp", "analytic")
 ALPHA_MODES = ("scalar", "per_axis")
@@ -817,7 +817,8 @@ class Allocator:
                 if self._late(pb):
                     return self._fallback(pb, "timeout", iterations)
                 h2 = h if a_star is None else h - A[:, ny:] @ np.maximum(a_star - back_off, 0.0) + STAGE2_ROOM
-                res = self._stage(2, pb.H2, self._q2, a_y, h2, self._lb2, self._ub2, pb)
+                res = self._stage(2, pb.H2, self._q2, a_y, h2, self._lb2, self._ub2, pb,
+                                  guess=x[:ny] if a_star is not None and back_off == 0.0 else None)
                 iterations += res.iterations
                 if res.x is not None or a_star is None:
                     break
@@ -833,12 +834,17 @@ class Allocator:
         alpha_v = pb.alpha_fixed if pb.alpha_fixed is not None else np.clip(x[ny:], 0.0, 1.0)
         return self._report(pb, "optimal", f, alpha_v, iterations, exact)
 
-    def _stage(self, stage: int, H, q, A, h, lb, ub, pb: AllocationProblem) -> RawResult:
+    def _stage(self, stage: int, H, q, A, h, lb, ub, pb: AllocationProblem, guess=None) -> RawResult:
         """One stage through its backend, then the exact finish (allocator.solvers.crossover).
 
         RawResult status "exact" (certified) or "approximate" with x; x None: the backend's
-        status (infeasible, timeout, or failed when the exact method failed too).
+        status (infeasible, timeout, or failed when the exact method failed too). ``guess``:
+        stage 1's y for stage 2, its answer without a solve when it certifies.
         """
+        if guess is not None:
+            x = vertex_answer(H, q, A, h, lb, ub, guess)
+            if x is not None:
+                return RawResult(x, "exact", 0)
         backend = self._backend(stage)
         backend.deadline = pb.deadline
         # the backends' retry, when one answered wrongly: the exact method alone (_infeasible)

@@ -118,3 +118,12 @@ def exact_solve(H, q, A, h, lb, ub, deadline=None):
     except Exception:  # noqa: BLE001 - no exact answer: the caller reports the backend's
         return None
     return np.asarray(x) if flag in (1, 2) else None
+
+
+def vertex_answer(H, q, A, h, lb, ub, x):
+    """Stage 2's answer from stage 1's y without a solve, when it certifies: the rows tight at
+    stage 1's vertex pin y (the stage-2 set is that point), or the minimiser on them is
+    already optimal; None otherwise (the backend solves stage 2). The first threshold only, as
+    the compiled kernel does (certify_fast), so that both paths give the same answer."""
+    R, r = _rows(A, h, lb, ub)
+    return certify(H, q, R, r, x, LADDER[0])
