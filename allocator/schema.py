@@ -450,6 +450,11 @@ class AllocationResponse(Strict):
     max_limit_ratio: float = Field(description="max |value| / limit over all limits (<= 1 means within).")
     solve_time_us: float = Field(description="Allocator time for this request [us], Python API side.")
     iterations: int = Field(description="Solver iterations (both stages).")
+    accuracy: Literal["exact", "approximate"] | None = Field(
+        None, description="'exact': every stage's answer passed its KKT certificate (alpha and the wrenches "
+        "are the optimum of the problem as posed, to about 1e-9 relative); 'approximate': one could not be "
+        "certified nor solved exactly, so they are as accurate as the backend (see GET /v1/solvers). null "
+        "unless status is 'optimal'.")
     frame: str = Field("world", description="Axes of wrenches and grasps ('world'); internal wrenches are "
                        "in object axes.")
     warnings: list[str] = Field(default_factory=list, description="Things the caller should know about "

@@ -288,7 +288,8 @@ def response_dict(r: Allocation, configs, grasps) -> dict:
             "active_limits": list(r.active_limits), "conflicts": [_excess_dict(c) for c in r.conflicts],
             "violations": [_excess_dict(v) for v in r.violations],
             "max_limit_ratio": float(r.max_limit_ratio), "solve_time_us": float(r.solve_time_us),
-            "iterations": int(r.iterations), "frame": "world", "warnings": list(r.warnings)}
+            "iterations": int(r.iterations), "accuracy": r.accuracy, "frame": "world",
+            "warnings": list(r.warnings)}
 
 
 def to_response(r: Allocation, configs, grasps) -> AllocationResponse:

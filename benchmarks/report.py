@@ -113,6 +113,27 @@ def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
         cells = [_fmt(by[(s, g)]["shifted_gmean"], ".2f") if (s, g) in by else "–" for g in regimes]
         succ = [by[(s, g)]["success_rate"] for g in regimes if (s, g) in by and g in FEASIBLE_REGIMES]
         out.append(f"| {s} | " + " | ".join(cells) + f" | {100 * np.mean(succ):.0f}% |")
+    out += ["", "## Accuracy: worst |α − α*| against the independent reference (per axis: the sum)", "",
+            "Ticks whose answer said `accuracy` \"approximate\" in brackets.", "",
+            "| solver | " + " | ".join(regimes) + " |", "|---|" + "---|" * len(regimes)]
+    for s in paths:
+        cells = []
+        for g in regimes:
+            r = by.get((s, g))
+            if r is None:
+                cells.append("–")
+                continue
+            n = r.get("approximate_ticks", 0)
+            cells.append(_sci(r["max_alpha_error"]) + (f" ({n})" if n else ""))
+        out.append(f"| {s} | " + " | ".join(cells) + " |")
+    floors = {g: by[(paths[0], g)].get("floor_median_us") for g in regimes if (paths[0], g) in by}
+    if any(v for v in floors.values()):
+        out += ["", "## Hot path / floor (raw DAQP on an independent (F, α) formulation, benchmarks.floor)", "",
+                "| solver | " + " | ".join(f"{g} ({_fmt(floors.get(g))} µs)" for g in regimes) + " |",
+                "|---|" + "---|" * len(regimes)]
+        for s in paths:
+            out.append(f"| {s} | " + " | ".join(
+                _fmt(by[(s, g)].get("hot_over_floor"), ".2f") if (s, g) in by else "–" for g in regimes) + " |")
     out += ["", "## Median hot-path time (µs) per regime", "",
             "| solver | " + " | ".join(regimes) + " |", "|---|" + "---|" * len(regimes)]
     for s in paths:
@@ -153,6 +174,11 @@ def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
         per = ", ".join(f"{g} {v:.2f}" for g, v in t["analytic_over_closed_form"].items())
         out.append(f"- Analytic path / cached closed-form numpy, median: {per}; worst "
                    f"{t['analytic_over_closed_form_worst']:.2f} against ≤ 1.5: **{ok}**.")
+    if "hot_over_floor" in t:
+        ok = "met" if t["hot_over_floor_met"] else "NOT met"
+        per = ", ".join(f"{g} {v:.2f}" for g, v in t["hot_over_floor"].items())
+        out.append(f"- daqp hot path / floor, median: {per}; worst {t['hot_over_floor_worst']:.2f} against "
+                   f"≤ 0.7: **{ok}**.")
     fs = ", ".join(f"{s} {100 * v:.0f}%" for s, v in t["feasible_success"].items())
     out += [f"- Success on the feasible regimes: {fs}.", ""]
     if breakdown:

@@ -10,7 +10,11 @@ checks, report), one times only the solver library's own calls inside it
 (benchmarks.native) on the very same matrices. For the analytic path the
 "raw" yardstick is the cached closed-form numpy evaluation
 (benchmarks.closed_form). Every returned solution is checked against the
-independent HiGHS reference (benchmarks.reference).
+independent HiGHS reference (benchmarks.reference): the worst |alpha - alpha*| per
+path and regime is its accuracy column, beside how many answers said
+``accuracy`` "approximate". The floor (benchmarks.floor): one raw DAQP solve of an
+independent full-variable (F, alpha) formulation per regime, timed in the same run;
+each path's median hot-path time is also given as a ratio to it.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import numpy as np
 from allocator.solvers import backend_class
 
 from . import family as fam
-from . import contact_reference, reference
+from . import contact_reference, floor, reference
 from .closed_form import ClosedFormAnalytic
 from .native import native_clock
 
@@ -83,7 +87,7 @@ def judge(p, res) -> dict:
     if p["ref_status"] == "infeasible":
         ok = res.status == "infeasible"
         return {"ok": ok, "reason": None if ok else f"status {res.status}", "alpha_error": None,
-                "primal": None}
+                "primal": None, "approximate": False}
     chk = (contact_reference if p.get("contact") else reference).check(p, res.wrenches, res.alpha)
     err = _alpha_error(p, res.alpha)
     if res.status != "optimal":
@@ -94,7 +98,8 @@ def judge(p, res) -> dict:
         reason = "residual"
     else:
         reason = None
-    return {"ok": reason is None, "reason": reason, "alpha_error": err, "primal": chk["primal"]}
+    return {"ok": reason is None, "reason": reason, "alpha_error": err, "primal": chk["primal"],
+            "approximate": res.status == "optimal" and getattr(res, "accuracy", None) != "exact"}
 
 
 def _path_allocator(p, solver, warm):
@@ -162,6 +167,7 @@ def summarise(label, solver, regime, hot, raw, per_problem, verdicts) -> dict:
         "shifted_gmean_us": shifted_gmean(charged),
         "max_primal_residual": float(max(prim)) if prim else None,
         "max_alpha_error": float(max(errs)) if errs else None,
+        "approximate_ticks": sum(v["approximate"] for vs in verdicts for v in vs),
         "failures": reasons,
     }
     row["hot_over_raw"] = row["median_us"] / row["raw_median_us"] if row["raw_median_us"] > 0 else None
@@ -206,6 +212,12 @@ def targets(rows) -> dict:
         out["analytic_over_closed_form_worst"] = max(r["hot_over_raw"] for r in an)
         out["analytic_target"] = 1.5
         out["analytic_met"] = out["analytic_over_closed_form_worst"] <= 1.5
+    daqp = [r for r in feasible if r["solver"] == "daqp" and r.get("hot_over_floor") is not None]
+    if daqp:  # the default backend against the floor (issue 19: <= 0.7 in every regime)
+        out["hot_over_floor"] = {r["regime"]: r["hot_over_floor"] for r in daqp}
+        out["hot_over_floor_worst"] = max(out["hot_over_floor"].values())
+        out["hot_over_floor_target"] = 0.7
+        out["hot_over_floor_met"] = out["hot_over_floor_worst"] <= 0.7
     out["all_hot_over_raw"] = {s: float(np.median([r["hot_over_raw"] for r in feasible if r["solver"] == s]))
                                for s in qp}
     out["feasible_success"] = {s: float(np.mean([r["success_rate"] for r in feasible if r["solver"] == s]))
@@ -213,8 +225,17 @@ def targets(rows) -> dict:
     return out
 
 
+def floor_us(problems, repeats: int) -> float | None:
+    """The floor of a regime: the median over its problems of the median raw DAQP solve of the
+    independent formulation (benchmarks.floor) [us]; None for the infeasible regime."""
+    per = [float(np.median(floor.times_us(floor.problem(p), repeats))) for p in problems
+           if p["ref_status"] == "optimal"]
+    return float(np.median(per)) if per else None
+
+
 def run(family: dict, repeats: int = 10, paths=PATHS, progress=None) -> list[dict]:
     groups = fam.by_regime(family)
+    floors = {g: floor_us(ps, max(repeats, 5)) for g, ps in groups.items() if ps}
     rows = []
     for label, solver, warm in paths:
         with _override(label):
@@ -227,7 +248,10 @@ def run(family: dict, repeats: int = 10, paths=PATHS, progress=None) -> list[dic
                 if progress is not None:
                     progress.set_description(f"{label:<15} {regime}")
                 hot, raw, per_problem, verdicts = run_path(problems, solver, warm, repeats)
-                rows.append(summarise(label, solver, regime, hot, raw, per_problem, verdicts))
+                row = summarise(label, solver, regime, hot, raw, per_problem, verdicts)
+                row["floor_median_us"] = floors.get(regime)
+                row["hot_over_floor"] = row["median_us"] / floors[regime] if floors.get(regime) else None
+                rows.append(row)
                 if progress is not None:
                     progress.update(len(problems))
     normalise(rows)
