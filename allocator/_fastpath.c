@@ -1330,14 +1330,6 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
     }
     if (code == 2) {
         ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
-        if (ok == 0 && s->exact_ready) {  /* the backend refused: the exact method, at alpha* */
-            const int got = python_finish(s, 2, s->x, s->ny, 0);
-            if (got == ERROR) goto error;
-            if (got == 1) {
-                code = after_qp_values(s);
-                goto stage2_done;
-            }
-        }
         if (ok == 0 && s->have_astar && !s->backed_off) {  /* absorb a looser stage 1 once */
             s->backed_off = 1;
             stage2_rows(s, ALPHA_BAND);
@@ -1348,7 +1340,6 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         code = after_qp(s, x);
         Py_CLEAR(x);
     }
-stage2_done:
     if (code == 0) return finish(s, t0, iterations);
     if (code == ERROR) goto error;
 fallback:

@@ -672,7 +672,7 @@ class Allocator:
             res = backend.solve(hess, self._grip_q, A, h, self._grip_lb, self._grip_ub)
             if res.status in ("optimal", "failed"):  # the exact finish, or the exact method
                 y, self._grip_certified = finish(hess, self._grip_q, A, h, self._grip_lb, self._grip_ub,
-                                                 res.x if res.status == "optimal" else None, deadline)
+                                                 res.x, deadline)
             if y is not None and not (np.isfinite(y).all() and np.max(A @ y - h) <= RESIDUAL_TOL):
                 y = None
         if y is None:  # infeasible, or the backend failed: the least violation decides
@@ -849,15 +849,20 @@ class Allocator:
         backend.deadline = pb.deadline
         # the backends' retry, when one answered wrongly: the exact method alone (_infeasible)
         res = RawResult(None, "failed") if self._exact_only else backend.solve(H, q, A, h, lb, ub)
+        if stage == 2 and res.status == "infeasible":  # stage 1's alpha* is feasible: a wrong refusal
+            res = RawResult(None, "failed", res.iterations)
         if res.status not in ("optimal", "failed") or self._late(pb):
             return RawResult(None, res.status, res.iterations)
-        x = res.x if res.status == "optimal" and res.x is not None else None
+        x = res.x  # with "failed", a backend's last iterate (or None): the finish judges it
         if x is not None and H is None and not self.per_axis:
             x = x.copy()
             x[-1] = _ratio_test(A, h, x)  # exact alpha for this y (a certificate then often holds)
         x, certified = finish(H, q, A, h, lb, ub, x, pb.deadline)
         if x is None:
             return RawResult(None, "failed", res.iterations)
+        note = f"stage {stage}: {self.solver_name} did not converge; the exact finish (allocator.solvers.crossover) answered"
+        if res.status == "failed" and not self._exact_only and note not in pb.warnings:  # said, never silent
+            pb.warnings.append(note)
         return RawResult(x, "exact" if certified else "approximate", res.iterations)
 
     def _grip_infeasible(self, pb: AllocationProblem) -> Allocation:

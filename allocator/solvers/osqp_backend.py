@@ -94,7 +94,10 @@ class OsqpBackend(Backend):
             self._solver = None
             return RawResult(None, "timeout", iters)
         self._solver = None
-        return RawResult(None, "failed", iters)
+        # not converged (iteration cap, "solved inaccurate"): the iterate goes with "failed", for
+        # the allocator's exact finish to certify or replace (allocator.solvers.crossover)
+        x = None if res.x is None or not np.all(np.isfinite(res.x[:n])) else np.array(res.x[:n])
+        return RawResult(x, "failed", iters)
 
 
 def _full_upper(H: np.ndarray) -> sparse.csc_matrix:
