@@ -1330,6 +1330,7 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
     }
     if (code == 2) {
         ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
+        if (ok == 0 && s->exact_ready) goto fallback;  /* the numpy path: the exact method, said in warnings */
         if (ok == 0 && s->have_astar && !s->backed_off) {  /* absorb a looser stage 1 once */
             s->backed_off = 1;
             stage2_rows(s, ALPHA_BAND);
