@@ -567,6 +567,33 @@ static int independent(const double *v, int w, int n, int *sel, double *l, doubl
     return k;
 }
 
+static int independent(const double *v, int w, int n, int *sel, double *l, double *row);
+
+/* The multipliers mu >= 0 (w) with E mu = f (E's columns the w rows), residual as nnls returns:
+ * when the rows are independent and their least-squares multipliers are all >= 0 (the common,
+ * non-degenerate case) by one Cholesky, else by nnls. work: as nnls and independent. */
+static double multipliers(const double *rows, int w, int n, const double *f, double *mu, double *work, int *iwork,
+                          int *sel) {
+    double *l = work, *row = l + (size_t)w * w;
+    if (independent(rows, w, n, sel, l, row) == w) {
+        for (int a = 0; a < w; a++) mu[a] = dot(rows + (size_t)a * n, f, n);
+        lower_solve(l, w, mu);
+        upper_solve(l, w, mu);
+        int positive = 1;
+        for (int a = 0; a < w; a++) if (mu[a] < 0.0) positive = 0;
+        if (positive) {
+            double r2 = 0.0;
+            for (int t = 0; t < n; t++) {
+                double v = f[t];
+                for (int a = 0; a < w; a++) v -= rows[a * n + t] * mu[a];
+                r2 += v * v;
+            }
+            return sqrt(r2);
+        }
+    }
+    return nnls(rows, w, n, f, mu, work, iwork);
+}
+
 /* The point nearest x on {R_W z = r_W}, by the least-norm step onto an independent subset of
  * W (the rest must then hold: the caller checks). work: w * w + 2 w doubles; sel: w ints. */
 static void onto_rows(const double *rows, const double *rw, int w, int n, const double *x, double *out,
@@ -625,7 +652,7 @@ static int certify_fast(const double *H, const double *q, const double *A, const
     for (int t = 0; t < n; t++) qs = fmax(qs, fabs(q[t]));
     if (H == NULL) {  /* the multipliers first: the LP's gradient is q wherever x is */
         for (int t = 0; t < n; t++) grad[t] = -q[t];
-        const double res = w ? nnls(rows, w, n, grad, mu, scratch, iwork) : sqrt(dot(q, q, n));
+        const double res = w ? multipliers(rows, w, n, grad, mu, scratch, iwork, sel) : sqrt(dot(q, q, n));
         if (res < 0.0 || res > DUAL_TOL * qs) return 0;
         onto_rows(rows, rw, w, n, x, x2, scratch, sel);
         if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w)) {
@@ -670,7 +697,7 @@ static int certify_fast(const double *H, const double *q, const double *A, const
         grad[i] = -(q[i] + dot(H + (size_t)i * n, x2, n));
         gs = fmax(gs, fabs(grad[i]));
     }
-    const double res = w ? nnls(rows, w, n, grad, mu, scratch, iwork) : sqrt(dot(grad, grad, n));
+    const double res = w ? multipliers(rows, w, n, grad, mu, scratch, iwork, sel) : sqrt(dot(grad, grad, n));
     if (res < 0.0 || res > DUAL_TOL * gs) return 0;
     if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w)) return 0;
     memcpy(x, x2, n * sizeof(double));
