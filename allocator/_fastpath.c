@@ -1087,10 +1087,12 @@ static int after_lp(Kernel *s, PyObject *x) {
         }
         const double alpha = any ? fmin(1.0, smallest) : 1.0;
         if (alpha >= 0.0) s->x[nc - 1] = alpha;
+        if (alpha >= 0.0 && nc == 1) goto certified;  /* alpha alone: the ratio test is the LP's optimum */
     }
     const int got = exact_finish(s, 1, NULL, s->q1, PyArray_DATA(s->A1), PyArray_DATA(s->h1), s->lb1, s->ub1,
                                  nc, m, s->x);
     if (got != 1) { s->state = -1; return got == ERROR ? ERROR : -1; }
+certified:
     if (!ny) return s->state = 0;
     for (int t = 0; t < s->p; t++) s->a_star[t] = fmin(fmax(s->x[ny + t], 0.0), 1.0);
     s->have_astar = 1;

@@ -211,7 +211,7 @@ class AllocationProblem:
 
 
 def _ratio_test(A: np.ndarray, h: np.ndarray, x: np.ndarray) -> float:
-    """Exact largest scalar alpha (last variable) in [0, 1] with y = x[:-1] held.
+    """Exact largest scalar alpha (last variable) <= 1 with y = x[:-1] held (< 0: none >= 0).
 
     Polishes the LP's alpha to machine precision whatever the backend's
     tolerance; with K = 2 and one compensator (no y) it is the exact alpha*.
@@ -220,8 +220,7 @@ def _ratio_test(A: np.ndarray, h: np.ndarray, x: np.ndarray) -> float:
     slack = h - A[:, :-1] @ x[:-1] if len(x) > 1 else h
     up = a > 1e-12
     ratios = (slack[up] / a[up]).tolist()  # a handful of rows: Python's min is cheaper
-    alpha = min(1.0, min(ratios)) if ratios else 1.0
-    return alpha if alpha >= 0.0 else float(x[-1])
+    return min(1.0, min(ratios)) if ratios else 1.0  # < 0: no alpha >= 0 meets the rows with this y
 
 
 def _readonly(v: np.ndarray) -> np.ndarray:
@@ -856,7 +855,11 @@ class Allocator:
         x = res.x  # with "failed", a backend's last iterate (or None): the finish judges it
         if x is not None and H is None and not self.per_axis:
             x = x.copy()
-            x[-1] = _ratio_test(A, h, x)  # exact alpha for this y (a certificate then often holds)
+            alpha = _ratio_test(A, h, x)  # exact alpha for this y (a certificate then often holds)
+            if alpha >= 0.0:
+                x[-1] = alpha
+                if len(x) == 1:  # alpha alone: the ratio test is the LP's optimum
+                    return RawResult(x, "exact", res.iterations)
         x, certified = finish(H, q, A, h, lb, ub, x, pb.deadline)
         if x is None:
             return RawResult(None, "failed", res.iterations)
