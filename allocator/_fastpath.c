@@ -14,7 +14,12 @@
  * chains the steps below (each also a method, for tests and benchmarks/breakdown.py):
  *   code = assemble(...)
  *   1 -> stage 1 LP on (A1, h1); code = after_lp(x)
- *   2 -> stage 2 QP on (H2, A2, h2); on refusal, alpha backed off once and again; after_qp(y)
+ *   2 -> stage 2 QP on (H2, A2, h2); after_qp(y) (a refusal: the numpy path, when Kernel.exact
+ *        was called; else alpha backed off once and again)
+ * Each stage's answer goes through the exact finish (certify_fast: the active set's KKT
+ * certificate, allocator/solvers/crossover.py at its first threshold; the Python crossover
+ * through Kernel.exact's finisher where it does not settle); after_lp answers stage 2 with
+ * stage 1's y when that certifies.
  *   0 -> finish(t0, iterations): the Allocation (None: residual check failed)
  *  -1 -> input the kernel does not take (wrong, or an unusual form), rows a limit
  *        gives that are not of the contract's form, or an outcome it does not

@@ -22,9 +22,14 @@ Lexicographic objective, in two stages (each an exact solve):
 2. a QP over y with alpha held at alpha*: min 1/2 (Zy)^T W^-1 (Zy), i.e.
    the F closest to F_a(alpha*) in the W^-1 metric, since F - F_a(alpha) = Z y.
    Skipped when y is empty (K = 2 with one compensator: F = F_a(alpha*)).
-   For scalar alpha, stage 1's alpha is polished by an exact ratio test, so
-   stage 2 is feasible by construction; should a backend still refuse it
-   (per-axis alpha from a loose LP), alpha is backed off by 1e-7 once.
+
+Every stage's answer goes through the exact finish (allocator.solvers.crossover):
+moved onto its active set and KKT-certified, else solved by an exact method;
+``Allocation.accuracy`` says whether every stage was certified. For scalar alpha,
+stage 1's alpha is first polished by a ratio test along alpha. Stage 2 is
+answered by stage 1's y without a solve when that certifies; a backend's refusal
+at alpha* goes to the exact method, and only when that fails too is alpha backed
+off by 1e-7 (accuracy "approximate").
 
 When no alpha >= 0 meets the limits, the answer is the least-violation point:
 the smallest total violation (sum of row excesses, in fractions of the
