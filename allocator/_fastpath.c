@@ -434,8 +434,9 @@ static int build_compensation(Kernel *s) {
 /* ---- the exact finish (allocator/solvers/crossover.py's certify, at its first threshold) ---- */
 
 #define CERT_TOL 1e-9      /* crossover.LADDER[0]: a row this close to its bound is in W */
-#define PRIMAL_TOL 1e-10   /* crossover.PRIMAL_TOL */
+#define PRIMAL_TOL 1e-11   /* crossover.PRIMAL_TOL */
 #define DUAL_TOL 1e-9      /* crossover.DUAL_TOL */
+#define VALUE_TOL 1e-12    /* crossover.VALUE_TOL */
 
 /* In-place Cholesky (lower, row-major) of a w x w symmetric matrix; 0 when it is not safely
  * positive definite (a dependent row set). */
@@ -616,14 +617,19 @@ static void onto_rows(const double *rows, const double *rw, int w, int n, const 
 
 /* Every row met by z, and the rows that carry a multiplier tight (complementarity). */
 static int kkt_met(const double *A, const double *h, const double *lb, const double *ub, int n, int m,
-                   const double *z, const double *rows, const double *rw, const double *mu, int w) {
+                   const double *z, const double *rows, const double *rw, const double *mu, int w, double value) {
     for (int t = 0; t < n; t++) if (!isfinite(z[t])) return 0;
     for (int i = 0; i < m; i++) if (dot(A + (size_t)i * n, z, n) - h[i] > PRIMAL_TOL) return 0;
     for (int t = 0; t < n; t++)
         if (z[t] - ub[t] > PRIMAL_TOL || lb[t] - z[t] > PRIMAL_TOL) return 0;
-    for (int a = 0; a < w; a++)
-        if (mu[a] > 0.0 && fabs(dot(rows + (size_t)a * n, z, n) - rw[a]) > PRIMAL_TOL) return 0;
-    return 1;
+    double moved = 0.0;  /* what the rows' misfit can move the objective: sum mu |row - bound| */
+    for (int a = 0; a < w; a++) {
+        if (!(mu[a] > 0.0)) continue;
+        const double miss = fabs(dot(rows + (size_t)a * n, z, n) - rw[a]);
+        if (miss > PRIMAL_TOL) return 0;
+        moved += mu[a] * miss;
+    }
+    return moved <= VALUE_TOL * fmax(1.0, fabs(value));
 }
 
 /* The KKT certificate of x for min 1/2 x^T H x + q^T x (H NULL: an LP) subject to A x <= h (m
@@ -659,8 +665,9 @@ static int certify_fast(const double *H, const double *q, const double *A, const
         for (int t = 0; t < n; t++) grad[t] = -q[t];
         const double res = w ? multipliers(rows, w, n, grad, mu, scratch, iwork, sel) : sqrt(dot(q, q, n));
         if (res < 0.0 || res > DUAL_TOL * qs) return 0;
+        if (kkt_met(A, h, lb, ub, n, m, x, rows, rw, mu, w, dot(q, x, n))) return 1;  /* x as it is */
         onto_rows(rows, rw, w, n, x, x2, scratch, sel);
-        if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w)) {
+        if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w, dot(q, x2, n))) {
             int ws = 0;  /* only the rows carrying a multiplier */
             for (int a = 0; a < w; a++)
                 if (mu[a] > 0.0) {
@@ -669,7 +676,7 @@ static int certify_fast(const double *H, const double *q, const double *A, const
                     mu[ws++] = mu[a];
                 }
             onto_rows(rows, rw, ws, n, x, x2, scratch, sel);
-            if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, ws)) return 0;
+            if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, ws, dot(q, x2, n))) return 0;
         }
         memcpy(x, x2, n * sizeof(double));
         return 1;
@@ -704,7 +711,9 @@ static int certify_fast(const double *H, const double *q, const double *A, const
     }
     const double res = w ? multipliers(rows, w, n, grad, mu, scratch, iwork, sel) : sqrt(dot(grad, grad, n));
     if (res < 0.0 || res > DUAL_TOL * gs) return 0;
-    if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w)) return 0;
+    double value = dot(q, x2, n);  /* the objective 1/2 x^T H x + q^T x */
+    for (int i = 0; i < n; i++) value += 0.5 * x2[i] * dot(H + (size_t)i * n, x2, n);
+    if (!kkt_met(A, h, lb, ub, n, m, x2, rows, rw, mu, w, value)) return 0;
     memcpy(x, x2, n * sizeof(double));
     return 1;
 }

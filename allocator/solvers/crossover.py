@@ -7,7 +7,8 @@ least-norm step that makes W's rows tight; a QP: the equality-constrained
 minimiser on W) and certified by the KKT conditions:
 
 - primal: every row and bound met to ``PRIMAL_TOL`` (the rows are fractions of
-  their limits, so this is a fraction of a limit);
+  their limits, so this is a fraction of a limit; tight, since a near-degenerate
+  vertex turns a 1e-11 misfit into a 1e-8 error in alpha);
 - dual: multipliers mu >= 0 on W with q + H x + A_W^T mu = 0 to ``DUAL_TOL``
   (relative to |q| + |H x|), found by non-negative least squares, so that a
   degenerate W (more rows than variables, dependent rows) is fine;
@@ -31,10 +32,11 @@ from scipy.optimize import linprog, nnls
 
 from .base import BIG
 
-PRIMAL_TOL = 1e-10
+PRIMAL_TOL = 1e-11
 DUAL_TOL = 1e-9
+VALUE_TOL = 1e-12  # sum(mu |row - bound|) over the multipliers' rows, relative to max(1, |objective|)
 #: active-set thresholds tried in turn (fractions of a limit)
-LADDER = (1e-9, 1e-7, 1e-5, 1e-3)
+LADDER = (1e-9, 1e-12, 1e-7, 1e-5, 1e-3)  # 1e-12: rows a near-degenerate vertex passes within 1e-11
 HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
 
 
@@ -54,32 +56,43 @@ def certify(H, q, R, r, x, tol):
         mu, res = nnls(R[w].T, -q) if len(w) else (np.zeros(0), float(np.linalg.norm(q)))
         if res > DUAL_TOL * max(1.0, float(np.abs(q).max(initial=0.0))):
             return None
+        if _kkt_met(R, r, x, w[mu > 0], mu[mu > 0], float(q @ x)):
+            return x  # as it is (a simplex vertex)
         for rows in (w, w[mu > 0]):  # every near-active row tight, else only the multipliers' rows
             x2 = x + np.linalg.lstsq(R[rows], slack[rows], rcond=None)[0] if len(rows) else x
-            if _kkt_met(R, r, x2, w[mu > 0]):
+            if _kkt_met(R, r, x2, w[mu > 0], mu[mu > 0], float(q @ x2)):
                 return x2
         return None
     n, m = len(x), len(w)
     kkt = np.block([[H, R[w].T], [R[w], np.zeros((m, m))]])
-    x2 = np.linalg.lstsq(kkt, np.concatenate([-q, r[w]]), rcond=None)[0][:n]
-    grad = q + H @ x2
-    mu, res = nnls(R[w].T, -grad) if m else (np.zeros(0), float(np.linalg.norm(grad)))
-    if res > DUAL_TOL * max(1.0, float(np.abs(grad).max(initial=0.0)), float(np.abs(q).max(initial=0.0))):
-        return None
-    return x2 if _kkt_met(R, r, x2, w[mu > 0]) else None
+    x_w = np.linalg.lstsq(kkt, np.concatenate([-q, r[w]]), rcond=None)[0][:n]
+    for x2 in (x_w, x):  # the minimiser on W, else the point as it came
+        grad = q + H @ x2
+        mu, res = nnls(R[w].T, -grad) if m else (np.zeros(0), float(np.linalg.norm(grad)))
+        if res > DUAL_TOL * max(1.0, float(np.abs(grad).max(initial=0.0)), float(np.abs(q).max(initial=0.0))):
+            continue
+        if _kkt_met(R, r, x2, w[mu > 0], mu[mu > 0], float(q @ x2 + 0.5 * x2 @ H @ x2)):
+            return x2
+    return None
 
 
-def _kkt_met(R, r, x, support) -> bool:
-    """Primal feasibility, and the rows carrying a multiplier tight (complementarity)."""
+def _kkt_met(R, r, x, support, mu, value) -> bool:
+    """Primal feasibility; the rows carrying a multiplier tight (complementarity), and by so
+    little that sum(mu |row - bound|), what their misfit can move the objective, is within
+    VALUE_TOL of it (a sensitive vertex turns a 1e-11 misfit into a 1e-8 error in alpha)."""
     if not np.isfinite(x).all():
         return False
     viol = R @ x - r
-    return (not len(viol) or viol.max() <= PRIMAL_TOL) and not np.any(np.abs(viol[support]) > PRIMAL_TOL)
+    if len(viol) and viol.max() > PRIMAL_TOL:
+        return False
+    miss = np.abs(viol[support])
+    return not np.any(miss > PRIMAL_TOL) and float(mu @ miss) <= VALUE_TOL * max(1.0, abs(value))
 
 
 def finish(H, q, A, h, lb, ub, x, deadline=None):
-    """(x, certified): the backend's x made exact where the KKT certificate allows,
-    else the exact method's answer, else x as it came (certified False)."""
+    """(x, certified): the backend's x made exact where the KKT certificate allows, else the
+    exact method's answer (certified False when even that does not certify), else x as it
+    came (certified False)."""
     R, r = _rows(A, h, lb, ub)
     if x is not None and np.isfinite(x).all():
         for tol in LADDER:
@@ -88,10 +101,11 @@ def finish(H, q, A, h, lb, ub, x, deadline=None):
                 return x2, True
     x_exact = exact_solve(H, q, A, h, lb, ub, deadline)
     if x_exact is not None:
-        for tol in LADDER[:2]:
+        for tol in LADDER[:3]:
             x2 = certify(H, q, R, r, x_exact, tol)
             if x2 is not None:
                 return x2, True
+        return x_exact, False  # uncertified, but the exact method's
     return x, False
 
 
