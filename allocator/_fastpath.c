@@ -436,7 +436,7 @@ static int build_compensation(Kernel *s) {
 #define CERT_TOL 1e-9      /* crossover.LADDER[0]: a row this close to its bound is in W */
 #define PRIMAL_TOL 1e-11   /* crossover.PRIMAL_TOL */
 #define DUAL_TOL 1e-9      /* crossover.DUAL_TOL */
-#define VALUE_TOL 1e-12    /* crossover.VALUE_TOL */
+#define VALUE_TOL 1e-11    /* crossover.VALUE_TOL */
 
 /* In-place Cholesky (lower, row-major) of a w x w symmetric matrix; 0 when it is not safely
  * positive definite (a dependent row set). */

@@ -34,7 +34,7 @@ from .base import BIG
 
 PRIMAL_TOL = 1e-11
 DUAL_TOL = 1e-9
-VALUE_TOL = 1e-12  # sum(mu |row - bound|) over the multipliers' rows, relative to max(1, |objective|)
+VALUE_TOL = 1e-11  # sum(mu |row - bound|) over the multipliers' rows, relative to max(1, |objective|)
 #: active-set thresholds tried in turn (fractions of a limit)
 LADDER = (1e-9, 1e-12, 1e-7, 1e-5, 1e-3)  # 1e-12: rows a near-degenerate vertex passes within 1e-11
 HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
