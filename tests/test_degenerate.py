@@ -171,3 +171,20 @@ def test_compiled_certificate_agrees_with_the_python_one():
         x_c = module.certify(H, -c, A, h, lb, ub, x_exact)
         assert x_py is not None and x_c is not None
         np.testing.assert_allclose(x_c, x_py, atol=1e-12)
+
+
+def test_the_http_answer_carries_accuracy():
+    """POST /v1/allocate says "exact" for a certified answer, null when not optimal."""
+    from fastapi.testclient import TestClient
+
+    from api.app import create_app
+    from benchmarks.api_latency import k2_request
+
+    with TestClient(create_app(token=None)) as client:
+        body = client.post("/v1/allocate", json=k2_request()).json()
+        assert body["status"] == "optimal" and body["accuracy"] == "exact"
+        tight = k2_request()
+        for arm in tight["arms"]:
+            arm["torque_limit"] = [1e-3] * len(arm["torque_limit"])  # nothing meets these
+        body = client.post("/v1/allocate", json=tight).json()
+        assert body["status"] == "infeasible" and body["accuracy"] is None
