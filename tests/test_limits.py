@@ -436,9 +436,10 @@ def test_torque_limits_on_some_joints_match_the_independent_lp(compiled):
 
 @pytest.mark.parametrize("raw_status", ["timeout", "failed"])
 def test_a_backend_that_times_out_or_fails_answers_so_with_the_nominal_share(raw_status, monkeypatch):
-    """The stage-1 backend answers 'timeout' (or fails) on every call: the allocation says 'timeout'
-    (or, failed, 'solver_failed' once the diagnosis finds the problem feasible), and a timeout answers with the
-    nominal share F_a(0) = G^W F_o^d (tests/reference.py), never a traceback."""
+    """The stage-1 backend answers 'timeout' (or fails) on every call: the allocation says 'timeout' and
+    answers with the nominal share F_a(0) = G^W F_o^d (tests/reference.py); a failed backend's stage is
+    solved by the exact method instead (allocator.solvers.crossover): alpha* of the independent LP, with
+    a warning that names the backend. Never a traceback."""
     from allocator.solvers.base import RawResult
 
     made = Allocator._backend
@@ -460,7 +461,10 @@ def test_a_backend_that_times_out_or_fails_answers_so_with_the_nominal_share(raw
             _, f0, _, _ = analytic(p["fo"], p["grasps"], p["dist"], p["comp"])
             np.testing.assert_allclose(res.wrenches.ravel(), f0, atol=1e-9 * max(1.0, np.abs(f0).max()))
         else:
-            # these problems are feasible (the reference LP finds alpha*): the diagnosis finds no violation
-            assert reference_alpha(p) is not None and res.status == "solver_failed", res.status
+            # these problems are feasible (the reference LP finds alpha*): the exact method answers it
+            ref = reference_alpha(p)
+            assert ref is not None and res.status == "optimal" and res.accuracy == "exact", res.status
+            assert abs(res.alpha - ref) <= 1e-9 * max(1.0, ref), (seed, res.alpha, ref)
+            assert any("daqp did not converge" in w for w in res.warnings), res.warnings
         checked += 1
     assert checked == 4
