@@ -34,7 +34,9 @@ object wrench). Per arm and tick, in this order:
 Ticks given as dicts or JSON bytes are checked without pydantic (``Session._fast``:
 keys, types, shapes, bounds, finiteness, t increasing) straight into numpy arrays;
 any tick those checks do not take goes through the ``SessionTick`` model, which
-gives the same numbers or the error naming the field.
+gives the same numbers or the error naming the field. Opens and ticks are validated in
+pydantic's strict mode: a number is a JSON int or float (never a bool or a string), a list
+a list, as the fast checks take them.
 
 Robots are resolved as /v1/allocate resolves robot-model arms (the service's
 kinematics lookup), so every robot the service knows works in a session.
@@ -223,13 +225,14 @@ def _wv(d: dict) -> np.ndarray:
 
 
 def _parse(model: type[BaseModel], data):
-    """A ``model`` from an instance, a dict, or JSON bytes/str; SessionError naming each bad field."""
+    """A ``model`` from an instance, a dict, or JSON bytes/str, strictly (no bool or string for a
+    number); SessionError naming each bad field."""
     if isinstance(data, model):
         return data
     try:
         if isinstance(data, (bytes, bytearray, str)):
-            return model.model_validate_json(data)
-        return model.model_validate(data)
+            return model.model_validate_json(data, strict=True)
+        return model.model_validate(data, strict=True)
     except ValidationError as exc:
         raise SessionError(format_validation_error(exc, document="frame")) from None
 
@@ -396,6 +399,9 @@ class Session:
                 rows = (s["q"], s["dq"], s["tau"])
                 if type(rows[0]) is not list or type(rows[1]) is not list or type(rows[2]) is not list:
                     return None  # the model takes lists (JSON arrays)
+                if not (_NUM_TYPES.issuperset(map(type, rows[0])) and _NUM_TYPES.issuperset(map(type, rows[1]))
+                        and _NUM_TYPES.issuperset(map(type, rows[2]))):
+                    return None  # numpy would take a bool among floats as 1.0: the model names it
                 x = np.array(rows)
             except (KeyError, ValueError):  # missing, or lists of different lengths
                 return None
@@ -489,6 +495,7 @@ class Session:
 
 
 _NUM = (int, float)
+_NUM_TYPES = frozenset(_NUM)
 _MAX_SEQ = 2**53
 _TICK_KEYS = frozenset(SessionTick.model_fields)
 _ARM_KEYS = frozenset(ArmSample.model_fields)

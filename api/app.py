@@ -20,7 +20,7 @@ from .hotpath import HotPath
 from .openapi import use_openapi
 from .routes import allocation, capacity, catalog, health, page, robots, sessions
 from .routes.allocation import HANDLERS, handle, parse_request
-from .security import MAX_BODY, Guard, token_from_env
+from .security import MAX_BODY, EdgeSettings, Guard, edge_settings, token_from_env
 
 __all__ = ["create_app", "ApiError", "HotPath", "HANDLERS", "handle", "parse_request"]  # earlier homes kept
 
@@ -35,7 +35,7 @@ def _version() -> str:
 
 
 def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offload: bool = False,
-               hot_path: bool = True) -> FastAPI:
+               hot_path: bool = True, edge: EdgeSettings | None = None) -> FastAPI:
     """The service.
 
     token: bearer token for /v1 (default: ``COOPLOAD_TOKEN``; None or "" for none).
@@ -43,6 +43,7 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
       default: an allocation is short CPU work under the GIL, and the thread hop costs more
       than it saves). Warm solvers are cached per thread either way.
     hot_path: serve the POST endpoints through ``HotPath`` (False: through FastAPI only).
+    edge: allowed origins and hosts (default: ``edge_settings()``, from the environment).
     """
     if token is _FROM_ENV:
         token = token_from_env()
@@ -71,5 +72,6 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
     use_openapi(app, secured=token is not None)
     if hot_path:
         app.add_middleware(HotPath, offload=offload)
-    app.add_middleware(Guard, token=token, max_body=max_body)  # outermost: auth and size first
+    # outermost: Host, Origin, token, Content-Type and size first; security headers on every answer
+    app.add_middleware(Guard, token=token, max_body=max_body, edge=edge or edge_settings())
     return app

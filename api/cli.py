@@ -22,8 +22,8 @@ import sys
 
 import typer
 
-from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_FRAME, MAX_HEAD, TOKEN_ENV,
-                       WORKER_TIMEOUT_ENV, token_from_env)
+from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_FRAME, MAX_HEAD,
+                       MAX_SESSIONS_PER_CLIENT, TOKEN_ENV, WORKER_TIMEOUT_ENV, set_edge_settings, token_from_env)
 
 
 def _url(host: str, port: int) -> str:
@@ -125,9 +125,23 @@ def register(app: typer.Typer) -> None:
             "callback", help="How WebSocket /v1/sessions is served: 'callback' steps each session in the "
             "socket's read callback (the fast path); 'asgi' through uvicorn's own WebSocket protocol and the "
             "ASGI route (for comparison)."),
+        allowed_origin: list[str] = typer.Option([], "--allowed-origin", help="Origin (scheme://host[:port]) "
+                                                 "whose pages may open sessions, besides the service's own "
+                                                 "(repeatable; '*': any). Default: COOPLOAD_ALLOWED_ORIGINS."),
+        allowed_host: list[str] = typer.Option([], "--allowed-host", help="Host name the service answers to "
+                                               "besides loopback names (repeatable; '*': any). Default: "
+                                               "COOPLOAD_ALLOWED_HOSTS."),
+        max_sessions_per_client: int = typer.Option(None, min=1, help="Sessions one client address may hold "
+                                                    f"per worker (default: COOPLOAD_MAX_SESSIONS_PER_CLIENT, "
+                                                    f"else {MAX_SESSIONS_PER_CLIENT})."),
     ):
         """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs."""
         token = token_from_env()
+        try:  # into the environment the workers inherit, checked before any worker starts
+            set_edge_settings(allowed_origin, allowed_host, max_sessions_per_client)
+        except ValueError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
         _robot_store(data_dir, database_url)
         if not _is_loopback(host) and token is None:
             typer.echo(f"warning: binding {host} without {TOKEN_ENV}: anyone who can reach it may call it",

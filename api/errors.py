@@ -26,6 +26,7 @@ AUTH_ERRORS = {
 BODY_ERRORS = {
     **AUTH_ERRORS,
     413: {"model": ErrorResponse, "description": f"Body over {MAX_BODY} bytes."},
+    415: {"model": ErrorResponse, "description": "Content-Type is not application/json (a charset, if any, utf-8)."},
     422: {"model": ErrorResponse, "description": "Invalid request: each problem with its field path, e.g. "
           f"'arms.0.jacobian'. Also: more than {MAX_ARMS} arms, more than {MAX_JOINTS} joints per arm, "
           "non-finite numbers (JSON NaN/Infinity), a body that is not JSON."},

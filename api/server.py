@@ -47,9 +47,8 @@ from websockets.frames import Opcode
 from websockets.http11 import Request
 
 from .routes import sessions
-from .security import (BODY_TIMEOUT, CLOSE_UNAUTHORIZED, HEADER_TIMEOUT, MAX_HEAD, UNAUTHORIZED_REASON,
-                       WORKER_TIMEOUT_ENV, accepted_subprotocol, error_body, token_digest, token_from_env,
-                       token_offered)
+from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, MAX_HEAD, WORKER_TIMEOUT_ENV, accepted_subprotocol,
+                       edge_settings, error_body, handshake_refusal, token_digest, token_from_env)
 
 TEST_SLOW_ENV = "COOPLOAD_TEST_SLOW_MS"
 TEST_SLOW_PATH = "/_test/slow"
@@ -184,9 +183,9 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
     """uvicorn's sans-I/O WebSocket protocol with /v1/sessions served in the read callback: each
     read's complete messages go to the connection's ``SessionChannel`` as one batch and its answers
     are written at once (no ASGI task, queue, read pause or task switch per frame). The token is
-    checked as ``Guard`` checks it (``COOPLOAD_TOKEN``, the one ``create_app`` reads); a refused or
-    over-cap session is accepted and closed with its code. While the client does not read its
-    answers, reading pauses (no unbounded write buffer). Other WebSocket paths: uvicorn's ASGI hand-off."""
+    checked as ``Guard`` checks it (``COOPLOAD_TOKEN``, the one ``create_app`` reads), and so are Host
+    and Origin (``security.handshake_refusal``); a refused or over-cap session is accepted and closed
+    with its code. While the client does not read its answers, reading pauses (no unbounded write buffer). Other WebSocket paths: uvicorn's ASGI hand-off."""
 
     channel: sessions.SessionChannel | None = None
     _idle_timer = None
@@ -265,10 +264,11 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
         self.transport.write(b"".join(self.conn.data_to_send()))
         self.start_keepalive()
         self.channel, self._batch = sessions.SessionChannel(), []
-        digest = token_digest(token_from_env())
-        if digest is not None and not token_offered(_authorization(event.headers), offered, digest):
-            return self._close(CLOSE_UNAUTHORIZED, UNAUTHORIZED_REASON)
-        refused = self.channel.admit()
+        # Host, Origin and token as Guard checks them, then the session caps (worker, client address)
+        headers = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in event.headers.raw_items()]
+        refused = handshake_refusal(headers, self.server, offered, token_digest(token_from_env()), edge_settings())
+        if refused is None:
+            refused = self.channel.admit(self.client[0] if self.client else None)
         if refused is not None:
             return self._close(*refused)
         self._idle_timeout, self._spin = sessions.idle_timeout(), sessions.spin_seconds()
@@ -339,14 +339,6 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
     def connection_lost(self, exc: Exception | None) -> None:
         self._end_session()
         super().connection_lost(exc)
-
-
-def _authorization(headers) -> bytes | None:
-    # one Authorization header, as bytes; several are refused (never matched), none is None
-    values = headers.get_all("Authorization")
-    if not values:
-        return None
-    return values[0].encode("latin-1") if len(values) == 1 else b"several Authorization headers"
 
 
 class Watchdog:

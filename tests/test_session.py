@@ -278,27 +278,32 @@ def _same(a, b) -> None:
 
 def test_the_fast_tick_parse_gives_the_models_numbers():
     """Dicts and JSON bytes take the pydantic-free parse; SessionTick models, and ticks it does not
-    take (strings for numbers, bools, a non-unit quaternion given once), the model: the same answers
-    bit for bit, and the same allocation_request."""
+    take (a non-unit quaternion given once), the model: the same answers bit for bit, and the same
+    allocation_request. Strings and bools for numbers: refused by both, naming the fields."""
     from allocator.session import SessionTick
 
     ticks = static_ticks(80, dt=0.005)
     odd = json.loads(json.dumps(ticks[30]))
-    odd["arms"][0]["q"] = [str(v) for v in odd["arms"][0]["q"]]  # the model converts these
+    odd["arms"][0]["q"] = [str(v) for v in odd["arms"][0]["q"]]
     odd["arms"][1]["wrist_wrench"]["force"][0] = False
-    ticks[30] = odd
+    odd["arms"][1]["tau"][0] = True  # numpy would read it as 1.0
     for k in range(40, 80):  # a constant non-unit orientation: normalised as the model does
         ticks[k] = dict(ticks[k], object_orientation=[2.0, 0.0, 0.0, 0.2])
     fast, json_in, model = Session(session_spec()), Session(session_spec()), Session(session_spec())
     taken = 0
-    for tick in ticks:
+    for k, tick in enumerate(ticks):
+        for s, bad in ((fast, odd), (json_in, orjson.dumps(odd))) if k == 30 else ():
+            with pytest.raises(SessionError) as refused:
+                s.step(bad)
+            assert {e["field"] for e in refused.value.errors} == {
+                *(f"arms.0.q.{j}" for j in range(7)), "arms.1.tau.0", "arms.1.wrist_wrench.force.0"}
         taken += fast._fast(tick) is not None
         a = fast.step(tick)
         b = json_in.step(orjson.dumps(tick))
         c = model.step(SessionTick.model_validate(tick))
         _same(a, b)
         _same(a, c)
-    assert taken == len(ticks) - 1  # all but the odd tick
+    assert taken == len(ticks)
     assert fast.allocation_request() == model.allocation_request()
     assert a.arms[0].hit and not a.arms[1].hit
 

@@ -31,9 +31,14 @@ turn, so the kernel's network work is not held up), for a session on a core of i
 one core busy while the session streams. ``coopload serve``'s transport only.
 
 Close codes: 1000 normal; 1009 frame over ``MAX_FRAME`` bytes; 1011 internal error;
-4401 missing or wrong token; 4408 idle for ``COOPLOAD_SESSION_IDLE_S`` seconds (default
-30) with no frame; 4429 this worker already serves ``COOPLOAD_MAX_SESSIONS`` sessions
-(default 16).
+4400 a Host that is not the service's, 4403 a page on another origin (api/security.py); 4401
+missing or wrong token (or several Authorization headers); 4408 idle for ``COOPLOAD_SESSION_IDLE_S``
+seconds (default 30) with no frame; 4429 this worker already serves ``COOPLOAD_MAX_SESSIONS``
+sessions (default 16), or this client address ``COOPLOAD_MAX_SESSIONS_PER_CLIENT`` of them (default
+8, so one peer cannot take every slot); the reason says which.
+
+Frames are strict: a binary frame is exactly one msgpack map (no bytes after it), and fields take
+only their JSON types (an int where a float is expected; never a bool or a string for a number).
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ import logging
 import os
 import time
 
+import msgpack
 import orjson
 import ormsgpack
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -51,7 +57,8 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from allocator import service
 from allocator.session import Session, SessionError
 
-from ..security import CLOSE_UNAUTHORIZED, MAX_FRAME, accepted_subprotocol
+from ..security import (CLOSE_BAD_HOST, CLOSE_FORBIDDEN_ORIGIN, CLOSE_UNAUTHORIZED, MAX_FRAME,
+                        MAX_SESSIONS_PER_CLIENT_ENV, accepted_subprotocol, edge_settings)
 
 log = logging.getLogger("coopload.api")
 router = APIRouter()
@@ -66,9 +73,13 @@ CLOSE_IDLE, CLOSE_TOO_MANY = 4408, 4429  # CLOSE_UNAUTHORIZED (4401): api/securi
 #: Every close code a session can end with, and why.
 CLOSE_CODES = {CLOSE_NORMAL: "closed by the client", CLOSE_TOO_BIG: f"a frame over {MAX_FRAME} bytes",
                CLOSE_INTERNAL: "internal error", CLOSE_UNAUTHORIZED: "missing or wrong token (api/security.py)",
-               CLOSE_IDLE: "idle for the idle timeout", CLOSE_TOO_MANY: "the worker's session cap is reached"}
+               CLOSE_BAD_HOST: "a Host that is not the service's (api/security.py)",
+               CLOSE_FORBIDDEN_ORIGIN: "a page on an origin that is not allowed (api/security.py)",
+               CLOSE_IDLE: "idle for the idle timeout",
+               CLOSE_TOO_MANY: "the worker's session cap, or the client address's, is reached"}
 
 _active = 0  # sessions open on this worker
+_per_client: dict[str, int] = {}  # client address -> sessions it holds on this worker
 _ids = itertools.count(1)
 _JSON_NUMPY, _MSGPACK_NUMPY = orjson.OPT_SERIALIZE_NUMPY, ormsgpack.OPT_SERIALIZE_NUMPY  # result frames
 
@@ -99,7 +110,6 @@ def _errors(exc: service.RequestError) -> list[dict]:
     return getattr(exc, "errors", None) or [{"field": exc.field, "message": exc.message}]
 
 
-_NOT_MSGPACK = [{"field": "(frame)", "message": "a binary frame is one msgpack map; this one is not valid msgpack"}]
 _NOT_OBJECT = [{"field": "(frame)", "message": "a tick is an object"}]
 _OPEN_FIRST = [{"field": "type", "message": "the first frame opens the session: "
                 "{\"type\": \"open\", \"arms\": [...], ...}"}]
@@ -119,15 +129,22 @@ class SessionChannel:
         self.binary = False  # the answers' encoding: msgpack (binary) or JSON (text)
         self.last = time.monotonic()  # when the last message came [s, monotonic]
         self._admitted = False
+        self._client: str | None = None
 
-    def admit(self) -> tuple[int, str] | None:
-        """Take one of this worker's session slots; (4429, reason) when none is left."""
+    def admit(self, client: str | None = None) -> tuple[int, str] | None:
+        """Take one of this worker's session slots for ``client`` (its address; None: not
+        counted per client); (4429, reason) when none is left, or that address holds its cap."""
         global _active
         cap = int(_setting(MAX_SESSIONS_ENV, MAX_SESSIONS))
+        per_client = edge_settings().max_sessions_per_client
+        if client is not None and _per_client.get(client, 0) >= per_client:
+            return CLOSE_TOO_MANY, f"this client holds {per_client} sessions on this worker ({MAX_SESSIONS_PER_CLIENT_ENV})"
         if _active >= cap:
             return CLOSE_TOO_MANY, f"this worker serves {cap} sessions already; retry later"
         _active += 1
-        self._admitted = True
+        if client is not None:
+            _per_client[client] = _per_client.get(client, 0) + 1
+        self._admitted, self._client = True, client
         return None
 
     def release(self) -> None:
@@ -135,6 +152,11 @@ class SessionChannel:
         if self._admitted:
             self._admitted = False
             _active -= 1
+            client = self._client
+            if client is not None:
+                left = _per_client.pop(client) - 1
+                if left:
+                    _per_client[client] = left
 
     def idle(self, now: float, timeout: float) -> tuple[int, str] | None:
         """(4408, reason) when no message came for ``timeout`` seconds before ``now``."""
@@ -168,8 +190,8 @@ class SessionChannel:
     def _open(self, message) -> dict:
         payload = _decode(message)
         try:
-            if payload is _BAD_MSGPACK:
-                raise SessionError(_NOT_MSGPACK)
+            if isinstance(payload, _BadMsgpack):
+                raise SessionError(payload.errors)
             if payload is _RAW:
                 session = Session(message)  # pydantic names the field (a JSON NaN included)
             elif not isinstance(payload, dict) or payload.get("type", "open") != "open":
@@ -187,8 +209,8 @@ class SessionChannel:
         payload = _decode(message)
         seq = payload.get("seq") if isinstance(payload, dict) else None
         try:
-            if payload is _BAD_MSGPACK:
-                raise SessionError(_NOT_MSGPACK)
+            if isinstance(payload, _BadMsgpack):
+                raise SessionError(payload.errors)
             if payload is _RAW:
                 payload = message  # pydantic names the field
             elif not isinstance(payload, dict):
@@ -199,17 +221,26 @@ class SessionChannel:
 
 
 _RAW = object()  # a text frame that is not JSON: the model's parser names the problem
-_BAD_MSGPACK = object()  # a binary frame that msgpack could not read
+
+
+class _BadMsgpack:
+    """A binary frame that is not exactly one msgpack document: the error frame's detail."""
+
+    def __init__(self, message: str = "a binary frame is one msgpack map; this one is not valid msgpack"):
+        self.errors = [{"field": "(frame)", "message": message}]
 
 
 def _decode(message):
-    """A message's document, _RAW or _BAD_MSGPACK."""
+    """A message's document, _RAW or a _BadMsgpack. Binary frames are read by msgpack's unpackb,
+    which, unlike ormsgpack's, refuses bytes after the document."""
     try:
         if isinstance(message, str):
             return orjson.loads(message)
-        return ormsgpack.unpackb(message)
-    except (orjson.JSONDecodeError, ormsgpack.MsgpackDecodeError, TypeError, ValueError):
-        return _RAW if isinstance(message, str) else _BAD_MSGPACK
+        return msgpack.unpackb(message)
+    except msgpack.ExtraData as exc:
+        return _BadMsgpack(f"a binary frame is one msgpack map; this one has {len(exc.extra)} bytes after it")
+    except (orjson.JSONDecodeError, TypeError, ValueError):  # msgpack's errors are ValueErrors
+        return _RAW if isinstance(message, str) else _BadMsgpack()
 
 
 def _close_for(message) -> tuple[int, str] | None:
@@ -229,8 +260,8 @@ async def sessions(ws: WebSocket):
     api.server's). A reader task gathers the messages that come while a step runs, so a batch is
     whatever arrived since the last one, as in the read callback. No busy-polling here."""
     await ws.accept(subprotocol=accepted_subprotocol(ws.scope.get("subprotocols")))
-    channel = SessionChannel()
-    refused = channel.admit()
+    channel = SessionChannel()  # Host, Origin and token: checked by Guard before this
+    refused = channel.admit(ws.client.host if ws.client else None)
     if refused is not None:
         await ws.close(*refused)
         return
