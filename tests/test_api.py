@@ -25,6 +25,7 @@ from benchmarks.api_latency import k2_request
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = json.loads((ROOT / "examples" / "paper.json").read_text())
 IIWA_Q = [0.0, 0.6, 0.0, -1.2, 0.0, 0.9, 0.0]
+JSON_BODY = {"content-type": "application/json"}  # bodies are JSON only (415 otherwise: tests/test_edge_web.py)
 
 
 @pytest.fixture(scope="module")
@@ -281,7 +282,7 @@ def test_not_json_is_422(client, body):
 @pytest.mark.parametrize("body,needle", [(b"", "empty"), (b"[]", "object"), (b"42", "object"),
                                          (b"{}", "Field required")])
 def test_wrong_top_level_is_422(client, body, needle):
-    r = client.post("/v1/allocate", content=body)
+    r = client.post("/v1/allocate", content=body, headers=JSON_BODY)
     assert r.status_code == 422
     assert any(needle in m for m in _errors(r).values())
 
@@ -327,7 +328,7 @@ def test_post_schema_request_error_is_422(client):
 
 def test_oversized_body_is_413(client):
     big = b'{"arms": [], "pad": "' + b"x" * (1 << 20) + b'"}'
-    r = client.post("/v1/allocate", content=big)
+    r = client.post("/v1/allocate", content=big, headers=JSON_BODY)
     assert r.status_code == 413
     assert "limit" in _errors(r)["(request)"]
 
@@ -335,7 +336,7 @@ def test_oversized_body_is_413(client):
         for _ in range(20):
             yield b"x" * 65536
 
-    r = client.post("/v1/allocate", content=chunks())
+    r = client.post("/v1/allocate", content=chunks(), headers=JSON_BODY)
     assert r.status_code == 413
 
 
@@ -469,7 +470,7 @@ def test_hot_path_answers_like_the_fastapi_routes():
     with TestClient(create_app(token=None)) as hot, TestClient(create_app(token=None, hot_path=False)) as plain:
         for path in ("/v1/allocate", "/v1/compare"):
             for body in bodies:
-                a, b = hot.post(path, content=body), plain.post(path, content=body)
+                a, b = hot.post(path, content=body, headers=JSON_BODY), plain.post(path, content=body, headers=JSON_BODY)
                 assert a.status_code == b.status_code, (path, body[:40])
                 assert a.headers["content-type"] == b.headers["content-type"] == "application/json"
                 assert _close(_strip(a.json()), _strip(b.json())), (path, body[:40])

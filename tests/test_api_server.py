@@ -71,10 +71,11 @@ def test_real_server_over_http(server):
         assert cmp["differences"]["alpha"]["qp"] == pytest.approx(body["alpha"])
         assert [s["name"] for s in c.get("/v1/robots", headers=auth).json()["robots"]][0] == "iiwa14"
 
-        bad = c.post("/v1/allocate", content=b'{"arms": [{"grasp": [NaN, 0, 0]}]}', headers=auth)
+        json_body = {**auth, "content-type": "application/json"}
+        bad = c.post("/v1/allocate", content=b'{"arms": [{"grasp": [NaN, 0, 0]}]}', headers=json_body)
         assert bad.status_code == 422
         assert bad.json() == {"detail": [{"field": "arms.0.grasp.0", "message": "Input should be a finite number"}]}
-        big = c.post("/v1/allocate", content=b" " * (2 << 20), headers=auth)
+        big = c.post("/v1/allocate", content=b" " * (2 << 20), headers=json_body)
         assert big.status_code == 413
         assert c.get("/openapi.json").json()["paths"]["/v1/allocate"]
         assert c.get("/docs").status_code == 200
