@@ -187,14 +187,21 @@ def host_refusal(hosts: list | None, server, allowed: frozenset) -> str | None:
     (``server``: the ASGI scope's local address) must name a loopback host or an allowed one (DNS
     rebinding: a page whose name now points at 127.0.0.1 sends its own name); so must every
     connection when ``allowed`` names hosts."""
-    if not hosts or "*" in allowed or not (allowed or (server and _loopback_address(server[0]))):
+    if not hosts:
         return None
     if len(hosts) > 1:
         return "several Host headers"
-    name = _name_of(hosts[0].decode("latin-1").strip().lower())
+    return _host_refusal(hosts[0], server[0] if server else None, allowed)
+
+
+@lru_cache(maxsize=256)
+def _host_refusal(host: bytes, local_address, allowed: frozenset) -> str | None:
+    if "*" in allowed or not (allowed or _loopback_address(local_address)):
+        return None
+    name = _name_of(host.decode("latin-1").strip().lower())
     if _loopback_name(name) or name in allowed:
         return None
-    return f"Host {_short(hosts[0], 30)} is not this service's (--allowed-host, {ALLOWED_HOSTS_ENV})"
+    return f"Host {_short(host, 30)} is not this service's (--allowed-host, {ALLOWED_HOSTS_ENV})"
 
 
 def origin_refusal(origins: list | None, hosts: list | None, allowed: frozenset) -> str | None:
@@ -221,7 +228,12 @@ def content_type_refusal(values: list | None) -> str | None:
         return "no Content-Type: send the body as JSON with 'Content-Type: application/json'"
     if len(values) > 1:
         return "several Content-Type headers: send one, 'Content-Type: application/json'"
-    media, _, params = values[0].partition(b";")
+    return _content_type_refusal(values[0])
+
+
+@lru_cache(maxsize=64)
+def _content_type_refusal(value: bytes) -> str | None:
+    media, _, params = value.partition(b";")
     if media.strip().lower() not in BODY_TYPES:
         return f"{_short(media.strip())} is not accepted: send the body as JSON with 'Content-Type: application/json'"
     for param in params.split(b";"):
@@ -278,6 +290,18 @@ def html_csp(body: bytes) -> bytes:
             "base-uri 'none'; form-action 'none'; frame-ancestors 'none'").encode()
 
 
+_DATA_HEADERS = (*SECURITY_HEADERS, (b"content-security-policy", DATA_CSP))
+_SECURITY_NAMES = frozenset(name for name, _ in _DATA_HEADERS)
+
+
+def _plain_data(headers) -> bool:
+    """No security header of its own and not HTML (ASGI apps write lower-case names)."""
+    for name, value in headers:
+        if name in _SECURITY_NAMES or name == b"content-type" and value.startswith(b"text/html"):
+            return False
+    return True
+
+
 def secured(send):
     """``send`` with SECURITY_HEADERS on the answer, and DATA_CSP or ``html_csp`` where it has no CSP."""
     held, chunks = None, []
@@ -286,7 +310,10 @@ def secured(send):
         nonlocal held
         kind = message["type"]
         if kind == "http.response.start":
-            headers = list(message.get("headers") or ())
+            headers = message.get("headers") or ()
+            if _plain_data(headers):  # the usual answer: all three added, no lookups
+                return await send({**message, "headers": [*headers, *_DATA_HEADERS]})
+            headers = list(headers)
             names = {name.lower() for name, _ in headers}
             headers += [h for h in SECURITY_HEADERS if h[0] not in names]
             message = {**message, "headers": headers}
