@@ -62,8 +62,6 @@ SUBPROTOCOL = "coopload.v1"
 TOKEN_SUBPROTOCOL_PREFIX = "bearer."
 CLOSE_UNAUTHORIZED = 4401
 UNAUTHORIZED_REASON = f"missing or wrong token (Authorization: Bearer, or subprotocol {TOKEN_SUBPROTOCOL_PREFIX}<token>)"
-
-
 ALLOWED_ORIGINS_ENV = "COOPLOAD_ALLOWED_ORIGINS"  # comma-separated scheme://host[:port]; "*": any
 ALLOWED_HOSTS_ENV = "COOPLOAD_ALLOWED_HOSTS"  # comma-separated host names; "*": any
 MAX_SESSIONS_PER_CLIENT_ENV = "COOPLOAD_MAX_SESSIONS_PER_CLIENT"
@@ -127,8 +125,8 @@ def _allowed_origin(origin: str) -> str:
         port = -1
     if parts.scheme not in ("http", "https") or not parts.hostname or parts.username or port == -1 \
             or parts.path not in ("", "/") or parts.query or parts.fragment:
-        raise ValueError(f"{ALLOWED_ORIGINS_ENV} (--allowed-origin): {origin!r} is not an origin: give scheme://host[:port], "
-                         "e.g. http://localhost:3000, or '*'")
+        raise ValueError(f"{ALLOWED_ORIGINS_ENV} (--allowed-origin): {origin!r} is not an origin: give "
+                         "scheme://host[:port], e.g. http://localhost:3000, or '*'")
     default = {"http": 80, "https": 443}[parts.scheme]
     host = f"[{parts.hostname}]" if ":" in parts.hostname else parts.hostname
     return f"{parts.scheme}://{host}" + ("" if port in (None, default) else f":{port}")
@@ -140,8 +138,8 @@ _HOST_NAME = re.compile(r"\*|\[[0-9a-f:.]+\]|[a-z0-9]([a-z0-9.-]*[a-z0-9])?")
 def _allowed_host(host: str) -> str:
     name = host.lower()
     if not _HOST_NAME.fullmatch(name):
-        raise ValueError(f"{ALLOWED_HOSTS_ENV} (--allowed-host): {host!r} is not a host name: give names without scheme or port, "
-                         "e.g. robot-pc.lan, or '*'")
+        raise ValueError(f"{ALLOWED_HOSTS_ENV} (--allowed-host): {host!r} is not a host name: give names "
+                         "without scheme or port, e.g. robot-pc.lan, or '*'")
     return name
 
 
@@ -153,7 +151,8 @@ def _per_client(value: str) -> int:
     except ValueError:
         n = 0
     if n < 1:
-        raise ValueError(f"{MAX_SESSIONS_PER_CLIENT_ENV} (--max-sessions-per-client): {value!r} is not a whole number of sessions of at least 1")
+        raise ValueError(f"{MAX_SESSIONS_PER_CLIENT_ENV} (--max-sessions-per-client): {value!r} is not a whole "
+                         "number of sessions of at least 1")
     return n
 
 
@@ -451,9 +450,10 @@ class Guard:
         if self._digest is not None and _protected(scope["path"]):
             auth = headers.get(b"authorization") or [None]
             if len(auth) > 1 or not token_matches(auth[0], self._digest):
-                return (401, "authorization", SEVERAL_AUTHORIZATION if len(auth) > 1 else
-                        "missing or wrong bearer token: send 'Authorization: Bearer <token>' with the token "
-                        f"the server was started with ({TOKEN_ENV})", [(b"www-authenticate", b'Bearer realm="coopload"')])
+                message = SEVERAL_AUTHORIZATION if len(auth) > 1 else (
+                    "missing or wrong bearer token: send 'Authorization: Bearer <token>' with the token "
+                    f"the server was started with ({TOKEN_ENV})")
+                return 401, "authorization", message, [(b"www-authenticate", b'Bearer realm="coopload"')]
         length = (headers.get(b"content-length") or [None])[-1]
         if length is not None:
             try:

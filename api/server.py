@@ -185,7 +185,8 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
     are written at once (no ASGI task, queue, read pause or task switch per frame). The token is
     checked as ``Guard`` checks it (``COOPLOAD_TOKEN``, the one ``create_app`` reads), and so are Host
     and Origin (``security.handshake_refusal``); a refused or over-cap session is accepted and closed
-    with its code. While the client does not read its answers, reading pauses (no unbounded write buffer). Other WebSocket paths: uvicorn's ASGI hand-off."""
+    with its code. While the client does not read its answers, reading pauses (no unbounded write
+    buffer). Other WebSocket paths: uvicorn's ASGI hand-off."""
 
     channel: sessions.SessionChannel | None = None
     _idle_timer = None

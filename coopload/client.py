@@ -36,7 +36,8 @@ MAX_FRAME = 256 << 10  # the server's frame limit (api/security.py)
 
 
 class SessionClosed(ConnectionError):
-    """The server closed the session: ``code`` and ``reason`` (4401 token, 4408 idle, 4429 too many)."""
+    """The server closed the session: ``code`` and ``reason`` (4400 Host, 4401 token, 4403 origin,
+    4408 idle, 4429 too many)."""
 
     def __init__(self, code: int | None, reason: str = ""):
         super().__init__(f"session closed by the server: {code} {reason}".strip())

@@ -138,7 +138,8 @@ class SessionChannel:
         cap = int(_setting(MAX_SESSIONS_ENV, MAX_SESSIONS))
         per_client = edge_settings().max_sessions_per_client
         if client is not None and _per_client.get(client, 0) >= per_client:
-            return CLOSE_TOO_MANY, f"this client holds {per_client} sessions on this worker ({MAX_SESSIONS_PER_CLIENT_ENV})"
+            return (CLOSE_TOO_MANY,
+                    f"this client holds {per_client} sessions on this worker ({MAX_SESSIONS_PER_CLIENT_ENV})")
         if _active >= cap:
             return CLOSE_TOO_MANY, f"this worker serves {cap} sessions already; retry later"
         _active += 1
