@@ -89,6 +89,13 @@ SESSION_IDLE_S = _add("COOPLOAD_SESSION_IDLE_S", number(0, 86400, low_open=True)
 MAX_SESSIONS = _add("COOPLOAD_MAX_SESSIONS", integer(1, 100000), 16, "WebSocket sessions per worker")
 SESSION_SPIN_US = _add("COOPLOAD_SESSION_SPIN_US", number(0, 1e6), 0.0,
                        "[us] busy-poll after each session answer; 0: off")
+# the edge: lists checked in full by api/security.py's edge_settings (at start, by `coopload serve`)
+ALLOWED_ORIGINS = _add("COOPLOAD_ALLOWED_ORIGINS", text, None,
+                       "comma-separated origins (scheme://host[:port]; '*': any) whose pages may open sessions")
+ALLOWED_HOSTS = _add("COOPLOAD_ALLOWED_HOSTS", text, None,
+                     "comma-separated host names the service answers to besides loopback names ('*': any)")
+MAX_SESSIONS_PER_CLIENT = _add("COOPLOAD_MAX_SESSIONS_PER_CLIENT", integer(1, 100000), 8,
+                               "WebSocket sessions one client address may hold per worker")
 WORKER_TIMEOUT = _add("COOPLOAD_WORKER_TIMEOUT", number(0), 0.0,
                       "[s] the worker watchdog's limit (set by `coopload serve` for its workers; 0: off)")
 EXPENSIVE_THREADS = _add("COOPLOAD_EXPENSIVE_THREADS", integer(1, 64), 1,

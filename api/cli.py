@@ -31,8 +31,8 @@ import typer
 from allocator import settings
 
 from .admission import MAX_BODY_IN_FLIGHT, MAX_CLIENT_CONNECTIONS, MAX_CONNECTIONS
-from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_FRAME, MAX_HEAD, TOKEN_ENV,
-                       WORKER_TIMEOUT_ENV, token_from_env)
+from .security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_FRAME, MAX_HEAD,
+                       MAX_SESSIONS_PER_CLIENT, TOKEN_ENV, WORKER_TIMEOUT_ENV, set_edge_settings, token_from_env)
 
 
 def _url(host: str, port: int) -> str:
@@ -172,10 +172,24 @@ def register(app: typer.Typer) -> None:
         expensive_queue: int = typer.Option(settings.SETTINGS[settings.EXPENSIVE_QUEUE].default, min=0, max=10000,
                                             help="Expensive requests that may wait per worker; more are answered "
                                             "503 with Retry-After."),
+        allowed_origin: list[str] = typer.Option([], "--allowed-origin", help="Origin (scheme://host[:port]) "
+                                                 "whose pages may open sessions, besides the service's own "
+                                                 "(repeatable; '*': any). Default: COOPLOAD_ALLOWED_ORIGINS."),
+        allowed_host: list[str] = typer.Option([], "--allowed-host", help="Host name the service answers to "
+                                               "besides loopback names (repeatable; '*': any). Default: "
+                                               "COOPLOAD_ALLOWED_HOSTS."),
+        max_sessions_per_client: int = typer.Option(None, min=1, help="Sessions one client address may hold "
+                                                    f"per worker (default: COOPLOAD_MAX_SESSIONS_PER_CLIENT, "
+                                                    f"else {MAX_SESSIONS_PER_CLIENT})."),
     ):
         """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs."""
         check_settings()
         token = token_from_env()
+        try:  # into the environment the workers inherit, checked before any worker starts
+            set_edge_settings(allowed_origin, allowed_host, max_sessions_per_client)
+        except ValueError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
         _robot_store(data_dir, database_url)
         if not _is_loopback(host) and token is None:
             typer.echo(f"warning: binding {host} without {TOKEN_ENV}: anyone who can reach it may call it",
