@@ -107,7 +107,7 @@ def test_a_full_expensive_queue_answers_503_with_retry_after_and_no_worker_is_ki
 def _partial(port: int, length: int, sent: int) -> socket.socket:
     """A connection that sends the head of a ``length``-byte body and ``sent`` bytes of it, then stalls."""
     s = socket.create_connection(("127.0.0.1", port), timeout=10)
-    s.sendall(b"POST /v1/allocate HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+    s.sendall(b"POST /v1/allocate HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
               b"Content-Length: %d\r\n\r\n" % length + b" " * sent)
     return s
 
@@ -175,7 +175,7 @@ def test_a_chunked_body_over_the_budget_is_cut_off_and_one_within_it_is_served(d
     with local.server(1, env=data_env, args=("--max-body-in-flight", "200000"), timeout=60) as running:
         before = running.workers()
         with socket.create_connection(("127.0.0.1", running.port), timeout=10) as s:
-            s.sendall(b"POST /v1/allocate HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n")
+            s.sendall(b"POST /v1/allocate HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n")
             chunk = b"%x\r\n%s\r\n" % (1 << 16, b" " * (1 << 16))
             try:  # closed once past the budget, long before the 8 MiB are sent
                 for _ in range(128):
