@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -49,22 +50,32 @@ class Run:
         assert self.rss_mib < RSS_CAP_MIB, self.rss_mib
 
 
+#: Runs argv[2:] and writes its peak RSS [KiB] to the file argv[1]. A child's ru_maxrss counts what its
+#: forked parent held before exec, so the measured command is forked from this small process, not from
+#: the test process (which grows to a GiB over the suite).
+_MEASURE = ("import resource, subprocess, sys; code = subprocess.call(sys.argv[2:]); "
+            "open(sys.argv[1], 'w').write(str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)); "
+            "sys.exit(code)")
+
+
 def cli(*args, cwd: Path, stdin=subprocess.DEVNULL) -> Run:
-    """``coopload ARGS`` in a subprocess; its exit code, output and peak RSS (wait4)."""
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen([sys.executable, "-m", "coopload.cli", *map(str, args)], cwd=cwd, stdin=stdin,
-                                stdout=out, stderr=err)
-        timer = threading.Timer(HANG_S, proc.kill)
+    """``coopload ARGS`` in a subprocess; its exit code, output and peak RSS."""
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err, \
+            tempfile.NamedTemporaryFile("r") as rss:
+        proc = subprocess.Popen([sys.executable, "-c", _MEASURE, rss.name, sys.executable, "-m", "coopload.cli",
+                                 *map(str, args)], cwd=cwd, stdin=stdin, stdout=out, stderr=err,
+                                start_new_session=True)
+        timer = threading.Timer(HANG_S, lambda: os.killpg(proc.pid, signal.SIGKILL))
         timer.start()
         try:
-            _, status, usage = os.wait4(proc.pid, 0)
+            proc.wait()
         finally:
             timer.cancel()
-        proc.returncode = os.waitstatus_to_exitcode(status)
         out.seek(0)
         err.seek(0)
+        peak = rss.read().strip()
         return Run(proc.returncode, out.read().decode(errors="replace"), err.read().decode(errors="replace"),
-                   usage.ru_maxrss / 1024)
+                   int(peak) / 1024 if peak else float("inf"))
 
 
 def spec_doc(request="iiwa.json", **extra) -> dict:
