@@ -132,7 +132,9 @@ def test_capacity_benchmark_runs_for_real():
     rows = capacity_bench.measure(n_directions=16)
     _all_finite([{k: v for k, v in r.items() if k not in ("case", "s_full_method")} for r in rows])
     for r in rows:
-        assert r["rows"] > 0 and r["vertices"] >= 4 and r["faces"] >= 4 and r["support_lps"] > 0
+        # y empty (K = 2, one compensating arm): the half-space route needs no support LP
+        assert r["rows"] > 0 and r["vertices"] >= 4 and r["faces"] >= 4
+        assert r["support_lps"] > 0 or r["y"] == 0, r
         assert all(r[k] > 0 for k in ("build_ms", "polytope_ms", "s_full_force_us", "s_full_lp_us", "alpha_us"))
 
 
