@@ -75,12 +75,24 @@ FACET_TOL = 1e-8
 POLYTOPE_DIRECTIONS = 128
 #: most support LPs one polytope may use
 MAX_POLYTOPE_LPS = 5000
+#: the polytope's support LPs stop this many hull rounds' time before the deadline: the hull of the points
+#: found and its faces' vertices are built after the last LP, and must be done by the deadline
+FINISH_ROUNDS = 3.0
 SOLVERS = ("highs",)
 _HIGHS = {"presolve": True, "primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
 
 
 class CapacityTimeout(Exception):
     """The time limit passed before the computation ended."""
+
+
+class LPFailed(Exception):
+    """HiGHS ended one LP without an answer it stands by (numerical trouble, a solve error), or its answer
+    misses the rows: the caller reports the quantity as 'solver_failed' with this message."""
+
+
+#: an LP's optimum must meet its rows (each normalised to a unit normal) to this, relative to max(1, |x|)
+LP_RESIDUAL_TOL = 1e-7
 
 
 try:  # HiGHS as SciPy ships it (the highspy bindings): one instance kept warm between LPs
@@ -100,13 +112,22 @@ class _WarmLP:
 
     Between solves the cost (``cost``) and whole columns (``column``) may change; the basis of the
     previous solve is the next one's start. ``solve`` answers (status, x, row duals, slack) with status
-    'optimal', 'unbounded', 'infeasible'; CapacityTimeout past the deadline.
+    'optimal', 'unbounded', 'infeasible'; CapacityTimeout past the deadline; LPFailed where HiGHS gives no
+    answer or its optimum misses the rows.
+
+    HiGHS sees each row divided by ``row_scale`` (default: its norm; exact, the feasible set is the same):
+    rows in fractions of limits can span many decades, which HiGHS's own scaling does not always survive.
+    Duals and slacks come back on the caller's rows.
     """
 
-    def __init__(self, a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    def __init__(self, a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 row_scale: np.ndarray | None = None):
         self.m, self.n = a.shape
         self.b = b
         self._a = a.copy()
+        rs = np.linalg.norm(a, axis=1) if row_scale is None else np.asarray(row_scale, dtype=float)
+        self.rs = np.where(np.isfinite(rs) & (rs > 0), rs, 1.0)
+        self.lo, self.hi = lo, hi
         if _highs is None:  # pragma: no cover
             self.cost_vec = np.zeros(self.n)
             self.bounds = list(zip(np.where(np.isfinite(lo), lo, None), np.where(np.isfinite(hi), hi, None)))
@@ -125,12 +146,12 @@ class _WarmLP:
         mat.start_ = np.concatenate([[0], np.cumsum(mask.sum(axis=0))]).astype(np.int32)
         _, row_index = np.nonzero(mask.T)  # column by column
         mat.index_ = row_index.astype(np.int32)
-        mat.value_ = a.T[mask.T]
+        mat.value_ = (a / self.rs[:, None]).T[mask.T]
         lp.col_cost_ = np.zeros(self.n)
         lp.col_lower_ = np.where(np.isfinite(lo), lo, -inf)
         lp.col_upper_ = np.where(np.isfinite(hi), hi, inf)
         lp.row_lower_ = np.full(self.m, -inf)
-        lp.row_upper_ = b
+        lp.row_upper_ = b / self.rs
         lp.sense_ = _highs.ObjSense.kMaximize
         h.passModel(lp)
         self._all = np.arange(self.n, dtype=np.int32)
@@ -145,7 +166,7 @@ class _WarmLP:
         old = self._a[:, j]
         for r in np.flatnonzero(old != values).tolist():
             if _highs is not None:
-                self.h.changeCoeff(r, j, float(values[r]))
+                self.h.changeCoeff(r, j, float(values[r] / self.rs[r]))
         self._a[:, j] = values
 
     def solve(self, deadline: float | None):
@@ -155,45 +176,57 @@ class _WarmLP:
             if left <= 0:
                 raise CapacityTimeout
         if _highs is None:  # pragma: no cover
-            opts = dict(_HIGHS, **({} if left is None else {"time_limit": left}))
-            res = linprog(-self.cost_vec, A_ub=self._a, b_ub=self.b, bounds=self.bounds, method="highs-ds",
-                          options=opts)
-            if res.status == 1 and deadline is not None:
-                raise CapacityTimeout
-            if res.status in (2, 3):
-                return ("infeasible" if res.status == 2 else "unbounded"), None, None, None
-            if res.status != 0:
-                raise RuntimeError(f"HiGHS: {res.message}")
-            return "optimal", res.x, np.abs(res.ineqlin.marginals), self.b - self._a @ res.x
-        h = self.h
+            return self._linprog(left, deadline)
+        h, ms = self.h, _highs.HighsModelStatus
         # HiGHS's clock runs on across the runs of one instance: the limit is on that clock
         h.setOptionValue("time_limit", h.getRunTime() + float(left) if left is not None else _highs.kHighsInf)
         h.run()
         status = h.getModelStatus()
-        ms = _highs.HighsModelStatus
-        if status == ms.kOptimal:
-            sol = h.getSolution()
-            x = np.asarray(sol.col_value)
-            return "optimal", x, np.abs(np.asarray(sol.row_dual)), self.b - np.asarray(sol.row_value)
-        if status == ms.kUnbounded:
-            return "unbounded", None, None, None
-        if status == ms.kInfeasible:
-            return "infeasible", None, None, None
         if status == ms.kTimeLimit or (deadline is not None and time.perf_counter() >= deadline):
             raise CapacityTimeout
-        if status == ms.kUnboundedOrInfeasible:  # decide from scratch with presolve
+        if status not in (ms.kOptimal, ms.kUnbounded, ms.kInfeasible):
+            # undecided (unbounded or infeasible) or numerical trouble: decide from scratch, with presolve
             h.setOptionValue("presolve", "on")
             h.clearSolver()
             h.run()
             h.setOptionValue("presolve", "off")
             status = h.getModelStatus()
-            if status in (ms.kUnbounded, ms.kInfeasible):
-                return ("unbounded" if status == ms.kUnbounded else "infeasible"), None, None, None
-            if status == ms.kOptimal:
-                sol = h.getSolution()
-                return ("optimal", np.asarray(sol.col_value), np.abs(np.asarray(sol.row_dual)),
-                        self.b - np.asarray(sol.row_value))
-        raise RuntimeError(f"HiGHS: {h.modelStatusToString(status)}")
+            if status == ms.kTimeLimit or (deadline is not None and time.perf_counter() >= deadline):
+                raise CapacityTimeout
+        if status == ms.kUnbounded:
+            return "unbounded", None, None, None
+        if status == ms.kInfeasible:
+            return "infeasible", None, None, None
+        if status != ms.kOptimal:
+            h.clearSolver()  # no basis of a failed solve is the next one's start
+            raise LPFailed(f"HiGHS model status {h.modelStatusToString(status)!r}")
+        sol = h.getSolution()
+        x = np.asarray(sol.col_value)
+        return "optimal", x, np.abs(np.asarray(sol.row_dual)) / self.rs, self._checked(x)
+
+    def _checked(self, x: np.ndarray) -> np.ndarray:
+        """The slack b - a x of an optimum, LPFailed where x misses a row or a bound (never a wrong number)."""
+        slack = self.b - self._a @ x
+        tol = LP_RESIDUAL_TOL * max(1.0, float(np.abs(x).max(initial=0.0)))
+        miss = max(float(np.max(-slack / self.rs, initial=0.0)), float(np.max(self.lo - x, initial=0.0)),
+                   float(np.max(x - self.hi, initial=0.0)))
+        if not (np.isfinite(x).all() and miss <= tol):
+            if _highs is not None:
+                self.h.clearSolver()
+            raise LPFailed(f"HiGHS's optimum misses a row by {miss:.3g} (more than {tol:.3g}): ill-conditioned")
+        return slack
+
+    def _linprog(self, left, deadline):  # pragma: no cover - a SciPy without the highspy bindings
+        opts = dict(_HIGHS, **({} if left is None else {"time_limit": left}))
+        res = linprog(-self.cost_vec, A_ub=self._a / self.rs[:, None], b_ub=self.b / self.rs, bounds=self.bounds,
+                      method="highs-ds", options=opts)
+        if res.status == 1 and deadline is not None:
+            raise CapacityTimeout
+        if res.status in (2, 3):
+            return ("infeasible" if res.status == 2 else "unbounded"), None, None, None
+        if res.status != 0:
+            raise LPFailed(f"HiGHS: {res.message}")
+        return "optimal", res.x, np.abs(res.ineqlin.marginals) / self.rs, self._checked(res.x)
 
 
 @dataclass(frozen=True)
@@ -210,10 +243,12 @@ class DirectionCapacity:
       BINDING_TOL of the limit) and, from an LP, with a non-zero multiplier (rows merely at their bound at
       the LP's vertex are left out); from the polytope, the rows of the faces the ray leaves through.
     status: 'ok'; 'nominal_infeasible' (s = 0 already breaks a limit: the numbers are the largest
-      feasible s >= 0, if any); 'timeout' (not computed: nan).
+      feasible s >= 0, if any); 'timeout' (not computed: nan); 'solver_failed' (HiGHS could not solve an
+      LP of this direction: that quantity is nan, ``message`` says which and why).
     binding_any: the rows that stop s_any.
     method: how s_full was found: 'ratio_test' (closed form), 'polytope' (the force polytope's faces)
       or 'lp' ('' on timeout).
+    message: why status is 'solver_failed' ('' otherwise).
     """
 
     direction: np.ndarray
@@ -223,6 +258,7 @@ class DirectionCapacity:
     status: str = "ok"
     binding_any: tuple[str, ...] = ()
     method: str = "ratio_test"
+    message: str = ""
 
 
 @dataclass(frozen=True)
@@ -237,8 +273,10 @@ class Polytope:
       box_faces marks the faces that are the box's, not a limit's. box: that half-size [N], or None.
     status: 'ok'; 'empty' (no force is compensable: the nominal share breaks a limit);
       'degenerate' (the set is flat: vertices are support points, no faces); 'timeout' (not finished:
-      the hull so far, every face uncertified, ``certified`` False).
+      the hull so far, every face uncertified, ``certified`` False); 'solver_failed' (HiGHS could not
+      solve a support LP, or MAX_POLYTOPE_LPS ran out: the hull so far, uncertified, as on timeout).
     lps: support LPs solved.
+    message: why status is 'solver_failed' ('' otherwise).
     """
 
     vertices: np.ndarray
@@ -252,6 +290,7 @@ class Polytope:
     status: str
     lps: int
     certified: bool = True
+    message: str = ""
 
     def capacity(self, directions: np.ndarray) -> np.ndarray:
         """s_full along each force direction (n, 3) from the faces: min over faces of b / (A u) [N].
@@ -418,6 +457,10 @@ class CapacityModel:
         self._lw = np.where(self._lo, p0.lower / sc, -np.inf)
         self._src = np.concatenate([np.flatnonzero(self._up), np.flatnonzero(self._lo)])  # LP row -> limit row
         self._lps: dict[str, _WarmLP] = {}
+        # each LP row's norm over every column any LP may give it (y, s_full's, s_any's): the LPs' fixed row
+        # scale, whatever direction a column holds
+        self._row_norm = np.linalg.norm(self._side(np.column_stack(
+            [self._lz, self._full, self._dc, self._lb.reshape(len(self._v0), 6 * p)])), axis=1)
         over = np.maximum(self._v0 - self._hi, self._lw - self._v0)
         self.nominal_feasible = bool(np.all(over <= NOMINAL_TOL))
 
@@ -453,7 +496,7 @@ class CapacityModel:
         status = "ok" if self.nominal_feasible else "nominal_infeasible"
         try:
             if method == "auto" and self.ny == 0:
-                s_full[:], binding[:] = self._ratio(u)
+                s_full[:], binding[:] = self._ratio(u, deadline)
                 how = ["ratio_test"] * n
             elif method == "auto" and self.nominal_feasible:
                 force = np.flatnonzero(~u[:, 3:].any(axis=1))
@@ -470,15 +513,31 @@ class CapacityModel:
             try:
                 if deadline is not None and time.perf_counter() > deadline:
                     raise CapacityTimeout
-                if binding[i] is None:
-                    s_full[i], binding[i] = self._lp_full(u[i], deadline)
-                sa, ba = self._lp_any(u[i], deadline) if s_any else (math.nan, ())
+                out.append(self._by_lp(u[i], s_full[i], binding[i], how[i], status, s_any, deadline))
             except CapacityTimeout:
                 out += [DirectionCapacity(u[j].copy(), math.nan, math.nan, (), "timeout", method="")
                         for j in range(i, n)]
                 break
-            out.append(DirectionCapacity(u[i].copy(), float(s_full[i]), float(sa), binding[i], status, ba, how[i]))
         return out
+
+    def _by_lp(self, u6, s_full, binding, how, status, s_any, deadline) -> DirectionCapacity:
+        """One direction's LPs (s_full unless known, s_any if asked); an LP HiGHS cannot solve leaves its
+        quantity nan and the direction 'solver_failed', saying which and why."""
+        failed = []
+        if binding is None:
+            try:
+                s_full, binding = self._lp_full(u6, deadline)
+            except LPFailed as exc:
+                s_full, binding = math.nan, ()
+                failed.append(f"s_full LP: {exc}")
+        sa, ba = math.nan, ()
+        if s_any:
+            try:
+                sa, ba = self._lp_any(u6, deadline)
+            except LPFailed as exc:
+                failed.append(f"s_any LP: {exc}")
+        return DirectionCapacity(u6.copy(), float(s_full), float(sa), binding, "solver_failed" if failed else status,
+                                 ba, how, "; ".join(failed))
 
     def polytope(self, deadline: float | None = None) -> Polytope:
         """The force polytope with the default box, computed once per model (see ``force_polytope``)."""
@@ -504,6 +563,10 @@ class CapacityModel:
         ok = np.ones(n, dtype=bool)
         binding = []
         for j in range(n):
+            if _past(deadline, j):  # the rest are left to the per-direction loop, which answers 'timeout'
+                ok[j:] = False
+                binding += [None] * (n - j)
+                break
             hit = np.flatnonzero(ratio[:, j] <= s[j] * (1 + 1e-9))
             ok[j] = not box[hit].any()  # left through the box: the true set may go further
             binding.append(tuple(sorted({r for f in hit.tolist() for r in poly.face_rows[f]})))
@@ -512,8 +575,9 @@ class CapacityModel:
     def _names(self, rows) -> tuple[str, ...]:
         return tuple(self.row_names[r] for r in sorted(set(int(r) for r in rows)))
 
-    def _ratio(self, u: np.ndarray):
-        """s_full for every direction when y is empty: rows v0 + s a within [lw, hi] (exact)."""
+    def _ratio(self, u: np.ndarray, deadline: float | None = None):
+        """s_full for every direction when y is empty: rows v0 + s a within [lw, hi] (exact). Past the
+        deadline the remaining directions' binding rows are None (not reached)."""
         a = self._full @ u.T  # (n_rows, n_dir)
         a = np.where(np.abs(a) > ZERO_COEF, a, 0.0)
         v0 = self._v0[:, None]
@@ -535,6 +599,9 @@ class CapacityModel:
         s_full = np.where(dead | (s_hi < s_lo - NOMINAL_TOL) | (s_hi < 0), np.nan, s_hi)
         binding = []
         for j in range(u.shape[0]):
+            if _past(deadline, j):
+                binding += [None] * (u.shape[0] - j)
+                break
             if not math.isfinite(s_full[j]):
                 binding.append(())
                 continue
@@ -560,7 +627,8 @@ class CapacityModel:
             a, b = self._side(cols), self._rhs()
             if extra is not None:
                 a, b = np.vstack([a, extra]), np.concatenate([b, np.zeros(len(extra))])
-            lp = self._lps[key] = _WarmLP(a, b, np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+            rs = self._row_norm if extra is None else np.r_[self._row_norm, np.linalg.norm(extra, axis=1)]
+            lp = self._lps[key] = _WarmLP(a, b, np.asarray(lo, dtype=float), np.asarray(hi, dtype=float), rs)
         return lp
 
     def _stop_names(self, x, dual, slack) -> tuple[str, ...]:
@@ -661,11 +729,12 @@ def force_polytope(model: CapacityModel, *, box: float = DEFAULT_BOX, deadline: 
     if fast is not None:
         return fast
     lps = 0
+    lp_deadline = deadline  # the support LPs stop early enough to hull and assemble what they found
 
     def support(n, clip):
         nonlocal lps
         lps += 1
-        return model.support(n, clip, deadline)
+        return model.support(n, clip, lp_deadline)
 
     empty = Polytope(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), (), (), True, None, (), "empty", 0)
     seeds = np.vstack([np.eye(3), -np.eye(3), _unit_rows(np.array(
@@ -704,15 +773,17 @@ def force_polytope(model: CapacityModel, *, box: float = DEFAULT_BOX, deadline: 
                                 (), "degenerate", lps)
         cert_n, cert_b, cert_rows = np.zeros((0, 3)), np.zeros(0), []
         while True:
+            t_round = time.perf_counter()
             tol = FACET_TOL * max(1.0, float(np.abs(pts).max()))
             hull = ConvexHull(pts)
             normals, offsets = _merge_planes(hull.equations, tol)
-            known = (np.abs(normals[:, None, :] - cert_n[None]).max(axis=2, initial=0) < 1e-9) \
-                & (np.abs(offsets[:, None] - cert_b[None]) <= tol)
+            if deadline is not None:  # finishing (a hull, its faces' vertices) costs about FINISH_ROUNDS rounds
+                lp_deadline = deadline - FINISH_ROUNDS * (time.perf_counter() - t_round)
+            known = _same_plane(normals, offsets, cert_n, cert_b, tol)
             added = False
             for normal, offset in zip(normals[~known.any(axis=1)], offsets[~known.any(axis=1)]):
                 if lps >= MAX_POLYTOPE_LPS:
-                    raise RuntimeError(f"force polytope: more than {MAX_POLYTOPE_LPS} support LPs")
+                    raise LPFailed(f"more than {MAX_POLYTOPE_LPS} support LPs")
                 value, f, rows = support(normal, clip)
                 if value <= offset + tol:  # the facet supports P: a face of P
                     cert_n, cert_b = np.vstack([cert_n, normal]), np.r_[cert_b, value]
@@ -724,13 +795,24 @@ def force_polytope(model: CapacityModel, *, box: float = DEFAULT_BOX, deadline: 
                 break
         certified = list(zip(cert_n, cert_b, cert_rows))
     except CapacityTimeout:
-        try:
-            hull = ConvexHull(pts)
-        except (QhullError, ValueError):
-            return replace(empty, status="timeout", lps=lps, certified=False)
-        faces = [(n, b, ()) for n, b in zip(*_merge_planes(hull.equations, FACET_TOL))]
-        return _assemble(pts[hull.vertices], faces, clip, "timeout", lps, False)
+        return _unfinished(pts, clip, "timeout", lps, "")
+    except LPFailed as exc:
+        return _unfinished(pts, clip, "solver_failed", lps, f"support LP {lps}: {exc}")
     return _assemble(pts[hull.vertices], certified, clip, "ok", lps, True)
+
+
+def _unfinished(pts, clip, status, lps, message) -> Polytope:
+    """The hull of the support points found so far, every face uncertified."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    empty = Polytope(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), (), (), True, None, (), status, lps, False,
+                     message)
+    try:
+        hull = ConvexHull(pts)
+    except (QhullError, ValueError):
+        return empty
+    faces = [(n, b, ()) for n, b in zip(*_merge_planes(hull.equations, FACET_TOL))]
+    return replace(_assemble(pts[hull.vertices], faces, clip, status, lps, False), message=message)
 
 
 def _halfspace_polytope(model: CapacityModel, box: float) -> Polytope | None:
@@ -774,6 +856,11 @@ def _halfspace_polytope(model: CapacityModel, box: float) -> Polytope | None:
     return _assemble(vertices, faces, None, "ok", 0, True)
 
 
+def _past(deadline: float | None, j: int = 0, every: int = 64) -> bool:
+    """The deadline has passed (read every ``every``-th step j of a loop: the clock costs more than a step)."""
+    return deadline is not None and j % every == 0 and time.perf_counter() >= deadline
+
+
 def _unique(pts: np.ndarray, tol: float) -> np.ndarray:
     keep: list[np.ndarray] = []
     for p in pts:
@@ -797,15 +884,18 @@ def _merge_planes(equations: np.ndarray, tol: float) -> tuple[np.ndarray, np.nda
     return n[keep], b[keep]
 
 
+def _same_plane(n1, b1, n2, b2, tol) -> np.ndarray:
+    """(len(n1), len(n2)): plane n1 . x <= b1 is plane n2 . x <= b2 (normals to 1e-9, offsets to tol)."""
+    return (np.abs(n1[:, None, :] - n2[None]).max(axis=2, initial=0) < 1e-9) & (np.abs(b1[:, None] - b2[None]) <= tol)
+
+
 def _assemble(vertices, faces, clip, status, lps, certified) -> Polytope:
     radius = max(1.0, float(np.abs(vertices).max())) if len(vertices) else 1.0
     tol = 1e-7 * radius
     A = np.array([n for n, _, _ in faces]).reshape(-1, 3)
     b = np.array([v for _, v, _ in faces], dtype=float)
-    face_vertices = []
-    for n, off in zip(A, b):
-        on = np.flatnonzero(np.abs(vertices @ n - off) <= tol)
-        face_vertices.append(_ccw(vertices, on, n))
+    on = np.abs(vertices @ A.T - b) <= tol  # (vertices, faces)
+    face_vertices = [_ccw(vertices, np.flatnonzero(on[:, j]), n) for j, n in enumerate(A)]
     box_faces = tuple(bool(clip is not None and np.abs(np.abs(n).max() - 1.0) < 1e-12 and abs(off - clip) <= tol)
                       for n, off in zip(A, b))
     return Polytope(vertices=np.asarray(vertices, dtype=float), A=A, b=b, face_vertices=tuple(face_vertices),
@@ -858,53 +948,74 @@ def _num(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def _row(r: DirectionCapacity, s_any: bool):
+    """One direction's response row."""
+    from .capacity_schema import DirectionResult
+
+    return DirectionResult(
+        direction=[float(x) for x in r.direction], s_full=_num(r.s_full), s_any=_num(r.s_any) if s_any else None,
+        full_unbounded=bool(r.s_full == math.inf), any_unbounded=bool(s_any and r.s_any == math.inf),
+        binding=list(r.binding), binding_any=list(r.binding_any), status=r.status, method=r.method or None,
+        message=r.message or None)
+
+
+def _polytope_result(p: Polytope):
+    """The polytope's response part."""
+    from .capacity_schema import PolytopeFace, PolytopeResult
+
+    faces = [PolytopeFace(normal=[float(x) for x in n], offset=float(o), vertices=list(fv),
+                                          rows=list(fr), box=bool(bx))
+             for n, o, fv, fr, bx in zip(p.A, p.b, p.face_vertices, p.face_rows, p.box_faces)]
+    return PolytopeResult(
+        status=p.status, vertices=[[float(x) for x in v] for v in p.vertices], faces=faces, bounded=bool(p.bounded),
+        box=None if p.box is None else float(p.box), certified=bool(p.certified), lps=int(p.lps),
+        message=p.message or None, **_least(p))
+
+
 def capacity(request) -> "CapacityResponse":
     """One capacity query (allocator.capacity_schema.CapacityRequest) -> CapacityResponse.
 
     The whole query (model, directions, polytope) is bounded by ``time_limit_ms``. Raises RequestError
     naming the field for requests that cannot define a capacity.
     """
-    from .capacity_schema import CapacityResponse, DirectionResult, PolytopeFace, PolytopeResult
+    from .capacity_schema import CapacityResponse
 
     t0 = time.perf_counter()
-    deadline = t0 + request.time_limit_ms / 1e3
     d = _disturbed_of(request)
     model = CapacityModel(request, d)
     directions = (np.array([list(v) + [0.0] * (6 - len(v)) for v in request.directions], dtype=float)
                   if request.directions is not None
                   else fibonacci_directions(request.n_directions) if request.n_directions else np.zeros((0, 6)))
+    try:
+        directions = _unit_rows(directions) if len(directions) else np.zeros((0, 6))
+        directions = np.hstack([directions, np.zeros((len(directions), 6 - directions.shape[1]))])
+    except ValueError as exc:
+        field, _, msg = str(exc).partition(": ")
+        raise RequestError(field, msg) from None
+    # every row as 'timeout' first: what the time limit leaves undone is answered from these, and building
+    # them measures (on this clock, at this load) what building the computed rows costs at the end, so the
+    # work stops that much before the limit
+    t_rows = time.perf_counter()
+    late = [_row(DirectionCapacity(u, math.nan, math.nan, (), "timeout", method=""), request.s_any)
+            for u in directions]
+    deadline = t0 + request.time_limit_ms / 1e3 - (time.perf_counter() - t_rows)
     p = None
     if request.polytope:  # first: with internal-wrench freedom the directions then read s_full off it
         p = (model.polytope(deadline) if request.box == DEFAULT_BOX
              else force_polytope(model, box=request.box, deadline=deadline))
-    try:
-        results = model.evaluate(directions, s_any=request.s_any, deadline=deadline) if len(directions) else []
-    except ValueError as exc:
-        field, _, msg = str(exc).partition(": ")
-        raise RequestError(field, msg) from None
-    rows = [DirectionResult(
-        direction=r.direction.tolist(), s_full=_num(r.s_full),
-        s_any=None if not request.s_any else _num(r.s_any),
-        full_unbounded=r.s_full == math.inf, any_unbounded=request.s_any and r.s_any == math.inf,
-        binding=list(r.binding), binding_any=list(r.binding_any), status=r.status, method=r.method or None)
-        for r in results]
-    poly = None
-    if p is not None:
-        poly = PolytopeResult(
-            status=p.status, vertices=[[float(x) for x in v] for v in p.vertices],
-            faces=[PolytopeFace(normal=[float(x) for x in n], offset=float(o), vertices=list(fv), rows=list(fr),
-                                box=bx)
-                   for n, o, fv, fr, bx in zip(p.A, p.b, p.face_vertices, p.face_rows, p.box_faces)],
-            bounded=p.bounded, box=p.box, certified=p.certified, lps=p.lps, **_least(p))
+    results = model.evaluate(directions, s_any=request.s_any, deadline=deadline) if len(directions) else []
+    rows = [late[i] if r.status == "timeout" else _row(r, request.s_any) for i, r in enumerate(results)]
+    poly = None if p is None else _polytope_result(p)
     finite = [r.s_full for r in results if math.isfinite(r.s_full)]
-    late = any(r.status == "timeout" for r in results) or (poly is not None and poly.status == "timeout")
+    statuses = {r.status for r in results} | ({poly.status} if poly is not None else set())
     return CapacityResponse(
-        status="timeout" if late else "complete", disturbed=model.arm_names[model.disturbed],
+        status="timeout" if "timeout" in statuses else "incomplete" if "solver_failed" in statuses else "complete",
+        disturbed=model.arm_names[model.disturbed],
         nominal_feasible=model.nominal_feasible, lp_solver=f"{model.solver} {highs_version()}", directions=rows,
         min_s_full=min(finite) if finite else None, polytope=poly, time_us=(time.perf_counter() - t0) * 1e6)
 
 
 __all__ = ["DirectionCapacity", "CapacityModel", "Polytope", "fibonacci_directions", "force_polytope",
            "least_capacity",
-           "CapacityTimeout", "capacity", "highs_version", "BINDING_TOL", "DEFAULT_BOX", "POLYTOPE_DIRECTIONS",
-           "SOLVERS"]
+           "CapacityTimeout", "LPFailed", "capacity", "highs_version", "BINDING_TOL", "DEFAULT_BOX",
+           "POLYTOPE_DIRECTIONS", "SOLVERS"]

@@ -95,13 +95,17 @@ class DirectionResult(Strict):
     binding: list[str] = Field(description="Limits that stop full compensation at s_full: at their bound "
                                "(slack <= 1e-9 of the limit) with a non-zero multiplier.")
     binding_any: list[str] = Field(description="Limits that stop s_any.")
-    status: Literal["ok", "nominal_infeasible", "timeout"] = Field(
+    status: Literal["ok", "nominal_infeasible", "timeout", "solver_failed"] = Field(
         description="'ok'; 'nominal_infeasible': the nominal share (s = 0) already breaks a limit; "
-        "'timeout': not reached within time_limit_ms.")
+        "'timeout': not reached within time_limit_ms; 'solver_failed': HiGHS could not solve an LP of this "
+        "direction (numerical trouble: the request's numbers span too many decades); that quantity is null "
+        "and 'message' says which and why.")
     method: Literal["ratio_test", "polytope", "lp"] | None = Field(
         description="How s_full was found: 'ratio_test' (closed form: no internal-wrench freedom, e.g. K = 2 "
         "with one compensating arm), 'polytope' (from the force polytope's faces), 'lp' (one LP); null on "
         "timeout.")
+    message: str | None = Field(None, description="Why status is 'solver_failed': the LP (s_full or s_any) "
+                                "and HiGHS's model status; null otherwise.")
 
 
 class PolytopeFace(Strict):
@@ -118,9 +122,11 @@ class PolytopeFace(Strict):
 class PolytopeResult(Strict):
     """The exact set of disturbance forces at the disturbed arm that are fully compensable [N], world axes."""
 
-    status: Literal["ok", "empty", "degenerate", "timeout"] = Field(
+    status: Literal["ok", "empty", "degenerate", "timeout", "solver_failed"] = Field(
         description="'ok'; 'empty': no force is (the nominal share breaks a limit); 'degenerate': the set is "
-        "flat (vertices only); 'timeout': unfinished (the hull so far, uncertified).")
+        "flat (vertices only); 'timeout': unfinished (the hull so far, uncertified); 'solver_failed': "
+        "unfinished because HiGHS could not solve a support LP, or the support-LP budget ran out (the hull "
+        "so far, uncertified; 'message' says why).")
     vertices: list[RealVec3] = Field(description="Vertices [N].")
     faces: list[PolytopeFace] = Field(description="Faces, A f <= b.")
     bounded: bool = Field(description="false: some direction is never stopped; the set is clipped by the box.")
@@ -133,12 +139,15 @@ class PolytopeResult(Strict):
                                              "normal), world axes.")
     least_rows: list[str] = Field(description="The limits that make that face.")
     lps: int = Field(description="Support LPs solved.")
+    message: str | None = Field(None, description="Why status is 'solver_failed'; null otherwise.")
 
 
 class CapacityResponse(Strict):
     """Capacity of one configuration along the directions asked, and the force polytope if asked."""
 
-    status: Literal["complete", "timeout"] = Field(description="'timeout': the time limit cut the query short.")
+    status: Literal["complete", "timeout", "incomplete"] = Field(
+        description="'timeout': the time limit cut the query short; 'incomplete': HiGHS could not solve some "
+        "LP (a direction or the polytope says 'solver_failed', with its message).")
     disturbed: str = Field(description="Name of the disturbed arm.")
     nominal_feasible: bool = Field(description="The nominal share (no disturbance) meets every limit.")
     lp_solver: str = Field(description="LP solver and version ('highs 1.12.0': HiGHS as SciPy ships it).")
