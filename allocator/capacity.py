@@ -511,8 +511,8 @@ class CapacityModel:
         out: list[DirectionCapacity] = []
         for i in range(n):
             try:
-                if deadline is not None and time.perf_counter() > deadline:
-                    raise CapacityTimeout
+                if (binding[i] is None or s_any) and deadline is not None and time.perf_counter() > deadline:
+                    raise CapacityTimeout  # (a direction with nothing left to solve does not read the clock)
                 out.append(self._by_lp(u[i], s_full[i], binding[i], how[i], status, s_any, deadline))
             except CapacityTimeout:
                 out += [DirectionCapacity(u[j].copy(), math.nan, math.nan, (), "timeout", method="")
@@ -541,8 +541,9 @@ class CapacityModel:
 
     def polytope(self, deadline: float | None = None) -> Polytope:
         """The force polytope with the default box, computed once per model (see ``force_polytope``)."""
-        if self._polytope is None or self._polytope.status == "timeout":
-            self._polytope = force_polytope(self, deadline=self._deadline(deadline))
+        deadline = self._deadline(deadline)
+        if self._polytope is None or (self._polytope.status == "timeout" and not _past(deadline)):
+            self._polytope = force_polytope(self, deadline=deadline)
         return self._polytope
 
     def _from_polytope(self, u3: np.ndarray, deadline):

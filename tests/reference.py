@@ -4,6 +4,8 @@ qpsolvers, sharing no code with allocator/core.py's reduced formulation."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import qpsolvers
 from scipy.optimize import linprog
@@ -58,12 +60,14 @@ def full_constraints(p):
             a_eq.append(e); b_eq.append(F0[6 * i : 6 * i + 6])
     a_ub, b_ub = [], []
     for i in range(k):
-        lim = p["tau_max"][i]
-        if lim is None:
+        if p["tau_max"][i] is None:
             continue
-        row = np.zeros((len(lim), n)); row[:, 6 * i : 6 * i + 6] = p["J"][i].T
+        # per joint: None or inf leaves that joint unlimited (the public API's null entries)
+        lim = np.array([np.inf if v is None else v for v in p["tau_max"][i]], dtype=float)
+        keep = np.isfinite(lim)
+        row = np.zeros((int(keep.sum()), n)); row[:, 6 * i : 6 * i + 6] = np.asarray(p["J"][i]).T[keep]
         for sign in (1, -1):
-            a_ub.append(sign * row); b_ub.append(lim - sign * p["b"][i])
+            a_ub.append(sign * row); b_ub.append(lim[keep] - sign * np.asarray(p["b"][i])[keep])
     if p.get("internal") is not None:
         P = np.eye(6 * k) - weighted_pinv(G, w) @ G
         fext = np.concatenate(p["dist"])
@@ -104,3 +108,33 @@ def reference_wrenches(p, alpha):
         if x is not None:
             return x
     raise AssertionError(f"reference QP found no solution at alpha = {alpha}")
+
+
+def observer_reference(model, samples, gain):
+    """The momentum residual written out (allocator/observer.py's docstring), one term per (sub-)step:
+    r_k = K_I (p_k - p_0 - sum_j (tau_j + C_j^T dq_j - g_j + tau_known_j + r_{j-1}) h_j), p = M(q) dq with M
+    from CRBA. A sample more than 1/K_I after the previous one is n = ceil(K_I dt) steps of dt / n, that
+    sample held: a plain loop, no closed form. samples: (q, dq, tau, tau_known, dt) with dt None first.
+    Returns r after each sample."""
+    import pinocchio as pin
+
+    data = model.createData()
+    gain = np.broadcast_to(np.asarray(gain, dtype=float), (model.nv,))
+    out, r, total, p0 = [], np.zeros(model.nv), np.zeros(model.nv), None
+    for q, dq, tau, tau_known, dt in samples:
+        M = pin.crba(model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T  # CRBA fills the upper triangle
+        p = M @ dq
+        if p0 is None:
+            p0 = p
+            out.append(r.copy())
+            continue
+        C = pin.computeCoriolisMatrix(model, data, q, dq)
+        g = pin.computeGeneralizedGravity(model, data, q)
+        base = C.T @ dq - g + tau + tau_known
+        n = max(1, math.ceil(gain.max() * dt - 1e-12))
+        for _ in range(n):
+            total = total + (base + r) * (dt / n)
+            r = gain * (p - p0 - total)
+        out.append(r.copy())
+    return out

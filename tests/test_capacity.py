@@ -71,8 +71,17 @@ def derated_iiwa() -> dict:
     return req
 
 
+def partial_limits_request() -> dict:
+    """three_arm_request with null torque_limit entries (public API) on joints 0, 2 and 5 of every arm:
+    the limited joints are no prefix and their biases differ, so each row needs its own joint's bias."""
+    req = three_arm_request(3)
+    for arm in req["arms"]:
+        arm["torque_limit"] = [None if j in (0, 2, 5) else 0.45 * v for j, v in enumerate(arm["torque_limit"])]
+    return req
+
+
 CASES = {"iiwa_limits": (IIWA_LIMITS, 0), "three_arms": (three_arm_request(3), 0),
-         "iiwa_derated": (derated_iiwa(), "arm1")}
+         "iiwa_derated": (derated_iiwa(), "arm1"), "partial_limits": (partial_limits_request(), 0)}
 
 
 # -- the independent reference ------------------------------------------------------------------------
@@ -103,6 +112,7 @@ class Reference:
         default = bounds(request.internal_limit)  # an arm's own internal_limit overrides the request's
         self.internal = [bounds(a.internal_limit) if a.internal_limit is not None else default for a in request.arms]
         self.per_axis = request.alpha_mode == "per_axis"
+        self.names = [c.name for c in configs]
 
     def _rows(self, n_extra: int, ext_cols: np.ndarray):
         """Inequalities a z <= b over z = (F, extra...): torque and internal, with F^ext = ext_cols @ extra."""
@@ -181,6 +191,35 @@ class Reference:
         bounds = [(None, None)] * (6 * self.k) + [(0, None)] * (p + 1)
         return self._solve(cost, a_ub, b_ub, a_eq, b_eq, bounds)
 
+    def binding_at(self, u6, s: float, tol: float = 1e-6) -> set[str]:
+        """The limit rows at their bound with the disturbance s u6 fully compensated, F from a zero-cost
+        HiGHS LP at that s (unique when the engine has no internal-wrench freedom), named as the README
+        names rows: arm.torque[j], arm.internal.force[c] / arm.internal.torque[c]."""
+        ext = self._ext(u6)
+        a_ub, b_ub = self._rows(0, np.zeros((6 * self.k, 0)))
+        a_eq, b_eq = self._equalities(0, np.zeros((6, 0)))
+        b_eq = b_eq - np.concatenate([self.G @ ext * s, np.zeros(len(b_eq) - 6)])
+        a_ub_s, b_ub_s = self._rows(1, ext[:, None])
+        b_ub = b_ub_s - a_ub_s[:, -1] * s  # the internal rows read F^ext = s u6
+        res = linprog(np.zeros(6 * self.k), A_ub=a_ub, b_ub=b_ub + tol, A_eq=a_eq, b_eq=b_eq,
+                      bounds=[(None, None)] * (6 * self.k), method="highs")
+        assert res.status == 0, res.message
+        F, names = res.x, set()
+        for i in range(self.k):
+            if self.torque[i] is not None:
+                tau = self.jacs[i].T @ F[6 * i : 6 * i + 6] + self.biases[i]
+                for j in np.flatnonzero(np.isfinite(self.torque[i])):
+                    if abs(tau[j]) >= self.torque[i][j] * (1 - tol) - tol:
+                        names.add(f"{self.names[i]}.torque[{j}]")
+            if self.internal[i] is not None:
+                proj = np.eye(6 * self.k) - self.GW @ self.G
+                inner = (self.R6.T @ proj[6 * i : 6 * i + 6]) @ (F + ext * s)
+                for c in np.flatnonzero(np.isfinite(self.internal[i])):
+                    if abs(inner[c]) >= self.internal[i][c] * (1 - tol) - tol:
+                        part = "force" if c < 3 else "torque"
+                        names.add(f"{self.names[i]}.internal.{part}[{c % 3}]")
+        return names
+
     def support(self, n3, box: float | None = None) -> float:
         """max n . f over the forces f at arm d fully compensated: z = (F, f)."""
         ext_cols = np.zeros((6 * self.k, 3))
@@ -232,6 +271,36 @@ def test_s_full_and_s_any_match_an_independent_lp(name):
     assert checked == 2 * len(u) == 28
     methods = {r.method for r in results}  # every path: the closed form, the polytope's faces, LPs
     assert methods == ({"ratio_test", "lp"} if model.ny == 0 else {"polytope", "lp"}), methods
+
+
+@pytest.mark.parametrize("name", ["iiwa_limits", "iiwa_derated", "near_the_limit"])
+def test_ratio_test_binding_rows_and_small_capacities_match_the_reference(name):
+    """With no internal-wrench freedom s_full comes from the closed-form ratio test: its binding rows are
+    the rows the reference finds at their bound at s_full; near_the_limit (arm2's joint 5 rated just above
+    its nominal torque) has capacities well under 1 N, which must not read as 'none'."""
+    if name == "near_the_limit":
+        req = derated_iiwa()
+        configs, _, jacs, biases, _ = service.resolve(AllocationRequest.model_validate(req))
+        ref0 = Reference(req, 0)
+        tau0 = jacs[1].T @ ref0.F0[6:12] + biases[1]
+        req["arms"][1]["torque_limit"][4] = float(abs(tau0[4])) + 0.05
+        disturbed = "arm1"
+    else:
+        req, disturbed = CASES[name]
+    model = CapacityModel(AllocationRequest.model_validate(req), disturbed)
+    ref = Reference(req, model.disturbed)
+    assert model.ny == 0 and model.nominal_feasible
+    small = checked = 0
+    for r in model.evaluate(directions_for(13)):
+        s_ref = ref.s_full(r.direction)
+        assert close(r.s_full, s_ref), (r.direction, r.s_full, s_ref)
+        if not math.isfinite(s_ref):
+            continue
+        assert r.method == "ratio_test"
+        assert set(r.binding) == ref.binding_at(r.direction, s_ref), (r.direction, r.binding)
+        small += s_ref < 1.0
+        checked += 1
+    assert checked >= 10 and (small >= 3 if name == "near_the_limit" else True), (checked, small)
 
 
 def test_per_axis_s_any_matches_the_reference():
@@ -292,7 +361,8 @@ def test_a_nominal_share_that_breaks_a_limit_is_said_so():
         assert close(r.s_full, ref.s_full(r.direction)) and close(r.s_any, ref.s_any(r.direction))
         checked += 1
     assert checked == 14
-    assert force_polytope(model).status == "empty" and math.isnan(ref.support([0.0, 0.0, 1.0]))
+    empty = force_polytope(model)
+    assert empty.status == "empty" and empty.bounded is True and math.isnan(ref.support([0.0, 0.0, 1.0]))
 
 
 def test_identity_derated_joint_only_torque_rows_bind():
@@ -362,6 +432,11 @@ def test_unbounded_polytope_is_clipped_and_said_so():
         assert bool(poly.face_rows[j]) != poly.box_faces[j]  # a limit's face names it; a box face none
         checked += 1
     assert checked == len(poly.b) == 6
+    # the support LP itself, unclipped: unbounded along +z and -z, finite across (the reference agrees)
+    for n3, unbounded in (([0.0, 0.0, 1.0], True), ([0.0, 0.0, -1.0], True), ([1.0, 0.0, 0.0], False)):
+        value, point, rows = model.support(np.array(n3))
+        assert (value == math.inf) == unbounded and (point is None) == unbounded, (n3, value)
+        assert close(value, ref.support(n3)), (n3, value, ref.support(n3))
 
 
 # -- requests, HTTP and the CLI ------------------------------------------------------------------------
@@ -432,26 +507,83 @@ def test_bad_requests_name_the_field(client):
     assert checked == len(BAD)
 
 
-def test_time_limit_answers_in_time(client):
-    """A query far larger than its time limit (a ~0.3 s polytope, 1024 directions) comes back within it
-    (plus one LP and the response), marked 'timeout'; 6-D directions (an LP each) are cut part-way."""
+class _Clock:
+    """allocator.capacity's clock, recorded: each reading is the real perf_counter, or, with ``step``,
+    a virtual one that advances by ``step`` seconds per reading (a count of readings, not of load)."""
+
+    def __init__(self, step: float | None = None):
+        self.step, self.readings = step, []
+
+    def perf_counter(self) -> float:
+        t = time.perf_counter() if self.step is None else len(self.readings) * self.step
+        self.readings.append(t)
+        return t
+
+
+def _lp_starts(monkeypatch, clock: _Clock) -> list:
+    """Patch the capacity LPs to record, per solve, the clock's reading when it began and whether it
+    raised CapacityTimeout (the product reads its clock first thing in a solve)."""
+    import types
+
+    from allocator import capacity as cap
+
+    monkeypatch.setattr(cap, "time", types.SimpleNamespace(perf_counter=clock.perf_counter))
+    starts, solve = [], cap._WarmLP.solve
+
+    def recorded(self, deadline):
+        first = len(clock.readings)
+        raised = True
+        try:
+            out = solve(self, deadline)
+            raised = False
+        finally:
+            starts.append((clock.readings[first] if len(clock.readings) > first else None, deadline, raised))
+        return out
+
+    monkeypatch.setattr(cap._WarmLP, "solve", recorded)
+    return starts
+
+
+def test_time_limit_answers_in_time(client, monkeypatch):
+    """A query far larger than its time limit (a ~0.3 s polytope, 1024 directions) is marked 'timeout';
+    6-D directions (an LP each) are cut part-way. Judged on the product's own clock readings, not on
+    the test's wall time (a loaded machine may pause any process between two readings): no LP runs
+    once the clock has passed the deadline, and the query ends a few readings after it."""
     req = {**three_arm_request(3), "disturbed": 0, "n_directions": 1024, "time_limit_ms": 30.0}
-    t0 = time.perf_counter()
-    out = capacity(CapacityRequest.model_validate(req))
-    wall = time.perf_counter() - t0
-    assert out.status == "timeout" and out.directions[-1].status == "timeout" and out.directions[-1].s_full is None
-    assert out.polytope is not None and out.polytope.status == "timeout" and not out.polytope.certified
-    assert wall < 0.030 + 0.25, wall
     r = client.post("/v1/capacity", json={**req, "time_limit_ms": 5.0})
     assert r.status_code == 200 and r.json()["status"] == "timeout"
+    clock = _Clock()
+    starts = _lp_starts(monkeypatch, clock)
+    out = capacity(CapacityRequest.model_validate(req))
+    assert out.status == "timeout" and out.directions[-1].status == "timeout" and out.directions[-1].s_full is None
+    assert out.polytope is not None and out.polytope.status == "timeout" and not out.polytope.certified
+    deadline = clock.readings[0] + 0.030  # capacity() reads t0 first
+    # every LP that ran began before the deadline, on the product's clock (how many ran is the machine's),
+    # with a deadline at or before the query's (the work stops in time to build the response)
+    assert all(t is not None and t <= deadline and d <= deadline for t, d, raised in starts if not raised)
+    assert sum(t > deadline for t in clock.readings) <= 4, [t - deadline for t in clock.readings[-6:]]
+    assert abs(out.time_us - (clock.readings[-1] - clock.readings[0]) * 1e6) < 1.0  # its own last reading
     six = np.random.default_rng(2).normal(size=(600, 6)).tolist()
-    t0 = time.perf_counter()
+    clock = _Clock(step=1e-3)  # 1 ms a reading: the 50 ms limit passes after 50 readings, on any machine
+    starts = _lp_starts(monkeypatch, clock)
     out = capacity(CapacityRequest.model_validate({**req, "n_directions": None, "directions": six,
                                                    "polytope": False, "time_limit_ms": 50.0}))
-    wall = time.perf_counter() - t0
     done = [d for d in out.directions if d.status == "ok"]
     assert out.status == "timeout" and 0 < len(done) < 600 and all(d.method == "lp" for d in done)
-    assert wall < 0.050 + 0.25, wall
+    assert [d.status for d in out.directions] == ["ok"] * len(done) + ["timeout"] * (600 - len(done))
+    assert all(t <= 0.050 for t, _, raised in starts if not raised)
+    assert sum(t > 0.050 for t in clock.readings) <= 4
+
+
+def test_a_query_within_its_time_limit_is_complete(monkeypatch):
+    """No deadline passes (the product's clock stands still: a loaded machine cannot make it late):
+    status 'complete', every direction 'ok' and the polytope built (the values themselves are checked
+    against the reference above)."""
+    _lp_starts(monkeypatch, _Clock(step=0.0))
+    req = {**IIWA_LIMITS, "disturbed": 0, "n_directions": 8, "time_limit_ms": 5000.0}
+    out = capacity(CapacityRequest.model_validate(req))
+    assert out.status == "complete" and [d.status for d in out.directions] == ["ok"] * 8
+    assert out.polytope is not None and out.polytope.status == "ok" and out.time_us == 0.0
 
 
 def test_cli_capacity(tmp_path):
