@@ -408,6 +408,7 @@ class CapacityModel:
                       rotation_from_quaternion(request.object_orientation))
         self._grasps = grasps
         self._polytope: Polytope | None = None
+        self._polytope_deadline = -math.inf
         self._setup()
 
     # -- the affine structure --------------------------------------------------------------------
@@ -472,7 +473,7 @@ class CapacityModel:
         return None if self.time_limit_s is None else time.perf_counter() + self.time_limit_s
 
     def evaluate(self, directions: np.ndarray, *, s_any: bool = True, method: str = "auto",
-                 deadline: float | None = None) -> list[DirectionCapacity]:
+                 deadline: float | None = None, row_cost: float = 0.0) -> list[DirectionCapacity]:
         """Capacity along each direction: (n, 6) or (n, 3) force-only, any length (made unit).
 
         s_any: compute s_any (an LP per direction); False: nan, s_full alone (faster).
@@ -482,27 +483,35 @@ class CapacityModel:
           'lp': an LP for every direction.
         deadline: absolute time.perf_counter() [s] (default: now + time_limit_s); directions not
           reached by then come back with status 'timeout'.
+        row_cost: the caller's cost [s] of using one direction's result after this returns: the work stops
+          that much per direction done before the deadline, so that the caller, too, is done by then.
         """
         if method not in ("auto", "lp"):
             raise ValueError(f"method: unknown {method!r}; 'auto' or 'lp'")
         u = _unit_rows(np.asarray(directions, dtype=float))
         if u.shape[1] == 3:
             u = np.hstack([u, np.zeros((len(u), 3))])
-        deadline = self._deadline(deadline)
+        out = self._reached(u, s_any, method, self._deadline(deadline), row_cost)
+        return out + [DirectionCapacity(u[j], math.nan, math.nan, (), "timeout", method="")
+                      for j in range(len(out), len(u))]
+
+    def _reached(self, u, s_any, method, deadline, row_cost) -> list[DirectionCapacity]:
+        """``evaluate`` on unit 6-D directions, up to the first one the deadline leaves undone."""
         n = len(u)
+        bulk = None if deadline is None else deadline - row_cost * n  # the bulk phase may do every direction
         s_full = np.full(n, np.nan)
         binding: list = [None] * n
         how = ["lp"] * n
         status = "ok" if self.nominal_feasible else "nominal_infeasible"
         try:
             if method == "auto" and self.ny == 0:
-                s_full[:], binding[:] = self._ratio(u, deadline)
+                s_full[:], binding[:] = self._ratio(u, bulk)
                 how = ["ratio_test"] * n
             elif method == "auto" and self.nominal_feasible:
                 force = np.flatnonzero(~u[:, 3:].any(axis=1))
                 # the polytope costs a few hundred support LPs: worth it for many directions, or once built
                 if len(force) >= POLYTOPE_DIRECTIONS or (self._polytope is not None and self._polytope.status == "ok"):
-                    sf, bf, ok = self._from_polytope(u[force, :3], deadline)
+                    sf, bf, ok = self._from_polytope(u[force, :3], bulk)
                     for j, i in enumerate(force.tolist()):
                         if ok[j]:
                             s_full[i], binding[i], how[i] = sf[j], bf[j], "polytope"
@@ -510,13 +519,12 @@ class CapacityModel:
             pass
         out: list[DirectionCapacity] = []
         for i in range(n):
+            due = None if deadline is None else deadline - row_cost * i  # i directions done so far
             try:
-                if (binding[i] is None or s_any) and deadline is not None and time.perf_counter() > deadline:
+                if (binding[i] is None or s_any) and due is not None and time.perf_counter() > due:
                     raise CapacityTimeout  # (a direction with nothing left to solve does not read the clock)
-                out.append(self._by_lp(u[i], s_full[i], binding[i], how[i], status, s_any, deadline))
+                out.append(self._by_lp(u[i], s_full[i], binding[i], how[i], status, s_any, due))
             except CapacityTimeout:
-                out += [DirectionCapacity(u[j].copy(), math.nan, math.nan, (), "timeout", method="")
-                        for j in range(i, n)]
                 break
         return out
 
@@ -542,8 +550,11 @@ class CapacityModel:
     def polytope(self, deadline: float | None = None) -> Polytope:
         """The force polytope with the default box, computed once per model (see ``force_polytope``)."""
         deadline = self._deadline(deadline)
-        if self._polytope is None or (self._polytope.status == "timeout" and not _past(deadline)):
+        # a polytope cut short is tried again only with a later deadline (one query asks with one deadline)
+        if self._polytope is None or (self._polytope.status == "timeout" and not _past(deadline)
+                                      and (deadline is None or deadline > self._polytope_deadline)):
             self._polytope = force_polytope(self, deadline=deadline)
+            self._polytope_deadline = math.inf if deadline is None else deadline
         return self._polytope
 
     def _from_polytope(self, u3: np.ndarray, deadline):
@@ -994,21 +1005,25 @@ def capacity(request) -> "CapacityResponse":
         field, _, msg = str(exc).partition(": ")
         raise RequestError(field, msg) from None
     # every row as 'timeout' first: what the time limit leaves undone is answered from these, and building
-    # them measures (on this clock, at this load) what building the computed rows costs at the end, so the
-    # work stops that much before the limit
+    # them measures (on this clock, at this load) what building a computed row costs at the end, so the
+    # work stops that much per computed direction before the limit
     t_rows = time.perf_counter()
     late = [_row(DirectionCapacity(u, math.nan, math.nan, (), "timeout", method=""), request.s_any)
             for u in directions]
-    deadline = t0 + request.time_limit_ms / 1e3 - (time.perf_counter() - t_rows)
-    p = None
+    row_cost = (time.perf_counter() - t_rows) / max(1, len(late))
+    deadline = t0 + request.time_limit_ms / 1e3
+    poly = None
     if request.polytope:  # first: with internal-wrench freedom the directions then read s_full off it
-        p = (model.polytope(deadline) if request.box == DEFAULT_BOX
-             else force_polytope(model, box=request.box, deadline=deadline))
-    results = model.evaluate(directions, s_any=request.s_any, deadline=deadline) if len(directions) else []
-    rows = [late[i] if r.status == "timeout" else _row(r, request.s_any) for i, r in enumerate(results)]
-    poly = None if p is None else _polytope_result(p)
+        bulk = deadline - row_cost * len(directions)  # the polytope may give every direction its s_full
+        p = (model.polytope(bulk) if request.box == DEFAULT_BOX
+             else force_polytope(model, box=request.box, deadline=bulk))
+        poly = _polytope_result(p)  # now, inside the limit: the directions have the time left
+    # the directions reached (a prefix); the rest answer from the 'timeout' rows built above
+    results = model._reached(directions, request.s_any, "auto", deadline, row_cost) if len(directions) else []
+    rows = [_row(r, request.s_any) for r in results] + late[len(results):]
     finite = [r.s_full for r in results if math.isfinite(r.s_full)]
-    statuses = {r.status for r in results} | ({poly.status} if poly is not None else set())
+    statuses = ({r.status for r in results} | ({poly.status} if poly is not None else set())
+                | ({"timeout"} if len(results) < len(directions) else set()))
     return CapacityResponse(
         status="timeout" if "timeout" in statuses else "incomplete" if "solver_failed" in statuses else "complete",
         disturbed=model.arm_names[model.disturbed],
