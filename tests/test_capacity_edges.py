@@ -138,38 +138,52 @@ def test_the_support_lp_budget_is_a_typed_status(monkeypatch):
 
 
 class _Clock:
-    """allocator.capacity's clock, recorded (real readings, or virtual: ``step`` seconds a reading)."""
+    """allocator.capacity's clock, recorded (real readings, or virtual: ``step`` seconds a reading), and
+    the LPs that ran."""
 
-    def __init__(self, monkeypatch, step: float | None = None):
-        self.step, self.readings, self.lp_deadlines = step, [], []
+    def __init__(self, monkeypatch, step: float | None = None, source=time.perf_counter):
+        self.step, self.source, self.readings, self.lp_deadlines = step, source, [], []
         monkeypatch.setattr(cap, "time", types.SimpleNamespace(perf_counter=self.perf_counter))
         solve = cap._WarmLP.solve
 
-        def recorded(lp, deadline):
-            self.lp_deadlines.append((self.perf_counter(), deadline))
-            return solve(lp, deadline)
+        def recorded(lp, deadline):  # (when it began, its deadline) for each LP that ran (did not time out)
+            start = self.perf_counter()
+            out = solve(lp, deadline)
+            self.lp_deadlines.append((start, deadline))
+            return out
 
         monkeypatch.setattr(cap._WarmLP, "solve", recorded)
 
     def perf_counter(self) -> float:
-        t = time.perf_counter() if self.step is None else len(self.readings) * self.step
+        t = self.source() if self.step is None else len(self.readings) * self.step
         self.readings.append(t)
         return t
 
 
 def test_the_worst_query_stops_by_its_own_clock(monkeypatch):
     """The worst legal query (8 arms x 12 joints, 4096 directions, polytope, s_any), cut by its limit. On
-    the product's own clock: every LP is handed a deadline at or before the query's and starts before
-    it, the time the response took is its own last reading, and at most 3 readings come after the
-    deadline (the last LP's, the per-direction loop's, the response's): no loop runs on past it."""
+    the product's own clock: every LP that ran had a deadline at or before the query's and began before
+    it, the time the response took is its own last reading, and at most 4 readings come after the
+    deadline (an LP's start and end, the per-direction loop's, the response's): no loop runs on past it."""
     limit_ms = 400.0
     clock = _Clock(monkeypatch)
     out = capacity(CapacityRequest.model_validate(capacity_request(limit_ms)))
     deadline = clock.readings[0] + limit_ms / 1e3
     assert out.status == "timeout" and len(out.directions) == 4096 and out.directions[-1].status == "timeout"
     assert clock.lp_deadlines and all(t <= deadline and d <= deadline for t, d in clock.lp_deadlines)
-    assert sum(t > deadline for t in clock.readings) <= 3, [t - deadline for t in clock.readings[-5:]]
+    assert sum(t > deadline for t in clock.readings) <= 4, [t - deadline for t in clock.readings[-6:]]
     assert out.time_us == pytest.approx((clock.readings[-1] - clock.readings[0]) * 1e6, abs=1.0)
+
+
+def test_no_work_after_the_deadline_on_a_cpu_clock(monkeypatch):
+    """The same query with this thread's CPU time as the product's clock (a loaded machine's pauses do not
+    advance it; work does): the query's own last reading is within 10 ms of CPU of its limit. (Before the
+    fix the hull's finish and the rows built after the limit put it some 70 ms of CPU past a 400 ms one.)"""
+    limit_ms = 400.0
+    clock = _Clock(monkeypatch, source=time.thread_time)
+    out = capacity(CapacityRequest.model_validate(capacity_request(limit_ms)))
+    assert out.status == "timeout"
+    assert out.time_us / 1e3 <= limit_ms + 10.0, out.time_us / 1e3 - limit_ms
 
 
 def test_the_ratio_test_loop_stops_at_the_deadline(monkeypatch):
