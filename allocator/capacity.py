@@ -532,7 +532,8 @@ class CapacityModel:
         """One direction's LPs (s_full unless known, s_any if asked); an LP HiGHS cannot solve leaves its
         quantity nan and the direction 'solver_failed', saying which and why."""
         failed = []
-        if binding is None:
+        if binding is None:  # (also where a bulk method was cut short by the deadline: then an LP decides)
+            how = "lp"
             try:
                 s_full, binding = self._lp_full(u6, deadline)
             except LPFailed as exc:
