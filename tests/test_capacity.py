@@ -558,8 +558,9 @@ def test_time_limit_answers_in_time(client, monkeypatch):
     assert out.status == "timeout" and out.directions[-1].status == "timeout" and out.directions[-1].s_full is None
     assert out.polytope is not None and out.polytope.status == "timeout" and not out.polytope.certified
     deadline = clock.readings[0] + 0.030  # capacity() reads t0 first
-    # every LP that ran began before the deadline, on the product's clock (how many ran is the machine's)
-    assert all(t is not None and t <= deadline and d == deadline for t, d, raised in starts if not raised)
+    # every LP that ran began before the deadline, on the product's clock (how many ran is the machine's),
+    # with a deadline at or before the query's (the work stops in time to build the response)
+    assert all(t is not None and t <= deadline and d <= deadline for t, d, raised in starts if not raised)
     assert sum(t > deadline for t in clock.readings) <= 4, [t - deadline for t in clock.readings[-6:]]
     assert abs(out.time_us - (clock.readings[-1] - clock.readings[0]) * 1e6) < 1.0  # its own last reading
     six = np.random.default_rng(2).normal(size=(600, 6)).tolist()
