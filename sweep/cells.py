@@ -85,6 +85,11 @@ class ChunkWorker:
         model = CapacityModel(built.request, built.disturbed)
         caps = model.evaluate(self.directions, s_any=False)
         s = np.array([c.s_full for c in caps])
+        failed = [c for c in caps if c.status == "solver_failed"]
+        if failed:  # a direction the LP could not settle would hide the true minimum: no number at all
+            row["status"] = "failed"
+            row["problem"] = f"{len(failed)} of {len(caps)} directions: {failed[0].message}"
+            return row
         if np.all(np.isnan(s)):
             row["status"] = "nominal_infeasible" if not model.nominal_feasible else "no_capacity"
             row["problem"] = "no disturbance along any direction can be fully compensated"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 import signal
 import subprocess
@@ -293,3 +294,28 @@ def test_ray_run_killed_and_resumed_equals_a_local_run(tmp_path):
     assert r.exit_code == 2 and r.stderr.startswith("error: --out: "), r.output
     again = run_sweep(load_spec(path), out, engine="local", progress=False, plots=False)
     assert (again.skipped, again.ran) == (chunks, 0)
+
+
+def test_a_direction_the_lp_cannot_settle_fails_the_cell_rather_than_hiding_the_minimum(monkeypatch):
+    """s_full_min is a minimum over directions: with one direction 'solver_failed' (its s_full nan),
+    the others' minimum is not the cell's, so the cell says 'failed' with the LP's message."""
+    from dataclasses import replace
+
+    import sweep.cells as cells
+
+    real = cells.CapacityModel.evaluate
+
+    def evaluate(self, directions, *args, **kwargs):
+        caps = real(self, directions, *args, **kwargs)
+        return [replace(caps[0], s_full=math.nan, status="solver_failed",
+                        message="s_full LP: HiGHS model status 'Solve error'"), *caps[1:]]
+
+    doc = copy.deepcopy(GOOD)
+    doc["request"] = json.loads(Path(IIWA).read_text())
+    worker = cells.ChunkWorker(doc)
+    ok = worker.cell(0)
+    assert ok["status"] == "ok" and math.isfinite(ok["s_full_min"])
+    monkeypatch.setattr(cells.CapacityModel, "evaluate", evaluate)
+    row = worker.cell(0)
+    assert row["status"] == "failed" and math.isnan(row["s_full_min"]), row
+    assert row["problem"] == "1 of 8 directions: s_full LP: HiGHS model status 'Solve error'"
