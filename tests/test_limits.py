@@ -207,6 +207,20 @@ def _least_violation_reference(pb, alloc):
     return s_star, pb.offset + pb.M @ z[:n]
 
 
+def _fixed_torque_excesses(arms, p, res) -> dict:
+    """{row name: (excess, limit)} of the torque rows over their limits of the arms outside C (their
+    wrenches fixed at the load share, outside the least-violation LP), from J^T F + b of the answer."""
+    out = {}
+    for i, arm in enumerate(arms):
+        if arm.compensates:
+            continue
+        tau = p["J"][i].T @ res.wrenches[i] + p["b"][i]
+        for j, (t, lim) in enumerate(zip(tau, arm.torque_limit)):
+            if abs(t) > lim * (1 + 1e-9):
+                out[f"{arm.name}.torque[{j}]"] = (abs(t) - lim, lim)
+    return out
+
+
 @pytest.mark.parametrize("shares", [None, ((1.0, 2.5, 0.6), (1.0, 0.5, 3.0))], ids=["equal", "load_shares"])
 def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal_share(shares):
     """Load shares change the metric W^-1 of 'nearest': unequal ones tell W from W^-1."""
@@ -227,9 +241,11 @@ def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal
         pb = alloc.build(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
         s_star, f_ref = _least_violation_reference(pb, alloc)
         # each conflict's excess is in its limit's unit; as fractions of the limits they add up to s*
+        # plus the fixed arms' own excesses (rows no x can move)
+        fixed = _fixed_torque_excesses(arms, p, res)
         total = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts)
-        if shares is None:  # with load shares the reported excesses do not add up: see the xfail below
-            assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)
+        s_fixed = sum(e / lim for e, lim in fixed.values())
+        assert abs(total - s_star - s_fixed) <= 1e-6 * max(1.0, s_star)
         # the point: violation at s* (to the diagnosis' 1e-9 relative budget), then no farther from
         # F_a(0) than the reference. The least-violation set can be a thin sliver, so the wrenches
         # themselves are compared loosely.
@@ -246,10 +262,10 @@ def test_infeasible_answers_are_the_least_violation_wrenches_nearest_the_nominal
     assert checked >= (10 if shares is None else 5), checked
 
 
-@pytest.mark.xfail(strict=True, reason="product bug, left to allocator/core.py's owner: with unequal load "
-                   "shares the conflicts' excesses (fractions of their limits) add up to more than the least "
-                   "violation s* that the answer's own wrenches reach (seed 900: 46.82 against 46.00)")
 def test_conflict_excesses_add_up_to_the_least_violation_with_load_shares():
+    """The conflicts are the answer's own excesses: the variable rows' fractions of their limits add
+    up to the least violation s* of an independent LP, and an arm outside C (its wrench fixed at its
+    load share) adds its torque excesses, computed here from J^T F + b against its torque limit."""
     p = random_problem(900, 3, n_comp=2, internal=True)
     p["internal"] = p["internal"] * 0.15
     internal = (tuple(p["internal"][:3]), tuple(p["internal"][3:]))
@@ -262,8 +278,16 @@ def test_conflict_excesses_add_up_to_the_least_violation_with_load_shares():
     s_star, _ = _least_violation_reference(pb, alloc)
     x = np.linalg.lstsq(pb.M, res.wrenches.ravel() - pb.offset, rcond=None)[0]
     assert np.maximum(pb.A @ x - pb.h, 0).sum() <= s_star * (1 + 1e-8) + 1e-8  # the point is right
+    fixed = _fixed_torque_excesses(arms, p, res)
+    assert fixed, "the case must have an arm outside C over its torque limit"
+    by_name = {c["name"]: c for c in res.conflicts}
+    for name, (excess, lim) in fixed.items():
+        assert by_name[name]["excess"] == pytest.approx(excess, rel=1e-9)
+        assert abs(by_name[name]["limit"]) == pytest.approx(lim, rel=1e-12)
+    variable = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts if c["name"] not in fixed)
+    assert abs(variable - s_star) <= 1e-6 * max(1.0, s_star)
     total = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts)
-    assert abs(total - s_star) <= 1e-6 * max(1.0, s_star)  # the report is not
+    assert total == pytest.approx(s_star + sum(e / lim for e, lim in fixed.values()), rel=1e-6)
 
 
 def test_inputs_are_checked_and_named():
