@@ -42,6 +42,17 @@ class PressAtLeast(Limit):
         return self._rows
 
 
+class OneSided(Limit):
+    """One row with a single finite side on arm i's force along world ``axis`` [N]."""
+
+    def __init__(self, arm: int, name: str, axis: int, lower: float, upper: float, scale: float):
+        super().__init__(arm, [f"{name}.one_sided[{axis}]"], [lower], [upper], [scale])
+        self._rows = LimitRows(np.eye(6)[axis : axis + 1], None, None)
+
+    def compute_rows(self, tick: Tick) -> LimitRows:
+        return self._rows
+
+
 def _full_rows_with(p, extra):
     """The full problem's rows plus ``extra``: a list of (arm, rows (n, 6), lower, upper) on F_arm."""
     a_eq, b_eq, a_ub, b_ub = full_constraints(p)
@@ -288,6 +299,29 @@ def test_conflict_excesses_add_up_to_the_least_violation_with_load_shares():
     assert abs(variable - s_star) <= 1e-6 * max(1.0, s_star)
     total = sum(c["excess"] / abs(c["limit"]) for c in res.conflicts)
     assert total == pytest.approx(s_star + sum(e / lim for e, lim in fixed.values()), rel=1e-6)
+
+
+def test_a_one_sided_row_in_conflict_reports_its_own_finite_bound():
+    """Two arms push 30 N along z with f_z <= 5 (scale 4) and <= 7 (scale 2), and 0 N along x with
+    f_x >= 10 (scale 3) and >= 12 (scale 6). By hand: the 18 N short along z go over the row whose
+    fraction is cheaper (scale 4), the 22 N along x under the scale-6 row; each conflict names the
+    finite side it crosses, never the open one."""
+    arms = [ArmConfig("arm1", True, 7, (500.0,) * 7), ArmConfig("arm2", True, 7, (500.0,) * 7)]
+    limits = [OneSided(0, "arm1", 2, -np.inf, 5.0, 4.0), OneSided(1, "arm2", 2, -np.inf, 7.0, 2.0),
+              OneSided(0, "arm1", 0, 10.0, np.inf, 3.0), OneSided(1, "arm2", 0, 12.0, np.inf, 6.0)]
+    r = np.array([[-0.25, 0, 0], [0.25, 0, 0]])
+    res = Allocator(arms, limits=limits).allocate(np.array([0, 0, 30.0, 0, 0, 0]), r, np.zeros((2, 6)),
+                                                  [np.eye(6, 7)] * 2, [np.zeros(7)] * 2)
+    assert res.status == "infeasible"
+    by_name = {c["name"]: c for c in res.conflicts}
+    assert set(by_name) == {"arm1.one_sided[2]", "arm2.one_sided[0]"}
+    assert by_name["arm1.one_sided[2]"]["limit"] == 5.0  # the upper side of an upper-only row
+    assert by_name["arm2.one_sided[0]"]["limit"] == 12.0  # the lower side of a lower-only row
+    assert by_name["arm1.one_sided[2]"]["excess"] == pytest.approx(18.0, rel=1e-6)
+    assert by_name["arm2.one_sided[0]"]["excess"] == pytest.approx(22.0, rel=1e-6)
+    # the excesses are the answer's own: its wrenches cross those bounds by that much
+    assert res.wrenches[0, 2] - 5.0 == pytest.approx(18.0, rel=1e-6)
+    assert 12.0 - res.wrenches[1, 0] == pytest.approx(22.0, rel=1e-6)
 
 
 def test_inputs_are_checked_and_named():
