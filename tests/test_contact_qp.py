@@ -518,3 +518,69 @@ def test_bad_contact_structure_names_the_argument():
         Allocator([ArmConfig("arm1", False, contact={"normal": [1, 0, 0]}), ArmConfig("arm2", True)])
     checked += 1
     assert checked == 3
+
+
+def _box_needing_a_grip(monkeypatch, grip_status):
+    """The two-pad box (its plain share slips: the rest grip must squeeze), numpy path, with the
+    rest grip's backend made by ``make_backend`` answering ``grip_status`` and recording the deadline
+    it was given when it solved."""
+    import time
+
+    import allocator.core as core
+    from allocator.solvers.base import RawResult
+
+    seen = []
+    real = core.make_backend
+
+    def make(name, n, m, **kw):
+        backend = real(name, n, m, **kw)
+        if n == 6:  # the rest grip: 6 (K - 1) variables with K = 2
+            def solve(*args, **kws):
+                seen.append(backend.deadline)
+                return RawResult(None, grip_status)
+            backend.solve = solve
+        return backend
+
+    monkeypatch.setattr(core, "make_backend", make)
+    pads = [ContactSpec([1, 0, 0], [0, 0, 1], 0.5, (0.03, 0.02)), ContactSpec([-1, 0, 0], [0, 0, 1], 0.5, (0.03, 0.02))]
+    alloc = Allocator([ArmConfig("arm1", False, contact=pads[0]), ArmConfig("arm2", True, contact=pads[1])],
+                      contact_force_scale=10.0, time_limit_s=30.0)
+    alloc._kernel = None
+    weight = 2.0 * G_ACC
+    before = time.perf_counter()
+    return alloc, np.array([0, 0, weight, 0, 0, 0]), np.array([[-0.1, 0, 0], [0.1, 0, 0]]), seen, before
+
+
+def _nominal_share_check(res, fo, seen, before):
+    import time
+
+    after = time.perf_counter()
+    assert res.grip is not None and not np.any(res.grip)  # no grip decided: the plain share
+    np.testing.assert_allclose(res.object_wrench, fo, atol=1e-9 * fo[2])  # still carries the box
+    assert len(seen) == 1 and seen[0] is not None  # the grip's backend had the tick's deadline
+    assert before + 30.0 <= seen[0] <= after + 30.0
+
+
+def test_rest_grip_whose_solvers_fail_answers_solver_failed(monkeypatch):
+    alloc, fo, r, seen, before = _box_needing_a_grip(monkeypatch, "infeasible")
+
+    def no_diagnosis(*args, **kw):
+        raise RuntimeError("neither diagnosis solver settled")
+
+    monkeypatch.setattr(alloc, "_diagnose_grip", no_diagnosis)
+    res = alloc.allocate(fo, r, None)
+    assert res.status == "solver_failed"
+    _nominal_share_check(res, fo, seen, before)
+
+
+def test_late_rest_grip_answers_timeout(monkeypatch):
+    """The grip's backend ran out of time, and the diagnosis finds the deadline passed (its clock
+    moved a minute on): 'timeout' with the nominal share."""
+    import allocator.diagnose as diagnose
+
+    alloc, fo, r, seen, before = _box_needing_a_grip(monkeypatch, "timeout")
+    real_clock = diagnose.perf_counter
+    monkeypatch.setattr(diagnose, "perf_counter", lambda: real_clock() + 60.0)
+    res = alloc.allocate(fo, r, None)
+    assert res.status == "timeout"
+    _nominal_share_check(res, fo, seen, before)
