@@ -522,3 +522,38 @@ def test_stage_two_refusal_matches_the_numpy_path(monkeypatch, exact_method):
                 assert got.accuracy == "approximate"
                 checked += 1
     assert checked >= 1
+
+
+def test_an_answer_that_stage_2_finishes_past_the_deadline_is_timeout(monkeypatch):
+    """README (Time): every answer that comes back late is 'timeout'. Stage 2 answers in time for its
+    own checks, then the product's clock moves a minute on before the answer is reported: the tick is
+    'timeout' with the nominal share (alpha 0); the same tick on a clock that stands still is optimal."""
+    import types
+
+    import allocator.core as core
+
+    arms, args = _pair()
+    arms = [ArmConfig(a.name, True, a.n_joints, a.torque_limit) for a in arms]  # internal freedom: stage 2
+    offset = [0.0]
+    monkeypatch.setattr(core, "time", types.SimpleNamespace(perf_counter=lambda: time.perf_counter() + offset[0]))
+    answers = {}
+    for late in (False, True):
+        alloc = Allocator(arms, time_limit_s=30.0)
+        alloc._kernel = None  # the numpy stages
+        real_stage = alloc._stage
+        stages = []
+
+        def stage(n, *a, _real=real_stage, _late=late, _stages=stages, **kw):
+            out = _real(n, *a, **kw)
+            _stages.append((n, out.status))
+            if n == 2 and _late:
+                offset[0] += 60.0  # past time_limit_s, after stage 2's own checks
+            return out
+
+        monkeypatch.setattr(alloc, "_stage", stage)
+        offset[0] = 0.0
+        answers[late] = alloc.allocate(*args)
+        assert [n for n, _ in stages] == [1, 2] and stages[1][1] in ("exact", "approximate"), stages
+    assert answers[False].status == "optimal" and answers[False].alpha > 0
+    assert answers[True].status == "timeout" and answers[True].alpha == 0.0
+    np.testing.assert_allclose(answers[True].wrenches, answers[True].analytic_wrenches)
