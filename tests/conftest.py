@@ -1,5 +1,7 @@
 import os
 
+import pytest
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 # The robot registry (allocator/registry.py) of the test run: a fresh folder, never ~/.local/share.
 if not os.environ.get("COOPLOAD_DATA_DIR"):
@@ -14,3 +16,19 @@ from .skipguard import (  # noqa: E402,F401
     pytest_sessionfinish,
     pytest_terminal_summary,
 )
+
+
+@pytest.fixture(scope="module")
+def chrome():
+    """A headless Debian Chromium driven by Playwright (tests/test_page.py, tests/test_edge_web.py)."""
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        pytest.skip("playwright is not installed (scripts/setup.sh installs it with the 'test' extra)")
+    from benchmarks.page_latency import browser, find_chromium
+
+    executable = find_chromium()
+    if executable is None:
+        pytest.skip("no system chromium (scripts/setup.sh installs Debian's 'chromium' when run as root)")
+    with browser(executable) as b:
+        yield b

@@ -15,6 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from api.local import worker_pids
 from benchmarks.api_latency import free_port, k2_request
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,18 +96,7 @@ def test_real_server_over_http(server):
 HEADER_TIMEOUT, BODY_TIMEOUT, KEEP_ALIVE, WORKER_TIMEOUT = 1.0, 4.0, 1.0, 1.5
 
 
-def _workers(supervisor: int) -> set[int]:
-    """PIDs of the supervisor's worker processes (spawned: their command line runs spawn_main)."""
-    pids = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-            cmdline = (stat.parent / "cmdline").read_bytes()
-        except OSError:
-            continue
-        if int(fields[1]) == supervisor and b"spawn_main" in cmdline:
-            pids.add(int(stat.parent.name))
-    return pids
+_workers = worker_pids
 
 
 def _wait_served(base: str, proc, timeout: float = 60) -> None:

@@ -318,21 +318,6 @@ def test_every_answer_carries_the_security_headers(port):
     assert "'unsafe-inline'" not in docs_csp.split("script-src")[1].split(";")[0]  # only its own inline script
 
 
-@pytest.fixture(scope="module")
-def chrome():
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        pytest.skip("playwright is not installed (scripts/setup.sh installs it with the 'test' extra)")
-    from benchmarks.page_latency import browser, find_chromium
-
-    executable = find_chromium()
-    if executable is None:
-        pytest.skip("no system chromium (scripts/setup.sh installs Debian's 'chromium' when run as root)")
-    with browser(executable) as b:
-        yield b
-
-
 @pytest.mark.timeout(180)
 def test_the_offline_docs_render_under_their_csp(chrome, tmp_path_factory):
     """/docs (Swagger UI) and /redoc in Chromium: rendered, no script refused; the one thing the CSP

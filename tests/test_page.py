@@ -21,7 +21,7 @@ from allocator.schema import AllocationRequest
 from api.app import create_app
 from api.routes.page import ASSETS, CSP, DEFAULT_EXAMPLE, STATIC
 from benchmarks.api_latency import serve
-from benchmarks.page_latency import VIEWPORT, find_chromium, open_page, updates, wait_idle
+from benchmarks.page_latency import VIEWPORT, open_page, updates, wait_idle
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
@@ -78,20 +78,6 @@ def test_examples_endpoint_lists_every_example_file():
 
 
 # -- in a real browser -------------------------------------------------------------------------
-
-@pytest.fixture(scope="module")
-def chrome():
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        pytest.skip("playwright is not installed (scripts/setup.sh installs it with the 'test' extra)")
-    executable = find_chromium()
-    if executable is None:
-        pytest.skip("no system chromium (scripts/setup.sh installs Debian's 'chromium' when run as root)")
-    from benchmarks.page_latency import browser
-
-    with browser(executable) as b:
-        yield b
 
 
 @pytest.fixture(scope="module")
