@@ -480,6 +480,17 @@ static inline double dot(const double *a, const double *b, int n) {
     return v;
 }
 
+/* |f - E mu| with E's columns the w rows (n each, row-major). */
+static double residual_norm(const double *rows, int w, int n, const double *f, const double *mu) {
+    double r2 = 0.0;
+    for (int t = 0; t < n; t++) {
+        double v = f[t];
+        for (int a = 0; a < w; a++) v -= rows[a * n + t] * mu[a];
+        r2 += v * v;
+    }
+    return sqrt(r2);
+}
+
 /* Lawson-Hanson NNLS: mu >= 0 (w) minimising |E mu - f|, E's columns the w rows of rw_rows (n
  * each). Returns the residual norm (-1: a singular subproblem after a step).
  * work: w * w + 2 w + n doubles; pas: 2 w ints. */
@@ -537,13 +548,7 @@ static double nnls(const double *rows, int w, int n, const double *f, double *mu
         }
     }
 converged:;
-    double r2 = 0.0;
-    for (int t = 0; t < n; t++) {
-        double v = f[t];
-        for (int a = 0; a < w; a++) v -= rows[a * n + t] * mu[a];
-        r2 += v * v;
-    }
-    return sqrt(r2);
+    return residual_norm(rows, w, n, f, mu);
 }
 
 /* A greedy independent subset of the w vectors v (n each): their indices in sel (k of them) and
@@ -573,8 +578,6 @@ static int independent(const double *v, int w, int n, int *sel, double *l, doubl
     return k;
 }
 
-static int independent(const double *v, int w, int n, int *sel, double *l, double *row);
-
 /* The multipliers mu >= 0 (w) with E mu = f (E's columns the w rows), residual as nnls returns:
  * when the rows are independent and their least-squares multipliers are all >= 0 (the common,
  * non-degenerate case) by one Cholesky, else by nnls. work: as nnls and independent. */
@@ -588,13 +591,7 @@ static double multipliers(const double *rows, int w, int n, const double *f, dou
         int positive = 1;
         for (int a = 0; a < w; a++) if (mu[a] < 0.0) positive = 0;
         if (positive) {
-            double r2 = 0.0;
-            for (int t = 0; t < n; t++) {
-                double v = f[t];
-                for (int a = 0; a < w; a++) v -= rows[a * n + t] * mu[a];
-                r2 += v * v;
-            }
-            return sqrt(r2);
+            return residual_norm(rows, w, n, f, mu);
         }
     }
     return nnls(rows, w, n, f, mu, work, iwork);
