@@ -1,5 +1,5 @@
-"""Build of the compiled allocator kernel (allocator/_fastpath.c) and of the simulation
-controller's (sim/_controller.c); the rest of the
+"""Build of the compiled allocator kernel (src/coopload/core/_fastpath.c) and of the simulation
+controller's (src/coopload/sim/_controller.c); the rest of the
 package metadata is in pyproject.toml.
 
 Both extensions are optional: when one cannot be built (no C compiler, no Python
@@ -17,12 +17,12 @@ from setuptools.command.build_ext import build_ext
 
 NOT_BUILT = "coopload: the compiled allocator was NOT built"
 # what each optional extension is, and what runs without it
-WHAT = {"allocator._fastpath": (NOT_BUILT, "the numpy path will run, about 10x slower"),
-        "sim._controller": ("coopload: the compiled simulation controller was NOT built",
+WHAT = {"coopload.core._fastpath": (NOT_BUILT, "the numpy path will run, about 10x slower"),
+        "coopload.sim._controller": ("coopload: the compiled simulation controller was NOT built",
                             "the simulation's numpy controller will run, slower")}
 
 
-def warn_not_built(reason: str, ext: str = "allocator._fastpath") -> None:
+def warn_not_built(reason: str, ext: str = "coopload.core._fastpath") -> None:
     bar = "*" * 78
     what, fallback = WHAT.get(ext, (f"coopload: {ext} was NOT built", "its numpy path will run"))
     text = (f"\n{bar}\n{what} ({reason});\n"
@@ -69,10 +69,10 @@ class OptionalBuildExt(build_ext):
 
 
 setup(
-    ext_modules=[Extension("allocator._fastpath", ["allocator/_fastpath.c"], libraries=["m"], optional=True),
-                 # the simulation controller's per-tick arithmetic (sim/controller.py falls back to numpy);
+    ext_modules=[Extension("coopload.core._fastpath", ["src/coopload/core/_fastpath.c"], libraries=["m"], optional=True),
+                 # the simulation controller's per-tick arithmetic (coopload/sim/controller.py falls back to numpy);
                  # no FMA contraction: its object wrench rounds as the numpy path's Python floats do
-                 Extension("sim._controller", ["sim/_controller.c"], libraries=["m"],
+                 Extension("coopload.sim._controller", ["src/coopload/sim/_controller.c"], libraries=["m"],
                            extra_compile_args=["-ffp-contract=off"], optional=True)],
     cmdclass={"build_ext": OptionalBuildExt},
 )

@@ -44,10 +44,10 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from allocator import settings
-from allocator.solvers import DEFAULT_SOLVER
-from api import local
-from api.local import free_port, wait_healthy  # noqa: F401  (the benchmarks' and tests' names)
+from coopload import settings
+from coopload.core.solvers import DEFAULT_SOLVER
+from coopload.http import local
+from coopload.http.local import free_port, wait_healthy  # noqa: F401  (the benchmarks' and tests' names)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,7 +61,7 @@ def k2_request(solver: str = DEFAULT_SOLVER) -> dict:
     arm 1 is hit, and an internal-torque limit binds (alpha ~ 0.3)."""
     import numpy as np
 
-    from allocator.robot import ArmKinematics, pose_matrix
+    from coopload.robots.kinematics import ArmKinematics, pose_matrix
 
     q = [0.0, 0.6, 0.0, -1.2, 0.0, 0.9, 0.0]
     arms = []
@@ -95,7 +95,7 @@ def worst_request(solver: str = DEFAULT_SOLVER, variant: str = "infeasible", see
     and torque limits bind (both stages do the work)."""
     import numpy as np
 
-    from allocator.schema import MAX_ARMS, MAX_JOINTS
+    from coopload.service.schemas.allocation import MAX_ARMS, MAX_JOINTS
 
     rule = {name: (r, t) for name, r, t in WORST_VARIANTS}
     torque_rule, time_limit_ms = rule[variant]
@@ -284,7 +284,7 @@ def measure_stall(solvers=None, variants=None, seconds: float = 3.0, alone: int 
     """For each solver and variant of ``worst_request``: that request alone (``alone`` times,
     after one warm-up), then a loop of it from one client while a second client posts the
     small ``k2_request`` for ``seconds``; figures in a dict (see the module docstring)."""
-    from allocator.solvers import SOLVER_NAMES
+    from coopload.core.solvers import SOLVER_NAMES
 
     solvers = list(solvers or SOLVER_NAMES)
     variants = [v for v in WORST_VARIANTS if variants is None or v[0] in variants]

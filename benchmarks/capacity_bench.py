@@ -1,4 +1,4 @@
-"""Cost of a capacity query (allocator/capacity.py), per path, and the force polytope beside
+"""Cost of a capacity query (coopload/capacity/polytope.py), per path, and the force polytope beside
 pycapacity's: prints the tables (``coopload bench capacity`` also writes them to results/).
 
     .venv/bin/python -m benchmarks.capacity_bench [--directions N]
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from allocator.capacity import CapacityModel, fibonacci_directions, force_polytope, highs_version
-from allocator.schema import AllocationRequest
+from coopload.capacity.polytope import CapacityModel, fibonacci_directions, force_polytope, highs_version
+from coopload.service.schemas.allocation import AllocationRequest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -96,7 +96,7 @@ def pycapacity_problem(request: AllocationRequest, d: int = 0):
     capacity model's rows): the compensating arm c cancels F_d^ext = [f; 0] on the object, so
     N_c = -[f; (r_d - r_c) x f] and tau_c = tau_c0 + J_c^T N_c, tau_c0 its torques at the nominal share.
     Returns (Jacobian (3, n), t_max, t_min, t_bias)."""
-    from allocator.service import allocator_for, resolve
+    from coopload.service.allocate import allocator_for, resolve
 
     configs, grasps, jacobians, biases, _ = resolve(request)
     c = next(i for i in range(len(configs)) if i != d)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import typer
 
-from allocator.solvers import DEFAULT_SOLVER
+from coopload.core.solvers import DEFAULT_SOLVER
 
 bench_app = typer.Typer(no_args_is_help=True, add_completion=False,
                         help="Benchmarks: solvers, QP vs analytic, the HTTP service, the simulation.")
@@ -193,10 +193,10 @@ def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option(DEFAULT
         duration: float = typer.Option(None, "--duration", help="Simulated seconds (default: the whole "
                                        "scenario; quick 3)."),
         repeats: int = typer.Option(None, "--repeats", help="Runs, best reported (default 3, quick 1).")):
-    """Real-time factor of the paper scenario, analytic and QP in the loop (sim/bench.py)."""
+    """Real-time factor of the paper scenario, analytic and QP in the loop (coopload/sim/bench.py)."""
     from . import report
     try:
-        from sim.bench import measure_real_time_factor
+        from coopload.sim.bench import measure_real_time_factor
     except ImportError as exc:
         typer.echo(f"error: sim.bench.measure_real_time_factor is not available: {exc}", err=True)
         raise typer.Exit(1)

@@ -1,7 +1,7 @@
 """Reference and checks for the ``contact`` regime (issue 12), from first principles.
 
-Written in full variables, sharing nothing with allocator/core.py's reduced form
-or allocator/contact.py's sign-expanded rows: each pad's cone uses epigraph
+Written in full variables, sharing nothing with coopload/core/allocator.py's reduced form
+or coopload/core/contact.py's sign-expanded rows: each pad's cone uses epigraph
 variables t >= |.| for the yaw terms (Caron, Pham & Nakamura 2015).
 
 - The rest grip: min 1/2 F_g^T W^-1 F_g over (F_g, t), G F_g = 0, every pad's cone

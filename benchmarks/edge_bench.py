@@ -35,7 +35,7 @@ import threading
 import time
 from pathlib import Path
 
-from api import local
+from coopload.http import local
 
 from .api_latency import _pct, k2_request, worst_request
 

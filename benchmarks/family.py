@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from allocator import Allocator, ArmConfig
-from allocator.contact import ContactSpec
-from allocator.robot import ArmKinematics, pose_matrix
-from allocator.solvers import DEFAULT_SOLVER
+from coopload.core import Allocator, ArmConfig
+from coopload.core.contact import ContactSpec
+from coopload.robots.kinematics import ArmKinematics, pose_matrix
+from coopload.core.solvers import DEFAULT_SOLVER
 
 from . import contact_reference, reference
 

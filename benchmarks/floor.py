@@ -1,7 +1,7 @@
 """The floor of ``coopload bench solvers``: one raw DAQP solve of an independent formulation.
 
 The stage-1 LP (max sum(alpha)) written in the full variables v = (F, alpha, lambda), from
-first principles (benchmarks.reference's quantities; nothing from allocator/), and handed to
+first principles (benchmarks.reference's quantities; nothing from coopload/core/), and handed to
 ``daqp.solve`` directly, matrices built beforehand, so that only the solver's call is timed:
 
     G F + D alpha = F_o^d                        (6 equality rows)

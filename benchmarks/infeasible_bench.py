@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from allocator.native import kernel_state
+from coopload.core.native import kernel_state
 
 from . import family as fam
 

@@ -1,6 +1,6 @@
 """Per-tick cost of the input checks of issue 18, measured side by side in one run.
 
-1. ``Allocator.allocate`` on the paper's two iiwa14 arms (examples/paper_iiwa_limits.json: the QP
+1. ``Allocator.allocate`` on the paper's two iiwa14 arms (coopload/examples/paper_iiwa_limits.json: the QP
    with its limits), compiled kernel and numpy path, each tick given the object rotation as a
    matrix (copied and checked: orthonormal, det +1) or None (identity: nothing to copy or check),
    interleaved tick by tick.
@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from allocator import service
-from allocator.core import Allocator
-from allocator.schema import AllocationRequest
-from allocator.session import Session
+from coopload.service import allocate as service
+from coopload.core.allocator import Allocator
+from coopload.service.schemas.allocation import AllocationRequest
+from coopload.streaming.session import Session
 
 ROOT = Path(__file__).resolve().parents[1]
 LIMITS = ROOT / "examples" / "paper_iiwa_limits.json"

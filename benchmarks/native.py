@@ -97,7 +97,7 @@ def native_clock():
     patched = []
     for module_name, (lib, spec) in SPECS.items():
         try:
-            module = importlib.import_module(f"allocator.solvers.{module_name}")
+            module = importlib.import_module(f"coopload.core.solvers.{module_name}")
         except ImportError:
             continue
         real = getattr(module, lib)

@@ -28,7 +28,7 @@ from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 
-from allocator import settings
+from coopload import settings
 from benchmarks.api_latency import serve
 
 ROOT = Path(__file__).resolve().parents[1]

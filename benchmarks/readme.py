@@ -121,7 +121,7 @@ def block(results: Path, rel: str = "results") -> str:
             out.append(f"- Analytic path / cached closed-form numpy: {t['analytic_over_closed_form_worst']:.2f}× "
                        f"at worst (target ≤ 1.5×: {'met' if t['analytic_met'] else 'not met'}).")
         out += ["- In `infeasible` the time is the numpy path and the L1 slack LP that names the conflicting "
-                "limits (allocator/diagnose.py)."]
+                "limits (coopload/core/diagnose.py)."]
         inf = s.get("infeasible_tick")
         if inf:  # benchmarks/infeasible_bench.py
             out.append(f"- The infeasible tick ({inf['solver']}, {inf['kernel']} path): {_us(inf['infeasible_us'])} "
@@ -164,7 +164,7 @@ def block(results: Path, rel: str = "results") -> str:
     if m:
         out += [f"### Simulation ({_machine(m)})", "",
                 "The whole tick of the loop (MuJoCo step, both arms' dynamics, controller, `Allocator.allocate`, "
-                "weld probe, recording), scene setup not timed; best of the runs (`sim/bench.py`).", "",
+                "weld probe, recording), scene setup not timed; best of the runs (`coopload/sim/bench.py`).", "",
                 "| scenario / run | simulated [s] | runs | real-time factor (best) | µs per tick |",
                 "|---|---|---|---|---|"]
         for run in m["runs"]:

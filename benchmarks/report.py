@@ -159,7 +159,7 @@ def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
                        f"{_fmt(r['shifted_gmean'], '.2f')} | {_sci(r['max_primal_residual'])} | "
                        f"{_sci(r['max_alpha_error'])} | {fails} |")
     out += ["", "In `infeasible` the time is the numpy path and the L1 slack LP that names the conflicting "
-            "limits (allocator/diagnose.py: DAQP, KKT-checked, else HiGHS), which the raw column does not "
+            "limits (coopload/core/diagnose.py: DAQP, KKT-checked, else HiGHS), which the raw column does not "
             "count.", ""]
     out += ["## Targets (ratios measured in this run)", ""]
     t = targets
@@ -362,7 +362,7 @@ def sim_markdown(res: dict, meta: dict) -> str:
                    f"{r.get('load_average_1min', float('nan')):.2f} / "
                    f"{r.get('load_average_end', float('nan')):.2f} |")
     out += ["", "Target: ≥ 30× real time for the whole tick, `Allocator.allocate` every tick, on a quiet "
-            "machine (sim/bench.py, `measure_real_time_factor`).", ""]
+            "machine (coopload/sim/bench.py, `measure_real_time_factor`).", ""]
     return "\n".join(out)
 
 

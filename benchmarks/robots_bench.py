@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from allocator import settings
+from coopload import settings
 
 K = 2
 USER_ROBOT = "panda_registered"
@@ -48,7 +48,7 @@ def _quat_z(yaw: float) -> list[float]:
 def robot_request(robot: str, pose_of: str | None = None) -> dict:
     """K = 2 QP request with robot-model arms facing each other; arm 1 pushed; torque and internal
     limits (the robots' ratings and 40 N / 10 N*m)."""
-    from allocator.robot import ArmKinematics, pose_matrix
+    from coopload.robots.kinematics import ArmKinematics, pose_matrix
 
     q, x = POSES[pose_of or robot]
     bases = [{"position": [-x, 0.0, 0.0], "orientation": _quat_z(0.0)},
@@ -65,7 +65,7 @@ def robot_request(robot: str, pose_of: str | None = None) -> dict:
 
 def explicit_request(robot_req: dict) -> dict:
     """The same problem with the J, b, grasp and ratings written out (what a robot-model arm saves)."""
-    from allocator.robot import ArmKinematics, pose_matrix
+    from coopload.robots.kinematics import ArmKinematics, pose_matrix
 
     obj = np.array(robot_req["object_position"])
     arms = []
@@ -82,9 +82,9 @@ def explicit_request(robot_req: dict) -> dict:
 
 def register_user_copy(store=None) -> None:
     """Register the bundled panda's URDF as a user robot (the store's path is then measured)."""
-    from allocator import registry
-    from allocator.library import bundled
-    from allocator.robot_schema import RobotRegistration
+    from coopload.robots import store as registry
+    from coopload.robots.library import bundled
+    from coopload.service.schemas.robots import RobotRegistration
 
     store = store or registry.default_store()
     if store.get(USER_ROBOT) is None:
@@ -106,9 +106,9 @@ def in_process(rounds: int = 200, n: int = 30) -> dict:
     by other processes, the figure the target is judged on)."""
     import random
 
-    from allocator import service
-    from allocator.robot import ArmKinematics, pose_matrix
-    from allocator.schema import AllocationRequest
+    from coopload.service import allocate as service
+    from coopload.robots.kinematics import ArmKinematics, pose_matrix
+    from coopload.service.schemas.allocation import AllocationRequest
 
     cases = {}
     for robot, pose in (("iiwa14", None), ("panda", None), (USER_ROBOT, "panda")):
@@ -189,7 +189,7 @@ def over_http(requests: int = 2000, warmup: int = 300, rounds: int = 10) -> dict
     bodies = {"iiwa14 (robot model)": robot_request("iiwa14"), "panda (robot model)": robot_request("panda"),
               "iiwa14 (explicit J, b)": explicit_request(robot_request("iiwa14"))}
     with tempfile.TemporaryDirectory(prefix="coopload-bench-robots-") as data:
-        from allocator import registry
+        from coopload.robots import store as registry
 
         store = registry.RobotStore(registry.database_url(data))
         register_user_copy(store)  # in the server's store before it starts
@@ -217,7 +217,7 @@ CATALOG_ROBOTS = 1000
 
 
 def _iiwa_registration(name: str) -> dict:
-    from allocator.library import bundled
+    from coopload.robots.library import bundled
 
     return {"name": name, "format": "mjcf", "description": Path(bundled()["iiwa14"].path).read_text(),
             "end_effector": "flange"}
@@ -246,8 +246,8 @@ def catalog(n_robots: int = CATALOG_ROBOTS, lists: int = 50, lookups: int = 200,
     allocation of robots registered just before [ms]; see (c) above."""
     import http.client
 
-    from allocator import registry
-    from allocator.robot_schema import RobotRegistration
+    from coopload.robots import store as registry
+    from coopload.service.schemas.robots import RobotRegistration
 
     from .api_latency import _pct, serve
 
@@ -315,7 +315,7 @@ def run(quick: bool = False, catalog_only: bool = False) -> dict:
         meta["load_average_end"] = list(os.getloadavg())
         return {"meta": meta, **res}
     with tempfile.TemporaryDirectory(prefix="coopload-bench-robots-") as data:
-        from allocator import registry
+        from coopload.robots import store as registry
 
         registry.configure(data)
         try:

@@ -19,7 +19,7 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from sim.bench import measure_real_time_factor  # noqa: E402
+from coopload.sim.bench import measure_real_time_factor  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from allocator.solvers import backend_class
+from coopload.core.solvers import backend_class
 
 from . import family as fam
 from . import contact_reference, floor, reference
@@ -48,7 +48,7 @@ PATHS = (
     ("analytic", None, True),
 )
 #: backend class attributes changed for a path (OSQP also at a first-order tolerance)
-OVERRIDES = {"osqp_eps1e-5": ("allocator.solvers.osqp_backend", "OsqpBackend", "eps", 1e-5)}
+OVERRIDES = {"osqp_eps1e-5": ("coopload.core.solvers.osqp_backend", "OsqpBackend", "eps", 1e-5)}
 SUCCESS_TOL = 1e-6  # alpha error and residuals
 TIME_LIMIT_S = 0.01  # failures, and solves slower than this, are charged at it (sh. gmean)
 SHIFT_US = 10.0  # shifted geometric mean shift (qpbenchmark method), in microseconds
@@ -346,7 +346,7 @@ def worst_case(solvers=None, seeds=range(10), repeats: int = 2, deadline_s: floa
     """Each backend's worst wall time [s] for one call on the largest legal problem (stage-1 LP
     and stage-2 QP, tight and infeasible), fresh object and warm object; ``deadline_s``: each
     call gets a deadline that far ahead, and ``overrun_s`` is the worst time past it."""
-    from allocator.solvers import SOLVER_NAMES, make_backend
+    from coopload.core.solvers import SOLVER_NAMES, make_backend
 
     out = []
     problems = [largest_problem(s, v) for v in LARGEST_VARIANTS for s in seeds]

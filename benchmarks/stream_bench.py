@@ -2,7 +2,7 @@
 
     .venv/bin/python -m benchmarks.stream_bench [--duration 60] [--spin-us 1500] [--out results]
 
-K = 2 iiwa14 arms (examples/paper_iiwa.json's pose, a slow joint sine on both arms), both
+K = 2 iiwa14 arms (coopload/examples/paper_iiwa.json's pose, a slow joint sine on both arms), both
 with momentum observers; arm 1 is pushed (a static 25 N at its grasp, from the 0.2 s mark)
 and the other compensates. One ``coopload serve`` worker on a free loopback port. In one run:
 
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from allocator import settings
+from coopload import settings
 
 ROOT = Path(__file__).resolve().parents[1]
 PERIOD = 1e-3  # [s]: the 1 kHz control tick
@@ -50,7 +50,7 @@ def stream_setup(n_ticks: int, period: float = PERIOD, push_from: float = 0.2):
     (tau = M ddq + C dq + g + J^T F_wrist - J^T F_ext), the wrist wrench measured."""
     import pinocchio as pin
 
-    from allocator.robot import ArmKinematics, pose_matrix
+    from coopload.robots.kinematics import ArmKinematics, pose_matrix
 
     req = json.loads((ROOT / "examples" / "paper_iiwa.json").read_text())
     arms = [{"name": a["name"], "robot": a["robot"], "base": a["base"]} for a in req["arms"]]
@@ -98,7 +98,7 @@ def _load() -> list[float]:
 
 def in_process(spec, ticks) -> tuple[dict, list]:
     """Session.step on every tick; returns (figures, the equivalent /v1/allocate bodies of some ticks)."""
-    from allocator.session import Session
+    from coopload.streaming.session import Session
 
     s = Session(spec)
     times, cu, bodies = [], [], []
@@ -125,7 +125,7 @@ def _wait_until(t_target: float) -> None:
 
 def websocket(base: str, spec, ticks, encoding: str, token: str | None, spin_us: float = 0.0) -> dict:
     """One session paced at 1 kHz; round trips at the client."""
-    from coopload.client import Client
+    from coopload.client.remote import Client
 
     rtt, server, skipped = [], [], 0
     with Client(base, token=token or "") as c, c.session(spec, encoding=encoding, spin_us=spin_us) as s:

@@ -45,8 +45,8 @@ def _load() -> list[float]:
 def hot_path(sweep) -> dict:
     """The cells' capacity computations in process, on requests built beforehand; and where a
     cell's time goes (each piece timed over all cells on its own) [ms per cell]."""
-    from allocator.capacity import CapacityModel
-    from sweep.grid import CellBuilder, cell_count
+    from coopload.capacity.polytope import CapacityModel
+    from coopload.sweep.grid import CellBuilder, cell_count
 
     n_cells = cell_count(sweep)
     builder = CellBuilder(sweep)
@@ -94,7 +94,7 @@ def hot_path(sweep) -> dict:
 
 
 def _sweep_run(sweep, engine: str, workers: int | None, chunk: int) -> dict:
-    from sweep.engine import run_sweep
+    from coopload.sweep.engine import run_sweep
 
     out = Path(tempfile.mkdtemp(prefix="coopload-sweep-bench-"))
     try:
@@ -180,7 +180,7 @@ def cost_model(rate_per_core: float, efficiency: float, task_us: float, driver_u
 def run(quick: bool = False, progress=None) -> dict:
     import ray
 
-    from sweep.spec import load_spec
+    from coopload.sweep.spec import load_spec
 
     nx, nz, dirs, chunk = (6, 5, 64, 6) if quick else (20, 15, 64, 12)
     sweep = load_spec(bench_spec(nx, nz, dirs))
@@ -250,7 +250,7 @@ def markdown(res: dict) -> str:
     ms = h["ms_per_cell"]
     lines += ["", "Where a cell's time goes [ms per cell]: " + ", ".join(
         f"{k.replace('_', ' ')} {v:.2f}" for k, v in ms.items()) + ". The IK and request are the sweep's own "
-        "work; the rest is allocator/capacity.py (the model's set-up builds the problem 7 times, s_full is "
+        "work; the rest is coopload/capacity/polytope.py (the model's set-up builds the problem 7 times, s_full is "
         "one ratio test over every direction, s_any one HiGHS LP, alpha* one QP)."]
     lines += ["", f"- Parallel efficiency, 2 workers against 1: **{100 * eff:.0f}%** (target ≥ 80%: "
               f"{'met' if eff >= 0.8 else 'not met'}). The machine has 2 cores shared with other jobs and the driver: "

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Create .venv and install coopload with every extra (idempotent). pip builds the
-# compiled allocator (allocator/_fastpath.c) and the simulation's control law
-# (sim/_controller.c) during the install (setup.py).
+# compiled allocator (coopload/core/_fastpath.c) and the simulation's control law
+# (coopload/sim/_controller.c) during the install (setup.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -29,12 +29,12 @@ stamp=.venv/.coopload-installed
 needs_install() {
   [ -f "$stamp" ] || return 0
   local f
-  for f in pyproject.toml setup.py allocator/_fastpath.c sim/_controller.c; do
+  for f in pyproject.toml setup.py src/coopload/core/_fastpath.c src/coopload/sim/_controller.c; do
     [ "$f" -nt "$stamp" ] && return 0
   done
   if command -v "${CC:-cc}" >/dev/null; then
-    compgen -G "allocator/_fastpath*.so" >/dev/null || return 0
-    compgen -G "sim/_controller*.so" >/dev/null || return 0
+    compgen -G "src/coopload/core/_fastpath*.so" >/dev/null || return 0
+    compgen -G "src/coopload/sim/_controller*.so" >/dev/null || return 0
   fi
   return 1
 }
@@ -43,8 +43,8 @@ if needs_install; then
   .venv/bin/python -m pip install -q -e ".[api,sim,bench,test,sweep]"
   touch "$stamp"
   # pip hides the build's output when the install succeeds: say here which path the allocator runs.
-  state=$(env -u COOPLOAD_NO_KERNEL .venv/bin/python -c "import logging; logging.disable(); from allocator.native import kernel_state; print(kernel_state())") \
-    || state="unknown: allocator does not import"
+  state=$(env -u COOPLOAD_NO_KERNEL .venv/bin/python -c "import logging; logging.disable(); from coopload.core.native import kernel_state; print(kernel_state())") \
+    || state="unknown: coopload.core does not import"
   if [ "$state" != compiled ]; then
     cat >&2 <<EOF
 ******************************************************************************

@@ -3,7 +3,7 @@ import os
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-# The robot registry (allocator/registry.py) of the test run: a fresh folder, never ~/.local/share.
+# The robot registry (coopload/robots/store.py) of the test run: a fresh folder, never ~/.local/share.
 if not os.environ.get("COOPLOAD_DATA_DIR"):
     import tempfile
 

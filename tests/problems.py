@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from allocator import Allocator, ArmConfig
+from coopload.core import Allocator, ArmConfig
 
 from .reference import analytic
 

@@ -1,6 +1,6 @@
 """Independent references for the tests: the allocation problem written out in
 full variables (F, alpha) from first principles, solved by SciPy HiGHS and by
-qpsolvers, sharing no code with allocator/core.py's reduced formulation."""
+qpsolvers, sharing no code with coopload/core/allocator.py's reduced formulation."""
 
 from __future__ import annotations
 
@@ -111,7 +111,7 @@ def reference_wrenches(p, alpha):
 
 
 def observer_reference(model, samples, gain):
-    """The momentum residual written out (allocator/observer.py's docstring), one term per (sub-)step:
+    """The momentum residual written out (coopload/streaming/observer.py's docstring), one term per (sub-)step:
     r_k = K_I (p_k - p_0 - sum_j (tau_j + C_j^T dq_j - g_j + tau_known_j + r_{j-1}) h_j), p = M(q) dq with M
     from CRBA. A sample more than 1/K_I after the previous one is n = ceil(K_I dt) steps of dt / n, that
     sample held: a plain loop, no closed form. samples: (q, dq, tau, tau_known, dt) with dt None first.

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from allocator import Allocator, ArmConfig
-from allocator.solvers import SOLVER_NAMES
+from coopload.core import Allocator, ArmConfig
+from coopload.core.solvers import SOLVER_NAMES
 
 from .problems import random_problem
 from .test_diagnose import _small_lps
@@ -83,7 +83,7 @@ def _random_slack_lps(count=200, seed=8):
 
 def test_certified_daqp_diagnosis_is_as_good_as_highs():
     """The fast diagnosis reaches HiGHS's minimal total violation, or hands over to it."""
-    from allocator.diagnose import _certified_daqp, _highs
+    from coopload.core.diagnose import _certified_daqp, _highs
 
     certified = 0
     for A, h, lb, ub in _random_slack_lps():
@@ -100,7 +100,7 @@ def test_certified_daqp_diagnosis_is_as_good_as_highs():
 
 
 def test_diagnosis_falls_back_to_highs(monkeypatch):
-    import allocator.diagnose as diagnose
+    import coopload.core.diagnose as diagnose
 
     A, h, lb, ub = next(_random_slack_lps(1, seed=3))
     want = diagnose.minimal_violation(A, h, lb, ub)

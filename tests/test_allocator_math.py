@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from allocator import Allocator, ArmConfig, grasp_matrix, skew
-from allocator.grasp import rotation_from_quaternion, weighted_inverse
+from coopload.core import Allocator, ArmConfig, grasp_matrix, skew
+from coopload.core.grasp import rotation_from_quaternion, weighted_inverse
 
 from .reference import analytic
 

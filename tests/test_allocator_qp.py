@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from allocator import Allocator, ArmConfig, grasp_matrix
-from allocator.solvers import SOLVER_NAMES
+from coopload.core import Allocator, ArmConfig, grasp_matrix
+from coopload.core.solvers import SOLVER_NAMES
 
 from .problems import random_problem, solve
 from .reference import analytic, reference_alpha, reference_wrenches

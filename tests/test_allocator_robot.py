@@ -6,9 +6,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from allocator.robot import ArmKinematics, base_model, model_path, pose_matrix, robot_catalog
-from allocator.schema import AllocationRequest
-from allocator.service import allocate
+from coopload.robots.kinematics import ArmKinematics, base_model, model_path, pose_matrix, robot_catalog
+from coopload.service.schemas.allocation import AllocationRequest
+from coopload.service.allocate import allocate
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +112,7 @@ def test_the_hot_path_state_is_the_full_state():
     translation, RNEA at zero acceleration) gives ``state``'s J, b and position, and those match a
     fresh Pinocchio computation, for every bundled robot on a rotated base with a tool and its
     mass; the returned arrays are copies that later calls leave alone."""
-    from allocator.library import bundled
+    from coopload.robots.library import bundled
 
     rng = np.random.default_rng(3)
     checked = 0

@@ -16,10 +16,10 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # starlette's note about httpx2
     from fastapi.testclient import TestClient
 
-from allocator.schema import MAX_ARMS, MAX_JOINTS, MAX_TIME_LIMIT_MS, MIN_TIME_LIMIT_MS, AllocationRequest
-from allocator.service import allocate as service_allocate
-from allocator.solvers import SOLVER_NAMES, available_solvers
-from api.app import create_app
+from coopload.service.schemas.allocation import MAX_ARMS, MAX_JOINTS, MAX_TIME_LIMIT_MS, MIN_TIME_LIMIT_MS, AllocationRequest
+from coopload.service.allocate import allocate as service_allocate
+from coopload.core.solvers import SOLVER_NAMES, available_solvers
+from coopload.http.app import create_app
 from benchmarks.api_latency import k2_request
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -349,7 +349,7 @@ def test_unknown_path_and_method(client):
 
 
 def test_internal_error_has_no_traceback(monkeypatch):
-    import allocator.service as svc
+    import coopload.service.allocate as svc
 
     def boom(_req, method=None):
         raise RuntimeError("secret internals")
@@ -403,7 +403,7 @@ def test_token_from_environment(monkeypatch):
 
 
 def test_token_check_is_constant_time_compare():
-    from api import security
+    from coopload.http import security
 
     digest = security._digest(b"abc")
     assert security.token_matches(b"Bearer abc", digest)
@@ -449,11 +449,11 @@ def test_concurrent_requests_equal_sequential(offload, hot_path):
 def test_serve_binds_loopback_by_default(monkeypatch):
     from typer.testing import CliRunner
 
-    import api.cli
-    from coopload.cli import app
+    import coopload.cli.serve
+    from coopload.cli.main import app
 
     seen = {}
-    monkeypatch.setattr(api.cli, "run_server", lambda config: seen.update(config=config))
+    monkeypatch.setattr(coopload.cli.serve, "run_server", lambda config: seen.update(config=config))
     monkeypatch.delenv("COOPLOAD_TOKEN", raising=False)
     r = CliRunner().invoke(app, ["serve", "--port", "8765"])
     assert r.exit_code == 0, r.output
@@ -477,7 +477,7 @@ def test_hot_path_answers_like_the_fastapi_routes():
 
 
 def test_backend_exception_is_solver_failed_not_500(client, monkeypatch):
-    from allocator.core import Allocator
+    from coopload.core.allocator import Allocator
 
     real = Allocator.allocate
 
@@ -676,7 +676,7 @@ def test_docs_are_served_offline(client):
 
 
 def test_health_and_solvers_say_which_path_runs(client):
-    from allocator.native import kernel_state
+    from coopload.core.native import kernel_state
 
     state = kernel_state()
     assert state == "compiled" or state.startswith("numpy: ")

@@ -29,7 +29,7 @@ with warnings.catch_warnings():
         status_code_conformance,
     )
 
-from api.app import create_app
+from coopload.http.app import create_app
 
 APP = create_app(token=None)
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)

@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from api.local import worker_pids
+from coopload.http.local import worker_pids
 from benchmarks.api_latency import free_port, k2_request
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from allocator.native import fastpath
+from coopload.core.native import fastpath
 from benchmarks import family as fam
 from benchmarks import reference
 from benchmarks.native import native_clock
 from benchmarks.solvers_bench import OVERRIDES, PATHS, judge, shifted_gmean
-from coopload.cli import app
+from coopload.cli.main import app
 
 ROW_KEYS = {"solver", "regime", "success_rate", "median_us", "p99_us", "raw_median_us", "shifted_gmean",
             "max_primal_residual", "max_alpha_error"}
@@ -90,7 +90,7 @@ def test_compare_outputs(solvers_out, tmp_path):
 
 def test_api_and_sim_wrappers(monkeypatch, tmp_path):
     import benchmarks.api_latency as api_latency
-    import sim.bench
+    import coopload.sim.bench
 
     def fake_api(requests, workers, clients, seconds, solver):
         lat = {"requests": requests, "errors": 0, "p50_ms": 0.5, "p90_ms": 0.7, "p99_ms": 1.0}
@@ -103,7 +103,7 @@ def test_api_and_sim_wrappers(monkeypatch, tmp_path):
                 "real_time_factor": 30.0, "us_per_tick": 33.0, "kernel": True}
 
     monkeypatch.setattr(api_latency, "measure_api", fake_api)
-    monkeypatch.setattr(sim.bench, "measure_real_time_factor", fake_sim)
+    monkeypatch.setattr(coopload.sim.bench, "measure_real_time_factor", fake_sim)
     checked = 0
     for cmd, name in (("api", "api"), ("sim", "sim")):
         extra = ["--no-stall"] if cmd == "api" else []  # the stall rows start real servers (test_api_server.py)

@@ -11,7 +11,7 @@ import math
 import pytest
 from typer.testing import CliRunner
 
-from coopload.cli import app
+from coopload.cli.main import app
 
 runner = CliRunner()
 

@@ -1,4 +1,4 @@
-"""Compensation capacity (allocator/capacity.py, issue 13), checked against independent LPs.
+"""Compensation capacity (coopload/capacity/polytope.py, issue 13), checked against independent LPs.
 
 The references here write the capacity problem in full variables (F, s) from the README's
 definition of the QP (G (F + alpha F^ext-part) = F_o^d, F_i = (G^W F_o^d)_i outside C, every
@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from allocator import service
-from allocator.capacity import CapacityModel, capacity, fibonacci_directions, force_polytope, least_capacity
-from allocator.capacity_schema import CapacityRequest
-from allocator.grasp import rotation_from_quaternion
-from allocator.schema import AllocationRequest
+from coopload.service import allocate as service
+from coopload.capacity.polytope import CapacityModel, capacity, fibonacci_directions, force_polytope, least_capacity
+from coopload.service.schemas.capacity import CapacityRequest
+from coopload.core.grasp import rotation_from_quaternion
+from coopload.service.schemas.allocation import AllocationRequest
 
 from .reference import G_of, weighted_pinv
 
@@ -319,7 +319,7 @@ def test_per_axis_s_any_matches_the_reference():
 
 
 def contact_pads() -> dict:
-    """Two pads squeezing a box (examples/contact_two_pads.json) with an internal-force limit: the
+    """Two pads squeezing a box (coopload/examples/contact_two_pads.json) with an internal-force limit: the
     friction / centre-of-pressure rows and the pressing arm's lambda >= 0 come from the engine's rows."""
     req = json.loads((ROOT / "examples" / "contact_two_pads.json").read_text())
     req["internal_limit"] = {"force": 60.0, "torque": 3.0}
@@ -455,7 +455,7 @@ def test_fibonacci_directions():
 def client():
     from fastapi.testclient import TestClient
 
-    from api.app import create_app
+    from coopload.http.app import create_app
 
     with TestClient(create_app(token=None)) as c:
         yield c
@@ -525,7 +525,7 @@ def _lp_starts(monkeypatch, clock: _Clock) -> list:
     raised CapacityTimeout (the product reads its clock first thing in a solve)."""
     import types
 
-    from allocator import capacity as cap
+    from coopload.capacity import polytope as cap
 
     monkeypatch.setattr(cap, "time", types.SimpleNamespace(perf_counter=clock.perf_counter))
     starts, solve = [], cap._WarmLP.solve
@@ -589,7 +589,7 @@ def test_a_query_within_its_time_limit_is_complete(monkeypatch):
 def test_cli_capacity(tmp_path):
     from typer.testing import CliRunner
 
-    from coopload.cli import app
+    from coopload.cli.main import app
 
     src = tmp_path / "req.json"
     src.write_text(json.dumps(IIWA_LIMITS))

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-import allocator.capacity as cap
-from allocator.capacity import LPFailed, capacity
-from allocator.capacity_schema import CapacityRequest, CapacityResponse
+import coopload.capacity.polytope as cap
+from coopload.capacity.polytope import LPFailed, capacity
+from coopload.service.schemas.capacity import CapacityRequest, CapacityResponse
 from benchmarks.edge_bench import capacity_request
 
 from .test_capacity import IIWA_LIMITS, three_arm_request
@@ -31,7 +31,7 @@ EXTREME = json.loads((Path(__file__).with_name("capacity_extreme_bodies.json")).
 def client():
     from fastapi.testclient import TestClient
 
-    from api.app import create_app
+    from coopload.http.app import create_app
 
     with TestClient(create_app(token=None)) as c:
         yield c

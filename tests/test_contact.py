@@ -1,4 +1,4 @@
-"""The contact wrench cone as a limit kind (allocator/contact.py, issue 12).
+"""The contact wrench cone as a limit kind (coopload/core/contact.py, issue 12).
 
 Each part is judged against a formulation written here from the issue's model:
 the yaw rows against the |.| form, the whole cone against Caron et al.'s span
@@ -16,9 +16,9 @@ import pytest
 from scipy.optimize import linprog
 from scipy.spatial.transform import Rotation
 
-from allocator import Allocator, ArmConfig
-from allocator.contact import ROW_LABELS, ContactSpec, ContactWrenchCone, cone_margin, contact_wrench
-from allocator.limits import Tick
+from coopload.core import Allocator, ArmConfig
+from coopload.core.contact import ROW_LABELS, ContactSpec, ContactWrenchCone, cone_margin, contact_wrench
+from coopload.core.limits import Tick
 
 from .reference import full_constraints
 

@@ -1,7 +1,7 @@
 """Contact grasps in the allocator (issue 12): the rest grip, the pressing arms, the QP.
 
 Every figure is judged against a reference written here from the issue's model,
-in full variables and sharing no code with allocator/core.py's reduced form:
+in full variables and sharing no code with coopload/core/allocator.py's reduced form:
 
 - the rest grip: min 1/2 F_g^T W^-1 F_g over (F_g, t) with G F_g = 0 and each
   pad's cone in epigraph form (t >= |.| for the yaw terms, not the sign cases),
@@ -22,9 +22,9 @@ import qpsolvers
 from scipy.optimize import linprog
 from scipy.spatial.transform import Rotation
 
-from allocator import Allocator, ArmConfig
-from allocator.contact import ContactSpec
-from allocator.solvers import SOLVER_NAMES
+from coopload.core import Allocator, ArmConfig
+from coopload.core.contact import ContactSpec
+from coopload.core.solvers import SOLVER_NAMES
 
 from .reference import G_of, analytic
 
@@ -370,7 +370,7 @@ def test_pushed_pad_presses_harder():
 
 @pytest.mark.parametrize("method", ["qp", "analytic"])
 def test_compiled_path_equals_numpy_on_contact_structures(method):
-    from allocator.native import fastpath
+    from coopload.core.native import fastpath
 
     from .test_fastpath import _Counter, _same
 
@@ -419,7 +419,7 @@ def _box_request(**arm1_contact):
 def client():
     from fastapi.testclient import TestClient
 
-    from api.app import create_app
+    from coopload.http.app import create_app
 
     with TestClient(create_app(token=None)) as c:
         yield c
@@ -478,7 +478,7 @@ def test_cli_bad_contact_exits_2(tmp_path):
 
     from typer.testing import CliRunner
 
-    from coopload.cli import app
+    from coopload.cli.main import app
 
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(_box_request(tangent=[1, 0, 0])))
@@ -526,8 +526,8 @@ def _box_needing_a_grip(monkeypatch, grip_status):
     it was given when it solved."""
     import time
 
-    import allocator.core as core
-    from allocator.solvers.base import RawResult
+    import coopload.core.allocator as core
+    from coopload.core.solvers.base import RawResult
 
     seen = []
     real = core.make_backend
@@ -576,7 +576,7 @@ def test_rest_grip_whose_solvers_fail_answers_solver_failed(monkeypatch):
 def test_late_rest_grip_answers_timeout(monkeypatch):
     """The grip's backend ran out of time, and the diagnosis finds the deadline passed (its clock
     moved a minute on): 'timeout' with the nominal share."""
-    import allocator.diagnose as diagnose
+    import coopload.core.diagnose as diagnose
 
     alloc, fo, r, seen, before = _box_needing_a_grip(monkeypatch, "timeout")
     real_clock = diagnose.perf_counter

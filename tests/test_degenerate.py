@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from allocator import core
-from allocator.native import fastpath
-from allocator.solvers import SOLVER_NAMES, available_solvers, crossover
-from allocator.solvers.daqp_backend import DaqpBackend
+from coopload.core import allocator as core
+from coopload.core.native import fastpath
+from coopload.core.solvers import SOLVER_NAMES, available_solvers
+from coopload.core.solvers import crossover
+from coopload.core.solvers.daqp_backend import DaqpBackend
 from benchmarks import contact_reference, reference
 from benchmarks import family as fam
 
@@ -87,10 +88,10 @@ class _Noisy(DaqpBackend):
 
 @pytest.fixture
 def noisy(monkeypatch):
-    import allocator.solvers as solvers
+    import coopload.core.solvers as solvers
 
     monkeypatch.setitem(solvers._REGISTRY, "daqp", ("daqp_backend", "_Noisy", "daqp"))
-    monkeypatch.setattr("allocator.solvers.daqp_backend._Noisy", _Noisy, raising=False)
+    monkeypatch.setattr("coopload.core.solvers.daqp_backend._Noisy", _Noisy, raising=False)
 
 
 def test_an_inexact_backend_is_made_exact(problems, noisy):
@@ -177,7 +178,7 @@ def test_the_http_answer_carries_accuracy():
     """POST /v1/allocate says "exact" for a certified answer, null when not optimal."""
     from fastapi.testclient import TestClient
 
-    from api.app import create_app
+    from coopload.http.app import create_app
     from benchmarks.api_latency import k2_request
 
     with TestClient(create_app(token=None)) as client:

@@ -8,8 +8,8 @@ import piqp
 import pytest
 from scipy.optimize import linprog
 
-import allocator.diagnose as dg
-from allocator.diagnose import DiagnosisTimeout, minimal_violation
+import coopload.core.diagnose as dg
+from coopload.core.diagnose import DiagnosisTimeout, minimal_violation
 from benchmarks.solvers_bench import largest_problem
 
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import allocator.diagnose as dg
-from allocator.diagnose import Diagnosis, minimal_violation
+import coopload.core.diagnose as dg
+from coopload.core.diagnose import Diagnosis, minimal_violation
 
 from .test_diagnose import _check_point, _ipm_minimum, _piqp_stage2, _psd, _small_lps
 
@@ -130,7 +130,7 @@ def test_a_wrong_working_set_is_refused():
 def test_allocator_ticks_warm_equal_a_fresh_allocator():
     """An infeasible pair (arm 2's joint 3 below its nominal load) under a slowly turning disturbance:
     every tick of one Allocator (warm diagnosis) answers as a fresh Allocator does (cold)."""
-    from allocator import Allocator, ArmConfig
+    from coopload.core import Allocator, ArmConfig
 
     from .problems import random_problem
     from .reference import analytic

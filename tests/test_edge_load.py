@@ -1,4 +1,4 @@
-"""Safe at the edges, on a real ``coopload serve`` (api/local.py): admission of expensive requests,
+"""Safe at the edges, on a real ``coopload serve`` (coopload/http/local.py): admission of expensive requests,
 connection and body-in-flight caps, settings validated at start. Behaviour only: the figures (round
 trips, memory) are ``benchmarks/edge_bench.py``'s."""
 
@@ -14,9 +14,9 @@ import time
 
 import pytest
 
-from allocator import settings
-from api import local
-from api.local import _coopload
+from coopload import settings
+from coopload.http import local
+from coopload.http.local import _coopload
 from benchmarks.api_latency import k2_request
 from benchmarks.edge_bench import capacity_request, queue_wait_ms, server_timing
 
@@ -226,7 +226,7 @@ def test_every_coopload_variable_read_in_the_source_is_a_checked_setting():
 
     root = Path(__file__).resolve().parents[1]
     found = set()
-    for package in ("allocator", "api", "coopload", "sim", "sweep", "benchmarks"):
+    for package in ("src/coopload", "benchmarks"):
         for path in (root / package).rglob("*.py"):
             found |= set(re.findall(r"\"(COOPLOAD_[A-Z0-9_]+)\"", path.read_text()))
     assert found <= set(settings.SETTINGS), found - set(settings.SETTINGS)

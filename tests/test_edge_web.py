@@ -1,4 +1,4 @@
-"""Safe at the edges (issue 18), on a real `coopload serve` (api/local.py), both session transports:
+"""Safe at the edges (issue 18), on a real `coopload serve` (coopload/http/local.py), both session transports:
 bodies only as application/json (415), the Host check against DNS rebinding (400 / 4400), the
 WebSocket Origin check (4403), the per-client session cap (4429), several Authorization headers
 (401 / 4401), the security headers on every answer (and /docs still rendering under its CSP in
@@ -22,10 +22,10 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from api.app import create_app
-from api.local import serve
-from api.security import EdgeSettings, edge_settings
-from coopload.client import Client
+from coopload.http.app import create_app
+from coopload.http.local import serve
+from coopload.http.security import EdgeSettings, edge_settings
+from coopload.client.remote import Client
 from tests.test_session import session_spec, static_ticks
 
 # the tests hold sockets open across calls (websockets 17 asks for a context manager)

@@ -1,4 +1,4 @@
-"""The compiled allocator kernel (allocator/_fastpath.c) against the numpy path.
+"""The compiled allocator kernel (coopload/core/_fastpath.c) against the numpy path.
 
 Both compute the same allocation in the same order (``Allocator.solve(Allocator.build(...))``
 is the reference), so they must agree to rounding on every field, for every
@@ -20,9 +20,9 @@ import time
 import numpy as np
 import pytest
 
-from allocator import Allocator, ArmConfig
-from allocator.limits import BoxLimit, Limit, LimitRows
-from allocator.native import disabled, fastpath, kernel_state
+from coopload.core import Allocator, ArmConfig
+from coopload.core.limits import BoxLimit, Limit, LimitRows
+from coopload.core.native import disabled, fastpath, kernel_state
 from benchmarks import family
 
 FIELDS = ("wrenches", "internal", "object_wrench", "residual", "analytic_wrenches", "max_limit_ratio")
@@ -434,7 +434,7 @@ def test_daqp_leaves_its_sense_array_alone():
 
 
 def test_an_interrupt_during_the_solve_is_not_swallowed(monkeypatch):
-    import allocator.solvers.daqp_backend as daqp_backend
+    import coopload.core.solvers.daqp_backend as daqp_backend
 
     arms, args = _pair()
     alloc = Allocator(arms)
@@ -473,7 +473,9 @@ def test_stage_two_refusal_matches_the_numpy_path(monkeypatch, exact_method):
     """A backend that refuses every stage-2 solve: both paths answer by the exact method (and say
     so in warnings); without one, and with every other solve refused, both back alpha off by 1e-7
     and say "approximate"."""
-    from allocator.solvers import RawResult, crossover, daqp_backend
+    from coopload.core.solvers import RawResult
+    from coopload.core.solvers import crossover
+    from coopload.core.solvers import daqp_backend
 
     refused = {"n": 0}
     cls = daqp_backend.DaqpBackend
@@ -530,7 +532,7 @@ def test_an_answer_that_stage_2_finishes_past_the_deadline_is_timeout(monkeypatc
     'timeout' with the nominal share (alpha 0); the same tick on a clock that stands still is optimal."""
     import types
 
-    import allocator.core as core
+    import coopload.core.allocator as core
 
     arms, args = _pair()
     arms = [ArmConfig(a.name, True, a.n_joints, a.torque_limit) for a in arms]  # internal freedom: stage 2

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 
-from allocator import Allocator, ArmConfig
-from allocator.compensation import CompensationPlan, compensator_sets
-from allocator.grasp import GraspMatrixBuilder, grasp_matrix, share_weights, wrench_rotation
+from coopload.core import Allocator, ArmConfig
+from coopload.core.compensation import CompensationPlan, compensator_sets
+from coopload.core.grasp import GraspMatrixBuilder, grasp_matrix, share_weights, wrench_rotation
 from benchmarks import family, reference
 from benchmarks.closed_form import ClosedFormAnalytic
 from benchmarks.solvers_bench import judge

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pytest
 
-import allocator
-from allocator.native import DISABLE_ENV, kernel_file, kernel_state
+import coopload.core
+from coopload.core.native import DISABLE_ENV, kernel_file, kernel_state
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "paper.json"
@@ -58,8 +58,8 @@ def _listing(d: Path) -> list[str]:
 ALLOCATE = """
 import json, sys
 import numpy as np
-from allocator import Allocator, ArmConfig
-from allocator.native import kernel_state
+from coopload.core import Allocator, ArmConfig
+from coopload.core.native import kernel_state
 state = kernel_state()
 builds = []  # the numpy path is solve(build(...)); a compiled tick never builds
 numpy_build = Allocator.build
@@ -143,7 +143,7 @@ def test_allocator_service_and_simulation_leave_tmpdir_empty(tmp_path):
 def test_the_compiled_module_lives_in_the_installed_package():
     assert kernel_state() == "compiled"
     path = Path(kernel_file()).resolve()
-    assert path.parent == Path(allocator.__file__).resolve().parent
+    assert path.parent == Path(coopload.core.__file__).resolve().parent
     assert path.name.startswith("_fastpath.") and any(path.name.endswith(s) for s in EXTENSION_SUFFIXES)
     assert "coopload-kernel" not in str(path)
 
@@ -200,7 +200,7 @@ def _build_ext(tmp_path: Path, cc: str) -> subprocess.CompletedProcess:
     src = tmp_path / "src"
     (src / "allocator").mkdir(parents=True)
     (src / "sim").mkdir()
-    for name in ("setup.py", "pyproject.toml", "README.md", "allocator/_fastpath.c", "sim/_controller.c"):
+    for name in ("setup.py", "pyproject.toml", "README.md", "coopload/core/_fastpath.c", "coopload/sim/_controller.c"):
         shutil.copy(ROOT / name, src / name)
     env = {**os.environ, "CC": cc}
     # a new session has no terminal: the warning goes to the captured stderr only
@@ -234,7 +234,7 @@ def test_the_build_compiles_the_extension_with_a_compiler(tmp_path):
 MISSING_EXTRA = """
 import sys
 sys.modules[{module!r}] = None  # as if the extra were not installed
-from coopload.cli import main
+from coopload.cli.main import main
 sys.argv = ["coopload", *{args!r}]
 main()
 """

@@ -16,15 +16,17 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from allocator import capacity, registry, service
-from allocator.core import Allocator
-from allocator.grasp import rotation_from_quaternion
-from allocator.robot import POSITION_TOL, ArmKinematics
-from allocator.schema import AllocationRequest
-from allocator.session import Session, SessionError
+from coopload.capacity import polytope as capacity
+from coopload.robots import store as registry
+from coopload.service import allocate as service
+from coopload.core.allocator import Allocator
+from coopload.core.grasp import rotation_from_quaternion
+from coopload.robots.kinematics import POSITION_TOL, ArmKinematics
+from coopload.service.schemas.allocation import AllocationRequest
+from coopload.streaming.session import Session, SessionError
 from benchmarks.api_latency import serve
-from coopload.client import Client
-from coopload.client import SessionError as ClientSessionError
+from coopload.client.remote import Client
+from coopload.client.remote import SessionError as ClientSessionError
 
 from .test_robot_descriptions import chain_urdf
 from .test_session import session_spec, static_ticks
@@ -116,7 +118,7 @@ def test_a_continuous_joint_has_no_limit(tmp_path):
 
 
 def registry_request(name: str, urdf: str, body: dict):
-    from allocator.robot_schema import RobotRegistration
+    from coopload.service.schemas.robots import RobotRegistration
 
     return RobotRegistration.model_validate({"name": name, "description": urdf, **body})
 
@@ -255,7 +257,7 @@ def test_service_entry_points_take_a_dict_or_say_what_to_pass():
     checked = 0
     for call, want in ((service.allocate, "AllocationRequest"), (service.compare, "AllocationRequest"),
                        (service.allocate_json, "AllocationRequest"), (capacity.capacity, "CapacityRequest")):
-        for wrong in ("examples/paper.json", [body], None):
+        for wrong in ("coopload/examples/paper.json", [body], None):
             with pytest.raises(TypeError) as err:
                 call(wrong)
             assert f"pass an allocator." in str(err.value) and want in str(err.value), err.value

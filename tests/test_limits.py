@@ -13,8 +13,8 @@ import pytest
 import qpsolvers
 from scipy.optimize import linprog
 
-from allocator import Allocator, ArmConfig
-from allocator.limits import Limit, LimitRows, Tick
+from coopload.core import Allocator, ArmConfig
+from coopload.core.limits import Limit, LimitRows, Tick
 
 from .problems import random_problem
 from .reference import G_of, analytic, full_constraints, reference_alpha, reference_wrenches, weighted_pinv
@@ -402,7 +402,7 @@ def test_grip_press_and_object_rows_of_a_kind_defined_here():
     """Two plates squeezing a rod along x: the rest grip meets both minima with the least internal
     force (an independent closed form: each plate's n . f at the plain share, raised to the minimum
     by an equal and opposite squeeze), the pushed arm presses, and the kernel equals numpy."""
-    from allocator.native import fastpath
+    from coopload.core.native import fastpath
 
     checked = 0
     rng = np.random.default_rng(4)
@@ -498,7 +498,7 @@ def test_a_backend_that_times_out_or_fails_answers_so_with_the_nominal_share(raw
     answers with the nominal share F_a(0) = G^W F_o^d (tests/reference.py); a failed backend's stage is
     solved by the exact method instead (allocator.solvers.crossover): alpha* of the independent LP, with
     a warning that names the backend. Never a traceback."""
-    from allocator.solvers.base import RawResult
+    from coopload.core.solvers.base import RawResult
 
     made = Allocator._backend
 

@@ -1,4 +1,4 @@
-"""The momentum observer (allocator/observer.py) against the residual written out term by term
+"""The momentum observer (coopload/streaming/observer.py) against the residual written out term by term
 (tests/reference.py: observer_reference), including the sub-steps after a gap longer than 1/K_I.
 
 Gaps with K_I h != 1: at K_I h = 1 exactly the factor (1 - K_I h)^(n - 1) is 0 and the first
@@ -10,8 +10,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from allocator.observer import MomentumObserver
-from allocator.robot import base_model
+from coopload.streaming.observer import MomentumObserver
+from coopload.robots.kinematics import base_model
 
 from .reference import observer_reference
 

@@ -17,9 +17,9 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from allocator.schema import AllocationRequest
-from api.app import create_app
-from api.routes.page import ASSETS, CSP, DEFAULT_EXAMPLE, STATIC
+from coopload.service.schemas.allocation import AllocationRequest
+from coopload.http.app import create_app
+from coopload.http.routes.page import ASSETS, CSP, DEFAULT_EXAMPLE, STATIC
 from benchmarks.api_latency import serve
 from benchmarks.page_latency import VIEWPORT, open_page, updates, wait_idle
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import allocator.capacity as cap
-from allocator.capacity import CapacityModel, force_polytope
-from allocator.schema import AllocationRequest
+import coopload.capacity.polytope as cap
+from coopload.capacity.polytope import CapacityModel, force_polytope
+from coopload.service.schemas.allocation import AllocationRequest
 from benchmarks.capacity_bench import iiwa_pair, pycapacity_problem, random_pair
 
 CASES = {"iiwa14 pair": iiwa_pair(), **{f"random pair {s}": random_pair(s) for s in range(4)}}

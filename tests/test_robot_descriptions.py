@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from allocator import registry
-from allocator.description import MAX_DESCRIPTION_BYTES, DescriptionError, validate
-from allocator.library import bundled
-from allocator.robot import ArmKinematics, pose_matrix
-from api.app import create_app
+from coopload.robots import store as registry
+from coopload.robots.description import MAX_DESCRIPTION_BYTES, DescriptionError, validate
+from coopload.robots.library import bundled
+from coopload.robots.kinematics import ArmKinematics, pose_matrix
+from coopload.http.app import create_app
 
 INERTIAL = ('<inertial><origin xyz="0 0 0.05"/><mass value="1.0"/>'
             '<inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial>')
@@ -215,7 +215,7 @@ def test_an_xml_bomb_costs_no_memory():
     texts = [LAUGHS, QUADRATIC, nested("a", 5000), nested("link", 3000), giant]
     script = f"""
 import json, resource, sys
-from allocator.description import DescriptionError, sanitise
+from coopload.robots.description import DescriptionError, sanitise
 texts = json.loads(sys.stdin.read())
 def refuse_all():
     n = 0

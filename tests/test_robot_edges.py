@@ -1,4 +1,4 @@
-"""Issue 18 ("safe at the edges"), the robot items, on a real ``coopload serve`` (api/local.py):
+"""Issue 18 ("safe at the edges"), the robot items, on a real ``coopload serve`` (coopload/http/local.py):
 descriptions capped (elements, sites, geoms, bytes) and the store capped (COOPLOAD_MAX_ROBOTS);
 lists and lookups served from the entry stored at registration (no model built), rows from
 before migrated once; every number parsed strictly; a one-joint arm allocates; names compared
@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from allocator import library, registry
-from allocator.description import MAX_DESCRIPTION_BYTES, MAX_ELEMENTS, MAX_GEOMS, MAX_SITES, validate
-from api.local import _coopload, serve
+from coopload.robots import library
+from coopload.robots import store as registry
+from coopload.robots.description import MAX_DESCRIPTION_BYTES, MAX_ELEMENTS, MAX_GEOMS, MAX_SITES, validate
+from coopload.http.local import _coopload, serve
 
 from .test_robot_descriptions import MJCF_ARM, chain_urdf
 
@@ -261,7 +262,7 @@ def test_a_one_joint_arm_registers_and_allocates(server, tmp_path):
         assert res.status_code == 200, (name, res.text[:300])
         arms = res.json()["arms"]
         assert all(len(a["torque"]) == 1 for a in arms)
-        from allocator.robot import ArmKinematics, pose_matrix
+        from coopload.robots.kinematics import ArmKinematics, pose_matrix
 
         desc = validate(name, body["format"], body["description"], body["end_effector"],
                         body.get("locked_joints"))[0]
@@ -275,7 +276,7 @@ def test_a_one_joint_arm_registers_and_allocates(server, tmp_path):
         cap = server.post("/v1/capacity", json={**_allocate(name, 1), "disturbed": "arm1"})
         assert cap.status_code == 200, (name, cap.text[:300])
         assert server.delete(f"/v1/robots/{name}").status_code == 204
-    from coopload.cli import app
+    from coopload.cli.main import app
 
     f = tmp_path / "one.urdf"
     f.write_text(chain_urdf(1))
@@ -351,9 +352,9 @@ def test_bad_cap_settings_stop_the_start(tmp_path):
 
 def test_a_one_joint_arm_streams_in_a_session(tmp_path):
     """Session ticks with two one-hinge arms: each answers one torque, J^T F + b."""
-    from allocator.robot import ArmKinematics, pose_matrix
-    from allocator.robot_schema import RobotRegistration
-    from allocator.session import Session
+    from coopload.robots.kinematics import ArmKinematics, pose_matrix
+    from coopload.service.schemas.robots import RobotRegistration
+    from coopload.streaming.session import Session
 
     store = registry.configure(tmp_path)
     try:

@@ -1,6 +1,6 @@
 """The bundled robot library, mixed teams and the tool's mass (issue 10, items 3 and 4).
 
-The mixed-team check builds each arm's J and b here, independently of allocator/robot.py: the
+The mixed-team check builds each arm's J and b here, independently of coopload/robots/kinematics.py: the
 description file loaded by Pinocchio, fingers locked, J taken in the base frame and rotated into
 the world, gravity rotated into the base frame."""
 
@@ -12,11 +12,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from allocator.grasp import rotation_from_quaternion
-from allocator.library import FLANGE, UnknownRobot, bundled, catalog_entry, describe, pinocchio_model
-from allocator.robot import ArmKinematics, pose_matrix
-from allocator.schema import MAX_JOINTS, AllocationRequest
-from allocator.service import allocate
+from coopload.core.grasp import rotation_from_quaternion
+from coopload.robots.library import FLANGE, UnknownRobot, bundled, catalog_entry, describe, pinocchio_model
+from coopload.robots.kinematics import ArmKinematics, pose_matrix
+from coopload.service.schemas.allocation import MAX_JOINTS, AllocationRequest
+from coopload.service.allocate import allocate
 
 #: The chosen flange of each bundled robot and its free-joint count (the README's table).
 EXPECTED = {"iiwa14": ("flange", 7), "panda": ("panda_link8", 7), "ur3": ("tool0", 6), "ur5": ("tool0", 6),

@@ -1,4 +1,4 @@
-"""The robot store (allocator/registry.py): SQLite by default, any SQLAlchemy URL; writes seen at
+"""The robot store (coopload/robots/store.py): SQLite by default, any SQLAlchemy URL; writes seen at
 once by every other store on the same database; names checked; where the data dir is."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from allocator import registry
-from allocator.description import validate
-from allocator.library import describe
-from allocator.robot import ArmKinematics
+from coopload.robots import store as registry
+from coopload.robots.description import validate
+from coopload.robots.library import describe
+from coopload.robots.kinematics import ArmKinematics
 
 from .test_robot_descriptions import chain_urdf
 
@@ -169,7 +169,7 @@ def test_the_wal_index_watch_sees_every_write(tmp_path):
 
 _WRITER = """
 import sys
-from allocator import registry
+from coopload.robots import store as registry
 from tests.test_robot_registry import _desc
 s = registry.RobotStore(sys.argv[1])
 for line in sys.stdin:

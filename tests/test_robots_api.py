@@ -17,8 +17,8 @@ import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
-from allocator import registry
-from api.app import create_app
+from coopload.robots import store as registry
+from coopload.http.app import create_app
 from benchmarks.api_latency import free_port
 
 from .test_robot_descriptions import MJCF_ARM, chain_urdf
@@ -111,7 +111,7 @@ def test_writes_need_the_token(tmp_path):
 
 
 def test_the_cli(tmp_path):
-    from coopload.cli import app
+    from coopload.cli.main import app
 
     runner = CliRunner()
     urdf = tmp_path / "chain.urdf"
@@ -148,8 +148,8 @@ def test_the_cli_reads_only_utf8_text_under_the_cap(tmp_path):
     """A non-UTF-8 file, a file over the cap (read no further than the cap) and a device (not a
     regular file: refused before any read) are refused as ``error: description: ...`` with exit 2;
     a UTF-8 BOM is allowed."""
-    from allocator.description import MAX_DESCRIPTION_BYTES
-    from coopload.cli import app
+    from coopload.robots.description import MAX_DESCRIPTION_BYTES
+    from coopload.cli.main import app
 
     runner = CliRunner()
     latin = tmp_path / "latin.urdf"
@@ -186,7 +186,7 @@ def test_a_huge_field_path_is_cut_short(client):
 
 def _coopload() -> list[str]:
     exe = Path(sys.executable).with_name("coopload")
-    return [str(exe)] if exe.exists() else [sys.executable, "-c", "from coopload.cli import main; main()"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-c", "from coopload.cli.main import main; main()"]
 
 
 def _serve(data_dir: Path, workers: int = 1):

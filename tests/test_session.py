@@ -11,10 +11,10 @@ import orjson
 import pinocchio as pin
 import pytest
 
-from allocator import service
-from allocator.observer import MomentumObserver
-from allocator.schema import AllocationRequest
-from allocator.session import Session, SessionError
+from coopload.service import allocate as service
+from coopload.streaming.observer import MomentumObserver
+from coopload.service.schemas.allocation import AllocationRequest
+from coopload.streaming.session import Session, SessionError
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = json.loads((ROOT / "examples" / "paper_iiwa.json").read_text())
@@ -207,8 +207,8 @@ def test_bad_opens_name_the_field():
 
 
 def test_one_observer_in_the_product():
-    import sim.observer
-    assert sim.observer.MomentumObserver is MomentumObserver
+    import coopload.sim.observer
+    assert coopload.sim.observer.MomentumObserver is MomentumObserver
     # r follows dr/dt = K_I (tau_ext - r) at rest: after one tick of K_I dt = 0.25, r = 0.25 tau_ext
     kin = _kinematics()[0]
     q = np.array(PAPER["arms"][0]["q"])
@@ -238,7 +238,7 @@ def test_a_long_gap_is_integrated_in_stable_sub_steps():
 
 def test_any_robot_the_service_knows_mixed_team():
     """A ur5 (6 joints) and an iiwa14 (7): the same lookup as /v1/allocate, per-arm joint counts."""
-    from allocator.robot import ArmKinematics, pose_matrix
+    from coopload.robots.kinematics import ArmKinematics, pose_matrix
 
     spec = {"arms": [{"name": "ur", "robot": "ur5", "base": {"position": [-0.6, 0.0, 0.0]}},
                      {"name": "kuka", "robot": "iiwa14", "base": {"position": [0.6, 0.0, 0.0]}}],
@@ -280,7 +280,7 @@ def test_the_fast_tick_parse_gives_the_models_numbers():
     """Dicts and JSON bytes take the pydantic-free parse; SessionTick models, and ticks it does not
     take (a non-unit quaternion given once), the model: the same answers bit for bit, and the same
     allocation_request. Strings and bools for numbers: refused by both, naming the fields."""
-    from allocator.session import SessionTick
+    from coopload.streaming.session import SessionTick
 
     ticks = static_ticks(80, dt=0.005)
     odd = json.loads(json.dumps(ticks[30]))

@@ -8,9 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim import remote
-from sim.metrics import run_metrics
-from sim.scenarios import get, shortened
+from coopload.sim import remote
+from coopload.sim.metrics import run_metrics
+from coopload.sim.scenarios import get, shortened
 
 
 @pytest.mark.timeout(300)
@@ -42,7 +42,7 @@ def test_simulate_with_a_bad_service_exits_2(tmp_path):
     from typer.testing import CliRunner
 
     from benchmarks.api_latency import free_port
-    from coopload.cli import app
+    from coopload.cli.main import app
 
     checked = 0
     for url in (f"http://127.0.0.1:{free_port()}", "ftp://nowhere"):

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from allocator.session import Session
+from coopload.streaming.session import Session
 from benchmarks.api_latency import serve
-from coopload.client import Client
+from coopload.client.remote import Client
 from tests.test_session import session_spec, static_ticks
 
 

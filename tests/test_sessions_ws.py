@@ -12,7 +12,7 @@ import orjson
 import pytest
 
 from benchmarks.api_latency import serve
-from coopload.client import AsyncClient, Client, SessionClosed, SessionError
+from coopload.client.remote import AsyncClient, Client, SessionClosed, SessionError
 from tests.test_session import F_EXT, allocate_request, session_spec, static_ticks
 
 TOKEN = "ws-token-456"
@@ -239,7 +239,7 @@ def test_a_frame_over_the_limit_closes_with_1009(base):
 def test_the_channel_serves_the_newest_tick_of_a_batch():
     """SessionChannel, transport-free: opens in order, then one answer per batch (the newest
     tick, the others counted in ``skipped``), a bad tick's error frame, a close inside a batch."""
-    from api.routes.sessions import SessionChannel
+    from coopload.http.routes.sessions import SessionChannel
 
     ticks = static_ticks(12, dt=0.005)
     text = [orjson.dumps(t).decode() for t in ticks]
@@ -270,8 +270,8 @@ def test_the_asgi_route_serves_the_same_protocol():
     the token, the answers of the in-process Session, error frames and close codes."""
     from starlette.testclient import TestClient
 
-    from allocator.session import Session
-    from api.app import create_app
+    from coopload.streaming.session import Session
+    from coopload.http.app import create_app
 
     ticks = static_ticks(20, dt=0.005)
     near = Session(session_spec())
@@ -307,8 +307,8 @@ def test_a_full_write_buffer_pauses_reading():
     megabytes of answers first, and a batch's answer replaces hundreds of flooded ticks.)"""
     import asyncio
 
-    from api.cli import make_config
-    from api.server import SessionWebSocketProtocol
+    from coopload.cli.serve import make_config
+    from coopload.http.server import SessionWebSocketProtocol
 
     class Transport:
         def __init__(self):

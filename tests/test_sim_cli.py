@@ -5,7 +5,7 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from coopload.cli import app
+from coopload.cli.main import app
 
 runner = CliRunner()
 

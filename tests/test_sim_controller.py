@@ -1,4 +1,4 @@
-"""The controller's compiled law (sim/_controller.c) against its numpy law (sim/controller.py).
+"""The controller's compiled law (coopload/sim/_controller.c) against its numpy law (coopload/sim/controller.py).
 
 Both compute F_o^d, the pose error, every arm's bias b_i and F_i^ext from tau_ext from the
 same arguments, so they must agree to 1e-12 on random states for any number of arms and
@@ -15,9 +15,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from allocator.native import DISABLE_ENV
-from sim import controller as ctl
-from sim.controller import ControlLaw, kernel, kernel_state
+from coopload.core.native import DISABLE_ENV
+from coopload.sim import controller as ctl
+from coopload.sim.controller import ControlLaw, kernel, kernel_state
 
 # with a compiler at hand the extension must have been built at install: only its absence excuses a skip
 _NO_COMPILER = kernel_state() != "compiled" and not (os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc"))
@@ -279,7 +279,7 @@ def test_wrong_input_is_refused_by_both_naming_the_field():
 
 
 def test_no_kernel_env_selects_the_numpy_law(monkeypatch):
-    from allocator import native
+    from coopload.core import native
 
     monkeypatch.setenv(DISABLE_ENV, "1")
     monkeypatch.setattr(native, "_LOADED", {})  # import afresh under the switch
@@ -291,7 +291,7 @@ def test_no_kernel_env_selects_the_numpy_law(monkeypatch):
 
 @pytest.fixture(scope="module")
 def scene():
-    from sim.scene import Scene
+    from coopload.sim.scene import Scene
 
     s = Scene()
     s.reset()
@@ -300,7 +300,7 @@ def scene():
 
 @needs_kernel
 def test_the_controller_computes_the_same_tick_with_either_law(scene):
-    from sim.controller import Controller
+    from coopload.sim.controller import Controller
 
     rng = np.random.default_rng(17)
     d = scene.data
@@ -335,7 +335,7 @@ def test_the_controller_computes_the_same_tick_with_either_law(scene):
 def test_the_compiled_weld_reader_matches_numpy_in_the_loop(scene):
     import mujoco
 
-    from sim.weld import WeldProbe
+    from coopload.sim.weld import WeldProbe
 
     m, d = scene.model, scene.data
     probe = WeldProbe(m, d, scene.weld, scene.rod_body, scene.rod_dadr)

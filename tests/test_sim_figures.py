@@ -8,8 +8,8 @@ import zlib
 import pytest
 from typer.testing import CliRunner
 
-from coopload.cli import app
-from sim import plots
+from coopload.cli.main import app
+from coopload.sim import plots
 
 runner = CliRunner()
 FIGURES = ("errors", "alpha", "torques", "internal")

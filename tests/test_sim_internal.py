@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from allocator.grasp import grasp_matrix, weighted_inverse
-from sim.metrics import run_metrics
-from sim.scenarios import get, shortened
-from sim.weld import internal_object_axes
+from coopload.core.grasp import grasp_matrix, weighted_inverse
+from coopload.sim.metrics import run_metrics
+from coopload.sim.scenarios import get, shortened
+from coopload.sim.weld import internal_object_axes
 
 PUSH = (10.0, 13.0)  # after the 8 s move; steady state = the last second of the push
 
@@ -43,7 +43,7 @@ def test_before_the_push_the_rod_is_not_squeezed(qp_runs):
 
 
 def test_projection_matches_allocator_grasp():
-    """The batched (I - G^W G) of sim/weld.py is allocator.grasp's, tick by tick."""
+    """The batched (I - G^W G) of coopload/sim/weld.py is allocator.grasp's, tick by tick."""
     rng = np.random.default_rng(0)
     n = 25
     rots = np.array([pin_exp(rng.normal(scale=0.3, size=3)) for _ in range(n)])

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from sim.metrics import run_metrics
-from sim.scenarios import LIMITS_JOINT, get, shortened
+from coopload.sim.metrics import run_metrics
+from coopload.sim.scenarios import LIMITS_JOINT, get, shortened
 
 PUSH = (10.0, 14.0)
 

@@ -6,11 +6,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from allocator.robot import base_model, model_path
-from sim.metrics import run_metrics
-from sim.observer import MomentumObserver
-from sim.remote import SessionSimulation
-from sim.scenarios import get, shortened
+from coopload.robots.kinematics import base_model, model_path
+from coopload.sim.metrics import run_metrics
+from coopload.sim.observer import MomentumObserver
+from coopload.sim.remote import SessionSimulation
+from coopload.sim.scenarios import get, shortened
 
 
 def test_observer_converges_on_a_known_injected_torque():

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from sim.metrics import run_metrics
-from sim.scenarios import get, shortened
+from coopload.sim.metrics import run_metrics
+from coopload.sim.scenarios import get, shortened
 
 PUSH = (10.0, 13.0)  # after the 8 s move has settled
 DURATION = 13.2

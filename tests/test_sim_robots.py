@@ -14,8 +14,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from allocator import library
-from sim import robots
+from coopload.robots import library
+from coopload.sim import robots
 
 N_CONFIGS = 20
 TOL = 1e-9
@@ -101,7 +101,7 @@ def test_unknown_end_effector_and_locked_joint_are_named():
 
 
 def _user(fmt, text, end_effector, locked=None):
-    from allocator.description import validate
+    from coopload.robots.description import validate
 
     desc, _ = validate("user_arm", fmt, text, end_effector, locked)
     return desc

@@ -5,7 +5,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from sim.scene import N_JOINTS, Scene, SceneConfig
+from coopload.sim.scene import N_JOINTS, Scene, SceneConfig
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from allocator.contact import ROW_LABELS
-from sim.scenarios import get, shortened
-from sim.squeeze import ANALYTIC, QP, REST, SqueezeScene, pad_specs, slip, squeeze_metrics
+from coopload.core.contact import ROW_LABELS
+from coopload.sim.scenarios import get, shortened
+from coopload.sim.squeeze import ANALYTIC, QP, REST, SqueezeScene, pad_specs, slip, squeeze_metrics
 
 PUSH = (1.5, 2.3)  # [s]: a shortened push; the box is held still from t = 0 (start = goal)
 CREEP_BOUND_MM = 1e-6  # at rest, over the push window (noslip on; without it MuJoCo creeps ~1e-2 mm here)
@@ -115,7 +115,7 @@ def test_slip_is_tangential_only():
 
 def test_squeeze_runs_only_on_its_own_pair():
     """Another team is refused with the field named (the CLI's exit 2), not a traceback."""
-    from sim.scene import SceneError
+    from coopload.sim.scene import SceneError
 
     with pytest.raises(SceneError, match="robots"):
         get("squeeze", ("panda", "panda"))

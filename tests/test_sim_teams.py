@@ -11,11 +11,11 @@ import pinocchio as pin
 import pytest
 from typer.testing import CliRunner
 
-from coopload.cli import app
-from sim import robots as sim_robots
-from sim.metrics import run_metrics
-from sim.scenarios import LOAD_FRACTION, get, shortened
-from sim.scene import BASE_REACH_FRACTIONS, MIN_MARGIN, Scene, SceneConfig, SceneError
+from coopload.cli.main import app
+from coopload.sim import robots as sim_robots
+from coopload.sim.metrics import run_metrics
+from coopload.sim.scenarios import LOAD_FRACTION, get, shortened
+from coopload.sim.scene import BASE_REACH_FRACTIONS, MIN_MARGIN, Scene, SceneConfig, SceneError
 
 PUSH = (10.0, 13.0)
 DURATION = 13.2
@@ -166,8 +166,8 @@ def test_cli_robots_bad_input_exits_2(args, message, tmp_path):
 
 def test_registered_robot_builds_a_scene():
     """A robot registered in the store (no meshes in its description) stands in a mixed team."""
-    from allocator import registry
-    from allocator.description import validate
+    from coopload.robots import store as registry
+    from coopload.robots.description import validate
 
     panda = sim_robots.library.describe("panda")
     desc, _ = validate("sim_user_panda", "urdf", open(panda.path).read(), "panda_link8", dict(panda.locked_joints))

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from coopload.cli import app
-from sim import video
-from sim.render import RenderUnavailable, make_renderer
-from sim.scenarios import get, shortened
+from coopload.cli.main import app
+from coopload.sim import video
+from coopload.sim.render import RenderUnavailable, make_renderer
+from coopload.sim.scenarios import get, shortened
 
 imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg is not installed (coopload[sim])")
 runner = CliRunner()

@@ -5,7 +5,8 @@ import time
 import numpy as np
 import pytest
 
-from allocator.solvers import SOLVER_NAMES, base, make_backend
+from coopload.core.solvers import SOLVER_NAMES, make_backend
+from coopload.core.solvers import base
 from benchmarks.solvers_bench import largest_problem
 
 #: generous: a call asked for past its deadline must come back well within this much CPU time [s]

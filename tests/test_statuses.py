@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from allocator import service
-from allocator.core import LIMIT_VIOLATED, STATUSES, Allocator
-from allocator.schema import AllocationRequest
-from allocator.session import Session
+from coopload.service import allocate as service
+from coopload.core.allocator import LIMIT_VIOLATED, STATUSES, Allocator
+from coopload.service.schemas.allocation import AllocationRequest
+from coopload.streaming.session import Session
 from benchmarks.api_latency import serve
-from coopload.cli import app as cli
-from coopload.client import Client
+from coopload.cli.main import app as cli
+from coopload.client.remote import Client
 
 from .test_session import PAPER, _kinematics, session_spec, static_ticks
 

@@ -19,13 +19,13 @@ import pytest
 pytest.importorskip("ray")
 pq = pytest.importorskip("pyarrow.parquet")
 
-from allocator.capacity import CapacityModel  # noqa: E402
-from allocator.grasp import rotation_from_quaternion  # noqa: E402
-from allocator.schema import AllocationRequest  # noqa: E402
-from allocator.service import resolve  # noqa: E402
-from sweep.engine import run_sweep  # noqa: E402
-from sweep.grid import CellBuilder, rpy_matrix  # noqa: E402
-from sweep.spec import SpecError, load_spec  # noqa: E402
+from coopload.capacity.polytope import CapacityModel  # noqa: E402
+from coopload.core.grasp import rotation_from_quaternion  # noqa: E402
+from coopload.service.schemas.allocation import AllocationRequest  # noqa: E402
+from coopload.service.allocate import resolve  # noqa: E402
+from coopload.sweep.engine import run_sweep  # noqa: E402
+from coopload.sweep.grid import CellBuilder, rpy_matrix  # noqa: E402
+from coopload.sweep.spec import SpecError, load_spec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 IIWA = str(ROOT / "examples" / "paper_iiwa_limits.json")
@@ -87,7 +87,7 @@ def test_grasp_only_cells_match_hand_built_requests(tmp_path):
 
 
 def table_quat(rot):
-    from sweep.grid import quaternion_wxyz
+    from coopload.sweep.grid import quaternion_wxyz
     return quaternion_wxyz(rot)
 
 
@@ -191,7 +191,7 @@ BAD_SPECS = [
 def test_bad_specs_are_refused_before_anything_runs(tmp_path):
     from typer.testing import CliRunner
 
-    from coopload.cli import app
+    from coopload.cli.main import app
 
     runner = CliRunner()
     (tmp_path / "iiwa.json").write_text(Path(IIWA).read_text())  # a spec names files beside it
@@ -249,7 +249,7 @@ def test_ray_run_killed_and_resumed_equals_a_local_run(tmp_path):
     path = tmp_path / "spec.json"
     path.write_text(json.dumps(spec))
     out = tmp_path / "ray"
-    cmd = [sys.executable, "-m", "coopload.cli", "sweep", str(path), "--out", str(out), "--workers", "2",
+    cmd = [sys.executable, "-m", "coopload.cli.main", "sweep", str(path), "--out", str(out), "--workers", "2",
            "--chunk-size", "4", "--no-progress"]
     chunks = 50
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -289,7 +289,7 @@ def test_ray_run_killed_and_resumed_equals_a_local_run(tmp_path):
     other.write_text(json.dumps({**spec, "disturbance_magnitude": 30.0}))
     from typer.testing import CliRunner
 
-    from coopload.cli import app
+    from coopload.cli.main import app
     r = CliRunner().invoke(app, ["sweep", str(other), "--out", str(out), "--engine", "local"])
     assert r.exit_code == 2 and r.stderr.startswith("error: --out: "), r.output
     again = run_sweep(load_spec(path), out, engine="local", progress=False, plots=False)
@@ -301,7 +301,7 @@ def test_a_direction_the_lp_cannot_settle_fails_the_cell_rather_than_hiding_the_
     the others' minimum is not the cell's, so the cell says 'failed' with the LP's message."""
     from dataclasses import replace
 
-    import sweep.cells as cells
+    import coopload.sweep.cells as cells
 
     real = cells.CapacityModel.evaluate
 

@@ -21,8 +21,8 @@ pytest.importorskip("ray")
 pytest.importorskip("pyarrow")
 pytest.importorskip("yaml")
 
-from coopload.cli_input import MAX_DEPTH, MAX_INPUT_BYTES  # noqa: E402
-from sweep.spec import DEFAULT_MAX_CELLS, MAX_CELLS, SpecError, load_spec  # noqa: E402
+from coopload.cli.input import MAX_DEPTH, MAX_INPUT_BYTES  # noqa: E402
+from coopload.sweep.spec import DEFAULT_MAX_CELLS, MAX_CELLS, SpecError, load_spec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 IIWA = ROOT / "examples" / "paper_iiwa_limits.json"
@@ -62,7 +62,7 @@ def cli(*args, cwd: Path, stdin=subprocess.DEVNULL) -> Run:
     """``coopload ARGS`` in a subprocess; its exit code, output and peak RSS."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err, \
             tempfile.NamedTemporaryFile("r") as rss:
-        proc = subprocess.Popen([sys.executable, "-c", _MEASURE, rss.name, sys.executable, "-m", "coopload.cli",
+        proc = subprocess.Popen([sys.executable, "-c", _MEASURE, rss.name, sys.executable, "-m", "coopload.cli.main",
                                  *map(str, args)], cwd=cwd, stdin=stdin, stdout=out, stderr=err,
                                 start_new_session=True)
         timer = threading.Timer(HANG_S, lambda: os.killpg(proc.pid, signal.SIGKILL))
@@ -321,7 +321,7 @@ def test_links_planted_for_output_files_are_replaced_not_written_through(tree):
 
 
 def test_a_temp_name_planted_as_a_link_is_not_followed(tree):
-    from sweep.engine import OutDir
+    from coopload.sweep.engine import OutDir
 
     keep = tree / "keep.txt"
     keep.write_text("untouched")
@@ -374,7 +374,7 @@ def test_a_manifest_edited_to_a_huge_chunk_count_is_refused(tree):
 
 
 def test_a_spread_past_the_schema_bound_is_a_refused_cell_not_a_computed_one():
-    from sweep.grid import CellBuilder
+    from coopload.sweep.grid import CellBuilder
 
     req = json.loads((ROOT / "examples" / "paper.json").read_text())
     sweep = load_spec({"request": req, "grid": {"grasp_spread": {"scale": [1.0, 1e5]}},

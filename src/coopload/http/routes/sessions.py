@@ -1,0 +1,321 @@
+"""WebSocket /v1/sessions: streaming control sessions (``allocator.session.Session``).
+
+Protocol (every frame one JSON object in a text frame, or one msgpack map in a binary frame):
+
+1. Connect. With ``COOPLOAD_TOKEN`` set the token goes in ``Authorization: Bearer <token>`` or,
+   from a browser, as a subprotocol: ``new WebSocket(url, ["coopload.v1", "bearer." + token])``;
+   a missing or wrong one is accepted and closed at once with 4401 (a browser sees the code).
+2. ``{"type": "open", ...SessionOpen}`` -> ``{"type": "opened", "session", "encoding", ...}``.
+   ``encoding`` ('json' or 'msgpack') sets the frames after it. A bad open gets an error frame
+   and may be sent again.
+3. ``{"type": "tick", ...SessionTick}`` -> ``{"type": "result", ...}`` (``TickResult.to_dict``),
+   or ``{"type": "error", "seq", "detail": [{"field", "message"}]}`` for a bad tick; the
+   session stays usable.
+4. ``{"type": "close"}`` (or closing the socket) ends it (close code 1000).
+
+Load: the frames that arrived together are taken as one batch; only the newest tick of a batch
+is stepped, and its answer says in ``skipped`` how many earlier ones it replaced (unanswered).
+A client sending faster than it is served so never builds a queue: latency stays one step. The
+observers integrate over the whole time since the last tick served (dt from the ticks' ``t``:
+the newest sample's torque held over the gap), so their integral stays consistent and r still
+tends to tau_ext.
+
+Two transports run this one protocol (``SessionChannel``): ``coopload serve`` steps the session in
+the socket's read callback itself (``api.server.SessionWebSocketProtocol``: no ASGI task, queue,
+read pause or task switch per frame, which at 1 kHz are a large part of a round trip); the ASGI
+route below serves the same protocol under any other ASGI server. Nothing is logged per frame,
+and permessage-deflate is off (coopload/cli/serve.py). A worker that sleeps between ticks wakes up slower
+(caches and, on a VM, the virtual CPU go cold): ``COOPLOAD_SESSION_SPIN_US`` > 0 makes the event
+loop busy-poll that long after each answer (yielding the core to any other runnable task on each
+turn, so the kernel's network work is not held up), for a session on a core of its own: it keeps
+one core busy while the session streams. ``coopload serve``'s transport only.
+
+Close codes: 1000 normal; 1009 frame over ``MAX_FRAME`` bytes; 1011 internal error;
+4400 a Host that is not the service's, 4403 a page on another origin (coopload/http/security.py); 4401
+missing or wrong token (or several Authorization headers); 4408 idle for ``COOPLOAD_SESSION_IDLE_S``
+seconds (default 30) with no frame; 4429 this worker already serves ``COOPLOAD_MAX_SESSIONS``
+sessions (default 16), or this client address ``COOPLOAD_MAX_SESSIONS_PER_CLIENT`` of them (default
+8, so one peer cannot take every slot); the reason says which.
+
+Frames are strict: a binary frame is exactly one msgpack map (no bytes after it), and fields take
+only their JSON types (an int where a float is expected; never a bool or a string for a number).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import logging
+import time
+
+import msgpack
+import orjson
+import ormsgpack
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from coopload.service import allocate as service
+from coopload import settings
+from coopload.streaming.session import Session, SessionError
+
+from coopload.http.security import (
+    CLOSE_BAD_HOST,
+    CLOSE_FORBIDDEN_ORIGIN,
+    CLOSE_UNAUTHORIZED,
+    MAX_FRAME,
+    MAX_SESSIONS_PER_CLIENT_ENV,
+    accepted_subprotocol,
+    edge_settings,
+)
+
+log = logging.getLogger("coopload.api")
+router = APIRouter()
+
+PATH = "/v1/sessions"
+IDLE_ENV, MAX_SESSIONS_ENV = settings.SESSION_IDLE_S, settings.MAX_SESSIONS  # coopload/settings.py
+SPIN_ENV = settings.SESSION_SPIN_US  # busy-poll after each answer [us]; 0 (default): off
+IDLE_TIMEOUT = settings.SETTINGS[IDLE_ENV].default  # [s]
+MAX_SESSIONS = settings.SETTINGS[MAX_SESSIONS_ENV].default  # per worker process
+CLOSE_NORMAL, CLOSE_TOO_BIG, CLOSE_INTERNAL = 1000, 1009, 1011
+CLOSE_IDLE, CLOSE_TOO_MANY = 4408, 4429  # CLOSE_UNAUTHORIZED (4401): coopload/http/security.py
+#: Every close code a session can end with, and why.
+CLOSE_CODES = {CLOSE_NORMAL: "closed by the client", CLOSE_TOO_BIG: f"a frame over {MAX_FRAME} bytes",
+               CLOSE_INTERNAL: "internal error", CLOSE_UNAUTHORIZED: "missing or wrong token (coopload/http/security.py)",
+               CLOSE_BAD_HOST: "a Host that is not the service's (coopload/http/security.py)",
+               CLOSE_FORBIDDEN_ORIGIN: "a page on an origin that is not allowed (coopload/http/security.py)",
+               CLOSE_IDLE: "idle for the idle timeout",
+               CLOSE_TOO_MANY: "the worker's session cap, or the client address's, is reached"}
+
+_active = 0  # sessions open on this worker
+_per_client: dict[str, int] = {}  # client address -> sessions it holds on this worker
+_ids = itertools.count(1)
+_JSON_NUMPY, _MSGPACK_NUMPY = orjson.OPT_SERIALIZE_NUMPY, ormsgpack.OPT_SERIALIZE_NUMPY  # result frames
+
+
+def idle_timeout() -> float:
+    """[s] a session may go without a frame (``COOPLOAD_SESSION_IDLE_S``)."""
+    return settings.get(IDLE_ENV)
+
+
+def spin_seconds() -> float:
+    """[s] to busy-poll after each answer (``COOPLOAD_SESSION_SPIN_US``); 0: none."""
+    return settings.get(SPIN_ENV) * 1e-6
+
+
+def _error(detail: list[dict], seq=None) -> dict:
+    return {"type": "error", "seq": seq, "detail": detail}
+
+
+def _errors(exc: service.RequestError) -> list[dict]:
+    return getattr(exc, "errors", None) or [{"field": exc.field, "message": exc.message}]
+
+
+_NOT_OBJECT = [{"field": "(frame)", "message": "a tick is an object"}]
+_OPEN_FIRST = [{"field": "type", "message": "the first frame opens the session: "
+                "{\"type\": \"open\", \"arms\": [...], ...}"}]
+
+
+class SessionChannel:
+    """One connection's session protocol without its transport: messages in, frames out.
+
+    ``admit()`` first (the worker's session cap), then ``receive(messages)`` with the data
+    messages that arrived together, in order (``str``: a text frame, ``bytes``: a binary one).
+    It returns ``(frames, close)``: the frames to send, each ``(binary, payload bytes)``, and
+    ``None`` or the ``(code, reason)`` to close with after them. ``release()`` when the
+    connection is gone. Not thread-safe: one transport callback at a time."""
+
+    def __init__(self):
+        self.session: Session | None = None
+        self.binary = False  # the answers' encoding: msgpack (binary) or JSON (text)
+        self.last = time.monotonic()  # when the last message came [s, monotonic]
+        self._admitted = False
+        self._client: str | None = None
+
+    def admit(self, client: str | None = None) -> tuple[int, str] | None:
+        """Take one of this worker's session slots for ``client`` (its address; None: not
+        counted per client); (4429, reason) when none is left, or that address holds its cap."""
+        global _active
+        cap = settings.get(MAX_SESSIONS_ENV)
+        per_client = edge_settings().max_sessions_per_client
+        if client is not None and _per_client.get(client, 0) >= per_client:
+            return (CLOSE_TOO_MANY,
+                    f"this client holds {per_client} sessions on this worker ({MAX_SESSIONS_PER_CLIENT_ENV})")
+        if _active >= cap:
+            return CLOSE_TOO_MANY, f"this worker serves {cap} sessions already; retry later"
+        _active += 1
+        if client is not None:
+            _per_client[client] = _per_client.get(client, 0) + 1
+        self._admitted, self._client = True, client
+        return None
+
+    def release(self) -> None:
+        global _active
+        if self._admitted:
+            self._admitted = False
+            _active -= 1
+            client = self._client
+            if client is not None:
+                left = _per_client.pop(client) - 1
+                if left:
+                    _per_client[client] = left
+
+    def idle(self, now: float, timeout: float) -> tuple[int, str] | None:
+        """(4408, reason) when no message came for ``timeout`` seconds before ``now``."""
+        if now - self.last >= timeout:
+            return CLOSE_IDLE, f"no frame for {timeout:g} s"
+        return None
+
+    def encode(self, frame: dict) -> tuple[bool, bytes]:
+        if self.binary:
+            return True, ormsgpack.packb(frame, option=_MSGPACK_NUMPY)
+        return False, orjson.dumps(frame, option=_JSON_NUMPY)
+
+    def receive(self, messages: list) -> tuple[list, tuple[int, str] | None]:
+        self.last = time.monotonic()
+        out = []
+        for i, message in enumerate(messages):
+            close = _close_for(message)
+            if close is not None:
+                return out, close
+            if self.session is None:  # opens are taken in order
+                out.append(self.encode(self._open(message)))
+                continue
+            later = messages[i + 1:]  # the newest tick is served; a close among them ends the session
+            close = next((c for c in map(_close_for, later) if c is not None), None)
+            if close is not None:
+                return out, close
+            out.append(self.encode(self._tick(later[-1] if later else message, len(later))))
+            break
+        return out, None
+
+    def _open(self, message) -> dict:
+        payload = _decode(message)
+        try:
+            if isinstance(payload, _BadMsgpack):
+                raise SessionError(payload.errors)
+            if payload is _RAW:
+                session = Session(message)  # pydantic names the field (a JSON NaN included)
+            elif not isinstance(payload, dict) or payload.get("type", "open") != "open":
+                raise SessionError(_OPEN_FIRST)
+            else:
+                session = Session(payload)
+        except (SessionError, service.RequestError) as exc:
+            return _error(_errors(exc))
+        self.session = session
+        self.binary = session.spec.encoding == "msgpack"
+        return {"type": "opened", "session": next(_ids), "encoding": session.spec.encoding,
+                "idle_timeout_s": idle_timeout(), "max_frame_bytes": MAX_FRAME, **session.describe()}
+
+    def _tick(self, message, skipped: int) -> dict:
+        payload = _decode(message)
+        seq = payload.get("seq") if isinstance(payload, dict) else None
+        try:
+            if isinstance(payload, _BadMsgpack):
+                raise SessionError(payload.errors)
+            if payload is _RAW:
+                payload = message  # pydantic names the field
+            elif not isinstance(payload, dict):
+                raise SessionError(_NOT_OBJECT)
+            return self.session.step(payload, skipped).to_frame()
+        except (SessionError, service.RequestError) as exc:
+            return _error(_errors(exc), seq if type(seq) is int else None)
+
+
+_RAW = object()  # a text frame that is not JSON: the model's parser names the problem
+
+
+class _BadMsgpack:
+    """A binary frame that is not exactly one msgpack document: the error frame's detail."""
+
+    def __init__(self, message: str = "a binary frame is one msgpack map; this one is not valid msgpack"):
+        self.errors = [{"field": "(frame)", "message": message}]
+
+
+def _decode(message):
+    """A message's document, _RAW or a _BadMsgpack. Binary frames are read by msgpack's unpackb,
+    which, unlike ormsgpack's, refuses bytes after the document."""
+    try:
+        if isinstance(message, str):
+            return orjson.loads(message)
+        return msgpack.unpackb(message)
+    except msgpack.ExtraData as exc:
+        return _BadMsgpack(f"a binary frame is one msgpack map; this one has {len(exc.extra)} bytes after it")
+    except (orjson.JSONDecodeError, TypeError, ValueError):  # msgpack's errors are ValueErrors
+        return _RAW if isinstance(message, str) else _BadMsgpack()
+
+
+def _close_for(message) -> tuple[int, str] | None:
+    """(1009, reason) for a message over MAX_FRAME, (1000, "") for {"type": "close"}, else None."""
+    if len(message) > MAX_FRAME:  # the protocol's own cap catches these first under coopload serve
+        return CLOSE_TOO_BIG, f"frame of {len(message)} bytes is over the {MAX_FRAME}-byte limit"
+    # a tick never holds the word, so only such messages are decoded here
+    if (b"close" if isinstance(message, (bytes, bytearray)) else "close") not in message:
+        return None
+    doc = _decode(message)
+    return (CLOSE_NORMAL, "") if isinstance(doc, dict) and doc.get("type") == "close" else None
+
+
+@router.websocket(PATH)
+async def sessions(ws: WebSocket):
+    """The ASGI transport of ``SessionChannel``, for other ASGI servers (``coopload serve`` runs
+    api.server's). A reader task gathers the messages that come while a step runs, so a batch is
+    whatever arrived since the last one, as in the read callback. No busy-polling here."""
+    await ws.accept(subprotocol=accepted_subprotocol(ws.scope.get("subprotocols")))
+    channel = SessionChannel()  # Host, Origin and token: checked by Guard before this
+    refused = channel.admit(ws.client.host if ws.client else None)
+    if refused is not None:
+        await ws.close(*refused)
+        return
+    batch: list = []
+    ready = asyncio.Event()
+    gone = False
+
+    async def read():
+        nonlocal gone
+        try:
+            while True:
+                msg = await ws.receive()
+                if msg["type"] == "websocket.disconnect":
+                    break
+                data = msg.get("bytes")
+                batch.append(data if data is not None else msg.get("text") or "")
+                ready.set()
+        except Exception:  # the socket went away under us
+            pass
+        gone = True
+        ready.set()
+
+    reader = asyncio.ensure_future(read())
+    timeout = idle_timeout()
+    code, reason = CLOSE_NORMAL, ""
+    try:
+        while True:
+            try:
+                await asyncio.wait_for(ready.wait(), max(0.01, timeout - (time.monotonic() - channel.last)))
+            except asyncio.TimeoutError:
+                refused = channel.idle(time.monotonic(), timeout)
+                if refused is not None:
+                    code, reason = refused
+                    break
+                continue
+            ready.clear()
+            messages, batch[:] = batch[:], []
+            frames, close = channel.receive(messages)
+            for binary, payload in frames:
+                await ws.send_bytes(payload) if binary else await ws.send_text(payload.decode())
+            if close is not None:
+                code, reason = close
+                break
+            if gone:
+                return
+    except WebSocketDisconnect:  # gone while we answered
+        return
+    except Exception:  # never a traceback to the client
+        log.exception("session failed")
+        code, reason = CLOSE_INTERNAL, "internal error; the server log has the details"
+    finally:
+        channel.release()
+        reader.cancel()
+    try:
+        await ws.close(code, reason)
+    except Exception:  # already gone
+        pass

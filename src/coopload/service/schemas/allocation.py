@@ -1,0 +1,571 @@
+"""Request and response schema: one for the Python API, the CLI and HTTP.
+
+Units are SI (m, N, N*m, rad, s). Unless a field says otherwise, vectors are in
+world axes. A wrench is {"force": [fx, fy, fz], "torque": [tx, ty, tz]}, the
+torque taken about the wrench's own point of application.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo,
+                      ValidatorFunctionWrapHandler, WithJsonSchema, field_validator, model_validator)
+from pydantic_core import PydanticCustomError, ValidationError
+
+from coopload.robots.library import NAME_PATTERN, bundled, pinocchio_model
+from coopload.core.solvers import DEFAULT_SOLVER, SOLVER_NAMES
+
+#: Most arms in one request: cooperative manipulation uses 2 to 4 arms; 8 leaves room for a
+#: multi-robot cell while keeping a request's work (and the schema's size) bounded.
+MAX_ARMS = 8
+#: Most joints per arm: a 7-DOF arm plus a few extra axes (a linear rail, a torso, a tool
+#: joint). Small, so the schema can spell out "every row of the Jacobian has n entries".
+MAX_JOINTS = 12
+#: Largest magnitude accepted for any number (SI units). Far past any physical
+#: cooperative-manipulation value, and small enough that every product the
+#: allocator forms stays finite, so a request can never overflow to inf/NaN.
+MAX_ABS = 1e6
+#: Largest |coordinate| of a position [m] (grasp vectors, object and base positions, tool offsets):
+#: a work cell, not a planet. With share weights in [MIN_SHARE, MAX_SHARE] this bounds the
+#: condition number of G W G^T, so every request the schema accepts has a well-defined G^W.
+MAX_POSITION = 10.0
+MIN_SHARE, MAX_SHARE = 1e-3, 1e3
+#: Limits (torque and internal bounds) lie in [MIN_LIMIT, MAX_LIMIT].
+MIN_LIMIT, MAX_LIMIT = 1e-6, 1e9
+#: Time limits a request may ask for [ms]: from 1 us (below any solve: a request that must time
+#: out) to MAX_TIME_LIMIT_MS.
+MIN_TIME_LIMIT_MS = 1e-3
+#: Longest time limit a request may ask for [ms]. An allocation takes microseconds to a few
+#: milliseconds; 1 s is far above that and well under the worker watchdog (10 s), so no
+#: request can hold a worker long enough to stall the service.
+MAX_TIME_LIMIT_MS = 1000.0
+#: Joints of each bundled robot (the length of its q, dq and torque_limit). Registered robots are
+#: checked when a request is resolved (coopload/service/allocate.py).
+ROBOT_JOINTS = {name: int(pinocchio_model(d).nv) for name, d in bundled().items()}
+#: Position limits [rad or m] of each bundled robot's joints (lower, upper), for the schema's q:
+#: the service refuses q past them (allocator.robot.ArmKinematics.joints_past_limits).
+ROBOT_POSITION_LIMITS = {name: [(float(lo), float(hi)) for lo, hi in zip(pinocchio_model(d).lowerPositionLimit,
+                                                                           pinocchio_model(d).upperPositionLimit)]
+                         for name, d in bundled().items()}
+#: Heaviest tool an arm may carry [kg].
+MAX_TOOL_MASS = 1000.0
+#: Farthest a robot-model arm's grasp point may lie from the object's COM before a warning [m]: half
+#: the length of a large hand-carried object (the paper's rod: 0.25 m).
+DEFAULT_GRASP_DISTANCE = 0.5
+
+Finite = Annotated[float, Field(ge=-MAX_ABS, le=MAX_ABS, allow_inf_nan=False)]
+ShareWeight = Annotated[float, Field(ge=MIN_SHARE, le=MAX_SHARE, allow_inf_nan=False)]
+Limit = Annotated[float, Field(ge=MIN_LIMIT, le=MAX_LIMIT, allow_inf_nan=False)]
+Unit = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Coordinate = Annotated[float, Field(ge=-MAX_POSITION, le=MAX_POSITION, allow_inf_nan=False)]
+Position = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+#: Results are finite but not bounded (a wrench of the solution may exceed MAX_ABS).
+Real = Annotated[float, Field(allow_inf_nan=False)]
+RealVec3 = Annotated[list[Real], Field(min_length=3, max_length=3)]
+Joints = Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)]
+#: max_grasp_distance [m]: positive, at most the largest distance two positions can have.
+GraspDistance = Annotated[float, Field(gt=0, le=4 * MAX_POSITION, allow_inf_nan=False)]
+JointLimits = Annotated[list[Limit | None], Field(min_length=1, max_length=MAX_JOINTS)]
+
+
+#: A quaternion whose norm differs from 1 by more than this is normalised with a warning (a typo,
+#: or a rotation vector or Euler angles given as a quaternion).
+QUATERNION_NORM_TOL = 1e-3
+
+
+class UnitQuaternion(list):
+    """A normalised quaternion (w, x, y, z) that keeps the norm it was given with (``given_norm``)."""
+
+    __slots__ = ("given_norm",)
+
+
+def _nonzero_quaternion(v: list[float]) -> UnitQuaternion:
+    # Scale by the largest component first, so any non-zero finite quaternion normalises
+    # (the schema says exactly this: not all four components zero).
+    big = max(abs(c) for c in v)
+    if big == 0:
+        raise PydanticCustomError("quaternion", "quaternion must be non-zero (w, x, y, z)")
+    u = [c / big for c in v]
+    norm = math.sqrt(sum(c * c for c in u))
+    out = UnitQuaternion(c / norm for c in u)
+    out.given_norm = norm * big
+    return out
+
+
+def quaternion_warning(field: str, q) -> str | None:
+    """A warning when the quaternion at ``field`` was not of unit norm as given; None otherwise."""
+    n = getattr(q, "given_norm", 1.0)
+    if -QUATERNION_NORM_TOL <= n - 1.0 <= QUATERNION_NORM_TOL:
+        return None
+    return (f"{field}: quaternion of norm {n:.6g}, normalised before use; a rotation's quaternion has norm 1 "
+            "(w, x, y, z): check that it is not a rotation vector, Euler angles or a scaled copy")
+
+
+#: A quaternion with at least one non-zero component (schema: "contains a number other than 0").
+Quat = Annotated[list[Finite], Field(min_length=4, max_length=4, json_schema_extra={"contains": {"not": {"const": 0}}}),
+                 AfterValidator(_nonzero_quaternion)]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Wrench(Strict):
+    """A wrench: force [N] and torque [N*m], in the frame stated by its field."""
+
+    force: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0], description="Force [N], (x, y, z).")
+    torque: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                         description="Torque [N*m], (x, y, z), about the wrench's point of application.")
+
+
+class ResultWrench(Strict):
+    """A wrench in a result: force [N] and torque [N*m], in the frame stated by its field."""
+
+    force: RealVec3 = Field(description="Force [N], (x, y, z).")
+    torque: RealVec3 = Field(description="Torque [N*m], (x, y, z), about the wrench's point of application.")
+
+
+class Pose(Strict):
+    """A rigid transform: position [m] and orientation quaternion (w, x, y, z)."""
+
+    position: Position = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                               description=f"Translation [m], each coordinate within +-{MAX_POSITION:g}.")
+    orientation: Quat = Field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0],
+                              description="Rotation as a quaternion (w, x, y, z), any non-zero scale; "
+                              "normalised before use.")
+
+
+class Tool(Pose):
+    """The grasp frame relative to the flange, and the tool's mass, so that the bias holds its weight."""
+
+    mass: Annotated[float, Field(ge=0, le=MAX_TOOL_MASS, allow_inf_nan=False)] = Field(
+        0.0, description=f"Tool mass [kg], 0 to {MAX_TOOL_MASS:g}; its weight joins the bias b.")
+    com: Position = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                          description="Tool centre of mass [m], in the tool (grasp) frame.")
+
+
+class Share(Strict):
+    """Load-share weights of one arm: W = blockdiag(mass I3, inertia I3)."""
+
+    mass: ShareWeight = Field(1.0, description=f"Force share weight m_i ({MIN_SHARE:g} to {MAX_SHARE:g}, "
+                              "dimensionless).")
+    inertia: ShareWeight = Field(1.0, description=f"Torque share weight j_i ({MIN_SHARE:g} to {MAX_SHARE:g}, "
+                                 "dimensionless).")
+
+
+class LimitVector(Strict):
+    """Per-component bounds on the internal wrench, object axes; null = no bound."""
+
+    force: Annotated[list[Limit | None], Field(min_length=3, max_length=3)] | Limit | None = Field(
+        None, description="|internal force| bound per object axis [N]: 3 numbers (null = none) or one for all.")
+    torque: Annotated[list[Limit | None], Field(min_length=3, max_length=3)] | Limit | None = Field(
+        None, description="|internal torque| bound per object axis [N*m]: 3 numbers (null = none) or one for all.")
+
+
+#: Largest friction coefficient a contact may declare (rubber on rubber is ~1-2).
+MAX_MU = 10.0
+_UNIT_TOL = 1e-6  # unit length and perpendicularity of a contact's axes
+
+
+class Contact(Strict):
+    """A flat rectangular pad pressed against the object (issue 12); object axes.
+
+    The contact frame is (tangent, normal x tangent, normal); the grasp point is the
+    pad's centre. The pad's wrench on the object must stay in its friction /
+    centre-of-pressure cone (coopload/core/contact.py, 17 rows 'armN.contact.<row>').
+    """
+
+    normal: Vec3 = Field(description="Unit vector from the pad into the object, object axes.")
+    tangent: Vec3 = Field(description="Unit vector perpendicular to normal, object axes: the contact "
+                          "frame's x (y = normal x tangent).")
+    mu: Annotated[float, Field(gt=0, le=MAX_MU, allow_inf_nan=False)] = Field(
+        description=f"Friction coefficient (> 0, at most {MAX_MU:g}).")
+    half_size: Annotated[list[Annotated[float, Field(gt=0, le=MAX_POSITION, allow_inf_nan=False)]],
+                         Field(min_length=2, max_length=2)] = Field(
+        description="[X, Y]: the pad's half extents along the contact frame's x and y [m].")
+    min_normal_force: Annotated[float, Field(ge=0, le=MAX_ABS, allow_inf_nan=False)] = Field(
+        0.0, description="Least normal force the pad must keep [N].")
+
+    @field_validator("normal", "tangent")
+    @classmethod
+    def _unit(cls, v, info: ValidationInfo):
+        n = math.sqrt(sum(c * c for c in v))
+        if abs(n - 1.0) > _UNIT_TOL:
+            raise ValueError(f"length {n:.6g}; a unit vector expected")
+        if info.field_name == "tangent" and "normal" in info.data:
+            dot = sum(a * b for a, b in zip(v, info.data["normal"]))
+            if abs(dot) > _UNIT_TOL:
+                raise ValueError(f"not perpendicular to the normal (dot product {dot:.3g})")
+        return v
+
+
+class _Arm(Strict):
+    name: str | None = Field(None, min_length=1, max_length=64,
+                             description="Arm name used in results and limit names; default arm1, arm2, ... "
+                             "(1-based position). A name that repeats an earlier arm's is reported as "
+                             "'<name>#<position>', so results and limit names stay unambiguous.")
+    disturbance: Wrench | None = Field(None, description="F_i^ext: the collision's equivalent wrench at this "
+                                       "arm's grasp point, world axes [N, N*m].")
+    compensates: bool | None = Field(None, description="May this arm carry compensation? Default: false if "
+                                     "the arm is disturbed (non-zero disturbance), true otherwise.")
+    share: Share = Field(default_factory=Share, description="Load-share weights (default 1, 1: G^+).")
+    internal_limit: LimitVector | None = Field(
+        None, description="Bound on this arm's internal wrench, object axes; overrides the request's "
+        "internal_limit for this arm (default: the request's).")
+    contact: Contact | None = Field(None, description="A pad holding the object by friction (its cone rows "
+                                    "join the limits, and a rest grip squeezes the object); null: rigid.")
+
+
+_GRASP = Field(description=f"r_i: object COM to grasp point [m], world axes, each coordinate within "
+               f"+-{MAX_POSITION:g}.")
+
+
+class GraspArm(_Arm):
+    """An arm known only by its grasp point: no joint model, so no torques and no torque limits."""
+
+    grasp: Position = _GRASP
+
+    @model_validator(mode="before")
+    @classmethod
+    def _explain(cls, data):
+        if isinstance(data, dict):
+            if "torque_limit" in data:
+                raise ValueError("'torque_limit' needs a joint model ('jacobian' + 'bias', or 'robot' + 'q')")
+            if "grasp" not in data:
+                raise ValueError("'grasp' is required (or give a robot model with 'robot' and 'q')")
+        return data
+
+
+def _jacobian_widths(schema: dict) -> None:
+    # One branch per joint count n: every Jacobian row, the bias and the torque limits have n entries.
+    # (Inside allOf, so client generators read the model as one object, not a union.)
+    schema["allOf"] = [{"anyOf": [{"properties": {
+        "jacobian": {"items": {"minItems": n, "maxItems": n}},
+        "bias": {"minItems": n, "maxItems": n},
+        "torque_limit": {"anyOf": [{"type": "array", "minItems": n, "maxItems": n}, {"type": "null"}]}}}
+        for n in range(1, MAX_JOINTS + 1)]}]
+
+
+class JacobianArm(_Arm):
+    """An arm with an explicit joint model: tau = J^T F + b, with J 6 x n and b of n entries."""
+
+    model_config = ConfigDict(json_schema_extra=_jacobian_widths)
+
+    grasp: Position = _GRASP
+    jacobian: Annotated[list[Joints], Field(min_length=6, max_length=6)] = Field(
+        description=f"J_i, 6 x n (n = 1 to {MAX_JOINTS}, the same in every row): grasp-point Jacobian, "
+        "world-aligned axes (rows vx vy vz wx wy wz).")
+    bias: Joints = Field(description="b_i, n entries: gravity + Coriolis joint torques [N*m], so tau = J^T F + b.")
+    torque_limit: JointLimits | None = Field(None, description="|tau_j| bound per joint [N*m], n entries "
+                                             "(null = none).")
+
+    @field_validator("jacobian")
+    @classmethod
+    def _rectangular(cls, v):
+        n = len(v[0])
+        if any(len(row) != n for row in v):
+            raise ValueError(f"'jacobian' rows differ in length ({[len(r) for r in v]}); all 6 must have "
+                             f"n = {n} entries")
+        return v
+
+    @field_validator("bias", "torque_limit")
+    @classmethod
+    def _width(cls, v, info: ValidationInfo):
+        jac = info.data.get("jacobian")
+        if v is not None and jac is not None and len(v) != len(jac[0]):
+            raise ValueError(f"'{info.field_name}' has {len(v)} entries; the jacobian has n = {len(jac[0])} "
+                             "columns")
+        return v
+
+
+def _robot_joints(schema: dict) -> None:
+    # One branch per bundled robot: q, dq and torque_limit have that robot's joint count. Registered
+    # robots are not in the static document (it lists the bundled names); they are accepted by name.
+    branches = []
+    for name, n in ROBOT_JOINTS.items():
+        sized = {"minItems": n, "maxItems": n}
+        within = {**sized, "prefixItems": [{"minimum": lo, "maximum": hi} for lo, hi in ROBOT_POSITION_LIMITS[name]]}
+        branches.append({"properties": {"robot": {"const": name}, "q": within, "dq": sized,
+                                        "torque_limit": {"anyOf": [{"type": "array", **sized}, {"type": "null"}]}}})
+    schema["allOf"] = [{"anyOf": branches}]
+
+
+class RobotArm(_Arm):
+    """An arm given by a robot model, bundled or registered (GET /v1/robots): Pinocchio supplies J, b,
+    the torque ratings and the grasp point (forward kinematics, so the request needs object_position)."""
+
+    model_config = ConfigDict(json_schema_extra=_robot_joints)
+
+    robot: Annotated[str, Field(pattern=NAME_PATTERN),
+                     WithJsonSchema({"type": "string", "enum": list(ROBOT_JOINTS)})] = Field(
+        description="Robot name (GET /v1/robots): a bundled one (listed here) or one registered with POST "
+        "/v1/robots (accepted by name; checked when the request is resolved).")
+    q: Joints = Field(description="Joint positions [rad, or m for a prismatic joint], one per joint of the "
+                      "robot, each within its position limits (GET /v1/robots; a continuous joint has none): "
+                      "422 otherwise, naming the arm, the joint and its limits.")
+    dq: Joints | None = Field(None, description="Joint velocities [rad/s], one per joint; default zero.")
+    torque_limit: JointLimits | None = Field(None, description="|tau_j| bound per joint [N*m], one per joint "
+                                             "(null = none); default: the robot's ratings.")
+    base: Pose | None = Field(None, description="Robot base pose in the world; default identity.")
+    tool: Tool | None = Field(None, description="Grasp frame relative to the flange (default identity), and "
+                              "the tool's mass and centre of mass (default none).")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _explain(cls, data):
+        if isinstance(data, dict):
+            explicit = [f for f in ("jacobian", "bias") if f in data]
+            if explicit:
+                robot_fields = [f for f in ("robot", "q", "dq", "base", "tool") if f in data]
+                raise ValueError(f"give either the robot-model fields ({', '.join(robot_fields)}) or an "
+                                 f"explicit model ({', '.join(explicit)}), not both")
+            if "grasp" in data:
+                raise ValueError("'grasp' comes from forward kinematics for a robot-model arm; omit it")
+        return data
+
+    @field_validator("q", "dq", "torque_limit")
+    @classmethod
+    def _joint_count(cls, v, info: ValidationInfo):
+        robot = info.data.get("robot")
+        if v is not None and robot in ROBOT_JOINTS and len(v) != ROBOT_JOINTS[robot]:
+            n = ROBOT_JOINTS[robot]
+            raise ValueError(f"{robot} has {n} joints; '{info.field_name}' needs {n} entries (got {len(v)})")
+        return v
+
+
+_ROBOT_KEYS = ("robot", "q", "dq", "base", "tool")
+_EXPLICIT_KEYS = ("jacobian", "bias")
+
+
+def _arm_kind(v) -> str | None:
+    if isinstance(v, _Arm):
+        return type(v).__name__
+    if not isinstance(v, dict):
+        return None
+    if any(k in v for k in _ROBOT_KEYS):
+        return "RobotArm"
+    return "JacobianArm" if any(k in v for k in _EXPLICIT_KEYS) else "GraspArm"
+
+
+#: One arm: robot model + q, explicit Jacobian + bias, or grasp-only (told apart by their fields;
+#: listed most specific first, the order in which generated clients try them).
+ArmRequest = Annotated[
+    Annotated[RobotArm, Tag("RobotArm")] | Annotated[JacobianArm, Tag("JacobianArm")]
+    | Annotated[GraspArm, Tag("GraspArm")],
+    Discriminator(_arm_kind, custom_error_type="arm", custom_error_message=(
+        "an arm is an object: grasp-only {grasp}, explicit model {grasp, jacobian, bias} or robot model "
+        "{robot, q}"))]
+#: Names of the arm kinds, as they appear (and are dropped) in validation error paths.
+ARM_KINDS = ("RobotArm", "JacobianArm", "GraspArm")
+
+SolverName = Literal[tuple(SOLVER_NAMES)]
+
+
+def _request_rules(schema: dict) -> None:
+    # The cross-field rules, in JSON Schema, so that every body the schema accepts is served.
+    schema["allOf"] = [
+        {"if": {"properties": {"alpha": {"type": "array"}}, "required": ["alpha"]},
+         "then": {"properties": {"alpha_mode": {"const": "per_axis"}}, "required": ["alpha_mode"]}},
+        {"if": {"properties": {"arms": {"contains": {"required": ["robot"]}}}, "required": ["arms"]},
+         "then": {"properties": {"object_position": {"type": "array"}}, "required": ["object_position"]}},
+    ]
+
+
+class AllocationRequest(Strict):
+    """Allocate a desired object wrench to K arms, compensating disturbances."""
+
+    model_config = ConfigDict(json_schema_extra=_request_rules)
+
+    method: Literal["qp", "analytic"] = Field("qp", description="'qp': largest alpha within the limits; "
+                                              "'analytic': the paper's F = G^W F_o^d + alpha N.")
+    solver: SolverName = Field(DEFAULT_SOLVER, description="QP backend (GET /v1/solvers).")
+    desired_wrench: Wrench = Field(default_factory=Wrench, description="F_o^d at the object COM, world axes.")
+    object_orientation: Quat = Field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0],
+                                     description="Object orientation in the world, quaternion (w, x, y, z), "
+                                     "any non-zero scale; normalised before use.")
+    object_position: Position | None = Field(None, description="Object COM in the world [m]; required when an "
+                                             "arm gives a robot model (its grasp follows from forward "
+                                             "kinematics).")
+    max_grasp_distance: GraspDistance = Field(
+        DEFAULT_GRASP_DISTANCE, description="A robot-model arm whose grasp point (forward kinematics) is "
+        "farther than this from object_position [m] gets a warning naming the arm and the distance: the "
+        "grasp should lie on the object (check the arm's base, tool and q, and object_position). Default "
+        f"{DEFAULT_GRASP_DISTANCE:g} m; raise it for a larger object.")
+    alpha: Unit | Annotated[list[Unit], Field(min_length=6, max_length=6)] | None = Field(
+        None, description="Compensation factor in [0, 1]; a list of 6 (one per object axis) only in "
+        "alpha_mode 'per_axis', where one number applies to all 6. null: 1 for 'analytic', optimised for "
+        "'qp'; a value fixes it for both.")
+    alpha_mode: Literal["scalar", "per_axis"] = Field("scalar", description="One alpha, or one per object "
+                                                      "axis (force x y z, torque x y z).")
+    internal_limit: LimitVector | None = Field(None, description="Bound on each arm's internal wrench, "
+                                               "object axes (QP constraint; reported for analytic); an arm's "
+                                               "own internal_limit overrides it.")
+    time_limit_ms: Annotated[float, Field(ge=MIN_TIME_LIMIT_MS, le=MAX_TIME_LIMIT_MS, allow_inf_nan=False)] | None = Field(
+        None, description=f"Time limit for this allocation [ms], {MIN_TIME_LIMIT_MS:g} to {MAX_TIME_LIMIT_MS:g}, solver stages "
+        "included (QP only). Backends with a native limit (osqp, clarabel, casadi) stop at it; for every "
+        "backend the allocator's time is checked after the solve. If it was exceeded the status is 'timeout' "
+        "and the wrenches are the fallback (nominal share, alpha = 0 or the fixed alpha).")
+    arms: Annotated[list[ArmRequest], Field(min_length=1, max_length=MAX_ARMS)] = Field(
+        description=f"The arms holding the object (1 to {MAX_ARMS}): each grasp-only, with an explicit "
+        "joint model, or a bundled robot model.")
+
+    @field_validator("solver", mode="wrap")
+    @classmethod
+    def _known_solver(cls, v, handler: ValidatorFunctionWrapHandler):
+        try:
+            return handler(v)
+        except ValidationError:
+            raise ValueError(f"unknown solver {v!r}; available: {', '.join(SOLVER_NAMES)}") from None
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if isinstance(self.alpha, list) and self.alpha_mode != "per_axis":
+            raise ValueError("alpha is a list of 6 only in alpha_mode 'per_axis'")
+        if any(isinstance(a, RobotArm) for a in self.arms) and self.object_position is None:
+            raise ValueError("'object_position' is required when an arm gives a robot model")
+        return self
+
+
+class LimitExcess(Strict):
+    """One limit that is exceeded (or must give way), with its bound and the excess."""
+
+    name: str = Field(description="Limit name, e.g. 'arm2.torque[3]' or 'arm1.internal.force[0]' "
+                      "(0-based joint or object-axis index).")
+    limit: float = Field(description="The bound [N*m for torques, N or N*m for internal wrenches].")
+    value: float | None = Field(None, description="The value at the returned solution, same unit.")
+    excess: float = Field(description="How far |value| is past the limit, same unit (>= 0).")
+
+
+class ContactResult(Strict):
+    """A contact arm's pad: its wrench on the object and how far inside its cone it is."""
+
+    wrench: ResultWrench = Field(description="w_c = blockdiag(Rc^T, Rc^T)(F_i + F_i^ext): the pad's wrench on "
+                                 "the object at its centre, contact axes (tangent, normal x tangent, normal) "
+                                 "[N, N*m]; force[2] is the normal force.")
+    margin: float = Field(description="Smallest slack over the cone's rows, in that row's unit (N for "
+                          "min_normal and friction rows, N*m for cop and yaw rows); < 0: outside the cone.")
+    margin_row: str = Field(description="That row's name, e.g. 'arm1.contact.friction_x+'.")
+
+
+class ArmResult(Strict):
+    """One arm's share of the allocation: its wrench, torques and internal wrench."""
+
+    name: str = Field(description="Arm name.")
+    grasp: RealVec3 = Field(description="r_i used: COM to grasp point [m], world axes.")
+    wrench: ResultWrench = Field(description="F_i: wrench the end effector applies to the object at the grasp "
+                           "point, world axes.")
+    analytic_wrench: ResultWrench = Field(description="F_a,i(alpha): the paper's analytic wrench at the same alpha.")
+    torque: list[float] | None = Field(description="tau_i = J_i^T F_i + b_i [N*m]; null without a joint model.")
+    internal_wrench: ResultWrench = Field(description="This arm's block of (I - G^W G)(F + F^ext), object axes.")
+    grip: ResultWrench | None = Field(None, description="This arm's part of the rest grip F_grip (included in "
+                                      "wrench and analytic_wrench), world axes; null without contact arms.")
+    contact: ContactResult | None = Field(None, description="Contact arms: the pad's wrench and its margin "
+                                          "to the cone; null for a rigid arm.")
+
+
+class AllocationResponse(Strict):
+    """The allocation: status, alpha, per-arm wrenches and torques, the object wrench and the limits."""
+
+    status: Literal["optimal", "limit_violated", "infeasible", "solver_failed", "timeout"] = Field(
+        description="'optimal': within every limit; 'limit_violated' (method 'analytic'): the paper's "
+        "wrenches break the limits listed in violations (do not command them as they are); 'infeasible': "
+        "no alpha >= 0 meets the limits (see conflicts); 'solver_failed' or 'timeout': the backend gave no "
+        "acceptable answer.")
+    method: Literal["qp", "analytic"] = Field(description="'qp' or 'analytic'.")
+    solver: SolverName | None = Field(description="Backend used (null for analytic).")
+    alpha: float | list[float] | None = Field(
+        description="Compensation factor (6 per object axis in per_axis mode), in [0, 1]. 'optimal': the "
+        "alpha of the returned wrenches (the largest the limits allow for 'qp', the request's for "
+        "'analytic' or a fixed alpha; 'limit_violated' too). 'timeout' and 'solver_failed': the "
+        "fallback's (0, or the fixed alpha). 'infeasible': null, as no alpha >= 0 meets the limits.")
+    arms: list[ArmResult] = Field(description="Per-arm results, in request order.")
+    object_wrench: ResultWrench = Field(description="G (F + F^ext): net wrench on the object at the COM, world axes.")
+    residual: ResultWrench = Field(description="object_wrench - desired_wrench, world axes.")
+    active_limits: list[str] = Field(description="Limits at their bound (optimal), or in conflict (infeasible).")
+    conflicts: list[LimitExcess] = Field(default_factory=list, description="Infeasible: limits that must "
+                                         "give way, and by how much, in the least-violation (L1) sense.")
+    violations: list[LimitExcess] = Field(default_factory=list, description="Limits the returned wrenches "
+                                          "exceed (possible for 'analytic').")
+    max_limit_ratio: float = Field(description="max |value| / limit over all limits (<= 1 means within).")
+    solve_time_us: float = Field(description="Allocator time for this request [us], Python API side.")
+    iterations: int = Field(description="Solver iterations (both stages).")
+    accuracy: Literal["exact", "approximate"] | None = Field(
+        None, description="'exact': every stage's answer passed its KKT certificate (alpha and the wrenches "
+        "are the optimum of the problem as posed, to about 1e-9 relative); 'approximate': one could not be "
+        "certified nor solved exactly, so they are as accurate as the backend (see GET /v1/solvers). null "
+        "unless status is 'optimal'.")
+    frame: str = Field("world", description="Axes of wrenches and grasps ('world'); internal wrenches are "
+                       "in object axes.")
+    warnings: list[str] = Field(default_factory=list, description="Things the caller should know about "
+                                "this answer (e.g. a disturbance that no arm may compensate); empty if none.")
+
+
+# -- comparison of the analytic allocation with the QP (POST /v1/compare) ------------------
+
+
+class Norms(Strict):
+    """Euclidean norms of a wrench's two parts."""
+
+    force: float = Field(description="|force| [N].")
+    torque: float = Field(description="|torque| [N*m].")
+
+
+class AlphaPair(Strict):
+    """alpha of each method (6 per object axis in per_axis mode, dimensionless, in [0, 1])."""
+
+    analytic: float | list[float] | None = Field(description="alpha of the analytic allocation (the "
+                                                 "request's, default 1).")
+    qp: float | list[float] | None = Field(description="alpha of the QP (the largest the limits allow, or the "
+                                           "request's when it fixes alpha; null when infeasible).")
+
+
+class WrenchPair(Strict):
+    """One wrench per method, world axes, at the object COM."""
+
+    analytic: ResultWrench = Field(description="Analytic allocation's value [N, N*m], world axes, at the COM.")
+    qp: ResultWrench = Field(description="QP's value [N, N*m], world axes, at the COM.")
+
+
+class NormsPair(Strict):
+    """Norms of one wrench per method."""
+
+    analytic: Norms = Field(description="Analytic allocation [N, N*m].")
+    qp: Norms = Field(description="QP [N, N*m].")
+
+
+class ArmDifference(Strict):
+    """How the QP's wrench for one arm differs from the analytic one."""
+
+    name: str = Field(description="Arm name.")
+    wrench: ResultWrench = Field(description="F_i(QP) - F_i(analytic): at the grasp point, world axes [N, N*m].")
+    norms: Norms = Field(description="Norms of that difference [N, N*m].")
+
+
+class Comparison(Strict):
+    """The differences between the analytic allocation and the QP on one request."""
+
+    analytic_violations: list[LimitExcess] = Field(
+        description="Limits the analytic allocation violates, with its value and the excess over the limit "
+        "(N*m for torques; N or N*m, object axes, for internal wrenches). Empty when it is within all.")
+    analytic_max_limit_ratio: float = Field(description="max |value| / limit of the analytic allocation "
+                                            "(> 1: it violates a limit; dimensionless).")
+    qp_max_limit_ratio: float = Field(description="max |value| / limit of the QP (<= 1 when optimal).")
+    alpha: AlphaPair = Field(description="alpha used by each method.")
+    wrench_difference: list[ArmDifference] = Field(description="Per arm, QP minus analytic, in request order.")
+    residual: WrenchPair = Field(description="Residual disturbance on the object for each method: "
+                                 "G (F + F^ext) - F_o^d at the COM, world axes [N, N*m]; zero when the "
+                                 "disturbance is fully compensated.")
+    residual_norm: NormsPair = Field(description="Norms of those residuals [N, N*m].")
+
+
+class CompareResponse(Strict):
+    """The analytic allocation (alpha from the request, default 1) and the QP on the same request."""
+
+    analytic: AllocationResponse = Field(description="The request solved with method 'analytic'.")
+    qp: AllocationResponse = Field(description="The request solved with method 'qp' (alpha optimised "
+                                   "unless the request fixes it).")
+    differences: Comparison = Field(description="What the QP changes, and which limits the analytic "
+                                    "allocation breaks.")

@@ -1,0 +1,13 @@
+"""MuJoCo validation of coopload: two iiwa14 arms holding a rod (the paper's experiment).
+
+coopload/sim/ imports coopload/core/; coopload/core/ never imports sim/. Modules:
+
+* scene.py: the MjSpec-composed scene, the Pinocchio arm models, IK, grasp welds;
+* controller.py: object computed-torque control, ``Allocator.allocate`` every tick, low-level torques;
+  its per-tick arithmetic compiled in _controller.c (built at install; numpy when not built);
+* observer.py: the momentum observer (eqs. 3-4);
+* weld.py: the internal wrench measured from MuJoCo's grasp-weld forces;
+* scenarios.py: paper, link, limits, fragile and the 1 kHz loop;
+* metrics.py, plots.py, render.py, video.py, experiment.py: outputs; cli.py: ``coopload simulate``;
+* bench.py: ``measure_real_time_factor`` for benchmarks/sim_speed.py.
+"""

@@ -1,0 +1,294 @@
+"""The simulation loop with the observer and the allocation in a streaming ``Session``: in process
+(``allocator.session.Session``) or on a server (WebSocket /v1/sessions, ``coopload.client``).
+
+``coopload simulate link --service URL`` (or ``--local-service``: ``coopload serve`` on a free
+loopback port) runs the scenario's MuJoCo loop here (``sim.scenarios.Simulation.execute``, the
+same loop as every run; ``Scenario.simulation`` of an observed scenario is a ``SessionSimulation``), and
+each tick:
+
+- the controller computes F_o^d and every arm's null-space posture term (``Controller.compute6``);
+- the tick goes to the session: per arm q, dq, the torque the motors applied over the last step
+  (``qfrc_actuator``) and the wrist wrench, F_wrist = -(J^T)^+ qfrc_constraint (the weld's force
+  on the arm, as a wrist F/T sensor reads it); the object's pose and F_o^d;
+- the session's observers detect and isolate the collision, its allocation gives each arm's
+  torque J^T F + b, and the loop commands that plus the arm's null-space term.
+
+The in-process run (plain ``coopload simulate link``, ``--session``, or ``step=None`` here) does
+the same with an ``allocator.session.Session`` object, so the two runs' metrics agree (JSON carries
+every float exactly): ``compare_metrics``. The session compensates only while an arm is detected as
+hit: some |tau_coll,j| above THRESHOLD (scaled by the scenario's ``push_scale``), until all are below
+RELEASE times it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from contextlib import contextmanager
+
+import mujoco
+import numpy as np
+
+from coopload.sim.scenarios import Scenario, Simulation
+
+# [N*m] detection threshold per joint for push_scale 1: the link push reaches ~3.3 N*m on the iiwa14,
+# the residual before it stays below 0.02 N*m (tests/test_sim_observer.py)
+THRESHOLD = 0.5
+RELEASE = 0.5  # a detection ends when every |tau_coll,j| < RELEASE * threshold
+
+
+def session_spec(sim: Simulation, threshold: float | None = None, release: float = RELEASE,
+                 encoding: str = "json", solver: str = "daqp") -> dict:
+    """The SessionOpen of a run: the scene's robots on their bases, the run's method and limits
+    (``threshold`` [N*m], None: THRESHOLD times the scenario's push_scale)."""
+    sc, run = sim.scenario, sim.run
+    if threshold is None:
+        threshold = THRESHOLD * sc.push_scale
+    arms = []
+    for a in sim.scene.arms:
+        arms.append({"name": a.name, "robot": a.robot,
+                     "base": {"position": np.asarray(a.base, dtype=float).tolist(), "orientation": [1, 0, 0, 0]},
+                     "torque_limit": np.asarray(a.torque_limit, dtype=float).tolist()})
+    spec = {"type": "open", "encoding": encoding, "method": run.method, "solver": solver, "arms": arms,
+            "observer": {"gain": sc.observer_gain, "threshold": threshold, "release": release}}
+    if run.method == "analytic":
+        spec["alpha"] = run.alpha
+    if sc.internal_limit is not None:
+        spec["internal_limit"] = {k: [None if not math.isfinite(x) else float(x) for x in v]
+                                  for k, v in zip(("force", "torque"), sc.internal_limit)}
+    return spec
+
+
+class _Answer:
+    """What the loop reads of an allocation: torques, alpha, status, internal."""
+
+    __slots__ = ("torques", "alpha", "status", "internal")
+
+    def __init__(self, torques, alpha, status, internal):
+        self.torques, self.alpha, self.status, self.internal = torques, alpha, status, internal
+
+
+class SessionSimulation(Simulation):
+    """One run of a scenario with the observer and the allocation in a session.
+
+    step: ``callable(tick dict) -> TickResult``: ``Session.step`` or a client session's ``step``
+    (None: an in-process Session made here from ``session_spec``). ``sc.simulation(...)`` of an
+    observed scenario makes one of these with the defaults.
+    """
+
+    def __init__(self, scenario: Scenario, run, solver: str = "daqp", scene=None, compiled=None, *, step=None,
+                 threshold: float | None = None, release: float = RELEASE):
+        super().__init__(scenario, run, solver=solver, scene=scene, compiled=compiled)
+        self.spec = session_spec(self, threshold, release, solver=solver)
+        if step is None:
+            from coopload.streaming.session import Session
+            step = Session(self.spec).step
+        self.step = step
+        self._law = self.ctrl.compute6
+        self.ctrl.compute6 = self._compute
+        m = self.scene.model
+        self._dofs = [np.arange(a.dadr, a.dadr + len(a.torque_limit)) for a in self.scene.arms]
+        self._quat = np.zeros(4)
+        self.tau_ext, self.round_trip_us, self.compute_us, self.hits = [], [], [], []
+        self._k = 0
+        self._m = m
+
+    def _compute(self, t, qs, dqs, pos, rot, vel6, flanges, f_ext=None, tau_ext=None, q_all=None, dq_all=None,
+                 grasps_out=None):
+        d = self.scene.data
+        ctrl = self.ctrl
+        # the controller's law with no disturbance: F_o^d (= its object wrench, residual zero) and the
+        # null-space terms (in its biases beside C dq + g)
+        res0, err, _, grasps = self._law(t, qs, dqs, pos, rot, vel6, flanges, None, None, q_all, dq_all, grasps_out)
+        f_o = np.asarray(res0.object_wrench, dtype=float) - np.asarray(res0.residual, dtype=float)
+        mujoco.mju_mat2Quat(self._quat, np.ascontiguousarray(rot).reshape(9))
+        arms = []
+        for i, dofs in enumerate(self._dofs):
+            jac = ctrl._jacs[i]
+            wrist = -np.linalg.lstsq(jac.T, d.qfrc_constraint[dofs], rcond=None)[0]
+            arms.append({"q": np.asarray(qs[i], dtype=float).tolist(), "dq": np.asarray(dqs[i], dtype=float).tolist(),
+                         "tau": d.qfrc_actuator[dofs].tolist(),
+                         "wrist_wrench": {"force": wrist[:3].tolist(), "torque": wrist[3:].tolist()}})
+        tick = {"type": "tick", "seq": self._k, "t": float(t), "desired_wrench": {"force": f_o[:3].tolist(),
+                "torque": f_o[3:].tolist()}, "object_position": np.asarray(pos, dtype=float).tolist(),
+                "object_orientation": self._quat.tolist(), "arms": arms}
+        self._k += 1
+        t0 = time.perf_counter()
+        r = self.step(tick)
+        self.round_trip_us.append((time.perf_counter() - t0) * 1e6)
+        self.compute_us.append(r.compute_us)
+        self.tau_ext.append(r.arms[0].tau_ext)
+        self.hits.append([a.hit for a in r.arms])
+        torques = [a.torque + (ctrl._bias_views[i] - ctrl._nles[i]) for i, a in enumerate(r.arms)]
+        internal = np.array([a.internal_wrench for a in r.arms])
+        dist = np.array([a.disturbance for a in r.arms])
+        return _Answer(torques, r.alpha, r.status, internal), err, dist, grasps
+
+    def execute(self, duration=None, progress=None, render=None):
+        result = super().execute(duration, progress, render)
+        if result.tau_ext_true is not None:
+            result.tau_ext_est = np.array(self.tau_ext).reshape(len(result.t), -1)
+        return result
+
+
+@contextmanager
+def local_service(timeout: float = 60.0):
+    """``coopload serve`` on a free loopback port for the duration; yields its base URL."""
+    from coopload.http.local import serve
+
+    with serve(timeout=timeout) as port:
+        yield f"http://127.0.0.1:{port}"
+
+
+def _stats(us) -> dict:
+    us = np.asarray(us, dtype=float)
+    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)),
+            "max_us": float(us.max())} if len(us) else {}
+
+
+def run_sessions(sc: Scenario, service: str | None = None, solver: str = "daqp", token: str | None = None,
+                 threshold: float | None = None, release: float = RELEASE, encoding: str = "json") -> dict:
+    """Every run of ``sc`` through a session (on ``service``, or in process when None).
+    Returns {"results": [RunResult], "sims": [...], "session": {...}}."""
+    results, sims, info = [], [], {}
+    client = None
+    if service is not None:
+        from coopload.client.remote import Client
+        client = Client(service, token=token)
+    try:
+        for spec in sc.runs:
+            if client is None:
+                sim = SessionSimulation(sc, spec, solver, threshold=threshold, release=release)
+                results.append(sim.execute())
+            else:
+                sim = SessionSimulation(sc, spec, solver, step=lambda tick: None, threshold=threshold,
+                                        release=release)
+                with client.session(dict(sim.spec, encoding=encoding)) as s:
+                    sim.step = s.step
+                    results.append(sim.execute())
+            sims.append(sim)
+            hits = np.array(sim.hits)
+            info[spec.name] = {"round_trip": _stats(sim.round_trip_us), "server_compute": _stats(sim.compute_us),
+                               "ticks_hit": hits.sum(axis=0).tolist()}
+    finally:
+        if client is not None:
+            client.close()
+    return {"results": results, "sims": sims,
+            "session": {"where": service or "in process", "encoding": encoding if service else None,
+                        "threshold_Nm": sims[0].spec["observer"]["threshold"] if sims else threshold,
+                        "release": release, "runs": info}}
+
+
+#: Metrics that measure the machine, not the physics (left out of the comparison).
+_TIMING = {"wall_time_s", "real_time_factor", "render_in_loop_s"}
+
+
+def _numbers(m, path=""):
+    if isinstance(m, dict):
+        for k, v in m.items():
+            if k not in _TIMING:
+                yield from _numbers(v, f"{path}.{k}" if path else k)
+    elif isinstance(m, (list, tuple)):
+        for i, v in enumerate(m):
+            yield from _numbers(v, f"{path}.{i}")
+    elif isinstance(m, (int, float)) and not isinstance(m, bool):
+        yield path, float(m)
+
+
+def compare_metrics(a: dict, b: dict) -> dict:
+    """Largest relative difference |x - y| / max(|x|, |y|, 1e-12) over every number of two runs'
+    metrics (timings excluded), where it is, and how many numbers were compared."""
+    xa, xb = dict(_numbers(a)), dict(_numbers(b))
+    worst, where, n = 0.0, None, 0
+    for k, x in xa.items():
+        if k not in xb:
+            continue
+        y = xb[k]
+        n += 1
+        if math.isnan(x) and math.isnan(y):
+            continue
+        rel = abs(x - y) / max(abs(x), abs(y), 1e-12)
+        if rel > worst:
+            worst, where = rel, k
+    return {"max_relative_difference": worst, "at": where, "numbers_compared": n,
+            "missing": sorted(set(xa) ^ set(xb))}
+
+
+def run(name: str, out: str, service: str | None = None, local: bool = False, runs=None, duration=None,
+        solver: str = "daqp", compare: bool = True, token: str | None = None, threshold: float | None = None,
+        encoding: str = "json", robots=None) -> dict:
+    """``coopload simulate NAME --service URL | --local-service | --session``: metrics.json (the runs
+    through the session) and, with ``compare``, the in-process Session run and the difference."""
+    from coopload.sim import plots
+    from coopload.sim.experiment import configure
+    from coopload.sim.metrics import run_metrics
+
+    sc = configure(name, runs, duration, robots) if robots else configure(name, runs, duration)
+    os.makedirs(out, exist_ok=True)
+
+    def metrics_of(res):
+        lim = [np.asarray(a.torque_limit, dtype=float) for a in res["sims"][0].scene.arms]
+        return {r.spec.name: run_metrics(sc, r, lim) for r in res["results"]}
+
+    if local:
+        with local_service() as base:
+            remote = run_sessions(sc, base, solver, token, threshold, encoding=encoding)
+    elif service is not None:
+        remote = run_sessions(sc, service, solver, token, threshold, encoding=encoding)
+    else:
+        remote = None
+    local_run = run_sessions(sc, None, solver, None, threshold) if (compare or remote is None) else None
+    main = remote or local_run
+    metrics = {"scenario": sc.params(main["sims"][0].scene.cfg) | {"solver": solver,
+                                                                   "runs": [r.name for r in sc.runs]},
+               "session": main["session"], "runs": metrics_of(main)}
+    if remote is not None and local_run is not None:
+        in_process = metrics_of(local_run)
+        metrics["in_process"] = {"session": local_run["session"], "runs": in_process}
+        metrics["remote_vs_in_process"] = compare_metrics(metrics["runs"], in_process)
+    figs = {"errors": plots.errors(sc, main["results"], os.path.join(out, "errors.png"))}
+    if sc.push_at == "link4":
+        figs["observer"] = plots.observer(sc, main["results"], os.path.join(out, "observer.png"))
+    metrics["figures"] = {k: v for k, v in figs.items() if v is not None}
+    metrics["generated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    with open(os.path.join(out, "metrics.json"), "w") as fh:
+        json.dump(metrics, fh, indent=2, default=float)
+    return metrics
+
+
+def cli_run(name: str, out: str, runs, duration, solver: str, service: str | None, local: bool, robots=None) -> int:
+    """``coopload simulate`` with --service / --local-service / --session: prints, returns the exit status."""
+    import typer
+
+    from websockets.exceptions import WebSocketException
+
+    from coopload.streaming.session import SessionError
+    from coopload.client.remote import SessionClosed
+
+    from coopload.sim.experiment import ScenarioError
+    try:
+        metrics = run(name, out, service, local, runs, duration, solver, robots=robots)
+    except (ScenarioError, SessionError) as exc:
+        typer.echo(f"error: {getattr(exc, 'field', '(scenario)')}: {getattr(exc, 'message', exc)}"
+                   if isinstance(exc, SessionError) else f"error: {exc}", err=True)
+        return 2
+    except SessionClosed as exc:
+        typer.echo(f"error: --service: the server closed the session ({exc.code} {exc.reason})", err=True)
+        return 2
+    except (OSError, RuntimeError, WebSocketException) as exc:  # unreachable, not a coopload service, bad URL
+        typer.echo(f"error: --service: {service}: {exc}", err=True)
+        return 2
+    where = metrics["session"]["where"]
+    for rname, m in metrics["runs"].items():
+        e = m["max_abs_error"]
+        rt = metrics["session"]["runs"][rname]["round_trip"]
+        typer.echo(f"{rname:9s} max|err| z {e['z']:.3e} m  pitch {e['pitch']:.3e} rad  alpha {m['alpha']['mean']:.3f}"
+                   f"  session round trip p50 {rt['p50_us']:.0f} us ({where})")
+    if "remote_vs_in_process" in metrics:
+        c = metrics["remote_vs_in_process"]
+        typer.echo(f"remote vs in-process Session: max relative difference {c['max_relative_difference']:.3g} "
+                   f"over {c['numbers_compared']} metrics")
+    typer.echo(f"wrote {out}/metrics.json, " + ", ".join(f for v in metrics["figures"].values() for f in v["files"]))
+    return 0

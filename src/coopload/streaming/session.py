@@ -1,0 +1,621 @@
+"""Streaming control sessions, transport-free: the paper's detect -> isolate -> compensate
+pipeline, one tick at a time.
+
+A ``Session`` is opened with a structure (``SessionOpen``: the arms' robots, base and
+tool poses, limits and shares; the method, solver and alpha mode; the observer's
+settings) and then stepped with one ``SessionTick`` per control tick (joint
+positions, velocities and measured torques, the object's pose and the desired
+object wrench). Per arm and tick, in this order:
+
+1. the momentum observer (``allocator.observer``): r -> tau_ext, the total external
+   joint torque, with M ddq + C dq + g = tau + tau_ext and dt from the ticks' ``t``;
+2. the grasp load removed: tau_coll = r + J^T F_wrist, with the tick's measured
+   ``wrist_wrench`` (the wrench the arm applies to the object at its grasp point,
+   world axes) or, when none is given, the wrench commanded on the previous tick.
+   J^T F_wrist goes through r's own first-order filter: the observer is given the
+   object's torque on the arm, -J^T F_wrist, as a known external torque (in its
+   integral), so its residual is tau_coll itself. In steady state this is exactly
+   r + J^T F_wrist; in a transient it keeps a change of the grasp load (every new
+   command) from reading as a collision for the filter's time constant 1/K_I, and
+   a session starts at tau_coll = 0 even with a loaded grasp;
+3. detection with hysteresis: hit when some |tau_coll,j| > threshold_j, until every
+   |tau_coll,j| < release * threshold_j;
+4. isolation: while hit, F^ext = (J^T)^+ tau_coll, the undamped Moore-Penrose inverse
+   ((J J^T)^-1 J, or least squares where J J^T is singular); otherwise zero, so
+   noise below the threshold is never compensated;
+5. the allocation, through ``allocator.service.run_allocator`` with the arm configs
+   ``service.resolve`` gives the ``AllocationRequest`` made once at open (validated as
+   POST /v1/allocate validates it) and the Allocator ``service.allocator_for`` gives them,
+   both kept per pattern of hit arms; J and b come from the calls ``resolve`` makes
+   (``jacobian_bias_position``): the same answer as POST /v1/allocate for these arms,
+   pose, desired wrench and disturbances (an arm that is hit has a non-zero
+   disturbance and so, by the request's default, does not compensate).
+
+Ticks given as dicts or JSON bytes are checked without pydantic (``Session._fast``:
+keys, types, shapes, bounds, finiteness, t increasing) straight into numpy arrays;
+any tick those checks do not take goes through the ``SessionTick`` model, which
+gives the same numbers or the error naming the field. Opens and ticks are validated in
+pydantic's strict mode: a number is a JSON int or float (never a bool or a string), a list
+a list, as the fast checks take them.
+
+Robots are resolved as /v1/allocate resolves robot-model arms (the service's
+kinematics lookup), so every robot the service knows works in a session.
+Kinematics objects, observers and the warm Allocator are kept across ticks.
+One Session per thread at a time (its observers own pinocchio Data).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Annotated, Literal
+
+import numpy as np
+import orjson
+from scipy.linalg.lapack import dposv as _dposv
+from pydantic import BaseModel, Field, ValidationError, create_model
+from pydantic_core import PydanticCustomError
+
+from coopload.service import allocate as service
+from coopload.service.errors import format_validation_error
+from coopload.streaming.observer import MomentumObserver
+from coopload.core.grasp import rotation_from_quaternion
+from coopload.service.schemas.allocation import (
+    DEFAULT_GRASP_DISTANCE,
+    MAX_ABS,
+    MAX_ARMS,
+    MAX_JOINTS,
+    MAX_POSITION,
+    MAX_TIME_LIMIT_MS,
+    MIN_TIME_LIMIT_MS,
+    AllocationRequest,
+    GraspDistance,
+    Joints,
+    Limit,
+    LimitVector,
+    Position,
+    Quat,
+    RobotArm,
+    SolverName,
+    Strict,
+    Unit,
+    Wrench,
+    _nonzero_quaternion,
+    quaternion_warning,
+)
+from coopload.core.solvers import DEFAULT_SOLVER
+
+#: Largest observer gain K_I [1/s]: far above any practical filter bandwidth.
+MAX_GAIN = 1e6
+#: Default detection threshold [N*m] per joint: tune it to the arm's torque-sensing noise.
+DEFAULT_THRESHOLD = 1.0
+
+
+class SessionError(service.RequestError):
+    """A bad open or tick: ``field`` is its path (e.g. 'arms.1.q'), ``errors`` every problem."""
+
+    def __init__(self, errors: list[dict]):
+        super().__init__(errors[0]["field"], errors[0]["message"])
+        self.errors = errors
+
+
+class ObserverSettings(Strict):
+    """The momentum observer and the collision detection of every arm."""
+
+    gain: Annotated[float, Field(gt=0, le=MAX_GAIN, allow_inf_nan=False)] = Field(
+        50.0, description="K_I [1/s]: the observer's bandwidth (time constant 1/K_I). Stable while "
+        "K_I * dt < 2 for the ticks' dt.")
+    threshold: Limit | Annotated[list[Limit], Field(min_length=1, max_length=MAX_JOINTS)] = Field(
+        DEFAULT_THRESHOLD, description="Detection threshold on |tau_coll,j| [N*m]: one number for every joint, "
+        "or one per joint (the same list for every arm, so its length is the arms' joint count).")
+    release: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = Field(
+        0.5, description="A detection ends when every |tau_coll,j| is below release * threshold_j "
+        "(hysteresis; dimensionless, in (0, 1]).")
+
+
+#: The fields a session arm shares with a robot-model arm of POST /v1/allocate (its state comes
+#: with each tick instead): taken from ``RobotArm`` itself, so both accept the same robots and poses.
+ARM_FIELDS = ("name", "robot", "base", "tool", "torque_limit", "share", "internal_limit")
+SessionArm = create_model(
+    "SessionArm", __base__=Strict, __doc__="One arm of a session: a robot model (bundled or registered) on "
+    "a base pose, as a robot-model arm of POST /v1/allocate without its state (that comes with each tick).",
+    **{k: (RobotArm.model_fields[k].annotation, RobotArm.model_fields[k]) for k in ARM_FIELDS})
+
+
+class SessionOpen(Strict):
+    """Open a session: the structure that stays fixed while ticks stream."""
+
+    type: Literal["open"] = Field("open", description="Frame type (WebSocket): 'open'.")
+    encoding: Literal["json", "msgpack"] = Field("json", description="WebSocket frames after this one: 'json' "
+                                                 "(text frames) or 'msgpack' (binary frames).")
+    method: Literal["qp", "analytic"] = Field("qp", description="As in POST /v1/allocate.")
+    solver: SolverName = Field(DEFAULT_SOLVER, description="QP backend (GET /v1/solvers).")
+    alpha_mode: Literal["scalar", "per_axis"] = Field("scalar", description="As in POST /v1/allocate.")
+    alpha: Unit | None = Field(None, description="A fixed compensation factor in [0, 1] (null: 1 for "
+                               "'analytic', optimised for 'qp').")
+    internal_limit: LimitVector | None = Field(None, description="Bound on each arm's internal wrench, object "
+                                               "axes (as in POST /v1/allocate).")
+    time_limit_ms: Annotated[float, Field(ge=MIN_TIME_LIMIT_MS, le=MAX_TIME_LIMIT_MS,
+                                          allow_inf_nan=False)] | None = Field(
+        None, description="Time limit for each tick's allocation [ms] (QP only), as in POST /v1/allocate.")
+    observer: ObserverSettings = Field(default_factory=ObserverSettings, description="Observer and detection.")
+    max_grasp_distance: GraspDistance = Field(
+        DEFAULT_GRASP_DISTANCE, description="As in POST /v1/allocate: a grasp point (forward kinematics) "
+        "farther than this from the tick's object_position [m] gets a warning naming the arm.")
+    arms: Annotated[list[SessionArm], Field(min_length=1, max_length=MAX_ARMS)] = Field(
+        description=f"The arms holding the object (1 to {MAX_ARMS}), robot models.")
+
+
+class ArmSample(Strict):
+    """One arm's measurements at one tick."""
+
+    q: Joints = Field(description="Joint positions [rad].")
+    dq: Joints = Field(description="Joint velocities [rad/s].")
+    tau: Joints = Field(description="Measured joint torque [N*m] (M ddq + C dq + g = tau + tau_ext).")
+    wrist_wrench: Wrench | None = Field(None, description="Wrench the arm applies to the object at its grasp "
+                                        "point, world axes, as a wrist F/T sensor reads it [N, N*m]; default: "
+                                        "the wrench commanded on the previous tick.")
+
+
+class SessionTick(Strict):
+    """One control tick."""
+
+    type: Literal["tick"] = Field("tick", description="Frame type (WebSocket): 'tick'.")
+    seq: Annotated[int, Field(ge=0, le=2**53)] = Field(description="Tick number, echoed in the answer.")
+    t: Annotated[float, Field(ge=-1e9, le=1e9, allow_inf_nan=False)] = Field(
+        description="Sample time [s]; increasing from tick to tick (the observer's dt).")
+    desired_wrench: Wrench = Field(default_factory=Wrench, description="F_o^d at the object COM, world axes.")
+    object_position: Position = Field(description="Object COM in the world [m].")
+    object_orientation: Quat = Field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0],
+                                     description="Object orientation, quaternion (w, x, y, z).")
+    arms: Annotated[list[ArmSample], Field(min_length=1, max_length=MAX_ARMS)] = Field(
+        description="Per arm, in the session's order.")
+
+
+@dataclass
+class ArmTick:
+    """One arm's answer: world axes at its grasp point; joint vectors have n entries."""
+
+    name: str
+    wrench: np.ndarray  # (6,) F_i to command [N, N*m]
+    torque: np.ndarray  # (n,) J_i^T F_i + b_i [N*m]
+    tau_ext: np.ndarray  # (n,) tau_coll, the collision's joint torque: r + J_i^T F_wrist (filtered) [N*m]
+    hit: bool
+    disturbance: np.ndarray  # (6,) F_i^ext given to the allocation [N, N*m]
+    internal_wrench: np.ndarray  # (6,) this arm's internal wrench, object axes [N, N*m]
+
+
+@dataclass
+class TickResult:
+    """A tick's answer. ``alpha``: float, a list of 6 (per_axis) or None (infeasible)."""
+
+    seq: int
+    t: float  # [s], the tick's
+    status: str
+    alpha: float | list | None
+    arms: list[ArmTick]
+    object_wrench: np.ndarray  # (6,) G (F + F^ext) at the COM, world axes
+    residual: np.ndarray  # (6,) object_wrench - desired_wrench
+    compute_us: float  # server time for the tick [us]
+    skipped: int = 0  # newer ticks replaced this many unanswered ones (WebSocket under load)
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """Plain JSON types (the WebSocket answer frame, 'type': 'result')."""
+        return {"type": "result", "seq": self.seq, "t": self.t, "status": self.status, "alpha": self.alpha,
+                "arms": [{"name": a.name, "wrench": _wd(a.wrench), "torque": a.torque.tolist(),
+                          "tau_ext": a.tau_ext.tolist(), "hit": a.hit, "disturbance": _wd(a.disturbance),
+                          "internal_wrench": _wd(a.internal_wrench)} for a in self.arms],
+                "object_wrench": _wd(self.object_wrench), "residual": _wd(self.residual),
+                "compute_us": self.compute_us, "skipped": self.skipped, "warnings": self.warnings}
+
+    def to_frame(self) -> dict:
+        """``to_dict`` with the vectors as numpy arrays (for orjson / ormsgpack with their
+        OPT_SERIALIZE_NUMPY option: the same document, without building lists)."""
+        return {"type": "result", "seq": self.seq, "t": self.t, "status": self.status, "alpha": self.alpha,
+                "arms": [{"name": a.name, "wrench": _wn(a.wrench), "torque": _c(a.torque), "tau_ext": _c(a.tau_ext),
+                          "hit": a.hit, "disturbance": _wn(a.disturbance), "internal_wrench": _wn(a.internal_wrench)}
+                         for a in self.arms],
+                "object_wrench": _wn(self.object_wrench), "residual": _wn(self.residual),
+                "compute_us": self.compute_us, "skipped": self.skipped, "warnings": self.warnings}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TickResult":
+        """The inverse of ``to_dict`` (clients)."""
+        arms = [ArmTick(a["name"], _wv(a["wrench"]), np.array(a["torque"], dtype=float),
+                        np.array(a["tau_ext"], dtype=float), bool(a["hit"]), _wv(a["disturbance"]),
+                        _wv(a["internal_wrench"])) for a in d["arms"]]
+        return cls(int(d["seq"]), float(d["t"]), d["status"], d["alpha"], arms, _wv(d["object_wrench"]),
+                   _wv(d["residual"]), float(d["compute_us"]), int(d.get("skipped", 0)), list(d.get("warnings", [])))
+
+
+def _wd(v) -> dict:
+    v = np.asarray(v, dtype=float).tolist()
+    return {"force": v[:3], "torque": v[3:6]}
+
+
+_c = np.ascontiguousarray
+
+
+def _wn(v: np.ndarray) -> dict:
+    # contiguous float64 views: orjson and ormsgpack serialise only C-contiguous arrays
+    v = np.ascontiguousarray(v, dtype=float)
+    return {"force": v[:3], "torque": v[3:6]}
+
+
+def _wv(d: dict) -> np.ndarray:
+    return np.array(list(d["force"]) + list(d["torque"]), dtype=float)
+
+
+def _parse(model: type[BaseModel], data):
+    """A ``model`` from an instance, a dict, or JSON bytes/str, strictly (no bool or string for a
+    number); SessionError naming each bad field."""
+    if isinstance(data, model):
+        return data
+    try:
+        if isinstance(data, (bytes, bytearray, str)):
+            return model.model_validate_json(data, strict=True)
+        return model.model_validate(data, strict=True)
+    except ValidationError as exc:
+        raise SessionError(format_validation_error(exc, document="frame")) from None
+
+
+def parse_open(data) -> SessionOpen:
+    """A SessionOpen from a model, a dict, or JSON bytes/str; SessionError naming each bad field."""
+    return _parse(SessionOpen, data)
+
+
+def parse_tick(data) -> SessionTick:
+    """A SessionTick from a model, a dict, or JSON bytes/str; SessionError naming each bad field."""
+    return _parse(SessionTick, data)
+
+
+def _joint_count(robot: str, i: int) -> int:
+    """The robot's joint count, by the lookup POST /v1/allocate uses (``library.describe``)."""
+    from coopload.robots.library import UnknownRobot, describe, pinocchio_model
+    try:
+        return int(pinocchio_model(describe(robot)).nv)
+    except UnknownRobot as exc:
+        raise SessionError([{"field": f"arms.{i}.robot", "message": str(exc)}]) from None
+
+
+class _Arm:
+    """Per-arm state across ticks."""
+
+    def __init__(self, request_arm, kin, gain: float, threshold: np.ndarray, release: float):
+        self.req = request_arm
+        self.kin = kin
+        self.n = kin.n
+        self.observer = MomentumObserver(kin.model, gain)
+        self.threshold = threshold
+        self.release = release * threshold
+        self.hit = False
+        self.commanded = np.zeros(6)  # the previous tick's wrench: the default wrist wrench
+        self.grasp_load = self.commanded  # the wrist wrench the last tick removed (measured or commanded)
+        self.disturbance = np.zeros(6)
+        self.tau_coll = np.zeros(self.n)
+        self.q = self.dq = np.zeros(self.n)  # the last tick's
+
+
+class Session:
+    """One streaming session (see the module docstring). ``step`` per tick."""
+
+    def __init__(self, spec: SessionOpen | dict | bytes | str):
+        self.spec = spec = parse_open(spec)
+        obs = spec.observer
+        arms = []
+        for i, a in enumerate(spec.arms):
+            arm = a.model_dump(exclude_none=True)
+            arm["q"] = arm["dq"] = [0.0] * _joint_count(a.robot, i)
+            arms.append(arm)
+        body = {"method": spec.method, "solver": spec.solver, "alpha_mode": spec.alpha_mode, "alpha": spec.alpha,
+                "time_limit_ms": spec.time_limit_ms, "object_position": [0.0, 0.0, 0.0], "arms": arms,
+                "max_grasp_distance": spec.max_grasp_distance}
+        if spec.internal_limit is not None:
+            body["internal_limit"] = spec.internal_limit.model_dump()
+        try:  # the structure, validated exactly as POST /v1/allocate validates a request
+            self.request = AllocationRequest.model_validate(body)
+            configs = service.resolve(self.request)[0]
+        except ValidationError as exc:
+            raise SessionError(format_validation_error(exc, document="frame")) from None
+        except service.RequestError as exc:
+            raise SessionError([{"field": exc.field, "message": exc.message}]) from None
+        # the kinematics objects the service resolved (tool and base folded in)
+        kins = [service._kinematics(ra, i) for i, ra in enumerate(self.request.arms)]
+        threshold = obs.threshold
+        self._arms: list[_Arm] = []
+        for i, (req_arm, kin) in enumerate(zip(self.request.arms, kins)):
+            if isinstance(threshold, list) and len(threshold) != kin.n:
+                raise SessionError([{"field": "observer.threshold",
+                                     "message": f"{len(threshold)} entries; arm {i} ({req_arm.robot}) has {kin.n} "
+                                     "joints: give one number, or one per joint"}])
+            thr = np.broadcast_to(np.asarray(threshold, dtype=float), (kin.n,)).copy()
+            self._arms.append(_Arm(req_arm, kin, obs.gain, thr, obs.release))
+        self.names = [c.name for c in configs]
+        self._open_warnings = service.quaternion_warnings(spec)  # the base and tool poses, as given
+        self.n_joints = [a.n for a in self._arms]
+        self._configs: dict[tuple, list] = {}  # per pattern of disturbed arms: resolve's ArmConfigs
+        self.last_t: float | None = None
+        self.last_seq: int | None = None
+        self.ticks = 0
+        self._quat_in, self._quat_unit = list(_IDENTITY), list(_IDENTITY)  # the fast parse's memo
+        self._quat = self._rot = None  # the last orientation and its rotation matrix
+        self._pose = (np.zeros(6), np.zeros(3), list(_IDENTITY))  # the last tick's F_o^d, COM, quaternion
+
+    def describe(self) -> dict:
+        """What the session resolved: arm names, joint counts, torque limits, thresholds (the 'opened' frame)."""
+        out = []
+        for name, a in zip(self.names, self._arms):
+            lim = a.kin.torque_limit if a.req.torque_limit is None else a.req.torque_limit
+            out.append({"name": name, "robot": a.req.robot, "n_joints": a.n,
+                        "torque_limit": [None if x is None or not np.isfinite(x) else float(x) for x in lim],
+                        "threshold": a.threshold.tolist(), "release": a.release.tolist()})
+        return {"arms": out, "method": self.request.method, "solver": self.request.solver,
+                "alpha_mode": self.request.alpha_mode, "observer_gain": self.spec.observer.gain}
+
+    def _check(self, tick: SessionTick) -> None:
+        errors = []
+        if len(tick.arms) != len(self._arms):
+            errors.append({"field": "arms", "message": f"{len(tick.arms)} arms; the session has "
+                           f"{len(self._arms)}"})
+        for i, (s, a) in enumerate(zip(tick.arms, self._arms)):
+            for key in ("q", "dq", "tau"):
+                if len(getattr(s, key)) != a.n:
+                    errors.append({"field": f"arms.{i}.{key}", "message": f"{len(getattr(s, key))} entries; "
+                                   f"{self.names[i]} ({a.req.robot}) has {a.n} joints"})
+        if self.last_t is not None and not tick.t > self.last_t:
+            errors.append({"field": "t", "message": f"{tick.t!r} s is not after the previous tick's "
+                           f"{self.last_t!r} s: tick times must increase"})
+        if errors:
+            raise SessionError(errors)
+
+    def _check_positions(self, samples) -> None:
+        # q within each joint's position limits, as POST /v1/allocate checks it; before the
+        # observers take the sample, so a refused tick changes nothing
+        errors = []
+        for i, ((x, _), a) in enumerate(zip(samples, self._arms)):
+            past = a.kin.joints_past_limits(x[0])
+            if past:
+                errors.append({"field": f"arms.{i}.q",
+                               "message": service.joint_limit_message(a.kin, x[0], past, self.names[i])})
+        if errors:
+            raise SessionError(errors)
+
+    def _pattern(self, disturbed: tuple) -> tuple:
+        # (resolve's configs: names, limits, shares, compensates = not disturbed; the warm Allocator)
+        entry = self._configs.get(disturbed)
+        if entry is None:
+            for a, d in zip(self._arms, disturbed):
+                a.req.disturbance = Wrench.model_construct(force=[0.0, 0.0, float(d)], torque=[0.0, 0.0, 0.0])
+            configs = service.resolve(self.request)[0]
+            entry = self._configs[disturbed] = (configs, service.allocator_for(self.request, configs))
+        return entry
+
+    def _fast(self, data):
+        """The tick's numbers without pydantic, or None for anything the fast checks do not take
+        (the caller then runs the pydantic model, which accepts it or names the bad field): the
+        same numbers the model gives for every tick taken here."""
+        if type(data) is not dict:
+            if not isinstance(data, (bytes, bytearray, str)):
+                return None
+            try:
+                data = orjson.loads(data)
+            except orjson.JSONDecodeError:
+                return None
+            if type(data) is not dict:
+                return None
+        if not data.keys() <= _TICK_KEYS or data.get("type", "tick") != "tick":
+            return None
+        seq, t = data.get("seq"), data.get("t")
+        if type(seq) is not int or not 0 <= seq <= _MAX_SEQ or type(t) not in _NUM or not -1e9 <= t <= 1e9:
+            return None  # NaN fails the comparison too
+        t = float(t)
+        if self.last_t is not None and not t > self.last_t:
+            return None
+        arms = data.get("arms")
+        if type(arms) is not list or len(arms) != len(self._arms):
+            return None
+        desired = _wrench6(data.get("desired_wrench", _NO_WRENCH))
+        pos = _vec(data.get("object_position"), 3, MAX_POSITION)
+        if desired is None or pos is None:
+            return None
+        quat = data.get("object_orientation", _IDENTITY)
+        if quat != self._quat_in:  # normalised as the model does it, memoised (usually constant)
+            if _vec(quat, 4, MAX_ABS) is None:
+                return None
+            try:
+                unit = _nonzero_quaternion(quat)
+            except PydanticCustomError:  # all zero
+                return None
+            self._quat_in, self._quat_unit = list(quat), unit
+        quat = self._quat_unit
+        samples = []
+        for s, a in zip(arms, self._arms):
+            if type(s) is not dict or not s.keys() <= _ARM_KEYS:
+                return None
+            try:
+                rows = (s["q"], s["dq"], s["tau"])
+                if type(rows[0]) is not list or type(rows[1]) is not list or type(rows[2]) is not list:
+                    return None  # the model takes lists (JSON arrays)
+                if not (_NUM_TYPES.issuperset(map(type, rows[0])) and _NUM_TYPES.issuperset(map(type, rows[1]))
+                        and _NUM_TYPES.issuperset(map(type, rows[2]))):
+                    return None  # numpy would take a bool among floats as 1.0: the model names it
+                x = np.array(rows)
+            except (KeyError, ValueError):  # missing, or lists of different lengths
+                return None
+            if x.shape != (3, a.n) or x.dtype.kind not in "fi" or not np.abs(x).max() <= MAX_ABS:
+                return None
+            w = s.get("wrist_wrench")
+            if w is not None and (w := _wrench6(w)) is None:
+                return None
+            samples.append((x if x.dtype == np.float64 else x.astype(float), w))
+        return seq, t, desired, pos, quat, samples
+
+    @staticmethod
+    def _numbers(tick: SessionTick):
+        # a validated model's numbers, as _fast gives them
+        w = tick.desired_wrench
+        samples = [(np.array((s.q, s.dq, s.tau), dtype=float), None if s.wrist_wrench is None else
+                    np.array(s.wrist_wrench.force + s.wrist_wrench.torque, dtype=float)) for s in tick.arms]
+        return (tick.seq, tick.t, np.array(w.force + w.torque, dtype=float),
+                np.array(tick.object_position, dtype=float), tick.object_orientation, samples)
+
+    def step(self, tick: SessionTick | dict | bytes | str, skipped: int = 0) -> TickResult:
+        """One tick -> its TickResult. A bad tick raises SessionError (naming the field) and
+        changes nothing: the session stays usable. (A tick the allocation refuses, RequestError,
+        has been taken by the observers.) ``skipped``: ticks the transport dropped before this one;
+        the observers integrate over the whole dt since the last tick stepped."""
+        t0 = time.perf_counter()
+        nums = None if isinstance(tick, SessionTick) else self._fast(tick)
+        if nums is None:  # the model: it accepts the tick or names the bad field
+            tick = parse_tick(tick)
+            self._check(tick)
+            nums = self._numbers(tick)
+        seq, t, desired, pos, quat, samples = nums
+        self._check_positions(samples)
+        dt = None if self.last_t is None else t - self.last_t
+        obj = np.asarray(pos, dtype=float)
+        jacobians, biases, grasps, disturbances, disturbed = [], [], [], [], []
+        for (x, wrist), a in zip(samples, self._arms):
+            q, dq = x[0], x[1]
+            # J and b as POST /v1/allocate computes them (resolve: jacobian_bias_position)
+            jac, bias, position = a.kin.jacobian_bias_position(q, dq)
+            if wrist is None:
+                wrist = a.commanded
+            a.grasp_load = wrist
+            # the object's torque on the arm, -J^T F_wrist, enters the observer as a known external
+            # torque: its residual is then r + J^T F_wrist through r's own filter (see the docstring)
+            tau_coll = a.observer.update(q, dq, x[2], -(jac.T.dot(wrist)), dt=dt)
+            mag = np.abs(tau_coll)
+            a.hit = bool((mag >= a.release).any()) if a.hit else bool((mag > a.threshold).any())
+            a.disturbance = _isolate(jac, tau_coll) if a.hit else np.zeros(6)
+            a.tau_coll, a.q, a.dq = tau_coll, q, dq
+            jacobians.append(jac)
+            biases.append(bias)
+            grasps.append(position - obj)
+            disturbances.append(a.disturbance)
+            disturbed.append(a.hit and bool(a.disturbance.any()))
+        self.last_t, self.last_seq = t, seq  # the observers have taken this sample
+        self.ticks += 1
+        self._pose = (desired, obj, quat)  # for allocation_request
+        if quat is not self._quat:  # the rotation of the last orientation seen, kept
+            self._quat, self._rot = quat, rotation_from_quaternion(quat)
+        configs, alloc = self._pattern(tuple(disturbed))
+        result = service.run_allocator(self.request, alloc, configs,
+                                       (desired, np.array(grasps), np.array(disturbances), jacobians, biases,
+                                        self._rot))
+        wrenches = np.array(result.wrenches, dtype=float)
+        internal = np.array(result.internal, dtype=float)
+        arms = []
+        for i, a in enumerate(self._arms):
+            a.commanded = wrenches[i]
+            arms.append(ArmTick(configs[i].name, wrenches[i], np.asarray(result.torques[i], dtype=float),
+                                a.tau_coll, a.hit, a.disturbance, internal[i]))
+        alpha = result.alpha
+        if alpha is not None:
+            alpha = float(alpha) if np.ndim(alpha) == 0 else np.asarray(alpha, dtype=float).tolist()
+        return TickResult(seq, t, result.status, alpha, arms, np.array(result.object_wrench, dtype=float),
+                          np.array(result.residual, dtype=float), (time.perf_counter() - t0) * 1e6, skipped,
+                          list(result.warnings) + self._open_warnings + self._tick_warnings(quat, samples))
+
+    def _tick_warnings(self, quat, samples) -> list[str]:
+        """The tick's orientation given off unit norm, and the signs of a tau without the grasp load:
+        every arm flagged hit, or a disturbance that is the arm's own grasp load."""
+        out = [w for w in (quaternion_warning("object_orientation", quat),) if w is not None]
+        hit = [i for i, a in enumerate(self._arms) if a.hit]
+        if not hit:
+            return out
+        signs = []
+        if len(hit) == len(self._arms) > 1:
+            signs.append(f"every arm is flagged hit ({', '.join(self.names)}), so none compensates (alpha 0)")
+        own = [i for i in hit if _same_wrench(self._arms[i].disturbance, self._arms[i].grasp_load)]
+        if own:
+            source = ("its wrist_wrench", "the wrench commanded on the previous tick")
+            which = ", ".join(f"{self.names[i]} ({source[samples[i][1] is None]})" for i in own)
+            signs.append(f"the estimated disturbance of {which} equals that arm's own grasp load (within "
+                         f"{GRASP_LOAD_MATCH:.0%})")
+        if signs:
+            out.append("; ".join(signs) + ": " + GRASP_LOAD_HINT)
+        return out
+
+    def allocation_request(self) -> dict:
+        """The POST /v1/allocate request that the last tick allocated (its disturbances included)."""
+        body = self.request.model_dump(mode="json", exclude_none=True, exclude={"arms"})
+        desired, obj, quat = self._pose
+        body["desired_wrench"] = _wd(desired)
+        body["object_position"], body["object_orientation"] = obj.tolist(), list(quat)
+        body["arms"] = []
+        for a in self._arms:
+            arm = a.req.model_dump(mode="json", exclude_none=True, exclude={"q", "dq", "disturbance"})
+            arm["q"], arm["dq"] = a.q.tolist(), a.dq.tolist()
+            d = a.disturbance.tolist()
+            arm["disturbance"] = {"force": d[:3], "torque": d[3:]}
+            body["arms"].append(arm)
+        return body
+
+
+_NUM = (int, float)
+_NUM_TYPES = frozenset(_NUM)
+_MAX_SEQ = 2**53
+_TICK_KEYS = frozenset(SessionTick.model_fields)
+_ARM_KEYS = frozenset(ArmSample.model_fields)
+_IDENTITY = [1.0, 0.0, 0.0, 0.0]  # the default orientation (w, x, y, z); never mutated
+_NO_WRENCH: dict = {}
+
+
+def _vec(x, n: int, bound: float) -> list | None:
+    """x if it is a list of n ints or floats within +-bound, else None."""
+    if type(x) is not list or len(x) != n:
+        return None
+    for v in x:
+        if type(v) not in _NUM or not -bound <= v <= bound:  # NaN fails the comparison
+            return None
+    return x
+
+
+def _wrench6(w) -> np.ndarray | None:
+    """A Wrench dict (missing parts zero) as (6,) [N, N*m], or None."""
+    if type(w) is not dict or not w.keys() <= _WRENCH_KEYS:
+        return None
+    f, t = w.get("force", _ZEROS3), w.get("torque", _ZEROS3)
+    f, t = _vec(f, 3, MAX_ABS), _vec(t, 3, MAX_ABS)
+    return None if f is None or t is None else np.array(f + t, dtype=float)
+
+
+_WRENCH_KEYS = frozenset(Wrench.model_fields)
+_ZEROS3 = [0.0, 0.0, 0.0]
+
+
+#: A disturbance within this fraction (of the grasp load's norm) of an arm's grasp load "equals" it.
+GRASP_LOAD_MATCH = 0.1
+GRASP_LOAD_HINT = ("the likely cause is a measured tau without the grasp load: tau must include J^T F of the "
+                   "wrench F each arm applies to the object, which the session removes with the tick's "
+                   "wrist_wrench (or, without one, the wrench commanded on the previous tick); see README.md, "
+                   "'Streaming sessions', 'The grasp load in tau'")
+
+
+def _same_wrench(d: np.ndarray, load: np.ndarray) -> bool:
+    # 6 floats, spelled out: builtins beat ufuncs and generators here (every tick of a collision)
+    a0, a1, a2, a3, a4, a5 = d.tolist()
+    b0, b1, b2, b3, b4, b5 = load.tolist()
+    n2 = b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3 + b4 * b4 + b5 * b5
+    e0, e1, e2, e3, e4, e5 = a0 - b0, a1 - b1, a2 - b2, a3 - b3, a4 - b4, a5 - b5
+    return 0.0 < n2 and e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5 <= GRASP_LOAD_MATCH ** 2 * n2
+
+
+def _isolate(jac: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """(J^T)^+ tau (6,), undamped: (J J^T)^-1 J tau by Cholesky where J J^T is well conditioned
+    (smallest pivot above 1e-6 of the largest: condition number below ~1e12), else least squares
+    (the Moore-Penrose solution for a rank-deficient J)."""
+    jjt = jac @ jac.T
+    chol, f, info = _dposv(jjt, jac.dot(tau), lower=0)
+    if info == 0:
+        piv = chol.diagonal().tolist()  # Cholesky pivots: positive (6 floats: builtins beat ufuncs)
+        if min(piv) > 1e-6 * max(piv):
+            return f
+    return np.linalg.lstsq(jac.T, tau, rcond=None)[0]
+
+
+def dumps(frame: dict) -> bytes:
+    """JSON bytes of a frame (orjson: shortest round-trip floats, so numbers survive exactly)."""
+    return orjson.dumps(frame, option=orjson.OPT_SERIALIZE_NUMPY)
