@@ -24,7 +24,7 @@ TOKEN = "e2e-token-123"
 
 def _coopload() -> list[str]:
     exe = Path(sys.executable).with_name("coopload")
-    return [str(exe)] if exe.exists() else [sys.executable, "-c", "from coopload.cli import main; main()"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-c", "from coopload.cli.main import main; main()"]
 
 
 @pytest.fixture(scope="module")

@@ -200,7 +200,7 @@ def test_the_client_sends_json(port):
 
 
 def test_the_compare_page_and_the_benchmarks_send_json():
-    app_js = (ROOT / "api" / "static" / "app.js").read_text()
+    app_js = (ROOT / "src" / "coopload" / "http" / "static" / "app.js").read_text()
     assert 'headers["Content-Type"] = "application/json"' in app_js  # every POST of the page (api())
     # its other requests are bodiless GETs (fetch with a URL alone); tests/test_page.py runs the page
     assert app_js.count("fetch(") == 3 and re.findall(r'fetch\("([^"]+)"\)', app_js) == ["/healthz", "/openapi.json"]

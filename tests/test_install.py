@@ -34,7 +34,7 @@ needs_kernel = pytest.mark.skipif(bool(os.environ.get(DISABLE_ENV)) or _NO_COMPI
 
 def _coopload() -> list[str]:
     exe = Path(sys.executable).with_name("coopload")
-    return [str(exe)] if exe.exists() else [sys.executable, "-c", "from coopload.cli import main; main()"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-c", "from coopload.cli.main import main; main()"]
 
 
 def _env(tmpdir: Path, **extra) -> dict:
@@ -177,7 +177,7 @@ def test_a_library_planted_in_the_old_cache_is_never_loaded(tmp_path):
     import numpy as np
 
     flags = ("-I" + sysconfig.get_paths()["include"], "-I" + np.get_include())
-    source = (ROOT / "allocator" / "_fastpath.c").read_text()
+    source = (ROOT / "src" / "coopload" / "core" / "_fastpath.c").read_text()
     names = [f"fastpath-{hashlib.sha256((source + repr(flags)).encode()).hexdigest()[:16]}"
              f"{sysconfig.get_config_var('EXT_SUFFIX')}", "_fastpath.so", "fastpath.so", "kernel.so"]
     for name in names:
@@ -198,9 +198,10 @@ def test_a_library_planted_in_the_old_cache_is_never_loaded(tmp_path):
 def _build_ext(tmp_path: Path, cc: str) -> subprocess.CompletedProcess:
     """`setup.py build_ext` of a copy of the build files, with the given compiler."""
     src = tmp_path / "src"
-    (src / "allocator").mkdir(parents=True)
-    (src / "sim").mkdir()
-    for name in ("setup.py", "pyproject.toml", "README.md", "coopload/core/_fastpath.c", "coopload/sim/_controller.c"):
+    (src / "src" / "coopload" / "core").mkdir(parents=True)
+    (src / "src" / "coopload" / "sim").mkdir()
+    for name in ("setup.py", "pyproject.toml", "README.md", "src/coopload/core/_fastpath.c",
+                 "src/coopload/sim/_controller.c"):
         shutil.copy(ROOT / name, src / name)
     env = {**os.environ, "CC": cc}
     # a new session has no terminal: the warning goes to the captured stderr only
@@ -227,7 +228,7 @@ def test_the_build_compiles_the_extension_with_a_compiler(tmp_path):
     res = _build_ext(tmp_path, cc)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "NOT built" not in res.stderr, res.stderr
-    built = list((tmp_path / "lib" / "allocator").glob("_fastpath*"))
+    built = list((tmp_path / "lib" / "coopload" / "core").glob("_fastpath*"))
     assert [p.name for p in built] == [f"_fastpath{sysconfig.get_config_var('EXT_SUFFIX')}"]
 
 

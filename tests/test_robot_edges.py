@@ -25,7 +25,7 @@ from coopload.http.local import _coopload, serve
 from .test_robot_descriptions import MJCF_ARM, chain_urdf
 
 ROOT = Path(__file__).resolve().parents[1]
-IIWA = (ROOT / "allocator" / "models" / "iiwa14.xml").read_text()
+IIWA = (ROOT / "src" / "coopload" / "robots" / "models" / "iiwa14.xml").read_text()
 
 
 def _sites(n: int) -> str:
