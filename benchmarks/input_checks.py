@@ -1,6 +1,6 @@
 """Per-tick cost of the input checks of issue 18, measured side by side in one run.
 
-1. ``Allocator.allocate`` on the paper's two iiwa14 arms (coopload/examples/paper_iiwa_limits.json: the QP
+1. ``Allocator.allocate`` on the paper's two iiwa14 arms (examples/paper_iiwa_limits.json: the QP
    with its limits), compiled kernel and numpy path, each tick given the object rotation as a
    matrix (copied and checked: orthonormal, det +1) or None (identity: nothing to copy or check),
    interleaved tick by tick.

@@ -2,7 +2,7 @@
 
     .venv/bin/python -m benchmarks.stream_bench [--duration 60] [--spin-us 1500] [--out results]
 
-K = 2 iiwa14 arms (coopload/examples/paper_iiwa.json's pose, a slow joint sine on both arms), both
+K = 2 iiwa14 arms (examples/paper_iiwa.json's pose, a slow joint sine on both arms), both
 with momentum observers; arm 1 is pushed (a static 25 N at its grasp, from the 0.2 s mark)
 and the other compensates. One ``coopload serve`` worker on a free loopback port. In one run:
 

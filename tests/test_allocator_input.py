@@ -70,7 +70,7 @@ def run_cli(*args, stdin=None):
 
 
 def test_cli_allocates_example_and_list():
-    out = run_cli("allocate", "coopload/examples/paper.json")
+    out = run_cli("allocate", "examples/paper.json")
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
     assert res["status"] == "optimal" and res["alpha"] == 1.0
@@ -78,7 +78,7 @@ def test_cli_allocates_example_and_list():
     assert res["arms"][1]["wrench"]["force"][2] == pytest.approx(33.9 / 2 - 25.0)
     assert res["arms"][1]["wrench"]["torque"][1] == pytest.approx(-12.5)
     assert res["residual"]["force"] == pytest.approx([0, 0, 0], abs=1e-12)
-    req = json.loads((ROOT / "coopload/examples/paper.json").read_text())
+    req = json.loads((ROOT / "examples/paper.json").read_text())
     listed = run_cli("allocate", "-", stdin=json.dumps([req, dict(req, method="analytic")]))
     assert listed.returncode == 0, listed.stderr
     both = json.loads(listed.stdout)

@@ -319,7 +319,7 @@ def test_per_axis_s_any_matches_the_reference():
 
 
 def contact_pads() -> dict:
-    """Two pads squeezing a box (coopload/examples/contact_two_pads.json) with an internal-force limit: the
+    """Two pads squeezing a box (examples/contact_two_pads.json) with an internal-force limit: the
     friction / centre-of-pressure rows and the pressing arm's lambda >= 0 come from the engine's rows."""
     req = json.loads((ROOT / "examples" / "contact_two_pads.json").read_text())
     req["internal_limit"] = {"force": 60.0, "torque": 3.0}

@@ -257,7 +257,7 @@ def test_service_entry_points_take_a_dict_or_say_what_to_pass():
     checked = 0
     for call, want in ((service.allocate, "AllocationRequest"), (service.compare, "AllocationRequest"),
                        (service.allocate_json, "AllocationRequest"), (capacity.capacity, "CapacityRequest")):
-        for wrong in ("coopload/examples/paper.json", [body], None):
+        for wrong in ("examples/paper.json", [body], None):
             with pytest.raises(TypeError) as err:
                 call(wrong)
             assert f"pass an allocator." in str(err.value) and want in str(err.value), err.value

@@ -1,4 +1,4 @@
-# The paper's iiwa14 pair (coopload/examples/paper_iiwa_limits.json: arm 2's joint 5 derated to 7 N*m,
+# The paper's iiwa14 pair (examples/paper_iiwa_limits.json: arm 2's joint 5 derated to 7 N*m,
 # internal-force limit 18 N, internal-torque limit 8 N*m), arm 1 hit: where can the rod's COM be
 # carried in the x-z plane, and how far apart may the arms hold it, so that a push is still
 # fully absorbed? The arms follow the rod by inverse kinematics (bases fixed).

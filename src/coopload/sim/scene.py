@@ -9,7 +9,7 @@ N*m, rad, s. World axes: z up.
 The paper's layout (the default, ``robots = ("iiwa14", "iiwa14")``):
 
 * rod: a solid aluminium box 0.8 x 0.04 x 0.04 m (2700 kg/m^3 -> 3.456 kg,
-  weight 33.90 N, the desired force of coopload/examples/paper.json), long axis = x,
+  weight 33.90 N, the desired force of examples/paper.json), long axis = x,
   COM at ``com_start`` = [0, 0.7, 0] with identity orientation;
 * arm-1 ("arm1", left) grasps at object-frame x = -0.25, arm-2 at +0.25, the
   flange pointing down (flange z = -world z). Grasp frame = flange (no tool, no

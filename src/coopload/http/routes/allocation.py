@@ -35,7 +35,7 @@ def parse_request(body: bytes) -> AllocationRequest:
     """Body bytes -> AllocationRequest, or ApiError(422) naming each bad field."""
     if not body.strip():
         raise ApiError(422, [{"field": "(request)", "message": "the body is empty: send one allocation "
-                              "request as a JSON object (see /docs and coopload/examples/paper.json)"}])
+                              "request as a JSON object (see /docs and examples/paper.json)"}])
     try:
         return AllocationRequest.model_validate_json(body)
     except ValidationError as exc:
