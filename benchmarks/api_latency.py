@@ -122,7 +122,7 @@ def worst_request(solver: str = DEFAULT_SOLVER, variant: str = "infeasible", see
 
 @contextmanager
 def serve(workers: int = 1, port: int | None = None, env: dict | None = None, args: tuple = ()):
-    """``api.local.serve`` from the source tree's root (GET /v1/examples reads its examples/)."""
+    """``coopload.http.local.serve`` from the source tree's root (GET /v1/examples reads its examples/)."""
     with local.serve(workers, port, env, args, cwd=ROOT) as p:
         yield p
 

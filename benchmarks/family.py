@@ -4,7 +4,7 @@ Two iiwa14 arms face each other (bases at y = -/+0.95 m, yawed +/-90 deg) and
 hold a rod between their flanges. Each problem samples joint angles around a
 reaching pose (seeded), puts the rod's COM midway between the flanges with its
 x axis along the rod, and computes the Jacobians and gravity biases with
-Pinocchio (allocator.robot). K = 3 problems add a third iiwa14 (base at
+Pinocchio (coopload.robots.kinematics). K = 3 problems add a third iiwa14 (base at
 x = 0.75 m, facing -x) whose flange is brought onto the rod by a small
 position IK. Disturbances: 0-100 N in a random direction plus 0-10 N*m, on
 one arm (which then does not compensate) or on both (both compensate).

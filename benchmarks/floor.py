@@ -27,7 +27,7 @@ from . import contact_reference, reference
 
 BIG = 1e20
 EQUALITY = 5  # DAQP's sense: active and immutable (an equality row)
-EPS_PROX = 1e-3  # DAQP's proximal weight for an LP, as allocator.solvers.daqp_backend uses
+EPS_PROX = 1e-3  # DAQP's proximal weight for an LP, as coopload.core.solvers.daqp_backend uses
 
 
 def _cone(c: dict, rot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """Time the solver libraries' own calls inside an allocate (the "raw" time).
 
-``native_clock()`` swaps, in every backend module of allocator.solvers, the
+``native_clock()`` swaps, in every backend module of coopload.core.solvers, the
 solver library it imported for a thin proxy that adds the time spent in the
 library's entry points (solve, setup, update, constructors: whatever the
 backend calls into C/C++) to a clock. Format conversion done by the backend in

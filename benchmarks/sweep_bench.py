@@ -1,7 +1,7 @@
 """``coopload bench sweep``: what a capacity sweep costs, in process and on Ray.
 
 An "LP" is one s_full(u) evaluation: one cell and one direction (for K = 2 with one compensating
-arm allocator.capacity solves it in closed form, a ratio test over the rows; otherwise by HiGHS).
+arm coopload.capacity.polytope solves it in closed form, a ratio test over the rows; otherwise by HiGHS).
 Measured on the same cells (the paper's iiwa14 pair with the derated arm 2 and internal limits,
 the object moved over an x-z grid, each arm disturbed in turn):
 

@@ -496,7 +496,7 @@ def test_torque_limits_on_some_joints_match_the_independent_lp(compiled):
 def test_a_backend_that_times_out_or_fails_answers_so_with_the_nominal_share(raw_status, monkeypatch):
     """The stage-1 backend answers 'timeout' (or fails) on every call: the allocation says 'timeout' and
     answers with the nominal share F_a(0) = G^W F_o^d (tests/reference.py); a failed backend's stage is
-    solved by the exact method instead (allocator.solvers.crossover): alpha* of the independent LP, with
+    solved by the exact method instead (coopload.core.solvers.crossover): alpha* of the independent LP, with
     a warning that names the backend. Never a traceback."""
     from coopload.core.solvers.base import RawResult
 

@@ -1,5 +1,5 @@
 """The force polytope when y is empty (K = 2, one compensating arm): the half-space route
-(allocator.capacity._halfspace_polytope) against the support-LP route, and against pycapacity."""
+(coopload.capacity.polytope._halfspace_polytope) against the support-LP route, and against pycapacity."""
 
 from __future__ import annotations
 

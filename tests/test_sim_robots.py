@@ -1,7 +1,7 @@
 """Pinocchio and MuJoCo from the same description file agree, for every bundled robot.
 
-For each robot: ``allocator.library.pinocchio_model`` (reduced, a "flange" frame) against
-``sim.robots.arm_spec`` compiled by MuJoCo, at 20 seeded random configurations within the
+For each robot: ``coopload.robots.library.pinocchio_model`` (reduced, a "flange" frame) against
+``coopload.sim.robots.arm_spec`` compiled by MuJoCo, at 20 seeded random configurations within the
 joint limits and random joint velocities: the flange Jacobian (LOCAL_WORLD_ALIGNED against
 mj_jacSite), the flange position, the joint-space mass matrix and the bias C(q, dq) dq + g(q)
 (MuJoCo's qfrc_bias), to 1e-9. Joint damping, armature and friction are zeroed in the MuJoCo
@@ -108,7 +108,7 @@ def _user(fmt, text, end_effector, locked=None):
 
 
 def test_user_descriptions_build_without_meshes_and_agree():
-    """A registered robot (its text sanitised by allocator.description: no geometry) gets capsules
+    """A registered robot (its text sanitised by coopload.robots.description: no geometry) gets capsules
     for drawing only, and the two engines still agree to 1e-9 (URDF and MJCF)."""
     panda = library.describe("panda")
     iiwa = library.describe("iiwa14")

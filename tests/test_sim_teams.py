@@ -184,7 +184,7 @@ def test_registered_robot_builds_a_scene():
         # drawn as capsules: the description has no meshes
         assert user_geoms and all(int(m.geom_type[g]) in kinds for g in user_geoms)
         # the bundled panda's kinematics: the same reach (its posture comes from the seeded search: the
-        # registered name has no entry in sim.robots.NOMINAL)
+        # registered name has no entry in coopload.sim.robots.NOMINAL)
         assert sim_robots.reach(desc) == pytest.approx(sim_robots.reach(panda), abs=1e-12)
         assert s.joint_limit_margin(s.configuration(s.cfg.com_goal)) >= MIN_MARGIN
     finally:

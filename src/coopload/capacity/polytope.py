@@ -5,7 +5,7 @@ world axes at d's grasp point; 3 for a force-only direction, torque part 0). Wit
 F_d^ext = s u everything in the allocation problem is affine in s: the rows
 L F + c(F^ext) (c reads F^ext through the internal wrench and contact rows) and the
 compensation N = B(F^ext) alpha. Writing F = f0 + B(s u) alpha + Z y as the engine
-does (allocator.core: f0 = G^W F_o^d plus any rest grip, Z y the compensating arms' internal
+does (coopload.core.allocator: f0 = G^W F_o^d plus any rest grip, Z y the compensating arms' internal
 wrenches and any pressing arm's lambda >= 0):
 
 - s_full(u): the largest s >= 0 with the QP feasible at alpha = 1,
@@ -986,7 +986,7 @@ def _polytope_result(p: Polytope):
 
 
 def capacity(request) -> "CapacityResponse":
-    """One capacity query (allocator.capacity_schema.CapacityRequest, or a dict of its fields, validated
+    """One capacity query (coopload.service.schemas.capacity.CapacityRequest, or a dict of its fields, validated
     as POST /v1/capacity validates its body) -> CapacityResponse.
 
     The whole query (model, directions, polytope) is bounded by ``time_limit_ms``. Raises RequestError

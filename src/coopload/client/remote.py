@@ -11,7 +11,7 @@
 ``Session.step`` sends one tick and waits for its answer (a ``TickResult``); a bad tick
 raises ``SessionError`` (``.errors``: [{"field", "message"}]) and the session stays usable.
 ``send`` and ``recv`` split the two for pipelined loops. Frames are JSON, or msgpack with
-``encoding="msgpack"``. Units and frames: see ``allocator.session``.
+``encoding="msgpack"``. Units and frames: see ``coopload.streaming.session``.
 """
 
 from __future__ import annotations

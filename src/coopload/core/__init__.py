@@ -1,7 +1,7 @@
 """coopload allocator: load distribution for K arms rigidly holding one object.
 
 Pure math: imports neither coopload/sim/ nor api/. See ``Allocator`` for the hot path
-and ``allocate`` (allocator.service) for the request/response API.
+and ``allocate`` (coopload.service.allocate) for the request/response API.
 """
 
 from coopload.core.allocator import Allocation, Allocator, ArmConfig

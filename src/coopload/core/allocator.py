@@ -4,7 +4,7 @@ Decision variables. Every feasible F can be written
 
     F = G^W F_o^d + B alpha + Z y
 
-where B alpha = N(alpha) is the analytic compensation (allocator.compensation)
+where B alpha = N(alpha) is the analytic compensation (coopload.core.compensation)
 and Z spans the internal-wrench directions of the compensating arms C with the
 other arms held at their nominal share: G Z = 0 and (Z y)_i = 0 for i not in C.
 So G F + alpha w_comp = F_o^d and F_i = (G^W F_o^d)_i (i not in C) hold exactly
@@ -13,7 +13,7 @@ Z is explicit: y_j is arm j's extra wrench (j in C after the first, c0), and
 arm c0 takes -G_c0^-1 G_j y_j = -[[I, 0], [S(r_j - r_c0), I]] y_j.
 
 Every limit contributes rows value = L F + c, lower <= value <= upper
-(allocator.limits); with F = offset + M x they become A x <= h, each row
+(coopload.core.limits); with F = offset + M x they become A x <= h, each row
 divided by its scale so that it reads "fraction of the limit".
 
 Lexicographic objective, in two stages (each an exact solve):
@@ -23,7 +23,7 @@ Lexicographic objective, in two stages (each an exact solve):
    the F closest to F_a(alpha*) in the W^-1 metric, since F - F_a(alpha) = Z y.
    Skipped when y is empty (K = 2 with one compensator: F = F_a(alpha*)).
 
-Every stage's answer goes through the exact finish (allocator.solvers.crossover):
+Every stage's answer goes through the exact finish (coopload.core.solvers.crossover):
 moved onto its active set and KKT-certified, else solved by an exact method;
 ``Allocation.accuracy`` says whether every stage was certified. For scalar alpha,
 stage 1's alpha is first polished by a ratio test along alpha. Stage 2 is
@@ -73,7 +73,7 @@ STATUSES = ("optimal", "limit_violated", "infeasible", "solver_failed", "timeout
 #: An analytic answer (method 'analytic') that breaks a limit: its ``violations`` name each one.
 LIMIT_VIOLATED = "limit_violated"
 #: Allocation.accuracy: "exact" when every stage's answer passed its KKT certificate
-#: (allocator.solvers.crossover), "approximate" when one did not (the backend's tolerance)
+#: (coopload.core.solvers.crossover), "approximate" when one did not (the backend's tolerance)
 ACCURACIES = ("exact", "approximate")
 ALPHA_BAND = 1e-7  # stage 2 may give back at most this much alpha
 ACTIVE_TOL = 1e-6  # a row within this fraction of its limit is "active"
@@ -95,7 +95,7 @@ class ArmConfig:
     mass_share, inertia_share: load-share weights m_i, j_i (> 0).
     internal_limit: ((fx, fy, fz), (tx, ty, tz)) bound on this arm's internal
       wrench, object axes [N, N*m], inf for none; None: the Allocator's default.
-    contact: a pad (allocator.contact.ContactSpec, object axes) whose contact wrench
+    contact: a pad (coopload.core.contact.ContactSpec, object axes) whose contact wrench
       must stay in its friction / centre-of-pressure cone; None: a rigid grasp.
     """
 
@@ -291,7 +291,7 @@ class Allocator:
     default ((fx, fy, fz), (tx, ty, tz)) bound on every arm's internal wrench,
     object axes [N, N*m]. fixed_alpha: the QP takes alpha from each call.
     time_limit_s: bound on each allocation [s], diagnosis included. limits: extra
-    Limit objects (allocator.limits), after the built-in torque, internal and
+    Limit objects (coopload.core.limits), after the built-in torque, internal and
     contact ones. contact_force_scale: the cone rows' unit [N] (ContactWrenchCone's
     force_scale): the order of the forces the pads carry keeps the rows well scaled.
 
@@ -872,7 +872,7 @@ class Allocator:
         return self._report(pb, "optimal", f, alpha_v, iterations, exact)
 
     def _stage(self, stage: int, H, q, A, h, lb, ub, pb: AllocationProblem, guess=None) -> RawResult:
-        """One stage through its backend, then the exact finish (allocator.solvers.crossover).
+        """One stage through its backend, then the exact finish (coopload.core.solvers.crossover).
 
         RawResult status "exact" (certified) or "approximate" with x; x None: the backend's
         status (infeasible, timeout, or failed when the exact method failed too). ``guess``:
@@ -927,7 +927,7 @@ class Allocator:
         return self._infeasible(pb, iterations, failed_status="solver_failed")
 
     def _exact_retry(self, pb: AllocationProblem) -> Allocation | None:
-        """The stages by the exact method alone (allocator.solvers.crossover), once; None when it
+        """The stages by the exact method alone (coopload.core.solvers.crossover), once; None when it
         does not reach an optimal answer either."""
         if self._exact_only:
             return None

@@ -81,7 +81,7 @@ def make_kernel(allocator):
 
 
 def _finisher(backends: dict, arrays: dict, h: dict):
-    """finisher(stage, x or None) for Kernel.exact: allocator.solvers.crossover.finish on the
+    """finisher(stage, x or None) for Kernel.exact: coopload.core.solvers.crossover.finish on the
     stage's arrays as the kernel wrote them; (x, certified), or None without an answer.
     It holds the Allocator's backends, not the Allocator (the Kernel is not garbage-collected:
     a cycle through it would never be freed)."""

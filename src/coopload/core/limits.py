@@ -67,7 +67,7 @@ class Limit:
         (F_i is fixed at the nominal share), not a QP row.
       constant_rows: whether ``compute_rows`` gives the same rows at every tick (the
         compiled path then reads them once).
-      holds_at_rest: the rest grip (allocator.core) must meet these rows with no
+      holds_at_rest: the rest grip (coopload.core.allocator) must meet these rows with no
         disturbance. Such a limit's rows read the arm's total wrench only:
         value = wrench (F_i + F_i^ext), i.e. internal None and offset = wrench F_i^ext,
         so that at rest they are value = wrench F_i.

@@ -1,7 +1,7 @@
-"""coopload's HTTP service: the allocator over FastAPI (``api.app.create_app``, ``coopload serve``).
+"""coopload's HTTP service: the allocator over FastAPI (``coopload.http.app.create_app``, ``coopload serve``).
 
 The web layer depends on ``allocator``; ``allocator`` never imports it. Importing
-this package is cheap (``coopload`` imports ``api.cli`` for every command);
+this package is cheap (``coopload`` imports ``coopload.cli.serve`` for every command);
 FastAPI loads only when the app is built.
 """
 

@@ -2,7 +2,7 @@
 handlers (``coopload/http/errors.py``), the OpenAPI document (``coopload/http/openapi.py``) and the ASGI middleware
 (``coopload/http/hotpath.py``, ``coopload/http/security.py``).
 
-``create_app()`` builds it (``coopload serve`` runs ``api.server:create_app``, which wraps it).
+``create_app()`` builds it (``coopload serve`` runs ``coopload.http.server:create_app``, which wraps it).
 """
 
 from __future__ import annotations

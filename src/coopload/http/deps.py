@@ -10,7 +10,7 @@ from starlette.requests import HTTPConnection
 @dataclass(frozen=True)
 class Settings:
     auth: bool  # /v1 needs a bearer token
-    hot_path: str  # allocator.native.kernel_state() at start-up
+    hot_path: str  # coopload.core.native.kernel_state() at start-up
     offload: bool  # allocations in the threadpool rather than on the event loop
 
 

@@ -1,4 +1,4 @@
-"""Response models of the service's own endpoints (the allocation schema lives in allocator.schema)."""
+"""Response models of the service's own endpoints (the allocation schema lives in coopload.service.schemas.allocation)."""
 
 from __future__ import annotations
 

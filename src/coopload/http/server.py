@@ -29,7 +29,7 @@
   to the app as usual.
 - ``Supervisor``: uvicorn's process supervisor, which does not judge a worker by the ping
   deadline while it is still starting (up to ``STARTUP_TIMEOUT``).
-- ``create_app()``: the factory ``coopload serve`` runs (``api.app.create_app`` inside
+- ``create_app()``: the factory ``coopload serve`` runs (``coopload.http.app.create_app`` inside
   the watchdog). With ``COOPLOAD_TEST_SLOW_MS`` set, and only then, it also mounts
   ``GET /_test/slow``, which computes in Python for that long: the end-to-end tests'
   stuck request.

@@ -128,7 +128,7 @@ class ArmKinematics:
                                for jm in joints)
         lo = np.array([m.lowerPositionLimit[jm.idx_q] for jm in joints], dtype=float)
         hi = np.array([m.upperPositionLimit[jm.idx_q] for jm in joints], dtype=float)
-        # allocator.description reads a URDF continuous joint as revolute within exactly +-2 pi
+        # coopload.robots.description reads a URDF continuous joint as revolute within exactly +-2 pi
         # (the registered text keeps no other trace of it): those bounds are no limit
         continuous = (desc.source == "user") & (lo == -CONTINUOUS_RANGE) & (hi == CONTINUOUS_RANGE)
         lo[continuous], hi[continuous] = -np.inf, np.inf

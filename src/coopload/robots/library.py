@@ -38,7 +38,7 @@ class RobotDescription:
 
     name: the value of an arm's ``robot``.
     format: "urdf" or "mjcf".
-    text: the XML text (user robots; sanitised by ``allocator.description``); None for bundled files.
+    text: the XML text (user robots; sanitised by ``coopload.robots.description``); None for bundled files.
     path: the description file (bundled robots); None for user robots.
     package_dirs: folders where ``package://`` URIs resolve (bundled robots; meshes, for MuJoCo only).
     end_effector: frame, link, body or site name whose frame is the flange.
@@ -177,7 +177,7 @@ def bundled() -> dict[str, RobotDescription]:
 def describe(name: str, store=None) -> RobotDescription:
     """The description of a bundled or registered robot.
 
-    store: an ``allocator.registry.RobotStore`` (default: ``registry.default_store()``).
+    store: an ``coopload.robots.store.RobotStore`` (default: ``registry.default_store()``).
     Raises ``UnknownRobot`` (a KeyError whose message lists the available names).
     """
     b = _bundled()

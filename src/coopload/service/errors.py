@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import ValidationError
 
 _UNION_TAGS = {"float", "int", "str", "bool", "list", "function-after", "constrained-float",
-               "GraspArm", "JacobianArm", "RobotArm"}  # the arm kinds (allocator.schema.ARM_KINDS)
+               "GraspArm", "JacobianArm", "RobotArm"}  # the arm kinds (coopload.service.schemas.allocation.ARM_KINDS)
 
 
 def field_path(loc) -> str:

@@ -13,7 +13,7 @@ def measure_real_time_factor(scenario: str = "paper", run: str = "qp", duration:
     loop) ``repeats`` times; return the best wall time and the real-time factor.
 
     Returns {scenario, run, solver, sim_time_s, wall_time_s (best), wall_times_s, real_time_factor,
-    us_per_tick, allocator_path ("compiled" or "numpy: <why>", allocator.native), controller_path
+    us_per_tick, allocator_path ("compiled" or "numpy: <why>", coopload.core.native), controller_path
     (the same for the controller's law, coopload/sim/controller.py; ``compiled=False`` runs its numpy law), cpu_count,
     python, load_average_1min (before) and load_average_end (after), measured_at}.
     Setup (scene build, IK) is not timed; the loop is: mj_step1, Pinocchio terms of both

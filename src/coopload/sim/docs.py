@@ -1,6 +1,6 @@
 """Regenerate the committed outputs under docs/sim/ (README figures and metrics).
 
-    MUJOCO_GL=egl .venv/bin/python -m sim.docs [--out docs/sim] [--no-video] [scenario ...]
+    MUJOCO_GL=egl .venv/bin/python -m coopload.sim.docs [--out docs/sim] [--no-video] [scenario ...]
 
 Runs each scenario in full (``coopload simulate``), keeps metrics.json and the
 figures (PNG and PDF); for ``paper`` also the frames of its Fig. 2 montage

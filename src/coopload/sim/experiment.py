@@ -69,7 +69,7 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
     """Run scenario ``name`` into directory ``out``; returns the metrics dict (also written).
 
     ``figures``: also the Fig. 2 montage (frames/fig2.png, .pdf; needs ``frames``).
-    ``video``: a ``sim.video.VideoSettings`` for MP4s under ``out/video/`` (see coopload/sim/video.py), or None.
+    ``video``: a ``coopload.sim.video.VideoSettings`` for MP4s under ``out/video/`` (see coopload/sim/video.py), or None.
     """
     sc = configure(name, runs, duration, robots)
     if figures and not frames:

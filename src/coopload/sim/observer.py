@@ -1,5 +1,5 @@
-"""The momentum observer of the simulation: ``allocator.observer.MomentumObserver``, the one
-implementation in the product (also behind ``allocator.session.Session``).
+"""The momentum observer of the simulation: ``coopload.streaming.observer.MomentumObserver``, the one
+implementation in the product (also behind ``coopload.streaming.session.Session``).
 
 In the ``link`` scenario the observer runs inside the streaming ``Session``
 (coopload/sim/remote.py) and the grasp load is discounted as a wrist force/torque sensor

@@ -1,8 +1,8 @@
 """The simulation loop with the observer and the allocation in a streaming ``Session``: in process
-(``allocator.session.Session``) or on a server (WebSocket /v1/sessions, ``coopload.client``).
+(``coopload.streaming.session.Session``) or on a server (WebSocket /v1/sessions, ``coopload.client``).
 
 ``coopload simulate link --service URL`` (or ``--local-service``: ``coopload serve`` on a free
-loopback port) runs the scenario's MuJoCo loop here (``sim.scenarios.Simulation.execute``, the
+loopback port) runs the scenario's MuJoCo loop here (``coopload.sim.scenarios.Simulation.execute``, the
 same loop as every run; ``Scenario.simulation`` of an observed scenario is a ``SessionSimulation``), and
 each tick:
 
@@ -14,7 +14,7 @@ each tick:
   torque J^T F + b, and the loop commands that plus the arm's null-space term.
 
 The in-process run (plain ``coopload simulate link``, ``--session``, or ``step=None`` here) does
-the same with an ``allocator.session.Session`` object, so the two runs' metrics agree (JSON carries
+the same with an ``coopload.streaming.session.Session`` object, so the two runs' metrics agree (JSON carries
 every float exactly): ``compare_metrics``. The session compensates only while an arm is detected as
 hit: some |tau_coll,j| above THRESHOLD (scaled by the scenario's ``push_scale``), until all are below
 RELEASE times it.

@@ -1,7 +1,7 @@
-"""MuJoCo models of any library robot (``allocator.library``), from the description files Pinocchio reads.
+"""MuJoCo models of any library robot (``coopload.robots.library``), from the description files Pinocchio reads.
 
 ``arm_spec(desc)`` gives one arm as an ``MjSpec`` that agrees with
-``allocator.library.pinocchio_model(desc)`` (held to 1e-9 by tests/test_sim_robots.py):
+``coopload.robots.library.pinocchio_model(desc)`` (held to 1e-9 by tests/test_sim_robots.py):
 
 * URDF: ``package://`` mesh URIs resolved under ``desc.package_dirs`` (a mesh that
   does not resolve is dropped); visual elements discarded (their .dae meshes do not
@@ -264,7 +264,7 @@ def ratings(desc: library.RobotDescription) -> np.ndarray:
 
 
 # Nominal postures (IK seed and null-space target): flange pointing down in front of the base,
-# elbow up. Robots not listed get one by the search in sim.scene (``nominal_posture``).
+# elbow up. Robots not listed get one by the search in coopload.sim.scene (``nominal_posture``).
 NOMINAL = {
     "iiwa14": (np.pi / 2, 0.6, 0.0, -1.4, 0.0, 0.9, -np.pi / 2),
     "panda": (0.0, -0.3, 0.0, -2.2, 0.0, 1.9, np.pi / 4),

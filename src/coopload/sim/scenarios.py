@@ -298,7 +298,7 @@ class RunResult:
 class Simulation:
     """One run of a scenario on a fresh scene (``compiled``: the controller's law and the weld probe:
     None compiled when built, False numpy; see ``Controller``). An observed scenario (``push_at``
-    "link4") is a ``sim.remote.SessionSimulation``: its observer, detection, isolation and
+    "link4") is a ``coopload.sim.remote.SessionSimulation``: its observer, detection, isolation and
     allocation are a streaming ``Session``'s, the product's one pipeline."""
 
     def __init__(self, scenario: Scenario, run: RunSpec, solver: str = "daqp", scene: Scene | None = None,

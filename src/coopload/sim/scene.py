@@ -1,9 +1,9 @@
 """The multi-arm scene: K robot arms of any library robot rigidly holding one box (MuJoCo + Pinocchio).
 
-Both engines load each robot's own description (``allocator.library``): MuJoCo
-composes one copy per arm with ``MjSpec.attach_body`` (``sim.robots.arm_spec``:
+Both engines load each robot's own description (``coopload.robots.library``): MuJoCo
+composes one copy per arm with ``MjSpec.attach_body`` (``coopload.sim.robots.arm_spec``:
 meshes resolved, locked joints fixed, a ``flange`` site), Pinocchio builds the
-reduced model per arm (``allocator.library.pinocchio_model``). Units: m, kg, N,
+reduced model per arm (``coopload.robots.library.pinocchio_model``). Units: m, kg, N,
 N*m, rad, s. World axes: z up.
 
 The paper's layout (the default, ``robots = ("iiwa14", "iiwa14")``):
@@ -20,7 +20,7 @@ The paper's layout (the default, ``robots = ("iiwa14", "iiwa14")``):
 
 Any other team (any K, any mix of robots; ``base_positions`` None) is placed by
 one rule, per arm i with grasp point r_i (object frame) and robot reach R_i
-(``sim.robots.reach``: the largest shoulder-to-flange distance, the shoulder being
+(``coopload.sim.robots.reach``: the largest shoulder-to-flange distance, the shoulder being
 the first joint with a horizontal axis):
 
 * c_i = the grasp point's world position halfway between start and goal;
@@ -31,8 +31,8 @@ the first joint with a horizontal axis):
   over its grasp point;
 * grasp orientation: the flange's approach axis down (z, as in the paper layout's
   ``GRASP_ROTATION``; x for the z1) and its other axis (x; z for the z1) along the
-  horizontal from the base to the grasp (``sim.robots.grasp_rotation``);
-* IK from a nominal posture (``sim.robots.NOMINAL``, joint 1 turned toward the
+  horizontal from the base to the grasp (``coopload.sim.robots.grasp_rotation``);
+* IK from a nominal posture (``coopload.sim.robots.NOMINAL``, joint 1 turned toward the
   grasp; robots without one get the best of seeded IK solutions), solved at the
   trajectory's midpoint (``nominal_posture``),
   with a null-space pull toward it; the goal configuration is the controller's
@@ -88,7 +88,7 @@ class SceneConfig:
     com_start: tuple = (0.0, 0.7, 0.0)
     com_goal: tuple = (0.0, 0.4, 0.3)
     grasp_offset: float = 0.25  # |object-frame x| of each grasp [m] (two arms, +-x)
-    robots: tuple = PAPER_TEAM  # library robot per arm (allocator.library.describe)
+    robots: tuple = PAPER_TEAM  # library robot per arm (coopload.robots.library.describe)
     grasps: tuple | None = None  # object-frame grasp points, one per arm [m]; None: +-grasp_offset on x
     base_positions: tuple | None = None  # per arm [m]; None: PAPER_BASES for the paper team, else the rule
     # per arm [N*m], MuJoCo ctrlrange and allocator; None, or PAPER_LIMITS with another team: the ratings
@@ -133,7 +133,7 @@ def _describe(name: str) -> library.RobotDescription:
 
 
 def team_ratings(names) -> tuple:
-    """Each robot's |tau| ratings [N*m] (``sim.robots.ratings``), one tuple per arm."""
+    """Each robot's |tau| ratings [N*m] (``coopload.sim.robots.ratings``), one tuple per arm."""
     return tuple(tuple(float(x) for x in sim_robots.ratings(_describe(n))) for n in names)
 
 
@@ -507,7 +507,7 @@ N_SEEDS = 24
 def nominal_posture(arm: ArmModel, position, rotation) -> np.ndarray:
     """The arm's nominal posture: its IK solution for a flange pose (the trajectory's midpoint).
 
-    A robot listed in ``sim.robots.NOMINAL`` starts the IK from that posture with joint 1 turned
+    A robot listed in ``coopload.sim.robots.NOMINAL`` starts the IK from that posture with joint 1 turned
     toward the pose; others (and a listed one whose IK fails) take, among IK solutions from the
     neutral and mid-range configurations and N_SEEDS seeded random ones, the one farthest from
     its joint limits (least margin, normalised by each joint's range).

@@ -308,13 +308,13 @@ def contact_wrenches(specs, wrenches: np.ndarray, rots: np.ndarray) -> np.ndarra
 
 def cone_margins(specs, w_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(margin (n, K), the binding row's index (n, K)): the smallest slack over each pad's 17 cone rows
-    [N or N*m, as the row reads]; negative outside the cone. Row names: allocator.contact.ROW_LABELS."""
+    [N or N*m, as the row reads]; negative outside the cone. Row names: coopload.core.contact.ROW_LABELS."""
     n, k = w_c.shape[:2]
     margin, row = np.zeros((n, k)), np.zeros((n, k), dtype=int)
     for i, s in enumerate(specs):
         a, lower, upper = cone_matrix(s)
         value = w_c[:, i] @ a.T
-        sl = np.where(np.isfinite(upper), upper - value, value - lower)  # as allocator.contact.cone_slacks
+        sl = np.where(np.isfinite(upper), upper - value, value - lower)  # as coopload.core.contact.cone_slacks
         row[:, i] = np.argmin(sl, axis=1)
         margin[:, i] = sl[np.arange(n), row[:, i]]
     return margin, row
@@ -322,7 +322,7 @@ def cone_margins(specs, w_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 # -- the scenario ------------------------------------------------------------------------------------
 
-from coopload.sim.scenarios import RunSpec, Scenario, Simulation, register  # noqa: E402  (imported by sim.scenarios last)
+from coopload.sim.scenarios import RunSpec, Scenario, Simulation, register  # noqa: E402  (imported by coopload.sim.scenarios last)
 
 
 @dataclass
@@ -334,7 +334,7 @@ class SqueezeSeries:
     measured (n, K, 6): MuJoCo's contact wrench of each pad on the box, contact axes
     [N, N*m]; commanded (n, K, 6): the allocator's w_c = blockdiag(Rc^T, Rc^T)(F_i + F_i^ext);
     margin_measured, margin_commanded (n, K): their smallest slack to the cone [N or N*m];
-    row_measured, row_commanded (n, K): that row's index in allocator.contact.ROW_LABELS;
+    row_measured, row_commanded (n, K): that row's index in coopload.core.contact.ROW_LABELS;
     n_contacts (n, K): MuJoCo's contact points per pad; box_rot (n, 3, 3): object to world.
     """
 

@@ -112,7 +112,7 @@ def internal_object_axes(wrenches, grasps, rot, w_diag=None, chunk: int = 20000)
     """(I - G^W G) W per tick, each arm's block in object axes (R6^T), (n, K, 6).
 
     wrenches (n, K, 6) world axes at the grasp points; G^W = W G^T (G W G^T)^-1
-    with W = diag(w_diag) (6K; None = identity, G^W = G^+), as allocator.grasp.
+    with W = diag(w_diag) (6K; None = identity, G^W = G^+), as coopload.core.grasp.
     """
     n, k, _ = wrenches.shape
     w = np.ones(6 * k) if w_diag is None else np.asarray(w_diag, dtype=float)

@@ -7,7 +7,7 @@ settings) and then stepped with one ``SessionTick`` per control tick (joint
 positions, velocities and measured torques, the object's pose and the desired
 object wrench). Per arm and tick, in this order:
 
-1. the momentum observer (``allocator.observer``): r -> tau_ext, the total external
+1. the momentum observer (``coopload.streaming.observer``): r -> tau_ext, the total external
    joint torque, with M ddq + C dq + g = tau + tau_ext and dt from the ticks' ``t``;
 2. the grasp load removed: tau_coll = r + J^T F_wrist, with the tick's measured
    ``wrist_wrench`` (the wrench the arm applies to the object at its grasp point,
@@ -23,7 +23,7 @@ object wrench). Per arm and tick, in this order:
 4. isolation: while hit, F^ext = (J^T)^+ tau_coll, the undamped Moore-Penrose inverse
    ((J J^T)^-1 J, or least squares where J J^T is singular); otherwise zero, so
    noise below the threshold is never compensated;
-5. the allocation, through ``allocator.service.run_allocator`` with the arm configs
+5. the allocation, through ``coopload.service.allocate.run_allocator`` with the arm configs
    ``service.resolve`` gives the ``AllocationRequest`` made once at open (validated as
    POST /v1/allocate validates it) and the Allocator ``service.allocator_for`` gives them,
    both kept per pattern of hit arms; J and b come from the calls ``resolve`` makes

@@ -1,6 +1,6 @@
 """One chunk of cells -> one result table (the unit of work of both engines).
 
-Per cell: the minimum over the spec's directions of s_full (allocator.capacity.CapacityModel), the
+Per cell: the minimum over the spec's directions of s_full (coopload.capacity.polytope.CapacityModel), the
 direction attaining it (the first, in the spec's order, on a tie), s_any and the binding rows
 along it, and alpha* (the QP's answer, through the request's warm Allocator) for a disturbance
 of ``disturbance_magnitude`` along that direction.

@@ -4,7 +4,7 @@ Output directory layout:
   manifest.json               the spec (request inline), its fingerprint, cells, chunk size, columns
   parts/chunk-NNNNNN.parquet  one finished chunk each, written to a temp name and renamed (atomic)
   sweep.parquet               every cell, sorted by cell, once all chunks are done
-  heatmap_*.png               2D slices (sweep.plot)
+  heatmap_*.png               2D slices (coopload.sweep.plot)
 
 A re-run on the same directory with the same spec skips every chunk whose part file exists;
 each Ray worker has one chunk in flight, so a killed sweep loses at most one chunk per worker.

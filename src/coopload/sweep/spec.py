@@ -245,7 +245,7 @@ def _scrubbed(errors: list[tuple[str, str]], where: str) -> list[tuple[str, str]
 
 
 def arm_names(request: AllocationRequest) -> list[str]:
-    """The arms' result names (allocator.service.resolve's rule)."""
+    """The arms' result names (coopload.service.allocate.resolve's rule)."""
     names = []
     for i, arm in enumerate(request.arms):
         name = arm.name or f"arm{i + 1}"

@@ -1,6 +1,6 @@
 """Solver registry: one module per backend, selected by name.
 
->>> from allocator.solvers import make_backend, available_solvers
+>>> from coopload.core.solvers import make_backend, available_solvers
 """
 
 from __future__ import annotations

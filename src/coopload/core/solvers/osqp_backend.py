@@ -95,7 +95,7 @@ class OsqpBackend(Backend):
             return RawResult(None, "timeout", iters)
         self._solver = None
         # not converged (iteration cap, "solved inaccurate"): the iterate goes with "failed", for
-        # the allocator's exact finish to certify or replace (allocator.solvers.crossover)
+        # the allocator's exact finish to certify or replace (coopload.core.solvers.crossover)
         x = None if res.x is None or not np.all(np.isfinite(res.x[:n])) else np.array(res.x[:n])
         return RawResult(x, "failed", iters)
 

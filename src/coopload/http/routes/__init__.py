@@ -1,1 +1,1 @@
-"""One APIRouter per resource; ``api.app.create_app`` includes each with one line."""
+"""One APIRouter per resource; ``coopload.http.app.create_app`` includes each with one line."""

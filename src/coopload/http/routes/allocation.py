@@ -1,10 +1,10 @@
-"""POST /v1/allocate and /v1/compare: thin routes over ``allocator.service``.
+"""POST /v1/allocate and /v1/compare: thin routes over ``coopload.service.allocate``.
 
 Both parse and validate the body in one step with pydantic's JSON parser
 (``model_validate_json``: JSON ``NaN`` / ``Infinity`` literals reach the schema and
 fail on their field) and write the response with pydantic's JSON serialiser; both
 measured faster than the generic FastAPI body path or orjson over ``model_dump()``.
-``answer`` is the whole of a request; ``HANDLERS`` gives it to ``api.hotpath.HotPath``
+``answer`` is the whole of a request; ``HANDLERS`` gives it to ``coopload.http.hotpath.HotPath``
 too, so the routes here document the endpoints and are the fallback.
 """
 

@@ -1,4 +1,4 @@
-"""POST /v1/capacity: how large a disturbance the arms can absorb (``allocator.capacity``).
+"""POST /v1/capacity: how large a disturbance the arms can absorb (``coopload.capacity.polytope``).
 
 The body is parsed like the allocation routes' (pydantic's JSON parser: JSON ``NaN`` fails on its
 field) and errors are answered in the service's one shape. A query takes up to its

@@ -1,4 +1,4 @@
-"""WebSocket /v1/sessions: streaming control sessions (``allocator.session.Session``).
+"""WebSocket /v1/sessions: streaming control sessions (``coopload.streaming.session.Session``).
 
 Protocol (every frame one JSON object in a text frame, or one msgpack map in a binary frame):
 
@@ -21,7 +21,7 @@ the newest sample's torque held over the gap), so their integral stays consisten
 tends to tau_ext.
 
 Two transports run this one protocol (``SessionChannel``): ``coopload serve`` steps the session in
-the socket's read callback itself (``api.server.SessionWebSocketProtocol``: no ASGI task, queue,
+the socket's read callback itself (``coopload.http.server.SessionWebSocketProtocol``: no ASGI task, queue,
 read pause or task switch per frame, which at 1 kHz are a large part of a round trip); the ASGI
 route below serves the same protocol under any other ASGI server. Nothing is logged per frame,
 and permessage-deflate is off (coopload/cli/serve.py). A worker that sleeps between ticks wakes up slower

@@ -45,7 +45,7 @@ MAX_TIME_LIMIT_MS = 1000.0
 #: checked when a request is resolved (coopload/service/allocate.py).
 ROBOT_JOINTS = {name: int(pinocchio_model(d).nv) for name, d in bundled().items()}
 #: Position limits [rad or m] of each bundled robot's joints (lower, upper), for the schema's q:
-#: the service refuses q past them (allocator.robot.ArmKinematics.joints_past_limits).
+#: the service refuses q past them (coopload.robots.kinematics.ArmKinematics.joints_past_limits).
 ROBOT_POSITION_LIMITS = {name: [(float(lo), float(hi)) for lo, hi in zip(pinocchio_model(d).lowerPositionLimit,
                                                                            pinocchio_model(d).upperPositionLimit)]
                          for name, d in bundled().items()}
