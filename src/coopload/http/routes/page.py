@@ -18,9 +18,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from coopload.http.errors import AUTH_ERRORS, ApiError
 
 STATIC = Path(__file__).resolve().parents[1] / "static"
-# The requests of the source tree's examples/ (an editable install, as scripts/setup.sh makes);
-# an install without them lists none and the page offers pasting a request.
-EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+# The example requests, package data (the repository's examples/ links to them)
+# if they are missing, the list is empty and the page offers pasting a request.
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"  # coopload/examples
 DEFAULT_EXAMPLE = "paper_iiwa_limits"  # robot arms, limits that bind: the QP and analytic differ
 
 # Only these files are served (no path from the URL ever reaches the file system).
@@ -59,7 +59,7 @@ class Example(BaseModel):
 
 
 class ExamplesResponse(BaseModel):
-    """The example requests of the source tree's examples/ directory."""
+    """The example requests shipped with the package (coopload/examples)."""
 
     model_config = ConfigDict(extra="forbid")
 
