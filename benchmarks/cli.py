@@ -305,6 +305,26 @@ def edge(out: Path = OUT, quick: bool = QUICK,
 
 
 @bench_app.command()
+def baseline(out: Path = OUT, quick: bool = QUICK,
+             against: Path = typer.Option(..., "--baseline", help="A checkout with its own .venv (e.g. today's "
+                                          "main), measured in the same run."),
+             rounds: int = typer.Option(3, "--rounds", min=1, max=20)):
+    """This tree against another checkout, alternating: the hot path per regime, the session step
+    and the simulation's real-time factor (benchmarks/redesign_bench.py)."""
+    from . import redesign_bench as rb
+    from .report import write_json
+
+    if not (against / ".venv" / "bin" / "python").exists():
+        typer.echo(f"error: --baseline: no {against / '.venv' / 'bin' / 'python'}", err=True)
+        raise typer.Exit(2)
+    out.mkdir(parents=True, exist_ok=True)
+    res = rb.measure(against, rounds, quick)
+    (out / "baseline.md").write_text(rb.markdown(res))
+    write_json(out / "baseline.json", res)
+    typer.echo(rb.markdown(res))
+
+
+@bench_app.command()
 def readme(out: Path = OUT, path: Path = typer.Option(Path("README.md"), "--readme")):
     """Refresh the README's benchmarks section from the JSON files in --out."""
     from .readme import update
