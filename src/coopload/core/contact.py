@@ -3,7 +3,7 @@
 An arm that holds the object by pressing a pad against it declares a contact spec
 (object axes): ``normal`` from the pad into the object, ``tangent`` perpendicular
 to it (the contact frame's x; y = normal x tangent), the friction coefficient
-``mu``, the pad's ``half_size`` [X, Y] [m] and ``min_normal_force`` [N]. The grasp
+``mu``, the pad's ``half_size`` (X, Y) [m] and ``min_normal_force`` [N]. The grasp
 point is the pad's centre. With R the object rotation (object to world) the
 contact frame in world axes is Rc = R [tangent, normal x tangent, normal], and
 the wrench that the pad applies to the object, at the pad's centre, in contact
