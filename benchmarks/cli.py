@@ -305,8 +305,8 @@ def edge(out: Path = OUT, quick: bool = QUICK,
 
 
 @bench_app.command()
-def readme(out: Path = OUT, path: Path = typer.Option(Path("README.md"), "--readme")):
-    """Refresh the README's benchmarks section from the JSON files in --out."""
+def readme(out: Path = OUT, path: Path = typer.Option(Path("docs/benchmarks.md"), "--readme")):
+    """Refresh the benchmarks section of docs/benchmarks.md (or --readme FILE) from the JSON files in --out."""
     from .readme import update
 
     update(path, out)

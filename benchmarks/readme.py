@@ -1,4 +1,4 @@
-"""Rewrite the README's benchmarks block from results/*.json (``coopload bench readme``).
+"""Rewrite the benchmarks block of docs/benchmarks.md from results/*.json (``coopload bench readme``).
 
 Only the text between ``<!-- section:benchmarks -->`` and
 ``<!-- /section:benchmarks -->`` is replaced.
@@ -64,7 +64,7 @@ def _raw(v):
 
 
 def block(results: Path, rel: str = "results") -> str:
-    out = [START, "## Benchmarks", "",
+    out = [START, "## Running them", "",
            "```bash",
            ".venv/bin/coopload bench solvers   # every backend + the analytic path, per regime",
            ".venv/bin/coopload bench compare   # QP against analytic (alpha = 1)",
@@ -74,7 +74,7 @@ def block(results: Path, rel: str = "results") -> str:
            ".venv/bin/coopload bench stream    # streaming sessions at 1 kHz: WebSocket, HTTP, in process",
            ".venv/bin/coopload bench sweep     # capacity sweeps: LPs/s on 1 and 2 Ray workers, cost model",
            ".venv/bin/coopload bench edge      # floods of expensive requests, partial bodies (--baseline DIR)",
-           ".venv/bin/coopload bench readme    # refresh this section from results/*.json",
+           ".venv/bin/coopload bench readme    # refresh this section of docs/benchmarks.md from results/*.json",
            "```",
            "",
            "Each writes `NAME.md` (tables), `NAME.json` and `NAME.png` to `results/` (`--out DIR`), "
@@ -90,7 +90,7 @@ def block(results: Path, rel: str = "results") -> str:
         regimes = [g for g in REGIMES if any(r["regime"] == g for r in rows)]
         by = {(r["solver"], r["regime"]): r for r in rows}
         paths = list(dict.fromkeys(r["solver"] for r in rows))
-        out += [f"### Solvers ({_machine(s)}; {s['family']['size']} problems, {s['repeats']} identical ticks each)",
+        out += [f"## Solvers ({_machine(s)}; {s['family']['size']} problems, {s['repeats']} identical ticks each)",
                 "",
                 f"Each problem is solved {s['repeats']} times in a row on the same numbers (the first tick pays "
                 "the setup): a control loop holding still, the best case for the warm-started backends "
@@ -121,7 +121,7 @@ def block(results: Path, rel: str = "results") -> str:
             out.append(f"- Analytic path / cached closed-form numpy: {t['analytic_over_closed_form_worst']:.2f}× "
                        f"at worst (target ≤ 1.5×: {'met' if t['analytic_met'] else 'not met'}).")
         out += ["- In `infeasible` the time is the numpy path and the L1 slack LP that names the conflicting "
-                "limits (coopload/core/diagnose.py)."]
+                "limits (src/coopload/core/diagnose.py)."]
         inf = s.get("infeasible_tick")
         if inf:  # benchmarks/infeasible_bench.py
             out.append(f"- The infeasible tick ({inf['solver']}, {inf['kernel']} path): {_us(inf['infeasible_us'])} "
@@ -137,7 +137,7 @@ def block(results: Path, rel: str = "results") -> str:
         out += [f"![solver times]({rel}/solvers.png)", ""]
     c = _load(results / "compare.json")
     if c:
-        out += [f"### QP against analytic ({_machine(c)}; solver {c['solver']})", "",
+        out += [f"## QP against analytic ({_machine(c)}; solver {c['solver']})", "",
                 "| regime | analytic breaks a limit | largest excess, median / max | QP α median / min | "
                 "residual force on the object, QP median / max [N] |", "|---|---|---|---|---|"]
         for r in c["rows"]:
@@ -151,7 +151,7 @@ def block(results: Path, rel: str = "results") -> str:
                 f"[`{rel}/compare.md`]({rel}/compare.md).", "", f"![QP vs analytic]({rel}/compare.png)", ""]
     a = _load(results / "api.json")
     if a:
-        out += [f"### HTTP service ({_machine(a)})", "",
+        out += [f"## HTTP service ({_machine(a)})", "",
                 "| measurement | clients | server workers | round trip p50 / p99 [ms] | throughput [req/s] |",
                 "|---|---|---|---|---|"]
         for run in a["runs"]:
@@ -162,9 +162,9 @@ def block(results: Path, rel: str = "results") -> str:
                 f"[`{rel}/api.md`]({rel}/api.md).", "", f"![api]({rel}/api.png)", ""]
     m = _load(results / "sim.json")
     if m:
-        out += [f"### Simulation ({_machine(m)})", "",
+        out += [f"## Simulation ({_machine(m)})", "",
                 "The whole tick of the loop (MuJoCo step, both arms' dynamics, controller, `Allocator.allocate`, "
-                "weld probe, recording), scene setup not timed; best of the runs (`coopload/sim/bench.py`).", "",
+                "weld probe, recording), scene setup not timed; best of the runs (`src/coopload/sim/bench.py`).", "",
                 "| scenario / run | simulated [s] | runs | real-time factor (best) | µs per tick |",
                 "|---|---|---|---|---|"]
         for run in m["runs"]:
@@ -174,7 +174,7 @@ def block(results: Path, rel: str = "results") -> str:
         out += ["", f"![sim]({rel}/sim.png)", ""]
     st = _load(results / "stream.json")
     if st:
-        out += [f"### Streaming sessions ({_machine(st)}; {st['duration_s']:g} s, {st['arms']})", "",
+        out += [f"## Streaming sessions ({_machine(st)}; {st['duration_s']:g} s, {st['arms']})", "",
                 "| part | what is timed | ticks | p50 / p99 / p99.9 [µs] | over 1 ms | load average (before → after) |",
                 "|---|---|---|---|---|---|"]
         for name, p in st["parts"].items():

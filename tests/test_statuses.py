@@ -1,7 +1,7 @@
 """Statuses a controller can act on (issue 18): an analytic answer past a limit is 'limit_violated'
 (never 'optimal') wherever it is returned (the Allocator's two paths, /v1/allocate, /v1/compare,
 sessions, the CLI, the OpenAPI enum), the QP's own statuses unchanged; and the grasp-load trap (a
-tau without the grasp load) warns, naming the cause and the README section. Unit tests, then the
+tau without the grasp load) warns, naming the cause and the docs section. Unit tests, then the
 real server (`coopload serve`): HTTP and the WebSocket session."""
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ from .test_session import PAPER, _kinematics, session_spec, static_ticks
 
 ROOT = Path(__file__).resolve().parents[1]
 LIMITS = json.loads((ROOT / "examples" / "paper_iiwa_limits.json").read_text())
-README = (ROOT / "README.md").read_text()
+MATH = (ROOT / "docs" / "math.md").read_text()  # the status table
+SESSIONS = (ROOT / "docs" / "sessions.md").read_text()
 PUSH = np.array([0.0, 0.0, 25.0, 0.0, 0.0, 0.0])  # on arm 1, at its grasp, world axes [N, N*m]
 
 
@@ -103,8 +104,8 @@ def test_cli_allocate_says_limit_violated(tmp_path):
     assert body["status"] == "limit_violated" and body["violations"][0]["name"] == "arm2.torque[4]"
 
 
-def test_readme_status_table_names_limit_violated():
-    table = README.split("### What to command, per status", 1)[1].split("<!--", 1)[0]
+def test_docs_status_table_names_limit_violated():
+    table = MATH.split("## What to command, per status", 1)[1].split("\n## ", 1)[0]
     row = next(line for line in table.splitlines() if line.startswith("| `limit_violated`"))
     assert "violations" in row and "do not command them" in row
 
@@ -124,7 +125,7 @@ def trap_ticks(n: int, dt: float = 0.005) -> list[dict]:
              "object_position": PAPER["object_position"], "arms": per_arm} for k in range(n)]
 
 
-SECTION = "README.md, 'Streaming sessions', 'The grasp load in tau'"
+SECTION = "docs/sessions.md, 'The grasp load in tau'"
 
 
 def _trap_warning(r) -> str | None:
@@ -132,7 +133,7 @@ def _trap_warning(r) -> str | None:
 
 
 def test_the_grasp_load_trap_warns_and_names_the_fix():
-    assert "#### The grasp load in τ" in README  # the section the warning names
+    assert "\n## The grasp load in τ\n" in SESSIONS  # the section the warning names
     s = Session(session_spec())
     results = [s.step(t) for t in trap_ticks(40)]
     assert not results[0].arms[0].hit and _trap_warning(results[0]) is None
