@@ -78,7 +78,7 @@ def all_blocks() -> list[Block]:
 def _env(tmp: Path) -> dict:
     env = {k: v for k, v in os.environ.items() if k != "COOPLOAD_TOKEN"}
     env.update(COOPLOAD_DATA_DIR=str(tmp / "data"), PATH=f"{BIN}{os.pathsep}{env.get('PATH', '')}",
-               MPLBACKEND="Agg", PYTHONPATH=str(ROOT))  # PYTHONPATH: benchmarks/ as in a checkout
+               MPLBACKEND="Agg")
     return env
 
 
