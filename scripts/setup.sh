@@ -23,6 +23,13 @@ if ! command -v chromium >/dev/null && [ -z "${COOPLOAD_CHROMIUM:-}" ]; then
       || echo "warning: could not install chromium: the browser tests will skip" >&2
   fi
 fi
+# The docs' shell examples (curl against the service, jq to build a body) are run by tests/test_docs.py.
+if ! command -v curl >/dev/null || ! command -v jq >/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq curl jq >/dev/null) \
+      || echo "warning: could not install curl and jq: the docs' shell examples will fail" >&2
+  fi
+fi
 # Reinstall when the metadata or the C source changed since the last install, or
 # when the built extension went missing while a compiler is there to build it.
 stamp=.venv/.coopload-installed

@@ -16,6 +16,7 @@ import ast
 import importlib
 import os
 import re
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -92,7 +93,12 @@ def run_block(b: Block, tmp: Path, url: str | None = None, timeout: float = 300)
         for name in ("examples", "docs"):
             if not (work / name).exists():
                 (work / name).symlink_to(ROOT / name)
-        cmd, cwd = ["bash", "-euo", "pipefail", "-c", code.replace(".venv/bin/", f"{BIN}/")], work
+        for tool in ("curl", "jq"):
+            if re.search(rf"\b{tool}\b", code) and shutil.which(tool) is None:
+                pytest.fail(f"{b.where} needs {tool}, which is not installed (scripts/setup.sh installs it)")
+        # curl -f: an HTTP error fails the block, as a 4xx or 5xx would fail a reader's expectation
+        code = code.replace(".venv/bin/", f"{BIN}/").replace("curl -s ", "curl -sf ")
+        cmd, cwd = ["bash", "-euo", "pipefail", "-c", code], work
     else:
         pytest.fail(f"{b.where}: a {b.lang or 'plain'} block is marked to run; only python and bash run")
     res = subprocess.run(cmd, cwd=cwd, env=_env(tmp), capture_output=True, text=True, timeout=timeout)
