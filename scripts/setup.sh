@@ -23,6 +23,13 @@ if ! command -v chromium >/dev/null && [ -z "${COOPLOAD_CHROMIUM:-}" ]; then
       || echo "warning: could not install chromium: the browser tests will skip" >&2
   fi
 fi
+# The docs' shell examples (curl against the service, jq to build a body) are run by tests/test_docs.py.
+if ! command -v curl >/dev/null || ! command -v jq >/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq curl jq >/dev/null) \
+      || echo "warning: could not install curl and jq: the docs' shell examples will fail" >&2
+  fi
+fi
 # Reinstall when the metadata or the C source changed since the last install, or
 # when the built extension went missing while a compiler is there to build it.
 stamp=.venv/.coopload-installed
@@ -40,7 +47,7 @@ needs_install() {
 }
 if needs_install; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[api,sim,bench,test,sweep]"
+  .venv/bin/python -m pip install -q -e ".[api,sim,bench,test,sweep,docs]"
   touch "$stamp"
   # pip hides the build's output when the install succeeds: say here which path the allocator runs.
   state=$(env -u COOPLOAD_NO_KERNEL .venv/bin/python -c "import logging; logging.disable(); from coopload.core.native import kernel_state; print(kernel_state())") \
