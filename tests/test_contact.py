@@ -17,7 +17,8 @@ from scipy.optimize import linprog
 from scipy.spatial.transform import Rotation
 
 from coopload.core import Allocator, ArmConfig
-from coopload.core.contact import ROW_LABELS, ContactSpec, ContactWrenchCone, cone_margin, contact_wrench
+from coopload.core.contact import ROW_LABELS, ContactSpec, cone_margin, contact_wrench
+from coopload.core.limits import ContactWrenchCone
 from coopload.core.limits import Tick
 
 from .reference import full_constraints

@@ -13,7 +13,7 @@ Z is explicit: y_j is arm j's extra wrench (j in C after the first, c0), and
 arm c0 takes -G_c0^-1 G_j y_j = -[[I, 0], [S(r_j - r_c0), I]] y_j.
 
 Every limit contributes rows value = L F + c, lower <= value <= upper
-(allocator.limits); with F = offset + M x they become A x <= h, each row
+(coopload/core/limits/); with F = offset + M x they become A x <= h, each row
 divided by its scale so that it reads "fraction of the limit".
 
 Lexicographic objective, in two stages (each an exact solve):
@@ -59,11 +59,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coopload.core.compensation import CompensationPlan, compensator_sets
-from coopload.core.contact import ContactSpec, ContactState, ContactWrenchCone, contact_state
+from coopload.core.contact import ContactSpec, ContactState, contact_state
 from coopload.core.diagnose import FEASIBILITY_TOL, Diagnosis, DiagnosisTimeout
 from coopload.core.grasp import GraspMatrixBuilder, share_weights, weighted_inverse, wrench_rotation
 from coopload.core.kernel import make_kernel
-from coopload.core.limits import InternalLimit, Limit, LimitRows, Tick, TorqueLimit
+from coopload.core.limits import ContactWrenchCone, InternalLimit, Limit, LimitRows, Tick, TorqueLimit
 from coopload.core.solvers import DEFAULT_SOLVER, RawResult, make_backend
 from coopload.core.solvers.crossover import finish, vertex_answer
 
@@ -95,7 +95,7 @@ class ArmConfig:
     mass_share, inertia_share: load-share weights m_i, j_i (> 0).
     internal_limit: ((fx, fy, fz), (tx, ty, tz)) bound on this arm's internal
       wrench, object axes [N, N*m], inf for none; None: the Allocator's default.
-    contact: a pad (allocator.contact.ContactSpec, object axes) whose contact wrench
+    contact: a pad (coopload.core.contact.ContactSpec, object axes) whose contact wrench
       must stay in its friction / centre-of-pressure cone; None: a rigid grasp.
     """
 
@@ -291,8 +291,8 @@ class Allocator:
     default ((fx, fy, fz), (tx, ty, tz)) bound on every arm's internal wrench,
     object axes [N, N*m]. fixed_alpha: the QP takes alpha from each call.
     time_limit_s: bound on each allocation [s], diagnosis included. limits: extra
-    Limit objects (allocator.limits), after the built-in torque, internal and
-    contact ones. contact_force_scale: the cone rows' unit [N] (ContactWrenchCone's
+    Limit objects (coopload.core.limits: e.g. ContactWrenchCone, WrenchBoxLimit),
+    after the built-in torque, internal and ArmConfig.contact ones. contact_force_scale: the cone rows' unit [N] (ContactWrenchCone's
     force_scale): the order of the forces the pads carry keeps the rows well scaled.
 
     Rest grip: when some limit has holds_at_rest (a contact arm), F_grip is the
@@ -405,7 +405,7 @@ class Allocator:
                 built.append(ContactWrenchCone(i, arm.name, arm.contact, self.contact_force_scale))
         for j, lim in enumerate(extra):
             if not isinstance(lim, Limit):
-                raise ValueError(f"limits[{j}]: {type(lim).__name__} is not an allocator.limits.Limit")
+                raise ValueError(f"limits[{j}]: {type(lim).__name__} is not a coopload.core.limits.Limit")
             if not 0 <= lim.arm < self.k:
                 raise ValueError(f"limits[{j}]: arm {lim.arm} out of range (K = {self.k})")
             built.append(lim)
@@ -473,8 +473,12 @@ class Allocator:
             self._z[6 * j : 6 * j + 6, 6 * col : 6 * col + 6] = np.eye(6)
         self._eye6 = np.eye(6)
         self._prepare_grip()
-        # the pads, for Allocation.contacts; None without any
-        self._specs = tuple(a.contact for a in self.arms) if any(a.contact is not None for a in self.arms) else None
+        # the pads, for Allocation.contacts (whether from ArmConfig.contact or limits=); None without any
+        specs = [None] * k
+        for lim in self.limits:
+            if isinstance(lim, ContactWrenchCone) and specs[lim.arm] is None:
+                specs[lim.arm] = lim.spec
+        self._specs = tuple(specs) if any(s is not None for s in specs) else None
         self._kernel = make_kernel(self)  # None when the extension was not built
 
     def _prepare_grip(self):

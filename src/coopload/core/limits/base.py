@@ -1,4 +1,4 @@
-"""Limits: each kind contributes its rows to the allocation problem through one method.
+"""The base of every limit kind: each contributes its rows to the allocation problem through one method.
 
 A limit belongs to one arm i and bounds a vector quantity that is affine in
 that arm's wrench F_i (world axes, at its grasp point) and in its internal
@@ -13,7 +13,9 @@ may change from tick to tick. The allocator substitutes its parametrisation of
 F, scales every row by ``scale`` (so a row reads "fraction of the limit"),
 and never needs to know which kind a row came from; the compiled path reads
 the same rows. A new kind is a subclass that sets the structure in
-``__init__`` and implements ``compute_rows``.
+``__init__`` and implements ``compute_rows``: one file in this package
+(torque.py, internal.py, contact.py, wrench_box.py), re-exported by ``__init__``,
+and one schema variant in coopload/service/schemas/limits.py for the service.
 """
 
 from __future__ import annotations
@@ -127,43 +129,4 @@ class BoxLimit(Limit):
         super().__init__(arm, names, -bound, bound, bound)
 
 
-class TorqueLimit(BoxLimit):
-    """|tau_ij| <= bound_j, tau_i = J_i^T F_i + b_i [N*m]; joints with an infinite bound are left out."""
-
-    def __init__(self, arm: int, arm_name: str, bound):
-        bound = np.asarray(bound, dtype=float).reshape(-1)
-        self.joints = np.flatnonzero(np.isfinite(bound))
-        self.n_joints = len(bound)
-        self._all = len(self.joints) == self.n_joints
-        super().__init__(arm, [f"{arm_name}.torque[{j}]" for j in self.joints], bound[self.joints])
-
-    def compute_rows(self, tick: Tick) -> LimitRows:
-        jac, bias = tick.jacobians[self.arm], tick.biases[self.arm]
-        if jac is None:
-            raise ValueError(f"jacobians[{self.arm}]: this arm has a torque limit, so it needs its "
-                             f"Jacobian (6 x {self.n_joints}) and bias")
-        if self._all:  # tuple.__new__: a third cheaper than LimitRows(...) on the per-tick path
-            return _new_tuple(LimitRows, (jac.T, None, bias))
-        return _new_tuple(LimitRows, (jac.T[self.joints], None, bias[self.joints]))
-
-
-class InternalLimit(BoxLimit):
-    """|I_i,k| <= bound_k on arm i's internal wrench, object axes (force N, torque N*m)."""
-
-    reads_internal = True
-    constant_rows = True
-
-    def __init__(self, arm: int, arm_name: str, force_bound, torque_bound):
-        bound = np.concatenate([np.broadcast_to(np.asarray(force_bound, float), (3,)),
-                                np.broadcast_to(np.asarray(torque_bound, float), (3,))])
-        self.components = np.flatnonzero(np.isfinite(bound))
-        labels = [f"force[{k}]" for k in range(3)] + [f"torque[{k}]" for k in range(3)]
-        super().__init__(arm, [f"{arm_name}.internal.{labels[c]}" for c in self.components],
-                         bound[self.components])
-        self._rows = LimitRows(None, np.eye(6)[self.components], None)
-
-    def compute_rows(self, tick: Tick) -> LimitRows:
-        return self._rows
-
-
-__all__ = ["Tick", "LimitRows", "Limit", "BoxLimit", "TorqueLimit", "InternalLimit"]
+__all__ = ["Tick", "LimitRows", "Limit", "BoxLimit"]
