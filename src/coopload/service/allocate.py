@@ -15,7 +15,6 @@ from collections import OrderedDict
 import numpy as np
 import orjson
 
-from coopload.core.contact import ContactSpec
 from coopload.core.allocator import Allocation, Allocator, ArmConfig
 from coopload.core.grasp import rotation_from_quaternion
 from coopload.robots.library import UnknownRobot, describe
@@ -164,12 +163,12 @@ def resolve(request: AllocationRequest):
                                  n_joints=None if jac is None else jac.shape[1], torque_limit=limit,
                                  mass_share=arm.share.mass, inertia_share=arm.share.inertia,
                                  internal_limit=None if il is None else (tuple(_limit3(il.force)),
-                                                                         tuple(_limit3(il.torque))),
-                                 contact=_contact_spec(arm.contact, i)))
+                                                                         tuple(_limit3(il.torque)))))
         grasps.append(grasp)
         jacobians.append(jac)
         biases.append(bias)
         disturbances.append(f_ext)
+    limit_specs(request, names)  # every limit names an arm of the request, at most one per kind and arm
     return configs, np.array(grasps, dtype=float), jacobians, biases, np.array(disturbances)
 
 
@@ -181,16 +180,31 @@ class RequestError(ValueError):
         self.field, self.message = field, message
 
 
-def _contact_spec(c, i: int) -> ContactSpec | None:
-    if c is None:
-        return None
-    return ContactSpec(c.normal, c.tangent, c.mu, tuple(c.half_size), c.min_normal_force,
-                       where=f"arms.{i}.contact")
+def limit_specs(request: AllocationRequest, names) -> list[tuple[int, str, object]]:
+    """(arm index, field, spec) of every limit of the request: the arms' ``contact`` first (in arm
+    order), then ``limits`` in order; RequestError naming the field for an arm that is not one of
+    ``names`` (the resolved arm names) or a second limit of one kind on one arm."""
+    out = [(i, f"arms.{i}.contact", arm.contact) for i, arm in enumerate(request.arms) if arm.contact is not None]
+    if not request.limits:
+        return out
+    index = {name: i for i, name in enumerate(names)}
+    seen = {(i, "contact"): where for i, where, _ in out}
+    for j, spec in enumerate(request.limits):
+        i = index.get(spec.arm)
+        if i is None:
+            raise RequestError(f"limits.{j}.arm", f"{spec.arm!r} is not an arm of this request (arms: "
+                               f"{', '.join(names)})")
+        if (i, spec.kind) in seen:
+            raise RequestError(f"limits.{j}", f"{spec.arm} already has a {spec.kind} limit "
+                               f"({seen[i, spec.kind]}); give one per arm")
+        seen[i, spec.kind] = f"limits.{j}"
+        out.append((i, f"limits.{j}", spec))
+    return out
 
 
-def _contact_force_scale(request: AllocationRequest) -> float:
-    """The cone rows' unit [N]: the desired force's order of magnitude (a power of 10, so that
-    requests of one kind share a cached Allocator)."""
+def _force_scale(request: AllocationRequest) -> float:
+    """The unit [N] of rows scaled by the request's forces (the contact cone's): the desired force's
+    order of magnitude (a power of 10, so that requests of one kind share a cached Allocator)."""
     f = max(1.0, float(np.linalg.norm(request.desired_wrench.force)))
     return float(10.0 ** round(np.log10(f)))
 
@@ -200,13 +214,25 @@ def allocator_for(request: AllocationRequest, configs, method: str | None = None
     il = request.internal_limit
     internal = None if il is None else (tuple(_limit3(il.force)), tuple(_limit3(il.torque)))
     time_limit = None if request.time_limit_ms is None else request.time_limit_ms / 1e3
-    scale = _contact_force_scale(request) if any(c.contact is not None for c in configs) else 1.0
+    specs = limit_specs(request, [c.name for c in configs])
+    scale = _force_scale(request) if any(spec.uses_force_scale for _, _, spec in specs) else 1.0
     key = (method, request.solver, request.alpha_mode, internal, request.alpha is not None,
-           time_limit, tuple(configs), scale)
+           time_limit, tuple(configs), scale, tuple((i, spec.model_dump_json()) for i, _, spec in specs))
     return _cached("allocators", key, lambda: Allocator(
         configs, method=method, solver=request.solver, alpha_mode=request.alpha_mode,
         internal_limit=internal, fixed_alpha=request.alpha is not None, time_limit_s=time_limit,
-        contact_force_scale=scale))
+        limits=_build_limits(specs, configs, scale)))
+
+
+def _build_limits(specs, configs, scale: float) -> list:
+    """The core limits of ``limit_specs``' entries (RequestError naming the field for a refused one)."""
+    out = []
+    for i, where, spec in specs:
+        try:
+            out.append(spec.build(i, configs[i].name, where, scale))
+        except ValueError as exc:
+            raise RequestError(where, str(exc)) from None
+    return out
 
 
 #: Backends that stop on their own at ``time_limit_ms``; the others are bounded by iteration caps and

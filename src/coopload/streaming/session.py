@@ -83,6 +83,7 @@ from coopload.service.schemas.allocation import (
     _nonzero_quaternion,
     quaternion_warning,
 )
+from coopload.service.schemas.limits import MAX_LIMITS, LimitSpec
 from coopload.core.solvers import DEFAULT_SOLVER
 
 #: Largest observer gain K_I [1/s]: far above any practical filter bandwidth.
@@ -144,6 +145,9 @@ class SessionOpen(Strict):
         "farther than this from the tick's object_position [m] gets a warning naming the arm.")
     arms: Annotated[list[SessionArm], Field(min_length=1, max_length=MAX_ARMS)] = Field(
         description=f"The arms holding the object (1 to {MAX_ARMS}), robot models.")
+    limits: Annotated[list[LimitSpec], Field(max_length=MAX_LIMITS)] = Field(
+        default_factory=list, description="Further limits, each naming its arm (e.g. kind 'wrench_box'), "
+        "as in POST /v1/allocate.")
 
 
 class ArmSample(Strict):
@@ -313,6 +317,8 @@ class Session:
                 "max_grasp_distance": spec.max_grasp_distance}
         if spec.internal_limit is not None:
             body["internal_limit"] = spec.internal_limit.model_dump()
+        if spec.limits:
+            body["limits"] = [lim.model_dump() for lim in spec.limits]
         try:  # the structure, validated exactly as POST /v1/allocate validates a request
             self.request = AllocationRequest.model_validate(body)
             configs = service.resolve(self.request)[0]

@@ -10,11 +10,14 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import (AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo,
+from pydantic import (AfterValidator, ConfigDict, Discriminator, Field, Tag, ValidationInfo,
                       ValidatorFunctionWrapHandler, WithJsonSchema, field_validator, model_validator)
 from pydantic_core import PydanticCustomError, ValidationError
 
 from coopload.robots.library import NAME_PATTERN, bundled, pinocchio_model
+from coopload.service.schemas.common import (MAX_ABS, MAX_LIMIT, MAX_POSITION, MIN_LIMIT, Finite, Limit, Strict,
+                                             Vec3)
+from coopload.service.schemas.limits import MAX_LIMITS, Contact, LimitSpec
 from coopload.core.solvers import DEFAULT_SOLVER, SOLVER_NAMES
 
 #: Most arms in one request: cooperative manipulation uses 2 to 4 arms; 8 leaves room for a
@@ -23,17 +26,7 @@ MAX_ARMS = 8
 #: Most joints per arm: a 7-DOF arm plus a few extra axes (a linear rail, a torso, a tool
 #: joint). Small, so the schema can spell out "every row of the Jacobian has n entries".
 MAX_JOINTS = 12
-#: Largest magnitude accepted for any number (SI units). Far past any physical
-#: cooperative-manipulation value, and small enough that every product the
-#: allocator forms stays finite, so a request can never overflow to inf/NaN.
-MAX_ABS = 1e6
-#: Largest |coordinate| of a position [m] (grasp vectors, object and base positions, tool offsets):
-#: a work cell, not a planet. With share weights in [MIN_SHARE, MAX_SHARE] this bounds the
-#: condition number of G W G^T, so every request the schema accepts has a well-defined G^W.
-MAX_POSITION = 10.0
 MIN_SHARE, MAX_SHARE = 1e-3, 1e3
-#: Limits (torque and internal bounds) lie in [MIN_LIMIT, MAX_LIMIT].
-MIN_LIMIT, MAX_LIMIT = 1e-6, 1e9
 #: Time limits a request may ask for [ms]: from 1 us (below any solve: a request that must time
 #: out) to MAX_TIME_LIMIT_MS.
 MIN_TIME_LIMIT_MS = 1e-3
@@ -55,11 +48,8 @@ MAX_TOOL_MASS = 1000.0
 #: the length of a large hand-carried object (the paper's rod: 0.25 m).
 DEFAULT_GRASP_DISTANCE = 0.5
 
-Finite = Annotated[float, Field(ge=-MAX_ABS, le=MAX_ABS, allow_inf_nan=False)]
 ShareWeight = Annotated[float, Field(ge=MIN_SHARE, le=MAX_SHARE, allow_inf_nan=False)]
-Limit = Annotated[float, Field(ge=MIN_LIMIT, le=MAX_LIMIT, allow_inf_nan=False)]
 Unit = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
-Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 Coordinate = Annotated[float, Field(ge=-MAX_POSITION, le=MAX_POSITION, allow_inf_nan=False)]
 Position = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
 #: Results are finite but not bounded (a wrench of the solution may exceed MAX_ABS).
@@ -107,10 +97,6 @@ def quaternion_warning(field: str, q) -> str | None:
 #: A quaternion with at least one non-zero component (schema: "contains a number other than 0").
 Quat = Annotated[list[Finite], Field(min_length=4, max_length=4, json_schema_extra={"contains": {"not": {"const": 0}}}),
                  AfterValidator(_nonzero_quaternion)]
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class Wrench(Strict):
@@ -163,43 +149,6 @@ class LimitVector(Strict):
         None, description="|internal force| bound per object axis [N]: 3 numbers (null = none) or one for all.")
     torque: Annotated[list[Limit | None], Field(min_length=3, max_length=3)] | Limit | None = Field(
         None, description="|internal torque| bound per object axis [N*m]: 3 numbers (null = none) or one for all.")
-
-
-#: Largest friction coefficient a contact may declare (rubber on rubber is ~1-2).
-MAX_MU = 10.0
-_UNIT_TOL = 1e-6  # unit length and perpendicularity of a contact's axes
-
-
-class Contact(Strict):
-    """A flat rectangular pad pressed against the object (issue 12); object axes.
-
-    The contact frame is (tangent, normal x tangent, normal); the grasp point is the
-    pad's centre. The pad's wrench on the object must stay in its friction /
-    centre-of-pressure cone (coopload/core/contact.py, 17 rows 'armN.contact.<row>').
-    """
-
-    normal: Vec3 = Field(description="Unit vector from the pad into the object, object axes.")
-    tangent: Vec3 = Field(description="Unit vector perpendicular to normal, object axes: the contact "
-                          "frame's x (y = normal x tangent).")
-    mu: Annotated[float, Field(gt=0, le=MAX_MU, allow_inf_nan=False)] = Field(
-        description=f"Friction coefficient (> 0, at most {MAX_MU:g}).")
-    half_size: Annotated[list[Annotated[float, Field(gt=0, le=MAX_POSITION, allow_inf_nan=False)]],
-                         Field(min_length=2, max_length=2)] = Field(
-        description="[X, Y]: the pad's half extents along the contact frame's x and y [m].")
-    min_normal_force: Annotated[float, Field(ge=0, le=MAX_ABS, allow_inf_nan=False)] = Field(
-        0.0, description="Least normal force the pad must keep [N].")
-
-    @field_validator("normal", "tangent")
-    @classmethod
-    def _unit(cls, v, info: ValidationInfo):
-        n = math.sqrt(sum(c * c for c in v))
-        if abs(n - 1.0) > _UNIT_TOL:
-            raise ValueError(f"length {n:.6g}; a unit vector expected")
-        if info.field_name == "tangent" and "normal" in info.data:
-            dot = sum(a * b for a, b in zip(v, info.data["normal"]))
-            if abs(dot) > _UNIT_TOL:
-                raise ValueError(f"not perpendicular to the normal (dot product {dot:.3g})")
-        return v
 
 
 class _Arm(Strict):
@@ -411,6 +360,10 @@ class AllocationRequest(Strict):
     arms: Annotated[list[ArmRequest], Field(min_length=1, max_length=MAX_ARMS)] = Field(
         description=f"The arms holding the object (1 to {MAX_ARMS}): each grasp-only, with an explicit "
         "joint model, or a bundled robot model.")
+    limits: Annotated[list[LimitSpec], Field(max_length=MAX_LIMITS)] = Field(
+        default_factory=list, description=f"Further limits (at most {MAX_LIMITS}), each naming its arm, told "
+        "apart by 'kind': 'wrench_box' (per-axis bounds on the arm's wrench, world axes [N, N*m]) or "
+        "'contact' (a pad's cone, as arms[i].contact). QP constraints; reported for 'analytic'.")
 
     @field_validator("solver", mode="wrap")
     @classmethod
@@ -432,9 +385,10 @@ class AllocationRequest(Strict):
 class LimitExcess(Strict):
     """One limit that is exceeded (or must give way), with its bound and the excess."""
 
-    name: str = Field(description="Limit name, e.g. 'arm2.torque[3]' or 'arm1.internal.force[0]' "
-                      "(0-based joint or object-axis index).")
-    limit: float = Field(description="The bound [N*m for torques, N or N*m for internal wrenches].")
+    name: str = Field(description="Limit name, e.g. 'arm2.torque[3]', 'arm1.internal.force[0]' (0-based joint "
+                      "or object-axis index), 'arm1.contact.friction_x+' or 'arm1.wrench_box.fz' (world axis).")
+    limit: float = Field(description="The bound [N*m for torques, N or N*m for internal and wrench-box bounds "
+                         "and contact rows].")
     value: float | None = Field(None, description="The value at the returned solution, same unit.")
     excess: float = Field(description="How far |value| is past the limit, same unit (>= 0).")
 
