@@ -44,11 +44,14 @@ POSITIVE_EXAMPLES = 150
 CONTENT_CHECKED = {("POST", "/v1/robots"), ("POST", "/v1/capacity")}
 # A pad's axes (arms.N.contact.normal, .tangent) must be unit and perpendicular, which JSON Schema cannot
 # state: for a body with a contact, 422 naming those axes is the answer (issue 12).
-CONTACT_AXES = re.compile(r"^arms\.\d+\.contact\.(normal|tangent)$")
+# A ``limits`` entry names its arm (limits.N.arm: an arm of the request, limits.N: one per kind and arm)
+# and a contact entry has a pad's axes: cross-field rules too, answered with 422 naming those fields.
+CONTACT_AXES = re.compile(r"^(arms\.\d+\.contact\.(normal|tangent)|limits\.\d+(\.arm|\.normal|\.tangent)?)$")
 
 
 def _has_contact(body) -> bool:
-    return isinstance(body, dict) and any(isinstance(a, dict) and a.get("contact") for a in body.get("arms") or [])
+    return isinstance(body, dict) and (bool(body.get("limits")) or any(
+        isinstance(a, dict) and a.get("contact") for a in body.get("arms") or []))
 
 
 @pytest.mark.timeout(120)

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from coopload.core import Allocator, ArmConfig
-from coopload.core.limits import BoxLimit, Limit, LimitRows
+from coopload.core.limits import Limit, LimitRows, WrenchBoxLimit
 from coopload.core.native import disabled, fastpath, kernel_state
 from benchmarks import family
 
@@ -36,17 +36,6 @@ pytestmark = pytest.mark.skipif(disabled() or _NO_COMPILER,
 def _random_rotation(rng) -> np.ndarray:
     q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     return q * np.sign(np.linalg.det(q))  # det +1: a rotation, not a reflection (3 x 3: -Q flips it)
-
-
-class ForceBox(BoxLimit):
-    """|f_x|, |f_y|, |f_z| <= bound on arm i's wrench (world axes): wrench rows only."""
-
-    def __init__(self, arm: int, arm_name: str, bound: float):
-        super().__init__(arm, [f"{arm_name}.force_box[{a}]" for a in range(3)], [bound] * 3)
-        self._rows = LimitRows(np.eye(6)[:3], None, None)
-
-    def compute_rows(self, tick):
-        return self._rows
 
 
 class Squeeze(Limit):
@@ -147,7 +136,7 @@ def _random_structure(rng, extra_limits=False):
         jac.append(rng.normal(scale=0.6, size=(6, n)) if with_robot else None)
         bias.append(rng.normal(scale=5, size=n) if with_robot else None)
         if extra_limits and rng.uniform() < 0.5:
-            limits.append(ForceBox(i, f"arm{i}", float(rng.uniform(5, 40))))
+            limits.append(WrenchBoxLimit(i, f"arm{i}", force=float(rng.uniform(5, 40))))  # wrench rows only
         if extra_limits and rng.uniform() < 0.4:
             limits.append(Squeeze(i, f"arm{i}", float(rng.uniform(5, 30)), float(rng.uniform(-20, 2))))
     internal = None
@@ -191,7 +180,7 @@ def _compare_random(seed: int, trials: int, extra_limits: bool) -> dict:
             if got.status in ("optimal", "limit_violated") and not got.warnings:
                 assert counter.n == before, (trial, tick, kw)
                 seen["compiled"] += 1
-                seen["custom_active"] += any(".force_box" in n or n.endswith((".push", ".grip"))
+                seen["custom_active"] += any(".wrench_box" in n or n.endswith((".push", ".grip"))
                                              for n in got.active_limits)
             else:  # infeasible, failed, or warned: the numpy path answered, once
                 assert counter.n == before + 1, (trial, tick, kw)
@@ -450,7 +439,7 @@ def test_an_interrupt_during_the_solve_is_not_swallowed(monkeypatch):
 
 
 def test_an_interrupt_in_a_limit_is_not_swallowed():
-    class Interrupted(ForceBox):
+    class Interrupted(WrenchBoxLimit):
         armed = True
 
         def compute_rows(self, tick):
@@ -459,7 +448,7 @@ def test_an_interrupt_in_a_limit_is_not_swallowed():
             return super().compute_rows(tick)
 
     arms, args = _pair()
-    limit = Interrupted(1, "arm2", 1e3)
+    limit = Interrupted(1, "arm2", force=1e3)
     alloc = Allocator(arms, limits=[limit])
     with pytest.raises(KeyboardInterrupt):
         alloc.allocate(*args)

@@ -145,13 +145,13 @@ def test_the_core_limit_directly():
 
 
 @pytest.mark.parametrize("entry, field", [
-    ({"force": -1}, "limits.0.wrench_box.force"),
-    ({"force": [1, -2, None]}, "limits.0.wrench_box.force"),
-    ({"torque": 0}, "limits.0.wrench_box.torque"),
-    ({"force": "lots"}, "limits.0.wrench_box.force"),
-    ({}, "limits.0.wrench_box"),
-    ({"force": [None, None, None]}, "limits.0.wrench_box"),
-    ({"force": 10, "extra": 1}, "limits.0.wrench_box.extra"),
+    ({"force": -1}, "limits.0.force"),
+    ({"force": [1, -2, None]}, "limits.0.force"),
+    ({"torque": 0}, "limits.0.torque"),
+    ({"force": "lots"}, "limits.0.force"),
+    ({}, "limits.0"),
+    ({"force": [None, None, None]}, "limits.0"),
+    ({"force": 10, "extra": 1}, "limits.0.extra"),
 ])
 def test_bad_boxes_are_refused_naming_the_field(entry, field):
     from pydantic import ValidationError
@@ -244,7 +244,7 @@ def test_http(client):
     body = client.post("/v1/allocate", json=rod({"force": 25})).json()
     assert body["status"] == "optimal" and body["alpha"] == pytest.approx(0.5, abs=1e-12)
     assert body["active_limits"] == ["arm1.wrench_box.fz"]
-    for entry, field in (({"force": -1}, "limits.0.wrench_box.force"), ({}, "limits.0.wrench_box")):
+    for entry, field in (({"force": -1}, "limits.0.force"), ({}, "limits.0")):
         r = client.post("/v1/allocate", json=rod(entry))
         assert r.status_code == 422 and field in [e["field"] for e in r.json()["detail"]], r.json()
     r = client.post("/v1/allocate", json={**rod(), "limits": [{"kind": "wrench_box", "arm": "arm9", "force": 1}]})
@@ -294,4 +294,4 @@ def test_session():
     assert exc.value.field == "limits.0.arm"
     with pytest.raises(SessionError) as exc:
         Session({**session_spec(), "limits": [{"kind": "wrench_box", "arm": name, "force": -1}]})
-    assert exc.value.field.startswith("limits.0.wrench_box.force")
+    assert exc.value.field.startswith("limits.0.force")

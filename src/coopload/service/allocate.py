@@ -217,11 +217,16 @@ def allocator_for(request: AllocationRequest, configs, method: str | None = None
     specs = limit_specs(request, [c.name for c in configs])
     scale = _force_scale(request) if any(spec.uses_force_scale for _, _, spec in specs) else 1.0
     key = (method, request.solver, request.alpha_mode, internal, request.alpha is not None,
-           time_limit, tuple(configs), scale, tuple((i, spec.model_dump_json()) for i, _, spec in specs))
+           time_limit, tuple(configs), scale, tuple((i, _spec_key(spec)) for i, _, spec in specs))
     return _cached("allocators", key, lambda: Allocator(
         configs, method=method, solver=request.solver, alpha_mode=request.alpha_mode,
         internal_limit=internal, fixed_alpha=request.alpha is not None, time_limit_s=time_limit,
         limits=_build_limits(specs, configs, scale)))
+
+
+def _spec_key(spec) -> tuple:
+    """A limit spec by value, hashable (its fields; lists as tuples), for the Allocator cache."""
+    return (type(spec).__name__,) + tuple(tuple(v) if isinstance(v, list) else v for v in spec.__dict__.values())
 
 
 def _build_limits(specs, configs, scale: float) -> list:

@@ -5,7 +5,8 @@ from __future__ import annotations
 from pydantic import ValidationError
 
 _UNION_TAGS = {"float", "int", "str", "bool", "list", "function-after", "constrained-float",
-               "GraspArm", "JacobianArm", "RobotArm"}  # the arm kinds (allocator.schema.ARM_KINDS)
+               "GraspArm", "JacobianArm", "RobotArm",  # the arm kinds (schemas.allocation.ARM_KINDS)
+               "ContactLimit", "WrenchBox"}  # the limit kinds (schemas.limits.LIMIT_KINDS)
 
 
 def field_path(loc) -> str:

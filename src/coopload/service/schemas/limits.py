@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, ClassVar, Literal
 
-from pydantic import Field, ValidationInfo, field_validator, model_validator
+from pydantic import Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
 
 from coopload.core.contact import ContactSpec
 from coopload.core.limits import ContactWrenchCone, WrenchBoxLimit
@@ -113,7 +113,22 @@ def _none(v) -> bool:
     return v is None or (isinstance(v, list) and all(x is None for x in v))
 
 
-#: One limit of a request, by ``kind``: 'contact' (ContactLimit) or 'wrench_box' (WrenchBox).
-LimitSpec = Annotated[ContactLimit | WrenchBox, Field(discriminator="kind")]
+#: kind -> the variant's tag (its class name), which error paths drop (service/errors.py), so that a
+#: bad field reads 'limits.0.force', as the body spells it
+_KINDS = {"contact": "ContactLimit", "wrench_box": "WrenchBox"}
+#: The tags, as they appear (and are dropped) in validation error paths.
+LIMIT_KINDS = tuple(_KINDS.values())
 
-__all__ = ["LimitSpec", "Contact", "ContactLimit", "WrenchBox", "MAX_LIMITS", "MAX_MU"]
+
+def _limit_kind(v) -> str | None:
+    kind = v.get("kind") if isinstance(v, dict) else getattr(v, "kind", None)
+    return _KINDS.get(kind) if isinstance(kind, str) else None
+
+
+#: One limit of a request, by ``kind``: 'contact' (ContactLimit) or 'wrench_box' (WrenchBox).
+LimitSpec = Annotated[
+    Annotated[ContactLimit, Tag("ContactLimit")] | Annotated[WrenchBox, Tag("WrenchBox")],
+    Discriminator(_limit_kind, custom_error_type="limit_kind", custom_error_message=(
+        f"a limit is an object with 'arm' and 'kind': one of {', '.join(repr(k) for k in _KINDS)}"))]
+
+__all__ = ["LimitSpec", "LIMIT_KINDS", "Contact", "ContactLimit", "WrenchBox", "MAX_LIMITS", "MAX_MU"]
