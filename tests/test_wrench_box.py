@@ -295,3 +295,32 @@ def test_session():
     with pytest.raises(SessionError) as exc:
         Session({**session_spec(), "limits": [{"kind": "wrench_box", "arm": name, "force": -1}]})
     assert exc.value.field.startswith("limits.0.force")
+
+
+def test_session_over_the_websocket():
+    import orjson
+
+    from coopload.http.app import create_app
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # starlette's note about httpx2
+        from starlette.testclient import TestClient
+
+    ticks = static_ticks(30, dt=0.005)
+    spec = {**session_spec(), "limits": [{"kind": "wrench_box", "arm": "arm2", "torque": [None, 6.0, None]}]}
+    near = Session(spec)
+    want = [near.step(t) for t in ticks]
+    assert 0 < want[-1].alpha < 1  # the box binds by the last tick
+    with TestClient(create_app(token=None)) as tc:
+        with tc.websocket_connect("/v1/sessions", subprotocols=["coopload.v1"]) as ws:
+            ws.send_text(orjson.dumps({"type": "open", **spec}).decode())
+            assert orjson.loads(ws.receive_text())["type"] == "opened"
+            for tick, w in zip(ticks, want):
+                ws.send_text(orjson.dumps(tick).decode())
+                r = orjson.loads(ws.receive_text())
+                assert (r["seq"], r["status"], r["alpha"]) == (w.seq, w.status, w.alpha)
+        with tc.websocket_connect("/v1/sessions", subprotocols=["coopload.v1"]) as ws:
+            bad = {**spec, "limits": [{"kind": "wrench_box", "arm": "arm5", "force": 1}]}
+            ws.send_text(orjson.dumps({"type": "open", **bad}).decode())
+            err = orjson.loads(ws.receive_text())
+            assert err["type"] == "error" and err["detail"][0]["field"] == "limits.0.arm", err
