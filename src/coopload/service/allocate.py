@@ -183,10 +183,11 @@ class RequestError(ValueError):
 def limit_specs(request: AllocationRequest, names) -> list[tuple[int, str, object]]:
     """(arm index, field, spec) of every limit of the request: the arms' ``contact`` first (in arm
     order), then ``limits`` in order; RequestError naming the field for an arm that is not one of
-    ``names`` (the resolved arm names) or a second limit of one kind on one arm."""
+    ``names`` (the resolved arm names, or the ArmConfigs) or a second limit of one kind on one arm."""
     out = [(i, f"arms.{i}.contact", arm.contact) for i, arm in enumerate(request.arms) if arm.contact is not None]
     if not request.limits:
         return out
+    names = [getattr(n, "name", n) for n in names]
     index = {name: i for i, name in enumerate(names)}
     seen = {(i, "contact"): where for i, where, _ in out}
     for j, spec in enumerate(request.limits):
@@ -205,8 +206,8 @@ def limit_specs(request: AllocationRequest, names) -> list[tuple[int, str, objec
 def _force_scale(request: AllocationRequest) -> float:
     """The unit [N] of rows scaled by the request's forces (the contact cone's): the desired force's
     order of magnitude (a power of 10, so that requests of one kind share a cached Allocator)."""
-    f = max(1.0, float(np.linalg.norm(request.desired_wrench.force)))
-    return float(10.0 ** round(np.log10(f)))
+    f = max(1.0, math.hypot(*request.desired_wrench.force))  # builtins: a per-request cost
+    return float(10.0 ** round(math.log10(f)))
 
 
 def allocator_for(request: AllocationRequest, configs, method: str | None = None) -> Allocator:
@@ -214,10 +215,14 @@ def allocator_for(request: AllocationRequest, configs, method: str | None = None
     il = request.internal_limit
     internal = None if il is None else (tuple(_limit3(il.force)), tuple(_limit3(il.torque)))
     time_limit = None if request.time_limit_ms is None else request.time_limit_ms / 1e3
-    specs = limit_specs(request, [c.name for c in configs])
-    scale = _force_scale(request) if any(spec.uses_force_scale for _, _, spec in specs) else 1.0
+    specs = limit_specs(request, configs)
+    scale, limits_key = 1.0, ()
+    if specs:
+        if any(spec.uses_force_scale for _, _, spec in specs):
+            scale = _force_scale(request)
+        limits_key = (scale,) + tuple((i, _spec_key(spec)) for i, _, spec in specs)
     key = (method, request.solver, request.alpha_mode, internal, request.alpha is not None,
-           time_limit, tuple(configs), scale, tuple((i, _spec_key(spec)) for i, _, spec in specs))
+           time_limit, tuple(configs), limits_key)
     return _cached("allocators", key, lambda: Allocator(
         configs, method=method, solver=request.solver, alpha_mode=request.alpha_mode,
         internal_limit=internal, fixed_alpha=request.alpha is not None, time_limit_s=time_limit,
