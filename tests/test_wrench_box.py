@@ -240,20 +240,29 @@ def client():
         yield c
 
 
-def test_http(client):
+def test_http_and_capacity(client):
     body = client.post("/v1/allocate", json=rod({"force": 25})).json()
     assert body["status"] == "optimal" and body["alpha"] == pytest.approx(0.5, abs=1e-12)
     assert body["active_limits"] == ["arm1.wrench_box.fz"]
     for entry, field in (({"force": -1}, "limits.0.force"), ({}, "limits.0")):
         r = client.post("/v1/allocate", json=rod(entry))
         assert r.status_code == 422 and field in [e["field"] for e in r.json()["detail"]], r.json()
+    for literal in ("NaN", "1e999", "-1e999"):  # JSON text a client may send for a bad number
+        text = json.dumps(rod({"force": 12345.5})).replace("12345.5", literal)
+        r = client.post("/v1/allocate", content=text, headers={"content-type": "application/json"})
+        assert r.status_code == 422 and [e["field"] for e in r.json()["detail"]] == ["limits.0.force"], r.json()
     r = client.post("/v1/allocate", json={**rod(), "limits": [{"kind": "wrench_box", "arm": "arm9", "force": 1}]})
     assert r.status_code == 422 and r.json()["detail"][0]["field"] == "limits.0.arm", r.json()
     # the schema lists the kind, and capacity (which shares the request) takes it too
     doc = client.get("/openapi.json").json()
     assert "WrenchBox" in doc["components"]["schemas"]
-    cap = client.post("/v1/capacity", json=rod({"force": 25}))
+    # capacity: arm1 absorbs a downward push s on arm2 with f_z = 20 + s <= 25 N, so s_full = 5 N
+    body = rod({"force": 25})
+    del body["arms"][1]["disturbance"]
+    cap = client.post("/v1/capacity", json={**body, "disturbed": 1, "directions": [[0, 0, -1]]})
     assert cap.status_code == 200, cap.json()
+    (d,) = cap.json()["directions"]
+    assert d["s_full"] == pytest.approx(5.0, abs=1e-9) and d["binding"] == ["arm1.wrench_box.fz"]
 
 
 def test_cli(tmp_path):
