@@ -44,8 +44,8 @@ POSITIVE_EXAMPLES = 150
 CONTENT_CHECKED = {("POST", "/v1/robots"), ("POST", "/v1/capacity")}
 # A pad's axes (arms.N.contact.normal, .tangent) must be unit and perpendicular, which JSON Schema cannot
 # state: for a body with a contact, 422 naming those axes is the answer (issue 12).
-# A ``limits`` entry names its arm (limits.N.arm: an arm of the request, limits.N: one per kind and arm)
-# and a contact entry has a pad's axes: cross-field rules too, answered with 422 naming those fields.
+# A ``limits`` entry names its arm (limits.N.arm: an arm of the request; limits.N: one limit per kind and
+# arm) and a contact entry has a pad's axes: cross-field rules too, answered with 422 naming those fields.
 CONTACT_AXES = re.compile(r"^(arms\.\d+\.contact\.(normal|tangent)|limits\.\d+(\.arm|\.normal|\.tangent)?)$")
 
 

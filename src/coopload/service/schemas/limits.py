@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, ClassVar, Literal
 
-from pydantic import Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
+from pydantic import ConfigDict, Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
 
 from coopload.core.contact import ContactSpec
 from coopload.core.limits import ContactWrenchCone, WrenchBoxLimit
@@ -82,12 +82,20 @@ class ContactLimit(Contact):
     arm: ArmName = _ARM
 
 
+def _some_bound(schema: dict) -> None:
+    # "at least one axis bounded", in JSON Schema: force or torque neither null nor only nulls
+    unbounded = {"anyOf": [{"type": "null"}, {"type": "array", "items": {"type": "null"}}]}
+    schema["anyOf"] = [{"required": [f], "properties": {f: {"not": unbounded}}} for f in ("force", "torque")]
+
+
 class WrenchBox(Strict):
     """Per-axis bounds on the wrench arm i applies to the object, world axes (a force-limited arm).
 
     |f_x|, |f_y|, |f_z| <= force and |m_x|, |m_y|, |m_z| <= torque, on F_i as the response's
     arms[i].wrench gives it (at the grasp point, world axes): rows '<arm>.wrench_box.fx' ... '.mz'.
     """
+
+    model_config = ConfigDict(json_schema_extra=_some_bound)
 
     kind: Literal["wrench_box"] = Field(description="'wrench_box'.")
     arm: ArmName = _ARM
