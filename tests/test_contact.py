@@ -1,4 +1,5 @@
-"""The contact wrench cone as a limit kind (coopload/core/contact.py, issue 12).
+"""The contact wrench cone as a limit kind (coopload/core/limits/contact.py; its spec and geometry:
+coopload/core/contact.py; issue 12).
 
 Each part is judged against a formulation written here from the issue's model:
 the yaw rows against the |.| form, the whole cone against Caron et al.'s span

@@ -209,7 +209,7 @@ def test_contact_as_a_limit_entry_equals_the_arms_contact_and_the_core_path():
     assert new.model_dump(exclude=skip) == old.model_dump(exclude=skip)
     assert old.status == "optimal" and old.arms[0].contact is not None and old.arms[0].grip is not None
     # what the service gave before contact became a limit kind: ArmConfig.contact, contact_force_scale
-    specs = [ContactSpec([1, 0, 0], [0, 1, 0], 0.5, (0.03, 0.02)), ContactSpec([-1, 0, 0], [0, 1, 0], 0.5, (0.03, 0.02))]
+    specs = [ContactSpec([n, 0, 0], [0, 1, 0], 0.5, (0.03, 0.02)) for n in (1, -1)]
     core = Allocator([ArmConfig("left", False, contact=specs[0]), ArmConfig("right", True, contact=specs[1])],
                      contact_force_scale=10.0)  # 10 ** round(log10(19.62))
     r = core.allocate([0, 0, 19.62, 0, 0.1, 0], [[-0.1, 0, 0], [0.1, 0, 0]], [[0, 1, -2, 0, 0, 0], [0] * 6])
