@@ -1,4 +1,5 @@
-"""The contact wrench cone as a limit kind (coopload/core/contact.py, issue 12).
+"""The contact wrench cone as a limit kind (coopload/core/limits/contact.py; its spec and geometry:
+coopload/core/contact.py; issue 12).
 
 Each part is judged against a formulation written here from the issue's model:
 the yaw rows against the |.| form, the whole cone against Caron et al.'s span
@@ -17,7 +18,8 @@ from scipy.optimize import linprog
 from scipy.spatial.transform import Rotation
 
 from coopload.core import Allocator, ArmConfig
-from coopload.core.contact import ROW_LABELS, ContactSpec, ContactWrenchCone, cone_margin, contact_wrench
+from coopload.core.contact import ROW_LABELS, ContactSpec, cone_margin, contact_wrench
+from coopload.core.limits import ContactWrenchCone
 from coopload.core.limits import Tick
 
 from .reference import full_constraints

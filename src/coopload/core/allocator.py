@@ -4,7 +4,7 @@ Decision variables. Every feasible F can be written
 
     F = G^W F_o^d + B alpha + Z y
 
-where B alpha = N(alpha) is the analytic compensation (coopload.core.compensation)
+where B alpha = N(alpha) is the analytic compensation (allocator.compensation)
 and Z spans the internal-wrench directions of the compensating arms C with the
 other arms held at their nominal share: G Z = 0 and (Z y)_i = 0 for i not in C.
 So G F + alpha w_comp = F_o^d and F_i = (G^W F_o^d)_i (i not in C) hold exactly
@@ -13,7 +13,7 @@ Z is explicit: y_j is arm j's extra wrench (j in C after the first, c0), and
 arm c0 takes -G_c0^-1 G_j y_j = -[[I, 0], [S(r_j - r_c0), I]] y_j.
 
 Every limit contributes rows value = L F + c, lower <= value <= upper
-(coopload.core.limits); with F = offset + M x they become A x <= h, each row
+(coopload/core/limits/); with F = offset + M x they become A x <= h, each row
 divided by its scale so that it reads "fraction of the limit".
 
 Lexicographic objective, in two stages (each an exact solve):
@@ -23,7 +23,7 @@ Lexicographic objective, in two stages (each an exact solve):
    the F closest to F_a(alpha*) in the W^-1 metric, since F - F_a(alpha) = Z y.
    Skipped when y is empty (K = 2 with one compensator: F = F_a(alpha*)).
 
-Every stage's answer goes through the exact finish (coopload.core.solvers.crossover):
+Every stage's answer goes through the exact finish (allocator.solvers.crossover):
 moved onto its active set and KKT-certified, else solved by an exact method;
 ``Allocation.accuracy`` says whether every stage was certified. For scalar alpha,
 stage 1's alpha is first polished by a ratio test along alpha. Stage 2 is
@@ -59,11 +59,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coopload.core.compensation import CompensationPlan, compensator_sets
-from coopload.core.contact import ContactSpec, ContactState, ContactWrenchCone, contact_state
+from coopload.core.contact import ContactSpec, ContactState, contact_state
 from coopload.core.diagnose import FEASIBILITY_TOL, Diagnosis, DiagnosisTimeout
 from coopload.core.grasp import GraspMatrixBuilder, share_weights, weighted_inverse, wrench_rotation
 from coopload.core.kernel import make_kernel
-from coopload.core.limits import InternalLimit, Limit, LimitRows, Tick, TorqueLimit
+from coopload.core.limits import ContactWrenchCone, InternalLimit, Limit, LimitRows, Tick, TorqueLimit
 from coopload.core.solvers import DEFAULT_SOLVER, RawResult, make_backend
 from coopload.core.solvers.crossover import finish, vertex_answer
 
@@ -73,7 +73,7 @@ STATUSES = ("optimal", "limit_violated", "infeasible", "solver_failed", "timeout
 #: An analytic answer (method 'analytic') that breaks a limit: its ``violations`` name each one.
 LIMIT_VIOLATED = "limit_violated"
 #: Allocation.accuracy: "exact" when every stage's answer passed its KKT certificate
-#: (coopload.core.solvers.crossover), "approximate" when one did not (the backend's tolerance)
+#: (allocator.solvers.crossover), "approximate" when one did not (the backend's tolerance)
 ACCURACIES = ("exact", "approximate")
 ALPHA_BAND = 1e-7  # stage 2 may give back at most this much alpha
 ACTIVE_TOL = 1e-6  # a row within this fraction of its limit is "active"
@@ -291,8 +291,8 @@ class Allocator:
     default ((fx, fy, fz), (tx, ty, tz)) bound on every arm's internal wrench,
     object axes [N, N*m]. fixed_alpha: the QP takes alpha from each call.
     time_limit_s: bound on each allocation [s], diagnosis included. limits: extra
-    Limit objects (coopload.core.limits), after the built-in torque, internal and
-    contact ones. contact_force_scale: the cone rows' unit [N] (ContactWrenchCone's
+    Limit objects (coopload.core.limits: e.g. ContactWrenchCone, WrenchBoxLimit),
+    after the built-in torque, internal and ArmConfig.contact ones. contact_force_scale: the cone rows' unit [N] (ContactWrenchCone's
     force_scale): the order of the forces the pads carry keeps the rows well scaled.
 
     Rest grip: when some limit has holds_at_rest (a contact arm), F_grip is the
@@ -405,7 +405,7 @@ class Allocator:
                 built.append(ContactWrenchCone(i, arm.name, arm.contact, self.contact_force_scale))
         for j, lim in enumerate(extra):
             if not isinstance(lim, Limit):
-                raise ValueError(f"limits[{j}]: {type(lim).__name__} is not an allocator.limits.Limit")
+                raise ValueError(f"limits[{j}]: {type(lim).__name__} is not a coopload.core.limits.Limit")
             if not 0 <= lim.arm < self.k:
                 raise ValueError(f"limits[{j}]: arm {lim.arm} out of range (K = {self.k})")
             built.append(lim)
@@ -473,8 +473,12 @@ class Allocator:
             self._z[6 * j : 6 * j + 6, 6 * col : 6 * col + 6] = np.eye(6)
         self._eye6 = np.eye(6)
         self._prepare_grip()
-        # the pads, for Allocation.contacts; None without any
-        self._specs = tuple(a.contact for a in self.arms) if any(a.contact is not None for a in self.arms) else None
+        # the pads, for Allocation.contacts (whether from ArmConfig.contact or limits=); None without any
+        specs = [None] * k
+        for lim in self.limits:
+            if isinstance(lim, ContactWrenchCone) and specs[lim.arm] is None:
+                specs[lim.arm] = lim.spec
+        self._specs = tuple(specs) if any(s is not None for s in specs) else None
         self._kernel = make_kernel(self)  # None when the extension was not built
 
     def _prepare_grip(self):
@@ -872,7 +876,7 @@ class Allocator:
         return self._report(pb, "optimal", f, alpha_v, iterations, exact)
 
     def _stage(self, stage: int, H, q, A, h, lb, ub, pb: AllocationProblem, guess=None) -> RawResult:
-        """One stage through its backend, then the exact finish (coopload.core.solvers.crossover).
+        """One stage through its backend, then the exact finish (allocator.solvers.crossover).
 
         RawResult status "exact" (certified) or "approximate" with x; x None: the backend's
         status (infeasible, timeout, or failed when the exact method failed too). ``guess``:
@@ -927,7 +931,7 @@ class Allocator:
         return self._infeasible(pb, iterations, failed_status="solver_failed")
 
     def _exact_retry(self, pb: AllocationProblem) -> Allocation | None:
-        """The stages by the exact method alone (coopload.core.solvers.crossover), once; None when it
+        """The stages by the exact method alone (allocator.solvers.crossover), once; None when it
         does not reach an optimal answer either."""
         if self._exact_only:
             return None
