@@ -20,6 +20,7 @@ import numpy as np
 
 from coopload.core.limits import LimitRows, Tick
 from coopload.core.native import fastpath
+from coopload.core.result import Allocation
 from coopload.core.solvers.crossover import finish
 
 
@@ -36,8 +37,6 @@ def make_kernel(allocator):
     module = fastpath()
     if module is None:
         return None
-    from coopload.core.allocator import Allocation  # core imports this module
-
     a = allocator
     qp = a.method == "qp"
     m, ny = a.m, a.ny

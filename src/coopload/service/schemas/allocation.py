@@ -8,6 +8,7 @@ torque taken about the wrench's own point of application.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import Annotated, Literal
 
 from pydantic import (AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo,
@@ -41,14 +42,39 @@ MIN_TIME_LIMIT_MS = 1e-3
 #: milliseconds; 1 s is far above that and well under the worker watchdog (10 s), so no
 #: request can hold a worker long enough to stall the service.
 MAX_TIME_LIMIT_MS = 1000.0
-#: Joints of each bundled robot (the length of its q, dq and torque_limit). Registered robots are
-#: checked when a request is resolved (coopload/service/allocate.py).
-ROBOT_JOINTS = {name: int(pinocchio_model(d).nv) for name, d in bundled().items()}
-#: Position limits [rad or m] of each bundled robot's joints (lower, upper), for the schema's q:
-#: the service refuses q past them (allocator.robot.ArmKinematics.joints_past_limits).
-ROBOT_POSITION_LIMITS = {name: [(float(lo), float(hi)) for lo, hi in zip(pinocchio_model(d).lowerPositionLimit,
-                                                                           pinocchio_model(d).upperPositionLimit)]
-                         for name, d in bundled().items()}
+
+
+@lru_cache(maxsize=1)
+def robot_joints() -> dict[str, int]:
+    """Joints of each bundled robot (the length of its q, dq and torque_limit), built at first use (not
+    at import: that builds every bundled robot's Pinocchio model). Registered robots are checked when a
+    request is resolved (coopload/service/allocate.py)."""
+    return {name: bundled_joint_count(name) for name in bundled()}
+
+
+_JOINT_COUNTS: dict[str, int] = {}  # bundled names only: a request's names never grow it
+
+
+def bundled_joint_count(name: str) -> int | None:
+    """The bundled robot ``name``'s joint count (its model built at first use), None for other names."""
+    n = _JOINT_COUNTS.get(name)
+    if n is None:
+        desc = bundled().get(name)
+        if desc is None:
+            return None
+        n = _JOINT_COUNTS[name] = int(pinocchio_model(desc).nv)
+    return n
+
+
+@lru_cache(maxsize=1)
+def robot_position_limits() -> dict[str, list[tuple[float, float]]]:
+    """Position limits [rad or m] of each bundled robot's joints (lower, upper), for the schema's q:
+    the service refuses q past them (coopload.robots.kinematics.ArmKinematics.joints_past_limits)."""
+    return {name: [(float(lo), float(hi)) for lo, hi in zip(pinocchio_model(d).lowerPositionLimit,
+                                                            pinocchio_model(d).upperPositionLimit)]
+            for name, d in bundled().items()}
+
+
 #: Heaviest tool an arm may carry [kg].
 MAX_TOOL_MASS = 1000.0
 #: Farthest a robot-model arm's grasp point may lie from the object's COM before a warning [m]: half
@@ -285,9 +311,10 @@ def _robot_joints(schema: dict) -> None:
     # One branch per bundled robot: q, dq and torque_limit have that robot's joint count. Registered
     # robots are not in the static document (it lists the bundled names); they are accepted by name.
     branches = []
-    for name, n in ROBOT_JOINTS.items():
+    limits = robot_position_limits()
+    for name, n in robot_joints().items():
         sized = {"minItems": n, "maxItems": n}
-        within = {**sized, "prefixItems": [{"minimum": lo, "maximum": hi} for lo, hi in ROBOT_POSITION_LIMITS[name]]}
+        within = {**sized, "prefixItems": [{"minimum": lo, "maximum": hi} for lo, hi in limits[name]]}
         branches.append({"properties": {"robot": {"const": name}, "q": within, "dq": sized,
                                         "torque_limit": {"anyOf": [{"type": "array", **sized}, {"type": "null"}]}}})
     schema["allOf"] = [{"anyOf": branches}]
@@ -300,7 +327,7 @@ class RobotArm(_Arm):
     model_config = ConfigDict(json_schema_extra=_robot_joints)
 
     robot: Annotated[str, Field(pattern=NAME_PATTERN),
-                     WithJsonSchema({"type": "string", "enum": list(ROBOT_JOINTS)})] = Field(
+                     WithJsonSchema({"type": "string", "enum": list(bundled())})] = Field(
         description="Robot name (GET /v1/robots): a bundled one (listed here) or one registered with POST "
         "/v1/robots (accepted by name; checked when the request is resolved).")
     q: Joints = Field(description="Joint positions [rad, or m for a prismatic joint], one per joint of the "
@@ -330,8 +357,8 @@ class RobotArm(_Arm):
     @classmethod
     def _joint_count(cls, v, info: ValidationInfo):
         robot = info.data.get("robot")
-        if v is not None and robot in ROBOT_JOINTS and len(v) != ROBOT_JOINTS[robot]:
-            n = ROBOT_JOINTS[robot]
+        n = None if v is None or not isinstance(robot, str) else bundled_joint_count(robot)
+        if n is not None and len(v) != n:
             raise ValueError(f"{robot} has {n} joints; '{info.field_name}' needs {n} entries (got {len(v)})")
         return v
 
