@@ -73,7 +73,7 @@ def run_server(config) -> None:
 
 
 #: ``--session-transport``: the uvicorn WebSocket protocol each choice runs.
-SESSION_TRANSPORTS = {"callback": "api.server:SessionWebSocketProtocol", "asgi": "websockets-sansio"}
+SESSION_TRANSPORTS = {"callback": "coopload.http.server:SessionWebSocketProtocol", "asgi": "websockets-sansio"}
 
 
 def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, worker_timeout: float = 10,
@@ -89,8 +89,8 @@ def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, wor
     ASGI route: the comparison ``coopload bench stream`` makes)."""
     import uvicorn
 
-    config = uvicorn.Config("api.server:create_app", factory=True, host=host, port=port, workers=workers,
-                            http="api.server:BoundedHttpToolsProtocol", ws=SESSION_TRANSPORTS[session_transport],
+    config = uvicorn.Config("coopload.http.server:create_app", factory=True, host=host, port=port, workers=workers,
+                            http="coopload.http.server:BoundedHttpToolsProtocol", ws=SESSION_TRANSPORTS[session_transport],
                             log_level=log_level,
                             access_log=access_log, server_header=False, proxy_headers=False,
                             timeout_graceful_shutdown=5, timeout_keep_alive=keep_alive_timeout,
