@@ -260,7 +260,7 @@ def test_service_entry_points_take_a_dict_or_say_what_to_pass():
         for wrong in ("coopload/examples/paper.json", [body], None):
             with pytest.raises(TypeError) as err:
                 call(wrong)
-            assert f"pass an allocator." in str(err.value) and want in str(err.value), err.value
+            assert f"pass an coopload.service.schemas." in str(err.value) and want in str(err.value), err.value
             checked += 1
     assert checked == 12
     with pytest.raises(ValidationError) as err:  # a dict is validated as the HTTP body is

@@ -203,3 +203,48 @@ def test_another_process_writes_are_seen_at_once(tmp_path):
         writer.stdin.close()
         writer.wait(timeout=60)
     assert checked == 4 and writer.returncode == 0
+
+
+def test_catalog_entries_are_robot_entries_as_built(tmp_path):
+    # the store keeps entry_of's dict as it is (robots/ imports no schema): it must already be
+    # GET /v1/robots' RobotEntry, for a bundled robot and a registered one
+    from coopload.robots.library import bundled, catalog_entry
+    from coopload.service.schemas.robots import RobotEntry
+
+    store = registry.RobotStore(f"sqlite:///{tmp_path / 'robots.db'}")
+    store.add(_desc("arm_e", 3))
+    entries = [catalog_entry(d) for d in bundled().values()] + store.catalogs()
+    assert len(entries) == len(bundled()) + 1
+    for entry in entries:
+        assert RobotEntry.model_validate(entry).model_dump() == entry, entry["name"]
+    store.dispose()
+
+
+def test_a_non_finite_catalog_number_is_refused_naming_it():
+    from coopload.robots.description import DescriptionError
+
+    desc, model = validate("arm_nan", "urdf", chain_urdf(2), "tip")
+    model.effortLimit[0] = float("inf")
+    with pytest.raises(DescriptionError) as err:
+        registry._checked(desc, model)
+    assert err.value.field == "description" and "joints.0.torque_limit" in err.value.message
+
+
+def test_names_resolve_through_robot_sources():
+    from coopload.robots.base import RobotSource
+    from coopload.robots.bundled import BUNDLED
+    from coopload.robots.library import UnknownRobot, describe as look_up, names
+
+    class Lab:  # any other source: one robot
+        def get(self, name):
+            return _desc("lab_arm") if name == "lab_arm" else None
+
+        def names(self):
+            return ["lab_arm"]
+
+    assert isinstance(BUNDLED, RobotSource) and isinstance(Lab(), RobotSource)
+    assert look_up("lab_arm", among=(BUNDLED, Lab())).name == "lab_arm"
+    assert look_up("panda", among=(Lab(), BUNDLED)).name == "panda"
+    assert names(among=(BUNDLED, Lab())) == BUNDLED.names() + ["lab_arm"]
+    with pytest.raises(UnknownRobot, match="lab_arm"):
+        look_up("nope", among=(BUNDLED, Lab()))

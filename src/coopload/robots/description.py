@@ -45,7 +45,8 @@ import numpy as np
 import pinocchio as pin
 from defusedxml import DefusedXmlException
 
-from coopload.robots.library import FLANGE, FORMATS, RobotDescription, frame_jacobian, quote, reduce_model
+from coopload.bounds import MAX_ABS, MAX_JOINTS, MAX_LIMIT, MIN_LIMIT
+from coopload.robots.base import FLANGE, FORMATS, RobotDescription, frame_jacobian, quote, reduce_model
 
 #: Largest description accepted [bytes of UTF-8]: the largest bundled URDF is ~50 kB.
 MAX_DESCRIPTION_BYTES = 512 * 1024
@@ -250,8 +251,6 @@ def _attr(el: ET.Element, attr: str, parents: dict | None = None) -> str:
 def numbers(el: ET.Element, attr: str, arity, parents: dict | None = None) -> list[float] | None:
     """The numbers of ``el``'s attribute (None if absent): each a finite decimal within +-MAX_ABS
     (+-MAX_OFFSET for positions), as many as ``arity`` says, or DescriptionError naming both."""
-    from coopload.service.schemas.allocation import MAX_ABS, MAX_LIMIT
-
     value = el.get(attr)
     if value is None:
         return None
@@ -456,8 +455,6 @@ def validate(name: str, fmt: str, text: str, end_effector: str, locked_joints: d
     Raises DescriptionError naming the field (``description``, ``format``, ``end_effector``,
     ``locked_joints.<j>``, ``torque_limit``).
     """
-    from coopload.service.schemas.allocation import MAX_JOINTS
-
     clean = sanitise(text, fmt, torque_limit is not None, tuple(locked_joints or ()))
     full = _build(clean, fmt)
     if full.njoints - 1 > MAX_TOTAL_JOINTS:
@@ -502,8 +499,6 @@ def validate(name: str, fmt: str, text: str, end_effector: str, locked_joints: d
 
 def _check_efforts(model: pin.Model) -> None:
     """Every free joint's rating from the description within the schema's [MIN_LIMIT, MAX_LIMIT]."""
-    from coopload.service.schemas.allocation import MAX_LIMIT, MIN_LIMIT
-
     for j in range(1, model.njoints):
         e = float(model.effortLimit[model.joints[j].idx_v])
         joint = f"<joint name={quote(model.names[j])}>"

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import mmap
 import os
 import re
@@ -30,7 +31,9 @@ from sqlalchemy import (Column, Float, Integer, MetaData, String, Table, Text, c
 from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 
 from coopload import settings
-from coopload.robots.library import NAME_PATTERN, RobotDescription, bundled, cache_budget, quote
+from coopload.robots.base import NAME_PATTERN, RobotDescription, cache_budget, cache_model, entry_of, quote
+from coopload.robots.bundled import bundled
+from coopload.robots.description import DescriptionError, validate
 
 DATA_DIR_ENV, DATABASE_URL_ENV = settings.DATA_DIR, settings.DATABASE_URL
 MAX_ROBOTS_ENV = settings.MAX_ROBOTS
@@ -249,8 +252,6 @@ class RobotStore:
         if desc.catalog is None:  # validated without register(): the entry computed here
             entry = stored_entry(desc)
             if "refused" in entry:
-                from coopload.robots.description import DescriptionError
-
                 raise DescriptionError(entry["refused"]["field"], entry["refused"]["message"])
             desc = dataclasses.replace(desc, catalog=entry)
         taken = _bundled_name(desc.name)
@@ -353,9 +354,6 @@ def register(reg, store: RobotStore | None = None) -> dict:
     ``NameTaken`` for a bundled or registered name (ignoring case) and ``StoreFull`` past the cap.
     The entry is stored with the robot (lists never build a model) and the model kept warm here.
     """
-    from coopload.robots.description import validate
-    from coopload.robots.library import cache_model
-
     store = store if store is not None else default_store()
     taken = _bundled_name(reg.name)
     if taken is not None:
@@ -370,26 +368,30 @@ def register(reg, store: RobotStore | None = None) -> dict:
 
 
 def _checked(desc: RobotDescription, model) -> dict:
-    """The catalog entry, held to the schema of GET /v1/robots (what lists serve unchecked)."""
-    from pydantic import ValidationError
+    """The catalog entry, every number in it finite (what lists serve unchecked; its types are
+    GET /v1/robots' RobotEntry by construction, ``entry_of``: tests/test_robot_registry.py holds it there)."""
+    entry = entry_of(desc, model)
+    bad = _non_finite(entry)
+    if bad is not None:
+        raise DescriptionError("description", f"its catalog entry's {bad}: Input should be a finite number")
+    return entry
 
-    from coopload.robots.description import DescriptionError
-    from coopload.robots.library import entry_of
-    from coopload.service.schemas.robots import RobotEntry
 
-    try:
-        return RobotEntry.model_validate(entry_of(desc, model)).model_dump()
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        raise DescriptionError("description", f"its catalog entry's {'.'.join(map(str, err['loc']))}: "
-                               f"{err['msg']}") from None
+def _non_finite(value, where: str = "") -> str | None:
+    """The path (``joints.0.torque_limit``) of the first non-finite float in ``value``, or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else where
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for key, v in items:
+        found = _non_finite(v, f"{where}.{key}" if where else str(key))
+        if found is not None:
+            return found
+    return None
 
 
 def stored_entry(desc: RobotDescription) -> dict:
     """The catalog entry of a robot stored without one, by today's checks; ``{"refused": {field,
     message}}`` when they refuse it (the row is kept: its owner removes it)."""
-    from coopload.robots.description import DescriptionError, validate
-
     try:
         _, model = validate(desc.name, desc.format, desc.text, desc.end_effector, desc.locked_joints,
                                   desc.torque_limit, desc.flange_offset)

@@ -18,30 +18,9 @@ from pydantic_core import PydanticCustomError, ValidationError
 from coopload.robots.library import NAME_PATTERN, bundled, pinocchio_model
 from coopload.core.solvers import DEFAULT_SOLVER, SOLVER_NAMES
 
-#: Most arms in one request: cooperative manipulation uses 2 to 4 arms; 8 leaves room for a
-#: multi-robot cell while keeping a request's work (and the schema's size) bounded.
-MAX_ARMS = 8
-#: Most joints per arm: a 7-DOF arm plus a few extra axes (a linear rail, a torso, a tool
-#: joint). Small, so the schema can spell out "every row of the Jacobian has n entries".
-MAX_JOINTS = 12
-#: Largest magnitude accepted for any number (SI units). Far past any physical
-#: cooperative-manipulation value, and small enough that every product the
-#: allocator forms stays finite, so a request can never overflow to inf/NaN.
-MAX_ABS = 1e6
-#: Largest |coordinate| of a position [m] (grasp vectors, object and base positions, tool offsets):
-#: a work cell, not a planet. With share weights in [MIN_SHARE, MAX_SHARE] this bounds the
-#: condition number of G W G^T, so every request the schema accepts has a well-defined G^W.
-MAX_POSITION = 10.0
-MIN_SHARE, MAX_SHARE = 1e-3, 1e3
-#: Limits (torque and internal bounds) lie in [MIN_LIMIT, MAX_LIMIT].
-MIN_LIMIT, MAX_LIMIT = 1e-6, 1e9
-#: Time limits a request may ask for [ms]: from 1 us (below any solve: a request that must time
-#: out) to MAX_TIME_LIMIT_MS.
-MIN_TIME_LIMIT_MS = 1e-3
-#: Longest time limit a request may ask for [ms]. An allocation takes microseconds to a few
-#: milliseconds; 1 s is far above that and well under the worker watchdog (10 s), so no
-#: request can hold a worker long enough to stall the service.
-MAX_TIME_LIMIT_MS = 1000.0
+# the numeric bounds (coopload/bounds.py), re-exported: the schema's fields are built from them
+from coopload.bounds import (MAX_ABS, MAX_ARMS, MAX_JOINTS, MAX_LIMIT, MAX_POSITION, MAX_SHARE,
+                             MAX_TIME_LIMIT_MS, MIN_LIMIT, MIN_SHARE, MIN_TIME_LIMIT_MS)
 
 
 @lru_cache(maxsize=1)
