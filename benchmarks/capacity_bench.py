@@ -98,7 +98,8 @@ def pycapacity_problem(request: AllocationRequest, d: int = 0):
     Returns (Jacobian (3, n), t_max, t_min, t_bias)."""
     from coopload.service.allocate import allocator_for, resolve
 
-    configs, grasps, jacobians, biases, _ = resolve(request)
+    r = resolve(request)
+    configs, grasps, jacobians, biases = r.configs, r.grasps, r.jacobians, r.biases
     c = next(i for i in range(len(configs)) if i != d)
     r = np.asarray(grasps[d]) - np.asarray(grasps[c])
     skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])

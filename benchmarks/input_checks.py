@@ -50,10 +50,11 @@ def _median_us(fn, n: int) -> float:
 
 def allocate_rows(n: int) -> list[dict]:
     req = AllocationRequest.model_validate(json.loads(LIMITS.read_text()))
-    configs, grasps, jacobians, biases, dist = service.resolve(req)
+    r = service.resolve(req)
+    configs, grasps, jacobians, biases, dist = r.configs, r.grasps, r.jacobians, r.biases, r.disturbances
     il = req.internal_limit
     internal = (tuple(service._limit3(il.force)), tuple(service._limit3(il.torque)))
-    base = (service._wrench_vec(req.desired_wrench), grasps, dist, jacobians, biases)
+    base = (service.wrench_vector(req.desired_wrench), grasps, dist, jacobians, biases)
     rows = []
     for path in ("compiled", "numpy"):
         alloc = Allocator(configs, solver=req.solver, internal_limit=internal)  # fresh: its kernel can go
@@ -93,7 +94,7 @@ def _ticks(n: int, dt: float = 0.001) -> tuple[dict, list[dict]]:
     req = AllocationRequest.model_validate(paper)
     arms = []
     for i, a in enumerate(req.arms):
-        st = service._kinematics(a, i).state(a.q)
+        st = service.arm_kinematics(a, i).state(a.q)
         tau = st.bias + st.jacobian.T @ WRIST[i] - (st.jacobian.T @ PUSH if i == 0 else 0.0)
         arms.append({"q": list(a.q), "dq": [0.0] * 7, "tau": tau.tolist(),
                      "wrist_wrench": {"force": WRIST[i][:3].tolist(), "torque": WRIST[i][3:].tolist()}})

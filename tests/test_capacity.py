@@ -64,7 +64,7 @@ def unbounded_request() -> dict:
 def derated_iiwa() -> dict:
     """The paper's iiwa14 pair, arm-2's joint 5 derated to 7 N*m, no internal limit."""
     req = copy.deepcopy(IIWA)
-    configs = service.resolve(AllocationRequest.model_validate(req))[0]
+    configs = service.resolve(AllocationRequest.model_validate(req)).configs
     limit = [float(x) for x in configs[1].torque_limit]
     limit[4] = 7.0
     req["arms"][1]["torque_limit"] = limit
@@ -92,7 +92,8 @@ class Reference:
 
     def __init__(self, req: dict, d: int):
         request = AllocationRequest.model_validate(req)
-        configs, grasps, jacs, biases, _ = service.resolve(request)
+        r = service.resolve(request)
+        configs, grasps, jacs, biases = r.configs, r.grasps, r.jacobians, r.biases
         self.k, self.d = len(configs), d
         self.comp = [c.compensates if i != d else bool(request.arms[d].compensates) for i, c in enumerate(configs)]
         self.G = G_of(grasps)
@@ -280,7 +281,8 @@ def test_ratio_test_binding_rows_and_small_capacities_match_the_reference(name):
     its nominal torque) has capacities well under 1 N, which must not read as 'none'."""
     if name == "near_the_limit":
         req = derated_iiwa()
-        configs, _, jacs, biases, _ = service.resolve(AllocationRequest.model_validate(req))
+        r = service.resolve(AllocationRequest.model_validate(req))
+        configs, jacs, biases = r.configs, r.jacobians, r.biases
         ref0 = Reference(req, 0)
         tau0 = jacs[1].T @ ref0.F0[6:12] + biases[1]
         req["arms"][1]["torque_limit"][4] = float(abs(tau0[4])) + 0.05

@@ -177,11 +177,12 @@ def test_a_session_warns_of_a_grasp_point_off_the_object():
 
 def _allocators():
     req = AllocationRequest.model_validate(paper())
-    configs, grasps, jacobians, biases, dist = service.resolve(req)
+    r = service.resolve(req)
+    configs, grasps, jacobians, biases, dist = r.configs, r.grasps, r.jacobians, r.biases, r.disturbances
     compiled = Allocator(configs)
     numpy_path = Allocator(configs)
     numpy_path._kernel = None
-    args = (service._wrench_vec(req.desired_wrench), grasps, dist, jacobians, biases)
+    args = (service.wrench_vector(req.desired_wrench), grasps, dist, jacobians, biases)
     return [a for a in (compiled, numpy_path) if a is numpy_path or a._kernel is not None], args
 
 

@@ -248,3 +248,18 @@ def test_public_api_names(name):
 
     assert name in coopload.__all__
     assert getattr(coopload, name) is not None
+
+
+#: The solver packages: imported by core/solvers/ only (each backend, and direct.py for the code that
+#: drives a solver itself), so that solver knowledge lives in one folder.
+SOLVER_PACKAGES = ("daqp", "clarabel", "osqp", "proxsuite", "piqp", "quadprog", "casadi", "highspy",
+                   "scipy.optimize._highspy")
+
+
+def test_solver_packages_are_reached_through_core_solvers():
+    modules, edges = _graph()
+    bad = [f"{m}:{line} imports {target}" for m, found in edges.items()
+           if not m.startswith("coopload.core.solvers")
+           for target, line in found
+           if target.split(".")[0] in SOLVER_PACKAGES or target.startswith("scipy.optimize._highspy")]
+    assert not bad, "\n".join(bad)

@@ -29,7 +29,7 @@ def session_spec(**observer) -> dict:
 
 def _kinematics():
     req = AllocationRequest.model_validate(PAPER)
-    return [service._kinematics(a, i) for i, a in enumerate(req.arms)]
+    return [service.arm_kinematics(a, i) for i, a in enumerate(req.arms)]
 
 
 def static_ticks(n: int, dt: float, f_ext=F_EXT, wrist: bool = True, t0: float = 0.0) -> list[dict]:

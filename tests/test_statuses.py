@@ -42,8 +42,9 @@ def limits_request(**over) -> dict:
 
 def test_an_analytic_answer_past_a_limit_is_limit_violated_on_both_kernel_paths():
     req = AllocationRequest.model_validate(limits_request(method="analytic", internal_limit=None))
-    configs, grasps, jacobians, biases, dist = service.resolve(req)
-    args = (service._wrench_vec(req.desired_wrench), grasps, dist, jacobians, biases, np.eye(3))
+    r = service.resolve(req)
+    configs, grasps, jacobians, biases, dist = r.configs, r.grasps, r.jacobians, r.biases, r.disturbances
+    args = (service.wrench_vector(req.desired_wrench), grasps, dist, jacobians, biases, np.eye(3))
     checked = 0
     for kernel in (True, False):
         analytic = Allocator(configs, method="analytic")

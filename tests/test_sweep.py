@@ -99,14 +99,14 @@ def test_robot_cells_hold_the_grasp_frames_fixed_on_the_object():
             "directions": [[0, 0, 1]], "disturbance_magnitude": 25.0}
     sweep = load_spec(spec, base_dir=ROOT)
     builder = CellBuilder(sweep)
-    _, g0, *_ = resolve(sweep.request)
+    g0 = resolve(sweep.request).grasps
     r0 = rotation_from_quaternion(sweep.request.object_orientation)
     checked = 0
     for cell in range(24):
         c = builder.coords(cell)
         built = builder.build(cell)
         assert built.request is not None, built.problem
-        _, grasps, *_ = resolve(built.request)
+        grasps = resolve(built.request).grasps
         rot = rpy_matrix(0.0, 0.0, c["yaw"])
         want = (rot @ ((r0.T @ g0.T).T * [c["spread"], 1.0, 1.0]).T).T
         assert np.abs(grasps - want).max() < 1e-8
@@ -126,13 +126,13 @@ def test_base_grid_and_following_bases():
             "directions": [[0, 0, 1]], "disturbance_magnitude": 25.0}
     sweep = load_spec(spec)
     builder = CellBuilder(sweep)
-    _, g0, *_ = resolve(sweep.request)
+    g0 = resolve(sweep.request).grasps
     checked = 0
     for cell in range(4):
         c = builder.coords(cell)
         built = builder.build(cell)
         assert built.request is not None, built.problem
-        _, grasps, *_ = resolve(built.request)
+        grasps = resolve(built.request).grasps
         assert np.abs(grasps - g0 * [c["spread"], 1.0, 1.0]).max() < 1e-8
         arm1, arm2 = built.request.arms
         shift1 = (c["spread"] - 1.0) * g0[0, 0]

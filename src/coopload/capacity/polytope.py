@@ -27,7 +27,7 @@ otherwise, for force-only directions, from the force polytope's faces (below:
 s_full = min over faces ahead of u of b_r / (A_r u), the polytope computed once per
 model), and for 6-D directions an LP. s_any: an LP per direction. The LPs are
 HiGHS's dual simplex through the highspy bindings SciPy ships
-(scipy.optimize._highspy; scipy.optimize.linprog where they are missing), one
+(core/solvers/direct.py: highs_core; scipy.optimize.linprog where they are missing), one
 instance per LP kind kept warm between directions, tolerances 1e-10. A row binds
 when its slack at the optimum is at most BINDING_TOL of its limit (a fraction, as
 the engine's scaled rows read) and, from an LP, its multiplier is non-zero (the rows
@@ -53,8 +53,9 @@ from scipy.optimize import linprog
 
 from coopload.core.allocator import Allocator
 from coopload.core.grasp import rotation_from_quaternion
+from coopload.core.solvers.direct import highs_core, highs_version
 from coopload.service.schemas.allocation import AllocationRequest
-from coopload.service.allocate import RequestError, _wrench_vec, allocator_for, resolve, validated
+from coopload.service.allocate import RequestError, allocator_for, resolve, validated, wrench_vector
 
 #: a row binds when its slack is at most this fraction of its limit
 BINDING_TOL = 1e-9
@@ -95,16 +96,9 @@ class LPFailed(Exception):
 LP_RESIDUAL_TOL = 1e-7
 
 
-try:  # HiGHS as SciPy ships it (the highspy bindings): one instance kept warm between LPs
-    from scipy.optimize._highspy import _core as _highs
-except ImportError:  # pragma: no cover - a SciPy without it: linprog, cold, per LP
-    _highs = None
-
-
-def highs_version() -> str:
-    if _highs is None:  # pragma: no cover
-        return "scipy.optimize.linprog"
-    return f"{_highs.HIGHS_VERSION_MAJOR}.{_highs.HIGHS_VERSION_MINOR}.{_highs.HIGHS_VERSION_PATCH}"
+#: HiGHS as SciPy ships it (core/solvers/direct.py): one instance kept warm between LPs; None: linprog,
+#: cold, per LP
+_highs = highs_core()
 
 
 class _WarmLP:
@@ -392,7 +386,8 @@ class CapacityModel:
         self.solver = solver
         self.time_limit_s = time_limit_s
         self.disturbed = d = _arm_index(request, disturbed)
-        configs, grasps, jacobians, biases, disturbances = resolve(request)
+        resolved = resolve(request)
+        configs, grasps, disturbances = resolved.configs, resolved.grasps, resolved.disturbances
         for i in range(len(configs)):
             if i != d and np.any(disturbances[i]):
                 raise RequestError(f"arms.{i}.disturbance", "capacity puts the disturbance on the disturbed "
@@ -404,7 +399,7 @@ class CapacityModel:
                                "has compensates false); nothing can be compensated")
         self.arm_names = tuple(c.name for c in configs)
         self.allocator: Allocator = allocator_for(request.model_copy(update={"time_limit_ms": None}), configs)
-        self._args = (_wrench_vec(request.desired_wrench), grasps, jacobians, biases,
+        self._args = (wrench_vector(request.desired_wrench), grasps, resolved.jacobians, resolved.biases,
                       rotation_from_quaternion(request.object_orientation))
         self._grasps = grasps
         self._polytope: Polytope | None = None

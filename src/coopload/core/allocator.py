@@ -480,6 +480,14 @@ class Allocator:
         return self.solve(self.build(desired_wrench, grasps, disturbances, jacobians, biases,
                                      object_rotation, alpha, _t0=t0))
 
+    def fallback(self, desired_wrench, grasps, disturbances=None, jacobians=None, biases=None,
+                 object_rotation=None, alpha=None, status: str = "solver_failed") -> Allocation:
+        """The nominal share F_a(0) (or the fixed alpha) for these inputs, reported with ``status``: what
+        a QP answers when its solve cannot finish (timeout, solver_failed), for a caller whose
+        ``allocate`` raised. Arguments as ``build``'s."""
+        return self._fallback(self.build(desired_wrench, grasps, disturbances, jacobians, biases,
+                                         object_rotation, alpha), status, 0)
+
     def tick(self, desired_wrench, grasps, disturbances=None, jacobians=None, biases=None,
              object_rotation=None) -> Tick:
         """The validated per-tick inputs (see ``build``), or ValueError naming the argument."""

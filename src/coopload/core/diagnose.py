@@ -31,13 +31,12 @@ from __future__ import annotations
 
 from time import perf_counter
 
-import clarabel
-import daqp
 import numpy as np
 from scipy import sparse
 from scipy.optimize import linprog
 
 from coopload.core.solvers.base import BIG
+from coopload.core.solvers.direct import clarabel_nonnegative_qp, daqp_solve
 
 FEASIBILITY_TOL = 1e-7
 KKT_TOL = 1e-9  # stationarity, activity and feasibility, relative to the data's scale
@@ -211,7 +210,7 @@ def _daqp(form, deadline, eps_prox, sense=None):
     if sense is None:
         sense = np.zeros(len(upper), dtype=np.int32)
     try:
-        z, _, flag, info = daqp.solve(hz, cost, rows, upper, lower, sense, **settings)
+        z, _, flag, info = daqp_solve(hz, cost, rows, upper, lower, sense, **settings)
     except Exception:  # noqa: BLE001 - the next solver decides instead
         return None
     if flag == DAQP_TIME_LIMIT_FLAG:
@@ -409,14 +408,11 @@ def _stage2_clarabel(A, h, lb, ub, hessian, linear, budget, x1, deadline):
     b = np.concatenate([h, np.zeros(m), [budget], -lb[fl], ub[fu]])
     p = sparse.block_diag([sparse.csc_matrix(np.triu(hessian)), sparse.csc_matrix((m, m))], format="csc")
     c = np.concatenate([linear, np.zeros(m)])
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = 1e-10
-    settings.tol_feas = 1e-10
+    settings = {"verbose": False, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
     left = _time_left(deadline)
     if left is not None:
-        settings.time_limit = left
-    sol = clarabel.DefaultSolver(p, c, g, b, [clarabel.NonnegativeConeT(g.shape[0])], settings).solve()
+        settings["time_limit"] = left
+    sol = clarabel_nonnegative_qp(p, c, g, b, **settings)
     status = str(sol.status)
     if status == "MaxTime":
         raise DiagnosisTimeout("the infeasibility diagnosis ran past its deadline")

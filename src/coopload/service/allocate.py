@@ -11,6 +11,8 @@ import logging
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Collection
+from dataclasses import dataclass
 
 import numpy as np
 import orjson
@@ -66,9 +68,11 @@ def _pose_key(p):
     return None if p is None else (tuple(p.position), tuple(p.orientation))
 
 
-def _kinematics(arm, i: int = 0, looked_up: dict | None = None) -> ArmKinematics:
-    """The arm's warm model: bundled or registered robot (looked up once per request, so a robot
-    added or replaced by another worker is current), base pose, tool offset and tool mass."""
+def arm_kinematics(arm, i: int = 0, looked_up: dict | None = None) -> ArmKinematics:
+    """The warm model of robot-model arm ``i`` (a RobotArm, or a session's arm): bundled or registered
+    robot (looked up once per request, so a robot added or replaced by another worker is current),
+    base pose, tool offset and tool mass. RequestError naming the field for an unknown robot, wrong
+    joint counts, or q past the joint limits."""
     desc = None if looked_up is None else looked_up.get(arm.robot)
     if desc is None:
         try:
@@ -114,7 +118,8 @@ def joint_limit_message(kin: ArmKinematics, q, past: list[int], arm: str) -> str
     return msg
 
 
-def _wrench_vec(w: Wrench | None) -> np.ndarray:
+def wrench_vector(w: Wrench | None) -> np.ndarray:
+    """A Wrench (or None: zero) as (6,) [N, N*m], force then torque."""
     return np.zeros(6) if w is None else np.array(w.force + w.torque, dtype=float)
 
 
@@ -130,9 +135,27 @@ def _limit3(v) -> list[float]:
     return [np.inf if x is None else float(x) for x in v]
 
 
-def resolve(request: AllocationRequest):
+@dataclass
+class ResolvedRequest:
+    """A request's arms as the Allocator takes them (``resolve``): the structure and one tick's numbers.
+
+    configs: per arm its ArmConfig (unique names, limits, shares, whether it compensates).
+    grasps: (K, 3) COM to grasp point, world axes [m]. jacobians, biases: per arm (6, n) and (n,), or
+    None for a grasp-only arm. disturbances: (K, 6) F_i^ext [N, N*m].
+    """
+
+    configs: list[ArmConfig]
+    grasps: np.ndarray
+    jacobians: list
+    biases: list
+    disturbances: np.ndarray
+
+
+def resolve(request: AllocationRequest, compensating: Collection[int] | None = None) -> ResolvedRequest:
     """Per-tick numbers and the structure of the request (explicit or robot arms).
 
+    compensating: the indices of the arms that compensate (a session's undisturbed arms); default:
+    each arm's ``compensates``, else whether it has no disturbance.
     Arm names are made unique: a name that repeats an earlier arm's (given or default) becomes
     '<name>#<position>' (1-based), so limit names and results stay unambiguous."""
     request = validated(request)
@@ -143,11 +166,14 @@ def resolve(request: AllocationRequest):
         name = arm.name or f"arm{i + 1}"
         if name in names:
             name = f"{name}#{i + 1}"
-        f_ext = _wrench_vec(arm.disturbance)
-        compensates = arm.compensates if arm.compensates is not None else not np.any(f_ext)
+        f_ext = wrench_vector(arm.disturbance)
+        if compensating is not None:
+            compensates = i in compensating
+        else:
+            compensates = arm.compensates if arm.compensates is not None else not np.any(f_ext)
         limit = None
-        if isinstance(arm, RobotArm):  # robot name and joint counts are checked by _kinematics
-            kin = _kinematics(arm, i, robots)
+        if isinstance(arm, RobotArm):  # robot name and joint counts are checked by arm_kinematics
+            kin = arm_kinematics(arm, i, robots)
             jac, bias, grasp = kin.jacobian_bias_position(arm.q, arm.dq)
             grasp -= obj_pos
             limit = kin.torque_limits if arm.torque_limit is None else arm.torque_limit
@@ -170,7 +196,7 @@ def resolve(request: AllocationRequest):
         jacobians.append(jac)
         biases.append(bias)
         disturbances.append(f_ext)
-    return configs, np.array(grasps, dtype=float), jacobians, biases, np.array(disturbances)
+    return ResolvedRequest(configs, np.array(grasps, dtype=float), jacobians, biases, np.array(disturbances))
 
 
 class RequestError(ValueError):
@@ -209,11 +235,6 @@ def allocator_for(request: AllocationRequest, configs, method: str | None = None
         contact_force_scale=scale))
 
 
-#: Backends that stop on their own at ``time_limit_ms``; the others are bounded by iteration caps and
-#: the allocator's checks between stages.
-NATIVE_TIME_LIMIT = frozenset({"daqp", "osqp", "clarabel", "casadi"})
-
-
 def validated(request, model: type = AllocationRequest, endpoint: str = "POST /v1/allocate"):
     """``request`` as a ``model``: an instance as it is, a dict validated as the body of ``endpoint``
     (pydantic's ValidationError names each bad field); TypeError for anything else."""
@@ -247,16 +268,15 @@ def allocate_json(request: AllocationRequest | dict, method: str | None = None) 
 def solve(request: AllocationRequest | dict, method: str | None = None):
     """(core Allocation, arm configs, grasps) for one request; see ``allocate``."""
     request = validated(request)
-    return solve_resolved(request, *resolve(request), method=method)
+    return solve_resolved(request, resolve(request), method=method)
 
 
-def solve_resolved(request: AllocationRequest, configs, grasps, jacobians, biases, disturbances,
-                   method: str | None = None):
-    """``solve`` on numbers already resolved (``resolve``'s five): streaming sessions
-    (coopload/streaming/session.py) resolve each tick from their warm kinematics and come in here."""
+def solve_resolved(request: AllocationRequest, resolved: ResolvedRequest, method: str | None = None):
+    """``solve`` on numbers already resolved (``resolve``): (core Allocation, arm configs, grasps)."""
+    configs, grasps = resolved.configs, resolved.grasps
     alloc = allocator_for(request, configs, method)
-    args = (_wrench_vec(request.desired_wrench), grasps, disturbances, jacobians, biases,
-            rotation_from_quaternion(request.object_orientation))
+    args = (wrench_vector(request.desired_wrench), grasps, resolved.disturbances, resolved.jacobians,
+            resolved.biases, rotation_from_quaternion(request.object_orientation))
     result = run_allocator(request, alloc, configs, args)
     result.warnings += quaternion_warnings(request)
     return result, configs, grasps
@@ -276,7 +296,7 @@ def run_allocator(request: AllocationRequest, alloc: Allocator, configs, args) -
             if alloc.method != "qp":
                 raise
             _log.exception("QP allocation raised; answering status solver_failed")
-            result = _fallback(request, configs, args, "solver_failed")
+            result = alloc.fallback(*args, alpha=request.alpha, status="solver_failed")
     for i, (arm, config) in enumerate(zip(request.arms, configs)):
         if arm.name is not None and config.name != arm.name:
             result.warnings.append(f"arms.{i}.name: {arm.name!r} repeats an earlier arm's name; this arm is "
@@ -310,15 +330,6 @@ def quaternion_warnings(request) -> list[str]:
             if pose is not None and quaternion_warning("", pose.orientation) is not None:  # rare: name it
                 found.append(quaternion_warning(f"arms.{i}.{part}.orientation", pose.orientation))
     return [w for w in found if w is not None]
-
-
-def _fallback(request: AllocationRequest, configs, args, status: str) -> Allocation:
-    """The nominal share at alpha = 0 (or the fixed alpha), with ``status``."""
-    fallback = allocator_for(request, configs, "analytic").allocate(
-        *args, alpha=0.0 if request.alpha is None else request.alpha)
-    fallback.status, fallback.method, fallback.solver = status, "qp", request.solver
-    fallback.active_limits, fallback.conflicts = [], []
-    return fallback
 
 
 def _finite(r: Allocation) -> bool:

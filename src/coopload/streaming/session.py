@@ -23,10 +23,11 @@ object wrench). Per arm and tick, in this order:
 4. isolation: while hit, F^ext = (J^T)^+ tau_coll, the undamped Moore-Penrose inverse
    ((J J^T)^-1 J, or least squares where J J^T is singular); otherwise zero, so
    noise below the threshold is never compensated;
-5. the allocation, through ``allocator.service.run_allocator`` with the arm configs
+5. the allocation, through ``service.run_allocator`` with the arm configs
    ``service.resolve`` gives the ``AllocationRequest`` made once at open (validated as
-   POST /v1/allocate validates it) and the Allocator ``service.allocator_for`` gives them,
-   both kept per pattern of hit arms; J and b come from the calls ``resolve`` makes
+   POST /v1/allocate validates it), the arms not hit compensating (``resolve``'s
+   ``compensating``), and the Allocator ``service.allocator_for`` gives them, both kept
+   per pattern of hit arms; J and b come from the calls ``resolve`` makes
    (``jacobian_bias_position``): the same answer as POST /v1/allocate for these arms,
    pose, desired wrench and disturbances (an arm that is hit has a non-zero
    disturbance and so, by the request's default, does not compensate).
@@ -315,13 +316,13 @@ class Session:
             body["internal_limit"] = spec.internal_limit.model_dump()
         try:  # the structure, validated exactly as POST /v1/allocate validates a request
             self.request = AllocationRequest.model_validate(body)
-            configs = service.resolve(self.request)[0]
+            configs = service.resolve(self.request).configs
         except ValidationError as exc:
             raise SessionError(format_validation_error(exc, document="frame")) from None
         except service.RequestError as exc:
             raise SessionError([{"field": exc.field, "message": exc.message}]) from None
         # the kinematics objects the service resolved (tool and base folded in)
-        kins = [service._kinematics(ra, i) for i, ra in enumerate(self.request.arms)]
+        kins = [service.arm_kinematics(ra, i) for i, ra in enumerate(self.request.arms)]
         threshold = obs.threshold
         self._arms: list[_Arm] = []
         for i, (req_arm, kin) in enumerate(zip(self.request.arms, kins)):
@@ -382,12 +383,11 @@ class Session:
             raise SessionError(errors)
 
     def _pattern(self, disturbed: tuple) -> tuple:
-        # (resolve's configs: names, limits, shares, compensates = not disturbed; the warm Allocator)
+        # (resolve's configs: names, limits, shares, the undisturbed arms compensating; the warm Allocator)
         entry = self._configs.get(disturbed)
         if entry is None:
-            for a, d in zip(self._arms, disturbed):
-                a.req.disturbance = Wrench.model_construct(force=[0.0, 0.0, float(d)], torque=[0.0, 0.0, 0.0])
-            configs = service.resolve(self.request)[0]
+            compensating = frozenset(i for i, d in enumerate(disturbed) if not d)
+            configs = service.resolve(self.request, compensating=compensating).configs
             entry = self._configs[disturbed] = (configs, service.allocator_for(self.request, configs))
         return entry
 

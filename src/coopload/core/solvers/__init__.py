@@ -45,17 +45,18 @@ def make_backend(name: str, n: int, m: int, warm_start: bool = True,
 
 
 def solver_info() -> list[dict]:
-    """Each backend's name, distribution version, availability and accuracy."""
+    """Each backend's name, distribution version, availability, accuracy and whether it stops at a
+    time limit itself (``Backend.native_time_limit``; False for a backend that is not installed)."""
     out = []
     for name, (_, _, dist) in _REGISTRY.items():
         try:
             version = metadata.version(dist)
             cls = backend_class(name)
-            available, tolerance, error = True, cls.tolerance, None
+            available, tolerance, native, error = True, cls.tolerance, cls.native_time_limit, None
         except Exception as exc:  # noqa: BLE001 - report, never crash a listing
-            version, available, tolerance, error = None, False, None, str(exc)
-        out.append({"name": name, "package": dist, "version": version,
-                    "available": available, "tolerance": tolerance, "error": error})
+            version, available, tolerance, native, error = None, False, None, False, str(exc)
+        out.append({"name": name, "package": dist, "version": version, "available": available,
+                    "tolerance": tolerance, "error": error, "native_time_limit": native})
     return out
 
 

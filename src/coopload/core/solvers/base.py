@@ -42,6 +42,9 @@ class Backend:
     name = "base"
     package = ""
     native_lp = True
+    #: Whether the solver itself stops at ``time_limit_s`` / the deadline; the others are bounded by
+    #: iteration caps and the allocator's checks between stages.
+    native_time_limit = False
     #: Accuracy the backend is set to reach; all direct solvers reach ~1e-9.
     tolerance = 1e-9
     #: Proximal weight for the LP-as-QP sequence (backends with native_lp False).

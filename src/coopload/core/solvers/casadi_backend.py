@@ -11,6 +11,7 @@ from coopload.core.solvers.base import Backend, RawResult
 
 class CasadiBackend(Backend):
     name = "casadi"
+    native_time_limit = True  # the solver itself stops at its time limit
     package = "casadi"
     plugin = "highs"
 

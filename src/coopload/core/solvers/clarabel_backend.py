@@ -13,6 +13,7 @@ MAX_ITER = 200  # Clarabel's default, stated: with time_limit it bounds every ca
 
 class ClarabelBackend(Backend):
     name = "clarabel"
+    native_time_limit = True  # the solver itself stops at its time limit
     package = "clarabel"
 
     def __init__(self, n, m, warm_start=True, time_limit_s=None):

@@ -15,6 +15,7 @@ TIME_LIMIT_FLAG = -7  # DAQP's exit flag for its time_limit setting
 
 class DaqpBackend(Backend):
     name = "daqp"
+    native_time_limit = True  # the solver itself stops at its time limit
     package = "daqp"
 
     def __init__(self, n, m, warm_start=True, time_limit_s=None):

@@ -31,6 +31,7 @@ def _dense_csc(mat: np.ndarray) -> sparse.csc_matrix:
 
 class OsqpBackend(Backend):
     name = "osqp"
+    native_time_limit = True  # the solver itself stops at its time limit
     package = "osqp"
     tolerance = 1e-7
     #: eps_abs = eps_rel requested from OSQP (the benchmark also runs it looser)

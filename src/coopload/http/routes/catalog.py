@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
-from coopload.service import allocate as service
 from coopload.core.solvers import DEFAULT_SOLVER, solver_info
 
 from coopload.http.deps import settings
@@ -19,5 +18,4 @@ router = APIRouter()
 async def solvers(request: Request):
     """Every backend with its package version, availability and accuracy, and which path the
     allocator's per-tick arithmetic takes."""
-    return SolversResponse(default=DEFAULT_SOLVER, hot_path=settings(request).hot_path, solvers=[
-        {**s, "native_time_limit": s["name"] in service.NATIVE_TIME_LIMIT} for s in solver_info()])
+    return SolversResponse(default=DEFAULT_SOLVER, hot_path=settings(request).hot_path, solvers=solver_info())
