@@ -241,13 +241,24 @@ def test_the_allocation_schema_builds_no_robot_model_at_import():
     assert out.stdout.split()[-1] == "0", out.stdout
 
 
-@pytest.mark.parametrize("name", ["Allocator", "ArmConfig", "Allocation", "allocate", "AllocationRequest",
-                                  "Session", "RequestError", "capacity", "Client"])
-def test_public_api_names(name):
+def test_public_api_names():
+    code = ("import coopload\n"
+            "missing = [n for n in coopload.__all__ if getattr(coopload, n, None) is None]\n"
+            "print(len(coopload.__all__), missing)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert out.stdout.split()[1:] == ["[]"], out.stdout
     import coopload
 
-    assert name in coopload.__all__
-    assert getattr(coopload, name) is not None
+    for name in ("Allocator", "ArmConfig", "Allocation", "allocate", "AllocationRequest", "Session",
+                 "RequestError", "CapacityModel", "Client", "RobotSource"):
+        assert name in coopload.__all__ and name in dir(coopload)
+    from coopload import Allocator, Session
+    from coopload.core.allocator import Allocator as core_allocator
+    from coopload.streaming.session import Session as streaming_session
+
+    assert Allocator is core_allocator and Session is streaming_session
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        coopload.Nope  # noqa: B018
 
 
 #: The solver packages: imported by core/solvers/ only (each backend, and direct.py for the code that
