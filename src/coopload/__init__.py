@@ -21,7 +21,8 @@ until a name needs them.
 from __future__ import annotations
 
 from importlib import import_module
-from typing import TYPE_CHECKING
+
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (tens of ms)
 
 __version__ = "0.1.0"
 
