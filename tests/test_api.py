@@ -459,7 +459,7 @@ def test_serve_binds_loopback_by_default(monkeypatch):
     assert r.exit_code == 0, r.output
     config = seen["config"]
     assert config.host == "127.0.0.1" and config.port == 8765 and config.workers == 1
-    assert config.app == "api.server:create_app" and config.factory is True
+    assert config.app == "coopload.http.server:create_app" and config.factory is True
     assert "http://127.0.0.1:8765/docs" in r.output
 
 

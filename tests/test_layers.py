@@ -3,7 +3,7 @@ functions): no circles, and imports go one way, core at the ground.
 
 Layers, lowest first (a module imports its own layer or lower ones, never a sibling of its rank):
 
-    0  settings, bounds   standard library only
+    0  settings, bounds, errors   standard library only
     1  core               the allocator math: numpy/scipy and the QP backends, nothing else of coopload
     2  robots             descriptions, the sanitiser, the store, kinematics (Pinocchio, SQLAlchemy)
     3  service            the pydantic layer: schemas, request -> Allocator -> response
@@ -27,7 +27,7 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "coopload"
 
-RANK = {"settings": 0, "bounds": 0, "core": 1, "robots": 2, "service": 3, "capacity": 4, "streaming": 4,
+RANK = {"settings": 0, "bounds": 0, "errors": 0, "core": 1, "robots": 2, "service": 3, "capacity": 4, "streaming": 4,
         "http": 5, "client": 6, "sim": 7, "sweep": 7, "cli": 8}
 
 #: Third-party packages the core never imports (transport, store, schema, robot-model libraries).

@@ -27,7 +27,7 @@ import orjson
 import ormsgpack
 
 from coopload import settings
-from coopload.streaming.session import SessionError, TickResult
+from coopload.streaming.frames import SessionError, TickResult
 
 __all__ = ["Client", "AsyncClient", "Session", "AsyncSession", "SessionError", "SessionClosed", "TickResult"]
 

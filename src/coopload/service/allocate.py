@@ -20,6 +20,7 @@ import orjson
 from coopload.core.contact import ContactSpec
 from coopload.core.allocator import Allocation, Allocator, ArmConfig
 from coopload.core.grasp import rotation_from_quaternion
+from coopload.errors import RequestError  # re-exported: service.RequestError
 from coopload.robots.library import UnknownRobot, describe
 from coopload.robots.kinematics import ArmKinematics, pose_matrix
 from coopload.service.schemas.allocation import (
@@ -197,14 +198,6 @@ def resolve(request: AllocationRequest, compensating: Collection[int] | None = N
         biases.append(bias)
         disturbances.append(f_ext)
     return ResolvedRequest(configs, np.array(grasps, dtype=float), jacobians, biases, np.array(disturbances))
-
-
-class RequestError(ValueError):
-    """A request that passed the schema but is inconsistent; ``field`` is its path."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field, self.message = field, message
 
 
 def _contact_spec(c, i: int) -> ContactSpec | None:

@@ -48,204 +48,37 @@ One Session per thread at a time (its observers own pinocchio Data).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Annotated, Literal
 
 import numpy as np
 import orjson
 from scipy.linalg.lapack import dposv as _dposv
-from pydantic import BaseModel, Field, ValidationError, create_model
+from pydantic import BaseModel, ValidationError
 from pydantic_core import PydanticCustomError
 
 from coopload.service import allocate as service
 from coopload.service.errors import format_validation_error
-from coopload.streaming.observer import MomentumObserver
-from coopload.core.grasp import rotation_from_quaternion
 from coopload.service.schemas.allocation import (
-    DEFAULT_GRASP_DISTANCE,
     MAX_ABS,
-    MAX_ARMS,
-    MAX_JOINTS,
     MAX_POSITION,
-    MAX_TIME_LIMIT_MS,
-    MIN_TIME_LIMIT_MS,
     AllocationRequest,
-    GraspDistance,
-    Joints,
-    Limit,
-    LimitVector,
-    Position,
-    Quat,
-    RobotArm,
-    SolverName,
-    Strict,
-    Unit,
     Wrench,
     _nonzero_quaternion,
     quaternion_warning,
 )
-from coopload.core.solvers import DEFAULT_SOLVER
-
-#: Largest observer gain K_I [1/s]: far above any practical filter bandwidth.
-MAX_GAIN = 1e6
-#: Default detection threshold [N*m] per joint: tune it to the arm's torque-sensing noise.
-DEFAULT_THRESHOLD = 1.0
-
-
-class SessionError(service.RequestError):
-    """A bad open or tick: ``field`` is its path (e.g. 'arms.1.q'), ``errors`` every problem."""
-
-    def __init__(self, errors: list[dict]):
-        super().__init__(errors[0]["field"], errors[0]["message"])
-        self.errors = errors
-
-
-class ObserverSettings(Strict):
-    """The momentum observer and the collision detection of every arm."""
-
-    gain: Annotated[float, Field(gt=0, le=MAX_GAIN, allow_inf_nan=False)] = Field(
-        50.0, description="K_I [1/s]: the observer's bandwidth (time constant 1/K_I). Stable while "
-        "K_I * dt < 2 for the ticks' dt.")
-    threshold: Limit | Annotated[list[Limit], Field(min_length=1, max_length=MAX_JOINTS)] = Field(
-        DEFAULT_THRESHOLD, description="Detection threshold on |tau_coll,j| [N*m]: one number for every joint, "
-        "or one per joint (the same list for every arm, so its length is the arms' joint count).")
-    release: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = Field(
-        0.5, description="A detection ends when every |tau_coll,j| is below release * threshold_j "
-        "(hysteresis; dimensionless, in (0, 1]).")
-
-
-#: The fields a session arm shares with a robot-model arm of POST /v1/allocate (its state comes
-#: with each tick instead): taken from ``RobotArm`` itself, so both accept the same robots and poses.
-ARM_FIELDS = ("name", "robot", "base", "tool", "torque_limit", "share", "internal_limit")
-SessionArm = create_model(
-    "SessionArm", __base__=Strict, __doc__="One arm of a session: a robot model (bundled or registered) on "
-    "a base pose, as a robot-model arm of POST /v1/allocate without its state (that comes with each tick).",
-    **{k: (RobotArm.model_fields[k].annotation, RobotArm.model_fields[k]) for k in ARM_FIELDS})
-
-
-class SessionOpen(Strict):
-    """Open a session: the structure that stays fixed while ticks stream."""
-
-    type: Literal["open"] = Field("open", description="Frame type (WebSocket): 'open'.")
-    encoding: Literal["json", "msgpack"] = Field("json", description="WebSocket frames after this one: 'json' "
-                                                 "(text frames) or 'msgpack' (binary frames).")
-    method: Literal["qp", "analytic"] = Field("qp", description="As in POST /v1/allocate.")
-    solver: SolverName = Field(DEFAULT_SOLVER, description="QP backend (GET /v1/solvers).")
-    alpha_mode: Literal["scalar", "per_axis"] = Field("scalar", description="As in POST /v1/allocate.")
-    alpha: Unit | None = Field(None, description="A fixed compensation factor in [0, 1] (null: 1 for "
-                               "'analytic', optimised for 'qp').")
-    internal_limit: LimitVector | None = Field(None, description="Bound on each arm's internal wrench, object "
-                                               "axes (as in POST /v1/allocate).")
-    time_limit_ms: Annotated[float, Field(ge=MIN_TIME_LIMIT_MS, le=MAX_TIME_LIMIT_MS,
-                                          allow_inf_nan=False)] | None = Field(
-        None, description="Time limit for each tick's allocation [ms] (QP only), as in POST /v1/allocate.")
-    observer: ObserverSettings = Field(default_factory=ObserverSettings, description="Observer and detection.")
-    max_grasp_distance: GraspDistance = Field(
-        DEFAULT_GRASP_DISTANCE, description="As in POST /v1/allocate: a grasp point (forward kinematics) "
-        "farther than this from the tick's object_position [m] gets a warning naming the arm.")
-    arms: Annotated[list[SessionArm], Field(min_length=1, max_length=MAX_ARMS)] = Field(
-        description=f"The arms holding the object (1 to {MAX_ARMS}), robot models.")
-
-
-class ArmSample(Strict):
-    """One arm's measurements at one tick."""
-
-    q: Joints = Field(description="Joint positions [rad].")
-    dq: Joints = Field(description="Joint velocities [rad/s].")
-    tau: Joints = Field(description="Measured joint torque [N*m] (M ddq + C dq + g = tau + tau_ext).")
-    wrist_wrench: Wrench | None = Field(None, description="Wrench the arm applies to the object at its grasp "
-                                        "point, world axes, as a wrist F/T sensor reads it [N, N*m]; default: "
-                                        "the wrench commanded on the previous tick.")
-
-
-class SessionTick(Strict):
-    """One control tick."""
-
-    type: Literal["tick"] = Field("tick", description="Frame type (WebSocket): 'tick'.")
-    seq: Annotated[int, Field(ge=0, le=2**53)] = Field(description="Tick number, echoed in the answer.")
-    t: Annotated[float, Field(ge=-1e9, le=1e9, allow_inf_nan=False)] = Field(
-        description="Sample time [s]; increasing from tick to tick (the observer's dt).")
-    desired_wrench: Wrench = Field(default_factory=Wrench, description="F_o^d at the object COM, world axes.")
-    object_position: Position = Field(description="Object COM in the world [m].")
-    object_orientation: Quat = Field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0],
-                                     description="Object orientation, quaternion (w, x, y, z).")
-    arms: Annotated[list[ArmSample], Field(min_length=1, max_length=MAX_ARMS)] = Field(
-        description="Per arm, in the session's order.")
-
-
-@dataclass
-class ArmTick:
-    """One arm's answer: world axes at its grasp point; joint vectors have n entries."""
-
-    name: str
-    wrench: np.ndarray  # (6,) F_i to command [N, N*m]
-    torque: np.ndarray  # (n,) J_i^T F_i + b_i [N*m]
-    tau_ext: np.ndarray  # (n,) tau_coll, the collision's joint torque: r + J_i^T F_wrist (filtered) [N*m]
-    hit: bool
-    disturbance: np.ndarray  # (6,) F_i^ext given to the allocation [N, N*m]
-    internal_wrench: np.ndarray  # (6,) this arm's internal wrench, object axes [N, N*m]
-
-
-@dataclass
-class TickResult:
-    """A tick's answer. ``alpha``: float, a list of 6 (per_axis) or None (infeasible)."""
-
-    seq: int
-    t: float  # [s], the tick's
-    status: str
-    alpha: float | list | None
-    arms: list[ArmTick]
-    object_wrench: np.ndarray  # (6,) G (F + F^ext) at the COM, world axes
-    residual: np.ndarray  # (6,) object_wrench - desired_wrench
-    compute_us: float  # server time for the tick [us]
-    skipped: int = 0  # newer ticks replaced this many unanswered ones (WebSocket under load)
-    warnings: list[str] = field(default_factory=list)
-
-    def to_dict(self) -> dict:
-        """Plain JSON types (the WebSocket answer frame, 'type': 'result')."""
-        return {"type": "result", "seq": self.seq, "t": self.t, "status": self.status, "alpha": self.alpha,
-                "arms": [{"name": a.name, "wrench": _wd(a.wrench), "torque": a.torque.tolist(),
-                          "tau_ext": a.tau_ext.tolist(), "hit": a.hit, "disturbance": _wd(a.disturbance),
-                          "internal_wrench": _wd(a.internal_wrench)} for a in self.arms],
-                "object_wrench": _wd(self.object_wrench), "residual": _wd(self.residual),
-                "compute_us": self.compute_us, "skipped": self.skipped, "warnings": self.warnings}
-
-    def to_frame(self) -> dict:
-        """``to_dict`` with the vectors as numpy arrays (for orjson / ormsgpack with their
-        OPT_SERIALIZE_NUMPY option: the same document, without building lists)."""
-        return {"type": "result", "seq": self.seq, "t": self.t, "status": self.status, "alpha": self.alpha,
-                "arms": [{"name": a.name, "wrench": _wn(a.wrench), "torque": _c(a.torque), "tau_ext": _c(a.tau_ext),
-                          "hit": a.hit, "disturbance": _wn(a.disturbance), "internal_wrench": _wn(a.internal_wrench)}
-                         for a in self.arms],
-                "object_wrench": _wn(self.object_wrench), "residual": _wn(self.residual),
-                "compute_us": self.compute_us, "skipped": self.skipped, "warnings": self.warnings}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TickResult":
-        """The inverse of ``to_dict`` (clients)."""
-        arms = [ArmTick(a["name"], _wv(a["wrench"]), np.array(a["torque"], dtype=float),
-                        np.array(a["tau_ext"], dtype=float), bool(a["hit"]), _wv(a["disturbance"]),
-                        _wv(a["internal_wrench"])) for a in d["arms"]]
-        return cls(int(d["seq"]), float(d["t"]), d["status"], d["alpha"], arms, _wv(d["object_wrench"]),
-                   _wv(d["residual"]), float(d["compute_us"]), int(d.get("skipped", 0)), list(d.get("warnings", [])))
-
-
-def _wd(v) -> dict:
-    v = np.asarray(v, dtype=float).tolist()
-    return {"force": v[:3], "torque": v[3:6]}
-
-
-_c = np.ascontiguousarray
-
-
-def _wn(v: np.ndarray) -> dict:
-    # contiguous float64 views: orjson and ormsgpack serialise only C-contiguous arrays
-    v = np.ascontiguousarray(v, dtype=float)
-    return {"force": v[:3], "torque": v[3:6]}
-
-
-def _wv(d: dict) -> np.ndarray:
-    return np.array(list(d["force"]) + list(d["torque"]), dtype=float)
+# the session's frames, re-exported here (their one address before the schemas moved to service/)
+from coopload.service.schemas.sessions import (  # noqa: F401
+    ARM_FIELDS,
+    DEFAULT_THRESHOLD,
+    MAX_GAIN,
+    ArmSample,
+    ObserverSettings,
+    SessionArm,
+    SessionOpen,
+    SessionTick,
+)
+from coopload.streaming.frames import ArmTick, SessionError, TickResult, _wd, dumps  # noqa: F401 (re-exported)
+from coopload.streaming.observer import MomentumObserver
+from coopload.core.grasp import rotation_from_quaternion
 
 
 def _parse(model: type[BaseModel], data):
@@ -616,6 +449,3 @@ def _isolate(jac: np.ndarray, tau: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(jac.T, tau, rcond=None)[0]
 
 
-def dumps(frame: dict) -> bytes:
-    """JSON bytes of a frame (orjson: shortest round-trip floats, so numbers survive exactly)."""
-    return orjson.dumps(frame, option=orjson.OPT_SERIALIZE_NUMPY)
