@@ -346,3 +346,16 @@ def test_the_numpy_frame_serialises_as_the_plain_dict():
         assert ormsgpack.unpackb(packed) == r.to_dict()
         checked += 1
     assert checked == 9 and r.arms[0].hit
+
+
+def test_resolve_takes_the_compensating_arms_explicitly():
+    # what a session passes for a pattern of hit arms: no fake disturbance, the same configs as a
+    # request whose hit arm carries one (compensates defaults to "no disturbance")
+    req = AllocationRequest.model_validate(PAPER)
+    assert [c.compensates for c in service.resolve(req).configs] == [True, True]
+    explicit = service.resolve(req, compensating={1}).configs
+    disturbed = dict(PAPER, arms=[dict(PAPER["arms"][0], disturbance={"force": [0.0, 0.0, 1.0]}), PAPER["arms"][1]])
+    assert explicit == service.resolve(AllocationRequest.model_validate(disturbed)).configs
+    assert [c.compensates for c in explicit] == [False, True]
+    assert [c.compensates for c in service.resolve(req, compensating=()).configs] == [False, False]
+    assert not any(a.disturbance for a in req.arms)  # the request is left as it was
