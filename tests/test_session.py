@@ -351,10 +351,11 @@ def test_the_numpy_frame_serialises_as_the_plain_dict():
 def test_resolve_takes_the_compensating_arms_explicitly():
     # what a session passes for a pattern of hit arms: no fake disturbance, the same configs as a
     # request whose hit arm carries one (compensates defaults to "no disturbance")
-    req = AllocationRequest.model_validate(PAPER)
+    calm = [{k: v for k, v in a.items() if k != "disturbance"} for a in PAPER["arms"]]
+    req = AllocationRequest.model_validate(dict(PAPER, arms=calm))
     assert [c.compensates for c in service.resolve(req).configs] == [True, True]
     explicit = service.resolve(req, compensating={1}).configs
-    disturbed = dict(PAPER, arms=[dict(PAPER["arms"][0], disturbance={"force": [0.0, 0.0, 1.0]}), PAPER["arms"][1]])
+    disturbed = dict(PAPER, arms=[dict(calm[0], disturbance={"force": [0.0, 0.0, 1.0]}), calm[1]])
     assert explicit == service.resolve(AllocationRequest.model_validate(disturbed)).configs
     assert [c.compensates for c in explicit] == [False, True]
     assert [c.compensates for c in service.resolve(req, compensating=()).configs] == [False, False]
