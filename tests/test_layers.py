@@ -14,6 +14,13 @@ Layers, lowest first (a module imports its own layer or lower ones, never a sibl
     8  cli
 
 ``coopload/__init__.py`` (the public API) re-exports from every layer and is imported by none.
+
+Capacity and streaming sit above the service, not below it (issue 20 drew them below): a capacity
+query and a session open are allocation requests, validated and resolved exactly as POST
+/v1/allocate resolves one (``service.resolve``, ``allocator_for``, ``run_allocator``, the
+schemas' bounds), so that their arms, limits and errors are the allocation's; below the service
+they would need a second resolver. What the service layer owns is every pydantic model
+(service/schemas/: allocation, capacity, robots, sessions).
 """
 
 from __future__ import annotations
