@@ -210,3 +210,25 @@ def test_ws_sessions_say_limit_violated_and_warn_of_the_grasp_load_trap(base):
             results = [s.step(t) for t in trap_ticks(20)]
             assert all(_trap_warning(r) for r in results[1:]) and _trap_warning(results[0]) is None
             assert results[-1].status == "optimal" and results[-1].alpha == 0.0
+
+
+def test_the_qp_fallback_is_the_analytic_nominal_share():
+    # Allocator.fallback (what the service answers when a QP raises) gives the numbers the service's
+    # former second, analytic Allocator at alpha = 0 gave (to rounding: the QP's F_a(0) is f0 + B 0, the
+    # analytic one its own build's), with the QP's method and solver
+    weak = limits_request()
+    weak["arms"][1]["torque_limit"] = [5.0] * 7
+    req = AllocationRequest.model_validate(weak)
+    r = service.resolve(req)
+    args = (service.wrench_vector(req.desired_wrench), r.grasps, r.disturbances, r.jacobians, r.biases, np.eye(3))
+    qp, analytic = Allocator(r.configs, solver="daqp"), Allocator(r.configs, method="analytic")
+    got, want = qp.fallback(*args, status="solver_failed"), analytic.allocate(*args, alpha=0.0)
+    assert got.status == "solver_failed" and got.method == "qp" and got.solver == "daqp" and got.alpha == 0.0
+    for part in ("wrenches", "internal", "object_wrench", "residual", "analytic_wrenches"):
+        np.testing.assert_allclose(getattr(got, part), getattr(want, part), rtol=1e-12, atol=1e-12, err_msg=part)
+    for t_got, t_want in zip(got.torques, want.torques):
+        np.testing.assert_allclose(t_got, t_want, rtol=1e-12, atol=1e-12)
+    assert [v["name"] for v in got.violations] == [v["name"] for v in want.violations] and got.violations
+    for v_got, v_want in zip(got.violations, want.violations):  # the nominal share breaks the 5 N*m
+        assert v_got["excess"] == pytest.approx(v_want["excess"], rel=1e-12) and v_got["limit"] == v_want["limit"]
+    assert got.active_limits == [] and got.conflicts == [] and got.accuracy is None
