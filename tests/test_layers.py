@@ -240,6 +240,12 @@ def test_importing_coopload_is_light():
     assert not loaded & heavy, sorted(loaded & heavy)
 
 
+def test_the_service_loads_the_store_and_the_sanitiser_when_asked():
+    # SQLAlchemy and defusedxml: only when a name is not bundled, or a description is registered
+    loaded = _loaded_after("import coopload.service.allocate, coopload.streaming.session, coopload.capacity.polytope")
+    assert not loaded & {"sqlalchemy", "defusedxml", "fastapi"}, sorted(loaded & {"sqlalchemy", "defusedxml", "fastapi"})
+
+
 def test_the_allocation_schema_builds_no_robot_model_at_import():
     code = ("import coopload.service.schemas.allocation\n"
             "from coopload.robots import library\n"

@@ -9,6 +9,7 @@ import it; it imports none of them.
 from __future__ import annotations
 
 import hashlib
+import math
 import threading
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -24,6 +25,8 @@ FLANGE = "flange"
 
 FORMATS = ("urdf", "mjcf")
 
+#: A URDF continuous joint is read as a revolute joint within +-CONTINUOUS_RANGE [rad].
+CONTINUOUS_RANGE = 2 * math.pi
 #: Robot names: a letter, then letters, digits, '_', '-' or '.'; at most 64 characters.
 NAME_PATTERN = r"^[A-Za-z][A-Za-z0-9_.\-]{0,63}$"
 

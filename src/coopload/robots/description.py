@@ -46,7 +46,7 @@ import pinocchio as pin
 from defusedxml import DefusedXmlException
 
 from coopload.bounds import MAX_ABS, MAX_JOINTS, MAX_LIMIT, MIN_LIMIT
-from coopload.robots.base import FLANGE, FORMATS, RobotDescription, frame_jacobian, quote, reduce_model
+from coopload.robots.base import CONTINUOUS_RANGE, FLANGE, FORMATS, RobotDescription, frame_jacobian, quote, reduce_model
 
 #: Largest description accepted [bytes of UTF-8]: the largest bundled URDF is ~50 kB.
 MAX_DESCRIPTION_BYTES = 512 * 1024
@@ -67,8 +67,6 @@ MAX_DEPTH = 128
 #: (inline mesh data goes with its asset).
 MAX_ATTRIBUTE_CHARS = 4096
 XINCLUDE_NS = "{http://www.w3.org/2001/XInclude}"
-#: A URDF continuous joint is read as a revolute joint within +-CONTINUOUS_RANGE [rad].
-CONTINUOUS_RANGE = 2 * math.pi
 
 _ROOT = {"urdf": "robot", "mjcf": "mujoco"}
 #: Attributes that name a file or a folder (URDF filename; MJCF file, fileright, ..., meshdir, ...).

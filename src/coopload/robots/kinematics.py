@@ -15,8 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from coopload.core.grasp import rotation_from_quaternion, wrench_rotation
-from coopload.robots.description import CONTINUOUS_RANGE
-from coopload.robots import store as registry
+from coopload.robots.base import CONTINUOUS_RANGE
 from coopload.robots.library import FLANGE, RobotDescription, bundled, catalog_entry, describe, frame_jacobian, pinocchio_model
 
 #: Bundled robots and their description files (kept for the callers that read the file by name).
@@ -44,6 +43,8 @@ def base_model(robot: str | RobotDescription) -> pin.Model:
 def robot_catalog(store=None) -> list[dict]:
     """Catalog entries (joints, limits [rad, N*m], frames, mass [kg], source) of every robot:
     bundled first, then the store's registered ones, as stored at registration (no model built)."""
+    from coopload.robots import store as registry  # SQLAlchemy: loaded when the store is asked
+
     store = store if store is not None else registry.default_store()
     return [catalog_entry(d) for d in bundled().values()] + store.catalogs()
 

@@ -17,7 +17,6 @@ from functools import lru_cache
 import numpy as np
 import pinocchio as pin
 
-from coopload.robots import store as registry
 # re-exported: library.X has been the one address of these names
 from coopload.robots.base import (FLANGE, FORMATS, MAX_LISTED, MODEL_CACHE_ENV, NAME_PATTERN, RefusedRobot,  # noqa: F401
                                   RobotDescription, RobotSource, UnknownRobot, _lock, _models, cache_budget,
@@ -25,14 +24,17 @@ from coopload.robots.base import (FLANGE, FORMATS, MAX_LISTED, MODEL_CACHE_ENV, 
                                   reduce_model)
 from coopload.robots.bundled import (BUNDLED, ERD_DISTRIBUTION, _bundled, bundled, erd_robots_dir,  # noqa: F401
                                      resolve_package_uri)
-from coopload.robots.description import build_model
 
 
 def sources(store: RobotSource | None = None):
     """The robot sources in the order names resolve: the bundled arms, then ``store`` (default: the
     process's store, opened only when a name is not bundled)."""
     yield BUNDLED
-    yield store if store is not None else registry.default_store()
+    if store is None:
+        from coopload.robots.store import default_store  # SQLAlchemy: loaded when a name is not bundled
+
+        store = default_store()
+    yield store
 
 
 def describe(name: str, store: RobotSource | None = None, among=None) -> RobotDescription:
@@ -65,7 +67,9 @@ def names(store: RobotSource | None = None, among=None) -> list[str]:
 
 
 def _load_full(desc: RobotDescription) -> pin.Model:
-    if desc.text is not None:
+    if desc.text is not None:  # a registered robot: the sanitiser (defusedxml) loaded for it
+        from coopload.robots.description import build_model
+
         return build_model(desc.text, desc.format)
     if desc.format == "urdf":
         return pin.buildModelFromUrdf(desc.path)
