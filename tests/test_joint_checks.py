@@ -177,11 +177,12 @@ def test_a_session_warns_of_a_grasp_point_off_the_object():
 
 def _allocators():
     req = AllocationRequest.model_validate(paper())
-    configs, grasps, jacobians, biases, dist = service.resolve(req)
+    r = service.resolve(req)
+    configs, grasps, jacobians, biases, dist = r.configs, r.grasps, r.jacobians, r.biases, r.disturbances
     compiled = Allocator(configs)
     numpy_path = Allocator(configs)
     numpy_path._kernel = None
-    args = (service._wrench_vec(req.desired_wrench), grasps, dist, jacobians, biases)
+    args = (service.wrench_vector(req.desired_wrench), grasps, dist, jacobians, biases)
     return [a for a in (compiled, numpy_path) if a is numpy_path or a._kernel is not None], args
 
 
@@ -260,7 +261,7 @@ def test_service_entry_points_take_a_dict_or_say_what_to_pass():
         for wrong in ("examples/paper.json", [body], None):
             with pytest.raises(TypeError) as err:
                 call(wrong)
-            assert f"pass an allocator." in str(err.value) and want in str(err.value), err.value
+            assert f"pass an coopload.service.schemas." in str(err.value) and want in str(err.value), err.value
             checked += 1
     assert checked == 12
     with pytest.raises(ValidationError) as err:  # a dict is validated as the HTTP body is

@@ -113,7 +113,8 @@ def test_every_backend_agrees_to_1e_9():
 
 def test_compiled_and_numpy_paths_agree():
     request = AllocationRequest.model_validate(_three_arm("daqp"))
-    configs, grasps, jacobians, biases, disturbances = service.resolve(request)
+    r = service.resolve(request)
+    configs, grasps, jacobians, biases, disturbances = r.configs, r.grasps, r.jacobians, r.biases, r.disturbances
     alloc = service.allocator_for(request, configs)
     assert alloc._kernel is not None
     args = (np.array([2, -1, 30, 0.3, 0, 0.1]), grasps, disturbances, jacobians, biases,

@@ -8,6 +8,7 @@ torque taken about the wrench's own point of application.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import Annotated, Literal
 
 from pydantic import (AfterValidator, ConfigDict, Discriminator, Field, Tag, ValidationInfo,
@@ -20,28 +21,42 @@ from coopload.service.schemas.common import (MAX_ABS, MAX_LIMIT, MAX_POSITION, M
 from coopload.service.schemas.limits import MAX_LIMITS, Contact, LimitSpec
 from coopload.core.solvers import DEFAULT_SOLVER, SOLVER_NAMES
 
-#: Most arms in one request: cooperative manipulation uses 2 to 4 arms; 8 leaves room for a
-#: multi-robot cell while keeping a request's work (and the schema's size) bounded.
-MAX_ARMS = 8
-#: Most joints per arm: a 7-DOF arm plus a few extra axes (a linear rail, a torso, a tool
-#: joint). Small, so the schema can spell out "every row of the Jacobian has n entries".
-MAX_JOINTS = 12
-MIN_SHARE, MAX_SHARE = 1e-3, 1e3
-#: Time limits a request may ask for [ms]: from 1 us (below any solve: a request that must time
-#: out) to MAX_TIME_LIMIT_MS.
-MIN_TIME_LIMIT_MS = 1e-3
-#: Longest time limit a request may ask for [ms]. An allocation takes microseconds to a few
-#: milliseconds; 1 s is far above that and well under the worker watchdog (10 s), so no
-#: request can hold a worker long enough to stall the service.
-MAX_TIME_LIMIT_MS = 1000.0
-#: Joints of each bundled robot (the length of its q, dq and torque_limit). Registered robots are
-#: checked when a request is resolved (coopload/service/allocate.py).
-ROBOT_JOINTS = {name: int(pinocchio_model(d).nv) for name, d in bundled().items()}
-#: Position limits [rad or m] of each bundled robot's joints (lower, upper), for the schema's q:
-#: the service refuses q past them (coopload.robots.kinematics.ArmKinematics.joints_past_limits).
-ROBOT_POSITION_LIMITS = {name: [(float(lo), float(hi)) for lo, hi in zip(pinocchio_model(d).lowerPositionLimit,
-                                                                           pinocchio_model(d).upperPositionLimit)]
-                         for name, d in bundled().items()}
+# the numeric bounds (coopload/bounds.py), re-exported: the schema's fields are built from them
+from coopload.bounds import (MAX_ABS, MAX_ARMS, MAX_JOINTS, MAX_LIMIT, MAX_POSITION, MAX_SHARE,
+                             MAX_TIME_LIMIT_MS, MIN_LIMIT, MIN_SHARE, MIN_TIME_LIMIT_MS)
+
+
+@lru_cache(maxsize=1)
+def robot_joints() -> dict[str, int]:
+    """Joints of each bundled robot (the length of its q, dq and torque_limit), built at first use (not
+    at import: that builds every bundled robot's Pinocchio model). Registered robots are checked when a
+    request is resolved (coopload/service/allocate.py)."""
+    return {name: bundled_joint_count(name) for name in bundled()}
+
+
+_JOINT_COUNTS: dict[str, int] = {}  # bundled names only: a request's names never grow it
+
+
+def bundled_joint_count(name: str) -> int | None:
+    """The bundled robot ``name``'s joint count (its model built at first use), None for other names."""
+    n = _JOINT_COUNTS.get(name)
+    if n is None:
+        desc = bundled().get(name)
+        if desc is None:
+            return None
+        n = _JOINT_COUNTS[name] = int(pinocchio_model(desc).nv)
+    return n
+
+
+@lru_cache(maxsize=1)
+def robot_position_limits() -> dict[str, list[tuple[float, float]]]:
+    """Position limits [rad or m] of each bundled robot's joints (lower, upper), for the schema's q:
+    the service refuses q past them (coopload.robots.kinematics.ArmKinematics.joints_past_limits)."""
+    return {name: [(float(lo), float(hi)) for lo, hi in zip(pinocchio_model(d).lowerPositionLimit,
+                                                            pinocchio_model(d).upperPositionLimit)]
+            for name, d in bundled().items()}
+
+
 #: Heaviest tool an arm may carry [kg].
 MAX_TOOL_MASS = 1000.0
 #: Farthest a robot-model arm's grasp point may lie from the object's COM before a warning [m]: half
@@ -234,9 +249,10 @@ def _robot_joints(schema: dict) -> None:
     # One branch per bundled robot: q, dq and torque_limit have that robot's joint count. Registered
     # robots are not in the static document (it lists the bundled names); they are accepted by name.
     branches = []
-    for name, n in ROBOT_JOINTS.items():
+    limits = robot_position_limits()
+    for name, n in robot_joints().items():
         sized = {"minItems": n, "maxItems": n}
-        within = {**sized, "prefixItems": [{"minimum": lo, "maximum": hi} for lo, hi in ROBOT_POSITION_LIMITS[name]]}
+        within = {**sized, "prefixItems": [{"minimum": lo, "maximum": hi} for lo, hi in limits[name]]}
         branches.append({"properties": {"robot": {"const": name}, "q": within, "dq": sized,
                                         "torque_limit": {"anyOf": [{"type": "array", **sized}, {"type": "null"}]}}})
     schema["allOf"] = [{"anyOf": branches}]
@@ -249,7 +265,7 @@ class RobotArm(_Arm):
     model_config = ConfigDict(json_schema_extra=_robot_joints)
 
     robot: Annotated[str, Field(pattern=NAME_PATTERN),
-                     WithJsonSchema({"type": "string", "enum": list(ROBOT_JOINTS)})] = Field(
+                     WithJsonSchema({"type": "string", "enum": list(bundled())})] = Field(
         description="Robot name (GET /v1/robots): a bundled one (listed here) or one registered with POST "
         "/v1/robots (accepted by name; checked when the request is resolved).")
     q: Joints = Field(description="Joint positions [rad, or m for a prismatic joint], one per joint of the "
@@ -279,8 +295,8 @@ class RobotArm(_Arm):
     @classmethod
     def _joint_count(cls, v, info: ValidationInfo):
         robot = info.data.get("robot")
-        if v is not None and robot in ROBOT_JOINTS and len(v) != ROBOT_JOINTS[robot]:
-            n = ROBOT_JOINTS[robot]
+        n = None if v is None or not isinstance(robot, str) else bundled_joint_count(robot)
+        if n is not None and len(v) != n:
             raise ValueError(f"{robot} has {n} joints; '{info.field_name}' needs {n} entries (got {len(v)})")
         return v
 
