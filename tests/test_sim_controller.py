@@ -319,7 +319,7 @@ def test_the_controller_computes_the_same_tick_with_either_law(scene):
         f_ext[0, 2] = 25.0
         tau_ext = [rng.normal(size=7), None] if trial % 2 else None
         t = (0.5, 9.0, 40.0)[trial % 3]
-        out = [c.compute(t, qs, dqs, pos, rot, vel, w_body, flanges, f_ext, tau_ext) for c in (comp, ref)]
+        out = [c.compute(t, qs, dqs, pos, rot, vel, w_body, flanges, f_ext=f_ext, tau_ext=tau_ext) for c in (comp, ref)]
         (res_c, e_c, fx_c, g_c), (res_n, e_n, fx_n, g_n) = out
         _close(e_c, e_n, 1e-12, "pose error")
         _close(fx_c, fx_n, 1e-12, "F^ext used")

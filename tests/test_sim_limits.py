@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from coopload.sim.metrics import run_metrics
-from coopload.sim.scenarios import LIMITS_JOINT, get, shortened
+from coopload.sim.scenarios import get, shortened
+from coopload.sim.scenarios.limits import LIMITS_JOINT
 
 PUSH = (10.0, 14.0)
 

@@ -5,7 +5,7 @@ import pytest
 
 from coopload.core.contact import ROW_LABELS
 from coopload.sim.scenarios import get, shortened
-from coopload.sim.squeeze import ANALYTIC, QP, REST, SqueezeScene, pad_specs, slip, squeeze_metrics
+from coopload.sim.scenarios.squeeze import ANALYTIC, QP, REST, SqueezeScene, pad_specs, slip, squeeze_metrics
 
 PUSH = (1.5, 2.3)  # [s]: a shortened push; the box is held still from t = 0 (start = goal)
 CREEP_BOUND_MM = 1e-6  # at rest, over the push window (noslip on; without it MuJoCo creeps ~1e-2 mm here)

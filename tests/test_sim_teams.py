@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 from coopload.cli.main import app
 from coopload.sim import robots as sim_robots
 from coopload.sim.metrics import run_metrics
-from coopload.sim.scenarios import LOAD_FRACTION, get, shortened
+from coopload.sim.scenario import LOAD_FRACTION
+from coopload.sim.scenarios import get, shortened
 from coopload.sim.scene import BASE_REACH_FRACTIONS, MIN_MARGIN, Scene, SceneConfig, SceneError
 
 PUSH = (10.0, 13.0)

@@ -8,6 +8,7 @@ import typer
 def register(app: typer.Typer) -> None:
     @app.command()
     def simulate(
+        *,
         scenario: str = typer.Argument(..., help="paper | link | limits | fragile | plate | squeeze | ..."),
         out: str = typer.Option(..., "--out", help="Output directory (metrics.json, errors.png, frames/, "
                                 "results.csv)."),
@@ -42,15 +43,15 @@ def register(app: typer.Typer) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
         from coopload.core.solvers import SOLVER_NAMES
 
-        from coopload.sim.experiment import ScenarioError, run
+        from coopload.sim.experiment import RunOptions, ScenarioError, run
         if solver not in SOLVER_NAMES:
             typer.echo(f"error: --solver: unknown solver {solver!r}; available: {', '.join(SOLVER_NAMES)}",
                        err=True)
             raise typer.Exit(2)
-        run_list = [r.strip() for r in runs.split(",") if r.strip()] if runs else None
+        run_list = tuple(r.strip() for r in runs.split(",") if r.strip()) if runs else None
         team = None
         if robots is not None:
-            team = [r.strip() for r in robots.split(",")]
+            team = tuple(r.strip() for r in robots.split(","))
             if not all(team):
                 typer.echo("error: --robots: give one robot name per arm, comma-separated (e.g. panda,panda)",
                            err=True)
@@ -67,8 +68,8 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"error: {exc}", err=True)
                 raise typer.Exit(2)
         try:
-            metrics = run(scenario, out, run_list, duration, solver, frames=frames, figures=figures, video=vs,
-                          robots=team)
+            metrics = run(scenario, out, RunOptions(runs=run_list, duration=duration, solver=solver, frames=frames,
+                                                    figures=figures, video=vs, robots=team))
         except ScenarioError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)

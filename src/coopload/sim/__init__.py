@@ -7,7 +7,10 @@ coopload/sim/ imports coopload/core/; coopload/core/ never imports sim/. Modules
   its per-tick arithmetic compiled in _controller.c (built at install; numpy when not built);
 * observer.py: the momentum observer (eqs. 3-4);
 * weld.py: the internal wrench measured from MuJoCo's grasp-weld forces;
-* scenarios.py: paper, link, limits, fragile and the 1 kHz loop;
-* metrics.py, plots.py, render.py, video.py, experiment.py: outputs; cli.py: ``coopload simulate``;
+* scenario.py: what a scenario is (``Scenario``, ``RunSpec``) and ``for_team``;
+* scenarios/: the scenarios, one per file (paper, link, limits, fragile, plate, squeeze), and their
+  registry (``scenarios.REGISTRY``); simulation.py: the 1 kHz loop (``Simulation``);
+* observed.py: an observed run's allocation step through a streaming Session; remote.py: the same on a server;
+* metrics.py, plots.py, render.py, video.py, experiment.py: outputs; coopload/cli/simulate.py: ``coopload simulate``;
 * bench.py: ``measure_real_time_factor`` for benchmarks/sim_speed.py.
 """

@@ -36,6 +36,7 @@ Pinocchio (J_i, C_i dq_i + g_i) and the allocator are called from here.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 import pinocchio as pin
@@ -172,9 +173,10 @@ class ControlLaw:
                          r20 * cx + r21 * cy + r22 * cz - kr * rz])
         return f, (ex, ey, ez, rx, ry, rz)
 
-    def tick(self, t, pos, rot, vel6, jacobians, nles, qs, dqs, tau_ext=None, f_ext_out=None, q_all=None,
+    def tick(self, t, pos, rot, vel6, jacobians, nles, qs, dqs, tau_ext=None, f_ext_out=None, *, q_all=None,
              dq_all=None):
-        """See the class; q_all, dq_all: qs, dqs stacked, when the caller has them so."""
+        """See the class (the compiled law takes the same positional arguments); q_all, dq_all: qs, dqs
+        stacked, when the caller has them so."""
         if len(jacobians) != self.k or len(nles) != self.k:
             bad, got = ("jacobians", len(jacobians)) if len(jacobians) != self.k else ("nles", len(nles))
             raise ValueError(f"{bad}: {got} entries; expected one per arm ({self.k})")
@@ -220,6 +222,21 @@ class ControlLaw:
         return self.object_wrench(t, pos, rot, vel6)
 
 
+class AllocationStep(Protocol):
+    """What allocates a tick after the controller's law, in place of the controller's own Allocator (a
+    streaming Session, a recorder): ``step(ctrl, t, f_o, grasps, f_ext, rot) -> (allocation, f_ext used)``.
+
+    f_o: F_o^d (6,); grasps (K, 3) and f_ext (K, 6) as ``Allocator.allocate`` takes them; rot: object
+    to world. The law's other outputs are on ``ctrl`` for this tick: ``jacobians``, ``nles`` (C dq + g)
+    and ``biases`` (C dq + g + the null-space term); ``ctrl.allocate`` is the controller's own step.
+    The allocation needs ``torques`` (the motor torques, or a None first entry: hold the last),
+    ``alpha``, ``status``, ``internal`` (K, 6) and, for the squeeze recorder, ``wrenches``.
+    """
+
+    def __call__(self, ctrl: "Controller", t: float, f_o: np.ndarray, grasps: np.ndarray, f_ext: np.ndarray,
+                 rot: np.ndarray) -> tuple[Any, np.ndarray]: ...
+
+
 class Controller:
     """Computes every arm's motor torques from the measured state, once per tick.
 
@@ -228,11 +245,12 @@ class Controller:
     ``compensates``: per arm (default: every arm but the first, the pushed one).
     ``compiled``: None (default) runs the compiled law when it was built, False the numpy one,
     True the compiled one or a RuntimeError. ``path`` says which runs.
+    ``allocation``: an ``AllocationStep`` that allocates each tick instead of ``allocate`` (None: it).
     """
 
     def __init__(self, scene: Scene, method: str = "qp", alpha: float = 1.0, solver: str = "daqp",
                  gains: Gains | None = None, t_move: float = 8.0, internal_limit=None, compensates=None,
-                 compiled: bool | None = None):
+                 compiled: bool | None = None, allocation: AllocationStep | None = None):
         self.scene = scene
         self.gains = g = gains or Gains()
         self.method = method
@@ -273,8 +291,11 @@ class Controller:
         self.path = "compiled" if mod is not None else ("numpy" if compiled is False else kernel_state())
         self._compiled = mod is not None
         self._zero_ext = np.zeros((self.k, 6))
-        self._jacs = [None] * self.k
-        self._nles = [None] * self.k
+        self.allocation = allocation
+        # this tick's, for an AllocationStep: per arm J_i at the grasp, C dq + g, and b_i (views of one array)
+        self.jacobians = [None] * self.k
+        self.nles = [None] * self.k
+        self.biases = self._bias_views
         # bound once: attribute lookups cost more than some of the per-tick arithmetic
         self._pin = [(a.model, a.data, a.frame) for a in arms]
         self._cfj, self._nle_fn, self._lwa = pin.computeFrameJacobian, pin.nonLinearEffects, pin.LOCAL_WORLD_ALIGNED
@@ -292,7 +313,7 @@ class Controller:
         """
         return self.law_numpy.object_wrench(t, pos, rot, vel.tolist() + w_body.tolist())
 
-    def compute(self, t, qs, dqs, pos, rot, vel, w_body, flanges, f_ext=None, tau_ext=None, q_all=None,
+    def compute(self, t, qs, dqs, pos, rot, vel, w_body, flanges, *, f_ext=None, tau_ext=None, q_all=None,
                 dq_all=None, grasps_out=None):
         """One tick: returns (the Allocation, pose error (6 floats), F^ext used (K, 6), grasps (K, 3)).
 
@@ -306,14 +327,14 @@ class Controller:
         Allocation's torques are the motor torques tau_i. ``grasps_out``: a
         (K, 3) float64 C-contiguous array to write the grasps into (else a new one).
         """
-        return self.compute6(t, qs, dqs, pos, rot, np.concatenate([vel, w_body]), flanges, f_ext, tau_ext,
-                             q_all, dq_all, grasps_out)
+        return self.compute6(t, qs, dqs, pos, rot, np.concatenate([vel, w_body]), flanges, f_ext=f_ext,
+                             tau_ext=tau_ext, q_all=q_all, dq_all=dq_all, grasps_out=grasps_out)
 
-    def compute6(self, t, qs, dqs, pos, rot, vel6, flanges, f_ext=None, tau_ext=None, q_all=None, dq_all=None,
+    def compute6(self, t, qs, dqs, pos, rot, vel6, flanges, *, f_ext=None, tau_ext=None, q_all=None, dq_all=None,
                  grasps_out=None):
         """``compute`` with the rod's velocity and body angular velocity as one array (or list) of 6."""
         cfj, nle, lwa = self._cfj, self._nle_fn, self._lwa
-        jacs, nles = self._jacs, self._nles
+        jacs, nles = self.jacobians, self.nles
         for i, (model, data, frame) in enumerate(self._pin):
             q = qs[i]
             jacs[i] = cfj(model, data, q, frame, lwa)  # forward kinematics + flange Jacobian
@@ -322,7 +343,7 @@ class Controller:
             if self._compiled:
                 f_o, err = self._tick(t, pos, rot, vel6, jacs, nles, qs, dqs)
             else:
-                f_o, err = self._tick(t, pos, rot, vel6, jacs, nles, qs, dqs, None, None, q_all, dq_all)
+                f_o, err = self._tick(t, pos, rot, vel6, jacs, nles, qs, dqs, q_all=q_all, dq_all=dq_all)
             if f_ext is None:
                 f_ext = self._zero_ext
         else:
@@ -330,7 +351,16 @@ class Controller:
             if self._compiled:
                 f_o, err = self._tick(t, pos, rot, vel6, jacs, nles, qs, dqs, tau_ext, f_ext)
             else:
-                f_o, err = self._tick(t, pos, rot, vel6, jacs, nles, qs, dqs, tau_ext, f_ext, q_all, dq_all)
+                f_o, err = self._tick(t, pos, rot, vel6, jacs, nles, qs, dqs, tau_ext, f_ext, q_all=q_all,
+                                      dq_all=dq_all)
         grasps = np.subtract(flanges, pos, out=grasps_out)
-        res = self._allocate(f_o, grasps, f_ext, jacs, self._bias_views, rot, alpha=self.alpha_fixed)
+        if self.allocation is None:
+            res = self._allocate(f_o, grasps, f_ext, jacs, self._bias_views, rot, alpha=self.alpha_fixed)
+        else:
+            res, f_ext = self.allocation(self, t, f_o, grasps, f_ext, rot)
         return res, err, f_ext, grasps
+
+    def allocate(self, f_o, grasps, f_ext, rot):
+        """The controller's own allocation of this tick (``Allocator.allocate`` with this tick's Jacobians
+        and biases, at the run's alpha): what an ``AllocationStep`` calls to allocate here."""
+        return self._allocate(f_o, grasps, f_ext, self.jacobians, self._bias_views, rot, alpha=self.alpha_fixed)

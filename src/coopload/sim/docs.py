@@ -19,7 +19,7 @@ import json
 import os
 import shutil
 
-from coopload.sim.experiment import run
+from coopload.sim.experiment import RunOptions, run
 from coopload.sim.scenarios import SCENARIOS
 
 VIDEO_SCENARIO = "paper"
@@ -77,7 +77,8 @@ def main(argv=None) -> int:
             from coopload.sim.video import settings
             video = settings()
         scenario, robots, first = TEAMS.get(name, (name, None, name == VIDEO_SCENARIO))
-        metrics = run(scenario, out, frames=first, figures=first, video=video, robots=robots)
+        metrics = run(scenario, out, RunOptions(frames=first, figures=first, video=video,
+                                                robots=tuple(robots) if robots else None))
         os.remove(os.path.join(out, "results.csv"))
         frames = os.path.join(out, "frames")
         if os.path.isdir(frames):

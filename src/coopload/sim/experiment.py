@@ -6,13 +6,19 @@ import csv
 import json
 import os
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from coopload.sim import plots
-from coopload.sim.metrics import run_metrics, reduction
-from coopload.sim.scenarios import Scenario, get
+from coopload.sim.metrics import reduction, run_metrics
+from coopload.sim.scenario import Scenario
+from coopload.sim.scenarios import REGISTRY, get
+from coopload.sim.scene import SceneError
+
+if TYPE_CHECKING:
+    from coopload.sim.video import VideoSettings
 
 CSV_STEP = 10  # results.csv at 100 Hz
 
@@ -23,12 +29,10 @@ class ScenarioError(ValueError):
 
 def configure(name: str, runs=None, duration=None, robots=None) -> Scenario:
     """Scenario ``name`` with the CLI's options; ``robots``: one library robot per arm (None: its own)."""
-    from coopload.sim.scene import SceneError
     try:
         sc = get(name, robots)
     except KeyError:
-        from coopload.sim.scenarios import SCENARIOS
-        raise ScenarioError(f"unknown scenario {name!r}; available: {', '.join(SCENARIOS)}") from None
+        raise ScenarioError(f"unknown scenario {name!r}; available: {', '.join(REGISTRY)}") from None
     except SceneError as exc:
         raise ScenarioError(f"--{exc}") from None
     if runs:
@@ -64,95 +68,185 @@ def video_command(sc: Scenario, out: str, runs, duration, solver: str, vs) -> st
     return cmd + f" --no-frames --video --video-speedup {vs.speedup:g} --video-size {vs.size[0]}x{vs.size[1]}"
 
 
-def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", frames: bool = True,
-        progress: bool = True, figures: bool = False, video=None, robots=None) -> dict:
-    """Run scenario ``name`` into directory ``out``; returns the metrics dict (also written).
+@dataclass(frozen=True)
+class RunOptions:
+    """What ``run`` does beside the scenario (``coopload simulate``'s options).
 
-    ``figures``: also the Fig. 2 montage (frames/fig2.png, .pdf; needs ``frames``).
-    ``video``: a ``sim.video.VideoSettings`` for MP4s under ``out/video/`` (see coopload/sim/video.py), or None.
+    runs: a subset of the scenario's runs by name (None: all); duration [s] (None: the scenario's);
+    solver: the QP backend; frames: the still frames (offscreen); progress: a progress bar;
+    figures: also the Fig. 2 montage (frames/fig2.png, .pdf; needs ``frames``); video: a
+    ``sim.video.VideoSettings`` for MP4s under ``out/video/`` (coopload/sim/video.py), or None;
+    robots: one library robot per arm (None: the scenario's own team).
     """
-    sc = configure(name, runs, duration, robots)
-    if figures and not frames:
-        raise ScenarioError("--figures needs the frames: drop --no-frames")
-    os.makedirs(out, exist_ok=True)
-    vdir = os.path.join(out, "video")
-    if video is not None:
+
+    runs: tuple[str, ...] | None = None
+    duration: float | None = None
+    solver: str = "daqp"
+    frames: bool = True
+    progress: bool = True
+    figures: bool = False
+    video: VideoSettings | None = None
+    robots: tuple[str, ...] | None = None
+
+
+class _Video:
+    """The MP4s of a run of ``run``: one raw recording per run, composed after the last."""
+
+    def __init__(self, out: str, settings: VideoSettings):
+        import resource
+
+        self.settings, self.dir = settings, os.path.join(out, "video")
+        os.makedirs(self.dir, exist_ok=True)
+        self.child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        self.recorders, self.raw, self.close_s = [], [], 0.0
+
+    def recorder(self, sim, run_name: str):
+        from coopload.sim import video as vid
+
+        path = os.path.join(self.dir, f".{run_name}.raw.mp4")
+        try:
+            rec = vid.record(sim, path, self.settings)
+        except vid.RenderUnavailable as exc:
+            raise ScenarioError(f"--video: offscreen rendering is unavailable ({exc}); "
+                                "set MUJOCO_GL=egl or osmesa") from None
+        self.recorders.append(rec)
+        self.raw.append(path)
+        return rec
+
+    def metrics(self, sc: Scenario, out: str, results, sim_s: float, command: str) -> dict:
+        """Compose the side-by-side video; metrics.json's ``video`` entry."""
         import resource
 
         from coopload.sim import video as vid
-        os.makedirs(vdir, exist_ok=True)
-        child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    results, sims, recorders, raw = [], [], [], []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=sc.duration * len(sc.runs), unit="sim s", desc=f"{sc.name}",
-                   bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]")
-    video_close_s = 0.0
-    for spec in sc.runs:
-        sim = sc.simulation(spec, solver=solver)
-        callbacks = []
-        grab = rec = None
-        if frames:
-            from coopload.sim.render import FrameGrabber
-            force = np.array(sim.scenario.push_force)  # the run's own (squeeze's rest run has none)
 
-            def push(d, sim=sim, force=force):
-                on = sc.push_start <= d.time < sc.push_end and np.any(force)
-                return (sim.push_point(d), force) if on else None
-            grab = FrameGrabber(sim.scene.model, os.path.join(out, "frames"), spec.name, frame_times(sc),
-                                push=push)
-            callbacks.append(grab)
-        if video is not None:
-            path = os.path.join(vdir, f".{spec.name}.raw.mp4")
-            try:
-                rec = vid.record(sim, path, video)
-            except vid.RenderUnavailable as exc:
-                if bar is not None:
-                    bar.close()
-                raise ScenarioError(f"--video: offscreen rendering is unavailable ({exc}); "
-                                    "set MUJOCO_GL=egl or osmesa") from None
-            callbacks.append(rec)
-            recorders.append(rec)
-            raw.append(path)
-        render = None
-        if len(callbacks) == 1:
-            render = callbacks[0]
-        elif callbacks:
-            def render(t, d, cbs=tuple(callbacks)):
-                for cb in cbs:
-                    cb(t, d)
+        vs = self.settings
+        info = vid.compose(self.dir, sc, results, self.raw, [rec.n for rec in self.recorders], vs,
+                           still_t=frame_times(sc)["during"])
+        child1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        render_s = sum(rec.render_s for rec in self.recorders)
+        wall = render_s + self.close_s + info["compose_s"]
+        rel = {k: os.path.relpath(v, out) for k, v in info["files"].items() if isinstance(v, str)}
+        rel["runs"] = {k: os.path.relpath(v, out) for k, v in info["files"]["runs"].items()}
+        return {
+            "command": command,
+            "files": rel, "intermediates": "deleted (video/.<run>.raw.mp4, near-lossless)",
+            "fps": vs.fps, "speedup": vs.speedup, "camera": vs.camera,
+            "panel_size_px": list(vs.size), "side_by_side_size_px": list(info["side_by_side_size_px"]),
+            "frames_per_run": info["frames"], "video_duration_s": info["frames"] / vs.fps,
+            "overlay": "run name, method, t, alpha, z and pitch error; the push as a red arrow while it acts",
+            "render_in_loop_s": render_s, "encoder_wait_s": self.close_s, "compose_s": info["compose_s"],
+            "wall_s": wall, "ffmpeg_cpu_s": ((child1.ru_utime + child1.ru_stime)
+                                             - (self.child0.ru_utime + self.child0.ru_stime)),
+            "simulated_s": sim_s, "wall_s_per_simulated_s": wall / sim_s if sim_s else None,
+            "load_average": list(os.getloadavg()),
+        }
+
+
+def run(name: str, out: str, options: RunOptions | None = None) -> dict:
+    """Run scenario ``name`` into directory ``out`` with ``options``; returns the metrics dict (also
+    written to metrics.json, beside results.csv and the figures)."""
+    opts = options or RunOptions()
+    sc = configure(name, opts.runs, opts.duration, opts.robots)
+    if opts.figures and not opts.frames:
+        raise ScenarioError("--figures needs the frames: drop --no-frames")
+    os.makedirs(out, exist_ok=True)
+    video = _Video(out, opts.video) if opts.video is not None else None
+    bar = _progress_bar(sc) if opts.progress else None
+    try:
+        sims, results, frames = _simulate(sc, out, opts, video, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    metrics = _metrics(sc, sims, results, opts.solver)
+    figs, extra = _figures(sc, sims, results, out, montage=opts.figures and frames)
+    metrics.update(extra)
+    metrics["figures"] = {k: v for k, v in figs.items() if v is not None}
+    if video is not None:
+        m = metrics["runs"]
+        metrics["video"] = video.metrics(sc, out, results, sum(mm["sim_time_s"] for mm in m.values()),
+                                         video_command(sc, out, opts.runs, opts.duration, opts.solver, video.settings))
+        _video_still(sc, results, metrics)
+    metrics["generated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    with open(os.path.join(out, "metrics.json"), "w") as fh:
+        json.dump(metrics, fh, indent=2)
+    _csv(os.path.join(out, "results.csv"), results, sc.torque_limits)
+    return metrics
+
+
+def _progress_bar(sc: Scenario):
+    from tqdm import tqdm
+    return tqdm(total=sc.duration * len(sc.runs), unit="sim s", desc=f"{sc.name}",
+                bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]")
+
+
+def _simulate(sc: Scenario, out: str, opts: RunOptions, video: _Video | None, bar) -> tuple[list, list, bool]:
+    """Every run of ``sc``: (simulations, results, whether the frames were rendered)."""
+    sims, results, frames = [], [], opts.frames
+    for spec in sc.runs:
+        sim = sc.simulation(spec, solver=opts.solver)
+        grab = _frame_grabber(sc, sim, out) if frames else None
+        rec = video.recorder(sim, spec.name) if video is not None else None
         if bar is not None:
             bar.set_postfix_str(spec.name)
         try:
-            r = sim.execute(progress=bar, render=render)
+            r = sim.execute(progress=bar, render=_render([c for c in (grab, rec) if c is not None]))
         finally:
             if rec is not None:
-                video_close_s += rec.close()
+                video.close_s += rec.close()
         # the loop's time without the rendering done inside it
         in_loop = (grab.render_s if grab is not None else 0.0) + (rec.render_s if rec is not None else 0.0)
         r = replace(r, wall_time_s=r.wall_time_s - in_loop)
         r.render_s = in_loop
         if grab is not None:
-            if grab.error:
-                import warnings
-                warnings.warn(f"no frames: offscreen rendering failed ({grab.error}); "
-                              "set MUJOCO_GL=egl or osmesa", stacklevel=2)
-                frames = False
-            dt = r.t[1] - r.t[0]
-
-            def lines(t, r=r, dt=dt):
-                from coopload.sim.render import format_alpha
-                k = min(int(round(t / dt)), len(r.t) - 1)
-                return [r.spec.name, f"t = {t + dt:.2f} s", format_alpha(r.alpha[k])]
-            grab.save(lines)
-            grab.close()
-            r.frames = {os.path.basename(p): p for p in grab.saved}
+            frames = _save_frames(grab, r)
         results.append(r)
         sims.append(sim)
-    if bar is not None:
-        bar.close()
-    limits = sc.torque_limits
+    return sims, results, frames
+
+
+def _frame_grabber(sc: Scenario, sim, out: str):
+    from coopload.sim.render import FrameGrabber
+    force = np.array(sim.scenario.push_force)  # the run's own (squeeze's rest run has none)
+
+    def push(d, sim=sim, force=force):
+        on = sc.push_start <= d.time < sc.push_end and np.any(force)
+        return (sim.push_point(d), force) if on else None
+    return FrameGrabber(sim.scene.model, os.path.join(out, "frames"), sim.run.name, frame_times(sc), push=push)
+
+
+def _render(callbacks: list):
+    """One ``render(t, data)`` for the loop from the frame grabber and the video recorder (None: neither)."""
+    if len(callbacks) <= 1:
+        return callbacks[0] if callbacks else None
+
+    def render(t, d, cbs=tuple(callbacks)):
+        for cb in cbs:
+            cb(t, d)
+    return render
+
+
+def _save_frames(grab, r) -> bool:
+    """Write the run's still frames (r.frames: name -> path); False when offscreen rendering failed."""
+    ok = True
+    if grab.error:
+        import warnings
+        warnings.warn(f"no frames: offscreen rendering failed ({grab.error}); "
+                      "set MUJOCO_GL=egl or osmesa", stacklevel=3)
+        ok = False
+    dt = r.t[1] - r.t[0]
+
+    def lines(t, r=r, dt=dt):
+        from coopload.sim.render import format_alpha
+        k = min(int(round(t / dt)), len(r.t) - 1)
+        return [r.spec.name, f"t = {t + dt:.2f} s", format_alpha(r.alpha[k])]
+    grab.save(lines)
+    grab.close()
+    r.frames = {os.path.basename(p): p for p in grab.saved}
+    return ok
+
+
+def _metrics(sc: Scenario, sims: list, results: list, solver: str) -> dict:
+    """metrics.json's scenario, runs and reductions (figures and video are added by ``run``)."""
     scene = sims[0].scene
     metrics = {"scenario": sc.params(scene.cfg) | {"solver": solver, "runs": [r.name for r in sc.runs],
                                                    "robots": [a.robot for a in scene.arms],
@@ -160,7 +254,7 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
                                                    "base_yaws_rad": list(scene.layout.yaws),
                                                    "placement": ("the rule of coopload/sim/scene.py"
                                                                  if scene.layout.placed_by_rule else "the paper's")},
-               "runs": {r.spec.name: run_metrics(sc, r, limits) | {"render_in_loop_s": r.render_s}
+               "runs": {r.spec.name: run_metrics(sc, r, sc.torque_limits) | {"render_in_loop_s": r.render_s}
                         for r in results}}
     if sc.push_at == "link4" and scene.arms[0].robot != "iiwa14":
         metrics["scenario"]["push"]["applied_at"] = f"{scene.model.body(sims[0].push_body).name} (body origin)"
@@ -168,61 +262,54 @@ def run(name: str, out: str, runs=None, duration=None, solver: str = "daqp", fra
     if "none" in m:
         metrics["reduction_vs_none"] = {
             k: {ax: reduction(m["none"], v, ax) for ax in ("z", "pitch")} for k, v in m.items() if k != "none"}
+    return metrics
+
+
+def _figures(sc: Scenario, sims: list, results: list, out: str, montage: bool) -> tuple[dict, dict]:
+    """The figures (name -> {files, caption} or None), written under ``out``, and the scenario's own
+    metrics, which come with its own figures (``Scenario.report``; squeeze: slip, cone)."""
+    limits = sc.torque_limits
     figs = {"errors": plots.errors(sc, results, os.path.join(out, "errors.png")),
             "alpha": plots.alpha(sc, results, os.path.join(out, "alpha.png")),
             "torques": plots.torques(sc, results, limits, os.path.join(out, "torques.png")),
             "internal": plots.internal(sc, results, os.path.join(out, "internal.png"))}
-    extra_metrics, extra_figs = sc.report(sims, results, out)  # a scenario's own (squeeze: slip, cone)
-    metrics.update(extra_metrics)
+    extra_metrics, extra_figs = sc.report(sims, results, out)
     figs.update(extra_figs)
     if sc.push_at == "link4":
         figs["observer"] = plots.observer(sc, results, os.path.join(out, "observer.png"))
-    if figures and frames:
-        shots = {f: p for r in results for f, p in r.frames.items()}
-        by = {r.spec.name: r for r in results}
-
-        def alpha_at(run, t):
-            r = by[run]
-            return float(r.alpha[min(int(round(t / (r.t[1] - r.t[0]))), len(r.t) - 1)])
-        fig2 = plots.montage(sc, shots, frame_times(sc), alpha_at, os.path.join(out, "frames", "fig2.png"))
+    if montage:
+        fig2 = _montage(sc, results, out)
         if fig2 is not None:
-            fig2["files"] = [os.path.join("frames", f) for f in fig2["files"]]
-            fig2["frames"] = [os.path.join("frames", f) for f in fig2["frames"]]
             figs["fig2"] = fig2
-    metrics["figures"] = {k: v for k, v in figs.items() if v is not None}
-    if video is not None:
-        info = vid.compose(vdir, sc, results, raw, [rec.n for rec in recorders], video,
-                           still_t=frame_times(sc)["during"])
-        child1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        render_s = sum(rec.render_s for rec in recorders)
-        sim_s = sum(mm["sim_time_s"] for mm in m.values())
-        wall = render_s + video_close_s + info["compose_s"]
-        rel = {k: os.path.relpath(v, out) for k, v in info["files"].items() if isinstance(v, str)}
-        rel["runs"] = {k: os.path.relpath(v, out) for k, v in info["files"]["runs"].items()}
-        metrics["video"] = {
-            "command": video_command(sc, out, runs, duration, solver, video),
-            "files": rel, "intermediates": "deleted (video/.<run>.raw.mp4, near-lossless)",
-            "fps": video.fps, "speedup": video.speedup, "camera": video.camera,
-            "panel_size_px": list(video.size), "side_by_side_size_px": list(info["side_by_side_size_px"]),
-            "frames_per_run": info["frames"], "video_duration_s": info["frames"] / video.fps,
-            "overlay": "run name, method, t, alpha, z and pitch error; the push as a red arrow while it acts",
-            "render_in_loop_s": render_s, "encoder_wait_s": video_close_s, "compose_s": info["compose_s"],
-            "wall_s": wall, "ffmpeg_cpu_s": (child1.ru_utime + child1.ru_stime) - (child0.ru_utime + child0.ru_stime),
-            "simulated_s": sim_s, "wall_s_per_simulated_s": wall / sim_s if sim_s else None,
-            "load_average": list(os.getloadavg()),
-        }
-        if "still" in info["files"]:
-            metrics["figures"]["video_still"] = {
-                "files": [rel["still"]],
-                "caption": (f"{sc.name}: a frame of the side-by-side video ({', '.join(r.spec.name for r in results)}"
-                            f") at t = {frame_times(sc)['during']:g} s, {video.speedup:g}x real time; each panel "
-                            "names its run and shows t, alpha and the pose error, the push drawn as a red arrow. "
-                            f"Made by: {metrics['video']['command']}")}
-    metrics["generated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    with open(os.path.join(out, "metrics.json"), "w") as fh:
-        json.dump(metrics, fh, indent=2)
-    _csv(os.path.join(out, "results.csv"), results, limits)
-    return metrics
+    return figs, extra_metrics
+
+
+def _montage(sc: Scenario, results: list, out: str):
+    """The Fig. 2 montage of the runs' still frames (paths relative to ``out``), or None."""
+    shots = {f: p for r in results for f, p in r.frames.items()}
+    by = {r.spec.name: r for r in results}
+
+    def alpha_at(run, t):
+        r = by[run]
+        return float(r.alpha[min(int(round(t / (r.t[1] - r.t[0]))), len(r.t) - 1)])
+    fig2 = plots.montage(sc, shots, frame_times(sc), alpha_at, os.path.join(out, "frames", "fig2.png"))
+    if fig2 is not None:
+        fig2["files"] = [os.path.join("frames", f) for f in fig2["files"]]
+        fig2["frames"] = [os.path.join("frames", f) for f in fig2["frames"]]
+    return fig2
+
+
+def _video_still(sc: Scenario, results: list, metrics: dict) -> None:
+    """metrics.json's ``video_still`` figure: a frame of the side-by-side video, when it was written."""
+    v = metrics["video"]
+    if "still" not in v["files"]:
+        return
+    metrics["figures"]["video_still"] = {
+        "files": [v["files"]["still"]],
+        "caption": (f"{sc.name}: a frame of the side-by-side video ({', '.join(r.spec.name for r in results)}"
+                    f") at t = {frame_times(sc)['during']:g} s, {v['speedup']:g}x real time; each panel "
+                    "names its run and shows t, alpha and the pose error, the push drawn as a red arrow. "
+                    f"Made by: {v['command']}")}
 
 
 def _csv(path, results, limits):

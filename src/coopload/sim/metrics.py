@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from coopload.sim.scenarios import RunResult, Scenario
+from coopload.sim.scenario import Scenario
+from coopload.sim.simulation import RunResult
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 

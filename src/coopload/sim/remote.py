@@ -1,23 +1,14 @@
-"""The simulation loop with the observer and the allocation in a streaming ``Session``: in process
-(``allocator.session.Session``) or on a server (WebSocket /v1/sessions, ``coopload.client``).
+"""Observed runs through a session on a server (WebSocket /v1/sessions, ``coopload.client``) or in
+process: ``coopload simulate NAME --service URL | --local-service | --session``.
 
 ``coopload simulate link --service URL`` (or ``--local-service``: ``coopload serve`` on a free
-loopback port) runs the scenario's MuJoCo loop here (``sim.scenarios.Simulation.execute``, the
-same loop as every run; ``Scenario.simulation`` of an observed scenario is a ``SessionSimulation``), and
-each tick:
+loopback port) runs the scenario's MuJoCo loop here (``sim.simulation.Simulation.execute``, the
+same loop as every run) as a ``sim.observed.SessionSimulation`` whose session is the server's; each
+tick goes to it (coopload/sim/observed.py says what a tick carries).
 
-- the controller computes F_o^d and every arm's null-space posture term (``Controller.compute6``);
-- the tick goes to the session: per arm q, dq, the torque the motors applied over the last step
-  (``qfrc_actuator``) and the wrist wrench, F_wrist = -(J^T)^+ qfrc_constraint (the weld's force
-  on the arm, as a wrist F/T sensor reads it); the object's pose and F_o^d;
-- the session's observers detect and isolate the collision, its allocation gives each arm's
-  torque J^T F + b, and the loop commands that plus the arm's null-space term.
-
-The in-process run (plain ``coopload simulate link``, ``--session``, or ``step=None`` here) does
-the same with an ``allocator.session.Session`` object, so the two runs' metrics agree (JSON carries
-every float exactly): ``compare_metrics``. The session compensates only while an arm is detected as
-hit: some |tau_coll,j| above THRESHOLD (scaled by the scenario's ``push_scale``), until all are below
-RELEASE times it.
+The in-process run (plain ``coopload simulate link``, ``--session``, or ``step=None``) does
+the same with a ``coopload.streaming.session.Session`` object, so the two runs' metrics agree (JSON
+carries every float exactly): ``compare_metrics``.
 """
 
 from __future__ import annotations
@@ -28,110 +19,10 @@ import os
 import time
 from contextlib import contextmanager
 
-import mujoco
 import numpy as np
 
-from coopload.sim.scenarios import Scenario, Simulation
-
-# [N*m] detection threshold per joint for push_scale 1: the link push reaches ~3.3 N*m on the iiwa14,
-# the residual before it stays below 0.02 N*m (tests/test_sim_observer.py)
-THRESHOLD = 0.5
-RELEASE = 0.5  # a detection ends when every |tau_coll,j| < RELEASE * threshold
-
-
-def session_spec(sim: Simulation, threshold: float | None = None, release: float = RELEASE,
-                 encoding: str = "json", solver: str = "daqp") -> dict:
-    """The SessionOpen of a run: the scene's robots on their bases, the run's method and limits
-    (``threshold`` [N*m], None: THRESHOLD times the scenario's push_scale)."""
-    sc, run = sim.scenario, sim.run
-    if threshold is None:
-        threshold = THRESHOLD * sc.push_scale
-    arms = []
-    for a in sim.scene.arms:
-        arms.append({"name": a.name, "robot": a.robot,
-                     "base": {"position": np.asarray(a.base, dtype=float).tolist(), "orientation": [1, 0, 0, 0]},
-                     "torque_limit": np.asarray(a.torque_limit, dtype=float).tolist()})
-    spec = {"type": "open", "encoding": encoding, "method": run.method, "solver": solver, "arms": arms,
-            "observer": {"gain": sc.observer_gain, "threshold": threshold, "release": release}}
-    if run.method == "analytic":
-        spec["alpha"] = run.alpha
-    if sc.internal_limit is not None:
-        spec["internal_limit"] = {k: [None if not math.isfinite(x) else float(x) for x in v]
-                                  for k, v in zip(("force", "torque"), sc.internal_limit)}
-    return spec
-
-
-class _Answer:
-    """What the loop reads of an allocation: torques, alpha, status, internal."""
-
-    __slots__ = ("torques", "alpha", "status", "internal")
-
-    def __init__(self, torques, alpha, status, internal):
-        self.torques, self.alpha, self.status, self.internal = torques, alpha, status, internal
-
-
-class SessionSimulation(Simulation):
-    """One run of a scenario with the observer and the allocation in a session.
-
-    step: ``callable(tick dict) -> TickResult``: ``Session.step`` or a client session's ``step``
-    (None: an in-process Session made here from ``session_spec``). ``sc.simulation(...)`` of an
-    observed scenario makes one of these with the defaults.
-    """
-
-    def __init__(self, scenario: Scenario, run, solver: str = "daqp", scene=None, compiled=None, *, step=None,
-                 threshold: float | None = None, release: float = RELEASE):
-        super().__init__(scenario, run, solver=solver, scene=scene, compiled=compiled)
-        self.spec = session_spec(self, threshold, release, solver=solver)
-        if step is None:
-            from coopload.streaming.session import Session
-            step = Session(self.spec).step
-        self.step = step
-        self._law = self.ctrl.compute6
-        self.ctrl.compute6 = self._compute
-        m = self.scene.model
-        self._dofs = [np.arange(a.dadr, a.dadr + len(a.torque_limit)) for a in self.scene.arms]
-        self._quat = np.zeros(4)
-        self.tau_ext, self.round_trip_us, self.compute_us, self.hits = [], [], [], []
-        self._k = 0
-        self._m = m
-
-    def _compute(self, t, qs, dqs, pos, rot, vel6, flanges, f_ext=None, tau_ext=None, q_all=None, dq_all=None,
-                 grasps_out=None):
-        d = self.scene.data
-        ctrl = self.ctrl
-        # the controller's law with no disturbance: F_o^d (= its object wrench, residual zero) and the
-        # null-space terms (in its biases beside C dq + g)
-        res0, err, _, grasps = self._law(t, qs, dqs, pos, rot, vel6, flanges, None, None, q_all, dq_all, grasps_out)
-        f_o = np.asarray(res0.object_wrench, dtype=float) - np.asarray(res0.residual, dtype=float)
-        mujoco.mju_mat2Quat(self._quat, np.ascontiguousarray(rot).reshape(9))
-        arms = []
-        for i, dofs in enumerate(self._dofs):
-            jac = ctrl._jacs[i]
-            wrist = -np.linalg.lstsq(jac.T, d.qfrc_constraint[dofs], rcond=None)[0]
-            arms.append({"q": np.asarray(qs[i], dtype=float).tolist(), "dq": np.asarray(dqs[i], dtype=float).tolist(),
-                         "tau": d.qfrc_actuator[dofs].tolist(),
-                         "wrist_wrench": {"force": wrist[:3].tolist(), "torque": wrist[3:].tolist()}})
-        tick = {"type": "tick", "seq": self._k, "t": float(t), "desired_wrench": {"force": f_o[:3].tolist(),
-                "torque": f_o[3:].tolist()}, "object_position": np.asarray(pos, dtype=float).tolist(),
-                "object_orientation": self._quat.tolist(), "arms": arms}
-        self._k += 1
-        t0 = time.perf_counter()
-        r = self.step(tick)
-        self.round_trip_us.append((time.perf_counter() - t0) * 1e6)
-        self.compute_us.append(r.compute_us)
-        self.tau_ext.append(r.arms[0].tau_ext)
-        self.hits.append([a.hit for a in r.arms])
-        torques = [a.torque + (ctrl._bias_views[i] - ctrl._nles[i]) for i, a in enumerate(r.arms)]
-        internal = np.array([a.internal_wrench for a in r.arms])
-        dist = np.array([a.disturbance for a in r.arms])
-        return _Answer(torques, r.alpha, r.status, internal), err, dist, grasps
-
-    def execute(self, duration=None, progress=None, render=None):
-        result = super().execute(duration, progress, render)
-        if result.tau_ext_true is not None:
-            result.tau_ext_est = np.array(self.tau_ext).reshape(len(result.t), -1)
-        return result
-
+from coopload.sim.observed import RELEASE, SessionSimulation
+from coopload.sim.scenario import Scenario
 
 @contextmanager
 def local_service(timeout: float = 60.0):
@@ -216,9 +107,9 @@ def compare_metrics(a: dict, b: dict) -> dict:
             "missing": sorted(set(xa) ^ set(xb))}
 
 
-def run(name: str, out: str, service: str | None = None, local: bool = False, runs=None, duration=None,
-        solver: str = "daqp", compare: bool = True, token: str | None = None, threshold: float | None = None,
-        encoding: str = "json", robots=None) -> dict:
+def run(name: str, out: str, *, service: str | None = None, local: bool = False, runs=None, duration=None,
+          solver: str = "daqp", compare: bool = True, token: str | None = None, threshold: float | None = None,
+          encoding: str = "json", robots=None) -> dict:
     """``coopload simulate NAME --service URL | --local-service | --session``: metrics.json (the runs
     through the session) and, with ``compare``, the in-process Session run and the difference."""
     from coopload.sim import plots
@@ -269,7 +160,8 @@ def cli_run(name: str, out: str, runs, duration, solver: str, service: str | Non
 
     from coopload.sim.experiment import ScenarioError
     try:
-        metrics = run(name, out, service, local, runs, duration, solver, robots=robots)
+        metrics = run(name, out, service=service, local=local, runs=runs, duration=duration, solver=solver,
+                      robots=robots)
     except (ScenarioError, SessionError) as exc:
         typer.echo(f"error: {getattr(exc, 'field', '(scenario)')}: {getattr(exc, 'message', exc)}"
                    if isinstance(exc, SessionError) else f"error: {exc}", err=True)

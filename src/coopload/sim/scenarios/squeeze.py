@@ -34,13 +34,16 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field, replace
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 
 from coopload.core.contact import ROW_LABELS, ContactSpec, cone_matrix
 
+from coopload.sim.scenario import RunSpec, Scenario
 from coopload.sim.scene import Scene, SceneConfig
+from coopload.sim.simulation import Simulation
 
 # flange axes in the world (columns x, y, z): arm-1's z = +x, arm-2's z = -x; both x = +z (up)
 PAD_ROTATIONS = (np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]]),
@@ -322,9 +325,6 @@ def cone_margins(specs, w_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 # -- the scenario ------------------------------------------------------------------------------------
 
-from coopload.sim.scenarios import RunSpec, Scenario, Simulation, register  # noqa: E402  (imported by sim.scenarios last)
-
-
 @dataclass
 class SqueezeSeries:
     """Per-tick contact series of one squeeze run (tick k at t = k dt; K pads).
@@ -352,7 +352,8 @@ class SqueezeSeries:
 
 class SqueezeSimulation(Simulation):
     """One squeeze run: ``Simulation.execute`` (the one loop) on the squeeze scene, with the
-    contact probe as its grasp reader; ``series`` (a SqueezeSeries) after ``execute``."""
+    contact probe as its grasp reader and a recorder of what the allocator commands as its allocation
+    step; ``series`` (a SqueezeSeries) after ``execute``."""
 
     def __init__(self, scenario: "SqueezeScenario", run: RunSpec, solver: str = "daqp",
                  scene: SqueezeScene | None = None, compiled: bool | None = None):
@@ -362,26 +363,24 @@ class SqueezeSimulation(Simulation):
         self.specs = self.scene.contact_specs()
         self.series: SqueezeSeries | None = None
         self._probe = None
+        self._commanded: list = []
 
     def grasp_reader(self, n_ticks: int):
         self._probe = ContactProbe(self.scene, n_ticks)
         return self._probe
 
+    def allocation_step(self):
+        return self._record
+
+    def _record(self, ctrl, t, f_o, grasps, f_ext, rot):
+        """The controller's own allocation, recording what it commands (F_i + F_i^ext), per tick."""
+        res = ctrl.allocate(f_o, grasps, f_ext, rot)
+        self._commanded.append(res.wrenches + f_ext)
+        return res, f_ext
+
     def execute(self, duration: float | None = None, progress=None, render=None):
-        commanded = []
-        compute = self.ctrl.compute6
-
-        def compute6(*args, **kw):  # records what the allocator commands, per tick
-            out = compute(*args, **kw)
-            res, _, f_ext, _ = out
-            commanded.append(res.wrenches + f_ext)
-            return out
-
-        self.ctrl.compute6 = compute6
-        try:
-            r = super().execute(duration, progress, render)
-        finally:
-            del self.ctrl.compute6
+        self._commanded = commanded = []
+        r = super().execute(duration, progress, render)
         p = self._probe
         n = len(r.t)
         dt = self.scene.model.opt.timestep
@@ -407,6 +406,7 @@ class SqueezeScenario(Scenario):
     ``analytic`` (the paper's allocation on the rest grip, alpha = 1) and ``qp``."""
 
     squeeze_config: SqueezeConfig = field(default_factory=SqueezeConfig)
+    own_scene: ClassVar[bool] = True
 
     def scene_config(self) -> SqueezeConfig:
         return replace(self.squeeze_config, torque_limits=self.torque_limits)
@@ -489,13 +489,10 @@ def _margin_entry(m: np.ndarray, rows: np.ndarray) -> dict:
     return {"value": float(m[k]), "row": ROW_LABELS[int(rows[k])]}
 
 
-def squeeze_scenario() -> SqueezeScenario:
+def scenario() -> SqueezeScenario:
     cfg = SqueezeConfig()
     return SqueezeScenario(
         "squeeze", "two pads hold a box by friction (no welds); 25 N +z at arm-1's pad, t = 35-90 s, told to "
         "the controller; rest = no push, analytic = the paper's allocation on the rest grip, qp = the cone "
         "rows in the QP.", [RunSpec(REST, "qp"), RunSpec(ANALYTIC, "analytic", 1.0), RunSpec(QP, "qp")],
         torque_limits=cfg.torque_limits, squeeze_config=cfg)
-
-
-register("squeeze", squeeze_scenario)
