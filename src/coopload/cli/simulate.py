@@ -45,47 +45,58 @@ def register(app: typer.Typer) -> None:
 
         from coopload.sim.experiment import RunOptions, ScenarioError, run
         if solver not in SOLVER_NAMES:
-            typer.echo(f"error: --solver: unknown solver {solver!r}; available: {', '.join(SOLVER_NAMES)}",
-                       err=True)
-            raise typer.Exit(2)
+            _fail(f"--solver: unknown solver {solver!r}; available: {', '.join(SOLVER_NAMES)}")
         run_list = tuple(r.strip() for r in runs.split(",") if r.strip()) if runs else None
-        team = None
-        if robots is not None:
-            team = tuple(r.strip() for r in robots.split(","))
-            if not all(team):
-                typer.echo("error: --robots: give one robot name per arm, comma-separated (e.g. panda,panda)",
-                           err=True)
-                raise typer.Exit(2)
+        team = _team(robots)
         if service or local_service or session:  # issue 11: through a streaming session
             from coopload.sim.remote import cli_run
             raise typer.Exit(cli_run(scenario, out, run_list, duration, solver, service, local_service, team))
-        vs = None
-        if video:
-            from coopload.sim.video import settings
-            try:
-                vs = settings(video_speedup, video_size)
-            except ValueError as exc:
-                typer.echo(f"error: {exc}", err=True)
-                raise typer.Exit(2)
+        vs = _video_settings(video_speedup, video_size) if video else None
         try:
             metrics = run(scenario, out, RunOptions(runs=run_list, duration=duration, solver=solver, frames=frames,
                                                     figures=figures, video=vs, robots=team))
         except ScenarioError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2)
+            _fail(str(exc))
         except OSError as exc:
-            typer.echo(f"error: --out: {out}: {exc.strerror or exc}", err=True)
-            raise typer.Exit(2)
-        for name, m in metrics["runs"].items():
-            e = m["max_abs_error"]
-            ratio = max(m["max_torque_ratio"].values())
-            typer.echo(f"{name:9s} max|err| z {e['z']:.3e} m  pitch {e['pitch']:.3e} rad  "
-                       f"alpha {m['alpha']['mean']:.3f}  max tau ratio {ratio:.3f}  "
-                       f"{m['real_time_factor']:.1f}x real time")
-        typer.echo(f"wrote {out}/metrics.json, results.csv, figures: "
-                   + ", ".join(f for v in metrics["figures"].values() for f in v["files"]))
-        if "video" in metrics:
-            v = metrics["video"]
-            typer.echo(f"video: {out}/{v['files']['side_by_side']} ({v['frames_per_run']} frames, "
-                       f"{v['speedup']:g}x real time), per run: {', '.join(v['files']['runs'].values())}; "
-                       f"{v['wall_s']:.1f} s wall, {v['wall_s_per_simulated_s']:.2f} s per simulated s")
+            _fail(f"--out: {out}: {exc.strerror or exc}")
+        _report(out, metrics)
+
+
+def _fail(message: str):
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+def _team(robots: str | None) -> tuple[str, ...] | None:
+    """--robots as one name per arm (None: the scenario's own team)."""
+    if robots is None:
+        return None
+    team = tuple(r.strip() for r in robots.split(","))
+    if not all(team):
+        _fail("--robots: give one robot name per arm, comma-separated (e.g. panda,panda)")
+    return team
+
+
+def _video_settings(speedup: float, size: str):
+    from coopload.sim.video import settings
+    try:
+        return settings(speedup, size)
+    except ValueError as exc:
+        _fail(str(exc))
+
+
+def _report(out: str, metrics: dict) -> None:
+    """One line per run, the files written, and the video's."""
+    for name, m in metrics["runs"].items():
+        e = m["max_abs_error"]
+        ratio = max(m["max_torque_ratio"].values())
+        typer.echo(f"{name:9s} max|err| z {e['z']:.3e} m  pitch {e['pitch']:.3e} rad  "
+                   f"alpha {m['alpha']['mean']:.3f}  max tau ratio {ratio:.3f}  "
+                   f"{m['real_time_factor']:.1f}x real time")
+    typer.echo(f"wrote {out}/metrics.json, results.csv, figures: "
+               + ", ".join(f for v in metrics["figures"].values() for f in v["files"]))
+    if "video" in metrics:
+        v = metrics["video"]
+        typer.echo(f"video: {out}/{v['files']['side_by_side']} ({v['frames_per_run']} frames, "
+                   f"{v['speedup']:g}x real time), per run: {', '.join(v['files']['runs'].values())}; "
+                   f"{v['wall_s']:.1f} s wall, {v['wall_s_per_simulated_s']:.2f} s per simulated s")

@@ -188,7 +188,7 @@ def build_spec(cfg: SceneConfig, layout: "Layout | None" = None) -> mujoco.MjSpe
     return spec
 
 
-def solve_ik(model: pin.Model, data: pin.Data, frame: int, base, position, rotation, q_pref, q_low, q_high,
+def solve_ik(model: pin.Model, data: pin.Data, frame: int, base, position, rotation, q_pref, *, q_low, q_high,
              q0=None, iters: int = 2000, pull: float = 0.1, tol: float = 1e-12):
     """Damped least-squares IK for the flange pose (world, base world-aligned at ``base``), with a
     null-space pull toward ``q_pref``; stops once |error| < ``tol``. Returns (q, |error|): pose
@@ -368,8 +368,8 @@ class Scene:
     def ik(self, arm: ArmModel, position, rotation, q0=None, iters=2000) -> np.ndarray:
         """Damped least-squares IK for the flange pose, with a null-space pull to the arm's posture."""
         q_pref = Q_PREFERRED if arm.q_pref is None else arm.q_pref
-        q, err = solve_ik(arm.model, arm.data, arm.frame, arm.base, position, rotation, q_pref, arm.q_low,
-                          arm.q_high, q0=q0, iters=iters, tol=RULE_IK_TOL if self.layout.placed_by_rule else 1e-12)
+        q, err = solve_ik(arm.model, arm.data, arm.frame, arm.base, position, rotation, q_pref, q_low=arm.q_low,
+                          q_high=arm.q_high, q0=q0, iters=iters, tol=RULE_IK_TOL if self.layout.placed_by_rule else 1e-12)
         if err > 1e-9:
             raise RuntimeError(f"IK for {arm.name} ({arm.robot}) did not converge (error {err:.2e})")
         return q
@@ -447,7 +447,7 @@ def _place_arm(cfg: SceneConfig, name: str, desc, r, mid) -> tuple[np.ndarray, f
             for com in (cfg.com_start, cfg.com_goal):
                 p = np.asarray(com, float) + r
                 q, err = solve_ik(model, arm.data, arm.frame, base, p, sim_robots.grasp_rotation(desc.name, p - base),
-                                  arm.q_pref, arm.q_low, arm.q_high, tol=RULE_IK_TOL)
+                                  arm.q_pref, q_low=arm.q_low, q_high=arm.q_high, tol=RULE_IK_TOL)
                 margin = float(np.min(np.minimum(q - arm.q_low, arm.q_high - q)))
                 if err > 1e-9:
                     raise SceneError(f"robots: {desc.name} as {name} cannot reach its grasp at "
@@ -520,8 +520,8 @@ def nominal_posture(arm: ArmModel, position, rotation) -> np.ndarray:
     def best_of(seeds, iters):
         best, score = None, -np.inf
         for s0 in seeds:
-            q, err = solve_ik(arm.model, arm.data, arm.frame, arm.base, position, rotation, s0, arm.q_low,
-                              arm.q_high, iters=iters, tol=RULE_IK_TOL)
+            q, err = solve_ik(arm.model, arm.data, arm.frame, arm.base, position, rotation, s0, q_low=arm.q_low,
+                              q_high=arm.q_high, iters=iters, tol=RULE_IK_TOL)
             sc = float(np.min(np.minimum(q - lo, hi - q) / span))
             if err < 1e-9 and sc > score:
                 best, score = q, sc

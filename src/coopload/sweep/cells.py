@@ -18,7 +18,8 @@ import numpy as np
 from coopload.capacity.polytope import CapacityModel
 from coopload.service.allocate import RequestError
 
-from coopload.sweep.grid import CellBuilder, dimensions
+from coopload.sweep.dimensions import dimensions
+from coopload.sweep.grid import CellBuilder
 from coopload.sweep.spec import MAX_CELLS, Sweep, load_spec
 
 #: result columns after the grid's, in order: name -> (Arrow type, unit / meaning)

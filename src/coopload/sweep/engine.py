@@ -27,8 +27,8 @@ from pathlib import Path
 from coopload.cli.input import MAX_INPUT_BYTES, InputError, decode, parse_json, read_bytes, shown
 
 from coopload.sweep.cells import RESULT_COLUMNS, ChunkStats, ChunkWorker, arrow_schema, column_names
-from coopload.sweep.grid import dimensions
-from coopload.sweep.spec import SpecError, Sweep
+from coopload.sweep.dimensions import dimensions
+from coopload.sweep.schema import SpecError, Sweep
 
 MANIFEST = "manifest.json"
 PARTS = "parts"
@@ -193,7 +193,7 @@ def _old_manifest(out: OutDir) -> dict | None:
 def prepare(sweep: Sweep, out: OutDir, chunk_size: int | None, workers: int) -> tuple[int, int]:
     """Check or write the manifest; (chunk size, number of chunks). Raises SpecError when ``out``
     holds another sweep, or was chunked differently."""
-    from coopload.sweep.grid import cell_count
+    from coopload.sweep.dimensions import cell_count
 
     doc = sweep.document()
     cells = cell_count(sweep)
@@ -246,7 +246,7 @@ def run_sweep(sweep: Sweep, out: Path, *, engine: str = "ray", address: str | No
 
 def _run(sweep: Sweep, out: OutDir, engine: str, address: str | None, workers: int | None,
          chunk_size: int | None, progress: bool, plots: bool) -> SweepResult:
-    from coopload.sweep.grid import cell_count
+    from coopload.sweep.dimensions import cell_count
 
     cells = cell_count(sweep)
     n_workers = 1 if engine == "local" else (workers or os.cpu_count() or 1)

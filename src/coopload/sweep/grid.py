@@ -1,7 +1,7 @@
 """Grid cells -> allocation requests.
 
-A cell is one point of the Cartesian product of the spec's dimensions (``dimensions``), numbered
-in C order (the last dimension varies fastest). ``CellBuilder.build(cell)`` gives the cell's
+A cell is one point of the Cartesian product of the spec's dimensions (coopload/sweep/dimensions.py),
+numbered in C order (the last dimension varies fastest). ``CellBuilder.build(cell)`` gives the cell's
 request: the object moved and turned, grasps spread, bases moved, and for robot-model arms the
 joint positions q found by inverse kinematics so that each grasp frame keeps its pose relative to
 the object (the request's q is the initial guess, and the answer, when nothing moves).
@@ -9,8 +9,7 @@ the object (the request's q is the initial guess, and the answer, when nothing m
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
@@ -19,7 +18,8 @@ from coopload.core.grasp import rotation_from_quaternion
 from coopload.robots.kinematics import ArmKinematics, pose_matrix
 from coopload.service.schemas.allocation import MAX_POSITION, GraspArm, Pose, RobotArm
 
-from coopload.sweep.spec import OrientationGrid, Sweep, axis_values
+from coopload.sweep.dimensions import cell_count, dimensions  # noqa: F401  (cell_count: benchmarks/sweep_bench.py)
+from coopload.sweep.schema import Sweep
 
 #: IK: converged when the grasp frame's pose error (log map, m and rad) is below this.
 IK_TOLERANCE = 1e-9
@@ -28,54 +28,6 @@ IK_MAX_ITERATIONS = 300
 IK_DAMPING = 1e-8
 #: largest joint step per iteration [rad]
 IK_MAX_STEP = 0.2
-
-
-@dataclass(frozen=True)
-class Dimension:
-    """One grid axis. ``values`` (m, rad, dimensionless or an arm name) are what the result
-    table's column ``name`` holds per index; ``extra`` are further columns per index (the
-    quaternion of an orientation, the position of a base pose), each a list of len(values)."""
-
-    name: str
-    values: list
-    extra: dict = field(default_factory=dict)
-    numeric: bool = True
-
-
-def dimensions(sweep: Sweep) -> list[Dimension]:
-    g = sweep.spec.grid
-    dims: list[Dimension] = []
-    if g.object_position is not None:
-        for axis in "xyz":
-            a = getattr(g.object_position, axis)
-            if a is not None:
-                dims.append(Dimension(f"pos_{axis}", axis_values(a).tolist()))
-    if g.object_orientation is not None:
-        o: OrientationGrid = g.object_orientation
-        if o.quaternions is not None:
-            q = np.array(o.quaternions)
-            dims.append(Dimension("orientation", list(range(len(q))),
-                                  {f"q{c}": q[:, i].tolist() for i, c in enumerate("wxyz")}))
-        else:
-            for angle in ("roll", "pitch", "yaw"):
-                a = getattr(o.rpy, angle)
-                if a is not None:
-                    dims.append(Dimension(angle, axis_values(a).tolist()))
-    if g.grasp_spread is not None:
-        dims.append(Dimension("spread", axis_values(g.grasp_spread.scale).tolist()))
-    if g.base is not None:
-        for key, poses in g.base.items():
-            name = key
-            dims.append(Dimension(f"base_{name}", list(range(len(poses))),
-                                  {f"base_{name}_{c}": [p.position[i] for p in poses] for i, c in enumerate("xyz")}))
-    if g.disturbed is not None or len(sweep.disturbed) == 1:
-        dims.append(Dimension("disturbed", [sweep.names[i] for i in sweep.disturbed], numeric=False))
-    return dims
-
-
-def cell_count(sweep: Sweep) -> int:
-    # Python ints: six axes of MAX_AXIS values overflow int64 (and would slip past the cap)
-    return math.prod(len(d.values) for d in dimensions(sweep))
 
 
 def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:

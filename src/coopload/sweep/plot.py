@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from coopload.sweep.grid import dimensions
-from coopload.sweep.spec import Sweep
+from coopload.sweep.dimensions import dimensions
+from coopload.sweep.schema import Sweep
 
 #: most slice images one sweep writes
 MAX_SLICES = 6
