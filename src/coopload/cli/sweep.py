@@ -11,7 +11,7 @@ MAX_ERROR_LINES = 20
 MAX_WORKERS = 10_000
 
 
-def sweep(spec: Path = typer.Argument(..., help="Sweep spec, YAML or JSON (see coopload/sweep/spec.py)."),
+def sweep(*, spec: Path = typer.Argument(..., help="Sweep spec, YAML or JSON (see coopload/sweep/schema.py)."),
           out: Path = typer.Option(None, "--out", help="Output directory (default: ./<spec name>-sweep). "
                                    "Re-running on it skips the finished chunks."),
           engine: str = typer.Option("ray", "--engine", help="'ray' (default) or 'local' (in process, no Ray)."),
@@ -31,38 +31,21 @@ def sweep(spec: Path = typer.Argument(..., help="Sweep spec, YAML or JSON (see c
     from coopload.cli.input import shown
 
     from coopload.sweep.engine import SweepError, run_sweep
-    from coopload.sweep.spec import DEFAULT_MAX_CELLS, MAX_CELLS, SpecError, load_spec
+    from coopload.sweep.spec import DEFAULT_MAX_CELLS, SpecError, load_spec
 
-    def fail(errors):
-        for field, message in errors[:MAX_ERROR_LINES]:
-            typer.echo(f"error: {field}: {message}", err=True)
-        if len(errors) > MAX_ERROR_LINES:
-            typer.echo(f"error: (spec): {len(errors) - MAX_ERROR_LINES} more problems not shown", err=True)
-        raise typer.Exit(2)
-
-    problems = []
-    if engine not in ("ray", "local"):
-        problems.append(("--engine", f"{engine!r}; 'ray' or 'local'"))
-    if workers is not None and not 1 <= workers <= MAX_WORKERS:
-        problems.append(("--workers", f"{workers}; from 1 to {MAX_WORKERS}"))
-    if chunk_size is not None and not 1 <= chunk_size <= MAX_CELLS:
-        problems.append(("--chunk-size", f"{chunk_size}; from 1 to {MAX_CELLS}"))
-    if max_cells is not None and not 1 <= max_cells <= MAX_CELLS:
-        problems.append(("--max-cells", f"{max_cells}; from 1 to {MAX_CELLS}"))
-    if address is not None and engine == "local":
-        problems.append(("--address", "is for --engine ray"))
+    problems = _option_problems(engine, address, workers, chunk_size, max_cells)
     if problems:
-        fail(problems)
+        _fail(problems)
     try:
         checked = load_spec(spec, allow_outside=allow_outside, max_cells=max_cells or DEFAULT_MAX_CELLS)
     except SpecError as exc:
-        fail(exc.errors)
+        _fail(exc.errors)
     out = out or Path(f"{spec.stem}-sweep")
     try:
         r = run_sweep(checked, out, engine=engine, address=address, workers=workers, chunk_size=chunk_size,
                       progress=progress, plots=plots)
     except SpecError as exc:
-        fail(exc.errors)
+        _fail(exc.errors)
     except SweepError as exc:
         typer.echo(f"error: {exc.where}: {exc.message} (the finished chunks are kept: re-run to resume)", err=True)
         raise typer.Exit(1)
@@ -76,6 +59,32 @@ def sweep(spec: Path = typer.Argument(..., help="Sweep spec, YAML or JSON (see c
                f"chunks, computed {r.ran} on {r.engine} ({r.workers} workers) in {r.seconds:.1f} s "
                f"({r.startup_s:.1f} s starting the workers{rate})")
     typer.echo(f"wrote {r.table}" + "".join(f", {p}" for p in r.pngs))
+
+
+def _fail(errors):
+    for field, message in errors[:MAX_ERROR_LINES]:
+        typer.echo(f"error: {field}: {message}", err=True)
+    if len(errors) > MAX_ERROR_LINES:
+        typer.echo(f"error: (spec): {len(errors) - MAX_ERROR_LINES} more problems not shown", err=True)
+    raise typer.Exit(2)
+
+
+def _option_problems(engine: str, address, workers, chunk_size, max_cells) -> list[tuple[str, str]]:
+    """(option, problem) for every option out of range, in the order the options are listed."""
+    from coopload.sweep.spec import MAX_CELLS
+
+    problems = []
+    if engine not in ("ray", "local"):
+        problems.append(("--engine", f"{engine!r}; 'ray' or 'local'"))
+    if workers is not None and not 1 <= workers <= MAX_WORKERS:
+        problems.append(("--workers", f"{workers}; from 1 to {MAX_WORKERS}"))
+    if chunk_size is not None and not 1 <= chunk_size <= MAX_CELLS:
+        problems.append(("--chunk-size", f"{chunk_size}; from 1 to {MAX_CELLS}"))
+    if max_cells is not None and not 1 <= max_cells <= MAX_CELLS:
+        problems.append(("--max-cells", f"{max_cells}; from 1 to {MAX_CELLS}"))
+    if address is not None and engine == "local":
+        problems.append(("--address", "is for --engine ray"))
+    return problems
 
 
 def register(app: typer.Typer) -> None:

@@ -74,25 +74,34 @@ def run_metrics(sc: Scenario, r: RunResult, torque_limits) -> dict:
     out["window_tail_10s"] = {"max_abs_error": _axes(np.max(np.abs(et), axis=0)),
                               "peak_to_peak": _axes(np.ptp(et, axis=0))}
     if r.tau_ext_true is not None:
-        d = r.tau_ext_est[win] - r.tau_ext_true[win]
-        true = r.tau_ext_true[win]
-        out["observer"] = {
-            "max_abs_error_Nm": float(np.max(np.abs(d))),
-            "rms_error_Nm": float(np.sqrt(np.mean(d**2))),
-            "max_abs_true_Nm": float(np.max(np.abs(true))),
-            "relative_max_error": float(np.max(np.linalg.norm(d, axis=1)) / np.max(np.linalg.norm(true, axis=1))),
-            "per_joint_max_abs_error_Nm": np.max(np.abs(d), axis=0).tolist(),
-            "steady_true_tau_ext_Nm": true[-1].tolist(),
-            "steady_estimate_Nm": r.tau_ext_est[win][-1].tolist(),
-            "window_s": [w0, w1],
-        }
-        # first-order convergence: time for the error to fall below 5% after the push starts
-        k0 = k_push
-        k1 = min(k0 + 1000, int(round(sc.push_end / (t[1] - t[0]))), len(t))
-        dd = np.linalg.norm(r.tau_ext_est[k0:k1] - r.tau_ext_true[k0:k1], axis=1)
-        ref = np.linalg.norm(r.tau_ext_true[k0:k1], axis=1).max()
-        below = np.flatnonzero(dd > 0.05 * ref)
-        out["observer"]["time_to_5pct_s"] = float((below[-1] + 1) * (t[1] - t[0])) if len(below) else 0.0
+        out["observer"] = observer_metrics(sc, r, win, k_push)
+    return out
+
+
+def observer_metrics(sc: Scenario, r: RunResult, win: np.ndarray, k_push: int) -> dict:
+    """The session's tau_coll against the true J_c^T f over the window ``win`` (an observed run), and
+    the time its error takes to fall below 5% after the push starts (tick ``k_push``)."""
+    t = r.t
+    w0, w1 = sc.window
+    d = r.tau_ext_est[win] - r.tau_ext_true[win]
+    true = r.tau_ext_true[win]
+    out = {
+        "max_abs_error_Nm": float(np.max(np.abs(d))),
+        "rms_error_Nm": float(np.sqrt(np.mean(d**2))),
+        "max_abs_true_Nm": float(np.max(np.abs(true))),
+        "relative_max_error": float(np.max(np.linalg.norm(d, axis=1)) / np.max(np.linalg.norm(true, axis=1))),
+        "per_joint_max_abs_error_Nm": np.max(np.abs(d), axis=0).tolist(),
+        "steady_true_tau_ext_Nm": true[-1].tolist(),
+        "steady_estimate_Nm": r.tau_ext_est[win][-1].tolist(),
+        "window_s": [w0, w1],
+    }
+    # first-order convergence: time for the error to fall below 5% after the push starts
+    k0 = k_push
+    k1 = min(k0 + 1000, int(round(sc.push_end / (t[1] - t[0]))), len(t))
+    dd = np.linalg.norm(r.tau_ext_est[k0:k1] - r.tau_ext_true[k0:k1], axis=1)
+    ref = np.linalg.norm(r.tau_ext_true[k0:k1], axis=1).max()
+    below = np.flatnonzero(dd > 0.05 * ref)
+    out["time_to_5pct_s"] = float((below[-1] + 1) * (t[1] - t[0])) if len(below) else 0.0
     return out
 
 

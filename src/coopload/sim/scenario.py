@@ -171,42 +171,51 @@ def for_team(sc: Scenario, robots=None) -> Scenario:
     ratings = [np.asarray(x, dtype=float) for x in scene.cfg.torque_limits]
     push = np.asarray(sc.push_force, dtype=float)
     hold, none, full = quasi_static_torques(scene, push)
-
-    def worst(s):
-        return max(float(np.max(np.abs(h + s * (t - h)) / r)) for taus in (none, full)
-                   for h, t, r in zip(hold, taus, ratings))
-    if max(float(np.max(np.abs(h) / r)) for h, r in zip(hold, ratings)) > LOAD_FRACTION:
-        raise SceneError(f"robots: holding the object alone loads a joint beyond {LOAD_FRACTION:.0%} of its rating")
-    scale = 1.0
-    if worst(1.0) > LOAD_FRACTION:
-        lo, hi = 0.0, 1.0
-        for _ in range(50):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if worst(mid) <= LOAD_FRACTION else (lo, mid)
-        scale = float(np.floor(lo * 100) / 100)  # a round push: 0.01 of the paper's steps
+    scale = _push_scale(hold, none, full, ratings)
     limits = [tuple(float(x) for x in r) for r in ratings]
     internal = sc.internal_limit
     if internal is not None and scale != 1.0:
         internal = tuple(tuple(v * scale for v in part) for part in internal)
-    description = sc.description
-    if sc.derate:
-        a = 1 if len(ratings) > 1 else 0
-        t_none = np.abs(hold[a] + scale * (none[a] - hold[a]))
-        t_full = np.abs(hold[a] + scale * (full[a] - hold[a]))
-        j = int(np.argmax((t_full - t_none) / ratings[a]))
-        value = float(np.round(0.5 * (t_none[j] + t_full[j]), 2))
-        lim = list(limits[a])
-        lim[j] = value
-        limits[a] = tuple(lim)
-        description = (f"arm-{a + 1} joint {j + 1} derated from {ratings[a][j]:g} to {value:g} N m in the "
-                       f"allocator and in MuJoCo: without compensation it carries {t_none[j]:.2f}, with full "
-                       f"compensation {t_full[j]:.2f} N m.")
+    description = _derate(limits, ratings, hold, none, full, scale) if sc.derate else sc.description
     if scale != 1.0:
         description += (f" For {', '.join(robots)}: the push is {scale:g} x the paper's "
                         f"({np.linalg.norm(push) * scale:g} N)" + (", the internal limits likewise" if internal else "")
                         + f", so that full compensation keeps every joint within {LOAD_FRACTION:.0%} of its rating.")
     return replace(sc, torque_limits=tuple(limits), push_force=tuple(float(x) for x in scale * push),
                    internal_limit=internal, push_scale=scale, description=description)
+
+
+def _push_scale(hold, none, full, ratings) -> float:
+    """The largest round factor (0.01 steps, at most 1) on the push that keeps every joint of every arm
+    within LOAD_FRACTION of its rating, compensated or not (quasi-static torques, ``quasi_static_torques``)."""
+    def worst(s):
+        return max(float(np.max(np.abs(h + s * (t - h)) / r)) for taus in (none, full)
+                   for h, t, r in zip(hold, taus, ratings))
+    if max(float(np.max(np.abs(h) / r)) for h, r in zip(hold, ratings)) > LOAD_FRACTION:
+        raise SceneError(f"robots: holding the object alone loads a joint beyond {LOAD_FRACTION:.0%} of its rating")
+    if worst(1.0) <= LOAD_FRACTION:
+        return 1.0
+    lo, hi = 0.0, 1.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if worst(mid) <= LOAD_FRACTION else (lo, mid)
+    return float(np.floor(lo * 100) / 100)  # a round push: 0.01 of the paper's steps
+
+
+def _derate(limits: list, ratings, hold, none, full, scale: float) -> str:
+    """``limits``: derate arm-2's joint that full compensation loads most (relative to its rating) to
+    halfway between what it carries without and with it (``limits`` changed in place); the description."""
+    a = 1 if len(ratings) > 1 else 0
+    t_none = np.abs(hold[a] + scale * (none[a] - hold[a]))
+    t_full = np.abs(hold[a] + scale * (full[a] - hold[a]))
+    j = int(np.argmax((t_full - t_none) / ratings[a]))
+    value = float(np.round(0.5 * (t_none[j] + t_full[j]), 2))
+    lim = list(limits[a])
+    lim[j] = value
+    limits[a] = tuple(lim)
+    return (f"arm-{a + 1} joint {j + 1} derated from {ratings[a][j]:g} to {value:g} N m in the "
+            f"allocator and in MuJoCo: without compensation it carries {t_none[j]:.2f}, with full "
+            f"compensation {t_full[j]:.2f} N m.")
 
 
 def shortened(sc: Scenario, push_start: float, push_end: float, duration: float) -> Scenario:
