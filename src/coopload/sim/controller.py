@@ -265,7 +265,7 @@ class Controller:
         arms = scene.arms
         self.k = len(arms)
         comp = [i > 0 for i in range(self.k)] if compensates is None else list(compensates)
-        # a scene that holds the object by pads says so (coopload/sim/squeeze.py): per arm a ContactSpec or None
+        # a scene that holds the object by pads says so (coopload/sim/scenarios/squeeze.py): per arm a ContactSpec or None
         contacts = scene.contact_specs() if hasattr(scene, "contact_specs") else [None] * self.k
         self.allocator = Allocator(
             [ArmConfig(name=a.name, compensates=bool(c), n_joints=len(a.torque_limit),

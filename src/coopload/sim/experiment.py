@@ -231,7 +231,7 @@ def _save_frames(grab, r) -> bool:
     if grab.error:
         import warnings
         warnings.warn(f"no frames: offscreen rendering failed ({grab.error}); "
-                      "set MUJOCO_GL=egl or osmesa", stacklevel=3)
+                      "set MUJOCO_GL=egl or osmesa", stacklevel=4)  # the caller of run
         ok = False
     dt = r.t[1] - r.t[0]
 

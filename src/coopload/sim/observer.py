@@ -2,7 +2,7 @@
 implementation in the product (also behind ``allocator.session.Session``).
 
 In the ``link`` scenario the observer runs inside the streaming ``Session``
-(coopload/sim/remote.py) and the grasp load is discounted as a wrist force/torque sensor
+(coopload/sim/observed.py) and the grasp load is discounted as a wrist force/torque sensor
 measures it: the tick's ``wrist_wrench`` is -(J^T)^+ of MuJoCo's weld joint force,
 ``qfrc_constraint`` on the arm's dofs (the arms stay clear of their joint limits, so
 the welds are the only constraints; tests/test_sim_observer.py checks the row count).

@@ -1,4 +1,4 @@
-"""Figures of the squeeze scenario (coopload/sim/squeeze.py): each pad's slip on the box, and its normal force.
+"""Figures of the squeeze scenario (coopload/sim/scenarios/squeeze.py): each pad's slip on the box, and its normal force.
 
 Same conventions as coopload/sim/plots.py (PNG at plots.DPI and a PDF, a caption); the
 common figures (errors, alpha, torques, internal) come from coopload/sim/plots.py.
