@@ -34,7 +34,7 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "coopload"
 
-RANK = {"settings": 0, "bounds": 0, "errors": 0, "core": 1, "robots": 2, "service": 3, "capacity": 4, "streaming": 4,
+RANK = {"settings": 0, "bounds": 0, "errors": 0, "documents": 0, "core": 1, "robots": 2, "service": 3, "capacity": 4, "streaming": 4,
         "http": 5, "client": 6, "sim": 7, "sweep": 7, "cli": 8}
 
 #: Third-party packages the core never imports (transport, store, schema, robot-model libraries).
@@ -42,19 +42,11 @@ NOT_IN_CORE = ("pydantic", "pydantic_core", "pydantic_settings", "sqlalchemy", "
                "starlette", "uvicorn", "httpx", "websockets", "ormsgpack", "msgpack", "defusedxml", "mujoco",
                "ray", "typer", "orjson")
 
-#: Circles inside these packages are still allowed, each with who removes it. TEMPORARY: the sim/sweep
-#: helper of issue 20 breaks them (scenarios one per file, an explicit registry; sweep grid <-> spec);
-#: the lead empties this dict when that lands (the test then fails on a stale entry).
-PENDING_CYCLES_IN = {
-    "coopload.sim": "issue 20, sim/sweep structure: scenarios.py <-> squeeze.py and six more",
-    "coopload.sweep": "issue 20, sim/sweep structure: grid.py <-> spec.py",
-}
-#: Imports against the layer order still allowed, (importer, imported) module pairs, each with who
-#: removes it. TEMPORARY as above.
-PENDING_LAYER_EDGES = {
-    ("coopload.sweep.spec", "coopload.cli.input"): "issue 20, sim/sweep: the document loader below cli",
-    ("coopload.sweep.engine", "coopload.cli.input"): "issue 20, sim/sweep: the document loader below cli",
-}
+#: Circles inside these packages that are still allowed, each with why (none: a new entry must say who
+#: removes it; the test fails on a stale one).
+PENDING_CYCLES_IN: dict[str, str] = {}
+#: Imports against the layer order that are still allowed, (importer, imported) module pairs (none; as above).
+PENDING_LAYER_EDGES: dict[tuple[str, str], str] = {}
 
 
 def _module_name(path: Path) -> str:

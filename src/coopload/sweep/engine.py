@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from coopload.cli.input import MAX_INPUT_BYTES, InputError, decode, parse_json, read_bytes, shown
+from coopload.documents import MAX_INPUT_BYTES, InputError, decode, parse_json, read_bytes, shown
 
 from coopload.sweep.cells import RESULT_COLUMNS, ChunkStats, ChunkWorker, arrow_schema, column_names
 from coopload.sweep.dimensions import dimensions

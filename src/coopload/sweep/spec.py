@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from coopload.cli.input import InputError, load_document, shown
+from coopload.documents import InputError, load_document, shown
 from coopload.service.errors import format_validation_error
 from coopload.service.schemas.allocation import AllocationRequest, JacobianArm, RobotArm
 from coopload.sweep.dimensions import cell_count
@@ -35,7 +35,7 @@ def _pydantic_errors(exc: ValidationError, prefix: str) -> list[tuple[str, str]]
 
 def read_document(path: Path, under: Path | None = None, echo: bool = True):
     """The YAML or JSON document (``.json``) in the regular file ``path``, under the size cap
-    (coopload.cli_input's rules; ``under``: the directory it must lie in). Raises SpecError."""
+    (coopload.documents' rules; ``under``: the directory it must lie in). Raises SpecError."""
     try:
         return load_document(path, under=under, echo=echo)
     except InputError as exc:
