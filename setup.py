@@ -10,10 +10,13 @@ more slowly.
 
 from __future__ import annotations
 
+import glob
+import os
 import sys
 
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
+from setuptools.command.build_py import build_py
 
 NOT_BUILT = "coopload: the compiled allocator was NOT built"
 # what each optional extension is, and what runs without it
@@ -68,11 +71,25 @@ class OptionalBuildExt(build_ext):
             warn_not_built(f"{type(exc).__name__}: {exc}", ext.name)
 
 
+class BuildPyWithExamples(build_py):
+    """build_py that also puts the repository's examples/*.json into the package (coopload/examples/),
+    so that an installed coopload serves GET /v1/examples; an editable install reads examples/ itself."""
+
+    def run(self):
+        super().run()
+        if getattr(self, "editable_mode", False):
+            return
+        dst = os.path.join(self.build_lib, "coopload", "examples")
+        self.mkpath(dst)
+        for src in sorted(glob.glob(os.path.join("examples", "*.json"))):
+            self.copy_file(src, os.path.join(dst, os.path.basename(src)))
+
+
 setup(
     ext_modules=[Extension("coopload.core._fastpath", ["src/coopload/core/_fastpath.c"], libraries=["m"], optional=True),
                  # the simulation controller's per-tick arithmetic (coopload/sim/controller.py falls back to numpy);
                  # no FMA contraction: its object wrench rounds as the numpy path's Python floats do
                  Extension("coopload.sim._controller", ["src/coopload/sim/_controller.c"], libraries=["m"],
                            extra_compile_args=["-ffp-contract=off"], optional=True)],
-    cmdclass={"build_ext": OptionalBuildExt},
+    cmdclass={"build_ext": OptionalBuildExt, "build_py": BuildPyWithExamples},
 )

@@ -18,9 +18,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from coopload.http.errors import AUTH_ERRORS, ApiError
 
 STATIC = Path(__file__).resolve().parents[1] / "static"
-# The example requests, package data (the repository's examples/ links to them)
-# if they are missing, the list is empty and the page offers pasting a request.
-EXAMPLES = Path(__file__).resolve().parents[2] / "examples"  # coopload/examples
+# The example requests: an installed package's coopload/examples (setup.py copies the repository's
+# examples/ there), else the checkout's examples/ (an editable install); if neither is there, the list
+# is empty and the page offers pasting a request.
+_HERE = Path(__file__).resolve()
+EXAMPLES = next((d for d in (_HERE.parents[2] / "examples", _HERE.parents[4] / "examples") if d.is_dir()),
+                _HERE.parents[2] / "examples")
 DEFAULT_EXAMPLE = "paper_iiwa_limits"  # robot arms, limits that bind: the QP and analytic differ
 
 # Only these files are served (no path from the URL ever reaches the file system).
