@@ -21,9 +21,13 @@
  * through Kernel.exact's finisher where it does not settle); after_lp answers stage 2 with
  * stage 1's y when that certifies.
  *   0 -> finish(t0, iterations): the Allocation (None: residual check failed)
+ *   4 -> infeasible (a fixed row already over, or a stage's backend refused): run diagnoses it
+ *        on the working sets the Allocator's Diagnosis kept (Kernel.diagnosis; diagnose below)
+ *        and reports the least violation and its conflicts, or hands the tick over as for -1
+ *        where that check fails (the numpy path's Diagnosis then remembers the new sets)
  *  -1 -> input the kernel does not take (wrong, or an unusual form), rows a limit
  *        gives that are not of the contract's form, or an outcome it does not
- *        report (infeasible, solver failure): run returns None and the numpy path
+ *        report (solver failure): run returns None and the numpy path
  *        answers, or raises the error that names the field.
  *
  * Matrices are row-major. A wrench is (force, torque), world axes.
@@ -88,6 +92,11 @@ typedef struct {
     int exact_ready, approx, *iwork;
     double *lb1, *ub1, *glb, *gub, *ework;
     PyObject *finisher, *key_accuracy, *str_exact, *str_approx;
+    /* the diagnosis of an infeasible tick (Kernel.diagnosis): the Diagnosis's memory (its working
+     * sets, read as classes per row and bound), the stage-1 backend's refusal, work */
+    int diag_ready, fixed_over, refused, *rclass, *bclass, *wrow, *wbound, wbudget, *seen;
+    double *dwork;
+    PyObject *memory, *lp_seen, *qp_seen, *str_infeasible;
 } Kernel;
 
 /* ---- small dense helpers ------------------------------------------------ */
@@ -797,19 +806,350 @@ static int exact_finish(Kernel *s, int stage, const double *H, PyObject *q, cons
     return python_finish(s, stage, x, n, 1);
 }
 
+/* ---- the least-violation diagnosis of an infeasible tick (allocator/diagnose.py) ----------
+ *
+ * diagnose.py's warm start, in C: stage 1 (min sum s, A x - s <= h, s >= 0, lb <= x <= ub) at
+ * the vertex the Diagnosis's remembered classes name (_stage1_on), stage 2 (the x nearest the
+ * nominal share, 1/2 x^T H x + lin^T x, within the budget sum s <= s* (1 + tol) + tol) on its
+ * remembered working set (_on_working_set), each kept only when it meets _kkt_ok's conditions
+ * at EXACT_TOL. Anything else (no memory yet, a changed working set) goes to the numpy path,
+ * whose Diagnosis then remembers the new working sets for the next tick. */
+#define DIAGNOSE 4
+#define DIAG_BIG 1e20          /* allocator.solvers.base.BIG */
+#define EXACT_TOL 1e-11        /* diagnose.EXACT_TOL */
+#define SLACK_TOL 1e-9         /* diagnose.STAGE2_SLACK_TOL */
+#define FEASIBILITY_TOL 1e-7   /* diagnose.FEASIBILITY_TOL */
+enum { SLACK_ROW, TIGHT_ROW, VIOLATED_ROW, NEITHER_ROW };  /* a row's class; stage 2: S, T, V, N */
+enum { FREE, AT_LOWER, AT_UPPER };                        /* a variable's bound */
+
+/* The stage's form over z = (x, s) (diagnose._stage1_form / _stage2_form), not formed: H NULL
+ * for stage 1 (cost sum s), else stage 2 with the budget row last. */
+typedef struct { const double *A, *h, *lb, *ub, *H, *lin; double budget; int n, m; } DiagForm;
+
+static inline double worse(double a, double b) { return b > a || isnan(b) ? b : a; }  /* NaN sticks */
+
+/* How far a constraint value v (lo <= v <= up, multiplier lam) is from meeting its side:
+ * diagnose._kkt_ok's feasibility and activity terms (lam past cut holds a side). */
+static inline double miss(double v, double lo, double up, double lam, double cut) {
+    const double held = lam > cut ? up : lam < -cut ? lo : v;
+    return worse(worse(v - up, lo - v), fabs(v - held));
+}
+
+static double form_scale(const DiagForm *f) {  /* _kkt_ok's: the finite upper bounds, the rows */
+    double sc = 1.0;
+    for (int j = 0; j < f->n; j++) {
+        const double u = fabs(fmin(f->ub[j], DIAG_BIG));
+        if (u < DIAG_BIG) sc = fmax(sc, u);
+    }
+    for (int i = 0; i < f->m; i++) if (fabs(f->h[i]) < DIAG_BIG) sc = fmax(sc, fabs(f->h[i]));
+    if (f->H != NULL) sc = fmax(sc, fabs(f->budget));
+    for (int t = 0; t < f->m * f->n; t++) sc = fmax(sc, fabs(f->A[t]));
+    return sc;
+}
+
+/* diagnose._kkt_ok on form f: z = (x, s), lam = (x's bounds, s's bounds, the rows[, budget]),
+ * > 0 at an upper side, < 0 at a lower one. */
+static int diag_kkt(const DiagForm *f, const double *z, const double *lam, double rel) {
+    const int n = f->n, m = f->m, nl = n + 2 * m + (f->H != NULL);
+    const double *x = z, *sl = z + n, *lr = lam + n + m, lb2 = f->H ? lam[nl - 1] : 0.0;
+    const double tol = rel * form_scale(f);
+    double big = 1.0, worst = 0.0, total = 0.0;
+    for (int t = 0; t < nl; t++) big = worse(big, fabs(lam[t]));
+    const double cut = tol * big;
+    for (int j = 0; j < n; j++) {
+        double st = lam[j] + (f->H ? f->lin[j] + dot(f->H + (size_t)j * n, x, n) : 0.0);
+        for (int i = 0; i < m; i++) st += f->A[(size_t)i * n + j] * lr[i];
+        worst = worse(worst, fabs(st) / big);
+        worst = worse(worst, miss(x[j], fmax(f->lb[j], -DIAG_BIG), fmin(f->ub[j], DIAG_BIG), lam[j], cut));
+    }
+    for (int i = 0; i < m; i++) {
+        const double st = (f->H ? lb2 : 1.0) + lam[n + i] - lr[i];
+        worst = worse(worst, fabs(st) / big);
+        worst = worse(worst, miss(sl[i], 0.0, DIAG_BIG, lam[n + i], cut));
+        worst = worse(worst, miss(dot(f->A + (size_t)i * n, x, n) - sl[i], -DIAG_BIG, f->h[i], lr[i], cut));
+        total += sl[i];
+    }
+    if (f->H) worst = worse(worst, miss(total, -DIAG_BIG, f->budget, lb2, cut));
+    return worst <= tol;  /* false on NaN */
+}
+
+/* a y = b (w x w, row-major; both overwritten, y in b) by Gaussian elimination with partial
+ * pivoting; 0 on a zero or non-finite pivot (a singular guess: it fails). */
+static int gauss(double *a, int w, double *b) {
+    for (int c = 0; c < w; c++) {
+        int piv = c;
+        for (int r = c + 1; r < w; r++) if (fabs(a[r * w + c]) > fabs(a[piv * w + c])) piv = r;
+        const double p = a[piv * w + c];
+        if (!(p != 0.0 && isfinite(p))) return 0;
+        if (piv != c) {
+            for (int t = 0; t < w; t++) { const double v = a[c * w + t]; a[c * w + t] = a[piv * w + t]; a[piv * w + t] = v; }
+            const double v = b[c]; b[c] = b[piv]; b[piv] = v;
+        }
+        for (int r = c + 1; r < w; r++) {
+            const double l = a[r * w + c] / p;
+            if (l == 0.0) continue;
+            for (int t = c; t < w; t++) a[r * w + t] -= l * a[c * w + t];
+            b[r] -= l * b[c];
+        }
+    }
+    for (int r = w - 1; r >= 0; r--) {
+        double v = b[r];
+        for (int t = r + 1; t < w; t++) v -= a[r * w + t] * b[t];
+        b[r] = v / a[r * w + r];
+    }
+    for (int t = 0; t < w; t++) if (!isfinite(b[t])) return 0;
+    return 1;
+}
+
+/* diagnose._stage1_on: x on the tight rows and held bounds (n of them), their multipliers
+ * balancing the violated rows' gradient; z (n + m), lam (n + 2m); 1 when certified. */
+static int diag_stage1(const Kernel *s, const DiagForm *f, double *z, double *lam, double *work) {
+    const int n = f->n, m = f->m;
+    double *c = work, *ct = c + (size_t)n * n, *mult = ct + (size_t)n * n;
+    int w = 0;
+    for (int i = 0; i < m; i++) {
+        if (s->rclass[i] != TIGHT_ROW) continue;
+        if (w == n) return 0;
+        memcpy(c + (size_t)w * n, f->A + (size_t)i * n, n * sizeof(double));
+        z[w++] = f->h[i];
+    }
+    for (int j = 0; j < n; j++) {
+        if (s->bclass[j] == FREE) continue;
+        if (w == n) return 0;
+        memset(c + (size_t)w * n, 0, n * sizeof(double));
+        c[(size_t)w * n + j] = 1.0;
+        z[w++] = s->bclass[j] == AT_LOWER ? f->lb[j] : f->ub[j];
+    }
+    if (w != n) return 0;
+    memset(mult, 0, n * sizeof(double));
+    for (int i = 0; i < m; i++)
+        if (s->rclass[i] == VIOLATED_ROW)
+            for (int j = 0; j < n; j++) mult[j] -= f->A[(size_t)i * n + j];
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < n; b++) ct[b * n + a] = c[a * n + b];
+    if (!gauss(c, n, z) || !gauss(ct, n, mult)) return 0;
+    int k = 0;
+    double *lr = lam + n + m;
+    for (int i = 0; i < m; i++) {
+        const int cl = s->rclass[i];
+        lr[i] = cl == TIGHT_ROW ? mult[k++] : cl == VIOLATED_ROW ? 1.0 : 0.0;
+        lam[n + i] = lr[i] - 1.0;
+        z[n + i] = cl == VIOLATED_ROW ? dot(f->A + (size_t)i * n, z, n) - f->h[i] : 0.0;
+    }
+    for (int j = 0; j < n; j++) lam[j] = s->bclass[j] == FREE ? 0.0 : mult[k++];
+    return diag_kkt(f, z, lam, EXACT_TOL);
+}
+
+/* diagnose._on_working_set for stage 2, reduced to x: the working set holds x's bounds (wbound),
+ * per row its row and s_i >= 0 (TIGHT: A_i x = h_i, s_i = 0), its row alone (VIOLATED: s_i =
+ * A_i x - h_i) or s_i >= 0 alone (SLACK), and the budget (wbudget: sum over the violated rows
+ * of A_i x - h_i = budget). The KKT system [H C^T; C 0] over x and the held rows' multipliers
+ * is the full one's with s eliminated; z and lam are then rebuilt for the full check. */
+static int diag_stage2(const Kernel *s, const DiagForm *f, double *z, double *lam, double *work) {
+    const int n = f->n, m = f->m;
+    int nv = 0, w = 0;
+    for (int i = 0; i < m; i++) nv += s->wrow[i] == VIOLATED_ROW;
+    for (int i = 0; i < m; i++) w += s->wrow[i] == TIGHT_ROW;
+    for (int j = 0; j < n; j++) w += s->wbound[j] != FREE;
+    if (s->wbudget && !nv) return 0;  /* a budget held by no slack: singular */
+    w += s->wbudget;
+    const int N = n + w;
+    double *k = work, *rhs = k + (size_t)N * N;
+    memset(k, 0, (size_t)N * N * sizeof(double));
+    for (int a = 0; a < n; a++) {
+        memcpy(k + (size_t)a * N, f->H + (size_t)a * n, n * sizeof(double));
+        rhs[a] = -f->lin[a];
+    }
+    int r = n;
+    for (int j = 0; j < n; j++) {
+        if (s->wbound[j] == FREE) continue;
+        k[(size_t)r * N + j] = k[(size_t)j * N + r] = 1.0;
+        rhs[r++] = s->wbound[j] == AT_LOWER ? fmax(f->lb[j], -DIAG_BIG) : fmin(f->ub[j], DIAG_BIG);
+    }
+    for (int i = 0; i < m; i++) {
+        if (s->wrow[i] != TIGHT_ROW) continue;
+        for (int j = 0; j < n; j++) k[(size_t)r * N + j] = k[(size_t)j * N + r] = f->A[(size_t)i * n + j];
+        rhs[r++] = f->h[i];
+    }
+    if (s->wbudget) {
+        rhs[r] = f->budget;
+        for (int i = 0; i < m; i++) {
+            if (s->wrow[i] != VIOLATED_ROW) continue;
+            for (int j = 0; j < n; j++) k[(size_t)r * N + j] += f->A[(size_t)i * n + j];
+            rhs[r] += f->h[i];
+        }
+        for (int j = 0; j < n; j++) k[(size_t)j * N + r] = k[(size_t)r * N + j];
+    }
+    if (!gauss(k, N, rhs)) return 0;
+    memcpy(z, rhs, n * sizeof(double));
+    const double beta = s->wbudget ? rhs[N - 1] : 0.0;
+    int q = n;
+    for (int j = 0; j < n; j++) lam[j] = s->wbound[j] == FREE ? 0.0 : rhs[q++];
+    double *lr = lam + n + m;
+    for (int i = 0; i < m; i++) {
+        const int cl = s->wrow[i];
+        lr[i] = cl == TIGHT_ROW ? rhs[q++] : cl == VIOLATED_ROW ? beta : 0.0;
+        lam[n + i] = cl == VIOLATED_ROW ? 0.0 : lr[i] - beta;  /* s_i's stationarity */
+        z[n + i] = cl == VIOLATED_ROW ? dot(f->A + (size_t)i * n, z, n) - f->h[i] : 0.0;
+    }
+    lam[n + 2 * m] = beta;
+    return diag_kkt(f, z, lam, EXACT_TOL);
+}
+
+/* The Diagnosis's remembered working sets (diagnose.Diagnosis.memory) for A (m x n), read into
+ * rclass/bclass (stage 1) and wrow/wbound/wbudget (stage 2) when they changed; 0 when there are
+ * none (or in a form not read here: the numpy path decides), ERROR. */
+static PyArrayObject *guess_array(PyObject *tuple, int t, int type, npy_intp size) {
+    PyArrayObject *a = (PyArrayObject *)PyArray_FROM_OTF(PyTuple_GET_ITEM(tuple, t), type, NPY_ARRAY_IN_ARRAY);
+    if (a != NULL && (PyArray_NDIM(a) != 1 || (size >= 0 && PyArray_SIZE(a) != size))) Py_CLEAR(a);
+    return a;
+}
+
+static int read_lp_guess(Kernel *s, PyObject *g, int n) {
+    const int m = s->m;
+    if (!PyTuple_Check(g) || PyTuple_GET_SIZE(g) != 4) return 0;
+    PyArrayObject *a[4];
+    int ok = 1;
+    for (int t = 0; t < 4; t++) {
+        a[t] = guess_array(g, t, NPY_BOOL, t < 2 ? m : n);
+        ok = ok && a[t] != NULL;
+    }
+    if (ok) {
+        const npy_bool *tight = PyArray_DATA(a[0]), *viol = PyArray_DATA(a[1]), *lo = PyArray_DATA(a[2]),
+                       *up = PyArray_DATA(a[3]);
+        for (int i = 0; i < m; i++) s->rclass[i] = tight[i] ? TIGHT_ROW : viol[i] ? VIOLATED_ROW : SLACK_ROW;
+        for (int j = 0; j < n; j++) s->bclass[j] = lo[j] ? AT_LOWER : up[j] ? AT_UPPER : FREE;
+    }
+    for (int t = 0; t < 4; t++) Py_XDECREF(a[t]);
+    return ok;
+}
+
+static int read_qp_guess(Kernel *s, PyObject *g, int n) {
+    const int m = s->m;
+    if (!PyTuple_Check(g) || PyTuple_GET_SIZE(g) != 2) return 0;
+    PyArrayObject *idx = guess_array(g, 0, NPY_INTP, -1);
+    PyArrayObject *up = idx ? guess_array(g, 1, NPY_BOOL, PyArray_SIZE(idx)) : NULL;
+    int ok = up != NULL;
+    int *sb = s->seen;  /* s_i >= 0 held, per row (scratch) */
+    for (int i = 0; i < m; i++) { s->wrow[i] = 0; sb[i] = 0; }
+    for (int j = 0; j < n; j++) s->wbound[j] = FREE;
+    s->wbudget = 0;
+    for (npy_intp t = 0; ok && t < PyArray_SIZE(idx); t++) {
+        const npy_intp c = ((const npy_intp *)PyArray_DATA(idx))[t];
+        const int upper = ((const npy_bool *)PyArray_DATA(up))[t];
+        if (c >= 0 && c < n) s->wbound[c] = upper ? AT_UPPER : AT_LOWER;
+        else if (c >= n && c < n + m && !upper) sb[c - n] = 1;
+        else if (c >= n + m && c < n + 2 * m && upper) s->wrow[c - n - m] = 1;
+        else if (c == n + 2 * m && upper) s->wbudget = 1;
+        else ok = 0;  /* s_i at its (infinite) upper side, a row at its lower one: not a guess to try */
+    }
+    for (int i = 0; i < m && ok; i++) {
+        s->wrow[i] = s->wrow[i] ? (sb[i] ? TIGHT_ROW : VIOLATED_ROW) : sb[i] ? SLACK_ROW : NEITHER_ROW;
+        ok = s->wrow[i] != NEITHER_ROW;
+    }
+    Py_XDECREF(idx);
+    Py_XDECREF(up);
+    return ok;
+}
+
+/* The entry under ("lp" or "qp", m, n) of the memory, borrowed, or NULL (none, or ERROR set). */
+static PyObject *memory_entry(Kernel *s, const char *stage, int n) {
+    PyObject *key = Py_BuildValue("(sii)", stage, s->m, n);
+    if (key == NULL) return NULL;
+    PyObject *v = PyDict_GetItemWithError(s->memory, key);
+    Py_DECREF(key);
+    return v;
+}
+
+static int read_guesses(Kernel *s, int n) {
+    PyObject *lp = memory_entry(s, "lp", n), *qp = lp ? memory_entry(s, "qp", n) : NULL;
+    if (qp == NULL) return PyErr_Occurred() ? ERROR : 0;
+    if (lp != s->lp_seen) {
+        Py_CLEAR(s->lp_seen);
+        if (!read_lp_guess(s, lp, n)) return PyErr_Occurred() ? ERROR : 0;
+        Py_INCREF(lp);
+        s->lp_seen = lp;
+    }
+    if (qp != s->qp_seen) {
+        Py_CLEAR(s->qp_seen);
+        if (!read_qp_guess(s, qp, n)) return PyErr_Occurred() ? ERROR : 0;
+        Py_INCREF(qp);
+        s->qp_seen = qp;
+    }
+    return 1;
+}
+
+/* Allocator._infeasible's stage-2 objective: H = M^T W^-1 M, lin = M^T W^-1 (offset - f0), both
+ * over H's largest diagonal entry (the W^-1 distance to the nominal share F_a(0)). */
+static void diag_objective(const Kernel *s, int n, double *H, double *lin) {
+    const double *mm = s->mmap;
+    double top = 0.0;
+    for (int a = 0; a < n; a++) {
+        double l = 0.0;
+        for (int r = 0; r < s->n6; r++) l += mm[r * n + a] * (s->offset[r] - s->f0[r]) / s->w[r];
+        lin[a] = l;
+        for (int b = a; b < n; b++) {
+            double v = 0.0;
+            for (int r = 0; r < s->n6; r++) v += mm[r * n + a] * mm[r * n + b] / s->w[r];
+            H[a * n + b] = H[b * n + a] = v;
+        }
+        top = fmax(top, H[a * n + a]);
+    }
+    if (!(top > 0.0)) return;
+    for (int t = 0; t < n * n; t++) H[t] /= top;
+    for (int a = 0; a < n; a++) lin[a] /= top;
+}
+
+/* The least-violation x of this tick into s->x and each A-row's slack into the slack buffer,
+ * both certified on the remembered working sets: 1; 0 when not settled here; ERROR. */
+static int diagnose(Kernel *s, double **slack) {
+    const int n = s->ncols, m = s->m;
+    if (n == 0) {  /* nothing to choose: each row's own excess */
+        const double *h = PyArray_DATA(s->h1);
+        *slack = s->dwork;
+        for (int i = 0; i < m; i++) s->dwork[i] = fmax(-h[i], 0.0);
+        return 1;
+    }
+    const int got = read_guesses(s, n);
+    if (got != 1) return got;
+    double *H = s->dwork, *lin = H + (size_t)n * n, *z = lin + n, *lam = z + n + m, *work = lam + n + 2 * m + 1;
+    DiagForm f = {PyArray_DATA(s->A1), PyArray_DATA(s->h1), s->lb1, s->ub1, NULL, NULL, 0.0, n, m};
+    if (!diag_stage1(s, &f, z, lam, work)) return 0;
+    double total = 0.0;
+    for (int i = 0; i < m; i++) total += fmax(z[n + i], 0.0);
+    diag_objective(s, n, H, lin);
+    f.H = H;
+    f.lin = lin;
+    f.budget = total * (1 + SLACK_TOL) + SLACK_TOL;
+    if (!diag_stage2(s, &f, z, lam, work)) return 0;
+    double *sl = *slack = z + n;  /* z's slack part is free again: max(A x - h, 0) at the clipped x */
+    for (int j = 0; j < n; j++) s->x[j] = fmin(fmax(z[j], s->lb1[j]), s->ub1[j]);
+    for (int i = 0; i < m; i++) sl[i] = fmax(dot(f.A + (size_t)i * n, s->x, n) - f.h[i], 0.0);
+    return 1;
+}
+
+static int diagnosable(const Kernel *s) { return s->diag_ready && s->exact_ready; }
+
 /* Every row at F = offset + M x: L_r M into LM (n_var x nc), the value at offset into vrow,
  * the fixed rows checked at f0. L_r M = wrench_r . M_arm + (R6 internal_r) . (P M)_arm with
- * P = I - G^W G, since I_arm = R6^T (P (F + F^ext))_arm. -1: a fixed row is already over. */
-static int limit_rows(Kernel *s) {
+ * P = I - G^W G, since I_arm = R6^T (P (F + F^ext))_arm. s->fixed_over: a fixed row is already
+ * over (the tick is infeasible: Allocator.solve's fixed_excess). */
+static double fixed_value(const Kernel *s, int r) {  /* a fixed limit reads F_arm only, F_arm = f0_arm */
+    const double *wr = s->wco + 6 * r;
+    double v = s->cco[r];
+    for (int l = 0; l < 6; l++) v += wr[l] * s->f0[6 * s->row_arm[r] + l];
+    return v;
+}
+
+static void limit_rows(Kernel *s) {
     const int nc = s->ncols, nv = s->n_var;
     const double *pm = s->PM, *po = s->PO;
+    s->fixed_over = 0;
     for (int r = 0; r < s->n_rows; r++) {
         const int arm = s->row_arm[r];
         const double *wr = s->wco + 6 * r, *ur = s->uco + 6 * r;
-        if (r >= nv) {  /* a fixed limit reads F_arm only, and F_arm = f0_arm */
-            double v = s->cco[r];
-            for (int l = 0; l < 6; l++) v += wr[l] * s->f0[6 * arm + l];
-            if (row_ratio(s, r, v) > 1 + RESIDUAL_TOL) return -1;
+        if (r >= nv) {
+            if (row_ratio(s, r, fixed_value(s, r)) > 1 + RESIDUAL_TOL) s->fixed_over = 1;
             continue;
         }
         double ru[6] = {0.0};  /* R6 internal_r: the internal coefficients in world axes */
@@ -832,7 +1172,6 @@ static int limit_rows(Kernel *s) {
             lm[t] = a;
         }
     }
-    return 0;
 }
 
 /* A1 x <= h1: an "upper" row (L_r M x + v_r)/s_r <= upper_r/s_r for every variable row
@@ -1058,8 +1397,12 @@ static int assemble_rest(Kernel *s) {
             for (int r = 0; r < n6; r++) s->PM[r * nc + t] = s->PO[2 * n6 + r];
         }
     }
-    if (limit_rows(s)) FALLBACK;  /* infeasible */
+    limit_rows(s);
     scaled_rows(s);
+    if (s->fixed_over) {  /* infeasible: the kernel diagnoses it where it can, else the numpy path */
+        if (!diagnosable(s)) FALLBACK;
+        return s->state = DIAGNOSE;
+    }
     const double *h1 = PyArray_DATA(s->h1);
     if (ny) {  /* stage 2's Hessian: Zw^T Zw / max diag, Zw = Z y_scale / sqrt(w) */
         double *H2 = PyArray_DATA(s->H2);
@@ -1077,7 +1420,11 @@ static int assemble_rest(Kernel *s) {
         for (int t = 0; t < ny * ny; t++) H2[t] /= dmax;
     }
     if (s->nx == 0) {
-        for (int r = 0; r < s->m; r++) if (-h1[r] > RESIDUAL_TOL) FALLBACK;  /* infeasible */
+        for (int r = 0; r < s->m; r++)
+            if (-h1[r] > RESIDUAL_TOL) {  /* infeasible */
+                if (!diagnosable(s)) FALLBACK;
+                return s->state = DIAGNOSE;
+            }
         s->state = 0;
         return 0;
     }
@@ -1194,21 +1541,77 @@ static PyObject *violation(Kernel *s, int r, double v) {
     return d;
 }
 
-/* The Allocation for this tick (allocator.core.Allocation, positional in field order),
- * or None when the residual check fails. t0: time.perf_counter() at the call's start. */
-static PyObject *finish(Kernel *s, double t0, long iterations) {
+/* tau_i = J_i^T F_i + b_i per arm (None without a Jacobian) into the list: reported, whatever
+ * the limits. -1 on an error. */
+static int torques(const Kernel *s, const double *fw, PyObject *list) {
+    for (int i = 0; i < s->k; i++) {
+        PyObject *tau;
+        if (s->nj[i] < 0) {
+            tau = Py_None;
+            Py_INCREF(tau);
+        } else {
+            const int n = s->nj[i];
+            double *td;
+            tau = new_vector(n, &td);
+            if (tau == NULL) return -1;
+            const double *j = PyArray_DATA((PyArrayObject *)s->jac[i]);
+            const double *b = PyArray_DATA((PyArrayObject *)s->bias[i]);
+            for (int q = 0; q < n; q++) {
+                double v = b[q];
+                for (int l = 0; l < 6; l++) v += j[l * n + q] * fw[6 * i + l];
+                td[q] = v;
+            }
+        }
+        PyList_SET_ITEM(list, i, tau);
+    }
+    return 0;
+}
+
+/* Every row at the returned F (fw, internal iw): ratio = 1 + (how far past the nearer side) /
+ * scale; the active names (active NULL: not listed) and the violations. The largest ratio, or
+ * NAN on an error. */
+static double row_report(Kernel *s, const double *fw, const double *iw, PyObject *active, PyObject *violations) {
+    double max_ratio = s->n_rows ? -HUGE_VAL : 0.0;
+    for (int r = 0; r < s->n_rows; r++) {
+        const int arm = s->row_arm[r];
+        const double *wr = s->wco + 6 * r, *ur = s->uco + 6 * r;
+        double v = s->cco[r];
+        for (int l = 0; l < 6; l++) v += wr[l] * fw[6 * arm + l] + ur[l] * iw[6 * arm + l];
+        const double ratio = row_ratio(s, r, v);
+        if (ratio > max_ratio) max_ratio = ratio;
+        if (active && ratio >= 1 - ACTIVE_TOL && PyList_Append(active, PyTuple_GET_ITEM(s->names, r))) return NAN;
+        if (ratio > 1 + RESIDUAL_TOL) {
+            PyObject *d = violation(s, r, v);
+            const int bad = d == NULL || PyList_Append(violations, d);
+            Py_XDECREF(d);
+            if (bad) return NAN;
+        }
+    }
+    return max_ratio;
+}
+
+/* Every A-row met by x (the residual check), whatever the solver claimed. */
+static int rows_met(const Kernel *s) {
+    if (s->analytic || !s->m || !s->nx) return 1;
+    const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+    const int nc = s->ncols;
+    for (int r = 0; r < s->m; r++) {
+        double v = -h1[r];
+        for (int t = 0; t < nc; t++) v += A1[r * nc + t] * s->x[t];
+        if (v > RESIDUAL_TOL) return 0;
+    }
+    return 1;
+}
+
+/* The Allocation for this tick (allocator.core.Allocation, positional in field order), or
+ * None when the residual check fails or the tick ran late (the numpy path answers). t0:
+ * time.perf_counter() at the call's start. conflicts NULL: optimal; else infeasible, with the
+ * limits that must give way (Allocator._infeasible: alpha None, F_a(0), their names active). */
+static PyObject *finish(Kernel *s, double t0, long iterations, PyObject *conflicts) {
     if (s->state != 0) { PyErr_SetString(PyExc_RuntimeError, "finish out of order"); return NULL; }
     s->state = -1;
     const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny, nx = s->nx;
-    if (!s->analytic && s->m && nx) {  /* every row met, whatever the solver claimed */
-        const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
-        const int nc = s->ncols;
-        for (int r = 0; r < s->m; r++) {
-            double v = -h1[r];
-            for (int t = 0; t < nc; t++) v += A1[r * nc + t] * s->x[t];
-            if (v > RESIDUAL_TOL) { drop_tick_refs(s); Py_RETURN_NONE; }
-        }
-    }
+    if (!conflicts && !rows_met(s)) { drop_tick_refs(s); Py_RETURN_NONE; }
     double alpha[6];
     for (int t = 0; t < p; t++)
         alpha[t] = s->has_fixed ? s->a_fixed[t] : fmin(fmax(s->x[ny + t], 0.0), 1.0);
@@ -1222,20 +1625,23 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
     f[INTERNAL] = new_matrix(k, 6, &iw);
     f[OBJECT] = new_vector(6, &ow);
     f[RESIDUAL] = new_vector(6, &res);
-    f[ALPHA] = s->per_axis ? new_vector(6, &av) : PyFloat_FromDouble(alpha[0]);
+    if (conflicts) { f[ALPHA] = Py_None; Py_INCREF(Py_None); }
+    else f[ALPHA] = s->per_axis ? new_vector(6, &av) : PyFloat_FromDouble(alpha[0]);
     f[TORQUES] = PyList_New(k);
     f[ACTIVE] = PyList_New(0);
     f[VIOLATIONS] = PyList_New(0);
-    f[CONFLICTS] = PyList_New(0);
+    f[CONFLICTS] = conflicts ? conflicts : PyList_New(0);
+    Py_XINCREF(conflicts);
     f[ITERATIONS] = PyLong_FromLong(iterations);
     for (int t = 0; t < NFIELDS; t++)
         if (t != STATUS && t != METHOD && t != SOLVER && t != TIME && t != RATIO && f[t] == NULL) goto done;
     if (av) memcpy(av, alpha, 6 * sizeof(double));
     double *ld = s->PO + 3 * n6;  /* F + F^ext */
     for (int r = 0; r < n6; r++) {
-        double v = s->f0[r];
-        for (int t = 0; t < p; t++) v += s->B[r * p + t] * alpha[t];
-        fa[r] = v;
+        double v = s->f0[r], a = 0.0;
+        for (int t = 0; t < p; t++) a += s->B[r * p + t] * alpha[t];
+        fa[r] = conflicts ? v : v + a;
+        v += a;
         for (int t = 0; t < ny; t++) v += s->Z[r * ny + t] * s->y_scale * s->x[t];
         fw[r] = v;
         ld[r] = v + s->fext[r];
@@ -1256,41 +1662,12 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
             for (int l = l0; l < l0 + 3; l++) v += tmp[l] * s->r6[l * 6 + q];
             iw[6 * i + q] = v;
         }
-        PyObject *tau;  /* tau_i = J_i^T F_i + b_i: reported, whatever the limits */
-        if (s->nj[i] < 0) {
-            tau = Py_None;
-            Py_INCREF(tau);
-        } else {
-            const int n = s->nj[i];
-            double *td;
-            tau = new_vector(n, &td);
-            if (tau == NULL) goto done;
-            const double *j = PyArray_DATA((PyArrayObject *)s->jac[i]);
-            const double *b = PyArray_DATA((PyArrayObject *)s->bias[i]);
-            for (int q = 0; q < n; q++) {
-                double v = b[q];
-                for (int l = 0; l < 6; l++) v += j[l * n + q] * fw[6 * i + l];
-                td[q] = v;
-            }
-        }
-        PyList_SET_ITEM(f[TORQUES], i, tau);
     }
-    /* every row at the returned F: ratio = 1 + (how far past the nearer side) / scale */
-    double max_ratio = s->n_rows ? -HUGE_VAL : 0.0;
-    for (int r = 0; r < s->n_rows; r++) {
-        const int arm = s->row_arm[r];
-        const double *wr = s->wco + 6 * r, *ur = s->uco + 6 * r;
-        double v = s->cco[r];
-        for (int l = 0; l < 6; l++) v += wr[l] * fw[6 * arm + l] + ur[l] * iw[6 * arm + l];
-        const double ratio = row_ratio(s, r, v);
-        if (ratio > max_ratio) max_ratio = ratio;
-        if (ratio >= 1 - ACTIVE_TOL && PyList_Append(f[ACTIVE], PyTuple_GET_ITEM(s->names, r))) goto done;
-        if (ratio > 1 + RESIDUAL_TOL) {
-            PyObject *d = violation(s, r, v);
-            if (d == NULL || PyList_Append(f[VIOLATIONS], d)) { Py_XDECREF(d); goto done; }
-            Py_DECREF(d);
-        }
-    }
+    if (torques(s, fw, f[TORQUES])) goto done;
+    const double max_ratio = row_report(s, fw, iw, conflicts ? NULL : f[ACTIVE], f[VIOLATIONS]);
+    if (isnan(max_ratio)) goto done;
+    for (Py_ssize_t c = 0; conflicts && c < PyList_GET_SIZE(conflicts); c++)
+        if (PyList_Append(f[ACTIVE], PyDict_GetItem(PyList_GET_ITEM(conflicts, c), s->key_name))) goto done;
     f[RATIO] = PyFloat_FromDouble(max_ratio);
     PyObject *now = PyObject_CallNoArgs(s->clock);
     if (now == NULL || f[RATIO] == NULL) { Py_XDECREF(now); goto done; }
@@ -1303,11 +1680,11 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
     }
     f[TIME] = PyFloat_FromDouble(elapsed * 1e6);
     if (f[TIME] == NULL) goto done;
-    f[STATUS] = s->str_optimal; Py_INCREF(f[STATUS]);
+    f[STATUS] = conflicts ? s->str_infeasible : s->str_optimal; Py_INCREF(f[STATUS]);
     f[METHOD] = s->method_name; Py_INCREF(f[METHOD]);
     f[SOLVER] = s->solver_name; Py_INCREF(f[SOLVER]);
     out = PyObject_Vectorcall(s->allocation_type, f, NFIELDS, NULL);
-    if (out != NULL && s->exact_ready
+    if (out != NULL && s->exact_ready && !conflicts
         && PyObject_SetAttr(out, s->key_accuracy, s->approx ? s->str_approx : s->str_exact))
         Py_CLEAR(out);
     if (out != NULL && s->grip_m) {  /* Allocation.grip: F_grip (k x 6) */
@@ -1323,12 +1700,70 @@ done:
     return out;
 }
 
+/* A conflict {"name", "limit", "excess"} of A-row a (Allocator._infeasible): its row's finite
+ * bound on the side the A-row stands for (a symmetric row names its upper one), slack in units. */
+static PyObject *conflict(const Kernel *s, int a, double slack) {
+    const int r = s->a_src[a];
+    const double lo = s->lower[r], up = s->upper[r];
+    PyObject *d = PyDict_New(), *lim = PyFloat_FromDouble(a < s->n_up || lo == -up ? up : lo);
+    PyObject *exc = PyFloat_FromDouble(slack * s->scale[r]);
+    const int err = !d || !lim || !exc || PyDict_SetItem(d, s->key_name, PyTuple_GET_ITEM(s->names, r))
+        || PyDict_SetItem(d, s->key_limit, lim) || PyDict_SetItem(d, s->key_excess, exc);
+    Py_XDECREF(lim); Py_XDECREF(exc);
+    if (err) Py_CLEAR(d);
+    return d;
+}
+
+/* The limits that must give way: the fixed rows over at f0 (their values), then each row with a
+ * slack past FEASIBILITY_TOL, once per row (Allocator._infeasible). NULL on an error. */
+static PyObject *conflicts_list(Kernel *s, const double *slack) {
+    PyObject *list = PyList_New(0);
+    for (int r = s->n_var; r < s->n_rows && list; r++) {
+        const double v = fixed_value(s, r);
+        if (!(row_ratio(s, r, v) > 1 + RESIDUAL_TOL)) continue;
+        PyObject *d = violation(s, r, v);
+        if (d == NULL || PyList_Append(list, d)) Py_CLEAR(list);
+        Py_XDECREF(d);
+    }
+    for (int r = 0; r < s->n_var; r++) s->seen[r] = 0;
+    for (int a = 0; a < s->m && list; a++) {
+        if (!(slack[a] > FEASIBILITY_TOL) || s->seen[s->a_src[a]]) continue;
+        s->seen[s->a_src[a]] = 1;
+        PyObject *d = conflict(s, a, slack[a]);
+        if (d == NULL || PyList_Append(list, d)) Py_CLEAR(list);
+        Py_XDECREF(d);
+    }
+    return list;
+}
+
+/* An infeasible tick (s->state DIAGNOSE): diagnosed here and reported, or None for the numpy
+ * path (not settled here; or, after stage 1's refusal, no violation after all: that path's exact
+ * retry decides). */
+static PyObject *diagnosed(Kernel *s, double t0, long iterations) {
+    double *slack;
+    const int got = diagnose(s, &slack);
+    double total = 0.0;
+    for (int a = 0; got == 1 && a < s->m; a++) total += slack[a];
+    if (got != 1 || (!s->fixed_over && !(total > FEASIBILITY_TOL))) {
+        s->state = -1;
+        drop_tick_refs(s);
+        if (got == ERROR) return NULL;
+        Py_RETURN_NONE;
+    }
+    PyObject *conflicts = conflicts_list(s, slack);
+    if (conflicts == NULL) { s->state = -1; drop_tick_refs(s); return NULL; }
+    s->state = 0;
+    PyObject *out = finish(s, t0, iterations, conflicts);
+    Py_DECREF(conflicts);
+    return out;
+}
+
 static PyObject *Kernel_finish(Kernel *s, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 2) { PyErr_SetString(PyExc_TypeError, "finish(t0, iterations)"); return NULL; }
     const double t0 = PyFloat_AsDouble(args[0]);
     const long it = PyLong_AsLong(args[1]);
     if (PyErr_Occurred()) return NULL;
-    return finish(s, t0, it);
+    return finish(s, t0, it, NULL);
 }
 
 /* One stage's solve through the bound backend: 1 optimal (x in *x_out, new ref), 0 not,
@@ -1343,6 +1778,8 @@ static int solve_stage(Kernel *s, PyObject *fn, PyObject *H, PyObject *q, PyObje
     PyObject *it = PyObject_GetAttr(res, s->key_iterations);
     if (it != NULL) { *iterations += PyLong_AsLong(it); Py_DECREF(it); }
     int ok = status != NULL && PyUnicode_Check(status) && PyUnicode_Compare(status, s->str_optimal) == 0;
+    s->refused = !ok && status != NULL && s->str_infeasible != NULL && PyUnicode_Check(status)
+        && PyUnicode_Compare(status, s->str_infeasible) == 0;
     Py_XDECREF(status);
     if (ok) {
         *x_out = PyObject_GetAttr(res, s->key_x);
@@ -1376,12 +1813,15 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
     if (code == 1) {
         ok = solve_stage(s, s->stage1, Py_None, s->q1, (PyObject *)s->A1, &iterations, &x);
         if (ok < 0) goto error;
-        if (!ok) goto fallback;
-        code = after_lp(s, x);
+        if (!ok && !(s->refused && diagnosable(s))) goto fallback;  /* infeasible: diagnosed here */
+        code = ok ? after_lp(s, x) : (s->state = DIAGNOSE);
         Py_CLEAR(x);
     }
+    if (code == DIAGNOSE) return diagnosed(s, t0, iterations);
     if (code == 2) {
         ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
+        if (ok == 0 && s->refused && !s->have_astar && diagnosable(s))  /* alpha fixed: no y meets the rows */
+            return s->state = DIAGNOSE, diagnosed(s, t0, iterations);
         if (ok == 0 && s->exact_ready) goto fallback;  /* the numpy path: the exact method, said in warnings */
         if (ok == 0 && s->have_astar && !s->backed_off) {  /* absorb a looser stage 1 once */
             s->backed_off = 1;
@@ -1393,7 +1833,7 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         code = after_qp(s, x);
         Py_CLEAR(x);
     }
-    if (code == 0) return finish(s, t0, iterations);
+    if (code == 0) return finish(s, t0, iterations, NULL);
     if (code == ERROR) goto error;
 fallback:
     s->state = -1;
@@ -1777,6 +2217,31 @@ static PyObject *Kernel_exact(Kernel *s, PyObject *args, PyObject *kw) {
     Py_RETURN_NONE;
 }
 
+/* diagnosis(*, memory): the Allocator's Diagnosis memory (diagnose.Diagnosis.memory), whose
+ * working sets the kernel tries on an infeasible tick. Once, after exact(...). */
+static PyObject *Kernel_diagnosis(Kernel *s, PyObject *args, PyObject *kw) {
+    static char *keys[] = {"memory", NULL};
+    PyObject *memory;
+    if (!s->exact_ready || s->diag_ready) { PyErr_SetString(PyExc_RuntimeError, "diagnosis: once, after exact"); return NULL; }
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "$O!", keys, &PyDict_Type, &memory)) return NULL;
+    const size_t n = s->nx, m = s->m, big = 2 * n + m + 1;
+    /* H, lin, z, lam, then the stages' work: stage 1's two n x n systems, stage 2's KKT */
+    const size_t doubles = n * n + n + (n + m) + (n + 2 * m + 1) + 2 * n * n + n + big * big + big;
+    s->dwork = PyMem_Calloc(doubles + 1, sizeof(double));
+    s->rclass = PyMem_Calloc(3 * m + 2 * n + (size_t)s->n_rows + 1, sizeof(int));
+    if (s->dwork == NULL || s->rclass == NULL) { PyErr_NoMemory(); return NULL; }
+    s->wrow = s->rclass + m;
+    s->seen = s->wrow + m;  /* m or n_rows */
+    s->bclass = s->seen + (m > (size_t)s->n_rows ? m : (size_t)s->n_rows);
+    s->wbound = s->bclass + n;
+    s->str_infeasible = PyUnicode_InternFromString("infeasible");
+    if (s->str_infeasible == NULL) return NULL;
+    Py_INCREF(memory);
+    s->memory = memory;
+    s->diag_ready = 1;
+    Py_RETURN_NONE;
+}
+
 static void Kernel_dealloc(Kernel *s) {
     if (s->jac && s->bias && s->tick_jac) drop_tick_refs(s);
     PyObject **refs[] = {(PyObject **)&s->A1, (PyObject **)&s->h1, (PyObject **)&s->A2, (PyObject **)&s->h2,
@@ -1786,9 +2251,11 @@ static void Kernel_dealloc(Kernel *s) {
                          &s->key_iterations, &s->key_name, &s->key_value, &s->key_limit, &s->key_excess,
                          &s->str_optimal, (PyObject **)&s->A0, (PyObject **)&s->h0, (PyObject **)&s->H0,
                          &s->stage0, &s->q0, &s->key_grip, &s->finisher, &s->key_accuracy, &s->str_exact,
-                         &s->str_approx};
+                         &s->str_approx, &s->memory, &s->lp_seen, &s->qp_seen, &s->str_infeasible};
     for (size_t t = 0; t < sizeof refs / sizeof refs[0]; t++) Py_CLEAR(*refs[t]);
     PyMem_Free(s->press_arm);
+    PyMem_Free(s->dwork);
+    PyMem_Free(s->rclass);
     PyMem_Free(s->lb1);
     PyMem_Free(s->iwork);
     PyMem_Free(s->limit_obj);
@@ -1825,6 +2292,8 @@ static PyMethodDef Kernel_methods[] = {
     {"after_qp", (PyCFunction)Kernel_after_qp, METH_O, "after_qp(y) -> code"},
     {"exact", (PyCFunction)(void (*)(void))Kernel_exact, METH_VARARGS | METH_KEYWORDS,
      "exact(*, lb, ub, finisher)"},
+    {"diagnosis", (PyCFunction)(void (*)(void))Kernel_diagnosis, METH_VARARGS | METH_KEYWORDS,
+     "diagnosis(*, memory)"},
     {"finish", (PyCFunction)(void (*)(void))Kernel_finish, METH_FASTCALL,
      "finish(t0, iterations) -> Allocation or None"},
     {"run", (PyCFunction)(void (*)(void))Kernel_run, METH_FASTCALL,

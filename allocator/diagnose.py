@@ -24,7 +24,9 @@ hold; stage 2: the constraints held) and solves the next tick exactly on it, kep
 only when it passes the KKT check at ``EXACT_TOL``: stage 2 tries it first (it
 spares DAQP and, where DAQP's answer fails its check, Clarabel), stage 1 after
 DAQP (which is cheaper when it certifies) and before HiGHS. A changed working set
-falls through to the solvers above.
+falls through to the solvers above. The compiled kernel (allocator/_fastpath.c) tries the same
+working sets (``Diagnosis.memory``) on the tick's rows with the same check, in C, and hands the
+tick to this module only when they fail.
 """
 
 from __future__ import annotations
@@ -86,6 +88,15 @@ class Diagnosis:
 
     def __call__(self, A, h, lb, ub, *, hessian=None, linear=None, deadline=None):
         return _minimal_violation(A, h, lb, ub, hessian, linear, deadline, self._memory)
+
+    @property
+    def memory(self) -> dict:
+        """The working sets kept, by (stage, m, n): ("lp", m, n) -> stage 1's classes (tight rows,
+        violated rows, x at lb, x at ub; bool arrays), ("qp", m, n) -> stage 2's (indices into
+        (x's bounds, s's bounds, the rows, the budget), at the upper side; arrays). An entry is
+        replaced, never changed in place (the compiled kernel, allocator/_fastpath.c, tries the
+        same working sets and rereads an entry only when it is another object)."""
+        return self._memory
 
     def forget(self) -> None:
         self._memory.clear()

@@ -77,6 +77,8 @@ def make_kernel(allocator):
             object_rows=[lim.object_rows for lim in a.limits])
     h = {1: kernel.h1, 2: kernel.h2, 0: h0_array}
     kernel.exact(lb=a._lb, ub=a._ub, finisher=_finisher(a._backends, arrays, h))
+    if qp:  # an infeasible tick: diagnosed on the working sets the Allocator's Diagnosis keeps
+        kernel.diagnosis(memory=a._diagnose.memory)
     return kernel
 
 

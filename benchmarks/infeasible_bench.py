@@ -6,6 +6,10 @@ Allocator, as a control loop holding still at the edge of feasibility: the first
 limit raised tenfold (the same arms, rows and variables; nothing binds): a feasible tick of the
 same structure, timed the same way in the same run. Both run the default path (the compiled
 kernel when it is built: ``kernel``). Garbage collection is off while timing.
+
+Ticks held still flatter a warm start, so each problem also runs ``repeats`` drifting ticks (the
+desired wrench and the disturbances move by ``DRIFT`` relative per tick, as a 1 kHz loop's do),
+its twin the same drift; both figures are reported.
 """
 
 from __future__ import annotations
@@ -31,11 +35,28 @@ def _twin(p: dict) -> dict:
     return q
 
 
-def _ticks(p: dict, solver: str, repeats: int) -> tuple[list[float], str]:
-    alloc = fam.make_allocator(p, solver=solver)
-    arrays = fam.tick_arrays(p)
-    times, status = [], ""
+#: the drifting ticks' step: relative to the desired wrench and to the disturbances' size
+DRIFT = 1e-3
+
+
+def _sequence(p: dict, repeats: int, drift: float, seed: int) -> list[tuple]:
+    """``repeats`` ticks' arrays: the problem's, each tick moved by ``drift`` (0: held still)."""
+    rng = np.random.default_rng(seed)
+    fo, grasps, dist, jac, bias, rot = fam.tick_arrays(p)
+    scale = max(1.0, float(np.abs(dist).max()))
+    ticks = []
     for _ in range(repeats):
+        ticks.append((fo, grasps, dist, jac, bias, rot))
+        if drift:
+            fo = fo * (1 + drift * rng.normal(size=6))
+            dist = dist + drift * scale * rng.normal(size=dist.shape)
+    return ticks
+
+
+def _ticks(p: dict, solver: str, repeats: int, drift: float = 0.0, seed: int = 0) -> tuple[list[float], str]:
+    alloc = fam.make_allocator(p, solver=solver)
+    times, status = [], ""
+    for arrays in _sequence(p, repeats, drift, seed):
         t = time.perf_counter()
         res = alloc.allocate(*arrays)
         times.append((time.perf_counter() - t) * 1e6)
@@ -46,17 +67,19 @@ def _ticks(p: dict, solver: str, repeats: int) -> tuple[list[float], str]:
 def measure(family: dict, solver: str = "daqp", repeats: int = 20) -> dict:
     """Median infeasible tick (all, cold, warm) and feasible twin tick [us], and their ratio."""
     problems = fam.by_regime(family).get("infeasible", [])
-    cold, warm, twin, statuses = [], [], [], {}
+    cold, warm, twin, drifting, drift_twin, statuses = [], [], [], [], [], {}
     load = os.getloadavg()
     gc_was = gc.isenabled()
     gc.disable()
     try:
-        for p in problems:
+        for seed, p in enumerate(problems):
             times, status = _ticks(p, solver, repeats)
             statuses[status] = statuses.get(status, 0) + 1
             cold.append(times[0])
             warm += times[1:]
             twin += _ticks(_twin(p), solver, repeats)[0]
+            drifting += _ticks(p, solver, repeats, DRIFT, seed)[0][1:]
+            drift_twin += _ticks(_twin(p), solver, repeats, DRIFT, seed)[0][1:]
     finally:
         if gc_was:
             gc.enable()
@@ -68,6 +91,10 @@ def measure(family: dict, solver: str = "daqp", repeats: int = 20) -> dict:
            "infeasible_p99_us": float(np.percentile(every, 99)), "cold_us": float(np.median(cold)),
            "warm_us": float(np.median(warm)) if warm else None, "feasible_twin_us": float(np.median(twin)),
            "load_average": [list(load), list(os.getloadavg())], "target": 5.0}
+    out["drift_us"] = float(np.median(drifting)) if drifting else None
+    out["drift_p99_us"] = float(np.percentile(drifting, 99)) if drifting else None
+    out["drift_twin_us"] = float(np.median(drift_twin)) if drift_twin else None
+    out["drift_ratio"] = out["drift_us"] / out["drift_twin_us"] if drifting else None
     out["ratio"] = out["infeasible_us"] / out["feasible_twin_us"]
     out["cold_ratio"] = out["cold_us"] / out["feasible_twin_us"]
     out["met"] = out["ratio"] <= out["target"]
@@ -88,4 +115,9 @@ def markdown(r: dict) -> str:
         "|---|---|---|---|---|---|",
         f"| {r['infeasible_us']:.1f} ({r['infeasible_p99_us']:.0f}) | {r['cold_us']:.1f} | {warm} | "
         f"{r['feasible_twin_us']:.1f} | {r['ratio']:.1f}x (<= {r['target']:g}x: {'met' if r['met'] else 'not met'}) | "
-        f"{r['cold_ratio']:.1f}x |", ""])
+        f"{r['cold_ratio']:.1f}x |", "",
+        *([] if r.get("drift_us") is None else [
+            f"Drifting ticks (desired wrench and disturbances moved by {DRIFT:g} relative each tick, the "
+            f"first of each problem left out): infeasible {r['drift_us']:.1f} µs median "
+            f"(p99 {r['drift_p99_us']:.0f}), feasible twin {r['drift_twin_us']:.1f} µs, "
+            f"ratio {r['drift_ratio']:.1f}x.", ""])])

@@ -102,8 +102,14 @@ def _same(a, b, context):
     """Every field of two Allocations but the iteration count (a proximal-point LP may
     take one step more on rows that differ by rounding), numbers to 1e-9 (relative
     to the field's size)."""
-    for name in ("status", "method", "solver", "active_limits", "conflicts", "warnings"):
+    for name in ("status", "method", "solver", "active_limits", "warnings"):
         assert getattr(a, name) == getattr(b, name), (context, name)
+    # an infeasible tick's conflicts: the kernel diagnoses it too (the same least violation)
+    assert [sorted(c) for c in a.conflicts] == [sorted(c) for c in b.conflicts], context
+    assert [c["name"] for c in a.conflicts] == [c["name"] for c in b.conflicts], context
+    for u, v in zip(a.conflicts, b.conflicts):
+        _close([u[key] for key in sorted(u) if key != "name"], [v[key] for key in sorted(v) if key != "name"],
+               (context, u))
     assert (a.alpha is None) == (b.alpha is None), context
     if a.alpha is not None:
         assert type(a.alpha) is type(b.alpha), context
@@ -160,7 +166,7 @@ def _random_structure(rng, extra_limits=False):
 
 def _compare_random(seed: int, trials: int, extra_limits: bool) -> dict:
     rng = np.random.default_rng(seed)
-    seen = {"compiled": 0, "numpy": 0, "ticks": 0, "custom_active": 0, "fixed_checks": 0}
+    seen = {"compiled": 0, "numpy": 0, "ticks": 0, "custom_active": 0, "fixed_checks": 0, "diagnosed": 0}
     for trial in range(trials):
         arms, jac, bias, internal, limits = _random_structure(rng, extra_limits)
         k = len(arms)
@@ -193,6 +199,9 @@ def _compare_random(seed: int, trials: int, extra_limits: bool) -> dict:
                 seen["compiled"] += 1
                 seen["custom_active"] += any(".force_box" in n or n.endswith((".push", ".grip"))
                                              for n in got.active_limits)
+            elif got.status == "infeasible" and counter.n == before:  # diagnosed by the kernel
+                seen["diagnosed"] += 1
+                seen["compiled"] += 1
             else:  # infeasible, failed, or warned: the numpy path answered, once
                 assert counter.n == before + 1, (trial, tick, kw)
                 seen["numpy"] += 1
