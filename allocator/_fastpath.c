@@ -1439,23 +1439,49 @@ static int assemble_rest(Kernel *s) {
 #undef FALLBACK
 }
 
+/* The exact largest scalar alpha <= 1 with y = x[:-1] held (core._ratio_test; < 0: none >= 0). */
+static double ratio_alpha(const Kernel *s) {
+    const int nc = s->ncols;
+    const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+    double smallest = HUGE_VAL;
+    int any = 0;
+    for (int r = 0; r < s->m; r++) {
+        const double a = A1[r * nc + nc - 1];
+        if (!(a > 1e-12)) continue;
+        double slack = h1[r];
+        for (int t = 0; t < nc - 1; t++) slack -= A1[r * nc + t] * s->x[t];
+        smallest = fmin(smallest, slack / a);
+        any = 1;
+    }
+    return any ? fmin(1.0, smallest) : 1.0;
+}
+
+/* Stage 1 over alpha alone (scalar, no y): the ratio test is the LP's optimum (after_lp takes
+ * it whatever the backend answered), so no solve is needed when its alpha >= 0 meets every row
+ * (core.Allocator._stage does the same); 0: the backend decides, as before. */
+static int alpha_alone(Kernel *s) {
+    if (s->ncols != 1 || s->per_axis) return 0;
+    s->x[0] = 0.0;
+    const double alpha = ratio_alpha(s), *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+    if (!(alpha >= 0.0)) return 0;
+    for (int r = 0; r < s->m; r++) if (!(A1[r] * alpha - h1[r] <= PRIMAL_TOL)) return 0;
+    return 1;
+}
+
+static int lp_answer(Kernel *s);
+
 static int after_lp(Kernel *s, PyObject *x) {
     if (s->state != 1) { PyErr_SetString(PyExc_RuntimeError, "after_lp out of order"); return ERROR; }
-    const int ny = s->ny, nc = s->ncols, m = s->m;
     if (copy_in(x, s->x, s->nx, -1)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
+    return lp_answer(s);
+}
+
+/* Stage 1's answer in s->x: the ratio test (scalar alpha), the exact finish, then stage 2's rows
+ * (or its answer from stage 1's vertex). */
+static int lp_answer(Kernel *s) {
+    const int ny = s->ny, nc = s->ncols, m = s->m;
     if (!s->per_axis) {  /* exact ratio test on alpha with y held (core._ratio_test) */
-        const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
-        double smallest = HUGE_VAL;
-        int any = 0;
-        for (int r = 0; r < m; r++) {
-            const double a = A1[r * nc + nc - 1];
-            if (!(a > 1e-12)) continue;
-            double slack = h1[r];
-            for (int t = 0; t < nc - 1; t++) slack -= A1[r * nc + t] * s->x[t];
-            smallest = fmin(smallest, slack / a);
-            any = 1;
-        }
-        const double alpha = any ? fmin(1.0, smallest) : 1.0;
+        const double alpha = ratio_alpha(s);
         if (alpha >= 0.0) s->x[nc - 1] = alpha;
         if (alpha >= 0.0 && nc == 1) goto certified;  /* alpha alone: the ratio test is the LP's optimum */
     }
@@ -1810,6 +1836,7 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         code = after_grip(s, x);
         Py_CLEAR(x);
     }
+    if (code == 1 && alpha_alone(s)) code = lp_answer(s);  /* no solve needed */
     if (code == 1) {
         ok = solve_stage(s, s->stage1, Py_None, s->q1, (PyObject *)s->A1, &iterations, &x);
         if (ok < 0) goto error;

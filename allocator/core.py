@@ -65,7 +65,7 @@ from .grasp import GraspMatrixBuilder, share_weights, weighted_inverse, wrench_r
 from .kernel import make_kernel
 from .limits import InternalLimit, Limit, LimitRows, Tick, TorqueLimit
 from .solvers import DEFAULT_SOLVER, RawResult, make_backend
-from .solvers.crossover import finish, vertex_answer
+from .solvers.crossover import PRIMAL_TOL, finish, vertex_answer
 
 METHODS = ("qp", "analytic")
 ALPHA_MODES = ("scalar", "per_axis")
@@ -882,6 +882,12 @@ class Allocator:
             x = vertex_answer(H, q, A, h, lb, ub, guess)
             if x is not None:
                 return RawResult(x, "exact", 0)
+        if H is None and A.shape[1] == 1 and not self.per_axis:
+            # alpha alone: the ratio test below is the LP's optimum whatever the backend answers;
+            # no solve is needed when its alpha >= 0 meets every row
+            alpha = _ratio_test(A, h, np.zeros(1))
+            if alpha >= 0.0 and np.all(A[:, 0] * alpha - h <= PRIMAL_TOL):
+                return RawResult(np.array([alpha]), "exact", 0)
         backend = self._backend(stage)
         backend.deadline = pb.deadline
         # the backends' retry, when one answered wrongly: the exact method alone (_infeasible)

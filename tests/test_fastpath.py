@@ -446,7 +446,7 @@ def test_an_interrupt_during_the_solve_is_not_swallowed(monkeypatch):
     import allocator.solvers.daqp_backend as daqp_backend
 
     arms, args = _pair()
-    alloc = Allocator(arms)
+    alloc = Allocator(arms, alpha_mode="per_axis")  # six alphas: a solve (alpha alone needs none)
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
