@@ -95,6 +95,10 @@ typedef struct {
     /* the diagnosis of an infeasible tick (Kernel.diagnosis): the Diagnosis's memory (its working
      * sets, read as classes per row and bound), the stage-1 backend's refusal, work */
     int diag_ready, fixed_over, refused, *rclass, *bclass, *wrow, *wbound, wbudget, *seen;
+    /* warm answers: per stage (0 grip, 1, 2) the last certified working set (indices as
+     * active_set writes them, warm_cap each) and answer (warm_nmax each); warm_n -1: none */
+    int *warm_idx, warm_w[3], warm_n[3], warm_cap, warm_nmax;
+    double *warm_x, gy[48];
     double *dwork;
     PyObject *memory, *lp_seen, *qp_seen, *str_infeasible;
 } Kernel;
@@ -638,6 +642,39 @@ static int kkt_met(const double *A, const double *h, const double *lb, const dou
     return moved <= VALUE_TOL * fmax(1.0, fabs(value));
 }
 
+static int certify_on(const double *H, const double *q, const double *A, const double *h, const double *lb,
+                      const double *ub, int n, int m, double *x, int w, double *work, int *iwork);
+
+/* The working set W at x: the A-rows within CERT_TOL of their bound, then per variable its finite
+ * bounds within CERT_TOL (upper, then lower), as indices: i (A-row), m + t (upper), m + n + t. */
+static int active_set(const double *A, const double *h, const double *lb, const double *ub, int n, int m,
+                      const double *x, int *idx) {
+    int w = 0;
+    for (int i = 0; i < m; i++) if (h[i] - dot(A + (size_t)i * n, x, n) <= CERT_TOL) idx[w++] = i;
+    for (int t = 0; t < n; t++) {
+        if (isfinite(ub[t]) && ub[t] - x[t] <= CERT_TOL) idx[w++] = m + t;
+        if (isfinite(lb[t]) && x[t] - lb[t] <= CERT_TOL) idx[w++] = m + n + t;
+    }
+    return w;
+}
+
+/* W's rows (w x n) and right-hand sides from its indices, on this tick's A, h, lb, ub. */
+static void working_rows(const double *A, const double *h, const double *lb, const double *ub, int n, int m,
+                         const int *idx, int w, double *rows, double *rw) {
+    for (int a = 0; a < w; a++) {
+        double *row = rows + (size_t)a * n;
+        const int i = idx[a], upper = i < m + n, t = upper ? i - m : i - m - n;
+        if (i < m) {
+            memcpy(row, A + (size_t)i * n, n * sizeof(double));
+            rw[a] = h[i];
+            continue;
+        }
+        memset(row, 0, n * sizeof(double));
+        row[t] = upper ? 1.0 : -1.0;
+        rw[a] = upper ? ub[t] : -lb[t];
+    }
+}
+
 /* The KKT certificate of x for min 1/2 x^T H x + q^T x (H NULL: an LP) subject to A x <= h (m
  * rows) and lb <= x <= ub, as crossover.certify at tol CERT_TOL: 1 with x replaced by the
  * certified point, 0 when not certified here (the Python crossover then decides).
@@ -645,26 +682,20 @@ static int kkt_met(const double *A, const double *h, const double *lb, const dou
 static int certify_fast(const double *H, const double *q, const double *A, const double *h, const double *lb,
                         const double *ub, int n, int m, double *x, double *work, int *iwork) {
     const int cap = m + 2 * n;
+    int *idx = iwork + 3 * cap;
+    const int w = active_set(A, h, lb, ub, n, m, x, idx);
+    working_rows(A, h, lb, ub, n, m, idx, w, work, work + (size_t)cap * n);
+    return certify_on(H, q, A, h, lb, ub, n, m, x, w, work, iwork);
+}
+
+/* certify_fast's certificate on a given working set: its w rows and right-hand sides at the start
+ * of work (as working_rows writes them); x the point to start from (an LP's is moved onto W). */
+static int certify_on(const double *H, const double *q, const double *A, const double *h, const double *lb,
+                      const double *ub, int n, int m, double *x, int w, double *work, int *iwork) {
+    const int cap = m + 2 * n;
     int *sel = iwork + 2 * cap;
     double *rows = work, *rw = rows + (size_t)cap * n, *mu = rw + cap, *x2 = mu + cap, *grad = x2 + n;
     double *scratch = grad + n;
-    int w = 0;
-    for (int i = 0; i < m; i++) {
-        const double *a = A + (size_t)i * n;
-        if (h[i] - dot(a, x, n) <= CERT_TOL) { memcpy(rows + (size_t)w * n, a, n * sizeof(double)); rw[w++] = h[i]; }
-    }
-    for (int t = 0; t < n; t++) {
-        if (isfinite(ub[t]) && ub[t] - x[t] <= CERT_TOL) {
-            memset(rows + (size_t)w * n, 0, n * sizeof(double));
-            rows[(size_t)w * n + t] = 1.0;
-            rw[w++] = ub[t];
-        }
-        if (isfinite(lb[t]) && x[t] - lb[t] <= CERT_TOL) {
-            memset(rows + (size_t)w * n, 0, n * sizeof(double));
-            rows[(size_t)w * n + t] = -1.0;
-            rw[w++] = -lb[t];
-        }
-    }
     double qs = 1.0;
     for (int t = 0; t < n; t++) qs = fmax(qs, fabs(q[t]));
     if (H == NULL) {  /* the multipliers first: the LP's gradient is q wherever x is */
@@ -799,11 +830,50 @@ static int python_finish(Kernel *s, int stage, double *x, int n, int have_x) {
 
 /* certify_fast, else the Python crossover, on stage `stage`'s answer x (n): 1 x exact or
  * the best known (s->approx then), 0 no answer, ERROR. */
+static void keep_active(Kernel *s, int stage, const double *A, const double *h, const double *lb,
+                        const double *ub, int n, int m, const double *x);
+
 static int exact_finish(Kernel *s, int stage, const double *H, PyObject *q, const double *A, const double *h,
                         const double *lb, const double *ub, int n, int m, double *x) {
     if (!s->exact_ready) return 1;
-    if (certify_fast(H, PyArray_DATA((PyArrayObject *)q), A, h, lb, ub, n, m, x, s->ework, s->iwork)) return 1;
-    return python_finish(s, stage, x, n, 1);
+    if (certify_fast(H, PyArray_DATA((PyArrayObject *)q), A, h, lb, ub, n, m, x, s->ework, s->iwork)) {
+        keep_active(s, stage, A, h, lb, ub, n, m, x);
+        return 1;
+    }
+    const int approx = s->approx;
+    s->approx = 0;
+    const int got = python_finish(s, stage, x, n, 1);
+    if (got == 1 && !s->approx) keep_active(s, stage, A, h, lb, ub, n, m, x);
+    else s->warm_n[stage] = -1;
+    s->approx |= approx;
+    return got;
+}
+
+/* ---- warm answers: a stage answered on the previous tick's certified working set ----------
+ *
+ * Each stage's certified answer leaves its working set (the rows and bounds within CERT_TOL)
+ * and the answer; the next tick first runs the certificate (certify_on) on that working set with
+ * its own rows, from the kept answer: certified, the stage needs no backend call; otherwise the
+ * backend solves it as before. A wrong guess costs one small certificate, never a wrong answer. */
+static void keep_active(Kernel *s, int stage, const double *A, const double *h, const double *lb,
+                        const double *ub, int n, int m, const double *x) {
+    s->warm_w[stage] = active_set(A, h, lb, ub, n, m, x, s->warm_idx + (size_t)stage * s->warm_cap);
+    s->warm_n[stage] = n;
+    memcpy(s->warm_x + (size_t)stage * s->warm_nmax, x, n * sizeof(double));
+}
+
+/* Stage `stage` answered into x (n) on its kept working set: 1 certified (and kept again), 0 not
+ * (x then holds the kept answer: the backend's overwrites it). */
+static int warm_answer(Kernel *s, int stage, const double *H, PyObject *q, const double *A, const double *h,
+                       const double *lb, const double *ub, int n, int m, double *x) {
+    if (!s->exact_ready || s->warm_n[stage] != n) return 0;
+    const int w = s->warm_w[stage];
+    working_rows(A, h, lb, ub, n, m, s->warm_idx + (size_t)stage * s->warm_cap, w, s->ework,
+                 s->ework + (size_t)(m + 2 * n) * n);
+    memcpy(x, s->warm_x + (size_t)stage * s->warm_nmax, n * sizeof(double));
+    if (!certify_on(H, PyArray_DATA((PyArrayObject *)q), A, h, lb, ub, n, m, x, w, s->ework, s->iwork)) return 0;
+    keep_active(s, stage, A, h, lb, ub, n, m, x);
+    return 1;
 }
 
 /* ---- the least-violation diagnosis of an infeasible tick (allocator/diagnose.py) ----------
@@ -1250,13 +1320,25 @@ static int grip_rows(Kernel *s) {
 
 /* The grip QP's answer y: checked against its rows, F_grip = Z_all grip_scale y added to f0,
  * then the rest of the assembly. */
+static int grip_answer(Kernel *s, int certified);
+
 static int after_grip(Kernel *s, PyObject *y) {
     if (s->state != 3) { PyErr_SetString(PyExc_RuntimeError, "after_grip out of order"); return ERROR; }
+    if (s->grip_n > 48 || copy_in(y, s->gy, s->grip_n, -1)) {
+        s->state = -1;
+        drop_tick_refs(s);
+        return PyErr_Occurred() ? ERROR : -1;
+    }
+    return grip_answer(s, 0);
+}
+
+/* The grip's answer in s->gy (certified: already certified, else the exact finish), checked
+ * against its rows, added to f0; then the rest of the assembly. */
+static int grip_answer(Kernel *s, int certified) {
     const int gn = s->grip_n, gm = s->grip_m;
-    double yv[48];
-    if (gn > 48 || copy_in(y, yv, gn, -1)) { s->state = -1; drop_tick_refs(s); return PyErr_Occurred() ? ERROR : -1; }
+    double *yv = s->gy;
     const double *A0 = PyArray_DATA(s->A0), *h0 = PyArray_DATA(s->h0);
-    const int got = exact_finish(s, 0, PyArray_DATA(s->H0), s->q0, A0, h0, s->glb, s->gub, gn, gm, yv);
+    const int got = certified ? 1 : exact_finish(s, 0, PyArray_DATA(s->H0), s->q0, A0, h0, s->glb, s->gub, gn, gm, yv);
     if (got != 1) { s->state = -1; drop_tick_refs(s); return got == ERROR ? ERROR : -1; }
     for (int a = 0; a < gm; a++) {
         double v = -h0[a];
@@ -1469,6 +1551,7 @@ static int alpha_alone(Kernel *s) {
 }
 
 static int lp_answer(Kernel *s);
+static int lp_certified(Kernel *s);
 
 static int after_lp(Kernel *s, PyObject *x) {
     if (s->state != 1) { PyErr_SetString(PyExc_RuntimeError, "after_lp out of order"); return ERROR; }
@@ -1479,7 +1562,7 @@ static int after_lp(Kernel *s, PyObject *x) {
 /* Stage 1's answer in s->x: the ratio test (scalar alpha), the exact finish, then stage 2's rows
  * (or its answer from stage 1's vertex). */
 static int lp_answer(Kernel *s) {
-    const int ny = s->ny, nc = s->ncols, m = s->m;
+    const int nc = s->ncols, m = s->m;
     if (!s->per_axis) {  /* exact ratio test on alpha with y held (core._ratio_test) */
         const double alpha = ratio_alpha(s);
         if (alpha >= 0.0) s->x[nc - 1] = alpha;
@@ -1489,6 +1572,13 @@ static int lp_answer(Kernel *s) {
                                  nc, m, s->x);
     if (got != 1) { s->state = -1; return got == ERROR ? ERROR : -1; }
 certified:
+    return lp_certified(s);
+}
+
+/* Stage 1's certified answer in s->x: alpha*, stage 2's rows, or stage 2's answer from stage 1's
+ * vertex when that certifies. */
+static int lp_certified(Kernel *s) {
+    const int ny = s->ny, m = s->m;
     if (!ny) return s->state = 0;
     for (int t = 0; t < s->p; t++) s->a_star[t] = fmin(fmax(s->x[ny + t], 0.0), 1.0);
     s->have_astar = 1;
@@ -1497,6 +1587,7 @@ certified:
      * then no stage-2 solve (crossover.stage2_from_vertex) */
     if (s->exact_ready && certify_fast(PyArray_DATA(s->H2), PyArray_DATA((PyArrayObject *)s->q2), PyArray_DATA(s->A2),
                                        PyArray_DATA(s->h2), s->lb1, s->ub1, ny, m, s->x, s->ework, s->iwork)) {
+        keep_active(s, 2, PyArray_DATA(s->A2), PyArray_DATA(s->h2), s->lb1, s->ub1, ny, m, s->x);
         for (int t = 0; t < s->p; t++) s->x[ny + t] = s->a_star[t];
         return s->state = 0;
     }
@@ -1504,10 +1595,16 @@ certified:
 }
 
 /* stage 2's answer in s->x[:ny]: the exact finish, then alpha* (backed off when it was) */
+static int qp_certified(Kernel *s);
+
 static int after_qp_values(Kernel *s) {
     const int got = exact_finish(s, 2, PyArray_DATA(s->H2), s->q2, PyArray_DATA(s->A2), PyArray_DATA(s->h2),
                                  s->lb1, s->ub1, s->ny, s->m, s->x);
     if (got != 1) { s->state = -1; return got == ERROR ? ERROR : -1; }
+    return qp_certified(s);
+}
+
+static int qp_certified(Kernel *s) {
     if (s->backed_off) s->approx = 1;
     if (s->have_astar)
         for (int t = 0; t < s->p; t++)
@@ -1829,6 +1926,9 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
     long iterations = 0, grip_iterations = 0;  /* the grip's are not counted (as in core.py) */
     PyObject *x = NULL;
     int ok, code = assemble(s, args);
+    if (code == 3 && warm_answer(s, 0, PyArray_DATA(s->H0), s->q0, PyArray_DATA(s->A0), PyArray_DATA(s->h0), s->glb,
+                                 s->gub, s->grip_n, s->grip_m, s->gy))
+        code = grip_answer(s, 1);  /* the previous tick's working set holds: no solve */
     if (code == 3) {
         ok = solve_stage(s, s->stage0, (PyObject *)s->H0, s->q0, (PyObject *)s->A0, &grip_iterations, &x);
         if (ok < 0) goto error;
@@ -1837,6 +1937,9 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         Py_CLEAR(x);
     }
     if (code == 1 && alpha_alone(s)) code = lp_answer(s);  /* no solve needed */
+    if (code == 1 && warm_answer(s, 1, NULL, s->q1, PyArray_DATA(s->A1), PyArray_DATA(s->h1), s->lb1, s->ub1,
+                                 s->ncols, s->m, s->x))
+        code = lp_certified(s);
     if (code == 1) {
         ok = solve_stage(s, s->stage1, Py_None, s->q1, (PyObject *)s->A1, &iterations, &x);
         if (ok < 0) goto error;
@@ -1845,6 +1948,9 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         Py_CLEAR(x);
     }
     if (code == DIAGNOSE) return diagnosed(s, t0, iterations);
+    if (code == 2 && warm_answer(s, 2, PyArray_DATA(s->H2), s->q2, PyArray_DATA(s->A2), PyArray_DATA(s->h2), s->lb1,
+                                 s->ub1, s->ny, s->m, s->x))
+        code = qp_certified(s);
     if (code == 2) {
         ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
         if (ok == 0 && s->refused && !s->have_astar && diagnosable(s))  /* alpha fixed: no y meets the rows */
@@ -2214,9 +2320,14 @@ static PyObject *Kernel_exact(Kernel *s, PyObject *args, PyObject *kw) {
     const size_t cap = (size_t)m + 2 * (size_t)n;
     /* certify_fast: rows, rw, mu, x2, grad, then its scratch (nnls, onto_rows or the Schur step) */
     const size_t work = cap * n + 2 * cap + 2 * (size_t)n + cap * cap + 3 * cap + (size_t)n * n + (size_t)n * (cap + 2) + 16;
-    s->lb1 = PyMem_Calloc(2 * (size_t)nx + 2 * (size_t)gn + work + 1, sizeof(double));
-    s->iwork = PyMem_Calloc(3 * cap + 1, sizeof(int));
+    s->lb1 = PyMem_Calloc(2 * (size_t)nx + 2 * (size_t)gn + work + 3 * (size_t)n + 1, sizeof(double));
+    s->iwork = PyMem_Calloc(4 * cap + 3 * cap + 1, sizeof(int));
     if (s->lb1 == NULL || s->iwork == NULL) { PyErr_NoMemory(); return NULL; }
+    s->warm_idx = s->iwork + 4 * cap;
+    s->warm_cap = (int)cap;
+    s->warm_nmax = n;
+    s->warm_x = s->lb1 + 2 * (size_t)nx + 2 * (size_t)gn + work;
+    for (int t = 0; t < 3; t++) s->warm_n[t] = -1;
     s->ub1 = s->lb1 + nx;
     s->glb = s->ub1 + nx;
     s->gub = s->glb + gn;
@@ -2363,7 +2474,7 @@ static PyObject *module_certify(PyObject *self, PyObject *args) {
     }
     const size_t cap = (size_t)m + 2 * (size_t)n;
     double *work = PyMem_Calloc(cap * n + 5 * cap + 2 * (size_t)n + cap * cap + (size_t)n * n + (size_t)n * (cap + 2) + 16, sizeof(double));
-    int *iwork = PyMem_Calloc(3 * cap + 1, sizeof(int));
+    int *iwork = PyMem_Calloc(4 * cap + 1, sizeof(int));
     double *xd;
     PyObject *x = new_vector(n, &xd);
     if (work && iwork && x) {

@@ -176,6 +176,26 @@ def tick_arrays(p: dict):
             np.array(p["rotation"]))
 
 
+#: a drifting loop's step per tick: relative to the desired wrench and to the disturbances' size
+DRIFT = 1e-3
+
+
+def drifting_ticks(p: dict, repeats: int, drift: float = DRIFT, seed: int = 0) -> list[tuple]:
+    """``repeats`` ticks' arrays (as ``tick_arrays``): the problem's, then each tick's desired wrench
+    and disturbances moved by ``drift`` (relative, random) from the last, as a 1 kHz loop's move;
+    drift 0: held still. Ticks held still flatter any warm start."""
+    rng = np.random.default_rng(seed)
+    fo, grasps, dist, jac, bias, rot = tick_arrays(p)
+    scale = max(1.0, float(np.abs(dist).max()))
+    ticks = []
+    for _ in range(repeats):
+        ticks.append((fo, grasps, dist, jac, bias, rot))
+        if drift:
+            fo = fo * (1 + drift * rng.normal(size=6))
+            dist = dist + drift * scale * rng.normal(size=dist.shape)
+    return ticks
+
+
 def _analytic(p, alpha):
     return call(make_allocator(p, method="analytic"), p, alpha=alpha)
 

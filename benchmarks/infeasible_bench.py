@@ -8,7 +8,7 @@ same structure, timed the same way in the same run. Both run the default path (t
 kernel when it is built: ``kernel``). Garbage collection is off while timing.
 
 Ticks held still flatter a warm start, so each problem also runs ``repeats`` drifting ticks (the
-desired wrench and the disturbances move by ``DRIFT`` relative per tick, as a 1 kHz loop's do),
+desired wrench and the disturbances move by ``family.DRIFT`` relative per tick, as a 1 kHz loop's do),
 its twin the same drift; both figures are reported.
 """
 
@@ -35,28 +35,10 @@ def _twin(p: dict) -> dict:
     return q
 
 
-#: the drifting ticks' step: relative to the desired wrench and to the disturbances' size
-DRIFT = 1e-3
-
-
-def _sequence(p: dict, repeats: int, drift: float, seed: int) -> list[tuple]:
-    """``repeats`` ticks' arrays: the problem's, each tick moved by ``drift`` (0: held still)."""
-    rng = np.random.default_rng(seed)
-    fo, grasps, dist, jac, bias, rot = fam.tick_arrays(p)
-    scale = max(1.0, float(np.abs(dist).max()))
-    ticks = []
-    for _ in range(repeats):
-        ticks.append((fo, grasps, dist, jac, bias, rot))
-        if drift:
-            fo = fo * (1 + drift * rng.normal(size=6))
-            dist = dist + drift * scale * rng.normal(size=dist.shape)
-    return ticks
-
-
 def _ticks(p: dict, solver: str, repeats: int, drift: float = 0.0, seed: int = 0) -> tuple[list[float], str]:
     alloc = fam.make_allocator(p, solver=solver)
     times, status = [], ""
-    for arrays in _sequence(p, repeats, drift, seed):
+    for arrays in fam.drifting_ticks(p, repeats, drift, seed):
         t = time.perf_counter()
         res = alloc.allocate(*arrays)
         times.append((time.perf_counter() - t) * 1e6)
@@ -78,8 +60,8 @@ def measure(family: dict, solver: str = "daqp", repeats: int = 20) -> dict:
             cold.append(times[0])
             warm += times[1:]
             twin += _ticks(_twin(p), solver, repeats)[0]
-            drifting += _ticks(p, solver, repeats, DRIFT, seed)[0][1:]
-            drift_twin += _ticks(_twin(p), solver, repeats, DRIFT, seed)[0][1:]
+            drifting += _ticks(p, solver, repeats, fam.DRIFT, seed)[0][1:]
+            drift_twin += _ticks(_twin(p), solver, repeats, fam.DRIFT, seed)[0][1:]
     finally:
         if gc_was:
             gc.enable()
@@ -117,7 +99,7 @@ def markdown(r: dict) -> str:
         f"{r['feasible_twin_us']:.1f} | {r['ratio']:.1f}x (<= {r['target']:g}x: {'met' if r['met'] else 'not met'}) | "
         f"{r['cold_ratio']:.1f}x |", "",
         *([] if r.get("drift_us") is None else [
-            f"Drifting ticks (desired wrench and disturbances moved by {DRIFT:g} relative each tick, the "
+            f"Drifting ticks (desired wrench and disturbances moved by {fam.DRIFT:g} relative each tick, the "
             f"first of each problem left out): infeasible {r['drift_us']:.1f} µs median "
             f"(p99 {r['drift_p99_us']:.0f}), feasible twin {r['drift_twin_us']:.1f} µs, "
             f"ratio {r['drift_ratio']:.1f}x.", ""])])

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .family import FEASIBLE_REGIMES, REGIMES
+from .family import DRIFT, FEASIBLE_REGIMES, REGIMES
 
 
 def machine() -> dict:
@@ -136,6 +136,14 @@ def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
         for s in paths:
             out.append(f"| {s} | " + " | ".join(
                 _fmt(by[(s, g)].get("hot_over_floor"), ".2f") if (s, g) in by else "–" for g in regimes) + " |")
+            if any(by.get((s, g), {}).get("drift_over_floor") is not None for g in regimes):
+                out.append(f"| {s}, drifting ticks | " + " | ".join(
+                    f"{_fmt(by[(s, g)].get('drift_over_floor'), '.2f')} ({_fmt(by[(s, g)].get('drift_median_us'))} / "
+                    f"{_fmt(by[(s, g)].get('drift_floor_us'))} µs)" if by.get((s, g), {}).get("drift_over_floor")
+                    is not None else "–" for g in regimes) + " |")
+        out += ["", f"Drifting ticks: the desired wrench and the disturbances move by {DRIFT:g} (relative) each "
+                "tick (benchmarks.family.drifting_ticks), the floor on the same ticks with DAQP's working set "
+                "carried over; ticks held still flatter the kept working sets."]
     out += ["", "## Median hot-path time (µs) per regime", "",
             "| solver | " + " | ".join(regimes) + " |", "|---|" + "---|" * len(regimes)]
     for s in paths:
@@ -179,8 +187,10 @@ def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
     if "hot_over_floor" in t:
         ok = "met" if t["hot_over_floor_met"] else "NOT met"
         per = ", ".join(f"{g} {v:.2f}" for g, v in t["hot_over_floor"].items())
-        out.append(f"- daqp hot path / floor, median: {per}; worst {t['hot_over_floor_worst']:.2f} against "
-                   f"≤ 0.7: **{ok}**.")
+        drift = ", ".join(f"{g} {v:.2f}" for g, v in t.get("drift_over_floor", {}).items())
+        out.append(f"- daqp hot path / floor, median: {per}; worst {t['hot_over_floor_worst']:.2f}"
+                   + (f"; drifting ticks: {drift}, worst {t['drift_over_floor_worst']:.2f}" if drift else "")
+                   + f" against ≤ 0.7: **{ok}**.")
     fs = ", ".join(f"{s} {100 * v:.0f}%" for s, v in t["feasible_success"].items())
     out += [f"- Success on the feasible regimes: {fs}.", ""]
     if breakdown:

@@ -202,8 +202,9 @@ def targets(rows) -> dict:
     out = {"best_backend": best, "best_backend_score": score.get(best)}
     if best is not None:
         br = [r for r in feasible if r["solver"] == best]
-        out["hot_over_raw"] = {r["regime"]: r["hot_over_raw"] for r in br}
-        out["hot_over_raw_worst"] = max(r["hot_over_raw"] for r in br)
+        # a regime whose ticks call no solver (stage 1 over alpha alone, kept working sets) has no raw time
+        out["hot_over_raw"] = {r["regime"]: r["hot_over_raw"] for r in br if r["hot_over_raw"] is not None}
+        out["hot_over_raw_worst"] = max(out["hot_over_raw"].values(), default=0.0)
         out["hot_over_raw_target"] = 2.0
         out["hot_over_raw_met"] = out["hot_over_raw_worst"] <= 2.0
     an = [r for r in rows if r["solver"] == "analytic"]
@@ -218,11 +219,44 @@ def targets(rows) -> dict:
         out["hot_over_floor_worst"] = max(out["hot_over_floor"].values())
         out["hot_over_floor_target"] = 0.7
         out["hot_over_floor_met"] = out["hot_over_floor_worst"] <= 0.7
-    out["all_hot_over_raw"] = {s: float(np.median([r["hot_over_raw"] for r in feasible if r["solver"] == s]))
-                               for s in qp}
+        drift = {r["regime"]: r["drift_over_floor"] for r in daqp if r.get("drift_over_floor") is not None}
+        if drift:  # ticks held still flatter the warm answers: the drifting ones are judged too
+            out["drift_over_floor"] = drift
+            out["drift_over_floor_worst"] = max(drift.values())
+            out["hot_over_floor_met"] = out["hot_over_floor_met"] and out["drift_over_floor_worst"] <= 0.7
+    out["all_hot_over_raw"] = {s: float(np.median([r["hot_over_raw"] for r in feasible if r["solver"] == s
+                                                   and r["hot_over_raw"] is not None] or [math.nan])) for s in qp}
     out["feasible_success"] = {s: float(np.mean([r["success_rate"] for r in feasible if r["solver"] == s]))
                                for s in sorted({r["solver"] for r in rows})}
     return out
+
+
+def drifting_us(problems, solver: str, repeats: int) -> float:
+    """The hot path on drifting ticks (benchmarks.family.drifting_ticks, the first, cold tick of
+    each problem left out): the median over the problems of each one's median tick [us]."""
+    per = []
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for seed, p in enumerate(problems):
+            alloc = _path_allocator(p, solver, True)
+            times = []
+            for arrays in fam.drifting_ticks(p, repeats, fam.DRIFT, seed):
+                t = time.perf_counter()
+                alloc.allocate(*arrays)
+                times.append((time.perf_counter() - t) * 1e6)
+            per.append(float(np.median(times[1:])))
+    finally:
+        if gc_was:
+            gc.enable()
+    return float(np.median(per))
+
+
+def drifting_floor_us(problems, repeats: int) -> float | None:
+    """``floor_us`` on the same drifting ticks (the first left out)."""
+    per = [float(np.median(floor.drifting_times_us(p, repeats, fam.DRIFT, seed)[1:]))
+           for seed, p in enumerate(problems) if p["ref_status"] == "optimal"]
+    return float(np.median(per)) if per else None
 
 
 def floor_us(problems, repeats: int) -> float | None:
@@ -251,6 +285,11 @@ def run(family: dict, repeats: int = 10, paths=PATHS, progress=None) -> list[dic
                 row = summarise(label, solver, regime, hot, raw, per_problem, verdicts)
                 row["floor_median_us"] = floors.get(regime)
                 row["hot_over_floor"] = row["median_us"] / floors[regime] if floors.get(regime) else None
+                if solver == "daqp" and warm and floors.get(regime):  # the floor's target: drifting ticks too
+                    ok = [p for p in problems if p["ref_status"] == "optimal"]
+                    row["drift_median_us"] = drifting_us(ok, solver, max(repeats, 5))
+                    row["drift_floor_us"] = drifting_floor_us(ok, max(repeats, 5))
+                    row["drift_over_floor"] = row["drift_median_us"] / row["drift_floor_us"]
                 rows.append(row)
                 if progress is not None:
                     progress.update(len(problems))

@@ -144,7 +144,8 @@ def test_reference_and_judge():
 
 
 def test_native_clock_counts_solver_time():
-    p = fam.generate(per_regime=1, seed=2, regimes=("torque",))["problems"][0]
+    # per-axis alpha: the first tick solves an LP (a scalar alpha alone is a ratio test, no solver call)
+    p = fam.generate(per_regime=1, seed=2, regimes=("per_axis",))["problems"][0]
     backends = [(label, solver, warm) for label, solver, warm in PATHS if solver is not None]
     checked = 0
     for label, solver, warm in backends:

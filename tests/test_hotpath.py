@@ -173,8 +173,10 @@ def test_casadi_time_limit_is_per_call_not_per_lifetime(problems):
     # a limit no single call comes near, even on a loaded machine, but that the calls' summed time
     # passes many times over: a lifetime clock would time out part-way
     limit = 0.05
-    # per-axis alpha: each tick solves an LP (alpha alone, scalar, needs no solve)
+    # per-axis alpha on the numpy path: each tick solves an LP (alpha alone needs no solve, and the
+    # kernel answers repeated ticks on the kept working set)
     alloc = Allocator(arms, solver="casadi", time_limit_s=limit, alpha_mode="per_axis")
+    alloc._kernel = None
     a = family.tick_arrays(p)
     t0 = time.perf_counter()
     statuses = [alloc.allocate(*a).status for _ in range(1000)]
