@@ -85,7 +85,7 @@ typedef struct {
     int grip_m, grip_up, grip_n, *grip_src;  /* the grip's A-rows (upper sides first), its variables */
     double *Zg, *grip, grip_scale;      /* Z_all (6k x grip_n), F_grip (6k) */
     PyArrayObject *A0, *h0, *H0;
-    PyObject *stage0, *q0, *key_grip;
+    PyObject *stage0, *q0, *key_grip, *specs, *key_contact_data;  /* specs: the arms' ContactSpecs, or None */
     double **limit_obj, *limit_obj_data;  /* per limit: its object_rows (n x 6), or NULL */
     /* the exact finish (Kernel.exact): stage 1's bounds (stage 2's: the first ny), the grip's
      * (free), work for the certificate, the Python crossover for what it does not settle */
@@ -1726,6 +1726,21 @@ static int rows_met(const Kernel *s) {
     return 1;
 }
 
+/* Allocation.contact_data = (the arms' specs, R, F^ext) (copies: the kernel's arrays are reused). */
+static int contact_data(Kernel *s, PyObject *out) {
+    double *rd, *fd;
+    PyObject *rot = new_matrix(3, 3, &rd), *fext = rot ? new_matrix(s->k, 6, &fd) : NULL;
+    if (fext == NULL) { Py_XDECREF(rot); return -1; }
+    memcpy(rd, s->rot, 9 * sizeof(double));
+    memcpy(fd, s->fext, s->n6 * sizeof(double));
+    PyObject *t = PyTuple_Pack(3, s->specs, rot, fext);
+    Py_DECREF(rot);
+    Py_DECREF(fext);
+    const int err = t == NULL || PyObject_SetAttr(out, s->key_contact_data, t);
+    Py_XDECREF(t);
+    return err ? -1 : 0;
+}
+
 /* The Allocation for this tick (allocator.core.Allocation, positional in field order), or
  * None when the residual check fails or the tick ran late (the numpy path answers). t0:
  * time.perf_counter() at the call's start. conflicts NULL: optimal; else infeasible, with the
@@ -1810,6 +1825,7 @@ static PyObject *finish(Kernel *s, double t0, long iterations, PyObject *conflic
     if (out != NULL && s->exact_ready && !conflicts
         && PyObject_SetAttr(out, s->key_accuracy, s->approx ? s->str_approx : s->str_exact))
         Py_CLEAR(out);
+    if (out != NULL && s->specs != NULL && s->specs != Py_None && contact_data(s, out)) Py_CLEAR(out);
     if (out != NULL && s->grip_m) {  /* Allocation.grip: F_grip (k x 6) */
         double *gd;
         PyObject *g = new_matrix(k, 6, &gd);
@@ -2233,12 +2249,12 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
  * arrays its solve reads; stage0 the grip backend's solve_bound). Once, after Kernel(...). */
 static PyObject *Kernel_contact(Kernel *s, PyObject *args, PyObject *kw) {
     static char *keys[] = {"press_arms", "press_dirs", "grip_src", "grip_up", "grip_n", "A0", "h0", "H0", "q0",
-                           "stage0", "object_rows", NULL};
-    PyObject *pa, *pd, *gs, *A0, *h0, *H0, *q0, *st0, *orows;
+                           "stage0", "object_rows", "specs", NULL};
+    PyObject *pa, *pd, *gs, *A0, *h0, *H0, *q0, *st0, *orows, *specs;
     int gup, gn;
     if (s->mem == NULL || s->contact_ready) { PyErr_SetString(PyExc_RuntimeError, "contact: once, after init"); return NULL; }
-    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOOiiOOOOOO", keys, &pa, &pd, &gs, &gup, &gn, &A0, &h0, &H0, &q0,
-                                     &st0, &orows))
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOOiiOOOOOOO", keys, &pa, &pd, &gs, &gup, &gn, &A0, &h0, &H0, &q0,
+                                     &st0, &orows, &specs))
         return NULL;
     /* object_rows: per limit None or an (n, 6) array (Limit.object_rows), copied */
     if (PySequence_Size(orows) != s->n_limits) { PyErr_SetString(PyExc_ValueError, "object_rows: one per limit"); return NULL; }
@@ -2300,7 +2316,10 @@ static PyObject *Kernel_contact(Kernel *s, PyObject *args, PyObject *kw) {
     Py_INCREF(st0); s->stage0 = st0;
     Py_INCREF(q0); s->q0 = q0;
     s->key_grip = PyUnicode_InternFromString("grip");
-    if (s->key_grip == NULL) return NULL;
+    s->key_contact_data = PyUnicode_InternFromString("contact_data");
+    if (s->key_grip == NULL || s->key_contact_data == NULL) return NULL;
+    Py_INCREF(specs);
+    s->specs = specs;
     s->contact_ready = 1;
     Py_RETURN_NONE;
 }
@@ -2389,7 +2408,8 @@ static void Kernel_dealloc(Kernel *s) {
                          &s->key_iterations, &s->key_name, &s->key_value, &s->key_limit, &s->key_excess,
                          &s->str_optimal, (PyObject **)&s->A0, (PyObject **)&s->h0, (PyObject **)&s->H0,
                          &s->stage0, &s->q0, &s->key_grip, &s->finisher, &s->key_accuracy, &s->str_exact,
-                         &s->str_approx, &s->memory, &s->lp_seen, &s->qp_seen, &s->str_infeasible};
+                         &s->str_approx, &s->memory, &s->lp_seen, &s->qp_seen, &s->str_infeasible, &s->specs,
+                         &s->key_contact_data};
     for (size_t t = 0; t < sizeof refs / sizeof refs[0]; t++) Py_CLEAR(*refs[t]);
     PyMem_Free(s->press_arm);
     PyMem_Free(s->dwork);
@@ -2426,7 +2446,7 @@ static PyMethodDef Kernel_methods[] = {
     {"after_lp", (PyCFunction)Kernel_after_lp, METH_O, "after_lp(x) -> code"},
     {"after_grip", (PyCFunction)Kernel_after_grip, METH_O, "after_grip(y) -> code"},
     {"contact", (PyCFunction)(void (*)(void))Kernel_contact, METH_VARARGS | METH_KEYWORDS,
-     "contact(*, press_arms, press_dirs, grip_src, grip_up, grip_n, A0, h0, H0, q0, stage0)"},
+     "contact(*, press_arms, press_dirs, grip_src, grip_up, grip_n, A0, h0, H0, q0, stage0, object_rows, specs)"},
     {"after_qp", (PyCFunction)Kernel_after_qp, METH_O, "after_qp(y) -> code"},
     {"exact", (PyCFunction)(void (*)(void))Kernel_exact, METH_VARARGS | METH_KEYWORDS,
      "exact(*, lb, ub, finisher)"},

@@ -524,7 +524,7 @@ class Allocator:
                                    object_rotation, alpha, t0)
             if out is not None:
                 _analytic_status(out)
-                if self._specs:
+                if self._specs and out.contact_data is None:  # (the kernel sets it with contact rows)
                     rot = np.eye(3) if object_rotation is None else np.array(object_rotation, dtype=float)
                     dist = np.zeros((self.k, 6)) if disturbances is None else np.array(disturbances, dtype=float)
                     out.contact_data = (self._specs, rot, dist)

@@ -74,7 +74,8 @@ def make_kernel(allocator):
             grip_src=a._grip_source.tolist(), grip_up=len(a._grip_up), grip_n=a.grip_n,
             A0=a0, h0=h0, H0=hess0, q0=a._grip_q,
             stage0=stage0.solve_bound if stage0 else None,
-            object_rows=[lim.object_rows for lim in a.limits])
+            object_rows=[lim.object_rows for lim in a.limits],
+            specs=a._specs)  # Allocation.contact_data, set by the kernel
     h = {1: kernel.h1, 2: kernel.h2, 0: h0_array}
     kernel.exact(lb=a._lb, ub=a._ub, finisher=_finisher(a._backends, arrays, h))
     if qp:  # an infeasible tick: diagnosed on the working sets the Allocator's Diagnosis keeps
