@@ -64,6 +64,7 @@ typedef struct {
     double *GW, *B, *Z, *f0, *offset, *mmap, *x, *LM, *vrow;
     double *Ms, *GWs;                   /* a restricted inverse (|C_d| > 1) */
     double *PM, *PO;                    /* (I - G^W G) M (6k x ncols); PO: four 6k vectors (below) */
+    double *zw;                         /* Z y_scale / sqrt(w) for a Hessian (6k x 6k at most) */
     double *fo, *grasp, *fext, *rot;    /* the data of the Tick's arrays */
     int has_internal;                   /* some limit reads internal wrenches */
     double r6[36], wcomp[6], a_fixed[6], a_star[6], y_scale;
@@ -1265,6 +1266,25 @@ static void scaled_rows(Kernel *s) {
 
 static int assemble_rest(Kernel *s);
 
+/* H = Zw^T Zw / its largest diagonal entry, Zw = Z scale / sqrt(w) (Z: 6k x n, row-major), as
+ * core.py forms stage 2's and the rest grip's Hessians. */
+static void weighted_gram(Kernel *s, const double *Z, int n, double scale, double *H) {
+    const int n6 = s->n6;
+    double *zw = s->zw, dmax = 0.0;
+    for (int r = 0; r < n6; r++) {
+        const double f = scale / sqrt(s->w[r]);
+        for (int a = 0; a < n; a++) zw[r * n + a] = Z[r * n + a] * f;
+    }
+    for (int a = 0; a < n; a++)
+        for (int b = a; b < n; b++) {
+            double v = 0.0;
+            for (int r = 0; r < n6; r++) v += zw[r * n + a] * zw[r * n + b];
+            H[a * n + b] = H[b * n + a] = v;
+        }
+    for (int a = 0; a < n; a++) dmax = fmax(dmax, H[a * n + a]);
+    for (int t = 0; t < n * n; t++) H[t] /= dmax;
+}
+
 /* The rest grip's rows at the plain share f0 (allocator/core.py Allocator.grip_problem):
  * A0 y <= h0 over F = f0 + Z_all grip_scale y, the rest-grip rows read at rest (value =
  * wrench F_arm), and H0 = Zw^T Zw / max diag. 0: f0 already holds (F_grip = 0); 3: the
@@ -1302,19 +1322,7 @@ static int grip_rows(Kernel *s) {
     }
     if (!gm || hmin >= 0.0) return 0;
     if (!gn) return -1;
-    double *H0 = PyArray_DATA(s->H0);
-    double dmax = 0.0;
-    for (int a = 0; a < gn; a++)
-        for (int b = 0; b < gn; b++) {
-            double v = 0.0;
-            for (int r = 0; r < n6; r++) {
-                const double za = s->Zg[r * gn + a], zb = s->Zg[r * gn + b];
-                if (za != 0.0 && zb != 0.0) v += za * zb * ys * ys / s->w[r];
-            }
-            H0[a * gn + b] = v;
-            if (a == b) dmax = fmax(dmax, v);
-        }
-    for (int t = 0; t < gn * gn; t++) H0[t] /= dmax;
+    weighted_gram(s, s->Zg, gn, ys, PyArray_DATA(s->H0));
     return 3;
 }
 
@@ -1486,21 +1494,7 @@ static int assemble_rest(Kernel *s) {
         return s->state = DIAGNOSE;
     }
     const double *h1 = PyArray_DATA(s->h1);
-    if (ny) {  /* stage 2's Hessian: Zw^T Zw / max diag, Zw = Z y_scale / sqrt(w) */
-        double *H2 = PyArray_DATA(s->H2);
-        double dmax = 0.0;
-        for (int a = 0; a < ny; a++)
-            for (int b = 0; b < ny; b++) {
-                double v = 0.0;
-                for (int r = 0; r < n6; r++) {
-                    const double za = s->Z[r * ny + a], zb = s->Z[r * ny + b];
-                    if (za != 0.0 && zb != 0.0) v += za * zb * s->y_scale * s->y_scale / s->w[r];
-                }
-                H2[a * ny + b] = v;
-                if (a == b) dmax = fmax(dmax, v);
-            }
-        for (int t = 0; t < ny * ny; t++) H2[t] /= dmax;
-    }
+    if (ny) weighted_gram(s, s->Z, ny, s->y_scale, PyArray_DATA(s->H2));  /* stage 2's Hessian */
     if (s->nx == 0) {
         for (int r = 0; r < s->m; r++)
             if (-h1[r] > RESIDUAL_TOL) {  /* infeasible */
@@ -2109,7 +2103,8 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         + (size_t)n6 * np_ + nc + (size_t)n_var * np_ + n_var       /* mmap, x, LM, vrow */
         + 36 + (size_t)n6 * 6                                      /* Ms, GWs */
         + 16 * (size_t)n_rows                                      /* lower, upper, scale, wco, uco, cco */
-        + (size_t)n6 * np_ + 4 * (size_t)n6;                       /* PM, PO */
+        + (size_t)n6 * np_ + 4 * (size_t)n6                        /* PM, PO */
+        + (size_t)n6 * n6;                                         /* zw */
     const size_t ints = 6 * (size_t)k + (size_t)k * k + (size_t)n_rows + 2 * (size_t)n_var + 4 * (size_t)n_limits;
     s->mem = PyMem_Calloc(doubles, sizeof(double));
     int *imem = s->comp = PyMem_Calloc(ints, sizeof(int));
@@ -2137,6 +2132,7 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     s->cco = d; d += n_rows;
     s->PM = d; d += n6 * np_;
     s->PO = d; d += 4 * n6;
+    s->zw = d; d += (size_t)n6 * n6;
     imem += k;  /* comp */
     s->all_arms = imem; imem += k;
     s->set_len = imem; imem += k;
