@@ -233,7 +233,7 @@ def targets(rows) -> dict:
 
 def drifting_us(problems, solver: str, repeats: int) -> float:
     """The hot path on drifting ticks (benchmarks.family.drifting_ticks, the first, cold tick of
-    each problem left out): the median over the problems of each one's median tick [us]."""
+    each problem left out): the median of every tick, as ``median_us`` of the held ticks [us]."""
     per = []
     gc_was = gc.isenabled()
     gc.disable()
@@ -245,7 +245,7 @@ def drifting_us(problems, solver: str, repeats: int) -> float:
                 t = time.perf_counter()
                 alloc.allocate(*arrays)
                 times.append((time.perf_counter() - t) * 1e6)
-            per.append(float(np.median(times[1:])))
+            per += times[1:]
     finally:
         if gc_was:
             gc.enable()
