@@ -112,19 +112,13 @@ def times_us(fp: dict, repeats: int) -> list[float]:
     return out
 
 
-def drifting_times_us(p: dict, repeats: int, drift: float, seed: int = 0) -> list[float]:
-    """``times_us`` on the drifting ticks of ``benchmarks.family.drifting_ticks`` (the desired
-    wrenches and disturbances the hot path gets): each tick's problem built beforehand, DAQP's
-    working set carried from one tick to the next (untimed), only the solves timed."""
-    from .family import drifting_ticks  # family imports the allocator; this module need not
 
-    fps = [problem({**p, "desired": fo.tolist(), "disturbances": dist.tolist()})
-           for fo, _, dist, _, _, _ in drifting_ticks(p, repeats, drift, seed)]
-    out = []
-    for before, fp in zip([None] + fps, fps):
-        if before is not None:
+def solve_ticks(fps: list[dict]) -> None:
+    """One raw solve per tick's problem, in order, DAQP's working set carried from each to the next
+    (as the allocator's DAQP backend carries it between ticks)."""
+    before = None
+    for fp in fps:
+        if before is not None and before is not fp:
             fp["sense"][:] = before["sense"]
-        t = time.perf_counter()
         daqp.solve(fp["H"], fp["f"], fp["A"], fp["upper"], fp["lower"], fp["sense"], eps_prox=EPS_PROX)
-        out.append((time.perf_counter() - t) * 1e6)
-    return out
+        before = fp

@@ -14,7 +14,10 @@ independent HiGHS reference (benchmarks.reference): the worst |alpha - alpha*| p
 path and regime is its accuracy column, beside how many answers said
 ``accuracy`` "approximate". The floor (benchmarks.floor): one raw DAQP solve of an
 independent full-variable (F, alpha) formulation per regime, timed in the same run;
-each path's median hot-path time is also given as a ratio to it.
+each path's median hot-path time is also given as a ratio to it. daqp's ratio, the
+issue's target, is measured paired (``paired_us``: hot-path and floor batches
+interleaved, best of 5) on held ticks and on drifting ones (``family.drifting_ticks``),
+since held ticks flatter the kernel's kept working sets.
 """
 
 from __future__ import annotations
@@ -231,32 +234,46 @@ def targets(rows) -> dict:
     return out
 
 
-def drifting_us(problems, solver: str, repeats: int) -> float:
-    """The hot path on drifting ticks (benchmarks.family.drifting_ticks, the first, cold tick of
-    each problem left out): the median of every tick, as ``median_us`` of the held ticks [us]."""
-    per = []
+#: the floor ratio, per problem: the best of PAIR_BATCHES batches of PAIR_CALLS calls, a hot-path
+#: batch and a floor batch interleaved, so that other processes slow both alike
+PAIR_BATCHES, PAIR_CALLS = 5, 40
+
+
+def paired_us(p: dict, solver: str, drift: float, seed: int) -> tuple[float, float]:
+    """(hot path, floor) per call [us] on the same ticks (benchmarks.family.drifting_ticks; drift 0:
+    held still), both warm."""
+    alloc = _path_allocator(p, solver, True)
+    ticks = fam.drifting_ticks(p, PAIR_CALLS, drift, seed)
+    if drift:
+        fps = [floor.problem({**p, "desired": fo.tolist(), "disturbances": dist.tolist()})
+               for fo, _, dist, _, _, _ in ticks]
+    else:
+        fps = [floor.problem(p)] * PAIR_CALLS
+    alloc.allocate(*ticks[0])
+    floor.solve(fps[0])
+    hot = flo = math.inf
+    for _ in range(PAIR_BATCHES):
+        t = time.perf_counter()
+        for arrays in ticks:
+            alloc.allocate(*arrays)
+        hot = min(hot, time.perf_counter() - t)
+        t = time.perf_counter()
+        floor.solve_ticks(fps)
+        flo = min(flo, time.perf_counter() - t)
+    return hot / PAIR_CALLS * 1e6, flo / PAIR_CALLS * 1e6
+
+
+def paired_ratio(problems, solver: str, drift: float) -> dict:
+    """The regime's hot path / floor: medians over its problems of ``paired_us``."""
     gc_was = gc.isenabled()
     gc.disable()
     try:
-        for seed, p in enumerate(problems):
-            alloc = _path_allocator(p, solver, True)
-            times = []
-            for arrays in fam.drifting_ticks(p, repeats, fam.DRIFT, seed):
-                t = time.perf_counter()
-                alloc.allocate(*arrays)
-                times.append((time.perf_counter() - t) * 1e6)
-            per += times[1:]
+        pairs = [paired_us(p, solver, drift, seed) for seed, p in enumerate(problems)]
     finally:
         if gc_was:
             gc.enable()
-    return float(np.median(per))
-
-
-def drifting_floor_us(problems, repeats: int) -> float | None:
-    """``floor_us`` on the same drifting ticks (the first left out)."""
-    per = [float(np.median(floor.drifting_times_us(p, repeats, fam.DRIFT, seed)[1:]))
-           for seed, p in enumerate(problems) if p["ref_status"] == "optimal"]
-    return float(np.median(per)) if per else None
+    hot, flo = float(np.median([h for h, _ in pairs])), float(np.median([f for _, f in pairs]))
+    return {"hot_us": hot, "floor_us": flo, "ratio": hot / flo}
 
 
 def floor_us(problems, repeats: int) -> float | None:
@@ -285,11 +302,13 @@ def run(family: dict, repeats: int = 10, paths=PATHS, progress=None) -> list[dic
                 row = summarise(label, solver, regime, hot, raw, per_problem, verdicts)
                 row["floor_median_us"] = floors.get(regime)
                 row["hot_over_floor"] = row["median_us"] / floors[regime] if floors.get(regime) else None
-                if solver == "daqp" and warm and floors.get(regime):  # the floor's target: drifting ticks too
+                if solver == "daqp" and warm and floors.get(regime):  # the floor's target, measured paired
                     ok = [p for p in problems if p["ref_status"] == "optimal"]
-                    row["drift_median_us"] = drifting_us(ok, solver, max(repeats, 5))
-                    row["drift_floor_us"] = drifting_floor_us(ok, max(repeats, 5))
-                    row["drift_over_floor"] = row["drift_median_us"] / row["drift_floor_us"]
+                    held, drifting = paired_ratio(ok, solver, 0.0), paired_ratio(ok, solver, fam.DRIFT)
+                    row["paired_hot_us"], row["paired_floor_us"] = held["hot_us"], held["floor_us"]
+                    row["hot_over_floor"] = held["ratio"]
+                    row["drift_median_us"], row["drift_floor_us"] = drifting["hot_us"], drifting["floor_us"]
+                    row["drift_over_floor"] = drifting["ratio"]
                 rows.append(row)
                 if progress is not None:
                     progress.update(len(problems))
