@@ -512,7 +512,9 @@ def test_a_backend_that_times_out_or_fails_answers_so_with_the_nominal_share(raw
     monkeypatch.setattr(Allocator, "_backend", backend)
     checked = 0
     for seed in range(4):
-        p = random_problem(40 + seed, 2 + seed % 2, n_comp=1)
+        # two compensators: stage 1 has internal wrenches to choose, so it calls the backend (over
+        # alpha alone the ratio test answers it without one)
+        p = random_problem(40 + seed, 2 + seed % 2, n_comp=2)
         res = Allocator(_arms(p), solver="daqp").allocate(p["fo"], p["grasps"], p["dist"], p["J"], p["b"])
         if raw_status == "timeout":
             assert res.status == "timeout", (seed, res.status)
