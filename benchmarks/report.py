@@ -142,8 +142,9 @@ def solvers_markdown(rows, targets, meta, breakdown=()) -> str:
                     f"{_fmt(by[(s, g)].get('drift_floor_us'))} µs)" if by.get((s, g), {}).get("drift_over_floor")
                     is not None else "–" for g in regimes) + " |")
         out += ["", "daqp's ratios: per problem the best of 5 batches of 40 calls, a hot-path batch and a floor "
-                "batch interleaved (other processes slow both alike), medians over the regime's problems "
-                "(benchmarks.solvers_bench.paired_us); the other rows: the median tick over the floor's median. "
+                "batch interleaved (other processes slow both alike), each problem against its own floor, the "
+                "median ratio over the regime's problems (times in µs: medians; benchmarks.solvers_bench."
+                "paired_ratio); the other rows: the median tick over the floor's median. "
                 f"Drifting ticks: the desired wrench and the disturbances move by {DRIFT:g} (relative) each "
                 "tick (benchmarks.family.drifting_ticks), the floor on the same ticks with DAQP's working set "
                 "carried over; ticks held still flatter the kept working sets."]

@@ -264,7 +264,9 @@ def paired_us(p: dict, solver: str, drift: float, seed: int) -> tuple[float, flo
 
 
 def paired_ratio(problems, solver: str, drift: float) -> dict:
-    """The regime's hot path / floor: medians over its problems of ``paired_us``."""
+    """The regime's hot path / floor: the median over its problems of each one's ratio (each against
+    its own floor: a regime of two sizes, as share_k3 with two or three compensators, puts the median
+    of either time between its two groups), and the medians of the times."""
     gc_was = gc.isenabled()
     gc.disable()
     try:
@@ -273,7 +275,7 @@ def paired_ratio(problems, solver: str, drift: float) -> dict:
         if gc_was:
             gc.enable()
     hot, flo = float(np.median([h for h, _ in pairs])), float(np.median([f for _, f in pairs]))
-    return {"hot_us": hot, "floor_us": flo, "ratio": hot / flo}
+    return {"hot_us": hot, "floor_us": flo, "ratio": float(np.median([h / f for h, f in pairs]))}
 
 
 def floor_us(problems, repeats: int) -> float | None:
