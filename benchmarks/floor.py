@@ -110,3 +110,15 @@ def times_us(fp: dict, repeats: int) -> list[float]:
         daqp.solve(fp["H"], fp["f"], fp["A"], fp["upper"], fp["lower"], fp["sense"], eps_prox=EPS_PROX)
         out.append((time.perf_counter() - t) * 1e6)
     return out
+
+
+
+def solve_ticks(fps: list[dict]) -> None:
+    """One raw solve per tick's problem, in order, DAQP's working set carried from each to the next
+    (as the allocator's DAQP backend carries it between ticks)."""
+    before = None
+    for fp in fps:
+        if before is not None and before is not fp:
+            fp["sense"][:] = before["sense"]
+        daqp.solve(fp["H"], fp["f"], fp["A"], fp["upper"], fp["lower"], fp["sense"], eps_prox=EPS_PROX)
+        before = fp

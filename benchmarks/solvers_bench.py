@@ -14,7 +14,10 @@ independent HiGHS reference (benchmarks.reference): the worst |alpha - alpha*| p
 path and regime is its accuracy column, beside how many answers said
 ``accuracy`` "approximate". The floor (benchmarks.floor): one raw DAQP solve of an
 independent full-variable (F, alpha) formulation per regime, timed in the same run;
-each path's median hot-path time is also given as a ratio to it.
+each path's median hot-path time is also given as a ratio to it. daqp's ratio, the
+issue's target, is measured paired (``paired_us``: hot-path and floor batches
+interleaved, best of 5) on held ticks and on drifting ones (``family.drifting_ticks``),
+since held ticks flatter the kernel's kept working sets.
 """
 
 from __future__ import annotations
@@ -202,8 +205,9 @@ def targets(rows) -> dict:
     out = {"best_backend": best, "best_backend_score": score.get(best)}
     if best is not None:
         br = [r for r in feasible if r["solver"] == best]
-        out["hot_over_raw"] = {r["regime"]: r["hot_over_raw"] for r in br}
-        out["hot_over_raw_worst"] = max(r["hot_over_raw"] for r in br)
+        # a regime whose ticks call no solver (stage 1 over alpha alone, kept working sets) has no raw time
+        out["hot_over_raw"] = {r["regime"]: r["hot_over_raw"] for r in br if r["hot_over_raw"] is not None}
+        out["hot_over_raw_worst"] = max(out["hot_over_raw"].values(), default=0.0)
         out["hot_over_raw_target"] = 2.0
         out["hot_over_raw_met"] = out["hot_over_raw_worst"] <= 2.0
     an = [r for r in rows if r["solver"] == "analytic"]
@@ -218,11 +222,60 @@ def targets(rows) -> dict:
         out["hot_over_floor_worst"] = max(out["hot_over_floor"].values())
         out["hot_over_floor_target"] = 0.7
         out["hot_over_floor_met"] = out["hot_over_floor_worst"] <= 0.7
-    out["all_hot_over_raw"] = {s: float(np.median([r["hot_over_raw"] for r in feasible if r["solver"] == s]))
-                               for s in qp}
+        drift = {r["regime"]: r["drift_over_floor"] for r in daqp if r.get("drift_over_floor") is not None}
+        if drift:  # ticks held still flatter the warm answers: the drifting ones are judged too
+            out["drift_over_floor"] = drift
+            out["drift_over_floor_worst"] = max(drift.values())
+            out["hot_over_floor_met"] = out["hot_over_floor_met"] and out["drift_over_floor_worst"] <= 0.7
+    out["all_hot_over_raw"] = {s: float(np.median([r["hot_over_raw"] for r in feasible if r["solver"] == s
+                                                   and r["hot_over_raw"] is not None] or [math.nan])) for s in qp}
     out["feasible_success"] = {s: float(np.mean([r["success_rate"] for r in feasible if r["solver"] == s]))
                                for s in sorted({r["solver"] for r in rows})}
     return out
+
+
+#: the floor ratio, per problem: the best of PAIR_BATCHES batches of PAIR_CALLS calls, a hot-path
+#: batch and a floor batch interleaved, so that other processes slow both alike
+PAIR_BATCHES, PAIR_CALLS = 5, 40
+
+
+def paired_us(p: dict, solver: str, drift: float, seed: int) -> tuple[float, float]:
+    """(hot path, floor) per call [us] on the same ticks (benchmarks.family.drifting_ticks; drift 0:
+    held still), both warm."""
+    alloc = _path_allocator(p, solver, True)
+    ticks = fam.drifting_ticks(p, PAIR_CALLS, drift, seed)
+    if drift:
+        fps = [floor.problem({**p, "desired": fo.tolist(), "disturbances": dist.tolist()})
+               for fo, _, dist, _, _, _ in ticks]
+    else:
+        fps = [floor.problem(p)] * PAIR_CALLS
+    alloc.allocate(*ticks[0])
+    floor.solve(fps[0])
+    hot = flo = math.inf
+    for _ in range(PAIR_BATCHES):
+        t = time.perf_counter()
+        for arrays in ticks:
+            alloc.allocate(*arrays)
+        hot = min(hot, time.perf_counter() - t)
+        t = time.perf_counter()
+        floor.solve_ticks(fps)
+        flo = min(flo, time.perf_counter() - t)
+    return hot / PAIR_CALLS * 1e6, flo / PAIR_CALLS * 1e6
+
+
+def paired_ratio(problems, solver: str, drift: float) -> dict:
+    """The regime's hot path / floor: the median over its problems of each one's ratio (each against
+    its own floor: a regime of two sizes, as share_k3 with two or three compensators, puts the median
+    of either time between its two groups), and the medians of the times."""
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        pairs = [paired_us(p, solver, drift, seed) for seed, p in enumerate(problems)]
+    finally:
+        if gc_was:
+            gc.enable()
+    hot, flo = float(np.median([h for h, _ in pairs])), float(np.median([f for _, f in pairs]))
+    return {"hot_us": hot, "floor_us": flo, "ratio": float(np.median([h / f for h, f in pairs]))}
 
 
 def floor_us(problems, repeats: int) -> float | None:
@@ -251,6 +304,13 @@ def run(family: dict, repeats: int = 10, paths=PATHS, progress=None) -> list[dic
                 row = summarise(label, solver, regime, hot, raw, per_problem, verdicts)
                 row["floor_median_us"] = floors.get(regime)
                 row["hot_over_floor"] = row["median_us"] / floors[regime] if floors.get(regime) else None
+                if solver == "daqp" and warm and floors.get(regime):  # the floor's target, measured paired
+                    ok = [p for p in problems if p["ref_status"] == "optimal"]
+                    held, drifting = paired_ratio(ok, solver, 0.0), paired_ratio(ok, solver, fam.DRIFT)
+                    row["paired_hot_us"], row["paired_floor_us"] = held["hot_us"], held["floor_us"]
+                    row["hot_over_floor"] = held["ratio"]
+                    row["drift_median_us"], row["drift_floor_us"] = drifting["hot_us"], drifting["floor_us"]
+                    row["drift_over_floor"] = drifting["ratio"]
                 rows.append(row)
                 if progress is not None:
                     progress.update(len(problems))

@@ -21,9 +21,13 @@
  * through Kernel.exact's finisher where it does not settle); after_lp answers stage 2 with
  * stage 1's y when that certifies.
  *   0 -> finish(t0, iterations): the Allocation (None: residual check failed)
+ *   4 -> infeasible (a fixed row already over, or a stage's backend refused): run diagnoses it
+ *        on the working sets the Allocator's Diagnosis kept (Kernel.diagnosis; diagnose below)
+ *        and reports the least violation and its conflicts, or hands the tick over as for -1
+ *        where that check fails (the numpy path's Diagnosis then remembers the new sets)
  *  -1 -> input the kernel does not take (wrong, or an unusual form), rows a limit
  *        gives that are not of the contract's form, or an outcome it does not
- *        report (infeasible, solver failure): run returns None and the numpy path
+ *        report (solver failure): run returns None and the numpy path
  *        answers, or raises the error that names the field.
  *
  * Matrices are row-major. A wrench is (force, torque), world axes.
@@ -60,6 +64,7 @@ typedef struct {
     double *GW, *B, *Z, *f0, *offset, *mmap, *x, *LM, *vrow;
     double *Ms, *GWs;                   /* a restricted inverse (|C_d| > 1) */
     double *PM, *PO;                    /* (I - G^W G) M (6k x ncols); PO: four 6k vectors (below) */
+    double *zw;                         /* Z y_scale / sqrt(w) for a Hessian (6k x 6k at most) */
     double *fo, *grasp, *fext, *rot;    /* the data of the Tick's arrays */
     int has_internal;                   /* some limit reads internal wrenches */
     double r6[36], wcomp[6], a_fixed[6], a_star[6], y_scale;
@@ -81,13 +86,22 @@ typedef struct {
     int grip_m, grip_up, grip_n, *grip_src;  /* the grip's A-rows (upper sides first), its variables */
     double *Zg, *grip, grip_scale;      /* Z_all (6k x grip_n), F_grip (6k) */
     PyArrayObject *A0, *h0, *H0;
-    PyObject *stage0, *q0, *key_grip;
+    PyObject *stage0, *q0, *key_grip, *specs, *key_contact_data;  /* specs: the arms' ContactSpecs, or None */
     double **limit_obj, *limit_obj_data;  /* per limit: its object_rows (n x 6), or NULL */
     /* the exact finish (Kernel.exact): stage 1's bounds (stage 2's: the first ny), the grip's
      * (free), work for the certificate, the Python crossover for what it does not settle */
     int exact_ready, approx, *iwork;
     double *lb1, *ub1, *glb, *gub, *ework;
     PyObject *finisher, *key_accuracy, *str_exact, *str_approx;
+    /* the diagnosis of an infeasible tick (Kernel.diagnosis): the Diagnosis's memory (its working
+     * sets, read as classes per row and bound), the stage-1 backend's refusal, work */
+    int diag_ready, fixed_over, refused, *rclass, *bclass, *wrow, *wbound, wbudget, *seen;
+    /* warm answers: per stage (0 grip, 1, 2) the last certified working set (indices as
+     * active_set writes them, warm_cap each) and answer (warm_nmax each); warm_n -1: none */
+    int *warm_idx, warm_w[3], warm_n[3], warm_cap, warm_nmax;
+    double *warm_x, gy[48];
+    double *dwork;
+    PyObject *memory, *lp_seen, *qp_seen, *str_infeasible;
 } Kernel;
 
 /* ---- small dense helpers ------------------------------------------------ */
@@ -629,6 +643,39 @@ static int kkt_met(const double *A, const double *h, const double *lb, const dou
     return moved <= VALUE_TOL * fmax(1.0, fabs(value));
 }
 
+static int certify_on(const double *H, const double *q, const double *A, const double *h, const double *lb,
+                      const double *ub, int n, int m, double *x, int w, double *work, int *iwork);
+
+/* The working set W at x: the A-rows within CERT_TOL of their bound, then per variable its finite
+ * bounds within CERT_TOL (upper, then lower), as indices: i (A-row), m + t (upper), m + n + t. */
+static int active_set(const double *A, const double *h, const double *lb, const double *ub, int n, int m,
+                      const double *x, int *idx) {
+    int w = 0;
+    for (int i = 0; i < m; i++) if (h[i] - dot(A + (size_t)i * n, x, n) <= CERT_TOL) idx[w++] = i;
+    for (int t = 0; t < n; t++) {
+        if (isfinite(ub[t]) && ub[t] - x[t] <= CERT_TOL) idx[w++] = m + t;
+        if (isfinite(lb[t]) && x[t] - lb[t] <= CERT_TOL) idx[w++] = m + n + t;
+    }
+    return w;
+}
+
+/* W's rows (w x n) and right-hand sides from its indices, on this tick's A, h, lb, ub. */
+static void working_rows(const double *A, const double *h, const double *lb, const double *ub, int n, int m,
+                         const int *idx, int w, double *rows, double *rw) {
+    for (int a = 0; a < w; a++) {
+        double *row = rows + (size_t)a * n;
+        const int i = idx[a], upper = i < m + n, t = upper ? i - m : i - m - n;
+        if (i < m) {
+            memcpy(row, A + (size_t)i * n, n * sizeof(double));
+            rw[a] = h[i];
+            continue;
+        }
+        memset(row, 0, n * sizeof(double));
+        row[t] = upper ? 1.0 : -1.0;
+        rw[a] = upper ? ub[t] : -lb[t];
+    }
+}
+
 /* The KKT certificate of x for min 1/2 x^T H x + q^T x (H NULL: an LP) subject to A x <= h (m
  * rows) and lb <= x <= ub, as crossover.certify at tol CERT_TOL: 1 with x replaced by the
  * certified point, 0 when not certified here (the Python crossover then decides).
@@ -636,26 +683,20 @@ static int kkt_met(const double *A, const double *h, const double *lb, const dou
 static int certify_fast(const double *H, const double *q, const double *A, const double *h, const double *lb,
                         const double *ub, int n, int m, double *x, double *work, int *iwork) {
     const int cap = m + 2 * n;
+    int *idx = iwork + 3 * cap;
+    const int w = active_set(A, h, lb, ub, n, m, x, idx);
+    working_rows(A, h, lb, ub, n, m, idx, w, work, work + (size_t)cap * n);
+    return certify_on(H, q, A, h, lb, ub, n, m, x, w, work, iwork);
+}
+
+/* certify_fast's certificate on a given working set: its w rows and right-hand sides at the start
+ * of work (as working_rows writes them); x the point to start from (an LP's is moved onto W). */
+static int certify_on(const double *H, const double *q, const double *A, const double *h, const double *lb,
+                      const double *ub, int n, int m, double *x, int w, double *work, int *iwork) {
+    const int cap = m + 2 * n;
     int *sel = iwork + 2 * cap;
     double *rows = work, *rw = rows + (size_t)cap * n, *mu = rw + cap, *x2 = mu + cap, *grad = x2 + n;
     double *scratch = grad + n;
-    int w = 0;
-    for (int i = 0; i < m; i++) {
-        const double *a = A + (size_t)i * n;
-        if (h[i] - dot(a, x, n) <= CERT_TOL) { memcpy(rows + (size_t)w * n, a, n * sizeof(double)); rw[w++] = h[i]; }
-    }
-    for (int t = 0; t < n; t++) {
-        if (isfinite(ub[t]) && ub[t] - x[t] <= CERT_TOL) {
-            memset(rows + (size_t)w * n, 0, n * sizeof(double));
-            rows[(size_t)w * n + t] = 1.0;
-            rw[w++] = ub[t];
-        }
-        if (isfinite(lb[t]) && x[t] - lb[t] <= CERT_TOL) {
-            memset(rows + (size_t)w * n, 0, n * sizeof(double));
-            rows[(size_t)w * n + t] = -1.0;
-            rw[w++] = -lb[t];
-        }
-    }
     double qs = 1.0;
     for (int t = 0; t < n; t++) qs = fmax(qs, fabs(q[t]));
     if (H == NULL) {  /* the multipliers first: the LP's gradient is q wherever x is */
@@ -790,26 +831,396 @@ static int python_finish(Kernel *s, int stage, double *x, int n, int have_x) {
 
 /* certify_fast, else the Python crossover, on stage `stage`'s answer x (n): 1 x exact or
  * the best known (s->approx then), 0 no answer, ERROR. */
+static void keep_active(Kernel *s, int stage, const double *A, const double *h, const double *lb,
+                        const double *ub, int n, int m, const double *x);
+
 static int exact_finish(Kernel *s, int stage, const double *H, PyObject *q, const double *A, const double *h,
                         const double *lb, const double *ub, int n, int m, double *x) {
     if (!s->exact_ready) return 1;
-    if (certify_fast(H, PyArray_DATA((PyArrayObject *)q), A, h, lb, ub, n, m, x, s->ework, s->iwork)) return 1;
-    return python_finish(s, stage, x, n, 1);
+    if (certify_fast(H, PyArray_DATA((PyArrayObject *)q), A, h, lb, ub, n, m, x, s->ework, s->iwork)) {
+        keep_active(s, stage, A, h, lb, ub, n, m, x);
+        return 1;
+    }
+    const int approx = s->approx;
+    s->approx = 0;
+    const int got = python_finish(s, stage, x, n, 1);
+    if (got == 1 && !s->approx) keep_active(s, stage, A, h, lb, ub, n, m, x);
+    else s->warm_n[stage] = -1;
+    s->approx |= approx;
+    return got;
 }
+
+/* ---- warm answers: a stage answered on the previous tick's certified working set ----------
+ *
+ * Each stage's certified answer leaves its working set (the rows and bounds within CERT_TOL)
+ * and the answer; the next tick first runs the certificate (certify_on) on that working set with
+ * its own rows, from the kept answer: certified, the stage needs no backend call; otherwise the
+ * backend solves it as before. A wrong guess costs one small certificate, never a wrong answer. */
+static void keep_active(Kernel *s, int stage, const double *A, const double *h, const double *lb,
+                        const double *ub, int n, int m, const double *x) {
+    s->warm_w[stage] = active_set(A, h, lb, ub, n, m, x, s->warm_idx + (size_t)stage * s->warm_cap);
+    s->warm_n[stage] = n;
+    memcpy(s->warm_x + (size_t)stage * s->warm_nmax, x, n * sizeof(double));
+}
+
+/* Stage `stage` answered into x (n) on its kept working set: 1 certified (and kept again), 0 not
+ * (x then holds the kept answer: the backend's overwrites it). */
+static int warm_answer(Kernel *s, int stage, const double *H, PyObject *q, const double *A, const double *h,
+                       const double *lb, const double *ub, int n, int m, double *x) {
+    if (!s->exact_ready || s->warm_n[stage] != n) return 0;
+    const int w = s->warm_w[stage];
+    working_rows(A, h, lb, ub, n, m, s->warm_idx + (size_t)stage * s->warm_cap, w, s->ework,
+                 s->ework + (size_t)(m + 2 * n) * n);
+    memcpy(x, s->warm_x + (size_t)stage * s->warm_nmax, n * sizeof(double));
+    if (!certify_on(H, PyArray_DATA((PyArrayObject *)q), A, h, lb, ub, n, m, x, w, s->ework, s->iwork)) return 0;
+    keep_active(s, stage, A, h, lb, ub, n, m, x);
+    return 1;
+}
+
+/* ---- the least-violation diagnosis of an infeasible tick (allocator/diagnose.py) ----------
+ *
+ * diagnose.py's warm start, in C: stage 1 (min sum s, A x - s <= h, s >= 0, lb <= x <= ub) at
+ * the vertex the Diagnosis's remembered classes name (_stage1_on), stage 2 (the x nearest the
+ * nominal share, 1/2 x^T H x + lin^T x, within the budget sum s <= s* (1 + tol) + tol) on its
+ * remembered working set (_on_working_set), each kept only when it meets _kkt_ok's conditions
+ * at EXACT_TOL. Anything else (no memory yet, a changed working set) goes to the numpy path,
+ * whose Diagnosis then remembers the new working sets for the next tick. */
+#define DIAGNOSE 4
+#define DIAG_BIG 1e20          /* allocator.solvers.base.BIG */
+#define EXACT_TOL 1e-11        /* diagnose.EXACT_TOL */
+#define SLACK_TOL 1e-9         /* diagnose.STAGE2_SLACK_TOL */
+#define FEASIBILITY_TOL 1e-7   /* diagnose.FEASIBILITY_TOL */
+enum { SLACK_ROW, TIGHT_ROW, VIOLATED_ROW, NEITHER_ROW };  /* a row's class; stage 2: S, T, V, N */
+enum { FREE, AT_LOWER, AT_UPPER };                        /* a variable's bound */
+
+/* The stage's form over z = (x, s) (diagnose._stage1_form / _stage2_form), not formed: H NULL
+ * for stage 1 (cost sum s), else stage 2 with the budget row last. */
+typedef struct { const double *A, *h, *lb, *ub, *H, *lin; double budget; int n, m; } DiagForm;
+
+static inline double worse(double a, double b) { return b > a || isnan(b) ? b : a; }  /* NaN sticks */
+
+/* How far a constraint value v (lo <= v <= up, multiplier lam) is from meeting its side:
+ * diagnose._kkt_ok's feasibility and activity terms (lam past cut holds a side). */
+static inline double miss(double v, double lo, double up, double lam, double cut) {
+    const double held = lam > cut ? up : lam < -cut ? lo : v;
+    return worse(worse(v - up, lo - v), fabs(v - held));
+}
+
+static double form_scale(const DiagForm *f) {  /* _kkt_ok's: the finite upper bounds, the rows */
+    double sc = 1.0;
+    for (int j = 0; j < f->n; j++) {
+        const double u = fabs(fmin(f->ub[j], DIAG_BIG));
+        if (u < DIAG_BIG) sc = fmax(sc, u);
+    }
+    for (int i = 0; i < f->m; i++) if (fabs(f->h[i]) < DIAG_BIG) sc = fmax(sc, fabs(f->h[i]));
+    if (f->H != NULL) sc = fmax(sc, fabs(f->budget));
+    for (int t = 0; t < f->m * f->n; t++) sc = fmax(sc, fabs(f->A[t]));
+    return sc;
+}
+
+/* diagnose._kkt_ok on form f: z = (x, s), lam = (x's bounds, s's bounds, the rows[, budget]),
+ * > 0 at an upper side, < 0 at a lower one. */
+static int diag_kkt(const DiagForm *f, const double *z, const double *lam, double rel) {
+    const int n = f->n, m = f->m, nl = n + 2 * m + (f->H != NULL);
+    const double *x = z, *sl = z + n, *lr = lam + n + m, lb2 = f->H ? lam[nl - 1] : 0.0;
+    const double tol = rel * form_scale(f);
+    double big = 1.0, worst = 0.0, total = 0.0;
+    for (int t = 0; t < nl; t++) big = worse(big, fabs(lam[t]));
+    const double cut = tol * big;
+    for (int j = 0; j < n; j++) {
+        double st = lam[j] + (f->H ? f->lin[j] + dot(f->H + (size_t)j * n, x, n) : 0.0);
+        for (int i = 0; i < m; i++) st += f->A[(size_t)i * n + j] * lr[i];
+        worst = worse(worst, fabs(st) / big);
+        worst = worse(worst, miss(x[j], fmax(f->lb[j], -DIAG_BIG), fmin(f->ub[j], DIAG_BIG), lam[j], cut));
+    }
+    for (int i = 0; i < m; i++) {
+        const double st = (f->H ? lb2 : 1.0) + lam[n + i] - lr[i];
+        worst = worse(worst, fabs(st) / big);
+        worst = worse(worst, miss(sl[i], 0.0, DIAG_BIG, lam[n + i], cut));
+        worst = worse(worst, miss(dot(f->A + (size_t)i * n, x, n) - sl[i], -DIAG_BIG, f->h[i], lr[i], cut));
+        total += sl[i];
+    }
+    if (f->H) worst = worse(worst, miss(total, -DIAG_BIG, f->budget, lb2, cut));
+    return worst <= tol;  /* false on NaN */
+}
+
+/* a y = b (w x w, row-major; both overwritten, y in b) by Gaussian elimination with partial
+ * pivoting; 0 on a zero or non-finite pivot (a singular guess: it fails). */
+static int gauss(double *a, int w, double *b) {
+    for (int c = 0; c < w; c++) {
+        int piv = c;
+        for (int r = c + 1; r < w; r++) if (fabs(a[r * w + c]) > fabs(a[piv * w + c])) piv = r;
+        const double p = a[piv * w + c];
+        if (!(p != 0.0 && isfinite(p))) return 0;
+        if (piv != c) {
+            for (int t = 0; t < w; t++) { const double v = a[c * w + t]; a[c * w + t] = a[piv * w + t]; a[piv * w + t] = v; }
+            const double v = b[c]; b[c] = b[piv]; b[piv] = v;
+        }
+        for (int r = c + 1; r < w; r++) {
+            const double l = a[r * w + c] / p;
+            if (l == 0.0) continue;
+            for (int t = c; t < w; t++) a[r * w + t] -= l * a[c * w + t];
+            b[r] -= l * b[c];
+        }
+    }
+    for (int r = w - 1; r >= 0; r--) {
+        double v = b[r];
+        for (int t = r + 1; t < w; t++) v -= a[r * w + t] * b[t];
+        b[r] = v / a[r * w + r];
+    }
+    for (int t = 0; t < w; t++) if (!isfinite(b[t])) return 0;
+    return 1;
+}
+
+/* diagnose._stage1_on: x on the tight rows and held bounds (n of them), their multipliers
+ * balancing the violated rows' gradient; z (n + m), lam (n + 2m); 1 when certified. */
+static int diag_stage1(const Kernel *s, const DiagForm *f, double *z, double *lam, double *work) {
+    const int n = f->n, m = f->m;
+    double *c = work, *ct = c + (size_t)n * n, *mult = ct + (size_t)n * n;
+    int w = 0;
+    for (int i = 0; i < m; i++) {
+        if (s->rclass[i] != TIGHT_ROW) continue;
+        if (w == n) return 0;
+        memcpy(c + (size_t)w * n, f->A + (size_t)i * n, n * sizeof(double));
+        z[w++] = f->h[i];
+    }
+    for (int j = 0; j < n; j++) {
+        if (s->bclass[j] == FREE) continue;
+        if (w == n) return 0;
+        memset(c + (size_t)w * n, 0, n * sizeof(double));
+        c[(size_t)w * n + j] = 1.0;
+        z[w++] = s->bclass[j] == AT_LOWER ? f->lb[j] : f->ub[j];
+    }
+    if (w != n) return 0;
+    memset(mult, 0, n * sizeof(double));
+    for (int i = 0; i < m; i++)
+        if (s->rclass[i] == VIOLATED_ROW)
+            for (int j = 0; j < n; j++) mult[j] -= f->A[(size_t)i * n + j];
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < n; b++) ct[b * n + a] = c[a * n + b];
+    if (!gauss(c, n, z) || !gauss(ct, n, mult)) return 0;
+    int k = 0;
+    double *lr = lam + n + m;
+    for (int i = 0; i < m; i++) {
+        const int cl = s->rclass[i];
+        lr[i] = cl == TIGHT_ROW ? mult[k++] : cl == VIOLATED_ROW ? 1.0 : 0.0;
+        lam[n + i] = lr[i] - 1.0;
+        z[n + i] = cl == VIOLATED_ROW ? dot(f->A + (size_t)i * n, z, n) - f->h[i] : 0.0;
+    }
+    for (int j = 0; j < n; j++) lam[j] = s->bclass[j] == FREE ? 0.0 : mult[k++];
+    return diag_kkt(f, z, lam, EXACT_TOL);
+}
+
+/* diagnose._on_working_set for stage 2, reduced to x: the working set holds x's bounds (wbound),
+ * per row its row and s_i >= 0 (TIGHT: A_i x = h_i, s_i = 0), its row alone (VIOLATED: s_i =
+ * A_i x - h_i) or s_i >= 0 alone (SLACK), and the budget (wbudget: sum over the violated rows
+ * of A_i x - h_i = budget). The KKT system [H C^T; C 0] over x and the held rows' multipliers
+ * is the full one's with s eliminated; z and lam are then rebuilt for the full check. */
+static int diag_stage2(const Kernel *s, const DiagForm *f, double *z, double *lam, double *work) {
+    const int n = f->n, m = f->m;
+    int nv = 0, w = 0;
+    for (int i = 0; i < m; i++) nv += s->wrow[i] == VIOLATED_ROW;
+    for (int i = 0; i < m; i++) w += s->wrow[i] == TIGHT_ROW;
+    for (int j = 0; j < n; j++) w += s->wbound[j] != FREE;
+    if (s->wbudget && !nv) return 0;  /* a budget held by no slack: singular */
+    w += s->wbudget;
+    const int N = n + w;
+    double *k = work, *rhs = k + (size_t)N * N;
+    memset(k, 0, (size_t)N * N * sizeof(double));
+    for (int a = 0; a < n; a++) {
+        memcpy(k + (size_t)a * N, f->H + (size_t)a * n, n * sizeof(double));
+        rhs[a] = -f->lin[a];
+    }
+    int r = n;
+    for (int j = 0; j < n; j++) {
+        if (s->wbound[j] == FREE) continue;
+        k[(size_t)r * N + j] = k[(size_t)j * N + r] = 1.0;
+        rhs[r++] = s->wbound[j] == AT_LOWER ? fmax(f->lb[j], -DIAG_BIG) : fmin(f->ub[j], DIAG_BIG);
+    }
+    for (int i = 0; i < m; i++) {
+        if (s->wrow[i] != TIGHT_ROW) continue;
+        for (int j = 0; j < n; j++) k[(size_t)r * N + j] = k[(size_t)j * N + r] = f->A[(size_t)i * n + j];
+        rhs[r++] = f->h[i];
+    }
+    if (s->wbudget) {
+        rhs[r] = f->budget;
+        for (int i = 0; i < m; i++) {
+            if (s->wrow[i] != VIOLATED_ROW) continue;
+            for (int j = 0; j < n; j++) k[(size_t)r * N + j] += f->A[(size_t)i * n + j];
+            rhs[r] += f->h[i];
+        }
+        for (int j = 0; j < n; j++) k[(size_t)j * N + r] = k[(size_t)r * N + j];
+    }
+    if (!gauss(k, N, rhs)) return 0;
+    memcpy(z, rhs, n * sizeof(double));
+    const double beta = s->wbudget ? rhs[N - 1] : 0.0;
+    int q = n;
+    for (int j = 0; j < n; j++) lam[j] = s->wbound[j] == FREE ? 0.0 : rhs[q++];
+    double *lr = lam + n + m;
+    for (int i = 0; i < m; i++) {
+        const int cl = s->wrow[i];
+        lr[i] = cl == TIGHT_ROW ? rhs[q++] : cl == VIOLATED_ROW ? beta : 0.0;
+        lam[n + i] = cl == VIOLATED_ROW ? 0.0 : lr[i] - beta;  /* s_i's stationarity */
+        z[n + i] = cl == VIOLATED_ROW ? dot(f->A + (size_t)i * n, z, n) - f->h[i] : 0.0;
+    }
+    lam[n + 2 * m] = beta;
+    return diag_kkt(f, z, lam, EXACT_TOL);
+}
+
+/* The Diagnosis's remembered working sets (diagnose.Diagnosis.memory) for A (m x n), read into
+ * rclass/bclass (stage 1) and wrow/wbound/wbudget (stage 2) when they changed; 0 when there are
+ * none (or in a form not read here: the numpy path decides), ERROR. */
+static PyArrayObject *guess_array(PyObject *tuple, int t, int type, npy_intp size) {
+    PyArrayObject *a = (PyArrayObject *)PyArray_FROM_OTF(PyTuple_GET_ITEM(tuple, t), type, NPY_ARRAY_IN_ARRAY);
+    if (a != NULL && (PyArray_NDIM(a) != 1 || (size >= 0 && PyArray_SIZE(a) != size))) Py_CLEAR(a);
+    return a;
+}
+
+static int read_lp_guess(Kernel *s, PyObject *g, int n) {
+    const int m = s->m;
+    if (!PyTuple_Check(g) || PyTuple_GET_SIZE(g) != 4) return 0;
+    PyArrayObject *a[4];
+    int ok = 1;
+    for (int t = 0; t < 4; t++) {
+        a[t] = guess_array(g, t, NPY_BOOL, t < 2 ? m : n);
+        ok = ok && a[t] != NULL;
+    }
+    if (ok) {
+        const npy_bool *tight = PyArray_DATA(a[0]), *viol = PyArray_DATA(a[1]), *lo = PyArray_DATA(a[2]),
+                       *up = PyArray_DATA(a[3]);
+        for (int i = 0; i < m; i++) s->rclass[i] = tight[i] ? TIGHT_ROW : viol[i] ? VIOLATED_ROW : SLACK_ROW;
+        for (int j = 0; j < n; j++) s->bclass[j] = lo[j] ? AT_LOWER : up[j] ? AT_UPPER : FREE;
+    }
+    for (int t = 0; t < 4; t++) Py_XDECREF(a[t]);
+    return ok;
+}
+
+static int read_qp_guess(Kernel *s, PyObject *g, int n) {
+    const int m = s->m;
+    if (!PyTuple_Check(g) || PyTuple_GET_SIZE(g) != 2) return 0;
+    PyArrayObject *idx = guess_array(g, 0, NPY_INTP, -1);
+    PyArrayObject *up = idx ? guess_array(g, 1, NPY_BOOL, PyArray_SIZE(idx)) : NULL;
+    int ok = up != NULL;
+    int *sb = s->seen;  /* s_i >= 0 held, per row (scratch) */
+    for (int i = 0; i < m; i++) { s->wrow[i] = 0; sb[i] = 0; }
+    for (int j = 0; j < n; j++) s->wbound[j] = FREE;
+    s->wbudget = 0;
+    for (npy_intp t = 0; ok && t < PyArray_SIZE(idx); t++) {
+        const npy_intp c = ((const npy_intp *)PyArray_DATA(idx))[t];
+        const int upper = ((const npy_bool *)PyArray_DATA(up))[t];
+        if (c >= 0 && c < n) s->wbound[c] = upper ? AT_UPPER : AT_LOWER;
+        else if (c >= n && c < n + m && !upper) sb[c - n] = 1;
+        else if (c >= n + m && c < n + 2 * m && upper) s->wrow[c - n - m] = 1;
+        else if (c == n + 2 * m && upper) s->wbudget = 1;
+        else ok = 0;  /* s_i at its (infinite) upper side, a row at its lower one: not a guess to try */
+    }
+    for (int i = 0; i < m && ok; i++) {
+        s->wrow[i] = s->wrow[i] ? (sb[i] ? TIGHT_ROW : VIOLATED_ROW) : sb[i] ? SLACK_ROW : NEITHER_ROW;
+        ok = s->wrow[i] != NEITHER_ROW;
+    }
+    Py_XDECREF(idx);
+    Py_XDECREF(up);
+    return ok;
+}
+
+/* The entry under ("lp" or "qp", m, n) of the memory, borrowed, or NULL (none, or ERROR set). */
+static PyObject *memory_entry(Kernel *s, const char *stage, int n) {
+    PyObject *key = Py_BuildValue("(sii)", stage, s->m, n);
+    if (key == NULL) return NULL;
+    PyObject *v = PyDict_GetItemWithError(s->memory, key);
+    Py_DECREF(key);
+    return v;
+}
+
+static int read_guesses(Kernel *s, int n) {
+    PyObject *lp = memory_entry(s, "lp", n), *qp = lp ? memory_entry(s, "qp", n) : NULL;
+    if (qp == NULL) return PyErr_Occurred() ? ERROR : 0;
+    if (lp != s->lp_seen) {
+        Py_CLEAR(s->lp_seen);
+        if (!read_lp_guess(s, lp, n)) return PyErr_Occurred() ? ERROR : 0;
+        Py_INCREF(lp);
+        s->lp_seen = lp;
+    }
+    if (qp != s->qp_seen) {
+        Py_CLEAR(s->qp_seen);
+        if (!read_qp_guess(s, qp, n)) return PyErr_Occurred() ? ERROR : 0;
+        Py_INCREF(qp);
+        s->qp_seen = qp;
+    }
+    return 1;
+}
+
+/* Allocator._infeasible's stage-2 objective: H = M^T W^-1 M, lin = M^T W^-1 (offset - f0), both
+ * over H's largest diagonal entry (the W^-1 distance to the nominal share F_a(0)). */
+static void diag_objective(const Kernel *s, int n, double *H, double *lin) {
+    const double *mm = s->mmap;
+    double top = 0.0;
+    for (int a = 0; a < n; a++) {
+        double l = 0.0;
+        for (int r = 0; r < s->n6; r++) l += mm[r * n + a] * (s->offset[r] - s->f0[r]) / s->w[r];
+        lin[a] = l;
+        for (int b = a; b < n; b++) {
+            double v = 0.0;
+            for (int r = 0; r < s->n6; r++) v += mm[r * n + a] * mm[r * n + b] / s->w[r];
+            H[a * n + b] = H[b * n + a] = v;
+        }
+        top = fmax(top, H[a * n + a]);
+    }
+    if (!(top > 0.0)) return;
+    for (int t = 0; t < n * n; t++) H[t] /= top;
+    for (int a = 0; a < n; a++) lin[a] /= top;
+}
+
+/* The least-violation x of this tick into s->x and each A-row's slack into the slack buffer,
+ * both certified on the remembered working sets: 1; 0 when not settled here; ERROR. */
+static int diagnose(Kernel *s, double **slack) {
+    const int n = s->ncols, m = s->m;
+    if (n == 0) {  /* nothing to choose: each row's own excess */
+        const double *h = PyArray_DATA(s->h1);
+        *slack = s->dwork;
+        for (int i = 0; i < m; i++) s->dwork[i] = fmax(-h[i], 0.0);
+        return 1;
+    }
+    const int got = read_guesses(s, n);
+    if (got != 1) return got;
+    double *H = s->dwork, *lin = H + (size_t)n * n, *z = lin + n, *lam = z + n + m, *work = lam + n + 2 * m + 1;
+    DiagForm f = {PyArray_DATA(s->A1), PyArray_DATA(s->h1), s->lb1, s->ub1, NULL, NULL, 0.0, n, m};
+    if (!diag_stage1(s, &f, z, lam, work)) return 0;
+    double total = 0.0;
+    for (int i = 0; i < m; i++) total += fmax(z[n + i], 0.0);
+    diag_objective(s, n, H, lin);
+    f.H = H;
+    f.lin = lin;
+    f.budget = total * (1 + SLACK_TOL) + SLACK_TOL;
+    if (!diag_stage2(s, &f, z, lam, work)) return 0;
+    double *sl = *slack = z + n;  /* z's slack part is free again: max(A x - h, 0) at the clipped x */
+    for (int j = 0; j < n; j++) s->x[j] = fmin(fmax(z[j], s->lb1[j]), s->ub1[j]);
+    for (int i = 0; i < m; i++) sl[i] = fmax(dot(f.A + (size_t)i * n, s->x, n) - f.h[i], 0.0);
+    return 1;
+}
+
+static int diagnosable(const Kernel *s) { return s->diag_ready && s->exact_ready; }
 
 /* Every row at F = offset + M x: L_r M into LM (n_var x nc), the value at offset into vrow,
  * the fixed rows checked at f0. L_r M = wrench_r . M_arm + (R6 internal_r) . (P M)_arm with
- * P = I - G^W G, since I_arm = R6^T (P (F + F^ext))_arm. -1: a fixed row is already over. */
-static int limit_rows(Kernel *s) {
+ * P = I - G^W G, since I_arm = R6^T (P (F + F^ext))_arm. s->fixed_over: a fixed row is already
+ * over (the tick is infeasible: Allocator.solve's fixed_excess). */
+static double fixed_value(const Kernel *s, int r) {  /* a fixed limit reads F_arm only, F_arm = f0_arm */
+    const double *wr = s->wco + 6 * r;
+    double v = s->cco[r];
+    for (int l = 0; l < 6; l++) v += wr[l] * s->f0[6 * s->row_arm[r] + l];
+    return v;
+}
+
+static void limit_rows(Kernel *s) {
     const int nc = s->ncols, nv = s->n_var;
     const double *pm = s->PM, *po = s->PO;
+    s->fixed_over = 0;
     for (int r = 0; r < s->n_rows; r++) {
         const int arm = s->row_arm[r];
         const double *wr = s->wco + 6 * r, *ur = s->uco + 6 * r;
-        if (r >= nv) {  /* a fixed limit reads F_arm only, and F_arm = f0_arm */
-            double v = s->cco[r];
-            for (int l = 0; l < 6; l++) v += wr[l] * s->f0[6 * arm + l];
-            if (row_ratio(s, r, v) > 1 + RESIDUAL_TOL) return -1;
+        if (r >= nv) {
+            if (row_ratio(s, r, fixed_value(s, r)) > 1 + RESIDUAL_TOL) s->fixed_over = 1;
             continue;
         }
         double ru[6] = {0.0};  /* R6 internal_r: the internal coefficients in world axes */
@@ -832,7 +1243,6 @@ static int limit_rows(Kernel *s) {
             lm[t] = a;
         }
     }
-    return 0;
 }
 
 /* A1 x <= h1: an "upper" row (L_r M x + v_r)/s_r <= upper_r/s_r for every variable row
@@ -855,6 +1265,25 @@ static void scaled_rows(Kernel *s) {
 }
 
 static int assemble_rest(Kernel *s);
+
+/* H = Zw^T Zw / its largest diagonal entry, Zw = Z scale / sqrt(w) (Z: 6k x n, row-major), as
+ * coopload/core/allocator.py forms stage 2's and the rest grip's Hessians. */
+static void weighted_gram(Kernel *s, const double *Z, int n, double scale, double *H) {
+    const int n6 = s->n6;
+    double *zw = s->zw, dmax = 0.0;
+    for (int r = 0; r < n6; r++) {
+        const double f = scale / sqrt(s->w[r]);
+        for (int a = 0; a < n; a++) zw[r * n + a] = Z[r * n + a] * f;
+    }
+    for (int a = 0; a < n; a++)
+        for (int b = a; b < n; b++) {
+            double v = 0.0;
+            for (int r = 0; r < n6; r++) v += zw[r * n + a] * zw[r * n + b];
+            H[a * n + b] = H[b * n + a] = v;
+        }
+    for (int a = 0; a < n; a++) dmax = fmax(dmax, H[a * n + a]);
+    for (int t = 0; t < n * n; t++) H[t] /= dmax;
+}
 
 /* The rest grip's rows at the plain share f0 (coopload/core/allocator.py Allocator.grip_problem):
  * A0 y <= h0 over F = f0 + Z_all grip_scale y, the rest-grip rows read at rest (value =
@@ -893,31 +1322,31 @@ static int grip_rows(Kernel *s) {
     }
     if (!gm || hmin >= 0.0) return 0;
     if (!gn) return -1;
-    double *H0 = PyArray_DATA(s->H0);
-    double dmax = 0.0;
-    for (int a = 0; a < gn; a++)
-        for (int b = 0; b < gn; b++) {
-            double v = 0.0;
-            for (int r = 0; r < n6; r++) {
-                const double za = s->Zg[r * gn + a], zb = s->Zg[r * gn + b];
-                if (za != 0.0 && zb != 0.0) v += za * zb * ys * ys / s->w[r];
-            }
-            H0[a * gn + b] = v;
-            if (a == b) dmax = fmax(dmax, v);
-        }
-    for (int t = 0; t < gn * gn; t++) H0[t] /= dmax;
+    weighted_gram(s, s->Zg, gn, ys, PyArray_DATA(s->H0));
     return 3;
 }
 
 /* The grip QP's answer y: checked against its rows, F_grip = Z_all grip_scale y added to f0,
  * then the rest of the assembly. */
+static int grip_answer(Kernel *s, int certified);
+
 static int after_grip(Kernel *s, PyObject *y) {
     if (s->state != 3) { PyErr_SetString(PyExc_RuntimeError, "after_grip out of order"); return ERROR; }
+    if (s->grip_n > 48 || copy_in(y, s->gy, s->grip_n, -1)) {
+        s->state = -1;
+        drop_tick_refs(s);
+        return PyErr_Occurred() ? ERROR : -1;
+    }
+    return grip_answer(s, 0);
+}
+
+/* The grip's answer in s->gy (certified: already certified, else the exact finish), checked
+ * against its rows, added to f0; then the rest of the assembly. */
+static int grip_answer(Kernel *s, int certified) {
     const int gn = s->grip_n, gm = s->grip_m;
-    double yv[48];
-    if (gn > 48 || copy_in(y, yv, gn, -1)) { s->state = -1; drop_tick_refs(s); return PyErr_Occurred() ? ERROR : -1; }
+    double *yv = s->gy;
     const double *A0 = PyArray_DATA(s->A0), *h0 = PyArray_DATA(s->h0);
-    const int got = exact_finish(s, 0, PyArray_DATA(s->H0), s->q0, A0, h0, s->glb, s->gub, gn, gm, yv);
+    const int got = certified ? 1 : exact_finish(s, 0, PyArray_DATA(s->H0), s->q0, A0, h0, s->glb, s->gub, gn, gm, yv);
     if (got != 1) { s->state = -1; drop_tick_refs(s); return got == ERROR ? ERROR : -1; }
     for (int a = 0; a < gm; a++) {
         double v = -h0[a];
@@ -1058,26 +1487,20 @@ static int assemble_rest(Kernel *s) {
             for (int r = 0; r < n6; r++) s->PM[r * nc + t] = s->PO[2 * n6 + r];
         }
     }
-    if (limit_rows(s)) FALLBACK;  /* infeasible */
+    limit_rows(s);
     scaled_rows(s);
-    const double *h1 = PyArray_DATA(s->h1);
-    if (ny) {  /* stage 2's Hessian: Zw^T Zw / max diag, Zw = Z y_scale / sqrt(w) */
-        double *H2 = PyArray_DATA(s->H2);
-        double dmax = 0.0;
-        for (int a = 0; a < ny; a++)
-            for (int b = 0; b < ny; b++) {
-                double v = 0.0;
-                for (int r = 0; r < n6; r++) {
-                    const double za = s->Z[r * ny + a], zb = s->Z[r * ny + b];
-                    if (za != 0.0 && zb != 0.0) v += za * zb * s->y_scale * s->y_scale / s->w[r];
-                }
-                H2[a * ny + b] = v;
-                if (a == b) dmax = fmax(dmax, v);
-            }
-        for (int t = 0; t < ny * ny; t++) H2[t] /= dmax;
+    if (s->fixed_over) {  /* infeasible: the kernel diagnoses it where it can, else the numpy path */
+        if (!diagnosable(s)) FALLBACK;
+        return s->state = DIAGNOSE;
     }
+    const double *h1 = PyArray_DATA(s->h1);
+    if (ny) weighted_gram(s, s->Z, ny, s->y_scale, PyArray_DATA(s->H2));  /* stage 2's Hessian */
     if (s->nx == 0) {
-        for (int r = 0; r < s->m; r++) if (-h1[r] > RESIDUAL_TOL) FALLBACK;  /* infeasible */
+        for (int r = 0; r < s->m; r++)
+            if (-h1[r] > RESIDUAL_TOL) {  /* infeasible */
+                if (!diagnosable(s)) FALLBACK;
+                return s->state = DIAGNOSE;
+            }
         s->state = 0;
         return 0;
     }
@@ -1092,23 +1515,50 @@ static int assemble_rest(Kernel *s) {
 #undef FALLBACK
 }
 
+/* The exact largest scalar alpha <= 1 with y = x[:-1] held (core._ratio_test; < 0: none >= 0). */
+static double ratio_alpha(const Kernel *s) {
+    const int nc = s->ncols;
+    const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+    double smallest = HUGE_VAL;
+    int any = 0;
+    for (int r = 0; r < s->m; r++) {
+        const double a = A1[r * nc + nc - 1];
+        if (!(a > 1e-12)) continue;
+        double slack = h1[r];
+        for (int t = 0; t < nc - 1; t++) slack -= A1[r * nc + t] * s->x[t];
+        smallest = fmin(smallest, slack / a);
+        any = 1;
+    }
+    return any ? fmin(1.0, smallest) : 1.0;
+}
+
+/* Stage 1 over alpha alone (scalar, no y): the ratio test is the LP's optimum (after_lp takes
+ * it whatever the backend answered), so no solve is needed when its alpha >= 0 meets every row
+ * (core.Allocator._stage does the same); 0: the backend decides, as before. */
+static int alpha_alone(Kernel *s) {
+    if (s->ncols != 1 || s->per_axis) return 0;
+    s->x[0] = 0.0;
+    const double alpha = ratio_alpha(s), *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+    if (!(alpha >= 0.0)) return 0;
+    for (int r = 0; r < s->m; r++) if (!(A1[r] * alpha - h1[r] <= PRIMAL_TOL)) return 0;
+    return 1;
+}
+
+static int lp_answer(Kernel *s);
+static int lp_certified(Kernel *s);
+
 static int after_lp(Kernel *s, PyObject *x) {
     if (s->state != 1) { PyErr_SetString(PyExc_RuntimeError, "after_lp out of order"); return ERROR; }
-    const int ny = s->ny, nc = s->ncols, m = s->m;
     if (copy_in(x, s->x, s->nx, -1)) { s->state = -1; return PyErr_Occurred() ? ERROR : -1; }
+    return lp_answer(s);
+}
+
+/* Stage 1's answer in s->x: the ratio test (scalar alpha), the exact finish, then stage 2's rows
+ * (or its answer from stage 1's vertex). */
+static int lp_answer(Kernel *s) {
+    const int nc = s->ncols, m = s->m;
     if (!s->per_axis) {  /* exact ratio test on alpha with y held (core._ratio_test) */
-        const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
-        double smallest = HUGE_VAL;
-        int any = 0;
-        for (int r = 0; r < m; r++) {
-            const double a = A1[r * nc + nc - 1];
-            if (!(a > 1e-12)) continue;
-            double slack = h1[r];
-            for (int t = 0; t < nc - 1; t++) slack -= A1[r * nc + t] * s->x[t];
-            smallest = fmin(smallest, slack / a);
-            any = 1;
-        }
-        const double alpha = any ? fmin(1.0, smallest) : 1.0;
+        const double alpha = ratio_alpha(s);
         if (alpha >= 0.0) s->x[nc - 1] = alpha;
         if (alpha >= 0.0 && nc == 1) goto certified;  /* alpha alone: the ratio test is the LP's optimum */
     }
@@ -1116,6 +1566,13 @@ static int after_lp(Kernel *s, PyObject *x) {
                                  nc, m, s->x);
     if (got != 1) { s->state = -1; return got == ERROR ? ERROR : -1; }
 certified:
+    return lp_certified(s);
+}
+
+/* Stage 1's certified answer in s->x: alpha*, stage 2's rows, or stage 2's answer from stage 1's
+ * vertex when that certifies. */
+static int lp_certified(Kernel *s) {
+    const int ny = s->ny, m = s->m;
     if (!ny) return s->state = 0;
     for (int t = 0; t < s->p; t++) s->a_star[t] = fmin(fmax(s->x[ny + t], 0.0), 1.0);
     s->have_astar = 1;
@@ -1124,6 +1581,7 @@ certified:
      * then no stage-2 solve (crossover.stage2_from_vertex) */
     if (s->exact_ready && certify_fast(PyArray_DATA(s->H2), PyArray_DATA((PyArrayObject *)s->q2), PyArray_DATA(s->A2),
                                        PyArray_DATA(s->h2), s->lb1, s->ub1, ny, m, s->x, s->ework, s->iwork)) {
+        keep_active(s, 2, PyArray_DATA(s->A2), PyArray_DATA(s->h2), s->lb1, s->ub1, ny, m, s->x);
         for (int t = 0; t < s->p; t++) s->x[ny + t] = s->a_star[t];
         return s->state = 0;
     }
@@ -1131,10 +1589,16 @@ certified:
 }
 
 /* stage 2's answer in s->x[:ny]: the exact finish, then alpha* (backed off when it was) */
+static int qp_certified(Kernel *s);
+
 static int after_qp_values(Kernel *s) {
     const int got = exact_finish(s, 2, PyArray_DATA(s->H2), s->q2, PyArray_DATA(s->A2), PyArray_DATA(s->h2),
                                  s->lb1, s->ub1, s->ny, s->m, s->x);
     if (got != 1) { s->state = -1; return got == ERROR ? ERROR : -1; }
+    return qp_certified(s);
+}
+
+static int qp_certified(Kernel *s) {
     if (s->backed_off) s->approx = 1;
     if (s->have_astar)
         for (int t = 0; t < s->p; t++)
@@ -1194,21 +1658,92 @@ static PyObject *violation(Kernel *s, int r, double v) {
     return d;
 }
 
-/* The Allocation for this tick (allocator.core.Allocation, positional in field order),
- * or None when the residual check fails. t0: time.perf_counter() at the call's start. */
-static PyObject *finish(Kernel *s, double t0, long iterations) {
+/* tau_i = J_i^T F_i + b_i per arm (None without a Jacobian) into the list: reported, whatever
+ * the limits. -1 on an error. */
+static int torques(const Kernel *s, const double *fw, PyObject *list) {
+    for (int i = 0; i < s->k; i++) {
+        PyObject *tau;
+        if (s->nj[i] < 0) {
+            tau = Py_None;
+            Py_INCREF(tau);
+        } else {
+            const int n = s->nj[i];
+            double *td;
+            tau = new_vector(n, &td);
+            if (tau == NULL) return -1;
+            const double *j = PyArray_DATA((PyArrayObject *)s->jac[i]);
+            const double *b = PyArray_DATA((PyArrayObject *)s->bias[i]);
+            for (int q = 0; q < n; q++) {
+                double v = b[q];
+                for (int l = 0; l < 6; l++) v += j[l * n + q] * fw[6 * i + l];
+                td[q] = v;
+            }
+        }
+        PyList_SET_ITEM(list, i, tau);
+    }
+    return 0;
+}
+
+/* Every row at the returned F (fw, internal iw): ratio = 1 + (how far past the nearer side) /
+ * scale; the active names (active NULL: not listed) and the violations. The largest ratio, or
+ * NAN on an error. */
+static double row_report(Kernel *s, const double *fw, const double *iw, PyObject *active, PyObject *violations) {
+    double max_ratio = s->n_rows ? -HUGE_VAL : 0.0;
+    for (int r = 0; r < s->n_rows; r++) {
+        const int arm = s->row_arm[r];
+        const double *wr = s->wco + 6 * r, *ur = s->uco + 6 * r;
+        double v = s->cco[r];
+        for (int l = 0; l < 6; l++) v += wr[l] * fw[6 * arm + l] + ur[l] * iw[6 * arm + l];
+        const double ratio = row_ratio(s, r, v);
+        if (ratio > max_ratio) max_ratio = ratio;
+        if (active && ratio >= 1 - ACTIVE_TOL && PyList_Append(active, PyTuple_GET_ITEM(s->names, r))) return NAN;
+        if (ratio > 1 + RESIDUAL_TOL) {
+            PyObject *d = violation(s, r, v);
+            const int bad = d == NULL || PyList_Append(violations, d);
+            Py_XDECREF(d);
+            if (bad) return NAN;
+        }
+    }
+    return max_ratio;
+}
+
+/* Every A-row met by x (the residual check), whatever the solver claimed. */
+static int rows_met(const Kernel *s) {
+    if (s->analytic || !s->m || !s->nx) return 1;
+    const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
+    const int nc = s->ncols;
+    for (int r = 0; r < s->m; r++) {
+        double v = -h1[r];
+        for (int t = 0; t < nc; t++) v += A1[r * nc + t] * s->x[t];
+        if (v > RESIDUAL_TOL) return 0;
+    }
+    return 1;
+}
+
+/* Allocation.contact_data = (the arms' specs, R, F^ext) (copies: the kernel's arrays are reused). */
+static int contact_data(Kernel *s, PyObject *out) {
+    double *rd, *fd;
+    PyObject *rot = new_matrix(3, 3, &rd), *fext = rot ? new_matrix(s->k, 6, &fd) : NULL;
+    if (fext == NULL) { Py_XDECREF(rot); return -1; }
+    memcpy(rd, s->rot, 9 * sizeof(double));
+    memcpy(fd, s->fext, s->n6 * sizeof(double));
+    PyObject *t = PyTuple_Pack(3, s->specs, rot, fext);
+    Py_DECREF(rot);
+    Py_DECREF(fext);
+    const int err = t == NULL || PyObject_SetAttr(out, s->key_contact_data, t);
+    Py_XDECREF(t);
+    return err ? -1 : 0;
+}
+
+/* The Allocation for this tick (allocator.core.Allocation, positional in field order), or
+ * None when the residual check fails or the tick ran late (the numpy path answers). t0:
+ * time.perf_counter() at the call's start. conflicts NULL: optimal; else infeasible, with the
+ * limits that must give way (Allocator._infeasible: alpha None, F_a(0), their names active). */
+static PyObject *finish(Kernel *s, double t0, long iterations, PyObject *conflicts) {
     if (s->state != 0) { PyErr_SetString(PyExc_RuntimeError, "finish out of order"); return NULL; }
     s->state = -1;
     const int k = s->k, n6 = s->n6, p = s->p, ny = s->ny, nx = s->nx;
-    if (!s->analytic && s->m && nx) {  /* every row met, whatever the solver claimed */
-        const double *A1 = PyArray_DATA(s->A1), *h1 = PyArray_DATA(s->h1);
-        const int nc = s->ncols;
-        for (int r = 0; r < s->m; r++) {
-            double v = -h1[r];
-            for (int t = 0; t < nc; t++) v += A1[r * nc + t] * s->x[t];
-            if (v > RESIDUAL_TOL) { drop_tick_refs(s); Py_RETURN_NONE; }
-        }
-    }
+    if (!conflicts && !rows_met(s)) { drop_tick_refs(s); Py_RETURN_NONE; }
     double alpha[6];
     for (int t = 0; t < p; t++)
         alpha[t] = s->has_fixed ? s->a_fixed[t] : fmin(fmax(s->x[ny + t], 0.0), 1.0);
@@ -1222,20 +1757,23 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
     f[INTERNAL] = new_matrix(k, 6, &iw);
     f[OBJECT] = new_vector(6, &ow);
     f[RESIDUAL] = new_vector(6, &res);
-    f[ALPHA] = s->per_axis ? new_vector(6, &av) : PyFloat_FromDouble(alpha[0]);
+    if (conflicts) { f[ALPHA] = Py_None; Py_INCREF(Py_None); }
+    else f[ALPHA] = s->per_axis ? new_vector(6, &av) : PyFloat_FromDouble(alpha[0]);
     f[TORQUES] = PyList_New(k);
     f[ACTIVE] = PyList_New(0);
     f[VIOLATIONS] = PyList_New(0);
-    f[CONFLICTS] = PyList_New(0);
+    f[CONFLICTS] = conflicts ? conflicts : PyList_New(0);
+    Py_XINCREF(conflicts);
     f[ITERATIONS] = PyLong_FromLong(iterations);
     for (int t = 0; t < NFIELDS; t++)
         if (t != STATUS && t != METHOD && t != SOLVER && t != TIME && t != RATIO && f[t] == NULL) goto done;
     if (av) memcpy(av, alpha, 6 * sizeof(double));
     double *ld = s->PO + 3 * n6;  /* F + F^ext */
     for (int r = 0; r < n6; r++) {
-        double v = s->f0[r];
-        for (int t = 0; t < p; t++) v += s->B[r * p + t] * alpha[t];
-        fa[r] = v;
+        double v = s->f0[r], a = 0.0;
+        for (int t = 0; t < p; t++) a += s->B[r * p + t] * alpha[t];
+        fa[r] = conflicts ? v : v + a;
+        v += a;
         for (int t = 0; t < ny; t++) v += s->Z[r * ny + t] * s->y_scale * s->x[t];
         fw[r] = v;
         ld[r] = v + s->fext[r];
@@ -1256,41 +1794,12 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
             for (int l = l0; l < l0 + 3; l++) v += tmp[l] * s->r6[l * 6 + q];
             iw[6 * i + q] = v;
         }
-        PyObject *tau;  /* tau_i = J_i^T F_i + b_i: reported, whatever the limits */
-        if (s->nj[i] < 0) {
-            tau = Py_None;
-            Py_INCREF(tau);
-        } else {
-            const int n = s->nj[i];
-            double *td;
-            tau = new_vector(n, &td);
-            if (tau == NULL) goto done;
-            const double *j = PyArray_DATA((PyArrayObject *)s->jac[i]);
-            const double *b = PyArray_DATA((PyArrayObject *)s->bias[i]);
-            for (int q = 0; q < n; q++) {
-                double v = b[q];
-                for (int l = 0; l < 6; l++) v += j[l * n + q] * fw[6 * i + l];
-                td[q] = v;
-            }
-        }
-        PyList_SET_ITEM(f[TORQUES], i, tau);
     }
-    /* every row at the returned F: ratio = 1 + (how far past the nearer side) / scale */
-    double max_ratio = s->n_rows ? -HUGE_VAL : 0.0;
-    for (int r = 0; r < s->n_rows; r++) {
-        const int arm = s->row_arm[r];
-        const double *wr = s->wco + 6 * r, *ur = s->uco + 6 * r;
-        double v = s->cco[r];
-        for (int l = 0; l < 6; l++) v += wr[l] * fw[6 * arm + l] + ur[l] * iw[6 * arm + l];
-        const double ratio = row_ratio(s, r, v);
-        if (ratio > max_ratio) max_ratio = ratio;
-        if (ratio >= 1 - ACTIVE_TOL && PyList_Append(f[ACTIVE], PyTuple_GET_ITEM(s->names, r))) goto done;
-        if (ratio > 1 + RESIDUAL_TOL) {
-            PyObject *d = violation(s, r, v);
-            if (d == NULL || PyList_Append(f[VIOLATIONS], d)) { Py_XDECREF(d); goto done; }
-            Py_DECREF(d);
-        }
-    }
+    if (torques(s, fw, f[TORQUES])) goto done;
+    const double max_ratio = row_report(s, fw, iw, conflicts ? NULL : f[ACTIVE], f[VIOLATIONS]);
+    if (isnan(max_ratio)) goto done;
+    for (Py_ssize_t c = 0; conflicts && c < PyList_GET_SIZE(conflicts); c++)
+        if (PyList_Append(f[ACTIVE], PyDict_GetItem(PyList_GET_ITEM(conflicts, c), s->key_name))) goto done;
     f[RATIO] = PyFloat_FromDouble(max_ratio);
     PyObject *now = PyObject_CallNoArgs(s->clock);
     if (now == NULL || f[RATIO] == NULL) { Py_XDECREF(now); goto done; }
@@ -1303,13 +1812,14 @@ static PyObject *finish(Kernel *s, double t0, long iterations) {
     }
     f[TIME] = PyFloat_FromDouble(elapsed * 1e6);
     if (f[TIME] == NULL) goto done;
-    f[STATUS] = s->str_optimal; Py_INCREF(f[STATUS]);
+    f[STATUS] = conflicts ? s->str_infeasible : s->str_optimal; Py_INCREF(f[STATUS]);
     f[METHOD] = s->method_name; Py_INCREF(f[METHOD]);
     f[SOLVER] = s->solver_name; Py_INCREF(f[SOLVER]);
     out = PyObject_Vectorcall(s->allocation_type, f, NFIELDS, NULL);
-    if (out != NULL && s->exact_ready
+    if (out != NULL && s->exact_ready && !conflicts
         && PyObject_SetAttr(out, s->key_accuracy, s->approx ? s->str_approx : s->str_exact))
         Py_CLEAR(out);
+    if (out != NULL && s->specs != NULL && s->specs != Py_None && contact_data(s, out)) Py_CLEAR(out);
     if (out != NULL && s->grip_m) {  /* Allocation.grip: F_grip (k x 6) */
         double *gd;
         PyObject *g = new_matrix(k, 6, &gd);
@@ -1323,12 +1833,70 @@ done:
     return out;
 }
 
+/* A conflict {"name", "limit", "excess"} of A-row a (Allocator._infeasible): its row's finite
+ * bound on the side the A-row stands for (a symmetric row names its upper one), slack in units. */
+static PyObject *conflict(const Kernel *s, int a, double slack) {
+    const int r = s->a_src[a];
+    const double lo = s->lower[r], up = s->upper[r];
+    PyObject *d = PyDict_New(), *lim = PyFloat_FromDouble(a < s->n_up || lo == -up ? up : lo);
+    PyObject *exc = PyFloat_FromDouble(slack * s->scale[r]);
+    const int err = !d || !lim || !exc || PyDict_SetItem(d, s->key_name, PyTuple_GET_ITEM(s->names, r))
+        || PyDict_SetItem(d, s->key_limit, lim) || PyDict_SetItem(d, s->key_excess, exc);
+    Py_XDECREF(lim); Py_XDECREF(exc);
+    if (err) Py_CLEAR(d);
+    return d;
+}
+
+/* The limits that must give way: the fixed rows over at f0 (their values), then each row with a
+ * slack past FEASIBILITY_TOL, once per row (Allocator._infeasible). NULL on an error. */
+static PyObject *conflicts_list(Kernel *s, const double *slack) {
+    PyObject *list = PyList_New(0);
+    for (int r = s->n_var; r < s->n_rows && list; r++) {
+        const double v = fixed_value(s, r);
+        if (!(row_ratio(s, r, v) > 1 + RESIDUAL_TOL)) continue;
+        PyObject *d = violation(s, r, v);
+        if (d == NULL || PyList_Append(list, d)) Py_CLEAR(list);
+        Py_XDECREF(d);
+    }
+    for (int r = 0; r < s->n_var; r++) s->seen[r] = 0;
+    for (int a = 0; a < s->m && list; a++) {
+        if (!(slack[a] > FEASIBILITY_TOL) || s->seen[s->a_src[a]]) continue;
+        s->seen[s->a_src[a]] = 1;
+        PyObject *d = conflict(s, a, slack[a]);
+        if (d == NULL || PyList_Append(list, d)) Py_CLEAR(list);
+        Py_XDECREF(d);
+    }
+    return list;
+}
+
+/* An infeasible tick (s->state DIAGNOSE): diagnosed here and reported, or None for the numpy
+ * path (not settled here; or, after stage 1's refusal, no violation after all: that path's exact
+ * retry decides). */
+static PyObject *diagnosed(Kernel *s, double t0, long iterations) {
+    double *slack;
+    const int got = diagnose(s, &slack);
+    double total = 0.0;
+    for (int a = 0; got == 1 && a < s->m; a++) total += slack[a];
+    if (got != 1 || (!s->fixed_over && !(total > FEASIBILITY_TOL))) {
+        s->state = -1;
+        drop_tick_refs(s);
+        if (got == ERROR) return NULL;
+        Py_RETURN_NONE;
+    }
+    PyObject *conflicts = conflicts_list(s, slack);
+    if (conflicts == NULL) { s->state = -1; drop_tick_refs(s); return NULL; }
+    s->state = 0;
+    PyObject *out = finish(s, t0, iterations, conflicts);
+    Py_DECREF(conflicts);
+    return out;
+}
+
 static PyObject *Kernel_finish(Kernel *s, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 2) { PyErr_SetString(PyExc_TypeError, "finish(t0, iterations)"); return NULL; }
     const double t0 = PyFloat_AsDouble(args[0]);
     const long it = PyLong_AsLong(args[1]);
     if (PyErr_Occurred()) return NULL;
-    return finish(s, t0, it);
+    return finish(s, t0, it, NULL);
 }
 
 /* One stage's solve through the bound backend: 1 optimal (x in *x_out, new ref), 0 not,
@@ -1343,6 +1911,8 @@ static int solve_stage(Kernel *s, PyObject *fn, PyObject *H, PyObject *q, PyObje
     PyObject *it = PyObject_GetAttr(res, s->key_iterations);
     if (it != NULL) { *iterations += PyLong_AsLong(it); Py_DECREF(it); }
     int ok = status != NULL && PyUnicode_Check(status) && PyUnicode_Compare(status, s->str_optimal) == 0;
+    s->refused = !ok && status != NULL && s->str_infeasible != NULL && PyUnicode_Check(status)
+        && PyUnicode_Compare(status, s->str_infeasible) == 0;
     Py_XDECREF(status);
     if (ok) {
         *x_out = PyObject_GetAttr(res, s->key_x);
@@ -1366,6 +1936,9 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
     long iterations = 0, grip_iterations = 0;  /* the grip's are not counted (as in core.py) */
     PyObject *x = NULL;
     int ok, code = assemble(s, args);
+    if (code == 3 && warm_answer(s, 0, PyArray_DATA(s->H0), s->q0, PyArray_DATA(s->A0), PyArray_DATA(s->h0), s->glb,
+                                 s->gub, s->grip_n, s->grip_m, s->gy))
+        code = grip_answer(s, 1);  /* the previous tick's working set holds: no solve */
     if (code == 3) {
         ok = solve_stage(s, s->stage0, (PyObject *)s->H0, s->q0, (PyObject *)s->A0, &grip_iterations, &x);
         if (ok < 0) goto error;
@@ -1373,15 +1946,25 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         code = after_grip(s, x);
         Py_CLEAR(x);
     }
+    if (code == 1 && alpha_alone(s)) code = lp_answer(s);  /* no solve needed */
+    if (code == 1 && warm_answer(s, 1, NULL, s->q1, PyArray_DATA(s->A1), PyArray_DATA(s->h1), s->lb1, s->ub1,
+                                 s->ncols, s->m, s->x))
+        code = lp_certified(s);
     if (code == 1) {
         ok = solve_stage(s, s->stage1, Py_None, s->q1, (PyObject *)s->A1, &iterations, &x);
         if (ok < 0) goto error;
-        if (!ok) goto fallback;
-        code = after_lp(s, x);
+        if (!ok && !(s->refused && diagnosable(s))) goto fallback;  /* infeasible: diagnosed here */
+        code = ok ? after_lp(s, x) : (s->state = DIAGNOSE);
         Py_CLEAR(x);
     }
+    if (code == DIAGNOSE) return diagnosed(s, t0, iterations);
+    if (code == 2 && warm_answer(s, 2, PyArray_DATA(s->H2), s->q2, PyArray_DATA(s->A2), PyArray_DATA(s->h2), s->lb1,
+                                 s->ub1, s->ny, s->m, s->x))
+        code = qp_certified(s);
     if (code == 2) {
         ok = solve_stage(s, s->stage2, (PyObject *)s->H2, s->q2, (PyObject *)s->A2, &iterations, &x);
+        if (ok == 0 && s->refused && !s->have_astar && diagnosable(s))  /* alpha fixed: no y meets the rows */
+            return s->state = DIAGNOSE, diagnosed(s, t0, iterations);
         if (ok == 0 && s->exact_ready) goto fallback;  /* the numpy path: the exact method, said in warnings */
         if (ok == 0 && s->have_astar && !s->backed_off) {  /* absorb a looser stage 1 once */
             s->backed_off = 1;
@@ -1393,7 +1976,7 @@ static PyObject *Kernel_run(Kernel *s, PyObject *const *args, Py_ssize_t nargs) 
         code = after_qp(s, x);
         Py_CLEAR(x);
     }
-    if (code == 0) return finish(s, t0, iterations);
+    if (code == 0) return finish(s, t0, iterations, NULL);
     if (code == ERROR) goto error;
 fallback:
     s->state = -1;
@@ -1520,7 +2103,8 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         + (size_t)n6 * np_ + nc + (size_t)n_var * np_ + n_var       /* mmap, x, LM, vrow */
         + 36 + (size_t)n6 * 6                                      /* Ms, GWs */
         + 16 * (size_t)n_rows                                      /* lower, upper, scale, wco, uco, cco */
-        + (size_t)n6 * np_ + 4 * (size_t)n6;                       /* PM, PO */
+        + (size_t)n6 * np_ + 4 * (size_t)n6                        /* PM, PO */
+        + (size_t)n6 * n6;                                         /* zw */
     const size_t ints = 6 * (size_t)k + (size_t)k * k + (size_t)n_rows + 2 * (size_t)n_var + 4 * (size_t)n_limits;
     s->mem = PyMem_Calloc(doubles, sizeof(double));
     int *imem = s->comp = PyMem_Calloc(ints, sizeof(int));
@@ -1548,6 +2132,7 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     s->cco = d; d += n_rows;
     s->PM = d; d += n6 * np_;
     s->PO = d; d += 4 * n6;
+    s->zw = d; d += (size_t)n6 * n6;
     imem += k;  /* comp */
     s->all_arms = imem; imem += k;
     s->set_len = imem; imem += k;
@@ -1660,12 +2245,12 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
  * arrays its solve reads; stage0 the grip backend's solve_bound). Once, after Kernel(...). */
 static PyObject *Kernel_contact(Kernel *s, PyObject *args, PyObject *kw) {
     static char *keys[] = {"press_arms", "press_dirs", "grip_src", "grip_up", "grip_n", "A0", "h0", "H0", "q0",
-                           "stage0", "object_rows", NULL};
-    PyObject *pa, *pd, *gs, *A0, *h0, *H0, *q0, *st0, *orows;
+                           "stage0", "object_rows", "specs", NULL};
+    PyObject *pa, *pd, *gs, *A0, *h0, *H0, *q0, *st0, *orows, *specs;
     int gup, gn;
     if (s->mem == NULL || s->contact_ready) { PyErr_SetString(PyExc_RuntimeError, "contact: once, after init"); return NULL; }
-    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOOiiOOOOOO", keys, &pa, &pd, &gs, &gup, &gn, &A0, &h0, &H0, &q0,
-                                     &st0, &orows))
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOOiiOOOOOOO", keys, &pa, &pd, &gs, &gup, &gn, &A0, &h0, &H0, &q0,
+                                     &st0, &orows, &specs))
         return NULL;
     /* object_rows: per limit None or an (n, 6) array (Limit.object_rows), copied */
     if (PySequence_Size(orows) != s->n_limits) { PyErr_SetString(PyExc_ValueError, "object_rows: one per limit"); return NULL; }
@@ -1727,7 +2312,10 @@ static PyObject *Kernel_contact(Kernel *s, PyObject *args, PyObject *kw) {
     Py_INCREF(st0); s->stage0 = st0;
     Py_INCREF(q0); s->q0 = q0;
     s->key_grip = PyUnicode_InternFromString("grip");
-    if (s->key_grip == NULL) return NULL;
+    s->key_contact_data = PyUnicode_InternFromString("contact_data");
+    if (s->key_grip == NULL || s->key_contact_data == NULL) return NULL;
+    Py_INCREF(specs);
+    s->specs = specs;
     s->contact_ready = 1;
     Py_RETURN_NONE;
 }
@@ -1747,9 +2335,14 @@ static PyObject *Kernel_exact(Kernel *s, PyObject *args, PyObject *kw) {
     const size_t cap = (size_t)m + 2 * (size_t)n;
     /* certify_fast: rows, rw, mu, x2, grad, then its scratch (nnls, onto_rows or the Schur step) */
     const size_t work = cap * n + 2 * cap + 2 * (size_t)n + cap * cap + 3 * cap + (size_t)n * n + (size_t)n * (cap + 2) + 16;
-    s->lb1 = PyMem_Calloc(2 * (size_t)nx + 2 * (size_t)gn + work + 1, sizeof(double));
-    s->iwork = PyMem_Calloc(3 * cap + 1, sizeof(int));
+    s->lb1 = PyMem_Calloc(2 * (size_t)nx + 2 * (size_t)gn + work + 3 * (size_t)n + 1, sizeof(double));
+    s->iwork = PyMem_Calloc(4 * cap + 3 * cap + 1, sizeof(int));
     if (s->lb1 == NULL || s->iwork == NULL) { PyErr_NoMemory(); return NULL; }
+    s->warm_idx = s->iwork + 4 * cap;
+    s->warm_cap = (int)cap;
+    s->warm_nmax = n;
+    s->warm_x = s->lb1 + 2 * (size_t)nx + 2 * (size_t)gn + work;
+    for (int t = 0; t < 3; t++) s->warm_n[t] = -1;
     s->ub1 = s->lb1 + nx;
     s->glb = s->ub1 + nx;
     s->gub = s->glb + gn;
@@ -1777,6 +2370,31 @@ static PyObject *Kernel_exact(Kernel *s, PyObject *args, PyObject *kw) {
     Py_RETURN_NONE;
 }
 
+/* diagnosis(*, memory): the Allocator's Diagnosis memory (diagnose.Diagnosis.memory), whose
+ * working sets the kernel tries on an infeasible tick. Once, after exact(...). */
+static PyObject *Kernel_diagnosis(Kernel *s, PyObject *args, PyObject *kw) {
+    static char *keys[] = {"memory", NULL};
+    PyObject *memory;
+    if (!s->exact_ready || s->diag_ready) { PyErr_SetString(PyExc_RuntimeError, "diagnosis: once, after exact"); return NULL; }
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "$O!", keys, &PyDict_Type, &memory)) return NULL;
+    const size_t n = s->nx, m = s->m, big = 2 * n + m + 1;
+    /* H, lin, z, lam, then the stages' work: stage 1's two n x n systems, stage 2's KKT */
+    const size_t doubles = n * n + n + (n + m) + (n + 2 * m + 1) + 2 * n * n + n + big * big + big;
+    s->dwork = PyMem_Calloc(doubles + 1, sizeof(double));
+    s->rclass = PyMem_Calloc(3 * m + 2 * n + (size_t)s->n_rows + 1, sizeof(int));
+    if (s->dwork == NULL || s->rclass == NULL) { PyErr_NoMemory(); return NULL; }
+    s->wrow = s->rclass + m;
+    s->seen = s->wrow + m;  /* m or n_rows */
+    s->bclass = s->seen + (m > (size_t)s->n_rows ? m : (size_t)s->n_rows);
+    s->wbound = s->bclass + n;
+    s->str_infeasible = PyUnicode_InternFromString("infeasible");
+    if (s->str_infeasible == NULL) return NULL;
+    Py_INCREF(memory);
+    s->memory = memory;
+    s->diag_ready = 1;
+    Py_RETURN_NONE;
+}
+
 static void Kernel_dealloc(Kernel *s) {
     if (s->jac && s->bias && s->tick_jac) drop_tick_refs(s);
     PyObject **refs[] = {(PyObject **)&s->A1, (PyObject **)&s->h1, (PyObject **)&s->A2, (PyObject **)&s->h2,
@@ -1786,9 +2404,12 @@ static void Kernel_dealloc(Kernel *s) {
                          &s->key_iterations, &s->key_name, &s->key_value, &s->key_limit, &s->key_excess,
                          &s->str_optimal, (PyObject **)&s->A0, (PyObject **)&s->h0, (PyObject **)&s->H0,
                          &s->stage0, &s->q0, &s->key_grip, &s->finisher, &s->key_accuracy, &s->str_exact,
-                         &s->str_approx};
+                         &s->str_approx, &s->memory, &s->lp_seen, &s->qp_seen, &s->str_infeasible, &s->specs,
+                         &s->key_contact_data};
     for (size_t t = 0; t < sizeof refs / sizeof refs[0]; t++) Py_CLEAR(*refs[t]);
     PyMem_Free(s->press_arm);
+    PyMem_Free(s->dwork);
+    PyMem_Free(s->rclass);
     PyMem_Free(s->lb1);
     PyMem_Free(s->iwork);
     PyMem_Free(s->limit_obj);
@@ -1821,10 +2442,12 @@ static PyMethodDef Kernel_methods[] = {
     {"after_lp", (PyCFunction)Kernel_after_lp, METH_O, "after_lp(x) -> code"},
     {"after_grip", (PyCFunction)Kernel_after_grip, METH_O, "after_grip(y) -> code"},
     {"contact", (PyCFunction)(void (*)(void))Kernel_contact, METH_VARARGS | METH_KEYWORDS,
-     "contact(*, press_arms, press_dirs, grip_src, grip_up, grip_n, A0, h0, H0, q0, stage0)"},
+     "contact(*, press_arms, press_dirs, grip_src, grip_up, grip_n, A0, h0, H0, q0, stage0, object_rows, specs)"},
     {"after_qp", (PyCFunction)Kernel_after_qp, METH_O, "after_qp(y) -> code"},
     {"exact", (PyCFunction)(void (*)(void))Kernel_exact, METH_VARARGS | METH_KEYWORDS,
      "exact(*, lb, ub, finisher)"},
+    {"diagnosis", (PyCFunction)(void (*)(void))Kernel_diagnosis, METH_VARARGS | METH_KEYWORDS,
+     "diagnosis(*, memory)"},
     {"finish", (PyCFunction)(void (*)(void))Kernel_finish, METH_FASTCALL,
      "finish(t0, iterations) -> Allocation or None"},
     {"run", (PyCFunction)(void (*)(void))Kernel_run, METH_FASTCALL,
@@ -1867,7 +2490,7 @@ static PyObject *module_certify(PyObject *self, PyObject *args) {
     }
     const size_t cap = (size_t)m + 2 * (size_t)n;
     double *work = PyMem_Calloc(cap * n + 5 * cap + 2 * (size_t)n + cap * cap + (size_t)n * n + (size_t)n * (cap + 2) + 16, sizeof(double));
-    int *iwork = PyMem_Calloc(3 * cap + 1, sizeof(int));
+    int *iwork = PyMem_Calloc(4 * cap + 1, sizeof(int));
     double *xd;
     PyObject *x = new_vector(n, &xd);
     if (work && iwork && x) {

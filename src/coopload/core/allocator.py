@@ -23,7 +23,7 @@ Lexicographic objective, in two stages (each an exact solve):
    the F closest to F_a(alpha*) in the W^-1 metric, since F - F_a(alpha) = Z y.
    Skipped when y is empty (K = 2 with one compensator: F = F_a(alpha*)).
 
-Every stage's answer goes through the exact finish (allocator.solvers.crossover):
+Every stage's answer goes through the exact finish (coopload.core.solvers.crossover):
 moved onto its active set and KKT-certified, else solved by an exact method;
 ``Allocation.accuracy`` says whether every stage was certified. For scalar alpha,
 stage 1's alpha is first polished by a ratio test along alpha. Stage 2 is
@@ -66,7 +66,7 @@ from coopload.core.kernel import make_kernel
 from coopload.core.limits import ContactWrenchCone, InternalLimit, Limit, LimitRows, Tick, TorqueLimit
 from coopload.core.result import Allocation
 from coopload.core.solvers import DEFAULT_SOLVER, RawResult, make_backend
-from coopload.core.solvers.crossover import finish, vertex_answer
+from coopload.core.solvers.crossover import PRIMAL_TOL, finish, vertex_answer
 
 METHODS = ("qp", "analytic")
 ALPHA_MODES = ("scalar", "per_axis")
@@ -74,7 +74,7 @@ STATUSES = ("optimal", "limit_violated", "infeasible", "solver_failed", "timeout
 #: An analytic answer (method 'analytic') that breaks a limit: its ``violations`` name each one.
 LIMIT_VIOLATED = "limit_violated"
 #: Allocation.accuracy: "exact" when every stage's answer passed its KKT certificate
-#: (allocator.solvers.crossover), "approximate" when one did not (the backend's tolerance)
+#: (coopload.core.solvers.crossover), "approximate" when one did not (the backend's tolerance)
 ACCURACIES = ("exact", "approximate")
 ALPHA_BAND = 1e-7  # stage 2 may give back at most this much alpha
 ACTIVE_TOL = 1e-6  # a row within this fraction of its limit is "active"
@@ -476,7 +476,7 @@ class Allocator:
                                    object_rotation, alpha, t0)
             if out is not None:
                 _analytic_status(out)
-                if self._specs:
+                if self._specs and out.contact_data is None:  # (the kernel sets it with contact rows)
                     rot = np.eye(3) if object_rotation is None else np.array(object_rotation, dtype=float)
                     dist = np.zeros((self.k, 6)) if disturbances is None else np.array(disturbances, dtype=float)
                     out.contact_data = (self._specs, rot, dist)
@@ -832,7 +832,7 @@ class Allocator:
         return self._report(pb, "optimal", f, alpha_v, iterations, exact)
 
     def _stage(self, stage: int, H, q, A, h, lb, ub, pb: AllocationProblem, guess=None) -> RawResult:
-        """One stage through its backend, then the exact finish (allocator.solvers.crossover).
+        """One stage through its backend, then the exact finish (coopload.core.solvers.crossover).
 
         RawResult status "exact" (certified) or "approximate" with x; x None: the backend's
         status (infeasible, timeout, or failed when the exact method failed too). ``guess``:
@@ -842,6 +842,12 @@ class Allocator:
             x = vertex_answer(H, q, A, h, lb, ub, guess)
             if x is not None:
                 return RawResult(x, "exact", 0)
+        if H is None and A.shape[1] == 1 and not self.per_axis:
+            # alpha alone: the ratio test below is the LP's optimum whatever the backend answers;
+            # no solve is needed when its alpha >= 0 meets every row
+            alpha = _ratio_test(A, h, np.zeros(1))
+            if alpha >= 0.0 and np.all(A[:, 0] * alpha - h <= PRIMAL_TOL):
+                return RawResult(np.array([alpha]), "exact", 0)
         backend = self._backend(stage)
         backend.deadline = pb.deadline
         # the backends' retry, when one answered wrongly: the exact method alone (_infeasible)
@@ -861,7 +867,7 @@ class Allocator:
         x, certified = finish(H, q, A, h, lb, ub, x, pb.deadline)
         if x is None:
             return RawResult(None, "failed", res.iterations)
-        note = f"stage {stage}: {self.solver_name} did not converge; the exact finish (allocator.solvers.crossover) answered"
+        note = f"stage {stage}: {self.solver_name} did not converge; the exact finish (coopload.core.solvers.crossover) answered"
         if res.status == "failed" and not self._exact_only and note not in pb.warnings:  # said, never silent
             pb.warnings.append(note)
         return RawResult(x, "exact" if certified else "approximate", res.iterations)
@@ -887,7 +893,7 @@ class Allocator:
         return self._infeasible(pb, iterations, failed_status="solver_failed")
 
     def _exact_retry(self, pb: AllocationProblem) -> Allocation | None:
-        """The stages by the exact method alone (allocator.solvers.crossover), once; None when it
+        """The stages by the exact method alone (coopload.core.solvers.crossover), once; None when it
         does not reach an optimal answer either."""
         if self._exact_only:
             return None
@@ -899,7 +905,7 @@ class Allocator:
         if out.status != "optimal":
             return None
         out.warnings.append(f"{self.solver_name} did not solve this feasible problem; the exact method "
-                            "(allocator.solvers.crossover) answered")
+                            "(coopload.core.solvers.crossover) answered")
         return out
 
     def _fallback(self, pb: AllocationProblem, status: str, iterations: int) -> Allocation:
