@@ -1,6 +1,10 @@
-"""Every ``COOPLOAD_*`` environment variable, read and validated in one place.
+"""The ``COOPLOAD_*`` environment variables the library reads, each declared and validated in one place.
 
-``SETTINGS`` lists them all (name, parser, default, help); ``get(name)`` reads one, raising
+The service's own settings (``coopload serve``'s flags, a config file) are the pydantic ``Settings``
+of ``coopload/http/settings.py``; it takes those it shares with the library (declared here, read by
+the workers and by any process) from this table: name, parser, default and help are written once.
+
+``SETTINGS`` lists these (name, parser, default, help); ``get(name)`` reads one, raising
 ``SettingError`` with one line that names the variable and the problem; ``check()`` validates all
 of them (``coopload`` does it at start: exit 2 with that line). An unset or empty variable is its
 default. To add a setting: one ``_add(...)`` line below with a parser (``number``, ``integer``,
@@ -13,6 +17,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 
@@ -77,9 +82,14 @@ def _add(name: str, parse: Callable[[str], Any], default: Any, help: str) -> str
     return name
 
 
-TOKEN = _add("COOPLOAD_TOKEN", text, None, "bearer token for /v1 (service and clients); unset or empty: none")
-DATA_DIR = _add("COOPLOAD_DATA_DIR", text, None, "data directory of the robot registry")
-DATABASE_URL = _add("COOPLOAD_DATABASE_URL", text, None, "SQLAlchemy URL of the robot registry")
+TOKEN = _add("COOPLOAD_TOKEN", text, None, "bearer token for /v1 (service and clients); the service takes several, "
+             "comma-separated, during a rotation; unset or empty: none")
+TOKEN_FILE = _add("COOPLOAD_TOKEN_FILE", text, None, "file of the service's bearer tokens, one a line (several "
+                  "during a rotation; '#' comments); instead of COOPLOAD_TOKEN")
+DATA_DIR = _add("COOPLOAD_DATA_DIR", text, None, "data directory of the robot registry (<data dir>/robots.db; "
+                "default: $STATE_DIRECTORY, else $XDG_STATE_HOME/coopload, else ~/.local/state/coopload)")
+DATABASE_URL = _add("COOPLOAD_DATABASE_URL", text, None, "SQLAlchemy URL of the robot registry (overrides the "
+                    "data dir; e.g. a PostgreSQL server shared by replicas)")
 MAX_ROBOTS = _add("COOPLOAD_MAX_ROBOTS", integer(1, 10**7), 1000, "registered robots a store holds")
 MODEL_CACHE_MB = _add("COOPLOAD_MODEL_CACHE_MB", number(0, 2**40, low_open=True), 64.0,
                       "[MiB] memory the robot model cache may hold (estimated per model)")
@@ -105,6 +115,26 @@ EXPENSIVE_QUEUE = _add("COOPLOAD_EXPENSIVE_QUEUE", integer(0, 10000), 4,
 TEST_SLOW_MS = _add("COOPLOAD_TEST_SLOW_MS", number(0, 1e7), 0.0,
                     "[ms] mounts the end-to-end tests' stuck route GET /_test/slow; 0: not mounted")
 CHROMIUM = _add("COOPLOAD_CHROMIUM", text, None, "Chromium executable of the page benchmark")
+
+
+def default_data_dir() -> Path:
+    """The data directory when none is set: systemd's ``$STATE_DIRECTORY`` (``StateDirectory=``), else
+    ``$XDG_STATE_HOME/coopload``, else ``~/.local/state/coopload``. A registry that earlier versions
+    kept in ``legacy_data_dir()`` is used where it is while the new place holds none (no robot lost)."""
+    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    if state:
+        return Path(state)
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
+    new, old = Path(base) / "coopload", legacy_data_dir()
+    if not (new / "robots.db").exists() and (old / "robots.db").exists():
+        return old
+    return new
+
+
+def legacy_data_dir() -> Path:
+    """The default data directory of earlier versions: ``$XDG_DATA_HOME/coopload`` (``~/.local/share/coopload``)."""
+    base = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local", "share")
+    return Path(base) / "coopload"
 
 
 def get(name: str) -> Any:

@@ -21,29 +21,14 @@ and nothing one request does stalls the service for long:
 
 from __future__ import annotations
 
-import enum
 import ipaddress
 import os
 import sys
 
+import click
 import typer
 
 from coopload import settings
-
-from coopload.http.admission import MAX_BODY_IN_FLIGHT, MAX_CLIENT_CONNECTIONS, MAX_CONNECTIONS
-from coopload.http.security import (
-    BODY_TIMEOUT,
-    HEADER_TIMEOUT,
-    KEEP_ALIVE_TIMEOUT,
-    MAX_FRAME,
-    MAX_HEAD,
-    MAX_SESSIONS_PER_CLIENT,
-    TOKEN_ENV,
-    WORKER_TIMEOUT_ENV,
-    set_edge_settings,
-    token_from_env,
-)
-
 
 def _url(host: str, port: int) -> str:
     shown = "127.0.0.1" if host in ("0.0.0.0", "") else "::1" if host == "::" else host
@@ -61,156 +46,177 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+
 def run_server(config) -> None:
     """Run uvicorn's supervisor over ``config.workers`` worker processes. The workers are
     spawned: their watchdog reads the timeout from the environment they inherit."""
     from coopload.http.server import Supervisor
 
-    os.environ[WORKER_TIMEOUT_ENV] = f"{config.timeout_worker_healthcheck:g}"
+    os.environ[settings.WORKER_TIMEOUT] = f"{config.timeout_worker_healthcheck:g}"
     os.environ[settings.EXPENSIVE_THREADS] = str(config.coopload_expensive_threads)
     os.environ[settings.EXPENSIVE_QUEUE] = str(config.coopload_expensive_queue)
     Supervisor(config, sockets=[config.bind_socket()]).run()
 
 
-#: ``--session-transport``: the uvicorn WebSocket protocol each choice runs.
-SESSION_TRANSPORTS = {"callback": "coopload.http.server:SessionWebSocketProtocol", "asgi": "websockets-sansio"}
-
-
 def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, worker_timeout: float = 10,
-                header_timeout: float = HEADER_TIMEOUT, body_timeout: float = BODY_TIMEOUT,
-                keep_alive_timeout: float = KEEP_ALIVE_TIMEOUT, access_log: bool = False,
+                header_timeout: float | None = None, body_timeout: float | None = None,
+                keep_alive_timeout: float | None = None, access_log: bool = False,
                 log_level: str = "warning", session_transport: str = "callback", *,
-                max_connections: int = MAX_CONNECTIONS, max_client_connections: int = MAX_CLIENT_CONNECTIONS,
-                max_body_in_flight: int = MAX_BODY_IN_FLIGHT, expensive_threads: int | None = None,
-                expensive_queue: int | None = None):
+                max_connections: int | None = None, max_client_connections: int | None = None,
+                max_body_in_flight: int | None = None, expensive_threads: int | None = None,
+                expensive_queue: int | None = None, graceful_timeout: float | None = None):
     """The uvicorn Config of ``coopload serve``; the protocol (coopload/http/server.py) reads its
     settings from it in each worker. ``session_transport``: 'callback' (sessions stepped in the
     WebSocket read callback, coopload/http/server.py) or 'asgi' (uvicorn's own WebSocket protocol and the
-    ASGI route: the comparison ``coopload bench stream`` makes)."""
+    ASGI route: the comparison ``coopload bench stream`` makes). None: the default of ``Settings``
+    (coopload/http/settings.py)."""
     import uvicorn
+
+    from coopload.http.security import MAX_FRAME, MAX_HEAD
+    from coopload.http.settings import SESSION_TRANSPORTS, Settings
+
+    def default(value, name):
+        return Settings.model_fields[name].default if value is None else value
 
     config = uvicorn.Config("coopload.http.server:create_app", factory=True, host=host, port=port, workers=workers,
                             http="coopload.http.server:BoundedHttpToolsProtocol", ws=SESSION_TRANSPORTS[session_transport],
                             log_level=log_level,
                             access_log=access_log, server_header=False, proxy_headers=False,
-                            timeout_graceful_shutdown=5, timeout_keep_alive=keep_alive_timeout,
+                            timeout_graceful_shutdown=default(graceful_timeout, "graceful_timeout"),
+                            timeout_keep_alive=default(keep_alive_timeout, "keep_alive_timeout"),
                             timeout_worker_healthcheck=worker_timeout,
                             # WebSocket /v1/sessions: frames capped by the protocol (1009), no deflate
                             ws_max_size=MAX_FRAME, ws_per_message_deflate=False)
     config.coopload_max_head = MAX_HEAD
-    config.coopload_header_timeout = float(header_timeout)
-    config.coopload_body_timeout = float(body_timeout)
-    config.coopload_max_connections = int(max_connections)
-    config.coopload_max_client_connections = int(max_client_connections)
-    config.coopload_max_body_in_flight = int(max_body_in_flight)
-    config.coopload_expensive_threads = _default(expensive_threads, settings.EXPENSIVE_THREADS)
-    config.coopload_expensive_queue = _default(expensive_queue, settings.EXPENSIVE_QUEUE)
+    config.coopload_header_timeout = float(default(header_timeout, "header_timeout"))
+    config.coopload_body_timeout = float(default(body_timeout, "body_timeout"))
+    config.coopload_max_connections = int(default(max_connections, "max_connections"))
+    config.coopload_max_client_connections = int(default(max_client_connections, "max_client_connections"))
+    config.coopload_max_body_in_flight = int(default(max_body_in_flight, "max_body_in_flight"))
+    config.coopload_expensive_threads = default(expensive_threads, "expensive_threads")
+    config.coopload_expensive_queue = default(expensive_queue, "expensive_queue")
     return config
 
 
-def _default(value, name: str):
-    return settings.SETTINGS[name].default if value is None else value
+def config_of(s) -> object:
+    """The uvicorn Config of resolved ``Settings``."""
+    return make_config(s.host, s.port, s.workers, s.worker_timeout, s.header_timeout, s.body_timeout,
+                       s.keep_alive_timeout, s.access_log, s.log_level, s.session_transport,
+                       max_connections=s.max_connections, max_client_connections=s.max_client_connections,
+                       max_body_in_flight=s.max_body_in_flight, expensive_threads=s.expensive_threads,
+                       expensive_queue=s.expensive_queue, graceful_timeout=s.graceful_timeout)
 
 
-def _robot_store(data_dir: str | None, database_url: str | None) -> None:
-    """The workers inherit the store's location through the environment (coopload/robots/store.py)."""
-    from coopload.robots import store as registry
-
-    if data_dir:
-        os.environ[registry.DATA_DIR_ENV] = os.path.abspath(data_dir)
-        os.environ.pop(registry.DATABASE_URL_ENV, None)
-    if database_url:
-        os.environ[registry.DATABASE_URL_ENV] = database_url
-    try:  # made here once, so a bad location fails before any worker starts
-        registry.RobotStore(registry.database_url()).dispose()
-    except Exception as exc:  # noqa: BLE001
-        typer.echo(f"error: {'--database-url' if database_url else '--data-dir'}: cannot open the robot store: "
-                   f"{exc}", err=True)
-        raise typer.Exit(2)
+def _fail(message: str):
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
 
 
 def check_settings() -> None:
-    """Every COOPLOAD_* setting valid, or one line naming the bad one and exit 2."""
+    """Every COOPLOAD_* setting of the library valid, or one line naming the bad one and exit 2."""
     try:
         settings.check()
     except settings.SettingError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(str(exc))
 
 
-SessionTransport = enum.Enum("SessionTransport", {name: name for name in SESSION_TRANSPORTS}, type=str)
-LogLevel = enum.Enum("LogLevel", {name: name for name in ("critical", "error", "warning", "info", "debug", "trace")},
-                     type=str)
+def _robot_store(s) -> None:
+    """Made here once, so a bad location fails before any worker starts (the workers find it through
+    the environment, coopload/robots/store.py)."""
+    from coopload.robots import store as registry
+
+    url = s.database_url or f"sqlite:///{os.path.join(s.data_dir, 'robots.db')}"
+    try:
+        registry.RobotStore(url).dispose()
+    except Exception as exc:  # noqa: BLE001
+        what = "COOPLOAD_DATABASE_URL (--database-url)" if s.database_url else "COOPLOAD_DATA_DIR (--data-dir)"
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        _fail(f"{what}: cannot open the robot store: {first}")
+
+
+def _start(**given) -> None:
+    """``coopload serve`` with the flags given (None or (): not given)."""
+    from coopload.http import settings as service
+
+    check_settings()
+    notes: list[str] = []
+    try:
+        s = service.load({k: v for k, v in given.items() if v is not None and v != ()}, notes=notes)
+    except service.SettingsError as exc:
+        _fail(str(exc))
+    for name in service.unknown_variables():
+        typer.echo(f"warning: {name} is not a setting of coopload (coopload serve --help lists them)", err=True)
+    for note in notes:
+        typer.echo(f"note: {note}", err=True)
+    for name, value in service.worker_environment(s).items():  # what the spawned workers inherit
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
+    _robot_store(s)
+    tokens = s.tokens()
+    if not _is_loopback(s.host) and not tokens:
+        typer.echo(f"warning: binding {s.host} without {settings.TOKEN} or {settings.TOKEN_FILE}: anyone who "
+                   "can reach it may call it", err=True)
+    base = _url(s.host, s.port)
+    config = config_of(s)
+    auth = "none" if not tokens else "bearer token" if len(tokens) == 1 else f"bearer token ({len(tokens)} accepted)"
+    typer.echo(f"coopload service on {base} (compare page: {base}/; docs: {base}/docs; auth: {auth}; "
+               f"workers: {s.workers})")
+    sys.stdout.flush()
+    run_server(config)
+
+
+def _shown(value) -> str:
+    if value in (None, ()):
+        return "none"
+    return f"{value:g}" if isinstance(value, float) else str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def command() -> click.Command:
+    """``coopload serve`` as a click command, its options made from ``Settings`` (one source of truth:
+    flag, variable, config key, help and default)."""
+    from coopload.http import settings as service
+
+    params = [click.Option(["config", "--config"], metavar="FILE", help="TOML file of settings, keys as in "
+                           "[config: ...] below; the environment and the flags override it "
+                           f"[{service.CONFIG_ENV}]")]
+    for name in service.fields():
+        i = service.info(name)
+        if i["flag"] is None:
+            continue
+        help = f"{i['help']} [{i['env']}; config: {name}; default: {_shown(i['default'])}]"
+        if i["kind"] == "bool":
+            params.append(click.Option([name, f"{i['flag']}/--no-{i['flag'][2:]}"], default=None, help=help))
+        else:
+            params.append(click.Option([name, i["flag"]], metavar=i["metavar"], multiple=i["kind"] == "list",
+                                       help=help))
+    return click.Command("serve", params=params, callback=_start, help=_HELP, epilog=_epilog(service))
+
+
+_HELP = """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs.
+
+Each setting comes from, highest first: its flag, its environment variable, the config file (--config),
+its default. A bad value stops the start with one line naming it."""
+
+
+def _epilog(service) -> str:
+    secrets = [n for n in service.fields() if service.info(n)["flag"] is None]
+    fields = {service.env_name(n) for n in service.fields()}
+    others = [s for name, s in settings.SETTINGS.items() if name not in fields]
+    lines = ["\b", "Secrets, from the environment only (never a flag: a command line shows in ps):"]
+    lines += [f"  {service.env_name(n)}: {service.info(n)['help']}" for n in secrets]
+    lines += ["", "\b", "Read by coopload in any process (environment only):"]
+    lines += [f"  {s.name}: {s.help}" for s in others]
+    return "\n".join(lines)
 
 
 def register(app: typer.Typer) -> None:
-    @app.command()
-    def serve(
-        host: str = typer.Option("127.0.0.1", help="Address to bind (loopback by default)."),
-        port: int = typer.Option(8000, min=1, max=65535, help="TCP port."),
-        workers: int = typer.Option(1, min=1, max=64, help="Worker processes."),
-        worker_timeout: float = typer.Option(10, min=0.1, help="Kill and replace a worker whose request has "
-                                             "been working (not waiting on its client) for this many "
-                                             "seconds, or that stops answering the supervisor's ping."),
-        header_timeout: float = typer.Option(HEADER_TIMEOUT, min=0.1, help="Seconds a connection has to send "
-                                             "a complete request head (request line and headers, at most "
-                                             f"{MAX_HEAD // 1024} KiB): 408 and closed after."),
-        body_timeout: float = typer.Option(BODY_TIMEOUT, min=0.1, help="Seconds a request body has to arrive "
-                                           "after its head: closed after."),
-        keep_alive_timeout: float = typer.Option(KEEP_ALIVE_TIMEOUT, min=0.1, help="Close a keep-alive "
-                                                 "connection idle for this many seconds."),
-        access_log: bool = typer.Option(False, help="Log every request (costs latency)."),
-        log_level: LogLevel = typer.Option("warning", help="uvicorn log level."),
-        data_dir: str = typer.Option(None, "--data-dir", help="Data directory of the robot registry (default: "
-                                     "COOPLOAD_DATA_DIR, else ~/.local/share/coopload): <data dir>/robots.db."),
-        database_url: str = typer.Option(None, "--database-url", help="SQLAlchemy URL of the robot registry "
-                                         "(overrides --data-dir; e.g. a server database shared by replicas)."),
-        session_transport: SessionTransport = typer.Option(
-            "callback", help="How WebSocket /v1/sessions is served: 'callback' steps each session in the "
-            "socket's read callback (the fast path); 'asgi' through uvicorn's own WebSocket protocol and the "
-            "ASGI route (for comparison)."),
-        max_connections: int = typer.Option(MAX_CONNECTIONS, min=0, help="HTTP connections one worker keeps "
-                                            "open; more are answered 503 and closed (0: no cap)."),
-        max_client_connections: int = typer.Option(MAX_CLIENT_CONNECTIONS, min=0, help="Of them, from one client "
-                                                   "address; more are answered 429 and closed (0: no cap)."),
-        max_body_in_flight: int = typer.Option(MAX_BODY_IN_FLIGHT, min=0, help="Bytes of request bodies over "
-                                               "64 KiB one worker receives or serves at once; a body that would go "
-                                               "over is answered 503 unread (0: no cap)."),
-        expensive_threads: int = typer.Option(settings.SETTINGS[settings.EXPENSIVE_THREADS].default, min=1, max=64,
-                                              help="Threads per worker for expensive requests (capacity, robot "
-                                              "registration, allocations with a time limit over 20 ms)."),
-        expensive_queue: int = typer.Option(settings.SETTINGS[settings.EXPENSIVE_QUEUE].default, min=0, max=10000,
-                                            help="Expensive requests that may wait per worker; more are answered "
-                                            "503 with Retry-After."),
-        allowed_origin: list[str] = typer.Option([], "--allowed-origin", help="Origin (scheme://host[:port]) "
-                                                 "whose pages may open sessions, besides the service's own "
-                                                 "(repeatable; '*': any). Default: COOPLOAD_ALLOWED_ORIGINS."),
-        allowed_host: list[str] = typer.Option([], "--allowed-host", help="Host name the service answers to "
-                                               "besides loopback names (repeatable; '*': any). Default: "
-                                               "COOPLOAD_ALLOWED_HOSTS."),
-        max_sessions_per_client: int = typer.Option(None, min=1, help="Sessions one client address may hold "
-                                                    f"per worker (default: COOPLOAD_MAX_SESSIONS_PER_CLIENT, "
-                                                    f"else {MAX_SESSIONS_PER_CLIENT})."),
-    ):
-        """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs."""
-        check_settings()
-        token = token_from_env()
-        try:  # into the environment the workers inherit, checked before any worker starts
-            set_edge_settings(allowed_origin, allowed_host, max_sessions_per_client)
-        except ValueError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2)
-        _robot_store(data_dir, database_url)
-        if not _is_loopback(host) and token is None:
-            typer.echo(f"warning: binding {host} without {TOKEN_ENV}: anyone who can reach it may call it",
-                       err=True)
-        base = _url(host, port)
-        config = make_config(host, port, workers, worker_timeout, header_timeout, body_timeout,
-                             keep_alive_timeout, access_log, log_level.value, session_transport.value,
-                             max_connections=max_connections, max_client_connections=max_client_connections,
-                             max_body_in_flight=max_body_in_flight, expensive_threads=expensive_threads,
-                             expensive_queue=expensive_queue)
-        typer.echo(f"coopload service on {base} (compare page: {base}/; docs: {base}/docs; auth: "
-                   f"{'bearer token' if token else 'none'}; workers: {workers})")
-        sys.stdout.flush()
-        run_server(config)
+    # the options are made from the Settings when `serve` runs, so other commands never import
+    # pydantic-settings: typer hands every argument through
+    @app.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True},
+                 add_help_option=False)
+    def serve(ctx: typer.Context):
+        """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs. Every flag has an
+        environment variable and a config-file key: see coopload serve --help."""
+        command().main(ctx.args, prog_name=ctx.command_path, standalone_mode=True)

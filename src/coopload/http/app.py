@@ -26,7 +26,7 @@ from coopload.http.routes import page
 from coopload.http.routes import robots
 from coopload.http.routes import sessions
 from coopload.http.routes.allocation import HANDLERS, handle, parse_request
-from coopload.http.security import MAX_BODY, EdgeSettings, Guard, edge_settings, token_from_env
+from coopload.http.security import MAX_BODY, EdgeSettings, Guard, edge_settings, tokens_from_env
 
 __all__ = ["create_app", "ApiError", "HotPath", "HANDLERS", "handle", "parse_request"]  # earlier homes kept
 
@@ -40,11 +40,12 @@ def _version() -> str:
         return "0"
 
 
-def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offload: bool = False,
+def create_app(token=_FROM_ENV, *, max_body: int = MAX_BODY, offload: bool = False,
                hot_path: bool = True, edge: EdgeSettings | None = None) -> FastAPI:
     """The service.
 
-    token: bearer token for /v1 (default: ``COOPLOAD_TOKEN``; None or "" for none).
+    token: bearer token for /v1, or a sequence of them (a rotation: any is accepted); default:
+      ``COOPLOAD_TOKEN`` / ``COOPLOAD_TOKEN_FILE``; None, "" or () for none.
     offload: run allocations in the threadpool (True) or on the event loop (False, the
       default: an allocation is short CPU work under the GIL, and the thread hop costs more
       than it saves). Warm solvers are cached per thread either way.
@@ -52,7 +53,7 @@ def create_app(token: str | None = _FROM_ENV, *, max_body: int = MAX_BODY, offlo
     edge: allowed origins and hosts (default: ``edge_settings()``, from the environment).
     """
     if token is _FROM_ENV:
-        token = token_from_env()
+        token = tokens_from_env()
     token = token or None
     # Swagger UI and ReDoc served from the package's own copies (fastapi-offline): /docs works
     # without internet access; the validator badge (an external request) is off.

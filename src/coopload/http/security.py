@@ -1,9 +1,10 @@
 """Security defaults of the HTTP service, as one pure ASGI middleware.
 
-- ``COOPLOAD_TOKEN``: when set (non-empty), every request under ``/v1`` needs
-  ``Authorization: Bearer <token>``; a missing or wrong token gets 401. The
-  comparison is constant-time (SHA-256 digests compared with
-  ``hmac.compare_digest``, so not even the token's length leaks).
+- ``COOPLOAD_TOKEN`` (comma-separated) or ``COOPLOAD_TOKEN_FILE`` (one a line): when either holds a
+  token, every request under ``/v1`` needs ``Authorization: Bearer <token>`` with one of them (several
+  during a rotation); a missing or wrong token gets 401. The comparison is constant-time (SHA-256
+  digests compared with ``hmac.compare_digest``, against every token, so not even the token's length
+  leaks).
 - WebSockets under ``/v1`` (``/v1/sessions``) need the same token, as ``Authorization: Bearer``
   on the handshake or, from browsers, as the subprotocol ``bearer.<token>`` beside
   ``coopload.v1``; a missing or wrong one is accepted and closed at once with 4401.
@@ -48,7 +49,7 @@ import orjson
 
 from coopload import settings
 
-TOKEN_ENV = settings.TOKEN
+TOKEN_ENV, TOKEN_FILE_ENV = settings.TOKEN, settings.TOKEN_FILE
 MAX_BODY = 1 << 20  # 1 MiB
 MAX_HEAD = 16 << 10  # 16 KiB: request line and headers together (browsers send about 1 to 2 KiB)
 # Read deadlines of `coopload serve` (coopload/http/server.py enforces them), in seconds
@@ -109,15 +110,23 @@ def set_edge_settings(origins=(), hosts=(), max_sessions_per_client: int | None 
 
 @lru_cache(maxsize=16)
 def _edge_settings(origins: str, hosts: str, per_client: str) -> EdgeSettings:
-    return EdgeSettings(frozenset(map(_allowed_origin, _items(origins))), frozenset(map(_allowed_host, _items(hosts))),
-                        _per_client(per_client))
+    return EdgeSettings(_checked(ALLOWED_ORIGINS_ENV, "--allowed-origin", allowed_origin, origins),
+                        _checked(ALLOWED_HOSTS_ENV, "--allowed-host", allowed_host, hosts), _per_client(per_client))
+
+
+def _checked(name: str, flag: str, check, value: str) -> frozenset:
+    try:
+        return frozenset(map(check, _items(value)))
+    except ValueError as exc:
+        raise ValueError(f"{name} ({flag}): {exc}") from None
 
 
 def _items(value: str) -> list[str]:
     return [item.strip() for item in value.split(",") if item.strip()]
 
 
-def _allowed_origin(origin: str) -> str:
+def allowed_origin(origin: str) -> str:
+    """``origin`` normalised (lower case, no default port), or ValueError saying why it is not one."""
     if origin in ("*", "null"):
         return origin
     parts = urlsplit(origin.lower())
@@ -127,8 +136,8 @@ def _allowed_origin(origin: str) -> str:
         port = -1
     if parts.scheme not in ("http", "https") or not parts.hostname or parts.username or port == -1 \
             or parts.path not in ("", "/") or parts.query or parts.fragment:
-        raise ValueError(f"{ALLOWED_ORIGINS_ENV} (--allowed-origin): {origin!r} is not an origin: give "
-                         "scheme://host[:port], e.g. http://localhost:3000, or '*'")
+        raise ValueError(f"{origin!r} is not an origin: give scheme://host[:port], e.g. http://localhost:3000, "
+                         "or '*'")
     default = {"http": 80, "https": 443}[parts.scheme]
     host = f"[{parts.hostname}]" if ":" in parts.hostname else parts.hostname
     return f"{parts.scheme}://{host}" + ("" if port in (None, default) else f":{port}")
@@ -137,11 +146,12 @@ def _allowed_origin(origin: str) -> str:
 _HOST_NAME = re.compile(r"\*|\[[0-9a-f:.]+\]|[a-z0-9]([a-z0-9.-]*[a-z0-9])?")
 
 
-def _allowed_host(host: str) -> str:
+def allowed_host(host: str) -> str:
+    """``host`` in lower case, or ValueError saying why it is not a host name."""
     name = host.lower()
     if not _HOST_NAME.fullmatch(name):
-        raise ValueError(f"{ALLOWED_HOSTS_ENV} (--allowed-host): {host!r} is not a host name: give names "
-                         "without scheme or port, e.g. robot-pc.lan, or '*'")
+        raise ValueError(f"{host!r} is not a host name: give names without scheme or port, e.g. robot-pc.lan, "
+                         "or '*'")
     return name
 
 
@@ -342,23 +352,57 @@ def accepted_subprotocol(offered) -> str | None:
     return SUBPROTOCOL if SUBPROTOCOL in (offered or ()) else None
 
 
-def token_from_env() -> str | None:
-    """The bearer token from ``COOPLOAD_TOKEN`` (None when unset or empty)."""
-    return settings.get(TOKEN_ENV) or None
+def read_tokens(text: str) -> tuple[str, ...]:
+    """The tokens of a token file (or of ``COOPLOAD_TOKEN``, its commas as line ends): one a line, blank
+    lines and '#' comments skipped. ValueError for a token that could not be sent (the message never
+    shows it: it is a secret)."""
+    tokens = []
+    for n, line in enumerate(text.splitlines(), 1):
+        token = line.strip()
+        if not token or token.startswith("#"):
+            continue
+        if not all(33 <= ord(c) <= 126 and c != "," for c in token):
+            raise ValueError(f"token {len(tokens) + 1} (line {n}) has a space, a comma or a character that is not "
+                             "visible ASCII: a bearer token cannot carry it")
+        tokens.append(token)
+    return tuple(tokens)
+
+
+def tokens_from_env() -> tuple[str, ...]:
+    """The bearer tokens of ``COOPLOAD_TOKEN`` (comma-separated) or ``COOPLOAD_TOKEN_FILE``; empty: none.
+    Read once per process and values (``coopload serve`` checks them at start)."""
+    return _tokens(settings.get(TOKEN_ENV) or "", settings.get(TOKEN_FILE_ENV) or "")
+
+
+@lru_cache(maxsize=4)
+def _tokens(token: str, path: str) -> tuple[str, ...]:
+    if path:
+        with open(path) as f:
+            return read_tokens(f.read(1 << 16))
+    return read_tokens(token.replace(",", "\n"))
 
 
 def _digest(value: bytes) -> bytes:
     return hashlib.sha256(value).digest()
 
 
-def token_matches(header: bytes | None, expected_digest: bytes) -> bool:
-    """Constant-time check of an ``Authorization`` header value against the token's digest."""
+def _any_digest(presented: bytes, expected) -> bool:
+    # every digest compared, none skipped: the time does not say which token (or how many) matched
+    ok = False
+    for digest in (expected,) if isinstance(expected, bytes) else expected:
+        ok |= hmac.compare_digest(presented, digest)
+    return ok
+
+
+def token_matches(header: bytes | None, expected_digest) -> bool:
+    """Constant-time check of an ``Authorization`` header value against the digest of the token (or
+    a tuple of digests: any token of a rotation)."""
     if not header:
-        hmac.compare_digest(_digest(b""), expected_digest)  # same work either way
+        _any_digest(_digest(b""), expected_digest)  # same work either way
         return False
     scheme, _, presented = header.partition(b" ")
     ok_scheme = scheme.lower() == b"bearer"
-    ok_token = hmac.compare_digest(_digest(presented.strip()), expected_digest)
+    ok_token = _any_digest(_digest(presented.strip()), expected_digest)
     return ok_scheme and ok_token
 
 
@@ -389,9 +433,11 @@ def token_offered(authorization: bytes | None, subprotocols, expected_digest: by
     return token_matches(None, expected_digest)
 
 
-def token_digest(token: str | None) -> bytes | None:
-    """What ``token_matches`` compares against; None for no token."""
-    return _digest(token.encode()) if token else None
+def token_digest(token) -> tuple[bytes, ...] | None:
+    """What ``token_matches`` compares against, for a token or a sequence of them; None for none."""
+    tokens = (token,) if isinstance(token, str) else tuple(token or ())
+    tokens = tuple(t for t in tokens if t)
+    return tuple(_digest(t.encode()) for t in tokens) if tokens else None
 
 
 async def _refuse_websocket(scope, receive, send, code: int, reason: str):
@@ -406,7 +452,8 @@ class Guard:
     """Host, Origin (WebSockets), bearer token, Content-Type and body-size checks before any
     routing or parsing, and the security headers on every answer (see the module docstring)."""
 
-    def __init__(self, app, token: str | None = None, max_body: int = MAX_BODY, edge: EdgeSettings | None = None):
+    def __init__(self, app, token=None, max_body: int = MAX_BODY, edge: EdgeSettings | None = None):
+        """``token``: a token, a sequence of them (a rotation: any is accepted) or None."""
         self.app = app
         self.max_body = int(max_body)
         self._digest = token_digest(token)
@@ -454,7 +501,7 @@ class Guard:
             if len(auth) > 1 or not token_matches(auth[0], self._digest):
                 message = SEVERAL_AUTHORIZATION if len(auth) > 1 else (
                     "missing or wrong bearer token: send 'Authorization: Bearer <token>' with the token "
-                    f"the server was started with ({TOKEN_ENV})")
+                    f"the server was started with ({TOKEN_ENV} or {TOKEN_FILE_ENV})")
                 return 401, "authorization", message, [(b"www-authenticate", b'Bearer realm="coopload"')]
         length = (headers.get(b"content-length") or [None])[-1]
         if length is not None:

@@ -71,7 +71,7 @@ from coopload.http.security import (
     error_body,
     handshake_refusal,
     token_digest,
-    token_from_env,
+    tokens_from_env,
 )
 
 TEST_SLOW_ENV = settings.TEST_SLOW_MS
@@ -320,7 +320,7 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
     """uvicorn's sans-I/O WebSocket protocol with /v1/sessions served in the read callback: each
     read's complete messages go to the connection's ``SessionChannel`` as one batch and its answers
     are written at once (no ASGI task, queue, read pause or task switch per frame). The token is
-    checked as ``Guard`` checks it (``COOPLOAD_TOKEN``, the one ``create_app`` reads), and so are Host
+    checked as ``Guard`` checks it (``COOPLOAD_TOKEN`` or ``COOPLOAD_TOKEN_FILE``, as ``create_app`` reads them), and so are Host
     and Origin (``security.handshake_refusal``); a refused or over-cap session is accepted and closed
     with its code. While the client does not read its answers, reading pauses (no unbounded write
     buffer). Other WebSocket paths: uvicorn's ASGI hand-off."""
@@ -404,7 +404,7 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
         self.channel, self._batch = sessions.SessionChannel(), []
         # Host, Origin and token as Guard checks them, then the session caps (worker, client address)
         headers = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in event.headers.raw_items()]
-        refused = handshake_refusal(headers, self.server, offered, token_digest(token_from_env()), edge_settings())
+        refused = handshake_refusal(headers, self.server, offered, token_digest(tokens_from_env()), edge_settings())
         if refused is None:
             refused = self.channel.admit(self.client[0] if self.client else None)
         if refused is not None:

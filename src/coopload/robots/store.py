@@ -1,7 +1,7 @@
 """The store of registered (user) robots: SQLAlchemy on any database URL, SQLite by default.
 
 Default location: ``<data dir>/robots.db``, the data dir being an explicit argument, else
-``COOPLOAD_DATA_DIR``, else ``$XDG_DATA_HOME/coopload`` (``~/.local/share/coopload``).
+``COOPLOAD_DATA_DIR``, else ``coopload.settings.default_data_dir()`` (the XDG or systemd state dir).
 ``COOPLOAD_DATABASE_URL`` overrides the URL (e.g. a PostgreSQL server shared by replicas).
 
 Workers see each other's writes at once: every lookup reads the store's generation and trusts
@@ -83,8 +83,7 @@ def data_dir(explicit: str | os.PathLike | None = None) -> Path:
         return Path(explicit)
     if settings.get(DATA_DIR_ENV):
         return Path(settings.get(DATA_DIR_ENV))
-    base = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local", "share")
-    return Path(base) / "coopload"
+    return settings.default_data_dir()
 
 
 def database_url(data_dir_path: str | os.PathLike | None = None) -> str:
