@@ -229,7 +229,10 @@ def test_every_coopload_variable_read_in_the_source_is_a_checked_setting():
     for package in ("src/coopload", "benchmarks"):
         for path in (root / package).rglob("*.py"):
             found |= set(re.findall(r"\"(COOPLOAD_[A-Z0-9_]+)\"", path.read_text()))
-    assert found <= set(settings.SETTINGS), found - set(settings.SETTINGS)
+    from coopload.http import settings as service
+
+    declared = set(settings.SETTINGS) | {service.env_name(f) for f in service.fields()} | {service.CONFIG_ENV}
+    assert found <= declared, found - declared
 
 
 def test_the_settings_reader_types_ranges_and_defaults(monkeypatch):

@@ -28,8 +28,15 @@ def test_data_dir_and_url(tmp_path, monkeypatch):
     assert registry.data_dir() == tmp_path / "env"
     assert registry.database_url() == f"sqlite:///{tmp_path / 'env' / 'robots.db'}"
     monkeypatch.delenv(registry.DATA_DIR_ENV)
+    monkeypatch.delenv("STATE_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    assert registry.data_dir() == tmp_path / "state" / "coopload"  # the default is the state dir (issue 23)
+    (tmp_path / "xdg" / "coopload").mkdir(parents=True)
+    (tmp_path / "xdg" / "coopload" / "robots.db").touch()  # an earlier version's registry: used where it is
     assert registry.data_dir() == tmp_path / "xdg" / "coopload"
+    monkeypatch.setenv("STATE_DIRECTORY", f"{tmp_path / 'systemd'}:{tmp_path / 'other'}")  # StateDirectory=
+    assert registry.data_dir() == tmp_path / "systemd"
     monkeypatch.setenv(registry.DATABASE_URL_ENV, "sqlite:///" + str(tmp_path / "u.db"))
     assert registry.database_url() == "sqlite:///" + str(tmp_path / "u.db")
 

@@ -297,14 +297,14 @@ def _checked(s: Settings, sources: _Sources, notes: list) -> Settings:
     if s.token_file and s.token:
         raise SettingsError(f"{label('token_file')}: {env_name('token')} is set too: give the tokens in one place")
     try:
-        if s.token_file and not s.tokens():
-            raise SettingsError(f"{label('token_file')}: {s.token_file!r} holds no token")
-        s.tokens()
+        tokens = s.tokens()
     except OSError as exc:
         raise SettingsError(f"{label('token_file')}: cannot read {s.token_file!r}: {exc.strerror}") from None
     except ValueError as exc:
         field = "token_file" if s.token_file else "token"
         raise SettingsError(f"{label(field)}: {exc}") from None
+    if s.token_file and not tokens:  # an empty file must not turn the authentication off
+        raise SettingsError(f"{label('token_file')}: {s.token_file!r} holds no token")
     if s.data_dir and s.database_url and _rank(sources, "data_dir") > _rank(sources, "database_url"):
         s = s.model_copy(update={"database_url": None})  # a data dir given above the URL's source wins
     if s.database_url:
