@@ -262,12 +262,11 @@ def read_config(path: str, label: str) -> dict:
     return data
 
 
-def load(flags: dict | None = None, environ=None, notes: list | None = None) -> Settings:
+def load(flags: dict | None = None, notes: list | None = None) -> Settings:
     """The settings from the flags given (field name -> value; ``config``: the config file), the
     environment and the config file, checked; SettingsError (one line) for a bad one. ``notes``
     collects what a start should tell (an earlier default data dir in use)."""
-    flags = dict(flags or {})
-    environ = os.environ if environ is None else environ
+    flags, environ = dict(flags or {}), os.environ
     config = flags.pop("config", None)
     path = config or (environ.get(CONFIG_ENV) or "").strip() or None
     file = read_config(path, _config_label(config is not None)) if path else {}
