@@ -215,8 +215,7 @@ def register(app: typer.Typer) -> None:
     # the options are made from the Settings when `serve` runs, so other commands never import
     # pydantic-settings: typer hands every argument through
     @app.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True},
-                 add_help_option=False)
+                 add_help_option=False, help="Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs. "
+                 "Every flag has an environment variable and a config-file key: coopload serve --help.")
     def serve(ctx: typer.Context):
-        """Start the HTTP service (FastAPI + uvicorn); OpenAPI docs at /docs. Every flag has an
-        environment variable and a config-file key: see coopload serve --help."""
         command().main(ctx.args, prog_name=ctx.command_path, standalone_mode=True)

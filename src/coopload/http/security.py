@@ -374,11 +374,20 @@ def tokens_from_env() -> tuple[str, ...]:
     return _tokens(settings.get(TOKEN_ENV) or "", settings.get(TOKEN_FILE_ENV) or "")
 
 
+def read_token_file(path: str) -> tuple[str, ...]:
+    """The tokens of a token file (its first 64 KiB: thousands of tokens)."""
+    with open(path, "rb") as f:
+        raw = f.read(1 << 16)
+    try:
+        return read_tokens(raw.decode())
+    except UnicodeDecodeError:
+        raise ValueError("not UTF-8 text") from None  # the error's bytes would be the secret's
+
+
 @lru_cache(maxsize=4)
 def _tokens(token: str, path: str) -> tuple[str, ...]:
     if path:
-        with open(path) as f:
-            return read_tokens(f.read(1 << 16))
+        return read_token_file(path)
     return read_tokens(token.replace(",", "\n"))
 
 

@@ -30,7 +30,7 @@ from pydantic_settings import BaseSettings, InitSettingsSource, NoDecode, Settin
 from coopload import settings
 from coopload.http.admission import MAX_BODY_IN_FLIGHT, MAX_CLIENT_CONNECTIONS, MAX_CONNECTIONS
 from coopload.http.security import (BODY_TIMEOUT, HEADER_TIMEOUT, KEEP_ALIVE_TIMEOUT, MAX_HEAD, allowed_host,
-                                    allowed_origin, read_tokens)
+                                    allowed_origin, read_token_file, read_tokens)
 
 PREFIX = "COOPLOAD_"
 CONFIG_ENV = PREFIX + "CONFIG"  # the config file's path (flag --config)
@@ -188,7 +188,7 @@ class Settings(BaseSettings):
     def tokens(self) -> tuple[str, ...]:
         """The bearer tokens /v1 accepts (empty: none needed)."""
         if self.token_file:
-            return read_tokens(Path(self.token_file).read_text())
+            return read_token_file(self.token_file)
         return read_tokens(self.token.get_secret_value().replace(",", "\n")) if self.token else ()
 
 
@@ -253,8 +253,8 @@ def read_config(path: str, label: str) -> dict:
     keys = [name for name in fields() if info(name)["config"]]
     for key in data:
         if key in ("token", "database_password"):
-            raise SettingsError(f"{key} in {path}: a secret is not read from the config file (its readers are "
-                                f"not only the service): give {key.removesuffix('word')}_file or {env_name(key)}")
+            raise SettingsError(f"{key} in {path}: a secret is not read from the config file (config files get "
+                                f"shared and versioned): give {key}_file or {env_name(key)}")
         if key not in keys:
             near = difflib.get_close_matches(key, keys, 1)
             raise SettingsError(f"{key} in {path}: not a setting" + (f" (did you mean {near[0]}?)" if near else
