@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -245,15 +247,39 @@ def test_bad_token_sources_are_refused_without_showing_a_token(tmp_path, monkeyp
         service.load({"token_file": str(tokens)})
 
 
-@pytest.mark.timeout(200)
-def test_a_real_serve_takes_its_tokens_from_a_file(tmp_path):
-    (tmp_path / "tokens").write_text("first-token\nsecond-token\n")
+def _until(base: str, token: str, status: int, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            got = httpx.get(base + "/v1/solvers", headers={"Authorization": f"Bearer {token}"}, timeout=30).status_code
+        except httpx.TransportError:  # a worker being replaced
+            got = None
+        if got == status:
+            return
+        assert time.monotonic() < deadline, (token, got, status)
+        time.sleep(0.2)
+
+
+@pytest.mark.timeout(400)
+def test_a_real_serve_rotates_its_tokens_from_a_file_on_sighup(tmp_path):
+    """The rotation as an operator runs it: add the new token, SIGHUP (the workers restart and read
+    the file), move the clients, remove the old token, SIGHUP."""
+    tokens = tmp_path / "tokens"
+    tokens.write_text("old-token\n")
     env = {"COOPLOAD_DATA_DIR": str(tmp_path / "data"), "COOPLOAD_TOKEN": ""}
-    with local.server(1, env=env, args=("--token-file", str(tmp_path / "tokens")), timeout=150) as running:
+    with local.server(1, env=env, args=("--token-file", str(tokens)), timeout=150) as running:
         base = f"http://127.0.0.1:{running.port}"
-        for token, status in (("first-token", 200), ("second-token", 200), ("third-token", 401)):
-            got = httpx.get(base + "/v1/solvers", headers={"Authorization": f"Bearer {token}"}, timeout=30)
-            assert got.status_code == status, token
+        _until(base, "old-token", 200, timeout=5)
+        _until(base, "new-token", 401, timeout=5)
+        tokens.write_text("old-token\nnew-token\n")
+        os.kill(running.proc.pid, signal.SIGHUP)
+        _until(base, "new-token", 200)
+        _until(base, "old-token", 200, timeout=5)  # both during the rotation
+        _until(base, "third-token", 401, timeout=5)
+        tokens.write_text("new-token\n")
+        os.kill(running.proc.pid, signal.SIGHUP)
+        _until(base, "old-token", 401)
+        _until(base, "new-token", 200, timeout=5)
 
 
 # -- the database password ----------------------------------------------------------------------------
