@@ -18,7 +18,7 @@ robots = typer.Typer(add_completion=False, no_args_is_help=True,
                      help="Bundled and registered robots (URDF/MJCF), kept in the data directory's store.")
 
 _DATA_DIR = typer.Option(None, "--data-dir", help="Data directory (default: COOPLOAD_DATA_DIR, else "
-                         "~/.local/share/coopload); the store is <data dir>/robots.db.")
+                         "the state dir, as coopload serve); the store is <data dir>/robots.db.")
 _URL = typer.Option(None, "--database-url", help="SQLAlchemy database URL of the store (overrides --data-dir).")
 
 
