@@ -34,7 +34,9 @@ EARLIER_FLAGS = ("--host", "--port", "--workers", "--worker-timeout", "--header-
 
 @pytest.fixture(autouse=True)
 def clean_env(monkeypatch, tmp_path):
-    """No COOPLOAD_* or state-dir variable of the caller's; a writable data dir by default."""
+    """No COOPLOAD_* or state-dir variable of the caller's; a writable data dir by default; the environment
+    as it was afterwards (`coopload serve` writes its workers' variables into it)."""
+    before = dict(os.environ)
     for name in list(os.environ):
         if name.startswith("COOPLOAD_") or name in ("STATE_DIRECTORY", "XDG_STATE_HOME"):
             monkeypatch.delenv(name)
@@ -43,6 +45,9 @@ def clean_env(monkeypatch, tmp_path):
     security._tokens.cache_clear()
     yield
     security._tokens.cache_clear()
+    monkeypatch.undo()
+    os.environ.clear()
+    os.environ.update(before)
 
 
 def _serve(*args: str, env: dict | None = None, cwd=None) -> subprocess.CompletedProcess:
