@@ -101,6 +101,7 @@ def test_the_flags_reach_the_uvicorn_config_and_the_workers_environment(tmp_path
     config = seen["config"]
     assert (config.port, config.workers, config.timeout_graceful_shutdown, config.access_log) == (8765, 2, 9.0, True)
     assert config.coopload_header_timeout == 3.0  # from the environment
+    coopload.cli.serve.hand_to_workers(config)  # as run_server does before the workers start
     assert os.environ["COOPLOAD_ALLOWED_ORIGINS"] == "http://a:1,https://b"
     assert os.environ["COOPLOAD_MAX_SESSIONS"] == "5" and os.environ["COOPLOAD_SESSION_IDLE_S"] == "2.5"
     assert os.environ["COOPLOAD_DATA_DIR"] == str(tmp_path / "d")

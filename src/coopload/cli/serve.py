@@ -52,10 +52,20 @@ def run_server(config) -> None:
     spawned: their watchdog reads the timeout from the environment they inherit."""
     from coopload.http.server import Supervisor
 
+    hand_to_workers(config)
     os.environ[settings.WORKER_TIMEOUT] = f"{config.timeout_worker_healthcheck:g}"
     os.environ[settings.EXPENSIVE_THREADS] = str(config.coopload_expensive_threads)
     os.environ[settings.EXPENSIVE_QUEUE] = str(config.coopload_expensive_queue)
     Supervisor(config, sockets=[config.bind_socket()]).run()
+
+
+def hand_to_workers(config) -> None:
+    """The resolved settings into the environment the spawned workers inherit (None: removed)."""
+    for name, value in getattr(config, "coopload_environment", {}).items():
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
 
 
 def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, worker_timeout: float = 10,
@@ -148,11 +158,6 @@ def _start(**given) -> None:
         typer.echo(f"warning: {name} is not a setting of coopload (coopload serve --help lists them)", err=True)
     for note in notes:
         typer.echo(f"note: {note}", err=True)
-    for name, value in service.worker_environment(s).items():  # what the spawned workers inherit
-        if value is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = value
     _robot_store(s)
     tokens = s.tokens()
     if not _is_loopback(s.host) and not tokens:
@@ -160,6 +165,7 @@ def _start(**given) -> None:
                    "can reach it may call it", err=True)
     base = _url(s.host, s.port)
     config = config_of(s)
+    config.coopload_environment = service.worker_environment(s)  # set by run_server
     auth = "none" if not tokens else "bearer token" if len(tokens) == 1 else f"bearer token ({len(tokens)} accepted)"
     typer.echo(f"coopload service on {base} (compare page: {base}/; docs: {base}/docs; auth: {auth}; "
                f"workers: {s.workers})")
