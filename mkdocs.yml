@@ -63,7 +63,9 @@ nav:
   - Streaming sessions: sessions.md
   - Capacity: capacity.md
   - Sweeps: sweeps.md
-  - Simulation: simulation.md
+  - Simulation:
+      - Validation in MuJoCo: simulation.md
+      - The compiled controller: sim/controller-kernel.md
   - HTTP service: service.md
   - Benchmarks: benchmarks.md
   - Python API:
