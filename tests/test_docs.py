@@ -239,10 +239,14 @@ def test_paths_named_in_the_docs_exist():
 
 
 def test_every_coopload_variable_is_in_the_settings_table():
-    used = set()
-    for folder in ("src", "scripts", "benchmarks", "tests"):
+    from coopload import settings
+    from coopload.http.settings import Settings, env_name
+
+    # every declared variable (the library's and the service's Settings), and any other the product quotes
+    used = set(settings.SETTINGS) | {env_name(f) for f in Settings.model_fields}
+    for folder in ("src", "scripts", "benchmarks"):
         for f in (ROOT / folder).rglob("*"):
-            if f.suffix in (".py", ".sh") and f.name != "test_docs.py":
+            if f.suffix in (".py", ".sh"):
                 used |= set(re.findall(r"\bCOOPLOAD_[A-Z][A-Z0-9_]*[A-Z0-9]\b", f.read_text(errors="replace")))
     service = (DOCS / "service.md").read_text()
     table = service.split("## Settings and environment variables", 1)[1].split("\n## ", 1)[0]
