@@ -108,6 +108,6 @@ def test_diagnosis_falls_back_to_highs(monkeypatch):
     def broken(*a, **k):
         raise ValueError("no")
 
-    monkeypatch.setattr(diagnose.daqp, "solve", broken)
+    monkeypatch.setattr(diagnose, "daqp_solve", broken)  # the diagnosis' DAQP (core/solvers/direct.py)
     got = diagnose.minimal_violation(A, h, lb, ub)
     assert abs(got[0].sum() - want[0].sum()) <= 1e-8 * max(1.0, want[0].sum())

@@ -425,8 +425,8 @@ _ZEROS3 = [0.0, 0.0, 0.0]
 GRASP_LOAD_MATCH = 0.1
 GRASP_LOAD_HINT = ("the likely cause is a measured tau without the grasp load: tau must include J^T F of the "
                    "wrench F each arm applies to the object, which the session removes with the tick's "
-                   "wrist_wrench (or, without one, the wrench commanded on the previous tick); see README.md, "
-                   "'Streaming sessions', 'The grasp load in tau'")
+                   "wrist_wrench (or, without one, the wrench commanded on the previous tick); see docs/sessions.md, "
+                   "'The grasp load in tau'")
 
 
 def _same_wrench(d: np.ndarray, load: np.ndarray) -> bool:
