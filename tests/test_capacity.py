@@ -563,7 +563,9 @@ def test_time_limit_answers_in_time(client, monkeypatch):
     # every LP that ran began before the deadline, on the product's clock (how many ran is the machine's),
     # with a deadline at or before the query's (the work stops in time to build the response)
     assert all(t is not None and t <= deadline and d <= deadline for t, d, raised in starts if not raised)
-    assert sum(t > deadline for t in clock.readings) <= 4, [t - deadline for t in clock.readings[-6:]]
+    # the first reading past the deadline may end an LP that began before it (HiGHS checks its own time
+    # limit between iterations); from that reading on, the query notices and ends within 4 more
+    assert sum(t > deadline for t in clock.readings) <= 5, [t - deadline for t in clock.readings[-7:]]
     assert abs(out.time_us - (clock.readings[-1] - clock.readings[0]) * 1e6) < 1.0  # its own last reading
     six = np.random.default_rng(2).normal(size=(600, 6)).tolist()
     clock = _Clock(step=1e-3)  # 1 ms a reading: the 50 ms limit passes after 50 readings, on any machine
