@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import shutil
 import sys
+import tempfile
 
 import click
 import typer
@@ -50,13 +52,20 @@ def _is_loopback(host: str) -> bool:
 def run_server(config) -> None:
     """Run uvicorn's supervisor over ``config.workers`` worker processes. The workers are
     spawned: their watchdog reads the timeout from the environment they inherit."""
-    from coopload.http.server import Supervisor
-
     hand_to_workers(config)
     os.environ[settings.WORKER_TIMEOUT] = f"{config.timeout_worker_healthcheck:g}"
     os.environ[settings.EXPENSIVE_THREADS] = str(config.coopload_expensive_threads)
     os.environ[settings.EXPENSIVE_QUEUE] = str(config.coopload_expensive_queue)
-    Supervisor(config, sockets=[config.bind_socket()]).run()
+    # prometheus-client's multiprocess mode: a private directory for this run, set before any process
+    # of the service imports prometheus-client (it reads the variable at import), removed at exit
+    run_dir = tempfile.mkdtemp(prefix="coopload-metrics-")
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = run_dir
+    try:
+        from coopload.http.server import Supervisor
+
+        Supervisor(config, sockets=[config.bind_socket()]).run()
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
 
 
 def hand_to_workers(config) -> None:
@@ -71,7 +80,7 @@ def hand_to_workers(config) -> None:
 def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, worker_timeout: float = 10,
                 header_timeout: float | None = None, body_timeout: float | None = None,
                 keep_alive_timeout: float | None = None, access_log: bool = False,
-                log_level: str = "warning", session_transport: str = "callback", *,
+                log_level: str = "warning", session_transport: str = "callback", *, log_format: str = "text",
                 max_connections: int | None = None, max_client_connections: int | None = None,
                 max_body_in_flight: int | None = None, expensive_threads: int | None = None,
                 expensive_queue: int | None = None, graceful_timeout: float | None = None):
@@ -82,6 +91,7 @@ def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, wor
     (coopload/http/settings.py)."""
     import uvicorn
 
+    from coopload.http.logs import log_config
     from coopload.http.security import MAX_FRAME, MAX_HEAD
     from coopload.http.settings import SESSION_TRANSPORTS, Settings
 
@@ -90,7 +100,7 @@ def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, wor
 
     config = uvicorn.Config("coopload.http.server:create_app", factory=True, host=host, port=port, workers=workers,
                             http="coopload.http.server:BoundedHttpToolsProtocol", ws=SESSION_TRANSPORTS[session_transport],
-                            log_level=log_level,
+                            log_level=log_level, log_config=log_config(log_format, log_level, bool(access_log)),
                             access_log=access_log, server_header=False, proxy_headers=False,
                             timeout_graceful_shutdown=default(graceful_timeout, "graceful_timeout"),
                             timeout_keep_alive=default(keep_alive_timeout, "keep_alive_timeout"),
@@ -111,7 +121,7 @@ def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, wor
 def config_of(s) -> object:
     """The uvicorn Config of resolved ``Settings``."""
     return make_config(s.host, s.port, s.workers, s.worker_timeout, s.header_timeout, s.body_timeout,
-                       s.keep_alive_timeout, s.access_log, s.log_level, s.session_transport,
+                       s.keep_alive_timeout, s.request_log(), s.log_level, s.session_transport, log_format=s.log_format,
                        max_connections=s.max_connections, max_client_connections=s.max_client_connections,
                        max_body_in_flight=s.max_body_in_flight, expensive_threads=s.expensive_threads,
                        expensive_queue=s.expensive_queue, graceful_timeout=s.graceful_timeout)

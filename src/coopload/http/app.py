@@ -1,6 +1,6 @@
 """The FastAPI application, assembled: one router per resource (``coopload/http/routes/``), the error
 handlers (``coopload/http/errors.py``), the OpenAPI document (``coopload/http/openapi.py``) and the ASGI middleware
-(``coopload/http/hotpath.py``, ``coopload/http/security.py``).
+(``coopload/http/observe.py``, ``coopload/http/hotpath.py``, ``coopload/http/security.py``).
 
 ``create_app()`` builds it (``coopload serve`` runs ``coopload.http.server:create_app``, which wraps it).
 """
@@ -17,6 +17,7 @@ from coopload.core.native import kernel_state
 from coopload.http.deps import Settings
 from coopload.http.errors import ApiError, add_error_handlers
 from coopload.http.hotpath import HotPath
+from coopload.http.observe import Observe
 from coopload.http.openapi import use_openapi
 from coopload.http.routes import allocation
 from coopload.http.routes import capacity
@@ -38,6 +39,16 @@ def _version() -> str:
         return metadata.version("coopload")
     except metadata.PackageNotFoundError:  # pragma: no cover - source tree without install
         return "0"
+
+
+def _paths(routes):
+    """Every route's path, included routers' too."""
+    for r in routes:
+        inner = getattr(r, "original_router", None)
+        if inner is not None:
+            yield from _paths(inner.routes)
+        elif getattr(r, "path", None):
+            yield r.path
 
 
 def create_app(token=_FROM_ENV, *, max_body: int = MAX_BODY, offload: bool = False,
@@ -81,4 +92,6 @@ def create_app(token=_FROM_ENV, *, max_body: int = MAX_BODY, offload: bool = Fal
         app.add_middleware(HotPath, offload=offload)
     # outermost: Host, Origin, token, Content-Type and size first; security headers on every answer
     app.add_middleware(Guard, token=token, max_body=max_body, edge=edge or edge_settings())
+    # outermost of all: request id, latency metrics and the request log, refusals included
+    app.add_middleware(Observe, known=[p for p in _paths(app.routes) if "{" not in p])
     return app

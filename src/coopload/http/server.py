@@ -58,6 +58,7 @@ from websockets.http11 import Request
 
 from coopload import settings
 
+from coopload.http import metrics, readiness
 from coopload.http.admission import MAX_BODY_IN_FLIGHT, MAX_CLIENT_CONNECTIONS, MAX_CONNECTIONS, WATCH_KEY
 from coopload.http.routes import sessions
 from coopload.http.security import (
@@ -172,6 +173,11 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
     def connection_lost(self, exc) -> None:
         self._uncount()
         super().connection_lost(exc)
+
+    def shutdown(self) -> None:
+        # uvicorn's drain: no new connections, idle ones closed, a request being served finishes
+        readiness.start_draining()
+        super().shutdown()
 
     def handle_websocket_upgrade(self) -> None:
         self._uncount()  # WebSocket connections have their own cap (COOPLOAD_MAX_SESSIONS)
@@ -316,7 +322,24 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
             b"content-length: %d\r\n" % len(body), extra, b"connection: close\r\n\r\n", body]))
 
 
-class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
+class DrainingWebSocketProtocol(WebSocketsSansIOProtocol):
+    """uvicorn's sans-I/O WebSocket protocol, with a drain that says to reconnect: on shutdown an
+    open WebSocket is closed 1001 with a reason, not 1012 (the ``asgi`` session transport)."""
+
+    def shutdown(self) -> None:
+        readiness.start_draining()
+        if self.close_sent or not self.handshake_complete or self.initial_response is not None:
+            return super().shutdown()
+        self.stop_keepalive()
+        self.queue.put_nowait({"type": "websocket.disconnect", "code": sessions.CLOSE_GOING_AWAY,
+                               "reason": sessions.DRAIN_REASON})
+        self.conn.send_close(sessions.CLOSE_GOING_AWAY, sessions.DRAIN_REASON)
+        self.transport.write(b"".join(self.conn.data_to_send()))
+        self.close_sent = True
+        self.close_timer = self.loop.call_later(self.close_timeout, self.transport.close)
+
+
+class SessionWebSocketProtocol(DrainingWebSocketProtocol):
     """uvicorn's sans-I/O WebSocket protocol with /v1/sessions served in the read callback: each
     read's complete messages go to the connection's ``SessionChannel`` as one batch and its answers
     are written at once (no ASGI task, queue, read pause or task switch per frame). The token is
@@ -454,12 +477,25 @@ class SessionWebSocketProtocol(WebSocketsSansIOProtocol):
         self.conn.send_close(code, reason)
         self.transport.write(b"".join(self.conn.data_to_send()))
         self.close_sent = True
-        self._end_session()
+        self._end_session(code, reason)
         self.close_timer = self.loop.call_later(self.close_timeout, self.transport.close)
 
-    def _end_session(self) -> None:
+    def shutdown(self) -> None:
+        """uvicorn's drain (SIGTERM, or a worker retired by SIGHUP): a session is told to reconnect, 1001
+        with a reason (uvicorn's own answer, 1012, would say nothing of where to go); its client's close
+        frame, or ``close_timeout``, then ends the connection, within the graceful timeout."""
+        if self.channel is None or self.close_sent or self.transport.is_closing():
+            return super().shutdown()
+        readiness.start_draining()
+        self.stop_keepalive()
+        self._close(sessions.CLOSE_GOING_AWAY, sessions.DRAIN_REASON)
+
+    def _end_session(self, code: int | None = None, reason: str = "") -> None:
         if self.channel is not None:
-            self.channel.release()
+            if code is None:  # the client's close (or none: the connection was lost)
+                rcvd = self.conn.close_rcvd
+                code, reason = (rcvd.code, rcvd.reason) if rcvd is not None else (sessions.CLOSE_LOST, "")
+            self.channel.release(code, reason)
         if self._idle_timer is not None:
             self._idle_timer.cancel()
             self._idle_timer = None
@@ -600,6 +636,7 @@ class Supervisor(Multiprocess):
             self._seen.discard(process)
             process.kill()  # hung or dead: uvicorn's own handling from here
             process.join()
+            metrics.process_dead(process.pid)
             if process.exitcode == STARTUP_FAILURE:
                 log.error("Child process [%s] failed to start, stopping the parent process.", process.pid)
                 self.should_exit.set()
@@ -607,9 +644,31 @@ class Supervisor(Multiprocess):
             if self.should_exit.is_set():
                 return
             log.info("Child process [%s] died", process.pid)
+            metrics.RESTARTS.inc()
             process = Process(self.config, self.sockets)
             process.start()
             self.processes[idx] = process
+        self._note_workers()
+
+    def restart_all(self) -> None:
+        old = [p.pid for p in self.processes]
+        super().restart_all()
+        for pid in set(old) - {p.pid for p in self.processes}:
+            metrics.process_dead(pid)
+
+    _noted = None
+
+    def _note_workers(self) -> None:
+        """``workers.json`` for /readyz (coopload/http/readiness.py), when the count serving changes."""
+        path = os.environ.get(metrics.MULTIPROC_ENV)
+        serving = sum(1 for p in self.processes if p not in self._starting and p.process.is_alive())
+        note = (len(self.processes), serving)
+        if path and note != self._noted:
+            try:
+                readiness.write_workers(path, *note)
+                self._noted = note
+            except OSError:
+                log.exception("cannot write the workers' note for /readyz")
 
 
 class SlowRoute:

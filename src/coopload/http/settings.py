@@ -36,8 +36,9 @@ PREFIX = "COOPLOAD_"
 CONFIG_ENV = PREFIX + "CONFIG"  # the config file's path (flag --config)
 MAX_CONFIG = 1 << 20  # bytes of a config file
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
+LOG_FORMATS = ("text", "json")  # coopload/http/logs.py
 #: ``--session-transport``: the uvicorn WebSocket protocol each choice runs
-SESSION_TRANSPORTS = {"callback": "coopload.http.server:SessionWebSocketProtocol", "asgi": "websockets-sansio"}
+SESSION_TRANSPORTS = {"callback": "coopload.http.server:SessionWebSocketProtocol", "asgi": "coopload.http.server:DrainingWebSocketProtocol"}
 _SOURCES = ("default", "file", "env", "flag")  # lowest first
 
 
@@ -133,9 +134,14 @@ class Settings(BaseSettings):
                                  metavar="SECONDS")
     keep_alive_timeout: Seconds = _opt(KEEP_ALIVE_TIMEOUT, "Close a keep-alive connection idle for this many "
                                        "seconds.", metavar="SECONDS")
-    access_log: Annotated[bool, _parsed(settings.flag)] = _opt(False, "Log every request (costs latency).")
-    log_level: Annotated[str, _parsed(_choice(*LOG_LEVELS))] = _opt("warning", "uvicorn log level.",
-                                                                   metavar="|".join(LOG_LEVELS))
+    access_log: Annotated[bool | None, _parsed(settings.flag)] = _opt(
+        None, "Log every request: request id, route, status, latency (default: on with --log-format json, off "
+        "with text).")
+    log_level: Annotated[str, _parsed(_choice(*LOG_LEVELS))] = _opt("warning", "Log level of uvicorn and "
+                                                                   "coopload.", metavar="|".join(LOG_LEVELS))
+    log_format: Annotated[str, _parsed(_choice(*LOG_FORMATS))] = _opt(
+        "text", "Log lines on stderr: 'text' (for a terminal) or 'json' (one object per line: timestamp, level, "
+        "event, and request_id, route, status, latency_ms for requests).", metavar="|".join(LOG_FORMATS))
     data_dir: Text = _shared(settings.DATA_DIR, metavar="DIR")
     database_url: Text = _shared(settings.DATABASE_URL, metavar="URL", help="SQLAlchemy URL of the robot registry "
                                  "(overrides the data dir; e.g. a PostgreSQL server shared by replicas). Its "
@@ -185,6 +191,10 @@ class Settings(BaseSettings):
         # the flags (init) over the environment over the config file (no .env, no secrets directory)
         return init_settings, env_settings, InitSettingsSource(settings_cls, init_kwargs=_FILE.get())
 
+    def request_log(self) -> bool:
+        """Whether every request is logged (``access_log``; unset: with JSON logs)."""
+        return self.log_format == "json" if self.access_log is None else self.access_log
+
     def tokens(self) -> tuple[str, ...]:
         """The bearer tokens /v1 accepts (empty: none needed)."""
         if self.token_file:
@@ -203,7 +213,7 @@ def info(field: str) -> dict:
     flag = extra["flag"]
     return {"flag": None if flag is None else flag or "--" + field.replace("_", "-"), "metavar": extra["metavar"],
             "config": field if extra["config"] else None, "env": env_name(field), "help": f.description,
-            "default": f.default, "kind": "bool" if f.annotation is bool else
+            "default": f.default, "kind": "bool" if f.annotation in (bool, bool | None) else
             "list" if f.default == () else "value"}
 
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import logging
 
+import orjson
+
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from pydantic import ValidationError
@@ -21,6 +23,7 @@ from coopload.service import allocate as service
 from coopload.service.errors import format_validation_error
 from coopload.service.schemas.allocation import AllocationRequest, AllocationResponse, CompareResponse
 
+from coopload.http import metrics
 from coopload.http.admission import INLINE_TIME_LIMIT_MS, Busy, admission, text_headers
 from coopload.http.deps import settings
 from coopload.http.errors import BODY_ERRORS, BUSY_ERRORS, INTERNAL, ApiError, error_bytes
@@ -85,12 +88,22 @@ def solve(req: AllocationRequest, run) -> tuple[int, bytes]:
         return 500, error_bytes(INTERNAL)
 
 
+def _allocate_json(req: AllocationRequest) -> bytes:
+    result, configs, grasps = service.solve(req)  # service.allocate_json, counted in the metrics
+    metrics.allocated("allocate", result)
+    return orjson.dumps(service.response_dict(result, configs, grasps))
+
+
 def _compare_json(req: AllocationRequest) -> bytes:
-    return service.compare(req).model_dump_json().encode()
+    response = service.compare(req)
+    for r in (response.analytic, response.qp):
+        metrics.ALLOCATIONS.labels("compare", r.method, r.solver or "none", r.status).inc()
+        metrics.SOLVE.labels(r.method, r.solver or "none").observe(r.solve_time_us * 1e-6)
+    return response.model_dump_json().encode()
 
 
 # path -> what turns its AllocationRequest into JSON bytes (the hot path's map as well)
-HANDLERS = {ALLOCATE: service.allocate_json, COMPARE: _compare_json}
+HANDLERS = {ALLOCATE: _allocate_json, COMPARE: _compare_json}
 
 
 async def _answer(request: Request, run) -> Response:
@@ -105,7 +118,7 @@ async def allocate(request: Request):
     200 with status 'infeasible' and the conflicting limits; a time limit that is hit gives 'timeout';
     an analytic answer past a limit gives 'limit_violated' with the broken limits in 'violations'.
     A robot arm's q past a joint's position limits gives 422 naming the arm, the joint and its limits."""
-    return await _answer(request, service.allocate_json)
+    return await _answer(request, _allocate_json)
 
 
 @router.post(COMPARE, response_model=CompareResponse, responses={**BODY_ERRORS, **BUSY_ERRORS},

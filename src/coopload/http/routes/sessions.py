@@ -57,6 +57,8 @@ from coopload.service import allocate as service
 from coopload import settings
 from coopload.streaming.session import Session, SessionError
 
+from coopload.http import metrics
+from coopload.http.logs import SESSION_LOGGER
 from coopload.http.security import (
     CLOSE_BAD_HOST,
     CLOSE_FORBIDDEN_ORIGIN,
@@ -68,6 +70,7 @@ from coopload.http.security import (
 )
 
 log = logging.getLogger("coopload.api")
+session_log = logging.getLogger(SESSION_LOGGER)
 router = APIRouter()
 
 PATH = "/v1/sessions"
@@ -76,9 +79,12 @@ SPIN_ENV = settings.SESSION_SPIN_US  # busy-poll after each answer [us]; 0 (defa
 IDLE_TIMEOUT = settings.SETTINGS[IDLE_ENV].default  # [s]
 MAX_SESSIONS = settings.SETTINGS[MAX_SESSIONS_ENV].default  # per worker process
 CLOSE_NORMAL, CLOSE_TOO_BIG, CLOSE_INTERNAL = 1000, 1009, 1011
+CLOSE_GOING_AWAY, CLOSE_LOST = 1001, 1006  # the server drains (SIGTERM, SIGHUP); no close frame
+DRAIN_REASON = "the server is shutting down: reconnect"
 CLOSE_IDLE, CLOSE_TOO_MANY = 4408, 4429  # CLOSE_UNAUTHORIZED (4401): coopload/http/security.py
 #: Every close code a session can end with, and why.
-CLOSE_CODES = {CLOSE_NORMAL: "closed by the client", CLOSE_TOO_BIG: f"a frame over {MAX_FRAME} bytes",
+CLOSE_CODES = {CLOSE_NORMAL: "closed by the client", CLOSE_GOING_AWAY: "the server is shutting down or restarting "
+               "its workers (SIGTERM, SIGHUP): reconnect", CLOSE_TOO_BIG: f"a frame over {MAX_FRAME} bytes",
                CLOSE_INTERNAL: "internal error", CLOSE_UNAUTHORIZED: "missing or wrong token (coopload/http/security.py)",
                CLOSE_BAD_HOST: "a Host that is not the service's (coopload/http/security.py)",
                CLOSE_FORBIDDEN_ORIGIN: "a page on an origin that is not allowed (coopload/http/security.py)",
@@ -129,6 +135,9 @@ class SessionChannel:
         self.last = time.monotonic()  # when the last message came [s, monotonic]
         self._admitted = False
         self._client: str | None = None
+        self.id: int | None = None  # the session's number on this worker, once opened
+        self.late = self.skipped = 0  # ticks over their period; ticks replaced unanswered
+        self._opened_at = time.monotonic()
 
     def admit(self, client: str | None = None) -> tuple[int, str] | None:
         """Take one of this worker's session slots for ``client`` (its address; None: not
@@ -145,13 +154,22 @@ class SessionChannel:
         if client is not None:
             _per_client[client] = _per_client.get(client, 0) + 1
         self._admitted, self._client = True, client
+        metrics.SESSIONS_OPEN.inc()
         return None
 
-    def release(self) -> None:
+    def release(self, code: int = CLOSE_LOST, reason: str = "") -> None:
+        """The connection is gone (``code``: its close code): the slot back, the close counted and logged."""
         global _active
         if self._admitted:
             self._admitted = False
             _active -= 1
+            metrics.SESSIONS_OPEN.dec()
+            metrics.SESSIONS_CLOSED.labels(str(code)).inc()
+            ticks = self.session.ticks if self.session is not None else 0
+            session_log.info("session closed", extra={
+                "session": self.id, "close_code": code, "close_reason": reason, "ticks": ticks,
+                "late_ticks": self.late, "skipped_ticks": self.skipped, "client": self._client,
+                "duration_s": round(time.monotonic() - self._opened_at, 3)})
             client = self._client
             if client is not None:
                 left = _per_client.pop(client) - 1
@@ -200,9 +218,12 @@ class SessionChannel:
                 session = Session(payload)
         except (SessionError, service.RequestError) as exc:
             return _error(_errors(exc))
-        self.session = session
+        self.session, self.id = session, next(_ids)
         self.binary = session.spec.encoding == "msgpack"
-        return {"type": "opened", "session": next(_ids), "encoding": session.spec.encoding,
+        session_log.info("session opened", extra={"session": self.id, "client": self._client,
+                                                  "arms": len(session.names), "method": session.request.method,
+                                                  "encoding": session.spec.encoding})
+        return {"type": "opened", "session": self.id, "encoding": session.spec.encoding,
                 "idle_timeout_s": idle_timeout(), "max_frame_bytes": MAX_FRAME, **session.describe()}
 
     def _tick(self, message, skipped: int) -> dict:
@@ -215,7 +236,14 @@ class SessionChannel:
                 payload = message  # pydantic names the field
             elif not isinstance(payload, dict):
                 raise SessionError(_NOT_OBJECT)
-            return self.session.step(payload, skipped).to_frame()
+            session = self.session
+            last_t = session.last_t
+            result = session.step(payload, skipped)
+            late = last_t is not None and result.compute_us * 1e-6 > result.t - last_t
+            self.late += late
+            self.skipped += skipped
+            metrics.tick(result.status, late, skipped)
+            return result.to_frame()
         except (SessionError, service.RequestError) as exc:
             return _error(_errors(exc), seq if type(seq) is int else None)
 
@@ -267,14 +295,15 @@ async def sessions(ws: WebSocket):
         return
     batch: list = []
     ready = asyncio.Event()
-    gone = False
+    gone, lost = False, CLOSE_LOST
 
     async def read():
-        nonlocal gone
+        nonlocal gone, lost
         try:
             while True:
                 msg = await ws.receive()
                 if msg["type"] == "websocket.disconnect":
+                    lost = msg.get("code", CLOSE_LOST)
                     break
                 data = msg.get("bytes")
                 batch.append(data if data is not None else msg.get("text") or "")
@@ -313,7 +342,7 @@ async def sessions(ws: WebSocket):
         log.exception("session failed")
         code, reason = CLOSE_INTERNAL, "internal error; the server log has the details"
     finally:
-        channel.release()
+        channel.release(lost if gone else code, "" if gone else reason)
         reader.cancel()
     try:
         await ws.close(code, reason)
