@@ -177,6 +177,7 @@ def test_settings_shared_with_the_library_parse_as_the_library_does(monkeypatch)
     ({}, {}, "token = \"abc\"\n", "token in {file}: a secret is not read from the config file"),
     ({}, {}, "port = \n", "COOPLOAD_CONFIG: '{file}' is not TOML"),
     ({"session_transport": "tcp"}, {}, "", "COOPLOAD_SESSION_TRANSPORT (--session-transport): 'tcp': must be one of"),
+    ({}, {"COOPLOAD_LOG_FORMAT": "xml"}, "", "COOPLOAD_LOG_FORMAT: 'xml': must be one of text, json"),
 ])
 def test_a_bad_value_is_one_line_naming_the_setting_where_it_was_given(flags, env, file, line, tmp_path,
                                                                         monkeypatch):
@@ -189,6 +190,18 @@ def test_a_bad_value_is_one_line_naming_the_setting_where_it_was_given(flags, en
     with pytest.raises(service.SettingsError) as err:
         service.load(flags)
     assert str(err.value).startswith(line.format(file=path)) and "\n" not in str(err.value), str(err.value)
+
+
+def test_the_log_format_from_flag_variable_and_file_and_the_request_log_follows_it(tmp_path, monkeypatch):
+    assert service.load({}).log_format == "text" and not service.load({}).request_log()
+    path = tmp_path / "c.toml"
+    path.write_text('log_format = "json"\n')
+    assert service.load({"config": str(path)}).request_log()  # JSON logs: every request logged
+    monkeypatch.setenv("COOPLOAD_LOG_FORMAT", "json")
+    s = service.load({"access_log": False})
+    assert s.log_format == "json" and not s.request_log()  # --no-access-log says otherwise
+    assert service.load({"log_format": "text"}).log_format == "text"  # the flag over the variable
+    assert service.info("access_log")["kind"] == "bool" and service.info("log_format")["flag"] == "--log-format"
 
 
 @pytest.mark.timeout(200)

@@ -54,15 +54,21 @@ SKIPPED_TICKS = Counter("coopload_session_skipped_ticks_total", "Session ticks r
 RESTARTS = Counter("coopload_worker_restarts_total", "Worker processes the supervisor replaced (died or "
                    "stopped answering its ping)")
 
-_ticks: dict = {}  # status -> its child counter (a label lookup per tick costs more than the count)
+_children: dict = {}  # (metric, labels) -> its child (a label lookup costs about what the count does)
+
+
+def child(metric, *labels):
+    """``metric.labels(*labels)``, kept."""
+    key = (metric, labels)
+    out = _children.get(key)
+    if out is None:
+        out = _children[key] = metric.labels(*labels)
+    return out
 
 
 def tick(status: str, late: bool, skipped: int) -> None:
     """One session tick stepped."""
-    child = _ticks.get(status)
-    if child is None:
-        child = _ticks[status] = TICKS.labels(status)
-    child.inc()
+    child(TICKS, status).inc()
     if late:
         LATE_TICKS.inc()
     if skipped:
@@ -72,8 +78,8 @@ def tick(status: str, late: bool, skipped: int) -> None:
 def allocated(endpoint: str, result) -> None:
     """One allocation (a core ``Allocation``) answered by ``endpoint``."""
     solver = result.solver or "none"
-    ALLOCATIONS.labels(endpoint, result.method, solver, result.status).inc()
-    SOLVE.labels(result.method, solver).observe(result.solve_time_us * 1e-6)
+    child(ALLOCATIONS, endpoint, result.method, solver, result.status).inc()
+    child(SOLVE, result.method, solver).observe(result.solve_time_us * 1e-6)
 
 
 class _Registry:

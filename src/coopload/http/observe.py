@@ -29,15 +29,13 @@ class _Ids:
 
     def __init__(self):
         self.prefix, self.count = os.urandom(6).hex(), itertools.count(1)
-        self.pid = os.getpid()
 
     def next(self) -> str:
-        if os.getpid() != self.pid:  # a forked process: its own prefix
-            self.__init__()
         return f"{self.prefix}-{next(self.count):x}"
 
 
 _ids = _Ids()
+os.register_at_fork(after_in_child=_ids.__init__)  # a forked process: its own prefix
 
 
 def request_id_of(headers) -> str:
@@ -92,7 +90,7 @@ class Observe:
 
     def _done(self, scope, status: int, seconds: float) -> None:
         route = route_of(scope, self.known)
-        metrics.REQUESTS.labels(route, str(status)).observe(seconds)
+        metrics.child(metrics.REQUESTS, route, status).observe(seconds)
         if _log.isEnabledFor(logging.INFO):
             _log.info("request", extra={"method": scope["method"], "route": route, "path": scope["path"],
                                         "status": status, "latency_ms": round(seconds * 1e3, 3)})

@@ -97,8 +97,7 @@ def _allocate_json(req: AllocationRequest) -> bytes:
 def _compare_json(req: AllocationRequest) -> bytes:
     response = service.compare(req)
     for r in (response.analytic, response.qp):
-        metrics.ALLOCATIONS.labels("compare", r.method, r.solver or "none", r.status).inc()
-        metrics.SOLVE.labels(r.method, r.solver or "none").observe(r.solve_time_us * 1e-6)
+        metrics.allocated("compare", r)
     return response.model_dump_json().encode()
 
 
