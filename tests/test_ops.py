@@ -54,7 +54,7 @@ def _ws_url(port: int) -> str:
 def _open_session(port: int):
     from websockets.sync.client import connect
 
-    ws = connect(_ws_url(port), compression=None, proxy=None, open_timeout=30)
+    ws = connect(_ws_url(port), compression=None, proxy=None, open_timeout=30).__enter__()  # closed by the test
     ws.send(orjson.dumps({"type": "open", **session_spec()}).decode())
     opened = orjson.loads(ws.recv(30))
     assert opened["type"] == "opened", opened
@@ -145,9 +145,30 @@ def test_json_logs_carry_the_request_id(service):
 
 
 @pytest.mark.timeout(300)
-def test_sigterm_drains_requests_and_closes_sessions_with_1001(tmp_path):
+def test_a_worker_that_dies_is_counted_and_readiness_waits_for_its_replacement(service):
+    before = _value(_samples(_get(service.port, "/metrics")[2].decode()), "coopload_worker_restarts_total")
+    victim = min(service.workers())
+    os.kill(victim, signal.SIGKILL)
+    seen, deadline = set(), time.monotonic() + 180
+    while time.monotonic() < deadline:
+        status, _, body = _get(service.port, "/readyz")
+        seen.add((status, json.loads(body).get("reason")))
+        if status == 200 and victim not in service.workers() and len(service.workers()) == 2:
+            break
+        time.sleep(0.05)
+    assert status == 200, seen
+    after = _value(_samples(_get(service.port, "/metrics")[2].decode()), "coopload_worker_restarts_total")
+    assert after - before == 1
+    # while the replacement started, a probe that reached the other worker was told why (when it came then)
+    assert seen <= {(200, None), (503, "1 of 2 workers serving")}, seen
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("transport", ["callback", "asgi"])
+def test_sigterm_drains_requests_and_closes_sessions_with_1001(tmp_path, transport):
     env = {"COOPLOAD_DATA_DIR": str(tmp_path), "COOPLOAD_TEST_SLOW_MS": "1500"}
-    with local.server(1, env=env, cwd=ROOT, timeout=120, args=("--graceful-timeout", "20")) as running:
+    args = ("--graceful-timeout", "20", "--session-transport", transport)
+    with local.server(1, env=env, cwd=ROOT, timeout=120, args=args) as running:
         sessions = [_open_session(running.port) for _ in range(3)]
         slow: dict = {}
 
@@ -172,8 +193,8 @@ def test_sigterm_drains_requests_and_closes_sessions_with_1001(tmp_path):
         assert running.proc.wait(30) == 0
         with pytest.raises(OSError):
             _get(running.port, "/livez")
-        print(f"drain: 3 sessions closed 1001 within {closed_after:.2f} s of SIGTERM; the request in flight "
-              "answered 200")
+        print(f"drain ({transport}): 3 sessions closed 1001 within {closed_after:.2f} s of SIGTERM; the request "
+              "in flight answered 200")
 
 
 def test_readyz_names_an_unreachable_registry(monkeypatch):
@@ -203,3 +224,21 @@ def test_readyz_waits_for_every_worker(monkeypatch, tmp_path):
         readiness.write_workers(str(tmp_path), 3, 3)
         assert c.get("/readyz").status_code == 200
     monkeypatch.setattr(readiness.state, "checked", -float("inf"))
+
+
+def test_text_and_json_lines_carry_a_timestamp_level_and_fields():
+    import logging
+
+    from coopload.http import logs
+
+    record = logging.LogRecord("coopload.request", logging.INFO, __file__, 1, "request", (), None)
+    record.route, record.status = "/v1/allocate", 200
+    token = logs.request_id.set("r-1")
+    try:
+        doc = json.loads(logs.JsonFormatter().format(record))
+        text = logs.TextFormatter().format(record)
+    finally:
+        logs.request_id.reset(token)
+    assert (doc["level"], doc["event"], doc["route"], doc["status"], doc["request_id"]) == \
+        ("info", "request", "/v1/allocate", 200, "r-1")
+    assert text.startswith(doc["timestamp"] + " INFO ") and "route=/v1/allocate status=200" in text
