@@ -65,10 +65,15 @@ def _open_session(port: int):
 def service(tmp_path_factory):
     env = {"COOPLOAD_DATA_DIR": str(tmp_path_factory.mktemp("data")), "COOPLOAD_LOG_FORMAT": "json"}
     with local.server(2, env=env, cwd=ROOT, timeout=120) as running:
-        deadline = time.monotonic() + 120  # both workers serving: /readyz says so
-        while _get(running.port, "/readyz")[0] != 200 and time.monotonic() < deadline:
-            time.sleep(0.2)
+        _wait_ready(running.port)
         yield running
+
+
+def _wait_ready(port: int, timeout: float = 120) -> None:
+    """Until /readyz says 200 (every worker serving, as the supervisor has seen)."""
+    deadline = time.monotonic() + timeout
+    while _get(port, "/readyz")[0] != 200 and time.monotonic() < deadline:
+        time.sleep(0.1)
 
 
 @pytest.mark.timeout(300)
@@ -242,3 +247,27 @@ def test_text_and_json_lines_carry_a_timestamp_level_and_fields():
     assert (doc["level"], doc["event"], doc["route"], doc["status"], doc["request_id"]) == \
         ("info", "request", "/v1/allocate", 200, "r-1")
     assert text.startswith(doc["timestamp"] + " INFO ") and "route=/v1/allocate status=200" in text
+
+
+@pytest.mark.timeout(300)
+def test_a_sighup_roll_closes_the_old_workers_sessions_with_1001(tmp_path):
+    with local.server(1, env={"COOPLOAD_DATA_DIR": str(tmp_path), "COOPLOAD_LOG_FORMAT": "json",
+                              "COOPLOAD_NOT_A_SETTING": "1"}, cwd=ROOT, timeout=120) as running:
+        _wait_ready(running.port)
+        ws = _open_session(running.port)
+        old = running.workers()
+        os.kill(running.proc.pid, signal.SIGHUP)  # the new worker serves first, then the old one drains
+        with pytest.raises(Exception):
+            while True:
+                ws.recv(120)
+        assert (ws.close_code, ws.close_reason) == (1001, "the server is shutting down: reconnect")
+        ready = _get(running.port, "/readyz")
+        assert ready[0] == 200, ready  # the new worker serves
+        deadline = time.monotonic() + 30
+        while old & running.workers() and time.monotonic() < deadline:  # the old one exits once drained
+            time.sleep(0.1)
+        assert not old & running.workers()
+        records = _records(running)  # every stderr line an object, the start's warning too
+        assert any(r["event"].startswith("COOPLOAD_NOT_A_SETTING is not a setting") and r["level"] == "warning"
+                   for r in records)
+        assert any(r.get("event") == "session closed" and r.get("close_code") == 1001 for r in records)

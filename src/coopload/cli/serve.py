@@ -22,6 +22,7 @@ and nothing one request does stalls the service for long:
 from __future__ import annotations
 
 import ipaddress
+import logging
 import os
 import shutil
 import sys
@@ -164,15 +165,16 @@ def _start(**given) -> None:
         s = service.load({k: v for k, v in given.items() if v is not None and v != ()}, notes=notes)
     except service.SettingsError as exc:
         _fail(str(exc))
+    say = _teller(s.log_format)
     for name in service.unknown_variables():
-        typer.echo(f"warning: {name} is not a setting of coopload (coopload serve --help lists them)", err=True)
+        say("warning", f"{name} is not a setting of coopload (coopload serve --help lists them)")
     for note in notes:
-        typer.echo(f"note: {note}", err=True)
+        say("note", note)
     _robot_store(s)
     tokens = s.tokens()
     if not _is_loopback(s.host) and not tokens:
-        typer.echo(f"warning: binding {s.host} without {settings.TOKEN} or {settings.TOKEN_FILE}: anyone who "
-                   "can reach it may call it", err=True)
+        say("warning", f"binding {s.host} without {settings.TOKEN} or {settings.TOKEN_FILE}: anyone who can reach "
+                       "it may call it")
     base = _url(s.host, s.port)
     config = config_of(s)
     config.coopload_environment = service.worker_environment(s)  # set by run_server
@@ -181,6 +183,20 @@ def _start(**given) -> None:
                f"workers: {s.workers})")
     sys.stdout.flush()
     run_server(config)
+
+
+def _teller(log_format: str):
+    """What the start tells on stderr, in the log's format (JSON logs: every stderr line is an object)."""
+    from coopload.http.logs import JsonFormatter
+
+    def say(level: str, message: str) -> None:
+        if log_format == "json":
+            record = logging.LogRecord("coopload.serve", logging.WARNING if level == "warning" else logging.INFO,
+                                       __file__, 0, message, (), None)
+            typer.echo(JsonFormatter().format(record), err=True)
+        else:
+            typer.echo(f"{level}: {message}", err=True)
+    return say
 
 
 def _shown(value) -> str:

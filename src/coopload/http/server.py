@@ -653,8 +653,12 @@ class Supervisor(Multiprocess):
     def restart_all(self) -> None:
         old = [p.pid for p in self.processes]
         super().restart_all()
+        for p in self.processes:
+            if p.pid not in old:  # serving already (uvicorn waited for it): not judged as starting
+                self._seen.add(p)
         for pid in set(old) - {p.pid for p in self.processes}:
             metrics.process_dead(pid)
+        self._note_workers()
 
     _noted = None
 
