@@ -271,3 +271,19 @@ def test_a_sighup_roll_closes_the_old_workers_sessions_with_1001(tmp_path):
         assert any(r["event"].startswith("COOPLOAD_NOT_A_SETTING is not a setting") and r["level"] == "warning"
                    for r in records)
         assert any(r.get("event") == "session closed" and r.get("close_code") == 1001 for r in records)
+
+
+def test_a_request_that_raises_is_counted_as_a_500_of_its_route():
+    app = create_app(token=None)
+
+    async def broken():
+        raise RuntimeError("boom")
+
+    app.add_api_route("/_test/broken", broken)
+    with TestClient(app, raise_server_exceptions=False) as c:
+        before = _value(_samples(c.get("/metrics").text), "coopload_http_request_duration_seconds_count",
+                        route="/_test/broken", status="500")
+        assert c.get("/_test/broken").status_code == 500
+        after = _value(_samples(c.get("/metrics").text), "coopload_http_request_duration_seconds_count",
+                       route="/_test/broken", status="500")
+    assert after - before == 1

@@ -70,21 +70,26 @@ class Observe:
         start = _now()
         rid = request_id_of(scope["headers"])
         token = logs.request_id.set(rid)
-        status = 500  # unless an answer starts
+        status, done = 500, False  # unless an answer starts
         header = (_HEADER, rid.encode())
 
         async def observed(message):
-            nonlocal status
+            nonlocal status, done
             kind = message["type"]
             if kind == "http.response.start":
                 status = message["status"]
                 message["headers"] = [*message.get("headers", ()), header]
             elif kind == "http.response.body" and not message.get("more_body", False):
+                done = True
                 self._done(scope, status, _now() - start)
             await send(message)
 
         try:
             await self.app(scope, receive, observed)
+        except Exception:
+            if not done:  # answered 500 by the server's outermost handler, outside this middleware
+                self._done(scope, 500, _now() - start)
+            raise
         finally:
             logs.request_id.reset(token)
 
