@@ -13,7 +13,12 @@ from typing import Annotated, Literal
 
 from pydantic import (AfterValidator, ConfigDict, Discriminator, Field, Tag, ValidationInfo,
                       ValidatorFunctionWrapHandler, WithJsonSchema, field_validator, model_validator)
+import numpy as np
 from pydantic_core import PydanticCustomError, ValidationError
+
+from coopload.core.grasp import rotation_from_quaternion
+from coopload.core.object import (box_inertia, cylinder_inertia, inertia_problem, object_wrench,
+                                  principal_inertia)
 
 from coopload.robots.library import NAME_PATTERN, bundled, pinocchio_model
 from coopload.service.schemas.common import (MAX_ABS, MAX_LIMIT, MAX_POSITION, MIN_LIMIT, Finite, Limit, Strict,
@@ -146,6 +151,123 @@ class Tool(Pose):
         0.0, description=f"Tool mass [kg], 0 to {MAX_TOOL_MASS:g}; its weight joins the bias b.")
     com: Position = Field(default_factory=lambda: [0.0, 0.0, 0.0],
                           description="Tool centre of mass [m], in the tool (grasp) frame.")
+
+
+#: Heaviest object [kg], largest object dimension [m], largest acceleration [m/s^2, rad/s^2] and angular
+#: velocity [rad/s], largest gravity [m/s^2]: bounds that keep m (a - g) and the inertial torque
+#: within MAX_ABS.
+MAX_OBJECT_MASS = 1e4
+MAX_OBJECT_SIZE = 2 * MAX_POSITION
+MAX_ACCELERATION = 50.0
+MAX_GRAVITY = 50.0
+Length = Annotated[float, Field(gt=0, le=MAX_OBJECT_SIZE, allow_inf_nan=False)]
+Bounded3 = Annotated[list[Annotated[float, Field(ge=-MAX_ACCELERATION, le=MAX_ACCELERATION, allow_inf_nan=False)]],
+                     Field(min_length=3, max_length=3)]
+Moment = Annotated[float, Field(ge=0, le=MAX_ABS, allow_inf_nan=False)]
+
+
+class BoxShape(Strict):
+    """A box centred on the shape frame's origin, edges along its axes."""
+
+    size: Annotated[list[Length], Field(min_length=3, max_length=3)] = Field(
+        description="Edge lengths (x, y, z) [m], object axes.")
+
+
+class CylinderShape(Strict):
+    """A solid cylinder centred on the shape frame's origin, its axis along z."""
+
+    radius: Length = Field(description="Radius [m].")
+    length: Length = Field(description="Length along the object's z axis [m].")
+
+
+class Shape(Strict):
+    """The object's shape (exactly one kind), for the simulation and the page, and the default inertia."""
+
+    box: BoxShape | None = Field(None, description="A box: {\"size\": [x, y, z]} [m].")
+    cylinder: CylinderShape | None = Field(None, description="A cylinder: {\"radius\": r, \"length\": l} [m].")
+
+    @model_validator(mode="after")
+    def _one(self):
+        if (self.box is None) == (self.cylinder is None):
+            raise ValueError("give exactly one shape: {\"box\": {\"size\": [x, y, z]}} or "
+                             "{\"cylinder\": {\"radius\": r, \"length\": l}}")
+        return self
+
+
+class PrincipalInertia(Strict):
+    """Inertia by principal moments about the COM and the principal axes."""
+
+    moments: Annotated[list[Moment], Field(min_length=3, max_length=3)] = Field(
+        description="Principal moments of inertia [kg m^2] about the COM.")
+    axes: Quat = Field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0], description="Principal axes in object "
+                       "axes, as a rotation quaternion (w, x, y, z); default: the object axes.")
+
+
+Inertia3x3 = Annotated[list[Annotated[list[Moment | Finite], Field(min_length=3, max_length=3)]],
+                       Field(min_length=3, max_length=3)]
+
+
+class ObjectModel(Strict):
+    """The held object as a rigid body (coopload/core/object.py): its weight and inertia give the default
+    desired_wrench. object_position is its COM; grasps are measured from the COM."""
+
+    mass: Annotated[float, Field(gt=0, le=MAX_OBJECT_MASS, allow_inf_nan=False)] = Field(
+        description=f"Mass [kg], > 0 and at most {MAX_OBJECT_MASS:g}.")
+    com: Position = Field(default_factory=lambda: [0.0, 0.0, 0.0], description="COM in the shape's frame, "
+                          "object axes [m]: where the shape's centre lies is object_position - R com (the "
+                          "object's frame is at its COM, with the shape's axes).")
+    inertia: Inertia3x3 | PrincipalInertia | None = Field(
+        None, description="Inertia about the COM [kg m^2], object axes: a symmetric positive-definite 3x3, or "
+        "{moments, axes}. Default: the shape's, of uniform density (a point mass without a shape).")
+    shape: Shape | None = Field(None, description="{\"box\": {\"size\": [x, y, z]}} or {\"cylinder\": "
+                                "{\"radius\": r, \"length\": l}} [m]; for the simulation, the page and the "
+                                "default inertia.")
+    gravity: Annotated[list[Annotated[float, Field(ge=-MAX_GRAVITY, le=MAX_GRAVITY, allow_inf_nan=False)]],
+                       Field(min_length=3, max_length=3)] = Field(
+        default_factory=lambda: [0.0, 0.0, -9.81], description="Gravity for the object's weight [m/s^2], "
+        "world axes; default 9.81 down -z.")
+
+    @field_validator("inertia")
+    @classmethod
+    def _rigid(cls, v):
+        if v is not None:
+            problem = inertia_problem(_inertia_matrix(v))
+            if problem:
+                raise ValueError(f"the inertia {problem}")
+        return v
+
+    def inertia_matrix(self) -> np.ndarray:
+        """Inertia [kg m^2] about the COM, object axes: the given one, else the shape's (uniform)."""
+        if self.inertia is not None:
+            return _inertia_matrix(self.inertia)
+        if self.shape is None:
+            return np.zeros((3, 3))
+        if self.shape.box is not None:
+            return box_inertia(self.mass, self.shape.box.size)
+        return cylinder_inertia(self.mass, self.shape.cylinder.radius, self.shape.cylinder.length)
+
+
+def _inertia_matrix(v) -> np.ndarray:
+    if isinstance(v, PrincipalInertia):
+        return principal_inertia(v.moments, rotation_from_quaternion(v.axes))
+    return np.array(v, dtype=float)
+
+
+class Acceleration(Strict):
+    """The object's desired motion at its COM, world axes: its feed-forward joins desired_wrench."""
+
+    linear: Bounded3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                             description=f"COM acceleration a [m/s^2], each within +-{MAX_ACCELERATION:g}.")
+    angular: Bounded3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                              description=f"Angular acceleration alpha [rad/s^2], each within +-{MAX_ACCELERATION:g}.")
+    angular_velocity: Bounded3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                                       description="Angular velocity omega [rad/s] (for omega x I omega), each "
+                                       f"within +-{MAX_ACCELERATION:g}.")
+
+
+#: A desired_wrench given with desired_acceleration must agree with the object's wrench within this
+#: (relative to 1 + its norm, in N and N*m).
+WRENCH_AGREEMENT = 1e-6
 
 
 class Share(Strict):
@@ -347,7 +469,9 @@ class AllocationRequest(Strict):
     method: Literal["qp", "analytic"] = Field("qp", description="'qp': largest alpha within the limits; "
                                               "'analytic': the paper's F = G^W F_o^d + alpha N.")
     solver: SolverName = Field(DEFAULT_SOLVER, description="QP backend (GET /v1/solvers).")
-    desired_wrench: Wrench = Field(default_factory=Wrench, description="F_o^d at the object COM, world axes.")
+    desired_wrench: Wrench | None = Field(None, description="F_o^d at the object COM, world axes. Default: "
+                                          "with 'object', the wrench that holds it (m (a - g), and I alpha + "
+                                          "omega x I omega with desired_acceleration); without, zero.")
     object_orientation: Quat = Field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0],
                                      description="Object orientation in the world, quaternion (w, x, y, z), "
                                      "any non-zero scale; normalised before use.")
@@ -380,6 +504,32 @@ class AllocationRequest(Strict):
         default_factory=list, description=f"Further limits (at most {MAX_LIMITS}), each naming its arm, told "
         "apart by 'kind': 'wrench_box' (per-axis bounds on the arm's wrench, world axes [N, N*m]) or "
         "'contact' (a pad's cone, as arms[i].contact). QP constraints; reported for 'analytic'.")
+    object: ObjectModel | None = Field(None, description="The held object (mass, COM, inertia, shape): "
+                                       "without desired_wrench, its weight (and desired_acceleration's "
+                                       "inertial wrench) is what the arms apply.")
+    desired_acceleration: Acceleration | None = Field(
+        None, validate_default=True, description="The object's desired acceleration (needs 'object'): "
+        "m a and I alpha + omega x I omega join the default desired_wrench. With desired_wrench given too, "
+        "the two must agree (422 otherwise).")
+
+    @field_validator("desired_acceleration", mode="after")
+    @classmethod
+    def _motion(cls, v, info: ValidationInfo):
+        obj = info.data.get("object")
+        if v is not None and obj is None and "object" not in info.data:
+            return v  # 'object' itself failed: its error is the one to report
+        if v is not None and obj is None:
+            raise ValueError("needs 'object' (its mass and inertia give the wrench)")
+        given = info.data.get("desired_wrench")
+        if obj is None or v is None or given is None:
+            return v
+        w = held_wrench(obj, info.data.get("object_orientation"), v)
+        diff = float(np.abs(np.array(given.force + given.torque) - w).max())
+        if diff > WRENCH_AGREEMENT * (1.0 + float(np.linalg.norm(w))):
+            raise ValueError(f"disagrees with desired_wrench by up to {diff:.6g} N or N*m (the object's wrench "
+                             f"for this motion is force {_fmt(w[:3])} N, torque {_fmt(w[3:])} N*m); give one of "
+                             "the two, or both in agreement")
+        return v
 
     @field_validator("solver", mode="wrap")
     @classmethod
@@ -395,7 +545,32 @@ class AllocationRequest(Strict):
             raise ValueError("alpha is a list of 6 only in alpha_mode 'per_axis'")
         if any(isinstance(a, RobotArm) for a in self.arms) and self.object_position is None:
             raise ValueError("'object_position' is required when an arm gives a robot model")
+        if self.desired_wrench is None:
+            self.desired_wrench = default_wrench(self)
         return self
+
+
+def held_wrench(obj: ObjectModel, orientation, motion: Acceleration | None) -> np.ndarray:
+    """The wrench (6,) [N, N*m] at the COM, world axes, that holds ``obj`` at ``orientation`` (a
+    quaternion, None: identity) with ``motion`` (None: at rest): coopload.core.object.object_wrench."""
+    rot = np.eye(3) if orientation is None else rotation_from_quaternion(orientation)
+    if motion is None:
+        return object_wrench(obj.mass, obj.inertia_matrix(), rot, obj.gravity)
+    return object_wrench(obj.mass, obj.inertia_matrix(), rot, obj.gravity, motion.linear, motion.angular,
+                         motion.angular_velocity)
+
+
+def default_wrench(request) -> Wrench:
+    """desired_wrench when the request leaves it out: the object's (``held_wrench``), or zero."""
+    obj = getattr(request, "object", None)
+    if obj is None:
+        return Wrench()
+    w = held_wrench(obj, request.object_orientation, request.desired_acceleration).tolist()
+    return Wrench.model_construct(force=w[:3], torque=w[3:])
+
+
+def _fmt(v) -> str:
+    return "(" + ", ".join(f"{x:.6g}" for x in v) + ")"
 
 
 class LimitExcess(Strict):
