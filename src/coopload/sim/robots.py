@@ -36,6 +36,7 @@ import numpy as np
 import pinocchio as pin
 
 from coopload.robots import library
+from coopload.robots.placement import APPROACH_AXIS, grasp_rotation  # noqa: F401 - the grasp-from-above rule, shared with coopload place
 
 FLANGE_SITE = "flange"
 _COMPILER = ('<mujoco><compiler fusestatic="false" discardvisual="true" inertiafromgeom="false" '
@@ -276,20 +277,3 @@ NOMINAL = {
     "z1": (0.0, 2.04, -1.11, 0.64, 0.0, 0.0),
 }
 
-
-# The flange axis that points along the approach (out of the wrist, toward the grasped object):
-# z for every bundled arm but the z1, whose gripperStator frame points x forward.
-APPROACH_AXIS = {"z1": "x"}
-
-
-def grasp_rotation(robot: str, toward=None) -> np.ndarray:
-    """Flange axes in the world (columns) for a grasp from above: the approach axis points down
-    and the flange's other axis (x for a z-approach flange, z for an x-approach one) along
-    ``toward``, the horizontal direction from the arm's base to the grasp (None: world x), so
-    that the wrist holds the object as it holds it in front of its base."""
-    h = np.array([1.0, 0.0, 0.0]) if toward is None else np.array([toward[0], toward[1], 0.0])
-    ahead = h / np.linalg.norm(h) if np.linalg.norm(h) > 1e-9 else np.array([1.0, 0.0, 0.0])
-    down = np.array([0.0, 0.0, -1.0])
-    if APPROACH_AXIS.get(robot, "z") == "x":
-        return np.column_stack([down, np.cross(ahead, down), ahead])
-    return np.column_stack([ahead, np.cross(down, ahead), down])  # toward = world x: diag(1, -1, -1)

@@ -380,6 +380,21 @@ def _robot_joints(schema: dict) -> None:
     schema["allOf"] = [{"anyOf": branches}]
 
 
+class PlacementReport(Strict):
+    """What ``coopload place`` (POST /v1/placements) found for this arm; informational: the allocation
+    reads q, not this."""
+
+    grasp: Position = Field(description="The grasp point it was placed on, from the object's COM [m], object axes.")
+    grasp_orientation: Annotated[list[Real], Field(min_length=4, max_length=4)] | None = Field(
+        None, description="The grasp orientation asked for, object axes (w, x, y, z); null: the default rule.")
+    position_error: Real = Field(description="|grasp frame position - target| [m].")
+    orientation_error: Real = Field(description="Angle of the rotation from the target to the grasp frame [rad].")
+    joint_limit_margin: Real = Field(description="Least distance of a joint from its position limits [rad, or "
+                                     "m for a prismatic joint].")
+    manipulability: Real = Field(description="sqrt(det(J J^T)) of the grasp frame's 6 x n Jacobian (Yoshikawa; "
+                                 "m^3 rad^3 scale for a 6-DOF arm: 0 at a singularity).")
+
+
 class RobotArm(_Arm):
     """An arm given by a robot model, bundled or registered (GET /v1/robots): Pinocchio supplies J, b,
     the torque ratings and the grasp point (forward kinematics, so the request needs object_position)."""
@@ -399,6 +414,8 @@ class RobotArm(_Arm):
     base: Pose | None = Field(None, description="Robot base pose in the world; default identity.")
     tool: Tool | None = Field(None, description="Grasp frame relative to the flange (default identity), and "
                               "the tool's mass and centre of mass (default none).")
+    placement: PlacementReport | None = Field(None, description="The report of coopload place (POST "
+                                              "/v1/placements) on this arm; not used by the allocation.")
 
     @model_validator(mode="before")
     @classmethod

@@ -1,0 +1,162 @@
+"""Arm placement: joint angles that put an arm's grasp frame on a target pose, by inverse kinematics
+with pink (differential IK as a QP on the project's Pinocchio models, ``ArmKinematics``).
+
+Units: positions [m], angles [rad]; poses in world axes. Each solve starts from a few seeds (the
+middle of the joint ranges first, then seeded random postures), runs pink with a frame task, a weak
+posture task toward mid-range and the joint limits shrunk by ``margin``, then refines on the frame
+task alone; of the converged solutions it keeps the one farthest from its joint limits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from coopload.robots.kinematics import TOOL_FRAME, ArmKinematics
+
+# The flange axis that points along the approach (out of the wrist, toward the grasped object):
+# z for every bundled arm but the z1, whose gripperStator frame points x forward.
+APPROACH_AXIS = {"z1": "x"}
+#: Default least distance [rad, or m for a prismatic joint] of every joint from its position limits.
+DEFAULT_MARGIN = 0.05
+#: Converged: grasp frame within these of the target [m, rad].
+POSITION_TOL, ORIENTATION_TOL = 1e-6, 1e-6
+SEEDS = 8
+_STEPS_POSTURE, _STEPS_REFINE, _DT = 60, 200, 1.0
+_REACH_STEP = 0.02  # [m]
+
+
+def grasp_rotation(robot: str, toward=None) -> np.ndarray:
+    """Flange axes in the world (columns) for a grasp from above: the approach axis points down
+    and the flange's other axis (x for a z-approach flange, z for an x-approach one) along
+    ``toward``, the horizontal direction from the arm's base to the grasp (None: world x), so
+    that the wrist holds the object as it holds it in front of its base."""
+    h = np.array([1.0, 0.0, 0.0]) if toward is None else np.array([toward[0], toward[1], 0.0])
+    ahead = h / np.linalg.norm(h) if np.linalg.norm(h) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    down = np.array([0.0, 0.0, -1.0])
+    if APPROACH_AXIS.get(robot, "z") == "x":
+        return np.column_stack([down, np.cross(ahead, down), ahead])
+    return np.column_stack([ahead, np.cross(down, ahead), down])  # toward = world x: diag(1, -1, -1)
+
+
+@dataclass
+class Placement:
+    """One arm's IK answer. q: joint positions [rad or m]; position_error [m] and orientation_error
+    [rad] of the grasp frame from the target; margin: least distance of a joint from its limits [rad
+    or m] (inf without limits); manipulability: sqrt(det(J J^T)) of the grasp frame's 6 x n Jacobian;
+    converged: both errors within POSITION_TOL and ORIENTATION_TOL (tenfold, as reported);
+    shortfall: unconverged, the least distance [m] from the target position that the grasp frame
+    reaches with its orientation left free (0 when the position alone is reachable); 0 when converged."""
+
+    q: np.ndarray
+    position_error: float
+    orientation_error: float
+    margin: float
+    manipulability: float
+    converged: bool
+    shortfall: float = 0.0
+
+
+def place(kin: ArmKinematics, target: pin.SE3, margin: float = DEFAULT_MARGIN, seeds: int = SEEDS,
+          rng_seed: int = 0) -> Placement:
+    """Joint angles putting ``kin``'s grasp frame (flange and tool) on ``target`` (world), each joint at
+    least ``margin`` inside its limits (less for a joint whose range is narrower than 4 margins): the
+    converged solution of largest margin, else the closest unconverged one."""
+    from pink import Configuration, solve_ik  # imported with placement: not on the allocation path
+    from pink.limits import ConfigurationLimit
+    from pink.tasks import FrameTask, PostureTask
+
+    model = pin.Model(kin.model)
+    lo, hi = _shrunk_limits(model, margin)
+    model.lowerPositionLimit, model.upperPositionLimit = lo, hi
+    data = model.createData()
+    frame = FrameTask(TOOL_FRAME, position_cost=1.0, orientation_cost=1.0)
+    frame.set_target(target)
+    posture = PostureTask(cost=1e-2)
+    mid = np.where(np.isfinite(lo + hi), 0.5 * (lo + hi), 0.0)
+    posture.set_target(mid)
+    limits = [ConfigurationLimit(model, config_limit_gain=0.6)]
+    def run(conf, stages):
+        for tasks, steps in stages:
+            for _ in range(steps):
+                v = solve_ik(conf, tasks, _DT, solver="quadprog", damping=1e-9, limits=limits)
+                conf.integrate_inplace(v, _DT)
+                if len(tasks) == 1 and _errors(conf, target, tasks[0] is frame) < (POSITION_TOL, ORIENTATION_TOL):
+                    break
+        return conf.q.copy()
+
+    best, converged = None, 0
+    for q0 in _seeds(lo, hi, mid, seeds, rng_seed):
+        found = report(kin, run(Configuration(model, data, q0), (([frame, posture], _STEPS_POSTURE),
+                                                                  ([frame], _STEPS_REFINE))), target)
+        converged += found.converged
+        if best is None or _better(found, best):
+            best = found
+        if converged >= 3:  # enough to choose the margin from
+            break
+    if not best.converged:
+        best.shortfall = _shortfall(Configuration(model, data, best.q), target, limits, solve_ik, FrameTask)
+    return best
+
+
+def _shortfall(conf, target: pin.SE3, limits, solve_ik, FrameTask) -> float:
+    """The closest [m] the grasp frame comes to the target position with its orientation free: steps
+    of at most _REACH_STEP toward it (a far target's full step wanders near the stretched pose)."""
+    reach = FrameTask(TOOL_FRAME, position_cost=1.0, orientation_cost=0.0)
+    goal, closest = target.translation, np.inf
+    for _ in range(_STEPS_REFINE):
+        p = conf.get_transform_frame_to_world(TOOL_FRAME).translation
+        e = goal - p
+        n = float(np.linalg.norm(e))
+        closest = min(closest, n)
+        if n < POSITION_TOL:
+            return 0.0
+        reach.set_target(pin.SE3(np.eye(3), p + (e if n < _REACH_STEP else e * (_REACH_STEP / n))))
+        conf.integrate_inplace(solve_ik(conf, [reach], _DT, solver="quadprog", damping=1e-6, limits=limits), _DT)
+    return closest
+
+
+def report(kin: ArmKinematics, q: np.ndarray, target: pin.SE3) -> Placement:
+    """The placement figures of ``q`` for ``target`` on ``kin``'s own model (limits as given)."""
+    st = kin.state(q)
+    pos_err = float(np.linalg.norm(st.position - target.translation))
+    rot_err = float(np.linalg.norm(pin.log3(target.rotation.T @ st.rotation)))
+    lo, hi = kin.position_limit
+    with np.errstate(invalid="ignore"):
+        margin = float(np.min(np.minimum(q - lo, hi - q)))
+    jj = st.jacobian @ st.jacobian.T
+    manip = float(np.sqrt(max(np.linalg.det(jj), 0.0)))
+    return Placement(q, pos_err, rot_err, margin, manip,
+                     pos_err <= 10 * POSITION_TOL and rot_err <= 10 * ORIENTATION_TOL)
+
+
+def _better(a: Placement, b: Placement) -> bool:
+    if a.converged != b.converged:
+        return a.converged
+    if a.converged:
+        return a.margin > b.margin
+    return a.position_error + 0.1 * a.orientation_error < b.position_error + 0.1 * b.orientation_error
+
+
+def _errors(conf, target: pin.SE3, orientation: bool = True) -> tuple[float, float]:
+    pose = conf.get_transform_frame_to_world(TOOL_FRAME)
+    rot = float(np.linalg.norm(pin.log3(target.rotation.T @ pose.rotation))) if orientation else 0.0
+    return float(np.linalg.norm(pose.translation - target.translation)), rot
+
+
+def _shrunk_limits(model: pin.Model, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.array(model.lowerPositionLimit, dtype=float)
+    hi = np.array(model.upperPositionLimit, dtype=float)
+    finite = np.isfinite(lo) & np.isfinite(hi)
+    m = np.where(finite, np.minimum(margin, 0.25 * (hi - lo)), 0.0)
+    return lo + m, hi - m
+
+
+def _seeds(lo, hi, mid, n: int, rng_seed: int):
+    yield mid.copy()
+    rng = np.random.default_rng(rng_seed)
+    span_lo, span_hi = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
+    for _ in range(n - 1):
+        yield rng.uniform(span_lo, span_hi)

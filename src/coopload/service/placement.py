@@ -1,0 +1,74 @@
+"""Placement (``coopload place``, POST /v1/placements): a PlacementRequest -> the complete allocation
+request, each arm with the q that puts its grasp frame on its grasp (coopload.robots.placement).
+
+The answer is the request as given, each arm's ``grasp`` and ``grasp_orientation`` replaced by ``q``
+and a ``placement`` report; it is validated as an AllocationRequest before it is returned.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from coopload.core.grasp import rotation_from_quaternion
+from coopload.errors import RequestError
+from coopload.robots.kinematics import ArmKinematics, pose_matrix
+from coopload.robots.library import UnknownRobot, describe
+from coopload.robots.placement import Placement, grasp_rotation, place
+from coopload.service.allocate import validated
+from coopload.service.schemas.allocation import AllocationRequest
+from coopload.service.schemas.placement import PlacementArm, PlacementRequest
+
+_PLACEMENT_FIELDS = ("grasp", "grasp_orientation")
+
+
+def placed(raw: dict) -> dict:
+    """The placed allocation request (a JSON-ready dict) for ``raw``, the JSON body of a placement
+    request. pydantic's ValidationError for a bad body; RequestError naming the arm for an unknown
+    robot or an unreachable grasp (how far short the grasp frame falls [m])."""
+    request = validated(raw, PlacementRequest, "POST /v1/placements")
+    out = {k: v for k, v in raw.items() if k != "joint_limit_margin"}
+    out["arms"] = []
+    for i, (arm, given) in enumerate(zip(request.arms, raw["arms"])):
+        kin, target = arm_target(request, arm, i)
+        found = place(kin, target, margin=request.joint_limit_margin)
+        if not found.converged:
+            raise RequestError(f"arms.{i}.grasp", unreachable(arm.name or f"arm{i + 1}", kin.robot, found))
+        entry = {k: v for k, v in given.items() if k not in _PLACEMENT_FIELDS}
+        entry["q"] = found.q.tolist()
+        entry["placement"] = {"grasp": list(arm.grasp),
+                              "grasp_orientation": None if arm.grasp_orientation is None else list(arm.grasp_orientation),
+                              "position_error": found.position_error, "orientation_error": found.orientation_error,
+                              "joint_limit_margin": found.margin, "manipulability": found.manipulability}
+        out["arms"].append(entry)
+    AllocationRequest.model_validate(out)  # the answer is a request coopload allocate takes
+    return out
+
+
+def arm_target(request: PlacementRequest, arm: PlacementArm, i: int) -> tuple[ArmKinematics, pin.SE3]:
+    """Arm ``i``'s model (base, tool) and its grasp frame's target pose in the world."""
+    try:
+        desc = describe(arm.robot)
+    except UnknownRobot as exc:
+        raise RequestError(f"arms.{i}.robot", str(exc)) from None
+    tool = arm.tool
+    kin = ArmKinematics(desc, None if arm.base is None else pose_matrix(arm.base.position, arm.base.orientation),
+                        None if tool is None else pose_matrix(tool.position, tool.orientation),
+                        0.0 if tool is None else tool.mass, None if tool is None else tool.com)
+    r_obj = rotation_from_quaternion(request.object_orientation)
+    position = np.asarray(request.object_position, dtype=float) + r_obj @ np.asarray(arm.grasp, dtype=float)
+    if arm.grasp_orientation is not None:
+        rotation = r_obj @ rotation_from_quaternion(arm.grasp_orientation)
+    else:
+        rotation = grasp_rotation(desc.name, position - kin.base.translation)
+    return kin, pin.SE3(rotation, position)
+
+
+def unreachable(name: str, robot: str, found: Placement) -> str:
+    """Why arm ``name`` cannot be placed: how far short its grasp frame falls, or its orientation error."""
+    if found.shortfall > 0:
+        return (f"{name} ({robot}) cannot reach its grasp: the grasp frame falls {found.shortfall:.4g} m short "
+                "of it (move the base or the object closer)")
+    return (f"{name} ({robot}) reaches its grasp point but not its orientation within the joint limits "
+            f"(closest: {found.position_error:.3g} m, {found.orientation_error:.3g} rad): give another "
+            "grasp_orientation or move the base")
