@@ -79,7 +79,7 @@ def _find_benchmarks() -> None:
 
 _find_benchmarks()
 for _module in ("coopload.cli.simulate", "coopload.cli.serve", "benchmarks.cli", "coopload.cli.sweep", "coopload.cli.capacity",
-                "coopload.cli.robots"):
+                "coopload.cli.robots", "coopload.cli.place"):
     try:
         importlib.import_module(_module).register(app)
     except ModuleNotFoundError as _exc:
@@ -92,7 +92,7 @@ for _module in ("coopload.cli.simulate", "coopload.cli.serve", "benchmarks.cli",
 # top-level module -> the extra that installs it (pyproject.toml), for a command run without it
 EXTRAS = {"fastapi": "api", "fastapi_offline": "api", "starlette": "api", "uvicorn": "api", "httptools": "api",
           "uvloop": "api", "mujoco": "sim", "matplotlib": "sim,bench", "tqdm": "sim,bench", "httpx": "bench",
-          "ray": "sweep", "pyarrow": "sweep", "yaml": "sweep"}
+          "ray": "sweep", "pyarrow": "sweep", "yaml": "sweep", "pink": "place"}
 
 
 def main():

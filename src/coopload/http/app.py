@@ -23,6 +23,7 @@ from coopload.http.routes import capacity
 from coopload.http.routes import catalog
 from coopload.http.routes import health
 from coopload.http.routes import page
+from coopload.http.routes import placements
 from coopload.http.routes import robots
 from coopload.http.routes import sessions
 from coopload.http.routes.allocation import HANDLERS, handle, parse_request
@@ -74,6 +75,7 @@ def create_app(token=_FROM_ENV, *, max_body: int = MAX_BODY, offload: bool = Fal
     app.include_router(robots.router)  # /v1/robots: the catalog and the registry
     app.include_router(page.router)  # the compare page at / and GET /v1/examples
     app.include_router(sessions.router)  # WebSocket /v1/sessions (issue 11)
+    app.include_router(placements.router)  # POST /v1/placements (issue 21)
 
     add_error_handlers(app)
     use_openapi(app, secured=token is not None)
