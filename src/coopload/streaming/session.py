@@ -62,6 +62,7 @@ from coopload.service.schemas.allocation import (
     MAX_POSITION,
     AllocationRequest,
     Wrench,
+    held_wrench,
     _nonzero_quaternion,
     quaternion_warning,
 )
@@ -149,6 +150,10 @@ class Session:
             body["internal_limit"] = spec.internal_limit.model_dump()
         if spec.limits:
             body["limits"] = [lim.model_dump() for lim in spec.limits]
+        if spec.object is not None:
+            body["object"] = spec.object.model_dump()
+        # a tick without desired_wrench: the object's weight held (zero without an object)
+        self._held = None if spec.object is None else held_wrench(spec.object, None, None)
         try:  # the structure, validated exactly as POST /v1/allocate validates a request
             self.request = AllocationRequest.model_validate(body)
             configs = service.resolve(self.request).configs
@@ -250,7 +255,8 @@ class Session:
         arms = data.get("arms")
         if type(arms) is not list or len(arms) != len(self._arms):
             return None
-        desired = _wrench6(data.get("desired_wrench", _NO_WRENCH))
+        w = data.get("desired_wrench", _NO_WRENCH)
+        desired = self._held.copy() if w is _NO_WRENCH and self._held is not None else _wrench6(w)
         pos = _vec(data.get("object_position"), 3, MAX_POSITION)
         if desired is None or pos is None:
             return None
@@ -286,13 +292,15 @@ class Session:
             samples.append((x if x.dtype == np.float64 else x.astype(float), w))
         return seq, t, desired, pos, quat, samples
 
-    @staticmethod
-    def _numbers(tick: SessionTick):
+    def _numbers(self, tick: SessionTick):
         # a validated model's numbers, as _fast gives them
         w = tick.desired_wrench
+        desired = np.array(w.force + w.torque, dtype=float)
+        if "desired_wrench" not in tick.model_fields_set and self._held is not None:
+            desired = self._held.copy()
         samples = [(np.array((s.q, s.dq, s.tau), dtype=float), None if s.wrist_wrench is None else
                     np.array(s.wrist_wrench.force + s.wrist_wrench.torque, dtype=float)) for s in tick.arms]
-        return (tick.seq, tick.t, np.array(w.force + w.torque, dtype=float),
+        return (tick.seq, tick.t, desired,
                 np.array(tick.object_position, dtype=float), tick.object_orientation, samples)
 
     def step(self, tick: SessionTick | dict | bytes | str, skipped: int = 0) -> TickResult:

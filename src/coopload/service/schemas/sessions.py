@@ -13,6 +13,7 @@ from pydantic import Field, create_model
 from coopload.core.solvers import DEFAULT_SOLVER
 from coopload.service.schemas.limits import MAX_LIMITS, LimitSpec
 from coopload.service.schemas.allocation import (
+    ObjectModel,
     DEFAULT_GRASP_DISTANCE,
     MAX_ARMS,
     MAX_JOINTS,
@@ -85,6 +86,8 @@ class SessionOpen(Strict):
     limits: Annotated[list[LimitSpec], Field(max_length=MAX_LIMITS)] = Field(
         default_factory=list, description="Further limits, each naming its arm (e.g. kind 'wrench_box'), "
         "as in POST /v1/allocate.")
+    object: ObjectModel | None = Field(None, description="The held object, as in POST /v1/allocate: a tick "
+                                       "without desired_wrench holds its weight (m g up, at the COM).")
 
 class ArmSample(Strict):
     """One arm's measurements at one tick."""
