@@ -57,6 +57,7 @@ nav:
   - Home: index.md
   - The math: math.md
   - Requests and responses: requests.md
+  - Objects and placement: objects.md
   - Solvers: solvers.md
   - Robots: robots.md
   - Contact grasps: contacts.md
