@@ -41,7 +41,8 @@ POSITIVE_EXAMPLES = 150
 # service checks past what JSON Schema can state (XML, inertials, effort limits): 422 is its answer.
 # A schema-valid POST /v1/capacity body can name an arm that is not there, or put disturbances on
 # several arms: cross-field checks JSON Schema cannot state; 422 with the field is its answer.
-CONTENT_CHECKED = {("POST", "/v1/robots"), ("POST", "/v1/capacity")}
+# A schema-valid POST /v1/placements body may put a grasp out of an arm's reach: 422 naming the arm.
+CONTENT_CHECKED = {("POST", "/v1/robots"), ("POST", "/v1/capacity"), ("POST", "/v1/placements")}
 # A pad's axes (arms.N.contact.normal, .tangent) must be unit and perpendicular, which JSON Schema cannot
 # state: for a body with a contact, 422 naming those axes is the answer (issue 12).
 # A ``limits`` entry names its arm (limits.N.arm: an arm of the request; limits.N: one limit per kind and

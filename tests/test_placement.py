@@ -144,10 +144,26 @@ def test_cli_unreachable_names_the_arm_and_its_shortfall(tmp_path):
     request["arms"][1]["base"]["position"] = [0.0, 3.0, 0.0]
     code, out, err = _cli(request, tmp_path)
     assert code == 2 and out == ""
-    assert err.startswith("error: arms.1.grasp: right (panda) cannot reach its grasp: the grasp frame falls ")
+    assert err.startswith("error: arms.1.grasp: right (panda) cannot reach its grasp: it lies ")
+    short = float(err.split("it lies ")[1].split(" m beyond")[0])
+    # the grasp's distance from the panda's first joint minus its chain's link lengths (to the flange)
+    m = pinocchio_model(describe("panda"))
+    origin = np.array([0.0, 3.0, 0.0]) + m.jointPlacements[1].translation
+    links = sum(np.linalg.norm(m.jointPlacements[j].translation) for j in range(2, m.njoints))
+    links += np.linalg.norm(m.frames[m.getFrameId(FLANGE)].placement.translation)
+    assert short == pytest.approx(np.linalg.norm(np.array([0.5, 0.15, 0.4]) - origin) - links, abs=1e-3)
+
+
+def test_unreachable_within_the_link_sum_reports_the_closest_approach(tmp_path):
+    # 0.93 m ahead of the shoulder: inside the 0.98 m sum of links, past what the panda's elbow offsets allow
+    request = {"object_position": [0.93, 0.0, 0.333],
+               "arms": [{"robot": "panda", "grasp": [0.0, 0.0, 0.0]}]}
+    code, _, err = _cli(request, tmp_path)
+    assert code == 2
+    assert err.startswith("error: arms.0.grasp: arm1 (panda) cannot reach its grasp: the grasp frame falls ")
     short = float(err.split("falls ")[1].split(" m short")[0])
-    # the panda reaches about 0.86 m from its shoulder (0.333 m above the base); the grasp is ~2.9 m away
-    assert 1.8 < short < 2.3
+    # 60000 random postures within the shrunk limits, then a local random search, came no closer than 0.0725 m
+    assert 0.06 < short < 0.08
 
 
 @pytest.mark.parametrize(("change", "field", "text"), [

@@ -26,6 +26,7 @@ POSITION_TOL, ORIENTATION_TOL = 1e-6, 1e-6
 SEEDS = 8
 _STEPS_POSTURE, _STEPS_REFINE, _DT = 60, 200, 1.0
 _REACH_STEP = 0.02  # [m]
+_REACH_SEEDS = 4  # starts of the position-only search (local minima)
 
 
 def grasp_rotation(robot: str, toward=None) -> np.ndarray:
@@ -57,6 +58,8 @@ class Placement:
     manipulability: float
     converged: bool
     shortfall: float = 0.0
+    #: the shortfall is a bound (the target lies past the chain's reach), not the IK's closest approach
+    beyond_reach: bool = False
 
 
 def place(kin: ArmKinematics, target: pin.SE3, margin: float = DEFAULT_MARGIN, seeds: int = SEEDS,
@@ -68,6 +71,12 @@ def place(kin: ArmKinematics, target: pin.SE3, margin: float = DEFAULT_MARGIN, s
     from pink.limits import ConfigurationLimit
     from pink.tasks import FrameTask, PostureTask
 
+    short = reach_shortfall(kin, target.translation)
+    if short > 0:  # no posture reaches it: no IK to run
+        q = np.clip(np.zeros(kin.n), *kin.position_limit)
+        found = report(kin, q, target)
+        found.converged, found.shortfall, found.beyond_reach = False, short, True
+        return found
     model = pin.Model(kin.model)
     lo, hi = _shrunk_limits(model, margin)
     model.lowerPositionLimit, model.upperPositionLimit = lo, hi
@@ -96,14 +105,17 @@ def place(kin: ArmKinematics, target: pin.SE3, margin: float = DEFAULT_MARGIN, s
             best = found
         if converged >= 3:  # enough to choose the margin from
             break
-    if not best.converged:
-        best.shortfall = _shortfall(Configuration(model, data, best.q), target, limits, solve_ik, FrameTask)
+    if not best.converged:  # position alone, from the best answer and the first seeds: the closest of all
+        starts = [best.q] + list(_seeds(lo, hi, mid, _REACH_SEEDS, rng_seed))
+        best.shortfall = min(_shortfall(Configuration(model, data, q0), target, limits, solve_ik, FrameTask)
+                             for q0 in starts)
     return best
 
 
 def _shortfall(conf, target: pin.SE3, limits, solve_ik, FrameTask) -> float:
-    """The closest [m] the grasp frame comes to the target position with its orientation free: steps
-    of at most _REACH_STEP toward it (a far target's full step wanders near the stretched pose)."""
+    """The closest [m] the grasp frame comes to the target position with its orientation free, from one
+    start: steps of at most _REACH_STEP toward it (a far target's full step wanders near the stretched
+    pose)."""
     reach = FrameTask(TOOL_FRAME, position_cost=1.0, orientation_cost=0.0)
     goal, closest = target.translation, np.inf
     for _ in range(_STEPS_REFINE):
@@ -116,6 +128,20 @@ def _shortfall(conf, target: pin.SE3, limits, solve_ik, FrameTask) -> float:
         reach.set_target(pin.SE3(np.eye(3), p + (e if n < _REACH_STEP else e * (_REACH_STEP / n))))
         conf.integrate_inplace(solve_ik(conf, [reach], _DT, solver="quadprog", damping=1e-6, limits=limits), _DT)
     return closest
+
+
+def reach_shortfall(kin: ArmKinematics, point) -> float:
+    """How far [m] ``point`` (world) lies past the farthest any posture can put the grasp frame: its
+    distance from the first joint's axis origin minus the sum of the chain's link lengths from there
+    (joint to joint, then to the flange and tool); 0 when within (or for a chain with a prismatic
+    joint, which this bound does not cover). A lower bound on the true shortfall."""
+    m = kin.model
+    if any(kin.prismatic) or any(m.parents[j] != j - 1 for j in range(1, m.njoints)):
+        return 0.0
+    origin = m.jointPlacements[1].translation  # fixed to the base (base folded into the model)
+    reach = sum(float(np.linalg.norm(m.jointPlacements[j].translation)) for j in range(2, m.njoints))
+    reach += float(np.linalg.norm(m.frames[kin.frame].placement.translation))
+    return max(0.0, float(np.linalg.norm(np.asarray(point, dtype=float) - origin)) - reach)
 
 
 def report(kin: ArmKinematics, q: np.ndarray, target: pin.SE3) -> Placement:

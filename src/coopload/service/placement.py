@@ -66,9 +66,13 @@ def arm_target(request: PlacementRequest, arm: PlacementArm, i: int) -> tuple[Ar
 
 def unreachable(name: str, robot: str, found: Placement) -> str:
     """Why arm ``name`` cannot be placed: how far short its grasp frame falls, or its orientation error."""
+    if found.beyond_reach:
+        return (f"{name} ({robot}) cannot reach its grasp: it lies {found.shortfall:.4g} m beyond the arm's "
+                "reach (the sum of its link lengths), so the grasp frame falls at least that far short (move "
+                "the base or the object closer)")
     if found.shortfall > 0:
         return (f"{name} ({robot}) cannot reach its grasp: the grasp frame falls {found.shortfall:.4g} m short "
-                "of it (move the base or the object closer)")
+                "of it at its closest (move the base or the object closer)")
     return (f"{name} ({robot}) reaches its grasp point but not its orientation within the joint limits "
             f"(closest: {found.position_error:.3g} m, {found.orientation_error:.3g} rad): give another "
             "grasp_orientation or move the base")
