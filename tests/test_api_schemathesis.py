@@ -48,6 +48,10 @@ CONTENT_CHECKED = {("POST", "/v1/robots"), ("POST", "/v1/capacity"), ("POST", "/
 # A ``limits`` entry names its arm (limits.N.arm: an arm of the request; limits.N: one limit per kind and
 # arm) and a contact entry has a pad's axes: cross-field rules too, answered with 422 naming those fields.
 CONTACT_AXES = re.compile(r"^(arms\.\d+\.contact\.(normal|tangent)|limits\.\d+(\.arm|\.normal|\.tangent)?)$")
+# An object's inertia must be a rigid body's (positive definite, the triangle inequality), and a
+# desired_acceleration's wrench must stay within +-MAX_ABS and agree with a desired_wrench given with it
+# (docs/objects.md): rules on numbers that JSON Schema cannot state, answered with 422 naming the field.
+OBJECT_RULES = re.compile(r"^(object\.inertia|desired_acceleration)$")
 
 
 def _has_contact(body) -> bool:
@@ -83,9 +87,10 @@ def test_every_schema_valid_body_is_served(path):
             body = json.dumps(case.body, allow_nan=False)
             r = client.post(path, content=body, headers={"content-type": "application/json"})
             statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
-            if r.status_code == 422 and _has_contact(case.body) and all(
-                    CONTACT_AXES.match(e["field"]) for e in r.json()["detail"]):
-                pass  # the axes' rule, which JSON Schema cannot state
+            if r.status_code == 422 and all(
+                    (_has_contact(case.body) and CONTACT_AXES.match(e["field"])) or OBJECT_RULES.match(e["field"])
+                    for e in r.json()["detail"]):
+                pass  # the axes' and the object's rules, which JSON Schema cannot state
             elif r.status_code != 200:
                 rejected.append((r.status_code, r.text[:300], body[:300]))
             else:

@@ -180,8 +180,20 @@ class CylinderShape(Strict):
     length: Length = Field(description="Length along the object's z axis [m].")
 
 
+def _one_shape(schema: dict) -> None:
+    # exactly one kind, given as an object (the schema states the model's rule)
+    for prop in schema["properties"].values():
+        branches = [b for b in prop.pop("anyOf", []) if b.get("type") != "null"]
+        if branches:
+            prop.update(branches[0])
+        prop.pop("default", None)
+    schema["minProperties"] = schema["maxProperties"] = 1
+
+
 class Shape(Strict):
     """The object's shape (exactly one kind), for the simulation and the page, and the default inertia."""
+
+    model_config = ConfigDict(json_schema_extra=_one_shape)
 
     box: BoxShape | None = Field(None, description="A box: {\"size\": [x, y, z]} [m].")
     cylinder: CylinderShape | None = Field(None, description="A cylinder: {\"radius\": r, \"length\": l} [m].")
@@ -475,6 +487,8 @@ def _request_rules(schema: dict) -> None:
          "then": {"properties": {"alpha_mode": {"const": "per_axis"}}, "required": ["alpha_mode"]}},
         {"if": {"properties": {"arms": {"contains": {"required": ["robot"]}}}, "required": ["arms"]},
          "then": {"properties": {"object_position": {"type": "array"}}, "required": ["object_position"]}},
+        {"if": {"properties": {"desired_acceleration": {"type": "object"}}, "required": ["desired_acceleration"]},
+         "then": {"properties": {"object": {"type": "object"}}, "required": ["object"]}},
     ]
 
 
@@ -537,10 +551,15 @@ class AllocationRequest(Strict):
             return v  # 'object' itself failed: its error is the one to report
         if v is not None and obj is None:
             raise ValueError("needs 'object' (its mass and inertia give the wrench)")
-        given = info.data.get("desired_wrench")
-        if obj is None or v is None or given is None:
+        if obj is None or v is None:
             return v
         w = held_wrench(obj, info.data.get("object_orientation"), v)
+        if not np.abs(w).max() <= MAX_ABS:
+            raise ValueError(f"the object's wrench for this motion (force {_fmt(w[:3])} N, torque {_fmt(w[3:])} "
+                             f"N*m) exceeds +-{MAX_ABS:g}")
+        given = info.data.get("desired_wrench")
+        if given is None:
+            return v
         diff = float(np.abs(np.array(given.force + given.torque) - w).max())
         if diff > WRENCH_AGREEMENT * (1.0 + float(np.linalg.norm(w))):
             raise ValueError(f"disagrees with desired_wrench by up to {diff:.6g} N or N*m (the object's wrench "
