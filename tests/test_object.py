@@ -95,3 +95,22 @@ def test_the_allocation_holds_the_weight_and_capacity_takes_the_object():
     cap = CapacityRequest.model_validate({"arms": ARMS, "object": BOX, "disturbed": 0, "n_directions": 2,
                                           "polytope": False})
     assert cap.desired_wrench.force == pytest.approx([0.0, 0.0, 19.62])
+
+
+def test_a_motion_whose_wrench_is_past_the_bounds_is_refused():
+    heavy = {"mass": 1e4, "inertia": {"moments": [1e6, 1e6, 1e6]}}
+    assert "exceeds" in _errors(object=heavy, desired_acceleration={"angular": [50, 0, 0]})["desired_acceleration"]
+
+
+def test_a_session_tick_without_desired_wrench_holds_the_open_frames_object():
+    from coopload.service.placement import placed
+    from coopload.streaming.session import Session
+
+    bases = [{"position": [0.0, -0.6, 0.0]}, {"position": [0.0, 0.6, 0.0]}]
+    out = placed({"object": BOX, "object_position": [0.5, 0.0, 0.4],
+                  "arms": [{"robot": "ur5", "base": b, "grasp": [0.0, y, 0.0]} for b, y in zip(bases, (-0.15, 0.15))]})
+    session = Session({"arms": [{"robot": "ur5", "base": b} for b in bases], "object": BOX})
+    tick = {"type": "tick", "seq": 0, "t": 0.0, "object_position": [0.5, 0.0, 0.4],
+            "arms": [{"q": a["q"], "dq": [0.0] * 6, "tau": [0.0] * 6} for a in out["arms"]]}
+    r = session.step(tick)  # the first tick: the observers start at zero, no disturbance yet
+    assert np.asarray(r.object_wrench)[:3] == pytest.approx([0.0, 0.0, 19.62], abs=1e-9)
