@@ -203,3 +203,14 @@ def test_http_placements_200_and_422():
     assert r.status_code == 422 and r.json()["detail"][0]["field"] == "object.mass"
     r = client.post("/v1/placements", content=b"", headers={"content-type": "application/json"})
     assert r.status_code == 422
+
+
+def test_the_openapi_document_resolves_every_placement_reference():
+    import re
+
+    from coopload.http.app import create_app
+
+    spec = create_app(token=None).openapi()
+    text = json.dumps(spec["paths"]["/v1/placements"])
+    assert "PlacementArm" not in text and "grasp_orientation" in text
+    assert set(re.findall(r"#/components/schemas/(\w+)", json.dumps(spec))) <= set(spec["components"]["schemas"])

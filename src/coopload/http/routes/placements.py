@@ -34,8 +34,11 @@ router = APIRouter()
 
 
 def _request_schema() -> dict:
+    # the request's models are the AllocationRequest's components (coopload/http/openapi.py adds them),
+    # but for PlacementArm, inlined here
     schema = PlacementRequest.model_json_schema(ref_template="#/components/schemas/{model}")
-    schema.pop("$defs", None)
+    arm = schema.pop("$defs")["PlacementArm"]
+    schema["properties"]["arms"]["items"] = arm
     return schema
 
 
