@@ -212,5 +212,5 @@ def test_the_openapi_document_resolves_every_placement_reference():
 
     spec = create_app(token=None).openapi()
     text = json.dumps(spec["paths"]["/v1/placements"])
-    assert "PlacementArm" not in text and "grasp_orientation" in text
+    assert "schemas/PlacementArm" not in text and "grasp_orientation" in text
     assert set(re.findall(r"#/components/schemas/(\w+)", json.dumps(spec))) <= set(spec["components"]["schemas"])

@@ -1,8 +1,9 @@
 """Placement (``coopload place``, POST /v1/placements): a PlacementRequest -> the complete allocation
 request, each arm with the q that puts its grasp frame on its grasp (coopload.robots.placement).
 
-The answer is the request as given, each arm's ``grasp`` and ``grasp_orientation`` replaced by ``q``
-and a ``placement`` report; it is validated as an AllocationRequest before it is returned.
+The answer is the fields the request gave, as validated (quaternions normalised), each arm's ``grasp``
+and ``grasp_orientation`` replaced by ``q`` and a ``placement`` report; it is validated as an
+AllocationRequest before it is returned.
 """
 
 from __future__ import annotations
@@ -24,17 +25,19 @@ _PLACEMENT_FIELDS = ("grasp", "grasp_orientation")
 
 def placed(raw: dict) -> dict:
     """The placed allocation request (a JSON-ready dict) for ``raw``, the JSON body of a placement
-    request. pydantic's ValidationError for a bad body; RequestError naming the arm for an unknown
+    request (or a PlacementRequest's dict): the fields it gave, as validated (quaternions normalised). pydantic's ValidationError for a bad body; RequestError naming the arm for an unknown
     robot or an unreachable grasp (how far short the grasp frame falls [m])."""
     request = validated(raw, PlacementRequest, "POST /v1/placements")
-    out = {k: v for k, v in raw.items() if k != "joint_limit_margin"}
+    # the fields as given, in the schema's numbers (JSON types as the schema states them)
+    skip = {"arms", "joint_limit_margin"} | ({"desired_wrench"} if raw.get("desired_wrench") is None else set())
+    out = request.model_dump(mode="json", exclude_unset=True, exclude=skip)
     out["arms"] = []
-    for i, (arm, given) in enumerate(zip(request.arms, raw["arms"])):
+    for i, arm in enumerate(request.arms):
         kin, target = arm_target(request, arm, i)
         found = place(kin, target, margin=request.joint_limit_margin)
         if not found.converged:
             raise RequestError(f"arms.{i}.grasp", unreachable(arm.name or f"arm{i + 1}", kin.robot, found))
-        entry = {k: v for k, v in given.items() if k not in _PLACEMENT_FIELDS}
+        entry = arm.model_dump(mode="json", exclude_unset=True, exclude=set(_PLACEMENT_FIELDS))
         entry["q"] = found.q.tolist()
         entry["placement"] = {"grasp": list(arm.grasp),
                               "grasp_orientation": None if arm.grasp_orientation is None else list(arm.grasp_orientation),
