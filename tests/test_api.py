@@ -519,7 +519,7 @@ def test_spec_types_solver_arms_quaternion_and_ids():
     assert widths[6]["properties"]["bias"] == {"minItems": 7, "maxItems": 7}
     ids = {op["operationId"] for item in spec["paths"].values() for op in item.values()}
     assert ids == {"allocate", "compare", "list_solvers", "list_robots", "list_examples", "health", "add_robot",
-                   "get_robot", "remove_robot", "capacity", "placements"}
+                   "get_robot", "remove_robot", "capacity", "placements", "metrics", "livez", "readyz"}
     response = schemas["AllocationResponse"]["properties"]
     assert {"type": "null"} in response["alpha"]["anyOf"] and "infeasible" in response["alpha"]["description"]
     assert response["warnings"]["type"] == "array"
@@ -539,8 +539,9 @@ def test_spec_declares_the_bearer_scheme():
                 else:  # no token: nothing required; /healthz is always open
                     assert "security" not in op, path
                 checked += 1
-        # + POST /v1/robots, GET and DELETE /v1/robots/{name} (issue 10), POST /v1/capacity (issue 13), POST /v1/placements (issue 21)
-        assert checked == 6 + 3 + 1 + 1
+        # + POST /v1/robots, GET and DELETE /v1/robots/{name} (issue 10), POST /v1/capacity (issue 13),
+        # POST /v1/placements (issue 21), GET /metrics, /livez, /readyz (issue 23)
+        assert checked == 6 + 3 + 1 + 1 + 3
 
 
 def test_spec_rules_agree_with_the_validator():

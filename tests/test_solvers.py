@@ -15,6 +15,10 @@ AT_ONCE_S = 0.05
 #: and quadprog cannot be interrupted; their caps bound one call). CPU time of the calling thread, not
 #: wall time: a loaded machine pauses the process without adding to it (the solvers run in this thread)
 LATE_MARGIN_S = 2.0
+# a backend that cannot stop itself (proxsuite: its iteration caps alone bound a call) gets more room:
+# its uninterruptible QP on the largest legal problem took 0.6-1.7 s of CPU here, and 2.2 s on a
+# CI run with other jobs sharing the cores (docs/solvers.md, "Time limits")
+UNINTERRUPTIBLE_MARGIN_S = 5.0
 
 
 def _random_problem(rng, n, m, binding: bool):
@@ -83,7 +87,8 @@ def test_short_deadline_on_the_largest_problem(solver, monkeypatch):
             t0, c0 = time.perf_counter(), time.thread_time()
             backend.deadline = t0 + 0.002
             res = backend.solve(hess, *rest)
-            assert time.thread_time() - c0 < 0.002 + LATE_MARGIN_S
+            margin = UNINTERRUPTIBLE_MARGIN_S if solver == "proxsuite" else LATE_MARGIN_S
+            assert time.thread_time() - c0 < 0.002 + margin
             if readings[-1] > backend.deadline:
                 assert res.status == "timeout"
             assert res.status in ("optimal", "infeasible", "failed", "timeout")
