@@ -54,6 +54,13 @@ CONTACT_AXES = re.compile(r"^(arms\.\d+\.contact\.(normal|tangent)|limits\.\d+(\
 OBJECT_RULES = re.compile(r"^(object\.inertia|desired_acceleration)$")
 
 
+def _has_object_rules(body) -> bool:
+    """A body whose object gives its inertia, or that asks for a desired_acceleration: OBJECT_RULES apply."""
+    obj = body.get("object") if isinstance(body, dict) else None
+    return isinstance(body, dict) and ((isinstance(obj, dict) and obj.get("inertia") is not None)
+                                       or body.get("desired_acceleration") is not None)
+
+
 def _has_contact(body) -> bool:
     return isinstance(body, dict) and (bool(body.get("limits")) or any(
         isinstance(a, dict) and a.get("contact") for a in body.get("arms") or []))
@@ -65,7 +72,7 @@ def _has_contact(body) -> bool:
           suppress_health_check=list(HealthCheck))
 def test_openapi_conformance(case):
     checks = CHECKS
-    if (case.method.upper(), case.path) in CONTENT_CHECKED or _has_contact(case.body):
+    if (case.method.upper(), case.path) in CONTENT_CHECKED or _has_contact(case.body) or _has_object_rules(case.body):
         checks = [c for c in CHECKS if c is not positive_data_acceptance]
     case.call_and_validate(checks=checks)
 
