@@ -30,14 +30,7 @@ import gc, json, sys, time
 sys.path.insert(0, ".")
 part, quick = sys.argv[1], sys.argv[2] == "1"
 
-def best_us(fn, repeats, batches=5):
-    best = float("inf")
-    for _ in range(batches):
-        t = time.perf_counter()
-        for _ in range(repeats):
-            fn()
-        best = min(best, (time.perf_counter() - t) / repeats)
-    return best * 1e6
+from benchmarks.breakdown import _best_us as best_us  # both layouts have it
 
 out = {}
 if part == "hot":
