@@ -400,22 +400,27 @@ class Scene:
         d.qpos[self.rod_qadr : self.rod_qadr + 3] = self.cfg.com_start
         d.qpos[self.rod_qadr + 3 : self.rod_qadr + 7] = [1, 0, 0, 0]
         mujoco.mj_kinematics(m, d)
-        # weld data: anchor (in the rod frame), pose of the anchor in link7, torquescale
-        for i, (eq, body) in enumerate(zip(self.weld, self.flange_bodies)):
-            anchor = self.cfg.grasp_points()[i]
-            anchor_world = d.xpos[self.rod_body] + d.xmat[self.rod_body].reshape(3, 3) @ anchor
-            r1 = d.xmat[body].reshape(3, 3)
-            relpos = r1.T @ (anchor_world - d.xpos[body])
-            q1inv = np.zeros(4)
-            mujoco.mju_negQuat(q1inv, d.xquat[body])
-            relquat = np.zeros(4)
-            mujoco.mju_mulQuat(relquat, q1inv, d.xquat[self.rod_body])
-            m.eq_data[eq, 0:3] = anchor
-            m.eq_data[eq, 3:6] = relpos
-            m.eq_data[eq, 6:10] = relquat
-            m.eq_data[eq, 10] = 1.0  # torquescale
+        for i in range(len(self.weld)):
+            self.weld_here(i)
         mujoco.mj_forward(m, d)
         return d
+
+    def weld_here(self, i: int) -> None:
+        """Set weld i's data to the present relative pose of arm i's flange body and the rod (kinematics
+        current): anchor (the grasp point, rod frame), the anchor's pose in the flange body, torquescale."""
+        m, d = self.model, self.data
+        eq, body = self.weld[i], self.flange_bodies[i]
+        anchor = self.cfg.grasp_points()[i]
+        anchor_world = d.xpos[self.rod_body] + d.xmat[self.rod_body].reshape(3, 3) @ anchor
+        r1 = d.xmat[body].reshape(3, 3)
+        q1inv = np.zeros(4)
+        mujoco.mju_negQuat(q1inv, d.xquat[body])
+        relquat = np.zeros(4)
+        mujoco.mju_mulQuat(relquat, q1inv, d.xquat[self.rod_body])
+        m.eq_data[eq, 0:3] = anchor
+        m.eq_data[eq, 3:6] = r1.T @ (anchor_world - d.xpos[body])
+        m.eq_data[eq, 6:10] = relquat
+        m.eq_data[eq, 10] = 1.0  # torquescale
 
     def weld_error(self) -> float:
         """Largest weld constraint violation at the current state [m or rad]."""

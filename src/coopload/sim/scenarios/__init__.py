@@ -5,7 +5,9 @@
 * ``limits`` (limits.py): arm-2's wrist joint derated below what full compensation needs;
 * ``fragile`` (fragile.py): an internal-wrench limit on the rod;
 * ``plate`` (plate.py): three arms hold a plate;
-* ``squeeze`` (squeeze.py): two pads hold a box by friction alone.
+* ``squeeze`` (squeeze.py): two pads hold a box by friction alone;
+* ``carry`` (carry.py): the rod carried 0.5 m on a min-jerk path, arm-1 pushed mid-path;
+* ``regrasp`` (regrasp.py): K = 3, arm-3's share ramped to zero, it lets go and grasps again.
 
 A new scenario is one file here with a ``scenario()`` factory, and one line in ``REGISTRY``
 (or ``register`` from outside the package).
@@ -16,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from coopload.sim.scenario import Scenario, for_team, shortened
-from coopload.sim.scenarios import fragile, limits, link, paper, plate, squeeze
+from coopload.sim.scenarios import carry, fragile, limits, link, paper, plate, regrasp, squeeze
 
 #: name -> factory() of the Scenario, in the order ``coopload simulate`` lists them
 REGISTRY: dict[str, Callable[[], Scenario]] = {
@@ -26,6 +28,8 @@ REGISTRY: dict[str, Callable[[], Scenario]] = {
     "fragile": fragile.scenario,
     "plate": plate.scenario,
     "squeeze": squeeze.scenario,
+    "carry": carry.scenario,
+    "regrasp": regrasp.scenario,
 }
 SCENARIOS = tuple(REGISTRY)
 
