@@ -14,7 +14,7 @@ from coopload.sim.simulation import Simulation  # noqa: E402
 
 
 def test_the_registry_lists_each_scenario_module_once_in_order():
-    assert list(scenarios.REGISTRY) == ["paper", "link", "limits", "fragile", "plate", "squeeze"]
+    assert list(scenarios.REGISTRY) == ["paper", "link", "limits", "fragile", "plate", "squeeze", "carry", "regrasp"]
     assert scenarios.SCENARIOS == tuple(scenarios.REGISTRY)
     for name, factory in scenarios.REGISTRY.items():
         module = importlib.import_module(f"coopload.sim.scenarios.{name}")
