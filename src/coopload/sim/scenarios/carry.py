@@ -63,9 +63,10 @@ class PathController(Controller):
     much ahead: it holds the path's goal from t = 0) sees the state relative to the reference; the
     path's inertial wrench comes from the object model."""
 
-    def __init__(self, scene, path: Path, **kw):
+    def __init__(self, scene, path: Path, arm_feed_forward: bool = True, **kw):
         super().__init__(scene, t_move=LAW_T_MOVE, **kw)
         self.path = path
+        self.arm_ff = arm_feed_forward
         self._law_tick = self._tick
         self._tick = self._path_tick
         self._goal = np.asarray(path.goal, dtype=float)
@@ -84,7 +85,8 @@ class PathController(Controller):
         rel_vel = np.array(vel6, dtype=float)
         rel_vel[:3] -= v_d
         f_o, err = self._law_tick(t + LAW_T_MOVE, rel_pos, rot, rel_vel, *args, **kw)
-        self.arm_feed_forward(a_d, args[2], args[3])
+        if self.arm_ff:
+            self.arm_feed_forward(a_d, args[2], args[3])
         return f_o + self.inertial_wrench(a_d), err
 
     def arm_feed_forward(self, a_d: np.ndarray, qs, dqs) -> None:
@@ -104,6 +106,7 @@ class CarryScenario(Scenario):
 
     path_t0: float = CARRY_T0
     path_duration: float = CARRY_T
+    arm_feed_forward: bool = True  # the arms' M_i qdd_i (False: the object's m a_d alone, for comparison)
 
     def path(self) -> Path:
         cfg = self.scene_config()
@@ -122,7 +125,8 @@ class CarryScenario(Scenario):
         out["trajectory"] = {"com_start_m": list(path.start), "com_goal_m": list(path.goal),
                              "length_m": path.length, "start_s": path.t0, "duration_s": path.duration,
                              "profile": "min-jerk (coopload.sim.controller.min_jerk)",
-                             "feed_forward": "m a_d + I dw_d + w x I w: coopload.core.object.object_wrench"}
+                             "feed_forward": "m a_d + I dw_d + w x I w: coopload.core.object.object_wrench"
+                             + ("; every arm's M_i qdd_i" if self.arm_feed_forward else "")}
         return out
 
     def report(self, sims: list, results: list, out: str) -> tuple[dict, dict]:
@@ -134,9 +138,10 @@ class CarrySimulation(Simulation):
 
     def __init__(self, scenario: CarryScenario, run, solver: str = "daqp", **kw):
         super().__init__(scenario, run, solver=solver, **kw)
-        self.ctrl = PathController(self.scene, scenario.path(), method=run.method, alpha=run.alpha, solver=solver,
-                                   gains=scenario.gains, internal_limit=scenario.internal_limit,
-                                   compiled=self.compiled, allocation=self.allocation_step())
+        self.ctrl = PathController(self.scene, scenario.path(), scenario.arm_feed_forward, method=run.method,
+                                   alpha=run.alpha, solver=solver, gains=scenario.gains,
+                                   internal_limit=scenario.internal_limit, compiled=self.compiled,
+                                   allocation=self.allocation_step())
 
 
 def peak_position_error(sc: Scenario, r) -> float:
