@@ -13,9 +13,8 @@ pytest.importorskip("mujoco")
 from coopload.bounds import MIN_SHARE  # noqa: E402
 from coopload.sim.experiment import RunOptions, run  # noqa: E402
 from coopload.sim.scenarios import get  # noqa: E402
-from coopload.sim.metrics import run_metrics  # noqa: E402
-from coopload.sim.scenarios.carry import PathController, peak_position_error  # noqa: E402
-from coopload.sim.scenarios.regrasp import share_at  # noqa: E402
+from coopload.sim.metrics import peak_position_error, run_metrics  # noqa: E402
+from coopload.sim.scenarios.carry import PathController  # noqa: E402
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -63,9 +62,9 @@ def test_carry_qp_peak_error_during_the_push_is_at_most_a_tenth_of_the_uncompens
 
 def test_regrasp_share_schedule_reaches_the_least_share_a_request_takes():
     sc = get("regrasp")
-    assert share_at(sc, 0.0) == 1.0 and share_at(sc, sc.duration) == 1.0
-    assert share_at(sc, sc.ramp_down_at + sc.ramp_s) == pytest.approx(MIN_SHARE)
-    assert share_at(sc, 0.5 * (sc.release_at + sc.regrasp_at)) == pytest.approx(MIN_SHARE)
+    assert sc.share_at(0.0) == 1.0 and sc.share_at(sc.duration) == 1.0
+    assert sc.share_at(sc.ramp_down_at + sc.ramp_s) == pytest.approx(MIN_SHARE)
+    assert sc.share_at(0.5 * (sc.release_at + sc.regrasp_at)) == pytest.approx(MIN_SHARE)
     assert sc.ramp_down_at + sc.ramp_s <= sc.release_at < sc.regrasp_at
 
 

@@ -141,6 +141,13 @@ def internal_agreement(sc: Scenario, r: RunResult) -> dict:
     return out
 
 
+def peak_position_error(sc: Scenario, r: RunResult) -> float:
+    """The largest |p - p_d| [m] (the COM position error's norm) over the scenario's window."""
+    w0, w1 = sc.window
+    win = (r.t >= w0) & (r.t < w1)
+    return float(np.max(np.linalg.norm(r.error[win, :3], axis=1)))
+
+
 def reduction(none: dict, comp: dict, axis: str) -> float:
     """How many times the window's max |error| on ``axis`` is reduced."""
     c = comp["max_abs_error"][axis]

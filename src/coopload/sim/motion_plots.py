@@ -36,15 +36,13 @@ def tracking(sc, results, path) -> dict:
 
 def transition(sc, results, path) -> dict:
     """regrasp: the released arm's share, |p - p_d| per run and the arms' largest torque ratio."""
-    from coopload.sim.scenarios.regrasp import share_at
-
     fig, (axs, axe, axt) = plt.subplots(3, 1, figsize=(8, 7), sharex=True, height_ratios=(1, 2, 2))
     t = results[0].t
     for a in (axs, axe, axt):
         a.axvspan(sc.release_at, sc.regrasp_at, color="0.88", zorder=0, lw=0)
         a.grid(alpha=0.3)
     step = _bins(results[0])
-    axs.semilogy(t[::step], [share_at(sc, x) for x in t[::step]], color="k", lw=1.0)
+    axs.semilogy(t[::step], [sc.share_at(x) for x in t[::step]], color="k", lw=1.0)
     axs.set_ylabel(f"arm{sc.regrasp_arm + 1} share")
     for r in results:
         tb, eb = envelope(r.t, np.linalg.norm(r.error[:, :3], axis=1), step)

@@ -7,10 +7,10 @@ reference: it is given the pose and velocity relative to the path (p - p_d(t), v
 the goal, so its own feed-forward is the weight alone; the path's inertial wrench, m a_d (+ I dw +
 w x I w, zero for a path without rotation), comes from the object model,
 ``coopload.core.object.object_wrench`` with the path's acceleration and no gravity, and is added to
-F_o^d before the allocation. The arms' own inertia is fed forward too: each arm's bias b_i gets M_i(q) qdd_i, with
-qdd_i = J_i^+ (a_flange - Jdot_i dq_i) the joint acceleration that moves its flange with the path
-(a rigid grasp on a path without rotation: a_flange = (a_d, 0)); without it the arms' reflected
-mass lags the path by several mm. The bias goes to the allocator, so the QP's torque limits hold
+F_o^d before the allocation. The arms' own inertia is fed forward too: each arm's bias b_i gets
+M_i(q) qdd_i, with qdd_i = J_i^+ (a_flange - Jdot_i dq_i) the joint acceleration that moves its
+flange with the path (a rigid grasp on a path without rotation: a_flange = (a_d, 0)); without it
+the arms' reflected mass lags the path by several mm. The bias goes to the allocator, so the QP's torque limits hold
 for the torque commanded. The metrics window is the push itself: the peak tracking error while
 arm-1 is pushed, the object moving.
 """
@@ -24,6 +24,7 @@ import pinocchio as pin
 
 from coopload.core.object import object_wrench
 from coopload.sim.controller import Controller, min_jerk
+from coopload.sim.metrics import peak_position_error
 from coopload.sim.scenario import RunSpec, Scenario, none_analytic_qp
 from coopload.sim.scene import SceneConfig
 from coopload.sim.simulation import Simulation
@@ -32,7 +33,7 @@ CARRY_START = (0.0, 0.75, 0.05)  # COM at the start of the path [m]
 CARRY_GOAL = (0.0, 0.35, 0.35)  # and at its end: 0.5 m away (0.4 back in y, 0.3 up)
 CARRY_T0 = 1.0  # the path starts [s] (the rod held still before)
 CARRY_T = 4.0  # its duration [s]
-PUSH = (2.5, 3.5)  # arm-1 pushed [s]: the middle quarter of the path (s from 0.16 to 0.84)
+PUSH = (2.5, 3.5)  # arm-1 pushed [s]: the middle quarter of the path's time (s from 0.28 to 0.72)
 DURATION = 6.0  # [s]: 1 s held at the goal after the path
 NO_GRAVITY = np.zeros(3)
 LAW_T_MOVE = 1e-6  # [s] the law's own move (it takes none shorter): over before its first tick
@@ -142,13 +143,6 @@ class CarrySimulation(Simulation):
                                    alpha=run.alpha, solver=solver, gains=scenario.gains,
                                    internal_limit=scenario.internal_limit, compiled=self.compiled,
                                    allocation=self.allocation_step())
-
-
-def peak_position_error(sc: Scenario, r) -> float:
-    """The largest |p - p_d| [m] over the scenario's window."""
-    w0, w1 = sc.window
-    win = (r.t >= w0) & (r.t < w1)
-    return float(np.max(np.linalg.norm(r.error[win, :3], axis=1)))
 
 
 def carry_report(sc: Scenario, results: list, out: str) -> tuple[dict, dict]:

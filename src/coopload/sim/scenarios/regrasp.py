@@ -2,11 +2,12 @@
 flange 3 cm and brings it back, and grasps again, while arm-1 and arm-2 hold the plate.
 
 Arm-3's load share goes to zero before the release and back after the regrasp through the
-allocator's shares: each tick allocates with arm-3's ``mass_share`` and ``inertia_share`` (a request's
-``arms[i].share``) at the schedule's value (``share_at``), from 1 down to the request's least share
-(``coopload.bounds.MIN_SHARE``), a min-jerk blend over RAMP_S, in SHARE_STEPS steps; one Allocator per
-step, built as a request's would be and kept. Nothing else changes: the same arms, limits and
-compensating set, so the change is what a request with that share asks.
+allocator's shares: each tick allocates with arm-3's ``mass_share`` and ``inertia_share`` (a
+request's ``arms[i].share``) at the schedule's value (``RegraspScenario.share_at``), from 1 down to
+the request's least share (``coopload.bounds.MIN_SHARE``), a min-jerk blend over RAMP_S, in
+SHARE_STEPS steps; one Allocator per step, built as a request's would be and kept. Nothing else
+changes: the same arms, limits and compensating set, so the change is what a request with that
+share asks.
 
 In MuJoCo the release deactivates arm-3's weld (``data.eq_active``) and the regrasp re-activates
 it at the present relative pose (``Scene.weld_here``). While it is off, arm-3's torque is not the
@@ -27,6 +28,7 @@ import pinocchio as pin
 from coopload.bounds import MIN_SHARE
 from coopload.core import Allocator
 from coopload.sim.controller import min_jerk
+from coopload.sim.metrics import peak_position_error
 from coopload.sim.scenario import RunSpec, Scenario, analytic_qp
 from coopload.sim.scenarios.plate import PLATE, PLATE_TEAM
 from coopload.sim.scene import SceneConfig
@@ -73,24 +75,22 @@ class RegraspScenario(Scenario):
         out["push"]["force_N"] = [0.0, 0.0, 0.0]
         return out
 
+    def share_at(self, t: float) -> float:
+        """The released arm's share at t: 1, ramped (min-jerk, SHARE_STEPS steps) to ``share_floor`` over
+        [ramp_down_at, + ramp_s], held there until ``regrasp_at``, ramped back over [regrasp_at, + ramp_s]."""
+        down, _, _ = min_jerk(max(t - self.ramp_down_at, 0.0), self.ramp_s)
+        up, _, _ = min_jerk(max(t - self.regrasp_at, 0.0), self.ramp_s)
+        blend = round((down - up) * SHARE_STEPS) / SHARE_STEPS  # 0: full share, 1: the floor
+        return 1.0 + (self.share_floor - 1.0) * blend
+
     def report(self, sims: list, results: list, out: str) -> tuple[dict, dict]:
         from coopload.sim.motion_plots import transition
-        from coopload.sim.scenarios.carry import peak_position_error
 
         metrics = {"window_s": list(self.window),
                    "peak_position_error_m": {r.spec.name: peak_position_error(self, r) for r in results},
                    "released_arm_excursion_m": {s.run.name: s.step.excursion for s in sims},
                    "regrasp_offset_m": {s.run.name: s.step.regrasp_offset for s in sims}}
         return {"regrasp": metrics}, {"transition": transition(self, results, f"{out}/transition.png")}
-
-
-def share_at(sc: RegraspScenario, t: float) -> float:
-    """The released arm's share at t: 1, ramped (min-jerk, SHARE_STEPS steps) to ``share_floor`` over
-    [ramp_down_at, + ramp_s], held there until ``regrasp_at``, ramped back over [regrasp_at, + ramp_s]."""
-    down, _, _ = min_jerk(max(t - sc.ramp_down_at, 0.0), sc.ramp_s)
-    up, _, _ = min_jerk(max(t - sc.regrasp_at, 0.0), sc.ramp_s)
-    blend = round((down - up) * SHARE_STEPS) / SHARE_STEPS  # 0: full share, 1: the floor
-    return 1.0 + (sc.share_floor - 1.0) * blend
 
 
 @dataclass
@@ -136,7 +136,7 @@ class RegraspStep:
     def __call__(self, ctrl, t, f_o, grasps, f_ext, rot):
         sc, scene = self.sc, self.sim.scene
         i = sc.regrasp_arm
-        res = self.allocator(ctrl, share_at(sc, t)).allocate(f_o, grasps, f_ext, ctrl.jacobians, ctrl.biases, rot,
+        res = self.allocator(ctrl, sc.share_at(t)).allocate(f_o, grasps, f_ext, ctrl.jacobians, ctrl.biases, rot,
                                                               alpha=ctrl.alpha_fixed)
         released = sc.release_at <= t < sc.regrasp_at
         d, eq = scene.data, scene.weld[i]
