@@ -76,7 +76,7 @@ def test_regrasp_holds_the_plate_within_a_millimetre_and_the_ratings(regrasp_run
     assert max(qp["max_torque_ratio"].values()) <= 1.0 and qp["saturated_ticks"] == 0
     assert max(qp["max_applied_torque_ratio"].values()) <= 1.0
     assert sim.step.excursion == pytest.approx(0.03, abs=0.005)  # lifted 3 cm and back
-    assert sim.step.regrasp_offset < 2e-3  # grasps again where it let go
+    assert sim.step.regrasp_offset < 5e-4  # grasps again where it let go
 
 
 def test_regrasp_lets_go_unloaded_and_takes_its_share_back(regrasp_run):

@@ -100,8 +100,9 @@ class ReleasedArm:
 
     k_lin: float = 2000.0  # [N/m]
     d_lin: float = 200.0  # [N s/m]
-    k_rot: float = 30.0  # [N m/rad]
-    d_rot: float = 1.0  # [N m s/rad]
+    k_rot: float = 100.0  # [N m/rad]
+    # the wrist's small inertia bounds the damping at 1 kHz: 1.5 N m s/rad already rings up to the ratings
+    d_rot: float = 0.5  # [N m s/rad]
 
     def torque(self, jac, bias, dq, pose: pin.SE3, target: pin.SE3) -> np.ndarray:
         twist = jac @ dq
