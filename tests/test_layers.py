@@ -40,7 +40,7 @@ RANK = {"settings": 0, "bounds": 0, "errors": 0, "documents": 0, "core": 1, "rob
 #: Third-party packages the core never imports (transport, store, schema, robot-model libraries).
 NOT_IN_CORE = ("pydantic", "pydantic_core", "pydantic_settings", "sqlalchemy", "pinocchio", "fastapi",
                "starlette", "uvicorn", "httpx", "websockets", "ormsgpack", "msgpack", "defusedxml", "mujoco",
-               "ray", "typer", "orjson")
+               "ray", "typer", "orjson", "msgspec")
 
 #: Circles inside these packages that are still allowed, each with why (none: a new entry must say who
 #: removes it; the test fails on a stale one).

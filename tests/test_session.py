@@ -276,10 +276,11 @@ def _same(a, b) -> None:
     assert np.array_equal(a.object_wrench, b.object_wrench) and np.array_equal(a.residual, b.residual)
 
 
-def test_the_fast_tick_parse_gives_the_models_numbers():
-    """Dicts and JSON bytes take the pydantic-free parse; SessionTick models, and ticks it does not
-    take (a non-unit quaternion given once), the model: the same answers bit for bit, and the same
-    allocation_request. Strings and bools for numbers: refused by both, naming the fields."""
+def test_the_typed_decoder_gives_the_models_numbers():
+    """Dicts and JSON bytes take the typed decoder (msgspec); SessionTick models are taken as
+    validated: the same answers bit for bit (a constant non-unit quaternion included), and the same
+    allocation_request. Strings and bools for numbers: refused, naming every bad field."""
+    from coopload.streaming import ticks as decoder
     from coopload.streaming.session import SessionTick
 
     ticks = static_ticks(80, dt=0.005)
@@ -297,7 +298,7 @@ def test_the_fast_tick_parse_gives_the_models_numbers():
                 s.step(bad)
             assert {e["field"] for e in refused.value.errors} == {
                 *(f"arms.0.q.{j}" for j in range(7)), "arms.1.tau.0", "arms.1.wrist_wrench.force.0"}
-        taken += fast._fast(tick) is not None
+        taken += type(decoder.decode(tick)) is decoder.TickFrame
         a = fast.step(tick)
         b = json_in.step(orjson.dumps(tick))
         c = model.step(SessionTick.model_validate(tick))

@@ -28,3 +28,7 @@ MIN_TIME_LIMIT_MS = 1e-3
 #: milliseconds; 1 s is far above that and well under the worker watchdog (10 s), so no
 #: request can hold a worker long enough to stall the service.
 MAX_TIME_LIMIT_MS = 1000.0
+#: Largest tick number of a session (exact in a double, so JSON keeps it).
+MAX_SEQ = 2**53
+#: Largest |t| of a session tick [s] (about 30 years).
+MAX_TICK_TIME = 1e9

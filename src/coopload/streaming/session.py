@@ -32,12 +32,12 @@ object wrench). Per arm and tick, in this order:
    pose, desired wrench and disturbances (an arm that is hit has a non-zero
    disturbance and so, by the request's default, does not compensate).
 
-Ticks given as dicts or JSON bytes are checked without pydantic (``Session._fast``:
-keys, types, shapes, bounds, finiteness, t increasing) straight into numpy arrays;
-any tick those checks do not take goes through the ``SessionTick`` model, which
-gives the same numbers or the error naming the field. Opens and ticks are validated in
-pydantic's strict mode: a number is a JSON int or float (never a bool or a string), a list
-a list, as the fast checks take them.
+Ticks given as dicts or JSON text (msgpack: ``ticks.from_msgpack`` first) are decoded by one typed decoder,
+msgspec's (coopload/streaming/ticks.py: keys, types, shapes, bounds, finiteness), then checked
+against the session (joint counts, t increasing); a refused tick is explained by the
+``SessionTick`` model, which names every bad field. A ``SessionTick`` instance is taken as
+validated. Opens are validated in pydantic's strict mode; ticks just as strictly: a number is a
+JSON int or float (never a bool or a string).
 
 Robots are resolved as /v1/allocate resolves robot-model arms (the service's
 kinematics lookup), so every robot the service knows works in a session.
@@ -50,7 +50,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import orjson
 from scipy.linalg.lapack import dposv as _dposv
 from pydantic import BaseModel, ValidationError
 from pydantic_core import PydanticCustomError
@@ -58,10 +57,7 @@ from pydantic_core import PydanticCustomError
 from coopload.service import allocate as service
 from coopload.service.errors import format_validation_error
 from coopload.service.schemas.allocation import (
-    MAX_ABS,
-    MAX_POSITION,
     AllocationRequest,
-    Wrench,
     held_wrench,
     _nonzero_quaternion,
     quaternion_warning,
@@ -78,6 +74,7 @@ from coopload.service.schemas.sessions import (  # noqa: F401
     SessionTick,
 )
 from coopload.streaming.frames import ArmTick, SessionError, TickResult, _wd, dumps  # noqa: F401 (re-exported)
+from coopload.streaming import ticks
 from coopload.streaming.observer import MomentumObserver
 from coopload.core.grasp import rotation_from_quaternion
 
@@ -179,7 +176,7 @@ class Session:
         self.last_t: float | None = None
         self.last_seq: int | None = None
         self.ticks = 0
-        self._quat_in, self._quat_unit = list(_IDENTITY), list(_IDENTITY)  # the fast parse's memo
+        self._quat_in, self._quat_unit = list(_IDENTITY), list(_IDENTITY)  # the decoded orientation's memo
         self._quat = self._rot = None  # the last orientation and its rotation matrix
         self._pose = (np.zeros(6), np.zeros(3), list(_IDENTITY))  # the last tick's F_o^d, COM, quaternion
 
@@ -231,66 +228,52 @@ class Session:
             entry = self._configs[disturbed] = (configs, service.allocator_for(self.request, configs))
         return entry
 
-    def _fast(self, data):
-        """The tick's numbers without pydantic, or None for anything the fast checks do not take
-        (the caller then runs the pydantic model, which accepts it or names the bad field): the
-        same numbers the model gives for every tick taken here."""
-        if type(data) is not dict:
-            if not isinstance(data, (bytes, bytearray, str)):
-                return None
+    def _decoded(self, tick):
+        """A tick's numbers (seq, t, desired, pos, quat, samples): a SessionTick as validated, anything
+        else through the typed decoder (coopload/streaming/ticks.py). A refused tick raises
+        SessionError naming every bad field (the model's explanation: the decoder stops at the first)."""
+        if isinstance(tick, SessionTick):
+            self._check(tick)
+            return self._numbers(tick)
+        try:
+            frame = ticks.decode(tick)
+        except ticks.Refused as exc:
+            raise self._refusal(tick, exc) from None
+        self._check(frame)
+        return self._frame_numbers(frame)
+
+    @staticmethod
+    def _refusal(tick, exc) -> SessionError:
+        # the model names every bad field (a JSON NaN included); the decoder's own first problem when
+        # the model has none (or cannot read the tick)
+        if isinstance(tick, (dict, bytes, bytearray, str)):
             try:
-                data = orjson.loads(data)
-            except orjson.JSONDecodeError:
-                return None
-            if type(data) is not dict:
-                return None
-        if not data.keys() <= _TICK_KEYS or data.get("type", "tick") != "tick":
-            return None
-        seq, t = data.get("seq"), data.get("t")
-        if type(seq) is not int or not 0 <= seq <= _MAX_SEQ or type(t) not in _NUM or not -1e9 <= t <= 1e9:
-            return None  # NaN fails the comparison too
-        t = float(t)
-        if self.last_t is not None and not t > self.last_t:
-            return None
-        arms = data.get("arms")
-        if type(arms) is not list or len(arms) != len(self._arms):
-            return None
-        w = data.get("desired_wrench", _NO_WRENCH)
-        desired = self._held.copy() if w is _NO_WRENCH and self._held is not None else _wrench6(w)
-        pos = _vec(data.get("object_position"), 3, MAX_POSITION)
-        if desired is None or pos is None:
-            return None
-        quat = data.get("object_orientation", _IDENTITY)
-        if quat != self._quat_in:  # normalised as the model does it, memoised (usually constant)
-            if _vec(quat, 4, MAX_ABS) is None:
-                return None
+                parse_tick(tick)
+            except SessionError as named:
+                return named
+        return SessionError([ticks.error(exc)])
+
+    def _frame_numbers(self, frame: ticks.TickFrame):
+        w = frame.desired_wrench
+        if w is ticks.UNSET:  # the object's weight held (zero without an object)
+            desired = np.zeros(6) if self._held is None else self._held.copy()
+        else:
+            desired = np.array(w.force + w.torque)
+        quat = frame.object_orientation
+        if quat is ticks.UNSET:
+            quat = _IDENTITY
+        elif quat != self._quat_in:  # normalised as the model does it, memoised (usually constant)
             try:
                 unit = _nonzero_quaternion(quat)
-            except PydanticCustomError:  # all zero
-                return None
-            self._quat_in, self._quat_unit = list(quat), unit
-        quat = self._quat_unit
-        samples = []
-        for s, a in zip(arms, self._arms):
-            if type(s) is not dict or not s.keys() <= _ARM_KEYS:
-                return None
-            try:
-                rows = (s["q"], s["dq"], s["tau"])
-                if type(rows[0]) is not list or type(rows[1]) is not list or type(rows[2]) is not list:
-                    return None  # the model takes lists (JSON arrays)
-                if not (_NUM_TYPES.issuperset(map(type, rows[0])) and _NUM_TYPES.issuperset(map(type, rows[1]))
-                        and _NUM_TYPES.issuperset(map(type, rows[2]))):
-                    return None  # numpy would take a bool among floats as 1.0: the model names it
-                x = np.array(rows)
-            except (KeyError, ValueError):  # missing, or lists of different lengths
-                return None
-            if x.shape != (3, a.n) or x.dtype.kind not in "fi" or not np.abs(x).max() <= MAX_ABS:
-                return None
-            w = s.get("wrist_wrench")
-            if w is not None and (w := _wrench6(w)) is None:
-                return None
-            samples.append((x if x.dtype == np.float64 else x.astype(float), w))
-        return seq, t, desired, pos, quat, samples
+            except PydanticCustomError as exc:  # all zero
+                raise SessionError([{"field": "object_orientation", "message": str(exc)}]) from None
+            self._quat_in, self._quat_unit = quat, unit
+            quat = unit
+        else:
+            quat = self._quat_unit
+        samples = [(np.array((a.q, a.dq, a.tau)), None if a.wrist_wrench is None else
+                    np.array(a.wrist_wrench.force + a.wrist_wrench.torque)) for a in frame.arms]
+        return frame.seq, frame.t, desired, np.array(frame.object_position), quat, samples
 
     def _numbers(self, tick: SessionTick):
         # a validated model's numbers, as _fast gives them
@@ -309,12 +292,7 @@ class Session:
         has been taken by the observers.) ``skipped``: ticks the transport dropped before this one;
         the observers integrate over the whole dt since the last tick stepped."""
         t0 = time.perf_counter()
-        nums = None if isinstance(tick, SessionTick) else self._fast(tick)
-        if nums is None:  # the model: it accepts the tick or names the bad field
-            tick = parse_tick(tick)
-            self._check(tick)
-            nums = self._numbers(tick)
-        seq, t, desired, pos, quat, samples = nums
+        seq, t, desired, pos, quat, samples = self._decoded(tick)
         self._check_positions(samples)
         dt = None if self.last_t is None else t - self.last_t
         obj = np.asarray(pos, dtype=float)
@@ -397,36 +375,7 @@ class Session:
         return body
 
 
-_NUM = (int, float)
-_NUM_TYPES = frozenset(_NUM)
-_MAX_SEQ = 2**53
-_TICK_KEYS = frozenset(SessionTick.model_fields)
-_ARM_KEYS = frozenset(ArmSample.model_fields)
 _IDENTITY = [1.0, 0.0, 0.0, 0.0]  # the default orientation (w, x, y, z); never mutated
-_NO_WRENCH: dict = {}
-
-
-def _vec(x, n: int, bound: float) -> list | None:
-    """x if it is a list of n ints or floats within +-bound, else None."""
-    if type(x) is not list or len(x) != n:
-        return None
-    for v in x:
-        if type(v) not in _NUM or not -bound <= v <= bound:  # NaN fails the comparison
-            return None
-    return x
-
-
-def _wrench6(w) -> np.ndarray | None:
-    """A Wrench dict (missing parts zero) as (6,) [N, N*m], or None."""
-    if type(w) is not dict or not w.keys() <= _WRENCH_KEYS:
-        return None
-    f, t = w.get("force", _ZEROS3), w.get("torque", _ZEROS3)
-    f, t = _vec(f, 3, MAX_ABS), _vec(t, 3, MAX_ABS)
-    return None if f is None or t is None else np.array(f + t, dtype=float)
-
-
-_WRENCH_KEYS = frozenset(Wrench.model_fields)
-_ZEROS3 = [0.0, 0.0, 0.0]
 
 
 #: A disturbance within this fraction (of the grasp load's norm) of an arm's grasp load "equals" it.

@@ -55,6 +55,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from coopload.service import allocate as service
 from coopload import settings
+from coopload.streaming import ticks
 from coopload.streaming.session import Session, SessionError
 
 from coopload.http import metrics
@@ -227,18 +228,23 @@ class SessionChannel:
                 "idle_timeout_s": idle_timeout(), "max_frame_bytes": MAX_FRAME, **session.describe()}
 
     def _tick(self, message, skipped: int) -> dict:
-        payload = _decode(message)
-        seq = payload.get("seq") if isinstance(payload, dict) else None
+        seq = None
         try:
-            if isinstance(payload, _BadMsgpack):
-                raise SessionError(payload.errors)
-            if payload is _RAW:
-                payload = message  # pydantic names the field
-            elif not isinstance(payload, dict):
-                raise SessionError(_NOT_OBJECT)
+            try:  # the typed decoder, straight from the frame's bytes
+                tick = ticks.from_json(message) if isinstance(message, str) else ticks.from_msgpack(message)
+            except ticks.Refused:  # the error path: the document, for its seq and the fields' names
+                tick = _decode(message)
+                seq = tick.get("seq") if isinstance(tick, dict) else None
+                if isinstance(tick, _BadMsgpack):
+                    raise SessionError(tick.errors) from None
+                if tick is _RAW:
+                    tick = message  # the model names the field (a JSON NaN included)
+                elif not isinstance(tick, dict):
+                    raise SessionError(_NOT_OBJECT) from None
+            seq = tick.seq if type(tick) is ticks.TickFrame else seq
             session = self.session
             last_t = session.last_t
-            result = session.step(payload, skipped)
+            result = session.step(tick, skipped)
             late = last_t is not None and result.compute_us * 1e-6 > result.t - last_t
             self.late += late
             self.skipped += skipped

@@ -1,7 +1,9 @@
 """Streaming session frames (WebSocket /v1/sessions, ``coopload.Session``): the open and the tick.
 
-Validated in pydantic's strict mode by the session (coopload/streaming/session.py): a number is a
-JSON int or float (never a bool or a string), a list a list.
+Opens are validated in pydantic's strict mode by the session (coopload/streaming/session.py): a
+number is a JSON int or float (never a bool or a string), a list a list. Ticks are decoded by
+coopload/streaming/ticks.py (msgspec), whose structs state ``SessionTick``'s fields and bounds; the
+model documents the tick and names every bad field of a refused one.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, create_model
 
+from coopload.bounds import MAX_SEQ, MAX_TICK_TIME
 from coopload.core.solvers import DEFAULT_SOLVER
 from coopload.service.schemas.limits import MAX_LIMITS, LimitSpec
 from coopload.service.schemas.allocation import (
@@ -103,8 +106,8 @@ class SessionTick(Strict):
     """One control tick."""
 
     type: Literal["tick"] = Field("tick", description="Frame type (WebSocket): 'tick'.")
-    seq: Annotated[int, Field(ge=0, le=2**53)] = Field(description="Tick number, echoed in the answer.")
-    t: Annotated[float, Field(ge=-1e9, le=1e9, allow_inf_nan=False)] = Field(
+    seq: Annotated[int, Field(ge=0, le=MAX_SEQ)] = Field(description="Tick number, echoed in the answer.")
+    t: Annotated[float, Field(ge=-MAX_TICK_TIME, le=MAX_TICK_TIME, allow_inf_nan=False)] = Field(
         description="Sample time [s]; increasing from tick to tick (the observer's dt).")
     desired_wrench: Wrench = Field(default_factory=Wrench, description="F_o^d at the object COM, world axes.")
     object_position: Position = Field(description="Object COM in the world [m].")
