@@ -2514,8 +2514,136 @@ done:
     return out;
 }
 
+/* ---- The session's per-arm arithmetic (coopload/streaming/observer.py, session.py) ---- */
+
+/* Element (i, j) of a 2-D double array of any strides. */
+static inline double at2(PyArrayObject *a, npy_intp i, npy_intp j) {
+    return *(double *)((char *)PyArray_DATA(a) + i * PyArray_STRIDE(a, 0) + j * PyArray_STRIDE(a, 1));
+}
+
+static int is_vector(PyObject *o, npy_intp n) {
+    PyArrayObject *a = (PyArrayObject *)o;
+    return PyArray_CheckExact(o) && PyArray_TYPE(a) == NPY_DOUBLE && PyArray_NDIM(a) == 1 && PyArray_DIM(a, 0) == n
+           && PyArray_ISCARRAY_RO(a) && PyArray_ISNOTSWAPPED(a);
+}
+
+static int is_matrix(PyObject *o, npy_intp r, npy_intp c) {
+    PyArrayObject *a = (PyArrayObject *)o;
+    return PyArray_CheckExact(o) && PyArray_TYPE(a) == NPY_DOUBLE && PyArray_NDIM(a) == 2 && PyArray_DIM(a, 0) == r
+           && PyArray_DIM(a, 1) == c && PyArray_ISALIGNED(a) && PyArray_ISNOTSWAPPED(a);
+}
+
+/* observer_step(integral, r, p0, gain, rnea_p, grav, coriolis, dq, tau, jac, wrist, dt, gain_max) -> r
+ *
+ * One sample after the first of MomentumObserver.update (whose numpy code is the reference) with the
+ * known torque -J^T wrist: p = rnea_p - grav (M dq), base = C^T dq - g + tau - J^T wrist, then the
+ * one-term recursion, or n_sub = ceil(K_I,max dt) held sub-steps in closed form. Writes integral in
+ * place and returns r as a new array. n joints from r; jac 6 x n, coriolis n x n (any strides).
+ * None: an argument of another form (the caller runs the numpy reference). */
+static PyObject *module_observer_step(PyObject *self, PyObject *const *a, Py_ssize_t nargs) {
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError, "observer_step takes 13 arguments");
+        return NULL;
+    }
+    const npy_intp n = PyArray_Check(a[1]) ? PyArray_SIZE((PyArrayObject *)a[1]) : -1;
+    if (n < 1 || n > 64 || !is_vector(a[0], n) || !PyArray_ISWRITEABLE((PyArrayObject *)a[0]) || !is_vector(a[1], n) || !is_vector(a[2], n) || !is_vector(a[3], n)
+        || !is_vector(a[4], n) || !is_vector(a[5], n) || !is_matrix(a[6], n, n) || !is_vector(a[7], n)
+        || !is_vector(a[8], n) || !is_matrix(a[9], 6, n) || !is_vector(a[10], 6)) {
+        Py_RETURN_NONE;
+    }
+    const double step = PyFloat_AsDouble(a[11]), gain_max = PyFloat_AsDouble(a[12]);
+    if (PyErr_Occurred()) return NULL;
+    double *integral = PyArray_DATA((PyArrayObject *)a[0]);
+    const double *r0 = PyArray_DATA((PyArrayObject *)a[1]), *p0 = PyArray_DATA((PyArrayObject *)a[2]),
+                 *gain = PyArray_DATA((PyArrayObject *)a[3]), *pr = PyArray_DATA((PyArrayObject *)a[4]),
+                 *grav = PyArray_DATA((PyArrayObject *)a[5]), *dq = PyArray_DATA((PyArrayObject *)a[7]),
+                 *tau = PyArray_DATA((PyArrayObject *)a[8]), *w = PyArray_DATA((PyArrayObject *)a[10]);
+    PyArrayObject *cor = (PyArrayObject *)a[6], *jac = (PyArrayObject *)a[9];
+    double *r;
+    PyObject *out = new_vector(n, &r);
+    if (out == NULL) return NULL;
+    double base[64];
+    for (npy_intp j = 0; j < n; j++) {
+        double ct = 0.0, jw = 0.0;  /* (C^T dq)_j, (J^T w)_j */
+        for (npy_intp i = 0; i < n; i++) ct += at2(cor, i, j) * dq[i];
+        for (int i = 0; i < 6; i++) jw += at2(jac, i, j) * w[i];
+        base[j] = ct - grav[j] + tau[j] - jw;
+    }
+    const double n_sub = ceil(step * gain_max - 1e-12);
+    if (n_sub <= 1) {  /* the formula itself */
+        for (npy_intp j = 0; j < n; j++) {
+            integral[j] += step * (base[j] + r0[j]);
+            r[j] = gain[j] * ((pr[j] - grav[j]) - p0[j] - integral[j]);
+        }
+        return out;
+    }
+    const double h = step / n_sub;  /* a gap longer than 1/K_I: see MomentumObserver.update */
+    for (npy_intp j = 0; j < n; j++) {
+        const double dp = (pr[j] - grav[j]) - p0[j];
+        const double r1 = gain[j] * (dp - integral[j] - h * (base[j] + r0[j]));
+        r[j] = -base[j] + pow(1.0 - gain[j] * h, n_sub - 1) * (r1 + base[j]);
+        integral[j] = dp - r[j] / gain[j];
+    }
+    return out;
+}
+
+/* isolate(jac, tau) -> (J^T)^+ tau (6,) by Cholesky of J J^T, or None where its smallest pivot is
+ * not above 1e-6 of the largest (the caller's least squares; coopload/streaming/session.py _isolate). */
+static PyObject *module_isolate(PyObject *self, PyObject *const *a, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "isolate takes 2 arguments");
+        return NULL;
+    }
+    const npy_intp n = PyArray_Check(a[1]) ? PyArray_SIZE((PyArrayObject *)a[1]) : -1;
+    if (n < 1 || !is_matrix(a[0], 6, n) || !is_vector(a[1], n)) Py_RETURN_NONE;
+    PyArrayObject *jac = (PyArrayObject *)a[0];
+    const double *tau = PyArray_DATA((PyArrayObject *)a[1]);
+    double m[36], f[6];
+    for (int i = 0; i < 6; i++) {
+        double s = 0.0;
+        for (npy_intp k = 0; k < n; k++) s += at2(jac, i, k) * tau[k];
+        f[i] = s;
+        for (int j = 0; j <= i; j++) {
+            double v = 0.0;
+            for (npy_intp k = 0; k < n; k++) v += at2(jac, i, k) * at2(jac, j, k);
+            m[i * 6 + j] = v;
+        }
+    }
+    double lo = INFINITY, hi = 0.0;
+    for (int j = 0; j < 6; j++) {  /* L L^T, L in the lower triangle; pivots: L's diagonal */
+        double d = m[j * 6 + j];
+        for (int k = 0; k < j; k++) d -= m[j * 6 + k] * m[j * 6 + k];
+        if (!(d > 0.0)) Py_RETURN_NONE;
+        d = sqrt(d);
+        m[j * 6 + j] = d;
+        lo = d < lo ? d : lo;
+        hi = d > hi ? d : hi;
+        for (int i = j + 1; i < 6; i++) {
+            double v = m[i * 6 + j];
+            for (int k = 0; k < j; k++) v -= m[i * 6 + k] * m[j * 6 + k];
+            m[i * 6 + j] = v / d;
+        }
+    }
+    if (!(lo > 1e-6 * hi)) Py_RETURN_NONE;
+    for (int i = 0; i < 6; i++) {  /* L y = f, then L^T x = y */
+        for (int k = 0; k < i; k++) f[i] -= m[i * 6 + k] * f[k];
+        f[i] /= m[i * 6 + i];
+    }
+    for (int i = 5; i >= 0; i--) {
+        for (int k = i + 1; k < 6; k++) f[i] -= m[k * 6 + i] * f[k];
+        f[i] /= m[i * 6 + i];
+    }
+    double *x;
+    PyObject *out = new_vector(6, &x);
+    if (out != NULL) memcpy(x, f, sizeof f);
+    return out;
+}
+
 static PyMethodDef module_methods[] = {
     {"certify", module_certify, METH_VARARGS, "certify(H or None, q, A, h, lb, ub, x) -> x or None"},
+    {"observer_step", (PyCFunction)(void (*)(void))module_observer_step, METH_FASTCALL,
+     "observer_step(integral, r, p0, gain, rnea_p, grav, coriolis, dq, tau, jac, wrist, dt, gain_max) -> r or None"},
+    {"isolate", (PyCFunction)(void (*)(void))module_isolate, METH_FASTCALL, "isolate(jac, tau) -> (6,) or None"},
     {NULL, NULL, 0, NULL},
 };
 

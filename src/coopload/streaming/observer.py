@@ -30,6 +30,8 @@ import math
 import numpy as np
 import pinocchio as pin
 
+from coopload.core.native import fastpath
+
 
 class MomentumObserver:
     """Discrete momentum observer of one arm. Not thread-safe (it owns one pinocchio Data).
@@ -47,6 +49,7 @@ class MomentumObserver:
         self.gain = np.broadcast_to(np.asarray(gain, dtype=float), (self.n,)).copy()
         self._gain_max = float(self.gain.max())
         self.dt = dt
+        self._compiled = getattr(fastpath(), "observer_step", None)
         self.reset()
 
     def reset(self) -> None:
@@ -90,3 +93,21 @@ class MomentumObserver:
         self.r = -base + (1.0 - self.gain * h) ** (n_sub - 1) * (r1 + base)
         self.integral = p - self.p0 - self.r / self.gain
         return self.r
+
+    def update_grasp(self, q, dq, tau, jac, wrist, dt: float | None = None) -> np.ndarray:
+        """``update(q, dq, tau, -J^T wrist, dt)``: the known torque of a grasp load ``wrist`` (6,)
+        [N, N*m] through the grasp's Jacobian ``jac`` (6 x n), as a session gives it. The
+        arithmetic after the dynamics runs compiled (coopload/core/_fastpath.c observer_step) where
+        the extension is built; ``update`` stays its numpy reference (the same numbers to rounding)."""
+        if self.p0 is None or self._compiled is None:
+            return self.update(q, dq, tau, -(jac.T.dot(wrist)), dt=dt)
+        m, d = self.model, self.data
+        step = self.dt if dt is None else dt
+        grav = pin.computeGeneralizedGravity(m, d, q)
+        p = pin.rnea(m, d, q, self._zero, dq)
+        r = self._compiled(self.integral, self.r, self.p0, self.gain, p, grav, pin.computeCoriolisMatrix(m, d, q, dq),
+                           dq, tau, jac, wrist, float(step), self._gain_max)
+        if r is None:  # arrays of another form: the reference takes them (integral and r untouched)
+            return self.update(q, dq, tau, -(jac.T.dot(wrist)), dt=dt)
+        self.r = r
+        return r

@@ -77,6 +77,7 @@ from coopload.streaming.frames import ArmTick, SessionError, TickResult, _wd, du
 from coopload.streaming import ticks
 from coopload.streaming.observer import MomentumObserver
 from coopload.core.grasp import rotation_from_quaternion
+from coopload.core.native import fastpath
 
 
 def _parse(model: type[BaseModel], data):
@@ -306,7 +307,7 @@ class Session:
             a.grasp_load = wrist
             # the object's torque on the arm, -J^T F_wrist, enters the observer as a known external
             # torque: its residual is then r + J^T F_wrist through r's own filter (see the docstring)
-            tau_coll = a.observer.update(q, dq, x[2], -(jac.T.dot(wrist)), dt=dt)
+            tau_coll = a.observer.update_grasp(q, dq, x[2], jac, wrist, dt=dt)
             mag = np.abs(tau_coll)
             a.hit = bool((mag >= a.release).any()) if a.hit else bool((mag > a.threshold).any())
             a.disturbance = _isolate(jac, tau_coll) if a.hit else np.zeros(6)
@@ -395,10 +396,15 @@ def _same_wrench(d: np.ndarray, load: np.ndarray) -> bool:
     return 0.0 < n2 and e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5 <= GRASP_LOAD_MATCH ** 2 * n2
 
 
+_ISOLATE = getattr(fastpath(), "isolate", None)
+
+
 def _isolate(jac: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """(J^T)^+ tau (6,), undamped: (J J^T)^-1 J tau by Cholesky where J J^T is well conditioned
     (smallest pivot above 1e-6 of the largest: condition number below ~1e12), else least squares
     (the Moore-Penrose solution for a rank-deficient J)."""
+    if _ISOLATE is not None and (f := _ISOLATE(jac, tau)) is not None:  # compiled, the same Cholesky
+        return f
     jjt = jac @ jac.T
     chol, f, info = _dposv(jjt, jac.dot(tau), lower=0)
     if info == 0:
