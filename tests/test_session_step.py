@@ -243,3 +243,31 @@ def test_the_decoders_own_message_names_the_field():
     with pytest.raises(SessionError) as err:
         Session(spec(2)).step(_bad(ticks[0], ("object_orientation",), [0.0, 0.0, 0.0, 0.0]))
     assert err.value.errors[0]["field"] == "object_orientation"
+
+
+def test_an_allocation_with_any_non_finite_number_is_refused():
+    """service._finite (every session tick): each field that can carry a number, NaN or inf there."""
+    from coopload.service.allocate import _finite
+
+    s = Session(spec(2))
+    args = (np.array([0.0, 0.0, 33.9, 0.0, 0.0, 0.0]), np.array([[-0.5, 0.0, 0.0], [0.5, 0.0, 0.0]]),
+            np.zeros((2, 6)), [np.eye(6, 7)] * 2, [np.zeros(7)] * 2, np.eye(3))
+    configs, alloc = s._pattern((False, False))
+    r = alloc.allocate(*args)
+    assert _finite(r)
+    checked = 0
+    for where in ("wrenches", "internal", "object_wrench", "residual", "analytic_wrenches", "torques", "alpha",
+                  "max_limit_ratio"):
+        for bad in (float("nan"), float("inf")):
+            x = alloc.allocate(*args)
+            if where == "torques":
+                x.torques[1][3] = bad
+            elif where in ("alpha", "max_limit_ratio"):
+                setattr(x, where, bad)
+            else:
+                getattr(x, where).flat[-1] = bad
+            assert not _finite(x), where
+            checked += 1
+    x = alloc.allocate(*args)
+    x.violations = [{"name": "a", "excess": 1.0, "limit": float("inf")}]
+    assert not _finite(x) and checked == 16

@@ -362,13 +362,18 @@ def quaternion_warnings(request) -> list[str]:
 
 
 def _finite(r: Allocation) -> bool:
-    parts = [np.ravel(r.wrenches), np.ravel(r.internal), np.ravel(r.object_wrench), np.ravel(r.residual),
-             np.ravel(0.0 if r.alpha is None else r.alpha), [r.max_limit_ratio]]
-    if r.analytic_wrenches is not None:
-        parts.append(np.ravel(r.analytic_wrenches))
-    parts += [t for t in r.torques if t is not None]
-    parts += [[c["excess"], c["limit"], c.get("value") or 0.0] for c in r.conflicts + r.violations]
-    return bool(np.isfinite(np.concatenate(parts)).all())
+    # every number of the answer, as Python floats (tolist, then math.isfinite: a few dozen numbers,
+    # where numpy's per-call cost would dominate every session tick)
+    vals = [r.max_limit_ratio]
+    for a in (r.wrenches, r.internal, r.object_wrench, r.residual, r.analytic_wrenches, *r.torques):
+        if a is not None:
+            vals += np.ravel(a).tolist()
+    alpha = r.alpha
+    if alpha is not None:
+        vals += [alpha] if type(alpha) is float else np.ravel(alpha).tolist()
+    for c in r.conflicts + r.violations:
+        vals += (c["excess"], c["limit"], c.get("value") or 0.0)
+    return all(map(math.isfinite, vals))
 
 
 def _wrench_dict(v) -> dict:

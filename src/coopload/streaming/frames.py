@@ -60,14 +60,9 @@ class TickResult:
                 "compute_us": self.compute_us, "skipped": self.skipped, "warnings": self.warnings}
 
     def to_frame(self) -> dict:
-        """``to_dict`` with the vectors as numpy arrays (for orjson / ormsgpack with their
-        OPT_SERIALIZE_NUMPY option: the same document, without building lists)."""
-        return {"type": "result", "seq": self.seq, "t": self.t, "status": self.status, "alpha": self.alpha,
-                "arms": [{"name": a.name, "wrench": _wn(a.wrench), "torque": _c(a.torque), "tau_ext": _c(a.tau_ext),
-                          "hit": a.hit, "disturbance": _wn(a.disturbance), "internal_wrench": _wn(a.internal_wrench)}
-                         for a in self.arms],
-                "object_wrench": _wn(self.object_wrench), "residual": _wn(self.residual),
-                "compute_us": self.compute_us, "skipped": self.skipped, "warnings": self.warnings}
+        """The answer frame: ``to_dict`` (lists from ``tolist``, which orjson and ormsgpack write
+        faster than small numpy arrays)."""
+        return self.to_dict()
 
     @classmethod
     def from_dict(cls, d: dict) -> "TickResult":
@@ -80,16 +75,7 @@ class TickResult:
 
 
 def _wd(v) -> dict:
-    v = np.asarray(v, dtype=float).tolist()
-    return {"force": v[:3], "torque": v[3:6]}
-
-
-_c = np.ascontiguousarray
-
-
-def _wn(v: np.ndarray) -> dict:
-    # contiguous float64 views: orjson and ormsgpack serialise only C-contiguous arrays
-    v = np.ascontiguousarray(v, dtype=float)
+    v = v.tolist() if type(v) is np.ndarray and v.dtype == np.float64 else np.asarray(v, dtype=float).tolist()
     return {"force": v[:3], "torque": v[3:6]}
 
 

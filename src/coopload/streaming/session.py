@@ -48,6 +48,7 @@ One Session per thread at a time (its observers own pinocchio Data).
 from __future__ import annotations
 
 import time
+from operator import ge, gt
 
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
@@ -122,6 +123,7 @@ class _Arm:
         self.observer = MomentumObserver(kin.model, gain)
         self.threshold = threshold
         self.release = release * threshold
+        self.threshold_list, self.release_list = self.threshold.tolist(), self.release.tolist()
         self.hit = False
         self.commanded = np.zeros(6)  # the previous tick's wrench: the default wrist wrench
         self.grasp_load = self.commanded  # the wrist wrench the last tick removed (measured or commanded)
@@ -308,15 +310,15 @@ class Session:
             # the object's torque on the arm, -J^T F_wrist, enters the observer as a known external
             # torque: its residual is then r + J^T F_wrist through r's own filter (see the docstring)
             tau_coll = a.observer.update_grasp(q, dq, x[2], jac, wrist, dt=dt)
-            mag = np.abs(tau_coll)
-            a.hit = bool((mag >= a.release).any()) if a.hit else bool((mag > a.threshold).any())
+            mag = list(map(abs, tau_coll.tolist()))  # n floats: builtins beat ufuncs here
+            a.hit = any(map(ge, mag, a.release_list)) if a.hit else any(map(gt, mag, a.threshold_list))
             a.disturbance = _isolate(jac, tau_coll) if a.hit else np.zeros(6)
             a.tau_coll, a.q, a.dq = tau_coll, q, dq
             jacobians.append(jac)
             biases.append(bias)
             grasps.append(position - obj)
             disturbances.append(a.disturbance)
-            disturbed.append(a.hit and bool(a.disturbance.any()))
+            disturbed.append(a.hit and any(a.disturbance.tolist()))
         self.last_t, self.last_seq = t, seq  # the observers have taken this sample
         self.ticks += 1
         self._pose = (desired, obj, quat)  # for allocation_request
