@@ -271,3 +271,25 @@ def test_an_allocation_with_any_non_finite_number_is_refused():
     x = alloc.allocate(*args)
     x.violations = [{"name": "a", "excess": 1.0, "limit": float("inf")}]
     assert not _finite(x) and checked == 16
+
+
+@pytest.mark.parametrize("method", ["qp", "analytic"])
+def test_an_allocations_object_wrench_less_its_residual_is_the_desired_wrench(method):
+    """What the simulation's session step relies on to send F_o^d without allocating it first
+    (coopload/sim/observed.py): object_wrench - residual = F_o^d, to rounding, feasible or not."""
+    s = Session(dict(spec(2), method=method))
+    configs, alloc = s._pattern((False, False))
+    req = AllocationRequest.model_validate(PAPER)
+    kins = [service.arm_kinematics(a, i) for i, a in enumerate(req.arms)]
+    rng = np.random.default_rng(11)
+    checked = 0
+    for _ in range(40):
+        states = [k.state(np.array(a.q) + rng.normal(0, 0.05, 7), rng.normal(0, 0.2, 7)) for k, a in zip(kins, req.arms)]
+        f_o = rng.normal(0, 40.0, 6)
+        grasps = np.array([st.position for st in states]) - np.array(PAPER["object_position"])
+        f_ext = np.vstack([rng.normal(0, 10.0, 6), np.zeros(6)])
+        r = alloc.allocate(f_o, grasps, f_ext, [st.jacobian for st in states], [st.bias for st in states], np.eye(3))
+        np.testing.assert_allclose(np.asarray(r.object_wrench) - np.asarray(r.residual), f_o, rtol=0,
+                                   atol=1e-12 * max(1.0, float(np.abs(r.object_wrench).max())))
+        checked += 1
+    assert checked == 40

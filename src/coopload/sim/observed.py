@@ -108,10 +108,9 @@ class SessionSimulation(Simulation):
     def _in_session(self, ctrl, t, f_o, grasps, f_ext, rot):
         """The controller's AllocationStep: the tick through the session; the loop commands the session's
         torque plus each arm's null-space term (in the controller's biases beside C dq + g)."""
-        # F_o^d as the controller's own allocation balances it (its object wrench less its residual)
-        res0 = ctrl.allocate(f_o, grasps, f_ext, rot)
-        f_o = np.asarray(res0.object_wrench, dtype=float) - np.asarray(res0.residual, dtype=float)
-        tick = self._tick(t, f_o, rot)
+        # F_o^d is the controller's f_o itself: an allocation's object wrench less its residual gives it
+        # back to rounding (residual = object wrench - F_o^d), so no local allocation runs per tick
+        tick = self._tick(t, np.asarray(f_o, dtype=float), rot)
         self._k += 1
         t0 = time.perf_counter()
         r = self.step(tick)

@@ -295,52 +295,52 @@ class Session:
         has been taken by the observers.) ``skipped``: ticks the transport dropped before this one;
         the observers integrate over the whole dt since the last tick stepped."""
         t0 = time.perf_counter()
-        seq, t, desired, pos, quat, samples = self._decoded(tick)
+        seq, t, desired, obj, quat, samples = self._decoded(tick)
         self._check_positions(samples)
         dt = None if self.last_t is None else t - self.last_t
-        obj = np.asarray(pos, dtype=float)
-        jacobians, biases, grasps, disturbances, disturbed = [], [], [], [], []
-        for (x, wrist), a in zip(samples, self._arms):
-            q, dq = x[0], x[1]
-            # J and b as POST /v1/allocate computes them (resolve: jacobian_bias_position)
-            jac, bias, position = a.kin.jacobian_bias_position(q, dq)
-            if wrist is None:
-                wrist = a.commanded
-            a.grasp_load = wrist
-            # the object's torque on the arm, -J^T F_wrist, enters the observer as a known external
-            # torque: its residual is then r + J^T F_wrist through r's own filter (see the docstring)
-            tau_coll = a.observer.update_grasp(q, dq, x[2], jac, wrist, dt=dt)
-            mag = list(map(abs, tau_coll.tolist()))  # n floats: builtins beat ufuncs here
-            a.hit = any(map(ge, mag, a.release_list)) if a.hit else any(map(gt, mag, a.threshold_list))
-            a.disturbance = _isolate(jac, tau_coll) if a.hit else np.zeros(6)
-            a.tau_coll, a.q, a.dq = tau_coll, q, dq
-            jacobians.append(jac)
-            biases.append(bias)
-            grasps.append(position - obj)
-            disturbances.append(a.disturbance)
-            disturbed.append(a.hit and any(a.disturbance.tolist()))
+        per_arm = [self._arm_step(a, x, wrist, dt) for (x, wrist), a in zip(samples, self._arms)]
         self.last_t, self.last_seq = t, seq  # the observers have taken this sample
         self.ticks += 1
         self._pose = (desired, obj, quat)  # for allocation_request
         if quat is not self._quat:  # the rotation of the last orientation seen, kept
             self._quat, self._rot = quat, rotation_from_quaternion(quat)
-        configs, alloc = self._pattern(tuple(disturbed))
+        jacobians, biases, positions = zip(*per_arm)
+        configs, alloc = self._pattern(tuple(a.hit and any(a.disturbance.tolist()) for a in self._arms))
         result = service.run_allocator(self.request, alloc, configs,
-                                       (desired, np.array(grasps), np.array(disturbances), jacobians, biases,
-                                        self._rot))
-        wrenches = np.array(result.wrenches, dtype=float)
-        internal = np.array(result.internal, dtype=float)
+                                       (desired, np.array(positions) - obj,
+                                        np.array([a.disturbance for a in self._arms]), list(jacobians),
+                                        list(biases), self._rot))
+        # the allocation's arrays are its own (made per call): taken as they are
+        wrenches, internal = np.asarray(result.wrenches, dtype=float), np.asarray(result.internal, dtype=float)
         arms = []
         for i, a in enumerate(self._arms):
             a.commanded = wrenches[i]
             arms.append(ArmTick(configs[i].name, wrenches[i], np.asarray(result.torques[i], dtype=float),
                                 a.tau_coll, a.hit, a.disturbance, internal[i]))
         alpha = result.alpha
-        if alpha is not None:
+        if alpha is not None and type(alpha) is not float:
             alpha = float(alpha) if np.ndim(alpha) == 0 else np.asarray(alpha, dtype=float).tolist()
-        return TickResult(seq, t, result.status, alpha, arms, np.array(result.object_wrench, dtype=float),
-                          np.array(result.residual, dtype=float), (time.perf_counter() - t0) * 1e6, skipped,
+        return TickResult(seq, t, result.status, alpha, arms, np.asarray(result.object_wrench, dtype=float),
+                          np.asarray(result.residual, dtype=float), (time.perf_counter() - t0) * 1e6, skipped,
                           list(result.warnings) + self._open_warnings + self._tick_warnings(quat, samples))
+
+    @staticmethod
+    def _arm_step(a: _Arm, x: np.ndarray, wrist, dt) -> tuple:
+        """One arm's sample (x: q, dq, tau rows): observer, detection, isolation; (J, b, grasp position)."""
+        q, dq = x[0], x[1]
+        # J and b as POST /v1/allocate computes them (resolve: jacobian_bias_position)
+        jac, bias, position = a.kin.jacobian_bias_position(q, dq)
+        if wrist is None:
+            wrist = a.commanded
+        a.grasp_load = wrist
+        # the object's torque on the arm, -J^T F_wrist, enters the observer as a known external
+        # torque: its residual is then r + J^T F_wrist through r's own filter (see the docstring)
+        tau_coll = a.observer.update_grasp(q, dq, x[2], jac, wrist, dt=dt)
+        mag = list(map(abs, tau_coll.tolist()))  # n floats: builtins beat ufuncs here
+        a.hit = any(map(ge, mag, a.release_list)) if a.hit else any(map(gt, mag, a.threshold_list))
+        a.disturbance = _isolate(jac, tau_coll) if a.hit else np.zeros(6)
+        a.tau_coll, a.q, a.dq = tau_coll, q, dq
+        return jac, bias, position
 
     def _tick_warnings(self, quat, samples) -> list[str]:
         """The tick's orientation given off unit norm, and the signs of a tau without the grasp load:
