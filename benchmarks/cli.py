@@ -235,6 +235,19 @@ def stream(out: Path = OUT, quick: bool = QUICK,
 
 
 @bench_app.command()
+def step(baseline: Path = typer.Option(..., "--baseline", help="Root of another checkout, extensions built in place "
+                                        "(setup.py build_ext --inplace), to run side by side."),
+         out: Path = OUT, rounds: int = typer.Option(10, "--rounds", min=1),
+         network: bool = typer.Option(True, "--network/--no-network", help="Also the WebSocket round trips.")):
+    """A session step, this tree against a baseline checkout, interleaved in one run: Session.step in process
+    (wall and CPU time) and the WebSocket round trip, JSON and msgpack (benchmarks/step_bench.py)."""
+    from . import step_bench
+
+    step_bench.main(["--baseline", str(baseline), "--rounds", str(rounds), "--out", str(out)]
+                    + ([] if network else ["--no-network"]))
+
+
+@bench_app.command()
 def sweep(out: Path = OUT, quick: bool = QUICK):
     """Capacity sweeps: LPs/s in process, local and on Ray with 1 and 2 workers, Ray's cost per task,
     and a cost model for 1e8 LPs (benchmarks/sweep_bench.py)."""

@@ -72,6 +72,7 @@ def block(results: Path, rel: str = "results") -> str:
            ".venv/bin/coopload bench sim       # real-time factor of the paper scenario",
            ".venv/bin/coopload bench robots    # robot-model arms against explicit-Jacobian arms",
            ".venv/bin/coopload bench stream    # streaming sessions at 1 kHz: WebSocket, HTTP, in process",
+           ".venv/bin/coopload bench step --baseline DIR  # a session step against another checkout, interleaved",
            ".venv/bin/coopload bench sweep     # capacity sweeps: LPs/s on 1 and 2 Ray workers, cost model",
            ".venv/bin/coopload bench edge      # floods of expensive requests, partial bodies (--baseline DIR)",
            ".venv/bin/coopload bench readme    # refresh this section of docs/benchmarks.md from results/*.json",
