@@ -367,7 +367,7 @@ def _finite(r: Allocation) -> bool:
     vals = [r.max_limit_ratio]
     for a in (r.wrenches, r.internal, r.object_wrench, r.residual, r.analytic_wrenches, *r.torques):
         if a is not None:
-            vals += np.ravel(a).tolist()
+            vals += a.ravel().tolist() if type(a) is np.ndarray else np.ravel(a).tolist()
     alpha = r.alpha
     if alpha is not None:
         vals += [alpha] if type(alpha) is float else np.ravel(alpha).tolist()

@@ -194,7 +194,11 @@ class Session:
         return {"arms": out, "method": self.request.method, "solver": self.request.solver,
                 "alpha_mode": self.request.alpha_mode, "observer_gain": self.spec.observer.gain}
 
-    def _check(self, tick: SessionTick) -> None:
+    def _check(self, tick) -> None:
+        """A decoded tick (a SessionTick or a TickFrame) against the session: arms, joint counts, t."""
+        if (len(tick.arms) == len(self._arms) and (self.last_t is None or tick.t > self.last_t)
+                and all(len(s.q) == len(s.dq) == len(s.tau) == a.n for s, a in zip(tick.arms, self._arms))):
+            return  # the usual case
         errors = []
         if len(tick.arms) != len(self._arms):
             errors.append({"field": "arms", "message": f"{len(tick.arms)} arms; the session has "
