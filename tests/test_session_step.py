@@ -293,3 +293,19 @@ def test_an_allocations_object_wrench_less_its_residual_is_the_desired_wrench(me
                                    atol=1e-12 * max(1.0, float(np.abs(r.object_wrench).max())))
         checked += 1
     assert checked == 40
+
+
+@pytest.mark.timeout(300)
+def test_the_step_bench_times_both_trees_in_alternating_blocks():
+    """benchmarks/step_bench.py's in-process part, this tree against itself: figures for each, no
+    assertion on their values (a loaded machine's)."""
+    from benchmarks import step_bench
+
+    src = ROOT / "src"
+    res = step_bench.in_process({"baseline": src, "this": src}, rounds=2, block=15, warmup=10)
+    assert set(res) == {"baseline", "this"}
+    for p in res.values():
+        assert p["n"] == 30 and 0 < p["p50_us"] <= p["p99_us"] and 0 < p["cpu_p50_us"]
+    md = step_bench.markdown({"date": "d", "baseline": "b", "this": "t", "rounds": 2, "block": 15, "net_block": 5,
+                              "parts": {"in_process": res}, "load_average": {"in_process": [[0.1], [0.2]]}})
+    assert md.count("| in_process |") == 2
