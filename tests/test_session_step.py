@@ -309,3 +309,19 @@ def test_the_step_bench_times_both_trees_in_alternating_blocks():
     md = step_bench.markdown({"date": "d", "baseline": "b", "this": "t", "rounds": 2, "block": 15, "net_block": 5,
                               "parts": {"in_process": res}, "load_average": {"in_process": [[0.1], [0.2]]}})
     assert md.count("| in_process |") == 2
+
+
+@compiled
+def test_the_compiled_observer_takes_lists_and_odd_arrays_through_the_reference():
+    kin = service.arm_kinematics(AllocationRequest.model_validate(PAPER).arms[0], 0)
+    a, b = MomentumObserver(kin.model, 50.0), MomentumObserver(kin.model, 50.0)
+    q, dq, tau, wrist = np.array(PAPER["arms"][0]["q"]), np.full(kin.n, 0.1), np.ones(kin.n), np.ones(6)
+    jac = kin.state(q, dq).jacobian
+    checked = 0
+    for args in ((q, dq, tau, wrist), (q.tolist(), dq.tolist(), tau, wrist), (q, dq, tau.astype(np.float32), wrist),
+                 (q, dq, tau, np.asfortranarray(np.ones((6, 1)))[:, 0])):
+        ra = a.update(args[0], args[1], args[2], -(jac.T.dot(args[3])), dt=1e-3)
+        rb = b.update_grasp(*args[:3], jac, args[3], dt=1e-3)
+        np.testing.assert_allclose(rb, ra, atol=1e-12, rtol=0)
+        checked += 1
+    assert checked == 4

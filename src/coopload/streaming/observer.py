@@ -99,7 +99,7 @@ class MomentumObserver:
         [N, N*m] through the grasp's Jacobian ``jac`` (6 x n), as a session gives it. The
         arithmetic after the dynamics runs compiled (coopload/core/_fastpath.c observer_step) where
         the extension is built; ``update`` stays its numpy reference (the same numbers to rounding)."""
-        if self.p0 is None or self._compiled is None:
+        if self.p0 is None or self._compiled is None or type(q) is not np.ndarray or type(dq) is not np.ndarray:
             return self.update(q, dq, tau, -(jac.T.dot(wrist)), dt=dt)
         m, d = self.model, self.data
         step = self.dt if dt is None else dt
