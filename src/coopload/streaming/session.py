@@ -32,12 +32,12 @@ object wrench). Per arm and tick, in this order:
    pose, desired wrench and disturbances (an arm that is hit has a non-zero
    disturbance and so, by the request's default, does not compensate).
 
-Ticks given as dicts or JSON bytes are checked without pydantic (``Session._fast``:
-keys, types, shapes, bounds, finiteness, t increasing) straight into numpy arrays;
-any tick those checks do not take goes through the ``SessionTick`` model, which
-gives the same numbers or the error naming the field. Opens and ticks are validated in
-pydantic's strict mode: a number is a JSON int or float (never a bool or a string), a list
-a list, as the fast checks take them.
+Ticks given as dicts or JSON text (msgpack: ``ticks.from_msgpack`` first) are decoded by one typed decoder,
+msgspec's (coopload/streaming/ticks.py: keys, types, shapes, bounds, finiteness), then checked
+against the session (joint counts, t increasing); a refused tick is explained by the
+``SessionTick`` model, which names every bad field. A ``SessionTick`` instance is taken as
+validated. Opens are validated in pydantic's strict mode; ticks just as strictly: a number is a
+JSON int or float (never a bool or a string).
 
 Robots are resolved as /v1/allocate resolves robot-model arms (the service's
 kinematics lookup), so every robot the service knows works in a session.
@@ -48,9 +48,9 @@ One Session per thread at a time (its observers own pinocchio Data).
 from __future__ import annotations
 
 import time
+from operator import ge, gt
 
 import numpy as np
-import orjson
 from scipy.linalg.lapack import dposv as _dposv
 from pydantic import BaseModel, ValidationError
 from pydantic_core import PydanticCustomError
@@ -58,10 +58,7 @@ from pydantic_core import PydanticCustomError
 from coopload.service import allocate as service
 from coopload.service.errors import format_validation_error
 from coopload.service.schemas.allocation import (
-    MAX_ABS,
-    MAX_POSITION,
     AllocationRequest,
-    Wrench,
     held_wrench,
     _nonzero_quaternion,
     quaternion_warning,
@@ -78,8 +75,10 @@ from coopload.service.schemas.sessions import (  # noqa: F401
     SessionTick,
 )
 from coopload.streaming.frames import ArmTick, SessionError, TickResult, _wd, dumps  # noqa: F401 (re-exported)
+from coopload.streaming import ticks
 from coopload.streaming.observer import MomentumObserver
 from coopload.core.grasp import rotation_from_quaternion
+from coopload.core.native import fastpath
 
 
 def _parse(model: type[BaseModel], data):
@@ -124,6 +123,7 @@ class _Arm:
         self.observer = MomentumObserver(kin.model, gain)
         self.threshold = threshold
         self.release = release * threshold
+        self.threshold_list, self.release_list = self.threshold.tolist(), self.release.tolist()
         self.hit = False
         self.commanded = np.zeros(6)  # the previous tick's wrench: the default wrist wrench
         self.grasp_load = self.commanded  # the wrist wrench the last tick removed (measured or commanded)
@@ -179,7 +179,7 @@ class Session:
         self.last_t: float | None = None
         self.last_seq: int | None = None
         self.ticks = 0
-        self._quat_in, self._quat_unit = list(_IDENTITY), list(_IDENTITY)  # the fast parse's memo
+        self._quat_in, self._quat_unit = list(_IDENTITY), list(_IDENTITY)  # the decoded orientation's memo
         self._quat = self._rot = None  # the last orientation and its rotation matrix
         self._pose = (np.zeros(6), np.zeros(3), list(_IDENTITY))  # the last tick's F_o^d, COM, quaternion
 
@@ -194,7 +194,11 @@ class Session:
         return {"arms": out, "method": self.request.method, "solver": self.request.solver,
                 "alpha_mode": self.request.alpha_mode, "observer_gain": self.spec.observer.gain}
 
-    def _check(self, tick: SessionTick) -> None:
+    def _check(self, tick) -> None:
+        """A decoded tick (a SessionTick or a TickFrame) against the session: arms, joint counts, t."""
+        if (len(tick.arms) == len(self._arms) and (self.last_t is None or tick.t > self.last_t)
+                and all(len(s.q) == len(s.dq) == len(s.tau) == a.n for s, a in zip(tick.arms, self._arms))):
+            return  # the usual case
         errors = []
         if len(tick.arms) != len(self._arms):
             errors.append({"field": "arms", "message": f"{len(tick.arms)} arms; the session has "
@@ -231,66 +235,52 @@ class Session:
             entry = self._configs[disturbed] = (configs, service.allocator_for(self.request, configs))
         return entry
 
-    def _fast(self, data):
-        """The tick's numbers without pydantic, or None for anything the fast checks do not take
-        (the caller then runs the pydantic model, which accepts it or names the bad field): the
-        same numbers the model gives for every tick taken here."""
-        if type(data) is not dict:
-            if not isinstance(data, (bytes, bytearray, str)):
-                return None
+    def _decoded(self, tick):
+        """A tick's numbers (seq, t, desired, pos, quat, samples): a SessionTick as validated, anything
+        else through the typed decoder (coopload/streaming/ticks.py). A refused tick raises
+        SessionError naming every bad field (the model's explanation: the decoder stops at the first)."""
+        if isinstance(tick, SessionTick):
+            self._check(tick)
+            return self._numbers(tick)
+        try:
+            frame = ticks.decode(tick)
+        except ticks.Refused as exc:
+            raise self._refusal(tick, exc) from None
+        self._check(frame)
+        return self._frame_numbers(frame)
+
+    @staticmethod
+    def _refusal(tick, exc) -> SessionError:
+        # the model names every bad field (a JSON NaN included); the decoder's own first problem when
+        # the model has none (or cannot read the tick)
+        if isinstance(tick, (dict, bytes, bytearray, str)):
             try:
-                data = orjson.loads(data)
-            except orjson.JSONDecodeError:
-                return None
-            if type(data) is not dict:
-                return None
-        if not data.keys() <= _TICK_KEYS or data.get("type", "tick") != "tick":
-            return None
-        seq, t = data.get("seq"), data.get("t")
-        if type(seq) is not int or not 0 <= seq <= _MAX_SEQ or type(t) not in _NUM or not -1e9 <= t <= 1e9:
-            return None  # NaN fails the comparison too
-        t = float(t)
-        if self.last_t is not None and not t > self.last_t:
-            return None
-        arms = data.get("arms")
-        if type(arms) is not list or len(arms) != len(self._arms):
-            return None
-        w = data.get("desired_wrench", _NO_WRENCH)
-        desired = self._held.copy() if w is _NO_WRENCH and self._held is not None else _wrench6(w)
-        pos = _vec(data.get("object_position"), 3, MAX_POSITION)
-        if desired is None or pos is None:
-            return None
-        quat = data.get("object_orientation", _IDENTITY)
-        if quat != self._quat_in:  # normalised as the model does it, memoised (usually constant)
-            if _vec(quat, 4, MAX_ABS) is None:
-                return None
+                parse_tick(tick)
+            except SessionError as named:
+                return named
+        return SessionError([ticks.error(exc)])
+
+    def _frame_numbers(self, frame: ticks.TickFrame):
+        w = frame.desired_wrench
+        if w is ticks.UNSET:  # the object's weight held (zero without an object)
+            desired = np.zeros(6) if self._held is None else self._held.copy()
+        else:
+            desired = np.array(w.force + w.torque)
+        quat = frame.object_orientation
+        if quat is ticks.UNSET:
+            quat = _IDENTITY
+        elif quat != self._quat_in:  # normalised as the model does it, memoised (usually constant)
             try:
                 unit = _nonzero_quaternion(quat)
-            except PydanticCustomError:  # all zero
-                return None
-            self._quat_in, self._quat_unit = list(quat), unit
-        quat = self._quat_unit
-        samples = []
-        for s, a in zip(arms, self._arms):
-            if type(s) is not dict or not s.keys() <= _ARM_KEYS:
-                return None
-            try:
-                rows = (s["q"], s["dq"], s["tau"])
-                if type(rows[0]) is not list or type(rows[1]) is not list or type(rows[2]) is not list:
-                    return None  # the model takes lists (JSON arrays)
-                if not (_NUM_TYPES.issuperset(map(type, rows[0])) and _NUM_TYPES.issuperset(map(type, rows[1]))
-                        and _NUM_TYPES.issuperset(map(type, rows[2]))):
-                    return None  # numpy would take a bool among floats as 1.0: the model names it
-                x = np.array(rows)
-            except (KeyError, ValueError):  # missing, or lists of different lengths
-                return None
-            if x.shape != (3, a.n) or x.dtype.kind not in "fi" or not np.abs(x).max() <= MAX_ABS:
-                return None
-            w = s.get("wrist_wrench")
-            if w is not None and (w := _wrench6(w)) is None:
-                return None
-            samples.append((x if x.dtype == np.float64 else x.astype(float), w))
-        return seq, t, desired, pos, quat, samples
+            except PydanticCustomError as exc:  # all zero
+                raise SessionError([{"field": "object_orientation", "message": str(exc)}]) from None
+            self._quat_in, self._quat_unit = quat, unit
+            quat = unit
+        else:
+            quat = self._quat_unit
+        samples = [(np.array((a.q, a.dq, a.tau)), None if a.wrist_wrench is None else
+                    np.array(a.wrist_wrench.force + a.wrist_wrench.torque)) for a in frame.arms]
+        return frame.seq, frame.t, desired, np.array(frame.object_position), quat, samples
 
     def _numbers(self, tick: SessionTick):
         # a validated model's numbers, as _fast gives them
@@ -309,57 +299,52 @@ class Session:
         has been taken by the observers.) ``skipped``: ticks the transport dropped before this one;
         the observers integrate over the whole dt since the last tick stepped."""
         t0 = time.perf_counter()
-        nums = None if isinstance(tick, SessionTick) else self._fast(tick)
-        if nums is None:  # the model: it accepts the tick or names the bad field
-            tick = parse_tick(tick)
-            self._check(tick)
-            nums = self._numbers(tick)
-        seq, t, desired, pos, quat, samples = nums
+        seq, t, desired, obj, quat, samples = self._decoded(tick)
         self._check_positions(samples)
         dt = None if self.last_t is None else t - self.last_t
-        obj = np.asarray(pos, dtype=float)
-        jacobians, biases, grasps, disturbances, disturbed = [], [], [], [], []
-        for (x, wrist), a in zip(samples, self._arms):
-            q, dq = x[0], x[1]
-            # J and b as POST /v1/allocate computes them (resolve: jacobian_bias_position)
-            jac, bias, position = a.kin.jacobian_bias_position(q, dq)
-            if wrist is None:
-                wrist = a.commanded
-            a.grasp_load = wrist
-            # the object's torque on the arm, -J^T F_wrist, enters the observer as a known external
-            # torque: its residual is then r + J^T F_wrist through r's own filter (see the docstring)
-            tau_coll = a.observer.update(q, dq, x[2], -(jac.T.dot(wrist)), dt=dt)
-            mag = np.abs(tau_coll)
-            a.hit = bool((mag >= a.release).any()) if a.hit else bool((mag > a.threshold).any())
-            a.disturbance = _isolate(jac, tau_coll) if a.hit else np.zeros(6)
-            a.tau_coll, a.q, a.dq = tau_coll, q, dq
-            jacobians.append(jac)
-            biases.append(bias)
-            grasps.append(position - obj)
-            disturbances.append(a.disturbance)
-            disturbed.append(a.hit and bool(a.disturbance.any()))
+        per_arm = [self._arm_step(a, x, wrist, dt) for (x, wrist), a in zip(samples, self._arms)]
         self.last_t, self.last_seq = t, seq  # the observers have taken this sample
         self.ticks += 1
         self._pose = (desired, obj, quat)  # for allocation_request
         if quat is not self._quat:  # the rotation of the last orientation seen, kept
             self._quat, self._rot = quat, rotation_from_quaternion(quat)
-        configs, alloc = self._pattern(tuple(disturbed))
+        jacobians, biases, positions = zip(*per_arm)
+        configs, alloc = self._pattern(tuple(a.hit and any(a.disturbance.tolist()) for a in self._arms))
         result = service.run_allocator(self.request, alloc, configs,
-                                       (desired, np.array(grasps), np.array(disturbances), jacobians, biases,
-                                        self._rot))
-        wrenches = np.array(result.wrenches, dtype=float)
-        internal = np.array(result.internal, dtype=float)
+                                       (desired, np.array(positions) - obj,
+                                        np.array([a.disturbance for a in self._arms]), list(jacobians),
+                                        list(biases), self._rot))
+        # the allocation's arrays are its own (made per call): taken as they are
+        wrenches, internal = np.asarray(result.wrenches, dtype=float), np.asarray(result.internal, dtype=float)
         arms = []
         for i, a in enumerate(self._arms):
             a.commanded = wrenches[i]
             arms.append(ArmTick(configs[i].name, wrenches[i], np.asarray(result.torques[i], dtype=float),
                                 a.tau_coll, a.hit, a.disturbance, internal[i]))
         alpha = result.alpha
-        if alpha is not None:
+        if alpha is not None and type(alpha) is not float:
             alpha = float(alpha) if np.ndim(alpha) == 0 else np.asarray(alpha, dtype=float).tolist()
-        return TickResult(seq, t, result.status, alpha, arms, np.array(result.object_wrench, dtype=float),
-                          np.array(result.residual, dtype=float), (time.perf_counter() - t0) * 1e6, skipped,
+        return TickResult(seq, t, result.status, alpha, arms, np.asarray(result.object_wrench, dtype=float),
+                          np.asarray(result.residual, dtype=float), (time.perf_counter() - t0) * 1e6, skipped,
                           list(result.warnings) + self._open_warnings + self._tick_warnings(quat, samples))
+
+    @staticmethod
+    def _arm_step(a: _Arm, x: np.ndarray, wrist, dt) -> tuple:
+        """One arm's sample (x: q, dq, tau rows): observer, detection, isolation; (J, b, grasp position)."""
+        q, dq = x[0], x[1]
+        # J and b as POST /v1/allocate computes them (resolve: jacobian_bias_position)
+        jac, bias, position = a.kin.jacobian_bias_position(q, dq)
+        if wrist is None:
+            wrist = a.commanded
+        a.grasp_load = wrist
+        # the object's torque on the arm, -J^T F_wrist, enters the observer as a known external
+        # torque: its residual is then r + J^T F_wrist through r's own filter (see the docstring)
+        tau_coll = a.observer.update_grasp(q, dq, x[2], jac, wrist, dt=dt)
+        mag = list(map(abs, tau_coll.tolist()))  # n floats: builtins beat ufuncs here
+        a.hit = any(map(ge, mag, a.release_list)) if a.hit else any(map(gt, mag, a.threshold_list))
+        a.disturbance = _isolate(jac, tau_coll) if a.hit else np.zeros(6)
+        a.tau_coll, a.q, a.dq = tau_coll, q, dq
+        return jac, bias, position
 
     def _tick_warnings(self, quat, samples) -> list[str]:
         """The tick's orientation given off unit norm, and the signs of a tau without the grasp load:
@@ -397,36 +382,7 @@ class Session:
         return body
 
 
-_NUM = (int, float)
-_NUM_TYPES = frozenset(_NUM)
-_MAX_SEQ = 2**53
-_TICK_KEYS = frozenset(SessionTick.model_fields)
-_ARM_KEYS = frozenset(ArmSample.model_fields)
 _IDENTITY = [1.0, 0.0, 0.0, 0.0]  # the default orientation (w, x, y, z); never mutated
-_NO_WRENCH: dict = {}
-
-
-def _vec(x, n: int, bound: float) -> list | None:
-    """x if it is a list of n ints or floats within +-bound, else None."""
-    if type(x) is not list or len(x) != n:
-        return None
-    for v in x:
-        if type(v) not in _NUM or not -bound <= v <= bound:  # NaN fails the comparison
-            return None
-    return x
-
-
-def _wrench6(w) -> np.ndarray | None:
-    """A Wrench dict (missing parts zero) as (6,) [N, N*m], or None."""
-    if type(w) is not dict or not w.keys() <= _WRENCH_KEYS:
-        return None
-    f, t = w.get("force", _ZEROS3), w.get("torque", _ZEROS3)
-    f, t = _vec(f, 3, MAX_ABS), _vec(t, 3, MAX_ABS)
-    return None if f is None or t is None else np.array(f + t, dtype=float)
-
-
-_WRENCH_KEYS = frozenset(Wrench.model_fields)
-_ZEROS3 = [0.0, 0.0, 0.0]
 
 
 #: A disturbance within this fraction (of the grasp load's norm) of an arm's grasp load "equals" it.
@@ -446,10 +402,15 @@ def _same_wrench(d: np.ndarray, load: np.ndarray) -> bool:
     return 0.0 < n2 and e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5 <= GRASP_LOAD_MATCH ** 2 * n2
 
 
+_ISOLATE = getattr(fastpath(), "isolate", None)
+
+
 def _isolate(jac: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """(J^T)^+ tau (6,), undamped: (J J^T)^-1 J tau by Cholesky where J J^T is well conditioned
     (smallest pivot above 1e-6 of the largest: condition number below ~1e12), else least squares
     (the Moore-Penrose solution for a rank-deficient J)."""
+    if _ISOLATE is not None and (f := _ISOLATE(jac, tau)) is not None:  # compiled, the same Cholesky
+        return f
     jjt = jac @ jac.T
     chol, f, info = _dposv(jjt, jac.dot(tau), lower=0)
     if info == 0:
