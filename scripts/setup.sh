@@ -30,6 +30,13 @@ if ! command -v curl >/dev/null || ! command -v jq >/dev/null; then
       || echo "warning: could not install curl and jq: the docs' shell examples will fail" >&2
   fi
 fi
+# The registry's PostgreSQL tests (tests/pg.py) start a throwaway cluster of Debian's server.
+if ! compgen -G "/usr/lib/postgresql/*/bin/pg_ctl" >/dev/null && ! command -v pg_ctl >/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null) \
+      || echo "warning: could not install postgresql: the PostgreSQL registry tests will skip" >&2
+  fi
+fi
 # Reinstall when the metadata or the C source changed since the last install, or
 # when the built extension went missing while a compiler is there to build it.
 stamp=.venv/.coopload-installed
@@ -47,7 +54,7 @@ needs_install() {
 }
 if needs_install; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[api,sim,bench,test,sweep,docs]"
+  .venv/bin/python -m pip install -q -e ".[api,sim,bench,test,sweep,docs,postgres]"
   touch "$stamp"
   # pip hides the build's output when the install succeeds: say here which path the allocator runs.
   state=$(env -u COOPLOAD_NO_KERNEL .venv/bin/python -c "import logging; logging.disable(); from coopload.core.native import kernel_state; print(kernel_state())") \

@@ -32,3 +32,29 @@ def chrome():
         pytest.skip("no system chromium (scripts/setup.sh installs Debian's 'chromium' when run as root)")
     with browser(executable) as b:
         yield b
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    """A throwaway PostgreSQL cluster (tests/pg.py), started once per run and removed at its end."""
+    from .pg import Cluster, bin_dir
+
+    try:
+        import psycopg  # noqa: F401
+    except ImportError:
+        pytest.skip("PostgreSQL: psycopg is not installed (the 'postgres' extra; scripts/setup.sh installs it)")
+    bindir = bin_dir()
+    if bindir is None:
+        pytest.skip("PostgreSQL is not installed (scripts/setup.sh installs Debian's 'postgresql' when run as root)")
+    cluster = Cluster(bindir)
+    try:
+        cluster.start()
+        yield cluster
+    finally:
+        cluster.remove()
+
+
+@pytest.fixture
+def pg_url(postgres):
+    """The URL of a fresh, empty database on the test cluster."""
+    return postgres.new_database()

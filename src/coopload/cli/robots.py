@@ -92,7 +92,7 @@ def add(
         entry = registry.register(reg, store)
     except DescriptionError as exc:
         fail(exc.field, exc.message)
-    except (registry.NameTaken, registry.StoreFull) as exc:
+    except (registry.NameTaken, registry.StoreFull, registry.RegistryUnavailable) as exc:
         field, _, message = str(exc).partition(": ")
         fail(field, message)
     except SQLAlchemyError as exc:  # a locked or read-only database, said in one line
@@ -143,6 +143,8 @@ def remove(name: str = typer.Argument(..., help="Registered robot name."), data_
         removed = store.remove(name)
     except registry.BundledRobot as exc:
         fail("name", str(exc).partition(": ")[2])
+    except registry.RegistryUnavailable as exc:
+        fail("(registry)", str(exc).partition(": ")[2])
     if not removed:
         fail("name", f"no registered robot {quote(name)}")
     typer.echo(f"removed {name}")

@@ -91,9 +91,12 @@ async def _probe() -> tuple[int | None, str | None]:
     try:
         robots, problem = await asyncio.wait_for(loop.run_in_executor(None, _count), REGISTRY_TIMEOUT), None
     except asyncio.TimeoutError:
-        robots, problem = None, f"the robot registry did not answer within {REGISTRY_TIMEOUT:g} s"
+        robots, problem = None, (f"the robot registry did not answer within {REGISTRY_TIMEOUT:g} s: registering "
+                                 "and removing robots may answer 503; registered robots are served from the catalog")
     except Exception as exc:  # noqa: BLE001 - any failure of the database is an unready service
-        robots, problem, error = None, f"the robot registry is unreachable ({type(exc).__name__})", exc
+        robots, problem, error = None, (f"the robot registry is unreachable ({type(exc).__name__}): registering and "
+                                        "removing robots answer 503; registered robots are served from the "
+                                        "catalog"), exc
     if problem != state.problem:  # logged when it changes, not per probe
         if problem:
             log.warning("readiness: %s", problem, exc_info=error)

@@ -4,19 +4,31 @@ Default location: ``<data dir>/robots.db``, the data dir being an explicit argum
 ``COOPLOAD_DATA_DIR``, else ``coopload.settings.default_data_dir()`` (the XDG or systemd state dir).
 ``COOPLOAD_DATABASE_URL`` overrides the URL (e.g. a PostgreSQL server shared by replicas).
 
-Workers see each other's writes at once: every lookup reads the store's generation and trusts
-its cache only while it is unchanged. On SQLite (WAL mode) that is the WAL-index header in the
-``-shm`` file, mapped read-only: SQLite rewrites it on every commit by any connection of any
-process (its change counter and checksum; https://www.sqlite.org/walformat.html), and reading
-48 bytes from memory keeps SQLite's own code out of the request's path. Where that file is not
-in use, ``PRAGMA data_version`` on a connection kept for it (it changes whenever another
-connection commits); on other databases a one-row table that every write bumps.
+Requests never wait on the database: every registered robot is held in this process's catalog
+(descriptions, and their models in the model cache of coopload/robots/base.py), and a lookup is a
+dict read. The catalog is resynced (one query of names and stamps, then the rows that changed) when
+the store learns of a change:
+
+- PostgreSQL (psycopg): ``LISTEN coopload_robots`` on a connection of its own, in a thread that
+  reconnects after an outage and resyncs on every reconnect; every write sends ``NOTIFY`` in its
+  transaction. A name the catalog lacks is looked up once in the database (a robot just registered
+  on another replica, its notice not here yet); during an outage it is unknown.
+- SQLite (WAL mode): the WAL-index header in the ``-shm`` file, mapped read-only: SQLite rewrites it
+  on every commit by any connection of any process (its change counter and checksum;
+  https://www.sqlite.org/walformat.html), and reading 48 bytes from memory keeps SQLite's own code
+  out of the request's path. Where that file is not in use, ``PRAGMA data_version`` on a connection
+  kept for it (it changes whenever another connection commits).
+- Other databases: a one-row table that every write bumps, read per lookup.
+
+During a database outage registered robots go on being served from the catalog; writes raise
+``RegistryUnavailable`` (HTTP 503). The schema is made and upgraded by alembic (coopload/robots/migrate.py).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import mmap
 import os
@@ -27,13 +39,18 @@ import time
 from pathlib import Path
 
 from sqlalchemy import (Column, Float, Integer, MetaData, String, Table, Text, create_engine, delete, event, func,
-                        insert, inspect, literal, select, text, update)
-from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
+                        insert, literal, select, update)
+from sqlalchemy.exc import DBAPIError, IntegrityError, InterfaceError, OperationalError, SQLAlchemyError
 
 from coopload import settings
 from coopload.robots.base import NAME_PATTERN, RobotDescription, cache_budget, cache_model, entry_of, quote
 from coopload.robots.bundled import bundled
 from coopload.robots.description import DescriptionError, validate
+from coopload.robots.migrate import upgrade
+
+log = logging.getLogger("coopload.registry")
+#: PostgreSQL's notification channel of the registry's writes (payload: the robot's name)
+CHANNEL = "coopload_robots"
 
 DATA_DIR_ENV, DATABASE_URL_ENV = settings.DATA_DIR, settings.DATABASE_URL
 MAX_ROBOTS_ENV = settings.MAX_ROBOTS
@@ -67,6 +84,21 @@ class BundledRobot(ValueError):
 
 class StoreFull(ValueError):
     """The store holds MAX_ROBOTS (COOPLOAD_MAX_ROBOTS) robots already (HTTP 413)."""
+
+
+class RegistryUnavailable(RuntimeError):
+    """The database does not answer, so a write cannot be made (HTTP 503). Reads go on from the catalog."""
+
+    def __init__(self, exc: Exception):
+        super().__init__(f"(registry): the robot registry's database is unreachable ({type(exc).__name__}): "
+                         "registering and removing robots is refused until it returns; registered robots are "
+                         "still served")
+
+
+def _unreachable(exc: Exception) -> bool:
+    """A connection failure (down, restarting, locked too long), not a statement the database refused."""
+    return isinstance(exc, (OperationalError, InterfaceError)) or (
+        isinstance(exc, DBAPIError) and exc.connection_invalidated)
 
 
 def max_robots() -> int:
@@ -107,28 +139,14 @@ class RobotStore:
 
     def __init__(self, url: str):
         self.url = url
-        kwargs = {}
-        if url.startswith("sqlite"):
-            path = url.split(":///", 1)[1] if ":///" in url else ""
-            if path and path != ":memory:":
-                Path(path).parent.mkdir(parents=True, exist_ok=True)
-            kwargs["connect_args"] = {"timeout": 30, "check_same_thread": False}
-        self.engine = create_engine(url, **kwargs)
-        if url.startswith("sqlite"):
-            @event.listens_for(self.engine, "connect")
-            def _pragmas(dbapi_conn, _record):  # readers never wait for a writer
-                dbapi_conn.execute("PRAGMA journal_mode=WAL")
-        _meta.create_all(self.engine)
-        with self.engine.begin() as c:
-            if c.execute(select(generation_table.c.generation)).first() is None:
-                try:
-                    with c.begin_nested():
-                        c.execute(insert(generation_table).values(id=1, generation=0))
-                except IntegrityError:  # another worker made it first
-                    pass
+        self.engine = _engine(url)
+        upgrade(self.engine)
         self._lock = threading.Lock()
-        self._cache: dict[str, RobotDescription] = {}
-        self._cache_generation = -1
+        self._sync_lock = threading.Lock()  # one resync at a time
+        self._robots: dict[str, RobotDescription] = {}  # the catalog, by name (replaced whole, read lock-free)
+        self._stamps: dict[str, tuple] = {}  # name -> (created_at, has a catalog entry): what a resync compares
+        self._entries: list[dict] = []
+        self._synced = None  # the change token the catalog was read at
         self._writes = 0  # this store's own commits (data_version counts only other connections')
         self._version_conn = None
         if url.startswith("sqlite") and ":memory:" not in url:
@@ -140,20 +158,19 @@ class RobotStore:
         self._shm = None if self._version_conn is None else _wal_index(self._version_cursor, path)
         self.max_robots = max_robots()
         cache_budget(strict=True)  # the setting checked where a bad one can stop the start
-        self._catalogs: tuple | None = None  # (generation, entries)
         self._migrate()
+        self._listener = None
+        if self.engine.dialect.name == "postgresql" and self.engine.dialect.driver == "psycopg":
+            self._listener = _Listener(self)  # it reads the catalog once it listens
+            self._listener.first.wait(10.0)
+        if self._listener is None:
+            self._fresh()
+        elif not self._listener.connected:
+            self.resync()  # the database answered the migration: read the catalog once here
 
     def _migrate(self) -> None:
-        """Rows stored before the catalog column: the column added, each row's entry computed and
-        stored, once (a row today's checks refuse is kept, marked refused)."""
-        with self.engine.connect() as c:
-            columns = {col["name"] for col in inspect(c).get_columns("robots")}
-        if "catalog" not in columns:
-            try:
-                with self.engine.begin() as c:
-                    c.execute(text("ALTER TABLE robots ADD COLUMN catalog TEXT"))
-            except (OperationalError, ProgrammingError):  # another process added it first
-                pass
+        """Rows stored before the catalog column: each row's entry computed and stored, once (a row
+        today's checks refuse is kept, marked refused)."""
         with self.engine.connect() as c:
             rows = c.execute(select(robots_table).where(robots_table.c.catalog.is_(None))).mappings().all()
         for row in rows:
@@ -162,9 +179,9 @@ class RobotStore:
                 done = c.execute(update(robots_table).where(robots_table.c.name == row["name"],
                                                             robots_table.c.catalog.is_(None)).values(catalog=entry))
                 if done.rowcount:
-                    self._bump(c)
+                    self._bump(c, row["name"])
 
-    # -- reads ---------------------------------------------------------------------------------
+    # -- the catalog ---------------------------------------------------------------------------
     def generation(self):
         """A value that changes whenever any store (any process) writes to the database."""
         with self._lock:
@@ -187,56 +204,69 @@ class RobotStore:
             return self._version_cursor.execute("PRAGMA data_version").fetchone()[0], self._writes
         return None
 
+    def _fresh(self) -> None:
+        """The catalog current: resynced when the change token moved. With a listener nothing to do (it
+        resyncs on each notice; while it reconnects, the catalog as it is: no request waits on an outage)."""
+        if self._listener is not None:
+            return
+        try:
+            token = self.generation()  # read before the rows: a write in between makes the next call resync
+            if token != self._synced:
+                self.resync(token)
+        except SQLAlchemyError:
+            log.debug("registry: the change check failed; the catalog as it is", exc_info=True)
+
+    def resync(self, token=None) -> None:
+        """Read the names and stamps, then the rows new or changed since the last read; swap the catalog."""
+        with self._sync_lock, self.engine.connect() as c:
+            stamps = {r[0]: (r[1], bool(r[2])) for r in c.execute(
+                select(robots_table.c.name, robots_table.c.created_at, robots_table.c.catalog.is_not(None)))}
+            changed = [n for n, st in stamps.items() if self._stamps.get(n) != st]
+            loaded = {}
+            for k in range(0, len(changed), 500):
+                for row in c.execute(select(robots_table).where(robots_table.c.name.in_(changed[k:k + 500]))).mappings():
+                    loaded[row["name"]] = _description(row)
+            robots = {}
+            for n in sorted(stamps):
+                desc = loaded.get(n) or (self._robots.get(n) if n not in changed else None)
+                if desc is not None:  # None: removed between the two queries
+                    robots[n] = desc
+            self._stamps = {n: stamps[n] for n in robots}
+            self._entries = [d.catalog for d in robots.values() if d.catalog and "refused" not in d.catalog]
+            self._robots, self._synced = robots, token
+
     def get(self, name: str) -> RobotDescription | None:
-        """The registered robot ``name`` (None if not registered); current at the call."""
-        with self._lock:  # SQLite: the change check and the cache under one lock acquisition
-            gen = self._token()
-            if gen is not None:
-                if gen != self._cache_generation:
-                    self._cache.clear()
-                    self._cache_generation = gen
-                else:
-                    desc = self._cache.get(name)
-                    if desc is not None:
-                        return desc
-        if gen is None:
-            gen = self.generation()
-            with self._lock:
-                if gen != self._cache_generation:
-                    self._cache.clear()
-                    self._cache_generation = gen
-                elif name in self._cache:
-                    return self._cache[name]
-        with self.engine.connect() as c:
-            row = c.execute(select(robots_table).where(robots_table.c.name == name)).mappings().first()
-        if row is None:
-            return None
-        desc = _description(row)
-        with self._lock:
-            if self._cache_generation == gen:
-                self._cache[name] = desc
+        """The registered robot ``name`` (None if not registered), from the catalog."""
+        self._fresh()
+        desc = self._robots.get(name)
+        if desc is None and self._listener is not None:
+            return self._look_up(name)
         return desc
 
-    def catalogs(self) -> list[dict]:
-        """The registered robots' stored catalog entries by name (refused rows left out): one query of
-        that column per change of the store, no model built."""
-        gen = self.generation()
-        cached = self._catalogs
-        if cached is not None and cached[0] == gen:
-            return cached[1]
-        with self.engine.connect() as c:
-            rows = c.execute(select(robots_table.c.catalog).order_by(robots_table.c.name)).all()
-        entries = [e for e in (json.loads(r[0]) for r in rows if r[0]) if "refused" not in e]
-        self._catalogs = (gen, entries)
-        return entries
+    def _look_up(self, name: str) -> RobotDescription | None:
+        """A name the catalog lacks, from the database (registered elsewhere a moment ago); None when
+        the database does not answer (the catalog holds every robot registered before the outage)."""
+        try:
+            with self.engine.connect() as c:
+                row = c.execute(select(robots_table).where(robots_table.c.name == name)).mappings().first()
+        except SQLAlchemyError as exc:
+            log.debug("registry: %r not in the catalog and the database does not answer (%s)", name, exc)
+            return None
+        return None if row is None else _description(row)
 
-    def count(self) -> int:
-        with self.engine.connect() as c:
-            return int(c.execute(select(func.count()).select_from(robots_table)).scalar_one())
+    def catalogs(self) -> list[dict]:
+        """The registered robots' stored catalog entries by name (refused rows left out), from the catalog."""
+        self._fresh()
+        return self._entries
 
     def names(self) -> list[str]:
+        self._fresh()
+        return list(self._robots)
+
+    def count(self) -> int:
+        """Robots in the database (a query: what /readyz asks)."""
         with self.engine.connect() as c:
-            return [r[0] for r in c.execute(select(robots_table.c.name).order_by(robots_table.c.name))]
+            return int(c.execute(select(func.count()).select_from(robots_table)).scalar_one())
 
     def all(self) -> list[RobotDescription]:
         with self.engine.connect() as c:
@@ -272,10 +302,15 @@ class RobotStore:
                 added = c.execute(insert(robots_table).from_select(list(values), row)).rowcount
                 other = None if added else c.execute(select(robots_table.c.name).where(same)).scalar()
                 if added:
-                    self._bump(c)
+                    self._bump(c, desc.name)
         except IntegrityError:
             raise NameTaken(f"name: {quote(desc.name)} is already registered") from None
+        except SQLAlchemyError as exc:
+            if _unreachable(exc):
+                raise RegistryUnavailable(exc) from exc
+            raise
         if added:
+            self._wrote()
             return
         if other is not None:
             raise NameTaken(f"name: {quote(desc.name)} is already registered"
@@ -287,18 +322,36 @@ class RobotStore:
         """Delete a user robot; False if it was not registered. Raises BundledRobot for a bundled one."""
         if name in bundled():
             raise BundledRobot(f"name: {quote(name)} is a bundled robot and cannot be removed")
-        with self.engine.begin() as c:
-            n = c.execute(delete(robots_table).where(robots_table.c.name == name)).rowcount
-            if n:
-                self._bump(c)
+        try:
+            with self.engine.begin() as c:
+                n = c.execute(delete(robots_table).where(robots_table.c.name == name)).rowcount
+                if n:
+                    self._bump(c, name)
+        except SQLAlchemyError as exc:
+            if _unreachable(exc):
+                raise RegistryUnavailable(exc) from exc
+            raise
+        if n:
+            self._wrote()
         return bool(n)
 
-    def _bump(self, c) -> None:
+    def _bump(self, c, name: str) -> None:
         c.execute(update(generation_table).values(generation=generation_table.c.generation + 1))
+        if self.engine.dialect.name == "postgresql":  # delivered at commit, to every listener
+            c.execute(select(func.pg_notify(CHANNEL, name)))
         with self._lock:
             self._writes += 1
 
+    def _wrote(self) -> None:
+        """This process's catalog current after its own write (the write stands if the read fails)."""
+        try:
+            self.resync() if self._listener is not None else self._fresh()
+        except SQLAlchemyError:
+            log.warning("registry: the catalog could not be reread after a write", exc_info=True)
+
     def dispose(self) -> None:
+        if self._listener is not None:
+            self._listener.stop()
         with self._lock:
             if self._shm is not None:
                 self._shm.close()
@@ -308,6 +361,88 @@ class RobotStore:
                 self._version_conn.close()
                 self._version_conn = None
         self.engine.dispose()
+
+
+def _engine(url: str):
+    """The store's engine: SQLite in WAL mode; elsewhere pre-pinged connections (one left broken by a
+    database restart is replaced, not handed to a request) and, for psycopg, a 5 s connect timeout."""
+    kwargs = {}
+    if url.startswith("sqlite"):
+        path = url.split(":///", 1)[1] if ":///" in url else ""
+        if path and path != ":memory:":
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        kwargs["connect_args"] = {"timeout": 30, "check_same_thread": False}
+    else:
+        kwargs["pool_pre_ping"] = True
+        if "+psycopg" in url.split("://", 1)[0] and "connect_timeout" not in url:
+            kwargs["connect_args"] = {"connect_timeout": 5}
+    engine = create_engine(url, **kwargs)
+    if url.startswith("sqlite"):
+        @event.listens_for(engine, "connect")
+        def _pragmas(dbapi_conn, _record):  # readers never wait for a writer
+            dbapi_conn.execute("PRAGMA journal_mode=WAL")
+    return engine
+
+
+class _Listener:
+    """PostgreSQL: LISTEN on a connection of its own; resync on each notice and after each (re)connect.
+
+    ``connected`` is True while it listens (then lookups trust the catalog); ``first`` is set once
+    the first attempt ended (connected or not), so the store's start does not wait on an outage.
+    """
+
+    RETRY_S = (0.05, 2.0)  # [s] the first and the longest wait between reconnects
+    PING_S = 5.0  # [s] without a notice, a query this often finds a connection that died quietly
+
+    def __init__(self, store: RobotStore):
+        self.store, self.connected = store, False
+        self.first, self._stop = threading.Event(), threading.Event()
+        self.thread = threading.Thread(target=self._run, name="coopload-registry-listen", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        wait, told = self.RETRY_S[0], False
+        while not self._stop.is_set():
+            try:
+                self._listen()
+                wait, told = self.RETRY_S[0], False
+            except Exception as exc:  # noqa: BLE001 - any failure: reconnect
+                if not told:
+                    log.warning("registry: not listening for changes (%s: %s); serving the catalog as it is, "
+                                "reconnecting", type(exc).__name__, (str(exc).strip().splitlines() or [""])[0])
+                    told = True
+            self.connected = False
+            self.first.set()
+            self._stop.wait(wait)
+            wait = min(2 * wait, self.RETRY_S[1])
+
+    def _listen(self) -> None:
+        import psycopg
+
+        engine = self.store.engine
+        cargs, cparams = engine.dialect.create_connect_args(engine.url)
+        cparams = {**cparams, "autocommit": True}
+        cparams.setdefault("connect_timeout", 5)
+        with psycopg.connect(*cargs, **cparams) as conn:
+            conn.execute(f"LISTEN {CHANNEL}")
+            self.store.resync()  # after LISTEN: a write between the two is both read and noticed
+            self.connected = True
+            self.first.set()
+            log.info("registry: listening for changes; %d robots in the catalog", len(self.store._robots))
+            quiet = 0.0
+            while not self._stop.is_set():
+                if any(True for _ in conn.notifies(timeout=1.0, stop_after=1)):
+                    self.store.resync()  # one read for every notice that came
+                    quiet = 0.0
+                else:
+                    quiet += 1.0
+                    if quiet >= self.PING_S:
+                        conn.execute("SELECT 1")
+                        quiet = 0.0
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=5.0)
 
 
 #: WAL-index header: 48 bytes, written twice in a row (walformat.html, section 2.2.1).

@@ -33,6 +33,9 @@ from coopload.http.openapi import JSON
 from coopload.http.schemas import ErrorResponse
 
 log = logging.getLogger("coopload.api")
+RETRY_AFTER_S = 5  # [s] a write refused while the registry's database is down
+_UNAVAILABLE = {503: {"model": ErrorResponse, "description": "The registry's database does not answer: registering "
+                      "and removing robots is refused until it returns (registered robots are still served)."}}
 
 
 def _warm() -> None:
@@ -45,6 +48,8 @@ def _warm() -> None:
 
 router = APIRouter(on_startup=[_warm])
 
+BUSY_ERRORS_OR_DOWN = {503: {"model": ErrorResponse, "description": BUSY_ERRORS[503]["description"] + " Also: "
+                             + _UNAVAILABLE[503]["description"]}}
 _NOT_FOUND = {404: {"model": ErrorResponse, "description": "No bundled or registered robot of that name."}}
 _BAD_PARAM = {422: {"model": ErrorResponse, "description": "A query or path parameter out of its range; a robot "
                     "stored before today's checks that they refuse."}}
@@ -92,11 +97,19 @@ def _register(reg: RobotRegistration) -> dict:
     except registry.StoreFull as exc:
         field, _, message = str(exc).partition(": ")
         raise ApiError(413, [{"field": field, "message": message}]) from None
+    except registry.RegistryUnavailable as exc:
+        raise _unavailable(exc) from None
+
+
+def _unavailable(exc: Exception) -> ApiError:
+    """503 for a write while the registry's database does not answer (reads go on from the catalog)."""
+    field, _, message = str(exc).partition(": ")
+    return ApiError(503, [{"field": field, "message": message}], headers={"retry-after": str(RETRY_AFTER_S)})
 
 
 @router.post("/v1/robots", status_code=201, response_model=RobotEntry, tags=["robots"],
              summary="Register a robot (URDF or MJCF)", operation_id="add_robot", openapi_extra=REGISTRATION_BODY,
-             responses={**BODY_ERRORS, **BUSY_ERRORS,
+             responses={**BODY_ERRORS, **BUSY_ERRORS_OR_DOWN,
                         409: {"model": ErrorResponse, "description": "The name is taken (a bundled or registered "
                                                                      "robot, ignoring case)."},
                         413: {"model": ErrorResponse, "description": "Body over the cap, or the store holds "
@@ -149,13 +162,15 @@ def _remove(name: str) -> None:
         removed = registry.default_store().remove(name)
     except registry.BundledRobot as exc:
         raise ApiError(403, [{"field": "name", "message": str(exc).partition(": ")[2]}]) from None
+    except registry.RegistryUnavailable as exc:
+        raise _unavailable(exc) from None
     if not removed:
         raise ApiError(404, [{"field": "name", "message": f"no registered robot {quote(name)}"}])
 
 
 @router.delete("/v1/robots/{name}", status_code=204, tags=["robots"], summary="Remove a registered robot",
                operation_id="remove_robot", response_class=Response,
-               responses={**AUTH_ERRORS, **_NOT_FOUND, **_BAD_PARAM,
+               responses={**AUTH_ERRORS, **_NOT_FOUND, **_BAD_PARAM, **_UNAVAILABLE,
                           403: {"model": ErrorResponse, "description": "A bundled robot cannot be removed."}})
 async def remove_robot(name: str):
     """Remove a registered (user) robot. Requests that name it afterwards get 422."""

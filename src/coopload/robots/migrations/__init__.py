@@ -1,0 +1,1 @@
+"""The robot registry's alembic migrations (env.py, versions/): run by coopload/robots/migrate.py."""
