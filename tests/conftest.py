@@ -36,8 +36,8 @@ def chrome():
 
 @pytest.fixture(scope="session")
 def postgres():
-    """A throwaway PostgreSQL cluster (tests/pg.py), started once per run and removed at its end."""
-    from .pg import Cluster, bin_dir
+    """A throwaway PostgreSQL cluster (benchmarks/postgres.py), started once per run and removed at its end."""
+    from benchmarks.postgres import Cluster, bin_dir
 
     try:
         import psycopg  # noqa: F401

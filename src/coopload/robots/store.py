@@ -299,7 +299,7 @@ class RobotStore:
             select(func.count()).select_from(robots_table).scalar_subquery() < self.max_robots)
         try:
             with self.engine.begin() as c:
-                added = c.execute(insert(robots_table).from_select(list(values), row)).rowcount
+                added = self._insert(c, insert(robots_table).from_select(list(values), row))
                 other = None if added else c.execute(select(robots_table.c.name).where(same)).scalar()
                 if added:
                     self._bump(c, desc.name)
@@ -317,6 +317,13 @@ class RobotStore:
                             + ("" if other == desc.name else f" as {quote(other)} (names are compared ignoring case)"))
         raise StoreFull(f"(store): the store holds {self.count()} robots; at most {self.max_robots} "
                         f"({MAX_ROBOTS_ENV}): remove one first")
+
+    def _insert(self, c, stmt) -> bool:
+        """Whether the INSERT ... SELECT wrote its row: by RETURNING where the database has it
+        (on PostgreSQL, psycopg, SQLAlchemy gives -1 as the rowcount of this INSERT ... SELECT, row or not)."""
+        if self.engine.dialect.insert_returning:
+            return c.execute(stmt.returning(robots_table.c.name)).first() is not None
+        return c.execute(stmt).rowcount > 0
 
     def remove(self, name: str) -> bool:
         """Delete a user robot; False if it was not registered. Raises BundledRobot for a bundled one."""

@@ -1,4 +1,4 @@
-"""A throwaway PostgreSQL cluster for the registry's tests (tests/conftest.py's ``postgres`` fixture).
+"""A throwaway PostgreSQL cluster: the registry tests (tests/conftest.py's ``postgres`` fixture) and its benchmark.
 
 Debian's server binaries (/usr/lib/postgresql/<major>/bin; scripts/setup.sh installs the ``postgresql``
 package when they are missing). The server refuses to run as root, so as root (CI) the cluster is made
