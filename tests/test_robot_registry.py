@@ -255,3 +255,28 @@ def test_names_resolve_through_robot_sources():
     assert names(among=(BUNDLED, Lab())) == BUNDLED.names() + ["lab_arm"]
     with pytest.raises(UnknownRobot, match="lab_arm"):
         look_up("nope", among=(BUNDLED, Lab()))
+
+
+def test_a_lookup_of_a_registered_robot_sends_no_statement(tmp_path):
+    """The catalog serves lookups, lists and names; SQLite's change token (read from memory) makes
+    another store's write cost one resync, then nothing again."""
+    from sqlalchemy import event
+
+    url = f"sqlite:///{tmp_path / 'quiet.db'}"
+    a, b = registry.RobotStore(url), registry.RobotStore(url)
+    a.add(_desc("quiet", 2))
+    assert describe("quiet", b).name == "quiet"
+    sent = []
+    event.listen(b.engine, "before_cursor_execute", lambda _c, _cur, stmt, *x: sent.append(stmt))
+    for _ in range(100):
+        describe("quiet", b)
+    assert b.names() == ["quiet"] and len(b.catalogs()) == 1 and sent == []
+    a.add(_desc("other", 3))
+    assert ArmKinematics(describe("other", b)).n == 3 and len(sent) >= 1  # the resync
+    sent.clear()
+    for _ in range(100):
+        describe("quiet", b)
+        describe("other", b)
+    assert sent == []
+    a.dispose()
+    b.dispose()
