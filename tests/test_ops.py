@@ -211,7 +211,8 @@ def test_readyz_names_an_unreachable_registry(monkeypatch):
     with TestClient(create_app(token=None)) as c:
         r = c.get("/readyz")
         assert r.status_code == 503
-        assert r.json()["reason"] == "the robot registry is unreachable (ConnectionRefusedError)"
+        assert r.json()["reason"] == ("the robot registry is unreachable (ConnectionRefusedError): registering and "
+                                      "removing robots answer 503; registered robots are served from the catalog")
         assert c.get("/livez").status_code == 200 and c.get("/healthz").status_code == 200
         up = _samples(c.get("/metrics").text)
         assert _value(up, "coopload_registry_up") == 0
