@@ -20,6 +20,7 @@ PostgreSQL is a throwaway cluster (benchmarks/postgres.py) of the installed serv
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -141,9 +142,10 @@ def _allocation(robot: str) -> dict:
     return req
 
 
-def outage(cluster, database_url: str, down_s: float = 3.0) -> dict:
+def outage(cluster, database_url: str, down_s: float = 3.0, src: str | None = None) -> dict:
     """A live session (1 tick / 10 ms) and allocations with a registered robot on one ``coopload serve``
-    while ``cluster`` is stopped for ``down_s`` and started again; what each kind of request got."""
+    (of the code under ``src``, default this one) while ``cluster`` is stopped for ``down_s`` and
+    started again; what each kind of request got."""
     import httpx
 
     from coopload.client.remote import Client
@@ -154,7 +156,7 @@ def outage(cluster, database_url: str, down_s: float = 3.0) -> dict:
     fig = {"ticks": {}, "allocations": {}, "writes_down": [], "readyz_down": None, "readyz_up_after_s": None,
            "first_write_after_restart": None, "hits_down": 0}
     data = tempfile.mkdtemp(prefix="coopload-outage-")
-    env = {"COOPLOAD_DATABASE_URL": database_url, "COOPLOAD_DATA_DIR": data}
+    env = {"COOPLOAD_DATABASE_URL": database_url, "COOPLOAD_DATA_DIR": data, **({"PYTHONPATH": src} if src else {})}
     with server(1, env=env, timeout=60) as running, httpx.Client(base_url=f"http://127.0.0.1:{running.port}",
                                                                  timeout=30) as http:
         assert http.post("/v1/robots", json=_registration(ROBOT)).status_code == 201
@@ -176,36 +178,56 @@ def outage(cluster, database_url: str, down_s: float = 3.0) -> dict:
                 ticks_seen[key] = ticks_seen.get(key, 0) + 1
                 k += 1
                 if k % 5 == 0:
-                    status = http.post("/v1/allocate", json=alloc).status_code
+                    status = _status(lambda: http.post("/v1/allocate", json=alloc))
                     allocs[status] = allocs.get(status, 0) + 1
                 time.sleep(0.01)
 
-        with Client(f"http://127.0.0.1:{running.port}") as c, c.session(_spec(ROBOT)) as s:
+        with Client(f"http://127.0.0.1:{running.port}") as c, contextlib.closing(c.session(_spec(ROBOT))) as s:
             load("before", 1.0, s)
             cluster.stop("fast")
             t_down = time.monotonic()
             load("down", down_s / 2, s)
-            fig["writes_down"] = [(r.status_code, r.json()["detail"][0]["message"]) for r in (
-                http.post("/v1/robots", json=_registration("lab_new")), http.delete(f"/v1/robots/{ROBOT}"))]
+            fig["writes_down"] = [_answer(lambda: http.post("/v1/robots", json=_registration("lab_new"))),
+                                  _answer(lambda: http.delete(f"/v1/robots/{ROBOT}"))]
             deadline = time.monotonic() + 5
             while time.monotonic() < deadline:
-                ready = http.get("/readyz")
-                if ready.status_code == 503:
-                    fig["readyz_down"] = ready.json()
+                ready = _answer(lambda: http.get("/readyz"))
+                if ready[0] != 200:
+                    fig["readyz_down"] = ready
                     break
                 time.sleep(0.2)
             load("down", max(0.0, down_s - (time.monotonic() - t_down)), s)
             cluster.start()
             t_up = time.monotonic()
-            first = http.post("/v1/robots", json=_registration("lab_after"))
-            fig["first_write_after_restart"] = first.status_code
+            fig["first_write_after_restart"] = _status(lambda: http.post("/v1/robots", json=_registration("lab_after")))
             load("after", 1.0, s)
-            while time.monotonic() - t_up < 10 and http.get("/readyz").status_code != 200:
+            while time.monotonic() - t_up < 10 and _status(lambda: http.get("/readyz")) != 200:
                 time.sleep(0.1)
             fig["readyz_up_after_s"] = round(time.monotonic() - t_up, 2)
-            fig["allocation_with_robot_registered_after"] = http.post(
-                "/v1/allocate", json=_allocation("lab_after")).status_code
+            fig["allocation_with_robot_registered_after"] = _status(
+                lambda: http.post("/v1/allocate", json=_allocation("lab_after")))
     return fig
+
+
+def _status(call):
+    """The call's HTTP status, or the name of the exception it raised (a reset connection, say)."""
+    try:
+        return call().status_code
+    except Exception as exc:  # noqa: BLE001 - counted, reported
+        return type(exc).__name__
+
+
+def _answer(call) -> tuple:
+    """(status, the error's message or the JSON body), or (exception name, its text)."""
+    try:
+        r = call()
+    except Exception as exc:  # noqa: BLE001
+        return type(exc).__name__, str(exc)[:200]
+    try:
+        body = r.json()
+        return r.status_code, body["detail"][0]["message"] if "detail" in body else body
+    except (ValueError, KeyError, IndexError, TypeError):
+        return r.status_code, r.text[:200]
 
 
 def _percentiles(xs: list[float]) -> str:
@@ -250,10 +272,17 @@ def main(argv=None) -> None:
                 print(f"  {backend:10s} {label:6s}: {r['failed_trials']}/{r['trials']} trials with an error, "
                       f"{r['errors']} of {r['processes']} processes; {r['error_kinds']}")
         if not args.no_outage:
-            print("\n(c) the outage (this code): a live session and allocations with a registered robot")
-            fig = outage(cluster, cluster.new_database())
-            for key, value in fig.items():
-                print(f"  {key}: {value}")
+            print("\n(c) the outage: a live session (a tick each 10 ms) and allocations (every 5th tick) with a "
+                  "registered robot; PostgreSQL stopped for 3 s, then started")
+            for label, src in codes:
+                try:
+                    fig = outage(cluster, cluster.new_database(), src=src)
+                except Exception as exc:  # noqa: BLE001 - the old code may not get through: say how
+                    fig = {"failed": f"{type(exc).__name__}: {exc}"[:300]}
+                    cluster.start_if_down()
+                print(f"  {label}:")
+                for key, value in fig.items():
+                    print(f"    {key}: {value}")
         print(f"\nload average at end: {os.getloadavg()}")
     finally:
         cluster.remove()

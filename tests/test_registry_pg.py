@@ -136,20 +136,9 @@ def test_the_store_through_an_outage(postgres, pg_url):
         a.add(_desc("after", 2))  # the pool's broken connections are replaced, not used
         _until(lambda: b._listener.connected and "after" in b._robots)
     finally:
-        if not _up(postgres):
-            postgres.start()
+        postgres.start_if_down()
         a.dispose()
         b.dispose()
-
-
-def _up(cluster) -> bool:
-    import psycopg
-
-    try:
-        psycopg.connect(f"host=127.0.0.1 port={cluster.port} user=postgres dbname=postgres", connect_timeout=2).close()
-        return True
-    except psycopg.OperationalError:
-        return False
 
 
 @pytest.mark.timeout(240)
@@ -178,8 +167,7 @@ def test_the_database_going_down_and_coming_back(postgres, pg_url):
     try:
         fig = outage(postgres, pg_url, down_s=3.0)
     finally:
-        if not _up(postgres):
-            postgres.start()
+        postgres.start_if_down()
     print(fig)
     for phase in ("before", "down", "after"):
         assert set(fig["ticks"][phase]) == {"optimal"}, fig["ticks"]
@@ -187,7 +175,8 @@ def test_the_database_going_down_and_coming_back(postgres, pg_url):
     assert fig["ticks"]["down"]["optimal"] >= 50 and fig["hits_down"] >= 1  # the collision seen while down
     assert [s for s, _ in fig["writes_down"]] == [503, 503]
     assert all("unreachable" in m for _, m in fig["writes_down"])
-    reasons = " ".join(fig["readyz_down"]["reasons"])
+    assert fig["readyz_down"][0] == 503
+    reasons = " ".join(fig["readyz_down"][1]["reasons"])
     assert "robot registry" in reasons and "503" in reasons
     assert fig["first_write_after_restart"] == 201 and fig["allocation_with_robot_registered_after"] == 200
     assert fig["readyz_up_after_s"] < 10

@@ -209,9 +209,14 @@ class RobotStore:
         resyncs on each notice; while it reconnects, the catalog as it is: no request waits on an outage)."""
         if self._listener is not None:
             return
+        with self._lock:
+            token = self._token()
+        if token is not None and token == self._synced:
+            return
         try:
-            token = self.generation()  # read before the rows: a write in between makes the next call resync
-            if token != self._synced:
+            if token is None:  # not SQLite: the generation table
+                token = self.generation()
+            if token != self._synced:  # read before the rows: a write in between makes the next call resync
                 self.resync(token)
         except SQLAlchemyError:
             log.debug("registry: the change check failed; the catalog as it is", exc_info=True)
