@@ -201,3 +201,19 @@ def test_concurrent_first_start_on_an_empty_database(postgres):
         assert c.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == [migrate.HEAD]
         assert c.execute(text("SELECT count(*) FROM store_generation")).scalar_one() == 1
     engine.dispose()
+
+
+@pytest.mark.timeout(120)
+def test_a_store_without_a_listener_sees_writes_by_the_generation_table(pg_url):
+    """A short-lived store (``listen=False``: a CLI command) has no thread; each lookup reads the
+    generation table, so another store's write is seen at once."""
+    a, b = registry.RobotStore(pg_url), registry.RobotStore(pg_url, listen=False)
+    try:
+        assert b._listener is None
+        a.add(_desc("gen", 2))
+        assert ArmKinematics(b.get("gen")).n == 2
+        a.remove("gen")
+        assert b.get("gen") is None and b.names() == []
+    finally:
+        a.dispose()
+        b.dispose()

@@ -26,7 +26,7 @@ def _store(data_dir: str | None, url: str | None):
     from coopload.robots import store as registry
 
     try:
-        return registry.configure(data_dir, url)
+        return registry.configure(data_dir, url, listen=False)  # one command: no notices to wait for
     except Exception as exc:  # noqa: BLE001 - a bad URL or an unwritable folder, said in one line
         fail("--database-url" if url else "--data-dir", f"cannot open the store: {exc}")
 

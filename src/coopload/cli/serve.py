@@ -148,7 +148,7 @@ def _robot_store(s) -> None:
 
     url = s.database_url or f"sqlite:///{os.path.join(s.data_dir, 'robots.db')}"
     try:
-        registry.RobotStore(url).dispose()
+        registry.RobotStore(url, listen=False).dispose()  # the schema made or upgraded here, once
     except Exception as exc:  # noqa: BLE001
         what = "COOPLOAD_DATABASE_URL (--database-url)" if s.database_url else "COOPLOAD_DATA_DIR (--data-dir)"
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]

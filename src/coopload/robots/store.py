@@ -135,9 +135,13 @@ def check_name(name: str) -> None:
 
 
 class RobotStore:
-    """Registered robots in a database at ``url`` (SQLAlchemy URL). Thread-safe."""
+    """Registered robots in a database at ``url`` (SQLAlchemy URL). Thread-safe.
 
-    def __init__(self, url: str):
+    listen: on PostgreSQL, keep the catalog current by LISTEN/NOTIFY (a thread and a connection);
+    False for a short-lived store (a CLI command, the start's check), which then reads the generation
+    table per lookup."""
+
+    def __init__(self, url: str, listen: bool = True):
         self.url = url
         self.engine = _engine(url)
         upgrade(self.engine)
@@ -160,7 +164,7 @@ class RobotStore:
         cache_budget(strict=True)  # the setting checked where a bad one can stop the start
         self._migrate()
         self._listener = None
-        if self.engine.dialect.name == "postgresql" and self.engine.dialect.driver == "psycopg":
+        if listen and self.engine.dialect.name == "postgresql" and self.engine.dialect.driver == "psycopg":
             self._listener = _Listener(self)  # it reads the catalog once it listens
             self._listener.first.wait(10.0)
         if self._listener is None:
@@ -405,6 +409,7 @@ class _Listener:
 
     RETRY_S = (0.05, 2.0)  # [s] the first and the longest wait between reconnects
     PING_S = 5.0  # [s] without a notice, a query this often finds a connection that died quietly
+    WAKE_S = 0.25  # [s] how often the wait for notices looks at stop(): what dispose() waits at most
 
     def __init__(self, store: RobotStore):
         self.store, self.connected = store, False
@@ -443,11 +448,11 @@ class _Listener:
             log.info("registry: listening for changes; %d robots in the catalog", len(self.store._robots))
             quiet = 0.0
             while not self._stop.is_set():
-                if any(True for _ in conn.notifies(timeout=1.0, stop_after=1)):
+                if any(True for _ in conn.notifies(timeout=self.WAKE_S, stop_after=1)):
                     self.store.resync()  # one read for every notice that came
                     quiet = 0.0
                 else:
-                    quiet += 1.0
+                    quiet += self.WAKE_S
                     if quiet >= self.PING_S:
                         conn.execute("SELECT 1")
                         quiet = 0.0
@@ -551,10 +556,11 @@ _default: RobotStore | None = None
 _default_lock = threading.Lock()
 
 
-def configure(data_dir_path: str | os.PathLike | None = None, url: str | None = None) -> RobotStore:
+def configure(data_dir_path: str | os.PathLike | None = None, url: str | None = None,
+              listen: bool = True) -> RobotStore:
     """Make the process's default store (``url``, else SQLite in the data dir) and return it."""
     global _default
-    store = RobotStore(url or database_url(data_dir_path))
+    store = RobotStore(url or database_url(data_dir_path), listen=listen)
     with _default_lock:
         old, _default = _default, store
     if old is not None:
