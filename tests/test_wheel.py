@@ -52,7 +52,9 @@ def test_the_wheel_holds_one_top_level_package_and_its_data(wheel):
     if top_level:
         assert zipfile.ZipFile(wheel).read(top_level[0]).decode().split() == ["coopload"]
     for data in ("coopload/robots/models/iiwa14.xml", "coopload/http/static/index.html",
-                 "coopload/http/static/app.js", "coopload/examples/paper.json"):
+                 "coopload/http/static/app.js", "coopload/examples/paper.json",
+                 # the registry's schema (alembic runs these from the installed package)
+                 "coopload/robots/migrations/env.py", "coopload/robots/migrations/versions/0002_catalog_column.py"):
         assert data in names, data
     assert not [n for n in names if n.endswith(".c")], "the C sources stay out of the wheel"
     assert not [n for n in names if n.startswith(("coopload/benchmarks", "benchmarks/", "tests/"))]
