@@ -33,7 +33,8 @@ class Cluster:
 
     def __init__(self, bindir: Path):
         self.bindir, self.port = bindir, free_port()
-        self.root = Path(tempfile.mkdtemp(prefix="coopload-pg-"))
+        # as root, under /tmp: a TMPDIR in root's home would not be reachable by the postgres user
+        self.root = Path(tempfile.mkdtemp(prefix="coopload-pg-", dir="/tmp" if os.geteuid() == 0 else None))
         self.data, self.log = self.root / "data", self.root / "server.log"
         self.as_user: list[str] = []
         if os.geteuid() == 0:  # the server does not run as root: the postgres user's folder

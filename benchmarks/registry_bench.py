@@ -241,6 +241,8 @@ def main(argv=None) -> None:
     ap.add_argument("--before", help="the src/ folder of the code to compare (e.g. /work/main/src)")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--no-outage", action="store_true")
+    ap.add_argument("--no-race", action="store_true")
+    ap.add_argument("--alternations", type=int, default=3, help="before/after runs of (a), alternated")
     args = ap.parse_args(argv)
     print(f"load average at start: {os.getloadavg()}")
     cluster = Cluster(bin_dir())
@@ -254,7 +256,7 @@ def main(argv=None) -> None:
                     for label, _ in codes}
             results = {label: [] for label, _ in codes}
             stmts = {}
-            for _ in range(3):  # alternated: the machine's load falls on both alike
+            for _ in range(args.alternations):  # alternated: the machine's load falls on both alike
                 for label, src in codes:
                     r = lookup_cost(urls[label], src)
                     results[label] += r["us"]
@@ -263,7 +265,7 @@ def main(argv=None) -> None:
                 print(f"  {backend:10s} {label:6s}: {_percentiles(results[label])}; "
                       f"{stmts[label]:.3f} statements per lookup")
         print(f"\n(b) first start, two processes at once on an empty database, {args.trials} trials")
-        for backend in ("sqlite", "postgresql"):
+        for backend in () if args.no_race else ("sqlite", "postgresql"):
             for label, src in codes:
                 n = iter(range(10 ** 6))
                 new = (lambda: f"sqlite:///{tmp / f'race-{label}-{next(n)}.db'}") if backend == "sqlite" \
