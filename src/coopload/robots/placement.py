@@ -5,6 +5,16 @@ Units: positions [m], angles [rad]; poses in world axes. Each solve starts from 
 middle of the joint ranges first, then seeded random postures), runs pink with a frame task, a weak
 posture task toward mid-range and the joint limits shrunk by ``margin``, then refines on the frame
 task alone; of the converged solutions it keeps the one farthest from its joint limits.
+
+**Base rule** (``suggested_base``; the simulation places any team by it, coopload/sim/scene.py, and
+placement suggests a base by it where a request gives none). Per arm, with its grasp point c in
+the world, u the horizontal direction from the object's centre to c, and the robot's shoulder
+height h and reach R (``reach``: the largest shoulder-to-flange distance, the shoulder being the
+first joint with a horizontal axis): the base stands at c + f R u, lowered by h (the shoulder at
+c's height), turned about the vertical so that its x axis points at c (yaw atan2(-u_y, -u_x)):
+the arm faces the object from outside and reaches in over its grasp point. f is the first of
+BASE_REACH_FRACTIONS (0.55, then 0.45, 0.65) at which the grasp is placed within the joint-limit
+margin.
 """
 
 from __future__ import annotations
@@ -15,6 +25,7 @@ import numpy as np
 import pinocchio as pin
 
 from coopload.robots.kinematics import TOOL_FRAME, ArmKinematics
+from coopload.robots.library import FLANGE, pinocchio_model
 
 # The flange axis that points along the approach (out of the wrist, toward the grasped object):
 # z for every bundled arm but the z1, whose gripperStator frame points x forward.
@@ -27,6 +38,71 @@ SEEDS = 8
 _STEPS_POSTURE, _STEPS_REFINE, _DT = 60, 200, 1.0
 _REACH_STEP = 0.02  # [m]
 _REACH_SEEDS = 4  # starts of the position-only search (local minima)
+#: The base rule's horizontal base-to-grasp distance / reach, tried in order (module docstring).
+BASE_REACH_FRACTIONS = (0.55, 0.45, 0.65)
+
+
+class NoOutwardSide(ValueError):
+    """A grasp on the object's vertical axis: the base rule has no direction to stand in."""
+
+
+def suggested_base(grasp_world, centre, shoulder: float, reach_m: float, fraction: float) -> tuple[np.ndarray, float]:
+    """The base rule (module docstring): (base position [m], yaw about world z [rad]) of an arm of
+    shoulder height ``shoulder`` and reach ``reach_m`` whose grasp point is ``grasp_world``, on an
+    object centred at ``centre`` (world), at ``fraction`` of its reach."""
+    c = np.asarray(grasp_world, dtype=float)
+    u = c - np.asarray(centre, dtype=float)
+    u[2] = 0.0
+    if np.linalg.norm(u) < 1e-6:
+        raise NoOutwardSide("a grasp point on the object's vertical axis has no outward side")
+    u /= np.linalg.norm(u)
+    return c + fraction * reach_m * u - np.array([0.0, 0.0, shoulder]), float(np.arctan2(-u[1], -u[0]))
+
+
+def yaw_quaternion(yaw: float) -> list[float]:
+    """(w, x, y, z) of a turn by ``yaw`` about world z."""
+    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
+
+
+def sampling_limits(m: pin.Model) -> tuple[np.ndarray, np.ndarray]:
+    """Position limits, with unbounded or > 2 pi ranges clipped to [-pi, pi] (for sampling)."""
+    lo, hi = np.array(m.lowerPositionLimit, float), np.array(m.upperPositionLimit, float)
+    wide = ~np.isfinite(lo) | ~np.isfinite(hi) | (hi - lo > 2 * np.pi + 1e-9)
+    lo[wide], hi[wide] = -np.pi, np.pi
+    return lo, hi
+
+
+def reach_of(m: pin.Model, flange: str) -> tuple[float, float]:
+    """(shoulder height above the base [m], reach: the largest shoulder-to-flange distance [m]) of the
+    arm ``m`` (frame ``flange``). The shoulder is the origin of the first joint whose axis is
+    horizontal at q = 0 (joint 2 of the bundled arms); the reach is the largest distance over 2000
+    seeded random configurations within the joint limits."""
+    d = m.createData()
+    fid = m.getFrameId(flange)
+    jac = pin.computeJointJacobians(m, d, pin.neutral(m))  # world axes: angular rows are the joint axes
+    shoulder = np.zeros(3)
+    for j in range(1, m.njoints):
+        if m.joints[j].nv == 1 and np.linalg.norm(jac[3:, m.joints[j].idx_v]) > 0.5 \
+                and abs(jac[5, m.joints[j].idx_v]) < 0.5:
+            shoulder = d.oMi[j].translation.copy()
+            break
+    lo, hi = sampling_limits(m)
+    rng = np.random.default_rng(0)
+    best = 0.0
+    for _ in range(2000):
+        pin.framesForwardKinematics(m, d, rng.uniform(lo, hi))
+        best = max(best, float(np.linalg.norm(d.oMf[fid].translation - shoulder)))
+    return float(shoulder[2]), best
+
+
+_reach_cache: dict = {}
+
+
+def reach(desc) -> tuple[float, float]:
+    """(shoulder height [m], reach from the shoulder [m]) of a library robot (``reach_of``), cached."""
+    if desc.key not in _reach_cache:
+        _reach_cache[desc.key] = reach_of(pinocchio_model(desc), FLANGE)
+    return _reach_cache[desc.key]
 
 
 def grasp_rotation(robot: str, toward=None) -> np.ndarray:

@@ -15,7 +15,8 @@ from coopload.core.grasp import rotation_from_quaternion
 from coopload.errors import RequestError
 from coopload.robots.kinematics import ArmKinematics, pose_matrix
 from coopload.robots.library import UnknownRobot, describe
-from coopload.robots.placement import Placement, grasp_rotation, place
+from coopload.robots.placement import (BASE_REACH_FRACTIONS, NoOutwardSide, Placement, grasp_rotation, place, reach,
+                                       suggested_base, yaw_quaternion)
 from coopload.service.allocate import validated
 from coopload.service.schemas.allocation import AllocationRequest
 from coopload.service.schemas.placement import PlacementArm, PlacementRequest
@@ -33,29 +34,69 @@ def placed(raw: dict) -> dict:
     out = request.model_dump(mode="json", exclude_unset=True, exclude=skip)
     out["arms"] = []
     for i, arm in enumerate(request.arms):
-        kin, target = arm_target(request, arm, i)
-        found = place(kin, target, margin=request.joint_limit_margin)
-        if not found.converged:
-            raise RequestError(f"arms.{i}.grasp", unreachable(arm.name or f"arm{i + 1}", kin.robot, found))
+        base = None if arm.base is None else (list(arm.base.position), list(arm.base.orientation))
+        kin, found, suggested = (_placed_on(request, arm, i, base) if base is not None
+                                 else _suggested(request, arm, i))
         entry = arm.model_dump(mode="json", exclude_unset=True, exclude=set(_PLACEMENT_FIELDS))
+        if suggested is not None:
+            entry["base"] = {"position": suggested[0], "orientation": suggested[1]}
         entry["q"] = found.q.tolist()
         entry["placement"] = {"grasp": list(arm.grasp),
                               "grasp_orientation": None if arm.grasp_orientation is None else list(arm.grasp_orientation),
                               "position_error": found.position_error, "orientation_error": found.orientation_error,
-                              "joint_limit_margin": found.margin, "manipulability": found.manipulability}
+                              "joint_limit_margin": found.margin, "manipulability": found.manipulability,
+                              "base_suggested": suggested is not None}
         out["arms"].append(entry)
     AllocationRequest.model_validate(out)  # the answer is a request coopload allocate takes
     return out
 
 
-def arm_target(request: PlacementRequest, arm: PlacementArm, i: int) -> tuple[ArmKinematics, pin.SE3]:
-    """Arm ``i``'s model (base, tool) and its grasp frame's target pose in the world."""
+def _placed_on(request: PlacementRequest, arm: PlacementArm, i: int, base) -> tuple[ArmKinematics, Placement, None]:
+    """Arm ``i`` placed on its given ``base`` ((position, quaternion)); RequestError when unreachable."""
+    kin, target = arm_target(request, arm, i, base)
+    found = place(kin, target, margin=request.joint_limit_margin)
+    if not found.converged:
+        raise RequestError(f"arms.{i}.grasp", unreachable(arm.name or f"arm{i + 1}", kin.robot, found))
+    return kin, found, None
+
+
+def _suggested(request: PlacementRequest, arm: PlacementArm, i: int) -> tuple[ArmKinematics, Placement, tuple]:
+    """Arm ``i`` without a base: on the base rule's (coopload.robots.placement.suggested_base), the first of
+    BASE_REACH_FRACTIONS at which its grasp is placed within the margin; (kin, placement, (position,
+    quaternion) of the base). RequestError on ``arms.<i>.base`` when none is."""
+    desc = _describe(arm, i)
+    shoulder, reach_m = reach(desc)
+    centre = np.asarray(request.object_position, dtype=float)
+    grasp = centre + rotation_from_quaternion(request.object_orientation) @ np.asarray(arm.grasp, dtype=float)
+    name = arm.name or f"arm{i + 1}"
+    for fraction in BASE_REACH_FRACTIONS:
+        try:
+            position, yaw = suggested_base(grasp, centre, shoulder, reach_m, fraction)
+        except NoOutwardSide as exc:
+            raise RequestError(f"arms.{i}.base", f"{name}: {exc}, so no base can be suggested; give one") from None
+        base = (position.tolist(), yaw_quaternion(yaw))
+        kin, target = arm_target(request, arm, i, base)
+        found = place(kin, target, margin=request.joint_limit_margin)
+        if found.converged:
+            return kin, found, base
+    raise RequestError(f"arms.{i}.base", f"{name} ({desc.name}): no base by the base rule (at "
+                       f"{', '.join(f'{f:g}' for f in BASE_REACH_FRACTIONS)} of its reach from the grasp) places "
+                       "it within the joint-limit margin; give a base")
+
+
+def _describe(arm: PlacementArm, i: int):
     try:
-        desc = describe(arm.robot)
+        return describe(arm.robot)
     except UnknownRobot as exc:
         raise RequestError(f"arms.{i}.robot", str(exc)) from None
+
+
+def arm_target(request: PlacementRequest, arm: PlacementArm, i: int, base=None) -> tuple[ArmKinematics, pin.SE3]:
+    """Arm ``i``'s model (on ``base``, (position, quaternion); None: the world origin; and its tool) and
+    its grasp frame's target pose in the world."""
+    desc = _describe(arm, i)
     tool = arm.tool
-    kin = ArmKinematics(desc, None if arm.base is None else pose_matrix(arm.base.position, arm.base.orientation),
+    kin = ArmKinematics(desc, None if base is None else pose_matrix(*base),
                         None if tool is None else pose_matrix(tool.position, tool.orientation),
                         0.0 if tool is None else tool.mass, None if tool is None else tool.com)
     r_obj = rotation_from_quaternion(request.object_orientation)

@@ -39,7 +39,7 @@ def session_spec(sim: Simulation, threshold: float | None = None, release: float
     arms = []
     for a in sim.scene.arms:
         arms.append({"name": a.name, "robot": a.robot,
-                     "base": {"position": np.asarray(a.base, dtype=float).tolist(), "orientation": [1, 0, 0, 0]},
+                     "base": {"position": np.asarray(a.base, dtype=float).tolist(), "orientation": list(a.base_quat)},
                      "torque_limit": np.asarray(a.torque_limit, dtype=float).tolist()})
     spec = {"type": "open", "encoding": encoding, "method": run.method, "solver": solver, "arms": arms,
             "observer": {"gain": sc.observer_gain, "threshold": threshold, "release": release}}

@@ -36,6 +36,7 @@ import numpy as np
 import pinocchio as pin
 
 from coopload.robots import library
+from coopload.robots import placement
 from coopload.robots.placement import APPROACH_AXIS, grasp_rotation  # noqa: F401 - the grasp-from-above rule, shared with coopload place
 
 FLANGE_SITE = "flange"
@@ -211,48 +212,10 @@ def arm_spec(desc: library.RobotDescription) -> ArmSpec:
     return ArmSpec(spec=spec, root=root.name, flange_body=body.name, joints=joints)
 
 
-def _reach_of(m: pin.Model) -> tuple[float, float]:
-    """(shoulder height above the base [m], reach: the largest shoulder-to-flange distance [m]).
-
-    The shoulder is the origin of the first joint whose axis is horizontal at q = 0
-    (joint 2 of these arms); the reach is the largest distance over 2000 seeded random
-    configurations within the joint limits.
-    """
-    d = m.createData()
-    fid = m.getFrameId(library.FLANGE)
-    q0 = pin.neutral(m)
-    jac = pin.computeJointJacobians(m, d, q0)  # world axes: angular rows are the joint axes
-    shoulder = np.zeros(3)
-    for j in range(1, m.njoints):
-        if m.joints[j].nv == 1 and np.linalg.norm(jac[3:, m.joints[j].idx_v]) > 0.5 \
-                and abs(jac[5, m.joints[j].idx_v]) < 0.5:
-            shoulder = d.oMi[j].translation.copy()
-            break
-    lo, hi = _limits(m)
-    rng = np.random.default_rng(0)
-    best = 0.0
-    for _ in range(2000):
-        pin.framesForwardKinematics(m, d, rng.uniform(lo, hi))
-        best = max(best, float(np.linalg.norm(d.oMf[fid].translation - shoulder)))
-    return float(shoulder[2]), best
-
-
-_reach_cache: dict = {}
-
-
-def reach(desc: library.RobotDescription) -> tuple[float, float]:
-    """(shoulder height [m], reach from the shoulder [m]) of the robot (see ``_reach_of``)."""
-    if desc.key not in _reach_cache:
-        _reach_cache[desc.key] = _reach_of(library.pinocchio_model(desc))
-    return _reach_cache[desc.key]
-
-
-def _limits(m: pin.Model) -> tuple[np.ndarray, np.ndarray]:
-    """Position limits, with unbounded or > 2 pi ranges clipped to [-pi, pi] (for sampling)."""
-    lo, hi = np.array(m.lowerPositionLimit, float), np.array(m.upperPositionLimit, float)
-    wide = ~np.isfinite(lo) | ~np.isfinite(hi) | (hi - lo > 2 * np.pi + 1e-9)
-    lo[wide], hi[wide] = -np.pi, np.pi
-    return lo, hi
+# the base rule's reach and the sampling limits live with placement (coopload.robots.placement), one
+# implementation for the simulation and for ``coopload place``
+reach = placement.reach
+_limits = placement.sampling_limits
 
 
 def ratings(desc: library.RobotDescription) -> np.ndarray:

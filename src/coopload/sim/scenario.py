@@ -20,10 +20,10 @@ import numpy as np
 
 from coopload.sim.controller import Gains
 from coopload.sim.scene import PAPER_TEAM, RATINGS, Scene, SceneConfig, SceneError
-from coopload.sim.simulation import LINK_PUSH_BODY, LINK_PUSH_POINT, Simulation
+from coopload.sim.simulation import ELBOW, LINK_PUSH_BODY, LINK_PUSH_POINT, Push, Simulation
 
 PUSH_FORCE = (0.0, 0.0, 25.0)  # [N], world axes
-WINDOW_START = 36.0  # metrics window [s]
+WINDOW_DELAY = 1.0  # [s] the canned scenarios' metrics window starts this long after the push (paper: 36 s)
 
 
 @dataclass
@@ -68,6 +68,11 @@ class Scenario:
     observer_gain: float = 50.0  # [1/s]
     t_move: float = 8.0  # start -> goal min-jerk duration [s]
     gains: Gains = field(default_factory=Gains)
+    #: the pushes (simulation.Push, absolute times); empty: the one push of push_force, push_start, push_end
+    #: and push_at above. Given, push_start/push_end are their envelope and push_force the first one's.
+    pushes: tuple = ()
+    #: the metrics window is [push_start + window_delay, push_end)
+    window_delay: float = WINDOW_DELAY
     #: a scenario whose scene is its own (squeeze's pads) runs only on its own team (``for_team``)
     own_scene: ClassVar[bool] = False
 
@@ -86,7 +91,15 @@ class Scenario:
 
     @property
     def window(self) -> tuple[float, float]:
-        return (min(WINDOW_START, self.push_start + 1.0), self.push_end)
+        """The metrics window [s]: it follows the push."""
+        return (self.push_start + self.window_delay, self.push_end)
+
+    def push_list(self) -> tuple:
+        """The pushes the loop applies (``pushes``, or the one push of the scalar fields)."""
+        if self.pushes:
+            return tuple(self.pushes)
+        return (Push(0, tuple(self.push_force), self.push_start, self.push_end,
+                     link=ELBOW if self.push_at == "link4" else None),)
 
     def params(self, scene_cfg: SceneConfig) -> dict:
         return {
@@ -96,6 +109,9 @@ class Scenario:
                      "applied_at": (LINK_PUSH_BODY + f" point {list(LINK_PUSH_POINT)} (link frame)"
                                     if self.push_at == "link4" else "arm1/flange"),
                      "controller_told": self.push_at == "flange"},
+            "pushes": [{"arm": f"arm{p.arm + 1}", "force_N": list(p.force), "start_s": p.start, "end_s": p.end,
+                        "ramp_s": p.ramp, "at": "flange" if p.link is None else p.link,
+                        "controller_told": p.link is None} for p in self.push_list()],
             "window_s": list(self.window),
             "robots": list(self.robots), "push_scale": self.push_scale,
             "torque_limits_Nm": {f"arm{i + 1}": list(lim) for i, lim in enumerate(self.torque_limits or ())},

@@ -19,8 +19,9 @@ The paper's layout (the default, ``robots = ("iiwa14", "iiwa14")``):
   ``Scene.ik`` and reported as ``joint_limit_margin``); posture Q_PREFERRED.
 
 Any other team (any K, any mix of robots; ``base_positions`` None) is placed by
-one rule, per arm i with grasp point r_i (object frame) and robot reach R_i
-(``coopload.sim.robots.reach``: the largest shoulder-to-flange distance, the shoulder being
+one rule (``coopload.robots.placement.suggested_base``, which ``coopload place`` also suggests
+bases by), per arm i with grasp point r_i (object frame) and robot reach R_i
+(``coopload.robots.placement.reach``: the largest shoulder-to-flange distance, the shoulder being
 the first joint with a horizontal axis):
 
 * c_i = the grasp point's world position halfway between start and goal;
@@ -54,7 +55,7 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 
-from coopload.robots import library
+from coopload.robots import library, placement
 
 from coopload.sim import robots as sim_robots
 
@@ -67,7 +68,7 @@ Q_PREFERRED = np.array([np.pi / 2, 0.6, 0.0, -1.4, 0.0, 0.9, -np.pi / 2])
 PAPER_TEAM = ("iiwa14", "iiwa14")
 PAPER_BASES = ((-0.45, 0.0, -0.26), (0.45, 0.0, -0.26))
 PAPER_LIMITS = (RATINGS, RATINGS)
-BASE_REACH_FRACTIONS = (0.55, 0.45, 0.65)  # horizontal base-to-grasp distance / reach, tried in order
+BASE_REACH_FRACTIONS = placement.BASE_REACH_FRACTIONS  # base-to-grasp distance / reach, tried in order
 MIN_MARGIN = 0.1  # [rad] least distance to a joint limit at start and goal (the rule above)
 
 
@@ -99,17 +100,36 @@ class SceneConfig:
     weld_solref: tuple = (0.002, 1.0)
     weld_solimp: tuple = (0.99, 0.9999, 0.001, 0.5, 2.0)
     cameras: bool = True
+    # A lab's own cell (coopload/sim/request.py builds these from an allocation request):
+    cylinder: tuple | None = None  # (radius, length along object z) [m]: a cylinder instead of the rod_size box
+    object_mass: float | None = None  # [kg]; None: rod_density times the shape's volume
+    object_inertia: tuple | None = None  # principal moments about the COM, object axes [kg m^2]; None: uniform
+    object_com: tuple = (0.0, 0.0, 0.0)  # COM in the shape's frame [m] (the shape is drawn at -object_com)
+    base_orientations: tuple | None = None  # per arm (w, x, y, z) with base_positions; None: world-aligned
+    q: tuple | None = None  # per arm joint positions holding the object at com_start (no IK); with base_positions
+    motor_limits: tuple | None = None  # per arm MuJoCo ctrlrange [N*m]; None: the torque limits
 
     @property
     def rod_mass(self) -> float:
+        if self.object_mass is not None:
+            return float(self.object_mass)
+        if self.cylinder is not None:
+            r, length = self.cylinder
+            return self.rod_density * np.pi * r * r * length
         sx, sy, sz = self.rod_size
         return self.rod_density * sx * sy * sz
 
     @property
     def rod_inertia(self) -> np.ndarray:
         """Principal inertia about the COM, object axes [kg m^2]."""
-        sx, sy, sz = self.rod_size
+        if self.object_inertia is not None:
+            return np.array(self.object_inertia, dtype=float)
         m = self.rod_mass
+        if self.cylinder is not None:
+            r, length = self.cylinder
+            side = m * (3.0 * r * r + length * length) / 12.0
+            return np.array([side, side, 0.5 * m * r * r])
+        sx, sy, sz = self.rod_size
         return m / 12.0 * np.array([sy**2 + sz**2, sx**2 + sz**2, sx**2 + sy**2])
 
     def limits(self) -> tuple:
@@ -154,9 +174,9 @@ def build_spec(cfg: SceneConfig, layout: "Layout | None" = None) -> mujoco.MjSpe
     spec.worldbody.add_light(pos=[0, 0.3, 2.5], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
     spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.05], pos=[0, 0.3, floor],
                             rgba=[0.85, 0.87, 0.9, 1], contype=0, conaffinity=0)
-    for name, base, yaw, limits, arm in zip(layout.names, layout.bases, layout.yaws, cfg.torque_limits,
-                                            layout.specs):
-        frame = spec.worldbody.add_frame(pos=list(base), quat=[np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    motors = cfg.torque_limits if cfg.motor_limits is None else cfg.motor_limits
+    for name, base, quat, limits, arm in zip(layout.names, layout.bases, layout.quats(), motors, layout.specs):
+        frame = spec.worldbody.add_frame(pos=list(base), quat=list(quat))
         frame.attach_body(arm.spec.body(arm.root), f"{name}/", "")
         if len(limits) != len(arm.joints):
             raise SceneError(f"torque_limits: {len(limits)} entries for {name}; it has {len(arm.joints)} joints")
@@ -165,11 +185,7 @@ def build_spec(cfg: SceneConfig, layout: "Layout | None" = None) -> mujoco.MjSpe
             spec.add_actuator(name=f"{name}/motor{j + 1}", target=f"{name}/{joint}",
                               trntype=mujoco.mjtTrn.mjTRN_JOINT, ctrllimited=1, ctrlrange=[-lim, lim],
                               forcelimited=1, forcerange=[-lim, lim])
-    sx, sy, sz = cfg.rod_size
-    rod = spec.worldbody.add_body(name="rod", pos=list(cfg.com_start))
-    rod.add_freejoint(name="rod_free")
-    rod.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx / 2, sy / 2, sz / 2],
-                 density=cfg.rod_density, rgba=[0.75, 0.78, 0.82, 1], contype=0, conaffinity=0)
+    rod = _add_object(spec, cfg)
     for i, (name, arm) in enumerate(zip(layout.names, layout.specs)):
         rod.add_site(name=f"grasp{i + 1}", pos=list(cfg.grasp_points()[i]), size=[0.012, 0.012, 0.012],
                      rgba=[0.1, 0.4, 0.9, 1])
@@ -186,6 +202,28 @@ def build_spec(cfg: SceneConfig, layout: "Layout | None" = None) -> mujoco.MjSpe
         spec.worldbody.add_camera(name="side", pos=[1.6 * s + 0.3, 0.3 + 0.9 * s, 0.6 * s],
                                   xyaxes=[-0.5, 0.866, 0, -0.15, -0.09, 1])
     return spec
+
+
+def _add_object(spec: mujoco.MjSpec, cfg: SceneConfig):
+    """The held object: a free body with its COM at the body origin (com_start), the box or cylinder
+    drawn at -object_com; its mass and principal inertia given explicitly when the config gives them."""
+    rod = spec.worldbody.add_body(name="rod", pos=list(cfg.com_start))
+    rod.add_freejoint(name="rod_free")
+    look = dict(rgba=[0.75, 0.78, 0.82, 1], contype=0, conaffinity=0, pos=[-float(c) for c in cfg.object_com])
+    if cfg.cylinder is not None:
+        size, kind = [cfg.cylinder[0], cfg.cylinder[1] / 2, 0.0], mujoco.mjtGeom.mjGEOM_CYLINDER
+    else:
+        size, kind = [x / 2 for x in cfg.rod_size], mujoco.mjtGeom.mjGEOM_BOX
+    if cfg.object_mass is None and cfg.object_inertia is None and not any(cfg.object_com):
+        rod.add_geom(type=kind, size=size, density=cfg.rod_density, **look)
+        return rod
+    rod.add_geom(type=kind, size=size, mass=0.0, **look)  # drawn only: the body's inertia is explicit
+    rod.explicitinertial = True
+    rod.mass = cfg.rod_mass
+    rod.inertia = [float(x) for x in cfg.rod_inertia]
+    rod.ipos = [0.0, 0.0, 0.0]
+    rod.iquat = [1.0, 0.0, 0.0, 0.0]
+    return rod
 
 
 def solve_ik(model: pin.Model, data: pin.Data, frame: int, base, position, rotation, q_pref, *, q_low, q_high,
@@ -231,6 +269,13 @@ class Layout:
     postures: list
     placed_by_rule: bool  # False only for the paper layout (two iiwa14 on PAPER_BASES)
     yaws: list = field(default_factory=list)
+    orientations: list | None = None  # per arm base (w, x, y, z) (a cell's own bases); None: from yaws
+
+    def quats(self) -> list:
+        """Each base's orientation in the world, (w, x, y, z)."""
+        if self.orientations is not None:
+            return [tuple(float(x) for x in o) for o in self.orientations]
+        return [tuple(placement.yaw_quaternion(y)) for y in self.yaws]
 
     @classmethod
     def of(cls, cfg: SceneConfig) -> "Layout":
@@ -267,8 +312,18 @@ class Layout:
                 postures.append(q_pref)
         if cfg.base_positions is not None or paper:
             postures = [Q_PREFERRED.copy() if paper and cfg.base_positions is None else None for _ in robots]
-        return cls(names, descs, specs, bases, postures, placed_by_rule=not (paper and cfg.base_positions is None),
-                   yaws=yaws)
+        if cfg.q is not None:  # a cell's own: placed already, q is the posture
+            if cfg.base_positions is None or len(cfg.q) != len(robots):
+                raise SceneError(f"q: one joint vector per arm ({len(robots)}), with base_positions")
+            postures = [np.array(q, dtype=float) for q in cfg.q]
+        orientations = None
+        if cfg.base_orientations is not None:
+            if len(cfg.base_orientations) != len(robots):
+                raise SceneError(f"base_orientations: {len(cfg.base_orientations)} for {len(robots)} arms")
+            orientations = [np.asarray(o, dtype=float) / np.linalg.norm(o) for o in cfg.base_orientations]
+        return cls(names, descs, specs, bases, postures,
+                   placed_by_rule=cfg.q is None and not (paper and cfg.base_positions is None), yaws=yaws,
+                   orientations=orientations)
 
 
 @dataclass
@@ -290,6 +345,7 @@ class ArmModel:
     robot: str = "iiwa14"
     q_pref: np.ndarray = field(default=None)  # nominal posture: IK seed and null-space target [rad]
     flange_body: str = "link7"  # MuJoCo body (unprefixed) that carries the flange site
+    base_quat: tuple = (1.0, 0.0, 0.0, 0.0)  # base orientation in the world (w, x, y, z)
 
 
 class Scene:
@@ -304,9 +360,9 @@ class Scene:
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.arms = []
-        for name, desc, arm, base, yaw, lim, q_pref in zip(layout.names, layout.descs, layout.specs, layout.bases,
-                                                            layout.yaws, self.cfg.torque_limits, layout.postures):
-            pm = _yawed(library.pinocchio_model(desc), yaw)
+        for name, desc, arm, base, quat, lim, q_pref in zip(layout.names, layout.descs, layout.specs, layout.bases,
+                                                             layout.quats(), self.cfg.torque_limits, layout.postures):
+            pm = _turned(library.pinocchio_model(desc), quat)
             pm.effortLimit = np.array(lim, dtype=float)
             if pm.nq != pm.nv:
                 raise SceneError(f"robots: {desc.name} has joints with nq != nv (continuous joints); "
@@ -317,7 +373,8 @@ class Scene:
                 frame=pm.getFrameId(library.FLANGE), qadr=int(j1.qposadr[0]), dadr=int(j1.dofadr[0]),
                 torque_limit=np.array(lim, dtype=float),
                 q_low=pm.lowerPositionLimit.copy(), q_high=pm.upperPositionLimit.copy(), robot=desc.name,
-                q_pref=None if q_pref is None else np.array(q_pref, dtype=float), flange_body=arm.flange_body))
+                q_pref=None if q_pref is None else np.array(q_pref, dtype=float), flange_body=arm.flange_body,
+                base_quat=tuple(quat)))
         rod_joint = m.joint("rod_free")
         self.rod_qadr = int(rod_joint.qposadr[0])
         self.rod_dadr = int(rod_joint.dofadr[0])
@@ -328,7 +385,12 @@ class Scene:
         self.rod_mass = float(m.body_mass[self.rod_body])
         self.rod_inertia = np.array(m.body_inertia[self.rod_body])
         self.q_start = None
-        if layout.placed_by_rule:
+        if self.cfg.q is not None:  # given: the posture at start and goal (the object held still)
+            self.q_start = [np.array(q, dtype=float) for q in self.cfg.q]
+            cache = self.__dict__.setdefault("_configurations", {})
+            for com in (self.cfg.com_start, self.cfg.com_goal):
+                cache[tuple(float(x) for x in com)] = [q.copy() for q in self.q_start]
+        elif layout.placed_by_rule:
             self._place()
 
     def _place(self):
@@ -429,15 +491,14 @@ def _place_arm(cfg: SceneConfig, name: str, desc, r, mid) -> tuple[np.ndarray, f
     BASE_REACH_FRACTIONS at which the nominal posture exists and the start and goal poses keep
     MIN_MARGIN from every joint limit (the rule in the module docstring)."""
     shoulder, reach = sim_robots.reach(desc)
-    u = np.array([r[0], r[1], 0.0])
-    if np.linalg.norm(u) < 1e-6:
-        raise SceneError("grasps: a grasp point on the object's vertical axis has no outward side")
-    u /= np.linalg.norm(u)
-    yaw = float(np.arctan2(-u[1], -u[0]))
+    try:
+        _, yaw = placement.suggested_base(mid + r, mid, shoulder, reach, BASE_REACH_FRACTIONS[0])
+    except placement.NoOutwardSide as exc:
+        raise SceneError(f"grasps: {exc}") from None
     model = _yawed(library.pinocchio_model(desc), yaw)
     first = None
     for fraction in BASE_REACH_FRACTIONS:
-        base = mid + r + fraction * reach * u - np.array([0.0, 0.0, shoulder])
+        base, _ = placement.suggested_base(mid + r, mid, shoulder, reach, fraction)
         arm = ArmModel(name=name, base=base, model=model, data=model.createData(),
                        frame=model.getFrameId(library.FLANGE), qadr=0, dadr=0, torque_limit=np.zeros(model.nv),
                        q_low=model.lowerPositionLimit.copy(), q_high=model.upperPositionLimit.copy(), robot=desc.name)
@@ -462,12 +523,18 @@ def _place_arm(cfg: SceneConfig, name: str, desc, r, mid) -> tuple[np.ndarray, f
 
 
 def _yawed(model: pin.Model, yaw: float) -> pin.Model:
-    """A copy of ``model`` on a base turned by ``yaw`` about z: the placements of the joints and
-    frames fixed to the universe are premultiplied (the gravity, along z, is unchanged)."""
+    """A copy of ``model`` on a base turned by ``yaw`` about z (``_turned``)."""
+    return _turned(model, placement.yaw_quaternion(yaw))
+
+
+def _turned(model: pin.Model, quat) -> pin.Model:
+    """A copy of ``model`` on a base turned by ``quat`` (w, x, y, z): the placements of the joints and
+    frames fixed to the universe are premultiplied (the universe stays the world: gravity unchanged)."""
     m = pin.Model(model)
-    if yaw == 0.0:
+    w, x, y, z = (float(v) for v in quat)
+    if abs(w) >= 1.0 - 1e-15 and x == y == z == 0.0:
         return m
-    turn = pin.SE3(pin.utils.rotate("z", yaw), np.zeros(3))
+    turn = pin.SE3(pin.Quaternion(w, x, y, z).normalized().matrix(), np.zeros(3))
     for j in range(1, m.njoints):
         if m.parents[j] == 0:
             m.jointPlacements[j] = turn * m.jointPlacements[j]

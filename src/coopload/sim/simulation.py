@@ -20,6 +20,38 @@ from coopload.sim.weld import WeldProbe, grasp_wrenches, internal_object_axes
 
 LINK_PUSH_BODY = "arm1/link4"
 LINK_PUSH_POINT = (0.0, 0.09, 0.065)  # on link 4's surface, link4 frame [m]
+ELBOW = "(elbow)"  # Push.link of the canned ``link`` scenario: ``Simulation.elbow``'s body and point
+
+
+@dataclass(frozen=True)
+class Push:
+    """One push (world axes, absolute simulated time): ``force`` [N] on arm ``arm`` (0-based) from
+    ``start`` to ``end`` [s]; a step, or with ``ramp`` > 0 [s] a trapezoid that rises linearly over
+    ``ramp`` from ``start`` and falls over ``ramp`` to zero at ``end``. ``link`` None: at the arm's
+    flange, told to the controller (as ``paper``); else the arm's MuJoCo body of that name (unprefixed)
+    at its origin, or ELBOW, observed (as ``link``)."""
+
+    arm: int
+    force: tuple
+    start: float
+    end: float
+    ramp: float = 0.0
+    link: str | None = None
+
+    def scale(self, t: float) -> float:
+        """The push's magnitude at ``t`` relative to ``force``: 0 outside [start, end), 1 on the step."""
+        if not self.start <= t < self.end:
+            return 0.0
+        if self.ramp <= 0.0:
+            return 1.0
+        return min(1.0, (t - self.start) / self.ramp, (self.end - t) / self.ramp)
+
+    def profile(self, t: np.ndarray) -> np.ndarray:
+        """``scale`` at every time of ``t`` (an array)."""
+        on = (self.start <= t) & (t < self.end)
+        if self.ramp <= 0.0:
+            return on.astype(float)
+        return np.where(on, np.minimum(1.0, np.minimum(t - self.start, self.end - t) / self.ramp), 0.0)
 
 
 @dataclass
@@ -112,13 +144,28 @@ class Simulation:
                                gains=scenario.gains, t_move=scenario.t_move,
                                internal_limit=scenario.internal_limit, compiled=compiled,
                                allocation=self.allocation_step())
-        m = self.scene.model
-        self.flange_site = m.site("arm1/flange").id
-        self.link_point = np.array(LINK_PUSH_POINT)
-        if scenario.push_at == "link4":
-            self.push_body, self.link_point = self.elbow()
-        else:
-            self.push_body = self.scene.flange_bodies[0]
+        self._resolve_pushes(scenario.push_list())
+
+    def _resolve_pushes(self, pushes) -> None:
+        """Each push's MuJoCo body, point (a site, or a point in the body's frame) and whether it is told;
+        ``push_body``, ``flange_site`` and ``link_point`` are the first push's (frames and video draw it)."""
+        m, arms = self.scene.model, self.scene.arms
+        self.pushes = []  # (push, body, site or None, point in the body frame, told)
+        for p in pushes:
+            if not 0 <= p.arm < len(arms):
+                raise ValueError(f"push: arm index {p.arm} for {len(arms)} arms")
+            if p.link is None:
+                self.pushes.append((p, self.scene.flange_bodies[p.arm], m.site(f"{arms[p.arm].name}/flange").id,
+                                    np.zeros(3), True))
+            elif p.link == ELBOW:
+                body, point = self.elbow()
+                self.pushes.append((p, body, None, point, False))
+            else:
+                self.pushes.append((p, m.body(f"{arms[p.arm].name}/{p.link}").id, None, np.zeros(3), False))
+        first = self.pushes[0]
+        self.push_body, self.link_point = first[1], first[3]
+        self.flange_site = first[2] if first[2] is not None else m.site("arm1/flange").id
+        self._push_rows = sorted({b for _, b, _, _, _ in self.pushes})
 
     def allocation_step(self) -> AllocationStep | None:
         """What allocates each tick after the controller's law (``Controller``'s ``allocation``):
@@ -141,10 +188,41 @@ class Simulation:
         return int(m.jnt_bodyid[m.joint(f"{arm.name}/{joint}").id]), np.zeros(3)
 
     def push_point(self, d) -> np.ndarray:
+        """Where the first push acts, world [m]."""
         if self.scenario.push_at == "link4":
             b = self.push_body
             return d.xpos[b] + d.xmat[b].reshape(3, 3) @ self.link_point
         return d.site_xpos[self.flange_site].copy()
+
+    def apply_pushes(self, t: float, d, f_told: np.ndarray, jacp: np.ndarray | None = None, tau_row=None) -> bool:
+        """Every push at ``t`` into ``d.xfrc_applied`` (at the body's COM: (f, (p - COM) x f)); the told
+        ones summed into ``f_told`` (K, 6; zeroed first); with ``tau_row``, the observed ones' J_c^T f on
+        arm 1 added into it. Returns whether any acts. Python floats: a numpy call costs more than the
+        arithmetic of one push."""
+        xfrc, xipos = d.xfrc_applied, d.xipos
+        for b in self._push_rows:
+            xfrc[b] = 0.0
+        f_told[...] = 0.0
+        acting = False
+        for p, b, site, point, told in self.pushes:
+            s = p.scale(t)
+            if s == 0.0:
+                continue
+            acting = True
+            fx, fy, fz = (s * v for v in p.force)
+            if site is not None:
+                px, py, pz = d.site_xpos[site].tolist()
+            else:
+                px, py, pz = (d.xpos[b] + d.xmat[b].reshape(3, 3) @ point).tolist()
+            cx, cy, cz = xipos[b].tolist()
+            a0, a1, a2 = px - cx, py - cy, pz - cz
+            xfrc[b] += (fx, fy, fz, a1 * fz - a2 * fy, a2 * fx - a0 * fz, a0 * fy - a1 * fx)
+            if told:
+                f_told[p.arm, :3] += (fx, fy, fz)
+            elif tau_row is not None and p.arm == 0:
+                mujoco.mj_jac(self.scene.model, d, jacp, None, np.array([px, py, pz]), b)
+                tau_row += jacp[:, self._arm1_dofs].T @ np.array([fx, fy, fz])
+        return acting
 
     def execute(self, duration: float | None = None, progress=None, render=None) -> RunResult:
         """Run the loop: mj_step1 -> controller (Allocator.allocate) -> mj_step2, every tick.
@@ -162,21 +240,12 @@ class Simulation:
             read_welds.check_rows()
         return self._result(n, rec, wall)
 
-    def _told(self) -> tuple[np.ndarray, np.ndarray]:
-        """The disturbance the controller is told, (K, 6): without the push and with it (on arm-1)."""
-        f_tell = np.zeros((len(self.scene.arms), 6))
-        f_tell_push = f_tell.copy()
-        f_tell_push[0, :3] = np.array(self.scenario.push_force, dtype=float)
-        return f_tell, f_tell_push
-
     def _loop(self, n: int, v: _Views, rec: _Records, read_welds, progress, render) -> float:
         """The ticks; returns their wall time [s]. Everything the loop touches is bound to a local first:
         attribute lookups cost more than some of the per-tick arithmetic."""
         sc, m, d = self.scenario, self.scene.model, self.scene.data
         dt = m.opt.timestep
         link = sc.push_at == "link4"
-        force = np.array(sc.push_force, dtype=float)
-        fx, fy, fz = force.tolist()
         qs, dqs, pos, rot, vel6, q_all, dq_all = v.qs, v.dqs, v.pos, v.rot, v.vel6, v.q_all, v.dq_all
         flanges, sites, site_xpos, s1 = v.flanges, v.sites, d.site_xpos, v.arm1
         ctrl_all, applied_all, acts, dofs, qfrc_act = v.ctrl_all, v.applied_all, v.acts, v.dofs, d.qfrc_actuator
@@ -184,13 +253,12 @@ class Simulation:
                                                            rec.grasps, rec.rots)
         f_used, tau_true = rec.f_used, rec.tau_true
         jacp = np.zeros((3, m.nv))
-        push_body = self.push_body
-        xfrc_row, xipos_b = d.xfrc_applied[push_body], d.xipos[push_body]
-        push_site = site_xpos[self.flange_site]
-        link_pos, link_rot = d.xpos[push_body], d.xmat[push_body].reshape(3, 3)
-        link_point = self.link_point
-        t_on, t_off = sc.push_start, sc.push_end
-        f_tell, f_tell_push = self._told()
+        self._arm1_dofs = s1
+        push_rows = [d.xfrc_applied[b] for b in self._push_rows]
+        t_on, t_off = min(p.start for p, *_ in self.pushes), max(p.end for p, *_ in self.pushes)
+        apply_pushes = self.apply_pushes
+        f_tell = np.zeros((len(self.scene.arms), 6))
+        f_tell_push = f_tell.copy()
         step1, step2, compute = mujoco.mj_step1, mujoco.mj_step2, self.ctrl.compute6
         err_append, alpha_append, status_append = rec.err.append, rec.alpha.append, rec.status.append
         ctrl_pairs = list(zip(v.ctrl_views, range(len(v.ctrl_views))))
@@ -198,22 +266,13 @@ class Simulation:
         for k in range(n):
             t = k * dt
             step1(m, d)
-            pushing = t_on <= t < t_off
-            if pushing:
-                # xfrc_applied acts at the body's COM: the push at p is (f, (p - COM) x f)
-                p = link_pos + link_rot @ link_point if link else push_site
-                px, py, pz = p.tolist()
-                cx, cy, cz = xipos_b.tolist()
-                a0, a1_, a2 = px - cx, py - cy, pz - cz
-                xfrc_row[:] = (fx, fy, fz, a1_ * fz - a2 * fy, a2 * fx - a0 * fz, a0 * fy - a1_ * fx)
-            elif k and t_on <= t - dt < t_off:
-                xfrc_row[:] = 0.0
+            pushing = t_on <= t < t_off and apply_pushes(t, d, f_tell_push, jacp, tau_true[k] if link else None)
+            if not pushing and k and t_on <= t - dt < t_off:
+                for row in push_rows:
+                    row[:] = 0.0
             fl = flanges if flanges is not None else site_xpos[sites]
             g_k = grasps[k]
             if link:
-                if pushing:
-                    mujoco.mj_jac(m, d, jacp, None, p, push_body)
-                    tau_true[k] = jacp[:, s1].T @ force
                 # not told: the allocation step (SessionSimulation's) observes and isolates the push
                 res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl, q_all=q_all, dq_all=dq_all,
                                            grasps_out=g_k)
@@ -248,10 +307,11 @@ class Simulation:
         alpha = np.array([np.nan if a is None else a for a in rec.alpha], dtype=float)  # NaN: infeasible
         status = np.array([s_ != "optimal" for s_ in rec.status], dtype=bool)
         f_used = rec.f_used
-        if f_used is None:
-            f_tell, f_tell_push = self._told()
-            on = (sc.push_start <= t_all) & (t_all < sc.push_end)
-            f_used = np.where(on[:, None], f_tell_push[0], f_tell[0])
+        if f_used is None:  # told: the pushes on arm 1's flange
+            f_used = np.zeros((n, 6))
+            for p, _, site, _, told in self.pushes:
+                if told and p.arm == 0:
+                    f_used[:, :3] += p.profile(t_all)[:, None] * np.asarray(p.force, dtype=float)
         welds = grasp_wrenches(rec.weld, rec.grasps, rec.rots)
         measured = internal_object_axes(welds, rec.grasps, rec.rots, self.ctrl.allocator.w_diag)
         return RunResult(self.run, t_all, err, alpha, rec.torque, rec.applied, rec.internal, measured, welds,

@@ -405,6 +405,9 @@ class PlacementReport(Strict):
                                      "m for a prismatic joint].")
     manipulability: Real = Field(description="sqrt(det(J J^T)) of the grasp frame's 6 x n Jacobian (Yoshikawa; "
                                  "m^3 rad^3 scale for a 6-DOF arm: 0 at a singularity).")
+    base_suggested: bool = Field(False, description="True: the request gave no base and the arm's base (its "
+                                 "'base') was suggested by the simulation's base rule "
+                                 "(coopload.robots.placement.suggested_base).")
 
 
 class RobotArm(_Arm):
