@@ -1,4 +1,5 @@
-"""``coopload simulate SCENARIO --out DIR``: the MuJoCo validation scenarios."""
+"""``coopload simulate SCENARIO --out DIR``: the MuJoCo validation scenarios; ``coopload simulate --request
+FILE --push ARM:fx,fy,fz[@t0-t1[~ramp]][:link=NAME] --out DIR``: a lab's own cell (coopload/sim/request.py)."""
 
 from __future__ import annotations
 
@@ -9,13 +10,22 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def simulate(
         *,
-        scenario: str = typer.Argument(..., help="paper | link | limits | fragile | plate | squeeze | ..."),
+        scenario: str = typer.Argument(None, help="paper | link | limits | fragile | plate | squeeze | ... "
+                                       "(or --request FILE)."),
         out: str = typer.Option(..., "--out", help="Output directory (metrics.json, errors.png, frames/, "
                                 "results.csv)."),
         runs: str = typer.Option(None, "--runs", help="Comma-separated subset of the scenario's runs, "
                                  "e.g. none,qp (default: all)."),
         duration: float = typer.Option(None, "--duration", help="Simulated time [s] (default 120; the push "
-                                       "ends at min(90, duration))."),
+                                       "ends at min(90, duration)). With --request: default settling + the last "
+                                       "push's end + 1 s; pushes are cut at it."),
+        request: str = typer.Option(None, "--request", help="Simulate this allocation request's own cell (JSON, "
+                                    "as `coopload place` prints it; arms without q are placed first): its "
+                                    "robots, bases, q, object (mass, inertia, shape) and torque limits."),
+        push: list[str] = typer.Option(None, "--push", help="With --request, several allowed: "
+                                       "ARM:fx,fy,fz[@t0-t1[~ramp]][:link=NAME], N world axes, s after "
+                                       "settling (default arm1:0,0,10@2-5); ~ramp: linear rise and fall [s]; "
+                                       ":link=NAME: on that link, observed (else at the flange, told)."),
         solver: str = typer.Option("daqp", "--solver", help="QP backend for the qp runs."),
         robots: str = typer.Option(None, "--robots", help="One library robot per arm, comma-separated, e.g. "
                                    "panda,panda or panda,ur5 (bundled or registered; `coopload robots list`). "
@@ -43,18 +53,28 @@ def register(app: typer.Typer) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
         from coopload.core.solvers import SOLVER_NAMES
 
-        from coopload.sim.experiment import RunOptions, ScenarioError, run
+        from coopload.sim.experiment import RunOptions, ScenarioError, run, run_scenario
         if solver not in SOLVER_NAMES:
             _fail(f"--solver: unknown solver {solver!r}; available: {', '.join(SOLVER_NAMES)}")
         run_list = tuple(r.strip() for r in runs.split(",") if r.strip()) if runs else None
+        if (scenario is None) == (request is None):
+            _fail("scenario: give a scenario name or --request FILE (one of the two)")
+        if request is not None:
+            if robots or service or local_service or session:
+                _fail("--request: the cell's robots come from the request; --robots, --service, --local-service "
+                      "and --session take a canned scenario")
+            sc = _request_scenario(request, push, run_list, duration)
+        elif push:
+            _fail("--push: only with --request FILE (a canned scenario has its own push)")
         team = _team(robots)
         if service or local_service or session:  # issue 11: through a streaming session
             from coopload.sim.remote import cli_run
             raise typer.Exit(cli_run(scenario, out, run_list, duration, solver, service, local_service, team))
         vs = _video_settings(video_speedup, video_size) if video else None
+        opts = RunOptions(runs=run_list, duration=duration, solver=solver, frames=frames, figures=figures, video=vs,
+                          robots=team)
         try:
-            metrics = run(scenario, out, RunOptions(runs=run_list, duration=duration, solver=solver, frames=frames,
-                                                    figures=figures, video=vs, robots=team))
+            metrics = run(scenario, out, opts) if request is None else run_scenario(sc, out, opts)
         except ScenarioError as exc:
             _fail(str(exc))
         except OSError as exc:
@@ -65,6 +85,41 @@ def register(app: typer.Typer) -> None:
 def _fail(message: str):
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(2)
+
+
+def _request_scenario(path: str, pushes, runs, duration):
+    """The cell of the request in ``path`` as a scenario (coopload/sim/request.py), arms without q placed
+    first (coopload place's IK); ``error: <field>: ...``, exit 2, for a bad file, field or push."""
+    import re
+    from pathlib import Path
+
+    from coopload.cli.input import fail, read_json, validated
+    from coopload.errors import RequestError
+    from coopload.service.schemas.allocation import AllocationRequest
+    from coopload.sim.request import RequestSceneError, scenario
+
+    data = read_json(path)
+    if not isinstance(data, dict):
+        fail("(request)", "one allocation request (a JSON object) expected")
+    arms = data.get("arms")
+    unplaced = [isinstance(a, dict) and "q" not in a for a in arms] if isinstance(arms, list) else []
+    if any(unplaced):
+        if not all(unplaced):
+            fail("arms", "give q for every arm, or for none (simulate then places them as coopload place does)")
+        from coopload.service.placement import placed
+        from coopload.service.schemas.placement import PlacementRequest
+        validated(PlacementRequest, data)
+        try:
+            data = placed(data)
+        except RequestError as exc:
+            fail(exc.field, exc.message)
+    req = validated(AllocationRequest, data)
+    stem = Path(path).stem if path != "-" else "request"
+    name = stem if re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", stem) else "request"
+    try:
+        return scenario(req, list(pushes or []), runs, duration, name=name)
+    except RequestSceneError as exc:
+        fail(exc.field, exc.message)
 
 
 def _team(robots: str | None) -> tuple[str, ...] | None:

@@ -146,7 +146,11 @@ def run(name: str, out: str, options: RunOptions | None = None) -> dict:
     """Run scenario ``name`` into directory ``out`` with ``options``; returns the metrics dict (also
     written to metrics.json, beside results.csv and the figures)."""
     opts = options or RunOptions()
-    sc = configure(name, opts.runs, opts.duration, opts.robots)
+    return run_scenario(configure(name, opts.runs, opts.duration, opts.robots), out, opts)
+
+
+def run_scenario(sc: Scenario, out: str, opts: RunOptions) -> dict:
+    """``run`` for a configured scenario (``configure``, or coopload.sim.request.scenario: a cell's own)."""
     if opts.figures and not opts.frames:
         raise ScenarioError("--figures needs the frames: drop --no-frames")
     os.makedirs(out, exist_ok=True)
@@ -252,8 +256,7 @@ def _metrics(sc: Scenario, sims: list, results: list, solver: str) -> dict:
                                                    "robots": [a.robot for a in scene.arms],
                                                    "bases_m": [a.base.tolist() for a in scene.arms],
                                                    "base_yaws_rad": list(scene.layout.yaws),
-                                                   "placement": ("the rule of coopload/sim/scene.py"
-                                                                 if scene.layout.placed_by_rule else "the paper's")},
+                                                   "placement": _placement(scene)},
                "runs": {r.spec.name: run_metrics(sc, r, sc.torque_limits) | {"render_in_loop_s": r.render_s}
                         for r in results}}
     if sc.push_at == "link4" and scene.arms[0].robot != "iiwa14":
@@ -263,6 +266,12 @@ def _metrics(sc: Scenario, sims: list, results: list, solver: str) -> dict:
         metrics["reduction_vs_none"] = {
             k: {ax: reduction(m["none"], v, ax) for ax in ("z", "pitch")} for k, v in m.items() if k != "none"}
     return metrics
+
+
+def _placement(scene) -> str:
+    if scene.cfg.q is not None:
+        return "the request's (its bases and q)"
+    return "the rule of coopload/sim/scene.py" if scene.layout.placed_by_rule else "the paper's"
 
 
 def _figures(sc: Scenario, sims: list, results: list, out: str, montage: bool) -> tuple[dict, dict]:

@@ -73,6 +73,8 @@ class Scenario:
     pushes: tuple = ()
     #: the metrics window is [push_start + window_delay, push_end)
     window_delay: float = WINDOW_DELAY
+    #: per arm, may it carry the compensation (None: every arm but arm 1, the pushed one)
+    compensates: tuple | None = None
     #: a scenario whose scene is its own (squeeze's pads) runs only on its own team (``for_team``)
     own_scene: ClassVar[bool] = False
 

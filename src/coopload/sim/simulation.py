@@ -143,6 +143,7 @@ class Simulation:
         self.ctrl = Controller(self.scene, method=run.method, alpha=run.alpha, solver=solver,
                                gains=scenario.gains, t_move=scenario.t_move,
                                internal_limit=scenario.internal_limit, compiled=compiled,
+                               compensates=getattr(scenario, "compensates", None),
                                allocation=self.allocation_step())
         self._resolve_pushes(scenario.push_list())
 
