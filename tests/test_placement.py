@@ -214,3 +214,64 @@ def test_the_openapi_document_resolves_every_placement_reference():
     text = json.dumps(spec["paths"]["/v1/placements"])
     assert "schemas/PlacementArm" not in text and "grasp_orientation" in text
     assert set(re.findall(r"#/components/schemas/(\w+)", json.dumps(spec))) <= set(spec["components"]["schemas"])
+
+
+def _unbased() -> dict:
+    return {"object": json.loads(json.dumps(BOX)), "object_position": [0.0, 0.5, 0.3],
+            "arms": [{"name": "left", "robot": "ur5", "grasp": [-0.15, 0.0, 0.0]},
+                     {"name": "right", "robot": "panda", "grasp": [0.15, 0.0, 0.0]}]}
+
+
+def test_a_missing_base_is_suggested_by_the_base_rule():
+    """No base given: each is put by the rule (coopload.robots.placement's docstring), checked here by hand:
+    on the outward horizontal from the object's centre through the grasp, at 0.55, 0.45 or 0.65 of the
+    robot's reach from it, the shoulder at the grasp's height, the base's x axis pointing at the grasp;
+    the arm placed on it within 1 mm / 1 mrad by the test's own forward kinematics, holding m g."""
+    from coopload.robots.placement import BASE_REACH_FRACTIONS, reach
+
+    request = _unbased()
+    out = placed(request)
+    centre = np.array(request["object_position"])
+    for given, arm in zip(request["arms"], out["arms"]):
+        assert arm["placement"]["base_suggested"] is True
+        grasp = centre + np.array(given["grasp"])
+        base = np.array(arm["base"]["position"])
+        shoulder, reach_m = reach(describe(given["robot"]))
+        outward = (grasp - centre) * [1, 1, 0] / np.linalg.norm((grasp - centre) * [1, 1, 0])
+        horizontal = (base - grasp) * [1, 1, 0]
+        assert np.allclose(horizontal / np.linalg.norm(horizontal), outward)
+        assert np.linalg.norm(horizontal) / reach_m == pytest.approx(
+            min(BASE_REACH_FRACTIONS, key=lambda f: abs(f - np.linalg.norm(horizontal) / reach_m)), abs=1e-12)
+        assert base[2] + shoulder == pytest.approx(grasp[2], abs=1e-12)
+        x_axis = rotation_from_quaternion(arm["base"]["orientation"])[:, 0]
+        assert np.allclose(x_axis, -outward, atol=1e-12)
+        pose = _independent_pose(arm)
+        assert np.linalg.norm(pose.translation - grasp) <= 1e-3
+        target_r = grasp_rotation(given["robot"], grasp - base)
+        assert np.linalg.norm(pin.log3(target_r.T @ pose.rotation)) <= 1e-3
+    _holds_weight(out, MASS)
+    given = _pair("panda", "panda")
+    assert all(a["placement"]["base_suggested"] is False for a in placed(given)["arms"])
+
+
+def test_no_base_can_be_suggested_for_a_grasp_on_the_vertical_axis():
+    from coopload.errors import RequestError
+
+    request = _unbased()
+    request["arms"][0]["grasp"] = [0.0, 0.0, 0.05]
+    with pytest.raises(RequestError) as exc:
+        placed(request)
+    assert exc.value.field == "arms.0.base" and "vertical axis" in exc.value.message
+
+
+def test_the_simulation_places_a_team_by_the_same_rule():
+    pytest.importorskip("mujoco")
+    from coopload.robots.placement import BASE_REACH_FRACTIONS, reach, suggested_base
+    from coopload.sim.scene import Layout, SceneConfig
+
+    cfg = SceneConfig(robots=("panda", "ur5"))
+    layout = Layout.of(cfg)
+    mid = 0.5 * (np.array(cfg.com_start) + np.array(cfg.com_goal))
+    for r, base, yaw, desc in zip(cfg.grasp_points(), layout.bases, layout.yaws, layout.descs):
+        rule = [suggested_base(mid + r, mid, *reach(desc), f) for f in BASE_REACH_FRACTIONS]
+        assert any(np.allclose(base, p, atol=1e-12) and yaw == pytest.approx(y, abs=1e-12) for p, y in rule)
