@@ -157,7 +157,7 @@ def test_cli_unreachable_names_the_arm_and_its_shortfall(tmp_path):
 def test_unreachable_within_the_link_sum_reports_the_closest_approach(tmp_path):
     # 0.93 m ahead of the shoulder: inside the 0.98 m sum of links, past what the panda's elbow offsets allow
     request = {"object_position": [0.93, 0.0, 0.333],
-               "arms": [{"robot": "panda", "grasp": [0.0, 0.0, 0.0]}]}
+               "arms": [{"robot": "panda", "base": {"position": [0.0, 0.0, 0.0]}, "grasp": [0.0, 0.0, 0.0]}]}
     code, _, err = _cli(request, tmp_path)
     assert code == 2
     assert err.startswith("error: arms.0.grasp: arm1 (panda) cannot reach its grasp: the grasp frame falls ")
