@@ -72,7 +72,7 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(cli_run(scenario, out, run_list, duration, solver, service, local_service, team))
         vs = _video_settings(video_speedup, video_size) if video else None
         opts = RunOptions(runs=run_list, duration=duration, solver=solver, frames=frames, figures=figures, video=vs,
-                          robots=team)
+                          robots=team, source=None if request is None else _request_words(request, sc))
         try:
             metrics = run(scenario, out, opts) if request is None else run_scenario(sc, out, opts)
         except ScenarioError as exc:
@@ -120,6 +120,11 @@ def _request_scenario(path: str, pushes, runs, duration):
         return scenario(req, list(pushes or []), runs, duration, name=name)
     except RequestSceneError as exc:
         fail(exc.field, exc.message)
+
+
+def _request_words(path: str, sc) -> str:
+    from coopload.sim.request import command
+    return command(path, sc)
 
 
 def _team(robots: str | None) -> tuple[str, ...] | None:

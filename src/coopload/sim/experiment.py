@@ -56,9 +56,10 @@ def frame_times(sc: Scenario) -> dict:
     return {"before": round(before, 3), "during": round(during, 3)}
 
 
-def video_command(sc: Scenario, out: str, runs, duration, solver: str, vs) -> str:
-    """The ``coopload simulate`` command that makes this scenario's video."""
-    cmd = f"MUJOCO_GL=egl coopload simulate {sc.name} --out {out}"
+def video_command(sc: Scenario, out: str, runs, duration, solver: str, vs, source: str | None = None) -> str:
+    """The ``coopload simulate`` command that makes this scenario's video (``source``: what replaces the
+    scenario's name, e.g. a cell's ``--request FILE --push ...``)."""
+    cmd = f"MUJOCO_GL=egl coopload simulate {source or sc.name} --out {out}"
     if runs:
         cmd += f" --runs {','.join(runs)}"
     if duration is not None:
@@ -76,7 +77,7 @@ class RunOptions:
     solver: the QP backend; frames: the still frames (offscreen); progress: a progress bar;
     figures: also the Fig. 2 montage (frames/fig2.png, .pdf; needs ``frames``); video: a
     ``sim.video.VideoSettings`` for MP4s under ``out/video/`` (coopload/sim/video.py), or None;
-    robots: one library robot per arm (None: the scenario's own team).
+    robots: one library robot per arm (None: the scenario's own team); source: see the field.
     """
 
     runs: tuple[str, ...] | None = None
@@ -87,6 +88,7 @@ class RunOptions:
     figures: bool = False
     video: VideoSettings | None = None
     robots: tuple[str, ...] | None = None
+    source: str | None = None  # the command's words in place of the scenario name (a cell's --request ...)
 
 
 class _Video:
@@ -168,7 +170,8 @@ def run_scenario(sc: Scenario, out: str, opts: RunOptions) -> dict:
     if video is not None:
         m = metrics["runs"]
         metrics["video"] = video.metrics(sc, out, results, sum(mm["sim_time_s"] for mm in m.values()),
-                                         video_command(sc, out, opts.runs, opts.duration, opts.solver, video.settings))
+                                         video_command(sc, out, opts.runs, opts.duration, opts.solver, video.settings,
+                                                       opts.source))
         _video_still(sc, results, metrics)
     metrics["generated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     with open(os.path.join(out, "metrics.json"), "w") as fh:
@@ -210,12 +213,9 @@ def _simulate(sc: Scenario, out: str, opts: RunOptions, video: _Video | None, ba
 
 def _frame_grabber(sc: Scenario, sim, out: str):
     from coopload.sim.render import FrameGrabber
-    force = np.array(sim.scenario.push_force)  # the run's own (squeeze's rest run has none)
-
-    def push(d, sim=sim, force=force):
-        on = sc.push_start <= d.time < sc.push_end and np.any(force)
-        return (sim.push_point(d), force) if on else None
-    return FrameGrabber(sim.scene.model, os.path.join(out, "frames"), sim.run.name, frame_times(sc), push=push)
+    # the run's own pushes (squeeze's rest run has none)
+    return FrameGrabber(sim.scene.model, os.path.join(out, "frames"), sim.run.name, frame_times(sc),
+                        push=sim.acting_push)
 
 
 def _render(callbacks: list):

@@ -15,7 +15,7 @@ Push syntax (``--push``, several allowed; times in s after the settling, forces 
 
     ARM:fx,fy,fz[@t0-t1[~ramp]][:link=NAME]
 
-ARM is an arm's name (``name`` in the request, or arm1 ... armK); ``@t0-t1`` when it acts
+ARM is an arm's ``name`` in the request, or arm1 ... armK; ``@t0-t1`` when it acts
 (default DEFAULT_WINDOW); ``~ramp`` makes it a trapezoid that rises linearly over ``ramp`` s from t0
 and falls over ``ramp`` s to zero at t1 (default: a step); ``:link=NAME`` pushes the arm's body NAME
 (its MuJoCo link, e.g. wrist_2_link, panda_link4) at its origin, observed by the streaming
@@ -77,8 +77,10 @@ def parse_push(spec: str, arm_names: list[str]) -> Push:
         raise RequestSceneError("--push", f"{spec!r}: expected ARM:fx,fy,fz[@t0-t1[~ramp]][:link=NAME], "
                                 "e.g. arm1:0,0,10@2-5")
     arm = m["arm"].strip()
-    if arm not in arm_names:
-        raise RequestSceneError("--push", f"{spec!r}: unknown arm {arm!r}; the request's arms: {', '.join(arm_names)}")
+    aliases = {f"arm{i + 1}": i for i in range(len(arm_names))} | {n: i for i, n in enumerate(arm_names)}
+    if arm not in aliases:
+        raise RequestSceneError("--push", f"{spec!r}: unknown arm {arm!r}; the request's arms: "
+                                f"{', '.join(sorted(set(arm_names) | set(aliases), key=aliases.get))}")
     parts = m["force"].split(",")
     if len(parts) != 3:
         raise RequestSceneError("--push", f"{spec!r}: the force needs 3 components fx,fy,fz [N]")
@@ -95,7 +97,7 @@ def parse_push(spec: str, arm_names: list[str]) -> Push:
     if ramp < 0 or 2 * ramp > t1 - t0:
         raise RequestSceneError("--push", f"{spec!r}: the ramp must be 0 to half the push's duration "
                                 f"({(t1 - t0) / 2:g} s)")
-    return Push(arm_names.index(arm), force, t0, t1, ramp, m["link"])
+    return Push(aliases[arm], force, t0, t1, ramp, m["link"])
 
 
 def on_timeline(pushes, duration: float | None) -> tuple[list[Push], float]:
@@ -113,7 +115,7 @@ def on_timeline(pushes, duration: float | None) -> tuple[list[Push], float]:
 
 
 def arm_names(request) -> list[str]:
-    """The names --push takes: each arm's ``name``, else arm1 ... armK."""
+    """Each arm's ``name``, else armI (--push takes these and arm1 ... armK)."""
     return [a.name or f"arm{i + 1}" for i, a in enumerate(request.arms)]
 
 
@@ -261,3 +263,11 @@ def _check_scene(sc: Scenario, pushes, names) -> None:
 def _description(robots, pushes) -> str:
     return (f"a cell's own request: {' + '.join(robots)} holding the object still; pushes "
             f"{', '.join(pushes)} (s after {SETTLE_S:g} s settling).")
+
+
+def command(path: str, sc: Scenario) -> str:
+    """The ``--request FILE --push ...`` words that make ``sc`` again (the video's command)."""
+    def text(p: Push) -> str:
+        words = f"arm{p.arm + 1}:{','.join(f'{f:g}' for f in p.force)}@{p.start - SETTLE_S:g}-{p.end - SETTLE_S:g}"
+        return words + (f"~{p.ramp:g}" if p.ramp else "") + (f":link={p.link}" if p.link else "")
+    return f"--request {path} " + " ".join(f"--push {text(p)}" for p in sc.pushes)

@@ -195,6 +195,15 @@ class Simulation:
             return d.xpos[b] + d.xmat[b].reshape(3, 3) @ self.link_point
         return d.site_xpos[self.flange_site].copy()
 
+    def acting_push(self, d):
+        """(point [m], force [N]) of the first push acting at ``d.time`` (frames and video draw it), or None."""
+        for p, b, site, point, _ in self.pushes:
+            s = p.scale(d.time)
+            if s and any(p.force):
+                at = d.site_xpos[site].copy() if site is not None else d.xpos[b] + d.xmat[b].reshape(3, 3) @ point
+                return at, s * np.asarray(p.force, dtype=float)
+        return None
+
     def apply_pushes(self, t: float, d, f_told: np.ndarray, jacp: np.ndarray | None = None, tau_row=None) -> bool:
         """Every push at ``t`` into ``d.xfrc_applied`` (at the body's COM: (f, (p - COM) x f)); the told
         ones summed into ``f_told`` (K, 6; zeroed first); with ``tau_row``, the observed ones' J_c^T f on

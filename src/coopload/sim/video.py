@@ -206,12 +206,7 @@ def compose(out_dir: str, sc, results, raw_paths, counts, vs: VideoSettings, sti
 def record(sim, path: str, vs: VideoSettings):
     """A ``RunRecorder`` for ``sim`` (a ``Simulation``) with its push drawn while it acts."""
     sc = sim.scenario
-    force = np.array(sc.push_force, dtype=float)
-
-    def push(d):
-        return (sim.push_point(d), force) if sc.push_start <= d.time < sc.push_end else None
-
-    return RunRecorder(sim.scene.model, path, sim.scene.model.opt.timestep, sc.duration, vs, push=push)
+    return RunRecorder(sim.scene.model, path, sim.scene.model.opt.timestep, sc.duration, vs, push=sim.acting_push)
 
 
 __all__ = ["FPS", "RenderUnavailable", "RunRecorder", "VideoSettings", "compose", "frame_ticks", "record",
