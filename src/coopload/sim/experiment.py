@@ -259,7 +259,7 @@ def _metrics(sc: Scenario, sims: list, results: list, solver: str) -> dict:
                                                    "placement": _placement(scene)},
                "runs": {r.spec.name: run_metrics(sc, r, sc.torque_limits) | {"render_in_loop_s": r.render_s}
                         for r in results}}
-    if sc.push_at == "link4" and scene.arms[0].robot != "iiwa14":
+    if sc.push_at == "link4" and (scene.arms[0].robot != "iiwa14" or sc.pushes):
         metrics["scenario"]["push"]["applied_at"] = f"{scene.model.body(sims[0].push_body).name} (body origin)"
     m = metrics["runs"]
     if "none" in m:
