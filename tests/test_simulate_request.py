@@ -181,3 +181,21 @@ def test_a_file_that_is_not_json(tmp_path):
     path.write_text("{not json")
     res = _simulate(tmp_path / "out", path)
     assert res.exit_code == 2 and "error: " in res.output and "Traceback" not in res.output
+
+
+def test_a_link_push_is_observed_on_the_arm_it_hits(tmp_path):
+    """``:link=NAME`` on arm 2 (the Panda's link 4): not told; the Session's observer finds J_c^T f on arm 2
+    (the records follow the pushed arm), arm 2 stops compensating and arm 1 (the UR5) compensates."""
+    placed = tmp_path / "placed.json"
+    placed.write_text(json.dumps(_placed()))
+    res = _simulate(tmp_path / "out", placed, "--push", "right:0,0,10@0.2-2:link=panda_link4", "--runs", "none,qp",
+                    "--duration", str(rq.SETTLE_S + 0.9))
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    push = m["scenario"]["push"]
+    assert push["applied_at"] == "arm2/panda_link4 (body origin)" and push["controller_told"] is False
+    assert m["scenario"]["pushes"][0]["end_s"] == rq.SETTLE_S + 0.9  # cut at the duration
+    qp, none = m["runs"]["qp"], m["runs"]["none"]
+    assert qp["observer"]["max_abs_true_Nm"] > 1.0  # the push loads arm 2's joints
+    assert qp["observer"]["time_to_5pct_s"] < 0.2  # and the observer has it within 0.2 s
+    assert _position_error(qp) < 0.2 * _position_error(none)

@@ -336,7 +336,8 @@ def _csv(path, results, limits):
                [f"internal_measured_arm{a}_{c}" for a in arms for c in comps] + \
                [f"f1_ext_used_{c}" for c in comps]
         has_obs = any(r.tau_ext_true is not None for r in results)
-        n1 = len(lims[0])
+        # the observed arm's joints (arm 1's in ``link``)
+        n1 = next((r.tau_ext_true.shape[1] for r in results if r.tau_ext_true is not None), len(lims[0]))
         if has_obs:
             head += [f"tau_ext_true_j{j}_Nm" for j in range(1, n1 + 1)] + \
                 [f"tau_ext_est_j{j}_Nm" for j in range(1, n1 + 1)]

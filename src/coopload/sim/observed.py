@@ -117,7 +117,7 @@ class SessionSimulation(Simulation):
         r = self.step(tick)
         self.round_trip_us.append((time.perf_counter() - t0) * 1e6)
         self.compute_us.append(r.compute_us)
-        self.tau_ext.append(r.arms[0].tau_ext)
+        self.tau_ext.append(r.arms[self.observed_arm].tau_ext)
         self.hits.append([a.hit for a in r.arms])
         torques = [a.torque + (ctrl.biases[i] - ctrl.nles[i]) for i, a in enumerate(r.arms)]
         internal = np.array([a.internal_wrench for a in r.arms])

@@ -68,8 +68,8 @@ class RunResult:
     internal_measured: np.ndarray  # (n, 2, 6): (I - G^W G) of the welds' wrenches on the rod, object axes
     weld_wrench: np.ndarray  # (n, 2, 6): wrench each weld applies to the rod, world axes, at its grasp point
     grasps: np.ndarray  # (n, 2, 3): r_i, COM to grasp point, world axes [m]
-    f_ext_used: np.ndarray  # (n, 6): F_1^ext given to the allocator
-    tau_ext_true: np.ndarray | None  # (n, 7) J_c^T f on arm-1 (link scenario)
+    f_ext_used: np.ndarray  # (n, 6): F^ext given to the allocator for arm 1 (observed: the observed arm)
+    tau_ext_true: np.ndarray | None  # (n, n_j) J_c^T f on the observed arm (arm 1 in ``link``)
     tau_ext_est: np.ndarray | None  # (n, 7) the session's tau_coll (observer residual, grasp load removed)
     status: np.ndarray  # (n,) True where the allocator's status was not optimal
     wall_time_s: float
@@ -114,7 +114,7 @@ class _Records:
     """The loop's records: each written straight into its row; err, alpha and status go to lists
     (an append costs less than a row write) and become arrays in ``result``."""
 
-    def __init__(self, n: int, nj: list, link: bool):
+    def __init__(self, n: int, nj: list, link: bool, observed: int = 0):
         k = len(nj)
         self.err, self.alpha, self.status = [], [], []
         self.torque = np.zeros((n, sum(nj)))
@@ -124,7 +124,7 @@ class _Records:
         self.grasps = np.zeros((n, k, 3))
         self.rots = np.zeros((n, 3, 3))
         self.f_used = np.zeros((n, 6)) if link else None  # told: the push itself, filled in by ``result``
-        self.tau_true = np.zeros((n, nj[0])) if link else None
+        self.tau_true = np.zeros((n, nj[observed])) if link else None  # the observed arm's
 
 
 class Simulation:
@@ -167,6 +167,8 @@ class Simulation:
         self.push_body, self.link_point = first[1], first[3]
         self.flange_site = first[2] if first[2] is not None else m.site("arm1/flange").id
         self._push_rows = sorted({b for _, b, _, _, _ in self.pushes})
+        # the arm whose J_c^T f and F^ext the records keep (an observed push's; else arm 1)
+        self.observed_arm = next((p.arm for p, _, _, _, told in self.pushes if not told), 0)
 
     def allocation_step(self) -> AllocationStep | None:
         """What allocates each tick after the controller's law (``Controller``'s ``allocation``):
@@ -207,7 +209,7 @@ class Simulation:
     def apply_pushes(self, t: float, d, f_told: np.ndarray, jacp: np.ndarray | None = None, tau_row=None) -> bool:
         """Every push at ``t`` into ``d.xfrc_applied`` (at the body's COM: (f, (p - COM) x f)); the told
         ones summed into ``f_told`` (K, 6; zeroed first); with ``tau_row``, the observed ones' J_c^T f on
-        arm 1 added into it. Returns whether any acts. Python floats: a numpy call costs more than the
+        ``observed_arm`` added into it. Returns whether any acts. Python floats: a numpy call costs more than the
         arithmetic of one push."""
         xfrc, xipos = d.xfrc_applied, d.xipos
         for b in self._push_rows:
@@ -229,9 +231,9 @@ class Simulation:
             xfrc[b] += (fx, fy, fz, a1 * fz - a2 * fy, a2 * fx - a0 * fz, a0 * fy - a1 * fx)
             if told:
                 f_told[p.arm, :3] += (fx, fy, fz)
-            elif tau_row is not None and p.arm == 0:
+            elif tau_row is not None and p.arm == self.observed_arm:
                 mujoco.mj_jac(self.scene.model, d, jacp, None, np.array([px, py, pz]), b)
-                tau_row += jacp[:, self._arm1_dofs].T @ np.array([fx, fy, fz])
+                tau_row += jacp[:, self._observed_dofs].T @ np.array([fx, fy, fz])
         return acting
 
     def execute(self, duration: float | None = None, progress=None, render=None) -> RunResult:
@@ -243,7 +245,7 @@ class Simulation:
         self.scene.reset()
         n = int(round(duration / self.scene.model.opt.timestep))
         views = _Views(self.scene)
-        rec = _Records(n, views.nj, self.scenario.push_at == "link4")
+        rec = _Records(n, views.nj, self.scenario.push_at == "link4", self.observed_arm)
         read_welds = self.grasp_reader(n)
         wall = self._loop(n, views, rec, read_welds, progress, render)
         if n:
@@ -257,13 +259,15 @@ class Simulation:
         dt = m.opt.timestep
         link = sc.push_at == "link4"
         qs, dqs, pos, rot, vel6, q_all, dq_all = v.qs, v.dqs, v.pos, v.rot, v.vel6, v.q_all, v.dq_all
-        flanges, sites, site_xpos, s1 = v.flanges, v.sites, d.site_xpos, v.arm1
+        flanges, sites, site_xpos = v.flanges, v.sites, d.site_xpos
         ctrl_all, applied_all, acts, dofs, qfrc_act = v.ctrl_all, v.applied_all, v.acts, v.dofs, d.qfrc_actuator
         torque, applied, internal, weld_q, grasps, rots = (rec.torque, rec.applied, rec.internal, rec.weld,
                                                            rec.grasps, rec.rots)
         f_used, tau_true = rec.f_used, rec.tau_true
         jacp = np.zeros((3, m.nv))
-        self._arm1_dofs = s1
+        obs = self.scene.arms[self.observed_arm]
+        self._observed_dofs = slice(obs.dadr, obs.dadr + v.nj[self.observed_arm])
+        o = self.observed_arm
         push_rows = [d.xfrc_applied[b] for b in self._push_rows]
         t_on, t_off = min(p.start for p, *_ in self.pushes), max(p.end for p, *_ in self.pushes)
         apply_pushes = self.apply_pushes
@@ -286,7 +290,7 @@ class Simulation:
                 # not told: the allocation step (SessionSimulation's) observes and isolates the push
                 res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl, q_all=q_all, dq_all=dq_all,
                                            grasps_out=g_k)
-                f_used[k] = f_ext[0]
+                f_used[k] = f_ext[o]
             else:
                 res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl, f_ext=f_tell_push if pushing else f_tell,
                                            q_all=q_all, dq_all=dq_all, grasps_out=g_k)
