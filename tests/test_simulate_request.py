@@ -1,5 +1,5 @@
 """``coopload simulate --request FILE --push ...``: a lab's own cell, not a bundled scene (a UR5 + Panda
-pair holding a 2 kg box, examples/ur5_panda_box.json, placed by the command itself), run through the
+pair holding a 2 kg box, examples/place/ur5_panda_box.json, placed by the command itself), run through the
 CLI and judged by its metrics.json.
 
 The error compared is the object's COM position error (the largest of |x|, |y|, |z| error over the
@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from coopload.cli.main import app
 from coopload.sim import request as rq
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "ur5_panda_box.json"
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "place" / "ur5_panda_box.json"
 PUSH = "arm1:0,0,10@0.5-3.5"  # 10 N up at arm 1's flange for 3 s, from 0.5 s after settling
 
 runner = CliRunner()
