@@ -256,6 +256,7 @@ def _metrics(sc: Scenario, sims: list, results: list, solver: str) -> dict:
                                                    "robots": [a.robot for a in scene.arms],
                                                    "bases_m": [a.base.tolist() for a in scene.arms],
                                                    "base_yaws_rad": list(scene.layout.yaws),
+                                                   "base_orientations_wxyz": [list(q) for q in scene.layout.quats()],
                                                    "placement": _placement(scene)},
                "runs": {r.spec.name: run_metrics(sc, r, sc.torque_limits) | {"render_in_loop_s": r.render_s}
                         for r in results}}

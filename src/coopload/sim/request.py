@@ -9,7 +9,9 @@ arm has none) and ``torque_limit`` (the allocator's; default the robot's ratings
 motors always get), the request's ``internal_limit``; the ``object``: mass, COM, inertia (principal
 axes along the object's) and shape (box or cylinder), held at ``object_position``. The grasp points
 are where the flanges are at q (forward kinematics), from the COM. The object is held still there
-(start = goal); pushes act after SETTLE_S.
+(start = goal); pushes act after SETTLE_S. A pushed arm, and one with ``compensates: false``, does
+not compensate. The request's method, alpha, solver and arms' ``disturbance`` are not used: the
+runs and the pushes decide them.
 
 Push syntax (``--push``, several allowed; times in s after the settling, forces in N, world axes)::
 
@@ -224,15 +226,18 @@ def scenario(request, pushes: list[str] | None = None, runs=None, duration: floa
                                 "(observed), not both")
     timeline, total = on_timeline(parsed, duration)
     pushed = {p.arm for p in timeline}
-    if len(pushed) == len(names):
-        raise RequestSceneError("--push", "every arm is pushed: at least one must be left to compensate")
+    # a pushed arm keeps its share (as in paper); an arm the request says may not compensate does not either
+    compensates = tuple(i not in pushed and arm.compensates is not False for i, arm in enumerate(request.arms))
+    if not any(compensates):
+        raise RequestSceneError("--push", "no arm is left to compensate: every arm is pushed or has "
+                                "\"compensates\": false")
     link = observed == {True}
     kind = ObservedScenario if link else Scenario
     sc = kind(name, _description(fields["robots"], specs), none_analytic_qp(), duration=total,
               push_start=min(p.start for p in timeline), push_end=max(p.end for p in timeline),
               push_force=tuple(timeline[0].force), push_at="link4" if link else "flange",
               pushes=tuple(timeline), window_delay=0.0, t_move=SETTLE_S,
-              compensates=tuple(i not in pushed for i in range(len(names))), **fields)
+              compensates=compensates, **fields)
     _check_scene(sc, timeline, names)
     if runs:
         known = {r.name: r for r in sc.runs}

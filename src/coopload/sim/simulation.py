@@ -206,35 +206,56 @@ class Simulation:
                 return at, s * np.asarray(p.force, dtype=float)
         return None
 
-    def apply_pushes(self, t: float, d, f_told: np.ndarray, jacp: np.ndarray | None = None, tau_row=None) -> bool:
-        """Every push at ``t`` into ``d.xfrc_applied`` (at the body's COM: (f, (p - COM) x f)); the told
-        ones summed into ``f_told`` (K, 6; zeroed first); with ``tau_row``, the observed ones' J_c^T f on
-        ``observed_arm`` added into it. Returns whether any acts. Python floats: a numpy call costs more than the
-        arithmetic of one push."""
-        xfrc, xipos = d.xfrc_applied, d.xipos
-        for b in self._push_rows:
-            xfrc[b] = 0.0
-        f_told[...] = 0.0
-        acting = False
-        for p, b, site, point, told in self.pushes:
-            s = p.scale(t)
-            if s == 0.0:
-                continue
-            acting = True
-            fx, fy, fz = (s * v for v in p.force)
-            if site is not None:
-                px, py, pz = d.site_xpos[site].tolist()
-            else:
-                px, py, pz = (d.xpos[b] + d.xmat[b].reshape(3, 3) @ point).tolist()
-            cx, cy, cz = xipos[b].tolist()
-            a0, a1, a2 = px - cx, py - cy, pz - cz
-            xfrc[b] += (fx, fy, fz, a1 * fz - a2 * fy, a2 * fx - a0 * fz, a0 * fy - a1 * fx)
-            if told:
-                f_told[p.arm, :3] += (fx, fy, fz)
-            elif tau_row is not None and p.arm == self.observed_arm:
-                mujoco.mj_jac(self.scene.model, d, jacp, None, np.array([px, py, pz]), b)
-                tau_row += jacp[:, self._observed_dofs].T @ np.array([fx, fy, fz])
-        return acting
+    def push_applier(self, d, f_told: np.ndarray, jacp: np.ndarray | None = None, tau_true=None):
+        """``apply(t, k) -> bool``: every push at ``t`` into ``d.xfrc_applied`` (at the body's COM: (f,
+        (p - COM) x f)), whether any acts; the told ones' sum in ``f_told`` (K, 6), rewritten only when a
+        push's magnitude changes (a step: at its start and end); with ``tau_true`` (n, n_j), the observed
+        ones' J_c^T f on ``observed_arm`` into its row k. Everything bound once, Python floats per tick:
+        a numpy call costs more than a push's arithmetic."""
+        m, obs = self.scene.model, self._observed_dofs
+        # per body: its xfrc_applied row, its COM, and its pushes (index, force, where, told, body)
+        groups = {}
+        for i, (p, b, site, point, told) in enumerate(self.pushes):
+            where = d.site_xpos[site] if site is not None else (d.xpos[b], d.xmat[b].reshape(3, 3), point)
+            observed = tau_true is not None and not told and p.arm == self.observed_arm
+            groups.setdefault(b, (d.xfrc_applied[b], d.xipos[b], []))[2].append((i, p.force, where, observed, b))
+        groups = list(groups.values())
+        scalers = [p.scale for p, *_ in self.pushes]
+        told = [(p.arm, np.asarray(p.force, dtype=float)) if t_ else None for p, _, _, _, t_ in self.pushes]
+        last = [None]
+
+        def apply(t: float, k: int) -> bool:
+            scales = [f(t) for f in scalers]
+            if scales != last[0]:
+                last[0] = scales
+                f_told[...] = 0.0
+                for tl, sc in zip(told, scales):
+                    if tl is not None and sc:
+                        f_told[tl[0], :3] += sc * tl[1]
+            acting = False
+            for row, com, members in groups:
+                f0 = f1 = f2 = m0 = m1 = m2 = 0.0
+                for i, (fx, fy, fz), where, observed, b in members:
+                    sc = scales[i]
+                    if sc == 0.0:
+                        continue
+                    if sc != 1.0:
+                        fx, fy, fz = sc * fx, sc * fy, sc * fz
+                    if type(where) is tuple:
+                        px, py, pz = (where[0] + where[1] @ where[2]).tolist()
+                    else:
+                        px, py, pz = where.tolist()
+                    cx, cy, cz = com.tolist()
+                    a0, a1, a2 = px - cx, py - cy, pz - cz
+                    f0, f1, f2 = f0 + fx, f1 + fy, f2 + fz
+                    m0, m1, m2 = m0 + a1 * fz - a2 * fy, m1 + a2 * fx - a0 * fz, m2 + a0 * fy - a1 * fx
+                    acting = True
+                    if observed:
+                        mujoco.mj_jac(m, d, jacp, None, np.array([px, py, pz]), b)
+                        tau_true[k] += jacp[:, obs].T @ np.array([fx, fy, fz])
+                row[:] = (f0, f1, f2, m0, m1, m2)
+            return acting
+        return apply
 
     def execute(self, duration: float | None = None, progress=None, render=None) -> RunResult:
         """Run the loop: mj_step1 -> controller (Allocator.allocate) -> mj_step2, every tick.
@@ -270,9 +291,9 @@ class Simulation:
         o = self.observed_arm
         push_rows = [d.xfrc_applied[b] for b in self._push_rows]
         t_on, t_off = min(p.start for p, *_ in self.pushes), max(p.end for p, *_ in self.pushes)
-        apply_pushes = self.apply_pushes
         f_tell = np.zeros((len(self.scene.arms), 6))
         f_tell_push = f_tell.copy()
+        apply_pushes = self.push_applier(d, f_tell_push, jacp, tau_true if link else None)
         step1, step2, compute = mujoco.mj_step1, mujoco.mj_step2, self.ctrl.compute6
         err_append, alpha_append, status_append = rec.err.append, rec.alpha.append, rec.status.append
         ctrl_pairs = list(zip(v.ctrl_views, range(len(v.ctrl_views))))
@@ -280,7 +301,7 @@ class Simulation:
         for k in range(n):
             t = k * dt
             step1(m, d)
-            pushing = t_on <= t < t_off and apply_pushes(t, d, f_tell_push, jacp, tau_true[k] if link else None)
+            pushing = t_on <= t < t_off and apply_pushes(t, k)
             if not pushing and k and t_on <= t - dt < t_off:
                 for row in push_rows:
                     row[:] = 0.0

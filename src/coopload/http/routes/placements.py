@@ -1,7 +1,7 @@
 """POST /v1/placements: joint angles per arm that put each flange (or tool frame) on its grasp
 (``coopload.service.placement``); the answer is the complete allocation request.
 
-IK takes up to about a second per arm, so a placement is admitted as expensive work
+IK takes up to about a second per arm (up to three tries for an arm whose base is suggested), so a placement is admitted as expensive work
 (``coopload/http/admission.py``), like a capacity query: run on the worker's expensive threads,
 503 with ``Retry-After`` when their queue is full; 422 naming the field (an unreachable grasp:
 the arm and how far short it falls [m]).
