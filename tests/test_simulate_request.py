@@ -199,3 +199,24 @@ def test_a_link_push_is_observed_on_the_arm_it_hits(tmp_path):
     assert qp["observer"]["max_abs_true_Nm"] > 1.0  # the push loads arm 2's joints
     assert qp["observer"]["time_to_5pct_s"] < 0.2  # and the observer has it within 0.2 s
     assert _position_error(qp) < 0.2 * _position_error(none)
+
+
+def test_the_scene_takes_a_cylinder_with_its_own_mass_inertia_and_com():
+    """The object fields a request gives reach MuJoCo as given: a cylinder drawn at -com from the body (its
+    COM), the mass and principal inertia explicit (not the shape's uniform ones)."""
+    import mujoco
+
+    from coopload.sim.scene import SceneConfig, build_spec
+
+    cfg = SceneConfig(cylinder=(0.05, 0.6), object_mass=3.0, object_inertia=(0.1, 0.09, 0.004),
+                      object_com=(0.01, 0.0, -0.02))
+    m = build_spec(cfg).compile()
+    rod = m.body("rod").id
+    assert m.body_mass[rod] == pytest.approx(3.0)
+    assert np.allclose(m.body_inertia[rod], [0.1, 0.09, 0.004]) and np.allclose(m.body_ipos[rod], 0.0)
+    (geom,) = [g for g in range(m.ngeom) if m.geom_bodyid[g] == rod]
+    assert m.geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER
+    assert np.allclose(m.geom_size[geom][:2], [0.05, 0.3]) and np.allclose(m.geom_pos[geom], [-0.01, 0.0, 0.02])
+    assert cfg.rod_mass == 3.0 and np.allclose(cfg.rod_inertia, [0.1, 0.09, 0.004])
+    paper = build_spec(SceneConfig()).compile()  # the canned rod: from its density, as before
+    assert paper.body_mass[paper.body("rod").id] == pytest.approx(2700 * 0.8 * 0.04 * 0.04)
