@@ -208,15 +208,15 @@ def test_the_scene_takes_a_cylinder_with_its_own_mass_inertia_and_com():
 
     from coopload.sim.scene import SceneConfig, build_spec
 
-    cfg = SceneConfig(cylinder=(0.05, 0.6), object_mass=3.0, object_inertia=(0.1, 0.09, 0.004),
+    cfg = SceneConfig(cylinder=(0.05, 0.6), object_mass=3.0, object_inertia=(0.09, 0.088, 0.004),
                       object_com=(0.01, 0.0, -0.02))
     m = build_spec(cfg).compile()
     rod = m.body("rod").id
     assert m.body_mass[rod] == pytest.approx(3.0)
-    assert np.allclose(m.body_inertia[rod], [0.1, 0.09, 0.004]) and np.allclose(m.body_ipos[rod], 0.0)
+    assert np.allclose(m.body_inertia[rod], [0.09, 0.088, 0.004]) and np.allclose(m.body_ipos[rod], 0.0)
     (geom,) = [g for g in range(m.ngeom) if m.geom_bodyid[g] == rod]
     assert m.geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER
     assert np.allclose(m.geom_size[geom][:2], [0.05, 0.3]) and np.allclose(m.geom_pos[geom], [-0.01, 0.0, 0.02])
-    assert cfg.rod_mass == 3.0 and np.allclose(cfg.rod_inertia, [0.1, 0.09, 0.004])
+    assert cfg.rod_mass == 3.0 and np.allclose(cfg.rod_inertia, [0.09, 0.088, 0.004])
     paper = build_spec(SceneConfig()).compile()  # the canned rod: from its density, as before
     assert paper.body_mass[paper.body("rod").id] == pytest.approx(2700 * 0.8 * 0.04 * 0.04)
