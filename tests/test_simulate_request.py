@@ -220,3 +220,28 @@ def test_the_scene_takes_a_cylinder_with_its_own_mass_inertia_and_com():
     assert cfg.rod_mass == 3.0 and np.allclose(cfg.rod_inertia, [0.09, 0.088, 0.004])
     paper = build_spec(SceneConfig()).compile()  # the canned rod: from its density, as before
     assert paper.body_mass[paper.body("rod").id] == pytest.approx(2700 * 0.8 * 0.04 * 0.04)
+
+
+def test_a_registered_robot_in_the_request(tmp_path):
+    """A robot registered in the store (COOPLOAD_DATA_DIR, as everywhere) is simulated from the request."""
+    from coopload.robots import store as registry
+    from coopload.robots.description import validate
+    from coopload.robots.library import describe
+
+    panda = describe("panda")
+    desc, _ = validate("cell_user_panda", "urdf", open(panda.path).read(), "panda_link8", dict(panda.locked_joints))
+    store = registry.default_store()
+    store.remove(desc.name)
+    store.add(desc)
+    try:
+        request = _placed()
+        request["arms"][1]["robot"] = desc.name  # the same kinematics: the placed q holds
+        path = tmp_path / "registered.json"
+        path.write_text(json.dumps(request))
+        res = _simulate(tmp_path / "out", path, "--push", "left:0,0,10@0.1-0.6", "--runs", "qp")
+        assert res.exit_code == 0, res.output
+        m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+        assert m["scenario"]["robots"] == ["ur5", desc.name]
+        assert _position_error(m["runs"]["qp"]) < 1e-4 and max(m["runs"]["qp"]["max_torque_ratio"].values()) <= 1
+    finally:
+        store.remove(desc.name)
