@@ -56,9 +56,10 @@ def frame_times(sc: Scenario) -> dict:
     return {"before": round(before, 3), "during": round(during, 3)}
 
 
-def video_command(sc: Scenario, out: str, runs, duration, solver: str, vs) -> str:
-    """The ``coopload simulate`` command that makes this scenario's video."""
-    cmd = f"MUJOCO_GL=egl coopload simulate {sc.name} --out {out}"
+def video_command(sc: Scenario, out: str, runs, duration, solver: str, vs, source: str | None = None) -> str:
+    """The ``coopload simulate`` command that makes this scenario's video (``source``: what replaces the
+    scenario's name, e.g. a cell's ``--request FILE --push ...``)."""
+    cmd = f"MUJOCO_GL=egl coopload simulate {source or sc.name} --out {out}"
     if runs:
         cmd += f" --runs {','.join(runs)}"
     if duration is not None:
@@ -76,7 +77,7 @@ class RunOptions:
     solver: the QP backend; frames: the still frames (offscreen); progress: a progress bar;
     figures: also the Fig. 2 montage (frames/fig2.png, .pdf; needs ``frames``); video: a
     ``sim.video.VideoSettings`` for MP4s under ``out/video/`` (coopload/sim/video.py), or None;
-    robots: one library robot per arm (None: the scenario's own team).
+    robots: one library robot per arm (None: the scenario's own team); source: see the field.
     """
 
     runs: tuple[str, ...] | None = None
@@ -87,6 +88,7 @@ class RunOptions:
     figures: bool = False
     video: VideoSettings | None = None
     robots: tuple[str, ...] | None = None
+    source: str | None = None  # the command's words in place of the scenario name (a cell's --request ...)
 
 
 class _Video:
@@ -146,7 +148,11 @@ def run(name: str, out: str, options: RunOptions | None = None) -> dict:
     """Run scenario ``name`` into directory ``out`` with ``options``; returns the metrics dict (also
     written to metrics.json, beside results.csv and the figures)."""
     opts = options or RunOptions()
-    sc = configure(name, opts.runs, opts.duration, opts.robots)
+    return run_scenario(configure(name, opts.runs, opts.duration, opts.robots), out, opts)
+
+
+def run_scenario(sc: Scenario, out: str, opts: RunOptions) -> dict:
+    """``run`` for a configured scenario (``configure``, or coopload.sim.request.scenario: a cell's own)."""
     if opts.figures and not opts.frames:
         raise ScenarioError("--figures needs the frames: drop --no-frames")
     os.makedirs(out, exist_ok=True)
@@ -164,7 +170,8 @@ def run(name: str, out: str, options: RunOptions | None = None) -> dict:
     if video is not None:
         m = metrics["runs"]
         metrics["video"] = video.metrics(sc, out, results, sum(mm["sim_time_s"] for mm in m.values()),
-                                         video_command(sc, out, opts.runs, opts.duration, opts.solver, video.settings))
+                                         video_command(sc, out, opts.runs, opts.duration, opts.solver, video.settings,
+                                                       opts.source))
         _video_still(sc, results, metrics)
     metrics["generated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     with open(os.path.join(out, "metrics.json"), "w") as fh:
@@ -206,12 +213,9 @@ def _simulate(sc: Scenario, out: str, opts: RunOptions, video: _Video | None, ba
 
 def _frame_grabber(sc: Scenario, sim, out: str):
     from coopload.sim.render import FrameGrabber
-    force = np.array(sim.scenario.push_force)  # the run's own (squeeze's rest run has none)
-
-    def push(d, sim=sim, force=force):
-        on = sc.push_start <= d.time < sc.push_end and np.any(force)
-        return (sim.push_point(d), force) if on else None
-    return FrameGrabber(sim.scene.model, os.path.join(out, "frames"), sim.run.name, frame_times(sc), push=push)
+    # the run's own pushes (squeeze's rest run has none)
+    return FrameGrabber(sim.scene.model, os.path.join(out, "frames"), sim.run.name, frame_times(sc),
+                        push=sim.acting_push)
 
 
 def _render(callbacks: list):
@@ -252,17 +256,23 @@ def _metrics(sc: Scenario, sims: list, results: list, solver: str) -> dict:
                                                    "robots": [a.robot for a in scene.arms],
                                                    "bases_m": [a.base.tolist() for a in scene.arms],
                                                    "base_yaws_rad": list(scene.layout.yaws),
-                                                   "placement": ("the rule of coopload/sim/scene.py"
-                                                                 if scene.layout.placed_by_rule else "the paper's")},
+                                                   "base_orientations_wxyz": [list(q) for q in scene.layout.quats()],
+                                                   "placement": _placement(scene)},
                "runs": {r.spec.name: run_metrics(sc, r, sc.torque_limits) | {"render_in_loop_s": r.render_s}
                         for r in results}}
-    if sc.push_at == "link4" and scene.arms[0].robot != "iiwa14":
+    if sc.push_at == "link4" and (scene.arms[0].robot != "iiwa14" or sc.pushes):
         metrics["scenario"]["push"]["applied_at"] = f"{scene.model.body(sims[0].push_body).name} (body origin)"
     m = metrics["runs"]
     if "none" in m:
         metrics["reduction_vs_none"] = {
             k: {ax: reduction(m["none"], v, ax) for ax in ("z", "pitch")} for k, v in m.items() if k != "none"}
     return metrics
+
+
+def _placement(scene) -> str:
+    if scene.cfg.q is not None:
+        return "the request's (its bases and q)"
+    return "the rule of coopload/sim/scene.py" if scene.layout.placed_by_rule else "the paper's"
 
 
 def _figures(sc: Scenario, sims: list, results: list, out: str, montage: bool) -> tuple[dict, dict]:
@@ -327,7 +337,8 @@ def _csv(path, results, limits):
                [f"internal_measured_arm{a}_{c}" for a in arms for c in comps] + \
                [f"f1_ext_used_{c}" for c in comps]
         has_obs = any(r.tau_ext_true is not None for r in results)
-        n1 = len(lims[0])
+        # the observed arm's joints (arm 1's in ``link``)
+        n1 = next((r.tau_ext_true.shape[1] for r in results if r.tau_ext_true is not None), len(lims[0]))
         if has_obs:
             head += [f"tau_ext_true_j{j}_Nm" for j in range(1, n1 + 1)] + \
                 [f"tau_ext_est_j{j}_Nm" for j in range(1, n1 + 1)]

@@ -39,7 +39,7 @@ def session_spec(sim: Simulation, threshold: float | None = None, release: float
     arms = []
     for a in sim.scene.arms:
         arms.append({"name": a.name, "robot": a.robot,
-                     "base": {"position": np.asarray(a.base, dtype=float).tolist(), "orientation": [1, 0, 0, 0]},
+                     "base": {"position": np.asarray(a.base, dtype=float).tolist(), "orientation": list(a.base_quat)},
                      "torque_limit": np.asarray(a.torque_limit, dtype=float).tolist()})
     spec = {"type": "open", "encoding": encoding, "method": run.method, "solver": solver, "arms": arms,
             "observer": {"gain": sc.observer_gain, "threshold": threshold, "release": release}}
@@ -116,7 +116,7 @@ class SessionSimulation(Simulation):
         r = self.step(tick)
         self.round_trip_us.append((time.perf_counter() - t0) * 1e6)
         self.compute_us.append(r.compute_us)
-        self.tau_ext.append(r.arms[0].tau_ext)
+        self.tau_ext.append(r.arms[self.observed_arm].tau_ext)
         self.hits.append([a.hit for a in r.arms])
         torques = [a.torque + (ctrl.biases[i] - ctrl.nles[i]) for i, a in enumerate(r.arms)]
         internal = np.array([a.internal_wrench for a in r.arms])

@@ -20,6 +20,38 @@ from coopload.sim.weld import WeldProbe, grasp_wrenches, internal_object_axes
 
 LINK_PUSH_BODY = "arm1/link4"
 LINK_PUSH_POINT = (0.0, 0.09, 0.065)  # on link 4's surface, link4 frame [m]
+ELBOW = "(elbow)"  # Push.link of the canned ``link`` scenario: ``Simulation.elbow``'s body and point
+
+
+@dataclass(frozen=True)
+class Push:
+    """One push (world axes, absolute simulated time): ``force`` [N] on arm ``arm`` (0-based) from
+    ``start`` to ``end`` [s]; a step, or with ``ramp`` > 0 [s] a trapezoid that rises linearly over
+    ``ramp`` from ``start`` and falls over ``ramp`` to zero at ``end``. ``link`` None: at the arm's
+    flange, told to the controller (as ``paper``); else the arm's MuJoCo body of that name (unprefixed)
+    at its origin, or ELBOW, observed (as ``link``)."""
+
+    arm: int
+    force: tuple
+    start: float
+    end: float
+    ramp: float = 0.0
+    link: str | None = None
+
+    def scale(self, t: float) -> float:
+        """The push's magnitude at ``t`` relative to ``force``: 0 outside [start, end), 1 on the step."""
+        if not self.start <= t < self.end:
+            return 0.0
+        if self.ramp <= 0.0:
+            return 1.0
+        return min(1.0, (t - self.start) / self.ramp, (self.end - t) / self.ramp)
+
+    def profile(self, t: np.ndarray) -> np.ndarray:
+        """``scale`` at every time of ``t`` (an array)."""
+        on = (self.start <= t) & (t < self.end)
+        if self.ramp <= 0.0:
+            return on.astype(float)
+        return np.where(on, np.minimum(1.0, np.minimum(t - self.start, self.end - t) / self.ramp), 0.0)
 
 
 @dataclass
@@ -36,8 +68,8 @@ class RunResult:
     internal_measured: np.ndarray  # (n, 2, 6): (I - G^W G) of the welds' wrenches on the rod, object axes
     weld_wrench: np.ndarray  # (n, 2, 6): wrench each weld applies to the rod, world axes, at its grasp point
     grasps: np.ndarray  # (n, 2, 3): r_i, COM to grasp point, world axes [m]
-    f_ext_used: np.ndarray  # (n, 6): F_1^ext given to the allocator
-    tau_ext_true: np.ndarray | None  # (n, 7) J_c^T f on arm-1 (link scenario)
+    f_ext_used: np.ndarray  # (n, 6): F^ext given to the allocator for arm 1 (observed: the observed arm)
+    tau_ext_true: np.ndarray | None  # (n, n_j) J_c^T f on the observed arm (arm 1 in ``link``)
     tau_ext_est: np.ndarray | None  # (n, 7) the session's tau_coll (observer residual, grasp load removed)
     status: np.ndarray  # (n,) True where the allocator's status was not optimal
     wall_time_s: float
@@ -82,7 +114,7 @@ class _Records:
     """The loop's records: each written straight into its row; err, alpha and status go to lists
     (an append costs less than a row write) and become arrays in ``result``."""
 
-    def __init__(self, n: int, nj: list, link: bool):
+    def __init__(self, n: int, nj: list, link: bool, observed: int = 0):
         k = len(nj)
         self.err, self.alpha, self.status = [], [], []
         self.torque = np.zeros((n, sum(nj)))
@@ -92,7 +124,7 @@ class _Records:
         self.grasps = np.zeros((n, k, 3))
         self.rots = np.zeros((n, 3, 3))
         self.f_used = np.zeros((n, 6)) if link else None  # told: the push itself, filled in by ``result``
-        self.tau_true = np.zeros((n, nj[0])) if link else None
+        self.tau_true = np.zeros((n, nj[observed])) if link else None  # the observed arm's
 
 
 class Simulation:
@@ -111,14 +143,32 @@ class Simulation:
         self.ctrl = Controller(self.scene, method=run.method, alpha=run.alpha, solver=solver,
                                gains=scenario.gains, t_move=scenario.t_move,
                                internal_limit=scenario.internal_limit, compiled=compiled,
+                               compensates=getattr(scenario, "compensates", None),
                                allocation=self.allocation_step())
-        m = self.scene.model
-        self.flange_site = m.site("arm1/flange").id
-        self.link_point = np.array(LINK_PUSH_POINT)
-        if scenario.push_at == "link4":
-            self.push_body, self.link_point = self.elbow()
-        else:
-            self.push_body = self.scene.flange_bodies[0]
+        self._resolve_pushes(scenario.push_list())
+
+    def _resolve_pushes(self, pushes) -> None:
+        """Each push's MuJoCo body, point (a site, or a point in the body's frame) and whether it is told;
+        ``push_body``, ``flange_site`` and ``link_point`` are the first push's (frames and video draw it)."""
+        m, arms = self.scene.model, self.scene.arms
+        self.pushes = []  # (push, body, site or None, point in the body frame, told)
+        for p in pushes:
+            if not 0 <= p.arm < len(arms):
+                raise ValueError(f"push: arm index {p.arm} for {len(arms)} arms")
+            if p.link is None:
+                self.pushes.append((p, self.scene.flange_bodies[p.arm], m.site(f"{arms[p.arm].name}/flange").id,
+                                    np.zeros(3), True))
+            elif p.link == ELBOW:
+                body, point = self.elbow()
+                self.pushes.append((p, body, None, point, False))
+            else:
+                self.pushes.append((p, m.body(f"{arms[p.arm].name}/{p.link}").id, None, np.zeros(3), False))
+        first = self.pushes[0]
+        self.push_body, self.link_point = first[1], first[3]
+        self.flange_site = first[2] if first[2] is not None else m.site("arm1/flange").id
+        self._push_rows = sorted({b for _, b, _, _, _ in self.pushes})
+        # the arm whose J_c^T f and F^ext the records keep (an observed push's; else arm 1)
+        self.observed_arm = next((p.arm for p, _, _, _, told in self.pushes if not told), 0)
 
     def allocation_step(self) -> AllocationStep | None:
         """What allocates each tick after the controller's law (``Controller``'s ``allocation``):
@@ -141,10 +191,71 @@ class Simulation:
         return int(m.jnt_bodyid[m.joint(f"{arm.name}/{joint}").id]), np.zeros(3)
 
     def push_point(self, d) -> np.ndarray:
+        """Where the first push acts, world [m]."""
         if self.scenario.push_at == "link4":
             b = self.push_body
             return d.xpos[b] + d.xmat[b].reshape(3, 3) @ self.link_point
         return d.site_xpos[self.flange_site].copy()
+
+    def acting_push(self, d):
+        """(point [m], force [N]) of the first push acting at ``d.time`` (frames and video draw it), or None."""
+        for p, b, site, point, _ in self.pushes:
+            s = p.scale(d.time)
+            if s and any(p.force):
+                at = d.site_xpos[site].copy() if site is not None else d.xpos[b] + d.xmat[b].reshape(3, 3) @ point
+                return at, s * np.asarray(p.force, dtype=float)
+        return None
+
+    def push_applier(self, d, f_told: np.ndarray, jacp: np.ndarray | None = None, tau_true=None):
+        """``apply(t, k) -> bool``: every push at ``t`` into ``d.xfrc_applied`` (at the body's COM: (f,
+        (p - COM) x f)), whether any acts; the told ones' sum in ``f_told`` (K, 6), rewritten only when a
+        push's magnitude changes (a step: at its start and end); with ``tau_true`` (n, n_j), the observed
+        ones' J_c^T f on ``observed_arm`` into its row k. Everything bound once, Python floats per tick:
+        a numpy call costs more than a push's arithmetic."""
+        m, obs = self.scene.model, self._observed_dofs
+        # per body: its xfrc_applied row, its COM, and its pushes (index, force, where, told, body)
+        groups = {}
+        for i, (p, b, site, point, told) in enumerate(self.pushes):
+            where = d.site_xpos[site] if site is not None else (d.xpos[b], d.xmat[b].reshape(3, 3), point)
+            observed = tau_true is not None and not told and p.arm == self.observed_arm
+            groups.setdefault(b, (d.xfrc_applied[b], d.xipos[b], []))[2].append((i, p.force, where, observed, b))
+        groups = list(groups.values())
+        scalers = [p.scale for p, *_ in self.pushes]
+        told = [(p.arm, np.asarray(p.force, dtype=float)) if t_ else None for p, _, _, _, t_ in self.pushes]
+        last = [None]
+
+        def apply(t: float, k: int) -> bool:
+            scales = [f(t) for f in scalers]
+            if scales != last[0]:
+                last[0] = scales
+                f_told[...] = 0.0
+                for tl, sc in zip(told, scales):
+                    if tl is not None and sc:
+                        f_told[tl[0], :3] += sc * tl[1]
+            acting = False
+            for row, com, members in groups:
+                f0 = f1 = f2 = m0 = m1 = m2 = 0.0
+                for i, (fx, fy, fz), where, observed, b in members:
+                    sc = scales[i]
+                    if sc == 0.0:
+                        continue
+                    if sc != 1.0:
+                        fx, fy, fz = sc * fx, sc * fy, sc * fz
+                    if type(where) is tuple:
+                        px, py, pz = (where[0] + where[1] @ where[2]).tolist()
+                    else:
+                        px, py, pz = where.tolist()
+                    cx, cy, cz = com.tolist()
+                    a0, a1, a2 = px - cx, py - cy, pz - cz
+                    f0, f1, f2 = f0 + fx, f1 + fy, f2 + fz
+                    m0, m1, m2 = m0 + a1 * fz - a2 * fy, m1 + a2 * fx - a0 * fz, m2 + a0 * fy - a1 * fx
+                    acting = True
+                    if observed:
+                        mujoco.mj_jac(m, d, jacp, None, np.array([px, py, pz]), b)
+                        tau_true[k] += jacp[:, obs].T @ np.array([fx, fy, fz])
+                row[:] = (f0, f1, f2, m0, m1, m2)
+            return acting
+        return apply
 
     def execute(self, duration: float | None = None, progress=None, render=None) -> RunResult:
         """Run the loop: mj_step1 -> controller (Allocator.allocate) -> mj_step2, every tick.
@@ -155,19 +266,12 @@ class Simulation:
         self.scene.reset()
         n = int(round(duration / self.scene.model.opt.timestep))
         views = _Views(self.scene)
-        rec = _Records(n, views.nj, self.scenario.push_at == "link4")
+        rec = _Records(n, views.nj, self.scenario.push_at == "link4", self.observed_arm)
         read_welds = self.grasp_reader(n)
         wall = self._loop(n, views, rec, read_welds, progress, render)
         if n:
             read_welds.check_rows()
         return self._result(n, rec, wall)
-
-    def _told(self) -> tuple[np.ndarray, np.ndarray]:
-        """The disturbance the controller is told, (K, 6): without the push and with it (on arm-1)."""
-        f_tell = np.zeros((len(self.scene.arms), 6))
-        f_tell_push = f_tell.copy()
-        f_tell_push[0, :3] = np.array(self.scenario.push_force, dtype=float)
-        return f_tell, f_tell_push
 
     def _loop(self, n: int, v: _Views, rec: _Records, read_welds, progress, render) -> float:
         """The ticks; returns their wall time [s]. Everything the loop touches is bound to a local first:
@@ -175,22 +279,21 @@ class Simulation:
         sc, m, d = self.scenario, self.scene.model, self.scene.data
         dt = m.opt.timestep
         link = sc.push_at == "link4"
-        force = np.array(sc.push_force, dtype=float)
-        fx, fy, fz = force.tolist()
         qs, dqs, pos, rot, vel6, q_all, dq_all = v.qs, v.dqs, v.pos, v.rot, v.vel6, v.q_all, v.dq_all
-        flanges, sites, site_xpos, s1 = v.flanges, v.sites, d.site_xpos, v.arm1
+        flanges, sites, site_xpos = v.flanges, v.sites, d.site_xpos
         ctrl_all, applied_all, acts, dofs, qfrc_act = v.ctrl_all, v.applied_all, v.acts, v.dofs, d.qfrc_actuator
         torque, applied, internal, weld_q, grasps, rots = (rec.torque, rec.applied, rec.internal, rec.weld,
                                                            rec.grasps, rec.rots)
         f_used, tau_true = rec.f_used, rec.tau_true
         jacp = np.zeros((3, m.nv))
-        push_body = self.push_body
-        xfrc_row, xipos_b = d.xfrc_applied[push_body], d.xipos[push_body]
-        push_site = site_xpos[self.flange_site]
-        link_pos, link_rot = d.xpos[push_body], d.xmat[push_body].reshape(3, 3)
-        link_point = self.link_point
-        t_on, t_off = sc.push_start, sc.push_end
-        f_tell, f_tell_push = self._told()
+        obs = self.scene.arms[self.observed_arm]
+        self._observed_dofs = slice(obs.dadr, obs.dadr + v.nj[self.observed_arm])
+        o = self.observed_arm
+        push_rows = [d.xfrc_applied[b] for b in self._push_rows]
+        t_on, t_off = min(p.start for p, *_ in self.pushes), max(p.end for p, *_ in self.pushes)
+        f_tell = np.zeros((len(self.scene.arms), 6))
+        f_tell_push = f_tell.copy()
+        apply_pushes = self.push_applier(d, f_tell_push, jacp, tau_true if link else None)
         step1, step2, compute = mujoco.mj_step1, mujoco.mj_step2, self.ctrl.compute6
         err_append, alpha_append, status_append = rec.err.append, rec.alpha.append, rec.status.append
         ctrl_pairs = list(zip(v.ctrl_views, range(len(v.ctrl_views))))
@@ -198,26 +301,17 @@ class Simulation:
         for k in range(n):
             t = k * dt
             step1(m, d)
-            pushing = t_on <= t < t_off
-            if pushing:
-                # xfrc_applied acts at the body's COM: the push at p is (f, (p - COM) x f)
-                p = link_pos + link_rot @ link_point if link else push_site
-                px, py, pz = p.tolist()
-                cx, cy, cz = xipos_b.tolist()
-                a0, a1_, a2 = px - cx, py - cy, pz - cz
-                xfrc_row[:] = (fx, fy, fz, a1_ * fz - a2 * fy, a2 * fx - a0 * fz, a0 * fy - a1_ * fx)
-            elif k and t_on <= t - dt < t_off:
-                xfrc_row[:] = 0.0
+            pushing = t_on <= t < t_off and apply_pushes(t, k)
+            if not pushing and k and t_on <= t - dt < t_off:
+                for row in push_rows:
+                    row[:] = 0.0
             fl = flanges if flanges is not None else site_xpos[sites]
             g_k = grasps[k]
             if link:
-                if pushing:
-                    mujoco.mj_jac(m, d, jacp, None, p, push_body)
-                    tau_true[k] = jacp[:, s1].T @ force
                 # not told: the allocation step (SessionSimulation's) observes and isolates the push
                 res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl, q_all=q_all, dq_all=dq_all,
                                            grasps_out=g_k)
-                f_used[k] = f_ext[0]
+                f_used[k] = f_ext[o]
             else:
                 res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl, f_ext=f_tell_push if pushing else f_tell,
                                            q_all=q_all, dq_all=dq_all, grasps_out=g_k)
@@ -248,10 +342,11 @@ class Simulation:
         alpha = np.array([np.nan if a is None else a for a in rec.alpha], dtype=float)  # NaN: infeasible
         status = np.array([s_ != "optimal" for s_ in rec.status], dtype=bool)
         f_used = rec.f_used
-        if f_used is None:
-            f_tell, f_tell_push = self._told()
-            on = (sc.push_start <= t_all) & (t_all < sc.push_end)
-            f_used = np.where(on[:, None], f_tell_push[0], f_tell[0])
+        if f_used is None:  # told: the pushes on arm 1's flange
+            f_used = np.zeros((n, 6))
+            for p, _, site, _, told in self.pushes:
+                if told and p.arm == 0:
+                    f_used[:, :3] += p.profile(t_all)[:, None] * np.asarray(p.force, dtype=float)
         welds = grasp_wrenches(rec.weld, rec.grasps, rec.rots)
         measured = internal_object_axes(welds, rec.grasps, rec.rots, self.ctrl.allocator.w_diag)
         return RunResult(self.run, t_all, err, alpha, rec.torque, rec.applied, rec.internal, measured, welds,
