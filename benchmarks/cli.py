@@ -192,9 +192,15 @@ def api(out: Path = OUT, quick: bool = QUICK,
 def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option(DEFAULT_SOLVER, "--solver", help="QP backend in the loop."),
         duration: float = typer.Option(None, "--duration", help="Simulated seconds (default: the whole "
                                        "scenario; quick 3)."),
-        repeats: int = typer.Option(None, "--repeats", help="Runs, best reported (default 3, quick 1).")):
-    """Real-time factor of the paper scenario, analytic and QP in the loop (coopload/sim/bench.py)."""
+        repeats: int = typer.Option(None, "--repeats", help="Runs, best reported (default 3, quick 1)."),
+        baseline: Path = typer.Option(None, "--baseline", help="Also run paper/qp in DIR (a checkout with its own "
+                                      ".venv, e.g. today's main), alternating with this tree, in the same run.")):
+    """Real-time factor of the paper scenario, analytic and QP in the loop (coopload/sim/bench.py); with
+    --baseline, paper/qp side by side with another checkout (benchmarks/sim_speed.py)."""
     from . import report
+    if baseline is not None and not (baseline / ".venv" / "bin" / "python").exists():
+        typer.echo(f"error: --baseline: no {baseline / '.venv' / 'bin' / 'python'}", err=True)
+        raise typer.Exit(2)
     try:
         from coopload.sim.bench import measure_real_time_factor
     except ImportError as exc:
@@ -215,6 +221,12 @@ def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option(DEFAULT
                    f"{r.get('load_average_end', float('nan')):.2f} after)")
     _end(meta)
     res = {"runs": runs}
+    if baseline is not None:
+        from .sim_speed import side_by_side, side_by_side_markdown
+
+        res["side_by_side"] = side = side_by_side(baseline, "qp", duration if duration is not None else 120.0,
+                                                  repeats)
+        typer.echo(side_by_side_markdown(side))
     report.sim_plot(res, out / "sim.png")
     _write(out, "sim", report.sim_markdown(res, meta), {**meta, **res})
 

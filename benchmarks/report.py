@@ -377,6 +377,10 @@ def sim_markdown(res: dict, meta: dict) -> str:
                    f"{r.get('load_average_end', float('nan')):.2f} |")
     out += ["", "Target: ≥ 30× real time for the whole tick, `Allocator.allocate` every tick, on a quiet "
             "machine (coopload/sim/bench.py, `measure_real_time_factor`).", ""]
+    if "side_by_side" in res:
+        from .sim_speed import side_by_side_markdown
+
+        out += ["## Side by side", "", side_by_side_markdown(res["side_by_side"]), ""]
     return "\n".join(out)
 
 

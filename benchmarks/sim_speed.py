@@ -5,12 +5,15 @@ machine; the load average is printed with every figure.
     .venv/bin/python benchmarks/sim_speed.py [--duration 120] [--repeats 3] [--solver daqp]
                                              [--run qp] [--controller auto] [--json]
     .venv/bin/python benchmarks/sim_speed.py --parts [--json]
+    .venv/bin/python benchmarks/sim_speed.py --baseline DIR [--rounds 3] [--duration 120] [--run qp]
 
 Prints the wall time, real-time factor and microseconds per tick, and which path the allocator
 and the controller's law run (COOPLOAD_NO_KERNEL=1: both numpy; ``--controller numpy``: the
 controller's numpy law and weld probe, the allocator unchanged, for an A/B against the compiled one).
 ``--parts``: the two compiled pieces alone (the law's tick, the weld probe's read), each against its
 numpy twin in one run, microseconds per call (``sim.bench.measure_controller_parts``).
+``--baseline DIR``: this tree's loop against DIR's (a checkout with its own ``.venv``, e.g. today's main),
+the trees alternating run by run in fresh interpreters (``side_by_side``); wall and CPU time of the loop.
 """
 
 from __future__ import annotations
@@ -18,11 +21,92 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from coopload.sim.bench import measure_controller_parts, measure_real_time_factor  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# runs in the measured tree (cwd = its root), with that tree's own package: the loop's wall time (as the
+# run reports it) and its CPU time (thread_time around Simulation._loop: what other processes on the
+# cores take from it does not count)
+PROBE = r"""
+import json, sys, time
+from coopload.sim.scenarios import get, shortened
+run, duration = sys.argv[1], float(sys.argv[2])
+sc = get("paper")
+if duration != sc.duration:
+    sc = shortened(sc, sc.push_start, min(sc.push_end, duration), duration)
+sim = sc.simulation(next(r for r in sc.runs if r.name == run))
+loop, cpu = sim._loop, []
+def timed(*a):
+    c0 = time.thread_time()
+    wall = loop(*a)
+    cpu.append(time.thread_time() - c0)
+    return wall
+sim._loop = timed
+res = sim.execute()
+n = len(res.t)
+print(json.dumps({"sim_time_s": sc.duration, "wall_time_s": res.wall_time_s, "cpu_time_s": cpu[0],
+                  "real_time_factor": sc.duration / res.wall_time_s, "cpu_real_time_factor": sc.duration / cpu[0],
+                  "us_per_tick": res.wall_time_s / n * 1e6, "cpu_us_per_tick": cpu[0] / n * 1e6}))
+"""
+
+
+def _probe(tree: Path, run: str, duration: float) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "COOPLOAD_NO_KERNEL")}
+    res = subprocess.run([str(tree / ".venv" / "bin" / "python"), "-c", PROBE, run, repr(duration)], cwd=tree,
+                         env=env, capture_output=True, text=True, timeout=1800)
+    if res.returncode != 0:
+        raise RuntimeError(f"{tree}: paper/{run}: {res.stderr.strip()[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def side_by_side(baseline: Path, run: str = "qp", duration: float = 120.0, rounds: int = 3) -> dict:
+    """paper/``run`` in this tree and in ``baseline`` (a checkout with its own .venv), alternating, ``rounds``
+    runs each, every run in a fresh interpreter of its tree's venv (a change in the machine's load falls on
+    both). Returns {trees: {baseline, this: {runs: [...], best: ...}}, speedup (best wall RTF, this over
+    baseline), cpu_speedup, load_average (1 min, before and after each round), measured_at}."""
+    trees = {"baseline": Path(baseline).resolve(), "this": ROOT}
+    got = {name: [] for name in trees}
+    loads = [os.getloadavg()[0]]
+    for i in range(rounds):
+        order = list(trees.items()) if i % 2 == 0 else list(trees.items())[::-1]
+        for name, tree in order:
+            got[name].append(_probe(tree, run, duration))
+        loads.append(os.getloadavg()[0])
+    out = {}
+    for name, runs in got.items():
+        best = max(runs, key=lambda r: r["real_time_factor"])
+        best_cpu = max(r["cpu_real_time_factor"] for r in runs)
+        out[name] = {"tree": str(trees[name]), "runs": runs, "best_real_time_factor": best["real_time_factor"],
+                     "best_us_per_tick": best["us_per_tick"], "best_cpu_real_time_factor": best_cpu}
+    b, t = out["baseline"], out["this"]
+    return {"scenario": "paper", "run": run, "duration_s": duration, "rounds": rounds, "trees": out,
+            "speedup": t["best_real_time_factor"] / b["best_real_time_factor"],
+            "cpu_speedup": t["best_cpu_real_time_factor"] / b["best_cpu_real_time_factor"],
+            "cpu_count": os.cpu_count(), "load_average": loads,
+            "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def side_by_side_markdown(res: dict) -> str:
+    lines = [f"paper/{res['run']}, {res['duration_s']:.0f} s simulated, this tree against {res['trees']['baseline']['tree']}, "
+             f"{res['rounds']} alternating runs each ({res['measured_at']}, {res['cpu_count']} cores, load average "
+             f"{' -> '.join(f'{x:.2f}' for x in res['load_average'])}).", "",
+             "| tree | real-time factor (best, wall) | us per tick (best) | real-time factor (best, loop CPU time) "
+             "| every run's wall RTF |", "|---|---|---|---|---|"]
+    for name in ("baseline", "this"):
+        r = res["trees"][name]
+        runs = ", ".join(f"{x['real_time_factor']:.1f}" for x in r["runs"])
+        lines.append(f"| {name} | {r['best_real_time_factor']:.1f}x | {r['best_us_per_tick']:.1f} | "
+                     f"{r['best_cpu_real_time_factor']:.1f}x | {runs} |")
+    lines += ["", f"this / baseline: {res['speedup']:.3f}x (wall), {res['cpu_speedup']:.3f}x (CPU time)"]
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -35,11 +119,19 @@ def main(argv=None) -> int:
                     help="the controller's law: compiled when built (auto), or forced")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("--parts", action="store_true", help="time the compiled law and weld read against numpy")
+    ap.add_argument("--baseline", type=Path, help="also run DIR's loop (a checkout with its own .venv), alternating")
+    ap.add_argument("--rounds", type=int, default=3, help="with --baseline: runs of each tree (default 3)")
     a = ap.parse_args(argv)
     if a.parts:
         return _parts(a.json)
-    if a.duration <= 0 or a.repeats < 1:
-        ap.error("--duration must be > 0 and --repeats >= 1")
+    if a.duration <= 0 or a.repeats < 1 or a.rounds < 1:
+        ap.error("--duration must be > 0, --repeats and --rounds >= 1")
+    if a.baseline is not None:
+        if not (a.baseline / ".venv" / "bin" / "python").exists():
+            ap.error(f"--baseline: no {a.baseline / '.venv' / 'bin' / 'python'}")
+        r = side_by_side(a.baseline, a.run, a.duration, a.rounds)
+        print(json.dumps(r, indent=2) if a.json else side_by_side_markdown(r))
+        return 0
     compiled = {"auto": None, "compiled": True, "numpy": False}[a.controller]
     try:
         r = measure_real_time_factor("paper", a.run, a.duration, a.solver, repeats=a.repeats, compiled=compiled)

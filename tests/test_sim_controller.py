@@ -357,3 +357,38 @@ def test_the_compiled_weld_reader_matches_numpy_in_the_loop(scene):
     scene.reset()
     with pytest.raises(ValueError, match=r"out: must be a writeable C-contiguous float64 array of shape \(2, 6\)"):
         kernel().weld_rod_forces(d.efc_force, d.efc_J, 2, m.nv, scene.rod_dadr, np.zeros((2, 5)))
+
+
+@needs_kernel
+def test_put_rows_and_rows_minus_copy_exactly_and_refuse_what_does_not_fit():
+    mod = kernel()
+    rng = np.random.default_rng(23)
+    a, b = rng.normal(size=(3, 3)), rng.normal(size=3)
+    out = np.zeros((3, 3))
+    mod.rows_minus(a, b, out)
+    assert np.array_equal(out, a - b)
+    rows, src = np.zeros((4, 2, 6)), rng.normal(size=(2, 6))
+    mod.put_rows(2, (src,), (rows,))
+    mod.put_rows(0, ([1.0, 2.0],), (out[0],))  # any array-like source
+    assert np.array_equal(rows[2], src) and not rows[[0, 1, 3]].any() and out[0, :2].tolist() == [1.0, 2.0]
+    with pytest.raises(ValueError, match=r"dsts\[0\]: 48 doubles, too few for block 4 of 12"):
+        mod.put_rows(4, (src,), (rows,))
+    with pytest.raises(ValueError, match=r"dsts\[0\]: must be a writeable C-contiguous float64 array"):
+        mod.put_rows(0, (src,), (rows[:, 0],))
+    with pytest.raises(ValueError, match=r"a must have shape \(3, 3\) and b \(3,\)"):
+        mod.rows_minus(a[:2], b, out)
+
+
+@needs_kernel
+def test_the_loops_compiled_copies_record_what_the_numpy_assignments_do(monkeypatch):
+    from coopload.sim.scenarios import get, shortened
+    from coopload.sim.simulation import Simulation
+
+    sc = shortened(get("paper"), 0.1, 0.2, 0.3)
+    spec = next(r for r in sc.runs if r.name == "qp")
+    fast = sc.simulation(spec).execute()
+    monkeypatch.setattr(Simulation, "_put_rows", lambda self, *a: None)
+    plain = sc.simulation(spec).execute()
+    for name in ("error", "alpha", "torque", "applied", "internal", "internal_measured", "weld_wrench", "grasps"):
+        assert np.array_equal(getattr(fast, name), getattr(plain, name), equal_nan=True), name
+    assert np.abs(fast.torque).max() > 0.0

@@ -21,7 +21,8 @@
  * two paths agree to the last bit on the rotation error.
  *
  * weld_rod_forces(...) is coopload/sim/weld.py's per-tick product (each grasp weld's multipliers times
- * its constraint rows on the rod's dofs), for the same reason.
+ * its constraint rows on the rod's dofs), for the same reason; put_rows and rows_minus are the
+ * loop's per-tick copies and the grasps (coopload/sim/simulation.py, controller.py).
  *
  * Matrices are read through their strides (any float64 array); everything else is
  * converted once by numpy. Compile without FMA contraction (setup.py), so the object
@@ -552,6 +553,93 @@ static PyObject *py_weld_rod_forces(PyObject *self, PyObject *const *args, Py_ss
     Py_RETURN_NONE;
 }
 
+/* A float64 C-contiguous view of o (o itself, a new reference) or a converted copy; NULL with an error. */
+static PyArrayObject *as_doubles(PyObject *o) {
+    return (PyArrayObject *)PyArray_FROMANY(o, NPY_DOUBLE, 0, 0, NPY_ARRAY_C_CONTIGUOUS | NPY_ARRAY_ALIGNED);
+}
+
+/* put_rows(k, srcs, dsts): for each i, dsts[i]'s k-th block of srcs[i].size doubles = srcs[i]
+ * (any array-like; dsts[i]: writeable C-contiguous float64 with at least (k + 1) blocks). The
+ * simulation loop's per-tick copies (records, motor commands) in one call instead of one numpy
+ * assignment each (coopload/sim/simulation.py). */
+static PyObject *py_put_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "put_rows(k, srcs, dsts)");
+        return NULL;
+    }
+    const Py_ssize_t k = PyLong_AsSsize_t(args[0]);
+    if (k == -1 && PyErr_Occurred()) return NULL;
+    PyObject *srcs = PySequence_Fast(args[1], "srcs: a sequence"), *dsts = NULL;
+    if (srcs == NULL) return NULL;
+    dsts = PySequence_Fast(args[2], "dsts: a sequence");
+    if (dsts == NULL) { Py_DECREF(srcs); return NULL; }
+    const Py_ssize_t n = PySequence_Fast_GET_SIZE(srcs);
+    if (k < 0 || PySequence_Fast_GET_SIZE(dsts) != n) {
+        PyErr_SetString(PyExc_ValueError, "put_rows: need k >= 0 and as many dsts as srcs");
+        goto fail;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *d = PySequence_Fast_GET_ITEM(dsts, i);
+        PyArrayObject *da = (PyArrayObject *)d;
+        if (!PyArray_Check(d) || PyArray_TYPE(da) != NPY_DOUBLE || !PyArray_IS_C_CONTIGUOUS(da) ||
+            !PyArray_ISWRITEABLE(da)) {
+            PyErr_Format(PyExc_ValueError, "dsts[%zd]: must be a writeable C-contiguous float64 array", i);
+            goto fail;
+        }
+        PyArrayObject *sa = as_doubles(PySequence_Fast_GET_ITEM(srcs, i));
+        if (sa == NULL) goto fail;
+        const npy_intp m = PyArray_SIZE(sa);
+        if ((k + 1) * m > PyArray_SIZE(da)) {
+            PyErr_Format(PyExc_ValueError, "dsts[%zd]: %zd doubles, too few for block %zd of %zd", i,
+                         (Py_ssize_t)PyArray_SIZE(da), k, (Py_ssize_t)m);
+            Py_DECREF(sa);
+            goto fail;
+        }
+        memcpy((double *)PyArray_DATA(da) + k * m, PyArray_DATA(sa), (size_t)m * sizeof(double));
+        Py_DECREF(sa);
+    }
+    Py_DECREF(srcs);
+    Py_DECREF(dsts);
+    Py_RETURN_NONE;
+fail:
+    Py_DECREF(srcs);
+    Py_DECREF(dsts);
+    return NULL;
+}
+
+/* rows_minus(a, b, out): out[i] = a[i] - b for a (K, 3), b (3,), out (K, 3) writeable C-contiguous
+ * float64 (the grasps r_i = flange_i - COM: numpy's broadcasting subtract costs more than it does). */
+static PyObject *py_rows_minus(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "rows_minus(a, b, out)");
+        return NULL;
+    }
+    PyArrayObject *out = (PyArrayObject *)args[2];
+    if (!PyArray_Check(args[2]) || PyArray_TYPE(out) != NPY_DOUBLE || !PyArray_IS_C_CONTIGUOUS(out) ||
+        PyArray_NDIM(out) != 2 || PyArray_DIMS(out)[1] != 3 || !PyArray_ISWRITEABLE(out)) {
+        PyErr_SetString(PyExc_ValueError, "out: must be a writeable C-contiguous float64 array of shape (K, 3)");
+        return NULL;
+    }
+    const npy_intp kk = PyArray_DIMS(out)[0];
+    PyArrayObject *a = as_doubles(args[0]), *b = NULL;
+    if (a == NULL) return NULL;
+    b = as_doubles(args[1]);
+    if (b == NULL) { Py_DECREF(a); return NULL; }
+    if (PyArray_SIZE(a) != 3 * kk || PyArray_SIZE(b) != 3) {
+        PyErr_Format(PyExc_ValueError, "rows_minus: a must have shape (%zd, 3) and b (3,)", (Py_ssize_t)kk);
+        Py_DECREF(a);
+        Py_DECREF(b);
+        return NULL;
+    }
+    const double *pa = PyArray_DATA(a), *pb = PyArray_DATA(b);
+    double *po = PyArray_DATA(out);
+    for (npy_intp i = 0; i < kk; i++)
+        for (int c = 0; c < 3; c++) po[3 * i + c] = pa[3 * i + c] - pb[c];
+    Py_DECREF(a);
+    Py_DECREF(b);
+    Py_RETURN_NONE;
+}
+
 static PyObject *Law_get_n_joints(Law *s, void *closure) {
     PyObject *t = PyTuple_New(s->k);
     if (t == NULL) return NULL;
@@ -589,6 +677,10 @@ static PyMethodDef module_methods[] = {
     {"log3", py_log3, METH_O, "log3(R) -> rotation vector (3,), as pinocchio.log3"},
     {"weld_rod_forces", (PyCFunction)(void (*)(void))py_weld_rod_forces, METH_FASTCALL,
      "weld_rod_forces(efc_force, efc_J, k, nv, rod_dadr, out): each weld's force on the rod's dofs (coopload/sim/weld.py)"},
+    {"put_rows", (PyCFunction)(void (*)(void))py_put_rows, METH_FASTCALL,
+     "put_rows(k, srcs, dsts): block k of each dsts[i] (float64, C-contiguous) = srcs[i]"},
+    {"rows_minus", (PyCFunction)(void (*)(void))py_rows_minus, METH_FASTCALL,
+     "rows_minus(a, b, out): out[i] = a[i] - b, a (K, 3), b (3,)"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -290,6 +290,7 @@ class Controller:
         self.law = mod.ControlLaw(**law_args) if mod is not None else self.law_numpy
         self.path = "compiled" if mod is not None else ("numpy" if compiled is False else kernel_state())
         self._compiled = mod is not None
+        self._rows_minus = getattr(mod, "rows_minus", None)
         self._zero_ext = np.zeros((self.k, 6))
         self.allocation = allocation
         # this tick's, for an AllocationStep: per arm J_i at the grasp, C dq + g, and b_i (views of one array)
@@ -353,7 +354,11 @@ class Controller:
             else:
                 f_o, err = self._tick(t, pos, rot, vel6, jacs, nles, qs, dqs, tau_ext, f_ext, q_all=q_all,
                                       dq_all=dq_all)
-        grasps = np.subtract(flanges, pos, out=grasps_out)
+        if self._rows_minus is not None and grasps_out is not None:
+            self._rows_minus(flanges, pos, grasps_out)  # r_i = flange_i - COM, without numpy's broadcasting
+            grasps = grasps_out
+        else:
+            grasps = np.subtract(flanges, pos, out=grasps_out)
         if self.allocation is None:
             res = self._allocate(f_o, grasps, f_ext, jacs, self._bias_views, rot, alpha=self.alpha_fixed)
         else:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from coopload.sim.controller import AllocationStep, Controller
+from coopload.sim.controller import AllocationStep, Controller, kernel
 from coopload.sim.scene import Scene
 from coopload.sim.weld import WeldProbe, grasp_wrenches, internal_object_axes
 
@@ -194,6 +194,10 @@ class Simulation:
         step1, step2, compute = mujoco.mj_step1, mujoco.mj_step2, self.ctrl.compute6
         err_append, alpha_append, status_append = rec.err.append, rec.alpha.append, rec.status.append
         ctrl_pairs = list(zip(v.ctrl_views, range(len(v.ctrl_views))))
+        # the compiled copies (one call for the tick's records, one for the motor commands) where the
+        # controller's module is built and the arms' arrays are adjacent; else a numpy assignment each
+        put = self._put_rows(ctrl_all, applied_all)
+        ctrl_views, rec_dsts = tuple(v.ctrl_views), (rots, internal, torque, applied)
         wall0 = time.perf_counter()
         for k in range(n):
             t = k * dt
@@ -222,23 +226,38 @@ class Simulation:
                 res, e, f_ext, _ = compute(t, qs, dqs, pos, rot, vel6, fl, f_ext=f_tell_push if pushing else f_tell,
                                            q_all=q_all, dq_all=dq_all, grasps_out=g_k)
             tq = res.torques
-            if tq[0] is not None:  # otherwise hold the last torques
-                for c, i in ctrl_pairs:
-                    c[...] = tq[i]
             alpha_append(res.alpha)
             status_append(res.status)
             err_append(e)
-            rots[k] = rot
-            internal[k] = res.internal
-            step2(m, d)
-            read_welds(weld_q[k])
-            torque[k] = ctrl_all if ctrl_all is not None else d.ctrl[acts]
-            applied[k] = applied_all if applied_all is not None else qfrc_act[dofs]
+            if put is not None:
+                if tq[0] is not None:  # otherwise hold the last torques
+                    put(0, tq, ctrl_views)
+                step2(m, d)  # (it leaves xmat, the rotation, as step1 made it)
+                read_welds(weld_q[k])
+                put(k, (rot, res.internal, ctrl_all, applied_all), rec_dsts)
+            else:
+                if tq[0] is not None:
+                    for c, i in ctrl_pairs:
+                        c[...] = tq[i]
+                rots[k] = rot
+                internal[k] = res.internal
+                step2(m, d)
+                read_welds(weld_q[k])
+                torque[k] = ctrl_all if ctrl_all is not None else d.ctrl[acts]
+                applied[k] = applied_all if applied_all is not None else qfrc_act[dofs]
             if render is not None:
                 render(t, d)
             if progress is not None and k % 1000 == 999:
                 progress.update(1000 * dt)
         return time.perf_counter() - wall0
+
+    def _put_rows(self, ctrl_all, applied_all):
+        """The compiled module's ``put_rows`` (coopload/sim/_controller.c) when the loop can use it: the
+        controller's module built and not refused (``compiled`` False), the arms' ctrl and qfrc_actuator adjacent."""
+        if self.compiled is False or ctrl_all is None or applied_all is None:
+            return None
+        mod = kernel()
+        return None if mod is None else mod.put_rows
 
     def _result(self, n: int, rec: _Records, wall: float) -> RunResult:
         """The records as a RunResult, with the measured internal wrench and (told) the F^ext used."""

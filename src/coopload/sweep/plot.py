@@ -24,6 +24,55 @@ def _file_part(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "_", name)
 
 
+#: a map whose values spread less than this fraction of their magnitude is drawn as flat (one colour, the
+#: value said in the title): a colour scale over a 0.002 N spread of 23 N would show rounding as structure
+FLAT_RELATIVE = 1e-3
+
+
+def flat_note(data: np.ndarray, unit: str) -> str | None:
+    """What the title says of a map with (nearly) one value: "flat: 23.169 to 23.171 N (spread 0.002 N)",
+    "uniformly 1" (every finite cell exactly 1, as alpha* is when the full compensation fits); None when the
+    finite values spread by FLAT_RELATIVE of their magnitude or more, or there are none."""
+    v = data[np.isfinite(data)]
+    if not v.size:
+        return None
+    lo, hi = float(v.min()), float(v.max())
+    u = f" {unit}" if unit else ""
+    if lo == hi:
+        return f"uniformly {lo:.6g}{u}"
+    if hi - lo < FLAT_RELATIVE * max(abs(lo), abs(hi)):
+        return f"flat: {lo:.6g} to {hi:.6g}{u} (spread {hi - lo:.2g}{u})"
+    return None
+
+
+def panel(fig, ax, x, y, data, title: str, unit: str, cmap: str):
+    """One heatmap of ``data`` (len(x), len(y)) with its colourbar in absolute values (never an offset:
+    "+2.317e1" over a 0.002 spread reads as a real variation); a flat map in one colour, its title saying
+    so (``flat_note``). Non-finite cells are blank. Returns the colourbar."""
+    from matplotlib.ticker import ScalarFormatter
+
+    grid = np.where(np.isfinite(data), data, np.nan)
+    note = flat_note(grid, unit)
+    kw = {}
+    if note is not None:
+        v = grid[np.isfinite(grid)]
+        mid = 0.5 * (float(v.min()) + float(v.max()))
+        half = max(abs(mid), 1.0) * FLAT_RELATIVE  # the colour scale spans 0.1 % of the value: one colour
+        kw = {"vmin": mid - half, "vmax": mid + half}
+    img = ax.pcolormesh(x, y, grid.T, shading="nearest", cmap=cmap, **kw)
+    bar = fig.colorbar(img, ax=ax, label=f"[{unit}]" if unit else None)
+    fmt = ScalarFormatter(useOffset=False)
+    fmt.set_scientific(False)
+    bar.formatter = fmt
+    if note is not None:
+        bar.set_ticks([mid], labels=[f"{mid:.6g}"])
+    else:
+        bar.update_ticks()
+    head = f"{title} [{unit}]" if unit else title
+    ax.set_title(head + (f"\n{note}" if note else ""), fontsize=10)
+    return bar
+
+
 def heatmaps(sweep: Sweep, table, out) -> list[Path]:
     """PNGs of ``table`` (the sweep's pyarrow Table) written into ``out`` (engine.OutDir)."""
     import io
@@ -50,14 +99,11 @@ def heatmaps(sweep: Sweep, table, out) -> list[Path]:
         xi, yj = np.asarray(dims[i].values, dtype=float), np.asarray(dims[j].values, dtype=float)
         fig, panels = plt.subplots(1, 2, figsize=(9.5, 3.8), constrained_layout=True)
         m = sweep.spec.disturbance_magnitude
-        for ax, data, title, cmap in ((panels[0], s[tuple(index)], "min s_full over directions [N]", "viridis"),
-                                      (panels[1], a[tuple(index)], f"alpha* at {m:g} N along it", "magma")):
-            grid = np.where(np.isfinite(data), data, np.nan)
-            img = ax.pcolormesh(xi, yj, grid.T, shading="nearest", cmap=cmap)
-            fig.colorbar(img, ax=ax)
+        panel(fig, panels[0], xi, yj, s[tuple(index)], "min s_full over directions", "N", "viridis")
+        panel(fig, panels[1], xi, yj, a[tuple(index)], f"alpha* at {m:g} N along it", "", "magma")
+        for ax in panels:
             ax.set_xlabel(LABELS.get(dims[i].name, dims[i].name))
             ax.set_ylabel(LABELS.get(dims[j].name, dims[j].name))
-            ax.set_title(title, fontsize=10)
         fig.suptitle((held + "; " if held else "") + "blank: no value (grasp out of reach, or no limit binds)",
                      fontsize=9)
         name = f"heatmap_{_file_part(dims[i].name)}_{_file_part(dims[j].name)}.png"
