@@ -14,6 +14,7 @@ import re
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -206,6 +207,68 @@ def test_a_limit_broken_by_the_analytic_answer_is_marked(chrome, base):
     assert checked == len(broken) == page.locator("#col-analytic .bar-row.over").count()
     assert page.locator("#col-qp .bar-row.over").count() == 0
     assert page.text_content("#violations-qp") == "every limit kept"
+    page.close()
+
+
+def _object_axes(quaternion, v):
+    """v (world axes) in object axes: R^T v, R the object's orientation (w, x, y, z), computed here."""
+    w, x, y, z = np.asarray(quaternion, dtype=float) / np.linalg.norm(quaternion)
+    rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                    [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                    [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return rot.T @ np.asarray(v, dtype=float)
+
+
+@pytest.mark.timeout(240)
+def test_the_place_step_places_the_arms_and_loads_their_q_into_the_request(chrome, base):
+    page = open_page(chrome, base)
+    watch = Watch(page)
+    assert page.is_visible("#place-step")
+    request, answer = page.evaluate("[window.coopload.lastRequest, window.coopload.lastResponse]")
+    done = updates(page)
+    page.click("#place")
+    page.wait_for_function("() => document.body.dataset.placements === '1'", timeout=180_000)
+    wait_idle(page, done, timeout_ms=30_000)
+    sent, placed = (page.evaluate(f"window.coopload.lastPlacement.{k}") for k in ("request", "response"))
+    assert sent is not None and placed is not None, page.text_content("#place-report")
+    # the placement request: each arm's robot and base, its grasp where it holds the object now (object
+    # axes), no q
+    checked = 0
+    for arm, asked, now in zip(request["arms"], sent["arms"], answer["qp"]["arms"]):
+        assert "q" not in asked and asked["robot"] == arm["robot"] and asked["base"] == arm["base"]
+        assert asked["grasp"] == pytest.approx(_object_axes(request["object_orientation"], now["grasp"]), abs=1e-9)
+        checked += 1
+    assert checked == len(request["arms"]) == 2
+    # the service's own answer to that request, and the page's request now holds its q
+    direct = httpx.post(base + "/v1/placements", json=sent, timeout=120).json()
+    shown = json.loads(page.input_value("#request-text"))
+    compared = page.evaluate("window.coopload.lastRequest")
+    for i, arm in enumerate(direct["arms"]):
+        assert placed["arms"][i]["q"] == pytest.approx(arm["q"], abs=1e-9)
+        assert shown["arms"][i]["q"] == compared["arms"][i]["q"] == placed["arms"][i]["q"]
+        assert arm["placement"]["position_error"] <= 1e-3
+    lines = page.locator("#place-report .placed-arm").all_text_contents()
+    assert len(lines) == 2 and all("position error" in t and "mm" in t and "manipulability" in t for t in lines)
+    assert page.input_value("#example") == ""  # the request is the placed one, no longer the example
+    assert not watch.errors, watch.errors
+    watch.assert_local(base)
+    page.close()
+
+
+@pytest.mark.timeout(180)
+def test_the_capacity_inset_has_axes_in_newtons(chrome, base):
+    if "/v1/capacity" not in httpx.get(base + "/openapi.json").json()["paths"]:
+        pytest.skip("this service lists no POST /v1/capacity")
+    page = open_page(chrome, base)
+    page.wait_for_selector("#capacity-body svg", timeout=60_000)
+    labels = page.locator("#capacity-body svg .axis-label").all_text_contents()
+    assert labels == ["Fx [N]", "Fz [N]"]
+    assert page.locator("#capacity-body svg .axis").count() == 2
+    ticks = {axis: [float(t.replace("\u2212", "-")) for t in
+                    page.locator(f"#capacity-body svg .tick-label[data-axis={axis}]").all_text_contents()]
+             for axis in ("x", "z")}
+    assert ticks["x"] == ticks["z"] and len(ticks["x"]) >= 2 and min(ticks["x"]) < 0 < max(ticks["x"])
+    assert "[N], world axes, projected on x–z" in page.text_content("#capacity-body figcaption")
     page.close()
 
 

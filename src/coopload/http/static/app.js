@@ -24,10 +24,12 @@ const state = {
   inputs: [], // timestamps of input events not yet sent
   updates: 0,
   capacityBusy: false,
+  placements: false, // POST /v1/placements listed in /openapi.json
+  placing: false,
 };
 
 // Read by the browser tests and benchmarks/page_latency.py.
-window.coopload = { samples: [], lastRequest: null, lastResponse: null };
+window.coopload = { samples: [], lastRequest: null, lastResponse: null, lastPlacement: null };
 
 function el(tag, attrs = {}, ...children) {
   const node = document.createElement(tag);
@@ -379,6 +381,47 @@ function findVertices(value) {
   return null;
 }
 
+// a round tick step: 1, 2 or 5 times a power of ten, about a third of r
+function tickStep(r) {
+  const raw = r / 3;
+  const p = 10 ** Math.floor(Math.log10(raw));
+  return [1, 2, 5, 10].map((m) => m * p).find((s) => s >= raw);
+}
+
+// The polytope of fully compensable disturbance forces [N] (world axes, at the disturbed arm), projected
+// on the x–z plane: axes through F = 0 with ticks in N, labelled F_x and F_z.
+function polytopeFigure(vertices, answer) {
+  const pts = vertices.map((v) => [v[0], v[v.length - 1]]);
+  const hull = hull2d(pts);
+  const extent = Math.max(1e-9, ...pts.map((q) => Math.max(Math.abs(q[0]), Math.abs(q[1]))));
+  const step = tickStep(extent);
+  const r = Math.ceil(extent / step) * step; // the axes end at a tick
+  const scale = 80 / r; // N -> drawing units: ±r spans ±80
+  const X = (f) => f * scale;
+  const Z = (f) => -f * scale;
+  // markup of numbers and fixed words only (the arm's name goes in as text, below)
+  const parts = [`<line class="axis" x1="${X(-r)}" y1="0" x2="${X(r)}" y2="0"/>`,
+    `<line class="axis" x1="0" y1="${Z(-r)}" x2="0" y2="${Z(r)}"/>`];
+  for (let v = -r; v <= r + step / 2; v += step) {
+    if (Math.abs(v) < step / 2) continue;
+    const label = fmt(v, step < 1 ? 1 : 0);
+    parts.push(`<line class="tick" x1="${X(v)}" y1="-2" x2="${X(v)}" y2="2"/>`,
+      `<text class="tick-label" data-axis="x" x="${X(v)}" y="11" text-anchor="middle">${label}</text>`,
+      `<line class="tick" x1="-2" y1="${Z(v)}" x2="2" y2="${Z(v)}"/>`,
+      `<text class="tick-label" data-axis="z" x="-4" y="${Z(v) + 3}" text-anchor="end">${label}</text>`);
+  }
+  parts.push(`<polygon points="${hull.map((q) => `${X(q[0]).toFixed(2)},${Z(q[1]).toFixed(2)}`).join(" ")}"/>`,
+    `<text class="axis-label" x="${X(r)}" y="-5" text-anchor="end">Fx [N]</text>`,
+    `<text class="axis-label" x="4" y="${Z(r) + 4}">Fz [N]</text>`);
+  const plot = el("div", { class: "plot" });
+  plot.innerHTML = `<svg viewBox="-125 -105 240 215" role="img" data-unit="N" ` +
+    `aria-label="capacity polytope, Fx against Fz [N]">${parts.join("")}</svg>`;
+  const arm = answer && answer.disturbed ? ` on ${answer.disturbed}` : "";
+  return el("figure", { class: "polytope" }, plot,
+    el("figcaption", { class: "note", textContent: `Fully compensable disturbance forces${arm} [N], world axes, ` +
+      `projected on x–z; ${vertices.length} vertices, ticks every ${fmt(step, step < 1 ? 1 : 0)} N.` }));
+}
+
 function capacity(body) {
   if (state.capacityBusy) return;
   state.capacityBusy = true;
@@ -386,25 +429,89 @@ function capacity(body) {
     .then((answer) => {
       const target = $("capacity-body");
       target.textContent = "";
-      const vertices = findVertices(answer);
+      const vertices = answer.polytope && answer.polytope.vertices.length ? answer.polytope.vertices : findVertices(answer);
       if (!vertices) {
         target.append(el("pre", { textContent: JSON.stringify(answer, null, 1).slice(0, 600) }));
         return;
       }
-      // the polytope's vertices projected on the x–z plane (the first and last of 3 coordinates)
-      const pts = vertices.map((v) => [v[0], v[v.length - 1]]);
-      const hull = hull2d(pts);
-      const r = Math.max(1e-9, ...pts.map((q) => Math.max(Math.abs(q[0]), Math.abs(q[1]))));
-      const points = hull.map((q) => `${fmt((q[0] / r) * 100, 2)},${fmt((-q[1] / r) * 100, 2)}`).join(" ");
-      const figure = el("div", { class: "polytope" });
-      figure.innerHTML = `<svg viewBox="-110 -110 220 220"><polygon points="${points}"/></svg>`; // numbers only
-      target.append(figure, el("p", { class: "note", textContent: `${vertices.length} vertices, x–z projection, ±${fmt(r, 1)}` }));
+      target.append(polytopeFigure(vertices, answer));
     })
     .catch((error) => {
       $("capacity-body").textContent = "capacity: " + error.message;
     })
     .finally(() => {
       state.capacityBusy = false;
+    });
+}
+
+// --- the place step: POST /v1/placements for the current request, its q loaded into the request --
+
+function quatRotate(q, v, inverse) {
+  // v rotated by the unit quaternion q = (w, x, y, z), or by its inverse
+  const [w, x, y, z] = q || [1, 0, 0, 0];
+  const n = Math.hypot(w, x, y, z) || 1;
+  const [a, b, c, d] = [w / n, (inverse ? -x : x) / n, (inverse ? -y : y) / n, (inverse ? -z : z) / n];
+  const R = [[1 - 2 * (c * c + d * d), 2 * (b * c - a * d), 2 * (b * d + a * c)],
+    [2 * (b * c + a * d), 1 - 2 * (b * b + d * d), 2 * (c * d - a * b)],
+    [2 * (b * d - a * c), 2 * (c * d + a * b), 1 - 2 * (b * b + c * c)]];
+  return R.map((row) => row[0] * v[0] + row[1] * v[1] + row[2] * v[2]);
+}
+
+// The placement request for `request`: every arm's robot, base and grasp (object axes), no q.
+function placementBody(request, answer) {
+  const body = structuredClone(request);
+  body.arms = request.arms.map((arm, i) => {
+    if (!arm.robot) throw new Error(`place: ${armName(arm, i)} has no robot model to place`);
+    const out = structuredClone(arm);
+    const placedOn = arm.placement || {};
+    let grasp = arm.grasp || placedOn.grasp;
+    if (!grasp && answer && answer.qp.arms[i]) grasp = quatRotate(request.object_orientation, answer.qp.arms[i].grasp, true);
+    if (!grasp) throw new Error(`place: ${armName(arm, i)}: no grasp point (give 'grasp', object axes)`);
+    if (!arm.grasp_orientation && placedOn.grasp_orientation) out.grasp_orientation = placedOn.grasp_orientation;
+    for (const key of ["q", "jacobian", "bias", "placement"]) delete out[key];
+    out.grasp = grasp.map((c) => Math.round(c * 1e9) / 1e9); // nm: below IK's tolerance, readable
+    return out;
+  });
+  return body;
+}
+
+function placementText(placed) {
+  return placed.arms.map((arm, i) => {
+    const p = arm.placement;
+    return `${armName(arm, i)}: position error ${fmt(p.position_error * 1e3, 3)} mm, orientation error ` +
+      `${fmt(p.orientation_error * 1e3, 3)} mrad, joint-limit margin ${fmt(p.joint_limit_margin, 3)} rad, ` +
+      `manipulability ${fmt(p.manipulability, 4)}`;
+  });
+}
+
+function place() {
+  if (state.placing || !state.base) return;
+  const report = $("place-report");
+  let body;
+  try {
+    body = placementBody(currentRequest(), window.coopload.lastResponse);
+  } catch (error) {
+    report.textContent = error.message;
+    return;
+  }
+  state.placing = true;
+  $("place").disabled = true;
+  report.textContent = "placing…";
+  api("/v1/placements", JSON.stringify(body))
+    .then((placed) => {
+      window.coopload.lastPlacement = { request: body, response: placed };
+      report.textContent = "";
+      for (const line of placementText(placed)) report.append(el("div", { class: "placed-arm", textContent: line }));
+      $("example").value = "";
+      setBase(placed);
+    })
+    .catch((error) => {
+      report.textContent = "place: " + error.message;
+    })
+    .finally(() => {
+      state.placing = false;
+      $("place").disabled = false;
+      document.body.dataset.placements = String(Number(document.body.dataset.placements || 0) + 1);
     });
 }
 
@@ -453,6 +560,9 @@ async function init() {
   const spec = await (await fetch("/openapi.json")).json();
   state.capacity = Boolean(spec.paths && spec.paths["/v1/capacity"] && spec.paths["/v1/capacity"].post);
   $("capacity").hidden = !state.capacity;
+  state.placements = Boolean(spec.paths && spec.paths["/v1/placements"] && spec.paths["/v1/placements"].post);
+  $("place-step").hidden = !state.placements;
+  $("place").addEventListener("click", place);
 
   for (const id of ["magnitude", "azimuth", "elevation"]) {
     $(id).addEventListener("input", (event) => {
