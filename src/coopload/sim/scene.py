@@ -152,8 +152,14 @@ def build_spec(cfg: SceneConfig, layout: "Layout | None" = None) -> mujoco.MjSpe
     spec.visual.global_.offheight = 480
     floor = min(b[2] for b in layout.bases)
     spec.worldbody.add_light(pos=[0, 0.3, 2.5], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
+    # a floor grid of 0.1 m squares (visual only: the floor collides with nothing), a sky that is not black
+    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                     rgb1=[0.86, 0.88, 0.91], rgb2=[0.74, 0.77, 0.81], width=64, height=64)
+    spec.add_material(name="grid", texrepeat=[20, 20], textures=["", "grid"])
+    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                     rgb1=[0.72, 0.8, 0.9], rgb2=[0.2, 0.24, 0.3], width=64, height=64)
     spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.05], pos=[0, 0.3, floor],
-                            rgba=[0.85, 0.87, 0.9, 1], contype=0, conaffinity=0)
+                            material="grid", contype=0, conaffinity=0)
     for name, base, yaw, limits, arm in zip(layout.names, layout.bases, layout.yaws, cfg.torque_limits,
                                             layout.specs):
         frame = spec.worldbody.add_frame(pos=list(base), quat=[np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
@@ -177,15 +183,37 @@ def build_spec(cfg: SceneConfig, layout: "Layout | None" = None) -> mujoco.MjSpe
                           name2="rod", objtype=mujoco.mjtObj.mjOBJ_BODY,
                           solref=list(cfg.weld_solref), solimp=list(cfg.weld_solimp))
     if cfg.cameras:
-        # the paper layout's cameras, moved back for a wider team
-        s = max(1.0, max(abs(b[0]) for b in layout.bases) / 0.45 * 0.8, max(b[1] for b in layout.bases) / 0.6)
-        if k == 2 and tuple(cfg.robots) == PAPER_TEAM:
-            s = 1.0
-        spec.worldbody.add_camera(name="front", pos=[0.0, 0.3 + 1.65 * s, 0.55 * s],
-                                  xyaxes=[-1, 0, 0, 0, -0.15 * (1 if s == 1.0 else 1.6), 1])
-        spec.worldbody.add_camera(name="side", pos=[1.6 * s + 0.3, 0.3 + 0.9 * s, 0.6 * s],
-                                  xyaxes=[-0.5, 0.866, 0, -0.15, -0.09, 1])
+        add_cameras(spec, layout, cfg)
     return spec
+
+
+def _look_at(spec, name: str, target, azimuth: float, elevation: float, distance: float) -> None:
+    """A camera ``distance`` [m] from ``target``, seen from ``azimuth`` (from +x towards +y) and ``elevation``
+    (up from the horizontal) [rad], upright."""
+    target = np.asarray(target, dtype=float)
+    back = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    x = np.cross(-back, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(back, x)
+    spec.worldbody.add_camera(name=name, pos=(target + distance * back).tolist(), xyaxes=[*x, *y], fovy=45.0)
+
+
+def add_cameras(spec, layout: "Layout", cfg: SceneConfig) -> None:
+    """``front`` and ``side``, framed on the object and every arm: ``front`` across the team from +y, the
+    whole of it in view; ``side`` lower and nearer, on arm-1's grasp, so that the grasp shows."""
+    com = np.asarray(cfg.com_start, dtype=float)
+    grasps = com + np.asarray(cfg.grasp_points(), dtype=float)
+    bases = np.asarray(layout.bases, dtype=float)
+    top = max(com[2], float(grasps[:, 2].max())) + 0.55  # the arms' elbows rise above the grasps
+    pts = np.vstack([bases, grasps, com, [*com[:2], top]])
+    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    radius = float(np.max(np.linalg.norm(pts - centre, axis=1)))
+    fit = radius / np.sin(np.radians(22.5))  # the bounding sphere inside the 45 deg field of view
+    _look_at(spec, "front", centre, np.radians(90.0), np.radians(15.0), 0.85 * fit)
+    g1 = grasps[0]
+    out = g1 - com  # arm-1's grasp seen from outside the object, from its own side
+    azimuth = float(np.arctan2(out[1], out[0])) if np.linalg.norm(out[:2]) > 1e-6 else 0.0
+    _look_at(spec, "side", g1, azimuth + np.radians(90.0), np.radians(5.0), 0.5 * fit)
 
 
 def solve_ik(model: pin.Model, data: pin.Data, frame: int, base, position, rotation, q_pref, *, q_low, q_high,
