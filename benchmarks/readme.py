@@ -69,7 +69,7 @@ def block(results: Path, rel: str = "results") -> str:
            ".venv/bin/coopload bench solvers   # every backend + the analytic path, per regime",
            ".venv/bin/coopload bench compare   # QP against analytic (alpha = 1)",
            ".venv/bin/coopload bench api       # HTTP latency and throughput, 1 and 16 clients",
-           ".venv/bin/coopload bench sim       # real-time factor of the paper scenario",
+           ".venv/bin/coopload bench sim       # real-time factor of the paper scenario (--baseline DIR)",
            ".venv/bin/coopload bench robots    # robot-model arms against explicit-Jacobian arms",
            ".venv/bin/coopload bench stream    # streaming sessions at 1 kHz: WebSocket, HTTP, in process",
            ".venv/bin/coopload bench sweep     # capacity sweeps: LPs/s on 1 and 2 Ray workers, cost model",
