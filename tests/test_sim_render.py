@@ -68,3 +68,22 @@ def test_the_floor_is_a_grid():
     img = _views(scene)["front"]
     bottom = img[-60:].mean(axis=2)  # the floor in front of the team: the checker's two shades
     assert np.ptp(np.percentile(bottom, [10, 90])) > 8.0
+
+
+def test_plain_meshes_get_their_arms_colour_and_a_robots_own_colours_stay():
+    from coopload.sim.scene import ARM_COLOURS
+
+    scene = Scene(SceneConfig(robots=("panda", "ur5")))
+    m = scene.model
+    grey = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
+    seen = {}
+    for g in range(m.ngeom):
+        body = m.body(m.geom_bodyid[g]).name
+        arm = body.split("/")[0]
+        if arm in ("arm1", "arm2"):
+            assert not np.array_equal(m.geom_rgba[g], grey), body  # no arm geom left in the default grey
+            seen.setdefault(arm, set()).add(tuple(np.round(m.geom_rgba[g], 3)))
+    assert seen["arm1"] != seen["arm2"]  # the two arms tell apart
+    assert tuple(np.round(np.float32(ARM_COLOURS[0]), 3)) in seen["arm1"]
+    iiwa = Scene()  # the iiwa14's meshes have colours of their own: kept as its model gives them
+    assert np.array_equal(iiwa.model.geom_rgba, iiwa.spec.compile().geom_rgba)

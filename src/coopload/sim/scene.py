@@ -187,6 +187,25 @@ def build_spec(cfg: SceneConfig, layout: "Layout | None" = None) -> mujoco.MjSpe
     return spec
 
 
+#: the arms' colours, in arm order, for meshes that come without a material or colour of their own
+ARM_COLOURS = ((0.93, 0.5, 0.13, 1.0), (0.2, 0.47, 0.82, 1.0), (0.25, 0.65, 0.33, 1.0), (0.65, 0.35, 0.72, 1.0))
+_PLAIN = (0.5, 0.5, 0.5, 1.0)  # MuJoCo's default geom colour
+
+
+def tint_plain_geoms(model: mujoco.MjModel, names) -> None:
+    """Give arm i (bodies ``names[i]/...``) ARM_COLOURS[i] on its geoms that have no material and MuJoCo's
+    default grey; a robot's own colours and materials are kept. Visual only (no geom collides)."""
+    prefix = {name + "/": ARM_COLOURS[i % len(ARM_COLOURS)] for i, name in enumerate(names)}
+    plain = np.array(_PLAIN, dtype=np.float32)
+    for g in range(model.ngeom):
+        if model.geom_matid[g] >= 0 or not np.array_equal(model.geom_rgba[g], plain):
+            continue
+        body = model.body(model.geom_bodyid[g]).name
+        rgba = next((c for p, c in prefix.items() if body.startswith(p)), None)
+        if rgba is not None:
+            model.geom_rgba[g] = rgba
+
+
 def _look_at(spec, name: str, target, azimuth: float, elevation: float, distance: float) -> None:
     """A camera ``distance`` [m] from ``target``, seen from ``azimuth`` (from +x towards +y) and ``elevation``
     (up from the horizontal) [rad], upright."""
@@ -329,6 +348,7 @@ class Scene:
         self.layout = layout = Layout.of(self.cfg)
         self.spec = build_spec(self.cfg, layout)
         self.model = self.spec.compile()
+        tint_plain_geoms(self.model, layout.names)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.arms = []
