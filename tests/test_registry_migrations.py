@@ -87,7 +87,7 @@ def test_concurrent_first_start_on_sqlite(tmp_path):
         return urls[-1]
 
     r = first_start_race(new, trials=20)
-    assert r["errors"] == 0, r
+    assert r["errors"] == 0, r["error_kinds"]
     engine = create_engine(urls[-1])
     with engine.connect() as c:
         assert c.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == [migrate.HEAD]
