@@ -47,7 +47,7 @@ needs_install() {
 }
 if needs_install; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[api,sim,bench,test,sweep,docs]"
+  .venv/bin/python -m pip install -q -e ".[api,sim,bench,test,sweep,docs,record]"
   touch "$stamp"
   # pip hides the build's output when the install succeeds: say here which path the allocator runs.
   state=$(env -u COOPLOAD_NO_KERNEL .venv/bin/python -c "import logging; logging.disable(); from coopload.core.native import kernel_state; print(kernel_state())") \

@@ -99,6 +99,8 @@ SESSION_IDLE_S = _add("COOPLOAD_SESSION_IDLE_S", number(0, 86400, low_open=True)
 MAX_SESSIONS = _add("COOPLOAD_MAX_SESSIONS", integer(1, 100000), 16, "WebSocket sessions per worker")
 SESSION_SPIN_US = _add("COOPLOAD_SESSION_SPIN_US", number(0, 1e6), 0.0,
                        "[us] busy-poll after each session answer; 0: off")
+RECORD_MAX_MB = _add("COOPLOAD_RECORD_MAX_MB", number(0, 2**20, low_open=True), 256.0,
+                     "[MiB] messages one record (MCAP file of a session or simulation run) holds before it stops")
 # the edge: lists checked in full by coopload/http/security.py's edge_settings (at start, by `coopload serve`)
 ALLOWED_ORIGINS = _add("COOPLOAD_ALLOWED_ORIGINS", text, None,
                        "comma-separated origins (scheme://host[:port]; '*': any) whose pages may open sessions")

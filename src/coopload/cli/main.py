@@ -79,7 +79,7 @@ def _find_benchmarks() -> None:
 
 _find_benchmarks()
 for _module in ("coopload.cli.simulate", "coopload.cli.serve", "benchmarks.cli", "coopload.cli.sweep", "coopload.cli.capacity",
-                "coopload.cli.robots", "coopload.cli.place"):
+                "coopload.cli.robots", "coopload.cli.place", "coopload.cli.replay"):
     try:
         importlib.import_module(_module).register(app)
     except ModuleNotFoundError as _exc:
@@ -92,7 +92,8 @@ for _module in ("coopload.cli.simulate", "coopload.cli.serve", "benchmarks.cli",
 # top-level module -> the extra that installs it (pyproject.toml), for a command run without it
 EXTRAS = {"fastapi": "api", "fastapi_offline": "api", "starlette": "api", "uvicorn": "api", "httptools": "api",
           "uvloop": "api", "mujoco": "sim", "matplotlib": "sim,bench", "tqdm": "sim,bench", "httpx": "bench",
-          "ray": "sweep", "pyarrow": "sweep", "yaml": "sweep", "pink": "place"}
+          "ray": "sweep", "pyarrow": "sweep", "yaml": "sweep", "pink": "place",
+          "mcap": "record", "mcap_ros2": "record"}
 
 
 def main():

@@ -182,6 +182,8 @@ class Session:
         self._quat_in, self._quat_unit = list(_IDENTITY), list(_IDENTITY)  # the fast parse's memo
         self._quat = self._rot = None  # the last orientation and its rotation matrix
         self._pose = (np.zeros(6), np.zeros(3), list(_IDENTITY))  # the last tick's F_o^d, COM, quaternion
+        #: None, or what each step hands its tick and answer (``streaming.record.Recorder.session_tick``)
+        self.recorder = None
 
     def describe(self) -> dict:
         """What the session resolved: arm names, joint counts, torque limits, thresholds (the 'opened' frame)."""
@@ -357,9 +359,12 @@ class Session:
         alpha = result.alpha
         if alpha is not None:
             alpha = float(alpha) if np.ndim(alpha) == 0 else np.asarray(alpha, dtype=float).tolist()
-        return TickResult(seq, t, result.status, alpha, arms, np.array(result.object_wrench, dtype=float),
-                          np.array(result.residual, dtype=float), (time.perf_counter() - t0) * 1e6, skipped,
-                          list(result.warnings) + self._open_warnings + self._tick_warnings(quat, samples))
+        out = TickResult(seq, t, result.status, alpha, arms, np.array(result.object_wrench, dtype=float),
+                         np.array(result.residual, dtype=float), (time.perf_counter() - t0) * 1e6, skipped,
+                         list(result.warnings) + self._open_warnings + self._tick_warnings(quat, samples))
+        if self.recorder is not None:  # queues the arrays (a background thread writes them)
+            self.recorder.session_tick(self, samples, desired, obj, quat, result.active_limits, out)
+        return out
 
     def _tick_warnings(self, quat, samples) -> list[str]:
         """The tick's orientation given off unit norm, and the signs of a tau without the grasp load:

@@ -88,6 +88,9 @@ class SessionOpen(Strict):
         "as in POST /v1/allocate.")
     object: ObjectModel | None = Field(None, description="The held object, as in POST /v1/allocate: a tick "
                                        "without desired_wrench holds its weight (m g up, at the COM).")
+    record: bool = Field(False, description="Record the session (WebSocket /v1/sessions): an MCAP file with ROS 2 "
+                         "message schemas under the service's data dir (recordings/); the 'opened' frame says "
+                         "where (docs/ros2.md). In process: coopload.streaming.record.record_session.")
 
 class ArmSample(Strict):
     """One arm's measurements at one tick."""
