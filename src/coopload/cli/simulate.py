@@ -35,6 +35,9 @@ def register(app: typer.Typer) -> None:
                                            "started on a free loopback port."),
         session: bool = typer.Option(False, "--session", help="Observer and allocation in an in-process "
                                      "Session (what --service is compared with)."),
+        record: bool = typer.Option(False, "--record", help="One MCAP record per run, OUT/<run>.mcap (ROS 2 "
+                                    "message schemas; docs/ros2.md); with --service the service records each "
+                                    "session under its data dir and the runs say where."),
     ):
         """Run a validation scenario in MuJoCo (by default two iiwa14 arms holding a rod, 1 kHz)."""
         import os
@@ -50,11 +53,12 @@ def register(app: typer.Typer) -> None:
         team = _team(robots)
         if service or local_service or session:  # issue 11: through a streaming session
             from coopload.sim.remote import cli_run
-            raise typer.Exit(cli_run(scenario, out, run_list, duration, solver, service, local_service, team))
+            raise typer.Exit(cli_run(scenario, out, run_list, duration, solver, service, local_service, team,
+                                     record=record))
         vs = _video_settings(video_speedup, video_size) if video else None
         try:
             metrics = run(scenario, out, RunOptions(runs=run_list, duration=duration, solver=solver, frames=frames,
-                                                    figures=figures, video=vs, robots=team))
+                                                    figures=figures, video=vs, robots=team, record=record))
         except ScenarioError as exc:
             _fail(str(exc))
         except OSError as exc:
@@ -95,6 +99,11 @@ def _report(out: str, metrics: dict) -> None:
                    f"{m['real_time_factor']:.1f}x real time")
     typer.echo(f"wrote {out}/metrics.json, results.csv, figures: "
                + ", ".join(f for v in metrics["figures"].values() for f in v["files"]))
+    recs = {name: m["record"] for name, m in metrics["runs"].items() if "record" in m}
+    if recs:
+        typer.echo("records: " + ", ".join(f"{out}/{r['file']} ({r['ticks']} ticks"
+                                           + (f", {r['not_recorded']} not recorded: {r['stopped']}" if r["not_recorded"]
+                                              else "") + ")" for r in recs.values()))
     if "video" in metrics:
         v = metrics["video"]
         typer.echo(f"video: {out}/{v['files']['side_by_side']} ({v['frames_per_run']} frames, "

@@ -87,6 +87,7 @@ class RunOptions:
     figures: bool = False
     video: VideoSettings | None = None
     robots: tuple[str, ...] | None = None
+    record: bool = False  # one MCAP record per run, out/<run>.mcap (coopload/sim/record.py)
 
 
 class _Video:
@@ -188,20 +189,34 @@ def _simulate(sc: Scenario, out: str, opts: RunOptions, video: _Video | None, ba
         rec = video.recorder(sim, spec.name) if video is not None else None
         if bar is not None:
             bar.set_postfix_str(spec.name)
+        log = _record(sim, out, spec.name) if opts.record else None
         try:
             r = sim.execute(progress=bar, render=_render([c for c in (grab, rec) if c is not None]))
         finally:
             if rec is not None:
                 video.close_s += rec.close()
+            if log is not None:
+                r_log = log.close()
         # the loop's time without the rendering done inside it
         in_loop = (grab.render_s if grab is not None else 0.0) + (rec.render_s if rec is not None else 0.0)
         r = replace(r, wall_time_s=r.wall_time_s - in_loop)
         r.render_s = in_loop
+        if log is not None:
+            r.record = r_log
         if grab is not None:
             frames = _save_frames(grab, r)
         results.append(r)
         sims.append(sim)
     return sims, results, frames
+
+
+def _record(sim, out: str, run_name: str):
+    from coopload.sim import record
+
+    path = os.path.join(out, f"{run_name}.mcap")
+    if os.path.exists(path):
+        os.remove(path)  # a rerun into the same folder replaces the run's record, as it does the figures
+    return record.attach(sim, path)
 
 
 def _frame_grabber(sc: Scenario, sim, out: str):
@@ -255,7 +270,7 @@ def _metrics(sc: Scenario, sims: list, results: list, solver: str) -> dict:
                                                    "placement": ("the rule of coopload/sim/scene.py"
                                                                  if scene.layout.placed_by_rule else "the paper's")},
                "runs": {r.spec.name: run_metrics(sc, r, sc.torque_limits) | {"render_in_loop_s": r.render_s}
-                        for r in results}}
+                        | _record_entry(r) for r in results}}
     if sc.push_at == "link4" and scene.arms[0].robot != "iiwa14":
         metrics["scenario"]["push"]["applied_at"] = f"{scene.model.body(sims[0].push_body).name} (body origin)"
     m = metrics["runs"]
@@ -263,6 +278,15 @@ def _metrics(sc: Scenario, sims: list, results: list, solver: str) -> dict:
         metrics["reduction_vs_none"] = {
             k: {ax: reduction(m["none"], v, ax) for ax in ("z", "pitch")} for k, v in m.items() if k != "none"}
     return metrics
+
+
+def _record_entry(r) -> dict:
+    """metrics.json's ``record`` of a recorded run: its file (relative to out), ticks, not recorded."""
+    rec = getattr(r, "record", None)
+    if rec is None:
+        return {}
+    return {"record": {"file": os.path.basename(rec["path"]), "ticks": rec["ticks"],
+                       "not_recorded": rec["not_recorded"], "stopped": rec["stopped"]}}
 
 
 def _figures(sc: Scenario, sims: list, results: list, out: str, montage: bool) -> tuple[dict, dict]:

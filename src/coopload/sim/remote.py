@@ -40,9 +40,12 @@ def _stats(us) -> dict:
 
 
 def run_sessions(sc: Scenario, service: str | None = None, solver: str = "daqp", token: str | None = None,
-                 threshold: float | None = None, release: float = RELEASE, encoding: str = "json") -> dict:
+                 threshold: float | None = None, release: float = RELEASE, encoding: str = "json",
+                 record: str | None = None) -> dict:
     """Every run of ``sc`` through a session (on ``service``, or in process when None).
-    Returns {"results": [RunResult], "sims": [...], "session": {...}}."""
+    Returns {"results": [RunResult], "sims": [...], "session": {...}}. ``record``: a folder for
+    one MCAP record per in-process run (<run>.mcap); on a service, each session is opened with
+    ``"record": true`` (the service writes it) and the run's entry says where."""
     results, sims, info = [], [], {}
     client = None
     if service is not None:
@@ -50,19 +53,27 @@ def run_sessions(sc: Scenario, service: str | None = None, solver: str = "daqp",
         client = Client(service, token=token)
     try:
         for spec in sc.runs:
+            where = None
             if client is None:
                 sim = SessionSimulation(sc, spec, solver, threshold=threshold, release=release)
-                results.append(sim.execute())
+                rec = _record(sim, record, spec.name) if record else None
+                try:
+                    results.append(sim.execute())
+                finally:
+                    where = rec.close() if rec is not None else None
             else:
                 sim = SessionSimulation(sc, spec, solver, step=lambda tick: None, threshold=threshold,
                                         release=release)
-                with client.session(dict(sim.spec, encoding=encoding)) as s:
+                with client.session(dict(sim.spec, encoding=encoding, **({"record": True} if record else {}))) as s:
                     sim.step = s.step
                     results.append(sim.execute())
+                    where = s.opened.get("record")
             sims.append(sim)
             hits = np.array(sim.hits)
             info[spec.name] = {"round_trip": _stats(sim.round_trip_us), "server_compute": _stats(sim.compute_us),
                                "ticks_hit": hits.sum(axis=0).tolist()}
+            if where is not None:
+                info[spec.name]["record"] = where
     finally:
         if client is not None:
             client.close()
@@ -70,6 +81,15 @@ def run_sessions(sc: Scenario, service: str | None = None, solver: str = "daqp",
             "session": {"where": service or "in process", "encoding": encoding if service else None,
                         "threshold_Nm": sims[0].spec["observer"]["threshold"] if sims else threshold,
                         "release": release, "runs": info}}
+
+
+def _record(sim, folder: str, run_name: str):
+    from coopload.sim import record as sim_record
+
+    path = os.path.join(folder, f"{run_name}.mcap")
+    if os.path.exists(path):
+        os.remove(path)  # a rerun into the same folder replaces the run's record
+    return sim_record.attach(sim, path)
 
 
 #: Metrics that measure the machine, not the physics (left out of the comparison).
@@ -109,7 +129,7 @@ def compare_metrics(a: dict, b: dict) -> dict:
 
 def run(name: str, out: str, *, service: str | None = None, local: bool = False, runs=None, duration=None,
           solver: str = "daqp", compare: bool = True, token: str | None = None, threshold: float | None = None,
-          encoding: str = "json", robots=None) -> dict:
+          encoding: str = "json", robots=None, record: bool = False) -> dict:
     """``coopload simulate NAME --service URL | --local-service | --session``: metrics.json (the runs
     through the session) and, with ``compare``, the in-process Session run and the difference."""
     from coopload.sim import plots
@@ -123,14 +143,17 @@ def run(name: str, out: str, *, service: str | None = None, local: bool = False,
         lim = [np.asarray(a.torque_limit, dtype=float) for a in res["sims"][0].scene.arms]
         return {r.spec.name: run_metrics(sc, r, lim) for r in res["results"]}
 
+    folder = out if record else None
     if local:
         with local_service() as base:
-            remote = run_sessions(sc, base, solver, token, threshold, encoding=encoding)
+            remote = run_sessions(sc, base, solver, token, threshold, encoding=encoding, record=folder)
     elif service is not None:
-        remote = run_sessions(sc, service, solver, token, threshold, encoding=encoding)
+        remote = run_sessions(sc, service, solver, token, threshold, encoding=encoding, record=folder)
     else:
         remote = None
-    local_run = run_sessions(sc, None, solver, None, threshold) if (compare or remote is None) else None
+    # the in-process comparison run is recorded only when it is the main one
+    local_run = (run_sessions(sc, None, solver, None, threshold, record=folder if remote is None else None)
+                 if (compare or remote is None) else None)
     main = remote or local_run
     metrics = {"scenario": sc.params(main["sims"][0].scene.cfg) | {"solver": solver,
                                                                    "runs": [r.name for r in sc.runs]},
@@ -149,7 +172,8 @@ def run(name: str, out: str, *, service: str | None = None, local: bool = False,
     return metrics
 
 
-def cli_run(name: str, out: str, runs, duration, solver: str, service: str | None, local: bool, robots=None) -> int:
+def cli_run(name: str, out: str, runs, duration, solver: str, service: str | None, local: bool, robots=None,
+            record: bool = False) -> int:
     """``coopload simulate`` with --service / --local-service / --session: prints, returns the exit status."""
     import typer
 
@@ -161,7 +185,7 @@ def cli_run(name: str, out: str, runs, duration, solver: str, service: str | Non
     from coopload.sim.experiment import ScenarioError
     try:
         metrics = run(name, out, service=service, local=local, runs=runs, duration=duration, solver=solver,
-                      robots=robots)
+                      robots=robots, record=record)
     except (ScenarioError, SessionError) as exc:
         typer.echo(f"error: {getattr(exc, 'field', '(scenario)')}: {getattr(exc, 'message', exc)}"
                    if isinstance(exc, SessionError) else f"error: {exc}", err=True)
@@ -183,4 +207,7 @@ def cli_run(name: str, out: str, runs, duration, solver: str, service: str | Non
         typer.echo(f"remote vs in-process Session: max relative difference {c['max_relative_difference']:.3g} "
                    f"over {c['numbers_compared']} metrics")
     typer.echo(f"wrote {out}/metrics.json, " + ", ".join(f for v in metrics["figures"].values() for f in v["files"]))
+    recs = [r["record"] for r in metrics["session"]["runs"].values() if "record" in r]
+    if recs:
+        typer.echo("records: " + ", ".join(r["path"] for r in recs))
     return 0

@@ -27,6 +27,7 @@ and writes the file (mcap, zstd chunks). ``read`` gives a record back as numpy a
 
 from __future__ import annotations
 
+import atexit
 import json
 import math
 import os
@@ -34,6 +35,8 @@ import queue
 import re
 import struct
 import threading
+import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -164,6 +167,88 @@ def allocation(seq: int, t: float, status: str, alpha, binding, warnings, comput
     return bytes(c.b)
 
 
+class _Read:
+    """The reading side of ``_Cdr`` (these messages only; mcap-ros2's generic decoder reads them too, slower)."""
+
+    __slots__ = ("b", "o")
+
+    def __init__(self, data: bytes):
+        if data[:4] != b"\x00\x01\x00\x00":
+            raise RecordError("a message that is not little-endian CDR")
+        self.b, self.o = memoryview(data), 4
+
+    def _align(self, n: int) -> None:
+        self.o += -(self.o - 4) % n
+
+    def u32(self) -> int:
+        self._align(4)
+        (x,) = struct.unpack_from("<I", self.b, self.o)
+        self.o += 4
+        return x
+
+    def u64(self) -> int:
+        self._align(8)
+        (x,) = struct.unpack_from("<Q", self.b, self.o)
+        self.o += 8
+        return x
+
+    def string(self) -> str:
+        n = self.u32()
+        s = bytes(self.b[self.o: self.o + n - 1]).decode()
+        self.o += n
+        return s
+
+    def strings(self) -> list[str]:
+        return [self.string() for _ in range(self.u32())]
+
+    def fixed(self, n: int) -> np.ndarray:
+        self._align(8)
+        v = np.frombuffer(self.b, dtype="<f8", count=n, offset=self.o).astype(float)
+        self.o += 8 * n
+        return v
+
+    def doubles(self) -> np.ndarray:
+        n = self.u32()
+        return self.fixed(n) if n else np.zeros(0)
+
+    def stamp(self) -> str:
+        self.o += 8
+        return self.string()
+
+
+def read_joint_state(data: bytes) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    r = _Read(data)
+    r.stamp()
+    names = r.strings()
+    return names, r.doubles(), r.doubles(), r.doubles()
+
+
+def read_wrench(data: bytes) -> np.ndarray:
+    r = _Read(data)
+    r.stamp()
+    return r.fixed(6)
+
+
+def read_pose(data: bytes) -> tuple[np.ndarray, list]:
+    r = _Read(data)
+    r.stamp()
+    p = r.fixed(7)
+    return p[:3], [float(p[6]), float(p[3]), float(p[4]), float(p[5])]  # w, x, y, z
+
+
+def read_allocation(data: bytes) -> dict:
+    r = _Read(data)
+    r.stamp()
+    seq = r.u64()
+    t = float(r.fixed(1)[0])
+    status = r.string()
+    alpha = r.doubles().tolist()
+    binding, warnings = r.strings(), r.strings()
+    compute_us = float(r.fixed(1)[0])
+    return {"seq": seq, "t": t, "status": status, "alpha": None if not alpha else alpha[0] if len(alpha) == 1
+            else alpha, "binding": binding, "warnings": warnings, "compute_us": compute_us, "skipped": r.u32()}
+
+
 # -- writing ----------------------------------------------------------------------------------
 
 @dataclass
@@ -251,6 +336,7 @@ class Recorder:
         self._thread = threading.Thread(target=self._run, name=f"coopload-record {os.path.basename(self.path)}",
                                         daemon=True)
         self._thread.start()
+        _open.add(self)
 
     # the hot path: the step's thread
     def record(self, tick: Tick) -> None:
@@ -347,6 +433,16 @@ class Recorder:
                 "stopped": "size limit" if self.full else self.error}
 
 
+_open: "weakref.WeakSet[Recorder]" = weakref.WeakSet()
+
+
+@atexit.register
+def _finish_open_records() -> None:
+    # the writer threads are daemons (a record never keeps a process alive): finish their files at exit
+    for rec in list(_open):
+        rec.close()
+
+
 def _ns(t: float) -> int:
     return max(0, int(round(t * 1e9)))
 
@@ -357,14 +453,33 @@ def _from_session(samples, desired, position, quat, binding, r) -> Tick:
                 r.object_wrench, r.status, r.alpha, list(binding), list(r.warnings), r.compute_us, r.skipped)
 
 
-def record_session(session, path: str, limit: int | None = None) -> Recorder:
+def record_session(session, path: str, limit: int | None = None, meta: dict | None = None) -> Recorder:
     """Record ``session`` (a ``streaming.session.Session``) from its next step into ``path``: the
-    recorder is set as ``session.recorder``; ``close()`` it when done."""
+    recorder is set as ``session.recorder``; ``close()`` it when done. ``meta``: more entries of the
+    ``coopload`` metadata (a simulation's scenario and run)."""
     arms = [(name, list(a.kin.joint_names)) for name, a in zip(session.names, session._arms)]
-    meta = {"kind": "session", "session_open": session.spec.model_dump_json(exclude={"record"})}
+    meta = {**(meta or {}), "kind": "session", "session_open": session.spec.model_dump_json(exclude={"record"})}
     rec = Recorder(path, arms, meta, limit)
     session.recorder = rec
     return rec
+
+
+def recordings_dir() -> str:
+    """Where the service keeps session records: ``<data dir>/recordings`` (``COOPLOAD_DATA_DIR``, else
+    ``coopload.settings.default_data_dir()``), made when missing."""
+    base = settings.get(settings.DATA_DIR) or str(settings.default_data_dir())
+    path = os.path.join(os.path.abspath(base), "recordings")
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+def service_record(session, session_id: int) -> Recorder:
+    """Record a session the service opened with ``"record": true``: a new file under ``recordings_dir()``
+    named from the session's number on this worker, the worker's pid and the time (never from the
+    client's input). OSError when the folder cannot be written."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    path = os.path.join(recordings_dir(), f"session-{stamp}-{os.getpid()}-{int(session_id)}.mcap")
+    return record_session(session, path)
 
 
 # -- reading ----------------------------------------------------------------------------------
@@ -384,11 +499,11 @@ def read(path: str) -> Record:
     """A coopload record (``Recorder``'s file) as ``Tick``s; RecordError when it is not one."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
 
+    name = os.path.basename(path)
     try:
         with open(path, "rb") as fh:
-            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+            reader = make_reader(fh)
             meta, summary = {}, {}
             for m in reader.iter_metadata():
                 if m.name == "coopload":
@@ -396,16 +511,20 @@ def read(path: str) -> Record:
                 elif m.name == "coopload.summary":
                     summary = dict(m.metadata)
             if "arms" not in meta:
-                raise RecordError(f"{os.path.basename(path)}: not a coopload record (no 'coopload' metadata)")
+                raise RecordError(f"{name}: not a coopload record (no 'coopload' metadata)")
             by_seq: dict[int, dict] = {}
             schemas = {}
-            for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
-                schemas[channel.topic] = schema.name
-                by_seq.setdefault(message.sequence, {})[channel.topic] = decoded
-    except (McapError, struct.error, EOFError) as exc:
-        raise RecordError(f"{os.path.basename(path)}: not a readable MCAP file ({type(exc).__name__})") from None
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                schemas[channel.topic] = schema.name if schema is not None else None
+                by_seq.setdefault(message.sequence, {})[channel.topic] = message.data
+    except (McapError, struct.error, EOFError, ValueError) as exc:
+        raise RecordError(f"{name}: not a readable MCAP file ({type(exc).__name__})") from None
     topics = [a["topic"] for a in meta["arms"]]
-    return Record(meta, summary, schemas, [_tick(by_seq[s], topics) for s in sorted(by_seq)])
+    try:
+        ticks = [_tick(by_seq[s], topics) for s in sorted(by_seq)]
+    except (KeyError, struct.error, ValueError, UnicodeDecodeError) as exc:
+        raise RecordError(f"{name}: a tick's messages are missing or malformed ({type(exc).__name__})") from None
+    return Record(meta, summary, schemas, ticks)
 
 
 def _json(v: str):
@@ -416,25 +535,21 @@ def _json(v: str):
 
 
 def _tick(m: dict, topics: list[str]) -> Tick:
-    def w(msg):
-        f, t = msg.wrench.force, msg.wrench.torque
-        return np.array([f.x, f.y, f.z, t.x, t.y, t.z])
-    a = m["/coopload/allocation"]
-    pose = m["/coopload/object/pose"].pose
-    o = pose.orientation
-    arms = [{k: m.get(f"/coopload/{tok}/{k}") for k in ("joint_states", "joint_command", "wrench", "external_wrench",
-                                                           "wrist_wrench")} for tok in topics]
-    alpha = list(a.alpha)
-    return Tick(a.seq, a.t,
-                [np.array([x["joint_states"].position, x["joint_states"].velocity, x["joint_states"].effort])
-                 for x in arms],
-                [None if x["wrist_wrench"] is None else w(x["wrist_wrench"]) for x in arms],
-                [np.array(x["joint_command"].effort) for x in arms], [w(x["wrench"]) for x in arms],
-                [w(x["external_wrench"]) for x in arms], w(m["/coopload/object/desired_wrench"]),
-                np.array([pose.position.x, pose.position.y, pose.position.z]), [o.w, o.x, o.y, o.z],
-                w(m["/coopload/object/wrench"]), a.status,
-                None if not alpha else alpha[0] if len(alpha) == 1 else alpha, list(a.binding_limits),
-                list(a.warnings), a.compute_us, a.skipped)
+    a = read_allocation(m["/coopload/allocation"])
+    position, quat = read_pose(m["/coopload/object/pose"])
+    joints, wrists, torques, wrenches, external = [], [], [], [], []
+    for tok in topics:
+        _, q, dq, tau = read_joint_state(m[f"/coopload/{tok}/joint_states"])
+        joints.append(np.array([q, dq, tau]))
+        torques.append(read_joint_state(m[f"/coopload/{tok}/joint_command"])[3])
+        wrenches.append(read_wrench(m[f"/coopload/{tok}/wrench"]))
+        external.append(read_wrench(m[f"/coopload/{tok}/external_wrench"]))
+        w = m.get(f"/coopload/{tok}/wrist_wrench")
+        wrists.append(None if w is None else read_wrench(w))
+    return Tick(a["seq"], a["t"], joints, wrists, torques, wrenches, external,
+                read_wrench(m["/coopload/object/desired_wrench"]), position, quat,
+                read_wrench(m["/coopload/object/wrench"]), a["status"], a["alpha"], a["binding"], a["warnings"],
+                a["compute_us"], a["skipped"])
 
 
 def session_tick(k: Tick) -> dict:

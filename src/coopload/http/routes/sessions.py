@@ -166,6 +166,8 @@ class SessionChannel:
             metrics.SESSIONS_OPEN.dec()
             metrics.SESSIONS_CLOSED.labels(str(code)).inc()
             ticks = self.session.ticks if self.session is not None else 0
+            if self.session is not None and self.session.recorder is not None:
+                self.session.recorder.close(wait=False)  # the writer thread finishes the file
             session_log.info("session closed", extra={
                 "session": self.id, "close_code": code, "close_reason": reason, "ticks": ticks,
                 "late_ticks": self.late, "skipped_ticks": self.skipped, "client": self._client,
@@ -218,13 +220,34 @@ class SessionChannel:
                 session = Session(payload)
         except (SessionError, service.RequestError) as exc:
             return _error(_errors(exc))
-        self.session, self.id = session, next(_ids)
+        sid = next(_ids)
+        recorded = self._record(session, sid) if session.spec.record else {}
+        if "error" in recorded:
+            return recorded["error"]
+        self.session, self.id = session, sid
         self.binary = session.spec.encoding == "msgpack"
         session_log.info("session opened", extra={"session": self.id, "client": self._client,
                                                   "arms": len(session.names), "method": session.request.method,
                                                   "encoding": session.spec.encoding})
         return {"type": "opened", "session": self.id, "encoding": session.spec.encoding,
-                "idle_timeout_s": idle_timeout(), "max_frame_bytes": MAX_FRAME, **session.describe()}
+                "idle_timeout_s": idle_timeout(), "max_frame_bytes": MAX_FRAME, **session.describe(), **recorded}
+
+    @staticmethod
+    def _record(session: Session, sid: int) -> dict:
+        """{"record": {path, max_bytes}} of a new record of ``session`` (coopload/streaming/record.py), or
+        {"error": frame} when the service cannot write one."""
+        from coopload.streaming import record
+
+        try:
+            rec = record.service_record(session, sid)
+        except ImportError as exc:  # an install without the record extra
+            return {"error": _error([{"field": "record", "message": f"this service cannot record ({exc.name} is "
+                                      "not installed: pip install 'coopload[record]')"}])}
+        except OSError as exc:
+            log.warning("session record refused: %s", exc)
+            return {"error": _error([{"field": "record", "message": "the service cannot write its recordings "
+                                      f"folder ({exc.strerror or type(exc).__name__}); open without record"}])}
+        return {"record": {"path": rec.path, "max_bytes": rec.limit}}
 
     def _tick(self, message, skipped: int) -> dict:
         payload = _decode(message)
