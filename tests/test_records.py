@@ -252,8 +252,8 @@ def test_simulate_record_writes_one_file_per_run(tmp_path, monkeypatch):
     from coopload.sim import experiment
     from coopload.sim.scenarios import get, shortened
 
-    # 0.6 s runs (600 ticks), the push from 0.3 to 0.5 s
-    monkeypatch.setattr(experiment, "get", lambda name, robots=None: shortened(get(name, robots), 0.3, 0.5, 0.6))
+    # 1.9 s runs (1900 ticks), the push from 0.5 to 1.8 s (metrics over [1.5, 1.8) s)
+    monkeypatch.setattr(experiment, "get", lambda name, robots=None: shortened(get(name, robots), 0.5, 1.8, 1.9))
     runner = CliRunner()
     for name, kind in (("paper", "simulation"), ("link", "session")):
         out = tmp_path / name
@@ -261,17 +261,17 @@ def test_simulate_record_writes_one_file_per_run(tmp_path, monkeypatch):
                                   "--record"])
         assert res.exit_code == 0, res.output
         assert sorted(p.name for p in out.glob("*.mcap")) == ["none.mcap", "qp.mcap"]
-        assert f"{out}/qp.mcap (600 ticks)" in res.output
+        assert f"{out}/qp.mcap (1900 ticks)" in res.output
         import json
         metrics = json.loads((out / "metrics.json").read_text())
         for run in ("none", "qp"):
             rec = record.read(str(out / f"{run}.mcap"))
             assert rec.meta["kind"] == kind and rec.meta["run"] == run and rec.meta["scenario"] == name
-            assert len(rec.ticks) == 600 and metrics["runs"][run]["record"]["ticks"] == 600
+            assert len(rec.ticks) == 1900 and metrics["runs"][run]["record"]["ticks"] == 1900
             alpha = np.array([np.nan if k.alpha is None else k.alpha for k in rec.ticks], dtype=float)
             assert np.nanmean(alpha) == pytest.approx(metrics["runs"][run]["alpha"]["mean"], abs=1e-12)
             assert [len(x[0]) for x in rec.ticks[0].joints] == [7, 7]
-        pushed = record.read(str(out / "qp.mcap")).ticks[400]  # during the push: arm 1's F^ext is not zero
+        pushed = record.read(str(out / "qp.mcap")).ticks[1000]  # during the push: arm 1's F^ext is not zero
         assert np.abs(pushed.external[0]).max() > 1.0
     # the observed (session) runs re-run offline with the same answers
     assert replay.replay(str(tmp_path / "link" / "qp.mcap")).first is None

@@ -75,6 +75,7 @@ SCHEMAS = {
 WORLD = "world"
 MAX_PENDING = 20000  # ticks queued for the writer; more are counted as not recorded (the step never waits)
 MB = 1 << 20
+YIELD_S = 20e-6  # the writer's pause after each tick [s]
 
 
 class RecordError(ValueError):
@@ -109,17 +110,21 @@ class _Cdr:
         for s in items:
             self.string(s.encode())
 
-    def doubles(self, v) -> None:  # a float64[] sequence
+    def doubles(self, v) -> int:  # a float64[] sequence; returns where its numbers start
         v = np.ascontiguousarray(v, dtype="<f8")
         self._align(4)
         self.b += struct.pack("<I", v.size)
         if v.size:
             self._align(8)
-            self.b += v.tobytes()
+        at = len(self.b)
+        self.b += v.tobytes()
+        return at
 
-    def fixed(self, v) -> None:  # float64 fields in a row
+    def fixed(self, v) -> int:  # float64 fields in a row; returns where they start
         self._align(8)
+        at = len(self.b)
         self.b += np.ascontiguousarray(v, dtype="<f8").tobytes()
+        return at
 
     def u64(self, x: int) -> None:
         self._align(8)
@@ -130,6 +135,52 @@ class _Cdr:
         self.b += struct.pack("<I", x)
 
 
+class _Layout:
+    """A message whose layout is fixed per topic (names, lengths, frame): its bytes with zeros, and where
+    the stamp and each float64 block go, so a tick's message is a join of slices (the writer's hot path)."""
+
+    def __init__(self, c: _Cdr, blocks: list[tuple[int, int]]):
+        b = bytes(c.b)
+        self.head, self.gaps, self.sizes = b[:4], [], [n for _, n in blocks]
+        at = 12  # after the stamp
+        for start, n in blocks:
+            self.gaps.append(b[at:start])
+            at = start + 8 * n
+        self.tail = b[at:]
+
+    def __call__(self, t: float, *arrays) -> bytes:
+        sec = math.floor(t)
+        parts = [self.head, struct.pack("<iI", sec, min(int(round((t - sec) * 1e9)), 999_999_999))]
+        for gap, n, a in zip(self.gaps, self.sizes, arrays):
+            a = np.ascontiguousarray(a, dtype="<f8")
+            if a.size != n:
+                raise ValueError(f"{a.size} numbers where the record's layout has {n}")
+            parts += [gap, a.tobytes()]
+        parts.append(self.tail)
+        return b"".join(parts)
+
+
+def joint_state_layout(names, with_state: bool = True) -> _Layout:
+    """JointState with these joint names: position, velocity, effort (``with_state`` False: effort only)."""
+    n = len(names)
+    c = _Cdr()
+    c.stamp(0.0, b"")
+    c.strings(names)
+    blocks = [(c.doubles(np.zeros(n if with_state else 0)), n if with_state else 0) for _ in range(2)]
+    blocks.append((c.doubles(np.zeros(n)), n))
+    return _Layout(c, [b for b in blocks if b[1]])
+
+
+def _stamped_layout(n: int, frame: bytes) -> _Layout:
+    c = _Cdr()
+    c.stamp(0.0, frame)
+    return _Layout(c, [(c.fixed(np.zeros(n)), n)])
+
+
+WRENCH_LAYOUT = _stamped_layout(6, WORLD.encode())  # WrenchStamped: force x y z, torque x y z
+POSE_LAYOUT = _stamped_layout(7, WORLD.encode())  # PoseStamped: position x y z, orientation x y z w
+
+
 def joint_state(t: float, names, q=(), dq=(), tau=()) -> bytes:
     c = _Cdr()
     c.stamp(t, b"")
@@ -138,19 +189,13 @@ def joint_state(t: float, names, q=(), dq=(), tau=()) -> bytes:
     return bytes(c.b)
 
 
-def wrench_stamped(t: float, w, frame: bytes = WORLD.encode()) -> bytes:
-    c = _Cdr()
-    c.stamp(t, frame)
-    c.fixed(w)
-    return bytes(c.b)
+def wrench_stamped(t: float, w) -> bytes:
+    return WRENCH_LAYOUT(t, w)
 
 
-def pose_stamped(t: float, position, quat_wxyz, frame: bytes = WORLD.encode()) -> bytes:
-    c = _Cdr()
-    c.stamp(t, frame)
+def pose_stamped(t: float, position, quat_wxyz) -> bytes:
     w, x, y, z = quat_wxyz
-    c.fixed([*position, x, y, z, w])
-    return bytes(c.b)
+    return POSE_LAYOUT(t, [*position, x, y, z, w])
 
 
 def allocation(seq: int, t: float, status: str, alpha, binding, warnings, compute_us: float, skipped: int) -> bytes:
@@ -313,6 +358,8 @@ class Recorder:
         names = [a[0] for a in arms]
         self.topics = topic_names(names)
         self.joint_names = [list(a[1]) for a in arms]
+        self._states = [joint_state_layout(j) for j in self.joint_names]
+        self._commands = [joint_state_layout(j, with_state=False) for j in self.joint_names]
         schema = {n: self._w.register_schema(n, SchemaEncoding.ROS2, SCHEMAS[n].encode()) for n in SCHEMAS}
 
         def channel(topic, kind):
@@ -375,17 +422,19 @@ class Recorder:
                 continue
             try:
                 self._write(item if isinstance(item, Tick) else _from_session(*item))
-            except OSError as exc:
-                self.error = exc.strerror or type(exc).__name__
+            except (OSError, ValueError) as exc:  # a full disk; numbers that do not fit the layout
+                self.error = getattr(exc, "strerror", None) or str(exc)
+            # a real sleep hands the interpreter lock to the step's thread, which otherwise could wait for
+            # it up to the switch interval (5 ms) while this thread encodes
+            time.sleep(YIELD_S)
         self._finish()
 
     def _write(self, k: Tick) -> None:
         t, seq, out = k.t, self.ticks, []
         for i, ch in enumerate(self._arm_ch):
             x = k.joints[i]
-            names = self.joint_names[i]
-            out += [(ch["joint_states"], joint_state(t, names, x[0], x[1], x[2])),
-                    (ch["joint_command"], joint_state(t, names, tau=k.torques[i])),
+            out += [(ch["joint_states"], self._states[i](t, x[0], x[1], x[2])),
+                    (ch["joint_command"], self._commands[i](t, k.torques[i])),
                     (ch["wrench"], wrench_stamped(t, k.wrenches[i])),
                     (ch["external_wrench"], wrench_stamped(t, k.external[i]))]
             if k.wrists[i] is not None:
