@@ -62,6 +62,7 @@ nav:
   - Robots: robots.md
   - Contact grasps: contacts.md
   - Streaming sessions: sessions.md
+  - ROS 2, records and replay: ros2.md
   - Capacity: capacity.md
   - Sweeps: sweeps.md
   - Simulation:

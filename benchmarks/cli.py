@@ -235,6 +235,19 @@ def stream(out: Path = OUT, quick: bool = QUICK,
 
 
 @bench_app.command()
+def record(out: Path = OUT, quick: bool = QUICK,
+           ticks: int = typer.Option(None, "--ticks", help="Ticks per session (default 20000, quick 4000).")):
+    """What recording (MCAP, coopload/streaming/record.py) costs a session's step, recorded and unrecorded
+    side by side, back to back and paced at 1 kHz (benchmarks/record_bench.py)."""
+    from . import record_bench as rb
+
+    res = rb.measure(ticks if ticks is not None else (4000 if quick else 20000))
+    rb.write(res, out)
+    typer.echo(rb.markdown(res))
+    typer.echo(f"wrote {out / 'record.md'}, {out / 'record.json'}")
+
+
+@bench_app.command()
 def sweep(out: Path = OUT, quick: bool = QUICK):
     """Capacity sweeps: LPs/s in process, local and on Ray with 1 and 2 workers, Ray's cost per task,
     and a cost model for 1e8 LPs (benchmarks/sweep_bench.py)."""
