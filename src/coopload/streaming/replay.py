@@ -63,8 +63,9 @@ class Comparison:
         out += [f"{int(self.differs.sum())} of {n} ticks differ; the first: tick {first} (t = {self.t[first]:.6g} s): "
                 f"status {self.status_recorded[first]} -> {self.status_replayed[first]}, alpha "
                 f"{_fmt(self.alpha_recorded[first])} -> {_fmt(self.alpha_replayed[first])}",
-                f"alpha: largest difference {np.nanmax(da) if np.isfinite(da).any() else float('nan'):.6g}"
-                f" ({int((da > self.tol).sum())} ticks)",
+                f"alpha: largest difference {_finite_max(da) or 0.0:.6g} where both have one"
+                f" ({int((np.isfinite(da) & (da > self.tol)).sum())} ticks differ), and "
+                f"{int(np.isinf(da).sum())} ticks infeasible (no alpha) on one side only",
                 f"status: {status} ticks differ",
                 f"commanded wrench: largest difference {self.wrench_diff[k]:.6g} N or N*m at tick {k} "
                 f"(t = {self.t[k]:.6g} s)"]
@@ -162,6 +163,10 @@ def figure(c: Comparison, path: str) -> str:
         suffix = f" {j}" if c.alpha_recorded.shape[1] > 1 else ""
         ax1.plot(c.t, c.alpha_recorded[:, j], lw=2.5, alpha=0.5, label=f"recorded ({c.recorded_method}){suffix}")
         ax1.plot(c.t, c.alpha_replayed[:, j], lw=1, ls="--", label=f"replayed ({c.method}, {c.solver}){suffix}")
+    for a, label, y, mark in ((c.alpha_recorded, "recorded", -0.06, "x"), (c.alpha_replayed, "replayed", -0.12, "+")):
+        none = np.isnan(a).all(axis=1)
+        if none.any():  # infeasible (or refused) ticks have no alpha: marked below the axis
+            ax1.plot(c.t[none], np.full(none.sum(), y), mark, ms=4, label=f"{label}: no alpha (infeasible)")
     ax1.set_ylabel("alpha")
     ax1.legend(loc="best", fontsize=8)
     ax1.grid(alpha=0.3)
