@@ -181,14 +181,6 @@ WRENCH_LAYOUT = _stamped_layout(6, WORLD.encode())  # WrenchStamped: force x y z
 POSE_LAYOUT = _stamped_layout(7, WORLD.encode())  # PoseStamped: position x y z, orientation x y z w
 
 
-def joint_state(t: float, names, q=(), dq=(), tau=()) -> bytes:
-    c = _Cdr()
-    c.stamp(t, b"")
-    c.strings(names)
-    c.doubles(q), c.doubles(dq), c.doubles(tau)
-    return bytes(c.b)
-
-
 def wrench_stamped(t: float, w) -> bytes:
     return WRENCH_LAYOUT(t, w)
 
@@ -375,10 +367,10 @@ class Recorder:
                                     zip(names, self.topics, self.joint_names)])}
         info.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()})
         self._w.add_metadata("coopload", info)
-        self.ticks = self.not_recorded = self.bytes = 0
+        self.ticks = self.bytes = 0
+        self._refused = self._unwritten = 0  # ticks not recorded: counted by the step's thread, by the writer's
         self.full, self.error, self._told = False, None, False
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._pending = 0
         self._closed = False
         self._thread = threading.Thread(target=self._run, name=f"coopload-record {os.path.basename(self.path)}",
                                         daemon=True)
@@ -403,11 +395,16 @@ class Recorder:
         return (f"the record stopped at its size limit ({self.limit / MB:g} MiB, {settings.RECORD_MAX_MB}); "
                 "the session goes on unrecorded")
 
+    @property
+    def not_recorded(self) -> int:
+        """Ticks handed to the recorder that the record does not hold (its size limit, a write error, a
+        writer more than MAX_PENDING ticks behind, or after ``close``)."""
+        return self._refused + self._unwritten
+
     def _put(self, item) -> None:
-        if self.full or self.error or self._closed or self._pending >= MAX_PENDING:
-            self.not_recorded += 1
+        if self.full or self.error or self._closed or self._q.qsize() >= MAX_PENDING:
+            self._refused += 1
             return
-        self._pending += 1
         self._q.put(item)
 
     # the writer thread
@@ -416,9 +413,8 @@ class Recorder:
             item = self._q.get()
             if item is None:
                 break
-            self._pending -= 1
             if self.full or self.error:
-                self.not_recorded += 1
+                self._unwritten += 1
                 continue
             try:
                 self._write(item if isinstance(item, Tick) else _from_session(*item))
@@ -447,7 +443,7 @@ class Recorder:
         size = sum(len(d) for _, d in out)
         if self.bytes + size > self.limit:
             self.full = True
-            self.not_recorded += 1
+            self._unwritten += 1
             return
         ns = _ns(t)
         for ch, data in out:
