@@ -12,8 +12,10 @@ both alike:
 2. paced at 1 kHz (each tick at its slot: the writer works in the gaps, as in a control loop).
 
 Per mode: the step's wall time (p50, p99, p99.9) with and without the recorder, their difference,
-and the writer's figures: ticks recorded, bytes per tick in the file, the time ``close`` waited
-for the writer to catch up. The load average is read before and after. Writes record.md and
+the step thread's own CPU time per step (``time.thread_time``: what the hook adds, without the
+time the thread waited for a core or the interpreter), and the writer's figures: its thread's CPU
+time per tick, ticks recorded, bytes per tick in the file, the time ``close`` waited for the
+writer to catch up. The load average is read before and after. Writes record.md and
 record.json under ``--out``.
 """
 
@@ -46,6 +48,7 @@ def _run(spec, ticks, paced: bool, folder: str) -> dict:
     plain, recorded = Session(spec), Session(spec)
     rec = record.record_session(recorded, os.path.join(folder, f"bench-{'paced' if paced else 'tight'}.mcap"))
     times = {"plain": [], "recorded": []}
+    cpu = {"plain": 0.0, "recorded": 0.0}  # the step thread's own CPU time per tick [us]
     load0 = _load()
     for start in range(0, len(ticks), BLOCK):
         for name, s in (("plain", plain), ("recorded", recorded)):
@@ -55,9 +58,11 @@ def _run(spec, ticks, paced: bool, folder: str) -> dict:
                     while time.perf_counter() < t_next:
                         time.sleep(max(0.0, t_next - time.perf_counter() - 50e-6))
                     t_next += PERIOD
-                t0 = time.perf_counter()
+                c0, t0 = time.thread_time(), time.perf_counter()
                 s.step(tick)
                 times[name].append((time.perf_counter() - t0) * 1e6)
+                cpu[name] += time.thread_time() - c0
+    cpu = {k: v / len(ticks) * 1e6 for k, v in cpu.items()}
     t0 = time.perf_counter()
     summary = rec.close()
     wait = time.perf_counter() - t0
@@ -68,6 +73,8 @@ def _run(spec, ticks, paced: bool, folder: str) -> dict:
             "ticks_recorded": summary["ticks"], "not_recorded": summary["not_recorded"],
             "file_bytes_per_tick": size / max(1, summary["ticks"]),
             "message_bytes_per_tick": summary["message_bytes"] / max(1, summary["ticks"]),
+            "writer_cpu_us_per_tick": summary["writer_cpu_s"] / max(1, summary["ticks"]) * 1e6,
+            "step_thread_cpu_us_per_tick": cpu,
             "close_wait_s": wait, "load_before": load0, "load_after": _load()}
 
 
@@ -80,12 +87,15 @@ def measure(n_ticks: int = 20000) -> dict:
 
 def markdown(res: dict) -> str:
     lines = ["| mode | step p50 plain / recorded [µs] | p99 | p99.9 | cost p50 [µs] | mean cost [µs] | "
-             "recorded | file B/tick | close wait [s] | load |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "step thread CPU/tick plain / recorded [µs] | writer CPU/tick [µs] | recorded | file B/tick | "
+             "close wait [s] | load |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in res["modes"]:
         p, r = m["plain"], m["recorded"]
         lines.append(f"| {'paced 1 kHz' if m['paced_1khz'] else 'back to back'} ({p['n']} ticks each) | "
                      f"{p['p50_us']:.1f} / {r['p50_us']:.1f} | {p['p99_us']:.1f} / {r['p99_us']:.1f} | "
                      f"{p['p99_9_us']:.1f} / {r['p99_9_us']:.1f} | {m['cost_p50_us']:+.1f} | {m['cost_mean_us']:+.1f} | "
+                     f"{m['step_thread_cpu_us_per_tick']['plain']:.1f} / {m['step_thread_cpu_us_per_tick']['recorded']:.1f}"
+                     f" | {m['writer_cpu_us_per_tick']:.1f} | "
                      f"{m['ticks_recorded']} ({m['not_recorded']} not) | {m['file_bytes_per_tick']:.0f} | "
                      f"{m['close_wait_s']:.2f} | {m['load_before'][0]:.2f} -> {m['load_after'][0]:.2f} |")
     return "\n".join(lines)

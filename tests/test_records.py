@@ -275,3 +275,36 @@ def test_simulate_record_writes_one_file_per_run(tmp_path, monkeypatch):
         assert np.abs(pushed.external[0]).max() > 1.0
     # the observed (session) runs re-run offline with the same answers
     assert replay.replay(str(tmp_path / "link" / "qp.mcap")).first is None
+
+
+@pytest.mark.timeout(600)
+def test_simulate_through_a_service_records_each_session_there(tmp_path):
+    pytest.importorskip("mujoco")
+    from dataclasses import replace
+
+    from benchmarks.api_latency import serve
+    from coopload.sim import remote
+    from coopload.sim.scenarios import get, shortened
+
+    sc = shortened(get("link"), 0.5, 1.8, 1.9)
+    sc = replace(sc, runs=[r for r in sc.runs if r.name == "qp"])
+    data = tmp_path / "data"
+    with serve(1, env={"COOPLOAD_DATA_DIR": str(data), "COOPLOAD_TOKEN": ""}) as port:
+        res = remote.run_sessions(sc, f"http://127.0.0.1:{port}", record=str(tmp_path))
+        where = res["session"]["runs"]["qp"]["record"]
+        path = Path(where["path"])
+        assert path.parent == (data / "recordings").absolute()
+        deadline = time.monotonic() + 60
+        while not (path.exists() and _finished(path)) and time.monotonic() < deadline:
+            time.sleep(0.2)
+    assert not list(tmp_path.glob("*.mcap"))  # the service recorded it, not the client
+    rec = record.read(str(path))
+    assert len(rec.ticks) == 1900 and rec.meta["kind"] == "session"
+    assert replay.replay(rec).first is None  # the service's session, re-run in process: the same answers
+
+
+def _finished(path) -> bool:
+    try:
+        return bool(record.read(str(path)).summary)
+    except record.RecordError:
+        return False

@@ -372,6 +372,7 @@ class Recorder:
         self.full, self.error, self._told = False, None, False
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
+        self.writer_cpu_s = None
         self._thread = threading.Thread(target=self._run, name=f"coopload-record {os.path.basename(self.path)}",
                                         daemon=True)
         self._thread.start()
@@ -423,6 +424,7 @@ class Recorder:
             # a real sleep hands the interpreter lock to the step's thread, which otherwise could wait for
             # it up to the switch interval (5 ms) while this thread encodes
             time.sleep(YIELD_S)
+        self.writer_cpu_s = time.thread_time()  # this thread's CPU time, encoding and writing
         self._finish()
 
     def _write(self, k: Tick) -> None:
@@ -475,7 +477,7 @@ class Recorder:
     def summary(self) -> dict:
         return {"path": self.path, "ticks": self.ticks, "not_recorded": self.not_recorded,
                 "message_bytes": self.bytes, "limit_bytes": self.limit,
-                "stopped": "size limit" if self.full else self.error}
+                "stopped": "size limit" if self.full else self.error, "writer_cpu_s": self.writer_cpu_s}
 
 
 _open: "weakref.WeakSet[Recorder]" = weakref.WeakSet()
