@@ -126,6 +126,24 @@ def test_the_size_limit_stops_the_record_and_says_so_once(tmp_path):
     assert len(back.ticks) == summary["ticks"] and back.summary["stopped"] == "size limit"
 
 
+def test_an_unfinished_record_gives_the_ticks_of_its_complete_chunks(tmp_path):
+    import shutil
+    s = Session(session_spec())
+    rec = record.record_session(s, tmp_path / "s.mcap")
+    results = [s.step(t) for t in static_ticks(300, dt=0.005)]
+    deadline = time.monotonic() + 60
+    while rec.ticks < 300 and time.monotonic() < deadline:  # the writer has taken every tick
+        time.sleep(0.05)
+    shutil.copy(tmp_path / "s.mcap", tmp_path / "killed.mcap")  # the file as a killed process leaves it
+    rec.close()
+    back = record.read(str(tmp_path / "killed.mcap"))
+    assert "unfinished" in back.summary and 0 < len(back.ticks) < 300  # 256 KiB chunks: ~150 ticks each
+    for k, r in zip(back.ticks, results):
+        assert k.seq == r.seq and k.status == r.status
+        np.testing.assert_array_equal(k.wrenches[1], r.arms[1].wrench)
+    assert len(record.read(str(tmp_path / "s.mcap")).ticks) == 300
+
+
 def test_the_size_limit_setting(monkeypatch):
     monkeypatch.setenv("COOPLOAD_RECORD_MAX_MB", "0.5")
     assert record.max_bytes() == 512 * 1024

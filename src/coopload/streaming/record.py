@@ -543,35 +543,46 @@ class Record:
 
 
 def read(path: str) -> Record:
-    """A coopload record (``Recorder``'s file) as ``Tick``s; RecordError when it is not one."""
+    """A coopload record (``Recorder``'s file) as ``Tick``s; RecordError when it is not one. A file
+    that was never finished (a killed process) gives the ticks of its complete chunks, and its
+    ``summary`` says ``unfinished``."""
     from mcap.exceptions import McapError
-    from mcap.reader import make_reader
+    from mcap.records import Channel, Footer, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
 
     name = os.path.basename(path)
+    meta, summary, schemas, channels, by_seq = {}, {}, {}, {}, {}
+    finished = False
     try:
-        with open(path, "rb") as fh:
-            reader = make_reader(fh)
-            meta, summary = {}, {}
-            for m in reader.iter_metadata():
-                if m.name == "coopload":
-                    meta = {k: _json(v) for k, v in m.metadata.items()}
-                elif m.name == "coopload.summary":
-                    summary = dict(m.metadata)
-            if "arms" not in meta:
-                raise RecordError(f"{name}: not a coopload record (no 'coopload' metadata)")
-            by_seq: dict[int, dict] = {}
-            schemas = {}
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                schemas[channel.topic] = schema.name if schema is not None else None
-                by_seq.setdefault(message.sequence, {})[channel.topic] = message.data
-    except (McapError, struct.error, EOFError, ValueError) as exc:
-        raise RecordError(f"{name}: not a readable MCAP file ({type(exc).__name__})") from None
+        with open(path, "rb") as fh:  # record by record: also an unfinished file, up to its tail
+            for r in StreamReader(fh).records:
+                if isinstance(r, Message):
+                    by_seq.setdefault(r.sequence, {})[channels[r.channel_id]] = r.data
+                elif isinstance(r, Channel):
+                    channels[r.id] = r.topic
+                    schemas[r.topic] = r.schema_id
+                elif isinstance(r, Schema):
+                    schemas[r.id] = r.name
+                elif isinstance(r, Metadata) and r.name in ("coopload", "coopload.summary"):
+                    (meta if r.name == "coopload" else summary).update(r.metadata)
+                elif isinstance(r, Footer):
+                    finished = True
+    except (McapError, struct.error, EOFError, ValueError, KeyError, OSError) as exc:
+        if "arms" not in meta:
+            raise RecordError(f"{name}: not a readable MCAP file ({type(exc).__name__})") from None
+    if "arms" not in meta:
+        raise RecordError(f"{name}: not a coopload record (no 'coopload' metadata)")
+    meta = {k: _json(v) for k, v in meta.items()}
     topics = [a["topic"] for a in meta["arms"]]
+    if not finished:
+        summary = {"unfinished": "the file was not finished (its writer stopped): the ticks of its complete chunks"}
+        by_seq = {k: v for k, v in by_seq.items() if "/coopload/allocation" in v}
     try:
         ticks = [_tick(by_seq[s], topics) for s in sorted(by_seq)]
     except (KeyError, struct.error, ValueError, UnicodeDecodeError) as exc:
         raise RecordError(f"{name}: a tick's messages are missing or malformed ({type(exc).__name__})") from None
-    return Record(meta, summary, schemas, ticks)
+    names = {k: v for k, v in schemas.items() if isinstance(k, int)}
+    return Record(meta, summary, {t: names.get(i) for t, i in schemas.items() if isinstance(t, str)}, ticks)
 
 
 def _json(v: str):
