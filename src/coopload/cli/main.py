@@ -93,7 +93,7 @@ for _module in ("coopload.cli.simulate", "coopload.cli.serve", "benchmarks.cli",
 EXTRAS = {"fastapi": "api", "fastapi_offline": "api", "starlette": "api", "uvicorn": "api", "httptools": "api",
           "uvloop": "api", "mujoco": "sim", "matplotlib": "sim,bench", "tqdm": "sim,bench", "httpx": "bench",
           "ray": "sweep", "pyarrow": "sweep", "yaml": "sweep", "pink": "place",
-          "mcap": "record", "mcap_ros2": "record"}
+          "mcap": "record", "mcap_ros2": "record"}  # coopload replay, simulate --record, "record": true
 
 
 def main():
