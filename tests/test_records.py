@@ -326,3 +326,8 @@ def _finished(path) -> bool:
         return bool(record.read(str(path)).summary)
     except record.RecordError:
         return False
+
+
+def test_topic_names_from_any_arm_name():
+    # arm names are the client's: a topic token keeps letters, digits and '_', is unique, starts with a letter
+    assert record.topic_names(["arm 1", "arm 1", "1x", "", "a/b"]) == ["arm_1", "arm_1_1", "arm_1x", "arm3", "a_b"]
