@@ -293,6 +293,12 @@ def test_simulate_record_writes_one_file_per_run(tmp_path, monkeypatch):
         assert np.abs(pushed.external[0]).max() > 1.0
     # the observed (session) runs re-run offline with the same answers
     assert replay.replay(str(tmp_path / "link" / "qp.mcap")).first is None
+    # --session (the in-process Session of coopload/sim/remote.py) records its runs too
+    out = tmp_path / "session"
+    res = runner.invoke(app, ["simulate", "link", "--session", "--out", str(out), "--runs", "qp", "--record"])
+    assert res.exit_code == 0, res.output
+    assert f"records: {out}/qp.mcap" in res.output
+    assert len(record.read(str(out / "qp.mcap")).ticks) == 1900
 
 
 @pytest.mark.timeout(600)
