@@ -99,6 +99,10 @@ SESSION_IDLE_S = _add("COOPLOAD_SESSION_IDLE_S", number(0, 86400, low_open=True)
 MAX_SESSIONS = _add("COOPLOAD_MAX_SESSIONS", integer(1, 100000), 16, "WebSocket sessions per worker")
 SESSION_SPIN_US = _add("COOPLOAD_SESSION_SPIN_US", number(0, 1e6), 0.0,
                        "[us] busy-poll after each session answer; 0: off")
+RESUME_SECRET = _add("COOPLOAD_RESUME_SECRET", text, None, "key that signs and checks session resume tokens "
+                     "(the same on every replica a session may resume on; default: the first bearer token)")
+RESUME_TTL_S = _add("COOPLOAD_RESUME_TTL_S", number(0, 86400, low_open=True), 300.0,
+                    "[s] a session resume token is taken for this long after it was issued")
 # the edge: lists checked in full by coopload/http/security.py's edge_settings (at start, by `coopload serve`)
 ALLOWED_ORIGINS = _add("COOPLOAD_ALLOWED_ORIGINS", text, None,
                        "comma-separated origins (scheme://host[:port]; '*': any) whose pages may open sessions")

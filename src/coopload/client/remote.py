@@ -373,13 +373,22 @@ class Client:
         """POST /v1/compare: the CompareResponse as a dict."""
         return _http_result(self.http.post("/v1/compare", json=_body(request)))
 
-    def session(self, spec, encoding: str | None = None, spin_us: float = 0.0) -> Session:
+    def session(self, spec, encoding: str | None = None, spin_us: float = 0.0, deadline_ms: float | None = None,
+                **deadline_options):
         """Open a streaming session (``spec``: a SessionOpen or its dict). ``spin_us`` > 0: each
         ``recv`` busy-polls the socket that long before it blocks (a loop on a dedicated core: the
-        thread wakes faster than from a blocking read)."""
+        thread wakes faster than from a blocking read).
+
+        ``deadline_ms``: a ``DeadlineSession`` for a control loop (coopload/client/deadline.py):
+        ``step`` returns within that deadline, with a local answer when the service's is late, and
+        reconnects and resumes by itself; ``deadline_options``: ``hold_ms``, ``ramp_ms``,
+        ``checkpoint_ms``, ``stall_ms``."""
         from websockets.exceptions import ConnectionClosed
 
         frame, enc = _open_frame(spec, encoding)
+        if deadline_ms is not None:
+            from coopload.client.deadline import DeadlineSession
+            return DeadlineSession(self, frame, enc, deadline_ms, **deadline_options)
         opts = _ws_options(self.token)
         ws = _Direct(_ws_url(self.base_url), self.timeout, opts["subprotocols"], opts["additional_headers"],
                      opts["max_size"])

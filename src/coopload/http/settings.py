@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextvars
 import difflib
 import os
+import secrets
 import tempfile
 import tomllib
 from pathlib import Path
@@ -182,6 +183,8 @@ class Settings(BaseSettings):
                                                                             metavar="SECONDS")
     session_spin_us: Annotated[float, _p(settings.SESSION_SPIN_US)] = _shared(settings.SESSION_SPIN_US,
                                                                               metavar="MICROSECONDS")
+    resume_secret: SecretStr | None = _shared(settings.RESUME_SECRET, flag=None, config=False)
+    resume_ttl_s: Annotated[float, _p(settings.RESUME_TTL_S)] = _shared(settings.RESUME_TTL_S, metavar="SECONDS")
     max_robots: Annotated[int, _p(settings.MAX_ROBOTS)] = _shared(settings.MAX_ROBOTS, metavar="N")
     model_cache_mb: Annotated[float, _p(settings.MODEL_CACHE_MB)] = _shared(settings.MODEL_CACHE_MB, metavar="MIB")
 
@@ -393,7 +396,13 @@ def worker_environment(s: Settings) -> dict[str, str | None]:
         env[env_name(name)] = None if value in (None, "") else str(value)
     if s.token_file:
         env[env_name("token_file")] = str(Path(s.token_file).absolute())
+    if env.get(settings.RESUME_SECRET) is None and not s.tokens():
+        env[settings.RESUME_SECRET] = _SUPERVISOR_RESUME_KEY  # the workers share one key (session resume)
     return env
+
+
+# one per supervisor, kept across worker restarts (SIGHUP): a session resumes on any of its workers
+_SUPERVISOR_RESUME_KEY = secrets.token_urlsafe(32)
 
 
 def unknown_variables(environ=None) -> list[str]:

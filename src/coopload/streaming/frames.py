@@ -49,6 +49,11 @@ class TickResult:
     compute_us: float  # server time for the tick [us]
     skipped: int = 0  # newer ticks replaced this many unanswered ones (WebSocket under load)
     warnings: list[str] = field(default_factory=list)
+    # where the answer came from (the deadline client, coopload.client.deadline): "service", or
+    # "fallback" (a local answer: the service's was late), then with the last service answer's age [ms]
+    # (None: there was none); never sent in a frame
+    source: str = "service"
+    age_ms: float | None = None
 
     def to_dict(self) -> dict:
         """Plain JSON types (the WebSocket answer frame, 'type': 'result')."""

@@ -56,6 +56,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from coopload.service import allocate as service
 from coopload import settings
 from coopload.streaming.session import Session, SessionError
+from coopload.http import session_resume as resume_frames
 
 from coopload.http import metrics
 from coopload.http.logs import SESSION_LOGGER
@@ -197,21 +198,28 @@ class SessionChannel:
             if self.session is None:  # opens are taken in order
                 out.append(self.encode(self._open(message)))
                 continue
-            later = messages[i + 1:]  # the newest tick is served; a close among them ends the session
+            ticks, checkpoints = _split_checkpoints(messages[i:])  # resume tokens: after the tick's answer
+            later = ticks[1:]  # the newest tick is served; a close among them ends the session
             close = next((c for c in map(_close_for, later) if c is not None), None)
             if close is not None:
                 return out, close
-            out.append(self.encode(self._tick(later[-1] if later else message, len(later))))
+            if ticks:
+                out.append(self.encode(self._tick(ticks[-1], len(later))))
+            if checkpoints:
+                out.append(self.encode(resume_frames.checkpoint(self.session)))
             break
         return out, None
 
     def _open(self, message) -> dict:
         payload = _decode(message)
+        resumed = None
         try:
             if isinstance(payload, _BadMsgpack):
                 raise SessionError(payload.errors)
             if payload is _RAW:
                 session = Session(message)  # pydantic names the field (a JSON NaN included)
+            elif isinstance(payload, dict) and payload.get("type") == "resume":
+                session, resumed = resume_frames.reopen(payload)
             elif not isinstance(payload, dict) or payload.get("type", "open") != "open":
                 raise SessionError(_OPEN_FIRST)
             else:
@@ -223,8 +231,11 @@ class SessionChannel:
         session_log.info("session opened", extra={"session": self.id, "client": self._client,
                                                   "arms": len(session.names), "method": session.request.method,
                                                   "encoding": session.spec.encoding})
-        return {"type": "opened", "session": self.id, "encoding": session.spec.encoding,
-                "idle_timeout_s": idle_timeout(), "max_frame_bytes": MAX_FRAME, **session.describe()}
+        opened = {"type": "opened", "session": self.id, "encoding": session.spec.encoding,
+                  "idle_timeout_s": idle_timeout(), "max_frame_bytes": MAX_FRAME, **session.describe()}
+        if resumed is not None:
+            opened["resumed"] = resumed
+        return opened
 
     def _tick(self, message, skipped: int) -> dict:
         payload = _decode(message)
@@ -269,6 +280,14 @@ def _decode(message):
         return _BadMsgpack(f"a binary frame is one msgpack map; this one has {len(exc.extra)} bytes after it")
     except (orjson.JSONDecodeError, TypeError, ValueError):  # msgpack's errors are ValueErrors
         return _RAW if isinstance(message, str) else _BadMsgpack()
+
+
+def _split_checkpoints(messages: list) -> tuple[list, list]:
+    """(the other messages, the {"type": "checkpoint"} ones): a tick never holds the word."""
+    if not any((b"checkpoint" if isinstance(m, (bytes, bytearray)) else "checkpoint") in m for m in messages):
+        return messages, []
+    marks = [resume_frames.is_checkpoint(_decode(m)) for m in messages]
+    return [m for m, c in zip(messages, marks) if not c], [m for m, c in zip(messages, marks) if c]
 
 
 def _close_for(message) -> tuple[int, str] | None:

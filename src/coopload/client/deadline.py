@@ -1,0 +1,456 @@
+"""A streaming session for a control loop that must never wait: ``Client(url).session(spec,
+deadline_ms=0.3)`` (a ``DeadlineSession``).
+
+``step(tick)`` sends the tick and returns within ``deadline_ms`` of being called, whatever the network
+or the service does. The answer is the service's when it came in time (``source == "service"``), else a
+local one (``source == "fallback"``, ``age_ms``: how old the last service answer is):
+
+- the last service answer (this tick's seq and t), while it is younger than ``hold_ms``;
+- else the nominal share of this tick, computed in process from the same open
+  (``coopload.streaming.nominal``: the session's allocation with no disturbance), reached from the last
+  service answer by a linear ramp over ``ramp_ms`` (0: at once).
+
+Requests are pipelined: a late answer is read on a later step (counted in ``late``) and never delays
+one. The session counts ``late``, ``fallbacks`` and ``reconnects``; ``step_us`` holds the durations of
+the last steps, as the session timed them itself.
+
+Resume: every ``checkpoint_ms`` the session asks the server for a resume token (the observer state,
+signed: ``coopload.streaming.resume``) and keeps the ticks sent since. When the connection is lost (a
+drain's 1001, a crash, a cut, or no frame for ``stall_ms``), a background thread reconnects (backoff
+up to 0.5 s) and resumes: the token's state, then the ticks since it replayed, so the observers go on
+where they were, on any replica that holds the same key. A token the new server refuses (another key,
+expired) reopens a fresh session (counted in ``resets``). Meanwhile ``step`` answers locally.
+
+Threads: the caller's thread does the socket I/O of its steps itself (no hand-off per tick); the
+background thread reconnects, and reads the socket only when no step has come for 50 ms (pings). The
+session sets the calling thread's timer slack to 1 ns (Linux), so waits end at the deadline.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import select
+import ssl
+import threading
+import time
+from collections import deque
+
+import orjson
+
+from coopload.streaming.frames import SessionError, TickResult
+
+MAX_OUT = 4 << 20  # [bytes] unsent frames a link may hold (a stopped server) before it is dropped
+REPLAY_BYTES = 200 << 10  # a resume frame's replay stays under the server's 256 KiB frame limit
+REPLAY_TICKS = 1000  # the server's cap (coopload.streaming.resume.MAX_REPLAY)
+STEP_HISTORY = 1 << 16  # step_us keeps this many
+
+
+def _set_timer_slack(ns: int = 1) -> None:
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(29, ns, 0, 0, 0)  # PR_SET_TIMERSLACK, this thread
+    except (OSError, AttributeError):
+        pass
+
+
+class _Lost(Exception):
+    """The link is gone (close frame, EOF, socket error); ``code`` the close code."""
+
+    def __init__(self, code: int | None):
+        self.code = code
+
+
+class _Link:
+    """One open WebSocket (a ``_Direct`` after its handshake and open) on a non-blocking socket;
+    frames sent through an output buffer, so no write ever blocks."""
+
+    def __init__(self, direct):
+        self.d = direct
+        self.sock = direct.socket
+        self.sock.setblocking(False)
+        self.out = bytearray()
+        self.last_rx = time.monotonic()
+        self.text = True  # JSON frames go as text, msgpack ones as binary
+        self.lost: int | None = None  # the close code once the link is gone
+
+    def _flush(self) -> None:
+        for data in self.d.protocol.data_to_send():
+            self.out += data
+        while self.out:
+            try:
+                n = self.sock.send(self.out)
+            except (BlockingIOError, InterruptedError, ssl.SSLWantWriteError):
+                break
+            except OSError:
+                raise _Lost(1006) from None
+            del self.out[:n]
+        if len(self.out) > MAX_OUT:
+            raise _Lost(1006)
+
+    def send(self, data: bytes) -> None:
+        from websockets.protocol import State
+
+        p = self.d.protocol
+        if self.lost is not None or p.state is not State.OPEN:
+            raise _Lost(self.lost or self._code())
+        p.send_text(data) if self.text else p.send_binary(data)
+        self._flush()
+
+    def _code(self) -> int:
+        rcvd = self.d.protocol.close_rcvd
+        return rcvd.code if rcvd is not None else 1006
+
+    def read(self) -> list:
+        """The messages that have arrived (never waits); ``lost`` is set once the server closed or
+        went away (after the messages that came before it)."""
+        p = self.d.protocol
+        while True:
+            try:
+                data = self.sock.recv(1 << 18)
+            except (BlockingIOError, InterruptedError, ssl.SSLWantReadError):
+                break
+            except OSError:
+                data = b""
+            if data:
+                p.receive_data(data)
+                self.last_rx = time.monotonic()
+            else:
+                p.receive_eof()
+            self.d._take(p.events_received())
+            if not data:
+                break
+        try:
+            self._flush()  # pongs, the close reply
+        except _Lost as exc:
+            self.lost = exc.code
+        if p.close_rcvd is not None or p.state.name == "CLOSED":
+            self.lost = self._code()
+        messages, self.d._messages = self.d._messages, []
+        return messages
+
+    def wait(self, timeout: float, spin: bool = False) -> None:
+        """Until the socket is readable or ``timeout`` [s] is over; ``spin``: polling, never asleep."""
+        if timeout <= 0:
+            return
+        if not spin:
+            select.select([self.sock], [], [], timeout)
+            return
+        end = time.perf_counter() + timeout
+        while not select.select([self.sock], [], [], 0)[0] and time.perf_counter() < end:
+            pass
+
+    def close(self, graceful: bool = False) -> None:
+        """Close the socket; ``graceful``: the WebSocket close handshake first (up to 1 s)."""
+        try:
+            if graceful:
+                self.sock.setblocking(True)
+                self.d.close()
+            else:
+                self.sock.close()
+        except OSError:
+            pass
+
+
+class DeadlineSession:
+    """See the module docstring. Made by ``Client.session(spec, deadline_ms=...)``."""
+
+    def __init__(self, client, spec: dict, encoding: str, deadline_ms: float, hold_ms: float = 10.0,
+                 ramp_ms: float = 0.0, checkpoint_ms: float = 100.0, stall_ms: float = 2000.0, spin: bool = False):
+        from coopload.client.remote import _Codec
+        from coopload.streaming.nominal import NominalShare
+
+        if not deadline_ms > 0:
+            raise ValueError(f"deadline_ms must be > 0, not {deadline_ms!r}")
+        self.client, self.spec = client, dict(spec)
+        self.spec.pop("type", None)
+        self.codec = _Codec(encoding)
+        self.deadline, self.hold, self.ramp = deadline_ms * 1e-3, hold_ms * 1e-3, ramp_ms * 1e-3
+        self.checkpoint_every, self.stall = checkpoint_ms * 1e-3, stall_ms * 1e-3
+        self.spin = spin  # wait for the answer polling the socket (a core of its own), not asleep in select
+        self.late = self.fallbacks = self.reconnects = self.resets = self.steps = 0
+        self.held = self.nominal = 0  # fallbacks that held the last service answer; that gave the nominal share
+        self.errors: list = []  # error frames that came after their tick's deadline
+        self.close_codes: list[int | None] = []  # why each link ended
+        self.step_us = deque(maxlen=STEP_HISTORY)
+        self.token: str | None = None
+        self.token_seq: int | None = None
+        self._sent: deque = deque(maxlen=REPLAY_TICKS)  # (seq, encoded tick) since the token
+        self._answers: dict = {}  # seq -> a result or an error frame, for the step waiting on it
+        self._last: dict | None = None  # the newest service answer (its frame)
+        self.service_seq: int | None = None  # the seq of the newest service answer, in time or late
+        self._last_at = 0.0  # when it came [s, perf_counter]
+        try:  # the local answer needs the robots here; a robot only the service knows: hold only
+            self._nominal, self.nominal_error = NominalShare(self.spec), None
+        except SessionError as exc:
+            self._nominal, self.nominal_error = None, str(exc)
+        self._checkpoint_frame = _bytes(self.codec.encode({"type": "checkpoint"}))
+        self._close_frame = _bytes(self.codec.encode({"type": "close"}))
+        self._nominal_us = deque([100.0], maxlen=32)  # [us] its recent costs: the time kept for it
+        self._decode_us = deque([30.0], maxlen=32)  # [us] decoding an answer, recently
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._next_checkpoint = 0.0
+        self._last_step = time.monotonic()
+        self._link = self._connect(resume=False)
+        self.opened = self._opened
+        _set_timer_slack()
+        self._thread = threading.Thread(target=self._run, name="coopload-deadline-io", daemon=True)
+        self._thread.start()
+
+    # -- the control loop's side --
+
+    def step(self, tick: dict) -> TickResult:
+        t0 = time.perf_counter()
+        end = t0 + self.deadline
+        seq = tick["seq"]
+        data = _bytes(self.codec.encode(tick))
+        answer = None
+        if self._lock.acquire(timeout=max(0.0, self.deadline * 0.5)):
+            try:
+                self._sent.append((seq, data))
+                self._last_step = time.monotonic()
+                answer = self._exchange(seq, data, end)
+            finally:
+                self._lock.release()
+        if answer is not None and answer.get("type") == "error":
+            self._answers.pop(seq, None)
+            raise SessionError(answer["detail"])
+        result = self._service(answer, t0) if answer is not None else self._fallback(tick, t0)
+        self.steps += 1
+        self.step_us.append((time.perf_counter() - t0) * 1e6)
+        return result
+
+    def _exchange(self, seq, data, end) -> dict | None:
+        link = self._link
+        if link is None:
+            return None
+        try:
+            self._pump(link)
+            self._all_late()  # answers to earlier steps, come after those returned
+            link.send(data)
+            if time.monotonic() >= self._next_checkpoint:
+                self._next_checkpoint = time.monotonic() + self.checkpoint_every
+                link.send(self._checkpoint_frame)
+            until = end - self._reserve()
+            while True:
+                answer = self._answers.pop(seq, None)
+                if answer is not None:
+                    self._all_late()
+                    return answer
+                left = until - time.perf_counter()
+                if left <= 0:
+                    return None
+                link.wait(left, self.spin)
+                self._pump(link)
+        except _Lost as exc:
+            self._drop(link, exc.code)
+            return None
+
+    def _pump(self, link: _Link) -> None:
+        for m in link.read():
+            frame = self.codec.decode(m)
+            kind, seq = frame.get("type"), frame.get("seq")
+            if kind == "checkpoint":
+                self.token, self.token_seq = frame["token"], seq
+                while self._sent and seq is not None and self._sent[0][0] <= seq:
+                    self._sent.popleft()
+            elif kind in ("result", "error"):
+                self._answers[seq] = frame
+        if link.lost is not None:
+            raise _Lost(link.lost)
+
+    def _reserve(self) -> float:
+        """[s] kept before the deadline for the answer's own work: decoding it (or the held one),
+        and the nominal share once the last service answer is too old to hold (their recent costs)."""
+        keep = max(self._decode_us)
+        if self._nominal is not None and (self._last is None or
+                                          time.perf_counter() - self._last_at + self.deadline > self.hold):
+            keep += max(self._nominal_us)
+        return min(0.7 * self.deadline, 1.2e-6 * keep)
+
+    def _all_late(self) -> None:
+        """Answers whose step has returned: counted late; the newest result is the one to hold."""
+        for seq in sorted(self._answers, key=lambda s: -1 if s is None else s):
+            frame = self._answers.pop(seq)
+            self.late += 1
+            if frame.get("type") == "result":
+                self._last, self._last_at, self.service_seq = frame, time.perf_counter(), frame["seq"]
+            else:
+                self.errors.append(frame)
+
+    def _service(self, frame: dict, t0: float) -> TickResult:
+        t1 = self._last_at = time.perf_counter()
+        self._last, self.service_seq = frame, frame["seq"]
+        result = TickResult.from_dict(frame)
+        self._decode_us.append((time.perf_counter() - t1) * 1e6)
+        result.age_ms = 0.0
+        return result
+
+    def _fallback(self, tick: dict, t0: float) -> TickResult:
+        self.fallbacks += 1
+        last = self._last
+        age = None if last is None else time.perf_counter() - self._last_at
+        if last is not None and (age <= self.hold or self._nominal is None):
+            self.held += 1
+            t1 = time.perf_counter()
+            out = TickResult.from_dict(last)
+            self._decode_us.append((time.perf_counter() - t1) * 1e6)
+            out.seq, out.t, out.compute_us, out.skipped = tick["seq"], float(tick["t"]), 0.0, 0
+        elif self._nominal is not None:
+            self.nominal += 1
+            t1 = time.perf_counter()
+            out = self._nominal.answer(tick)
+            self._nominal_us.append((time.perf_counter() - t1) * 1e6)
+            if last is not None and self.ramp > 0 and age - self.hold < self.ramp:
+                _blend(TickResult.from_dict(last), out, (age - self.hold) / self.ramp)
+        else:
+            raise SessionError([{"field": "(session)", "message": "no answer yet, and no local one: "
+                                 f"{self.nominal_error}"}])
+        out.source, out.age_ms = "fallback", None if age is None else age * 1e3
+        return out
+
+    # -- the connection --
+
+    def _connect(self, resume: bool):
+        from coopload.client.remote import _Direct, _ws_options, _ws_url, _opened
+
+        opts = _ws_options(self.client.token)
+        d = _Direct(_ws_url(self.client.base_url), min(self.client.timeout, 5.0), opts["subprotocols"],
+                    opts["additional_headers"], opts["max_size"])
+        try:
+            if resume:
+                opened = self._resume(d)
+            else:
+                d.send(orjson.dumps({**self.spec, "type": "open"}).decode())
+                opened = _opened(self.codec, d.recv(self.client.timeout))
+        except BaseException:
+            d.close()
+            raise
+        self._opened = opened
+        link = _Link(d)
+        link.text = not self.codec.binary
+        return link
+
+    def _resume(self, d) -> dict:
+        with self._lock:
+            token, sent = self.token, list(self._sent)
+        replay, size = [], 0
+        for _, data in reversed(sent):  # the newest ticks that fit in one frame
+            size += len(data) + 1
+            if size > REPLAY_BYTES:
+                break
+            replay.append(data)
+        replay.reverse()
+        for attempt in (token, None) if token is not None else (None,):
+            frame = self._resume_frame(attempt, replay)
+            d.send(frame if self.codec.binary else frame.decode())
+            answer = self.codec.decode(d.recv(self.client.timeout))
+            if answer.get("type") == "opened":
+                self.resets += attempt is None and token is not None
+                return answer
+            detail = answer.get("detail") or [{"field": "(frame)", "message": f"unexpected frame {answer!r:.80}"}]
+            if detail[0].get("field") != "token":
+                raise SessionError(detail)
+        raise SessionError(detail)
+
+    def _resume_frame(self, token, replay: list[bytes]) -> bytes:
+        """The resume frame, the encoded ticks spliced in (not decoded and encoded again)."""
+        if not self.codec.binary:
+            return (b'{"type":"resume","open":' + orjson.dumps(self.spec) + b',"token":' + orjson.dumps(token)
+                    + b',"replay":[' + b",".join(replay) + b"]}")
+        import ormsgpack
+        head = ormsgpack.packb({"type": "resume", "open": self.spec, "token": token})  # a fixmap of 3
+        n = len(replay)
+        array = bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
+        return bytes([0x84]) + head[1:] + ormsgpack.packb("replay") + array + b"".join(replay)
+
+    def _drop(self, link: _Link, code) -> None:
+        if self._link is link:
+            self._link = None
+            self.close_codes.append(code)
+            self._wake.set()
+        link.close()
+
+    def _run(self) -> None:
+        backoff = 0.02
+        while not self._stop.is_set():
+            self._wake.wait(0.02 if self._link is None else 0.1)  # a step that loses the link wakes it
+            self._wake.clear()
+            if self._stop.is_set():
+                break
+            link = self._link
+            if link is None:
+                try:
+                    link = self._connect(resume=True)
+                except (OSError, TimeoutError, SessionError, Exception):  # the server is not back yet
+                    self._stop.wait(backoff)
+                    backoff = min(0.5, backoff * 2)
+                    continue
+                backoff = 0.02
+                self._install(link)
+            elif time.monotonic() - self._last_step > 0.05 and self._lock.acquire(blocking=False):
+                try:  # no step for a while: answer pings, see a close
+                    self._pump(link)
+                    self._all_late()
+                except _Lost as exc:
+                    self._drop(link, exc.code)
+                finally:
+                    self._lock.release()
+            elif time.monotonic() - link.last_rx > self.stall and time.monotonic() - self._last_step < self.stall:
+                with self._lock:
+                    self._drop(link, None)  # ticks go out, nothing comes back: a new connection
+
+    def _install(self, link: _Link) -> None:
+        resumed = self._opened.get("resumed") or {}
+        with self._lock:
+            last = resumed.get("seq")
+            try:  # the ticks sent while the resume was under way: a batch, the newest served
+                for seq, data in self._sent:
+                    if last is None or seq > last:
+                        link.send(data)
+            except _Lost:
+                link.close()
+                return
+            self._answers.clear()
+            self._link = link
+            self._next_checkpoint = 0.0
+            self.reconnects += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=2.0)
+        with self._lock:
+            link, self._link = self._link, None
+        if link is not None:
+            try:
+                link.send(self._close_frame)
+            except _Lost:
+                pass
+            link.close(graceful=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _bytes(x) -> bytes:
+    return x.encode() if isinstance(x, str) else x
+
+
+def _blend(last: TickResult, out: TickResult, w: float) -> None:
+    """out <- last + w (out - last), arm by arm (wrench, torque, internal wrench) and the object wrench."""
+    w = min(max(w, 0.0), 1.0)
+    for a, b in zip(last.arms, out.arms):
+        b.wrench = a.wrench + w * (b.wrench - a.wrench)
+        b.torque = a.torque + w * (b.torque - a.torque)
+        b.internal_wrench = a.internal_wrench + w * (b.internal_wrench - a.internal_wrench)
+    desired = out.object_wrench - out.residual
+    out.object_wrench = last.object_wrench + w * (out.object_wrench - last.object_wrench)
+    out.residual = out.object_wrench - desired
+
+
+__all__ = ["DeadlineSession"]

@@ -1,0 +1,245 @@
+"""The deadline client (coopload/client/deadline.py) and session resume (coopload/streaming/resume.py):
+
+- a resume token restores the observers exactly (the same answers to the bit), and a bad one is refused
+  naming ``token``; the checkpoint and resume frames on the session channel;
+- the nominal share is POST /v1/allocate's answer with no disturbance;
+- a real ``coopload serve`` stopped (SIGSTOP) for 100 ms in the middle of a 1 kHz stream: every step
+  within its deadline plus 100 us, the fallbacks counted, service answers again within 100 ms of
+  SIGCONT, the estimated external wrench within 1% of an uninterrupted run's;
+- the server drained (SIGTERM: close 1001) and another started on its port: the loop goes on within its
+  deadline, reconnects, and the first service answer after it carries the observer state over.
+
+A step's time is the client's own reading (``DeadlineSession.step_us``) less the time the kernel kept
+this thread waiting for a CPU while it was runnable during that step (``/proc/thread-self/schedstat``):
+on a shared 2-core machine another process may hold both cores for milliseconds, which no client can
+prevent; what is judged is that the client itself never waits past its deadline.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from benchmarks.stream_bench import stream_setup
+from coopload.client.remote import Client
+from coopload.http.local import server
+from coopload.http.routes.sessions import SessionChannel
+from coopload.service import allocate as service
+from coopload.streaming import resume
+from coopload.streaming.nominal import NominalShare
+from coopload.streaming.session import Session, SessionError
+
+DEADLINE_MS = 0.3
+MARGIN_US = 100.0
+SECRET = {"COOPLOAD_RESUME_SECRET": "resume-test-secret"}
+PERIOD = 1e-3
+
+
+def _same(a, b) -> None:
+    for x, y in zip(a.arms, b.arms):
+        assert np.array_equal(x.wrench, y.wrench) and np.array_equal(x.disturbance, y.disturbance)
+        assert np.array_equal(x.tau_ext, y.tau_ext) and x.hit == y.hit
+
+
+def test_a_resume_token_restores_the_observers_exactly():
+    spec, ticks = stream_setup(500)
+    a = Session(spec)
+    for tick in ticks[:300]:
+        a.step(tick)
+    token = resume.issue(a, b"k")
+    b = Session(spec)
+    resume.restore(b, resume.verify(token, b"k"))
+    assert (b.last_seq, b.ticks) == (299, 300)
+    for tick in ticks[300:]:
+        _same(a.step(tick), b.step(tick))
+    assert a.step(ticks[-1] | {"seq": 999, "t": 9.0}).arms[0].hit  # the push, still detected
+
+
+def test_a_bad_token_is_refused_naming_the_token():
+    spec, ticks = stream_setup(50)
+    a = Session(spec)
+    for tick in ticks:
+        a.step(tick)
+    token = resume.issue(a, b"k")
+    body, mac = token.split(".")
+    altered = ("A" if body[0] != "A" else "B") + body[1:] + "." + mac
+    other = dict(spec, observer={**spec["observer"], "gain": 40.0})
+    cases = [(token, b"other key", spec, "signature"), (altered, b"k", spec, "signature"),
+             ("not a token", b"k", spec, "not a resume token"), (17, b"k", spec, "not a resume token"),
+             (token, b"k", other, "another structure")]
+    for tok, key, s, message in cases:
+        with pytest.raises(SessionError) as exc:
+            resume.restore(Session(s), resume.verify(tok, key))
+        assert exc.value.errors[0]["field"] == "token" and message in exc.value.errors[0]["message"]
+    with pytest.raises(SessionError, match="old"):
+        resume.verify(token, b"k", ttl_s=1e-9)
+
+
+def test_checkpoint_and_resume_frames_on_the_channel(monkeypatch):
+    import orjson
+
+    monkeypatch.setenv("COOPLOAD_RESUME_SECRET", "channel-secret")
+    spec, ticks = stream_setup(400)
+    live = SessionChannel()
+    live.receive([orjson.dumps({**spec, "type": "open"}).decode()])
+    for tick in ticks[:200]:
+        live.receive([orjson.dumps(tick).decode()])
+    frames, _ = live.receive([orjson.dumps(ticks[200]).decode(), '{"type":"checkpoint"}'])
+    result, checkpoint = (orjson.loads(f) for _, f in frames)
+    assert result["type"] == "result" and checkpoint["type"] == "checkpoint" and checkpoint["seq"] == 200
+    # a second connection (another replica with the same secret) takes the token and the ticks after it
+    for tick in ticks[201:260]:
+        live.receive([orjson.dumps(tick).decode()])
+    other = SessionChannel()
+    frame = {"type": "resume", "open": spec, "token": checkpoint["token"], "replay": ticks[201:260]}
+    (_, opened), = other.receive([orjson.dumps(frame).decode()])[0]
+    opened = orjson.loads(opened)
+    assert opened["type"] == "opened" and opened["resumed"] == {"seq": 259, "ticks": 260, "replayed": 59,
+                                                                "restored": True}
+    for tick in ticks[260:]:
+        _same(live.session.step(tick), other.session.step(tick))
+    bad = SessionChannel()
+    (_, refused), = bad.receive([orjson.dumps(frame | {"token": "x.y"}).decode()])[0]
+    assert orjson.loads(refused)["detail"][0]["field"] == "token"
+
+
+def test_the_nominal_share_is_allocate_with_no_disturbance():
+    spec, ticks = stream_setup(2)
+    tick = ticks[1]
+    got = NominalShare(spec).answer(tick)
+    s = Session(spec)
+    s.step(ticks[0])
+    s.step(tick)
+    body = s.allocation_request()
+    for arm in body["arms"]:
+        arm["disturbance"] = {"force": [0.0] * 3, "torque": [0.0] * 3}
+    want = service.allocate(body)
+    assert got.status == want.status and not any(a.hit for a in got.arms)
+    for a, w in zip(got.arms, want.arms):
+        np.testing.assert_allclose(a.wrench, w.wrench.force + w.wrench.torque, rtol=1e-9, atol=1e-9)
+
+
+def _run_delay_us() -> float:
+    """[us] this thread has waited on a run queue (runnable, no CPU), since it started."""
+    with open("/proc/thread-self/schedstat") as f:
+        return int(f.read().split()[1]) * 1e-3
+
+
+def _stream(s, ticks, at: dict) -> list[dict]:
+    """Step ``ticks`` at 1 kHz; ``at[k]()`` runs after tick k's step. Per tick: its own step time
+    (see the module docstring), the answer's source and disturbance, the session's newest service seq."""
+    out = []
+    t_next = time.perf_counter()
+    for k, tick in enumerate(ticks):
+        w0 = _run_delay_us()
+        r = s.step(tick)
+        waited = _run_delay_us() - w0
+        out.append({"own_us": s.step_us[-1] - waited, "source": r.source, "at": time.perf_counter(),
+                    "d": r.arms[0].disturbance.copy(), "hit": r.arms[0].hit, "service_seq": s.service_seq})
+        if k in at:
+            at[k]()
+        t_next += PERIOD
+        while (left := t_next - time.perf_counter()) > 0:
+            time.sleep(max(0.0, left - 50e-6))
+    return out
+
+
+def _reference(spec, ticks) -> np.ndarray:
+    """Arm 1's estimated external wrench per tick, uninterrupted, in process."""
+    s = Session(spec)
+    return np.array([s.step(t).arms[0].disturbance for t in ticks])
+
+
+def _within_1pct(d, ref) -> bool:
+    return np.linalg.norm(d - ref) <= 0.01 * np.linalg.norm(ref)
+
+
+@pytest.mark.timeout(180)
+def test_a_server_stopped_for_100_ms_holds_the_deadline():
+    spec, ticks = stream_setup(3000)
+    ref = _reference(spec, ticks)
+    stop_at, marks = 1500, {}
+    with server(1, env=SECRET) as run:
+        def stop():
+            os.killpg(run.proc.pid, signal.SIGSTOP)
+            marks["stop"] = time.perf_counter()
+
+        def cont():
+            if "cont" not in marks and time.perf_counter() - marks["stop"] >= 0.1:
+                os.killpg(run.proc.pid, signal.SIGCONT)
+                marks["cont"], marks["cont_k"] = time.perf_counter(), k_now[0]
+
+        k_now = [0]
+        at = {stop_at: stop}
+        for k in range(stop_at + 1, stop_at + 400):
+            at[k] = (lambda k=k: (k_now.__setitem__(0, k), cont()))
+        with Client(f"http://127.0.0.1:{run.port}", token="") as c:
+            with c.session(spec, deadline_ms=DEADLINE_MS, spin=True) as s:
+                rows = _stream(s, ticks, at)
+                fallbacks = s.fallbacks
+    own = np.array([r["own_us"] for r in rows])
+    assert own.max() < DEADLINE_MS * 1e3 + MARGIN_US, (own.max(), int((own > 400).sum()))
+    k_cont = marks["cont_k"]
+    stopped = rows[stop_at + 1:k_cont + 1]
+    assert all(r["source"] == "fallback" for r in stopped) and fallbacks >= len(stopped) >= 99
+    # service answers again within 100 ms of SIGCONT: one to a tick sent after SIGCONT has come
+    back = next(k for k in range(k_cont + 1, len(rows)) if (rows[k]["service_seq"] or -1) > k_cont)
+    assert rows[back]["at"] - marks["cont"] <= 0.1, rows[back]["at"] - marks["cont"]
+    served = [k for k in range(back, len(rows)) if rows[k]["source"] == "service"]
+    assert served, "no service answer in time after SIGCONT"
+    for k in served:
+        assert _within_1pct(rows[k]["d"], ref[k]), (k, rows[k]["d"], ref[k])
+
+
+@pytest.mark.timeout(240)
+def test_a_drained_server_and_a_new_one_on_its_port_resume_the_session():
+    spec, ticks = stream_setup(15000)
+    ref = _reference(spec, ticks)
+    events: dict = {}
+    with server(1, env=SECRET) as first:
+        port = first.port
+
+        def replace():  # SIGTERM: the drain closes the session 1001; then a new server on the same port
+            os.killpg(first.proc.pid, signal.SIGTERM)
+            first.proc.wait(timeout=30)
+            with server(1, port=port, env=SECRET) as second:
+                events["second"] = second
+                events["up"] = time.perf_counter()
+                done.wait(60)
+
+        done = threading.Event()
+        with Client(f"http://127.0.0.1:{port}", token="") as c:
+            with c.session(spec, deadline_ms=DEADLINE_MS, spin=True) as s:
+                thread = threading.Thread(target=replace)
+                k_term = 1000
+                stop_when = {}
+
+                def start():
+                    events["term"] = time.perf_counter()
+                    thread.start()
+
+                rows = []
+                rows += _stream(s, ticks[:k_term + 1], {k_term: start})
+                while s.reconnects == 0 and len(rows) < 12000:  # until resumed, then one more second
+                    n = len(rows)
+                    rows += _stream(s, ticks[n:n + 100], stop_when)
+                n = len(rows)
+                rows += _stream(s, ticks[n:n + 1000], stop_when)
+                reconnects, codes, opened = s.reconnects, s.close_codes, s.opened
+                done.set()
+        thread.join(60)
+    assert reconnects == 1 and codes[0] == 1001, codes
+    assert opened["resumed"]["restored"], opened["resumed"]
+    own = np.array([r["own_us"] for r in rows])
+    assert own.max() < DEADLINE_MS * 1e3 + MARGIN_US, (own.max(), int((own > 400).sum()))
+    after = [k for k in range(k_term + 1, len(rows)) if rows[k]["source"] == "service"]
+    assert after, "no service answer after the reconnect"
+    first = after[0]  # a fresh observer starts at r = 0: not hit, no disturbance, for tens of ms
+    assert rows[first]["hit"] and _within_1pct(rows[first]["d"], ref[first]), (first, rows[first]["d"], ref[first])
+    for k in after:
+        assert _within_1pct(rows[k]["d"], ref[k]), (k, rows[k]["d"], ref[k])
