@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import gc
+import re
 import select
 import ssl
 import threading
@@ -100,13 +102,14 @@ class _Link:
         rcvd = self.d.protocol.close_rcvd
         return rcvd.code if rcvd is not None else 1006
 
-    def read(self) -> list:
-        """The messages that have arrived (never waits); ``lost`` is set once the server closed or
-        went away (after the messages that came before it)."""
+    def read(self, limit: int = 1 << 18) -> list:
+        """The messages that have arrived (never waits; at most ``limit`` bytes read, the rest left for
+        the next call); ``lost`` is set once the server closed or went away (after the messages before it)."""
         p = self.d.protocol
-        while True:
+        while limit > 0:
             try:
-                data = self.sock.recv(1 << 18)
+                data = self.sock.recv(limit)
+                limit -= len(data)
             except (BlockingIOError, InterruptedError, ssl.SSLWantReadError):
                 break
             except OSError:
@@ -176,7 +179,8 @@ class DeadlineSession:
         self.token_seq: int | None = None
         self._sent: deque = deque(maxlen=REPLAY_TICKS)  # (seq, encoded tick) since the token
         self._answers: dict = {}  # seq -> a result or an error frame, for the step waiting on it
-        self._last: dict | None = None  # the newest service answer (its frame)
+        self._last = None  # the newest service answer (its frame, undecoded)
+        self._held_raw = self._held_result = None  # the last one held, decoded
         self.service_seq: int | None = None  # the seq of the newest service answer, in time or late
         self._last_at = 0.0  # when it came [s, perf_counter]
         try:  # the local answer needs the robots here; a robot only the service knows: hold only
@@ -195,6 +199,7 @@ class DeadlineSession:
         self._link = self._connect(resume=False)
         self.opened = self._opened
         _set_timer_slack()
+        gc.freeze()  # what exists now is never scanned again: the loop's collections stay short
         self._thread = threading.Thread(target=self._run, name="coopload-deadline-io", daemon=True)
         self._thread.start()
 
@@ -213,26 +218,25 @@ class DeadlineSession:
                 answer = self._exchange(seq, data, end)
             finally:
                 self._lock.release()
-        if answer is not None and answer.get("type") == "error":
-            self._answers.pop(seq, None)
-            raise SessionError(answer["detail"])
-        result = self._service(answer, t0) if answer is not None else self._fallback(tick, t0)
+        if answer is not None and answer[0] == "error":
+            raise SessionError(self.codec.decode(answer[1])["detail"])
+        result = self._service(answer[1]) if answer is not None else self._fallback(tick, end)
         self.steps += 1
         self.step_us.append((time.perf_counter() - t0) * 1e6)
         return result
 
-    def _exchange(self, seq, data, end) -> dict | None:
+    def _exchange(self, seq, data, end) -> tuple | None:
         link = self._link
         if link is None:
             return None
         try:
+            until = end - self._reserve()
             self._pump(link)
             self._all_late()  # answers to earlier steps, come after those returned
             link.send(data)
             if time.monotonic() >= self._next_checkpoint:
                 self._next_checkpoint = time.monotonic() + self.checkpoint_every
                 link.send(self._checkpoint_frame)
-            until = end - self._reserve()
             while True:
                 answer = self._answers.pop(seq, None)
                 if answer is not None:
@@ -242,21 +246,30 @@ class DeadlineSession:
                 if left <= 0:
                     return None
                 link.wait(left, self.spin)
+                if time.perf_counter() >= until:  # woken late (the thread had no CPU): no work past it
+                    return self._answers.pop(seq, None)
                 self._pump(link)
         except _Lost as exc:
             self._drop(link, exc.code)
             return None
 
-    def _pump(self, link: _Link) -> None:
-        for m in link.read():
-            frame = self.codec.decode(m)
-            kind, seq = frame.get("type"), frame.get("seq")
-            if kind == "checkpoint":
-                self.token, self.token_seq = frame["token"], seq
-                while self._sent and seq is not None and self._sent[0][0] <= seq:
-                    self._sent.popleft()
-            elif kind in ("result", "error"):
-                self._answers[seq] = frame
+    def _pump(self, link: _Link, limit: int = 16 << 10) -> None:
+        """Sort what has arrived: answers kept undecoded by seq (only the one a step returns, or the one
+        it holds, is decoded: after a stall many come at once), checkpoints taken."""
+        for m in link.read(limit):
+            head = _HEAD.match(m) if isinstance(m, str) else None
+            if head is not None and head[1] != "checkpoint":
+                kind, seq = head[1], None if head[2] == "null" else int(head[2])
+            else:  # msgpack, or a checkpoint
+                frame = self.codec.decode(m)
+                kind, seq = frame.get("type"), frame.get("seq")
+                if kind == "checkpoint":
+                    self.token, self.token_seq = frame["token"], seq
+                    while self._sent and seq is not None and self._sent[0][0] <= seq:
+                        self._sent.popleft()
+                    continue
+            if kind in ("result", "error"):
+                self._answers[seq] = (kind, m)
         if link.lost is not None:
             raise _Lost(link.lost)
 
@@ -272,30 +285,32 @@ class DeadlineSession:
     def _all_late(self) -> None:
         """Answers whose step has returned: counted late; the newest result is the one to hold."""
         for seq in sorted(self._answers, key=lambda s: -1 if s is None else s):
-            frame = self._answers.pop(seq)
+            kind, raw = self._answers.pop(seq)
             self.late += 1
-            if frame.get("type") == "result":
-                self._last, self._last_at, self.service_seq = frame, time.perf_counter(), frame["seq"]
+            if kind == "result":
+                self._last, self._last_at, self.service_seq = raw, time.perf_counter(), seq
             else:
-                self.errors.append(frame)
+                self.errors.append(self.codec.decode(raw))
 
-    def _service(self, frame: dict, t0: float) -> TickResult:
+    def _service(self, raw) -> TickResult:
         t1 = self._last_at = time.perf_counter()
-        self._last, self.service_seq = frame, frame["seq"]
-        result = TickResult.from_dict(frame)
+        self._last = raw
+        result = TickResult.from_dict(self.codec.decode(raw))
+        self.service_seq = result.seq
         self._decode_us.append((time.perf_counter() - t1) * 1e6)
         result.age_ms = 0.0
         return result
 
-    def _fallback(self, tick: dict, t0: float) -> TickResult:
+    def _fallback(self, tick: dict, end: float) -> TickResult:
         self.fallbacks += 1
         last = self._last
-        age = None if last is None else time.perf_counter() - self._last_at
-        if last is not None and (age <= self.hold or self._nominal is None):
+        now = time.perf_counter()
+        age = None if last is None else now - self._last_at
+        # the nominal share once the held answer is too old, where it fits before the deadline
+        fits = self._nominal is not None and now + 1e-6 * max(self._nominal_us) <= end
+        if last is not None and (age <= self.hold or not fits):
             self.held += 1
-            t1 = time.perf_counter()
-            out = TickResult.from_dict(last)
-            self._decode_us.append((time.perf_counter() - t1) * 1e6)
+            out = self._held_answer(last)
             out.seq, out.t, out.compute_us, out.skipped = tick["seq"], float(tick["t"]), 0.0, 0
         elif self._nominal is not None:
             self.nominal += 1
@@ -303,12 +318,20 @@ class DeadlineSession:
             out = self._nominal.answer(tick)
             self._nominal_us.append((time.perf_counter() - t1) * 1e6)
             if last is not None and self.ramp > 0 and age - self.hold < self.ramp:
-                _blend(TickResult.from_dict(last), out, (age - self.hold) / self.ramp)
+                _blend(TickResult.from_dict(self.codec.decode(last)), out, (age - self.hold) / self.ramp)
         else:
             raise SessionError([{"field": "(session)", "message": "no answer yet, and no local one: "
                                  f"{self.nominal_error}"}])
         out.source, out.age_ms = "fallback", None if age is None else age * 1e3
         return out
+
+    def _held_answer(self, raw) -> TickResult:
+        """The held answer, decoded once per service answer (a copy per tick: its own seq and t)."""
+        if self._held_raw is not raw:
+            t1 = time.perf_counter()
+            self._held_result, self._held_raw = TickResult.from_dict(self.codec.decode(raw)), raw
+            self._decode_us.append((time.perf_counter() - t1) * 1e6)
+        return dataclasses.replace(self._held_result, arms=list(self._held_result.arms))
 
     # -- the connection --
 
@@ -375,7 +398,8 @@ class DeadlineSession:
     def _run(self) -> None:
         backoff = 0.02
         while not self._stop.is_set():
-            self._wake.wait(0.02 if self._link is None else 0.1)  # a step that loses the link wakes it
+            # a step that loses the link wakes it; otherwise rarely (each wake takes the GIL from the loop)
+            self._wake.wait(0.02 if self._link is None else 1.0)
             self._wake.clear()
             if self._stop.is_set():
                 break
@@ -391,7 +415,7 @@ class DeadlineSession:
                 self._install(link)
             elif time.monotonic() - self._last_step > 0.05 and self._lock.acquire(blocking=False):
                 try:  # no step for a while: answer pings, see a close
-                    self._pump(link)
+                    self._pump(link, 1 << 18)
                     self._all_late()
                 except _Lost as exc:
                     self._drop(link, exc.code)
@@ -435,6 +459,9 @@ class DeadlineSession:
 
     def __exit__(self, *exc):
         self.close()
+
+
+_HEAD = re.compile(r'\{"type":"(\w+)","seq":(-?\d+|null)')  # a JSON frame's start, as the server writes it
 
 
 def _bytes(x) -> bytes:

@@ -24,6 +24,25 @@ class NominalShare:
     def __init__(self, spec):
         self.session = s = Session(spec)  # the structure, resolved and validated as the service does
         self._configs, self._alloc = s._pattern(tuple(False for _ in s._arms))  # built now, not on a late tick
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One answer at mid-range joint positions, so the first one a late tick needs is not the
+        first ever (lazy imports, caches); a structure where that pose is refused is left cold."""
+        from coopload.errors import RequestError
+
+        arms = []
+        for a in self.session._arms:
+            m = a.kin.model
+            if m.nq != a.n:
+                return
+            lo, hi = np.asarray(m.lowerPositionLimit, float), np.asarray(m.upperPositionLimit, float)
+            q = np.where(np.isfinite(lo) & np.isfinite(hi), (lo + hi) / 2, 0.0).tolist()
+            arms.append({"q": q, "dq": [0.0] * a.n, "tau": [0.0] * a.n})
+        try:
+            self.answer({"seq": 0, "t": 0.0, "object_position": [0.0, 0.0, 0.0], "arms": arms})
+        except RequestError:
+            pass
 
     def _numbers(self, tick):
         s = self.session
