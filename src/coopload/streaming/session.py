@@ -105,13 +105,17 @@ def parse_tick(data) -> SessionTick:
     return _parse(SessionTick, data)
 
 
-def _joint_count(robot: str, i: int) -> int:
-    """The robot's joint count, by the lookup POST /v1/allocate uses (``library.describe``)."""
+def _rest_q(robot: str, i: int) -> list[float]:
+    """The open's placeholder q (one per joint, by the lookup POST /v1/allocate uses,
+    ``library.describe``): 0 moved into each joint's position limits (a Panda's joint 4 excludes 0)."""
     from coopload.robots.library import UnknownRobot, describe, pinocchio_model
     try:
-        return int(pinocchio_model(describe(robot)).nv)
+        m = pinocchio_model(describe(robot))
     except UnknownRobot as exc:
         raise SessionError([{"field": f"arms.{i}.robot", "message": str(exc)}]) from None
+    if m.nq != m.nv:
+        return [0.0] * int(m.nv)
+    return np.clip(0.0, m.lowerPositionLimit, m.upperPositionLimit).tolist()
 
 
 class _Arm:
@@ -141,7 +145,8 @@ class Session:
         arms = []
         for i, a in enumerate(spec.arms):
             arm = a.model_dump(exclude_none=True)
-            arm["q"] = arm["dq"] = [0.0] * _joint_count(a.robot, i)
+            arm["q"] = _rest_q(a.robot, i)
+            arm["dq"] = [0.0] * len(arm["q"])
             arms.append(arm)
         body = {"method": spec.method, "solver": spec.solver, "alpha_mode": spec.alpha_mode, "alpha": spec.alpha,
                 "time_limit_ms": spec.time_limit_ms, "object_position": [0.0, 0.0, 0.0], "arms": arms,
