@@ -62,6 +62,8 @@ nav:
   - Robots: robots.md
   - Contact grasps: contacts.md
   - Streaming sessions: sessions.md
+  - A loop that holds its deadline: deadline.md
+  - Ticks from the robot's state: robot-state.md
   - Capacity: capacity.md
   - Sweeps: sweeps.md
   - Simulation:

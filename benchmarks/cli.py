@@ -223,12 +223,14 @@ def sim(out: Path = OUT, quick: bool = QUICK, solver: str = typer.Option(DEFAULT
 def stream(out: Path = OUT, quick: bool = QUICK,
            duration: float = typer.Option(None, "--duration", help="Seconds of 1 kHz ticks (default 60, quick 5)."),
            spin_us: float = typer.Option(0.0, "--spin-us", min=0.0, help="Busy-poll this long after each answer "
-                                         "on the server and the client [µs]; 0: both block between ticks.")):
+                                         "on the server and the client [µs]; 0: both block between ticks."),
+           deadline_ms: float = typer.Option(0.3, "--deadline-ms", min=0.0, help="The deadline client's parts "
+                                             "with this per-tick deadline [ms]; 0: not run.")):
     """Streaming sessions at 1 kHz: WebSocket round trip (JSON, msgpack), HTTP per tick and the in-process
     Session.step, K = 2 iiwa14 with observers (benchmarks/stream_bench.py)."""
     from . import stream_bench as sb
 
-    res = sb.measure_stream(duration if duration is not None else (5.0 if quick else 60.0), spin_us)
+    res = sb.measure_stream(duration if duration is not None else (5.0 if quick else 60.0), spin_us, deadline_ms)
     sb.write(res, out)
     typer.echo(sb.markdown(res))
     typer.echo(f"wrote {out / 'stream.md'}, {out / 'stream.json'}, {out / 'stream.png'}")

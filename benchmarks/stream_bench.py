@@ -17,7 +17,10 @@ and the other compensates. One ``coopload serve`` worker on a free loopback port
    client with ``spin_us`` (both busy-poll after each answer instead of sleeping: ``_spin``);
 6. part 2 for a quarter of the duration on a server started with ``--session-transport asgi``
    (uvicorn's own WebSocket protocol and the ASGI route instead of the read-callback transport:
-   ``_asgi``).
+   ``_asgi``);
+7. with ``--deadline-ms`` (default 0.3; 0: off), the deadline client (``Client.session(deadline_ms=...)``)
+   for half the duration, sleeping and polling (``_deadline``, ``_deadline_spin``): the time each
+   ``step`` took and the share of local answers (fallbacks).
 
 The load average is read before and after each part. Writes stream.md, stream.json and
 stream.png under ``--out``.
@@ -147,6 +150,43 @@ def websocket(base: str, spec, ticks, encoding: str, token: str | None, spin_us:
                         "skipped": skipped})
 
 
+def deadline_websocket(base: str, spec, ticks, token: str | None, deadline_ms: float, spin: bool = False) -> dict:
+    """The deadline client (``Client.session(deadline_ms=...)``) paced at 1 kHz: the time each ``step``
+    took (the session's own timing), and the share of its answers that were local (fallbacks)."""
+    from coopload.client.remote import Client
+
+    with Client(base, token=token or "") as c, c.session(spec, deadline_ms=deadline_ms, spin=spin) as s:
+        for tick in ticks[:200]:  # warm-up (paced, not counted)
+            s.step(tick)
+            _wait_until(time.perf_counter() + PERIOD)
+        n0 = (s.fallbacks, s.late, s.held, s.nominal, s.steps)
+        s.step_us.clear()
+        t_slot = time.perf_counter()
+        for tick in ticks[200:]:
+            t_slot += PERIOD
+            _wait_until(t_slot)
+            s.step(tick)
+        fb, late, held, nominal, steps = (a - b for a, b in zip((s.fallbacks, s.late, s.held, s.nominal, s.steps), n0))
+        step_us = list(s.step_us)
+    return _stats(step_us, {"deadline_ms": deadline_ms, "spin": spin, "fallbacks": fb,
+                            "fallback_fraction": fb / max(1, steps), "held": held, "nominal": nominal, "late": late,
+                            "over_deadline_100us": int(np.sum(np.asarray(step_us) > deadline_ms * 1e3 + 100))})
+
+
+def deadline_parts(parts: dict, spec, ticks, duration: float, token: str | None, deadline_ms: float) -> None:
+    """The deadline client's parts (``websocket_json_deadline``, ``..._spin``), beside the default
+    ``websocket_json`` on a server of their own (no busy-polling on the server)."""
+    from .api_latency import serve
+
+    with serve(1, env={"COOPLOAD_SESSION_SPIN_US": "0"}) as port:
+        for spin, name in ((False, "websocket_json_deadline"), (True, "websocket_json_deadline_spin")):
+            m = max(2000, int(round(0.5 * duration / PERIOD)))
+            load0 = _load()
+            parts[name] = deadline_websocket(f"http://127.0.0.1:{port}", spec, ticks[: m + 200], token,
+                                             deadline_ms, spin)
+            parts[name]["load_average"] = [load0, _load()]
+
+
 def http_per_tick(port: int, bodies: list[bytes], token: str | None) -> dict:
     headers = {"Content-Type": "application/json"}
     if token:
@@ -169,7 +209,7 @@ def http_per_tick(port: int, bodies: list[bytes], token: str | None) -> dict:
     return _stats(times)
 
 
-def measure_stream(duration: float = 60.0, spin_us: float = 0.0) -> dict:
+def measure_stream(duration: float = 60.0, spin_us: float = 0.0, deadline_ms: float = 0.3) -> dict:
     from .api_latency import serve
     from .report import machine, now
 
@@ -201,6 +241,8 @@ def measure_stream(duration: float = 60.0, spin_us: float = 0.0) -> dict:
                 load0 = _load()
                 parts["http_per_tick"] = http_per_tick(port, bodies, token)
                 parts["http_per_tick"]["load_average"] = [load0, _load()]
+    if deadline_ms > 0:
+        deadline_parts(parts, spec, ticks, duration, token, deadline_ms)
     # the same JSON session through uvicorn's own WebSocket protocol and the ASGI route
     with serve(1, env={"COOPLOAD_SESSION_SPIN_US": "0"}, args=("--session-transport", "asgi")) as port:
         m = max(2000, int(round(0.25 * duration / PERIOD)))
@@ -226,6 +268,12 @@ def markdown(res: dict) -> str:
         lines.append(f"| {name} | {p['n']} | {p['p50_us']:.0f} | {p['p99_us']:.0f} | {p['p99_9_us']:.0f} | "
                      f"{p['max_us']:.0f} | {p['over_1ms']} ({100 * p['over_1ms_fraction']:.2f} %) | "
                      f"{'' if server is None else f'{server:.0f}'} | {la[0]} → {la[1]} |")
+    for name, p in res["parts"].items():
+        if "fallback_fraction" in p:
+            lines.append(f"- {name}: deadline {p['deadline_ms']:g} ms, the time `step` took (its own timing); "
+                         f"{p['fallbacks']} fallbacks ({100 * p['fallback_fraction']:.1f} %: {p['held']} held, "
+                         f"{p['nominal']} nominal), {p['late']} late answers, {p['over_deadline_100us']} steps over "
+                         "the deadline + 100 µs.")
     lines += ["", "Targets on a quiet machine (WebSocket round trip): p50 ≤ 250 µs, p99 ≤ 600 µs, ≤ 0.1 % of "
               "ticks over 1 ms. in_process: Session.step alone; http_per_tick: POST /v1/allocate of each tick's "
               "equivalent request on one keep-alive connection.", ""]
@@ -267,9 +315,11 @@ def main(argv=None) -> None:
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="Also run the WebSocket parts with the server and the client busy-polling this long after "
                     "each answer [us] (COOPLOAD_SESSION_SPIN_US, Client.session(spin_us=...)); 0 (default): not.")
+    ap.add_argument("--deadline-ms", type=float, default=0.3,
+                    help="The deadline client's parts with this deadline [ms]; 0: not run.")
     ap.add_argument("--out", type=Path, default=ROOT / "results")
     a = ap.parse_args(argv)
-    res = measure_stream(a.duration, a.spin_us)
+    res = measure_stream(a.duration, a.spin_us, a.deadline_ms)
     write(res, a.out)
     print(markdown(res))
 

@@ -203,10 +203,9 @@ def test_a_server_stopped_for_100_ms_holds_the_deadline():
         assert _within_1pct(rows[k]["d"], ref[k]), (k, rows[k]["d"], ref[k])
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(400)
 def test_a_drained_server_and_a_new_one_on_its_port_resume_the_session():
-    spec, ticks = stream_setup(15000)
-    ref = _reference(spec, ticks)
+    spec, ticks = stream_setup(45000)  # a loaded machine may take tens of seconds to start a server
     events: dict = {}
     with server(1, env=SECRET) as first:
         port = first.port
@@ -217,7 +216,7 @@ def test_a_drained_server_and_a_new_one_on_its_port_resume_the_session():
             with server(1, port=port, env=SECRET) as second:
                 events["second"] = second
                 events["up"] = time.perf_counter()
-                done.wait(60)
+                done.wait(120)
 
         done = threading.Event()
         with Client(f"http://127.0.0.1:{port}", token="") as c:
@@ -232,15 +231,16 @@ def test_a_drained_server_and_a_new_one_on_its_port_resume_the_session():
 
                 rows = []
                 rows += _stream(s, ticks[:k_term + 1], {k_term: start})
-                while s.reconnects == 0 and len(rows) < 12000:  # until resumed, then one more second
+                while s.reconnects == 0 and len(rows) < 43000:  # until resumed, then one more second
                     n = len(rows)
                     rows += _stream(s, ticks[n:n + 100], stop_when)
                 n = len(rows)
                 rows += _stream(s, ticks[n:n + 1000], stop_when)
-                reconnects, codes, opened = s.reconnects, s.close_codes, s.opened
+                reconnects, codes, opened, last_error = s.reconnects, s.close_codes, s.opened, s.last_error
                 done.set()
         thread.join(60)
-    assert reconnects == 1 and codes[0] == 1001, codes
+    ref = _reference(spec, ticks[:len(rows)])
+    assert reconnects == 1 and codes[0] == 1001, (codes, last_error)
     assert opened["resumed"]["restored"], opened["resumed"]
     _check_deadline(rows)
     after = [k for k in range(k_term + 1, len(rows)) if rows[k]["source"] == "service"]

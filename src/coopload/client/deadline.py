@@ -174,6 +174,7 @@ class DeadlineSession:
         self.held = self.nominal = 0  # fallbacks that held the last service answer; that gave the nominal share
         self.errors: list = []  # error frames that came after their tick's deadline
         self.close_codes: list[int | None] = []  # why each link ended
+        self.last_error: str | None = None  # why the last reconnect failed
         self.step_us = deque(maxlen=STEP_HISTORY)
         self.token: str | None = None
         self.token_seq: int | None = None
@@ -407,7 +408,8 @@ class DeadlineSession:
             if link is None:
                 try:
                     link = self._connect(resume=True)
-                except (OSError, TimeoutError, SessionError, Exception):  # the server is not back yet
+                except Exception as exc:  # the server is not back yet, or refused: said in last_error
+                    self.last_error = f"{type(exc).__name__}: {exc}"
                     self._stop.wait(backoff)
                     backoff = min(0.5, backoff * 2)
                     continue

@@ -95,9 +95,11 @@ def server(workers: int = 1, port: int | None = None, env: dict | None = None, a
                 raise RuntimeError(f"{exc}; server log: {running.log()[-4000:]}") from None
             yield running
         finally:
-            os.killpg(proc.pid, signal.SIGTERM)  # the server's process group: its PID
             try:
+                os.killpg(proc.pid, signal.SIGTERM)  # the server's process group: its PID
                 proc.wait(timeout=10)
+            except ProcessLookupError:  # stopped already (a test that drains it)
+                pass
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
