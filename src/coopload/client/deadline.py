@@ -182,6 +182,7 @@ class DeadlineSession:
         self._answers: dict = {}  # seq -> a result or an error frame, for the step waiting on it
         self._last = None  # the newest service answer (its frame, undecoded)
         self._held_raw = self._held_result = None  # the last one held, decoded
+        self._held_at = 0.0  # when it came [s, perf_counter]
         self.service_seq: int | None = None  # the seq of the newest service answer, in time or late
         self._last_at = 0.0  # when it came [s, perf_counter]
         try:  # the local answer needs the robots here; a robot only the service knows: hold only
@@ -192,17 +193,36 @@ class DeadlineSession:
         self._close_frame = _bytes(self.codec.encode({"type": "close"}))
         self._nominal_us = deque([100.0], maxlen=32)  # [us] its recent costs: the time kept for it
         self._decode_us = deque([30.0], maxlen=32)  # [us] decoding an answer, recently
+        self._read_us = deque([20.0], maxlen=32)  # [us] reading the answer off the socket, recently
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._next_checkpoint = 0.0
         self._last_step = time.monotonic()
         self._link = self._connect(resume=False)
-        self.opened = self._opened
+        self._warm_up()
         _set_timer_slack()
         gc.freeze()  # what exists now is never scanned again: the loop's collections stay short
         self._thread = threading.Thread(target=self._run, name="coopload-deadline-io", daemon=True)
         self._thread.start()
+
+    def _warm_up(self) -> None:
+        """The step's own code run a few times on the nominal share's warm-up tick (encode, decode,
+        hold), so the first real steps do not pay for cold code paths."""
+        tick = None if self._nominal is None else self._nominal.warm_tick
+        if tick is None:
+            return
+        raw = self.codec.encode(self._nominal.answer(tick).to_dict())
+        for _ in range(20):
+            _bytes(self.codec.encode(tick))
+            _HEAD.match(raw) if isinstance(raw, str) else None
+            result = TickResult.from_dict(self.codec.decode(raw))
+            dataclasses.replace(result, arms=list(result.arms))
+
+    @property
+    def opened(self) -> dict:
+        """The server's 'opened' frame of the current connection (after a resume: with ``resumed``)."""
+        return self._opened
 
     # -- the control loop's side --
 
@@ -232,12 +252,13 @@ class DeadlineSession:
             return None
         try:
             until = end - self._reserve()
-            self._pump(link)
-            self._all_late()  # answers to earlier steps, come after those returned
-            link.send(data)
+            link.send(data)  # the tick goes out first
             if time.monotonic() >= self._next_checkpoint:
                 self._next_checkpoint = time.monotonic() + self.checkpoint_every
                 link.send(self._checkpoint_frame)
+            if until - time.perf_counter() > 2e-6 * _recent(self._read_us):  # the answers to earlier steps, if time
+                self._pump(link, 8 << 10)
+                self._all_late()
             while True:
                 answer = self._answers.pop(seq, None)
                 if answer is not None:
@@ -247,9 +268,12 @@ class DeadlineSession:
                 if left <= 0:
                     return None
                 link.wait(left, self.spin)
-                if time.perf_counter() >= until:  # woken late (the thread had no CPU): no work past it
+                t1 = time.perf_counter()
+                if t1 >= until:  # woken late (the thread had no CPU): no work past it
                     return self._answers.pop(seq, None)
                 self._pump(link)
+                if seq in self._answers:
+                    self._read_us.append((time.perf_counter() - t1) * 1e6)
         except _Lost as exc:
             self._drop(link, exc.code)
             return None
@@ -275,13 +299,13 @@ class DeadlineSession:
             raise _Lost(link.lost)
 
     def _reserve(self) -> float:
-        """[s] kept before the deadline for the answer's own work: decoding it (or the held one),
-        and the nominal share once the last service answer is too old to hold (their recent costs)."""
-        keep = max(self._decode_us)
+        """[s] kept before the deadline for the answer's own work: reading and decoding it (or the held
+        one), and the nominal share once the last service answer is too old to hold (their recent costs)."""
+        keep = _recent(self._read_us) + _recent(self._decode_us)
         if self._nominal is not None and (self._last is None or
                                           time.perf_counter() - self._last_at + self.deadline > self.hold):
-            keep += max(self._nominal_us)
-        return min(0.7 * self.deadline, 1.2e-6 * keep)
+            keep += _recent(self._nominal_us)
+        return min(0.7 * self.deadline, 1.5e-6 * keep)
 
     def _all_late(self) -> None:
         """Answers whose step has returned: counted late; the newest result is the one to hold."""
@@ -304,14 +328,15 @@ class DeadlineSession:
 
     def _fallback(self, tick: dict, end: float) -> TickResult:
         self.fallbacks += 1
+        self._all_late()  # an answer read while waiting, to an earlier tick: the one to hold
         last = self._last
         now = time.perf_counter()
         age = None if last is None else now - self._last_at
         # the nominal share once the held answer is too old, where it fits before the deadline
-        fits = self._nominal is not None and now + 1e-6 * max(self._nominal_us) <= end
+        fits = self._nominal is not None and now + 2e-6 * _recent(self._nominal_us) <= end  # twice its recent cost
         if last is not None and (age <= self.hold or not fits):
             self.held += 1
-            out = self._held_answer(last)
+            out, age = self._held_answer(last, end, now, age)
             out.seq, out.t, out.compute_us, out.skipped = tick["seq"], float(tick["t"]), 0.0, 0
         elif self._nominal is not None:
             self.nominal += 1
@@ -326,13 +351,17 @@ class DeadlineSession:
         out.source, out.age_ms = "fallback", None if age is None else age * 1e3
         return out
 
-    def _held_answer(self, raw) -> TickResult:
-        """The held answer, decoded once per service answer (a copy per tick: its own seq and t)."""
-        if self._held_raw is not raw:
+    def _held_answer(self, raw, end: float, now: float, age: float) -> tuple[TickResult, float]:
+        """The held answer (a copy: this tick's seq and t) and its age [s]: the newest service answer,
+        decoded once, or the one decoded before it where decoding would not fit before the deadline."""
+        if self._held_raw is not raw and (self._held_raw is None or now + 1.5e-6 * _recent(self._decode_us) <= end):
             t1 = time.perf_counter()
             self._held_result, self._held_raw = TickResult.from_dict(self.codec.decode(raw)), raw
+            self._held_at = self._last_at
             self._decode_us.append((time.perf_counter() - t1) * 1e6)
-        return dataclasses.replace(self._held_result, arms=list(self._held_result.arms))
+        elif self._held_raw is not raw:
+            age = now - self._held_at
+        return dataclasses.replace(self._held_result, arms=list(self._held_result.arms)), age
 
     # -- the connection --
 
@@ -464,6 +493,11 @@ class DeadlineSession:
 
 
 _HEAD = re.compile(r'\{"type":"(\w+)","seq":(-?\d+|null)')  # a JSON frame's start, as the server writes it
+
+
+def _recent(costs: deque) -> float:
+    """A recent cost, high but not the worst (a step that lost the CPU): the 4th largest of the last 32."""
+    return sorted(costs)[-4] if len(costs) >= 4 else max(costs)
 
 
 def _bytes(x) -> bytes:

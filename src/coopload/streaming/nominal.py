@@ -17,6 +17,9 @@ from coopload.streaming.frames import ArmTick, TickResult
 from coopload.streaming.session import Session, parse_tick
 
 
+WARM_UP = 20  # answers at open: the first calls of a fresh process are several times slower
+
+
 class NominalShare:
     """``answer(tick)`` -> the TickResult of the nominal share (``hit`` false, zero disturbances).
     One per thread (it owns kinematics data). ``spec``: the session's open."""
@@ -24,6 +27,7 @@ class NominalShare:
     def __init__(self, spec):
         self.session = s = Session(spec)  # the structure, resolved and validated as the service does
         self._configs, self._alloc = s._pattern(tuple(False for _ in s._arms))  # built now, not on a late tick
+        self.warm_tick: dict | None = None  # a tick this structure answers (its warm-up's)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -39,10 +43,13 @@ class NominalShare:
             lo, hi = np.asarray(m.lowerPositionLimit, float), np.asarray(m.upperPositionLimit, float)
             q = np.where(np.isfinite(lo) & np.isfinite(hi), (lo + hi) / 2, 0.0).tolist()
             arms.append({"q": q, "dq": [0.0] * a.n, "tau": [0.0] * a.n})
+        tick = {"seq": 0, "t": 0.0, "object_position": [0.0, 0.0, 0.0], "arms": arms}
         try:
-            self.answer({"seq": 0, "t": 0.0, "object_position": [0.0, 0.0, 0.0], "arms": arms})
+            for _ in range(WARM_UP):
+                self.answer(tick)
         except RequestError:
-            pass
+            return
+        self.warm_tick = tick
 
     def _numbers(self, tick):
         s = self.session

@@ -12,6 +12,10 @@ Protocol (every frame one JSON object in a text frame, or one msgpack map in a b
    or ``{"type": "error", "seq", "detail": [{"field", "message"}]}`` for a bad tick; the
    session stays usable.
 4. ``{"type": "close"}`` (or closing the socket) ends it (close code 1000).
+5. Resume (``coopload.http.session_resume``): ``{"type": "checkpoint"}`` during a session gets a
+   signed resume token (after the tick's answer); ``{"type": "resume", "open", "token", "replay"}``
+   as the first frame of a new connection, on any replica with the same key, opens the session with
+   that state and steps the replayed ticks.
 
 Load: the frames that arrived together are taken as one batch; only the newest tick of a batch
 is stepped, and its answer says in ``skipped`` how many earlier ones it replaced (unanswered).
