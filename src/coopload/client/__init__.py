@@ -1,5 +1,6 @@
 """coopload's client: HTTP requests and streaming sessions from a robot's control PC."""
 
+from coopload.client.deadline import DeadlineSession
 from coopload.client.remote import (
     AsyncClient,
     AsyncSession,
@@ -10,4 +11,5 @@ from coopload.client.remote import (
     TickResult,
 )
 
-__all__ = ["Client", "AsyncClient", "Session", "AsyncSession", "SessionError", "SessionClosed", "TickResult"]
+__all__ = ["Client", "AsyncClient", "Session", "AsyncSession", "DeadlineSession", "SessionError", "SessionClosed",
+           "TickResult"]

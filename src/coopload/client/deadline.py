@@ -157,16 +157,17 @@ class _Link:
 class DeadlineSession:
     """See the module docstring. Made by ``Client.session(spec, deadline_ms=...)``."""
 
-    def __init__(self, client, spec: dict, encoding: str, deadline_ms: float, hold_ms: float = 10.0,
+    def __init__(self, connect, codec, timeout: float, spec: dict, deadline_ms: float, hold_ms: float = 10.0,
                  ramp_ms: float = 0.0, checkpoint_ms: float = 100.0, stall_ms: float = 2000.0, spin: bool = False):
-        from coopload.client.remote import _Codec
+        """``connect()``: a new WebSocket to the service after its handshake (``remote._Direct``);
+        ``codec``: the frames' encoding (``remote._Codec``); ``timeout`` [s]: for an open or a resume."""
         from coopload.streaming.nominal import NominalShare
 
         if not deadline_ms > 0:
             raise ValueError(f"deadline_ms must be > 0, not {deadline_ms!r}")
-        self.client, self.spec = client, dict(spec)
+        self._new_connection, self.timeout, self.spec = connect, timeout, dict(spec)
         self.spec.pop("type", None)
-        self.codec = _Codec(encoding)
+        self.codec = codec
         self.deadline, self.hold, self.ramp = deadline_ms * 1e-3, hold_ms * 1e-3, ramp_ms * 1e-3
         self.checkpoint_every, self.stall = checkpoint_ms * 1e-3, stall_ms * 1e-3
         self.spin = spin  # wait for the answer polling the socket (a core of its own), not asleep in select
@@ -183,6 +184,7 @@ class DeadlineSession:
         self._last = None  # the newest service answer (its frame, undecoded)
         self._held_raw = self._held_result = None  # the last one held, decoded
         self._held_at = 0.0  # when it came [s, perf_counter]
+        self._ahead = None  # ((seq, t), its nominal share) computed before the step waited
         self.service_seq: int | None = None  # the seq of the newest service answer, in time or late
         self._last_at = 0.0  # when it came [s, perf_counter]
         try:  # the local answer needs the robots here; a robot only the service knows: hold only
@@ -236,7 +238,7 @@ class DeadlineSession:
             try:
                 self._sent.append((seq, data))
                 self._last_step = time.monotonic()
-                answer = self._exchange(seq, data, end)
+                answer = self._exchange(seq, data, end, tick)
             finally:
                 self._lock.release()
         if answer is not None and answer[0] == "error":
@@ -246,7 +248,7 @@ class DeadlineSession:
         self.step_us.append((time.perf_counter() - t0) * 1e6)
         return result
 
-    def _exchange(self, seq, data, end) -> tuple | None:
+    def _exchange(self, seq, data, end, tick) -> tuple | None:
         link = self._link
         if link is None:
             return None
@@ -256,9 +258,11 @@ class DeadlineSession:
             if time.monotonic() >= self._next_checkpoint:
                 self._next_checkpoint = time.monotonic() + self.checkpoint_every
                 link.send(self._checkpoint_frame)
-            if until - time.perf_counter() > 2e-6 * _recent(self._read_us):  # the answers to earlier steps, if time
-                self._pump(link, 8 << 10)
-                self._all_late()
+            # the answers to earlier steps (the newest is the one to hold): a few at least, more if time
+            self._pump(link, (8 << 10) if until - time.perf_counter() > 2e-6 * _recent(self._read_us) else 4 << 10)
+            self._all_late()
+            if self._stale() and time.perf_counter() + 2e-6 * _recent(self._nominal_us) <= end:
+                self._nominal_answer(tick)  # the service is late already: the nominal share now, while it may come
             while True:
                 answer = self._answers.pop(seq, None)
                 if answer is not None:
@@ -302,10 +306,23 @@ class DeadlineSession:
         """[s] kept before the deadline for the answer's own work: reading and decoding it (or the held
         one), and the nominal share once the last service answer is too old to hold (their recent costs)."""
         keep = _recent(self._read_us) + _recent(self._decode_us)
-        if self._nominal is not None and (self._last is None or
-                                          time.perf_counter() - self._last_at + self.deadline > self.hold):
-            keep += _recent(self._nominal_us)
         return min(0.7 * self.deadline, 1.5e-6 * keep)
+
+    def _stale(self) -> bool:
+        """Whether this step's fallback would be the nominal share (the last answer too old to hold)."""
+        return self._nominal is not None and (self._last is None or
+                                              time.perf_counter() - self._last_at + self.deadline > self.hold)
+
+    def _nominal_answer(self, tick) -> TickResult:
+        """The nominal share of ``tick``, computed once per tick (ahead, while waiting, or on demand)."""
+        key = (tick["seq"], tick["t"])  # not the dict itself: a loop may reuse one
+        if self._ahead is not None and self._ahead[0] == key:
+            return self._ahead[1]
+        t1 = time.perf_counter()
+        out = self._nominal.answer(tick)
+        self._nominal_us.append((time.perf_counter() - t1) * 1e6)
+        self._ahead = (key, out)
+        return out
 
     def _all_late(self) -> None:
         """Answers whose step has returned: counted late; the newest result is the one to hold."""
@@ -332,17 +349,16 @@ class DeadlineSession:
         last = self._last
         now = time.perf_counter()
         age = None if last is None else now - self._last_at
-        # the nominal share once the held answer is too old, where it fits before the deadline
-        fits = self._nominal is not None and now + 2e-6 * _recent(self._nominal_us) <= end  # twice its recent cost
+        # the nominal share once the held answer is too old: computed while waiting, or here if it fits
+        ahead = self._ahead is not None and self._ahead[0] == (tick["seq"], tick["t"])
+        fits = self._nominal is not None and (ahead or now + 2e-6 * _recent(self._nominal_us) <= end)
         if last is not None and (age <= self.hold or not fits):
             self.held += 1
             out, age = self._held_answer(last, end, now, age)
             out.seq, out.t, out.compute_us, out.skipped = tick["seq"], float(tick["t"]), 0.0, 0
         elif self._nominal is not None:
             self.nominal += 1
-            t1 = time.perf_counter()
-            out = self._nominal.answer(tick)
-            self._nominal_us.append((time.perf_counter() - t1) * 1e6)
+            out = self._nominal_answer(tick)
             if last is not None and self.ramp > 0 and age - self.hold < self.ramp:
                 _blend(TickResult.from_dict(self.codec.decode(last)), out, (age - self.hold) / self.ramp)
         else:
@@ -366,17 +382,15 @@ class DeadlineSession:
     # -- the connection --
 
     def _connect(self, resume: bool):
-        from coopload.client.remote import _Direct, _ws_options, _ws_url, _opened
-
-        opts = _ws_options(self.client.token)
-        d = _Direct(_ws_url(self.client.base_url), min(self.client.timeout, 5.0), opts["subprotocols"],
-                    opts["additional_headers"], opts["max_size"])
+        d = self._new_connection()
         try:
             if resume:
                 opened = self._resume(d)
             else:
                 d.send(orjson.dumps({**self.spec, "type": "open"}).decode())
-                opened = _opened(self.codec, d.recv(self.client.timeout))
+                opened = self.codec.decode(d.recv(self.timeout))
+                if opened.get("type") == "error":
+                    raise SessionError(opened["detail"])
         except BaseException:
             d.close()
             raise
@@ -398,7 +412,7 @@ class DeadlineSession:
         for attempt in (token, None) if token is not None else (None,):
             frame = self._resume_frame(attempt, replay)
             d.send(frame if self.codec.binary else frame.decode())
-            answer = self.codec.decode(d.recv(self.client.timeout))
+            answer = self.codec.decode(d.recv(self.timeout))
             if answer.get("type") == "opened":
                 self.resets += attempt is None and token is not None
                 return answer

@@ -388,7 +388,13 @@ class Client:
         frame, enc = _open_frame(spec, encoding)
         if deadline_ms is not None:
             from coopload.client.deadline import DeadlineSession
-            return DeadlineSession(self, frame, enc, deadline_ms, **deadline_options)
+            opts = _ws_options(self.token)
+            url = _ws_url(self.base_url)
+
+            def connect() -> _Direct:
+                return _Direct(url, min(self.timeout, 5.0), opts["subprotocols"], opts["additional_headers"],
+                               opts["max_size"])
+            return DeadlineSession(connect, _Codec(enc), self.timeout, frame, deadline_ms, **deadline_options)
         opts = _ws_options(self.token)
         ws = _Direct(_ws_url(self.base_url), self.timeout, opts["subprotocols"], opts["additional_headers"],
                      opts["max_size"])
