@@ -132,7 +132,7 @@ def test_every_serve_flag_has_a_variable_a_config_key_and_a_line_in_help(tmp_pat
         i = service.info(name)
         assert i["env"] == "COOPLOAD_" + name.upper() and i["env"] in text, name
         if i["flag"] is None:  # a secret: the environment (or its own file) only
-            assert name in ("token", "database_password")
+            assert name in ("token", "database_password", "resume_secret")
             continue
         assert i["flag"] in flags and i["flag"] in text and f"config: {name};" in text, name
         default = i["default"]
