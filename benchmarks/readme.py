@@ -52,6 +52,9 @@ def stream_part(name: str) -> str:
         return "`Session.step` in process, unpaced, no network"
     if name == "http_per_tick":
         return "POST /v1/allocate of sampled ticks' equivalent requests, sequential, unpaced"
+    if name.startswith("deadline"):
+        poll = ", polling" if name.endswith("_spin") else ""
+        return f"the deadline client's `step` (its own timing), paced at 1 kHz, JSON frames{poll}"
     how = "msgpack" if "msgpack" in name else "JSON"
     extra = ", both sides busy-poll" if name.endswith("_spin") else ", uvicorn's ASGI WebSocket" if "asgi" in name else ""
     return f"WebSocket round trip at the client, paced at 1 kHz, {how} frames{extra}"

@@ -19,7 +19,7 @@ and the other compensates. One ``coopload serve`` worker on a free loopback port
    (uvicorn's own WebSocket protocol and the ASGI route instead of the read-callback transport:
    ``_asgi``);
 7. with ``--deadline-ms`` (default 0.3; 0: off), the deadline client (``Client.session(deadline_ms=...)``)
-   for half the duration, sleeping and polling (``_deadline``, ``_deadline_spin``): the time each
+   for half the duration, sleeping and polling (``deadline_json``, ``deadline_json_spin``): the time each
    ``step`` took and the share of local answers (fallbacks).
 
 The load average is read before and after each part. Writes stream.md, stream.json and
@@ -174,12 +174,12 @@ def deadline_websocket(base: str, spec, ticks, token: str | None, deadline_ms: f
 
 
 def deadline_parts(parts: dict, spec, ticks, duration: float, token: str | None, deadline_ms: float) -> None:
-    """The deadline client's parts (``websocket_json_deadline``, ``..._spin``), beside the default
+    """The deadline client's parts (``deadline_json``, ``deadline_json_spin``), beside the default
     ``websocket_json`` on a server of their own (no busy-polling on the server)."""
     from .api_latency import serve
 
     with serve(1, env={"COOPLOAD_SESSION_SPIN_US": "0"}) as port:
-        for spin, name in ((False, "websocket_json_deadline"), (True, "websocket_json_deadline_spin")):
+        for spin, name in ((False, "deadline_json"), (True, "deadline_json_spin")):
             m = max(2000, int(round(0.5 * duration / PERIOD)))
             load0 = _load()
             parts[name] = deadline_websocket(f"http://127.0.0.1:{port}", spec, ticks[: m + 200], token,
