@@ -290,3 +290,35 @@ def test_a_drained_server_and_a_new_one_on_its_port_resume_the_session():
     for k in settled:
         assert _within_1pct(rows[k]["d"], ref[k]), (k, rows[k]["d"], ref[k])
     _check_deadline(rows)
+
+
+def test_the_resume_frame_splices_the_encoded_ticks_in_both_encodings():
+    import msgpack
+    import orjson
+    from types import SimpleNamespace
+
+    from coopload.client.deadline import DeadlineSession
+    from coopload.client.remote import _Codec
+
+    spec, ticks = _static_stream(20)
+    for enc, decode in (("json", orjson.loads), ("msgpack", msgpack.unpackb)):
+        codec = _Codec(enc)
+        fake = SimpleNamespace(codec=codec, spec=spec)
+        encoded = [x.encode() if isinstance(x, str) else x for x in map(codec.encode, ticks)]
+        frame = decode(DeadlineSession._resume_frame(fake, "tok", encoded))
+        assert frame == orjson.loads(orjson.dumps({"type": "resume", "open": spec, "token": "tok", "replay": ticks}))
+
+
+@pytest.mark.timeout(120)
+def test_a_deadline_session_with_time_to_spare_answers_from_the_service():
+    spec, ticks = _static_stream(300)
+    ref = _reference(spec, ticks)
+    with server(1, env=SECRET) as run, Client(f"http://127.0.0.1:{run.port}", token="") as c:
+        for enc in ("json", "msgpack"):
+            with c.session(spec, encoding=enc, deadline_ms=200.0) as s:  # far longer than any round trip
+                results = [s.step(t) for t in ticks]
+                assert s.token is not None and s.late == 0
+            served = [r for r in results if r.source == "service"]
+            assert len(served) >= 0.9 * len(ticks), (enc, len(served))
+            for r in served:
+                np.testing.assert_allclose(r.arms[0].disturbance, ref[r.seq], rtol=0, atol=1e-9)

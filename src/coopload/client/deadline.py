@@ -260,7 +260,7 @@ class DeadlineSession:
                 link.send(self._checkpoint_frame)
             # the answers to earlier steps (the newest is the one to hold): a few at least, more if time
             self._pump(link, (8 << 10) if until - time.perf_counter() > 2e-6 * _recent(self._read_us) else 4 << 10)
-            self._all_late()
+            self._all_late(keep=seq)  # this tick's answer may be among them already
             if self._stale() and time.perf_counter() + 2e-6 * _recent(self._nominal_us) <= end:
                 self._nominal_answer(tick)  # the service is late already: the nominal share now, while it may come
             while True:
@@ -324,9 +324,12 @@ class DeadlineSession:
         self._ahead = (key, out)
         return out
 
-    def _all_late(self) -> None:
-        """Answers whose step has returned: counted late; the newest result is the one to hold."""
+    def _all_late(self, keep=None) -> None:
+        """Answers whose step has returned (all but ``keep``'s): counted late; the newest result is the
+        one to hold."""
         for seq in sorted(self._answers, key=lambda s: -1 if s is None else s):
+            if seq == keep and keep is not None:
+                continue
             kind, raw = self._answers.pop(seq)
             self.late += 1
             if kind == "result":
