@@ -156,6 +156,7 @@ def _stream(s, ticks, at: dict) -> list[dict]:
         out.append({"step_us": s.step_us[-1], "kept": kept, "source": r.source, "at": time.perf_counter(),
                     "d": r.arms[0].disturbance.copy(), "hit": r.arms[0].hit, "service_seq": s.service_seq,
                     "from_service": r.source == "service" or s.nominal == n0,  # the service's, or one held
+                    "nominal": s.nominal > n0,
                     "reconnects": s.reconnects})
         if k in at:
             at[k]()
@@ -219,10 +220,14 @@ def test_a_server_stopped_for_100_ms_holds_the_deadline():
         with Client(f"http://127.0.0.1:{run.port}", token="") as c:
             with c.session(spec, deadline_ms=DEADLINE_MS, spin=True) as s:
                 rows = _stream(s, ticks, at)
-                fallbacks = s.fallbacks
+                fallbacks, counts = s.fallbacks, {"held": s.held, "nominal": s.nominal}
     k_cont = marks["cont_k"]
     stopped = rows[stop_at + 1:k_cont + 1]
     assert all(r["source"] == "fallback" for r in stopped) and fallbacks >= len(stopped) >= 99
+    # past the hold time (10 ms) the local answer is the nominal share where it fits before the deadline
+    # (else the last answer, held longer): nothing detected, no disturbance
+    assert counts["held"] + counts["nominal"] == fallbacks, counts
+    assert all(not r["hit"] and not r["d"].any() for r in stopped if r["nominal"])
     # service answers again within 100 ms of SIGCONT: one to a tick sent after SIGCONT has come
     back = next(k for k in range(k_cont + 1, len(rows)) if (rows[k]["service_seq"] or -1) > k_cont)
     assert rows[back]["at"] - marks["cont"] <= 0.1, rows[back]["at"] - marks["cont"]
@@ -322,3 +327,21 @@ def test_a_deadline_session_with_time_to_spare_answers_from_the_service():
             assert len(served) >= 0.9 * len(ticks), (enc, len(served))
             for r in served:
                 np.testing.assert_allclose(r.arms[0].disturbance, ref[r.seq], rtol=0, atol=1e-9)
+
+
+def test_the_ramp_blends_the_last_answer_into_the_nominal_share():
+    from coopload.client.deadline import _blend
+
+    spec, ticks = _static_stream(200)
+    s = Session(spec)
+    last = [s.step(t) for t in ticks][-1]  # arm 1 pushed: arm 2 compensates
+    nominal = NominalShare(spec)
+    for w in (0.0, 0.25, 1.0):
+        out = nominal.answer(ticks[-1])
+        desired = out.object_wrench - out.residual
+        want = [a.wrench + w * (b.wrench - a.wrench) for a, b in zip(last.arms, out.arms)]
+        _blend(last, out, w)
+        for a, b in zip(out.arms, want):
+            np.testing.assert_allclose(a.wrench, b, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(out.object_wrench - out.residual, desired, rtol=0, atol=1e-12)
+    assert not np.allclose(last.arms[1].wrench, nominal.answer(ticks[-1]).arms[1].wrench)  # they differ

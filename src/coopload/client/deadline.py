@@ -193,7 +193,8 @@ class DeadlineSession:
             self._nominal, self.nominal_error = None, str(exc)
         self._checkpoint_frame = _bytes(self.codec.encode({"type": "checkpoint"}))
         self._close_frame = _bytes(self.codec.encode({"type": "close"}))
-        self._nominal_us = deque([100.0], maxlen=32)  # [us] its recent costs: the time kept for it
+        # [us] its recent costs (from its warm-up at first): whether it fits before a deadline
+        self._nominal_us = deque((self._nominal.warm_us[-8:] if self._nominal else None) or [100.0], maxlen=32)
         self._decode_us = deque([30.0], maxlen=32)  # [us] decoding an answer, recently
         self._read_us = deque([20.0], maxlen=32)  # [us] reading the answer off the socket, recently
         self._lock = threading.Lock()
@@ -261,7 +262,7 @@ class DeadlineSession:
             # the answers to earlier steps (the newest is the one to hold): a few at least, more if time
             self._pump(link, (8 << 10) if until - time.perf_counter() > 2e-6 * _recent(self._read_us) else 4 << 10)
             self._all_late(keep=seq)  # this tick's answer may be among them already
-            if self._stale() and time.perf_counter() + 2e-6 * _recent(self._nominal_us) <= end:
+            if self._stale() and time.perf_counter() + 1.2e-6 * _recent(self._nominal_us) <= end:
                 self._nominal_answer(tick)  # the service is late already: the nominal share now, while it may come
             while True:
                 answer = self._answers.pop(seq, None)
@@ -354,7 +355,7 @@ class DeadlineSession:
         age = None if last is None else now - self._last_at
         # the nominal share once the held answer is too old: computed while waiting, or here if it fits
         ahead = self._ahead is not None and self._ahead[0] == (tick["seq"], tick["t"])
-        fits = self._nominal is not None and (ahead or now + 2e-6 * _recent(self._nominal_us) <= end)
+        fits = self._nominal is not None and (ahead or now + 1.2e-6 * _recent(self._nominal_us) <= end)
         if last is not None and (age <= self.hold or not fits):
             self.held += 1
             out, age = self._held_answer(last, end, now, age)

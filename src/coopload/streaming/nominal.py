@@ -28,6 +28,7 @@ class NominalShare:
         self.session = s = Session(spec)  # the structure, resolved and validated as the service does
         self._configs, self._alloc = s._pattern(tuple(False for _ in s._arms))  # built now, not on a late tick
         self.warm_tick: dict | None = None  # a tick this structure answers (its warm-up's)
+        self.warm_us: list[float] = []  # [us] the warm-up answers' costs
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -46,7 +47,7 @@ class NominalShare:
         tick = {"seq": 0, "t": 0.0, "object_position": [0.0, 0.0, 0.0], "arms": arms}
         try:
             for _ in range(WARM_UP):
-                self.answer(tick)
+                self.warm_us.append(self.answer(tick).compute_us)
         except RequestError:
             return
         self.warm_tick = tick
