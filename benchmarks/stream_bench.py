@@ -22,6 +22,9 @@ and the other compensates. One ``coopload serve`` worker on a free loopback port
    for half the duration, sleeping and polling (``deadline_json``, ``deadline_json_spin``): the time each
    ``step`` took and the share of local answers (fallbacks).
 
+``--sigstop``: only the deadline check (``deadline_sigstop``): the server stopped for 100 ms in the
+middle of a ``--duration`` s stream through the deadline client; its figures as JSON.
+
 The load average is read before and after each part. Writes stream.md, stream.json and
 stream.png under ``--out``.
 """
@@ -187,6 +190,58 @@ def deadline_parts(parts: dict, spec, ticks, duration: float, token: str | None,
             parts[name]["load_average"] = [load0, _load()]
 
 
+def deadline_sigstop(duration: float = 10.0, stop_at: float = 5.0, stop_ms: float = 100.0,
+                     deadline_ms: float = 0.3, spin: bool = True) -> dict:
+    """The issue's deadline check in full: a 1 kHz stream of ``duration`` s through the deadline client;
+    the server (its process group) stopped with SIGSTOP for ``stop_ms`` at ``stop_at`` s. Reports the
+    time each step took (the session's own timing), the fallbacks, when service answers came again
+    after SIGCONT, and the largest relative error of arm 1's estimated external wrench against an
+    uninterrupted in-process run from 100 ms after SIGCONT."""
+    import signal
+
+    from coopload.client.remote import Client
+    from coopload.http.local import server
+    from coopload.streaming.session import Session
+
+    n = int(round(duration / PERIOD))
+    spec, ticks = stream_setup(n)
+    ref = Session(spec)
+    ref_d = [ref.step(t).arms[0].disturbance for t in ticks]
+    gc.collect()
+    gc.freeze()
+    k_stop, marks, rows = int(round(stop_at / PERIOD)), {}, []
+    load0 = _load()
+    with server(1) as run, Client(f"http://127.0.0.1:{run.port}", token="") as c, \
+            c.session(spec, deadline_ms=deadline_ms, spin=spin) as s:
+        t_slot = time.perf_counter()
+        for k, tick in enumerate(ticks):
+            t_slot += PERIOD
+            _wait_until(t_slot)
+            r = s.step(tick)
+            rows.append((time.perf_counter(), r.source, s.service_seq, r.arms[0].disturbance))
+            if k == k_stop:
+                os.killpg(run.proc.pid, signal.SIGSTOP)
+                marks["stop"] = time.perf_counter()
+            elif "stop" in marks and "cont" not in marks and time.perf_counter() - marks["stop"] >= stop_ms * 1e-3:
+                os.killpg(run.proc.pid, signal.SIGCONT)
+                marks["cont"], marks["k"] = time.perf_counter(), k
+        figures = _stats(list(s.step_us), {"fallbacks": s.fallbacks, "held": s.held, "nominal": s.nominal,
+                                           "late": s.late, "reconnects": s.reconnects})
+    k_cont = marks["k"]
+    back = next((k for k in range(k_cont + 1, n) if (rows[k][2] or -1) > k_cont), None)
+    settled = [k for k in range(k_cont, n) if rows[k][0] - marks["cont"] >= 0.1 and rows[k][1] == "service"]
+    errors = [float(np.linalg.norm(rows[k][3] - ref_d[k]) / np.linalg.norm(ref_d[k])) for k in settled]
+    return figures | {
+        "deadline_ms": deadline_ms, "spin": spin, "stop_ms": stop_ms,
+        "over_deadline_100us": int(np.sum(np.asarray(s.step_us) > deadline_ms * 1e3 + 100)),
+        "fallbacks_during_stop": sum(r[1] == "fallback" for r in rows[k_stop + 1:k_cont + 1]),
+        "ticks_during_stop": k_cont - k_stop,
+        "service_again_ms": None if back is None else (rows[back][0] - marks["cont"]) * 1e3,
+        "service_answers_after_100ms": len(settled),
+        "max_relative_error_after_100ms": max(errors) if errors else None,
+        "load_average": [load0, _load()]}
+
+
 def http_per_tick(port: int, bodies: list[bytes], token: str | None) -> dict:
     headers = {"Content-Type": "application/json"}
     if token:
@@ -317,8 +372,14 @@ def main(argv=None) -> None:
                     "each answer [us] (COOPLOAD_SESSION_SPIN_US, Client.session(spin_us=...)); 0 (default): not.")
     ap.add_argument("--deadline-ms", type=float, default=0.3,
                     help="The deadline client's parts with this deadline [ms]; 0: not run.")
+    ap.add_argument("--sigstop", action="store_true",
+                    help="Only the deadline check: --duration s at 1 kHz through the deadline client, the server "
+                    "stopped (SIGSTOP) for 100 ms in the middle; prints its figures as JSON.")
     ap.add_argument("--out", type=Path, default=ROOT / "results")
     a = ap.parse_args(argv)
+    if a.sigstop:
+        print(json.dumps(deadline_sigstop(a.duration, a.duration / 2, 100.0, a.deadline_ms or 0.3), indent=1))
+        return
     res = measure_stream(a.duration, a.spin_us, a.deadline_ms)
     write(res, a.out)
     print(markdown(res))
