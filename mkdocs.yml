@@ -63,6 +63,8 @@ nav:
   - Contact grasps: contacts.md
   - Streaming sessions: sessions.md
   - ROS 2, records and replay: ros2.md
+  - A loop that holds its deadline: deadline.md
+  - Ticks from the robot's state: robot-state.md
   - Capacity: capacity.md
   - Sweeps: sweeps.md
   - Simulation:

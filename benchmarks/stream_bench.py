@@ -17,7 +17,13 @@ and the other compensates. One ``coopload serve`` worker on a free loopback port
    client with ``spin_us`` (both busy-poll after each answer instead of sleeping: ``_spin``);
 6. part 2 for a quarter of the duration on a server started with ``--session-transport asgi``
    (uvicorn's own WebSocket protocol and the ASGI route instead of the read-callback transport:
-   ``_asgi``).
+   ``_asgi``);
+7. with ``--deadline-ms`` (default 0.3; 0: off), the deadline client (``Client.session(deadline_ms=...)``)
+   for half the duration, sleeping and polling (``deadline_json``, ``deadline_json_spin``): the time each
+   ``step`` took and the share of local answers (fallbacks).
+
+``--sigstop``: only the deadline check (``deadline_sigstop``): the server stopped for 100 ms in the
+middle of a ``--duration`` s stream through the deadline client; its figures as JSON.
 
 The load average is read before and after each part. Writes stream.md, stream.json and
 stream.png under ``--out``.
@@ -147,6 +153,95 @@ def websocket(base: str, spec, ticks, encoding: str, token: str | None, spin_us:
                         "skipped": skipped})
 
 
+def deadline_websocket(base: str, spec, ticks, token: str | None, deadline_ms: float, spin: bool = False) -> dict:
+    """The deadline client (``Client.session(deadline_ms=...)``) paced at 1 kHz: the time each ``step``
+    took (the session's own timing), and the share of its answers that were local (fallbacks)."""
+    from coopload.client.remote import Client
+
+    with Client(base, token=token or "") as c, c.session(spec, deadline_ms=deadline_ms, spin=spin) as s:
+        for tick in ticks[:200]:  # warm-up (paced, not counted)
+            s.step(tick)
+            _wait_until(time.perf_counter() + PERIOD)
+        n0 = (s.fallbacks, s.late, s.held, s.nominal, s.steps)
+        s.step_us.clear()
+        t_slot = time.perf_counter()
+        for tick in ticks[200:]:
+            t_slot += PERIOD
+            _wait_until(t_slot)
+            s.step(tick)
+        fb, late, held, nominal, steps = (a - b for a, b in zip((s.fallbacks, s.late, s.held, s.nominal, s.steps), n0))
+        step_us = list(s.step_us)
+    return _stats(step_us, {"deadline_ms": deadline_ms, "spin": spin, "fallbacks": fb,
+                            "fallback_fraction": fb / max(1, steps), "held": held, "nominal": nominal, "late": late,
+                            "over_deadline_100us": int(np.sum(np.asarray(step_us) > deadline_ms * 1e3 + 100))})
+
+
+def deadline_parts(parts: dict, spec, ticks, duration: float, token: str | None, deadline_ms: float) -> None:
+    """The deadline client's parts (``deadline_json``, ``deadline_json_spin``), beside the default
+    ``websocket_json`` on a server of their own (no busy-polling on the server)."""
+    from .api_latency import serve
+
+    with serve(1, env={"COOPLOAD_SESSION_SPIN_US": "0"}) as port:
+        for spin, name in ((False, "deadline_json"), (True, "deadline_json_spin")):
+            m = max(2000, int(round(0.5 * duration / PERIOD)))
+            load0 = _load()
+            parts[name] = deadline_websocket(f"http://127.0.0.1:{port}", spec, ticks[: m + 200], token,
+                                             deadline_ms, spin)
+            parts[name]["load_average"] = [load0, _load()]
+
+
+def deadline_sigstop(duration: float = 10.0, stop_at: float = 5.0, stop_ms: float = 100.0,
+                     deadline_ms: float = 0.3, spin: bool = True) -> dict:
+    """The issue's deadline check in full: a 1 kHz stream of ``duration`` s through the deadline client;
+    the server (its process group) stopped with SIGSTOP for ``stop_ms`` at ``stop_at`` s. Reports the
+    time each step took (the session's own timing), the fallbacks, when service answers came again
+    after SIGCONT, and the largest relative error of arm 1's estimated external wrench against an
+    uninterrupted in-process run from 100 ms after SIGCONT."""
+    import signal
+
+    from coopload.client.remote import Client
+    from coopload.http.local import server
+    from coopload.streaming.session import Session
+
+    n = int(round(duration / PERIOD))
+    spec, ticks = stream_setup(n)
+    ref = Session(spec)
+    ref_d = [ref.step(t).arms[0].disturbance for t in ticks]
+    gc.collect()
+    gc.freeze()
+    k_stop, marks, rows = int(round(stop_at / PERIOD)), {}, []
+    load0 = _load()
+    with server(1) as run, Client(f"http://127.0.0.1:{run.port}", token="") as c, \
+            c.session(spec, deadline_ms=deadline_ms, spin=spin) as s:
+        t_slot = time.perf_counter()
+        for k, tick in enumerate(ticks):
+            t_slot += PERIOD
+            _wait_until(t_slot)
+            r = s.step(tick)
+            rows.append((time.perf_counter(), r.source, s.service_seq, r.arms[0].disturbance))
+            if k == k_stop:
+                os.killpg(run.proc.pid, signal.SIGSTOP)
+                marks["stop"] = time.perf_counter()
+            elif "stop" in marks and "cont" not in marks and time.perf_counter() - marks["stop"] >= stop_ms * 1e-3:
+                os.killpg(run.proc.pid, signal.SIGCONT)
+                marks["cont"], marks["k"] = time.perf_counter(), k
+        figures = _stats(list(s.step_us), {"fallbacks": s.fallbacks, "held": s.held, "nominal": s.nominal,
+                                           "late": s.late, "reconnects": s.reconnects})
+    k_cont = marks["k"]
+    back = next((k for k in range(k_cont + 1, n) if (rows[k][2] or -1) > k_cont), None)
+    settled = [k for k in range(k_cont, n) if rows[k][0] - marks["cont"] >= 0.1 and rows[k][1] == "service"]
+    errors = [float(np.linalg.norm(rows[k][3] - ref_d[k]) / np.linalg.norm(ref_d[k])) for k in settled]
+    return figures | {
+        "deadline_ms": deadline_ms, "spin": spin, "stop_ms": stop_ms,
+        "over_deadline_100us": int(np.sum(np.asarray(s.step_us) > deadline_ms * 1e3 + 100)),
+        "fallbacks_during_stop": sum(r[1] == "fallback" for r in rows[k_stop + 1:k_cont + 1]),
+        "ticks_during_stop": k_cont - k_stop,
+        "service_again_ms": None if back is None else (rows[back][0] - marks["cont"]) * 1e3,
+        "service_answers_after_100ms": len(settled),
+        "max_relative_error_after_100ms": max(errors) if errors else None,
+        "load_average": [load0, _load()]}
+
+
 def http_per_tick(port: int, bodies: list[bytes], token: str | None) -> dict:
     headers = {"Content-Type": "application/json"}
     if token:
@@ -169,7 +264,7 @@ def http_per_tick(port: int, bodies: list[bytes], token: str | None) -> dict:
     return _stats(times)
 
 
-def measure_stream(duration: float = 60.0, spin_us: float = 0.0) -> dict:
+def measure_stream(duration: float = 60.0, spin_us: float = 0.0, deadline_ms: float = 0.3) -> dict:
     from .api_latency import serve
     from .report import machine, now
 
@@ -201,6 +296,8 @@ def measure_stream(duration: float = 60.0, spin_us: float = 0.0) -> dict:
                 load0 = _load()
                 parts["http_per_tick"] = http_per_tick(port, bodies, token)
                 parts["http_per_tick"]["load_average"] = [load0, _load()]
+    if deadline_ms > 0:
+        deadline_parts(parts, spec, ticks, duration, token, deadline_ms)
     # the same JSON session through uvicorn's own WebSocket protocol and the ASGI route
     with serve(1, env={"COOPLOAD_SESSION_SPIN_US": "0"}, args=("--session-transport", "asgi")) as port:
         m = max(2000, int(round(0.25 * duration / PERIOD)))
@@ -226,6 +323,12 @@ def markdown(res: dict) -> str:
         lines.append(f"| {name} | {p['n']} | {p['p50_us']:.0f} | {p['p99_us']:.0f} | {p['p99_9_us']:.0f} | "
                      f"{p['max_us']:.0f} | {p['over_1ms']} ({100 * p['over_1ms_fraction']:.2f} %) | "
                      f"{'' if server is None else f'{server:.0f}'} | {la[0]} → {la[1]} |")
+    for name, p in res["parts"].items():
+        if "fallback_fraction" in p:
+            lines.append(f"- {name}: deadline {p['deadline_ms']:g} ms, the time `step` took (its own timing); "
+                         f"{p['fallbacks']} fallbacks ({100 * p['fallback_fraction']:.1f} %: {p['held']} held, "
+                         f"{p['nominal']} nominal), {p['late']} late answers, {p['over_deadline_100us']} steps over "
+                         "the deadline + 100 µs.")
     lines += ["", "Targets on a quiet machine (WebSocket round trip): p50 ≤ 250 µs, p99 ≤ 600 µs, ≤ 0.1 % of "
               "ticks over 1 ms. in_process: Session.step alone; http_per_tick: POST /v1/allocate of each tick's "
               "equivalent request on one keep-alive connection.", ""]
@@ -267,9 +370,17 @@ def main(argv=None) -> None:
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="Also run the WebSocket parts with the server and the client busy-polling this long after "
                     "each answer [us] (COOPLOAD_SESSION_SPIN_US, Client.session(spin_us=...)); 0 (default): not.")
+    ap.add_argument("--deadline-ms", type=float, default=0.3,
+                    help="The deadline client's parts with this deadline [ms]; 0: not run.")
+    ap.add_argument("--sigstop", action="store_true",
+                    help="Only the deadline check: --duration s at 1 kHz through the deadline client, the server "
+                    "stopped (SIGSTOP) for 100 ms in the middle; prints its figures as JSON.")
     ap.add_argument("--out", type=Path, default=ROOT / "results")
     a = ap.parse_args(argv)
-    res = measure_stream(a.duration, a.spin_us)
+    if a.sigstop:
+        print(json.dumps(deadline_sigstop(a.duration, a.duration / 2, 100.0, a.deadline_ms or 0.3), indent=1))
+        return
+    res = measure_stream(a.duration, a.spin_us, a.deadline_ms)
     write(res, a.out)
     print(markdown(res))
 

@@ -101,6 +101,10 @@ SESSION_SPIN_US = _add("COOPLOAD_SESSION_SPIN_US", number(0, 1e6), 0.0,
                        "[us] busy-poll after each session answer; 0: off")
 RECORD_MAX_MB = _add("COOPLOAD_RECORD_MAX_MB", number(0, 2**20, low_open=True), 256.0,
                      "[MiB] messages one record (MCAP file of a session or simulation run) holds before it stops")
+RESUME_SECRET = _add("COOPLOAD_RESUME_SECRET", text, None, "key that signs and checks session resume tokens "
+                     "(the same on every replica a session may resume on; default: the first bearer token)")
+RESUME_TTL_S = _add("COOPLOAD_RESUME_TTL_S", number(0, 86400, low_open=True), 300.0,
+                    "[s] a session resume token is taken for this long after it was issued")
 # the edge: lists checked in full by coopload/http/security.py's edge_settings (at start, by `coopload serve`)
 ALLOWED_ORIGINS = _add("COOPLOAD_ALLOWED_ORIGINS", text, None,
                        "comma-separated origins (scheme://host[:port]; '*': any) whose pages may open sessions")

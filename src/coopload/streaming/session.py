@@ -104,15 +104,17 @@ def parse_tick(data) -> SessionTick:
     return _parse(SessionTick, data)
 
 
-def _structure_q(robot: str, i: int) -> list[float]:
-    """A q to validate the session's structure with (the ticks bring the real ones): zero, moved into the
-    joint limits (a Panda's joint 4 excludes 0), by the lookup POST /v1/allocate uses (``library.describe``)."""
+def _rest_q(robot: str, i: int) -> list[float]:
+    """The open's placeholder q (one per joint, by the lookup POST /v1/allocate uses,
+    ``library.describe``): 0 moved into each joint's position limits (a Panda's joint 4 excludes 0)."""
     from coopload.robots.library import UnknownRobot, describe, pinocchio_model
     try:
         m = pinocchio_model(describe(robot))
     except UnknownRobot as exc:
         raise SessionError([{"field": f"arms.{i}.robot", "message": str(exc)}]) from None
-    return np.clip(np.zeros(m.nv), m.lowerPositionLimit, m.upperPositionLimit).tolist()
+    if m.nq != m.nv:
+        return [0.0] * int(m.nv)
+    return np.clip(0.0, m.lowerPositionLimit, m.upperPositionLimit).tolist()
 
 
 class _Arm:
@@ -143,7 +145,7 @@ class Session:
         arms = []
         for i, a in enumerate(spec.arms):
             arm = a.model_dump(exclude_none=True)
-            arm["q"] = _structure_q(a.robot, i)
+            arm["q"] = _rest_q(a.robot, i)
             arm["dq"] = [0.0] * len(arm["q"])
             arms.append(arm)
         body = {"method": spec.method, "solver": spec.solver, "alpha_mode": spec.alpha_mode, "alpha": spec.alpha,
