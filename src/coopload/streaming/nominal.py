@@ -14,7 +14,7 @@ import numpy as np
 from coopload.core.grasp import rotation_from_quaternion
 from coopload.service import allocate as service
 from coopload.streaming.frames import ArmTick, TickResult
-from coopload.streaming.session import Session, parse_tick
+from coopload.streaming.session import Session
 
 
 WARM_UP = 20  # answers at open: the first calls of a fresh process are several times slower
@@ -53,13 +53,8 @@ class NominalShare:
         self.warm_tick = tick
 
     def _numbers(self, tick):
-        s = self.session
-        nums = s._fast(tick)  # last_t stays None: no time order is asked of ticks here
-        if nums is None:
-            model = parse_tick(tick)
-            s._check(model)
-            nums = s._numbers(model)
-        return nums
+        # the session's own decoder and checks; its last_t stays None: no time order is asked of ticks here
+        return self.session._decoded(tick)
 
     def answer(self, tick) -> TickResult:
         t0 = time.perf_counter()
