@@ -74,6 +74,15 @@ def flag(raw: str) -> bool:
     raise ValueError("not a flag: use 1 or 0 (true/false, yes/no, on/off)")
 
 
+def choice(*names: str) -> Callable[[str], str]:
+    """One of ``names`` (any case)."""
+    def parse(raw: str) -> str:
+        if raw.strip().lower() not in names:
+            raise ValueError(f"must be one of {', '.join(names)}")
+        return raw.strip().lower()
+    return parse
+
+
 SETTINGS: dict[str, Setting] = {}
 
 
@@ -112,6 +121,13 @@ EXPENSIVE_THREADS = _add("COOPLOAD_EXPENSIVE_THREADS", integer(1, 64), 1,
                          "threads per worker that run expensive requests (set by `coopload serve`)")
 EXPENSIVE_QUEUE = _add("COOPLOAD_EXPENSIVE_QUEUE", integer(0, 10000), 4,
                        "expensive requests that may wait per worker; more get 503 (set by `coopload serve`)")
+EXPENSIVE_ISOLATION = _add("COOPLOAD_EXPENSIVE_ISOLATION", choice("process", "thread"), "thread",
+                           "where expensive requests run: 'process', processes of their own (one per expensive "
+                           "thread, at COOPLOAD_EXPENSIVE_NICE), so they never hold the GIL of the worker that "
+                           "serves sessions (`coopload serve`'s default); 'thread', on the worker's own threads "
+                           "(an app made in-process)")
+EXPENSIVE_NICE = _add("COOPLOAD_EXPENSIVE_NICE", integer(0, 19), 10,
+                      "niceness added to the expensive requests' processes (0-19): sessions get the CPU first")
 TEST_SLOW_MS = _add("COOPLOAD_TEST_SLOW_MS", number(0, 1e7), 0.0,
                     "[ms] mounts the end-to-end tests' stuck route GET /_test/slow; 0: not mounted")
 CHROMIUM = _add("COOPLOAD_CHROMIUM", text, None, "Chromium executable of the page benchmark")

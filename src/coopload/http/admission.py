@@ -9,14 +9,30 @@ At most ``COOPLOAD_EXPENSIVE_QUEUE`` more wait; beyond that the answer is 503 wi
 ``Server-Timing: queue;dur=<ms>, work;dur=<ms>`` (the worker's monotonic clock), so a client can
 check it against its own time limit: the work is bounded by the time limit, the wait is not part of
 it. The worker's watchdog (``coopload/http/server.py``) counts only the work, not the wait.
+
+Where the work runs (``COOPLOAD_EXPENSIVE_ISOLATION``): by default (``process``) each expensive thread
+hands its job to a pool of as many processes of the worker's own (spawned, niced by
+``COOPLOAD_EXPENSIVE_NICE``, killed with the worker), so the event loop that steps the worker's
+sessions never waits on their GIL and the kernel gives the sessions the CPU first. The functions and
+their arguments are picklable and their answers are bytes, the same as on a thread; a job whose process
+died answers 500 and the pool is made again. ``thread``: on the threads themselves, in the worker's
+process. A robot registration always runs in the worker (it writes the registry this process serves).
 """
 
 from __future__ import annotations
 
 import asyncio
+import ctypes
+import importlib
+import logging
 import math
+import multiprocessing
+import os
+import signal
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 from coopload import settings
 
@@ -34,7 +50,82 @@ INLINE_TIME_LIMIT_MS = 20.0
 REGISTER_BOUND_S = 2.0
 #: the ASGI scope key of the watchdog's entry for a request (coopload/http/server.py): [start or None, method, path]
 WATCH_KEY = "coopload.watch"
+#: what an expensive process imports before it reports ready (the functions its jobs name)
+PROCESS_MODULES = ("coopload.http.routes.capacity", "coopload.http.routes.placements",
+                   "coopload.http.routes.allocation")
+PR_SET_PDEATHSIG = 1  # prctl(2)
 _now = time.monotonic
+log = logging.getLogger("coopload.api")
+
+
+def _process_init(parent: int, nice: int, modules: tuple[str, ...]) -> None:
+    """An expensive process's start: lower priority, gone with its worker, in a process group of its own
+    (the worker stops it), the job functions imported."""
+    try:  # Linux: killed when the worker that made it dies (even by SIGKILL: the watchdog's)
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:  # the worker died before the line above
+        os._exit(0)
+    os.setpgrp()  # out of the service's process group: a stop signal to it (Ctrl-C) reaches the worker,
+    # which drains (the job in flight finishes) and then ends this pool
+    if nice:
+        os.nice(nice)
+    for name in modules:
+        importlib.import_module(name)
+
+
+def _ready() -> int:
+    return os.getpid()
+
+
+class _Processes:
+    """``size`` spawned processes for expensive jobs, started in the background at once; ``call`` waits
+    for them to be ready first (a start is queue time, not work: the watchdog does not count it)."""
+
+    def __init__(self, size: int, nice: int):
+        self.size, self.nice = size, nice
+        self._lock = threading.Lock()
+        self._pool: ProcessPoolExecutor | None = None
+        self._ready = threading.Event()
+
+    def start(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._pool is None:
+                self._ready = ready = threading.Event()
+                self._pool = pool = ProcessPoolExecutor(self.size, mp_context=multiprocessing.get_context("spawn"),
+                                                        initializer=_process_init, initargs=(os.getpid(), self.nice,
+                                                                  PROCESS_MODULES))
+                pings = [pool.submit(_ready) for _ in range(self.size)]  # one start each
+                threading.Thread(target=_wait_ready, args=(pings, ready), daemon=True,
+                                 name="coopload-expensive-start").start()
+            return self._pool
+
+    def wait_ready(self) -> None:
+        self.start()
+        self._ready.wait()
+
+    def call(self, fn, *args):
+        pool = self.start()
+        self._ready.wait()
+        try:
+            return pool.submit(fn, *args).result()
+        except BrokenProcessPool:  # the process died (a crash, the OOM killer): a new pool for the next job
+            log.error("an expensive request's process ended unexpectedly; starting new ones")
+            with self._lock:
+                if self._pool is pool:
+                    self._pool = None
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+def _wait_ready(pings, ready: threading.Event) -> None:
+    for ping in pings:
+        try:
+            ping.result()
+        except Exception:  # noqa: BLE001 (a broken start: the next call's submit raises it)
+            break
+    ready.set()
 
 
 class Busy(Exception):
@@ -49,11 +140,13 @@ class Busy(Exception):
 
 
 class Admission:
-    """``threads`` threads for expensive work and room for ``queue`` more jobs waiting."""
+    """``threads`` threads for expensive work and room for ``queue`` more jobs waiting; with ``processes``,
+    each thread runs its job in one of ``threads`` processes at niceness ``nice`` (``_Processes``)."""
 
-    def __init__(self, threads: int = 1, queue: int = 4):
+    def __init__(self, threads: int = 1, queue: int = 4, processes: bool = False, nice: int = 10):
         self.threads, self.queue = int(threads), int(queue)
         self._executor = ThreadPoolExecutor(self.threads, thread_name_prefix="coopload-expensive")
+        self.processes = _Processes(self.threads, int(nice)) if processes else None
         self.pending = 0  # admitted and not finished: running or waiting
         self._bound = 0.0  # the admitted jobs' time bounds, summed [s]
 
@@ -68,9 +161,10 @@ class Admission:
                        f"its most (--expensive-threads {self.threads} + --expensive-queue {self.queue}); "
                        f"retry after {self.retry_after()} s")
 
-    async def run(self, scope, bound_s: float, fn, *args):
-        """``fn(*args)`` on the expensive threads -> (its result, the Server-Timing header). ``bound_s``:
-        how long it may work at most [s] (for Retry-After). Raises ``Busy`` when the queue is full."""
+    async def run(self, scope, bound_s: float, fn, *args, here: bool = False):
+        """``fn(*args)`` on the expensive threads (in their processes, unless ``here`` or none) -> (its
+        result, the Server-Timing header). ``bound_s``: how long it may work at most [s] (for
+        Retry-After). Raises ``Busy`` when the queue is full."""
         self.admit()
         self.pending += 1
         self._bound += bound_s
@@ -79,12 +173,16 @@ class Admission:
             entry[0] = None
         submitted, times = _now(), []
 
+        processes = None if here else self.processes
+
         def job():
+            if processes is not None:
+                processes.wait_ready()  # a start is waiting, not work
             start = _now()
             times.append(start)
             if entry is not None:
                 entry[0] = start
-            return fn(*args)
+            return fn(*args) if processes is None else processes.call(fn, *args)
 
         def done(_future) -> None:  # the place frees when the work ends, even if its request was cancelled
             self.pending -= 1
@@ -112,8 +210,18 @@ _admission: Admission | None = None
 
 
 def admission() -> Admission:
-    """This worker's admission (``COOPLOAD_EXPENSIVE_THREADS``, ``COOPLOAD_EXPENSIVE_QUEUE``)."""
+    """This worker's admission (``COOPLOAD_EXPENSIVE_THREADS``, ``_QUEUE``, ``_ISOLATION``, ``_NICE``)."""
     global _admission
     if _admission is None:
-        _admission = Admission(settings.get(settings.EXPENSIVE_THREADS), settings.get(settings.EXPENSIVE_QUEUE))
+        _admission = Admission(settings.get(settings.EXPENSIVE_THREADS), settings.get(settings.EXPENSIVE_QUEUE),
+                               settings.get(settings.EXPENSIVE_ISOLATION) == "process",
+                               settings.get(settings.EXPENSIVE_NICE))
     return _admission
+
+
+def start() -> None:
+    """Start this worker's expensive processes now (``coopload serve``'s workers: at start), not on the
+    first expensive request."""
+    processes = admission().processes
+    if processes is not None:
+        processes.start()

@@ -168,6 +168,12 @@ class Settings(BaseSettings):
     expensive_queue: Annotated[int, _p(settings.EXPENSIVE_QUEUE)] = _shared(
         settings.EXPENSIVE_QUEUE, metavar="N", help="Expensive requests that may wait per worker; more are "
         "answered 503 with Retry-After.")
+    expensive_isolation: Annotated[str, _p(settings.EXPENSIVE_ISOLATION)] = _shared(
+        settings.EXPENSIVE_ISOLATION, default="process", metavar="process|thread", help="Where expensive requests "
+        "run: 'process', in processes of their own (one per expensive thread, spawned by each worker at its start, "
+        "at lower CPU priority), so they never hold the GIL of the event loop that steps the worker's sessions; "
+        "'thread', on the worker's threads (robot registrations always do).")
+    expensive_nice: Annotated[int, _p(settings.EXPENSIVE_NICE)] = _shared(settings.EXPENSIVE_NICE, metavar="N")
     allowed_origins: Annotated[tuple[str, ...], NoDecode, _listed(allowed_origin)] = _shared(
         settings.ALLOWED_ORIGINS, default=(), flag="--allowed-origin", metavar="ORIGIN", help="Origin "
         "(scheme://host[:port]) whose pages may open sessions, besides the service's own ('*': any; the flag "

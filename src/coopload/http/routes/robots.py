@@ -108,7 +108,7 @@ async def add_robot(request: Request):
     try:  # parsing and building are expensive work (coopload/http/admission.py): 503 when its queue is full
         admission().admit()
         reg = _parse(await request.body())
-        entry, timing = await admission().run(request.scope, REGISTER_BOUND_S, _register, reg)
+        entry, timing = await admission().run(request.scope, REGISTER_BOUND_S, _register, reg, here=True)
     except Busy as busy:
         status, payload, headers = busy.response()
         return Response(payload, status_code=status, media_type=JSON, headers=text_headers(headers))
