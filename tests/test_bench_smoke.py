@@ -114,6 +114,23 @@ def test_stream_benchmark_runs_for_real(tmp_path):
 
 
 @pytest.mark.timeout(300)
+def test_isolation_benchmark_runs_for_real(tmp_path):
+    from benchmarks import isolation_bench
+
+    res = isolation_bench.measure(duration=1.0, load=2, rounds=1)
+    _all_finite(res["parts"])
+    assert set(res["parts"]) == {"process_quiet", "process_capacity2", "thread_quiet", "thread_capacity2"}
+    for name, p in res["parts"].items():
+        assert p["n"] >= 900, (name, p["n"])
+        _percentiles(p, "us")
+        assert p["p99_us"] <= p["p99_9_us"] <= p["max_us"] and 0 <= p["over_1ms"] <= p["n"]
+        if "capacity" in name:
+            assert p["p99_ratio"] > 0 and sum(p["capacity_answers"].values()) >= 2
+    isolation_bench.write(res, tmp_path)
+    assert "| process_capacity2 |" in (tmp_path / "isolation.md").read_text()
+
+
+@pytest.mark.timeout(300)
 def test_robots_benchmark_runs_for_real():
     from benchmarks import robots_bench
 
