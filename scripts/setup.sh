@@ -8,26 +8,35 @@ PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
+# Debian packages some tests and the docs need, installed with apt-get when missing and this runs as
+# root. One attempt per virtual environment (the stamp below), whatever its outcome: a start never
+# reruns apt-get (remove the stamp to try again).
+apt_stamp=.venv/.coopload-apt-tried
+apt_missing=()
 # Offscreen MuJoCo rendering needs EGL/OSMesa from Debian when they are missing.
 if ! ldconfig -p 2>/dev/null | grep -q libEGL.so.1 || ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then
-  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
-      libegl1 libgl1 libgles2 libosmesa6 libgl1-mesa-dri >/dev/null) || echo "warning: could not install EGL/OSMesa" >&2
-  fi
+  apt_missing+=("libegl1 libgl1 libgles2 libosmesa6 libgl1-mesa-dri")
 fi
 # The compare page's browser tests (tests/test_page.py) drive Debian's headless Chromium through
 # Playwright; Playwright's own browser download is never used.
 if ! command -v chromium >/dev/null && [ -z "${COOPLOAD_CHROMIUM:-}" ]; then
-  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
-      || echo "warning: could not install chromium: the browser tests will skip" >&2
-  fi
+  apt_missing+=("chromium")
 fi
 # The docs' shell examples (curl against the service, jq to build a body) are run by tests/test_docs.py.
 if ! command -v curl >/dev/null || ! command -v jq >/dev/null; then
-  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq curl jq >/dev/null) \
-      || echo "warning: could not install curl and jq: the docs' shell examples will fail" >&2
+  apt_missing+=("curl jq")
+fi
+if [ ${#apt_missing[@]} -gt 0 ]; then
+  if [ -e "$apt_stamp" ]; then
+    echo "note: missing Debian packages (${apt_missing[*]}); apt-get was tried once already (rm $apt_stamp to retry)" >&2
+  elif command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    touch "$apt_stamp"
+    apt-get update -qq || echo "warning: apt-get update failed" >&2
+    for group in "${apt_missing[@]}"; do  # one group at a time: one unavailable package blocks no other
+      # shellcheck disable=SC2086 # the group's names, split
+      DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $group >/dev/null \
+        || echo "warning: could not install $group: the tests that need it will skip or fail" >&2
+    done
   fi
 fi
 # Reinstall when the metadata or the C source changed since the last install, or

@@ -8,6 +8,7 @@ COOPLOAD_STRICT_SKIPS=0 off."""
 from __future__ import annotations
 
 import os
+import shutil
 
 import pytest
 
@@ -16,6 +17,8 @@ import pytest
 ALLOWED = (
     ("COOPLOAD_NO_KERNEL", lambda: bool(os.environ.get("COOPLOAD_NO_KERNEL")),
      "COOPLOAD_NO_KERNEL is set: this run asked for the numpy path alone, so the compiled-path tests skip"),
+    ("systemd-analyze is not installed", lambda: shutil.which("systemd-analyze") is None,
+     "a host without systemd: the unit (deploy/coopload.service) cannot be verified where it cannot run"),
 )
 
 _skips: list[tuple[str, str, str | None]] = []  # (test id, reason, the allowing entry's why or None)

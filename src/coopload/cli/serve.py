@@ -84,7 +84,8 @@ def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, wor
                 log_level: str = "warning", session_transport: str = "callback", *, log_format: str = "text",
                 max_connections: int | None = None, max_client_connections: int | None = None,
                 max_body_in_flight: int | None = None, expensive_threads: int | None = None,
-                expensive_queue: int | None = None, graceful_timeout: float | None = None):
+                expensive_queue: int | None = None, graceful_timeout: float | None = None,
+                forwarded_allow_ips: tuple[str, ...] = ()):
     """The uvicorn Config of ``coopload serve``; the protocol (coopload/http/server.py) reads its
     settings from it in each worker. ``session_transport``: 'callback' (sessions stepped in the
     WebSocket read callback, coopload/http/server.py) or 'asgi' (uvicorn's own WebSocket protocol and the
@@ -102,7 +103,10 @@ def make_config(host: str = "127.0.0.1", port: int = 8000, workers: int = 1, wor
     config = uvicorn.Config("coopload.http.server:create_app", factory=True, host=host, port=port, workers=workers,
                             http="coopload.http.server:BoundedHttpToolsProtocol", ws=SESSION_TRANSPORTS[session_transport],
                             log_level=log_level, log_config=log_config(log_format, log_level, bool(access_log)),
-                            access_log=access_log, server_header=False, proxy_headers=False,
+                            access_log=access_log, server_header=False,
+                            # X-Forwarded-For/-Proto only from the proxies named (uvicorn's middleware)
+                            proxy_headers=bool(forwarded_allow_ips),
+                            forwarded_allow_ips=list(forwarded_allow_ips) or None,
                             timeout_graceful_shutdown=default(graceful_timeout, "graceful_timeout"),
                             timeout_keep_alive=default(keep_alive_timeout, "keep_alive_timeout"),
                             timeout_worker_healthcheck=worker_timeout,
@@ -125,7 +129,8 @@ def config_of(s) -> object:
                        s.keep_alive_timeout, s.request_log(), s.log_level, s.session_transport, log_format=s.log_format,
                        max_connections=s.max_connections, max_client_connections=s.max_client_connections,
                        max_body_in_flight=s.max_body_in_flight, expensive_threads=s.expensive_threads,
-                       expensive_queue=s.expensive_queue, graceful_timeout=s.graceful_timeout)
+                       expensive_queue=s.expensive_queue, graceful_timeout=s.graceful_timeout,
+                       forwarded_allow_ips=s.forwarded_allow_ips)
 
 
 def _fail(message: str):

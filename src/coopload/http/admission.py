@@ -70,7 +70,10 @@ def _process_init(parent: int, nice: int, modules: tuple[str, ...]) -> None:
     os.setpgrp()  # out of the service's process group: a stop signal to it (Ctrl-C) reaches the worker,
     # which drains (the job in flight finishes) and then ends this pool
     if nice:
-        os.nice(nice)
+        try:
+            os.nice(nice)
+        except OSError:  # a sandbox that filters setpriority(2): the process runs at the worker's priority
+            pass
     for name in modules:
         importlib.import_module(name)
 

@@ -3,7 +3,7 @@
 
 Every line has ``timestamp`` (UTC, ISO 8601, milliseconds), ``level``, ``event`` (the message) and
 ``logger``; a record logged with ``extra={...}`` adds those fields (requests: ``request_id``, ``method``,
-``route``, ``path``, ``status``, ``latency_ms``; sessions: ``session``, ``close_code``, ``ticks``...),
+``route``, ``path``, ``status``, ``latency_ms``, ``client``; sessions: ``session``, ``close_code``, ``ticks``...),
 and a record logged while a request is served carries its ``request_id`` (a context variable set by
 ``coopload/http/observe.py``). uvicorn's own loggers go through the same handler.
 

@@ -97,5 +97,7 @@ class Observe:
         route = route_of(scope, self.known)
         metrics.child(metrics.REQUESTS, route, status).observe(seconds)
         if _log.isEnabledFor(logging.INFO):
+            client = scope.get("client")  # behind a trusted proxy (--forwarded-allow-ip): X-Forwarded-For's
             _log.info("request", extra={"method": scope["method"], "route": route, "path": scope["path"],
-                                        "status": status, "latency_ms": round(seconds * 1e3, 3)})
+                                        "status": status, "latency_ms": round(seconds * 1e3, 3),
+                                        "client": client[0] if client else None})

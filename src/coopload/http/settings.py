@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextvars
 import difflib
+import ipaddress
 import os
 import tempfile
 import tomllib
@@ -83,6 +84,18 @@ def _listed(check):
             check(item)
         return items
     return BeforeValidator(before)
+
+
+def _network(item: str) -> str:
+    """A proxy's address or network as uvicorn's ``forwarded_allow_ips`` takes it, or '*'."""
+    if item.strip() == "*":
+        return "*"
+    try:
+        ipaddress.ip_network(item.strip(), strict=False)
+    except ValueError:
+        raise ValueError(f"{item!r} is not an IP address or network: give e.g. 10.0.0.5, 10.0.0.0/24 or "
+                         "'*'") from None
+    return item.strip()
 
 
 def _nonempty(raw: str) -> str:
@@ -181,6 +194,10 @@ class Settings(BaseSettings):
     allowed_hosts: Annotated[tuple[str, ...], NoDecode, _listed(allowed_host)] = _shared(
         settings.ALLOWED_HOSTS, default=(), flag="--allowed-host", metavar="HOST", help="Host name the service "
         "answers to besides loopback names ('*': any; the flag repeatable, the variable comma-separated).")
+    forwarded_allow_ips: Annotated[tuple[str, ...], NoDecode, _listed(_network)] = _opt(
+        (), "Address or network of a reverse proxy whose X-Forwarded-For and X-Forwarded-Proto are trusted (the "
+        "request log's client, the scheme; '*': any; the flag repeatable, the variable comma-separated). Unset: "
+        "the headers are ignored.", flag="--forwarded-allow-ip", metavar="ADDRESS")
     max_sessions: Annotated[int, _p(settings.MAX_SESSIONS)] = _shared(settings.MAX_SESSIONS, metavar="N")
     max_sessions_per_client: Annotated[int, _p(settings.MAX_SESSIONS_PER_CLIENT)] = _shared(
         settings.MAX_SESSIONS_PER_CLIENT, metavar="N")
