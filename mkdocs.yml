@@ -68,6 +68,7 @@ nav:
       - Validation in MuJoCo: simulation.md
       - The compiled controller: sim/controller-kernel.md
   - HTTP service: service.md
+  - Deployment: deploy.md
   - Benchmarks: benchmarks.md
   - Python API:
       - Guide: allocator-api.md
