@@ -18,6 +18,8 @@ What is counted, and where:
   its ``t`` and the previous tick's) and ``coopload_session_skipped_ticks_total`` (ticks a newer one
   replaced unanswered: the client sent faster than it was served);
 - ``coopload_registry_robots`` and ``coopload_registry_up``: read at the scrape from the robot registry;
+- ``coopload_model_cache_lookups_total{result}``: the robot model cache's hits and misses (a model built,
+  ``coopload/robots/library.py``);
 - ``coopload_worker_restarts_total``: workers the supervisor replaced (died or stopped answering).
 """
 
@@ -28,6 +30,8 @@ import os
 from prometheus_client import CONTENT_TYPE_LATEST, REGISTRY, CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client import generate_latest, multiprocess
 from prometheus_client.core import GaugeMetricFamily
+
+from coopload.robots import base
 
 MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"  # prometheus-client's own variable
 CONTENT_TYPE = CONTENT_TYPE_LATEST
@@ -51,6 +55,8 @@ LATE_TICKS = Counter("coopload_session_late_ticks_total", "Session ticks whose c
                      "period (the time since the previous tick's t)")
 SKIPPED_TICKS = Counter("coopload_session_skipped_ticks_total", "Session ticks replaced unanswered by a newer "
                         "one (the client sent faster than it was served)")
+MODEL_CACHE = Counter("coopload_model_cache_lookups_total", "Robot model cache lookups (Pinocchio models), by "
+                      "result: hit, or miss (the model was built)", ["result"])
 RESTARTS = Counter("coopload_worker_restarts_total", "Worker processes the supervisor replaced (died or "
                    "stopped answering its ping)")
 
@@ -64,6 +70,13 @@ def child(metric, *labels):
     if out is None:
         out = _children[key] = metric.labels(*labels)
     return out
+
+
+def _model_lookup(hit: bool) -> None:
+    child(MODEL_CACHE, "hit" if hit else "miss").inc()
+
+
+base.cache_lookup_hook = _model_lookup  # the robots layer reports, this counts
 
 
 def tick(status: str, late: bool, skipped: int) -> None:

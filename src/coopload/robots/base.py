@@ -178,6 +178,16 @@ _MAX_MODELS = 64
 
 MODEL_CACHE_ENV = settings.MODEL_CACHE_MB
 
+#: called with True (a hit) or False (a model built) at each model-cache lookup: the service's metrics
+#: set it (coopload/http/metrics.py), so this layer counts nothing itself
+cache_lookup_hook = None
+
+
+def cache_lookup(hit: bool) -> None:
+    hook = cache_lookup_hook
+    if hook is not None:
+        hook(hit)
+
 def model_bytes(model: pin.Model) -> int:
     """An upper estimate of a model's memory [bytes]: frames (names, placements) and joints (their
     inertias, placements, limits) dominate."""

@@ -20,7 +20,7 @@ import pinocchio as pin
 # re-exported: library.X has been the one address of these names
 from coopload.robots.base import (FLANGE, FORMATS, MAX_LISTED, MODEL_CACHE_ENV, NAME_PATTERN, RefusedRobot,  # noqa: F401
                                   RobotDescription, RobotSource, UnknownRobot, _lock, _models, cache_budget,
-                                  cache_model, entry_of, frame_id, frame_jacobian, listing, model_bytes, quote,
+                                  cache_lookup, cache_model, entry_of, frame_id, frame_jacobian, listing, model_bytes, quote,
                                   reduce_model)
 from coopload.robots.bundled import (BUNDLED, ERD_DISTRIBUTION, _bundled, bundled, erd_robots_dir,  # noqa: F401
                                      resolve_package_uri)
@@ -87,7 +87,9 @@ def pinocchio_model(desc: RobotDescription) -> pin.Model:
         hit = _models.pop(desc.key, None)
         if hit is not None:
             _models[desc.key] = hit  # the most recently used last
-            return hit[0]
+    cache_lookup(hit is not None)
+    if hit is not None:
+        return hit[0]
     model = reduce_model(_load_full(desc), desc)
     if desc.torque_limit is not None:
         if len(desc.torque_limit) != model.nv:
