@@ -191,3 +191,50 @@ def test_the_logged_client_is_the_proxys_forwarded_one_only_from_a_trusted_proxy
             time.sleep(0.1)
         (line,) = _request_lines(running.log())
     assert line["client"] == ("203.0.113.7" if trusted else "127.0.0.1")
+
+
+# -- metrics on a port of their own ------------------------------------------------------------
+
+@pytest.mark.timeout(180)
+def test_metrics_on_their_own_port_are_the_whole_scrape_and_the_service_port_answers_404(tmp_path):
+    from prometheus_client.parser import text_string_to_metric_families
+
+    port = local.free_port()
+    env = {"COOPLOAD_DATA_DIR": str(tmp_path), "COOPLOAD_TOKEN": ""}
+    with local.server(2, env=env, args=("--metrics-port", str(port)), timeout=90) as running:
+        _healthz(running.port, "198.51.100.1")
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+        conn.request("GET", "/metrics")
+        resp = conn.getresponse()
+        text = resp.read().decode()
+        assert resp.status == 200 and resp.getheader("content-type").startswith("text/plain")
+        conn.request("GET", "/v1/allocate")
+        other = conn.getresponse()
+        other.read()
+        conn.close()
+        main = http.client.HTTPConnection("127.0.0.1", running.port, timeout=30)
+        main.request("GET", "/metrics")
+        refused = main.getresponse()
+        refused_body = json.loads(refused.read())
+        main.close()
+    samples = {s.name: s for f in text_string_to_metric_families(text) for s in f.samples}
+    assert samples["coopload_registry_up"].value == 1.0 and samples["coopload_registry_robots"].value == 0.0
+    healthz = [s for f in text_string_to_metric_families(text) for s in f.samples
+               if s.name == "coopload_http_request_duration_seconds_count" and s.labels["route"] == "/healthz"]
+    assert healthz and sum(s.value for s in healthz) >= 1  # the workers' samples, scraped by the supervisor
+    assert other.status == 404
+    assert refused.status == 404 and f"port {port}" in refused_body["detail"][0]["message"]
+
+
+def test_a_metrics_port_in_use_stops_the_start_with_one_line_naming_it(tmp_path):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        r = subprocess.run(local._coopload() + ["serve", "--port", str(local.free_port()), "--metrics-port", str(port)],
+                           env={**os.environ, "COOPLOAD_DATA_DIR": str(tmp_path), "COOPLOAD_TOKEN": ""},
+                           capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("error: COOPLOAD_METRICS_PORT (--metrics-port): cannot listen")

@@ -154,7 +154,9 @@ def test_every_serve_flag_has_a_variable_a_config_key_and_a_line_in_help(tmp_pat
 def test_settings_shared_with_the_library_parse_as_the_library_does(monkeypatch):
     for name in service.fields():
         env = service.env_name(name)
-        if env not in settings.SETTINGS or name in ("worker_timeout", "allowed_origins", "allowed_hosts"):
+        # worker_timeout and expensive_isolation: `coopload serve` has its own default (the library's: an app in process)
+        if env not in settings.SETTINGS or name in ("worker_timeout", "expensive_isolation", "allowed_origins",
+                                                    "allowed_hosts"):
             continue
         assert service.Settings.model_fields[name].default == settings.SETTINGS[env].default, name
     monkeypatch.setenv("COOPLOAD_MAX_SESSIONS", "0")

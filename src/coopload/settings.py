@@ -128,6 +128,9 @@ EXPENSIVE_ISOLATION = _add("COOPLOAD_EXPENSIVE_ISOLATION", choice("process", "th
                            "(an app made in-process)")
 EXPENSIVE_NICE = _add("COOPLOAD_EXPENSIVE_NICE", integer(0, 19), 10,
                       "niceness added to the expensive requests' processes (0-19): sessions get the CPU first")
+METRICS_PORT = _add("COOPLOAD_METRICS_PORT", integer(0, 65535), 0,
+                    "TCP port of GET /metrics apart from the service's (same address, served by the supervisor; "
+                    "the service's port then answers it 404); 0: on the service's port")
 TEST_SLOW_MS = _add("COOPLOAD_TEST_SLOW_MS", number(0, 1e7), 0.0,
                     "[ms] mounts the end-to-end tests' stuck route GET /_test/slow; 0: not mounted")
 CHROMIUM = _add("COOPLOAD_CHROMIUM", text, None, "Chromium executable of the page benchmark")

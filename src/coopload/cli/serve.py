@@ -62,11 +62,25 @@ def run_server(config) -> None:
     run_dir = tempfile.mkdtemp(prefix="coopload-metrics-")
     os.environ["PROMETHEUS_MULTIPROC_DIR"] = run_dir
     try:
+        _metrics_apart(config.host)
         from coopload.http.server import Supervisor
 
         Supervisor(config, sockets=[config.bind_socket()]).run()
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _metrics_apart(host: str) -> None:
+    """GET /metrics on COOPLOAD_METRICS_PORT (if set), served by this process, the supervisor."""
+    port = settings.get(settings.METRICS_PORT)
+    if not port:
+        return
+    from coopload.http import metrics, readiness
+
+    try:
+        metrics.serve_apart(host, port, readiness.count_robots)
+    except OSError as exc:
+        _fail(f"{settings.METRICS_PORT} (--metrics-port): cannot listen on {host}:{port}: {exc.strerror or exc}")
 
 
 def hand_to_workers(config) -> None:

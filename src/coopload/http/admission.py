@@ -12,7 +12,8 @@ it. The worker's watchdog (``coopload/http/server.py``) counts only the work, no
 
 Where the work runs (``COOPLOAD_EXPENSIVE_ISOLATION``): by default (``process``) each expensive thread
 hands its job to a pool of as many processes of the worker's own (spawned, niced by
-``COOPLOAD_EXPENSIVE_NICE``, killed with the worker), so the event loop that steps the worker's
+``COOPLOAD_EXPENSIVE_NICE``, killed with the worker; started at its first expensive request, whose
+wait for them is queue time), so the event loop that steps the worker's
 sessions never waits on their GIL and the kernel gives the sessions the CPU first. The functions and
 their arguments are picklable and their answers are bytes, the same as on a thread; a job whose process
 died answers 500 and the pool is made again. ``thread``: on the threads themselves, in the worker's
@@ -59,9 +60,9 @@ log = logging.getLogger("coopload.api")
 
 
 def _process_init(parent: int, nice: int, modules: tuple[str, ...]) -> None:
-    """An expensive process's start: lower priority, gone with its worker, in a process group of its own
-    (the worker stops it), the job functions imported."""
-    try:  # Linux: killed when the worker that made it dies (even by SIGKILL: the watchdog's)
+    """An expensive process's start: gone with its worker, in a process group of its own (the worker
+    stops it), at niceness ``nice``, the job functions imported."""
+    try:  # Linux: killed when the worker (the thread that spawned it, _spawn) dies, even by SIGKILL
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     except (OSError, AttributeError):
         pass
@@ -69,13 +70,19 @@ def _process_init(parent: int, nice: int, modules: tuple[str, ...]) -> None:
         os._exit(0)
     os.setpgrp()  # out of the service's process group: a stop signal to it (Ctrl-C) reaches the worker,
     # which drains (the job in flight finishes) and then ends this pool
-    if nice:
-        try:
-            os.nice(nice)
-        except OSError:  # a sandbox that filters setpriority(2): the process runs at the worker's priority
-            pass
+    _renice(nice)
     for name in modules:
         importlib.import_module(name)
+
+
+def _renice(nice: int) -> None:
+    """This thread (and what it starts) at niceness ``nice`` at least."""
+    try:
+        now = os.getpriority(os.PRIO_PROCESS, 0)  # Linux: the calling thread's
+        if nice > now:
+            os.nice(nice - now)
+    except OSError:  # a sandbox that filters setpriority(2): the worker's priority
+        pass
 
 
 def _ready() -> int:
@@ -83,24 +90,27 @@ def _ready() -> int:
 
 
 class _Processes:
-    """``size`` spawned processes for expensive jobs, started in the background at once; ``call`` waits
-    for them to be ready first (a start is queue time, not work: the watchdog does not count it)."""
+    """``size`` spawned processes for expensive jobs, started at the first job (a worker's start is not
+    slowed by them); ``call`` waits for them to be ready first (a start is queue time, not work: the
+    watchdog does not count it). They are spawned by a thread of their own at their niceness, so even
+    their interpreter's start yields to the worker."""
 
     def __init__(self, size: int, nice: int):
         self.size, self.nice = size, nice
         self._lock = threading.Lock()
         self._pool: ProcessPoolExecutor | None = None
         self._ready = threading.Event()
+        self._done = threading.Event()  # set when the pool is given up: its spawning thread ends
 
     def start(self) -> ProcessPoolExecutor:
         with self._lock:
             if self._pool is None:
-                self._ready = ready = threading.Event()
-                self._pool = pool = ProcessPoolExecutor(self.size, mp_context=multiprocessing.get_context("spawn"),
-                                                        initializer=_process_init, initargs=(os.getpid(), self.nice,
-                                                                  PROCESS_MODULES))
-                pings = [pool.submit(_ready) for _ in range(self.size)]  # one start each
-                threading.Thread(target=_wait_ready, args=(pings, ready), daemon=True,
+                self._ready, self._done = ready, done = threading.Event(), threading.Event()
+                target = min(19, os.getpriority(os.PRIO_PROCESS, 0) + self.nice)
+                self._pool = pool = ProcessPoolExecutor(
+                    self.size, mp_context=multiprocessing.get_context("spawn"), initializer=_process_init,
+                    initargs=(os.getpid(), target, PROCESS_MODULES))
+                threading.Thread(target=_spawn, args=(pool, self.size, target, ready, done), daemon=True,
                                  name="coopload-expensive-start").start()
             return self._pool
 
@@ -118,17 +128,23 @@ class _Processes:
             with self._lock:
                 if self._pool is pool:
                     self._pool = None
+                    self._done.set()
             pool.shutdown(wait=False, cancel_futures=True)
             raise
 
 
-def _wait_ready(pings, ready: threading.Event) -> None:
-    for ping in pings:
-        try:
+def _spawn(pool: ProcessPoolExecutor, size: int, nice: int, ready: threading.Event, done: threading.Event) -> None:
+    """Start ``pool``'s processes from this thread, niced first (a process inherits its creator's
+    niceness), set ``ready`` when they answer (or failed to start: the next job raises it), then live
+    until ``done``: the processes' death signal (PR_SET_PDEATHSIG) follows the thread that made them."""
+    _renice(nice)
+    try:
+        for ping in [pool.submit(_ready) for _ in range(size)]:  # one process each
             ping.result()
-        except Exception:  # noqa: BLE001 (a broken start: the next call's submit raises it)
-            break
+    except Exception:  # noqa: BLE001 (a broken start: the next call's submit raises it)
+        pass
     ready.set()
+    done.wait()
 
 
 class Busy(Exception):
@@ -221,10 +237,3 @@ def admission() -> Admission:
                                settings.get(settings.EXPENSIVE_NICE))
     return _admission
 
-
-def start() -> None:
-    """Start this worker's expensive processes now (``coopload serve``'s workers: at start), not on the
-    first expensive request."""
-    processes = admission().processes
-    if processes is not None:
-        processes.start()

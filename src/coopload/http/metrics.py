@@ -25,7 +25,11 @@ What is counted, and where:
 
 from __future__ import annotations
 
+import math
 import os
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 from prometheus_client import CONTENT_TYPE_LATEST, REGISTRY, CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client import generate_latest, multiprocess
@@ -131,3 +135,48 @@ def process_dead(pid: int) -> None:
     path = os.environ.get(MULTIPROC_ENV)
     if path and os.path.isdir(path):
         multiprocess.mark_process_dead(pid, path)
+
+
+class _Apart:
+    """GET /metrics on a port of its own, in the supervisor (``COOPLOAD_METRICS_PORT``): the same scrape
+    of every worker's samples, the registry counted here (at most once a second)."""
+
+    def __init__(self, count):
+        self.count, self._lock, self._at, self._robots = count, threading.Lock(), -math.inf, None
+
+    def robots(self) -> int | None:
+        with self._lock:
+            if time.monotonic() - self._at >= 1.0:
+                try:
+                    self._robots = self.count()
+                except Exception:  # noqa: BLE001 - an unreachable registry is registry_up 0
+                    self._robots = None
+                self._at = time.monotonic()
+            return self._robots
+
+
+def serve_apart(host: str, port: int, count) -> ThreadingHTTPServer:
+    """Start answering GET /metrics on ``host:port`` in a thread; ``count()``: the robots registered.
+    OSError when the port cannot be bound."""
+    apart = _Apart(count)
+
+    class Handler(BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 (http.server's name)
+            if self.path.partition("?")[0] != "/metrics":
+                body, status, kind = b'{"detail": [{"field": "(request)", "message": "only GET /metrics here"}]}', \
+                    404, "application/json"
+            else:
+                body, status, kind = scrape(apart.robots()), 200, CONTENT_TYPE
+            self.send_response(status)
+            self.send_header("Content-Type", kind)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):  # scrapes are not logged
+            pass
+
+    server = ThreadingHTTPServer((host, port), Handler)
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, name="coopload-metrics", daemon=True).start()
+    return server

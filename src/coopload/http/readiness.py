@@ -67,10 +67,14 @@ def write_workers(path: str, workers: int, serving: int) -> None:
     os.replace(tmp, os.path.join(path, WORKERS_FILE))
 
 
-def _count() -> int:
+def count_robots() -> int:
+    """The robots registered (one query of the store)."""
     from coopload.robots.store import default_store
 
     return default_store().count()
+
+
+_count = count_robots
 
 
 async def registry() -> tuple[int | None, str | None]:

@@ -58,7 +58,7 @@ from websockets.http11 import Request
 
 from coopload import settings
 
-from coopload.http import admission, metrics, readiness
+from coopload.http import metrics, readiness
 from coopload.http.admission import MAX_BODY_IN_FLIGHT, MAX_CLIENT_CONNECTIONS, MAX_CONNECTIONS, WATCH_KEY
 from coopload.http.routes import sessions
 from coopload.http.security import (
@@ -704,7 +704,6 @@ def create_app():
         log.warning("%s is set: serving the test route GET %s (%s ms of computing)", TEST_SLOW_ENV,
                     TEST_SLOW_PATH, slow_ms)
         app = SlowRoute(app, float(slow_ms) / 1e3)
-    admission.start()  # the expensive requests' processes (if so set) start now, beside the app
     timeout = settings.get(WORKER_TIMEOUT_ENV)
     app = Watchdog(app, timeout) if timeout > 0 else app
     # The worker's start-up objects (the app, the solvers, the robot library) never become garbage:

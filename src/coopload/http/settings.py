@@ -183,7 +183,7 @@ class Settings(BaseSettings):
         "answered 503 with Retry-After.")
     expensive_isolation: Annotated[str, _p(settings.EXPENSIVE_ISOLATION)] = _shared(
         settings.EXPENSIVE_ISOLATION, default="process", metavar="process|thread", help="Where expensive requests "
-        "run: 'process', in processes of their own (one per expensive thread, spawned by each worker at its start, "
+        "run: 'process', in processes of their own (one per expensive thread, spawned by each worker at its first expensive request, "
         "at lower CPU priority), so they never hold the GIL of the event loop that steps the worker's sessions; "
         "'thread', on the worker's threads (robot registrations always do).")
     expensive_nice: Annotated[int, _p(settings.EXPENSIVE_NICE)] = _shared(settings.EXPENSIVE_NICE, metavar="N")
@@ -198,6 +198,7 @@ class Settings(BaseSettings):
         (), "Address or network of a reverse proxy whose X-Forwarded-For and X-Forwarded-Proto are trusted (the "
         "request log's client, the scheme; '*': any; the flag repeatable, the variable comma-separated). Unset: "
         "the headers are ignored.", flag="--forwarded-allow-ip", metavar="ADDRESS")
+    metrics_port: Annotated[int, _p(settings.METRICS_PORT)] = _shared(settings.METRICS_PORT, metavar="PORT")
     max_sessions: Annotated[int, _p(settings.MAX_SESSIONS)] = _shared(settings.MAX_SESSIONS, metavar="N")
     max_sessions_per_client: Annotated[int, _p(settings.MAX_SESSIONS_PER_CLIENT)] = _shared(
         settings.MAX_SESSIONS_PER_CLIENT, metavar="N")

@@ -5,8 +5,11 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
+from coopload import settings as library
+
 from coopload.http import metrics, readiness
 from coopload.http.deps import settings
+from coopload.http.errors import error_response
 from coopload.http.schemas import Health
 
 router = APIRouter()
@@ -39,6 +42,11 @@ async def readyz():
 @router.get("/metrics", tags=["service"], summary="Prometheus metrics", operation_id="metrics",
             response_class=Response, responses={200: {"content": {"text/plain": {}}}})
 async def prometheus():
-    """The whole service's metrics in Prometheus' text format (coopload/http/metrics.py lists them)."""
+    """The whole service's metrics in Prometheus' text format (coopload/http/metrics.py lists them); 404
+    when they are served on a port of their own (COOPLOAD_METRICS_PORT)."""
+    apart = library.get(library.METRICS_PORT)
+    if apart:
+        return error_response(404, [{"field": "(request)", "message": f"GET /metrics is served on port {apart} "
+                                     f"({library.METRICS_PORT})"}])
     robots, _ = await readiness.registry()
     return Response(metrics.scrape(robots), media_type=metrics.CONTENT_TYPE)
