@@ -238,12 +238,15 @@ def stream(out: Path = OUT, quick: bool = QUICK,
 def isolation(out: Path = OUT, quick: bool = QUICK,
               duration: float = typer.Option(None, "--duration", help="Seconds of session per part (default 20, "
                                              "quick 4)."),
-              load: int = typer.Option(8, "--load", min=1, help="Worst-case capacity requests kept in flight.")):
+              load: int = typer.Option(8, "--load", min=1, help="Worst-case capacity requests kept in flight."),
+              nice: list[int] = typer.Option([], "--nice", min=0, max=19, help="Also with the expensive process at "
+                                             "this niceness (repeatable; --expensive-nice).")):
     """A session's round trip alone and beside LOAD capacity requests on the same worker, with the expensive
     requests in their own process (the default) and on the worker's thread (benchmarks/isolation_bench.py)."""
     from . import isolation_bench as ib
 
-    res = ib.measure(duration if duration is not None else (4.0 if quick else 20.0), load, 1 if quick else 4)
+    res = ib.measure(duration if duration is not None else (4.0 if quick else 20.0), load, 1 if quick else 4,
+                     tuple(nice))
     ib.write(res, out)
     typer.echo(ib.markdown(res))
     typer.echo(f"wrote {out / 'isolation.md'}, {out / 'isolation.json'}")

@@ -1,7 +1,7 @@
 """A session's round trip with and without expensive work on the same service (prints figures; not a
 timed test): ``coopload bench isolation``.
 
-    .venv/bin/python -m benchmarks.isolation_bench [--duration 20] [--load 8] [--rounds 4] [--out results]
+    .venv/bin/python -m benchmarks.isolation_bench [--duration 20] [--load 8] [--rounds 4] [--nice 19] [--out results]
 
 ``stream_bench``'s session (K = 2 iiwa14 with observers, JSON frames paced at 1 kHz) on one
 ``coopload serve`` worker (``--expensive-queue`` = ``--load``, so every request is admitted), once with
@@ -69,7 +69,7 @@ def _part(runs: list[dict], loads: list, statuses: list[int] | None = None) -> d
     return out
 
 
-def measure(duration: float = 20.0, load: int = 8, rounds: int = 4) -> dict:
+def measure(duration: float = 20.0, load: int = 8, rounds: int = 4, nice: tuple[int, ...] = ()) -> dict:
     from coopload.http.local import serve
 
     from .report import machine, now
@@ -82,8 +82,11 @@ def measure(duration: float = 20.0, load: int = 8, rounds: int = 4) -> dict:
     body = json.dumps(capacity_request(LIMIT_MS)).encode()
     res = {"machine": machine(), "date": now(), "duration_s": duration, "rounds": rounds, "load": load,
            "capacity_time_limit_ms": LIMIT_MS, "parts": {}}
-    for isolation in ("process", "thread"):
-        args = ("--expensive-isolation", isolation, "--expensive-queue", str(load), "--worker-timeout", "60")
+    # the default (process, its default niceness), each niceness of ``nice``, then on the worker's thread
+    configs = [("process", "process", ())] + [(f"process_nice{n}", "process", ("--expensive-nice", str(n)))
+                                              for n in nice] + [("thread", "thread", ())]
+    for isolation, where, extra in configs:
+        args = ("--expensive-isolation", where, "--expensive-queue", str(load), "--worker-timeout", "60", *extra)
         with serve(1, env={"COOPLOAD_SESSION_SPIN_US": "0", "COOPLOAD_TOKEN": ""}, args=args, cwd=ROOT,
                    timeout=90) as port:
             _warm(port, body)
@@ -164,9 +167,11 @@ def main(argv=None) -> None:
     ap.add_argument("--duration", type=float, default=20.0, help="Seconds of session per part (default 20).")
     ap.add_argument("--load", type=int, default=8, help="Capacity requests kept in flight (default 8).")
     ap.add_argument("--rounds", type=int, default=4, help="Alternating quiet/loaded stretches (default 4).")
+    ap.add_argument("--nice", type=int, nargs="*", default=[],
+                    help="Also with the expensive process at these niceness values (--expensive-nice).")
     ap.add_argument("--out", type=Path, default=ROOT / "results")
     a = ap.parse_args(argv)
-    res = measure(a.duration, a.load, a.rounds)
+    res = measure(a.duration, a.load, a.rounds, tuple(a.nice))
     write(res, a.out)
     print(markdown(res))
 
