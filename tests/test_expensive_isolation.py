@@ -112,7 +112,7 @@ def test_a_session_answers_its_ticks_while_8_capacity_requests_are_in_flight(tmp
         (worker,) = running.workers()
         assert _post(running.port, json.dumps(EXAMPLE).encode())[0] == 200  # the process is up and warm
         # one niced process (besides multiprocessing's resource tracker) under the worker
-        assert [_niceness(c) for c in _children(worker)].count(_niceness(worker) + 10) == 1
+        assert [_niceness(c) for c in _children(worker)].count(min(19, _niceness(worker) + 19)) == 1
         heavy = json.dumps(capacity_request(1500.0)).encode()
         results: list = [None] * 8
 

@@ -126,7 +126,7 @@ EXPENSIVE_ISOLATION = _add("COOPLOAD_EXPENSIVE_ISOLATION", choice("process", "th
                            "thread, at COOPLOAD_EXPENSIVE_NICE), so they never hold the GIL of the worker that "
                            "serves sessions (`coopload serve`'s default); 'thread', on the worker's own threads "
                            "(an app made in-process)")
-EXPENSIVE_NICE = _add("COOPLOAD_EXPENSIVE_NICE", integer(0, 19), 10,
+EXPENSIVE_NICE = _add("COOPLOAD_EXPENSIVE_NICE", integer(0, 19), 19,
                       "niceness added to the expensive requests' processes (0-19): sessions get the CPU first")
 METRICS_PORT = _add("COOPLOAD_METRICS_PORT", integer(0, 65535), 0,
                     "TCP port of GET /metrics apart from the service's (same address, served by the supervisor; "
