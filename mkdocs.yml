@@ -72,6 +72,7 @@ nav:
       - The compiled controller: sim/controller-kernel.md
   - HTTP service: service.md
   - The robot registry: registry.md
+  - Deployment: deploy.md
   - Benchmarks: benchmarks.md
   - Python API:
       - Guide: allocator-api.md

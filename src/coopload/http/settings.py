@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextvars
 import difflib
+import ipaddress
 import os
 import secrets
 import tempfile
@@ -84,6 +85,18 @@ def _listed(check):
             check(item)
         return items
     return BeforeValidator(before)
+
+
+def _network(item: str) -> str:
+    """A proxy's address or network as uvicorn's ``forwarded_allow_ips`` takes it, or '*'."""
+    if item.strip() == "*":
+        return "*"
+    try:
+        ipaddress.ip_network(item.strip(), strict=False)
+    except ValueError:
+        raise ValueError(f"{item!r} is not an IP address or network: give e.g. 10.0.0.5, 10.0.0.0/24 or "
+                         "'*'") from None
+    return item.strip()
 
 
 def _nonempty(raw: str) -> str:
@@ -169,6 +182,12 @@ class Settings(BaseSettings):
     expensive_queue: Annotated[int, _p(settings.EXPENSIVE_QUEUE)] = _shared(
         settings.EXPENSIVE_QUEUE, metavar="N", help="Expensive requests that may wait per worker; more are "
         "answered 503 with Retry-After.")
+    expensive_isolation: Annotated[str, _p(settings.EXPENSIVE_ISOLATION)] = _shared(
+        settings.EXPENSIVE_ISOLATION, default="process", metavar="process|thread", help="Where expensive requests "
+        "run: 'process', in processes of their own (one per expensive thread, spawned by each worker at its first expensive request, "
+        "at lower CPU priority), so they never hold the GIL of the event loop that steps the worker's sessions; "
+        "'thread', on the worker's threads (robot registrations always do).")
+    expensive_nice: Annotated[int, _p(settings.EXPENSIVE_NICE)] = _shared(settings.EXPENSIVE_NICE, metavar="N")
     allowed_origins: Annotated[tuple[str, ...], NoDecode, _listed(allowed_origin)] = _shared(
         settings.ALLOWED_ORIGINS, default=(), flag="--allowed-origin", metavar="ORIGIN", help="Origin "
         "(scheme://host[:port]) whose pages may open sessions, besides the service's own ('*': any; the flag "
@@ -176,6 +195,11 @@ class Settings(BaseSettings):
     allowed_hosts: Annotated[tuple[str, ...], NoDecode, _listed(allowed_host)] = _shared(
         settings.ALLOWED_HOSTS, default=(), flag="--allowed-host", metavar="HOST", help="Host name the service "
         "answers to besides loopback names ('*': any; the flag repeatable, the variable comma-separated).")
+    forwarded_allow_ips: Annotated[tuple[str, ...], NoDecode, _listed(_network)] = _opt(
+        (), "Address or network of a reverse proxy whose X-Forwarded-For and X-Forwarded-Proto are trusted (the "
+        "request log's client, the scheme; '*': any; the flag repeatable, the variable comma-separated). Unset: "
+        "the headers are ignored.", flag="--forwarded-allow-ip", metavar="ADDRESS")
+    metrics_port: Annotated[int, _p(settings.METRICS_PORT)] = _shared(settings.METRICS_PORT, metavar="PORT")
     max_sessions: Annotated[int, _p(settings.MAX_SESSIONS)] = _shared(settings.MAX_SESSIONS, metavar="N")
     max_sessions_per_client: Annotated[int, _p(settings.MAX_SESSIONS_PER_CLIENT)] = _shared(
         settings.MAX_SESSIONS_PER_CLIENT, metavar="N")
