@@ -557,3 +557,26 @@ def test_an_answer_that_stage_2_finishes_past_the_deadline_is_timeout(monkeypatc
     assert answers[False].status == "optimal" and answers[False].alpha > 0
     assert answers[True].status == "timeout" and answers[True].alpha == 0.0
     np.testing.assert_allclose(answers[True].wrenches, answers[True].analytic_wrenches)
+
+
+def test_torque_rows_are_read_from_the_jacobians_without_the_call(monkeypatch):
+    """TorqueLimit.joint_rows: the kernel forms tau = J^T F + b itself (on some joints of an arm too), with
+    the numpy path's answer; compute_rows answers only where the kernel cannot (no Jacobians: its error)."""
+    from coopload.core.limits.torque import TorqueLimit
+
+    calls = []
+    inner = TorqueLimit.compute_rows
+    monkeypatch.setattr(TorqueLimit, "compute_rows", lambda self, tick: calls.append(self.arm) or inner(self, tick))
+    arms, (fo, grasps, dist, jac, bias, rot) = _pair()
+    arms[1] = ArmConfig("arm2", True, 7, (30.0, np.inf, 30.0, 8.0, np.inf, 30.0, 30.0))  # a subset of joints
+    alloc, twin = Allocator(arms), _numpy_twin(arms)
+    assert [lim.joint_rows for lim in alloc.limits if isinstance(lim, TorqueLimit) and lim.arm == 1] == [(0, 2, 3, 5, 6)]
+    counter = _Counter(alloc)
+    for scale in (0.2, 1.0):  # arm2's joint 3 at its limit
+        got = alloc.allocate(scale * fo, grasps, dist, jac, bias, rot)
+        want = twin.allocate(scale * fo, grasps, dist, jac, bias, rot)
+        _same(got, want, scale)
+        assert got.status == "optimal" and got.active_limits == ["arm2.torque[3]"]
+    assert counter.n == 0 and len(calls) == 2 * 2  # the twin's calls only
+    with pytest.raises(ValueError, match=r"jacobians\[\d\]: this arm has a torque limit"):
+        alloc.allocate(fo, grasps, dist)

@@ -56,6 +56,7 @@ typedef struct {
     int n_limits, *limit_len;           /* rows of each limit */
     int *limit_internal;                /* the limit's reads_internal */
     int *limit_const, *limit_read;      /* constant_rows, and whether they have been read */
+    int *limit_jrows, *row_joint;       /* joint_rows: per limit whether it has them, per row its joint */
     int *row_arm, *a_src;               /* each row's arm; each A-row's row */
     double *lower, *upper, *scale;      /* per row */
     double *wco, *uco, *cco;            /* this tick's rows: wrench (6), internal (6), offset */
@@ -343,6 +344,25 @@ static int read_rows(PyObject *o, int n, int cols, double *dst) {
 
 /* Every limit's compute_rows(tick), read into wco, uco, cco. 0; -1: let numpy decide (an
  * Exception, or rows not of the form LimitRows(wrench, internal, offset) promises). */
+/* Limit l's joint_rows from the arm's Jacobian and bias (finite: take_arm checked) as its compute_rows gives
+ * them: wrench J_i^T[j], no internal part, offset b_i[j]. 0 when the arm has no Jacobian this tick or a
+ * joint is out of range: compute_rows then answers (or raises, and the tick goes the numpy way). */
+static int joint_rows(Kernel *s, int l, int r0) {
+    const int arm = s->row_arm[r0], n = s->limit_len[l], nj = s->nj[arm];
+    if (s->jac[arm] == NULL) return 0;
+    for (int r = 0; r < n; r++)
+        if (s->row_joint[r0 + r] >= nj) return 0;
+    const double *J = PyArray_DATA((PyArrayObject *)s->jac[arm]), *b = PyArray_DATA((PyArrayObject *)s->bias[arm]);
+    for (int r = 0; r < n; r++) {
+        const int j = s->row_joint[r0 + r];
+        double *w = s->wco + 6 * (r0 + r);
+        for (int c = 0; c < 6; c++) w[c] = J[c * nj + j];
+        memset(s->uco + 6 * (r0 + r), 0, 6 * sizeof(double));
+        s->cco[r0 + r] = b[j];
+    }
+    return 1;
+}
+
 static int take_rows(Kernel *s) {
     int r0 = 0;
     for (int l = 0; l < s->n_limits; l++) {
@@ -365,6 +385,10 @@ static int take_rows(Kernel *s) {
                 s->cco[r0 + r] = c;
                 memset(s->uco + 6 * (r0 + r), 0, 6 * sizeof(double));
             }
+            r0 += n;
+            continue;
+        }
+        if (s->limit_jrows[l] && joint_rows(s, l, r0)) {
             r0 += n;
             continue;
         }
@@ -2105,7 +2129,7 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
         + 16 * (size_t)n_rows                                      /* lower, upper, scale, wco, uco, cco */
         + (size_t)n6 * np_ + 4 * (size_t)n6                        /* PM, PO */
         + (size_t)n6 * n6;                                         /* zw */
-    const size_t ints = 6 * (size_t)k + (size_t)k * k + (size_t)n_rows + 2 * (size_t)n_var + 4 * (size_t)n_limits;
+    const size_t ints = 6 * (size_t)k + (size_t)k * k + 2 * (size_t)n_rows + 2 * (size_t)n_var + 5 * (size_t)n_limits;
     s->mem = PyMem_Calloc(doubles, sizeof(double));
     int *imem = s->comp = PyMem_Calloc(ints, sizeof(int));
     s->jac = PyMem_Calloc(k, sizeof(PyObject *));
@@ -2145,6 +2169,8 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     s->limit_internal = imem; imem += n_limits;
     s->limit_const = imem; imem += n_limits;
     s->limit_read = imem; imem += n_limits;
+    s->limit_jrows = imem; imem += n_limits;
+    s->row_joint = imem; imem += n_rows;
     for (int i = 0; i < k; i++) { s->all_arms[i] = i; s->nj[i] = -1; }
 
     int bad = copy_structure(w, s->w, n6, "w") || copy_structure(lower, s->lower, n_rows, "lower")
@@ -2172,9 +2198,10 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
     PyObject *fns = bad ? NULL : PyTuple_New(n_limits);
     int r0 = 0;
     for (int l = 0; l < n_limits && fns; l++) {
-        PyObject *fn;
+        PyObject *fn, *joints = Py_None;
         int arm, len, internal, constant;
-        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(lf, l), "Oiipp", &fn, &arm, &len, &internal, &constant)) {
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(lf, l), "Oiipp|O", &fn, &arm, &len, &internal, &constant,
+                              &joints)) {
             bad = 1;
             break;
         }
@@ -2182,6 +2209,19 @@ static int Kernel_init(Kernel *s, PyObject *args, PyObject *kw) {
             PyErr_SetString(PyExc_ValueError, "bad limit");
             bad = 1;
             break;
+        }
+        if (joints != Py_None) {  /* Limit.joint_rows: row r is tau_j = J_i^T[j] F + b_i[j], j = joints[r] */
+            if (internal || int_list(joints, s->row_joint + r0, len, "joint_rows")) {
+                if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "joint_rows: a limit without internal rows");
+                bad = 1;
+                break;
+            }
+            for (int r = r0; r < r0 + len && !bad; r++) bad = s->row_joint[r] < 0;
+            if (bad) {
+                PyErr_SetString(PyExc_ValueError, "joint_rows: joint indices >= 0");
+                break;
+            }
+            s->limit_jrows[l] = 1;
         }
         Py_INCREF(fn);
         PyTuple_SET_ITEM(fns, l, fn);

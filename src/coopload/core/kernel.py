@@ -8,7 +8,8 @@ scales, names, and per limit its arm, its row count, whether it reads internal
 wrenches, and its bound ``compute_rows``), the stage backends and the arrays
 they read. The kernel knows no limit kind: each tick it fills one ``Tick`` (its
 arrays are reused and read-only to the limits), calls every ``compute_rows`` and
-substitutes F into the returned rows, exactly as ``Allocator.build`` does.
+substitutes F into the returned rows, exactly as ``Allocator.build`` does (a limit's
+``joint_rows`` it reads from the tick's Jacobian and bias itself: the same rows without the call).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def make_kernel(allocator):
     kernel = module.Kernel(
         k=a.k, p=a.p, ny=ny, n_alpha=a.n_alpha, analytic=not qp, w=a.w_diag, comp=a.comp_arms,
         sets=a.sets, n_joints=a.n_joints,
-        limits=[(lim.compute_rows, lim.arm, lim.n_rows, lim.reads_internal, lim.constant_rows)
+        limits=[(lim.compute_rows, lim.arm, lim.n_rows, lim.reads_internal, lim.constant_rows, lim.joint_rows)
                 for lim in a.limits],
         n_var=a.n_var, lower=a.row_lower, upper=a.row_upper, scale=a.row_scale, names=a.row_names,
         tick=_tick(a.k), rows_type=LimitRows,

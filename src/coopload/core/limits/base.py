@@ -81,6 +81,9 @@ class Limit:
         for a limit whose ``compute_rows`` gives exactly wrench = object_rows
         blockdiag(R^T, R^T), internal None, offset = wrench F_i^ext (rows fixed to the
         object): the compiled path then forms them itself instead of calling it.
+      joint_rows: None, or one joint index of the arm per row, for a limit whose ``compute_rows``
+        gives exactly wrench = J_i^T[j], internal None, offset = b_i[j] (joint torques): the
+        compiled path then reads them from the tick's Jacobian and bias instead of calling it.
     """
 
     arm: int
@@ -93,6 +96,7 @@ class Limit:
     holds_at_rest: bool = False
     press: np.ndarray | None = None
     object_rows: np.ndarray | None = None
+    joint_rows: tuple[int, ...] | None = None
 
     def __init__(self, arm: int, names, lower, upper, scale=None):
         self.arm = int(arm)

@@ -16,6 +16,7 @@ class TorqueLimit(BoxLimit):
         self.n_joints = len(bound)
         self._all = len(self.joints) == self.n_joints
         super().__init__(arm, [f"{arm_name}.torque[{j}]" for j in self.joints], bound[self.joints])
+        self.joint_rows = tuple(int(j) for j in self.joints)  # compute_rows' rows, for the compiled path
 
     def compute_rows(self, tick: Tick) -> LimitRows:
         jac, bias = tick.jacobians[self.arm], tick.biases[self.arm]
