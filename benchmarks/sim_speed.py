@@ -5,6 +5,7 @@ machine; the load average is printed with every figure.
     .venv/bin/python benchmarks/sim_speed.py [--duration 120] [--repeats 3] [--solver daqp]
                                              [--run qp] [--controller auto] [--json]
     .venv/bin/python benchmarks/sim_speed.py --parts [--json]
+    .venv/bin/python benchmarks/sim_speed.py --split [--json]
     .venv/bin/python benchmarks/sim_speed.py --baseline DIR [--rounds 3] [--duration 120] [--run qp]
 
 Prints the wall time, real-time factor and microseconds per tick, and which path the allocator
@@ -12,6 +13,8 @@ and the controller's law run (COOPLOAD_NO_KERNEL=1: both numpy; ``--controller n
 controller's numpy law and weld probe, the allocator unchanged, for an A/B against the compiled one).
 ``--parts``: the two compiled pieces alone (the law's tick, the weld probe's read), each against its
 numpy twin in one run, microseconds per call (``sim.bench.measure_controller_parts``).
+``--split``: where a tick goes, every part of the loop timed alone as the loop calls it, next to the loop's
+CPU time per tick; what the parts leave is the loop's own Python (``sim.bench.measure_tick_split``).
 ``--baseline DIR``: this tree's loop against DIR's (a checkout with its own ``.venv``, e.g. today's main),
 the trees alternating run by run in fresh interpreters (``side_by_side``); wall and CPU time of the loop.
 """
@@ -28,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from coopload.sim.bench import measure_controller_parts, measure_real_time_factor  # noqa: E402
+from coopload.sim.bench import measure_controller_parts, measure_real_time_factor, measure_tick_split  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -119,11 +122,14 @@ def main(argv=None) -> int:
                     help="the controller's law: compiled when built (auto), or forced")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("--parts", action="store_true", help="time the compiled law and weld read against numpy")
+    ap.add_argument("--split", action="store_true", help="time every part of a tick alone, next to a whole tick")
     ap.add_argument("--baseline", type=Path, help="also run DIR's loop (a checkout with its own .venv), alternating")
     ap.add_argument("--rounds", type=int, default=3, help="with --baseline: runs of each tree (default 3)")
     a = ap.parse_args(argv)
     if a.parts:
         return _parts(a.json)
+    if a.split:
+        return _split(a.json)
     if a.duration <= 0 or a.repeats < 1 or a.rounds < 1:
         ap.error("--duration must be > 0, --repeats and --rounds >= 1")
     if a.baseline is not None:
@@ -163,6 +169,29 @@ def _parts(as_json: bool) -> int:
     print(f"best of {r['rounds']} rounds of {r['calls']} calls on {r['cpu_count']} cores (load average "
           f"{r['load_average_1min']:.2f} before, {r['load_average_end']:.2f} after)")
     return 0
+
+
+def _split(as_json: bool) -> int:
+    r = measure_tick_split()
+    if as_json:
+        print(json.dumps(r, indent=2))
+        return 0
+    print(split_markdown(r))
+    return 0
+
+
+def split_markdown(r: dict) -> str:
+    """``measure_tick_split``'s result as a table: us per call and the share of a tick."""
+    tick = r["tick_cpu_us"]
+    lines = [f"paper/qp: a tick {tick:.1f} us of CPU (best of {r['rounds'] // 2 + 1} runs of {r['duration_s']:.0f} s); "
+             f"each part alone, best of {r['rounds']} rounds of {r['calls']} calls ({r['measured_at']}, {r['cpu_count']} "
+             f"cores, load average {r['load_average_1min']:.2f} -> {r['load_average_end']:.2f}).", "",
+             "| part | us per call | share of the tick |", "|---|---|---|"]
+    for name, us in r["parts_us"].items():
+        share = us / 2 if name == "push_us" else us  # the push acts on half the run's ticks
+        lines.append(f"| {name[:-3]} | {us:.2f} | {100 * share / tick:.0f} % |")
+    lines.append(f"| the rest (the loop's own Python, caches) | {r['rest_us']:.2f} | {100 * r['rest_us'] / tick:.0f} % |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

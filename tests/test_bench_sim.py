@@ -27,3 +27,19 @@ def test_a_baseline_without_a_venv_is_refused(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--baseline", str(tmp_path), "--duration", "1"])
     assert exc.value.code == 2 and f"--baseline: no {tmp_path}/.venv/bin/python" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(600)
+def test_the_tick_split_times_every_part_and_the_whole_tick(capsys):
+    from benchmarks.sim_speed import split_markdown
+    from coopload.sim.bench import measure_tick_split
+
+    res = measure_tick_split(calls=20, rounds=1, duration=0.2)
+    parts = res["parts_us"]
+    assert set(parts) >= {"mj_step1_us", "pinocchio_us", "law_us", "grasps_us", "allocate_us", "mj_step2_us",
+                          "weld_read_us", "push_us"}
+    assert all(us > 0 for name, us in parts.items() if name != "mj_step2_us") and res["tick_cpu_us"] > 0
+    parts_sum = sum(parts.values()) - parts["push_us"] / 2
+    assert res["rest_us"] == pytest.approx(res["tick_cpu_us"] - parts_sum)
+    text = split_markdown(res)
+    assert "| pinocchio |" in text and "the rest" in text and "load average" in text
