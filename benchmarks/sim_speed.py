@@ -14,7 +14,8 @@ controller's numpy law and weld probe, the allocator unchanged, for an A/B again
 ``--parts``: the two compiled pieces alone (the law's tick, the weld probe's read), each against its
 numpy twin in one run, microseconds per call (``sim.bench.measure_controller_parts``).
 ``--split``: where a tick goes, every part of the loop timed alone as the loop calls it, next to the loop's
-CPU time per tick; what the parts leave is the loop's own Python (``sim.bench.measure_tick_split``).
+CPU time per tick; what the parts leave is the loop's own Python and what the parts cost more in the run
+(``sim.bench.measure_tick_split``).
 ``--baseline DIR``: this tree's loop against DIR's (a checkout with its own ``.venv``, e.g. today's main),
 the trees alternating run by run in fresh interpreters (``side_by_side``); wall and CPU time of the loop.
 """
@@ -184,13 +185,14 @@ def split_markdown(r: dict) -> str:
     """``measure_tick_split``'s result as a table: us per call and the share of a tick."""
     tick = r["tick_cpu_us"]
     lines = [f"paper/qp: a tick {tick:.1f} us of CPU (best of {r['rounds'] // 2 + 1} runs of {r['duration_s']:.0f} s); "
-             f"each part alone, best of {r['rounds']} rounds of {r['calls']} calls ({r['measured_at']}, {r['cpu_count']} "
-             f"cores, load average {r['load_average_1min']:.2f} -> {r['load_average_end']:.2f}).", "",
+             f"each part alone, best of {r['rounds']} rounds of {r['calls']} calls ({r['measured_at']}, "
+             f"{r['cpu_count']} cores, load average {r['load_average_1min']:.2f} -> {r['load_average_end']:.2f}).", "",
              "| part | us per call | share of the tick |", "|---|---|---|"]
     for name, us in r["parts_us"].items():
         share = us / 2 if name == "push_us" else us  # the push acts on half the run's ticks
         lines.append(f"| {name[:-3]} | {us:.2f} | {100 * share / tick:.0f} % |")
-    lines.append(f"| the rest (the loop's own Python, caches) | {r['rest_us']:.2f} | {100 * r['rest_us'] / tick:.0f} % |")
+    lines.append(f"| the rest (the loop's own Python; what the parts cost more on the run's states, with caches "
+                 f"the other parts evicted) | {r['rest_us']:.2f} | {100 * r['rest_us'] / tick:.0f} % |")
     return "\n".join(lines)
 
 

@@ -570,7 +570,8 @@ def test_torque_rows_are_read_from_the_jacobians_without_the_call(monkeypatch):
     arms, (fo, grasps, dist, jac, bias, rot) = _pair()
     arms[1] = ArmConfig("arm2", True, 7, (30.0, np.inf, 30.0, 8.0, np.inf, 30.0, 30.0))  # a subset of joints
     alloc, twin = Allocator(arms), _numpy_twin(arms)
-    assert [lim.joint_rows for lim in alloc.limits if isinstance(lim, TorqueLimit) and lim.arm == 1] == [(0, 2, 3, 5, 6)]
+    torque = [lim for lim in alloc.limits if isinstance(lim, TorqueLimit)]
+    assert [lim.joint_rows for lim in torque if lim.arm == 1] == [(0, 2, 3, 5, 6)]
     counter = _Counter(alloc)
     for scale in (0.2, 1.0):  # arm2's joint 3 at its limit
         got = alloc.allocate(scale * fo, grasps, dist, jac, bias, rot)

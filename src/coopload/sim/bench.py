@@ -108,7 +108,9 @@ def measure_tick_split(calls: int = 2000, rounds: int = 5, duration: float = 4.0
     """Where a ``paper``/``qp`` tick goes: each part of the loop timed alone at the scene's start state, as the
     loop calls it (``calls`` calls, ``rounds`` rounds with the parts interleaved; each part's best round), next
     to a whole tick (CPU time per tick of a ``duration`` s run with the push in its second half, best of
-    ``rounds`` // 2 + 1 runs): what the parts leave is the loop's own Python. Microseconds per call.
+    ``rounds`` // 2 + 1 runs). What the parts leave is the loop's own Python and what the parts cost more on
+    the run's states (the QP's active rows, the constraint solver's iterations) and with cold caches than
+    alone at the start state. Microseconds per call.
 
     Parts: mj_step1; Pinocchio's J and C dq + g of every arm; the controller's law; r_i = flange_i - COM;
     ``Allocator.allocate`` (a told push); mj_step2 (a step1 + step2 pair less step1); the weld probe's read;
