@@ -396,8 +396,26 @@ def _engine(url: str):
     if url.startswith("sqlite"):
         @event.listens_for(engine, "connect")
         def _pragmas(dbapi_conn, _record):  # readers never wait for a writer
-            dbapi_conn.execute("PRAGMA journal_mode=WAL")
+            _wal(dbapi_conn)
     return engine
+
+
+def _wal(dbapi_conn, patience_s: float = 30.0) -> None:
+    """Put a SQLite database in WAL mode (persistent: a no-op once it is). Switching takes an exclusive
+    lock and SQLite answers "database is locked" at once, without its busy handler, when another process
+    opens the new file at the same moment (a concurrent first start): retried until ``patience_s``."""
+    import sqlite3
+
+    deadline = time.monotonic() + patience_s
+    while True:
+        try:
+            if str(dbapi_conn.execute("PRAGMA journal_mode").fetchone()[0]).lower() != "wal":
+                dbapi_conn.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.005)
 
 
 class _Listener:
